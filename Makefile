@@ -1,0 +1,23 @@
+# Set-up and entry points.  Every target creates the virtual environment first if it is missing.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+EXTRAS ?= test,faces,train
+
+.PHONY: demo test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[$(EXTRAS)]"
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/occgen demo --out demo-out
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf $(VENV) demo-out

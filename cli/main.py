@@ -1,0 +1,211 @@
+"""The ``occgen`` command line: a thin click layer over the library."""
+
+from __future__ import annotations
+
+import functools
+import json
+import shlex
+import sys
+import time
+
+import click
+from tqdm import tqdm
+
+from occgen import __version__, store
+from occgen.store import OutputConflict, StoreError
+
+
+def _command_line() -> str:
+    return " ".join(["occgen"] + [shlex.quote(a) for a in sys.argv[1:]])
+
+
+def friendly_errors(fn):
+    """Turn the library's expected failures into one-line click errors."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from occgen.imageio import BadImage
+        from occgen.objects import CocoFormatError
+
+        try:
+            return fn(*args, **kwargs)
+        except (OutputConflict, StoreError, CocoFormatError, BadImage) as e:
+            raise click.ClickException(str(e)) from None
+        except PermissionError as e:
+            raise click.ClickException(f"cannot write {e.filename}: permission denied") from None
+        except OSError as e:
+            if e.filename:
+                raise click.ClickException(f"cannot write {e.filename}: {e.strerror}") from None
+            raise
+
+    return wrapper
+
+
+class Progress:
+    """A tqdm bar fed by the library's ``progress(n)`` callbacks; opened once the total is known."""
+
+    def __init__(self, unit: str, desc: str, total: int | None = None):
+        self.unit, self.desc = unit, desc
+        self.bar = None
+        self.total = 0
+        self.start = time.perf_counter()
+        if total is not None:
+            self.set_total(total)
+
+    def set_total(self, total: int) -> None:
+        self.total = total
+        self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, dynamic_ncols=True, file=sys.stderr)
+        self.start = time.perf_counter()
+
+    def __call__(self, n: int) -> None:
+        if self.bar is None:
+            self.set_total(0)
+        self.bar.update(n)
+
+    def close(self) -> float:
+        if self.bar is not None:
+            self.bar.close()
+        return time.perf_counter() - self.start
+
+
+def _summary(manifest: dict, seconds: float, unit_count: int, unit: str) -> None:
+    rate = unit_count / seconds if seconds > 0 else float("inf")
+    click.echo(f"wrote {manifest['rows']} rows in {len(manifest['shards'])} shards "
+               f"({manifest['bytes'] / 1e6:.1f} MB) in {seconds:.1f}s, {rate:.1f} {unit}/s")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="occgen")
+def cli():
+    """occgen builds training and evaluation data for active perception in face recognition.
+
+    \b
+    Pipeline:  extract -> compose -> render -> embed -> train -> eval
+    Every stage reads and writes folders of Parquet shards with a manifest.json, resumes when
+    run again on the same folder, and gives the same bytes whatever the number of workers.
+    """
+
+
+# ------------------------------------------------------------------------------------- extract
+
+@cli.command()
+@click.option("--annotations", required=True, type=click.Path(dir_okay=False),
+              help="COCO instances JSON, e.g. instances_train2017.json.")
+@click.option("--images", required=True, type=click.Path(file_okay=False),
+              help="Folder of the photos the file_name fields refer to, e.g. train2017/.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder for objects shards.")
+@click.option("--split", default="train", show_default=True,
+              help="Split recorded for every object: train (COCO train2017) or val (val2017).")
+@click.option("--min-size", default=50, show_default=True, type=click.IntRange(1),
+              help="Drop instances whose annotation box is narrower or shorter than this (pixels).")
+@click.option("--min-coverage", default=0.7, show_default=True, type=click.FloatRange(0, 1),
+              help="Trim each crop until the object covers at least this fraction of it.")
+@click.option("--min-kept", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="Drop an object when trimming would keep less than this fraction of its pixels.")
+@click.option("--exclude-category", "exclude", multiple=True, metavar="NAME",
+              help="Skip instances of this COCO category (repeatable), e.g. --exclude-category person.")
+@click.option("--photos-per-shard", default=256, show_default=True, type=click.IntRange(1),
+              help="Photos per output shard (the unit of parallel work and of resume).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
+@friendly_errors
+def extract(annotations, images, out, split, min_size, min_coverage, min_kept, exclude,
+            photos_per_shard, workers, overwrite):
+    """Cut COCO instances out as RGBA occluders and keep those that pass the paper's filters.
+
+    \b
+    Filters, in order: crowd instances are skipped; boxes under --min-size are dropped; masks
+    of more than one blob are dropped; each crop is trimmed until the object covers
+    --min-coverage of it, and objects that cannot get there are dropped.  Counters of every
+    reason are written to OUT/manifest.json.  Running the same command again resumes.
+    """
+    from occgen.objects import ExtractConfig, extract as run_extract
+
+    cfg = ExtractConfig(annotations=str(annotations), images=str(images), split=split, min_size=min_size,
+                        min_coverage=min_coverage, min_kept=min_kept, exclude_categories=tuple(exclude),
+                        photos_per_shard=photos_per_shard)
+    bar = Progress("photo", "extract")
+    try:
+        manifest = run_extract(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
+                               progress=bar, on_plan=bar.set_total)
+    finally:
+        seconds = bar.close()
+    photos = bar.total
+    c = manifest["counters"]
+    click.echo(f"instances {c.get('instances', 0)}: kept {c.get('kept', 0)}, crowd {c.get('crowd', 0)}, "
+               f"too small {c.get('too_small', 0)}, bad mask {c.get('bad_mask', 0)}, "
+               f"multi-blob {c.get('multi_blob', 0)}, coverage not reached {c.get('coverage_not_reached', 0)}, "
+               f"bad image {c.get('bad_image', 0)}, excluded {c.get('excluded_category', 0)}")
+    _summary(manifest, seconds, photos, "photos")
+
+
+# ------------------------------------------------------------------------------------- inspect
+
+@cli.command()
+@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.option("--rows", "n_rows", default=3, show_default=True, help="Sample rows to show.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
+@click.option("--verify", is_flag=True, help="Check every shard against the manifest (rows, sha256, schema); "
+              "exit 1 naming any that do not match.")
+@friendly_errors
+def inspect(folder, n_rows, as_json, verify):
+    """Show an output folder: rows, shards, schema, counters and a few sample rows."""
+    from occgen.inspect import describe
+
+    info = describe(folder, n_rows=n_rows, verify=verify)
+    if as_json:
+        click.echo(json.dumps(info, indent=2))
+    else:
+        click.echo(_format_description(info))
+    if verify and info["problems"]:
+        sys.exit(1)
+
+
+def _format_description(info: dict) -> str:
+    lines = [f"{info['path']}: table {info['table']} (schema v{info['schema_version']}), "
+             f"{info['rows']} rows in {info['shards']} of {info['num_shards']} shards, "
+             f"{info['bytes'] / 1e6:.2f} MB, {'complete' if info['complete'] else 'INCOMPLETE'}",
+             f"made by: {info['command']}", "", "columns:"]
+    for col in info["columns"]:
+        lines.append(f"  {col['name']:<20} {col['type']:<16} {col['description']}")
+    lines += ["", "counters:"]
+    lines += ["  " + line for line in json.dumps(info["counters"], indent=2).splitlines()]
+    lines += ["", "sample rows:"]
+    for row in info["sample_rows"]:
+        lines.append("  " + ", ".join(f"{k}={v}" for k, v in row.items()))
+    if info.get("problems") is not None:
+        lines.append("")
+        if info["problems"]:
+            lines.append(f"verify: {len(info['problems'])} problem(s)")
+            lines += ["  " + p for p in info["problems"]]
+        else:
+            lines.append("verify: every shard matches the manifest")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------- demo
+
+@cli.command()
+@click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for every stage's output.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--overwrite", is_flag=True, help="Replace outputs of an earlier demo made differently.")
+@friendly_errors
+def demo(out, workers, overwrite):
+    """Run the pipeline on the small sample that occgen ships, into OUT.
+
+    Runs again on the same folder resume; every output folder can be opened with
+    `occgen inspect`.
+    """
+    from occgen.demo import run_demo
+
+    start = time.perf_counter()
+    result = run_demo(out, workers=workers, overwrite=overwrite,
+                      progress_factory=lambda unit, desc: Progress(unit, desc), log=click.echo)
+    click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
+    for name in result.manifests:
+        click.echo(f"  {result.out / name}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()

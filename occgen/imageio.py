@@ -1,0 +1,127 @@
+"""Image decoding and encoding with OpenCV, with checks that turn bad bytes into clear reasons.
+
+All arrays handed around the library are RGB (or RGBA) ``uint8``; the BGR order of OpenCV stays
+inside this module.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+
+MAX_PIXELS = 100_000_000  # refuse photos above this before decoding them
+
+
+class BadImage(ValueError):
+    """Bytes that are not a usable photo; the message is the one-line reason."""
+
+
+def sniff_format(data: bytes) -> str | None:
+    """The container format from the magic bytes: jpeg, png, webp, gif, bmp, tiff or None."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    if data[:6] in (b"GIF87a", b"GIF89a"):
+        return "gif"
+    if data[:2] == b"BM":
+        return "bmp"
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return "tiff"
+    return None
+
+
+def probe_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) read from a JPEG or PNG header without decoding, or None if not found."""
+    fmt = sniff_format(data)
+    if fmt == "png" and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return w, h
+    if fmt == "jpeg":
+        i = 2
+        n = len(data)
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                i += 1
+                continue
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+                i += 1 if marker == 0xFF else 2
+                continue
+            seg_len = struct.unpack(">H", data[i + 2:i + 4])[0]
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                if i + 9 > n:
+                    return None
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return w, h
+            i += 2 + seg_len
+    return None
+
+
+def decode_rgb(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Decode a photo to RGB uint8 (grayscale and 16-bit inputs are converted).
+
+    Raises :class:`BadImage` with a one-line reason for empty, unknown, oversized or broken bytes.
+    """
+    if not data:
+        raise BadImage("empty file")
+    fmt = sniff_format(data)
+    if fmt is None:
+        raise BadImage("not an image (unknown file signature)")
+    size = probe_size(data)
+    if size is not None:
+        w, h = size
+        if w == 0 or h == 0:
+            raise BadImage(f"{fmt} header gives an empty size {w}x{h}")
+        if w * h > max_pixels:
+            raise BadImage(f"{fmt} of {w}x{h} is larger than the {max_pixels} pixel limit; refused before decoding")
+    if fmt == "jpeg" and b"\xff\xd9" not in data[-4096:]:
+        raise BadImage("truncated JPEG (no end-of-image marker)")
+    arr = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
+    if img is None:
+        raise BadImage(f"{fmt} bytes could not be decoded")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_any(data: bytes) -> np.ndarray:
+    """Decode keeping the alpha channel: RGB (H, W, 3) or RGBA (H, W, 4) uint8, or gray (H, W)."""
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise BadImage("bytes could not be decoded")
+    if img.dtype != np.uint8:
+        img = (img / 257).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.ndim == 3 and img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    return img
+
+
+def encode_png(img: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of an RGB, RGBA or gray uint8 array."""
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+    elif img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:  # pragma: no cover - OpenCV fails only on invalid arrays
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
+    """JPEG bytes of an RGB uint8 array."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def image_cell(data: bytes, path: str | None = None) -> dict:
+    """A Hugging Face ``Image`` struct value."""
+    return {"bytes": data, "path": path}

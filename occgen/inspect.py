@@ -1,0 +1,51 @@
+"""Describe an output folder: what ``occgen inspect`` shows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from . import schema as schemas
+from . import store
+
+
+def _short(value):
+    if isinstance(value, dict) and "bytes" in value:
+        data = value.get("bytes") or b""
+        return f"<image {len(data)} bytes>"
+    if isinstance(value, (bytes, bytearray)):
+        return f"<{len(value)} bytes>"
+    if isinstance(value, float):
+        return round(value, 4)
+    if isinstance(value, list) and len(value) > 8:
+        return f"<list of {len(value)}>"
+    return value
+
+
+def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
+    manifest = store.read_manifest(folder)
+    tschema = schemas.load(manifest["table"])
+    samples = []
+    for shard in store.shard_paths(folder)[:1]:
+        table = pq.ParquetFile(shard).read_row_group(0) if n_rows else None
+        if table is not None:
+            for row in table.slice(0, n_rows).to_pylist():
+                samples.append({k: _short(v) for k, v in row.items()})
+    return {
+        "path": str(Path(folder)),
+        "table": manifest["table"],
+        "schema_version": manifest.get("schema_version"),
+        "command": manifest.get("command"),
+        "config": manifest.get("config"),
+        "rows": manifest.get("rows", 0),
+        "bytes": manifest.get("bytes", 0),
+        "shards": len(manifest.get("shards", [])),
+        "num_shards": manifest.get("num_shards"),
+        "complete": manifest.get("complete", False),
+        "columns": [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}
+                    for c in tschema.columns],
+        "counters": manifest.get("counters", {}),
+        "sample_rows": samples,
+        "problems": store.verify(folder) if verify else None,
+    }

@@ -1,0 +1,432 @@
+"""``extract``: COCO instances cut out as RGBA occluders, filtered as the paper does.
+
+For every instance, in this order (each instance is counted under the first rule that drops it):
+
+1. ``crowd``: ``iscrowd = 1`` annotations are skipped.
+2. ``too_small``: the annotation box is narrower or shorter than ``min_size`` pixels.
+3. ``bad_mask``: the segmentation cannot be decoded (malformed polygon, RLE of the wrong size,
+   empty mask).
+4. ``multi_blob``: the mask has more than one external contour (OpenCV ``findContours``).
+5. ``coverage_not_reached``: trimming (below) cannot bring the object's coverage of its crop to
+   ``min_coverage`` while keeping at least ``min_kept`` of the object, or trimming splits it.
+6. ``bad_image``: the photo is missing, unreadable, escapes the images folder, or its size differs
+   from the annotation's.
+
+The rest are ``kept``.  See ``docs/extract.md`` for the trimming rule.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pycocotools import mask as mask_utils
+
+from . import imageio
+from .store import write_shard
+
+TABLE = "objects"
+DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image")
+
+
+class CocoFormatError(ValueError):
+    """The annotation file is not COCO instances; the message names what is wrong."""
+
+
+class BadMask(ValueError):
+    """A segmentation that cannot be decoded; the message is the reason."""
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    annotations: str
+    images: str
+    split: str = "train"
+    min_size: int = 50
+    min_coverage: float = 0.7
+    min_kept: float = 0.5
+    exclude_categories: tuple[str, ...] = ()
+    photos_per_shard: int = 256
+    png_level: int = 1
+    annotations_sha256: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# the annotation file
+
+def load_coco(path: str | os.PathLike) -> dict:
+    """Read and check a COCO instances file; raise :class:`CocoFormatError` when it is not one."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise CocoFormatError(f"{path}: no such file") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CocoFormatError(f"{path}: not JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise CocoFormatError(f"{path}: top level is {type(data).__name__}, expected a COCO object")
+    for key in ("images", "annotations", "categories"):
+        if key not in data:
+            hint = " (a captions or keypoints-only file?)" if key == "categories" else ""
+            raise CocoFormatError(f"{path}: no {key!r} list; not a COCO instances file{hint}")
+        if not isinstance(data[key], list):
+            raise CocoFormatError(f"{path}: {key!r} is {type(data[key]).__name__}, expected a list")
+    if not data["images"]:
+        raise CocoFormatError(f"{path}: 'images' is empty")
+    for i, img in enumerate(data["images"][:1] + data["images"][-1:]):
+        missing = [k for k in ("id", "file_name", "width", "height") if k not in img]
+        if missing:
+            raise CocoFormatError(f"{path}: images entry lacks {missing}")
+    for ann in data["annotations"][:1] + data["annotations"][-1:]:
+        missing = [k for k in ("id", "image_id", "category_id", "bbox") if k not in ann]
+        if missing:
+            raise CocoFormatError(f"{path}: annotations entry lacks {missing}")
+        if "segmentation" not in ann:
+            raise CocoFormatError(f"{path}: annotations have no 'segmentation'; "
+                                  "not an instances file (captions or keypoints?)")
+    for cat in data["categories"][:1]:
+        if "id" not in cat or "name" not in cat:
+            raise CocoFormatError(f"{path}: categories entry lacks 'id' or 'name'")
+    return data
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def plan_photos(coco: dict) -> tuple[list[dict], list[dict]]:
+    """Group instances by photo, in image-id order.
+
+    Returns ``(photos, orphans)``: each photo is ``{"image_id", "file_name", "width", "height",
+    "anns"}`` with its annotations in id order; ``orphans`` are annotations whose ``image_id`` is not
+    among the images.
+    """
+    by_image: dict[int, list[dict]] = {}
+    images = {int(img["id"]): img for img in coco["images"]}
+    orphans = []
+    for ann in coco["annotations"]:
+        if int(ann["image_id"]) in images:
+            by_image.setdefault(int(ann["image_id"]), []).append(ann)
+        else:
+            orphans.append(ann)
+    photos = []
+    for image_id in sorted(by_image):
+        img = images[image_id]
+        photos.append({"image_id": image_id, "file_name": str(img["file_name"]),
+                       "width": int(img["width"]), "height": int(img["height"]),
+                       "anns": sorted(by_image[image_id], key=lambda a: int(a["id"]))})
+    return photos, sorted(orphans, key=lambda a: int(a["id"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# masks and trimming
+
+def decode_mask(segmentation, height: int, width: int) -> np.ndarray:
+    """A COCO segmentation (polygons, uncompressed or compressed RLE) as an (H, W) uint8 0/1 mask."""
+    if isinstance(segmentation, list):
+        if not segmentation:
+            raise BadMask("empty polygon list")
+        polys = []
+        for poly in segmentation:
+            if not isinstance(poly, list) or not poly:
+                raise BadMask("empty polygon")
+            if len(poly) % 2 or len(poly) < 6:
+                raise BadMask(f"polygon with {len(poly)} coordinates (needs an even number, at least 6)")
+            try:
+                coords = np.asarray(poly, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise BadMask("polygon with non-numeric coordinates") from None
+            if not np.all(np.isfinite(coords)):
+                raise BadMask("polygon with non-finite coordinates")
+            polys.append(coords.tolist())
+        rles = mask_utils.frPyObjects(polys, height, width)
+        rle = mask_utils.merge(rles)
+    elif isinstance(segmentation, dict):
+        size = segmentation.get("size")
+        counts = segmentation.get("counts")
+        if not isinstance(size, list) or len(size) != 2 or counts is None:
+            raise BadMask("RLE without 'size' or 'counts'")
+        if [int(size[0]), int(size[1])] != [height, width]:
+            raise BadMask(f"RLE size {size} differs from the image's [{height}, {width}]")
+        if isinstance(counts, list):
+            if sum(int(c) for c in counts) != height * width:
+                raise BadMask(f"uncompressed RLE covers {sum(counts)} pixels, image has {height * width}")
+            rle = mask_utils.frPyObjects(segmentation, height, width)
+        elif isinstance(counts, (str, bytes)):
+            rle = {"size": [height, width], "counts": counts.encode() if isinstance(counts, str) else counts}
+        else:
+            raise BadMask("RLE counts are neither a list nor a string")
+    else:
+        raise BadMask(f"segmentation is {type(segmentation).__name__}")
+    try:
+        m = mask_utils.decode(rle)
+    except Exception as e:  # noqa: BLE001 - pycocotools raises plain Exceptions on bad RLE strings
+        raise BadMask(f"RLE could not be decoded ({e})") from None
+    if m.ndim == 3:
+        m = m[..., 0]
+    if m.shape != (height, width):
+        raise BadMask(f"decoded mask is {m.shape}, image is {(height, width)}")
+    if not m.any():
+        raise BadMask("mask is empty")
+    return m.astype(np.uint8, copy=False)
+
+
+def count_blobs(mask: np.ndarray) -> int:
+    """Number of external contours of a 0/1 mask (8-connected pieces)."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return len(contours)
+
+
+def tight_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1), end-exclusive, of the nonzero pixels."""
+    ys = np.flatnonzero(mask.any(axis=1))
+    xs = np.flatnonzero(mask.any(axis=0))
+    return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1
+
+
+def trim_to_coverage(mask: np.ndarray, min_coverage: float, min_kept: float = 0.0
+                     ) -> tuple[int, int, int, int] | None:
+    """The crop (x0, y0, x1, y1) of ``mask`` that the trimming rule keeps, or None.
+
+    Start from the tight box of the object.  While the object covers less than ``min_coverage`` of
+    the box, remove the one edge line (top row, bottom row, left column or right column) that has
+    the smallest fraction of object pixels; ties go top, bottom, left, right.  Give up (None) when
+    the object pixels left would fall below ``min_kept`` of the whole object, or the box would
+    become a single line.
+    """
+    x0, y0, x1, y1 = tight_box(mask)
+    integral = cv2.integral(mask.astype(np.uint8), sdepth=cv2.CV_64F)
+
+    def total(ax0, ay0, ax1, ay1):
+        return integral[ay1, ax1] - integral[ay0, ax1] - integral[ay1, ax0] + integral[ay0, ax0]
+
+    whole = total(x0, y0, x1, y1)
+    inside = whole
+    while inside < min_coverage * (x1 - x0) * (y1 - y0):
+        w, h = x1 - x0, y1 - y0
+        candidates = []
+        if h > 1:
+            candidates.append((total(x0, y0, x1, y0 + 1) / w, 0))
+            candidates.append((total(x0, y1 - 1, x1, y1) / w, 1))
+        if w > 1:
+            candidates.append((total(x0, y0, x0 + 1, y1) / h, 2))
+            candidates.append((total(x1 - 1, y0, x1, y1) / h, 3))
+        if not candidates:
+            return None
+        _, side = min(candidates)
+        if side == 0:
+            y0 += 1
+        elif side == 1:
+            y1 -= 1
+        elif side == 2:
+            x0 += 1
+        else:
+            x1 -= 1
+        inside = total(x0, y0, x1, y1)
+        if inside < min_kept * whole or (x1 - x0) < 2 or (y1 - y0) < 2:
+            return None
+    return x0, y0, x1, y1
+
+
+# ---------------------------------------------------------------------------------------------
+# one photo, one shard
+
+def resolve_photo(images_dir: str, file_name: str) -> Path:
+    """The photo's path inside ``images_dir``; ValueError when ``file_name`` escapes it."""
+    root = Path(images_dir).resolve()
+    if os.path.isabs(file_name):
+        raise ValueError(f"file_name {file_name!r} is an absolute path")
+    path = (root / file_name).resolve()
+    if root != path and root not in path.parents:
+        raise ValueError(f"file_name {file_name!r} escapes the images folder")
+    return path
+
+
+def _empty_counters(categories: dict[int, str] | None = None) -> dict:
+    c = {"instances": 0, "kept": 0, "excluded_category": 0, "photos_read": 0, "photos_decoded": 0}
+    for r in DROP_REASONS:
+        c[r] = 0
+    c["kept_per_category"] = {}
+    c["reasons"] = {}
+    return c
+
+
+def _drop(counters: dict, reason: str, detail: str) -> None:
+    counters[reason] += 1
+    key = f"{reason}: {detail}"
+    counters["reasons"][key] = counters["reasons"].get(key, 0) + 1
+
+
+def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -> tuple[list[dict], dict]:
+    """The kept objects of one photo, and its counters."""
+    counters = _empty_counters()
+    counters["photos_read"] = 1
+    h, w = photo["height"], photo["width"]
+    excluded = set(cfg.exclude_categories)
+    candidates = []
+    for ann in photo["anns"]:
+        counters["instances"] += 1
+        if ann.get("iscrowd", 0):
+            _drop(counters, "crowd", "iscrowd annotation")
+            continue
+        if categories.get(int(ann["category_id"])) in excluded:
+            counters["excluded_category"] += 1
+            continue
+        bbox = ann["bbox"]
+        try:
+            bw, bh = float(bbox[2]), float(bbox[3])
+        except (TypeError, ValueError, IndexError):
+            _drop(counters, "bad_mask", "malformed bbox")
+            continue
+        if bw < cfg.min_size or bh < cfg.min_size:
+            _drop(counters, "too_small", f"box under {cfg.min_size}x{cfg.min_size}")
+            continue
+        try:
+            mask = decode_mask(ann.get("segmentation"), h, w)
+        except BadMask as e:
+            _drop(counters, "bad_mask", str(e))
+            continue
+        if count_blobs(mask) > 1:
+            _drop(counters, "multi_blob", "more than one blob")
+            continue
+        crop = trim_to_coverage(mask, cfg.min_coverage, cfg.min_kept)
+        if crop is None:
+            _drop(counters, "coverage_not_reached", f"cannot reach {cfg.min_coverage:g} coverage")
+            continue
+        x0, y0, x1, y1 = crop
+        sub = mask[y0:y1, x0:x1]
+        if count_blobs(sub) > 1:
+            _drop(counters, "coverage_not_reached", "trimming splits the object")
+            continue
+        candidates.append((ann, mask, crop))
+    if not candidates:
+        return [], counters
+
+    try:
+        path = resolve_photo(cfg.images, photo["file_name"])
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise imageio.BadImage("photo file is missing") from None
+        except OSError as e:
+            raise imageio.BadImage(f"photo unreadable ({e.strerror})") from None
+        rgb = imageio.decode_rgb(data)
+        counters["photos_decoded"] = 1
+        if rgb.shape[:2] != (h, w):
+            raise imageio.BadImage(f"photo is {rgb.shape[1]}x{rgb.shape[0]}, annotation says {w}x{h}")
+    except (ValueError, imageio.BadImage) as e:
+        for _ in candidates:
+            _drop(counters, "bad_image", str(e))
+        return [], counters
+
+    rows = []
+    for ann, mask, (x0, y0, x1, y1) in candidates:
+        alpha = mask[y0:y1, x0:x1] * np.uint8(255)
+        rgba = np.dstack([rgb[y0:y1, x0:x1], alpha])
+        rgba[alpha == 0, :3] = 0
+        object_pixels = int(np.count_nonzero(alpha))
+        whole = int(mask.sum())
+        cat = categories.get(int(ann["category_id"]), str(ann["category_id"]))
+        rows.append({
+            "object_id": f"{cfg.split}-{int(ann['id'])}",
+            "split": cfg.split,
+            "image_id": int(photo["image_id"]),
+            "ann_id": int(ann["id"]),
+            "category_id": int(ann["category_id"]),
+            "category": cat,
+            "file_name": photo["file_name"],
+            "bbox": [float(v) for v in ann["bbox"][:4]],
+            "crop_box": [x0, y0, x1 - x0, y1 - y0],
+            "width": x1 - x0,
+            "height": y1 - y0,
+            "object_pixels": object_pixels,
+            "kept_fraction": object_pixels / whole,
+            "coverage": object_pixels / ((x1 - x0) * (y1 - y0)),
+            "image": imageio.image_cell(imageio.encode_png(rgba, cfg.png_level),
+                                        f"{cfg.split}-{int(ann['id'])}.png"),
+        })
+        counters["kept"] += 1
+        counters["kept_per_category"][cat] = counters["kept_per_category"].get(cat, 0) + 1
+    return rows, counters
+
+
+@dataclass
+class ExtractTask:
+    """The pure shard function of ``extract``: shard ``i`` holds photos ``[i*n, (i+1)*n)``."""
+
+    cfg: ExtractConfig
+    photos: list[dict]
+    categories: dict[int, str]
+    out_dir: str
+    orphans: list[dict] = field(default_factory=list)
+
+    @property
+    def num_shards(self) -> int:
+        return max(1, math.ceil(len(self.photos) / self.cfg.photos_per_shard))
+
+    def photos_in(self, index: int) -> int:
+        n = self.cfg.photos_per_shard
+        return len(self.photos[index * n:(index + 1) * n])
+
+    def __call__(self, index: int) -> tuple[dict, dict]:
+        from .store import add_counters
+
+        n = self.cfg.photos_per_shard
+        rows: list[dict] = []
+        counters = _empty_counters()
+        for photo in self.photos[index * n:(index + 1) * n]:
+            photo_rows, c = extract_photo(photo, self.categories, self.cfg)
+            rows.extend(photo_rows)
+            add_counters(counters, c)
+        if index == 0:  # instances that point at no image are counted once, with shard 0
+            for _ in self.orphans:
+                counters["instances"] += 1
+                _drop(counters, "bad_image", "image_id not among the file's images")
+        entry = write_shard(self.out_dir, index, TABLE, rows)
+        return entry, counters
+
+
+def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
+    """Read the annotation file and plan the shards of an extract run."""
+    coco = load_coco(cfg.annotations)
+    categories = {int(c["id"]): str(c["name"]) for c in coco["categories"]}
+    unknown = sorted(set(cfg.exclude_categories) - set(categories.values()))
+    if unknown:
+        raise CocoFormatError(f"--exclude-category names no category of this file: {', '.join(unknown)}")
+    if not Path(cfg.images).is_dir():
+        raise CocoFormatError(f"images folder {cfg.images} does not exist")
+    photos, orphans = plan_photos(coco)
+    return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, orphans=orphans)
+
+
+def extract(cfg: ExtractConfig, out_dir: str, *, workers: int = 1, engine: str = "local",
+            overwrite: bool = False, command: str | None = None, progress=None, on_plan=None) -> dict:
+    """Run (or resume) ``extract`` into ``out_dir``; return the final manifest.
+
+    ``on_plan(photos)`` is called once the annotation file is read, with the number of photos that
+    have instances; ``progress(n)`` with the number of photos of each shard as it finishes.
+    """
+    from .runner import run_stage
+
+    if not cfg.annotations_sha256:
+        cfg = ExtractConfig(**{**cfg.to_dict(), "annotations_sha256": sha256_of(cfg.annotations)})
+    task = prepare(cfg, out_dir)
+    if on_plan is not None:
+        on_plan(len(task.photos))
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.photos_in,
+                     workers=workers, engine=engine, overwrite=overwrite, command=command,
+                     progress=progress)

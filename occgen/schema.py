@@ -1,0 +1,127 @@
+"""Table schemas: read ``schemas/<table>.json`` and build the Arrow schema and HF features from it.
+
+Each schema file lists the columns of one table with a type name and a description.  The type
+names are:
+
+``string``, ``bool``, ``int32``, ``int64``, ``float32``, ``float64``
+    plain scalars;
+``list<int32>``, ``list<float32>``, ``list<float64>``
+    variable-length lists;
+``image``
+    a Hugging Face ``Image`` struct ``{bytes: binary, path: string}``;
+``label``
+    an ``int64`` class index, exposed to Hugging Face ``datasets`` as a ``ClassLabel`` whose names
+    are the schema's ``label_names``.
+
+Columns marked ``"nullable": true`` may hold nulls; all others never do.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import pyarrow as pa
+
+_SCALARS = {
+    "string": (pa.string(), "string"),
+    "bool": (pa.bool_(), "bool"),
+    "int32": (pa.int32(), "int32"),
+    "int64": (pa.int64(), "int64"),
+    "float32": (pa.float32(), "float32"),
+    "float64": (pa.float64(), "float64"),
+}
+
+IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+@dataclass(frozen=True)
+class TableSchema:
+    """One table's columns, as read from its schema file."""
+
+    table: str
+    version: int
+    columns: tuple[dict, ...]
+    label_names: tuple[str, ...] = ()
+
+    @property
+    def names(self) -> list[str]:
+        return [c["name"] for c in self.columns]
+
+    def column(self, name: str) -> dict:
+        for c in self.columns:
+            if c["name"] == name:
+                return c
+        raise KeyError(f"table {self.table!r} has no column {name!r}")
+
+    def arrow_schema(self) -> pa.Schema:
+        # Every Arrow field is nullable, as Hugging Face datasets expects; the writer enforces
+        # the schema's "nullable": false itself.
+        fields = [pa.field(c["name"], _arrow_type(c["type"])) for c in self.columns]
+        features = {c["name"]: self._hf_feature(c["type"]) for c in self.columns}
+        meta = {
+            b"huggingface": json.dumps({"info": {"features": features}}).encode(),
+            b"occgen": json.dumps({"table": self.table, "schema_version": self.version}).encode(),
+        }
+        return pa.schema(fields, metadata=meta)
+
+    def _hf_feature(self, type_name: str) -> dict:
+        if type_name == "image":
+            return {"_type": "Image"}
+        if type_name == "label":
+            return {"names": list(self.label_names), "_type": "ClassLabel"}
+        if type_name.startswith("list<"):
+            inner = type_name[5:-1]
+            return {"feature": {"dtype": _SCALARS[inner][1], "_type": "Value"}, "_type": "List"}
+        return {"dtype": _SCALARS[type_name][1], "_type": "Value"}
+
+    def required(self) -> list[str]:
+        """Columns that must never hold nulls."""
+        return [c["name"] for c in self.columns if not c.get("nullable")]
+
+    def mismatch(self, schema: pa.Schema) -> str | None:
+        """Why ``schema`` (read from a shard) differs from this table's schema, or None."""
+        want = self.arrow_schema()
+        if schema.names != want.names:
+            return f"columns {schema.names} != expected {want.names}"
+        for a, b in zip(schema, want):
+            if not a.type.equals(b.type):
+                return f"column {a.name!r} has type {a.type}, expected {b.type}"
+        return None
+
+
+def _arrow_type(type_name: str) -> pa.DataType:
+    if type_name == "image":
+        return IMAGE_TYPE
+    if type_name == "label":
+        return pa.int64()
+    if type_name.startswith("list<") and type_name.endswith(">"):
+        return pa.list_(_SCALARS[type_name[5:-1]][0])
+    try:
+        return _SCALARS[type_name][0]
+    except KeyError:
+        raise ValueError(f"unknown column type {type_name!r}") from None
+
+
+def schema_text(name: str) -> str:
+    """The raw text of ``schemas/<name>.json``."""
+    return resources.files("occgen.schemas").joinpath(f"{name}.json").read_text()
+
+
+@lru_cache(maxsize=None)
+def load(table: str) -> TableSchema:
+    """The schema of ``table`` (``objects``, ``scenes``, ``pairs``, ...)."""
+    data = json.loads(schema_text(table))
+    columns = list(data["columns"])
+    for extra in data.get("extends", []):
+        base = load(extra)
+        columns = list(base.columns) + columns
+    names = [c["name"] for c in columns]
+    if len(set(names)) != len(names):
+        raise ValueError(f"schema {table!r} repeats a column name")
+    for c in columns:
+        _arrow_type(c["type"])
+    return TableSchema(table=data["table"], version=int(data["version"]), columns=tuple(columns),
+                       label_names=tuple(data.get("label_names", ())))

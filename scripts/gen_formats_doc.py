@@ -1,0 +1,61 @@
+"""Write docs/formats.md from the table schemas in schemas/.  Run: python scripts/gen_formats_doc.py"""
+
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+HEADER = """# Formats
+
+Generated from the files in `schemas/` by `scripts/gen_formats_doc.py`; those files are the source of
+truth (the shard writer builds its Arrow schema from them and `occgen inspect --verify` checks shards
+against them).
+
+Every output folder holds `part-NNNNN.parquet` shards (zstd) and a `manifest.json`. Image columns are
+Hugging Face `Image` structs `struct<bytes: binary, path: string>`; the features are stored in the
+Parquet schema metadata under the key `huggingface`, so
+`datasets.load_dataset("parquet", data_files="DIR/*.parquet")` returns decoded PIL images (RGBA stays
+RGBA) and `label` columns as `ClassLabel`. With pyarrow, `pq.read_table(...)` gives the raw bytes.
+
+## manifest.json
+
+| key | meaning |
+|---|---|
+| `table`, `schema_version` | which table the shards hold, and the version of its schema file |
+| `occgen_version` | the package version that wrote the folder |
+| `command` | the command line that made it |
+| `config` | every setting that affects the output; a run with another config is refused unless `--overwrite` |
+| `seed` | the seed of stages that draw random numbers |
+| `num_shards`, `complete` | how many shards the run has, and whether all are written |
+| `rows`, `bytes` | totals over the finished shards |
+| `counters` | the stage's counters, summed over the shards (what was read, kept, dropped and why) |
+| `shards` | one entry per finished shard: `index`, `file`, `rows`, `bytes`, `sha256`, `counters` |
+"""
+
+
+def table_doc(spec: dict) -> str:
+    lines = [f"## `{spec['table']}` (schema version {spec['version']})", "", spec.get("description", ""), ""]
+    if spec.get("extends"):
+        lines += [f"Has every column of {', '.join('`%s`' % e for e in spec['extends'])}, then:", ""]
+    if spec.get("label_names"):
+        names = ", ".join(f"{i} `{n}`" for i, n in enumerate(spec["label_names"]))
+        lines += [f"Label names: {names}.", ""]
+    lines += ["| column | type | meaning |", "|---|---|---|"]
+    for c in spec["columns"]:
+        t = c["type"] + (" (png)" if c.get("format") == "png" else " (jpeg)" if c.get("format") == "jpeg" else "")
+        t += ", nullable" if c.get("nullable") else ""
+        lines.append(f"| `{c['name']}` | {t} | {c.get('description', '')} |")
+    return "\n".join(lines) + "\n"
+
+
+def render() -> str:
+    order = ["objects", "scenes", "pairs", "features"]
+    specs = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "schemas").glob("*.json"))
+             if "columns" in json.loads(p.read_text())}
+    names = [n for n in order if n in specs] + sorted(set(specs) - set(order))
+    return HEADER + "\n" + "\n".join(table_doc(specs[n]) for n in names)
+
+
+if __name__ == "__main__":
+    (ROOT / "docs" / "formats.md").write_text(render())
+    print("wrote docs/formats.md")

@@ -1,0 +1,117 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pycocotools import mask as mask_utils
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+COCO_TINY = SHARED / "coco-tiny"
+LFW = SHARED / "lfw-10x10"
+PROTOCOLS = SHARED / "protocols"
+
+
+def run_cli(*args, check=True, **kwargs):
+    """Run the ``occgen`` CLI in a subprocess; return the CompletedProcess."""
+    proc = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, **kwargs)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"occgen {' '.join(map(str, args))} failed ({proc.returncode}):\n"
+                             f"{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def shard_bytes(folder) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(Path(folder).glob("part-*.parquet"))}
+
+
+def _photo(path: Path, w: int, h: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8)
+    img = cv2.GaussianBlur(img, (7, 7), 2)
+    cv2.imwrite(str(path), img)
+
+
+def _rle_uncompressed(mask: np.ndarray) -> dict:
+    """COCO uncompressed RLE: run lengths in column-major order, starting with zeros."""
+    flat = mask.flatten(order="F").astype(np.uint8)
+    counts, current, run = [], 0, 0
+    for v in flat:
+        if v == current:
+            run += 1
+        else:
+            counts.append(run)
+            current, run = v, 1
+    counts.append(run)
+    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "counts": counts}
+
+
+@pytest.fixture()
+def known_coco(tmp_path):
+    """A COCO file of generated photos where every instance's fate is known in advance.
+
+    Returns (annotations path, images dir, {ann_id: expected counter}).
+    """
+    images = tmp_path / "images"
+    images.mkdir()
+    W, H = 240, 200
+    _photo(images / "a.jpg", W, H, 1)
+    _photo(images / "b.jpg", W, H, 2)
+    (tmp_path / "outside.jpg").write_bytes((images / "a.jpg").read_bytes())
+
+    def square(x, y, s):
+        return [[x, y, x + s, y, x + s, y + s, x, y + s]]
+
+    ring = np.zeros((H, W), np.uint8)
+    cv2.circle(ring, (120, 100), 60, 1, thickness=3)
+    disk = np.zeros((H, W), np.uint8)
+    cv2.circle(disk, (120, 100), 40, 1, thickness=-1)
+    disk_rle = mask_utils.encode(np.asfortranarray(disk))
+    disk_rle["counts"] = disk_rle["counts"].decode()
+    sq = np.zeros((H, W), np.uint8)
+    sq[20:100, 30:130] = 1
+
+    anns = []
+    expect = {}
+
+    def add(ann_id, image_id, seg, bbox, fate, crowd=0, cat=1):
+        anns.append({"id": ann_id, "image_id": image_id, "category_id": cat, "segmentation": seg,
+                     "bbox": bbox, "area": float(bbox[2] * bbox[3]), "iscrowd": crowd})
+        expect[ann_id] = fate
+
+    add(1, 1, square(10, 10, 60), [10, 10, 60, 60], "kept")
+    add(2, 1, square(10, 10, 30) + square(100, 100, 30), [10, 10, 120, 120], "multi_blob")
+    add(3, 1, square(10, 10, 49), [10, 10, 49, 49], "too_small")
+    add(4, 1, _rle_uncompressed(ring), [60, 40, 121, 121], "coverage_not_reached")
+    add(5, 1, disk_rle, [80, 60, 81, 81], "kept", cat=2)
+    add(6, 1, _rle_uncompressed(sq), [30, 20, 100, 80], "kept", cat=2)
+    add(7, 1, _rle_uncompressed(sq), [30, 20, 100, 80], "crowd", crowd=1)
+    add(8, 1, [[1.0, 2.0, 3.0]], [0, 0, 80, 80], "bad_mask")
+    add(9, 1, {"size": [H + 1, W], "counts": [H * W]}, [0, 0, 80, 80], "bad_mask")
+    add(10, 2, [[10, 10, 150, 10, 10, 150]], [10, 10, 140, 140], "kept")  # triangle: trimmed
+    add(11, 3, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # photo file missing
+    add(12, 4, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # file_name escapes
+    add(13, 99, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # no such image id
+    add(14, 5, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # not a JPEG at all
+    (images / "broken.jpg").write_bytes(b"this is not an image")
+
+    coco = {
+        "info": {}, "licenses": [],
+        "images": [
+            {"id": 1, "file_name": "a.jpg", "width": W, "height": H},
+            {"id": 2, "file_name": "b.jpg", "width": W, "height": H},
+            {"id": 3, "file_name": "missing.jpg", "width": W, "height": H},
+            {"id": 4, "file_name": "../outside.jpg", "width": W, "height": H},
+            {"id": 5, "file_name": "broken.jpg", "width": W, "height": H},
+        ],
+        "annotations": anns,
+        "categories": [{"id": 1, "name": "thing"}, {"id": 2, "name": "other"}],
+    }
+    path = tmp_path / "instances.json"
+    path.write_text(json.dumps(coco))
+    return path, images, expect

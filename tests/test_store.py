@@ -1,0 +1,90 @@
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from occgen import schema, store
+from occgen.objects import ExtractConfig, extract
+
+from conftest import COCO_TINY, run_cli
+
+TRAIN = COCO_TINY / "source_splits" / "instances_train2017.json"
+IMAGES = COCO_TINY / "images"
+
+
+@pytest.fixture(scope="module")
+def objects_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("objects")
+    extract(ExtractConfig(annotations=str(TRAIN), images=str(IMAGES), photos_per_shard=8), str(out))
+    return out
+
+
+def test_hf_datasets_decodes_rgba(objects_dir):
+    datasets = pytest.importorskip("datasets")
+    ds = datasets.load_dataset("parquet", data_files=str(objects_dir / "*.parquet"), split="train")
+    assert len(ds) == store.read_manifest(objects_dir)["rows"]
+    assert isinstance(ds.features["image"], datasets.Image)
+    img = ds[0]["image"]
+    assert img.mode == "RGBA"
+    assert img.size == (ds[0]["width"], ds[0]["height"])
+    assert ds.features["bbox"].feature.dtype == "float32"
+
+
+def test_schema_built_from_file(objects_dir):
+    shard = store.shard_paths(objects_dir)[0]
+    arrow = pq.read_schema(shard)
+    spec = json.loads(schema.schema_text("objects"))
+    assert arrow.names == [c["name"] for c in spec["columns"]]
+    hf = json.loads(arrow.metadata[b"huggingface"])["info"]["features"]
+    assert hf["image"] == {"_type": "Image"}
+    assert pq.ParquetFile(shard).metadata.row_group(0).column(0).compression == "ZSTD"
+
+
+def test_manifest_records_each_shard(objects_dir):
+    m = store.read_manifest(objects_dir)
+    assert m["complete"] and m["num_shards"] == len(m["shards"]) == 4
+    assert m["config"]["min_size"] == 50 and m["occgen_version"]
+    for e in m["shards"]:
+        p = objects_dir / e["file"]
+        assert p.stat().st_size == e["bytes"] and store.file_sha256(p) == e["sha256"]
+        assert pq.read_metadata(p).num_rows == e["rows"]
+        assert "instances" in e["counters"]
+
+
+def test_inspect_json_and_verify(objects_dir, tmp_path):
+    proc = run_cli("inspect", objects_dir, "--json")
+    info = json.loads(proc.stdout)
+    assert info["table"] == "objects" and info["rows"] == store.read_manifest(objects_dir)["rows"]
+    assert info["sample_rows"] and info["sample_rows"][0]["image"].startswith("<image")
+    text = run_cli("inspect", objects_dir, "--verify").stdout
+    assert "every shard matches" in text and "counters:" in text
+
+    import shutil
+    broken = tmp_path / "broken"
+    shutil.copytree(objects_dir, broken)
+    victim = broken / "part-00001.parquet"
+    data = bytearray(victim.read_bytes())
+    data[100] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    (broken / "part-00002.parquet").unlink()
+    proc = run_cli("inspect", broken, "--verify", check=False)
+    assert proc.returncode == 1
+    assert "part-00001.parquet: sha256 differs" in proc.stdout
+    assert "part-00002.parquet: missing" in proc.stdout
+    proc = run_cli("inspect", tmp_path, check=False)
+    assert proc.returncode != 0 and "no manifest.json" in proc.stderr
+
+
+def test_resume_keeps_matching_shards_and_redoes_damaged(objects_dir, tmp_path):
+    import shutil
+    out = tmp_path / "o"
+    shutil.copytree(objects_dir, out)
+    good = (out / "part-00000.parquet").stat().st_mtime_ns
+    (out / "part-00003.parquet").write_bytes(b"garbage")
+    (out / "part-00001.parquet.tmp-123").write_bytes(b"half a shard")
+    extract(ExtractConfig(annotations=str(TRAIN), images=str(IMAGES), photos_per_shard=8), str(out))
+    assert (out / "part-00000.parquet").stat().st_mtime_ns == good
+    assert not store.verify(out)
+    assert not list(out.glob("*.tmp-*"))
+    assert (out / "part-00003.parquet").read_bytes() == (objects_dir / "part-00003.parquet").read_bytes()
