@@ -106,11 +106,14 @@ def cli():
               help="Skip instances of this COCO category (repeatable), e.g. --exclude-category person.")
 @click.option("--photos-per-shard", default=256, show_default=True, type=click.IntRange(1),
               help="Photos per output shard (the unit of parallel work and of resume).")
+@click.option("--png-level", default=1, show_default=True, type=click.IntRange(0, 9),
+              help="PNG compression of the objects: 0 stores pixels raw (fastest; the shard's zstd "
+                   "still compresses them), 1 fast run-length, up to 9 smallest.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors
 def extract(annotations, images, out, split, min_size, min_coverage, min_kept, exclude,
-            photos_per_shard, workers, overwrite):
+            photos_per_shard, png_level, workers, overwrite):
     """Cut COCO instances out as RGBA occluders and keep those that pass the paper's filters.
 
     \b
@@ -123,7 +126,7 @@ def extract(annotations, images, out, split, min_size, min_coverage, min_kept, e
 
     cfg = ExtractConfig(annotations=str(annotations), images=str(images), split=split, min_size=min_size,
                         min_coverage=min_coverage, min_kept=min_kept, exclude_categories=tuple(exclude),
-                        photos_per_shard=photos_per_shard)
+                        photos_per_shard=photos_per_shard, png_level=png_level)
     bar = Progress("photo", "extract")
     try:
         manifest = run_extract(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),

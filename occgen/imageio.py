@@ -103,12 +103,24 @@ def decode_any(data: bytes) -> np.ndarray:
 
 
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
-    """PNG bytes of an RGB, RGBA or gray uint8 array."""
+    """PNG bytes of an RGB, RGBA or gray uint8 array.
+
+    Level 1 uses zlib's run-length strategy with the Sub filter: about twice as fast as OpenCV's
+    default at the same size for cut-out objects.  Level 0 stores the pixels uncompressed (and
+    leaves compression to the Parquet shard's zstd); 2-9 are zlib's usual levels.
+    """
     if img.ndim == 3 and img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
     elif img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if level == 0:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    elif level == 1:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                  cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    ok, buf = cv2.imencode(".png", img, params)
     if not ok:  # pragma: no cover - OpenCV fails only on invalid arrays
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

@@ -135,8 +135,14 @@ def plan_photos(coco: dict) -> tuple[list[dict], list[dict]]:
 # ---------------------------------------------------------------------------------------------
 # masks and trimming
 
-def decode_mask(segmentation, height: int, width: int) -> np.ndarray:
-    """A COCO segmentation (polygons, uncompressed or compressed RLE) as an (H, W) uint8 0/1 mask."""
+def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int, int]:
+    """Decode a COCO segmentation (polygons, uncompressed or compressed RLE) with pycocotools.
+
+    Returns ``(mask, x, y)``: a uint8 0/1 mask of a window of the image that holds every object
+    pixel, and the window's top-left corner in image pixels.  Polygons are rasterised directly in a
+    window around their points (shifted by whole pixels), which is much cheaper than a full-image
+    mask for the small objects of large photos; RLE is decoded at full size and cut to its tight box.
+    """
     if isinstance(segmentation, list):
         if not segmentation:
             raise BadMask("empty polygon list")
@@ -152,10 +158,27 @@ def decode_mask(segmentation, height: int, width: int) -> np.ndarray:
                 raise BadMask("polygon with non-numeric coordinates") from None
             if not np.all(np.isfinite(coords)):
                 raise BadMask("polygon with non-finite coordinates")
-            polys.append(coords.tolist())
-        rles = mask_utils.frPyObjects(polys, height, width)
-        rle = mask_utils.merge(rles)
-    elif isinstance(segmentation, dict):
+            polys.append(coords)
+        pts = np.concatenate(polys)
+        xs, ys = pts[0::2], pts[1::2]
+        x0 = min(max(0, int(np.floor(xs.min())) - 2), width - 1)
+        y0 = min(max(0, int(np.floor(ys.min())) - 2), height - 1)
+        x1 = max(min(width, int(np.ceil(xs.max())) + 3), x0 + 1)
+        y1 = max(min(height, int(np.ceil(ys.max())) + 3), y0 + 1)
+        shifted = []
+        for coords in polys:
+            c = coords.copy()
+            c[0::2] -= x0
+            c[1::2] -= y0
+            shifted.append(c.tolist())
+        rle = mask_utils.merge(mask_utils.frPyObjects(shifted, y1 - y0, x1 - x0))
+        m = _decode_rle(rle)
+        if m.shape != (y1 - y0, x1 - x0):
+            raise BadMask(f"decoded polygon window is {m.shape}")
+        if not m.any():
+            raise BadMask("mask is empty")
+        return m, x0, y0
+    if isinstance(segmentation, dict):
         size = segmentation.get("size")
         counts = segmentation.get("counts")
         if not isinstance(size, list) or len(size) != 2 or counts is None:
@@ -170,19 +193,24 @@ def decode_mask(segmentation, height: int, width: int) -> np.ndarray:
             rle = {"size": [height, width], "counts": counts.encode() if isinstance(counts, str) else counts}
         else:
             raise BadMask("RLE counts are neither a list nor a string")
-    else:
-        raise BadMask(f"segmentation is {type(segmentation).__name__}")
+        m = _decode_rle(rle)
+        if m.shape != (height, width):
+            raise BadMask(f"decoded mask is {m.shape}, image is {(height, width)}")
+        if not m.any():
+            raise BadMask("mask is empty")
+        x0, y0, x1, y1 = tight_box(m)
+        return np.ascontiguousarray(m[y0:y1, x0:x1]), x0, y0
+    raise BadMask(f"segmentation is {type(segmentation).__name__}")
+
+
+def _decode_rle(rle) -> np.ndarray:
     try:
         m = mask_utils.decode(rle)
     except Exception as e:  # noqa: BLE001 - pycocotools raises plain Exceptions on bad RLE strings
         raise BadMask(f"RLE could not be decoded ({e})") from None
     if m.ndim == 3:
         m = m[..., 0]
-    if m.shape != (height, width):
-        raise BadMask(f"decoded mask is {m.shape}, image is {(height, width)}")
-    if not m.any():
-        raise BadMask("mask is empty")
-    return m.astype(np.uint8, copy=False)
+    return np.ascontiguousarray(m, dtype=np.uint8)
 
 
 def count_blobs(mask: np.ndarray) -> int:
@@ -296,7 +324,7 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
             _drop(counters, "too_small", f"box under {cfg.min_size}x{cfg.min_size}")
             continue
         try:
-            mask = decode_mask(ann.get("segmentation"), h, w)
+            mask, mx, my = decode_mask(ann.get("segmentation"), h, w)
         except BadMask as e:
             _drop(counters, "bad_mask", str(e))
             continue
@@ -312,7 +340,7 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
         if count_blobs(sub) > 1:
             _drop(counters, "coverage_not_reached", "trimming splits the object")
             continue
-        candidates.append((ann, mask, crop))
+        candidates.append((ann, mask, crop, mx, my))
     if not candidates:
         return [], counters
 
@@ -334,10 +362,11 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
         return [], counters
 
     rows = []
-    for ann, mask, (x0, y0, x1, y1) in candidates:
+    for ann, mask, (x0, y0, x1, y1), mx, my in candidates:
         alpha = mask[y0:y1, x0:x1] * np.uint8(255)
-        rgba = np.dstack([rgb[y0:y1, x0:x1], alpha])
-        rgba[alpha == 0, :3] = 0
+        rgba = np.empty((y1 - y0, x1 - x0, 4), np.uint8)
+        np.multiply(rgb[my + y0:my + y1, mx + x0:mx + x1], mask[y0:y1, x0:x1, None], out=rgba[..., :3])
+        rgba[..., 3] = alpha
         object_pixels = int(np.count_nonzero(alpha))
         whole = int(mask.sum())
         cat = categories.get(int(ann["category_id"]), str(ann["category_id"]))
@@ -350,7 +379,7 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
             "category": cat,
             "file_name": photo["file_name"],
             "bbox": [float(v) for v in ann["bbox"][:4]],
-            "crop_box": [x0, y0, x1 - x0, y1 - y0],
+            "crop_box": [mx + x0, my + y0, x1 - x0, y1 - y0],
             "width": x1 - x0,
             "height": y1 - y0,
             "object_pixels": object_pixels,
