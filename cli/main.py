@@ -25,11 +25,13 @@ def friendly_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from occgen.imageio import BadImage
+        from occgen.compose import ComposeError
+        from occgen.faces import BadFace
         from occgen.objects import CocoFormatError
 
         try:
             return fn(*args, **kwargs)
-        except (OutputConflict, StoreError, CocoFormatError, BadImage) as e:
+        except (OutputConflict, StoreError, CocoFormatError, BadImage, ComposeError, BadFace) as e:
             raise click.ClickException(str(e)) from None
         except PermissionError as e:
             raise click.ClickException(f"cannot write {e.filename}: permission denied") from None
@@ -142,6 +144,105 @@ def extract(annotations, images, out, split, min_size, min_coverage, min_kept, e
     _summary(manifest, seconds, photos, "photos")
 
 
+# ------------------------------------------------------------------------------------- compose
+
+def _range(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a range a:b") from None
+    if a > b:
+        raise click.BadParameter(f"{text!r}: the start is after the end")
+    return a, b
+
+
+def _names(path):
+    if path is None:
+        return None
+    with open(path) as f:
+        return tuple(line.strip() for line in f if line.strip())
+
+
+@cli.command()
+@click.option("--faces", required=True, type=click.Path(exists=True),
+              help="Face source: an image folder Name/Name_0001.jpg, an insightface train.rec (or its "
+                   "folder), or an MS-Celeb TSV. Crops of 112x112 pass through as aligned; other photos "
+                   "are aligned with dlib.")
+@click.option("--faces-format", type=click.Choice(["folder", "recordio", "tsv"]),
+              help="Name the face source's format instead of detecting it.")
+@click.option("--objects", required=True, type=click.Path(exists=True, file_okay=False),
+              help="An objects folder made by occgen extract.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder for scenes shards.")
+@click.option("--num", required=True, type=click.IntRange(1), help="Number of samples to compose.")
+@click.option("--seed", default=0, show_default=True, help="Seed of every random draw.")
+@click.option("--occlusion", default="0.2:0.6", show_default=True,
+              help="Range a:b of target occlusion (fraction of the face region) for occluded samples.")
+@click.option("--none-fraction", default=0.2, show_default=True, type=click.FloatRange(0, 1),
+              help="Fraction of samples labelled none (no occluder on the face region).")
+@click.option("--none-beside", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="Fraction of none samples that still show an object close beside the face.")
+@click.option("--object-split", default="train", show_default=True,
+              help="Use objects of this split (train for training data, val for evaluation).")
+@click.option("--gain", default="1.5:4.0", show_default=True,
+              help="Range of the parallax gain g (face-crop pixels per unit of camera movement).")
+@click.option("--scale", default="0.9:1.5", show_default=True,
+              help="Range of the occluder's extent across its approach, relative to the face region's.")
+@click.option("--identities", type=click.Path(exists=True, dir_okay=False),
+              help="File of identities (one per line) to take faces from; others are not used.")
+@click.option("--exclude-identities", type=click.Path(exists=True, dir_okay=False),
+              help="File of identities (one per line) never to use, e.g. the evaluation's people.")
+@click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1))
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
+@friendly_errors
+def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fraction, none_beside, object_split,
+            gain, scale, identities, exclude_identities, samples_per_shard, workers, overwrite):
+    """Paste objects on aligned faces at a chosen occlusion; label each with the move that clears it.
+
+    \b
+    Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down.  An occluder that comes
+    from the image's left is cleared by moving right (parallax), and so on.  The same command
+    gives the same bytes whatever --workers is; running it again resumes.
+    """
+    from occgen.compose import ComposeConfig, compose as run_compose
+
+    cfg = ComposeConfig(faces=str(faces), faces_format=faces_format, objects=str(objects), num=num, seed=seed,
+                        occlusion=_range(occlusion), none_fraction=none_fraction, none_beside=none_beside,
+                        object_split=object_split, gain=_range(gain), scale=_range(scale),
+                        identities=_names(identities), exclude_identities=_names(exclude_identities) or (),
+                        samples_per_shard=samples_per_shard)
+    bar = Progress("sample", "compose")
+    try:
+        manifest = run_compose(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
+                               progress=bar, on_plan=bar.set_total)
+    finally:
+        seconds = bar.close()
+    c = manifest["counters"]
+    click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
+               + f"; rescales {c['rescales']}, redraws {c['redraws']}, faces rejected {c['face_rejections']}")
+    _summary(manifest, seconds, num, "samples")
+
+
+# ------------------------------------------------------------------------------------- preview
+
+@cli.command()
+@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
+@click.option("--n", default=64, show_default=True, type=click.IntRange(1), help="Samples to show.")
+@friendly_errors
+def preview(folder, out, n):
+    """Draw a contact sheet of a scenes or pairs folder: each sample with its label and occlusion.
+
+    Pairs show x_t, x_t+1 after the trial move and the target view, with the move and the ratio.
+    """
+    from occgen.preview import write_sheet
+
+    try:
+        click.echo(write_sheet(folder, out, n=n))
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+
+
 # ------------------------------------------------------------------------------------- inspect
 
 @cli.command()
@@ -208,6 +309,8 @@ def demo(out, workers, overwrite):
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:
         click.echo(f"  {result.out / name}")
+    for sheet in result.sheets:
+        click.echo(f"  preview: {sheet}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,17 +7,25 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
+from .compose import ComposeConfig, compose
 from .objects import ExtractConfig, extract
+from .preview import write_sheet
+from .render import RenderConfig, render
 
 
 def sample_dir() -> Path:
     return Path(str(resources.files("occgen.sample")))
 
 
+#: people whose faces the demo keeps out of training, for evaluation
+EVAL_IDENTITIES = ("George_W_Bush", "Tony_Blair")
+
+
 @dataclass
 class DemoResult:
     out: Path
     manifests: dict
+    sheets: list
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False,
@@ -43,4 +51,22 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False,
             bar.close()
         c = manifests[f"objects_{split}"]["counters"]
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
-    return DemoResult(out=out, manifests=manifests)
+
+    def stage(name, unit, fn, **kw):
+        bar = progress_factory(unit, name) if progress_factory else None
+        result = fn(**kw, workers=workers, overwrite=overwrite, command=f"occgen demo ({name})",
+                    progress=bar, on_plan=bar.set_total if bar else None)
+        if bar:
+            bar.close()
+        return result
+
+    ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=600, seed=0,
+                         exclude_identities=EVAL_IDENTITIES, samples_per_shard=200)
+    manifests["scenes"] = stage("compose", "sample", compose, cfg=ccfg, out_dir=str(out / "scenes"))
+    log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
+    manifests["pairs"] = stage("render", "scene", render, cfg=RenderConfig(scenes=str(out / "scenes"), seed=0),
+                               out_dir=str(out / "pairs"))
+    log(f"pairs: {manifests['pairs']['rows']} rows")
+    sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
+              write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
+    return DemoResult(out=out, manifests=manifests, sheets=sheets)

@@ -15,7 +15,12 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Iterable, Iterator
 
 
-def _init_worker() -> None:
+_TASK = None
+
+
+def _init_worker(task) -> None:
+    global _TASK
+    _TASK = task
     try:
         import cv2
 
@@ -23,6 +28,10 @@ def _init_worker() -> None:
     except ImportError:  # pragma: no cover
         pass
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _run_index(index: int):
+    return _TASK(index)
 
 
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
@@ -38,12 +47,14 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
             yield task(i)
         return
     ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+    # the task reaches each worker once, when the pool forks, not with every shard
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(task,)) as pool:
         pending = set()
         queue = iter(indices)
         try:
             for i in queue:
-                pending.add(pool.submit(task, i))
+                pending.add(pool.submit(_run_index, i))
                 if len(pending) >= 2 * workers:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for f in finished:

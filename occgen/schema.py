@@ -115,13 +115,15 @@ def load(table: str) -> TableSchema:
     """The schema of ``table`` (``objects``, ``scenes``, ``pairs``, ...)."""
     data = json.loads(schema_text(table))
     columns = list(data["columns"])
+    label_names = tuple(data.get("label_names", ()))
     for extra in data.get("extends", []):
         base = load(extra)
         columns = list(base.columns) + columns
+        label_names = label_names or base.label_names
     names = [c["name"] for c in columns]
     if len(set(names)) != len(names):
         raise ValueError(f"schema {table!r} repeats a column name")
     for c in columns:
         _arrow_type(c["type"])
     return TableSchema(table=data["table"], version=int(data["version"]), columns=tuple(columns),
-                       label_names=tuple(data.get("label_names", ())))
+                       label_names=label_names)

@@ -4,6 +4,7 @@
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,5 +33,25 @@ def coco_subset() -> None:
         print(f"{split}: {len(images)} photos, {len(anns)} instances, {len(used)} categories")
 
 
+
+
+def aligned_faces() -> None:
+    """The lfw-10x10 photos aligned to the ArcFace 112x112 crop by occgen's own aligner (dlib)."""
+    sys.path.insert(0, str(ROOT))
+    from occgen import imageio
+    from occgen.faces import align
+
+    src = SHARED / "lfw-10x10"
+    n = 0
+    for photo in sorted(src.glob("*/*.jpg")):
+        face = align.align(imageio.decode_rgb(photo.read_bytes()))
+        dst = OUT / "faces" / photo.parent.name / photo.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(imageio.encode_jpeg(face, 95))
+        n += 1
+    print(f"faces: {n} aligned crops")
+
+
 if __name__ == "__main__":
     coco_subset()
+    aligned_faces()

@@ -1,0 +1,95 @@
+"""Face sources: each yields (face id, identity, aligned 112x112 RGB face) behind one interface.
+
+* :class:`~occgen.faces.folder.FolderFaces`: an image folder in the identity layout
+  ``Name/Name_0001.jpg`` (LFW, CASIA-WebFace, VGGFace2);
+* :class:`~occgen.faces.recordio.RecordIOFaces`: insightface ``train.rec`` + ``train.idx``;
+* :class:`~occgen.faces.tsv.TsvFaces`: MS-Celeb-1M ``FaceImageCroppedWithAlignment.tsv``.
+
+Crops that are already 112x112 pass through as aligned; anything else is aligned with dlib
+(:mod:`occgen.faces.align`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Protocol
+
+import numpy as np
+
+FORMATS = ("folder", "recordio", "tsv")
+
+
+class BadFace(ValueError):
+    """A face that could not be used; the message is the one-line reason."""
+
+
+@dataclass
+class FaceRecord:
+    index: int
+    face_id: str
+    identity: str
+    image: np.ndarray  # (112, 112, 3) uint8 RGB, aligned
+
+
+class FaceSource(Protocol):
+    format: str
+
+    def __len__(self) -> int: ...
+
+    def identity(self, index: int) -> str:
+        """The identity of face ``index``, without decoding it."""
+
+    def get(self, index: int) -> FaceRecord:
+        """Face ``index``, decoded and aligned; raises :class:`BadFace`."""
+
+    def __iter__(self) -> Iterator[FaceRecord | BadFace]:
+        """Every face in order, streaming; unusable ones come as :class:`BadFace` with ``index``."""
+
+
+def to_canonical(data: bytes) -> np.ndarray:
+    """Decode photo bytes and return the aligned 112x112 crop; :class:`BadFace` on failure."""
+    from .. import imageio
+    from . import align
+
+    try:
+        rgb = imageio.decode_rgb(data)
+    except imageio.BadImage as e:
+        raise BadFace(str(e)) from None
+    try:
+        return align.canonical(rgb)
+    except align.NoFace as e:
+        raise BadFace(str(e)) from None
+
+
+def detect_format(path: str | Path) -> str:
+    path = Path(path)
+    if path.is_dir():
+        if (path / "train.rec").is_file():
+            return "recordio"
+        return "folder"
+    if path.suffix == ".rec":
+        return "recordio"
+    if path.suffix in (".tsv", ".txt"):
+        return "tsv"
+    if not path.exists():
+        raise FileNotFoundError(f"face source {path} does not exist")
+    raise ValueError(f"cannot tell the format of {path}; name it with --faces-format ({', '.join(FORMATS)})")
+
+
+def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
+    """Open a face source, detecting its format unless ``fmt`` names it."""
+    fmt = fmt or detect_format(path)
+    if fmt == "folder":
+        from .folder import FolderFaces
+
+        return FolderFaces(path)
+    if fmt == "recordio":
+        from .recordio import RecordIOFaces
+
+        return RecordIOFaces(path)
+    if fmt == "tsv":
+        from .tsv import TsvFaces
+
+        return TsvFaces(path)
+    raise ValueError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")

@@ -1,0 +1,188 @@
+"""The camera model ("3D simulator"): views of a scene after a camera move, and the needed move.
+
+A scene is a clean aligned face and an occluder (an RGBA image already at face-crop scale)
+whose top-left corner sits at ``(x, y)`` in face-crop pixels at the starting pose.  The parallax
+gain ``g`` is the occluder's displacement relative to the face, in face-crop pixels, per unit of
+camera movement (``g = f (1/z_occluder - 1/z_face)`` for a pinhole camera).  A camera move of
+``(dx, dy)`` units puts the occluder at ``(x - g*dx, y - g*dy)``; the face stays centred because
+the detector re-crops it.  Sub-pixel positions are rendered by exact bilinear interpolation of the
+premultiplied occluder, so nothing is rounded to whole pixels.
+
+Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down.  Moving right (dx > 0) slides the
+occluder left, so an occluder that comes from the image's left is cleared by moving right.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import template
+
+LABELS = ("none", "left", "right", "up", "down")
+#: camera direction (dx, dy) of each label, in the camera's frame (image x right, y down)
+DIRECTIONS = {0: (0.0, 0.0), 1: (-1.0, 0.0), 2: (1.0, 0.0), 3: (0.0, -1.0), 4: (0.0, 1.0)}
+#: the side of the image an occluder comes from, for each label that clears it
+SIDE_OF_LABEL = {1: "right", 2: "left", 3: "bottom", 4: "top"}
+LABEL_OF_SIDE = {v: k for k, v in SIDE_OF_LABEL.items()}
+THRESHOLD = 127.5  # alpha >= 0.5 on the 0..255 scale: the stored 8-bit mask is >= 128
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What a view needs: the face, the occluder and its starting position, the parallax gain."""
+
+    face: np.ndarray  # (H, W, 3) uint8 RGB
+    occluder: np.ndarray | None  # (h, w, 4) uint8 RGBA at face-crop scale, straight alpha; None: no object
+    x: float
+    y: float
+    gain: float
+
+
+def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: float = 0.8) -> np.ndarray:
+    """Resize an object to ``width`` x ``height`` and soften its edges; return straight RGBA uint8.
+
+    Resizing is done on premultiplied colour, so the transparent surroundings never bleed into
+    the edge.  Softening blurs the alpha with a Gaussian of ``soften`` pixels and keeps the smaller
+    of the blurred and the original alpha: edges fade inwards, never outwards.
+    """
+    rgba = object_rgba.astype(np.float32)
+    a = rgba[..., 3:4] / 255.0
+    pm = np.concatenate([rgba[..., :3] * a, a * 255.0], axis=2)
+    src_h, src_w = object_rgba.shape[:2]
+    interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
+    pm = cv2.resize(pm, (int(width), int(height)), interpolation=interp)
+    if pm.ndim == 2:
+        pm = pm[..., None]
+    alpha = np.clip(pm[..., 3], 0, 255)
+    if soften > 0:
+        blurred = cv2.GaussianBlur(alpha, (0, 0), soften)
+        alpha_soft = np.minimum(alpha, blurred)
+    else:
+        alpha_soft = alpha
+    colour = pm[..., :3] / np.maximum(alpha, 1e-3)[..., None] * 255.0
+    colour[alpha <= 1e-3] = 0
+    out = np.empty((int(height), int(width), 4), np.uint8)
+    out[..., :3] = np.clip(np.rint(colour), 0, 255)
+    out[..., 3] = np.clip(np.rint(alpha_soft), 0, 255)
+    return out
+
+
+def _place(layer: np.ndarray, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
+    """``layer`` (h, w, C) float32 translated to (x, y) on a zero canvas of ``shape``, bilinearly."""
+    H, W = shape
+    ix, iy = math.floor(x), math.floor(y)
+    fx, fy = x - ix, y - iy
+    h, w, c = layer.shape
+    p = np.zeros((h + 2, w + 2, c), np.float32)
+    p[1:-1, 1:-1] = layer
+    if fx:
+        p = (1 - fx) * p[:, 1:] + fx * p[:, :-1]
+    else:
+        p = p[:, 1:]
+    if fy:
+        p = (1 - fy) * p[1:] + fy * p[:-1]
+    else:
+        p = p[1:]
+    # p[k, l] lands on canvas (iy + k, ix + l)
+    canvas = np.zeros((H, W, c), np.float32)
+    y0, x0 = max(0, iy), max(0, ix)
+    y1, x1 = min(H, iy + p.shape[0]), min(W, ix + p.shape[1])
+    if y1 > y0 and x1 > x0:
+        canvas[y0:y1, x0:x1] = p[y0 - iy:y1 - iy, x0 - ix:x1 - ix]
+    return canvas
+
+
+def occluder_alpha(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """The occluder's alpha (float32, 0..255) in face-crop coordinates after a camera ``offset``."""
+    H, W = scene.face.shape[:2]
+    if scene.occluder is None:
+        return np.zeros((H, W), np.float32)
+    px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
+    return _place(scene.occluder[..., 3:4].astype(np.float32), px, py, (H, W))[..., 0]
+
+
+def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The view after a camera move ``offset = (dx, dy)``: (RGB uint8 image, 8-bit occluder mask)."""
+    face = scene.face
+    H, W = face.shape[:2]
+    if scene.occluder is None:
+        return face.copy(), np.zeros((H, W), np.uint8)
+    occ = scene.occluder.astype(np.float32)
+    a = occ[..., 3:4]
+    layer = np.concatenate([occ[..., :3] * (a / 255.0), a], axis=2)
+    px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
+    placed = _place(layer, px, py, (H, W))
+    alpha = placed[..., 3:4] / 255.0
+    image = face.astype(np.float32) * (1.0 - alpha) + placed[..., :3]
+    mask = np.floor(placed[..., 3] + 0.5)
+    return np.clip(np.floor(image + 0.5), 0, 255).astype(np.uint8), np.clip(mask, 0, 255).astype(np.uint8)
+
+
+def region_overlap(alpha: np.ndarray) -> int:
+    """Face-region pixels where ``alpha`` (0..255 float) reaches the occluder threshold."""
+    return int(np.count_nonzero((alpha >= THRESHOLD) & template.face_region().astype(bool)))
+
+
+def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions: np.ndarray, axis: str) -> np.ndarray:
+    """Overlap counts of a binary occluder with the region, for integer ``positions`` along ``axis``.
+
+    ``axis = "x"``: the occluder's top edge is at row ``fixed`` and its left edge at each position;
+    ``"y"``: its left edge at column ``fixed`` and its top edge at each position.
+    """
+    if axis == "y":
+        return overlaps_along(binary.T, region.T, fixed, positions, "x")
+    h, w = binary.shape
+    H, W = region.shape
+    rows = np.zeros((h, W), np.float32)
+    r0, r1 = max(0, fixed), min(H, fixed + h)
+    if r1 > r0:
+        rows[r0 - fixed:r1 - fixed] = region[r0:r1]
+    m = binary.T.astype(np.float32) @ rows  # (w, W): object column j against canvas column c
+    cols = positions[:, None] + np.arange(w)[None, :]
+    valid = (cols >= 0) & (cols < W)
+    vals = m[np.broadcast_to(np.arange(w)[None, :], cols.shape), np.clip(cols, 0, W - 1)]
+    return np.where(valid, vals, 0).sum(axis=1).astype(np.int64)
+
+
+def needed_distance(scene: Scene, label: int) -> float:
+    """The smallest camera move along ``label``'s direction that leaves no occluder pixel
+    (alpha >= 0.5) on the face region, in camera units.  Exact to float precision: between two
+    whole-pixel positions the rendered alpha is linear in the move, so the crossing is solved for.
+    Needs a scene whose starting position is whole pixels (as composed scenes are).
+    """
+    if label == 0 or scene.occluder is None:
+        return 0.0
+    if scene.x != int(scene.x) or scene.y != int(scene.y):
+        raise ValueError("needed_distance needs a scene at whole-pixel starting position")
+    dx, dy = DIRECTIONS[label]
+    axis = "x" if dx else "y"
+    sign = -int(dx if dx else dy)  # the occluder moves opposite to the camera
+    region = template.face_region()
+    binary = (scene.occluder[..., 3] >= 128).astype(np.uint8)
+    start = int(scene.x if axis == "x" else scene.y)
+    fixed = int(scene.y if axis == "x" else scene.x)
+    extent = (binary.shape[1] if axis == "x" else binary.shape[0]) + region.shape[1 if axis == "x" else 0] + 2
+    steps = np.arange(extent + 1)
+    counts = overlaps_along(binary, region, fixed, start + sign * steps.astype(np.int64), axis)
+    if counts[0] == 0:
+        return 0.0
+    last = int(np.flatnonzero(counts)[-1])  # the last whole-pixel shift that still overlaps
+    g = scene.gain
+    unit = (dx, dy)
+
+    def alpha_at(shift_px):
+        return occluder_alpha(scene, (unit[0] * shift_px / g, unit[1] * shift_px / g))
+
+    a0, a1 = alpha_at(last), alpha_at(last + 1)
+    on = (a0 >= THRESHOLD) & region.astype(bool)
+    t = (a0[on] - THRESHOLD) / np.maximum(a0[on] - a1[on], 1e-12)
+    shift = last + float(np.clip(t.max(), 0.0, 1.0)) if on.any() else float(last)
+    # guard against float rounding in the renderer: step just past the crossing
+    eps = 1e-6
+    while region_overlap(alpha_at(shift + eps)) and eps < 1:
+        eps *= 4
+    return (shift + eps) / g

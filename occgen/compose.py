@@ -1,0 +1,378 @@
+"""``compose``: the 2D occlusion generator.  Paste objects on aligned faces, labelled by the move
+that clears them.
+
+Sample, then apply: every random choice of sample ``i`` is drawn first, from a generator seeded by
+``(seed, COMPOSE_STAGE, i)``, into a plain record; rendering is then a pure function of that record
+and the pixels (:func:`occgen.camera.view`).  Output therefore never depends on worker count.
+
+Placement.  An occluder comes from one side of the image (the label is the move that clears it:
+from the left -> move right, and so on).  Its extent across the direction of approach is drawn
+relative to the face region's extent on that axis, and its offset across that axis is drawn too.
+Then it slides in from its side: the overlap with the face region at every whole-pixel position is
+computed at once (one matrix product of the binary alpha with the region), and the position whose
+occlusion is nearest the target, before the peak, is taken.  When the object cannot reach the
+target within ``tolerance`` it is enlarged (``rescales``), then replaced (``redraws``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import camera, imageio, store, template
+from .camera import LABEL_OF_SIDE, SIDE_OF_LABEL, Scene
+from .faces import BadFace, open_faces
+
+TABLE = "scenes"
+COMPOSE_STAGE = 1
+SIDES = ("left", "right", "top", "bottom")
+
+
+class ComposeError(ValueError):
+    """Input that makes a compose run meaningless (no objects, no faces)."""
+
+
+@dataclass(frozen=True)
+class ComposeConfig:
+    faces: str
+    objects: str
+    num: int
+    seed: int = 0
+    faces_format: str | None = None
+    occlusion: tuple[float, float] = (0.2, 0.6)
+    none_fraction: float = 0.2
+    none_beside: float = 0.5
+    object_split: str = "train"
+    gain: tuple[float, float] = (1.5, 4.0)
+    scale: tuple[float, float] = (0.9, 1.5)
+    across: float = 0.25
+    soften: float = 0.8
+    tolerance: float = 0.02
+    max_rescales: int = 3
+    max_redraws: int = 10
+    jpeg_quality: int = 95
+    samples_per_shard: int = 1000
+    identities: tuple[str, ...] | None = None
+    exclude_identities: tuple[str, ...] = ()
+    inputs: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs
+
+@dataclass
+class ObjectBank:
+    ids: list[str]
+    categories: list[str]
+    png: list[bytes]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def load_objects(folder: str, split: str) -> ObjectBank:
+    """The objects of ``split`` from an extract output folder, in shard order."""
+    manifest = store.read_manifest(folder)
+    if manifest.get("table") != "objects":
+        raise ComposeError(f"{folder} holds table {manifest.get('table')!r}, not objects")
+    table = store.read_table(folder, columns=["object_id", "split", "category", "image"])
+    ids, cats, pngs = [], [], []
+    for oid, sp, cat, img in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category", "image"])):
+        if sp == split:
+            ids.append(oid)
+            cats.append(cat)
+            pngs.append(img["bytes"])
+    if not ids:
+        raise ComposeError(f"{folder} holds no objects of split {split!r}")
+    return ObjectBank(ids, cats, pngs)
+
+
+def fingerprint(cfg: ComposeConfig) -> dict:
+    """What identifies the inputs, so a resumed run can tell they did not change."""
+    manifest = store.read_manifest(cfg.objects)
+    objects_hash = hashlib.sha256("".join(e["sha256"] for e in manifest["shards"]).encode()).hexdigest()
+    faces = open_faces(cfg.faces, cfg.faces_format)
+    return {"objects_sha256": objects_hash, "faces_format": faces.format, "faces_count": len(faces)}
+
+
+# ---------------------------------------------------------------------------------------------
+# placement
+
+def _region_extent() -> tuple[int, int, int, int]:
+    region = template.face_region()
+    ys, xs = np.nonzero(region)
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def slide_positions(binary: np.ndarray, side: str, fixed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Whole-pixel positions along the approach axis, in approach order, and the overlap at each."""
+    region = template.face_region()
+    H, W = region.shape
+    h, w = binary.shape
+    if side == "left":
+        pos = np.arange(-w, W + 1)
+    elif side == "right":
+        pos = np.arange(W, -w - 1, -1)
+    elif side == "top":
+        pos = np.arange(-h, H + 1)
+    else:
+        pos = np.arange(H, -h - 1, -1)
+    axis = "x" if side in ("left", "right") else "y"
+    return pos, camera.overlaps_along(binary, region, fixed, pos, axis)
+
+
+def place(occluder: np.ndarray, side: str, across_offset: float, target: float, tolerance: float
+          ) -> tuple[int, int, float] | None:
+    """Slide ``occluder`` in from ``side`` to the position whose occlusion is nearest ``target``.
+
+    Returns ``(x, y, occlusion)`` or None when no position comes within ``tolerance``.
+    """
+    binary = (occluder[..., 3] >= 128).astype(np.uint8)
+    h, w = binary.shape
+    rx0, ry0, rx1, ry1 = _region_extent()
+    area = int(template.face_region().sum())
+    if side in ("left", "right"):
+        fixed = int(round((ry0 + ry1) / 2 + across_offset - h / 2))
+    else:
+        fixed = int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+    pos, counts = slide_positions(binary, side, fixed)
+    occ = counts / area
+    peak = int(np.argmax(occ))
+    best = int(np.argmin(np.abs(occ[:peak + 1] - target)))
+    if abs(occ[best] - target) > tolerance:
+        return None
+    p = int(pos[best])
+    x, y = (p, fixed) if side in ("left", "right") else (fixed, p)
+    return x, y, float(occ[best])
+
+
+def place_beside(occluder: np.ndarray, side: str, across_offset: float, margin: int) -> tuple[int, int] | None:
+    """A position ``margin`` pixels short of touching the face region, coming from ``side``."""
+    binary = (occluder[..., 3] >= 128).astype(np.uint8)
+    h, w = binary.shape
+    rx0, ry0, rx1, ry1 = _region_extent()
+    if side in ("left", "right"):
+        fixed = int(round((ry0 + ry1) / 2 + across_offset - h / 2))
+    else:
+        fixed = int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+    pos, counts = slide_positions(binary, side, fixed)
+    touching = np.flatnonzero(counts)
+    if not len(touching):
+        return None
+    i = max(0, int(touching[0]) - margin)
+    if counts[: i + 1].any():
+        return None
+    p = int(pos[i])
+    return (p, fixed) if side in ("left", "right") else (fixed, p)
+
+
+# ---------------------------------------------------------------------------------------------
+# the shard function
+
+class _LRU(OrderedDict):
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def get_or(self, key, make):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = make()
+        self[key] = value
+        if len(self) > self.size:
+            self.popitem(last=False)
+        return value
+
+
+def _counters() -> dict:
+    return {"samples": 0, "labels": {n: 0 for n in camera.LABELS}, "occlusion_histogram": {},
+            "face_rejections": 0, "face_rejection_reasons": {}, "rescales": 0, "redraws": 0,
+            "none_with_object": 0, "unplaceable": 0}
+
+
+@dataclass
+class ComposeTask:
+    cfg: ComposeConfig
+    objects: ObjectBank
+    faces: object
+    face_indices: np.ndarray
+    out_dir: str
+
+    def __post_init__(self):
+        self._faces = _LRU(4096)
+        self._objects = _LRU(2048)
+
+    @property
+    def num_shards(self) -> int:
+        return max(1, math.ceil(self.cfg.num / self.cfg.samples_per_shard))
+
+    def samples_in(self, index: int) -> int:
+        n = self.cfg.samples_per_shard
+        return max(0, min(self.cfg.num, (index + 1) * n) - index * n)
+
+    def _face(self, i: int):
+        def load():
+            rec = self.faces.get(i)
+            jpeg = imageio.encode_jpeg(rec.image, self.cfg.jpeg_quality)
+            return rec, jpeg, imageio.decode_rgb(jpeg)
+        return self._faces.get_or(i, load)
+
+    def _object(self, j: int) -> np.ndarray:
+        return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png[j]))
+
+    def draw(self, sample_id: int, counters: dict) -> dict:
+        """Draw and render sample ``sample_id``; return its row."""
+        cfg = self.cfg
+        rng = np.random.default_rng([cfg.seed, COMPOSE_STAGE, sample_id])
+        label = 0 if rng.random() < cfg.none_fraction else int(rng.integers(1, 5))
+        gain = float(rng.uniform(*cfg.gain))
+        for _ in range(64):
+            fi = int(self.face_indices[rng.integers(len(self.face_indices))])
+            try:
+                rec, face_jpeg, face = self._face(fi)
+                break
+            except BadFace as e:
+                counters["face_rejections"] += 1
+                reason = str(e).split(": ")[-1]
+                counters["face_rejection_reasons"][reason] = counters["face_rejection_reasons"].get(reason, 0) + 1
+        else:
+            raise ComposeError("64 face draws in a row were unusable; check the face source")
+        rx0, ry0, rx1, ry1 = _region_extent()
+        row = {"sample_id": sample_id, "face_id": rec.face_id, "identity": rec.identity, "face_index": fi,
+               "object_id": "", "category": "", "label": label, "side": "", "occlusion_target": 0.0,
+               "parallax_gain": gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
+               "object_height": 0, "object_scale": 0.0, "soften": cfg.soften, "rescales": 0, "redraws": 0}
+        occluder = None
+        if label:
+            side = SIDE_OF_LABEL[label]
+            target = float(rng.uniform(*cfg.occlusion))
+            row["occlusion_target"] = target
+            row["side"] = side
+            placed = None
+            for redraw in range(cfg.max_redraws + 1):
+                j = int(rng.integers(len(self.objects)))
+                obj = self._object(j)
+                factor = float(rng.uniform(*cfg.scale))
+                offset_frac = float(rng.uniform(-cfg.across, cfg.across))
+                for rescale in range(cfg.max_rescales + 1):
+                    occluder, across_size = self._sized(obj, side, factor, rx0, ry0, rx1, ry1)
+                    offset = offset_frac * across_size / factor
+                    placed = place(occluder, side, offset, target, cfg.tolerance)
+                    if placed is not None:
+                        break
+                    factor *= 1.25
+                    row["rescales"] += 1
+                if placed is not None:
+                    break
+                row["redraws"] += 1
+            if placed is None:
+                counters["unplaceable"] += 1
+                raise ComposeError(f"sample {sample_id}: no object reached occlusion {target:.2f} "
+                                   f"after {cfg.max_redraws} redraws")
+            x, y, _ = placed
+        elif rng.random() < cfg.none_beside:
+            side = SIDES[int(rng.integers(4))]
+            j = int(rng.integers(len(self.objects)))
+            factor = float(rng.uniform(*cfg.scale))
+            offset_frac = float(rng.uniform(-cfg.across, cfg.across))
+            margin = int(rng.integers(1, 12))
+            occluder, across_size = self._sized(self._object(j), side, factor, rx0, ry0, rx1, ry1)
+            spot = place_beside(occluder, side, offset_frac * across_size / factor, margin)
+            if spot is None:
+                occluder = None
+            else:
+                x, y = spot
+                row["side"] = side
+                counters["none_with_object"] += 1
+        if occluder is not None:
+            row.update(object_id=self.objects.ids[j], category=self.objects.categories[j], object_x=float(x),
+                       object_y=float(y), object_width=int(occluder.shape[1]), object_height=int(occluder.shape[0]),
+                       object_scale=factor)
+            scene = Scene(face=face, occluder=occluder, x=float(x), y=float(y), gain=gain)
+        else:
+            scene = Scene(face=face, occluder=None, x=0.0, y=0.0, gain=gain)
+        image, mask = camera.view(scene)
+        occlusion = template.occlusion(mask)
+        row.update(
+            face=imageio.image_cell(face_jpeg, f"{sample_id}_face.jpg"),
+            image=imageio.image_cell(imageio.encode_jpeg(image, cfg.jpeg_quality), f"{sample_id}.jpg"),
+            mask=imageio.image_cell(imageio.encode_png(mask), f"{sample_id}_mask.png"),
+            occluder=imageio.image_cell(imageio.encode_png(occluder), f"{sample_id}_occluder.png")
+            if occluder is not None else None,
+            occlusion=occlusion,
+        )
+        counters["samples"] += 1
+        counters["labels"][camera.LABELS[label]] += 1
+        counters["rescales"] += row["rescales"]
+        counters["redraws"] += row["redraws"]
+        bucket = f"{math.floor(occlusion * 10) / 10:.1f}"
+        counters["occlusion_histogram"][bucket] = counters["occlusion_histogram"].get(bucket, 0) + 1
+        return row
+
+    def _sized(self, obj: np.ndarray, side: str, factor: float, rx0, ry0, rx1, ry1):
+        h, w = obj.shape[:2]
+        if side in ("left", "right"):
+            across = factor * (ry1 - ry0)
+            s = across / h
+        else:
+            across = factor * (rx1 - rx0)
+            s = across / w
+        nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
+        return camera.make_occluder(obj, nw, nh, self.cfg.soften), across
+
+    def __call__(self, index: int) -> tuple[dict, dict]:
+        n = self.cfg.samples_per_shard
+        counters = _counters()
+        rows = [self.draw(i, counters) for i in range(index * n, min(self.cfg.num, (index + 1) * n))]
+        return store.write_shard(self.out_dir, index, TABLE, rows), counters
+
+
+def prepare(cfg: ComposeConfig, out_dir: str) -> ComposeTask:
+    if cfg.num < 1:
+        raise ComposeError("--num must be at least 1")
+    a, b = cfg.occlusion
+    if not 0 < a <= b < 1:
+        raise ComposeError(f"--occlusion {a}:{b} must satisfy 0 < a <= b < 1")
+    objects = load_objects(cfg.objects, cfg.object_split)
+    faces = open_faces(cfg.faces, cfg.faces_format)
+    indices = np.arange(len(faces))
+    if cfg.identities is not None or cfg.exclude_identities:
+        keep = set(cfg.identities) if cfg.identities is not None else None
+        drop = set(cfg.exclude_identities)
+        chosen = []
+        for i in range(len(faces)):
+            try:
+                ident = faces.identity(i)
+            except BadFace:
+                continue
+            if (keep is None or ident in keep) and ident not in drop:
+                chosen.append(i)
+        indices = np.asarray(chosen, dtype=np.int64)
+    if not len(indices):
+        raise ComposeError(f"{cfg.faces} holds no faces to use")
+    return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)
+
+
+def compose(cfg: ComposeConfig, out_dir: str, *, workers: int = 1, engine: str = "local",
+            overwrite: bool = False, command: str | None = None, progress=None, on_plan=None) -> dict:
+    """Run (or resume) ``compose`` into ``out_dir``; return the final manifest."""
+    from .runner import run_stage
+
+    if not cfg.inputs:
+        cfg = ComposeConfig(**{**cfg.to_dict(), "inputs": fingerprint(cfg)})
+    task = prepare(cfg, out_dir)
+    if on_plan is not None:
+        on_plan(cfg.num)
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.samples_in,
+                     workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
+                     progress=progress)

@@ -1,0 +1,52 @@
+"""Faces from an image folder in the identity layout ``Name/Name_0001.jpg``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+from . import BadFace, FaceRecord, to_canonical
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
+
+
+class FolderFaces:
+    format = "folder"
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"face folder {self.root} does not exist")
+        self.files = sorted(p for p in self.root.glob("*/*")
+                            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise ValueError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def identity(self, index: int) -> str:
+        return self.files[index].parent.name
+
+    def face_id(self, index: int) -> str:
+        return str(self.files[index].relative_to(self.root))
+
+    def get(self, index: int) -> FaceRecord:
+        path = self.files[index]
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise BadFace(f"{self.face_id(index)}: unreadable ({e.strerror})") from None
+        try:
+            image = to_canonical(data)
+        except BadFace as e:
+            raise BadFace(f"{self.face_id(index)}: {e}") from None
+        return FaceRecord(index, self.face_id(index), self.identity(index), image)
+
+    def __iter__(self) -> Iterator[FaceRecord | BadFace]:
+        for i in range(len(self)):
+            try:
+                yield self.get(i)
+            except BadFace as e:
+                e.index = i
+                yield e

@@ -1,0 +1,264 @@
+"""insightface RecordIO (``train.rec`` + ``train.idx``), read without mxnet.
+
+The format, as dmlc-core and mxnet write it:
+
+* **Framing.** Each record is one or more parts. A part is the magic word ``0xced7230a``
+  (uint32, little-endian), a uint32 ``lrec`` whose top 3 bits are the continuation flag
+  (0 whole record, 1 first part, 2 middle part, 3 last part) and whose low 29 bits are the part's
+  length, then the data, padded with zeros to a multiple of 4 bytes. A writer splits a record at
+  each 4-byte-aligned occurrence of the magic word in its data; a reader joins the parts with the
+  magic word between them.
+* **IRHeader.** The record's data starts with ``struct 'IfQQ'``: ``flag`` (uint32), ``label``
+  (float32), ``id`` and ``id2`` (uint64). When ``flag > 0``, ``flag`` float32 labels follow the
+  header and replace ``label``. The rest is the encoded image.
+* **Index.** ``train.idx`` is text, one ``key<TAB>byte offset`` per record.
+* **Header record 0** (insightface). Its labels ``[a, b]`` say that records ``1 .. a-1`` are images
+  and records ``a .. b-1`` are identities, each identity's labels giving its image range.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+import numpy as np
+
+from . import BadFace, FaceRecord, to_canonical
+
+MAGIC = 0xCED7230A
+_MAGIC_BYTES = struct.pack("<I", MAGIC)
+_HEADER = struct.Struct("<IfQQ")
+_LEN_MASK = (1 << 29) - 1
+
+
+class RecordError(ValueError):
+    """A record that cannot be read; the message says why."""
+
+
+@dataclass
+class IRHeader:
+    flag: int
+    label: float | np.ndarray
+    id: int
+    id2: int
+
+
+# ------------------------------------------------------------------------------------ framing
+
+def pack_record(data: bytes) -> bytes:
+    """One record framed as dmlc RecordIO writes it (split at aligned magic words, padded)."""
+    out = bytearray()
+    n = len(data)
+    if n >= 1 << 29:
+        raise ValueError("a RecordIO record must be shorter than 2**29 bytes")
+    start = 0
+    for i in range(0, n - n % 4, 4):
+        if data[i:i + 4] == _MAGIC_BYTES:
+            out += _MAGIC_BYTES + struct.pack("<I", ((1 if start == 0 else 2) << 29) | (i - start))
+            out += data[start:i]
+            start = i + 4
+    out += _MAGIC_BYTES + struct.pack("<I", ((3 if start else 0) << 29) | (n - start))
+    out += data[start:]
+    out += b"\x00" * (-(n - start) % 4)
+    return bytes(out)
+
+
+def read_record(f: BinaryIO) -> bytes | None:
+    """The next record's data from ``f``, or None at a clean end of file; RecordError if broken."""
+    parts = []
+    while True:
+        head = f.read(8)
+        if not head:
+            if parts:
+                raise RecordError("file ends inside a multi-part record")
+            return None
+        if len(head) < 8:
+            raise RecordError("truncated record header")
+        magic, lrec = struct.unpack("<II", head)
+        if magic != MAGIC:
+            raise RecordError(f"bad magic word 0x{magic:08x}")
+        cflag, length = lrec >> 29, lrec & _LEN_MASK
+        body = f.read(length)
+        if len(body) < length:
+            raise RecordError(f"truncated record: {len(body)} of {length} bytes")
+        f.read(-length % 4)
+        if cflag == 0:
+            if parts:
+                raise RecordError("whole record inside a multi-part record")
+            return body
+        if cflag == 1:
+            parts = [body]
+        elif cflag in (2, 3):
+            if not parts:
+                raise RecordError("continuation part without a first part")
+            parts.append(body)
+            if cflag == 3:
+                return _MAGIC_BYTES.join(parts)
+        else:
+            raise RecordError(f"bad continuation flag {cflag}")
+
+
+def pack_item(header: IRHeader, image: bytes) -> bytes:
+    """IRHeader plus image bytes (mxnet ``recordio.pack``)."""
+    label = header.label
+    if isinstance(label, (list, tuple, np.ndarray)):
+        labels = np.asarray(label, dtype=np.float32)
+        return _HEADER.pack(labels.size, 0.0, header.id, header.id2) + labels.tobytes() + image
+    return _HEADER.pack(0, float(label), header.id, header.id2) + image
+
+
+def unpack_item(data: bytes) -> tuple[IRHeader, bytes]:
+    if len(data) < _HEADER.size:
+        raise RecordError(f"record of {len(data)} bytes is shorter than its IRHeader")
+    flag, label, id1, id2 = _HEADER.unpack_from(data)
+    rest = data[_HEADER.size:]
+    if flag > 0:
+        if len(rest) < 4 * flag:
+            raise RecordError(f"record announces {flag} labels but is too short")
+        labels = np.frombuffer(rest[:4 * flag], dtype="<f4").copy()
+        return IRHeader(flag, labels, id1, id2), rest[4 * flag:]
+    return IRHeader(flag, label, id1, id2), rest
+
+
+def write_recordio(rec_path: str | Path, items: list[tuple[IRHeader, bytes]]) -> None:
+    """Write ``train.rec`` and its ``.idx`` with keys 0, 1, 2, ... (for tests and small exports)."""
+    rec_path = Path(rec_path)
+    lines = []
+    with open(rec_path, "wb") as f:
+        for key, (header, image) in enumerate(items):
+            lines.append(f"{key}\t{f.tell()}\n")
+            f.write(pack_record(pack_item(header, image)))
+    rec_path.with_suffix(".idx").write_text("".join(lines))
+
+
+# ------------------------------------------------------------------------------------- reader
+
+class RecordIOFaces:
+    """Faces of an insightface RecordIO; random access through the index, or streaming."""
+
+    format = "recordio"
+
+    def __init__(self, path: str | Path):
+        path = Path(path)
+        self.rec = path / "train.rec" if path.is_dir() else path
+        self.idx = self.rec.with_suffix(".idx")
+        if not self.rec.is_file():
+            raise FileNotFoundError(f"{self.rec} does not exist")
+        self.size = self.rec.stat().st_size
+        self.offsets = self._read_index() if self.idx.is_file() else None
+        self._f = None
+        self.header0 = None
+        self.keys = self._image_keys()
+        self._identity_cache: dict[int, str] = {}
+
+    def _read_index(self) -> dict[int, int]:
+        offsets = {}
+        for n, line in enumerate(self.idx.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                key, off = line.split("\t")
+                offsets[int(key)] = int(off)
+            except ValueError:
+                raise ValueError(f"{self.idx}:{n}: not 'key<TAB>offset'") from None
+        return offsets
+
+    def _file(self) -> BinaryIO:
+        if self._f is None:
+            self._f = open(self.rec, "rb")
+        return self._f
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_f"] = None
+        return state
+
+    def read_key(self, key: int) -> tuple[IRHeader, bytes]:
+        if self.offsets is None:
+            raise RecordError("random access needs the .idx file")
+        if key not in self.offsets:
+            raise RecordError(f"key {key} is not in the index")
+        off = self.offsets[key]
+        if off + 8 > self.size:
+            raise RecordError(f"index points past the end of the file (key {key}, offset {off})")
+        f = self._file()
+        f.seek(off)
+        data = read_record(f)
+        if data is None:
+            raise RecordError(f"no record at offset {off}")
+        return unpack_item(data)
+
+    def _image_keys(self) -> list[int]:
+        if self.offsets is None:
+            return []
+        try:
+            h0, _ = self.read_key(0) if 0 in self.offsets else (None, b"")
+        except RecordError:
+            h0 = None
+        if h0 is not None and h0.flag > 0:
+            a, b = int(h0.label[0]), int(h0.label[1])
+            self.header0 = (a, b)
+            return list(range(1, a))
+        return sorted(self.offsets)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def identity(self, index: int) -> str:
+        if index not in self._identity_cache:
+            try:
+                header, _ = self.read_key(self.keys[index])
+                self._identity_cache[index] = _label_identity(header)
+            except RecordError as e:
+                raise BadFace(f"record {self.keys[index]}: {e}") from None
+        return self._identity_cache[index]
+
+    def get(self, index: int) -> FaceRecord:
+        key = self.keys[index]
+        try:
+            header, image = self.read_key(key)
+        except RecordError as e:
+            raise BadFace(f"record {key}: {e}") from None
+        try:
+            face = to_canonical(image)
+        except BadFace as e:
+            raise BadFace(f"record {key}: {e}") from None
+        return FaceRecord(index, f"rec-{key}", _label_identity(header), face)
+
+    def __iter__(self) -> Iterator[FaceRecord | BadFace]:
+        """Stream the records in file order, without the index (header record 0 is skipped)."""
+        with open(self.rec, "rb") as f:
+            index = 0
+            key = 0
+            while True:
+                try:
+                    data = read_record(f)
+                except RecordError as e:
+                    err = BadFace(f"record {key}: {e}; the rest of the file cannot be framed")
+                    err.index = index
+                    yield err
+                    return
+                if data is None:
+                    return
+                try:
+                    header, image = unpack_item(data)
+                    if key == 0 and header.flag > 0 and self.header0 is not None:
+                        key += 1
+                        continue
+                    if self.header0 is not None and key >= self.header0[0]:
+                        return  # identity records follow the images
+                    yield FaceRecord(index, f"rec-{key}", _label_identity(header), to_canonical(image))
+                except (RecordError, BadFace) as e:
+                    err = BadFace(f"record {key}: {e}")
+                    err.index = index
+                    yield err
+                index += 1
+                key += 1
+
+
+def _label_identity(header: IRHeader) -> str:
+    label = header.label
+    value = float(label[0]) if isinstance(label, np.ndarray) else float(label)
+    return str(int(value)) if value.is_integer() else str(value)

@@ -1,0 +1,98 @@
+"""MS-Celeb-1M TSV (``FaceImageCroppedWithAlignment.tsv``): one face per line, base64 JPEG.
+
+Columns, tab-separated: Freebase MID (the identity), image search rank, image URL, page URL,
+face id, face rectangle (base64), face data (base64 JPEG). The file is streamed; random access
+uses an index of line offsets built by one pass over the file.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from . import BadFace, FaceRecord, to_canonical
+
+COLUMNS = ("mid", "image_search_rank", "image_url", "page_url", "face_id", "face_rectangle", "face_data")
+
+
+def parse_line(line: bytes) -> tuple[str, str, bytes]:
+    """(identity, face id, JPEG bytes) of one TSV line; BadFace when malformed."""
+    fields = line.rstrip(b"\r\n").split(b"\t")
+    if len(fields) != len(COLUMNS):
+        raise BadFace(f"{len(fields)} columns, expected {len(COLUMNS)}")
+    mid = fields[0].decode("utf-8", "replace")
+    face_id = f"{mid}/{fields[1].decode('utf-8', 'replace')}-{fields[4].decode('utf-8', 'replace')}"
+    try:
+        data = base64.b64decode(fields[6], validate=True)
+    except (binascii.Error, ValueError):
+        raise BadFace(f"{face_id}: face data is not valid base64") from None
+    return mid, face_id, data
+
+
+class TsvFaces:
+    format = "tsv"
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path} does not exist")
+        self.offsets = self._index()
+        self._f = None
+
+    def _index(self) -> np.ndarray:
+        offsets = [0]
+        pos = 0
+        with open(self.path, "rb") as f:
+            for line in f:
+                pos += len(line)
+                offsets.append(pos)
+        starts = np.asarray(offsets[:-1], dtype=np.int64)
+        ends = np.asarray(offsets[1:], dtype=np.int64)
+        return starts[ends - starts > 1]  # skip empty lines
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_f"] = None
+        return state
+
+    def __len__(self) -> int:
+        return len(self.offsets)
+
+    def _line(self, index: int) -> bytes:
+        if self._f is None:
+            self._f = open(self.path, "rb")
+        self._f.seek(int(self.offsets[index]))
+        return self._f.readline()
+
+    def identity(self, index: int) -> str:
+        return self._line(index).split(b"\t", 1)[0].decode("utf-8", "replace")
+
+    def get(self, index: int) -> FaceRecord:
+        try:
+            mid, face_id, data = parse_line(self._line(index))
+        except BadFace as e:
+            raise BadFace(f"line {index + 1}: {e}") from None
+        try:
+            image = to_canonical(data)
+        except BadFace as e:
+            raise BadFace(f"{face_id}: {e}") from None
+        return FaceRecord(index, face_id, mid, image)
+
+    def __iter__(self) -> Iterator[FaceRecord | BadFace]:
+        with open(self.path, "rb") as f:
+            index = 0
+            for line in f:
+                if len(line.strip()) == 0:
+                    continue
+                try:
+                    mid, face_id, data = parse_line(line)
+                    yield FaceRecord(index, face_id, mid, to_canonical(data))
+                except BadFace as e:
+                    err = BadFace(f"line {index + 1}: {e}")
+                    err.index = index
+                    yield err
+                index += 1

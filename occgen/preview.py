@@ -1,0 +1,78 @@
+"""Contact sheets of scenes or pairs folders: what people look at before they trust a dataset."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from . import camera, imageio, store
+
+_ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move down", 0: "no move"}
+COLOURS = {0: (90, 90, 90), 1: (200, 60, 40), 2: (40, 110, 210), 3: (40, 150, 60), 4: (160, 60, 170)}
+
+
+def _caption(tile: np.ndarray, lines: list[str], colour) -> np.ndarray:
+    bar = np.full((14 * len(lines) + 4, tile.shape[1], 3), 255, np.uint8)
+    for k, text in enumerate(lines):
+        cv2.putText(bar, text, (3, 13 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.36,
+                    colour if k == 0 else (30, 30, 30), 1, cv2.LINE_AA)
+    return np.vstack([tile, bar])
+
+
+
+
+def _tile(row: dict, table: str, scale: int) -> np.ndarray:
+    label = int(row["label"])
+    image = imageio.decode_rgb(row["image"]["bytes"])
+    size = (image.shape[1] * scale, image.shape[0] * scale)
+    big = lambda im: cv2.resize(im, size, interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    head = f"{camera.LABELS[label]}: {_ARROWS[label]}"
+    occ = f"{row['occlusion']:.0%}"
+    if table == "pairs" and row.get("next_image") is not None:
+        nxt = imageio.decode_rgb(row["next_image"]["bytes"])
+        tgt = imageio.decode_rgb(row["target_image"]["bytes"])
+        gap = np.full((size[1], 4, 3), 255, np.uint8)
+        tile = np.hstack([big(image), gap, big(nxt), gap, big(tgt)])
+        lines = [head, f"{occ}  x_t | x_t+1 | target",
+                 f"trial {row['trial_distance']:.1f} / need {row['needed_distance']:.1f}  ratio {row['ratio']:.2f}"]
+    else:
+        tile = big(image)
+        lines = [head, f"{occ} / asked {row['occlusion_target']:.0%}" if label else occ]
+    return _caption(tile, lines, COLOURS[label])
+
+
+def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: int = 1) -> np.ndarray:
+    """An RGB contact sheet of the first ``n`` rows of a scenes or pairs folder."""
+    manifest = store.read_manifest(folder)
+    table = manifest["table"]
+    if table not in ("scenes", "pairs"):
+        raise ValueError(f"preview draws scenes or pairs folders; {folder} holds {table}")
+    cols = ["label", "image", "occlusion", "occlusion_target"]
+    if table == "pairs":
+        cols += ["next_image", "target_image", "trial_distance", "needed_distance", "ratio"]
+    tiles = []
+    for row in store.iter_rows(folder, columns=cols):
+        tiles.append(_tile(row, table, scale))
+        if len(tiles) >= n:
+            break
+    if not tiles:
+        raise ValueError(f"{folder} has no rows to preview")
+    h = max(t.shape[0] for t in tiles)
+    w = max(t.shape[1] for t in tiles)
+    columns = columns or (4 if table == "pairs" else 8)
+    rows = math.ceil(len(tiles) / columns)
+    sheet = np.full((rows * (h + 6) + 6, columns * (w + 6) + 6, 3), 235, np.uint8)
+    for k, t in enumerate(tiles):
+        r, c = divmod(k, columns)
+        y, x = 6 + r * (h + 6), 6 + c * (w + 6)
+        sheet[y:y + t.shape[0], x:x + t.shape[1]] = t
+    return sheet
+
+
+def write_sheet(folder: str, out: str, n: int = 64) -> str:
+    sheet = contact_sheet(folder, n=n)
+    with open(out, "wb") as f:
+        f.write(imageio.encode_png(sheet, level=6))
+    return out

@@ -1,0 +1,173 @@
+"""``render``: simulated trial moves.  For each occluded scene, K trial moves along the label's
+direction give (x_t, x_t+1) pairs with the movement regressor's target
+``ratio = min(1, d_trial / d_needed)``, and the target view after the needed move.
+
+Every random choice of a scene's trials is drawn from a generator seeded by
+``(seed, RENDER_STAGE, sample_id)``; render shard i is made from scenes shard i.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from . import camera, imageio, store
+from .camera import DIRECTIONS, Scene
+
+TABLE = "pairs"
+RENDER_STAGE = 2
+
+
+@dataclass(frozen=True)
+class Realism:
+    """Differences between the two views that a real robot sees; all off by default."""
+
+    brightness: float = 0.0  # max absolute brightness offset (0..255 scale)
+    contrast: float = 0.0  # max absolute contrast change (fraction)
+    noise: float = 0.0  # max sensor-noise sigma (0..255 scale)
+    recrop: float = 0.0  # max re-crop jitter (pixels)
+    jpeg_quality: int = 95
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    scenes: str
+    trials: int = 3
+    trial_fraction: tuple[float, float] = (0.1, 1.25)
+    seed: int = 0
+    realism: Realism = field(default_factory=Realism)
+    inputs: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def scene_from_row(row: dict) -> Scene:
+    """The scene of a scenes (or pairs) row, ready for :func:`occgen.camera.view`."""
+    face = imageio.decode_rgb(row["face"]["bytes"])
+    occ = row.get("occluder")
+    occluder = imageio.decode_any(occ["bytes"]) if occ and occ.get("bytes") else None
+    return Scene(face=face, occluder=occluder, x=float(row["object_x"]), y=float(row["object_y"]),
+                 gain=float(row["parallax_gain"]))
+
+
+def move(label: int, distance: float) -> tuple[float, float]:
+    dx, dy = DIRECTIONS[int(label)]
+    return dx * distance, dy * distance
+
+
+def apply_realism(image: np.ndarray, rng: np.random.Generator, realism: Realism) -> tuple[np.ndarray, dict]:
+    """x_t+1 with the realism options applied; the values drawn are returned for the row."""
+    drawn = {"brightness": 0.0, "contrast": 0.0, "noise_sigma": 0.0, "recrop_dx": 0.0, "recrop_dy": 0.0}
+    if not (realism.brightness or realism.contrast or realism.noise or realism.recrop):
+        return image, drawn
+    out = image.astype(np.float32)
+    if realism.recrop:
+        drawn["recrop_dx"] = float(rng.uniform(-realism.recrop, realism.recrop))
+        drawn["recrop_dy"] = float(rng.uniform(-realism.recrop, realism.recrop))
+        m = np.float32([[1, 0, drawn["recrop_dx"]], [0, 1, drawn["recrop_dy"]]])
+        out = cv2.warpAffine(out, m, (out.shape[1], out.shape[0]), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+    if realism.brightness or realism.contrast:
+        drawn["brightness"] = float(rng.uniform(-realism.brightness, realism.brightness))
+        drawn["contrast"] = float(rng.uniform(-realism.contrast, realism.contrast))
+        out = (out - 128.0) * (1.0 + drawn["contrast"]) + 128.0 + drawn["brightness"]
+    if realism.noise:
+        drawn["noise_sigma"] = float(rng.uniform(0, realism.noise))
+        out = out + rng.normal(0.0, drawn["noise_sigma"], out.shape).astype(np.float32)
+    return np.clip(np.floor(out + 0.5), 0, 255).astype(np.uint8), drawn
+
+
+def _counters() -> dict:
+    return {"scenes": 0, "occluded_scenes": 0, "none_scenes": 0, "pairs": 0, "ratio_one": 0,
+            "ratio_histogram": {}}
+
+
+@dataclass
+class RenderTask:
+    cfg: RenderConfig
+    shards: list[str]
+    out_dir: str
+    rows_per_shard: list[int]
+
+    @property
+    def num_shards(self) -> int:
+        return len(self.shards)
+
+    def scenes_in(self, index: int) -> int:
+        return self.rows_per_shard[index]
+
+    def pairs_of(self, row: dict, counters: dict) -> list[dict]:
+        cfg = self.cfg
+        q = cfg.realism.jpeg_quality
+        label = int(row["label"])
+        base = {k: row[k] for k in row}
+        counters["scenes"] += 1
+        empty = {"brightness": 0.0, "contrast": 0.0, "noise_sigma": 0.0, "recrop_dx": 0.0, "recrop_dy": 0.0,
+                 "jpeg_quality": q}
+        if label == 0 or base.get("occluder") is None:
+            counters["none_scenes"] += 1
+            return [dict(base, trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,
+                         target_image=base["image"], ratio=None, **empty)]
+        counters["occluded_scenes"] += 1
+        rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
+        scene = scene_from_row(row)
+        needed = camera.needed_distance(scene, label)
+        target, _ = camera.view(scene, move(label, needed))
+        target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
+        out = []
+        for k in range(cfg.trials):
+            trial = float(rng.uniform(*cfg.trial_fraction)) * needed
+            nxt, _ = camera.view(scene, move(label, trial))
+            nxt, drawn = apply_realism(nxt, rng, cfg.realism)
+            ratio = min(1.0, trial / needed) if needed > 0 else 1.0
+            out.append(dict(base, trial_index=k, trial_distance=trial,
+                            next_image=imageio.image_cell(imageio.encode_jpeg(nxt, q), f"{row['sample_id']}_{k}.jpg"),
+                            needed_distance=needed, target_image=target_cell, ratio=ratio, jpeg_quality=q, **drawn))
+            counters["pairs"] += 1
+            counters["ratio_one"] += ratio >= 1.0
+            bucket = f"{min(0.9, np.floor(ratio * 10) / 10):.1f}"
+            counters["ratio_histogram"][bucket] = counters["ratio_histogram"].get(bucket, 0) + 1
+        return out
+
+    def __call__(self, index: int) -> tuple[dict, dict]:
+        counters = _counters()
+        rows = []
+        pf = pq.ParquetFile(self.shards[index])
+        for batch in pf.iter_batches(batch_size=256):
+            for row in batch.to_pylist():
+                rows.extend(self.pairs_of(row, counters))
+        return store.write_shard(self.out_dir, index, TABLE, rows), counters
+
+
+def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
+    manifest = store.read_manifest(cfg.scenes)
+    if manifest.get("table") != "scenes":
+        raise ValueError(f"{cfg.scenes} holds table {manifest.get('table')!r}, not scenes")
+    if not manifest.get("complete"):
+        raise ValueError(f"{cfg.scenes} is an incomplete compose run; finish it first")
+    if cfg.trials < 1:
+        raise ValueError("--trials must be at least 1")
+    entries = sorted(manifest["shards"], key=lambda e: e["index"])
+    return RenderTask(cfg=cfg, shards=[str(store.shard_paths(cfg.scenes)[i]) for i in range(len(entries))],
+                      out_dir=out_dir, rows_per_shard=[e["rows"] for e in entries])
+
+
+def render(cfg: RenderConfig, out_dir: str, *, workers: int = 1, engine: str = "local", overwrite: bool = False,
+           command: str | None = None, progress=None, on_plan=None) -> dict:
+    """Run (or resume) ``render`` into ``out_dir``; return the final manifest."""
+    from .runner import run_stage
+
+    if not cfg.inputs:
+        manifest = store.read_manifest(cfg.scenes)
+        cfg = RenderConfig(**{**cfg.to_dict(), "realism": cfg.realism,
+                              "inputs": {"scenes_sha256": [e["sha256"] for e in manifest["shards"]]}})
+    task = prepare(cfg, out_dir)
+    if on_plan is not None:
+        on_plan(sum(task.rows_per_shard))
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.scenes_in,
+                     workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
+                     progress=progress)
