@@ -223,6 +223,59 @@ def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fracti
     _summary(manifest, seconds, num, "samples")
 
 
+# -------------------------------------------------------------------------------------- render
+
+@cli.command()
+@click.option("--scenes", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A scenes folder made by occgen compose.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder for pairs shards.")
+@click.option("--trials", default=3, show_default=True, type=click.IntRange(1),
+              help="Trial moves drawn per occluded scene (one pairs row each).")
+@click.option("--trial-fraction", default="0.1:1.25", show_default=True,
+              help="Range a:b of each trial move as a fraction of the needed move; values >= 1 give ratio 1.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the trial draws.")
+@click.option("--brightness", default=0.0, show_default=True, type=click.FloatRange(0),
+              help="Realism: max brightness offset of x_t+1 (0..255 scale).")
+@click.option("--contrast", default=0.0, show_default=True, type=click.FloatRange(0),
+              help="Realism: max contrast change of x_t+1 (fraction).")
+@click.option("--noise", default=0.0, show_default=True, type=click.FloatRange(0),
+              help="Realism: max sigma of Gaussian sensor noise on x_t+1 (0..255 scale).")
+@click.option("--recrop", default=0.0, show_default=True, type=click.FloatRange(0),
+              help="Realism: max re-crop jitter of x_t+1, in pixels (detectors never re-crop exactly).")
+@click.option("--jpeg-quality", default=95, show_default=True, type=click.IntRange(1, 100),
+              help="JPEG quality of x_t+1 and the target view.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
+@friendly_errors
+def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, noise, recrop, jpeg_quality,
+           workers, overwrite):
+    """Simulate the camera's trial moves: write (x_t, x_t+1, ratio) pairs and the target view.
+
+    \b
+    For each occluded scene: the needed move d_needed (the smallest move along the label's
+    direction that clears the face region), the target view after it, and --trials trial moves
+    d_trial with ratio = min(1, d_trial / d_needed).  A robot moves d_trial / ratio in total.
+    none scenes are carried over once, with empty trial columns.
+    """
+    from occgen.render import Realism, RenderConfig, render as run_render
+
+    cfg = RenderConfig(scenes=str(scenes), trials=trials, trial_fraction=_range(trial_fraction), seed=seed,
+                       realism=Realism(brightness=brightness, contrast=contrast, noise=noise, recrop=recrop,
+                                       jpeg_quality=jpeg_quality))
+    bar = Progress("scene", "render")
+    try:
+        manifest = run_render(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
+                              progress=bar, on_plan=bar.set_total)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    finally:
+        seconds = bar.close()
+    c = manifest["counters"]
+    click.echo(f"scenes {c['scenes']}: occluded {c['occluded_scenes']}, none {c['none_scenes']}; "
+               f"pairs {c['pairs']}, ratio 1 in {c['ratio_one']}")
+    _summary(manifest, seconds, bar.total, "scenes")
+
+
 # ------------------------------------------------------------------------------------- preview
 
 @cli.command()

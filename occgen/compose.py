@@ -10,7 +10,8 @@ from the left -> move right, and so on).  Its extent across the direction of app
 relative to the face region's extent on that axis, and its offset across that axis is drawn too.
 Then it slides in from its side: the overlap with the face region at every whole-pixel position is
 computed at once (one matrix product of the binary alpha with the region), and the position whose
-occlusion is nearest the target, before the peak, is taken.  When the object cannot reach the
+occlusion is nearest the target is taken, before the peak and while the occluder's centre is still
+on its own side of the face region's centre.  When the object cannot reach the
 target within ``tolerance`` it is enlarged (``rescales``), then replaced (``redraws``).
 """
 
@@ -146,8 +147,15 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
         fixed = int(round((rx0 + rx1) / 2 + across_offset - w / 2))
     pos, counts = slide_positions(binary, side, fixed)
     occ = counts / area
-    peak = int(np.argmax(occ))
-    best = int(np.argmin(np.abs(occ[:peak + 1] - target)))
+    # the occluder's centre stays on its own side of the face region's centre, so the label is
+    # the unambiguous, shorter way out
+    centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,
+              "top": pos + h / 2 <= (ry0 + ry1) / 2, "bottom": pos + h / 2 >= (ry0 + ry1) / 2}[side]
+    allowed = np.flatnonzero(centre)
+    if not len(allowed):
+        return None
+    last = min(int(np.argmax(occ)), int(allowed[-1]))
+    best = int(np.argmin(np.abs(occ[:last + 1] - target)))
     if abs(occ[best] - target) > tolerance:
         return None
     p = int(pos[best])

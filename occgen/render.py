@@ -81,6 +81,14 @@ def apply_realism(image: np.ndarray, rng: np.random.Generator, realism: Realism)
     return np.clip(np.floor(out + 0.5), 0, 255).astype(np.uint8), drawn
 
 
+def _stored_needed(scene: Scene, label: int) -> float:
+    """The needed distance as the float32 the row stores, never short of clearing the face."""
+    needed = np.float32(camera.needed_distance(scene, label))
+    while camera.region_overlap(camera.occluder_alpha(scene, move(label, float(needed)))):
+        needed = np.nextafter(needed, np.float32(np.inf))
+    return float(needed)
+
+
 def _counters() -> dict:
     return {"scenes": 0, "occluded_scenes": 0, "none_scenes": 0, "pairs": 0, "ratio_one": 0,
             "ratio_histogram": {}}
@@ -115,12 +123,12 @@ class RenderTask:
         counters["occluded_scenes"] += 1
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
         scene = scene_from_row(row)
-        needed = camera.needed_distance(scene, label)
+        needed = _stored_needed(scene, label)
         target, _ = camera.view(scene, move(label, needed))
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
         out = []
         for k in range(cfg.trials):
-            trial = float(rng.uniform(*cfg.trial_fraction)) * needed
+            trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * needed))  # as stored
             nxt, _ = camera.view(scene, move(label, trial))
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0

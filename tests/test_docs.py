@@ -3,6 +3,9 @@ from pathlib import Path
 
 from conftest import ROOT, run_cli
 
+from occgen import store
+from occgen.demo import EVAL_IDENTITIES
+
 
 def test_formats_doc_is_generated_from_schemas():
     spec = importlib.util.spec_from_file_location("gen", ROOT / "scripts" / "gen_formats_doc.py")
@@ -14,7 +17,7 @@ def test_formats_doc_is_generated_from_schemas():
 
 def test_help_explains_every_command():
     top = run_cli("--help").stdout
-    for cmd in ["extract", "inspect", "demo"]:
+    for cmd in ["extract", "compose", "render", "preview", "inspect", "demo"]:
         assert cmd in top
         text = run_cli(cmd, "--help").stdout
         assert "Usage:" in text and len(text.splitlines()) > 5
@@ -23,6 +26,10 @@ def test_help_explains_every_command():
 def test_demo_runs_on_shipped_sample(tmp_path):
     proc = run_cli("demo", "--out", tmp_path / "demo")
     assert "demo finished" in proc.stdout
-    assert (tmp_path / "demo" / "objects_train" / "manifest.json").is_file()
+    for stage in ["objects_train", "objects_val", "scenes", "pairs"]:
+        assert (tmp_path / "demo" / stage / "manifest.json").is_file()
+    assert (tmp_path / "demo" / "pairs_preview.png").is_file() and "preview:" in proc.stdout
+    scenes = store.read_table(tmp_path / "demo" / "scenes", columns=["identity"]).column("identity").to_pylist()
+    assert not set(scenes) & set(EVAL_IDENTITIES)
     again = run_cli("demo", "--out", tmp_path / "demo")  # resumes, same result
     assert "demo finished" in again.stdout

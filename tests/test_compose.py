@@ -1,0 +1,218 @@
+import base64
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from occgen import camera, imageio, store, template
+from occgen.compose import ComposeConfig, compose
+from occgen.faces import BadFace, open_faces
+from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
+from occgen.faces.tsv import TsvFaces
+from occgen.objects import ExtractConfig, extract
+
+from conftest import LFW, ROOT, run_cli, shard_bytes
+
+SAMPLE = ROOT / "occgen" / "sample"
+
+
+@pytest.fixture(scope="module")
+def objects_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("objects")
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                          images=str(SAMPLE / "coco" / "images")), str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def scenes_dir(objects_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("scenes")
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects_dir), num=300, seed=3,
+                          samples_per_shard=100), str(out))
+    return out
+
+
+def _mask(row):
+    return imageio.decode_any(row["mask"]["bytes"])
+
+
+def test_occlusion_within_two_points(scenes_dir):
+    rows = store.read_table(scenes_dir).to_pylist()
+    # measured independently: the template's polygon rasterised here, and the stored mask
+    spec = json.loads((ROOT / "schemas" / "face_template.json").read_text())
+    region = np.zeros((112, 112), np.uint8)
+    cv2.fillPoly(region, [np.asarray(spec["face_region"]["polygon"], np.int32)], 1)
+    region = region.astype(bool)
+    occluded = [r for r in rows if r["label"] != 0]
+    ok = 0
+    for r in occluded:
+        occ = np.count_nonzero((_mask(r) >= 128) & region) / region.sum()
+        assert abs(occ - r["occlusion"]) < 1e-6
+        ok += abs(occ - r["occlusion_target"]) <= 0.02
+    assert ok >= 0.99 * len(occluded)
+    for r in rows:
+        if r["label"] == 0:
+            assert np.count_nonzero((_mask(r) >= 128) & region) == 0
+    beside = [r for r in rows if r["label"] == 0 and r["object_id"]]
+    assert beside, "some none samples show an object beside the face"
+
+
+def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
+    rows = store.read_table(scenes_dir).to_pylist()
+    labels = {r["label"] for r in rows}
+    assert labels == {0, 1, 2, 3, 4}
+    for r in rows:
+        if r["label"] == 0:
+            continue
+        m = _mask(r) >= 128
+        ys, xs = np.nonzero(m)
+        cx, cy = xs.mean(), ys.mean()
+        # the occluder's mass lies on the side it comes from, relative to the region's centre (56, 68)
+        expect = {2: cx < 66, 1: cx > 46, 4: cy < 78, 3: cy > 58}[r["label"]]
+        assert expect, (r["sample_id"], r["label"], cx, cy)
+        side = {1: "right", 2: "left", 3: "bottom", 4: "top"}[r["label"]]
+        assert r["side"] == side
+        # and the occluder's box centre is on that side of the face region's centre
+        bx = r["object_x"] + r["object_width"] / 2
+        by = r["object_y"] + r["object_height"] / 2
+        ys_r, xs_r = np.nonzero(template.face_region())
+        cxr, cyr = (xs_r.min() + xs_r.max() + 1) / 2, (ys_r.min() + ys_r.max() + 1) / 2
+        assert {"left": bx <= cxr, "right": bx >= cxr, "top": by <= cyr, "bottom": by >= cyr}[side]
+
+
+def test_same_bytes_for_workers_and_reruns(objects_dir, tmp_path):
+    args = ["compose", "--faces", SAMPLE / "faces", "--objects", objects_dir, "--num", 80, "--seed", 5,
+            "--samples-per-shard", 20]
+    run_cli(*args, "--out", tmp_path / "a")
+    run_cli(*args, "--out", tmp_path / "b", "--workers", 2)
+    run_cli(*args, "--out", tmp_path / "c")
+    a = shard_bytes(tmp_path / "a")
+    assert len(a) == 4 and a == shard_bytes(tmp_path / "b") == shard_bytes(tmp_path / "c")
+    run_cli(*args[:-4], "--seed", 6, "--samples-per-shard", 20, "--out", tmp_path / "d")
+    assert shard_bytes(tmp_path / "d") != a
+
+
+def test_exclude_identities(objects_dir, tmp_path):
+    names = tmp_path / "eval_people.txt"
+    names.write_text("George_W_Bush\nTony_Blair\n")
+    run_cli("compose", "--faces", SAMPLE / "faces", "--objects", objects_dir, "--num", 60, "--out", tmp_path / "s",
+            "--exclude-identities", names)
+    ids = set(store.read_table(tmp_path / "s", columns=["identity"]).column("identity").to_pylist())
+    assert ids and not ids & {"George_W_Bush", "Tony_Blair"}
+
+
+def test_hf_loads_scenes_with_class_labels(scenes_dir):
+    datasets = pytest.importorskip("datasets")
+    ds = datasets.load_dataset("parquet", data_files=str(scenes_dir / "*.parquet"), split="train")
+    assert ds.features["label"].names == ["none", "left", "right", "up", "down"]
+    assert ds[0]["image"].size == (112, 112) and ds[0]["mask"].mode == "L"
+
+
+def test_lfw_photos_align_to_the_template():
+    pytest.importorskip("dlib")
+    from occgen.faces import align
+
+    errors = []
+    for photo in sorted(LFW.glob("*/*.jpg")):
+        rgb = imageio.decode_rgb(photo.read_bytes())
+        pts = align.five_points(align.detect_landmarks(rgb))
+        m = align.similarity_transform(pts, template.landmarks())
+        warped = pts @ m[:, :2].T + m[:, 2]
+        errors.append(np.linalg.norm(warped[:2] - template.landmarks()[:2], axis=1))
+        # the crop itself: the warped photo's eyes, re-detected on a padded crop, sit near the template
+    errors = np.concatenate(errors)
+    assert len(errors) == 200
+    assert np.median(errors) < 2.5 and np.percentile(errors, 90) < 4.5
+    face = align.align(imageio.decode_rgb(sorted(LFW.glob("*/*.jpg"))[0].read_bytes()))
+    assert face.shape == (112, 112, 3)
+
+
+def test_folder_counts_photos_without_a_face(tmp_path):
+    pytest.importorskip("dlib")
+    person = tmp_path / "faces" / "Nobody"
+    person.mkdir(parents=True)
+    blank = np.full((200, 200, 3), 128, np.uint8)
+    (person / "Nobody_0001.jpg").write_bytes(imageio.encode_jpeg(blank))
+    (person / "Nobody_0002.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    src = open_faces(tmp_path / "faces")
+    results = list(src)
+    assert all(isinstance(r, BadFace) for r in results)
+    assert "no face found" in str(results[0]) and "truncated" in str(results[1])
+
+
+def _face_jpeg(seed):
+    rng = np.random.default_rng(seed)
+    return imageio.encode_jpeg(rng.integers(0, 255, (112, 112, 3), dtype=np.uint8))
+
+
+def test_recordio_reader_reads_the_format_byte_for_byte(tmp_path):
+    faces = [_face_jpeg(i) for i in range(4)]
+    # header record 0: images are records 1..4, identities records 5..6
+    items = [(IRHeader(2, np.array([5, 7], np.float32), 0, 0), b"")]
+    items += [(IRHeader(0, float(i // 2), i + 1, 0), faces[i]) for i in range(3)]
+    items += [(IRHeader(2, np.array([7.0, 0.5], np.float32), 4, 0), faces[3])]  # flagged multi-label
+    items += [(IRHeader(2, np.array([1, 3], np.float32), 5, 0), b""), (IRHeader(2, np.array([3, 5], np.float32), 6, 0), b"")]
+    rec = tmp_path / "train.rec"
+    write_recordio(rec, items)
+    raw = rec.read_bytes()
+    assert raw[:4] == bytes.fromhex("0a23d7ce")  # 0xced7230a little-endian
+    lrec = int.from_bytes(raw[4:8], "little")
+    assert lrec >> 29 == 0 and lrec & ((1 << 29) - 1) == 24 + 8  # IRHeader + two float labels
+    src = open_faces(tmp_path)
+    assert isinstance(src, RecordIOFaces) and len(src) == 4 and src.header0 == (5, 7)
+    got = [src.get(i) for i in range(4)]
+    assert [g.identity for g in got] == ["0", "0", "1", "7"]
+    assert np.array_equal(got[2].image, imageio.decode_rgb(faces[2]))
+    streamed = list(src)
+    assert [s.face_id for s in streamed] == [g.face_id for g in got]
+
+    # a record whose data holds the magic word is split into parts and joined back
+    data = b"abcd" + bytes.fromhex("0a23d7ce") + b"efgh123"
+    framed = pack_record(data)
+    assert int.from_bytes(framed[4:8], "little") >> 29 == 1
+    import io
+    assert read_record(io.BytesIO(framed)) == data
+
+    # corruption: a bad magic word and a truncated record are reported, not fatal
+    broken = bytearray(raw)
+    off = src.offsets[2]
+    broken[off:off + 4] = b"\x00\x00\x00\x00"
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "train.rec").write_bytes(bytes(broken[: src.offsets[4] + 20]))
+    (tmp_path / "bad" / "train.idx").write_text((tmp_path / "train.idx").read_text() + "99\t999999\n")
+    bad = RecordIOFaces(tmp_path / "bad")
+    assert bad.get(0).identity == "0"
+    with pytest.raises(BadFace, match="bad magic"):
+        bad.get(1)
+    with pytest.raises(BadFace, match="truncated"):
+        bad.get(3)
+    assert isinstance(bad.keys, list)
+    with pytest.raises(Exception, match="past the end"):
+        bad.read_key(99)
+
+
+def test_tsv_reader(tmp_path):
+    lines = []
+    for i in range(3):
+        rect = base64.b64encode(np.array([0, 0, 112, 112], np.float32).tobytes()).decode()
+        data = base64.b64encode(_face_jpeg(i)).decode()
+        lines.append(f"m.0abc{i % 2}\t{i}\thttp://x/{i}.jpg\thttp://x/{i}\tFaceId-{i}\t{rect}\t{data}")
+    lines.append("m.0bad\t9\tu\tp\tFaceId-9\tAAAA\tnot*base64!")
+    path = tmp_path / "FaceImageCroppedWithAlignment.tsv"
+    path.write_text("\n".join(lines) + "\n")
+    src = open_faces(path)
+    assert isinstance(src, TsvFaces) and len(src) == 4
+    assert src.get(2).identity == "m.0abc0" and src.get(1).face_id == "m.0abc1/1-FaceId-1"
+    results = list(src)
+    assert [type(r).__name__ for r in results] == ["FaceRecord"] * 3 + ["BadFace"]
+    assert "base64" in str(results[3])
+    with pytest.raises(BadFace):
+        src.get(3)
+
+
+def test_preview_writes_a_sheet(scenes_dir, tmp_path):
+    out = tmp_path / "sheet.png"
+    run_cli("preview", scenes_dir, "--out", out, "--n", 16)
+    sheet = cv2.imread(str(out))
+    assert sheet is not None and sheet.shape[0] > 112 * 2 and sheet.shape[1] > 112 * 7

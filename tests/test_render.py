@@ -1,0 +1,130 @@
+import numpy as np
+import pytest
+
+from occgen import camera, imageio, store, template
+from occgen.camera import Scene
+from occgen.compose import ComposeConfig, compose
+from occgen.objects import ExtractConfig, extract
+from occgen.render import RenderConfig, move, render, scene_from_row
+
+from conftest import ROOT, run_cli, shard_bytes
+
+SAMPLE = ROOT / "occgen" / "sample"
+
+
+@pytest.fixture(scope="module")
+def scenes_dir(tmp_path_factory):
+    objects = tmp_path_factory.mktemp("objects")
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                          images=str(SAMPLE / "coco" / "images")), str(objects))
+    out = tmp_path_factory.mktemp("scenes")
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=120, seed=11,
+                          samples_per_shard=40), str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def pairs_dir(scenes_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pairs")
+    render(RenderConfig(scenes=str(scenes_dir), trials=3, seed=2), str(out))
+    return out
+
+
+def _occluded(rows):
+    return [r for r in rows if r["label"] != 0 and r["occluder"] is not None]
+
+
+def test_needed_distance_clears_and_97_percent_does_not(scenes_dir):
+    rows = _occluded(store.read_table(scenes_dir).to_pylist())
+    assert len(rows) > 50
+    for r in rows:
+        scene = scene_from_row(r)
+        d = camera.needed_distance(scene, r["label"])
+        assert d > 0
+        _, mask = camera.view(scene, move(r["label"], d))
+        assert template.occlusion(mask) == 0.0
+        _, mask97 = camera.view(scene, move(r["label"], 0.97 * d))
+        assert template.occlusion(mask97) > 0.0
+
+
+def test_target_image_is_the_view_at_the_needed_move(pairs_dir):
+    rows = [r for r in store.read_table(pairs_dir).to_pylist() if r["ratio"] is not None]
+    for r in rows[:40]:
+        scene = scene_from_row(r)
+        view, _ = camera.view(scene, move(r["label"], r["needed_distance"]))
+        assert imageio.encode_jpeg(view, r["jpeg_quality"]) == r["target_image"]["bytes"]
+        assert r["ratio"] == pytest.approx(min(1.0, r["trial_distance"] / r["needed_distance"]), rel=1e-6)
+
+
+def test_ratio_and_pixels_do_not_depend_on_the_gain(scenes_dir):
+    r = _occluded(store.read_table(scenes_dir).to_pylist())[0]
+    base = scene_from_row(r)
+    results = []
+    for g in (1.0, 2.5, 7.0):
+        scene = Scene(face=base.face, occluder=base.occluder, x=base.x, y=base.y, gain=g)
+        needed = camera.needed_distance(scene, r["label"])
+        trial = 0.6 * needed
+        image, _ = camera.view(scene, move(r["label"], trial))
+        results.append((min(1.0, trial / needed), image, needed * g))
+    for ratio, image, pixels in results[1:]:
+        assert ratio == pytest.approx(results[0][0], abs=1e-9)
+        assert pixels == pytest.approx(results[0][2], abs=1e-4)  # the same move in image pixels
+        assert np.abs(image.astype(int) - results[0][1].astype(int)).max() <= 1
+
+
+def test_next_view_differs_only_where_the_occluder_was_or_is(scenes_dir):
+    for r in _occluded(store.read_table(scenes_dir).to_pylist())[:20]:
+        scene = scene_from_row(r)
+        d = camera.needed_distance(scene, r["label"])
+        before, mask0 = camera.view(scene)
+        after, mask1 = camera.view(scene, move(r["label"], 0.5 * d))
+        touched = (mask0 > 0) | (mask1 > 0)
+        assert np.array_equal(before[~touched], after[~touched])
+        assert np.array_equal(before[~touched], scene.face[~touched])
+        assert not np.array_equal(before[touched], after[touched])
+
+
+def test_subpixel_moves_are_not_rounded(scenes_dir):
+    r = _occluded(store.read_table(scenes_dir).to_pylist())[0]
+    scene = scene_from_row(r)
+    a = camera.occluder_alpha(scene, move(r["label"], 0.1 / scene.gain))
+    b = camera.occluder_alpha(scene, move(r["label"], 0.2 / scene.gain))
+    c = camera.occluder_alpha(scene, move(r["label"], 0.0))
+    assert not np.array_equal(a, b) and not np.array_equal(a, c)
+    # bilinear: a tenth of a pixel is a tenth of the way to the whole-pixel shift
+    whole = camera.occluder_alpha(scene, move(r["label"], 1.0 / scene.gain))
+    assert np.allclose(a, 0.9 * c + 0.1 * whole, atol=1e-3)
+
+
+def test_pairs_rows(pairs_dir, scenes_dir):
+    scenes = store.read_table(scenes_dir).to_pylist()
+    pairs = store.read_table(pairs_dir).to_pylist()
+    n_none = sum(1 for s in scenes if s["label"] == 0 or s["occluder"] is None)
+    assert len(pairs) == n_none + 3 * (len(scenes) - n_none)
+    nones = [p for p in pairs if p["ratio"] is None]
+    assert len(nones) == n_none
+    assert all(p["next_image"] is None and p["trial_distance"] is None for p in nones)
+    ratios = np.array([p["ratio"] for p in pairs if p["ratio"] is not None])
+    assert ratios.min() > 0 and ratios.max() == 1.0 and (ratios < 1).mean() > 0.5
+
+
+def test_render_determinism_and_resume(scenes_dir, pairs_dir, tmp_path):
+    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2, "--workers", 2)
+    assert shard_bytes(tmp_path / "a") == shard_bytes(pairs_dir)
+    (tmp_path / "a" / "part-00001.parquet").unlink()
+    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2)
+    assert shard_bytes(tmp_path / "a") == shard_bytes(pairs_dir)
+
+
+def test_realism_options_are_recorded(scenes_dir, tmp_path):
+    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "r", "--noise", 3, "--recrop", 1.5,
+            "--brightness", 10, "--contrast", 0.1, "--jpeg-quality", 80)
+    rows = [p for p in store.read_table(tmp_path / "r").to_pylist() if p["ratio"] is not None]
+    assert all(p["jpeg_quality"] == 80 for p in rows)
+    assert any(p["noise_sigma"] > 0 for p in rows) and any(abs(p["recrop_dx"]) > 0 for p in rows)
+    assert max(abs(p["recrop_dx"]) for p in rows) <= 1.5
+
+
+def test_preview_of_pairs(pairs_dir, tmp_path):
+    run_cli("preview", pairs_dir, "--out", tmp_path / "p.png", "--n", 8)
+    assert (tmp_path / "p.png").stat().st_size > 1000
