@@ -70,6 +70,17 @@ class Progress:
         return time.perf_counter() - self.start
 
 
+def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwrite: bool) -> tuple[dict, float, int]:
+    """Run a library stage with a progress bar; return (manifest, seconds, units)."""
+    bar = Progress(unit, desc)
+    try:
+        manifest = stage(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
+                         progress=bar, on_plan=bar.set_total)
+    finally:
+        seconds = bar.close()
+    return manifest, seconds, bar.total
+
+
 def _summary(manifest: dict, seconds: float, unit_count: int, unit: str) -> None:
     rate = unit_count / seconds if seconds > 0 else float("inf")
     click.echo(f"wrote {manifest['rows']} rows in {len(manifest['shards'])} shards "
@@ -129,13 +140,8 @@ def extract(annotations, images, out, split, min_size, min_coverage, min_kept, e
     cfg = ExtractConfig(annotations=str(annotations), images=str(images), split=split, min_size=min_size,
                         min_coverage=min_coverage, min_kept=min_kept, exclude_categories=tuple(exclude),
                         photos_per_shard=photos_per_shard, png_level=png_level)
-    bar = Progress("photo", "extract")
-    try:
-        manifest = run_extract(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
-                               progress=bar, on_plan=bar.set_total)
-    finally:
-        seconds = bar.close()
-    photos = bar.total
+    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, "photo", "extract", workers=workers,
+                                             overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"instances {c.get('instances', 0)}: kept {c.get('kept', 0)}, crowd {c.get('crowd', 0)}, "
                f"too small {c.get('too_small', 0)}, bad mask {c.get('bad_mask', 0)}, "
@@ -211,12 +217,8 @@ def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fracti
                         object_split=object_split, gain=_range(gain), scale=_range(scale),
                         identities=_names(identities), exclude_identities=_names(exclude_identities) or (),
                         samples_per_shard=samples_per_shard)
-    bar = Progress("sample", "compose")
-    try:
-        manifest = run_compose(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
-                               progress=bar, on_plan=bar.set_total)
-    finally:
-        seconds = bar.close()
+    manifest, seconds, _ = run_with_bar(run_compose, cfg, out, "sample", "compose", workers=workers,
+                                        overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
                + f"; rescales {c['rescales']}, redraws {c['redraws']}, faces rejected {c['face_rejections']}")
@@ -262,18 +264,15 @@ def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, nois
     cfg = RenderConfig(scenes=str(scenes), trials=trials, trial_fraction=_range(trial_fraction), seed=seed,
                        realism=Realism(brightness=brightness, contrast=contrast, noise=noise, recrop=recrop,
                                        jpeg_quality=jpeg_quality))
-    bar = Progress("scene", "render")
     try:
-        manifest = run_render(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
-                              progress=bar, on_plan=bar.set_total)
+        manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers,
+                                                      overwrite=overwrite)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
-    finally:
-        seconds = bar.close()
     c = manifest["counters"]
     click.echo(f"scenes {c['scenes']}: occluded {c['occluded_scenes']}, none {c['none_scenes']}; "
                f"pairs {c['pairs']}, ratio 1 in {c['ratio_one']}")
-    _summary(manifest, seconds, bar.total, "scenes")
+    _summary(manifest, seconds, scenes_read, "scenes")
 
 
 # ------------------------------------------------------------------------------------- preview

@@ -49,14 +49,16 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
     the edge.  Softening blurs the alpha with a Gaussian of ``soften`` pixels and keeps the smaller
     of the blurred and the original alpha: edges fade inwards, never outwards.
     """
-    rgba = object_rgba.astype(np.float32)
-    a = rgba[..., 3:4] / 255.0
-    pm = np.concatenate([rgba[..., :3] * a, a * 255.0], axis=2)
     src_h, src_w = object_rgba.shape[:2]
+    if object_rgba[..., 3].min() in (0, 255) and set(np.unique(object_rgba[..., 3])) <= {0, 255} \
+            and not object_rgba[object_rgba[..., 3] == 0, :3].any():
+        # extract's objects: binary alpha, colour zeroed outside, so the uint8 image is premultiplied
+        pm8 = object_rgba
+    else:
+        a8 = object_rgba[..., 3:4].astype(np.float32) / 255.0
+        pm8 = np.concatenate([np.rint(object_rgba[..., :3] * a8), object_rgba[..., 3:4]], axis=2).astype(np.uint8)
     interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
-    pm = cv2.resize(pm, (int(width), int(height)), interpolation=interp)
-    if pm.ndim == 2:
-        pm = pm[..., None]
+    pm = cv2.resize(pm8, (int(width), int(height)), interpolation=interp).astype(np.float32)
     alpha = np.clip(pm[..., 3], 0, 255)
     if soften > 0:
         blurred = cv2.GaussianBlur(alpha, (0, 0), soften)
@@ -105,21 +107,42 @@ def occluder_alpha(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> np
     return _place(scene.occluder[..., 3:4].astype(np.float32), px, py, (H, W))[..., 0]
 
 
+def _shifted(layer: np.ndarray, x: float, y: float) -> tuple[np.ndarray, int, int]:
+    """``layer`` resampled for a sub-pixel position: (array, whole-pixel x, whole-pixel y) of its corner."""
+    ix, iy = math.floor(x), math.floor(y)
+    fx, fy = x - ix, y - iy
+    h, w, c = layer.shape
+    p = np.zeros((h + 2, w + 2, c), np.float32)
+    p[1:-1, 1:-1] = layer
+    p = (1 - fx) * p[:, 1:] + fx * p[:, :-1] if fx else p[:, 1:]
+    p = (1 - fy) * p[1:] + fy * p[:-1] if fy else p[1:]
+    return p, ix, iy
+
+
 def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """The view after a camera move ``offset = (dx, dy)``: (RGB uint8 image, 8-bit occluder mask)."""
     face = scene.face
     H, W = face.shape[:2]
+    image = face.copy()
+    mask = np.zeros((H, W), np.uint8)
     if scene.occluder is None:
-        return face.copy(), np.zeros((H, W), np.uint8)
+        return image, mask
     occ = scene.occluder.astype(np.float32)
     a = occ[..., 3:4]
     layer = np.concatenate([occ[..., :3] * (a / 255.0), a], axis=2)
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
-    placed = _place(layer, px, py, (H, W))
-    alpha = placed[..., 3:4] / 255.0
-    image = face.astype(np.float32) * (1.0 - alpha) + placed[..., :3]
-    mask = np.floor(placed[..., 3] + 0.5)
-    return np.clip(np.floor(image + 0.5), 0, 255).astype(np.uint8), np.clip(mask, 0, 255).astype(np.uint8)
+    p, ix, iy = _shifted(layer, px, py)
+    y0, x0 = max(0, iy), max(0, ix)
+    y1, x1 = min(H, iy + p.shape[0]), min(W, ix + p.shape[1])
+    if y1 <= y0 or x1 <= x0:
+        return image, mask
+    win = p[y0 - iy:y1 - iy, x0 - ix:x1 - ix]
+    alpha = win[..., 3:4] / 255.0
+    blended = face[y0:y1, x0:x1].astype(np.float32) * (1.0 - alpha) + win[..., :3]
+    np.clip(blended + 0.5, 0, 255.5, out=blended)
+    image[y0:y1, x0:x1] = blended.astype(np.uint8)
+    mask[y0:y1, x0:x1] = np.clip(win[..., 3] + 0.5, 0, 255.5).astype(np.uint8)
+    return image, mask
 
 
 def region_overlap(alpha: np.ndarray) -> int:
@@ -142,10 +165,16 @@ def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions
     if r1 > r0:
         rows[r0 - fixed:r1 - fixed] = region[r0:r1]
     m = binary.T.astype(np.float32) @ rows  # (w, W): object column j against canvas column c
-    cols = positions[:, None] + np.arange(w)[None, :]
-    valid = (cols >= 0) & (cols < W)
-    vals = m[np.broadcast_to(np.arange(w)[None, :], cols.shape), np.clip(cols, 0, W - 1)]
-    return np.where(valid, vals, 0).sum(axis=1).astype(np.int64)
+    # overlap at left edge p is sum_j m[j, p + j]: sum a skewed view of m padded by w on each side
+    pad = np.zeros((w, W + 2 * w + 1), np.float32)
+    pad[:, w:w + W] = m
+    item = pad.itemsize
+    skew = np.lib.stride_tricks.as_strided(pad, shape=(w, W + w + 1), strides=(pad.strides[0] + item, item))
+    totals = np.rint(skew.sum(axis=0)).astype(np.int64)  # index k <-> p = k - w
+    positions = np.asarray(positions, dtype=np.int64)
+    idx = positions + w
+    ok = (idx >= 0) & (idx < len(totals))
+    return np.where(ok, totals[np.clip(idx, 0, len(totals) - 1)], 0)
 
 
 def needed_distance(scene: Scene, label: int) -> float:

@@ -115,3 +115,25 @@ def known_coco(tmp_path):
     path = tmp_path / "instances.json"
     path.write_text(json.dumps(coco))
     return path, images, expect
+
+
+SAMPLE = ROOT / "occgen" / "sample"
+
+
+@pytest.fixture(scope="session")
+def sample_objects(tmp_path_factory):
+    """Objects extracted from the shipped sample's train photos."""
+    from occgen.objects import ExtractConfig, extract
+
+    out = tmp_path_factory.mktemp("sample_objects")
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                          images=str(SAMPLE / "coco" / "images")), str(out))
+    return out
+
+
+def compose_sample(objects, out, num, seed, samples_per_shard):
+    from occgen.compose import ComposeConfig, compose
+
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=num, seed=seed,
+                          samples_per_shard=samples_per_shard), str(out))
+    return out

@@ -12,25 +12,19 @@ from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_rec
 from occgen.faces.tsv import TsvFaces
 from occgen.objects import ExtractConfig, extract
 
-from conftest import LFW, ROOT, run_cli, shard_bytes
+from conftest import LFW, ROOT, compose_sample, run_cli, shard_bytes
 
 SAMPLE = ROOT / "occgen" / "sample"
 
 
 @pytest.fixture(scope="module")
-def objects_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("objects")
-    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
-                          images=str(SAMPLE / "coco" / "images")), str(out))
-    return out
+def objects_dir(sample_objects):
+    return sample_objects
 
 
 @pytest.fixture(scope="module")
-def scenes_dir(objects_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("scenes")
-    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects_dir), num=300, seed=3,
-                          samples_per_shard=100), str(out))
-    return out
+def scenes_dir(sample_objects, tmp_path_factory):
+    return compose_sample(sample_objects, tmp_path_factory.mktemp("scenes"), 300, 3, 100)
 
 
 def _mask(row):

@@ -7,20 +7,19 @@ from occgen.compose import ComposeConfig, compose
 from occgen.objects import ExtractConfig, extract
 from occgen.render import RenderConfig, move, render, scene_from_row
 
-from conftest import ROOT, run_cli, shard_bytes
+from conftest import ROOT, compose_sample, run_cli, shard_bytes
 
 SAMPLE = ROOT / "occgen" / "sample"
 
 
 @pytest.fixture(scope="module")
-def scenes_dir(tmp_path_factory):
-    objects = tmp_path_factory.mktemp("objects")
-    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
-                          images=str(SAMPLE / "coco" / "images")), str(objects))
-    out = tmp_path_factory.mktemp("scenes")
-    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=120, seed=11,
-                          samples_per_shard=40), str(out))
-    return out
+def objects_dir(sample_objects):
+    return sample_objects
+
+
+@pytest.fixture(scope="module")
+def scenes_dir(sample_objects, tmp_path_factory):
+    return compose_sample(sample_objects, tmp_path_factory.mktemp("scenes"), 120, 11, 40)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,160 @@
+"""compose + render throughput beside the codec floor and a plain per-sample PIL implementation.
+
+    python bench/bench_compose_render.py [--num 300]
+
+All three run here, in one process on one core, over the same faces and objects:
+
+* floor: the codec work the stages cannot avoid, per sample: decode the face JPEG and the object
+  PNG; encode the face, x_t and the K trial views and the target view as JPEG, the mask and the
+  occluder as PNG;
+* occgen: the compose and render shard functions (placement, rendering, needed distance, Parquet);
+* plain: a straightforward per-sample PIL implementation of the same job, which places the object
+  by trying every pixel offset and finds the needed move by stepping a pixel at a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+cv2.setNumThreads(1)
+
+from occgen import imageio, store, template  # noqa: E402
+from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
+from occgen.objects import ExtractConfig, extract  # noqa: E402
+from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
+
+SAMPLE = ROOT / "occgen" / "sample"
+
+
+def plain_sample(face_path, obj_png, rng, region, trials=3):
+    """One sample the straightforward way, with PIL."""
+    face = Image.open(face_path).convert("RGB")
+    obj = Image.open(io.BytesIO(obj_png)).convert("RGBA")
+    target = rng.uniform(0.2, 0.6)
+    h = int(84 * rng.uniform(0.9, 1.5))
+    w = max(2, int(obj.width * h / obj.height))
+    obj = obj.resize((w, h), Image.BILINEAR)
+    alpha = np.asarray(obj)[..., 3] >= 128
+    y = 68 - h // 2
+    best, best_x = 1e9, 0
+    for x in range(-w, 112):  # try every offset
+        canvas = np.zeros((112, 112), bool)
+        xs, xe = max(0, x), min(112, x + w)
+        ys, ye = max(0, y), min(112, y + h)
+        if xe > xs and ye > ys:
+            canvas[ys:ye, xs:xe] = alpha[ys - y:ye - y, xs - x:xe - x]
+        occ = (canvas & region).sum() / region.sum()
+        if abs(occ - target) < best:
+            best, best_x = abs(occ - target), x
+    def view(x):
+        img = face.copy()
+        img.paste(obj, (int(round(x)), y), obj)
+        return img
+    x_t = view(best_x)
+    for fmt, im in (("JPEG", face), ("JPEG", x_t), ("PNG", obj)):
+        im.save(io.BytesIO(), fmt, quality=95)
+    shift = 0
+    while True:  # step a pixel at a time until the face region is clear
+        canvas = np.zeros((112, 112), bool)
+        x = best_x - shift
+        xs, xe = max(0, x), min(112, x + w)
+        ys, ye = max(0, y), min(112, y + h)
+        if xe > xs and ye > ys:
+            canvas[ys:ye, xs:xe] = alpha[ys - y:ye - y, xs - x:xe - x]
+        if not (canvas & region).any():
+            break
+        shift += 1
+    for k in range(trials):
+        view(best_x - shift * rng.uniform(0.1, 1.25)).save(io.BytesIO(), "JPEG", quality=95)
+    view(best_x - shift).save(io.BytesIO(), "JPEG", quality=95)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--num", type=int, default=300)
+    ap.add_argument("--trials", type=int, default=3)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp())
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                          images=str(SAMPLE / "coco" / "images")), str(tmp / "objects"))
+    cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(tmp / "objects"), num=args.num,
+                        samples_per_shard=args.num, none_fraction=0.0)
+    task = prepare_compose(cfg, str(tmp / "scenes"))
+    out = store.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
+
+    # occgen: compose + render, whole shards
+    t0 = time.perf_counter()
+    entry, _ = task(0)
+    t_compose = time.perf_counter() - t0
+    out.record(entry, {})
+    (tmp / "pairs").mkdir()
+    rtask = prepare_render(RenderConfig(scenes=str(tmp / "scenes"), trials=args.trials), str(tmp / "pairs"))
+    t0 = time.perf_counter()
+    rtask(0)
+    t_render = time.perf_counter() - t0
+    t_occgen = t_compose + t_render
+
+    # floor: the codec work of the same samples
+    rows = store.read_table(tmp / "scenes").to_pylist()
+    face_files = sorted((SAMPLE / "faces").glob("*/*.jpg"))
+    t0 = time.perf_counter()
+    for r in rows:
+        face = imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
+        obj_png = task.objects.png[task.objects.ids.index(r["object_id"])]
+        imageio.decode_any(obj_png)
+        imageio.encode_jpeg(face)
+        x_t = imageio.decode_rgb(r["image"]["bytes"])
+        imageio.encode_jpeg(x_t)
+        imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]))
+        imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]))
+        # render: decode the stored face and occluder, encode K trial views and the target
+        imageio.decode_rgb(r["face"]["bytes"])
+        imageio.decode_any(r["occluder"]["bytes"])
+        for _ in range(args.trials + 1):
+            imageio.encode_jpeg(x_t)
+    t_floor = time.perf_counter() - t0
+    # the floor above decodes x_t and the mask once more to have pixels to encode; take that out
+    t0 = time.perf_counter()
+    for r in rows:
+        imageio.decode_rgb(r["image"]["bytes"])
+        imageio.decode_any(r["mask"]["bytes"])
+        imageio.decode_any(r["occluder"]["bytes"])
+    t_floor -= time.perf_counter() - t0
+
+    # plain
+    rng = np.random.default_rng(0)
+    region = template.face_region().astype(bool)
+    n_plain = min(args.num, 100)
+    t0 = time.perf_counter()
+    for i in range(n_plain):
+        plain_sample(face_files[i % len(face_files)], task.objects.png[i % len(task.objects)], rng, region, args.trials)
+    t_plain = (time.perf_counter() - t0) * args.num / n_plain
+
+    n = args.num
+    result = {
+        "samples": n, "trials_per_sample": args.trials,
+        "floor_samples_per_s": n / t_floor,
+        "occgen_samples_per_s": n / t_occgen,
+        "occgen_compose_samples_per_s": n / t_compose,
+        "occgen_render_samples_per_s": n / t_render,
+        "plain_samples_per_s": n / t_plain,
+        "occgen_vs_floor": t_floor / t_occgen,
+        "occgen_vs_plain": t_plain / t_occgen,
+    }
+    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in result.items()}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
