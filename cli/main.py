@@ -11,7 +11,7 @@ import time
 import click
 from tqdm import tqdm
 
-from occgen import __version__, store
+from occgen import __version__
 from occgen.store import OutputConflict, StoreError
 
 

@@ -50,13 +50,9 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
     of the blurred and the original alpha: edges fade inwards, never outwards.
     """
     src_h, src_w = object_rgba.shape[:2]
-    if object_rgba[..., 3].min() in (0, 255) and set(np.unique(object_rgba[..., 3])) <= {0, 255} \
-            and not object_rgba[object_rgba[..., 3] == 0, :3].any():
-        # extract's objects: binary alpha, colour zeroed outside, so the uint8 image is premultiplied
-        pm8 = object_rgba
-    else:
-        a8 = object_rgba[..., 3:4].astype(np.float32) / 255.0
-        pm8 = np.concatenate([np.rint(object_rgba[..., :3] * a8), object_rgba[..., 3:4]], axis=2).astype(np.uint8)
+    # premultiply in uint8 at the source size (exact for extract's binary alpha)
+    alpha8 = object_rgba[..., 3]
+    pm8 = np.dstack([cv2.multiply(object_rgba[..., :3], cv2.merge([alpha8] * 3), scale=1 / 255), alpha8])
     interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
     pm = cv2.resize(pm8, (int(width), int(height)), interpolation=interp).astype(np.float32)
     alpha = np.clip(pm[..., 3], 0, 255)
@@ -76,21 +72,8 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
 def _place(layer: np.ndarray, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
     """``layer`` (h, w, C) float32 translated to (x, y) on a zero canvas of ``shape``, bilinearly."""
     H, W = shape
-    ix, iy = math.floor(x), math.floor(y)
-    fx, fy = x - ix, y - iy
-    h, w, c = layer.shape
-    p = np.zeros((h + 2, w + 2, c), np.float32)
-    p[1:-1, 1:-1] = layer
-    if fx:
-        p = (1 - fx) * p[:, 1:] + fx * p[:, :-1]
-    else:
-        p = p[:, 1:]
-    if fy:
-        p = (1 - fy) * p[1:] + fy * p[:-1]
-    else:
-        p = p[1:]
-    # p[k, l] lands on canvas (iy + k, ix + l)
-    canvas = np.zeros((H, W, c), np.float32)
+    p, ix, iy = _shifted(layer, x, y)
+    canvas = np.zeros((H, W, layer.shape[2]), np.float32)
     y0, x0 = max(0, iy), max(0, ix)
     y1, x1 = min(H, iy + p.shape[0]), min(W, ix + p.shape[1])
     if y1 > y0 and x1 > x0:
@@ -147,7 +130,7 @@ def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.nda
 
 def region_overlap(alpha: np.ndarray) -> int:
     """Face-region pixels where ``alpha`` (0..255 float) reaches the occluder threshold."""
-    return int(np.count_nonzero((alpha >= THRESHOLD) & template.face_region().astype(bool)))
+    return int(np.count_nonzero((alpha >= THRESHOLD) & template.face_region_bool()))
 
 
 def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions: np.ndarray, axis: str) -> np.ndarray:
@@ -207,7 +190,7 @@ def needed_distance(scene: Scene, label: int) -> float:
         return occluder_alpha(scene, (unit[0] * shift_px / g, unit[1] * shift_px / g))
 
     a0, a1 = alpha_at(last), alpha_at(last + 1)
-    on = (a0 >= THRESHOLD) & region.astype(bool)
+    on = (a0 >= THRESHOLD) & template.face_region_bool()
     t = (a0[on] - THRESHOLD) / np.maximum(a0[on] - a1[on], 1e-12)
     shift = last + float(np.clip(t.max(), 0.0, 1.0)) if on.any() else float(last)
     # guard against float rounding in the renderer: step just past the crossing

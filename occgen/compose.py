@@ -18,17 +18,15 @@ target within ``tolerance`` it is enlarged (``rescales``), then replaced (``redr
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from . import camera, imageio, store, template
-from .camera import LABEL_OF_SIDE, SIDE_OF_LABEL, Scene
-from .faces import BadFace, open_faces
+from .camera import SIDE_OF_LABEL, Scene
+from .faces import BadFace, FaceSource, open_faces
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1
@@ -97,21 +95,28 @@ def load_objects(folder: str, split: str) -> ObjectBank:
     return ObjectBank(ids, cats, pngs)
 
 
-def fingerprint(cfg: ComposeConfig) -> dict:
+def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
     """What identifies the inputs, so a resumed run can tell they did not change."""
     manifest = store.read_manifest(cfg.objects)
     objects_hash = hashlib.sha256("".join(e["sha256"] for e in manifest["shards"]).encode()).hexdigest()
-    faces = open_faces(cfg.faces, cfg.faces_format)
     return {"objects_sha256": objects_hash, "faces_format": faces.format, "faces_count": len(faces)}
 
 
 # ---------------------------------------------------------------------------------------------
 # placement
 
-def _region_extent() -> tuple[int, int, int, int]:
-    region = template.face_region()
-    ys, xs = np.nonzero(region)
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+def _across_position(side: str, h: int, w: int, across_offset: float) -> int:
+    """The occluder's fixed coordinate across its approach: centred on the face region, then offset."""
+    rx0, ry0, rx1, ry1 = template.face_region_box()
+    if side in ("left", "right"):
+        return int(round((ry0 + ry1) / 2 + across_offset - h / 2))
+    return int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+
+
+def across_extent(side: str) -> int:
+    """The face region's extent across the approach from ``side``."""
+    rx0, ry0, rx1, ry1 = template.face_region_box()
+    return ry1 - ry0 if side in ("left", "right") else rx1 - rx0
 
 
 def slide_positions(binary: np.ndarray, side: str, fixed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -139,14 +144,10 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
     """
     binary = (occluder[..., 3] >= 128).astype(np.uint8)
     h, w = binary.shape
-    rx0, ry0, rx1, ry1 = _region_extent()
-    area = int(template.face_region().sum())
-    if side in ("left", "right"):
-        fixed = int(round((ry0 + ry1) / 2 + across_offset - h / 2))
-    else:
-        fixed = int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+    rx0, ry0, rx1, ry1 = template.face_region_box()
+    fixed = _across_position(side, h, w, across_offset)
     pos, counts = slide_positions(binary, side, fixed)
-    occ = counts / area
+    occ = counts / template.face_region_area()
     # the occluder's centre stays on its own side of the face region's centre, so the label is
     # the unambiguous, shorter way out
     centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,
@@ -166,12 +167,7 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
 def place_beside(occluder: np.ndarray, side: str, across_offset: float, margin: int) -> tuple[int, int] | None:
     """A position ``margin`` pixels short of touching the face region, coming from ``side``."""
     binary = (occluder[..., 3] >= 128).astype(np.uint8)
-    h, w = binary.shape
-    rx0, ry0, rx1, ry1 = _region_extent()
-    if side in ("left", "right"):
-        fixed = int(round((ry0 + ry1) / 2 + across_offset - h / 2))
-    else:
-        fixed = int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+    fixed = _across_position(side, *binary.shape, across_offset)
     pos, counts = slide_positions(binary, side, fixed)
     touching = np.flatnonzero(counts)
     if not len(touching):
@@ -229,11 +225,19 @@ class ComposeTask:
         return max(0, min(self.cfg.num, (index + 1) * n) - index * n)
 
     def _face(self, i: int):
+        """(record, JPEG, decoded JPEG) of face ``i``; raises BadFace.  Failures are cached too, so
+        an unusable face is decoded (and aligned) once, however often it is drawn."""
         def load():
-            rec = self.faces.get(i)
+            try:
+                rec = self.faces.get(i)
+            except BadFace as e:
+                return e
             jpeg = imageio.encode_jpeg(rec.image, self.cfg.jpeg_quality)
             return rec, jpeg, imageio.decode_rgb(jpeg)
-        return self._faces.get_or(i, load)
+        result = self._faces.get_or(i, load)
+        if isinstance(result, BadFace):
+            raise result
+        return result
 
     def _object(self, j: int) -> np.ndarray:
         return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png[j]))
@@ -255,7 +259,6 @@ class ComposeTask:
                 counters["face_rejection_reasons"][reason] = counters["face_rejection_reasons"].get(reason, 0) + 1
         else:
             raise ComposeError("64 face draws in a row were unusable; check the face source")
-        rx0, ry0, rx1, ry1 = _region_extent()
         row = {"sample_id": sample_id, "face_id": rec.face_id, "identity": rec.identity, "face_index": fi,
                "object_id": "", "category": "", "label": label, "side": "", "occlusion_target": 0.0,
                "parallax_gain": gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
@@ -267,14 +270,13 @@ class ComposeTask:
             row["occlusion_target"] = target
             row["side"] = side
             placed = None
-            for redraw in range(cfg.max_redraws + 1):
+            for _ in range(cfg.max_redraws + 1):
                 j = int(rng.integers(len(self.objects)))
                 obj = self._object(j)
                 factor = float(rng.uniform(*cfg.scale))
-                offset_frac = float(rng.uniform(-cfg.across, cfg.across))
-                for rescale in range(cfg.max_rescales + 1):
-                    occluder, across_size = self._sized(obj, side, factor, rx0, ry0, rx1, ry1)
-                    offset = offset_frac * across_size / factor
+                offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
+                for _ in range(cfg.max_rescales + 1):
+                    occluder = self._sized(obj, side, factor)
                     placed = place(occluder, side, offset, target, cfg.tolerance)
                     if placed is not None:
                         break
@@ -292,10 +294,10 @@ class ComposeTask:
             side = SIDES[int(rng.integers(4))]
             j = int(rng.integers(len(self.objects)))
             factor = float(rng.uniform(*cfg.scale))
-            offset_frac = float(rng.uniform(-cfg.across, cfg.across))
+            offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
             margin = int(rng.integers(1, 12))
-            occluder, across_size = self._sized(self._object(j), side, factor, rx0, ry0, rx1, ry1)
-            spot = place_beside(occluder, side, offset_frac * across_size / factor, margin)
+            occluder = self._sized(self._object(j), side, factor)
+            spot = place_beside(occluder, side, offset, margin)
             if spot is None:
                 occluder = None
             else:
@@ -327,16 +329,12 @@ class ComposeTask:
         counters["occlusion_histogram"][bucket] = counters["occlusion_histogram"].get(bucket, 0) + 1
         return row
 
-    def _sized(self, obj: np.ndarray, side: str, factor: float, rx0, ry0, rx1, ry1):
+    def _sized(self, obj: np.ndarray, side: str, factor: float) -> np.ndarray:
+        """The occluder, ``factor`` times the face region's extent across its approach."""
         h, w = obj.shape[:2]
-        if side in ("left", "right"):
-            across = factor * (ry1 - ry0)
-            s = across / h
-        else:
-            across = factor * (rx1 - rx0)
-            s = across / w
+        s = factor * across_extent(side) / (h if side in ("left", "right") else w)
         nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
-        return camera.make_occluder(obj, nw, nh, self.cfg.soften), across
+        return camera.make_occluder(obj, nw, nh, self.cfg.soften)
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         n = self.cfg.samples_per_shard
@@ -345,14 +343,14 @@ class ComposeTask:
         return store.write_shard(self.out_dir, index, TABLE, rows), counters
 
 
-def prepare(cfg: ComposeConfig, out_dir: str) -> ComposeTask:
+def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:
     if cfg.num < 1:
         raise ComposeError("--num must be at least 1")
     a, b = cfg.occlusion
     if not 0 < a <= b < 1:
         raise ComposeError(f"--occlusion {a}:{b} must satisfy 0 < a <= b < 1")
     objects = load_objects(cfg.objects, cfg.object_split)
-    faces = open_faces(cfg.faces, cfg.faces_format)
+    faces = faces if faces is not None else open_faces(cfg.faces, cfg.faces_format)
     indices = np.arange(len(faces))
     if cfg.identities is not None or cfg.exclude_identities:
         keep = set(cfg.identities) if cfg.identities is not None else None
@@ -376,9 +374,10 @@ def compose(cfg: ComposeConfig, out_dir: str, *, workers: int = 1, engine: str =
     """Run (or resume) ``compose`` into ``out_dir``; return the final manifest."""
     from .runner import run_stage
 
+    faces = open_faces(cfg.faces, cfg.faces_format)  # once: opening a TSV reads the whole file
     if not cfg.inputs:
-        cfg = ComposeConfig(**{**cfg.to_dict(), "inputs": fingerprint(cfg)})
-    task = prepare(cfg, out_dir)
+        cfg = ComposeConfig(**{**cfg.to_dict(), "inputs": fingerprint(cfg, faces)})
+    task = prepare(cfg, out_dir, faces)
     if on_plan is not None:
         on_plan(cfg.num)
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.samples_in,

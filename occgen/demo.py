@@ -39,33 +39,28 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False,
     out = Path(out)
     sample = sample_dir()
     manifests = {}
-    for split in ("train", "val"):
-        cfg = ExtractConfig(annotations=str(sample / "coco" / f"instances_{split}2017.json"),
-                            images=str(sample / "coco" / "images"), split=split)
-        bar = progress_factory("photo", f"extract {split}") if progress_factory else None
-        manifests[f"objects_{split}"] = extract(
-            cfg, str(out / f"objects_{split}"), workers=workers, overwrite=overwrite,
-            command=f"occgen demo (extract --split {split})",
-            progress=bar, on_plan=bar.set_total if bar else None)
-        if bar:
-            bar.close()
-        c = manifests[f"objects_{split}"]["counters"]
-        log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
-    def stage(name, unit, fn, **kw):
+    def stage(name, unit, fn, cfg, out_dir):
         bar = progress_factory(unit, name) if progress_factory else None
-        result = fn(**kw, workers=workers, overwrite=overwrite, command=f"occgen demo ({name})",
+        result = fn(cfg, str(out_dir), workers=workers, overwrite=overwrite, command=f"occgen demo ({name})",
                     progress=bar, on_plan=bar.set_total if bar else None)
         if bar:
             bar.close()
         return result
 
+    for split in ("train", "val"):
+        cfg = ExtractConfig(annotations=str(sample / "coco" / f"instances_{split}2017.json"),
+                            images=str(sample / "coco" / "images"), split=split)
+        manifests[f"objects_{split}"] = stage(f"extract {split}", "photo", extract, cfg, out / f"objects_{split}")
+        c = manifests[f"objects_{split}"]["counters"]
+        log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
+
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=600, seed=0,
                          exclude_identities=EVAL_IDENTITIES, samples_per_shard=200)
-    manifests["scenes"] = stage("compose", "sample", compose, cfg=ccfg, out_dir=str(out / "scenes"))
+    manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
-    manifests["pairs"] = stage("render", "scene", render, cfg=RenderConfig(scenes=str(out / "scenes"), seed=0),
-                               out_dir=str(out / "pairs"))
+    manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=0),
+                               out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]

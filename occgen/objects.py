@@ -172,12 +172,7 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
             c[1::2] -= y0
             shifted.append(c.tolist())
         rle = mask_utils.merge(mask_utils.frPyObjects(shifted, y1 - y0, x1 - x0))
-        m = _decode_rle(rle)
-        if m.shape != (y1 - y0, x1 - x0):
-            raise BadMask(f"decoded polygon window is {m.shape}")
-        if not m.any():
-            raise BadMask("mask is empty")
-        return m, x0, y0
+        return _decode_rle(rle, (y1 - y0, x1 - x0)), x0, y0
     if isinstance(segmentation, dict):
         size = segmentation.get("size")
         counts = segmentation.get("counts")
@@ -193,23 +188,24 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
             rle = {"size": [height, width], "counts": counts.encode() if isinstance(counts, str) else counts}
         else:
             raise BadMask("RLE counts are neither a list nor a string")
-        m = _decode_rle(rle)
-        if m.shape != (height, width):
-            raise BadMask(f"decoded mask is {m.shape}, image is {(height, width)}")
-        if not m.any():
-            raise BadMask("mask is empty")
+        m = _decode_rle(rle, (height, width))
         x0, y0, x1, y1 = tight_box(m)
         return np.ascontiguousarray(m[y0:y1, x0:x1]), x0, y0
     raise BadMask(f"segmentation is {type(segmentation).__name__}")
 
 
-def _decode_rle(rle) -> np.ndarray:
+def _decode_rle(rle, shape: tuple[int, int]) -> np.ndarray:
+    """Decode an RLE to a non-empty uint8 0/1 mask of ``shape``; BadMask otherwise."""
     try:
         m = mask_utils.decode(rle)
     except Exception as e:  # noqa: BLE001 - pycocotools raises plain Exceptions on bad RLE strings
         raise BadMask(f"RLE could not be decoded ({e})") from None
     if m.ndim == 3:
         m = m[..., 0]
+    if m.shape != shape:
+        raise BadMask(f"decoded mask is {m.shape}, expected {shape}")
+    if not m.any():
+        raise BadMask("mask is empty")
     return np.ascontiguousarray(m, dtype=np.uint8)
 
 

@@ -21,8 +21,6 @@ def _caption(tile: np.ndarray, lines: list[str], colour) -> np.ndarray:
     return np.vstack([tile, bar])
 
 
-
-
 def _tile(row: dict, table: str, scale: int) -> np.ndarray:
     label = int(row["label"])
     image = imageio.decode_rgb(row["image"]["bytes"])

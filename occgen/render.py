@@ -59,9 +59,13 @@ def move(label: int, distance: float) -> tuple[float, float]:
     return dx * distance, dy * distance
 
 
+#: the realism columns of a row when every option is off
+NO_REALISM = {"brightness": 0.0, "contrast": 0.0, "noise_sigma": 0.0, "recrop_dx": 0.0, "recrop_dy": 0.0}
+
+
 def apply_realism(image: np.ndarray, rng: np.random.Generator, realism: Realism) -> tuple[np.ndarray, dict]:
     """x_t+1 with the realism options applied; the values drawn are returned for the row."""
-    drawn = {"brightness": 0.0, "contrast": 0.0, "noise_sigma": 0.0, "recrop_dx": 0.0, "recrop_dy": 0.0}
+    drawn = dict(NO_REALISM)
     if not (realism.brightness or realism.contrast or realism.noise or realism.recrop):
         return image, drawn
     out = image.astype(np.float32)
@@ -112,14 +116,12 @@ class RenderTask:
         cfg = self.cfg
         q = cfg.realism.jpeg_quality
         label = int(row["label"])
-        base = {k: row[k] for k in row}
+        base = dict(row)
         counters["scenes"] += 1
-        empty = {"brightness": 0.0, "contrast": 0.0, "noise_sigma": 0.0, "recrop_dx": 0.0, "recrop_dy": 0.0,
-                 "jpeg_quality": q}
         if label == 0 or base.get("occluder") is None:
             counters["none_scenes"] += 1
             return [dict(base, trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,
-                         target_image=base["image"], ratio=None, **empty)]
+                         target_image=base["image"], ratio=None, jpeg_quality=q, **NO_REALISM)]
         counters["occluded_scenes"] += 1
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
         scene = scene_from_row(row)
@@ -160,8 +162,8 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
     if cfg.trials < 1:
         raise ValueError("--trials must be at least 1")
     entries = sorted(manifest["shards"], key=lambda e: e["index"])
-    return RenderTask(cfg=cfg, shards=[str(store.shard_paths(cfg.scenes)[i]) for i in range(len(entries))],
-                      out_dir=out_dir, rows_per_shard=[e["rows"] for e in entries])
+    return RenderTask(cfg=cfg, shards=[str(p) for p in store.shard_paths(cfg.scenes)], out_dir=out_dir,
+                      rows_per_shard=[e["rows"] for e in entries])
 
 
 def render(cfg: RenderConfig, out_dir: str, *, workers: int = 1, engine: str = "local", overwrite: bool = False,

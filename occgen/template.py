@@ -28,7 +28,8 @@ def landmarks() -> np.ndarray:
 
 
 @lru_cache(maxsize=None)
-def _region() -> np.ndarray:
+def face_region() -> np.ndarray:
+    """The face region as a read-only (H, W) uint8 0/1 mask."""
     w, h = size()
     canvas = np.zeros((h, w), np.uint8)
     poly = np.asarray(template()["face_region"]["polygon"], dtype=np.int32)
@@ -37,12 +38,27 @@ def _region() -> np.ndarray:
     return canvas
 
 
-def face_region() -> np.ndarray:
-    """The face region as a read-only (H, W) uint8 0/1 mask."""
-    return _region()
+@lru_cache(maxsize=None)
+def face_region_bool() -> np.ndarray:
+    """The face region as a read-only boolean mask."""
+    region = face_region().astype(bool)
+    region.setflags(write=False)
+    return region
+
+
+@lru_cache(maxsize=None)
+def face_region_area() -> int:
+    """Number of pixels in the face region."""
+    return int(np.count_nonzero(face_region()))
+
+
+@lru_cache(maxsize=None)
+def face_region_box() -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1), end-exclusive, of the face region."""
+    ys, xs = np.nonzero(face_region())
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
 
 
 def occlusion(mask: np.ndarray) -> float:
     """Fraction of face-region pixels under the occluder: ``mask >= 128`` (8-bit alpha)."""
-    region = _region().astype(bool)
-    return float(np.count_nonzero((mask >= 128) & region) / np.count_nonzero(region))
+    return float(np.count_nonzero((mask >= 128) & face_region_bool()) / face_region_area())

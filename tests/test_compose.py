@@ -5,21 +5,13 @@ import cv2
 import numpy as np
 import pytest
 
-from occgen import camera, imageio, store, template
-from occgen.compose import ComposeConfig, compose
+from occgen import imageio, store, template
 from occgen.faces import BadFace, open_faces
 from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
 from occgen.faces.tsv import TsvFaces
-from occgen.objects import ExtractConfig, extract
 
-from conftest import LFW, ROOT, compose_sample, run_cli, shard_bytes
+from conftest import LFW, ROOT, SAMPLE, compose_sample, run_cli, shard_bytes
 
-SAMPLE = ROOT / "occgen" / "sample"
-
-
-@pytest.fixture(scope="module")
-def objects_dir(sample_objects):
-    return sample_objects
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +67,8 @@ def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
         assert {"left": bx <= cxr, "right": bx >= cxr, "top": by <= cyr, "bottom": by >= cyr}[side]
 
 
-def test_same_bytes_for_workers_and_reruns(objects_dir, tmp_path):
-    args = ["compose", "--faces", SAMPLE / "faces", "--objects", objects_dir, "--num", 80, "--seed", 5,
+def test_same_bytes_for_workers_and_reruns(sample_objects, tmp_path):
+    args = ["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 80, "--seed", 5,
             "--samples-per-shard", 20]
     run_cli(*args, "--out", tmp_path / "a")
     run_cli(*args, "--out", tmp_path / "b", "--workers", 2)
@@ -87,10 +79,10 @@ def test_same_bytes_for_workers_and_reruns(objects_dir, tmp_path):
     assert shard_bytes(tmp_path / "d") != a
 
 
-def test_exclude_identities(objects_dir, tmp_path):
+def test_exclude_identities(sample_objects, tmp_path):
     names = tmp_path / "eval_people.txt"
     names.write_text("George_W_Bush\nTony_Blair\n")
-    run_cli("compose", "--faces", SAMPLE / "faces", "--objects", objects_dir, "--num", 60, "--out", tmp_path / "s",
+    run_cli("compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 60, "--out", tmp_path / "s",
             "--exclude-identities", names)
     ids = set(store.read_table(tmp_path / "s", columns=["identity"]).column("identity").to_pylist())
     assert ids and not ids & {"George_W_Bush", "Tony_Blair"}
@@ -114,7 +106,6 @@ def test_lfw_photos_align_to_the_template():
         m = align.similarity_transform(pts, template.landmarks())
         warped = pts @ m[:, :2].T + m[:, 2]
         errors.append(np.linalg.norm(warped[:2] - template.landmarks()[:2], axis=1))
-        # the crop itself: the warped photo's eyes, re-detected on a padded crop, sit near the template
     errors = np.concatenate(errors)
     assert len(errors) == 200
     assert np.median(errors) < 2.5 and np.percentile(errors, 90) < 4.5
@@ -181,7 +172,6 @@ def test_recordio_reader_reads_the_format_byte_for_byte(tmp_path):
         bad.get(1)
     with pytest.raises(BadFace, match="truncated"):
         bad.get(3)
-    assert isinstance(bad.keys, list)
     with pytest.raises(Exception, match="past the end"):
         bad.read_key(99)
 

@@ -1,5 +1,4 @@
 import importlib.util
-from pathlib import Path
 
 from conftest import ROOT, run_cli
 

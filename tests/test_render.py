@@ -3,18 +3,10 @@ import pytest
 
 from occgen import camera, imageio, store, template
 from occgen.camera import Scene
-from occgen.compose import ComposeConfig, compose
-from occgen.objects import ExtractConfig, extract
 from occgen.render import RenderConfig, move, render, scene_from_row
 
-from conftest import ROOT, compose_sample, run_cli, shard_bytes
+from conftest import compose_sample, run_cli, shard_bytes
 
-SAMPLE = ROOT / "occgen" / "sample"
-
-
-@pytest.fixture(scope="module")
-def objects_dir(sample_objects):
-    return sample_objects
 
 
 @pytest.fixture(scope="module")

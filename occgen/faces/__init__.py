@@ -21,7 +21,14 @@ FORMATS = ("folder", "recordio", "tsv")
 
 
 class BadFace(ValueError):
-    """A face that could not be used; the message is the one-line reason."""
+    """A face that could not be used; the message is the one-line reason.
+
+    ``index`` is the face's index in its source when known (streaming readers set it).
+    """
+
+    def __init__(self, message: str, index: int | None = None):
+        super().__init__(message)
+        self.index = index
 
 
 @dataclass

@@ -48,5 +48,4 @@ class FolderFaces:
             try:
                 yield self.get(i)
             except BadFace as e:
-                e.index = i
-                yield e
+                yield BadFace(str(e), i)

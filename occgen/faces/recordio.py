@@ -236,9 +236,7 @@ class RecordIOFaces:
                 try:
                     data = read_record(f)
                 except RecordError as e:
-                    err = BadFace(f"record {key}: {e}; the rest of the file cannot be framed")
-                    err.index = index
-                    yield err
+                    yield BadFace(f"record {key}: {e}; the rest of the file cannot be framed", index)
                     return
                 if data is None:
                     return
@@ -251,9 +249,7 @@ class RecordIOFaces:
                         return  # identity records follow the images
                     yield FaceRecord(index, f"rec-{key}", _label_identity(header), to_canonical(image))
                 except (RecordError, BadFace) as e:
-                    err = BadFace(f"record {key}: {e}")
-                    err.index = index
-                    yield err
+                    yield BadFace(f"record {key}: {e}", index)
                 index += 1
                 key += 1
 

@@ -92,7 +92,5 @@ class TsvFaces:
                     mid, face_id, data = parse_line(line)
                     yield FaceRecord(index, face_id, mid, to_canonical(data))
                 except BadFace as e:
-                    err = BadFace(f"line {index + 1}: {e}")
-                    err.index = index
-                    yield err
+                    yield BadFace(f"line {index + 1}: {e}", index)
                 index += 1
