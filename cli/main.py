@@ -29,9 +29,13 @@ def friendly_errors(fn):
         from occgen.faces import BadFace
         from occgen.objects import CocoFormatError
 
+        from occgen.recognizers import RecognizerError
+
         try:
             return fn(*args, **kwargs)
-        except (OutputConflict, StoreError, CocoFormatError, BadImage, ComposeError, BadFace) as e:
+        except (OutputConflict, StoreError, CocoFormatError, BadImage, ComposeError, BadFace, RecognizerError) as e:
+            raise click.ClickException(str(e)) from None
+        except ImportError as e:  # an optional extra that is not installed
             raise click.ClickException(str(e)) from None
         except PermissionError as e:
             raise click.ClickException(f"cannot write {e.filename}: permission denied") from None
@@ -63,6 +67,12 @@ class Progress:
         if self.bar is None:
             self.set_total(0)
         self.bar.update(n)
+
+    update = __call__
+
+    def set_postfix(self, **values) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix(values, refresh=False)
 
     def close(self) -> float:
         if self.bar is not None:
@@ -275,6 +285,152 @@ def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, nois
     _summary(manifest, seconds, scenes_read, "scenes")
 
 
+# --------------------------------------------------------------------------------------- embed
+
+def recognizer_options(fn):
+    """The options that pick a recognizer and, for ONNX models, say how to feed them."""
+    options = [
+        click.option("--recognizer", default="dlib", show_default=True,
+                     help="dlib (dlib's ResNet, offline) or onnx:PATH (an ArcFace-style ONNX model)."),
+        click.option("--feature-output", default=None, metavar="NAME",
+                     help="ONNX: the tensor used as the spatial feature map, e.g. the 512x7x7 output of an R50's last stage."),
+        click.option("--input-size", default=112, show_default=True, type=click.IntRange(16), help="ONNX: input side in pixels."),
+        click.option("--channels", default="rgb", show_default=True, type=click.Choice(["rgb", "bgr"]), help="ONNX: channel order."),
+        click.option("--input-mean", default=127.5, show_default=True, help="ONNX: subtracted from every pixel."),
+        click.option("--input-std", default=127.5, show_default=True, help="ONNX: then divided by this."),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
+
+
+def _recognizer_kwargs(recognizer, feature_output, input_size, channels, input_mean, input_std) -> dict:
+    if not recognizer.startswith("onnx:"):
+        return {}
+    return {"feature_output": feature_output, "input_size": input_size, "channels": channels,
+            "mean": input_mean, "std": input_std}
+
+
+@cli.command()
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A pairs (or scenes) folder; each scene's x_t is embedded once.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder for features shards.")
+@recognizer_options
+@click.option("--feature-map", default=None, metavar="NAME",
+              help="Which spatial map to keep (dlib: level1..level5; default level3, 128x8x8). "
+                   "For ONNX the --feature-output tensor.")
+@click.option("--mirror/--no-mirror", default=True, show_default=True,
+              help="Also embed x_t mirrored left to right (its label swaps left and right).")
+@click.option("--batch-size", default=64, show_default=True, type=click.IntRange(1))
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
+@friendly_errors
+def embed(data, out, recognizer, feature_output, input_size, channels, input_mean, input_std, feature_map,
+          mirror, batch_size, workers, overwrite):
+    """Compute the frozen recognizer's embedding and feature map of every scene's x_t, once.
+
+    The features shards are keyed by sample_id and are what `occgen train apdc` reads; the
+    manifest records the recognizer id and the map's name and shape.
+    """
+    from occgen.embed import EmbedConfig, embed as run_embed
+
+    options = _recognizer_kwargs(recognizer, feature_output, input_size, channels, input_mean, input_std)
+    cfg = EmbedConfig(data=str(data), recognizer=recognizer, feature_map=feature_map or feature_output,
+                      mirror=mirror, batch_size=batch_size, recognizer_options=options)
+    try:
+        manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers,
+                                               overwrite=overwrite)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    c = manifest["config"]
+    click.echo(f"{c['recognizer_id']}: map {c['feature_map']} {tuple(c['map_shape'])}, "
+               f"embedding {c['embedding_size']}; {manifest['counters']['scenes']} scenes"
+               + (" (and their mirrors)" if mirror else ""))
+    _summary(manifest, seconds, rows, "rows")
+
+
+# --------------------------------------------------------------------------------------- train
+
+@cli.group()
+def train():
+    """Fit the direction classifier (apdc) or the movement regressor (mr)."""
+
+
+def _bar(total: int, desc: str) -> Progress:
+    return Progress("step", desc, total)
+
+
+@train.command("apdc")
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="The pairs folder.")
+@click.option("--features", required=True, type=click.Path(exists=True, file_okay=False),
+              help="Its features folder, made by occgen embed.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write, e.g. apdc.pt.")
+@click.option("--hidden", default=256, show_default=True, type=click.IntRange(1), help="Width of the hidden layer.")
+@click.option("--epochs", default=30, show_default=True, type=click.IntRange(1))
+@click.option("--batch-size", default=64, show_default=True, type=click.IntRange(1))
+@click.option("--lr", default=1e-3, show_default=True, type=click.FloatRange(0, min_open=True), help="Adam learning rate.")
+@click.option("--weight-decay", default=0.0, show_default=True, type=click.FloatRange(0))
+@click.option("--val-fraction", default=0.25, show_default=True, type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              help="Share of identities held out for validation.")
+@click.option("--mirror/--no-mirror", default=True, show_default=True,
+              help="Train on the mirrored features too, with left and right swapped.")
+@click.option("--seed", default=0, show_default=True)
+@friendly_errors
+def train_apdc(data, features, out, hidden, epochs, batch_size, lr, weight_decay, val_fraction, mirror, seed):
+    """Train the Active Perception Direction Classifier on frozen feature maps.
+
+    Two linear layers on the flattened map, five logits (none, left, right, up, down), cross
+    entropy and Adam.  People are held out for validation.  Writes the checkpoint and
+    apdc.metrics.json beside it, with the same figures for a head on the embedding alone.
+    """
+    from occgen.train import ApdcConfig, TrainError, train_apdc as run
+
+    cfg = ApdcConfig(data=str(data), features=str(features), hidden=hidden, epochs=epochs, batch_size=batch_size,
+                     lr=lr, weight_decay=weight_decay, val_fraction=val_fraction, mirror=mirror, seed=seed)
+    try:
+        m = run(cfg, out, progress_factory=_bar)
+    except (TrainError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"apdc on {m['feature_map']}: val accuracy {m['val_accuracy']:.3f} "
+               f"(embedding head {m['embedding_head']['val_accuracy']:.3f}, constant {m['constant_accuracy']:.3f}); "
+               f"train {m['train_size']}, val {m['val_size']} ({', '.join(m['val_identities'])})")
+    click.echo(f"wrote {out} in {m['seconds']:.1f}s")
+
+
+@train.command("mr")
+@click.option("--data", required=True, type=click.Path(exists=True, file_okay=False), help="The pairs folder.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write, e.g. mr.pt.")
+@click.option("--size", default=64, show_default=True, type=click.IntRange(16), help="Input side the views are resized to.")
+@click.option("--width", default=16, show_default=True, type=click.IntRange(4), help="Channels of the first conv block.")
+@click.option("--epochs", default=15, show_default=True, type=click.IntRange(1))
+@click.option("--batch-size", default=32, show_default=True, type=click.IntRange(1))
+@click.option("--lr", default=1e-3, show_default=True, type=click.FloatRange(0, min_open=True), help="Peak learning rate (one-cycle AdamW).")
+@click.option("--weight-decay", default=1e-4, show_default=True, type=click.FloatRange(0))
+@click.option("--val-fraction", default=0.25, show_default=True, type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              help="Share of identities held out for validation.")
+@click.option("--mirror/--no-mirror", default=True, show_default=True, help="Mirror random pairs in training.")
+@click.option("--seed", default=0, show_default=True)
+@friendly_errors
+def train_mr(data, out, size, width, epochs, batch_size, lr, weight_decay, val_fraction, mirror, seed):
+    """Train the Movement Regressor: (x_t, x_t+1) in, ratio = d_trial / d_needed out.
+
+    A small CNN on both views, their difference and pixel coordinates.  People are held out for
+    validation.  Writes the checkpoint and mr.metrics.json beside it: validation MAE of the
+    ratio and the median relative error of the total move d_trial / ratio it implies.
+    """
+    from occgen.train import MrConfig, TrainError, train_mr as run
+
+    cfg = MrConfig(data=str(data), size=size, width=width, epochs=epochs, batch_size=batch_size, lr=lr,
+                   weight_decay=weight_decay, val_fraction=val_fraction, mirror=mirror, seed=seed)
+    try:
+        m = run(cfg, out, progress_factory=_bar)
+    except (TrainError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"mr: val MAE {m['val_mae']:.3f} (constant {m['constant']['val_mae']:.3f}), median move error "
+               f"{m['median_move_error']:.3f}; train {m['train_size']}, val {m['val_size']}")
+    click.echo(f"wrote {out} in {m['seconds']:.1f}s")
+
+
 # ------------------------------------------------------------------------------------- preview
 
 @cli.command()
@@ -350,14 +506,17 @@ def _format_description(info: dict) -> str:
 def demo(out, workers, overwrite):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
-    Runs again on the same folder resume; every output folder can be opened with
-    `occgen inspect`.
+    \b
+    extract (train and val objects) -> compose 600 scenes -> render pairs -> embed x_t with
+    dlib -> train the direction classifier and the movement regressor, with two people held
+    out for evaluation.  Runs again on the same folder resume (and keep trained checkpoints);
+    every output folder can be opened with `occgen inspect`.
     """
     from occgen.demo import run_demo
 
     start = time.perf_counter()
     result = run_demo(out, workers=workers, overwrite=overwrite,
-                      progress_factory=lambda unit, desc: Progress(unit, desc), log=click.echo)
+                      progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:
         click.echo(f"  {result.out / name}")

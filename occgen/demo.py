@@ -7,6 +7,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
+import json
+
 from .compose import ComposeConfig, compose
 from .objects import ExtractConfig, extract
 from .preview import write_sheet
@@ -26,19 +28,24 @@ class DemoResult:
     out: Path
     manifests: dict
     sheets: list
+    metrics: dict
 
 
-def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False,
+def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True,
              progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
-    ``progress_factory(unit, desc)`` returns a progress object with ``set_total`` and
-    ``__call__(n)`` (as the CLI's bars do), or None for no progress.
+    ``progress_factory(unit, desc, total=None)`` returns a progress object with ``set_total``,
+    ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
+    With ``train`` (the default) the demo goes on to embed x_t with dlib and train both models.
     """
     out = Path(out)
     sample = sample_dir()
-    manifests = {}
+    manifests, metrics = {}, {}
+    if train:
+        from .embed import EmbedConfig, embed
+        from .train import ApdcConfig, MrConfig
 
     def stage(name, unit, fn, cfg, out_dir):
         bar = progress_factory(unit, name) if progress_factory else None
@@ -62,6 +69,34 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False,
     manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=0),
                                out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
+    if train:
+        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs")), out / "features")
+        metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features")),
+                                 out, progress_factory, log)
+        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs")), out, progress_factory, log)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
-    return DemoResult(out=out, manifests=manifests, sheets=sheets)
+    return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
+
+
+def _train(kind: str, cfg, out: Path, progress_factory, log) -> dict:
+    """Train one model of the demo, or keep the checkpoint an earlier run made from the same data."""
+    from . import train as training
+
+    path = out / f"{kind}.pt"
+    folders = [cfg.data] + ([cfg.features] if kind == "apdc" else [])
+    if training.is_current(str(path), kind, json.loads(json.dumps(cfg.to_dict())), *folders):
+        metrics = training.load_checkpoint(str(path), kind)["metrics"]
+        log(f"{kind}: kept {path} from an earlier run")
+    else:
+        bars = (lambda total, desc: progress_factory("step", desc, total)) if progress_factory else None
+        fit = training.train_apdc if kind == "apdc" else training.train_mr
+        metrics = fit(cfg, str(path), progress_factory=bars)
+    if kind == "apdc":
+        log(f"apdc on {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
+            f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "
+            f"{metrics['constant_accuracy']:.3f}), people held out: {', '.join(metrics['val_identities'])}")
+    else:
+        log(f"mr: val MAE {metrics['val_mae']:.3f} (constant {metrics['constant']['val_mae']:.3f}), "
+            f"median error of the implied move {metrics['median_move_error']:.3f}")
+    return metrics

@@ -1,0 +1,95 @@
+"""The two networks of active perception, in plain PyTorch.
+
+``APDC``
+    the Active Perception Direction Classifier: two linear layers on the flattened frozen feature
+    map of the recognizer, ending in five logits (none, left, right, up, down).  The features are
+    standardised with the training set's mean and standard deviation, kept in the module.
+``MovementRegressor``
+    (x_t, x_t+1) in, the ratio of the trial move to the needed move out, through a sigmoid.  The
+    backbone is a small CNN that trains on a CPU in minutes; any module mapping a
+    (N, in_channels, S, S) tensor to (N, F) features can replace it (see :class:`MovementRegressor`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LABELS = ("none", "left", "right", "up", "down")
+
+
+class APDC(nn.Module):
+    def __init__(self, in_features: int, hidden: int = 256, classes: int = len(LABELS), dropout: float = 0.5):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(in_features))
+        self.register_buffer("std", torch.ones(in_features))
+        self.fc1 = nn.Linear(in_features, hidden)
+        self.drop = nn.Dropout(dropout)
+        self.fc2 = nn.Linear(hidden, classes)
+
+    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.mean.copy_(mean)
+        self.std.copy_(torch.clamp(std, min=1e-4))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        x = (features.flatten(1) - self.mean) / self.std
+        return self.fc2(self.drop(F.relu(self.fc1(x))))
+
+
+def _conv_block(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
+                         nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
+                         nn.MaxPool2d(2))
+
+
+class SmallCNN(nn.Module):
+    """Four conv blocks, halving the resolution each, then the flattened map: positions matter
+    here (where the occluder sits against the face), so there is no global pooling."""
+
+    def __init__(self, in_channels: int, size: int, width: int = 32):
+        super().__init__()
+        chans = [in_channels, width, width * 2, width * 4, width * 4]
+        self.features = nn.Sequential(*[_conv_block(a, b) for a, b in zip(chans, chans[1:])])
+        side = size // 16
+        self.out_features = chans[-1] * side * side
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x).flatten(1)
+
+
+class MovementRegressor(nn.Module):
+    """Ratio from a pair of views.
+
+    The input is x_t, x_t+1 and their difference (9 channels, scaled to about -1..1), resized to
+    ``size``, plus two channels of pixel coordinates, since the face sits at a fixed place in the
+    aligned crop.  To plug in a bigger backbone, pass ``backbone``: a module taking
+    (N, 11, size, size) with an ``out_features`` attribute.
+    """
+
+    in_channels = 11
+
+    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | None = None):
+        super().__init__()
+        self.size = size
+        self.backbone = backbone or SmallCNN(self.in_channels, size, width)
+        self.head = nn.Sequential(nn.Dropout(0.3), nn.Linear(self.backbone.out_features, 128), nn.ReLU(inplace=True),
+                                  nn.Linear(128, 1))
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
+        self.register_buffer("coords", torch.stack([xs, ys])[None])
+
+    def inputs(self, x_t: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        """The network input from two uint8 batches (N, H, W, 3)."""
+        a = x_t.permute(0, 3, 1, 2).float() / 127.5 - 1
+        b = x_next.permute(0, 3, 1, 2).float() / 127.5 - 1
+        if a.shape[-1] != self.size:
+            a = F.interpolate(a, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
+            b = F.interpolate(b, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
+        return torch.cat([a, b, b - a, self.coords.expand(len(a), -1, -1, -1)], 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The ratio in (0, 1) for prepared inputs (see :meth:`inputs`)."""
+        return torch.sigmoid(self.head(self.backbone(x))).squeeze(1)
+
+    def predict(self, x_t: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        return self(self.inputs(x_t, x_next))

@@ -1,0 +1,73 @@
+"""Face recognizers behind one interface: aligned 112x112 faces in, embeddings and named spatial
+feature maps out.
+
+``load(spec)`` gives a backend by name:
+
+``dlib``
+    dlib's pretrained ResNet (``face_recognition_models``), run as a PyTorch port whose weights
+    are read from dlib's own model file.  Needs the ``faces`` and ``train`` extras.
+``onnx:PATH``
+    any ArcFace-style ONNX model through onnxruntime (the ``onnx`` extra).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RecognizerError(ValueError):
+    """A recognizer could not be loaded or was asked for something it does not have."""
+
+
+class Recognizer:
+    """The interface every backend implements."""
+
+    #: stable identifier recorded in feature manifests and checkpoints
+    id: str = ""
+    #: length of the embedding
+    embedding_size: int = 0
+
+    def map_names(self) -> list[str]:
+        """Names of the spatial feature maps this recognizer exposes, input side first."""
+        raise NotImplementedError
+
+    def map_shape(self, name: str) -> tuple[int, int, int]:
+        """(C, H, W) of map ``name``."""
+        raise NotImplementedError
+
+    def default_map(self) -> str:
+        """The map the direction classifier reads unless told otherwise."""
+        raise NotImplementedError
+
+    def __call__(self, faces: np.ndarray, maps: tuple[str, ...] = ()) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Embed a batch of aligned faces, (N, 112, 112, 3) uint8 RGB.
+
+        Returns the embeddings, (N, embedding_size) float32 (not normalised), and the maps
+        asked for, each (N, C, H, W) float32.
+        """
+        raise NotImplementedError
+
+    def check_map(self, name: str) -> str:
+        if name not in self.map_names():
+            raise RecognizerError(f"recognizer {self.id} has no feature map {name!r}; "
+                                  f"it has {', '.join(self.map_names())}")
+        return name
+
+
+def load(spec: str, **options) -> Recognizer:
+    """The recognizer named by ``spec``: ``dlib`` or ``onnx:PATH``."""
+    if spec == "dlib":
+        from .dlib import DlibRecognizer
+
+        return DlibRecognizer(**options)
+    if spec.startswith("onnx:"):
+        from .onnx import OnnxRecognizer
+
+        return OnnxRecognizer(spec[5:], **options)
+    raise RecognizerError(f"unknown recognizer {spec!r}: use 'dlib' or 'onnx:PATH'")
+
+
+def normalise(embeddings: np.ndarray) -> np.ndarray:
+    """L2-normalised rows."""
+    e = np.asarray(embeddings, np.float32)
+    return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)

@@ -1,0 +1,84 @@
+"""The ``dlib`` recognizer: dlib's face-recognition ResNet (128-D, 99.38% on LFW) as a PyTorch
+module, fed from the canonical 112 crop through one fixed similarity warp to dlib's 150x150 chip.
+
+Landmarks are never re-detected per image: under occlusion they fail, and that would blur the
+very effect being measured.  The warp was fitted once by ``scripts/fit_dlib_chip.py`` from the
+sample photos: for each photo it maps dlib's own chip (5-point model, padding 0.25) into the
+112 crop, and one least-squares similarity serves all photos.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from . import Recognizer
+from .dlib_resnet import MAP_NAMES, MODEL_FILE, DlibResNet, map_shapes, read_dat
+
+#: maps 112-crop pixel coordinates to dlib chip pixel coordinates (fitted on lfw-10x10)
+CHIP_FROM_CROP = np.array([
+    [1.532553, 0.000015, -12.2025],
+    [-0.000015, 1.532553, -34.2086],
+])
+
+
+def crop_to_chip(faces: np.ndarray, size: int = 150) -> np.ndarray:
+    """dlib chips (N, size, size, 3) from canonical crops (N, 112, 112, 3)."""
+    m = CHIP_FROM_CROP * (size / 150.0)
+    return np.stack([cv2.warpAffine(f, m, (size, size), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE) for f in faces])
+
+
+@lru_cache(maxsize=1)
+def _network():
+    from ..faces.align import model_path
+
+    net = DlibResNet(read_dat(model_path(MODEL_FILE)))
+    net.eval()
+    return net
+
+
+class DlibRecognizer(Recognizer):
+    id = "dlib:resnet_v1"
+    embedding_size = 128
+
+    def __init__(self, batch_size: int = 64):
+        self.batch_size = batch_size
+        self.net = _network()
+
+    def map_names(self) -> list[str]:
+        return list(MAP_NAMES)
+
+    def map_shape(self, name: str) -> tuple[int, int, int]:
+        return map_shapes(self.net.chip_size)[self.check_map(name)]
+
+    def default_map(self) -> str:
+        return "level3"
+
+    def chips(self, chips: np.ndarray, maps: tuple[str, ...] = ()) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Run the network on dlib chips (N, 150, 150, 3) uint8 RGB."""
+        import torch
+
+        for name in maps:
+            self.check_map(name)
+        embs, out = [], {name: [] for name in maps}
+        with torch.inference_mode():
+            for start in range(0, len(chips), self.batch_size):
+                x = torch.from_numpy(np.ascontiguousarray(chips[start:start + self.batch_size]))
+                x = x.permute(0, 3, 1, 2).float()
+                emb, feats = self.net(x, maps=bool(maps))
+                embs.append(emb.numpy())
+                for name in maps:
+                    out[name].append(feats[name].numpy())
+        if not embs:
+            shapes = map_shapes(self.net.chip_size)
+            return (np.zeros((0, 128), np.float32), {n: np.zeros((0, *shapes[n]), np.float32) for n in maps})
+        return np.concatenate(embs), {n: np.concatenate(v) for n, v in out.items()}
+
+    def __call__(self, faces: np.ndarray, maps: tuple[str, ...] = ()) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        faces = np.asarray(faces)
+        if faces.ndim != 4 or faces.shape[1:] != (112, 112, 3):
+            raise ValueError(f"expected aligned faces (N, 112, 112, 3), got {faces.shape}")
+        return self.chips(crop_to_chip(faces, self.net.chip_size), maps)

@@ -1,0 +1,373 @@
+"""``train apdc`` and ``train mr``: fit the direction classifier and the movement regressor.
+
+Both hold people out: the validation identities are drawn from the sorted identities with the
+run's seed, and no person is on both sides.  Every random choice (the split, initial weights,
+batch order, dropout) comes from the seed, so a CPU run reproduces.
+
+A checkpoint is a ``torch.save`` of plain data: the kind of model, the checkpoint format version,
+the config, the class names, the recognizer id and feature map (APDC), the weights and the
+validation metrics.  :func:`load_checkpoint` says why when one does not fit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import embed as embedding, imageio, store
+from .models import APDC, LABELS, MovementRegressor
+
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, of the wrong kind, or does not fit what it is used with."""
+
+
+class TrainError(ValueError):
+    """The training data cannot give a meaningful run."""
+
+
+def split_identities(identities, val_fraction: float, seed: int) -> set[str]:
+    """The validation identities: a seeded draw of ``val_fraction`` of the distinct people."""
+    people = sorted(set(identities))
+    if len(people) < 2:
+        raise TrainError(f"validation is held out by identity, and the data has only {len(people)} person")
+    n_val = min(len(people) - 1, max(1, round(val_fraction * len(people))))
+    order = np.random.default_rng([seed, 7]).permutation(len(people))
+    return {people[i] for i in order[:n_val]}
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise ImportError("training needs PyTorch: pip install 'occgen[train]'") from None
+    return torch
+
+
+def data_fingerprint(*folders: str) -> list[str]:
+    """The sha256 of every shard of ``folders``: what a checkpoint was trained from."""
+    return [e["sha256"] for f in folders for e in store.read_manifest(f)["shards"]]
+
+
+def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
+    """Whether ``path`` is a ``kind`` checkpoint trained with ``config`` on the data now in ``folders``."""
+    try:
+        ck = load_checkpoint(path, kind)
+    except CheckpointError:
+        return False
+    return ck["config"] == config and ck.get("inputs") == data_fingerprint(*folders)
+
+
+def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **extra) -> None:
+    torch = _torch()
+    plain = json.loads(json.dumps({"config": config, "metrics": metrics, **extra}))  # loadable with weights_only
+    payload = {"kind": kind, "checkpoint_version": CHECKPOINT_VERSION, "class_names": list(LABELS),
+               "state_dict": model.state_dict(), **plain}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(f"{path}.tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
+    """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
+    torch = _torch()
+    if not Path(path).is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    if not isinstance(ck, dict) or "kind" not in ck:
+        raise CheckpointError(f"{path}: not an occgen checkpoint")
+    if ck["kind"] != kind:
+        raise CheckpointError(f"{path} is a {ck['kind']} checkpoint, not {kind}")
+    if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint format {ck.get('checkpoint_version')}, "
+                              f"this occgen reads {CHECKPOINT_VERSION}")
+    if list(ck.get("class_names", [])) != list(LABELS):
+        raise CheckpointError(f"{path} has classes {ck.get('class_names')}, expected {list(LABELS)}")
+    if recognizer_id is not None and ck.get("recognizer_id") != recognizer_id:
+        raise CheckpointError(f"{path} was trained on features of {ck.get('recognizer_id')}, "
+                              f"not {recognizer_id}")
+    return ck
+
+
+def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
+    ck = load_checkpoint(path, "apdc", recognizer_id=recognizer_id)
+    c = ck["config"]
+    model = APDC(int(np.prod(ck["input_shape"])), c["hidden"])
+    model.load_state_dict(ck["state_dict"])
+    return model.eval(), ck
+
+
+def load_mr(path: str) -> tuple[MovementRegressor, dict]:
+    ck = load_checkpoint(path, "mr")
+    c = ck["config"]
+    model = MovementRegressor(size=c["size"], width=c["width"])
+    model.load_state_dict(ck["state_dict"])
+    return model.eval(), ck
+
+
+def _batches(n: int, batch_size: int, gen) -> list:
+    torch = _torch()
+    perm = torch.randperm(n, generator=gen)
+    return [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+
+
+# --------------------------------------------------------------------------------------- APDC
+
+@dataclass(frozen=True)
+class ApdcConfig:
+    data: str
+    features: str
+    hidden: int = 256
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    val_fraction: float = 0.25
+    mirror: bool = True
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_features(features_dir: str, data_dir: str | None = None) -> dict:
+    """The features table as arrays: maps (N, C*H*W), embeddings, labels, identities, sample ids."""
+    info = embedding.feature_info(features_dir)
+    table = store.read_table(features_dir)
+    if table.num_rows == 0:
+        raise TrainError(f"{features_dir} holds no rows")
+    if data_dir is not None:
+        data_ids = set(store.read_table(data_dir, ["sample_id"]).column("sample_id").to_pylist())
+        missing = set(table.column("sample_id").to_pylist()) - data_ids
+        if missing:
+            raise TrainError(f"{features_dir} has {len(missing)} sample ids that {data_dir} does not "
+                             f"(e.g. {sorted(missing)[:3]}): the features were made from other data")
+
+    def stack(name):
+        col = table.column(name)
+        if col.null_count:
+            return None
+        return np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), np.float32).reshape(table.num_rows, -1)
+
+    return {"info": info, "maps": stack("feature_map"), "embeddings": stack("embedding"),
+            "mirror_maps": stack("mirror_feature_map"), "mirror_embeddings": stack("mirror_embedding"),
+            "labels": np.asarray(table.column("label").to_numpy(), np.int64),
+            "identities": np.asarray(table.column("identity").to_pylist()),
+            "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
+
+
+def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_factory) -> tuple[APDC, dict]:
+    torch = _torch()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    model = APDC(x.shape[1], cfg.hidden)
+    model.set_normalisation(xt.mean(0), xt.std(0))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    bar = progress_factory(cfg.epochs * math.ceil(len(x) / cfg.batch_size), desc) if progress_factory else None
+    losses = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        total, count = 0.0, 0
+        for b in _batches(len(x), cfg.batch_size, gen):
+            loss = torch.nn.functional.cross_entropy(model(xt[b]), yt[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(b)
+            count += len(b)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.3f}")
+        losses.append(total / count)
+    if bar:
+        bar.close()
+    model.eval()
+    with torch.no_grad():
+        pred = model(torch.from_numpy(val_x)).argmax(1).numpy()
+    confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
+    np.add.at(confusion, (val_y, pred), 1)
+    return model, {"val_accuracy": float((pred == val_y).mean()), "confusion": confusion.tolist(),
+                   "loss_per_epoch": [round(v, 5) for v in losses]}
+
+
+def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
+    """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
+    started = time.perf_counter()
+    f = load_features(cfg.features, cfg.data)
+    val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
+    val = np.isin(f["identities"], sorted(val_ids))
+    train = ~val
+    labels = f["labels"]
+    mirrored = embedding.MIRROR_LABEL[labels[train]]
+    use_mirror = cfg.mirror and f["mirror_maps"] is not None
+    results = {}
+    for name, key in (("feature_map", "maps"), ("embedding", "embeddings")):
+        x = f[key][train]
+        y = labels[train]
+        if use_mirror:
+            x = np.concatenate([x, f["mirror_" + key][train]])
+            y = np.concatenate([y, mirrored])
+        results[name] = _fit_classifier(x, y, f[key][val], labels[val], cfg, f"apdc on {name}", progress_factory)
+    model, m = results["feature_map"]
+    counts = np.bincount(labels[train], minlength=len(LABELS))
+    majority = float((labels[val] == counts.argmax()).mean())
+    info = f["info"]
+    metrics = {
+        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(LABELS),
+        "constant_accuracy": majority,
+        "embedding_head": {"val_accuracy": results["embedding"][1]["val_accuracy"],
+                           "confusion": results["embedding"][1]["confusion"]},
+        "train_size": int(train.sum()) * (2 if use_mirror else 1), "val_size": int(val.sum()),
+        "train_scenes": int(train.sum()), "mirror": use_mirror,
+        "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
+        "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
+        "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"],
+        "seconds": round(time.perf_counter() - started, 2),
+    }
+    metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
+    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data, cfg.features),
+                    recognizer=info["recognizer"],
+                    recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
+                    input_shape=list(info["map_shape"]))
+    _write_metrics(out_path, "apdc", metrics)
+    return metrics
+
+
+def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
+    path = Path(out_path).with_name(f"{kind}.metrics.json")
+    path.write_text(json.dumps(metrics, indent=2) + "\n")
+    return path
+
+
+# ----------------------------------------------------------------------------------------- MR
+
+@dataclass(frozen=True)
+class MrConfig:
+    data: str
+    size: int = 64
+    width: int = 16
+    epochs: int = 15
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.25
+    mirror: bool = True
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_pairs(data_dir: str, size: int) -> dict:
+    """Every trial pair of a pairs folder, decoded and resized to ``size``: x_t, x_t+1 (uint8)."""
+    import cv2
+
+    manifest = store.read_manifest(data_dir)
+    if manifest.get("table") != "pairs":
+        raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
+    cols = ["identity", "image", "next_image", "ratio", "trial_distance", "needed_distance", "label"]
+    x_t, x_next, meta = [], [], []
+
+    def small(cell):
+        rgb = imageio.decode_rgb(cell["bytes"])
+        return rgb if rgb.shape[0] == size else cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+
+    for row in store.iter_rows(data_dir, cols):
+        if row["ratio"] is None:
+            continue
+        x_t.append(small(row["image"]))
+        x_next.append(small(row["next_image"]))
+        meta.append((row["identity"], row["ratio"], row["trial_distance"], row["needed_distance"], row["label"]))
+    if not meta:
+        raise TrainError(f"{data_dir} holds no trial pairs (only none scenes)")
+    ident, ratio, trial, needed, label = zip(*meta)
+    return {"x_t": np.stack(x_t), "x_next": np.stack(x_next), "identities": np.asarray(ident),
+            "ratio": np.asarray(ratio, np.float32), "trial": np.asarray(trial, np.float32),
+            "needed": np.asarray(needed, np.float32), "label": np.asarray(label)}
+
+
+def _predict_mr(model, x_t, x_next, batch_size: int = 256) -> np.ndarray:
+    torch = _torch()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(x_t), batch_size):
+            out.append(model.predict(torch.from_numpy(x_t[i:i + batch_size]), torch.from_numpy(x_next[i:i + batch_size])).numpy())
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+def mr_figures(pred: np.ndarray, ratio: np.ndarray, trial: np.ndarray, needed: np.ndarray) -> dict:
+    """Validation MAE of the ratio and the median relative error of the implied total move."""
+    total = trial / np.maximum(pred, 1e-3)
+    rel = np.abs(total - needed) / needed
+    return {"val_mae": float(np.abs(pred - ratio).mean()), "median_move_error": float(np.median(rel))}
+
+
+def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
+    """Train the movement regressor on the trial pairs of ``cfg.data``; write checkpoint and metrics."""
+    torch = _torch()
+    started = time.perf_counter()
+    p = load_pairs(cfg.data, cfg.size)
+    val_ids = split_identities(p["identities"], cfg.val_fraction, cfg.seed)
+    val = np.isin(p["identities"], sorted(val_ids))
+    tr = np.flatnonzero(~val)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model = MovementRegressor(size=cfg.size, width=cfg.width)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, steps))
+    x_t, x_next = torch.from_numpy(p["x_t"]), torch.from_numpy(p["x_next"])
+    ratio = torch.from_numpy(p["ratio"])
+    bar = progress_factory(steps, "mr") if progress_factory else None
+    losses = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        total, count = 0.0, 0
+        for b in _batches(len(tr), cfg.batch_size, gen):
+            idx = torch.from_numpy(tr[b.numpy()])
+            a, c = x_t[idx], x_next[idx]
+            if cfg.mirror:  # a mirrored pair needs the same ratio
+                flip = torch.rand(len(idx), generator=gen) < 0.5
+                a = torch.where(flip[:, None, None, None], a.flip(2), a)
+                c = torch.where(flip[:, None, None, None], c.flip(2), c)
+            loss = torch.nn.functional.smooth_l1_loss(model.predict(a, c), ratio[idx], beta=0.05)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+            count += len(idx)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.4f}")
+        losses.append(total / count)
+    if bar:
+        bar.close()
+    model.eval()
+    v = np.flatnonzero(val)
+    pred = _predict_mr(model, p["x_t"][v], p["x_next"][v])
+    figures = mr_figures(pred, p["ratio"][v], p["trial"][v], p["needed"][v])
+    constant = np.full(len(v), p["ratio"][tr].mean(), np.float32)
+    metrics = {**figures,
+               "constant": mr_figures(constant, p["ratio"][v], p["trial"][v], p["needed"][v]),
+               "train_size": int(len(tr)), "val_size": int(len(v)),
+               "val_identities": sorted(val_ids), "train_identities": sorted(set(p["identities"][tr])),
+               "loss_per_epoch": [round(x, 5) for x in losses],
+               "seconds": round(time.perf_counter() - started, 2)}
+    metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
+    save_checkpoint(out_path, "mr", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data))
+    _write_metrics(out_path, "mr", metrics)
+    return metrics
