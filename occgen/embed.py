@@ -60,6 +60,7 @@ class EmbedTask:
     out_dir: str
     rows_per_shard: list[int]
     threads: int | None = None
+    start_method = "spawn"  # workers must not inherit a parent's PyTorch thread pool
 
     @property
     def num_shards(self) -> int:

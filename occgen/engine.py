@@ -2,7 +2,8 @@
 
 A stage describes its work as ``task(index) -> (manifest_entry, counters)``: a picklable callable
 that computes shard ``index`` from the configuration alone and writes it through
-:func:`occgen.store.write_shard`.  The engine only decides where those calls run.  Because a shard
+:func:`occgen.store.write_shard`.  Workers are forked, unless the task names another
+multiprocessing start method in its ``start_method`` attribute.  The engine only decides where those calls run.  Because a shard
 depends on nothing but the configuration and its index, output bytes do not depend on the engine
 or on the number of workers.
 """
@@ -46,7 +47,9 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
         for i in indices:
             yield task(i)
         return
-    ctx = mp.get_context("fork")
+    # a task may ask for fresh interpreters (``start_method = "spawn"``): a forked child of a
+    # process that has run PyTorch's thread pool can hang
+    ctx = mp.get_context(getattr(task, "start_method", "fork"))
     # the task reaches each worker once, when the pool forks, not with every shard
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(task,)) as pool:

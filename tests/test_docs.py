@@ -16,19 +16,23 @@ def test_formats_doc_is_generated_from_schemas():
 
 def test_help_explains_every_command():
     top = run_cli("--help").stdout
-    for cmd in ["extract", "compose", "render", "preview", "inspect", "demo"]:
-        assert cmd in top
-        text = run_cli(cmd, "--help").stdout
+    for cmd in ["extract", "compose", "render", "embed", "train apdc", "train mr", "preview", "inspect", "demo"]:
+        assert cmd.split()[0] in top
+        text = run_cli(*cmd.split(), "--help").stdout
         assert "Usage:" in text and len(text.splitlines()) > 5
 
 
 def test_demo_runs_on_shipped_sample(tmp_path):
     proc = run_cli("demo", "--out", tmp_path / "demo")
     assert "demo finished" in proc.stdout
-    for stage in ["objects_train", "objects_val", "scenes", "pairs"]:
+    for stage in ["objects_train", "objects_val", "scenes", "pairs", "features"]:
         assert (tmp_path / "demo" / stage / "manifest.json").is_file()
+    assert "apdc on level3: val accuracy" in proc.stdout and "mr: val MAE" in proc.stdout
+    for model in ["apdc.pt", "apdc.metrics.json", "mr.pt", "mr.metrics.json"]:
+        assert (tmp_path / "demo" / model).is_file()
     assert (tmp_path / "demo" / "pairs_preview.png").is_file() and "preview:" in proc.stdout
     scenes = store.read_table(tmp_path / "demo" / "scenes", columns=["identity"]).column("identity").to_pylist()
     assert not set(scenes) & set(EVAL_IDENTITIES)
     again = run_cli("demo", "--out", tmp_path / "demo")  # resumes, same result
     assert "demo finished" in again.stdout
+    assert "apdc: kept" in again.stdout and "mr: kept" in again.stdout

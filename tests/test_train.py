@@ -1,0 +1,140 @@
+"""embed, the two training loops, checkpoints and the PyTorch datasets."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import compose_sample, run_cli, shard_bytes
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("dlib")
+
+from occgen import store  # noqa: E402
+from occgen.embed import EmbedConfig, embed  # noqa: E402
+from occgen.render import RenderConfig, render  # noqa: E402
+from occgen.train import (ApdcConfig, CheckpointError, MrConfig, load_apdc, load_checkpoint, load_mr,  # noqa: E402
+                          train_apdc, train_mr)
+
+
+@pytest.fixture(scope="module")
+def pairs(sample_objects, tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    compose_sample(sample_objects, root / "scenes", num=320, seed=3, samples_per_shard=160)
+    render(RenderConfig(scenes=str(root / "scenes"), seed=3), str(root / "pairs"))
+    return root / "pairs"
+
+
+@pytest.fixture(scope="module")
+def features(pairs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("features")
+    embed(EmbedConfig(data=str(pairs)), str(out))
+    return out
+
+
+def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, tmp_path):
+    manifest = store.read_manifest(features)
+    assert manifest["config"]["recognizer_id"] == "dlib:resnet_v1"
+    assert manifest["config"]["feature_map"] == "level3" and manifest["config"]["map_shape"] == [128, 8, 8]
+    table = store.read_table(features)
+    scene_ids = set(store.read_table(pairs, ["sample_id"]).column("sample_id").to_pylist())
+    assert sorted(table.column("sample_id").to_pylist()) == sorted(scene_ids)
+    first = table.slice(0, 1).to_pylist()[0]
+    assert len(first["feature_map"]) == 128 * 8 * 8 and len(first["embedding"]) == 128
+    assert first["mirror_feature_map"] != first["feature_map"]
+    # a second run resumes with the same bytes
+    before = shard_bytes(features)
+    embed(EmbedConfig(data=str(pairs)), str(features))
+    assert shard_bytes(features) == before
+
+
+def test_embed_other_map_without_mirror(pairs, tmp_path):
+    out = tmp_path / "f"
+    run_cli("embed", "--data", pairs, "--out", out, "--feature-map", "level4", "--no-mirror")
+    table = store.read_table(out, ["feature_map", "mirror_feature_map"])
+    assert len(table.column("feature_map")[0]) == 256 * 4 * 4
+    assert table.column("mirror_feature_map").null_count == table.num_rows
+    bad = run_cli("embed", "--data", pairs, "--out", tmp_path / "g", "--feature-map", "level9", check=False)
+    assert bad.returncode != 0 and "no feature map 'level9'" in bad.stderr
+
+
+def test_apdc_learns_and_beats_the_embedding_head(pairs, features, tmp_path):
+    m = train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=12), str(tmp_path / "apdc.pt"))
+    assert m["loss_per_epoch"][-1] < 0.5 * m["loss_per_epoch"][0]
+    assert m["val_accuracy"] > m["constant_accuracy"] + 0.3
+    assert m["val_accuracy"] > m["embedding_head"]["val_accuracy"]
+    assert not set(m["val_identities"]) & set(m["train_identities"])
+    confusion = np.array(m["confusion"])
+    assert confusion.shape == (5, 5) and confusion.sum() == m["val_size"]
+    written = json.loads((tmp_path / "apdc.metrics.json").read_text())
+    assert written["val_accuracy"] == m["val_accuracy"]
+    model, ck = load_apdc(str(tmp_path / "apdc.pt"), recognizer_id="dlib:resnet_v1")
+    assert ck["feature_map"] == "level3" and ck["input_shape"] == [128, 8, 8]
+    assert model(torch.zeros(2, 128 * 8 * 8)).shape == (2, 5)
+
+
+def test_apdc_training_reproduces(pairs, features, tmp_path):
+    cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=2)
+    a = train_apdc(cfg, str(tmp_path / "a.pt"))
+    b = train_apdc(cfg, str(tmp_path / "b.pt"))
+    assert a["loss_per_epoch"] == b["loss_per_epoch"] and a["confusion"] == b["confusion"]
+
+
+def test_mr_learns(pairs, tmp_path):
+    m = train_mr(MrConfig(data=str(pairs), epochs=6), str(tmp_path / "mr.pt"))
+    assert m["loss_per_epoch"][-1] < 0.7 * m["loss_per_epoch"][0]
+    assert m["val_mae"] < 0.75 * m["constant"]["val_mae"]
+    assert m["median_move_error"] < m["constant"]["median_move_error"]
+    model, _ = load_mr(str(tmp_path / "mr.pt"))
+    x = torch.zeros(3, 112, 112, 3, dtype=torch.uint8)
+    out = model.predict(x, x)
+    assert out.shape == (3,) and bool(((out > 0) & (out < 1)).all())
+
+
+def test_mismatched_checkpoints_are_refused_with_the_reason(pairs, features, tmp_path):
+    path = tmp_path / "apdc.pt"
+    train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=1), str(path))
+    with pytest.raises(CheckpointError, match="is a apdc checkpoint, not mr"):
+        load_mr(str(path))
+    with pytest.raises(CheckpointError, match="trained on features of dlib:resnet_v1"):
+        load_apdc(str(path), recognizer_id="onnx:r50.onnx:1234")
+    ck = torch.load(path, weights_only=True)
+    ck["checkpoint_version"] = 99
+    torch.save(ck, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="checkpoint format 99"):
+        load_checkpoint(str(tmp_path / "future.pt"), "apdc")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
+        load_checkpoint(str(tmp_path / "junk.pt"), "apdc")
+    proc = run_cli("train", "mr", "--data", features, "--out", tmp_path / "mr.pt", check=False)
+    assert proc.returncode != 0 and "train mr reads pairs" in proc.stderr
+
+
+def test_training_needs_more_than_one_person(tmp_path, sample_objects):
+    from occgen.compose import ComposeConfig, compose
+    from conftest import SAMPLE
+
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=20, seed=0,
+                          identities=("Tony_Blair",)), str(tmp_path / "scenes"))
+    render(RenderConfig(scenes=str(tmp_path / "scenes")), str(tmp_path / "pairs"))
+    proc = run_cli("train", "mr", "--data", tmp_path / "pairs", "--out", tmp_path / "mr.pt", check=False)
+    assert proc.returncode != 0 and "held out by identity" in proc.stderr
+
+
+def test_torch_datasets_over_shards(pairs):
+    from torch.utils.data import DataLoader
+
+    from occgen.dataset import ShardDataset, ShardIterableDataset
+
+    trials = ShardDataset(str(pairs), columns=["image", "next_image", "ratio", "label"],
+                          where=lambda row: row["ratio"] is not None)
+    n_trials = sum(r is not None for r in store.read_table(pairs, ["ratio"]).column("ratio").to_pylist())
+    assert len(trials) == n_trials
+    batch = next(iter(DataLoader(trials, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))))
+    assert batch["image"].shape == (8, 3, 112, 112) and batch["image"].dtype == torch.uint8
+    assert bool(((batch["ratio"] > 0) & (batch["ratio"] <= 1)).all())
+    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index"], shuffle_seed=1)
+    seen = [(int(r["sample_id"]), r["trial_index"]) for r in DataLoader(stream, batch_size=None, num_workers=2)]
+    assert len(seen) == len(set(seen)) == store.read_manifest(pairs)["rows"]
+    with pytest.raises(ValueError, match="has no column"):
+        ShardDataset(str(pairs), columns=["nope"])
