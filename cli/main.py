@@ -7,6 +7,7 @@ import json
 import shlex
 import sys
 import time
+from pathlib import Path
 
 import click
 from tqdm import tqdm
@@ -429,6 +430,73 @@ def train_mr(data, out, size, width, epochs, batch_size, lr, weight_decay, val_f
     click.echo(f"mr: val MAE {m['val_mae']:.3f} (constant {m['constant']['val_mae']:.3f}), median move error "
                f"{m['median_move_error']:.3f}; train {m['train_size']}, val {m['val_size']}")
     click.echo(f"wrote {out} in {m['seconds']:.1f}s")
+
+
+# ---------------------------------------------------------------------------------------- eval
+
+def _levels(text: str) -> tuple[float, ...]:
+    try:
+        levels = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated fractions such as 0,0.3,0.6, got {text!r}") from None
+    if not levels or any(not 0 <= v < 1 for v in levels):
+        raise click.BadParameter(f"occlusion levels must be fractions in [0, 1), got {text!r}")
+    return levels
+
+
+@cli.command("eval")
+@click.option("--protocol", required=True, type=click.Choice(["lfw", "cplfw", "bin"]),
+              help="lfw: pairs.txt; cplfw: 'Name_N.jpg label' list; bin: an insightface .bin.")
+@click.option("--pairs", required=True, type=click.Path(exists=True, dir_okay=False),
+              help="The pair list (pairs.txt, pairs_CPLFW.txt or the .bin file).")
+@click.option("--images", type=click.Path(exists=True, file_okay=False),
+              help="Folder of the protocol's photos (lfw, cplfw); unaligned photos are aligned with dlib.")
+@click.option("--objects", required=True, type=click.Path(exists=True, file_okay=False),
+              help="An objects folder with val-split objects, the probes' occluders.")
+@recognizer_options
+@click.option("--apdc", type=click.Path(exists=True, dir_okay=False), help="APDC checkpoint (occgen train apdc).")
+@click.option("--mr", type=click.Path(exists=True, dir_okay=False), help="MR checkpoint (occgen train mr).")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the report files.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the probes' occlusions (the same for every method).")
+@click.option("--step", default=8.0, show_default=True, type=click.FloatRange(0, min_open=True),
+              help="Fixed move of the APDC-only policies and trial move of APDC + MR, in camera units.")
+@click.option("--levels", default="0,0.3,0.4,0.5,0.6", show_default=True, help="Table I occlusion levels.")
+@click.option("--spread", default="0.2:0.6", show_default=True, help="Table II occlusion range a:b.")
+@click.option("--flip", is_flag=True, help="Add the mirrored image's embedding to each embedding.")
+@click.option("--object-split", default="val", show_default=True, help="Split of the occluding objects.")
+@click.option("--max-pairs", type=click.IntRange(10), help="Use only the first N pairs (at least 10, for 10 folds).")
+@click.option("--workers", default=None, type=click.IntRange(1), help="CPU threads for the networks (default: all).")
+@friendly_errors
+def evaluate(protocol, pairs, images, objects, recognizer, feature_output, input_size, channels, input_mean,
+             input_std, apdc, mr, out, seed, step, levels, spread, flip, object_split, max_pairs, workers):
+    """Face verification under occlusion, with and without active perception.
+
+    \b
+    Table I:  accuracy with the second image of every pair occluded at each --levels value.
+    Table II: occlusion spread over --spread, then no movement, APDC alone for 1, 2 and 3
+              steps of --step (stopping on none), APDC + trial move + MR (two moves), the
+              oracle (true direction and needed distance) and the clean probe.
+    Each move re-renders the probe with the camera simulator.  Writes report.json, report.md,
+    accuracy.png and preview.png into --out.  Pairs whose face is not found count as errors.
+    """
+    from occgen.evaluation.evaluate import EvalConfig, evaluate as run
+    from occgen.evaluation.protocols import ProtocolError
+    from occgen.train import CheckpointError
+
+    if workers:
+        import torch
+
+        torch.set_num_threads(workers)
+    options = _recognizer_kwargs(recognizer, feature_output, input_size, channels, input_mean, input_std)
+    cfg = EvalConfig(protocol=protocol, pairs=str(pairs), images=images, objects=str(objects), recognizer=recognizer,
+                     apdc=apdc, mr=mr, seed=seed, step=step, levels=_levels(levels), spread=_range(spread), flip=flip,
+                     object_split=object_split, max_pairs=max_pairs, recognizer_options=options)
+    try:
+        report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total))
+    except (ProtocolError, CheckpointError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(Path(report["files"]["markdown"]).read_text())
+    click.echo("wrote " + ", ".join(report["files"].values()))
 
 
 # ------------------------------------------------------------------------------------- preview

@@ -182,6 +182,52 @@ def place_beside(occluder: np.ndarray, side: str, across_offset: float, margin: 
 # ---------------------------------------------------------------------------------------------
 # the shard function
 
+def sized_occluder(obj: np.ndarray, side: str, factor: float, soften: float) -> np.ndarray:
+    """The occluder, ``factor`` times the face region's extent across its approach."""
+    h, w = obj.shape[:2]
+    s = factor * across_extent(side) / (h if side in ("left", "right") else w)
+    nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
+    return camera.make_occluder(obj, nw, nh, soften)
+
+
+@dataclass
+class Occlusion:
+    """An object placed to reach a target occlusion (``occluder`` None when none could)."""
+
+    object_index: int
+    occluder: np.ndarray | None
+    x: int
+    y: int
+    scale: float
+    rescales: int
+    redraws: int
+
+
+def occlude(rng: np.random.Generator, cfg: ComposeConfig, side: str, target: float, n_objects: int,
+            get_object) -> Occlusion:
+    """Draw an object (``get_object(j)`` gives object j's RGBA), its scale and its offset across the
+    approach, and slide it in from ``side`` until the face region is ``target`` occluded.
+
+    An object that cannot reach the target is enlarged (up to ``cfg.max_rescales`` times by 1.25),
+    then another is drawn (up to ``cfg.max_redraws`` times).
+    """
+    rescales = redraws = 0
+    for _ in range(cfg.max_redraws + 1):
+        j = int(rng.integers(n_objects))
+        obj = get_object(j)
+        factor = float(rng.uniform(*cfg.scale))
+        offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
+        for _ in range(cfg.max_rescales + 1):
+            occluder = sized_occluder(obj, side, factor, cfg.soften)
+            placed = place(occluder, side, offset, target, cfg.tolerance)
+            if placed is not None:
+                return Occlusion(j, occluder, placed[0], placed[1], factor, rescales, redraws)
+            factor *= 1.25
+            rescales += 1
+        redraws += 1
+    return Occlusion(-1, None, 0, 0, 0.0, rescales, redraws)
+
+
 class _LRU(OrderedDict):
     def __init__(self, size: int):
         super().__init__()
@@ -269,34 +315,20 @@ class ComposeTask:
             target = float(rng.uniform(*cfg.occlusion))
             row["occlusion_target"] = target
             row["side"] = side
-            placed = None
-            for _ in range(cfg.max_redraws + 1):
-                j = int(rng.integers(len(self.objects)))
-                obj = self._object(j)
-                factor = float(rng.uniform(*cfg.scale))
-                offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
-                for _ in range(cfg.max_rescales + 1):
-                    occluder = self._sized(obj, side, factor)
-                    placed = place(occluder, side, offset, target, cfg.tolerance)
-                    if placed is not None:
-                        break
-                    factor *= 1.25
-                    row["rescales"] += 1
-                if placed is not None:
-                    break
-                row["redraws"] += 1
-            if placed is None:
+            placed = occlude(rng, cfg, side, target, len(self.objects), self._object)
+            row["rescales"], row["redraws"] = placed.rescales, placed.redraws
+            if placed.occluder is None:
                 counters["unplaceable"] += 1
                 raise ComposeError(f"sample {sample_id}: no object reached occlusion {target:.2f} "
                                    f"after {cfg.max_redraws} redraws")
-            x, y, _ = placed
+            j, occluder, x, y, factor = placed.object_index, placed.occluder, placed.x, placed.y, placed.scale
         elif rng.random() < cfg.none_beside:
             side = SIDES[int(rng.integers(4))]
             j = int(rng.integers(len(self.objects)))
             factor = float(rng.uniform(*cfg.scale))
             offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
             margin = int(rng.integers(1, 12))
-            occluder = self._sized(self._object(j), side, factor)
+            occluder = sized_occluder(self._object(j), side, factor, cfg.soften)
             spot = place_beside(occluder, side, offset, margin)
             if spot is None:
                 occluder = None
@@ -328,13 +360,6 @@ class ComposeTask:
         bucket = f"{math.floor(occlusion * 10) / 10:.1f}"
         counters["occlusion_histogram"][bucket] = counters["occlusion_histogram"].get(bucket, 0) + 1
         return row
-
-    def _sized(self, obj: np.ndarray, side: str, factor: float) -> np.ndarray:
-        """The occluder, ``factor`` times the face region's extent across its approach."""
-        h, w = obj.shape[:2]
-        s = factor * across_extent(side) / (h if side in ("left", "right") else w)
-        nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
-        return camera.make_occluder(obj, nw, nh, self.cfg.soften)
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         n = self.cfg.samples_per_shard

@@ -31,14 +31,15 @@ class DemoResult:
     metrics: dict
 
 
-def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True,
+def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
              progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
     ``progress_factory(unit, desc, total=None)`` returns a progress object with ``set_total``,
     ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
-    With ``train`` (the default) the demo goes on to embed x_t with dlib and train both models.
+    With ``train`` (the default) the demo goes on to embed x_t with dlib and train both models,
+    and with ``evaluate`` to verify pairs of the held-out people under occlusion (Tables I, II).
     """
     out = Path(out)
     sample = sample_dir()
@@ -74,9 +75,26 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features")),
                                  out, progress_factory, log)
         metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs")), out, progress_factory, log)
+        if evaluate:
+            metrics["eval"] = _evaluate(out, sample, progress_factory, log)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
+
+
+def _evaluate(out: Path, sample: Path, progress_factory, log) -> dict:
+    """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
+    from .evaluation.evaluate import EvalConfig, evaluate
+    from .evaluation.protocols import write_lfw_pairs
+
+    pairs = out / "eval_pairs.txt"
+    write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
+    cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
+                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"))
+    bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
+    report = evaluate(cfg, str(out / "eval"), progress=bars)
+    log((out / "eval" / "report.md").read_text())
+    return report
 
 
 def _train(kind: str, cfg, out: Path, progress_factory, log) -> dict:

@@ -13,7 +13,7 @@ _ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move dow
 COLOURS = {0: (90, 90, 90), 1: (200, 60, 40), 2: (40, 110, 210), 3: (40, 150, 60), 4: (160, 60, 170)}
 
 
-def _caption(tile: np.ndarray, lines: list[str], colour) -> np.ndarray:
+def caption(tile: np.ndarray, lines: list[str], colour) -> np.ndarray:
     bar = np.full((14 * len(lines) + 4, tile.shape[1], 3), 255, np.uint8)
     for k, text in enumerate(lines):
         cv2.putText(bar, text, (3, 13 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.36,
@@ -38,7 +38,7 @@ def _tile(row: dict, table: str, scale: int) -> np.ndarray:
     else:
         tile = big(image)
         lines = [head, f"{occ} / asked {row['occlusion_target']:.0%}" if label else occ]
-    return _caption(tile, lines, COLOURS[label])
+    return caption(tile, lines, COLOURS[label])
 
 
 def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: int = 1) -> np.ndarray:
@@ -57,9 +57,13 @@ def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: i
             break
     if not tiles:
         raise ValueError(f"{folder} has no rows to preview")
+    return grid(tiles, columns or (4 if table == "pairs" else 8))
+
+
+def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
+    """Tiles laid out in rows of ``columns`` on a light grey sheet."""
     h = max(t.shape[0] for t in tiles)
     w = max(t.shape[1] for t in tiles)
-    columns = columns or (4 if table == "pairs" else 8)
     rows = math.ceil(len(tiles) / columns)
     sheet = np.full((rows * (h + 6) + 6, columns * (w + 6) + 6, 3), 235, np.uint8)
     for k, t in enumerate(tiles):

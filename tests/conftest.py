@@ -136,3 +136,34 @@ def compose_sample(objects, out, num, seed, samples_per_shard):
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=num, seed=seed,
                           samples_per_shard=samples_per_shard), str(out))
     return out
+
+
+@pytest.fixture(scope="session")
+def small_pairs(sample_objects, tmp_path_factory):
+    """Pairs rendered from 320 scenes of the shipped sample faces."""
+    from occgen.render import RenderConfig, render
+
+    root = tmp_path_factory.mktemp("small")
+    compose_sample(sample_objects, root / "scenes", num=320, seed=3, samples_per_shard=160)
+    render(RenderConfig(scenes=str(root / "scenes"), seed=3), str(root / "pairs"))
+    return root / "pairs"
+
+
+@pytest.fixture(scope="session")
+def small_features(small_pairs, tmp_path_factory):
+    from occgen.embed import EmbedConfig, embed
+
+    out = tmp_path_factory.mktemp("small_features")
+    embed(EmbedConfig(data=str(small_pairs)), str(out))
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_models(small_pairs, small_features, tmp_path_factory):
+    """(apdc.pt, mr.pt) trained briefly on the small pairs."""
+    from occgen.train import ApdcConfig, MrConfig, train_apdc, train_mr
+
+    root = tmp_path_factory.mktemp("models")
+    train_apdc(ApdcConfig(data=str(small_pairs), features=str(small_features), epochs=8), str(root / "apdc.pt"))
+    train_mr(MrConfig(data=str(small_pairs), epochs=4), str(root / "mr.pt"))
+    return root / "apdc.pt", root / "mr.pt"

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import compose_sample, run_cli, shard_bytes
+from conftest import run_cli, shard_bytes
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
@@ -17,19 +17,14 @@ from occgen.train import (ApdcConfig, CheckpointError, MrConfig, load_apdc, load
                           train_apdc, train_mr)
 
 
-@pytest.fixture(scope="module")
-def pairs(sample_objects, tmp_path_factory):
-    root = tmp_path_factory.mktemp("train")
-    compose_sample(sample_objects, root / "scenes", num=320, seed=3, samples_per_shard=160)
-    render(RenderConfig(scenes=str(root / "scenes"), seed=3), str(root / "pairs"))
-    return root / "pairs"
+@pytest.fixture()
+def pairs(small_pairs):
+    return small_pairs
 
 
-@pytest.fixture(scope="module")
-def features(pairs, tmp_path_factory):
-    out = tmp_path_factory.mktemp("features")
-    embed(EmbedConfig(data=str(pairs)), str(out))
-    return out
+@pytest.fixture()
+def features(small_features):
+    return small_features
 
 
 def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, tmp_path):

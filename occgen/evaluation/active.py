@@ -1,0 +1,172 @@
+"""Probes occluded by the simulator, and the movement policies of the paper's Table II.
+
+A probe is the second face of a verification pair with a val-split object slid over it from one
+side (the compose stage's placement), at a parallax gain drawn like compose's.  Every policy moves
+the simulated camera and re-renders the probe from its scene with :func:`occgen.camera.view`;
+a view's embedding is computed once and reused by every policy that reaches the same offset.
+
+Policies (camera units; ``step`` is the fixed move of the APDC-only policies and the trial move
+of the full method):
+
+``baseline``  no movement.
+``apdc_k``    up to k fixed steps in the direction the APDC picks, stopping when it says none.
+``apdc_mr``   the APDC picks a direction, the camera makes a trial move of ``step``, the MR gives
+              the ratio from (x_t, x_t+1) and the camera moves the rest of ``step / ratio``:
+              two moves in all (one when the APDC says none or the ratio is 1).
+``oracle``    the true direction and the exact needed distance: a ceiling for any policy.
+``clean``     the face without occlusion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import camera
+from ..camera import DIRECTIONS, SIDE_OF_LABEL, Scene
+from ..compose import ComposeConfig, occlude
+from ..recognizers import normalise
+
+_DIRS = np.array([DIRECTIONS[k] for k in range(5)], np.float64)
+
+
+@dataclass(frozen=True)
+class Probe:
+    scene: Scene
+    label: int  # the move that clears it (0 when the level is 0 or no object could be placed)
+    needed: float  # the exact needed distance along the label's direction
+    occlusion: float  # occlusion of the face region at the starting pose
+
+
+def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, occ_cfg: ComposeConfig,
+               objects) -> Probe:
+    """``face`` occluded to ``level`` by an object of ``objects`` (a list of RGBA arrays)."""
+    from .. import template
+
+    gain = float(rng.uniform(*occ_cfg.gain))
+    if level <= 0:
+        return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
+    label = int(rng.integers(1, 5))
+    placed = occlude(rng, occ_cfg, SIDE_OF_LABEL[label], level, len(objects), objects.__getitem__)
+    if placed.occluder is None:
+        return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
+    scene = Scene(face, placed.occluder, float(placed.x), float(placed.y), gain)
+    _, mask = camera.view(scene)
+    return Probe(scene, label, camera.needed_distance(scene, label), template.occlusion(mask))
+
+
+class Session:
+    """The networks and the embedding cache of one evaluation."""
+
+    def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False):
+        self.rec, self.feature_map, self.apdc, self.mr, self.flip = recognizer, feature_map, apdc, mr, flip
+        self._cache: dict = {}
+        self.computed = 0  # views embedded (cache misses)
+        self.reused = 0
+
+    def _embed(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
+        emb, m = self.rec(images, maps)
+        if self.flip:
+            emb = normalise(emb) + normalise(self.rec(np.ascontiguousarray(images[:, :, ::-1]))[0])
+        flat = m[self.feature_map].reshape(len(images), -1) if maps else None
+        return normalise(emb), flat
+
+    def features(self, keys: list, render) -> tuple[np.ndarray, np.ndarray | None]:
+        """Embeddings (and flattened maps) of the views named by ``keys``; ``render(key)`` draws a
+        view that is not cached yet."""
+        missing = [k for k in dict.fromkeys(keys) if k not in self._cache]
+        self.reused += len(keys) - len(missing)
+        for start in range(0, len(missing), 64):
+            chunk = missing[start:start + 64]
+            emb, flat = self._embed(np.stack([render(k) for k in chunk]))
+            for i, k in enumerate(chunk):
+                self._cache[k] = (emb[i], None if flat is None else flat[i])
+            self.computed += len(chunk)
+        emb = np.stack([self._cache[k][0] for k in keys])
+        flat = None if self.feature_map is None or self.apdc is None else np.stack([self._cache[k][1] for k in keys])
+        return emb, flat
+
+    def directions(self, flat: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.apdc(torch.from_numpy(flat)).argmax(1).numpy()
+
+    def ratios(self, x_t: np.ndarray, x_next: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.mr.predict(torch.from_numpy(x_t), torch.from_numpy(x_next)).numpy().astype(np.float64)
+
+
+def _key(tag, i: int, offset) -> tuple:
+    return (tag, i, round(float(offset[0]), 6), round(float(offset[1]), 6))
+
+
+def _view(probes: list[Probe], tag):
+    def render(key):
+        _, i, dx, dy = key
+        return camera.view(probes[i].scene, (dx, dy))[0]
+    return render
+
+
+@dataclass
+class Outcome:
+    offsets: np.ndarray  # (n, 2) final camera offsets
+    moves: np.ndarray
+    travel: np.ndarray
+
+
+def stay(n: int) -> Outcome:
+    """No movement."""
+    return Outcome(np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+
+
+def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float) -> Outcome:
+    n = len(probes)
+    off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    active = np.ones(n, bool)
+    render = _view(probes, tag)
+    for _ in range(steps):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        _, flat = session.features([_key(tag, i, off[i]) for i in idx], render)
+        d = session.directions(flat)
+        active[idx[d == 0]] = False
+        go, dirs = idx[d != 0], d[d != 0]
+        off[go] += _DIRS[dirs] * step
+        moves[go] += 1
+        travel[go] += step
+    return Outcome(off, moves, travel)
+
+
+def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float) -> Outcome:
+    n = len(probes)
+    off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    render = _view(probes, tag)
+    _, flat = session.features([_key(tag, i, (0.0, 0.0)) for i in range(n)], render)
+    d = session.directions(flat)
+    go = np.flatnonzero(d != 0)
+    if len(go):
+        x_t = np.stack([render(_key(tag, i, (0.0, 0.0))) for i in go])
+        x_next = np.stack([render(_key(tag, i, _DIRS[d[i]] * step)) for i in go])
+        ratio = session.ratios(x_t, x_next)
+        total = np.minimum(step / np.maximum(ratio, 1e-3), max_travel)
+        total = np.maximum(total, step)  # the trial move has been made already
+        off[go] = _DIRS[d[go]] * total[:, None]
+        moves[go] = 1 + (total > step + 1e-9)
+        travel[go] = total
+    return Outcome(off, moves, travel)
+
+
+def run_oracle(probes: list[Probe]) -> Outcome:
+    labels = np.array([p.label for p in probes])
+    needed = np.array([p.needed for p in probes])
+    return Outcome(_DIRS[labels] * needed[:, None], (needed > 0).astype(float), needed)
+
+
+def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
+    return session.features([_key(tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes, tag))[0]

@@ -1,0 +1,185 @@
+"""``occgen eval``: the paper's Table I (accuracy against occlusion) and Table II (accuracy after
+each active-perception policy), written as report.json, report.md, a plot and a preview sheet."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import imageio
+from ..compose import ComposeConfig, load_objects
+from ..faces.align import NoFace, canonical
+from . import active, protocols
+from .verification import squared_distance, ten_fold_accuracy
+
+EVAL_STAGE = 3
+#: the paper's figures on CPLFW with ArcFace R50 (Table II): the full method recovers about 98%
+#: of the gap between no movement and a clean probe
+PAPER_GAP_RECOVERED = 0.98
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    protocol: str
+    pairs: str
+    images: str | None
+    objects: str
+    recognizer: str = "dlib"
+    apdc: str | None = None
+    mr: str | None = None
+    seed: int = 0
+    step: float = 8.0
+    levels: tuple[float, ...] = (0.0, 0.3, 0.4, 0.5, 0.6)
+    spread: tuple[float, float] = (0.2, 0.6)
+    apdc_steps: tuple[int, ...] = (1, 2, 3)
+    flip: bool = False
+    object_split: str = "val"
+    max_pairs: int | None = None
+    recognizer_options: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _Objects:
+    """Val objects decoded on first use."""
+
+    def __init__(self, folder: str, split: str):
+        self.bank = load_objects(folder, split)
+
+    def __len__(self) -> int:
+        return len(self.bank)
+
+    @lru_cache(maxsize=4096)
+    def __getitem__(self, j: int) -> np.ndarray:
+        return imageio.decode_any(self.bank.png[j])
+
+
+def _aligned(face: protocols.Face) -> np.ndarray | None:
+    try:
+        return canonical(imageio.decode_rgb(face.read()))
+    except (NoFace, imageio.BadImage, OSError):
+        return None
+
+
+def _load_models(cfg: EvalConfig, rec):
+    from ..train import CheckpointError, load_apdc, load_mr
+
+    apdc = mr = None
+    feature_map = None
+    if cfg.apdc:
+        apdc, ck = load_apdc(cfg.apdc, recognizer_id=rec.id)
+        feature_map = ck["feature_map"]
+        if feature_map not in rec.map_names() or list(rec.map_shape(feature_map)) != list(ck["input_shape"]):
+            raise CheckpointError(f"{cfg.apdc} reads map {feature_map} {ck['input_shape']}, which {rec.id} does not give")
+    if cfg.mr:
+        mr, _ = load_mr(cfg.mr)
+    return apdc, mr, feature_map
+
+
+def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
+             progress: Callable[[str, int], object] | None = None) -> dict:
+    """Run the evaluation; write the report files into ``out_dir`` and return the report."""
+    from .. import recognizers
+
+    started = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
+    if cfg.max_pairs:
+        pairs = pairs[:cfg.max_pairs]
+    rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
+    apdc, mr, feature_map = _load_models(cfg, rec)
+    objects = _Objects(cfg.objects, cfg.object_split)
+    occ_cfg = ComposeConfig(faces="", objects=cfg.objects, num=0, object_split=cfg.object_split)
+    session = active.Session(rec, feature_map, apdc, mr, cfg.flip)
+
+    # the faces, aligned once each
+    faces: dict[str, np.ndarray | None] = {}
+    bar = progress("align", len(pairs)) if progress else None
+    for p in pairs:
+        for f in (p.first, p.second):
+            if f.key not in faces:
+                faces[f.key] = _aligned(f)
+        if bar:
+            bar.update(1)
+    if bar:
+        bar.close()
+    valid = np.array([faces[p.first.key] is not None and faces[p.second.key] is not None for p in pairs])
+    if not valid.any():
+        raise protocols.ProtocolError("no pair has both faces found; check --images")
+    same = np.array([p.same for p in pairs])
+    blank = np.zeros((112, 112, 3), np.uint8)
+    firsts = [f"first:{p.first.key}" for p in pairs]
+    first_emb = session.features(firsts, lambda k: faces[k[6:]] if faces[k[6:]] is not None else blank)[0]
+
+    def probes_at(level_of: Callable[[int, np.random.Generator], float], tag: int) -> list[active.Probe]:
+        probes = []
+        for i, p in enumerate(pairs):
+            rng = np.random.default_rng([cfg.seed, EVAL_STAGE, i, tag])
+            face = faces[p.second.key] if faces[p.second.key] is not None else blank
+            probes.append(active.make_probe(face, level_of(i, rng), rng, occ_cfg, objects))
+        return probes
+
+    def accuracy(emb: np.ndarray) -> dict:
+        r = ten_fold_accuracy(squared_distance(first_emb, emb), same, valid)
+        return {"mean": r["mean"], "std": r["std"]}
+
+    # Table I: the probe occluded at each level, no movement
+    table1, achieved = {}, {}
+    for li, level in enumerate(cfg.levels):
+        probes = probes_at(lambda i, rng, level=level: level, li + 1)
+        table1[f"{level:g}"] = accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))))
+        achieved[f"{level:g}"] = float(np.mean([q.occlusion for q in probes]))
+        log(f"table I  occlusion {level:.0%}: {table1[f'{level:g}']['mean']:.4f} +- {table1[f'{level:g}']['std']:.4f}")
+
+    # Table II: occlusion spread over cfg.spread, then each policy
+    probes = probes_at(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
+    n = len(probes)
+    outcomes = {"baseline": active.stay(n)}
+    if apdc is not None:
+        for k in cfg.apdc_steps:
+            outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, cfg.step)
+        if mr is not None:
+            outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", cfg.step, max_travel=10 * cfg.step)
+    outcomes["oracle"] = active.run_oracle(probes)
+    table2, final = {}, {}
+    for name, o in outcomes.items():
+        final[name] = o
+        emb = active.final_embeddings(session, probes, "t2", o)
+        table2[name] = {**accuracy(emb), "moves": float(o.moves[valid].mean()), "travel": float(o.travel[valid].mean())}
+    clean_emb = session.features([f"clean:{p.second.key}" for p in pairs],
+                                 lambda k: faces[k[6:]] if faces[k[6:]] is not None else blank)[0]
+    table2["clean"] = {**accuracy(clean_emb), "moves": 0.0, "travel": 0.0}
+    base, clean = table2["baseline"]["mean"], table2["clean"]["mean"]
+    gap = clean - base
+    for name, row in table2.items():
+        row["gap_recovered"] = float((row["mean"] - base) / gap) if gap > 1e-9 else None
+    labels = np.array([q.label for q in probes])
+    direction_accuracy = None
+    if apdc is not None:
+        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes, "t2"))
+        direction_accuracy = float((session.directions(flat) == labels).mean())
+    report = {
+        "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
+        "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
+        "recognizer": rec.id, "feature_map": feature_map,
+        "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
+        "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes])),
+        "apdc_direction_accuracy": direction_accuracy,
+        "views_embedded": session.computed, "views_reused": session.reused,
+        "paper": {"gap_recovered_by_full_method": PAPER_GAP_RECOVERED},
+        "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
+    }
+    if table2.get("apdc_mr", {}).get("gap_recovered") is not None:
+        report["paper"]["remaining_to_paper"] = float(PAPER_GAP_RECOVERED - table2["apdc_mr"]["gap_recovered"])
+    from . import report as reporting
+
+    reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, outcomes=final)
+    return report

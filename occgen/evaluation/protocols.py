@@ -1,0 +1,200 @@
+"""Verification protocols: each yields its pairs in file order with same/different labels.
+
+``lfw``
+    ``pairs.txt``: a header (``folds pairs``, or one number), then ``name n1 n2`` for a matched
+    pair and ``name1 n1 name2 n2`` for a mismatched one; images in ``Name/Name_0001.jpg``.
+``cplfw``
+    ``Name_N.jpg label`` lines, two per pair (label 1 same, 0 different), with or without a header
+    line; images in one folder (or ``Name/`` subfolders).
+``bin``
+    insightface's ``.bin``: a pickle of (encoded images, issame list), two images per pair.  It is
+    read with a restricted unpickler that admits only bytes, lists, tuples, bools and numpy arrays
+    of those; anything else is refused before it can run.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+class ProtocolError(ValueError):
+    """A pair list that cannot be read."""
+
+
+@dataclass(frozen=True)
+class Face:
+    """One image of a pair: a path, or the encoded bytes of a ``.bin``."""
+
+    key: str
+    path: str | None = None
+    data: bytes | None = None
+
+    def read(self) -> bytes:
+        if self.data is not None:
+            return self.data
+        with open(self.path, "rb") as f:
+            return f.read()
+
+
+@dataclass(frozen=True)
+class Pair:
+    first: Face
+    second: Face
+    same: bool
+
+
+def _lfw_path(images: str, name: str, number: str) -> Face:
+    key = f"{name}/{name}_{int(number):04d}.jpg"
+    return Face(key, os.path.join(images, key))
+
+
+def read_lfw(pairs_path: str, images: str) -> list[Pair]:
+    lines = Path(pairs_path).read_text().splitlines()
+    if not lines:
+        raise ProtocolError(f"{pairs_path} is empty")
+    header = lines[0].split()
+    if not header or not all(h.isdigit() for h in header) or len(header) > 2:
+        raise ProtocolError(f"{pairs_path}: the first line should be 'folds pairs_per_fold', not {lines[0]!r}")
+    pairs = []
+    for n, line in enumerate(lines[1:], start=2):
+        f = line.split()
+        if not f:
+            continue
+        if len(f) == 3 and f[1].isdigit() and f[2].isdigit():
+            pairs.append(Pair(_lfw_path(images, f[0], f[1]), _lfw_path(images, f[0], f[2]), True))
+        elif len(f) == 4 and f[1].isdigit() and f[3].isdigit():
+            pairs.append(Pair(_lfw_path(images, f[0], f[1]), _lfw_path(images, f[2], f[3]), False))
+        else:
+            raise ProtocolError(f"{pairs_path} line {n}: expected 'name n1 n2' or 'name1 n1 name2 n2', got {line!r}")
+    if len(header) == 2:
+        want = int(header[0]) * int(header[1]) * 2
+        if want != len(pairs):
+            raise ProtocolError(f"{pairs_path}: header promises {header[0]} folds of {header[1]}+{header[1]} "
+                                f"pairs ({want}), the file has {len(pairs)}")
+    return pairs
+
+
+def _cplfw_face(images: str, name: str) -> Face:
+    flat = os.path.join(images, name)
+    if not os.path.exists(flat):
+        person = name.rsplit("_", 1)[0]
+        nested = os.path.join(images, person, name)
+        if os.path.exists(nested):
+            return Face(name, nested)
+    return Face(name, flat)
+
+
+def read_cplfw(list_path: str, images: str) -> list[Pair]:
+    rows = []
+    for n, line in enumerate(Path(list_path).read_text().splitlines(), start=1):
+        f = line.split()
+        if not f:
+            continue
+        if len(f) != 2 or f[1] not in ("0", "1"):
+            if n == 1 and not rows:  # a header line such as "name same_person"
+                continue
+            raise ProtocolError(f"{list_path} line {n}: expected 'Name_N.jpg label', got {line!r}")
+        rows.append((f[0], f[1] == "1", n))
+    if len(rows) % 2:
+        raise ProtocolError(f"{list_path}: {len(rows)} image lines, not two per pair")
+    pairs = []
+    for (a, la, na), (b, lb, nb) in zip(rows[::2], rows[1::2]):
+        if la != lb:
+            raise ProtocolError(f"{list_path} lines {na}-{nb}: the two lines of a pair disagree on the label")
+        pairs.append(Pair(_cplfw_face(images, a), _cplfw_face(images, b), la))
+    return pairs
+
+
+_ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+            ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+            ("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode")}
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) in _ALLOWED:
+            return super().find_class(module, name)
+        raise ProtocolError(f"the pickle wants {module}.{name}; a .bin holds only bytes, lists, tuples, "
+                            "bools and numpy arrays, so it was refused and nothing was run")
+
+
+def _check_array(a: np.ndarray, path: str) -> None:
+    if a.dtype.kind in "bS":
+        return
+    if a.dtype.kind == "O" and all(isinstance(v, (bytes, bool, np.bool_)) for v in a.ravel()):
+        return
+    if a.dtype.kind == "u" and a.dtype.itemsize == 1:  # an encoded image as a uint8 buffer
+        return
+    raise ProtocolError(f"{path}: numpy array of {a.dtype} is not bytes or bools")
+
+
+def read_bin(path: str) -> list[Pair]:
+    with open(path, "rb") as f:
+        try:
+            loaded = _RestrictedUnpickler(io.BytesIO(f.read()), encoding="bytes").load()
+        except ProtocolError:
+            raise
+        except Exception as e:
+            raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {e})") from None
+    if not isinstance(loaded, (tuple, list)) or len(loaded) != 2:
+        raise ProtocolError(f"{path}: expected a pickle of (images, issame), got {type(loaded).__name__}")
+    images, issame = loaded
+    for part in (images, issame):
+        if isinstance(part, np.ndarray):
+            _check_array(part, path)
+    images = [bytes(np.asarray(i).tobytes()) if isinstance(i, np.ndarray) else i for i in images]
+    if not all(isinstance(i, bytes) for i in images):
+        raise ProtocolError(f"{path}: the images are not all encoded bytes")
+    issame = [bool(s) for s in issame]
+    if len(images) != 2 * len(issame):
+        raise ProtocolError(f"{path}: {len(images)} images for {len(issame)} pairs (expected two per pair)")
+    return [Pair(Face(f"{2 * i}", data=images[2 * i]), Face(f"{2 * i + 1}", data=images[2 * i + 1]), s)
+            for i, s in enumerate(issame)]
+
+
+def read_pairs(protocol: str, pairs: str, images: str | None = None) -> list[Pair]:
+    """The pairs of ``protocol`` (lfw, cplfw or bin), in file order."""
+    if protocol == "bin":
+        return read_bin(pairs)
+    if images is None:
+        raise ProtocolError(f"protocol {protocol} needs --images, the folder of its photos")
+    if protocol == "lfw":
+        return read_lfw(pairs, images)
+    if protocol == "cplfw":
+        return read_cplfw(pairs, images)
+    raise ProtocolError(f"unknown protocol {protocol!r}: use lfw, cplfw or bin")
+
+
+def write_lfw_pairs(path: str, images: str, people: list[str] | None = None, folds: int = 10, seed: int = 0) -> int:
+    """Write an LFW-format ``pairs.txt`` for a ``Name/Name_NNNN.jpg`` folder: as many matched as
+    mismatched pairs, drawn with ``seed`` among ``people`` (default: everyone), in ``folds`` folds
+    of matched then mismatched pairs, as LFW's own file is laid out.  Returns the number of pairs."""
+    import itertools
+    import re
+
+    people = sorted(people) if people else sorted(p.name for p in Path(images).iterdir() if p.is_dir())
+    numbers = {}
+    for person in people:
+        found = [int(m.group(1)) for f in sorted((Path(images) / person).glob(f"{person}_*.jpg"))
+                 if (m := re.fullmatch(re.escape(person) + r"_(\d+)\.jpg", f.name))]
+        numbers[person] = found
+    same = [(p, a, b) for p in people for a, b in itertools.combinations(numbers[p], 2)]
+    diff = [(p, a, q, b) for p, q in itertools.combinations(people, 2) for a in numbers[p] for b in numbers[q]]
+    per_fold = min(len(same), len(diff)) // folds
+    if per_fold == 0:
+        raise ProtocolError(f"{images}: too few photos for {folds} folds of matched and mismatched pairs")
+    rng = np.random.default_rng(seed)
+    same = [same[i] for i in rng.permutation(len(same))]
+    diff = [diff[i] for i in rng.permutation(len(diff))]
+    lines = [f"{folds}\t{per_fold}"]
+    for f in range(folds):
+        for pair in same[f * per_fold:(f + 1) * per_fold] + diff[f * per_fold:(f + 1) * per_fold]:
+            lines.append("\t".join(str(x) for x in pair))
+    Path(path).write_text("\n".join(lines) + "\n")
+    return 2 * per_fold * folds

@@ -1,0 +1,168 @@
+"""Evaluation: protocol readers, the 10-fold protocol, and an end-to-end run."""
+
+import json
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import LFW, PROTOCOLS, run_cli
+
+from occgen.evaluation import protocols
+from occgen.evaluation.protocols import ProtocolError, read_bin, read_cplfw, read_lfw, write_lfw_pairs
+from occgen.evaluation.verification import THRESHOLDS, ten_fold_accuracy
+
+
+def test_lfw_reader_parses_the_official_pairs_file(tmp_path):
+    pairs = read_lfw(str(PROTOCOLS / "lfw_pairs.txt"), "/lfw")
+    assert len(pairs) == 6000
+    for fold in range(10):  # LFW lays out each fold as 300 matched then 300 mismatched pairs
+        chunk = pairs[600 * fold:600 * (fold + 1)]
+        assert [p.same for p in chunk] == [True] * 300 + [False] * 300
+    first = pairs[0]
+    assert first.first.path == "/lfw/Abel_Pacheco/Abel_Pacheco_0001.jpg"
+    assert first.second.path == "/lfw/Abel_Pacheco/Abel_Pacheco_0004.jpg"
+    mismatched = pairs[300]
+    assert mismatched.first.key.split("/")[0] != mismatched.second.key.split("/")[0]
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1\t1\nAbel_Pacheco\t1\n")
+    with pytest.raises(ProtocolError, match="line 2"):
+        read_lfw(str(bad), "/lfw")
+    short = tmp_path / "short.txt"
+    short.write_text("10\t300\nAbel_Pacheco\t1\t4\n")
+    with pytest.raises(ProtocolError, match="header promises"):
+        read_lfw(str(short), "/lfw")
+
+
+def test_cplfw_reader_with_and_without_header(tmp_path):
+    pairs = read_cplfw(str(PROTOCOLS / "pairs_CPLFW.txt"), "/cplfw")
+    assert len(pairs) == 6000 and sum(p.same for p in pairs) == 3000
+    assert pairs[0].first.key == "Ingrid_Betancourt_1.jpg" and pairs[0].second.key == "Ingrid_Betancourt_2.jpg"
+    assert pairs[0].same
+    lines = (PROTOCOLS / "pairs_CPLFW.txt").read_text().splitlines()
+    bare = tmp_path / "bare.txt"
+    bare.write_text("\n".join(lines[1:]) + "\n")
+    assert read_cplfw(str(bare), "/cplfw") == pairs
+    odd = tmp_path / "odd.txt"
+    odd.write_text("\n".join(lines[1:4]) + "\n")
+    with pytest.raises(ProtocolError, match="not two per pair"):
+        read_cplfw(str(odd), "/cplfw")
+    disagree = tmp_path / "disagree.txt"
+    disagree.write_text("A_1.jpg 1\nB_1.jpg 0\n")
+    with pytest.raises(ProtocolError, match="disagree"):
+        read_cplfw(str(disagree), "/cplfw")
+
+
+def _jpeg(seed):
+    img = np.random.default_rng(seed).integers(0, 255, (112, 112, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+@pytest.mark.parametrize("protocol_version", [2, 4])
+def test_bin_reads_back(tmp_path, protocol_version):
+    images = [_jpeg(i) for i in range(6)]
+    issame = [True, False, True]
+    path = tmp_path / "lfw.bin"
+    path.write_bytes(pickle.dumps((images, issame), protocol=protocol_version))
+    pairs = read_bin(str(path))
+    assert [p.same for p in pairs] == issame
+    assert pairs[1].first.read() == images[2] and pairs[1].second.read() == images[3]
+    # numpy arrays of bytes and bools, as some exporters write them
+    path.write_bytes(pickle.dumps((np.array(images, dtype=object), np.array(issame)), protocol=protocol_version))
+    assert [p.same for p in read_bin(str(path))] == issame
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_bin_that_would_run_code_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.bin"
+    path.write_bytes(pickle.dumps(([_Exploit(marker)], [True])))
+    with pytest.raises(ProtocolError, match="refused and nothing was run"):
+        read_bin(str(path))
+    assert not marker.exists()
+    proc = run_cli("eval", "--protocol", "bin", "--pairs", path, "--objects", tmp_path, "--out", tmp_path / "r",
+                   check=False)
+    assert proc.returncode != 0 and not marker.exists()
+
+
+def _reference_ten_fold(dist, same, valid):
+    """A direct, loop-by-loop computation of the insightface protocol."""
+    n = len(dist)
+    sizes = [n // 10 + (1 if k < n % 10 else 0) for k in range(10)]
+    starts = np.cumsum([0] + sizes)
+    accs = []
+    for k in range(10):
+        test = list(range(starts[k], starts[k + 1]))
+        train = [i for i in range(n) if i not in test]
+        best_t, best_acc = None, -1.0
+        for t in THRESHOLDS:
+            acc = sum(1 for i in train if valid[i] and (dist[i] < t) == same[i]) / len(train)
+            if acc > best_acc:
+                best_t, best_acc = t, acc
+        accs.append(sum(1 for i in test if valid[i] and (dist[i] < best_t) == same[i]) / len(test))
+    return np.mean(accs), np.std(accs)
+
+
+def test_ten_fold_matches_a_direct_computation():
+    rng = np.random.default_rng(5)
+    n = 437  # folds of unequal size
+    same = rng.random(n) < 0.5
+    dist = np.where(same, rng.normal(0.8, 0.3, n), rng.normal(1.6, 0.35, n)).clip(0, 4)
+    valid = rng.random(n) > 0.03
+    got = ten_fold_accuracy(dist, same, valid)
+    want = _reference_ten_fold(dist, same, valid)
+    assert got["mean"] == pytest.approx(want[0], abs=1e-12) and got["std"] == pytest.approx(want[1], abs=1e-12)
+    assert 0.7 < got["mean"] < 0.97  # overlapping distributions: neither trivial nor perfect
+    assert ten_fold_accuracy(dist, same, np.zeros(n, bool))["mean"] == 0.0  # failures are errors
+
+
+def test_write_lfw_pairs_uses_the_real_file_numbers(tmp_path):
+    path = tmp_path / "pairs.txt"
+    n = write_lfw_pairs(str(path), str(LFW), ["George_W_Bush", "Tony_Blair"])
+    pairs = read_lfw(str(path), str(LFW))
+    assert len(pairs) == n and sum(p.same for p in pairs) == n // 2
+    assert all(protocols.Face.read(p.first) and protocols.Face.read(p.second) for p in pairs)
+
+
+@pytest.mark.skipif(pytest.importorskip("torch") is None, reason="needs torch")
+def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
+    pytest.importorskip("dlib")
+    from occgen.objects import ExtractConfig, extract
+    from conftest import SAMPLE
+
+    objects_val = tmp_path / "objects_val"
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_val2017.json"),
+                          images=str(SAMPLE / "coco" / "images"), split="val"), str(objects_val))
+    pairs = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(pairs), str(LFW), ["George_W_Bush", "Tony_Blair", "Colin_Powell"])
+    lines = pairs.read_text().splitlines()
+    lines[1] = "George_W_Bush\t1\t999"  # a photo that does not exist: a failure, not dropped
+    pairs.write_text("\n".join(lines) + "\n")
+    apdc, mr = small_models
+    out = tmp_path / "report"
+    proc = run_cli("eval", "--protocol", "lfw", "--pairs", pairs, "--images", LFW, "--objects", objects_val,
+                   "--apdc", apdc, "--mr", mr, "--out", out, "--levels", "0,0.5", "--max-pairs", "120")
+    assert "Table I" in proc.stdout and "Table II" in proc.stdout
+    report = json.loads((out / "report.json").read_text())
+    assert report["pairs"] == 120 and report["pairs_failed"] == 1 and report["failed_pairs"] == [0]
+    assert set(report["table1"]) == {"0", "0.5"}
+    assert set(report["table2"]) == {"baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "oracle", "clean"}
+    t1, t2 = report["table1"], report["table2"]
+    assert t1["0"]["mean"] > t1["0.5"]["mean"]
+    assert t2["clean"]["mean"] == t1["0"]["mean"]  # the same clean probes
+    assert t2["clean"]["mean"] >= 0.9
+    assert t2["baseline"]["moves"] == 0 and 1 <= t2["apdc_mr"]["moves"] <= 2 and t2["oracle"]["moves"] <= 1
+    assert t2["apdc_3"]["moves"] >= t2["apdc_1"]["moves"]
+    assert report["views_reused"] > 0
+    for name in ["report.md", "accuracy.png", "preview.png"]:
+        assert (out / name).stat().st_size > 0
