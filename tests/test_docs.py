@@ -1,4 +1,5 @@
 import importlib.util
+import json
 
 from conftest import ROOT, run_cli
 
@@ -16,7 +17,7 @@ def test_formats_doc_is_generated_from_schemas():
 
 def test_help_explains_every_command():
     top = run_cli("--help").stdout
-    for cmd in ["extract", "compose", "render", "embed", "train apdc", "train mr", "preview", "inspect", "demo"]:
+    for cmd in ["extract", "compose", "render", "embed", "train apdc", "train mr", "eval", "preview", "inspect", "demo"]:
         assert cmd.split()[0] in top
         text = run_cli(*cmd.split(), "--help").stdout
         assert "Usage:" in text and len(text.splitlines()) > 5
@@ -30,6 +31,9 @@ def test_demo_runs_on_shipped_sample(tmp_path):
     assert "apdc on level3: val accuracy" in proc.stdout and "mr: val MAE" in proc.stdout
     for model in ["apdc.pt", "apdc.metrics.json", "mr.pt", "mr.metrics.json"]:
         assert (tmp_path / "demo" / model).is_file()
+    assert "Table I" in proc.stdout and "Table II" in proc.stdout
+    report = json.loads((tmp_path / "demo" / "eval" / "report.json").read_text())
+    assert report["pairs"] > 100 and report["table2"]["clean"]["mean"] >= 0.9
     assert (tmp_path / "demo" / "pairs_preview.png").is_file() and "preview:" in proc.stdout
     scenes = store.read_table(tmp_path / "demo" / "scenes", columns=["identity"]).column("identity").to_pylist()
     assert not set(scenes) & set(EVAL_IDENTITIES)
