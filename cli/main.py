@@ -81,11 +81,27 @@ class Progress:
         return time.perf_counter() - self.start
 
 
-def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwrite: bool) -> tuple[dict, float, int]:
+def engine_options(fn):
+    """--workers, --engine and --ray-address, shared by the shard stages."""
+    fn = click.option("--ray-address", default=None, metavar="ADDR",
+                      help="--engine ray: the cluster to join (default: RAY_ADDRESS, else start a local one).")(fn)
+    fn = click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
+                      help="local: a process pool on this machine; ray: Ray tasks (pip install 'occgen[ray]'). "
+                           "Both write the same bytes.")(fn)
+    return click.option("--workers", default=1, show_default=True, type=click.IntRange(1),
+                        help="Worker processes (local) or CPUs in flight (ray).")(fn)
+
+
+def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwrite: bool, engine: str = "local",
+                 ray_address: str | None = None) -> tuple[dict, float, int]:
     """Run a library stage with a progress bar; return (manifest, seconds, units)."""
+    import os
+
+    if ray_address:
+        os.environ["RAY_ADDRESS"] = ray_address
     bar = Progress(unit, desc)
     try:
-        manifest = stage(cfg, out, workers=workers, overwrite=overwrite, command=_command_line(),
+        manifest = stage(cfg, out, workers=workers, engine=engine, overwrite=overwrite, command=_command_line(),
                          progress=bar, on_plan=bar.set_total)
     finally:
         seconds = bar.close()
@@ -133,11 +149,11 @@ def cli():
 @click.option("--png-level", default=1, show_default=True, type=click.IntRange(0, 9),
               help="PNG compression of the objects: 0 stores pixels raw (fastest; the shard's zstd "
                    "still compresses them), 1 fast run-length, up to 9 smallest.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@engine_options
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors
 def extract(annotations, images, out, split, min_size, min_coverage, min_kept, exclude,
-            photos_per_shard, png_level, workers, overwrite):
+            photos_per_shard, png_level, workers, engine, ray_address, overwrite):
     """Cut COCO instances out as RGBA occluders and keep those that pass the paper's filters.
 
     \b
@@ -151,8 +167,8 @@ def extract(annotations, images, out, split, min_size, min_coverage, min_kept, e
     cfg = ExtractConfig(annotations=str(annotations), images=str(images), split=split, min_size=min_size,
                         min_coverage=min_coverage, min_kept=min_kept, exclude_categories=tuple(exclude),
                         photos_per_shard=photos_per_shard, png_level=png_level)
-    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, "photo", "extract", workers=workers,
-                                             overwrite=overwrite)
+    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, "photo", "extract", workers=workers, engine=engine,
+                                             ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"instances {c.get('instances', 0)}: kept {c.get('kept', 0)}, crowd {c.get('crowd', 0)}, "
                f"too small {c.get('too_small', 0)}, bad mask {c.get('bad_mask', 0)}, "
@@ -209,11 +225,11 @@ def _names(path):
 @click.option("--exclude-identities", type=click.Path(exists=True, dir_okay=False),
               help="File of identities (one per line) never to use, e.g. the evaluation's people.")
 @click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1))
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@engine_options
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors
 def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fraction, none_beside, object_split,
-            gain, scale, identities, exclude_identities, samples_per_shard, workers, overwrite):
+            gain, scale, identities, exclude_identities, samples_per_shard, workers, engine, ray_address, overwrite):
     """Paste objects on aligned faces at a chosen occlusion; label each with the move that clears it.
 
     \b
@@ -228,8 +244,8 @@ def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fracti
                         object_split=object_split, gain=_range(gain), scale=_range(scale),
                         identities=_names(identities), exclude_identities=_names(exclude_identities) or (),
                         samples_per_shard=samples_per_shard)
-    manifest, seconds, _ = run_with_bar(run_compose, cfg, out, "sample", "compose", workers=workers,
-                                        overwrite=overwrite)
+    manifest, seconds, _ = run_with_bar(run_compose, cfg, out, "sample", "compose", workers=workers, engine=engine,
+                                        ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
                + f"; rescales {c['rescales']}, redraws {c['redraws']}, faces rejected {c['face_rejections']}")
@@ -257,11 +273,11 @@ def compose(faces, faces_format, objects, out, num, seed, occlusion, none_fracti
               help="Realism: max re-crop jitter of x_t+1, in pixels (detectors never re-crop exactly).")
 @click.option("--jpeg-quality", default=95, show_default=True, type=click.IntRange(1, 100),
               help="JPEG quality of x_t+1 and the target view.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@engine_options
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors
 def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, noise, recrop, jpeg_quality,
-           workers, overwrite):
+           workers, engine, ray_address, overwrite):
     """Simulate the camera's trial moves: write (x_t, x_t+1, ratio) pairs and the target view.
 
     \b
@@ -276,8 +292,8 @@ def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, nois
                        realism=Realism(brightness=brightness, contrast=contrast, noise=noise, recrop=recrop,
                                        jpeg_quality=jpeg_quality))
     try:
-        manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers,
-                                                      overwrite=overwrite)
+        manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers, engine=engine,
+                                                      ray_address=ray_address, overwrite=overwrite)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     c = manifest["counters"]
@@ -323,11 +339,11 @@ def _recognizer_kwargs(recognizer, feature_output, input_size, channels, input_m
 @click.option("--mirror/--no-mirror", default=True, show_default=True,
               help="Also embed x_t mirrored left to right (its label swaps left and right).")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(1))
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@engine_options
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors
 def embed(data, out, recognizer, feature_output, input_size, channels, input_mean, input_std, feature_map,
-          mirror, batch_size, workers, overwrite):
+          mirror, batch_size, workers, engine, ray_address, overwrite):
     """Compute the frozen recognizer's embedding and feature map of every scene's x_t, once.
 
     The features shards are keyed by sample_id and are what `occgen train apdc` reads; the
@@ -339,8 +355,8 @@ def embed(data, out, recognizer, feature_output, input_size, channels, input_mea
     cfg = EmbedConfig(data=str(data), recognizer=recognizer, feature_map=feature_map or feature_output,
                       mirror=mirror, batch_size=batch_size, recognizer_options=options)
     try:
-        manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers,
-                                               overwrite=overwrite)
+        manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers, engine=engine,
+                                               ray_address=ray_address, overwrite=overwrite)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     c = manifest["config"]

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import camera, imageio, store, template
+from . import camera, faults, imageio, store, template
 from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
 
@@ -233,6 +233,9 @@ class _LRU(OrderedDict):
         super().__init__()
         self.size = size
 
+    def __reduce__(self):  # a pickled task (Ray) carries an empty cache, not its contents
+        return (type(self), (self.size,))
+
     def get_or(self, key, make):
         if key in self:
             self.move_to_end(key)
@@ -301,7 +304,7 @@ class ComposeTask:
                 break
             except BadFace as e:
                 counters["face_rejections"] += 1
-                reason = str(e).split(": ")[-1]
+                reason = e.reason
                 counters["face_rejection_reasons"][reason] = counters["face_rejection_reasons"].get(reason, 0) + 1
         else:
             raise ComposeError("64 face draws in a row were unusable; check the face source")
@@ -359,6 +362,7 @@ class ComposeTask:
         counters["redraws"] += row["redraws"]
         bucket = f"{math.floor(occlusion * 10) / 10:.1f}"
         counters["occlusion_histogram"][bucket] = counters["occlusion_histogram"].get(bucket, 0) + 1
+        faults.reached("compose_sample")
         return row
 
     def __call__(self, index: int) -> tuple[dict, dict]:

@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import imageio, store
+from . import faults, imageio, store
 
 TABLE = "features"
 #: label of the mirrored image, by label: none, left<->right, up, down
@@ -90,6 +90,7 @@ class EmbedTask:
         for start in range(0, len(images), self.cfg.batch_size):
             chunk = np.stack(images[start:start + self.cfg.batch_size])
             emb, maps = rec(chunk, names)
+            faults.reached("embed_batch")
             if self.cfg.mirror:
                 memb, mmaps = rec(np.ascontiguousarray(chunk[:, :, ::-1]), names)
             for k, row in enumerate(meta[start:start + len(chunk)]):

@@ -72,8 +72,56 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
             raise
 
 
+def _ray_call(task, index: int):
+    _init_worker(task)  # one thread per library in each Ray worker, as in the local pool
+    return task(index)
+
+
+def run_ray(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1,
+            address: str | None = None) -> Iterator[tuple]:
+    """Yield ``task(i)`` for each index, as they finish, as Ray tasks.
+
+    Connects to the cluster at ``address`` (or ``RAY_ADDRESS``), or starts a local one with
+    ``workers`` CPUs.  At most ``2 * workers`` shards are in flight.  Shards are written by the
+    workers straight into the output folder, which must be on storage that they all see.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("--engine ray needs Ray: pip install 'occgen[ray]'") from None
+    indices = list(indices)
+    if not indices:
+        return
+    started = not ray.is_initialized()
+    if started:
+        address = address or os.environ.get("RAY_ADDRESS")
+        options = {"address": address} if address else {"num_cpus": workers}
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
+        task_ref = ray.put(task)
+        pending, queue = [], iter(indices)
+        for i in queue:
+            pending.append(remote.remote(task_ref, i))
+            if len(pending) >= 2 * workers:
+                done, pending = ray.wait(pending, num_returns=1)
+                yield ray.get(done[0])
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+ENGINES = ("local", "ray")
+
+
 def run(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1,
         engine: str = "local", **options) -> Iterator[tuple]:
+    """Run ``task`` over ``indices`` on ``engine`` (``local`` or ``ray``)."""
     if engine == "local":
         return run_local(task, indices, workers)
-    raise ValueError(f"unknown engine {engine!r} (available: local)")
+    if engine == "ray":
+        return run_ray(task, indices, workers, **options)
+    raise ValueError(f"unknown engine {engine!r} (available: {', '.join(ENGINES)})")

@@ -37,10 +37,21 @@ def sniff_format(data: bytes) -> str | None:
 
 def probe_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) read from a JPEG or PNG header without decoding, or None if not found."""
+    found = probe(data)
+    return None if found is None else found[:2]
+
+
+def probe(data: bytes) -> tuple[int, int, str] | None:
+    """(width, height, kind) from a JPEG or PNG header without decoding, or None if not found.
+
+    ``kind`` names what decoding converts to 8-bit RGB: ``grayscale``, ``CMYK`` (JPEG with four
+    components), ``16-bit`` (PNG), or ``""`` for plain 8-bit colour.
+    """
     fmt = sniff_format(data)
-    if fmt == "png" and len(data) >= 24:
+    if fmt == "png" and len(data) >= 26:
         w, h = struct.unpack(">II", data[16:24])
-        return w, h
+        depth, colour = data[24], data[25]
+        return w, h, "16-bit" if depth == 16 else ("grayscale" if colour in (0, 4) else "")
     if fmt == "jpeg":
         i = 2
         n = len(data)
@@ -54,12 +65,21 @@ def probe_size(data: bytes) -> tuple[int, int] | None:
                 continue
             seg_len = struct.unpack(">H", data[i + 2:i + 4])[0]
             if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                if i + 9 > n:
+                if i + 10 > n:
                     return None
                 h, w = struct.unpack(">HH", data[i + 5:i + 9])
-                return w, h
+                return w, h, {1: "grayscale", 4: "CMYK"}.get(data[i + 9], "")
             i += 2 + seg_len
     return None
+
+
+def check_name(name: str, data: bytes) -> None:
+    """Refuse bytes whose format contradicts their file name (PNG or WebP bytes under .jpg)."""
+    fmt = sniff_format(data)
+    ext = name.rsplit(".", 1)[-1].lower() if "." in name else ""
+    expected = {"jpg": "jpeg", "jpeg": "jpeg", "png": "png", "webp": "webp"}.get(ext)
+    if expected and fmt and fmt != expected:
+        raise BadImage(f"{fmt.upper()} bytes under a .{ext} name")
 
 
 def decode_rgb(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray:

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from . import imageio
+from . import faults, imageio
 from .store import write_shard
 
 TABLE = "objects"
@@ -135,6 +135,25 @@ def plan_photos(coco: dict) -> tuple[list[dict], list[dict]]:
 # ---------------------------------------------------------------------------------------------
 # masks and trimming
 
+def self_intersects(points: np.ndarray) -> bool:
+    """Whether two non-adjacent edges of the closed polygon ``points`` (n, 2) properly cross."""
+    a = points
+    b = np.roll(points, -1, axis=0)
+    n = len(a)
+    if n < 4:
+        return False
+
+    def orient(p, q, r):  # sign of the turn p -> q -> r, for every pair of edges
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    A, B = a[:, None], b[:, None]
+    C, D = a[None, :], b[None, :]
+    crosses = (orient(A, B, C) * orient(A, B, D) < 0) & (orient(C, D, A) * orient(C, D, B) < 0)
+    i, j = np.triu_indices(n, k=2)
+    keep = ~((i == 0) & (j == n - 1))  # the first and last edges share a vertex
+    return bool(crosses[i[keep], j[keep]].any())
+
+
 def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int, int]:
     """Decode a COCO segmentation (polygons, uncompressed or compressed RLE) with pycocotools.
 
@@ -158,6 +177,8 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
                 raise BadMask("polygon with non-numeric coordinates") from None
             if not np.all(np.isfinite(coords)):
                 raise BadMask("polygon with non-finite coordinates")
+            if self_intersects(coords.reshape(-1, 2)):
+                raise BadMask("self-intersecting polygon")
             polys.append(coords)
         pts = np.concatenate(polys)
         xs, ys = pts[0::2], pts[1::2]
@@ -286,6 +307,7 @@ def _empty_counters(categories: dict[int, str] | None = None) -> dict:
         c[r] = 0
     c["kept_per_category"] = {}
     c["reasons"] = {}
+    c["converted"] = {}  # photos decoded from grayscale, CMYK or 16-bit to 8-bit RGB, by kind
     return c
 
 
@@ -348,8 +370,12 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
             raise imageio.BadImage("photo file is missing") from None
         except OSError as e:
             raise imageio.BadImage(f"photo unreadable ({e.strerror})") from None
+        imageio.check_name(photo["file_name"], data)
+        kind = (imageio.probe(data) or (0, 0, ""))[2]
         rgb = imageio.decode_rgb(data)
         counters["photos_decoded"] = 1
+        if kind:  # decoded, converted to 8-bit RGB, and counted
+            counters["converted"][kind] = 1
         if rgb.shape[:2] != (h, w):
             raise imageio.BadImage(f"photo is {rgb.shape[1]}x{rgb.shape[0]}, annotation says {w}x{h}")
     except (ValueError, imageio.BadImage) as e:
@@ -415,6 +441,7 @@ class ExtractTask:
         counters = _empty_counters()
         for photo in self.photos[index * n:(index + 1) * n]:
             photo_rows, c = extract_photo(photo, self.categories, self.cfg)
+            faults.reached("extract_photo")
             rows.extend(photo_rows)
             add_counters(counters, c)
         if index == 0:  # instances that point at no image are counted once, with shard 0

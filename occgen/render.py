@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import camera, imageio, store
+from . import camera, faults, imageio, store
 from .camera import DIRECTIONS, Scene
 
 TABLE = "pairs"
@@ -118,6 +118,7 @@ class RenderTask:
         label = int(row["label"])
         base = dict(row)
         counters["scenes"] += 1
+        faults.reached("render_scene")
         if label == 0 or base.get("occluder") is None:
             counters["none_scenes"] += 1
             return [dict(base, trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,

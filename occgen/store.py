@@ -26,7 +26,7 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
+from . import __version__, faults
 from . import schema as schemas
 
 MANIFEST = "manifest.json"
@@ -40,6 +40,19 @@ class OutputConflict(Exception):
 
 class StoreError(Exception):
     """A folder is not a readable occgen output."""
+
+
+class WriteFailed(StoreError):
+    """A shard or manifest could not be written (disk full, no permission, ...); nothing partial
+    is left behind, and what was written before stays as it was."""
+
+    def __init__(self, path, error: OSError | str):
+        reason = error if isinstance(error, str) else (error.strerror or str(error))
+        super().__init__(f"cannot write {path}: {reason}")
+        self.path, self.reason = str(path), reason
+
+    def __reduce__(self):  # travels back from worker processes intact
+        return (type(self), (self.path, self.reason))
 
 
 def shard_name(index: int) -> str:
@@ -61,7 +74,11 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        faults.reached("manifest_written")
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteFailed(path, e) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -87,7 +104,12 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
         pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        faults.reached("shard_written")
         os.replace(tmp, path)
+        faults.reached("shard_renamed")
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteFailed(path, e) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

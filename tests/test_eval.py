@@ -26,13 +26,14 @@ def test_lfw_reader_parses_the_official_pairs_file(tmp_path):
     mismatched = pairs[300]
     assert mismatched.first.key.split("/")[0] != mismatched.second.key.split("/")[0]
     bad = tmp_path / "bad.txt"
-    bad.write_text("1\t1\nAbel_Pacheco\t1\n")
-    with pytest.raises(ProtocolError, match="line 2"):
-        read_lfw(str(bad), "/lfw")
+    bad.write_text("1\t1\nAbel_Pacheco\t1\nAbel_Pacheco\t1\t4\n")
+    read = read_lfw(str(bad), "/lfw")
+    assert len(read) == 1 and len(read.skipped) == 1 and "line 2" in read.skipped[0]
     short = tmp_path / "short.txt"
     short.write_text("10\t300\nAbel_Pacheco\t1\t4\n")
-    with pytest.raises(ProtocolError, match="header promises"):
-        read_lfw(str(short), "/lfw")
+    assert "header promises" in read_lfw(str(short), "/lfw").skipped[0]
+    with pytest.raises(ProtocolError, match="first line"):
+        read_lfw(str(PROTOCOLS / "pairs_CPLFW.txt"), "/lfw")
 
 
 def test_cplfw_reader_with_and_without_header(tmp_path):
@@ -46,12 +47,13 @@ def test_cplfw_reader_with_and_without_header(tmp_path):
     assert read_cplfw(str(bare), "/cplfw") == pairs
     odd = tmp_path / "odd.txt"
     odd.write_text("\n".join(lines[1:4]) + "\n")
-    with pytest.raises(ProtocolError, match="not two per pair"):
-        read_cplfw(str(odd), "/cplfw")
-    disagree = tmp_path / "disagree.txt"
-    disagree.write_text("A_1.jpg 1\nB_1.jpg 0\n")
-    with pytest.raises(ProtocolError, match="disagree"):
-        read_cplfw(str(disagree), "/cplfw")
+    assert len(read_cplfw(str(odd), "/cplfw")) == 1
+    assert "not two per pair" in read_cplfw(str(odd), "/cplfw").skipped[0]
+    mixed = tmp_path / "mixed.txt"
+    mixed.write_text("A_1.jpg 1\nB_1.jpg 0\nC_1.jpg 1\nC_2.jpg 1\nD_1.jpg\nD_2.jpg 1\n")
+    got = read_cplfw(str(mixed), "/cplfw")
+    assert [p.first.key for p in got] == ["C_1.jpg"]
+    assert "disagree" in got.skipped[0] and "line 5" in got.skipped[1]
 
 
 def _jpeg(seed):

@@ -92,6 +92,9 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
+    skipped = list(getattr(pairs, "skipped", []))
+    for reason in skipped:
+        log(f"skipped: {reason}")
     if cfg.max_pairs:
         pairs = pairs[:cfg.max_pairs]
     rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
@@ -169,6 +172,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
+        "lines_skipped": len(skipped), "skipped": skipped[:100],
         "recognizer": rec.id, "feature_map": feature_map,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes])),

@@ -49,6 +49,21 @@ class Pair:
     same: bool
 
 
+class Pairs(list):
+    """The pairs of a protocol file, in file order; ``skipped`` lists the lines that could not be
+    read, each with its reason (they are reported, and the rest is evaluated)."""
+
+    def __init__(self, pairs=(), skipped=()):
+        super().__init__(pairs)
+        self.skipped = list(skipped)
+
+
+def _nonempty(pairs: Pairs, path: str) -> Pairs:
+    if not pairs:
+        raise ProtocolError(f"{path}: no readable pair" + (f" ({pairs.skipped[0]})" if pairs.skipped else ""))
+    return pairs
+
+
 def _lfw_path(images: str, name: str, number: str) -> Face:
     key = f"{name}/{name}_{int(number):04d}.jpg"
     return Face(key, os.path.join(images, key))
@@ -61,7 +76,7 @@ def read_lfw(pairs_path: str, images: str) -> list[Pair]:
     header = lines[0].split()
     if not header or not all(h.isdigit() for h in header) or len(header) > 2:
         raise ProtocolError(f"{pairs_path}: the first line should be 'folds pairs_per_fold', not {lines[0]!r}")
-    pairs = []
+    pairs = Pairs()
     for n, line in enumerate(lines[1:], start=2):
         f = line.split()
         if not f:
@@ -71,13 +86,13 @@ def read_lfw(pairs_path: str, images: str) -> list[Pair]:
         elif len(f) == 4 and f[1].isdigit() and f[3].isdigit():
             pairs.append(Pair(_lfw_path(images, f[0], f[1]), _lfw_path(images, f[2], f[3]), False))
         else:
-            raise ProtocolError(f"{pairs_path} line {n}: expected 'name n1 n2' or 'name1 n1 name2 n2', got {line!r}")
+            pairs.skipped.append(f"line {n}: expected 'name n1 n2' or 'name1 n1 name2 n2', got {line[:80]!r}")
     if len(header) == 2:
         want = int(header[0]) * int(header[1]) * 2
-        if want != len(pairs):
-            raise ProtocolError(f"{pairs_path}: header promises {header[0]} folds of {header[1]}+{header[1]} "
-                                f"pairs ({want}), the file has {len(pairs)}")
-    return pairs
+        if want != len(pairs) + len(pairs.skipped):
+            pairs.skipped.append(f"header promises {header[0]} folds of {header[1]}+{header[1]} pairs ({want}), "
+                                 f"the file has {len(pairs) + len(pairs.skipped)}")
+    return _nonempty(pairs, pairs_path)
 
 
 def _cplfw_face(images: str, name: str) -> Face:
@@ -91,24 +106,28 @@ def _cplfw_face(images: str, name: str) -> Face:
 
 
 def read_cplfw(list_path: str, images: str) -> list[Pair]:
-    rows = []
+    rows = []  # (name, label or None when unreadable, line number, text)
     for n, line in enumerate(Path(list_path).read_text().splitlines(), start=1):
         f = line.split()
         if not f:
             continue
-        if len(f) != 2 or f[1] not in ("0", "1"):
-            if n == 1 and not rows:  # a header line such as "name same_person"
-                continue
-            raise ProtocolError(f"{list_path} line {n}: expected 'Name_N.jpg label', got {line!r}")
-        rows.append((f[0], f[1] == "1", n))
+        ok = len(f) == 2 and f[1] in ("0", "1")
+        if not ok and n == 1:  # a header line such as "name same_person"
+            continue
+        rows.append((f[0], (f[1] == "1") if ok else None, n, line))
+    pairs = Pairs()
     if len(rows) % 2:
-        raise ProtocolError(f"{list_path}: {len(rows)} image lines, not two per pair")
-    pairs = []
-    for (a, la, na), (b, lb, nb) in zip(rows[::2], rows[1::2]):
-        if la != lb:
-            raise ProtocolError(f"{list_path} lines {na}-{nb}: the two lines of a pair disagree on the label")
-        pairs.append(Pair(_cplfw_face(images, a), _cplfw_face(images, b), la))
-    return pairs
+        pairs.skipped.append(f"{len(rows)} image lines, not two per pair: the last line {rows[-1][2]} is unpaired")
+        rows = rows[:-1]
+    for (a, la, na, ta), (b, lb, nb, tb) in zip(rows[::2], rows[1::2]):
+        if la is None or lb is None:
+            bad_n, bad_t = (na, ta) if la is None else (nb, tb)
+            pairs.skipped.append(f"lines {na}-{nb}: line {bad_n} is not 'Name_N.jpg label': {bad_t[:80]!r}")
+        elif la != lb:
+            pairs.skipped.append(f"lines {na}-{nb}: the two lines of a pair disagree on the label")
+        else:
+            pairs.append(Pair(_cplfw_face(images, a), _cplfw_face(images, b), la))
+    return _nonempty(pairs, list_path)
 
 
 _ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),

@@ -26,9 +26,20 @@ class BadFace(ValueError):
     ``index`` is the face's index in its source when known (streaming readers set it).
     """
 
-    def __init__(self, message: str, index: int | None = None):
+    def __init__(self, message: str, index: int | None = None, reason: str | None = None):
         super().__init__(message)
         self.index = index
+        #: the kind of failure, without face ids or byte counts: what the counters are keyed by
+        self.reason = reason or message
+
+    @classmethod
+    def wrap(cls, where: str, error: Exception, index: int | None = None, suffix: str = "") -> "BadFace":
+        """``error`` prefixed with where it happened, keeping its reason."""
+        reason = getattr(error, "reason", None) or str(error).split(": ")[0]
+        return cls(f"{where}: {error}{suffix}", index, reason)
+
+    def __reduce__(self):
+        return (type(self), (str(self), self.index, self.reason))
 
 
 @dataclass
@@ -62,11 +73,11 @@ def to_canonical(data: bytes) -> np.ndarray:
     try:
         rgb = imageio.decode_rgb(data)
     except imageio.BadImage as e:
-        raise BadFace(str(e)) from None
+        raise BadFace.wrap("photo", e) from None
     try:
         return align.canonical(rgb)
     except align.NoFace as e:
-        raise BadFace(str(e)) from None
+        raise BadFace.wrap("photo", e) from None
 
 
 def detect_format(path: str | Path) -> str:

@@ -36,11 +36,11 @@ class FolderFaces:
         try:
             data = path.read_bytes()
         except OSError as e:
-            raise BadFace(f"{self.face_id(index)}: unreadable ({e.strerror})") from None
+            raise BadFace(f"{self.face_id(index)}: unreadable ({e.strerror})", reason="unreadable") from None
         try:
             image = to_canonical(data)
         except BadFace as e:
-            raise BadFace(f"{self.face_id(index)}: {e}") from None
+            raise BadFace.wrap(self.face_id(index), e) from None
         return FaceRecord(index, self.face_id(index), self.identity(index), image)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
@@ -48,4 +48,4 @@ class FolderFaces:
             try:
                 yield self.get(i)
             except BadFace as e:
-                yield BadFace(str(e), i)
+                yield BadFace(str(e), i, getattr(e, "reason", None))

@@ -212,7 +212,7 @@ class RecordIOFaces:
                 header, _ = self.read_key(self.keys[index])
                 self._identity_cache[index] = _label_identity(header)
             except RecordError as e:
-                raise BadFace(f"record {self.keys[index]}: {e}") from None
+                raise BadFace.wrap(f"record {self.keys[index]}", e) from None
         return self._identity_cache[index]
 
     def get(self, index: int) -> FaceRecord:
@@ -220,11 +220,11 @@ class RecordIOFaces:
         try:
             header, image = self.read_key(key)
         except RecordError as e:
-            raise BadFace(f"record {key}: {e}") from None
+            raise BadFace.wrap(f"record {key}", e) from None
         try:
             face = to_canonical(image)
         except BadFace as e:
-            raise BadFace(f"record {key}: {e}") from None
+            raise BadFace.wrap(f"record {key}", e) from None
         return FaceRecord(index, f"rec-{key}", _label_identity(header), face)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
@@ -236,7 +236,7 @@ class RecordIOFaces:
                 try:
                     data = read_record(f)
                 except RecordError as e:
-                    yield BadFace(f"record {key}: {e}; the rest of the file cannot be framed", index)
+                    yield BadFace.wrap(f"record {key}", e, index, "; the rest of the file cannot be framed")
                     return
                 if data is None:
                     return
@@ -249,7 +249,7 @@ class RecordIOFaces:
                         return  # identity records follow the images
                     yield FaceRecord(index, f"rec-{key}", _label_identity(header), to_canonical(image))
                 except (RecordError, BadFace) as e:
-                    yield BadFace(f"record {key}: {e}", index)
+                    yield BadFace.wrap(f"record {key}", e, index)
                 index += 1
                 key += 1
 

@@ -23,13 +23,13 @@ def parse_line(line: bytes) -> tuple[str, str, bytes]:
     """(identity, face id, JPEG bytes) of one TSV line; BadFace when malformed."""
     fields = line.rstrip(b"\r\n").split(b"\t")
     if len(fields) != len(COLUMNS):
-        raise BadFace(f"{len(fields)} columns, expected {len(COLUMNS)}")
+        raise BadFace(f"{len(fields)} columns, expected {len(COLUMNS)}", reason="wrong number of columns")
     mid = fields[0].decode("utf-8", "replace")
     face_id = f"{mid}/{fields[1].decode('utf-8', 'replace')}-{fields[4].decode('utf-8', 'replace')}"
     try:
         data = base64.b64decode(fields[6], validate=True)
     except (binascii.Error, ValueError):
-        raise BadFace(f"{face_id}: face data is not valid base64") from None
+        raise BadFace(f"{face_id}: face data is not valid base64", reason="face data is not valid base64") from None
     return mid, face_id, data
 
 
@@ -75,11 +75,11 @@ class TsvFaces:
         try:
             mid, face_id, data = parse_line(self._line(index))
         except BadFace as e:
-            raise BadFace(f"line {index + 1}: {e}") from None
+            raise BadFace.wrap(f"line {index + 1}", e) from None
         try:
             image = to_canonical(data)
         except BadFace as e:
-            raise BadFace(f"{face_id}: {e}") from None
+            raise BadFace.wrap(face_id, e) from None
         return FaceRecord(index, face_id, mid, image)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
@@ -92,5 +92,5 @@ class TsvFaces:
                     mid, face_id, data = parse_line(line)
                     yield FaceRecord(index, face_id, mid, to_canonical(data))
                 except BadFace as e:
-                    yield BadFace(f"line {index + 1}: {e}", index)
+                    yield BadFace.wrap(f"line {index + 1}", e, index)
                 index += 1

@@ -1,0 +1,41 @@
+"""The Ray engine runs the same shard functions as the local pool and writes the same bytes."""
+
+import pytest
+
+from conftest import SAMPLE, shard_bytes
+
+from occgen.compose import ComposeConfig, compose
+from occgen.objects import ExtractConfig, extract
+from occgen.render import RenderConfig, render
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_and_local_engines_write_identical_shards(tmp_path, ray_session):
+    stages = []
+    for engine in ("local", "ray"):
+        root = tmp_path / engine
+        extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                              images=str(SAMPLE / "coco" / "images"), photos_per_shard=3),
+                str(root / "objects"), workers=2, engine=engine)
+        compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(root / "objects"), num=120, seed=4,
+                              samples_per_shard=30), str(root / "scenes"), workers=2, engine=engine)
+        render(RenderConfig(scenes=str(root / "scenes"), seed=4), str(root / "pairs"), workers=2, engine=engine)
+        stages.append({name: shard_bytes(root / name) for name in ("objects", "scenes", "pairs")})
+    local, remote = stages
+    assert len(local["objects"]) == 3 and len(local["scenes"]) == 4 and len(local["pairs"]) == 4
+    assert local == remote
+
+
+def test_unknown_engine_is_refused():
+    from occgen import engine
+
+    with pytest.raises(ValueError, match="unknown engine 'spark'"):
+        list(engine.run(abs, [0, 1], engine="spark"))
