@@ -19,6 +19,7 @@ import os
 import shutil
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -67,21 +68,29 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+@contextmanager
+def _staged(path: Path):
+    """A temporary name beside ``path`` for the block to write and rename; on any failure it is
+    removed, and an OSError becomes a :class:`WriteFailed` naming ``path``."""
     tmp = path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        faults.reached("manifest_written")
-        os.replace(tmp, path)
+        yield tmp
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise WriteFailed(path, e) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    with _staged(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        faults.reached("manifest_written")
+        os.replace(tmp, path)
 
 
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict],
@@ -99,20 +108,13 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
         if data.column(name).null_count:
             raise ValueError(f"table {table!r}: column {name!r} holds nulls")
     path = out_dir / shard_name(index)
-    tmp = path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
-    try:
+    with _staged(path) as tmp:
         pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         faults.reached("shard_written")
         os.replace(tmp, path)
         faults.reached("shard_renamed")
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise WriteFailed(path, e) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return {"index": index, "file": path.name, "rows": len(rows), "bytes": path.stat().st_size,
             "sha256": file_sha256(path)}
 

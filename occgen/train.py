@@ -123,6 +123,32 @@ def _batches(n: int, batch_size: int, gen) -> list:
     return [perm[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
+def _fit(model, opt, step, batches, epochs: int, bar=None, sched=None) -> list[float]:
+    """Train for ``epochs``: ``step(batch)`` returns the batch's loss; return the mean loss per
+    epoch.  The bar shows the running loss."""
+    losses = []
+    for epoch in range(epochs):
+        model.train()
+        total, count = 0.0, 0
+        for b in batches():
+            loss = step(b)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if sched is not None:
+                sched.step()
+            total += float(loss.detach()) * len(b)
+            count += len(b)
+            if bar:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.4f}")
+        losses.append(total / count)
+    if bar:
+        bar.close()
+    model.eval()
+    return losses
+
+
 # --------------------------------------------------------------------------------------- APDC
 
 @dataclass(frozen=True)
@@ -177,24 +203,11 @@ def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_fac
     model.set_normalisation(xt.mean(0), xt.std(0))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bar = progress_factory(cfg.epochs * math.ceil(len(x) / cfg.batch_size), desc) if progress_factory else None
-    losses = []
-    for epoch in range(cfg.epochs):
-        model.train()
-        total, count = 0.0, 0
-        for b in _batches(len(x), cfg.batch_size, gen):
-            loss = torch.nn.functional.cross_entropy(model(xt[b]), yt[b])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(b)
-            count += len(b)
-            if bar:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.3f}")
-        losses.append(total / count)
-    if bar:
-        bar.close()
-    model.eval()
+
+    def step(b):
+        return torch.nn.functional.cross_entropy(model(xt[b]), yt[b])
+
+    losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, bar)
     with torch.no_grad():
         pred = model(torch.from_numpy(val_x)).argmax(1).numpy()
     confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
@@ -332,31 +345,17 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     x_t, x_next = torch.from_numpy(p["x_t"]), torch.from_numpy(p["x_next"])
     ratio = torch.from_numpy(p["ratio"])
     bar = progress_factory(steps, "mr") if progress_factory else None
-    losses = []
-    for epoch in range(cfg.epochs):
-        model.train()
-        total, count = 0.0, 0
-        for b in _batches(len(tr), cfg.batch_size, gen):
-            idx = torch.from_numpy(tr[b.numpy()])
-            a, c = x_t[idx], x_next[idx]
-            if cfg.mirror:  # a mirrored pair needs the same ratio
-                flip = torch.rand(len(idx), generator=gen) < 0.5
-                a = torch.where(flip[:, None, None, None], a.flip(2), a)
-                c = torch.where(flip[:, None, None, None], c.flip(2), c)
-            loss = torch.nn.functional.smooth_l1_loss(model.predict(a, c), ratio[idx], beta=0.05)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * len(idx)
-            count += len(idx)
-            if bar:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.4f}")
-        losses.append(total / count)
-    if bar:
-        bar.close()
-    model.eval()
+
+    def step(b):
+        idx = torch.from_numpy(tr[b.numpy()])
+        a, c = x_t[idx], x_next[idx]
+        if cfg.mirror:  # a mirrored pair needs the same ratio
+            flip = torch.rand(len(idx), generator=gen) < 0.5
+            a = torch.where(flip[:, None, None, None], a.flip(2), a)
+            c = torch.where(flip[:, None, None, None], c.flip(2), c)
+        return torch.nn.functional.smooth_l1_loss(model.predict(a, c), ratio[idx], beta=0.05)
+
+    losses = _fit(model, opt, step, lambda: _batches(len(tr), cfg.batch_size, gen), cfg.epochs, bar, sched)
     v = np.flatnonzero(val)
     pred = _predict_mr(model, p["x_t"][v], p["x_next"][v])
     figures = mr_figures(pred, p["ratio"][v], p["trial"][v], p["needed"][v])
