@@ -136,8 +136,8 @@ def test_write_lfw_pairs_uses_the_real_file_numbers(tmp_path):
     assert all(protocols.Face.read(p.first) and protocols.Face.read(p.second) for p in pairs)
 
 
-@pytest.mark.skipif(pytest.importorskip("torch") is None, reason="needs torch")
 def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
+    pytest.importorskip("torch")
     pytest.importorskip("dlib")
     from occgen.objects import ExtractConfig, extract
     from conftest import SAMPLE
