@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Iterable, Iterator
 
@@ -35,6 +36,11 @@ def _run_index(index: int):
     return _TASK(index)
 
 
+def _ray_running() -> bool:
+    ray = sys.modules.get("ray")
+    return bool(ray is not None and getattr(ray, "is_initialized", lambda: False)())
+
+
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
               ) -> Iterator[tuple]:
     """Yield ``task(i)`` for each index, as they finish, in a pool of ``workers`` processes.
@@ -48,8 +54,11 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
             yield task(i)
         return
     # a task may ask for fresh interpreters (``start_method = "spawn"``): a forked child of a
-    # process that has run PyTorch's thread pool can hang
-    ctx = mp.get_context(getattr(task, "start_method", "fork"))
+    # process that has run PyTorch's thread pool can hang, and so can one of a Ray driver
+    method = getattr(task, "start_method", "fork")
+    if _ray_running():
+        method = "spawn"
+    ctx = mp.get_context(method)
     # the task reaches each worker once, when the pool forks, not with every shard
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(task,)) as pool:

@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import embed as embedding, imageio, store
+from . import embed as embedding, imageio, schema as schemas, store
 from .models import APDC, LABELS, MovementRegressor
 
 CHECKPOINT_VERSION = 1
@@ -70,7 +70,7 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **
     torch = _torch()
     plain = json.loads(json.dumps({"config": config, "metrics": metrics, **extra}))  # loadable with weights_only
     payload = {"kind": kind, "checkpoint_version": CHECKPOINT_VERSION, "class_names": list(LABELS),
-               "state_dict": model.state_dict(), **plain}
+               "schema_version": schemas.load("pairs").version, "state_dict": model.state_dict(), **plain}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(f"{path}.tmp")
     torch.save(payload, tmp)
@@ -93,6 +93,9 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
     if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {ck.get('checkpoint_version')}, "
                               f"this occgen reads {CHECKPOINT_VERSION}")
+    if ck.get("schema_version") != schemas.load("pairs").version:
+        raise CheckpointError(f"{path} was trained on pairs of schema version {ck.get('schema_version')}, "
+                              f"this occgen writes version {schemas.load('pairs').version}")
     if list(ck.get("class_names", [])) != list(LABELS):
         raise CheckpointError(f"{path} has classes {ck.get('class_names')}, expected {list(LABELS)}")
     if recognizer_id is not None and ck.get("recognizer_id") != recognizer_id:

@@ -11,16 +11,9 @@ from occgen.render import RenderConfig, render
 ray = pytest.importorskip("ray")
 
 
-@pytest.fixture(scope="module")
-def ray_session():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield
-    ray.shutdown()
-
-
-def test_ray_and_local_engines_write_identical_shards(tmp_path, ray_session):
+def test_ray_and_local_engines_write_identical_shards(tmp_path):
     stages = []
-    for engine in ("local", "ray"):
+    for engine in ("local", "ray"):  # the engine starts a local Ray cluster and stops it after each stage
         root = tmp_path / engine
         extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
                               images=str(SAMPLE / "coco" / "images"), photos_per_shard=3),

@@ -98,6 +98,11 @@ def test_mismatched_checkpoints_are_refused_with_the_reason(pairs, features, tmp
     torch.save(ck, tmp_path / "future.pt")
     with pytest.raises(CheckpointError, match="checkpoint format 99"):
         load_checkpoint(str(tmp_path / "future.pt"), "apdc")
+    ck["checkpoint_version"] = 1
+    ck["schema_version"] = 0
+    torch.save(ck, tmp_path / "old_schema.pt")
+    with pytest.raises(CheckpointError, match="pairs of schema version 0"):
+        load_checkpoint(str(tmp_path / "old_schema.pt"), "apdc")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
         load_checkpoint(str(tmp_path / "junk.pt"), "apdc")

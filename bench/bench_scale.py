@@ -1,0 +1,94 @@
+"""Worker scaling, peak memory, and shard read throughput into a PyTorch loop.
+
+    python bench/bench_scale.py [--num 4000] [--memory 2000,10000]
+
+In one run, on the shipped sample's faces and train objects:
+
+* compose + render of ``--num`` samples with 1 and with 2 local workers (wall time; the ratio is
+  the scaling);
+* peak RSS of the whole process tree (the largest process, and the sum of the main process and
+  its largest worker) for compose + render runs of each ``--memory`` size, one worker each, run
+  in fresh subprocesses;
+* samples per second decoded by a PyTorch DataLoader over the pairs shards (x_t and x_t+1 as
+  uint8 tensors), with 0 and 2 loader workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SAMPLE = ROOT / "occgen" / "sample"
+
+
+def objects(tmp: Path) -> Path:
+    from occgen.objects import ExtractConfig, extract
+
+    out = tmp / "objects"
+    extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
+                          images=str(SAMPLE / "coco" / "images")), str(out))
+    return out
+
+
+def compose_render(objects_dir: Path, out: Path, num: int, workers: int) -> float:
+    from occgen.compose import ComposeConfig, compose
+    from occgen.render import RenderConfig, render
+
+    t = time.perf_counter()
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects_dir), num=num, samples_per_shard=250),
+            str(out / "scenes"), workers=workers)
+    render(RenderConfig(scenes=str(out / "scenes")), str(out / "pairs"), workers=workers)
+    return time.perf_counter() - t
+
+
+def memory_child(objects_dir: str, out: str, num: int) -> None:
+    compose_render(Path(objects_dir), Path(out), num, 1)
+    print(json.dumps({"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--num", type=int, default=4000)
+    ap.add_argument("--memory", default="2000,10000")
+    ap.add_argument("--child", nargs=3)
+    args = ap.parse_args()
+    if args.child:
+        memory_child(args.child[0], args.child[1], int(args.child[2]))
+        return
+    tmp = Path(tempfile.mkdtemp())
+    objs = objects(tmp)
+    t1 = compose_render(objs, tmp / "w1", args.num, 1)
+    t2 = compose_render(objs, tmp / "w2", args.num, 2)
+    print(f"compose + render of {args.num} samples: 1 worker {t1:.1f}s ({args.num / t1:.0f}/s), "
+          f"2 workers {t2:.1f}s ({args.num / t2:.0f}/s): {t1 / t2:.2f}x")
+    for n in (int(v) for v in args.memory.split(",")):
+        proc = subprocess.run([sys.executable, __file__, "--child", str(objs), str(tmp / f"m{n}"), str(n)],
+                              capture_output=True, text=True, check=True)
+        rss = json.loads(proc.stdout.strip().splitlines()[-1])["max_rss_mb"]
+        print(f"peak RSS, compose + render of {n} samples: {rss:.0f} MB")
+
+    from torch.utils.data import DataLoader
+
+    from occgen.dataset import ShardDataset
+
+    data = ShardDataset(str(tmp / "w1" / "pairs"), columns=["image", "next_image", "ratio"],
+                        where=lambda r: r["ratio"] is not None)
+    for workers in (0, 2):
+        loader = DataLoader(data, batch_size=64, shuffle=False, num_workers=workers)
+        t = time.perf_counter()
+        n = sum(len(batch["ratio"]) for batch in loader)
+        dt = time.perf_counter() - t
+        print(f"DataLoader over pairs, {workers} loader workers: {n / dt:.0f} pairs/s ({n} pairs, two JPEGs each)")
+
+
+if __name__ == "__main__":
+    main()
