@@ -2,8 +2,8 @@
 
 A stage describes its work as ``task(index) -> (manifest_entry, counters)``: a picklable callable
 that computes shard ``index`` from the configuration alone and writes it through
-:func:`occgen.store.write_shard`.  Workers are forked, unless the task names another
-multiprocessing start method in its ``start_method`` attribute.  The engine only decides where those calls run.  Because a shard
+:func:`occgen.store.write_shard`.  Local workers are forked from a fork server (or started as
+the task's ``start_method`` attribute says), and the task is pickled to each once.  The engine only decides where those calls run.  Because a shard
 depends on nothing but the configuration and its index, output bytes do not depend on the engine
 or on the number of workers.
 """
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import sys
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable, Iterable, Iterator
 
@@ -36,9 +35,6 @@ def _run_index(index: int):
     return _TASK(index)
 
 
-def _ray_running() -> bool:
-    ray = sys.modules.get("ray")
-    return bool(ray is not None and getattr(ray, "is_initialized", lambda: False)())
 
 
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
@@ -53,13 +49,15 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
         for i in indices:
             yield task(i)
         return
-    # a task may ask for fresh interpreters (``start_method = "spawn"``): a forked child of a
-    # process that has run PyTorch's thread pool can hang, and so can one of a Ray driver
-    method = getattr(task, "start_method", "fork")
-    if _ray_running():
-        method = "spawn"
+    # Workers come from a fork server, a clean single-threaded process, never from this one: a
+    # child forked from a process with running threads (Arrow's allocator and thread pool after a
+    # Parquet read, PyTorch's pool, a Ray driver) can deadlock before it starts.  A task may ask
+    # for another start method in its ``start_method`` attribute.
+    method = getattr(task, "start_method", "forkserver")
     ctx = mp.get_context(method)
-    # the task reaches each worker once, when the pool forks, not with every shard
+    if method == "forkserver":
+        ctx.set_forkserver_preload(["numpy", "cv2", "pyarrow.parquet", "occgen.store"])
+    # the task reaches each worker once, when it starts, not with every shard
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(task,)) as pool:
         pending = set()
