@@ -17,6 +17,7 @@ from typing import Callable, Iterable, Iterator
 
 
 _TASK = None
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _init_worker(task) -> None:
@@ -54,6 +55,8 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     # Parquet read, PyTorch's pool, a Ray driver) can deadlock before it starts.  A task may ask
     # for another start method in its ``start_method`` attribute.
     method = getattr(task, "start_method", "forkserver")
+    for name in _THREAD_VARIABLES:  # one thread per library in every worker: workers are the parallelism
+        os.environ.setdefault(name, "1")
     ctx = mp.get_context(method)
     if method == "forkserver":
         ctx.set_forkserver_preload(["numpy", "cv2", "pyarrow.parquet", "occgen.store"])
