@@ -103,6 +103,8 @@ def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwri
     try:
         manifest = stage(cfg, out, workers=workers, engine=engine, overwrite=overwrite, command=_command_line(),
                          progress=bar, on_plan=bar.set_total)
+    except ValueError as e:  # input that makes the run meaningless
+        raise click.ClickException(str(e)) from None
     finally:
         seconds = bar.close()
     return manifest, seconds, bar.total
@@ -291,11 +293,8 @@ def render(scenes, out, trials, trial_fraction, seed, brightness, contrast, nois
     cfg = RenderConfig(scenes=str(scenes), trials=trials, trial_fraction=_range(trial_fraction), seed=seed,
                        realism=Realism(brightness=brightness, contrast=contrast, noise=noise, recrop=recrop,
                                        jpeg_quality=jpeg_quality))
-    try:
-        manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers, engine=engine,
-                                                      ray_address=ray_address, overwrite=overwrite)
-    except ValueError as e:
-        raise click.ClickException(str(e)) from None
+    manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers, engine=engine,
+                                                  ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"scenes {c['scenes']}: occluded {c['occluded_scenes']}, none {c['none_scenes']}; "
                f"pairs {c['pairs']}, ratio 1 in {c['ratio_one']}")
@@ -354,11 +353,8 @@ def embed(data, out, recognizer, feature_output, input_size, channels, input_mea
     options = _recognizer_kwargs(recognizer, feature_output, input_size, channels, input_mean, input_std)
     cfg = EmbedConfig(data=str(data), recognizer=recognizer, feature_map=feature_map or feature_output,
                       mirror=mirror, batch_size=batch_size, recognizer_options=options)
-    try:
-        manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers, engine=engine,
-                                               ray_address=ray_address, overwrite=overwrite)
-    except ValueError as e:
-        raise click.ClickException(str(e)) from None
+    manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers, engine=engine,
+                                           ray_address=ray_address, overwrite=overwrite)
     c = manifest["config"]
     click.echo(f"{c['recognizer_id']}: map {c['feature_map']} {tuple(c['map_shape'])}, "
                f"embedding {c['embedding_size']}; {manifest['counters']['scenes']} scenes"

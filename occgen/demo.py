@@ -7,8 +7,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
-import json
-
 from .compose import ComposeConfig, compose
 from .objects import ExtractConfig, extract
 from .preview import write_sheet
@@ -103,7 +101,7 @@ def _train(kind: str, cfg, out: Path, progress_factory, log) -> dict:
 
     path = out / f"{kind}.pt"
     folders = [cfg.data] + ([cfg.features] if kind == "apdc" else [])
-    if training.is_current(str(path), kind, json.loads(json.dumps(cfg.to_dict())), *folders):
+    if training.is_current(str(path), kind, cfg.to_dict(), *folders):
         metrics = training.load_checkpoint(str(path), kind)["metrics"]
         log(f"{kind}: kept {path} from an earlier run")
     else:

@@ -29,7 +29,6 @@ def _init_worker(task) -> None:
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover
         pass
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _run_index(index: int):

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-LABELS = ("none", "left", "right", "up", "down")
+from .camera import LABELS
 
 
 class APDC(nn.Module):

@@ -63,7 +63,7 @@ def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
         ck = load_checkpoint(path, kind)
     except CheckpointError:
         return False
-    return ck["config"] == config and ck.get("inputs") == data_fingerprint(*folders)
+    return ck["config"] == json.loads(json.dumps(config)) and ck.get("inputs") == data_fingerprint(*folders)
 
 
 def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **extra) -> None:

@@ -105,7 +105,7 @@ def _key(tag, i: int, offset) -> tuple:
     return (tag, i, round(float(offset[0]), 6), round(float(offset[1]), 6))
 
 
-def _view(probes: list[Probe], tag):
+def _view(probes: list[Probe]):
     def render(key):
         _, i, dx, dy = key
         return camera.view(probes[i].scene, (dx, dy))[0]
@@ -128,7 +128,7 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     active = np.ones(n, bool)
-    render = _view(probes, tag)
+    render = _view(probes)
     for _ in range(steps):
         idx = np.flatnonzero(active)
         if not len(idx):
@@ -146,7 +146,7 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
 def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float) -> Outcome:
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
-    render = _view(probes, tag)
+    render = _view(probes)
     _, flat = session.features([_key(tag, i, (0.0, 0.0)) for i in range(n)], render)
     d = session.directions(flat)
     go = np.flatnonzero(d != 0)
@@ -169,4 +169,4 @@ def run_oracle(probes: list[Probe]) -> Outcome:
 
 
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
-    return session.features([_key(tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes, tag))[0]
+    return session.features([_key(tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes))[0]

@@ -3,7 +3,6 @@ each active-perception policy), written as report.json, report.md, a plot and a 
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -119,8 +118,12 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
         raise protocols.ProtocolError("no pair has both faces found; check --images")
     same = np.array([p.same for p in pairs])
     blank = np.zeros((112, 112, 3), np.uint8)
-    firsts = [f"first:{p.first.key}" for p in pairs]
-    first_emb = session.features(firsts, lambda k: faces[k[6:]] if faces[k[6:]] is not None else blank)[0]
+
+    def aligned(key: tuple) -> np.ndarray:  # key: (role, face key); a face not found embeds as blank
+        face = faces[key[1]]
+        return face if face is not None else blank
+
+    first_emb = session.features([("first", p.first.key) for p in pairs], aligned)[0]
 
     def probes_at(level_of: Callable[[int, np.random.Generator], float], tag: int) -> list[active.Probe]:
         probes = []
@@ -157,8 +160,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
         final[name] = o
         emb = active.final_embeddings(session, probes, "t2", o)
         table2[name] = {**accuracy(emb), "moves": float(o.moves[valid].mean()), "travel": float(o.travel[valid].mean())}
-    clean_emb = session.features([f"clean:{p.second.key}" for p in pairs],
-                                 lambda k: faces[k[6:]] if faces[k[6:]] is not None else blank)[0]
+    clean_emb = session.features([("clean", p.second.key) for p in pairs], aligned)[0]
     table2["clean"] = {**accuracy(clean_emb), "moves": 0.0, "travel": 0.0}
     base, clean = table2["baseline"]["mean"], table2["clean"]["mean"]
     gap = clean - base
@@ -167,7 +169,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     labels = np.array([q.label for q in probes])
     direction_accuracy = None
     if apdc is not None:
-        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes, "t2"))
+        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
         direction_accuracy = float((session.directions(flat) == labels).mean())
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),

@@ -203,11 +203,6 @@ class RecordIOFaces:
             return list(range(1, a))
         return sorted(self.offsets)
 
-    def __getstate__(self):  # a task pickled to a worker reopens the file there
-        state = dict(self.__dict__)
-        state["_f"] = None
-        return state
-
     def __len__(self) -> int:
         return len(self.keys)
 

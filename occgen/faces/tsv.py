@@ -59,11 +59,6 @@ class TsvFaces:
         state["_f"] = None
         return state
 
-    def __getstate__(self):  # a task pickled to a worker reopens the file there
-        state = dict(self.__dict__)
-        state["_f"] = None
-        return state
-
     def __len__(self) -> int:
         return len(self.offsets)
 
