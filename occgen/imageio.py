@@ -122,6 +122,23 @@ def decode_any(data: bytes) -> np.ndarray:
     return img
 
 
+def png_params(level: int) -> list[int]:
+    """OpenCV's PNG parameters for occgen's compression levels (see :func:`encode_png`)."""
+    if level == 0:
+        return [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    if level == 1:
+        return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    return [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+
+
+def _png_bytes(bgr_or_gray: np.ndarray, level: int) -> bytes:
+    ok, buf = cv2.imencode(".png", bgr_or_gray, png_params(level))
+    if not ok:  # pragma: no cover - OpenCV fails only on invalid arrays
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     """PNG bytes of an RGB, RGBA or gray uint8 array.
 
@@ -133,17 +150,17 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
         img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
     elif img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    if level == 0:
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
-    elif level == 1:
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-                  cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-    else:
-        params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
-    ok, buf = cv2.imencode(".png", img, params)
-    if not ok:  # pragma: no cover - OpenCV fails only on invalid arrays
-        raise ValueError("PNG encoding failed")
-    return buf.tobytes()
+    return _png_bytes(img, level)
+
+
+def encode_cutout_png(rgb: np.ndarray, mask: np.ndarray, level: int = 1) -> bytes:
+    """RGBA PNG bytes of the pixels of ``rgb`` under a 0/1 ``mask``, with the mask as alpha.
+
+    Outside the mask the pixel is (0, 0, 0, 0); under it, the colour with alpha 255.  The same
+    bytes as ``encode_png`` of that RGBA array, built in two OpenCV passes instead of NumPy ones.
+    """
+    bgra = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGRA)
+    return _png_bytes(cv2.bitwise_and(bgra, bgra, mask=mask), level)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:

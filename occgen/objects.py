@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from . import faults, imageio
+from . import faults, imageio, rle
 from .store import write_shard
 
 TABLE = "objects"
@@ -136,31 +136,35 @@ def plan_photos(coco: dict) -> tuple[list[dict], list[dict]]:
 # masks and trimming
 
 def self_intersects(points: np.ndarray) -> bool:
-    """Whether two non-adjacent edges of the closed polygon ``points`` (n, 2) properly cross."""
-    a = points
-    b = np.roll(points, -1, axis=0)
-    n = len(a)
+    """Whether two non-adjacent edges of the closed polygon ``points`` (n, 2) properly cross.
+
+    Edge ``i`` runs from vertex ``i`` to vertex ``i + 1``.  ``turn[i, j]`` is the sign of the turn
+    from edge ``i`` to vertex ``j``; edges ``i`` and ``j`` cross when each one's end points lie
+    strictly on opposite sides of the other, which is one n x n matrix and its transpose.
+    """
+    n = len(points)
     if n < 4:
         return False
-
-    def orient(p, q, r):  # sign of the turn p -> q -> r, for every pair of edges
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
-
-    A, B = a[:, None], b[:, None]
-    C, D = a[None, :], b[None, :]
-    crosses = (orient(A, B, C) * orient(A, B, D) < 0) & (orient(C, D, A) * orient(C, D, B) < 0)
-    i, j = np.triu_indices(n, k=2)
-    keep = ~((i == 0) & (j == n - 1))  # the first and last edges share a vertex
-    return bool(crosses[i[keep], j[keep]].any())
+    ring = np.concatenate([points, points[:1]])  # vertex 0 again at the end
+    a = ring[:-1]
+    d = ring[1:] - a
+    rel_x = ring[None, :, 0] - a[:, None, 0]
+    rel_y = ring[None, :, 1] - a[:, None, 1]
+    turn = np.sign(d[:, None, 0] * rel_y - d[:, None, 1] * rel_x)  # (n, n + 1)
+    splits = turn[:, :-1] * turn[:, 1:] < 0  # edge i separates the ends of edge j
+    crosses = np.triu(splits & splits.T, k=2)
+    crosses[0, n - 1] = False  # the first and last edges share a vertex
+    return bool(crosses.any())
 
 
 def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int, int]:
-    """Decode a COCO segmentation (polygons, uncompressed or compressed RLE) with pycocotools.
+    """Decode a COCO segmentation (polygons, uncompressed or compressed RLE).
 
-    Returns ``(mask, x, y)``: a uint8 0/1 mask of a window of the image that holds every object
-    pixel, and the window's top-left corner in image pixels.  Polygons are rasterised directly in a
-    window around their points (shifted by whole pixels), which is much cheaper than a full-image
-    mask for the small objects of large photos; RLE is decoded at full size and cut to its tight box.
+    Returns ``(mask, x, y)``: a uint8 0/1 mask of the object's tight box and the box's top-left
+    corner in image pixels.  Polygons are rasterised by pycocotools at the full image size, exactly
+    as COCO's own ``annToMask``; the run-length result is then decoded only inside the tight box
+    (:mod:`occgen.rle`), which is much cheaper than a full-image mask for the small objects of
+    large photos.
     """
     if isinstance(segmentation, list):
         if not segmentation:
@@ -180,21 +184,9 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
             if self_intersects(coords.reshape(-1, 2)):
                 raise BadMask("self-intersecting polygon")
             polys.append(coords)
-        pts = np.concatenate(polys)
-        xs, ys = pts[0::2], pts[1::2]
-        x0 = min(max(0, int(np.floor(xs.min())) - 2), width - 1)
-        y0 = min(max(0, int(np.floor(ys.min())) - 2), height - 1)
-        x1 = max(min(width, int(np.ceil(xs.max())) + 3), x0 + 1)
-        y1 = max(min(height, int(np.ceil(ys.max())) + 3), y0 + 1)
-        shifted = []
-        for coords in polys:
-            c = coords.copy()
-            c[0::2] -= x0
-            c[1::2] -= y0
-            shifted.append(c.tolist())
-        rle = mask_utils.merge(mask_utils.frPyObjects(shifted, y1 - y0, x1 - x0))
-        return _decode_rle(rle, (y1 - y0, x1 - x0)), x0, y0
-    if isinstance(segmentation, dict):
+        merged = mask_utils.merge(mask_utils.frPyObjects(polys, height, width))
+        runs = rle.counts_from_string(merged["counts"])
+    elif isinstance(segmentation, dict):
         size = segmentation.get("size")
         counts = segmentation.get("counts")
         if not isinstance(size, list) or len(size) != 2 or counts is None:
@@ -202,37 +194,30 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
         if [int(size[0]), int(size[1])] != [height, width]:
             raise BadMask(f"RLE size {size} differs from the image's [{height}, {width}]")
         if isinstance(counts, list):
-            if sum(int(c) for c in counts) != height * width:
-                raise BadMask(f"uncompressed RLE covers {sum(counts)} pixels, image has {height * width}")
-            rle = mask_utils.frPyObjects(segmentation, height, width)
+            try:
+                runs = np.asarray(counts, dtype=np.int64)
+            except (TypeError, ValueError, OverflowError):
+                raise BadMask("uncompressed RLE with non-integer counts") from None
+            if runs.ndim != 1:
+                raise BadMask("uncompressed RLE counts are not a flat list")
         elif isinstance(counts, (str, bytes)):
-            rle = {"size": [height, width], "counts": counts.encode() if isinstance(counts, str) else counts}
+            try:
+                runs = rle.counts_from_string(counts)
+            except rle.BadRle as e:
+                raise BadMask(str(e)) from None
         else:
             raise BadMask("RLE counts are neither a list nor a string")
-        m = _decode_rle(rle, (height, width))
-        x0, y0, x1, y1 = tight_box(m)
-        return np.ascontiguousarray(m[y0:y1, x0:x1]), x0, y0
-    raise BadMask(f"segmentation is {type(segmentation).__name__}")
-
-
-def _decode_rle(rle, shape: tuple[int, int]) -> np.ndarray:
-    """Decode an RLE to a non-empty uint8 0/1 mask of ``shape``; BadMask otherwise."""
+    else:
+        raise BadMask(f"segmentation is {type(segmentation).__name__}")
     try:
-        m = mask_utils.decode(rle)
-    except Exception as e:  # noqa: BLE001 - pycocotools raises plain Exceptions on bad RLE strings
-        raise BadMask(f"RLE could not be decoded ({e})") from None
-    if m.ndim == 3:
-        m = m[..., 0]
-    if m.shape != shape:
-        raise BadMask(f"decoded mask is {m.shape}, expected {shape}")
-    if not m.any():
-        raise BadMask("mask is empty")
-    return np.ascontiguousarray(m, dtype=np.uint8)
+        return rle.decode_window(runs, height, width)
+    except rle.BadRle as e:
+        raise BadMask(str(e)) from None
 
 
 def count_blobs(mask: np.ndarray) -> int:
     """Number of external contours of a 0/1 mask (8-connected pieces)."""
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(mask.astype(np.uint8, copy=False), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return len(contours)
 
 
@@ -254,35 +239,60 @@ def trim_to_coverage(mask: np.ndarray, min_coverage: float, min_kept: float = 0.
     become a single line.
     """
     x0, y0, x1, y1 = tight_box(mask)
-    integral = cv2.integral(mask.astype(np.uint8), sdepth=cv2.CV_64F)
+    whole = int(np.count_nonzero(mask))
+    if whole >= min_coverage * (x1 - x0) * (y1 - y0):
+        return x0, y0, x1, y1
+    # Sums of the four edge lines, kept up to date as lines are removed: removing a row takes one
+    # pixel off each side column and brings in one new row, and so on.
+    at = cv2.integral(mask.astype(np.uint8, copy=False), sdepth=cv2.CV_32S).item  # at(y, x)
+    px = mask.item
 
     def total(ax0, ay0, ax1, ay1):
-        return integral[ay1, ax1] - integral[ay0, ax1] - integral[ay1, ax0] + integral[ay0, ax0]
+        return at(ay1, ax1) - at(ay0, ax1) - at(ay1, ax0) + at(ay0, ax0)
 
-    whole = total(x0, y0, x1, y1)
+    top, bottom = total(x0, y0, x1, y0 + 1), total(x0, y1 - 1, x1, y1)
+    left, right = total(x0, y0, x0 + 1, y1), total(x1 - 1, y0, x1, y1)
+    floor = min_kept * whole
     inside = whole
     while inside < min_coverage * (x1 - x0) * (y1 - y0):
         w, h = x1 - x0, y1 - y0
-        candidates = []
+        # the line with the smallest fraction; a row's sum is over w pixels, a column's over h,
+        # so fractions are compared exactly as row_sum * h against column_sum * w
         if h > 1:
-            candidates.append((total(x0, y0, x1, y0 + 1) / w, 0))
-            candidates.append((total(x0, y1 - 1, x1, y1) / w, 1))
-        if w > 1:
-            candidates.append((total(x0, y0, x0 + 1, y1) / h, 2))
-            candidates.append((total(x1 - 1, y0, x1, y1) / h, 3))
-        if not candidates:
-            return None
-        _, side = min(candidates)
-        if side == 0:
-            y0 += 1
-        elif side == 1:
-            y1 -= 1
-        elif side == 2:
-            x0 += 1
+            side, row = (0, top) if top <= bottom else (1, bottom)
+            if w > 1:
+                column_side, column = (2, left) if left <= right else (3, right)
+                if column * w < row * h:
+                    side = column_side
+        elif w > 1:
+            side = 2 if left <= right else 3
         else:
+            return None
+        if side == 0:
+            inside -= top
+            left -= px(y0, x0)
+            right -= px(y0, x1 - 1)
+            y0 += 1
+            top = total(x0, y0, x1, y0 + 1)
+        elif side == 1:
+            inside -= bottom
+            left -= px(y1 - 1, x0)
+            right -= px(y1 - 1, x1 - 1)
+            y1 -= 1
+            bottom = total(x0, y1 - 1, x1, y1)
+        elif side == 2:
+            inside -= left
+            top -= px(y0, x0)
+            bottom -= px(y1 - 1, x0)
+            x0 += 1
+            left = total(x0, y0, x0 + 1, y1)
+        else:
+            inside -= right
+            top -= px(y0, x1 - 1)
+            bottom -= px(y1 - 1, x1 - 1)
             x1 -= 1
-        inside = total(x0, y0, x1, y1)
-        if inside < min_kept * whole or (x1 - x0) < 2 or (y1 - y0) < 2:
+            right = total(x1 - 1, y0, x1, y1)
+        if inside < floor or (x1 - x0) < 2 or (y1 - y0) < 2:
             return None
     return x0, y0, x1, y1
 
@@ -354,8 +364,8 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
             _drop(counters, "coverage_not_reached", f"cannot reach {cfg.min_coverage:g} coverage")
             continue
         x0, y0, x1, y1 = crop
-        sub = mask[y0:y1, x0:x1]
-        if count_blobs(sub) > 1:
+        trimmed = crop != (0, 0, mask.shape[1], mask.shape[0])  # the mask is the tight box
+        if trimmed and count_blobs(mask[y0:y1, x0:x1]) > 1:
             _drop(counters, "coverage_not_reached", "trimming splits the object")
             continue
         candidates.append((ann, mask, crop, mx, my))
@@ -385,12 +395,10 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
 
     rows = []
     for ann, mask, (x0, y0, x1, y1), mx, my in candidates:
-        alpha = mask[y0:y1, x0:x1] * np.uint8(255)
-        rgba = np.empty((y1 - y0, x1 - x0, 4), np.uint8)
-        np.multiply(rgb[my + y0:my + y1, mx + x0:mx + x1], mask[y0:y1, x0:x1, None], out=rgba[..., :3])
-        rgba[..., 3] = alpha
-        object_pixels = int(np.count_nonzero(alpha))
-        whole = int(mask.sum())
+        sub = mask[y0:y1, x0:x1]
+        png = imageio.encode_cutout_png(rgb[my + y0:my + y1, mx + x0:mx + x1], sub, cfg.png_level)
+        object_pixels = int(np.count_nonzero(sub))
+        whole = int(np.count_nonzero(mask))
         cat = categories.get(int(ann["category_id"]), str(ann["category_id"]))
         rows.append({
             "object_id": f"{cfg.split}-{int(ann['id'])}",
@@ -407,8 +415,7 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
             "object_pixels": object_pixels,
             "kept_fraction": object_pixels / whole,
             "coverage": object_pixels / ((x1 - x0) * (y1 - y0)),
-            "image": imageio.image_cell(imageio.encode_png(rgba, cfg.png_level),
-                                        f"{cfg.split}-{int(ann['id'])}.png"),
+            "image": imageio.image_cell(png, f"{cfg.split}-{int(ann['id'])}.png"),
         })
         counters["kept"] += 1
         counters["kept_per_category"][cat] = counters["kept_per_category"].get(cat, 0) + 1
@@ -448,7 +455,7 @@ class ExtractTask:
             for _ in self.orphans:
                 counters["instances"] += 1
                 _drop(counters, "bad_image", "image_id not among the file's images")
-        entry = write_shard(self.out_dir, index, TABLE, rows)
+        entry = write_shard(self.out_dir, index, TABLE, rows, compress_images=self.cfg.png_level == 0)
         return entry, counters
 
 

@@ -13,7 +13,9 @@ was never interrupted.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -93,15 +95,38 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         os.replace(tmp, path)
 
 
+@functools.lru_cache(maxsize=None)
+def column_compression(table: str, codec: str = "zstd", compress_images: bool = False) -> dict[str, str]:
+    """Parquet compression per leaf column of ``table``.
+
+    Image bytes are PNG or JPEG, which zstd cannot shrink further (it only costs time), so they
+    are stored as they are unless ``compress_images`` (for uncompressed PNG) asks otherwise.
+    """
+    tschema = schemas.load(table)
+    empty = io.BytesIO()
+    pq.write_table(tschema.arrow_schema().empty_table(), empty)
+    empty.seek(0)
+    leaves = pq.ParquetFile(empty).schema
+    images = {c["name"] for c in tschema.columns if c["type"] == "image"}
+    out = {}
+    for i in range(len(leaves)):
+        path = leaves.column(i).path
+        top, _, leaf = path.partition(".")
+        out[path] = "none" if top in images and leaf == "bytes" and not compress_images else codec
+    return out
+
+
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict],
-                compression: str = "zstd") -> dict:
+                compress_images: bool = False) -> dict:
     """Write ``rows`` as shard ``index`` of ``table`` in ``out_dir``; return its manifest entry.
 
-    The shard is written to a temporary file and renamed when complete.
+    The shard is written to a temporary file and renamed when complete.  Columns are compressed
+    with zstd, except already-encoded image bytes (see :func:`column_compression`).
     """
     out_dir = Path(out_dir)
     tschema = schemas.load(table)
     arrow_schema = tschema.arrow_schema()
+    compression = column_compression(table, "zstd", compress_images)
     columns = {name: [r[name] for r in rows] for name in arrow_schema.names}
     data = pa.table(columns, schema=arrow_schema)
     for name in tschema.required():
