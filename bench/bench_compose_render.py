@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
+from occgen.engine import single_threaded_blas  # noqa: E402
 from occgen import imageio, store, template  # noqa: E402
 from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
 from occgen.objects import ExtractConfig, extract  # noqa: E402
@@ -117,8 +118,8 @@ def main():
         imageio.encode_jpeg(face)
         x_t = imageio.decode_rgb(r["image"]["bytes"])
         imageio.encode_jpeg(x_t)
-        imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]))
-        imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]))
+        imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]), level=0)  # as compose stores them
+        imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]), level=0)
         # render: decode the stored face and occluder, encode K trial views and the target
         imageio.decode_rgb(r["face"]["bytes"])
         imageio.decode_any(r["occluder"]["bytes"])
@@ -157,4 +158,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with single_threaded_blas():  # as the stages run: see occgen.engine
+        main()

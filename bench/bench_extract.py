@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
+from occgen.engine import single_threaded_blas  # noqa: E402
 from occgen import imageio, objects  # noqa: E402
 
 COCO = ROOT.parent / "shared" / "data" / "coco-tiny"
@@ -150,4 +151,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with single_threaded_blas():  # as the stages run: see occgen.engine
+        main()

@@ -14,6 +14,7 @@ occluder left, so an occluder that comes from the image's left is cleared by mov
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -41,6 +42,15 @@ class Scene:
     y: float
     gain: float
 
+    @functools.cached_property
+    def layer(self) -> np.ndarray:
+        """The occluder as premultiplied float32 RGBA with a one-pixel border of zeros, computed
+        once per scene however many views are rendered from it."""
+        occ = self.occluder.astype(np.float32)
+        keep = occ[..., 3] / 255.0
+        premultiplied = cv2.multiply(occ, cv2.merge([keep, keep, keep, np.ones_like(keep)]))
+        return cv2.copyMakeBorder(premultiplied, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+
 
 def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: float = 0.8) -> np.ndarray:
     """Resize an object to ``width`` x ``height`` and soften its edges; return straight RGBA uint8.
@@ -50,56 +60,62 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
     of the blurred and the original alpha: edges fade inwards, never outwards.
     """
     src_h, src_w = object_rgba.shape[:2]
-    # premultiply in uint8 at the source size (exact for extract's binary alpha)
-    alpha8 = object_rgba[..., 3]
-    pm8 = np.dstack([cv2.multiply(object_rgba[..., :3], cv2.merge([alpha8] * 3), scale=1 / 255), alpha8])
-    interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
-    pm = cv2.resize(pm8, (int(width), int(height)), interpolation=interp).astype(np.float32)
-    alpha = np.clip(pm[..., 3], 0, 255)
-    if soften > 0:
-        blurred = cv2.GaussianBlur(alpha, (0, 0), soften)
-        alpha_soft = np.minimum(alpha, blurred)
+    # premultiply in uint8 at the source size (exact for extract's binary alpha, where it only
+    # clears the colour outside the mask)
+    alpha8 = np.ascontiguousarray(object_rgba[..., 3])
+    if cv2.countNonZero(cv2.inRange(alpha8, 1, 254)) == 0:
+        pm8 = cv2.bitwise_and(object_rgba, object_rgba, mask=alpha8)
     else:
-        alpha_soft = alpha
-    colour = pm[..., :3] / np.maximum(alpha, 1e-3)[..., None] * 255.0
-    colour[alpha <= 1e-3] = 0
-    out = np.empty((int(height), int(width), 4), np.uint8)
-    out[..., :3] = np.clip(np.rint(colour), 0, 255)
-    out[..., 3] = np.clip(np.rint(alpha_soft), 0, 255)
-    return out
+        opaque = np.full_like(alpha8, 255)
+        pm8 = cv2.multiply(object_rgba, cv2.merge([alpha8, alpha8, alpha8, opaque]), scale=1 / 255)
+    interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
+    resized = cv2.resize(pm8, (int(width), int(height)), interpolation=interp)
+    colour, alpha = cv2.cvtColor(resized, cv2.COLOR_RGBA2RGB), cv2.extractChannel(resized, 3)
+    # back to straight colour: round(colour * 255 / alpha), and 0 where alpha is 0
+    straight = cv2.divide(colour, cv2.merge([alpha, alpha, alpha]), scale=255)
+    if soften > 0:
+        alpha = cv2.min(alpha, cv2.GaussianBlur(alpha, (0, 0), soften))
+    return cv2.merge([*cv2.split(straight), alpha])
 
 
-def _place(layer: np.ndarray, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
-    """``layer`` (h, w, C) float32 translated to (x, y) on a zero canvas of ``shape``, bilinearly."""
+def _window(padded: np.ndarray, x: float, y: float, shape: tuple[int, int]
+            ) -> tuple[np.ndarray, int, int, int, int] | None:
+    """The part of a layer at sub-pixel position (x, y) that falls on a canvas of ``shape``.
+
+    ``padded`` is the layer with a one-pixel border of zeros.  Bilinear resampling of the whole
+    layer gives an (h + 1, w + 1) array whose corner sits at whole pixel (floor(x), floor(y)); only
+    its part inside the canvas is computed, with the same arithmetic.  Returns
+    ``(window, x0, y0, x1, y1)`` with the window's place on the canvas, or None when nothing of the
+    layer falls on it.
+    """
     H, W = shape
-    p, ix, iy = _shifted(layer, x, y)
-    canvas = np.zeros((H, W, layer.shape[2]), np.float32)
+    ix, iy = math.floor(x), math.floor(y)
+    fx, fy = x - ix, y - iy
+    rows, cols = padded.shape[0] - 1, padded.shape[1] - 1  # the resampled layer's size
     y0, x0 = max(0, iy), max(0, ix)
-    y1, x1 = min(H, iy + p.shape[0]), min(W, ix + p.shape[1])
-    if y1 > y0 and x1 > x0:
-        canvas[y0:y1, x0:x1] = p[y0 - iy:y1 - iy, x0 - ix:x1 - ix]
-    return canvas
+    y1, x1 = min(H, iy + rows), min(W, ix + cols)
+    if y1 <= y0 or x1 <= x0:
+        return None
+    r0, c0 = y0 - iy, x0 - ix
+    r1, c1 = y1 - iy, x1 - ix
+    p = padded[r0:r1 + 1, c0:c1 + 1]
+    p = (1 - fx) * p[:, 1:] + fx * p[:, :-1] if fx else p[:, 1:]
+    p = (1 - fy) * p[1:] + fy * p[:-1] if fy else p[1:]
+    return p, x0, y0, x1, y1
 
 
 def occluder_alpha(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """The occluder's alpha (float32, 0..255) in face-crop coordinates after a camera ``offset``."""
     H, W = scene.face.shape[:2]
+    alpha = np.zeros((H, W), np.float32)
     if scene.occluder is None:
-        return np.zeros((H, W), np.float32)
+        return alpha
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
-    return _place(scene.occluder[..., 3:4].astype(np.float32), px, py, (H, W))[..., 0]
-
-
-def _shifted(layer: np.ndarray, x: float, y: float) -> tuple[np.ndarray, int, int]:
-    """``layer`` resampled for a sub-pixel position: (array, whole-pixel x, whole-pixel y) of its corner."""
-    ix, iy = math.floor(x), math.floor(y)
-    fx, fy = x - ix, y - iy
-    h, w, c = layer.shape
-    p = np.zeros((h + 2, w + 2, c), np.float32)
-    p[1:-1, 1:-1] = layer
-    p = (1 - fx) * p[:, 1:] + fx * p[:, :-1] if fx else p[:, 1:]
-    p = (1 - fy) * p[1:] + fy * p[:-1] if fy else p[1:]
-    return p, ix, iy
+    placed = _window(scene.layer[..., 3:], px, py, (H, W))
+    if placed is not None:
+        win, x0, y0, x1, y1 = placed
+        alpha[y0:y1, x0:x1] = win[..., 0]
+    return alpha
 
 
 def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -110,21 +126,25 @@ def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.nda
     mask = np.zeros((H, W), np.uint8)
     if scene.occluder is None:
         return image, mask
-    occ = scene.occluder.astype(np.float32)
-    a = occ[..., 3:4]
-    layer = np.concatenate([occ[..., :3] * (a / 255.0), a], axis=2)
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
-    p, ix, iy = _shifted(layer, px, py)
-    y0, x0 = max(0, iy), max(0, ix)
-    y1, x1 = min(H, iy + p.shape[0]), min(W, ix + p.shape[1])
-    if y1 <= y0 or x1 <= x0:
+    placed = _window(scene.layer, px, py, (H, W))
+    if placed is None:
         return image, mask
-    win = p[y0 - iy:y1 - iy, x0 - ix:x1 - ix]
-    alpha = win[..., 3:4] / 255.0
-    blended = face[y0:y1, x0:x1].astype(np.float32) * (1.0 - alpha) + win[..., :3]
-    np.clip(blended + 0.5, 0, 255.5, out=blended)
-    image[y0:y1, x0:x1] = blended.astype(np.uint8)
-    mask[y0:y1, x0:x1] = np.clip(win[..., 3] + 0.5, 0, 255.5).astype(np.uint8)
+    win, x0, y0, x1, y1 = placed
+    # image = face * (1 - alpha) + premultiplied colour, on contiguous arrays (NumPy is slow on
+    # the short last axis of strided RGBA)
+    win = np.ascontiguousarray(win)
+    alpha = cv2.extractChannel(win, 3)
+    keep = 1.0 - alpha / 255.0
+    blended = face[y0:y1, x0:x1].astype(np.float32)
+    blended *= cv2.merge([keep, keep, keep])
+    blended += cv2.cvtColor(win, cv2.COLOR_RGBA2RGB)
+    blended += 0.5
+    np.clip(blended, 0, 255.5, out=blended)
+    image[y0:y1, x0:x1] = blended
+    alpha += 0.5
+    np.clip(alpha, 0, 255.5, out=alpha)
+    mask[y0:y1, x0:x1] = alpha
     return image, mask
 
 

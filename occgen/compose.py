@@ -29,6 +29,9 @@ from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
 
 TABLE = "scenes"
+#: image columns written as uncompressed PNG and compressed by the shard's zstd instead: PNG's
+#: own deflate is several times slower to encode and to decode
+RAW_IMAGES = ("mask", "occluder")
 COMPOSE_STAGE = 1
 SIDES = ("left", "right", "top", "bottom")
 
@@ -351,8 +354,8 @@ class ComposeTask:
         row.update(
             face=imageio.image_cell(face_jpeg, f"{sample_id}_face.jpg"),
             image=imageio.image_cell(imageio.encode_jpeg(image, cfg.jpeg_quality), f"{sample_id}.jpg"),
-            mask=imageio.image_cell(imageio.encode_png(mask), f"{sample_id}_mask.png"),
-            occluder=imageio.image_cell(imageio.encode_png(occluder), f"{sample_id}_occluder.png")
+            mask=imageio.image_cell(imageio.encode_png(mask, level=0), f"{sample_id}_mask.png"),
+            occluder=imageio.image_cell(imageio.encode_png(occluder, level=0), f"{sample_id}_occluder.png")
             if occluder is not None else None,
             occlusion=occlusion,
         )
@@ -369,7 +372,7 @@ class ComposeTask:
         n = self.cfg.samples_per_shard
         counters = _counters()
         rows = [self.draw(i, counters) for i in range(index * n, min(self.cfg.num, (index + 1) * n))]
-        return store.write_shard(self.out_dir, index, TABLE, rows), counters
+        return store.write_shard(self.out_dir, index, TABLE, rows, raw_images=RAW_IMAGES), counters
 
 
 def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:

@@ -13,16 +13,33 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator
+
+from threadpoolctl import threadpool_limits
 
 
 _TASK = None
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+@contextmanager
+def single_threaded_blas():
+    """Run the block with NumPy's BLAS on one thread.
+
+    The shard functions' matrix products are small (a 112-pixel face crop).  BLAS threads only
+    slow them down, and their busy-waiting takes cores from the rest of the work: compose +
+    render ran at half speed with two OpenBLAS threads on two cores.  ``occgen`` sets
+    ``OPENBLAS_NUM_THREADS=1`` when imported before NumPy; this covers the other order.
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def _init_worker(task) -> None:
     global _TASK
     _TASK = task
+    threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
     try:
         import cv2
 
@@ -47,7 +64,9 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     indices = list(indices)
     if workers <= 1 or len(indices) <= 1:
         for i in indices:
-            yield task(i)
+            with single_threaded_blas():
+                result = task(i)
+            yield result
         return
     # Workers come from a fork server, a clean single-threaded process, never from this one: a
     # child forked from a process with running threads (Arrow's allocator and thread pool after a

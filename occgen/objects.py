@@ -455,7 +455,8 @@ class ExtractTask:
             for _ in self.orphans:
                 counters["instances"] += 1
                 _drop(counters, "bad_image", "image_id not among the file's images")
-        entry = write_shard(self.out_dir, index, TABLE, rows, compress_images=self.cfg.png_level == 0)
+        entry = write_shard(self.out_dir, index, TABLE, rows,
+                            raw_images=("image",) if self.cfg.png_level == 0 else ())
         return entry, counters
 
 

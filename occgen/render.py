@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store
+from .compose import RAW_IMAGES
 from .camera import DIRECTIONS, Scene
 
 TABLE = "pairs"
@@ -151,7 +152,7 @@ class RenderTask:
         for batch in pf.iter_batches(batch_size=256):
             for row in batch.to_pylist():
                 rows.extend(self.pairs_of(row, counters))
-        return store.write_shard(self.out_dir, index, TABLE, rows), counters
+        return store.write_shard(self.out_dir, index, TABLE, rows, raw_images=RAW_IMAGES), counters
 
 
 def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:

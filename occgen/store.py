@@ -24,7 +24,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -96,37 +96,38 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 @functools.lru_cache(maxsize=None)
-def column_compression(table: str, codec: str = "zstd", compress_images: bool = False) -> dict[str, str]:
+def column_compression(table: str, raw_images: frozenset[str] = frozenset(), codec: str = "zstd") -> dict[str, str]:
     """Parquet compression per leaf column of ``table``.
 
-    Image bytes are PNG or JPEG, which zstd cannot shrink further (it only costs time), so they
-    are stored as they are unless ``compress_images`` (for uncompressed PNG) asks otherwise.
+    Encoded image bytes (JPEG, compressed PNG) are stored as they are: zstd cannot shrink them
+    further and only costs time.  The image columns named in ``raw_images`` hold uncompressed
+    PNG, and zstd compresses those (several times faster than PNG's own deflate, to and from).
     """
     tschema = schemas.load(table)
     empty = io.BytesIO()
     pq.write_table(tschema.arrow_schema().empty_table(), empty)
     empty.seek(0)
     leaves = pq.ParquetFile(empty).schema
-    images = {c["name"] for c in tschema.columns if c["type"] == "image"}
+    stored = {c["name"] for c in tschema.columns if c["type"] == "image"} - set(raw_images)
     out = {}
     for i in range(len(leaves)):
         path = leaves.column(i).path
         top, _, leaf = path.partition(".")
-        out[path] = "none" if top in images and leaf == "bytes" and not compress_images else codec
+        out[path] = "none" if top in stored and leaf == "bytes" else codec
     return out
 
 
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict],
-                compress_images: bool = False) -> dict:
+                raw_images: Iterable[str] = ()) -> dict:
     """Write ``rows`` as shard ``index`` of ``table`` in ``out_dir``; return its manifest entry.
 
     The shard is written to a temporary file and renamed when complete.  Columns are compressed
-    with zstd, except already-encoded image bytes (see :func:`column_compression`).
+    with zstd, except encoded image bytes (see :func:`column_compression`).
     """
     out_dir = Path(out_dir)
     tschema = schemas.load(table)
     arrow_schema = tschema.arrow_schema()
-    compression = column_compression(table, "zstd", compress_images)
+    compression = column_compression(table, frozenset(raw_images))
     columns = {name: [r[name] for r in rows] for name in arrow_schema.names}
     data = pa.table(columns, schema=arrow_schema)
     for name in tschema.required():
