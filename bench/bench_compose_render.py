@@ -9,7 +9,8 @@ All three run here, in one process on one core, over the same faces and objects:
   occluder as PNG;
 * occgen: the compose and render shard functions (placement, rendering, needed distance, Parquet);
 * plain: a straightforward per-sample PIL implementation of the same job, which places the object
-  by trying every pixel offset and finds the needed move by stepping a pixel at a time.
+  by trying every pixel offset and finds the needed move by stepping a pixel at a time, encodes
+  the same images (PNG at zlib level 1) and writes the same rows to one Parquet file.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +42,15 @@ from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
 SAMPLE = ROOT / "occgen" / "sample"
 
 
+def _encoded(image, fmt):
+    buf = io.BytesIO()
+    image.save(buf, fmt, quality=95) if fmt == "JPEG" else image.save(buf, fmt, compress_level=1)
+    return buf.getvalue()
+
+
 def plain_sample(face_path, obj_png, rng, region, trials=3):
-    """One sample the straightforward way, with PIL."""
+    """One sample the straightforward way, with PIL: the same outputs as compose + render (face,
+    x_t, mask and occluder, the trial views and the target view), as one row per trial."""
     face = Image.open(face_path).convert("RGB")
     obj = Image.open(io.BytesIO(obj_png)).convert("RGBA")
     target = rng.uniform(0.2, 0.6)
@@ -59,13 +69,19 @@ def plain_sample(face_path, obj_png, rng, region, trials=3):
         occ = (canvas & region).sum() / region.sum()
         if abs(occ - target) < best:
             best, best_x = abs(occ - target), x
+
     def view(x):
         img = face.copy()
         img.paste(obj, (int(round(x)), y), obj)
         return img
-    x_t = view(best_x)
-    for fmt, im in (("JPEG", face), ("JPEG", x_t), ("PNG", obj)):
-        im.save(io.BytesIO(), fmt, quality=95)
+
+    def mask_at(x):
+        canvas = Image.new("L", (112, 112), 0)
+        canvas.paste(obj.getchannel("A"), (int(round(x)), y))
+        return canvas
+
+    scene = {"face": _encoded(face, "JPEG"), "image": _encoded(view(best_x), "JPEG"),
+             "mask": _encoded(mask_at(best_x), "PNG"), "occluder": _encoded(obj, "PNG")}
     shift = 0
     while True:  # step a pixel at a time until the face region is clear
         canvas = np.zeros((112, 112), bool)
@@ -77,9 +93,13 @@ def plain_sample(face_path, obj_png, rng, region, trials=3):
         if not (canvas & region).any():
             break
         shift += 1
+    target_view = _encoded(view(best_x - shift), "JPEG")
+    rows = []
     for k in range(trials):
-        view(best_x - shift * rng.uniform(0.1, 1.25)).save(io.BytesIO(), "JPEG", quality=95)
-    view(best_x - shift).save(io.BytesIO(), "JPEG", quality=95)
+        trial = shift * rng.uniform(0.1, 1.25)
+        rows.append(dict(scene, next_image=_encoded(view(best_x - trial), "JPEG"), target_image=target_view,
+                         trial_distance=trial, needed_distance=float(shift), ratio=min(1.0, trial / max(shift, 1))))
+    return rows
 
 
 def main():
@@ -94,6 +114,7 @@ def main():
                         samples_per_shard=args.num, none_fraction=0.0)
     task = prepare_compose(cfg, str(tmp / "scenes"))
     out = store.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
+    task.objects.open_pack(tmp)
 
     # occgen: compose + render, whole shards
     t0 = time.perf_counter()
@@ -113,7 +134,7 @@ def main():
     t0 = time.perf_counter()
     for r in rows:
         face = imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
-        obj_png = task.objects.png[task.objects.ids.index(r["object_id"])]
+        obj_png = task.objects.png(task.objects.ids.index(r["object_id"]))
         imageio.decode_any(obj_png)
         imageio.encode_jpeg(face)
         x_t = imageio.decode_rgb(r["image"]["bytes"])
@@ -139,8 +160,11 @@ def main():
     region = template.face_region().astype(bool)
     n_plain = min(args.num, 100)
     t0 = time.perf_counter()
+    plain_rows = []
     for i in range(n_plain):
-        plain_sample(face_files[i % len(face_files)], task.objects.png[i % len(task.objects)], rng, region, args.trials)
+        plain_rows += plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)), rng,
+                                   region, args.trials)
+    pq.write_table(pa.Table.from_pylist(plain_rows), tmp / "plain.parquet")
     t_plain = (time.perf_counter() - t0) * args.num / n_plain
 
     n = args.num

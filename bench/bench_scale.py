@@ -1,6 +1,6 @@
 """Worker scaling, peak memory, and shard read throughput into a PyTorch loop.
 
-    python bench/bench_scale.py [--num 4000] [--memory 2000,10000]
+    python bench/bench_scale.py [--num 4000] [--memory 2000,10000] [--objects N]
 
 In one run, on the shipped sample's faces and train objects:
 
@@ -39,6 +39,21 @@ def objects(tmp: Path) -> Path:
     return out
 
 
+def many_objects(src: Path, out: Path, count: int) -> Path:
+    """An objects folder of ``count`` train objects: the sample's objects repeated under new ids,
+    to measure compose's memory with a COCO-sized object bank."""
+    from occgen import store
+
+    rows = [r for r in store.read_table(src).to_pylist() if r["split"] == "train"]
+    per_shard = 2000
+    shards = (count + per_shard - 1) // per_shard
+    output = store.open_output(out, "objects", {"replicated_from": str(src), "count": count}, shards)
+    for i in range(shards):
+        part = [dict(rows[j % len(rows)], object_id=f"train-copy-{j}") for j in range(i * per_shard, min(count, (i + 1) * per_shard))]
+        output.record(store.write_shard(out, i, "objects", part), {"kept": len(part)})
+    return out
+
+
 def compose_render(objects_dir: Path, out: Path, num: int, workers: int) -> float:
     from occgen.compose import ComposeConfig, compose
     from occgen.render import RenderConfig, render
@@ -59,6 +74,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--num", type=int, default=4000)
     ap.add_argument("--memory", default="2000,10000")
+    ap.add_argument("--objects", type=int, default=0,
+                    help="measure memory with a bank of this many objects (the sample's, repeated)")
     ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
@@ -66,15 +83,22 @@ def main() -> None:
         return
     tmp = Path(tempfile.mkdtemp())
     objs = objects(tmp)
-    t1 = compose_render(objs, tmp / "w1", args.num, 1)
-    t2 = compose_render(objs, tmp / "w2", args.num, 2)
-    print(f"compose + render of {args.num} samples: 1 worker {t1:.1f}s ({args.num / t1:.0f}/s), "
-          f"2 workers {t2:.1f}s ({args.num / t2:.0f}/s): {t1 / t2:.2f}x")
-    for n in (int(v) for v in args.memory.split(",")):
+    if args.num:
+        t1 = compose_render(objs, tmp / "w1", args.num, 1)
+        t2 = compose_render(objs, tmp / "w2", args.num, 2)
+        print(f"compose + render of {args.num} samples: 1 worker {t1:.1f}s ({args.num / t1:.0f}/s), "
+              f"2 workers {t2:.1f}s ({args.num / t2:.0f}/s): {t1 / t2:.2f}x")
+    if args.objects:
+        objs = many_objects(objs, tmp / "many_objects", args.objects)
+        size = sum(p.stat().st_size for p in objs.glob("part-*.parquet")) / 1e6
+        print(f"object bank: {args.objects} objects, {size:.0f} MB of shards")
+    for n in (int(v) for v in args.memory.split(",") if v):
         proc = subprocess.run([sys.executable, __file__, "--child", str(objs), str(tmp / f"m{n}"), str(n)],
                               capture_output=True, text=True, check=True)
         rss = json.loads(proc.stdout.strip().splitlines()[-1])["max_rss_mb"]
         print(f"peak RSS, compose + render of {n} samples: {rss:.0f} MB")
+    if not args.num:
+        return
 
     from torch.utils.data import DataLoader
 

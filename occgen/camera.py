@@ -89,6 +89,7 @@ def _window(padded: np.ndarray, x: float, y: float, shape: tuple[int, int]
     layer falls on it.
     """
     H, W = shape
+    x, y = float(x), float(y)  # a NumPy float64 offset would turn the float32 layer into float64
     ix, iy = math.floor(x), math.floor(y)
     fx, fy = x - ix, y - iy
     rows, cols = padded.shape[0] - 1, padded.shape[1] - 1  # the resampled layer's size

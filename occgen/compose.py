@@ -19,14 +19,18 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store, template
 from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
+from .objectpack import ObjectPack, PackError, write_pack
 
 TABLE = "scenes"
 #: image columns written as uncompressed PNG and compressed by the shard's zstd instead: PNG's
@@ -73,29 +77,71 @@ class ComposeConfig:
 
 @dataclass
 class ObjectBank:
+    """The objects of one split of an extract output, drawn by index.
+
+    The bank itself holds ids and categories only.  The objects' PNG bytes come from an object
+    pack (:mod:`occgen.objectpack`), written once per run by :meth:`open_pack` and mapped into
+    memory by every worker: memory does not grow with the number of objects.
+    """
+
     ids: list[str]
     categories: list[str]
-    png: list[bytes]
+    folder: str
+    split: str
+    fingerprint: bytes
+    pack: ObjectPack | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
 
+    def png(self, j: int) -> bytes:
+        if self.pack is None:
+            raise RuntimeError("the object bank has no pack yet: call open_pack(folder) first")
+        return self.pack[j]
+
+    def pack_path(self, directory: str | os.PathLike) -> Path:
+        return Path(directory) / f"objects-{self.split}.pack"
+
+    def open_pack(self, directory: str | os.PathLike) -> Path:
+        """Open this bank's pack in ``directory``, writing it first unless a whole one for the
+        same objects is there already (a resumed run)."""
+        path = self.pack_path(directory)
+        try:
+            pack = ObjectPack(path)
+            if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
+                self.pack = pack
+                return path
+        except PackError:
+            pass
+        write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
+        self.pack = ObjectPack(path)
+        return path
+
+    def _stream_png(self):
+        for shard in store.shard_paths(self.folder):
+            for batch in pq.ParquetFile(shard).iter_batches(batch_size=256, columns=["split", "image"]):
+                for split, image in zip(batch.column("split").to_pylist(), batch.column("image").to_pylist()):
+                    if split == self.split:
+                        yield image["bytes"]
+
 
 def load_objects(folder: str, split: str) -> ObjectBank:
-    """The objects of ``split`` from an extract output folder, in shard order."""
+    """The objects of ``split`` from an extract output folder, in shard order (without their
+    pixels: see :meth:`ObjectBank.open_pack`)."""
     manifest = store.read_manifest(folder)
     if manifest.get("table") != "objects":
         raise ComposeError(f"{folder} holds table {manifest.get('table')!r}, not objects")
-    table = store.read_table(folder, columns=["object_id", "split", "category", "image"])
-    ids, cats, pngs = [], [], []
-    for oid, sp, cat, img in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category", "image"])):
+    table = store.read_table(folder, columns=["object_id", "split", "category"])
+    ids, cats = [], []
+    for oid, sp, cat in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category"])):
         if sp == split:
             ids.append(oid)
             cats.append(cat)
-            pngs.append(img["bytes"])
     if not ids:
         raise ComposeError(f"{folder} holds no objects of split {split!r}")
-    return ObjectBank(ids, cats, pngs)
+    shards = "".join(e["sha256"] for e in sorted(manifest["shards"], key=lambda e: e["index"]))
+    digest = hashlib.sha256(f"{shards}/{split}".encode()).digest()
+    return ObjectBank(ids, cats, str(folder), split, digest)
 
 
 def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
@@ -292,7 +338,7 @@ class ComposeTask:
         return result
 
     def _object(self, j: int) -> np.ndarray:
-        return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png[j]))
+        return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png(j)))
 
     def draw(self, sample_id: int, counters: dict) -> dict:
         """Draw and render sample ``sample_id``; return its row."""
@@ -412,6 +458,9 @@ def compose(cfg: ComposeConfig, out_dir: str, *, workers: int = 1, engine: str =
     task = prepare(cfg, out_dir, faces)
     if on_plan is not None:
         on_plan(cfg.num)
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.samples_in,
-                     workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
-                     progress=progress)
+    manifest = run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.samples_in,
+                         workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
+                         progress=progress, before=lambda: task.objects.open_pack(out_dir))
+    # the pack is kept while shards remain to be done (a resumed run reuses it), then removed
+    task.objects.pack_path(out_dir).unlink(missing_ok=True)
+    return manifest

@@ -209,7 +209,8 @@ class Output:
 
 
 def _ours(name: str) -> bool:
-    return name == MANIFEST or name.startswith("part-") or _TMP_MARK in name
+    return name == MANIFEST or name.startswith("part-") or _TMP_MARK in name or \
+        (name.startswith("objects-") and name.endswith(".pack"))
 
 
 def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: int,

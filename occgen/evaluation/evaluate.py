@@ -3,6 +3,8 @@ each active-perception policy), written as report.json, report.md, a plot and a 
 
 from __future__ import annotations
 
+import tempfile
+
 import time
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -47,17 +49,19 @@ class EvalConfig:
 
 
 class _Objects:
-    """Val objects decoded on first use."""
+    """Val objects decoded on first use, from a pack in a temporary folder."""
 
     def __init__(self, folder: str, split: str):
         self.bank = load_objects(folder, split)
+        self._pack_dir = tempfile.TemporaryDirectory(prefix="occgen-eval-")
+        self.bank.open_pack(self._pack_dir.name)
 
     def __len__(self) -> int:
         return len(self.bank)
 
     @lru_cache(maxsize=4096)
     def __getitem__(self, j: int) -> np.ndarray:
-        return imageio.decode_any(self.bank.png[j])
+        return imageio.decode_any(self.bank.png(j))
 
 
 def _aligned(face: protocols.Face) -> np.ndarray | None:

@@ -1,0 +1,112 @@
+"""The object pack: the PNG bytes of one split's objects in one memory-mapped file.
+
+compose draws objects at random from as many as an extract run kept (COCO train2017 gives about
+129K).  Holding all their PNGs in every worker would cost gigabytes per worker; the pack keeps
+them in one file that the workers map into memory, so they share the operating system's page
+cache and hold only the pages they touch.  An object's bytes are found by index.
+
+Layout, little-endian: the magic ``OCCGENPK``, the format version (u32), a reserved u32, a
+32-byte fingerprint of what was packed, the object count ``n`` (u64), ``n + 1`` offsets (u64)
+into the data that follows, then the data: the objects' PNG files one after another.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import struct
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+MAGIC = b"OCCGENPK"
+VERSION = 1
+_HEADER = struct.Struct("<8sII32sQ")
+
+
+class PackError(ValueError):
+    """A file that is not a whole object pack; the message says what is wrong."""
+
+
+def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: Iterable[bytes]) -> Path:
+    """Write ``count`` blobs as a pack at ``path`` (under a temporary name, renamed when whole)."""
+    path = Path(path)
+    if len(fingerprint) != 32:
+        raise ValueError("the fingerprint is 32 bytes (a sha256 digest)")
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    offsets = np.zeros(count + 1, "<u8")
+    data_start = _HEADER.size + offsets.nbytes
+    try:
+        with open(tmp, "wb") as f:
+            f.write(b"\0" * data_start)
+            n = 0
+            for blob in blobs:
+                if n == count:
+                    raise ValueError(f"more than the {count} objects announced")
+                f.write(blob)
+                offsets[n + 1] = offsets[n] + len(blob)
+                n += 1
+            if n != count:
+                raise ValueError(f"{n} objects written, {count} announced")
+            f.seek(0)
+            f.write(_HEADER.pack(MAGIC, VERSION, 0, fingerprint, count))
+            f.write(offsets.tobytes())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+class ObjectPack:
+    """A pack opened for reading: ``pack[j]`` is object ``j``'s PNG bytes.
+
+    Pickling carries the path only; the copy maps the file again where it is unpickled, so a
+    task that holds a pack reaches worker processes (and Ray workers) without its data.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._open()
+
+    def _open(self) -> None:
+        try:
+            with open(self.path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size < _HEADER.size:
+                    raise PackError(f"{self.path}: too short to be an object pack")
+                self._map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except FileNotFoundError:
+            raise PackError(f"{self.path}: no such object pack") from None
+        magic, version, _, fingerprint, count = _HEADER.unpack_from(self._map, 0)
+        if magic != MAGIC:
+            raise PackError(f"{self.path}: not an object pack (bad magic)")
+        if version != VERSION:
+            raise PackError(f"{self.path}: object pack version {version}, this occgen reads {VERSION}")
+        self._data_start = _HEADER.size + 8 * (count + 1)
+        if size < self._data_start:
+            raise PackError(f"{self.path}: truncated object pack (offsets cut short)")
+        self.offsets = np.frombuffer(self._map, "<u8", count + 1, _HEADER.size)
+        if self._data_start + int(self.offsets[-1]) != size:
+            raise PackError(f"{self.path}: object pack size {size} does not match its offsets")
+        self.fingerprint = fingerprint
+        self.count = int(count)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, j: int) -> bytes:
+        if not 0 <= j < self.count:
+            raise IndexError(f"object {j} of {self.count}")
+        start = self._data_start + int(self.offsets[j])
+        return self._map[start:self._data_start + int(self.offsets[j + 1])]
+
+    def __getstate__(self):
+        return {"path": self.path}
+
+    def __setstate__(self, state):
+        self.path = state["path"]
+        self._open()

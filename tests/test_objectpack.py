@@ -1,0 +1,66 @@
+"""The object pack that compose's workers map into memory instead of holding every object."""
+
+import pickle
+
+import pytest
+
+from occgen import store
+from occgen.compose import load_objects
+from occgen.objectpack import ObjectPack, PackError, write_pack
+
+from conftest import compose_sample
+
+FINGERPRINT = bytes(range(32))
+
+
+def test_pack_round_trip_and_pickle(tmp_path):
+    blobs = [b"", b"a", b"\x00" * 1000, bytes(range(256)) * 3]
+    path = write_pack(tmp_path / "x.pack", FINGERPRINT, len(blobs), iter(blobs))
+    pack = ObjectPack(path)
+    assert len(pack) == 4 and pack.fingerprint == FINGERPRINT
+    assert [pack[j] for j in range(4)] == blobs
+    again = pickle.loads(pickle.dumps(pack))
+    assert len(pickle.dumps(pack)) < 300  # the path travels, not the data
+    assert [again[j] for j in range(4)] == blobs
+    with pytest.raises(IndexError):
+        pack[4]
+
+
+def test_broken_packs_are_refused(tmp_path):
+    path = write_pack(tmp_path / "x.pack", FINGERPRINT, 2, [b"abc", b"defg"])
+    data = path.read_bytes()
+    (tmp_path / "short.pack").write_bytes(data[:-1])
+    with pytest.raises(PackError, match="does not match"):
+        ObjectPack(tmp_path / "short.pack")
+    (tmp_path / "magic.pack").write_bytes(b"NOTAPACK" + data[8:])
+    with pytest.raises(PackError, match="bad magic"):
+        ObjectPack(tmp_path / "magic.pack")
+    with pytest.raises(PackError, match="no such"):
+        ObjectPack(tmp_path / "missing.pack")
+    with pytest.raises(ValueError, match="announced"):
+        write_pack(tmp_path / "y.pack", FINGERPRINT, 3, [b"a"])
+    assert not (tmp_path / "y.pack").exists() and not list(tmp_path.glob("y.pack.tmp-*"))
+
+
+def test_bank_serves_the_objects_tables_bytes(tmp_path, sample_objects):
+    bank = load_objects(str(sample_objects), "train")
+    bank.open_pack(tmp_path)
+    table = store.read_table(sample_objects, columns=["object_id", "split", "image"]).to_pylist()
+    expected = {r["object_id"]: r["image"]["bytes"] for r in table if r["split"] == "train"}
+    assert len(bank) == len(expected) > 10
+    assert all(bank.png(j) == expected[oid] for j, oid in enumerate(bank.ids))
+    assert len(pickle.dumps(bank)) < 20 * len(bank) + 2000  # ids and categories, no pixels
+    # a second open reuses the pack; a pack of other objects is rewritten
+    before = bank.pack_path(tmp_path).stat().st_mtime_ns
+    load_objects(str(sample_objects), "train").open_pack(tmp_path)
+    assert bank.pack_path(tmp_path).stat().st_mtime_ns == before
+    stale = load_objects(str(sample_objects), "train")
+    stale.fingerprint = bytes(32)
+    stale.open_pack(tmp_path)
+    assert ObjectPack(bank.pack_path(tmp_path)).fingerprint == bytes(32)
+
+
+def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
+    out = tmp_path / "scenes"
+    compose_sample(sample_objects, out, num=20, seed=1, samples_per_shard=10)
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "part-00000.parquet", "part-00001.parquet"]
