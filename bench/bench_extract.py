@@ -1,6 +1,6 @@
 """Extract throughput beside its codec floor and a plain implementation, in one run on one core.
 
-    python bench/bench_extract.py [--repeat 5]
+    python bench/bench_extract.py [--repeat 5] [--png-level 0]
 
 All run here, in one process on one core, over the same coco-tiny photos:
 
@@ -91,9 +91,10 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--annotations", default=str(COCO / "annotations.json"))
     ap.add_argument("--images", default=str(COCO / "images"))
+X
     args = ap.parse_args()
 
-    cfg = objects.ExtractConfig(annotations=args.annotations, images=args.images)
+    cfg = objects.ExtractConfig(annotations=args.annotations, images=args.images, png_level=args.png_level)
     task = objects.prepare(cfg, tempfile.mkdtemp())
     photos = task.photos
     results = [objects.extract_photo(p, task.categories, cfg) for p in photos]

@@ -148,9 +148,10 @@ def cli():
               help="Skip instances of this COCO category (repeatable), e.g. --exclude-category person.")
 @click.option("--photos-per-shard", default=256, show_default=True, type=click.IntRange(1),
               help="Photos per output shard (the unit of parallel work and of resume).")
-@click.option("--png-level", default=1, show_default=True, type=click.IntRange(0, 9),
-              help="PNG compression of the objects: 0 stores pixels raw (fastest; the shard's zstd "
-                   "still compresses them), 1 fast run-length, up to 9 smallest.")
+@click.option("--png-level", default=0, show_default=True, type=click.IntRange(0, 9),
+              help="PNG compression of the objects: 0 stores the pixels without deflate and lets the "
+                   "shard's zstd compress them (fastest to write and to read, about 18% larger); 1 is "
+                   "zlib's fast run-length mode, up to 9 smallest.")
 @engine_options
 @click.option("--overwrite", is_flag=True, help="Replace an output folder made by a different run.")
 @friendly_errors

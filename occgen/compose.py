@@ -80,8 +80,8 @@ class ObjectBank:
     """The objects of one split of an extract output, drawn by index.
 
     The bank itself holds ids and categories only.  The objects' PNG bytes come from an object
-    pack (:mod:`occgen.objectpack`), written once per run by :meth:`open_pack` and mapped into
-    memory by every worker: memory does not grow with the number of objects.
+    pack (:mod:`occgen.objectpack`), written once per run by :meth:`open_pack`, from which every
+    worker reads the objects it draws: memory does not grow with the number of objects.
     """
 
     ids: list[str]
@@ -119,7 +119,7 @@ class ObjectBank:
 
     def _stream_png(self):
         for shard in store.shard_paths(self.folder):
-            for batch in pq.ParquetFile(shard).iter_batches(batch_size=256, columns=["split", "image"]):
+            for batch in pq.ParquetFile(shard).iter_batches(batch_size=64, columns=["split", "image"]):
                 for split, image in zip(batch.column("split").to_pylist(), batch.column("image").to_pylist()):
                     if split == self.split:
                         yield image["bytes"]

@@ -1,9 +1,9 @@
-"""The object pack: the PNG bytes of one split's objects in one memory-mapped file.
+"""The object pack: the PNG bytes of one split's objects in one file, read by index.
 
 compose draws objects at random from as many as an extract run kept (COCO train2017 gives about
 129K).  Holding all their PNGs in every worker would cost gigabytes per worker; the pack keeps
-them in one file that the workers map into memory, so they share the operating system's page
-cache and hold only the pages they touch.  An object's bytes are found by index.
+them in one file from which the workers read one object at a time, so the bytes sit once in the
+operating system's page cache, shared by all workers.  An object's bytes are found by index.
 
 Layout, little-endian: the magic ``OCCGENPK``, the format version (u32), a reserved u32, a
 32-byte fingerprint of what was packed, the object count ``n`` (u64), ``n + 1`` offsets (u64)
@@ -12,7 +12,6 @@ into the data that follows, then the data: the objects' PNG files one after anot
 
 from __future__ import annotations
 
-import mmap
 import os
 import struct
 from pathlib import Path
@@ -64,8 +63,11 @@ def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: I
 class ObjectPack:
     """A pack opened for reading: ``pack[j]`` is object ``j``'s PNG bytes.
 
-    Pickling carries the path only; the copy maps the file again where it is unpickled, so a
-    task that holds a pack reaches worker processes (and Ray workers) without its data.
+    Only the offsets are held in memory (8 bytes per object); each object is read from the file
+    when asked for (``os.pread``), so the bytes sit once in the operating system's page cache,
+    shared by every worker, and never pile up in a process.  Pickling carries the path only; the
+    copy opens the file again where it is unpickled, so a task that holds a pack reaches worker
+    processes (and Ray workers) without its data.
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -74,14 +76,21 @@ class ObjectPack:
 
     def _open(self) -> None:
         try:
-            with open(self.path, "rb") as f:
-                size = os.fstat(f.fileno()).st_size
-                if size < _HEADER.size:
-                    raise PackError(f"{self.path}: too short to be an object pack")
-                self._map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            self._fd = os.open(self.path, os.O_RDONLY)
         except FileNotFoundError:
             raise PackError(f"{self.path}: no such object pack") from None
-        magic, version, _, fingerprint, count = _HEADER.unpack_from(self._map, 0)
+        try:
+            self._check()
+        except PackError:
+            self.close()
+            raise
+
+    def _check(self) -> None:
+        size = os.fstat(self._fd).st_size
+        header = os.pread(self._fd, _HEADER.size, 0)
+        if len(header) < _HEADER.size:
+            raise PackError(f"{self.path}: too short to be an object pack")
+        magic, version, _, fingerprint, count = _HEADER.unpack(header)
         if magic != MAGIC:
             raise PackError(f"{self.path}: not an object pack (bad magic)")
         if version != VERSION:
@@ -89,7 +98,7 @@ class ObjectPack:
         self._data_start = _HEADER.size + 8 * (count + 1)
         if size < self._data_start:
             raise PackError(f"{self.path}: truncated object pack (offsets cut short)")
-        self.offsets = np.frombuffer(self._map, "<u8", count + 1, _HEADER.size)
+        self.offsets = np.frombuffer(os.pread(self._fd, 8 * (count + 1), _HEADER.size), "<u8")
         if self._data_start + int(self.offsets[-1]) != size:
             raise PackError(f"{self.path}: object pack size {size} does not match its offsets")
         self.fingerprint = fingerprint
@@ -101,8 +110,19 @@ class ObjectPack:
     def __getitem__(self, j: int) -> bytes:
         if not 0 <= j < self.count:
             raise IndexError(f"object {j} of {self.count}")
-        start = self._data_start + int(self.offsets[j])
-        return self._map[start:self._data_start + int(self.offsets[j + 1])]
+        start, stop = int(self.offsets[j]), int(self.offsets[j + 1])
+        return os.pread(self._fd, stop - start, self._data_start + start)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __del__(self):
+        try:
+            self.close()
+        except (AttributeError, OSError):
+            pass
 
     def __getstate__(self):
         return {"path": self.path}

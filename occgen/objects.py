@@ -53,7 +53,7 @@ class ExtractConfig:
     min_kept: float = 0.5
     exclude_categories: tuple[str, ...] = ()
     photos_per_shard: int = 256
-    png_level: int = 1
+    png_level: int = 0
     annotations_sha256: str = ""
 
     def to_dict(self) -> dict:

@@ -11,7 +11,8 @@ Generated from the files in `schemas/` by `scripts/gen_formats_doc.py`; those fi
 truth (the shard writer builds its Arrow schema from them and `occgen inspect --verify` checks shards
 against them).
 
-Every output folder holds `part-NNNNN.parquet` shards (zstd) and a `manifest.json`. Image columns are
+Every output folder holds `part-NNNNN.parquet` shards and a `manifest.json`. Columns are compressed
+with zstd, except image bytes that are already JPEG or deflated PNG. Image columns are
 Hugging Face `Image` structs `struct<bytes: binary, path: string>`; the features are stored in the
 Parquet schema metadata under the key `huggingface`, so
 `datasets.load_dataset("parquet", data_files="DIR/*.parquet")` returns decoded PIL images (RGBA stays
