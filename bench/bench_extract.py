@@ -91,7 +91,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--annotations", default=str(COCO / "annotations.json"))
     ap.add_argument("--images", default=str(COCO / "images"))
-X
+    ap.add_argument("--png-level", type=int, default=0, help="extract's --png-level (default 0: raw PNG under zstd)")
     args = ap.parse_args()
 
     cfg = objects.ExtractConfig(annotations=args.annotations, images=args.images, png_level=args.png_level)
