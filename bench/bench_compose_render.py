@@ -1,8 +1,8 @@
 """compose + render throughput beside the codec floor and a plain per-sample PIL implementation.
 
-    python bench/bench_compose_render.py [--num 300]
+    python bench/bench_compose_render.py [--num 300] [--repeat 3]
 
-All three run here, in one process on one core, over the same faces and objects:
+All three run here, in one process on one core, over the same faces and objects (best of ``--repeat`` passes of each):
 
 * floor: the codec work the stages cannot avoid, per sample: decode the face JPEG and the object
   PNG; encode the face, x_t and the K trial views and the target view as JPEG, the mask and the
@@ -106,6 +106,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--num", type=int, default=300)
     ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many passes of each")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
@@ -116,56 +117,70 @@ def main():
     out = store.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
     task.objects.open_pack(tmp)
 
-    # occgen: compose + render, whole shards
-    t0 = time.perf_counter()
-    entry, _ = task(0)
-    t_compose = time.perf_counter() - t0
-    out.record(entry, {})
     (tmp / "pairs").mkdir()
-    rtask = prepare_render(RenderConfig(scenes=str(tmp / "scenes"), trials=args.trials), str(tmp / "pairs"))
-    t0 = time.perf_counter()
-    rtask(0)
-    t_render = time.perf_counter() - t0
+
+    def best(fn):
+        return min(fn() for _ in range(args.repeat))
+
+    def run_compose():  # occgen: whole shards, Parquet included
+        t0 = time.perf_counter()
+        entry, _ = task(0)
+        elapsed = time.perf_counter() - t0
+        out.record(entry, {})
+        return elapsed
+
+    def run_render():
+        rtask = prepare_render(RenderConfig(scenes=str(tmp / "scenes"), trials=args.trials), str(tmp / "pairs"))
+        t0 = time.perf_counter()
+        rtask(0)
+        return time.perf_counter() - t0
+
+    t_compose, t_render = best(run_compose), best(run_render)
     t_occgen = t_compose + t_render
 
-    # floor: the codec work of the same samples
     rows = store.read_table(tmp / "scenes").to_pylist()
     face_files = sorted((SAMPLE / "faces").glob("*/*.jpg"))
-    t0 = time.perf_counter()
-    for r in rows:
-        face = imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
-        obj_png = task.objects.png(task.objects.ids.index(r["object_id"]))
-        imageio.decode_any(obj_png)
-        imageio.encode_jpeg(face)
-        x_t = imageio.decode_rgb(r["image"]["bytes"])
-        imageio.encode_jpeg(x_t)
-        imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]), level=0)  # as compose stores them
-        imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]), level=0)
-        # render: decode the stored face and occluder, encode K trial views and the target
-        imageio.decode_rgb(r["face"]["bytes"])
-        imageio.decode_any(r["occluder"]["bytes"])
-        for _ in range(args.trials + 1):
-            imageio.encode_jpeg(x_t)
-    t_floor = time.perf_counter() - t0
-    # the floor above decodes x_t and the mask once more to have pixels to encode; take that out
-    t0 = time.perf_counter()
-    for r in rows:
-        imageio.decode_rgb(r["image"]["bytes"])
-        imageio.decode_any(r["mask"]["bytes"])
-        imageio.decode_any(r["occluder"]["bytes"])
-    t_floor -= time.perf_counter() - t0
 
-    # plain
-    rng = np.random.default_rng(0)
+    def run_floor():  # the codec work of the same samples
+        t0 = time.perf_counter()
+        for r in rows:
+            face = imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
+            imageio.decode_any(task.objects.png(task.objects.ids.index(r["object_id"])))
+            imageio.encode_jpeg(face)
+            x_t = imageio.decode_rgb(r["image"]["bytes"])
+            imageio.encode_jpeg(x_t)
+            imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]), level=0)  # as compose stores them
+            imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]), level=0)
+            # render: decode the stored face and occluder, encode K trial views and the target
+            imageio.decode_rgb(r["face"]["bytes"])
+            imageio.decode_any(r["occluder"]["bytes"])
+            for _ in range(args.trials + 1):
+                imageio.encode_jpeg(x_t)
+        elapsed = time.perf_counter() - t0
+        # the loop above decodes x_t, the mask and the occluder once more to have pixels to encode
+        t0 = time.perf_counter()
+        for r in rows:
+            imageio.decode_rgb(r["image"]["bytes"])
+            imageio.decode_any(r["mask"]["bytes"])
+            imageio.decode_any(r["occluder"]["bytes"])
+        return elapsed - (time.perf_counter() - t0)
+
+    t_floor = best(run_floor)
+
     region = template.face_region().astype(bool)
     n_plain = min(args.num, 100)
-    t0 = time.perf_counter()
-    plain_rows = []
-    for i in range(n_plain):
-        plain_rows += plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)), rng,
-                                   region, args.trials)
-    pq.write_table(pa.Table.from_pylist(plain_rows), tmp / "plain.parquet")
-    t_plain = (time.perf_counter() - t0) * args.num / n_plain
+
+    def run_plain():
+        rng = np.random.default_rng(0)
+        t0 = time.perf_counter()
+        plain_rows = []
+        for i in range(n_plain):
+            plain_rows += plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)),
+                                       rng, region, args.trials)
+        pq.write_table(pa.Table.from_pylist(plain_rows), tmp / "plain.parquet")
+        return (time.perf_counter() - t0) * args.num / n_plain
+
+    t_plain = best(run_plain)
 
     n = args.num
     result = {

@@ -102,6 +102,8 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
     Encoded image bytes (JPEG, compressed PNG) are stored as they are: zstd cannot shrink them
     further and only costs time.  The image columns named in ``raw_images`` hold uncompressed
     PNG, and zstd compresses those (several times faster than PNG's own deflate, to and from).
+    Shards carry min/max statistics for every column but image bytes (where they mean nothing and
+    cost time).
     """
     tschema = schemas.load(table)
     empty = io.BytesIO()
@@ -135,7 +137,8 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
             raise ValueError(f"table {table!r}: column {name!r} holds nulls")
     path = out_dir / shard_name(index)
     with _staged(path) as tmp:
-        pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)))
+        pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)),
+                       write_statistics=[c for c in compression if not c.endswith(".bytes")])
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         faults.reached("shard_written")
