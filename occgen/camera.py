@@ -149,6 +149,19 @@ def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.nda
     return image, mask
 
 
+def overlap_after(scene: Scene, offset: tuple[float, float]) -> int:
+    """Face-region pixels the occluder covers (alpha >= 0.5) after a camera ``offset``: the same as
+    ``region_overlap(occluder_alpha(scene, offset))``, computed on the occluder's window only."""
+    if scene.occluder is None:
+        return 0
+    px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
+    placed = _window(scene.layer[..., 3:], px, py, scene.face.shape[:2])
+    if placed is None:
+        return 0
+    win, x0, y0, x1, y1 = placed
+    return int(np.count_nonzero((win[..., 0] >= THRESHOLD) & template.face_region_bool()[y0:y1, x0:x1]))
+
+
 def region_overlap(alpha: np.ndarray) -> int:
     """Face-region pixels where ``alpha`` (0..255 float) reaches the occluder threshold."""
     return int(np.count_nonzero((alpha >= THRESHOLD) & template.face_region_bool()))
@@ -181,6 +194,59 @@ def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions
     return np.where(ok, totals[np.clip(idx, 0, len(totals) - 1)], 0)
 
 
+def _row_spans(region: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(left, right) columns of each row of a 0/1 region, when every row is one run (as for the
+    convex face region); None otherwise.  Empty rows get left = right = 0."""
+    key = (region.__array_interface__["data"][0], region.shape, region.strides)
+    if not region.flags.writeable and key in _SPANS:
+        return _SPANS[key]
+    W = region.shape[1]
+    filled = region.any(axis=1)
+    left = np.where(filled, np.argmax(region, axis=1), 0)
+    right = np.where(filled, W - np.argmax(region[:, ::-1], axis=1), 0)
+    spans = (left, right) if np.array_equal(np.count_nonzero(region, axis=1), right - left) else None
+    if not region.flags.writeable:
+        _SPANS[key] = spans
+    return spans
+
+
+_SPANS: dict = {}
+
+
+def _last_overlapping_shift(binary: np.ndarray, region: np.ndarray, start: int, fixed: int, axis: str,
+                            sign: int) -> int | None:
+    """The largest whole-pixel shift ``s >= 0`` at which a binary occluder, at ``start + sign * s``
+    along ``axis`` (``fixed`` across it), still overlaps the region; -1 when it does not overlap at
+    ``s = 0``; None when the region is not one run per line (the caller counts instead).
+
+    With one run ``[left, right)`` per region row, the occluder's row ``i`` leaves row ``fixed + i``
+    of the region when its pixel nearest the direction of travel does, so the answer comes from the
+    first and last pixel of each occluder row.
+    """
+    if axis == "y":
+        return _last_overlapping_shift(binary.T, region.T, start, fixed, "x", sign)
+    spans = _row_spans(region)
+    if spans is None:
+        return None
+    h, w = binary.shape
+    H, W = region.shape
+    r0, r1 = max(0, fixed), min(H, fixed + h)
+    c0, c1 = max(0, start), min(W, start + w)
+    if r1 <= r0 or c1 <= c0 or not (binary[r0 - fixed:r1 - fixed, c0 - start:c1 - start]
+                                    & region[r0:r1, c0:c1]).any():
+        return -1
+    left, right = spans
+    rows = binary[r0 - fixed:r1 - fixed]
+    used = rows.any(axis=1) & (right[r0:r1] > left[r0:r1])
+    if sign < 0:  # moving left: the row's rightmost pixel leaves the run's left end last
+        last_col = w - 1 - np.argmax(rows[:, ::-1], axis=1)
+        shifts = start + last_col - left[r0:r1]
+    else:  # moving right: the leftmost pixel leaves the run's right end last
+        first_col = np.argmax(rows, axis=1)
+        shifts = right[r0:r1] - 1 - start - first_col
+    return int(shifts[used].max())
+
+
 def needed_distance(scene: Scene, label: int) -> float:
     """The smallest camera move along ``label``'s direction that leaves no occluder pixel
     (alpha >= 0.5) on the face region, in camera units.  Exact to float precision: between two
@@ -199,11 +265,13 @@ def needed_distance(scene: Scene, label: int) -> float:
     start = int(scene.x if axis == "x" else scene.y)
     fixed = int(scene.y if axis == "x" else scene.x)
     extent = (binary.shape[1] if axis == "x" else binary.shape[0]) + region.shape[1 if axis == "x" else 0] + 2
-    steps = np.arange(extent + 1)
-    counts = overlaps_along(binary, region, fixed, start + sign * steps.astype(np.int64), axis)
-    if counts[0] == 0:
+    last = _last_overlapping_shift(binary, region, start, fixed, axis, sign)
+    if last is None:  # a region that is not one run per line: count the overlap at every shift
+        steps = np.arange(extent + 1)
+        counts = overlaps_along(binary, region, fixed, start + sign * steps.astype(np.int64), axis)
+        last = int(np.flatnonzero(counts)[-1]) if counts[0] else -1
+    if last < 0:
         return 0.0
-    last = int(np.flatnonzero(counts)[-1])  # the last whole-pixel shift that still overlaps
     g = scene.gain
     unit = (dx, dy)
 
@@ -216,6 +284,6 @@ def needed_distance(scene: Scene, label: int) -> float:
     shift = last + float(np.clip(t.max(), 0.0, 1.0)) if on.any() else float(last)
     # guard against float rounding in the renderer: step just past the crossing
     eps = 1e-6
-    while region_overlap(alpha_at(shift + eps)) and eps < 1:
+    while overlap_after(scene, (unit[0] * (shift + eps) / g, unit[1] * (shift + eps) / g)) and eps < 1:
         eps *= 4
     return (shift + eps) / g

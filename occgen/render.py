@@ -89,7 +89,7 @@ def apply_realism(image: np.ndarray, rng: np.random.Generator, realism: Realism)
 def _stored_needed(scene: Scene, label: int) -> float:
     """The needed distance as the float32 the row stores, never short of clearing the face."""
     needed = np.float32(camera.needed_distance(scene, label))
-    while camera.region_overlap(camera.occluder_alpha(scene, move(label, float(needed)))):
+    while camera.overlap_after(scene, move(label, float(needed))):
         needed = np.nextafter(needed, np.float32(np.inf))
     return float(needed)
 

@@ -119,3 +119,23 @@ def test_realism_options_are_recorded(scenes_dir, tmp_path):
 def test_preview_of_pairs(pairs_dir, tmp_path):
     run_cli("preview", pairs_dir, "--out", tmp_path / "p.png", "--n", 8)
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("axis,sign", [("x", -1), ("x", 1), ("y", -1), ("y", 1)])
+def test_last_overlapping_shift_agrees_with_counting_every_shift(axis, sign):
+    region = template.face_region()
+    rng = np.random.default_rng(7)
+    for _ in range(150):
+        h, w = int(rng.integers(2, 150)), int(rng.integers(2, 150))
+        binary = (rng.random((h, w)) < rng.uniform(0.05, 1.0)).astype(np.uint8)
+        start, fixed = int(rng.integers(-w, 112)), int(rng.integers(-h, 112))
+        if axis == "y":
+            start, fixed = int(rng.integers(-h, 112)), int(rng.integers(-w, 112))
+        steps = np.arange(400)
+        counts = camera.overlaps_along(binary, region, fixed, start + sign * steps, axis)
+        expected = int(np.flatnonzero(counts)[-1]) if counts[0] else -1
+        assert camera._last_overlapping_shift(binary, region, start, fixed, axis, sign) == expected
+    # a region that is not one run per row is left to the counting path
+    holed = np.ones((112, 112), np.uint8)
+    holed[50:60, 50:60] = 0
+    assert camera._last_overlapping_shift(binary, holed, 0, 0, "x", -1) is None
