@@ -1,8 +1,8 @@
 """compose + render throughput beside the codec floor and a plain per-sample PIL implementation.
 
-    python bench/bench_compose_render.py [--num 300] [--repeat 3]
+    python bench/bench_compose_render.py [--num 300] [--repeat 5]
 
-All three run here, in one process on one core, over the same faces and objects (best of ``--repeat`` passes of each):
+All three run here, in one process on one core, over the same faces and objects (``--repeat`` interleaved rounds, the best of each kept):
 
 * floor: the codec work the stages cannot avoid, per sample: decode the face JPEG and the object
   PNG; encode the face, x_t and the K trial views and the target view as JPEG, the mask and the
@@ -106,7 +106,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--num", type=int, default=300)
     ap.add_argument("--trials", type=int, default=3)
-    ap.add_argument("--repeat", type=int, default=3, help="best of this many passes of each")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds of every measure; the best of each is kept")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
@@ -118,9 +118,6 @@ def main():
     task.objects.open_pack(tmp)
 
     (tmp / "pairs").mkdir()
-
-    def best(fn):
-        return min(fn() for _ in range(args.repeat))
 
     def run_compose():  # occgen: whole shards, Parquet included
         t0 = time.perf_counter()
@@ -135,9 +132,7 @@ def main():
         rtask(0)
         return time.perf_counter() - t0
 
-    t_compose, t_render = best(run_compose), best(run_render)
-    t_occgen = t_compose + t_render
-
+    run_compose()
     rows = store.read_table(tmp / "scenes").to_pylist()
     face_files = sorted((SAMPLE / "faces").glob("*/*.jpg"))
 
@@ -165,8 +160,6 @@ def main():
             imageio.decode_any(r["occluder"]["bytes"])
         return elapsed - (time.perf_counter() - t0)
 
-    t_floor = best(run_floor)
-
     region = template.face_region().astype(bool)
     n_plain = min(args.num, 100)
 
@@ -180,7 +173,14 @@ def main():
         pq.write_table(pa.Table.from_pylist(plain_rows), tmp / "plain.parquet")
         return (time.perf_counter() - t0) * args.num / n_plain
 
-    t_plain = best(run_plain)
+    # interleaved rounds, best of each: a slow spell of this shared machine then hits every
+    # measure alike instead of one of them
+    times = {"compose": [], "render": [], "floor": [], "plain": []}
+    for _ in range(args.repeat):
+        for name, fn in (("compose", run_compose), ("render", run_render), ("floor", run_floor), ("plain", run_plain)):
+            times[name].append(fn())
+    t_compose, t_render, t_floor, t_plain = (min(times[k]) for k in ("compose", "render", "floor", "plain"))
+    t_occgen = t_compose + t_render
 
     n = args.num
     result = {
