@@ -103,9 +103,8 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
     further and only costs time.  The image columns named in ``raw_images`` hold uncompressed
     PNG, and zstd compresses those (several times faster than PNG's own deflate, to and from).
     Shards carry min/max statistics for every column but image bytes (where they mean nothing and
-    cost time).  Dictionary encoding stays on for encoded image bytes, where it stores each image
-    that ``pairs`` repeats on a scene's trial rows once, and is off for the raw PNG bytes, where
-    zstd finds the repeats itself.
+    cost time).  Dictionary encoding stays on for every column: it stores each image that ``pairs``
+    repeats on a scene's trial rows once (writing ``pairs`` takes half the time it does without).
     """
     tschema = schemas.load(table)
     empty = io.BytesIO()
@@ -140,9 +139,7 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
     path = out_dir / shard_name(index)
     with _staged(path) as tmp:
         pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)),
-                       write_statistics=[c for c in compression if not c.endswith(".bytes")],
-                       use_dictionary=[c for c, codec in compression.items()
-                                       if not (c.endswith(".bytes") and codec != "none")])
+                       write_statistics=[c for c in compression if not c.endswith(".bytes")])
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         faults.reached("shard_written")
