@@ -119,12 +119,14 @@ def occluder_alpha(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> np
     return alpha
 
 
-def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """The view after a camera move ``offset = (dx, dy)``: (RGB uint8 image, 8-bit occluder mask)."""
+def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0), *, with_mask: bool = True
+         ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The view after a camera move ``offset = (dx, dy)``: (RGB uint8 image, 8-bit occluder mask);
+    the mask is None when ``with_mask`` is false."""
     face = scene.face
     H, W = face.shape[:2]
     image = face.copy()
-    mask = np.zeros((H, W), np.uint8)
+    mask = np.zeros((H, W), np.uint8) if with_mask else None
     if scene.occluder is None:
         return image, mask
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
@@ -143,9 +145,10 @@ def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> tuple[np.nda
     blended += 0.5
     np.clip(blended, 0, 255.5, out=blended)
     image[y0:y1, x0:x1] = blended
-    alpha += 0.5
-    np.clip(alpha, 0, 255.5, out=alpha)
-    mask[y0:y1, x0:x1] = alpha
+    if with_mask:
+        alpha += 0.5
+        np.clip(alpha, 0, 255.5, out=alpha)
+        mask[y0:y1, x0:x1] = alpha
     return image, mask
 
 

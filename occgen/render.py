@@ -128,12 +128,12 @@ class RenderTask:
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
         scene = scene_from_row(row)
         needed = _stored_needed(scene, label)
-        target, _ = camera.view(scene, move(label, needed))
+        target, _ = camera.view(scene, move(label, needed), with_mask=False)
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
         out = []
         for k in range(cfg.trials):
             trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * needed))  # as stored
-            nxt, _ = camera.view(scene, move(label, trial))
+            nxt, _ = camera.view(scene, move(label, trial), with_mask=False)
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0
             out.append(dict(base, trial_index=k, trial_distance=trial,

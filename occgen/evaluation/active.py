@@ -108,7 +108,7 @@ def _key(tag, i: int, offset) -> tuple:
 def _view(probes: list[Probe]):
     def render(key):
         _, i, dx, dy = key
-        return camera.view(probes[i].scene, (dx, dy))[0]
+        return camera.view(probes[i].scene, (dx, dy), with_mask=False)[0]
     return render
 
 

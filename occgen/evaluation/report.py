@@ -88,7 +88,7 @@ def preview(pairs, faces, probes, outcomes, n: int = 6) -> np.ndarray:
             continue
         tiles = [caption(cv2.resize(faces[p.first.key], (112, 112)), ["first image", "same" if p.same else "different"], (30, 30, 30))]
         for name, o in outcomes.items():
-            view = camera.view(probes[i].scene, tuple(o.offsets[i]))[0]
+            view = camera.view(probes[i].scene, tuple(o.offsets[i]), with_mask=False)[0]
             tiles.append(caption(view, [name, f"moves {int(o.moves[i])}, {o.travel[i]:.1f}"], (40, 110, 210)))
         tiles.append(caption(probes[i].scene.face, ["clean", f"need {camera.LABELS[probes[i].label]} {probes[i].needed:.1f}"], (40, 150, 60)))
         rows.append(tiles)
