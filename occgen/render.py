@@ -12,14 +12,18 @@ from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store
+from . import schema as schemas
 from .compose import RAW_IMAGES
 from .camera import DIRECTIONS, Scene
 
 TABLE = "pairs"
 RENDER_STAGE = 2
+#: the scene columns that rendering a scene's pairs reads
+SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "object_y", "parallax_gain"]
 
 
 @dataclass(frozen=True)
@@ -114,16 +118,19 @@ class RenderTask:
         return self.rows_per_shard[index]
 
     def pairs_of(self, row: dict, counters: dict) -> list[dict]:
+        """The pairs columns of a scene's rows (its scene columns are carried over as they are).
+
+        ``row`` needs the columns of :data:`SCENE_INPUTS`.
+        """
         cfg = self.cfg
         q = cfg.realism.jpeg_quality
         label = int(row["label"])
-        base = dict(row)
         counters["scenes"] += 1
         faults.reached("render_scene")
-        if label == 0 or base.get("occluder") is None:
+        if label == 0 or row.get("occluder") is None:
             counters["none_scenes"] += 1
-            return [dict(base, trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,
-                         target_image=base["image"], ratio=None, jpeg_quality=q, **NO_REALISM)]
+            return [dict(trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,
+                         target_image=row["image"], ratio=None, jpeg_quality=q, **NO_REALISM)]
         counters["occluded_scenes"] += 1
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
         scene = scene_from_row(row)
@@ -136,7 +143,7 @@ class RenderTask:
             nxt, _ = camera.view(scene, move(label, trial), with_mask=False)
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0
-            out.append(dict(base, trial_index=k, trial_distance=trial,
+            out.append(dict(trial_index=k, trial_distance=trial,
                             next_image=imageio.image_cell(imageio.encode_jpeg(nxt, q), f"{row['sample_id']}_{k}.jpg"),
                             needed_distance=needed, target_image=target_cell, ratio=ratio, jpeg_quality=q, **drawn))
             counters["pairs"] += 1
@@ -147,12 +154,24 @@ class RenderTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
-        rows = []
+        carried, added = [], []
         pf = pq.ParquetFile(self.shards[index])
         for batch in pf.iter_batches(batch_size=256):
-            for row in batch.to_pylist():
-                rows.extend(self.pairs_of(row, counters))
-        return store.write_shard(self.out_dir, index, TABLE, rows, raw_images=RAW_IMAGES), counters
+            rows_of = []
+            for i, row in enumerate(batch.select(SCENE_INPUTS).to_pylist()):
+                for pair in self.pairs_of(row, counters):
+                    rows_of.append(i)
+                    added.append(pair)
+            # the scene columns go over in Arrow, never through Python objects
+            carried.append(batch.take(pa.array(rows_of, pa.int64())))
+        scenes = pa.Table.from_batches(carried, schema=pf.schema_arrow).combine_chunks()
+        schema = schemas.load(TABLE).arrow_schema()
+        columns = {name: scenes.column(name) for name in scenes.column_names}
+        for name in schema.names:
+            if name not in columns:
+                columns[name] = pa.array([pair[name] for pair in added], schema.field(name).type)
+        table = pa.Table.from_arrays([columns[name] for name in schema.names], schema=schema)
+        return store.write_shard(self.out_dir, index, TABLE, table, raw_images=RAW_IMAGES), counters
 
 
 def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:

@@ -120,9 +120,10 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
     return out
 
 
-def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict],
+def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict] | pa.Table,
                 raw_images: Iterable[str] = ()) -> dict:
-    """Write ``rows`` as shard ``index`` of ``table`` in ``out_dir``; return its manifest entry.
+    """Write ``rows`` (dicts, or an Arrow table of the table's schema) as shard ``index`` of
+    ``table`` in ``out_dir``; return its manifest entry.
 
     The shard is written to a temporary file and renamed when complete.  Columns are compressed
     with zstd, except encoded image bytes (see :func:`column_compression`).
@@ -131,8 +132,14 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
     tschema = schemas.load(table)
     arrow_schema = tschema.arrow_schema()
     compression = column_compression(table, frozenset(raw_images))
-    columns = {name: [r[name] for r in rows] for name in arrow_schema.names}
-    data = pa.table(columns, schema=arrow_schema)
+    if isinstance(rows, pa.Table):
+        why = tschema.mismatch(rows.schema)
+        if why:
+            raise ValueError(f"table {table!r}: {why}")
+        data = pa.Table.from_arrays(rows.columns, schema=arrow_schema)
+    else:
+        columns = {name: [r[name] for r in rows] for name in arrow_schema.names}
+        data = pa.table(columns, schema=arrow_schema)
     for name in tschema.required():
         if data.column(name).null_count:
             raise ValueError(f"table {table!r}: column {name!r} holds nulls")
@@ -145,7 +152,7 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
         faults.reached("shard_written")
         os.replace(tmp, path)
         faults.reached("shard_renamed")
-    return {"index": index, "file": path.name, "rows": len(rows), "bytes": path.stat().st_size,
+    return {"index": index, "file": path.name, "rows": data.num_rows, "bytes": path.stat().st_size,
             "sha256": file_sha256(path)}
 
 
