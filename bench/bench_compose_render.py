@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
-from occgen.engine import single_threaded_blas  # noqa: E402
+from occgen.engine import one_thread_per_library  # noqa: E402
 from occgen import imageio, store, template  # noqa: E402
 from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
 from occgen.objects import ExtractConfig, extract  # noqa: E402
@@ -197,5 +197,5 @@ def main():
 
 
 if __name__ == "__main__":
-    with single_threaded_blas():  # as the stages run: see occgen.engine
+    with one_thread_per_library():  # as the stages run: see occgen.engine
         main()

@@ -24,16 +24,28 @@ _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 
 
 @contextmanager
-def single_threaded_blas():
-    """Run the block with NumPy's BLAS on one thread.
+def one_thread_per_library():
+    """Run the block with NumPy's BLAS and OpenCV on one thread each, as every worker runs.
 
-    The shard functions' matrix products are small (a 112-pixel face crop).  BLAS threads only
-    slow them down, and their busy-waiting takes cores from the rest of the work: compose +
-    render ran at half speed with two OpenBLAS threads on two cores.  ``occgen`` sets
-    ``OPENBLAS_NUM_THREADS=1`` when imported before NumPy; this covers the other order.
+    The shard functions' matrix products and image operations are small (a 112-pixel face crop).
+    BLAS threads only slow them down, and their busy-waiting takes cores from the rest of the
+    work: compose + render ran at half speed with two OpenBLAS threads on two cores.  ``occgen``
+    sets ``OPENBLAS_NUM_THREADS=1`` when imported before NumPy; this covers the other order.  One
+    worker then uses one core, which is what ``--workers`` promises.
     """
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover
+        cv2 = None
+    before = cv2.getNumThreads() if cv2 is not None else None
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        if cv2 is not None:
+            cv2.setNumThreads(before)
 
 
 def _init_worker(task) -> None:
@@ -64,7 +76,7 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     indices = list(indices)
     if workers <= 1 or len(indices) <= 1:
         for i in indices:
-            with single_threaded_blas():
+            with one_thread_per_library():
                 result = task(i)
             yield result
         return
