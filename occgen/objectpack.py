@@ -19,6 +19,8 @@ from typing import Iterable
 
 import numpy as np
 
+from .store import staged
+
 MAGIC = b"OCCGENPK"
 VERSION = 1
 _HEADER = struct.Struct("<8sII32sQ")
@@ -29,14 +31,17 @@ class PackError(ValueError):
 
 
 def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: Iterable[bytes]) -> Path:
-    """Write ``count`` blobs as a pack at ``path`` (under a temporary name, renamed when whole)."""
+    """Write ``count`` blobs as a pack at ``path`` (under a temporary name, renamed when whole).
+
+    Raises :class:`occgen.store.WriteFailed` naming ``path`` when the disk is full or the folder
+    cannot be written; nothing partial is left.
+    """
     path = Path(path)
     if len(fingerprint) != 32:
         raise ValueError("the fingerprint is 32 bytes (a sha256 digest)")
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     offsets = np.zeros(count + 1, "<u8")
     data_start = _HEADER.size + offsets.nbytes
-    try:
+    with staged(path) as tmp:  # a full disk or a missing permission: WriteFailed naming the path
         with open(tmp, "wb") as f:
             f.write(b"\0" * data_start)
             n = 0
@@ -54,9 +59,6 @@ def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: I
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

@@ -71,7 +71,7 @@ def file_sha256(path: Path) -> str:
 
 
 @contextmanager
-def _staged(path: Path):
+def staged(path: Path):
     """A temporary name beside ``path`` for the block to write and rename; on any failure it is
     removed, and an OSError becomes a :class:`WriteFailed` naming ``path``."""
     tmp = path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
@@ -86,7 +86,7 @@ def _staged(path: Path):
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _staged(path) as tmp:
+    with staged(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
@@ -144,7 +144,7 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
         if data.column(name).null_count:
             raise ValueError(f"table {table!r}: column {name!r} holds nulls")
     path = out_dir / shard_name(index)
-    with _staged(path) as tmp:
+    with staged(path) as tmp:
         pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)),
                        write_statistics=[c for c in compression if not c.endswith(".bytes")])
         with open(tmp, "rb+") as f:

@@ -1,5 +1,6 @@
-"""The object pack that compose's workers map into memory instead of holding every object."""
+"""The object pack that compose's workers read objects from instead of holding every object."""
 
+import errno
 import pickle
 
 import pytest
@@ -40,6 +41,16 @@ def test_broken_packs_are_refused(tmp_path):
     with pytest.raises(ValueError, match="announced"):
         write_pack(tmp_path / "y.pack", FINGERPRINT, 3, [b"a"])
     assert not (tmp_path / "y.pack").exists() and not list(tmp_path.glob("y.pack.tmp-*"))
+
+
+def test_a_full_disk_names_the_pack_and_leaves_nothing(tmp_path):
+    def blobs():
+        yield b"abc"
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(store.WriteFailed, match="cannot write .*x.pack: No space left on device"):
+        write_pack(tmp_path / "x.pack", FINGERPRINT, 2, blobs())
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_bank_serves_the_objects_tables_bytes(tmp_path, sample_objects):
