@@ -20,7 +20,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -33,17 +32,9 @@ cv2.setNumThreads(1)
 
 from occgen.engine import one_thread_per_library  # noqa: E402
 from occgen import imageio, objects  # noqa: E402
+from timing import best_of  # noqa: E402
 
 COCO = ROOT.parent / "shared" / "data" / "coco-tiny"
-
-
-def best_of(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def plain_photo(photo, images, cfg):

@@ -17,23 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from timing import best_of  # noqa: E402
 LFW = ROOT.parent / "shared" / "data" / "lfw-10x10"
-
-
-def best(fn, repeat=3):
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def main() -> None:
@@ -60,13 +52,13 @@ def main() -> None:
     n = len(chips)
     rec = load("dlib")
     rows = {}
-    rows["dlib compute_face_descriptor, one face per call"] = n / best(
+    rows["dlib compute_face_descriptor, one face per call"] = n / best_of(
         lambda: [model.compute_face_descriptor(c) for c in chips], repeat=1)
     for threads in (1, 2):
         torch.set_num_threads(threads)
         rec.chips(chips[:8])  # warm up
-        rows[f"occgen torch port on dlib chips, batch 64, {threads} thread(s)"] = n / best(lambda: rec.chips(chips))
-        rows[f"occgen from the 112 crop (warp + port + level3 map), {threads} thread(s)"] = n / best(
+        rows[f"occgen torch port on dlib chips, batch 64, {threads} thread(s)"] = n / best_of(lambda: rec.chips(chips))
+        rows[f"occgen from the 112 crop (warp + port + level3 map), {threads} thread(s)"] = n / best_of(
             lambda: rec(crops, ("level3",)))
     print("| path | faces/s |\n|---|---|")
     for k, v in rows.items():

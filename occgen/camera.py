@@ -199,21 +199,18 @@ def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions
 
 def _row_spans(region: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(left, right) columns of each row of a 0/1 region, when every row is one run (as for the
-    convex face region); None otherwise.  Empty rows get left = right = 0."""
-    key = (region.__array_interface__["data"][0], region.shape, region.strides)
-    if not region.flags.writeable and key in _SPANS:
-        return _SPANS[key]
-    W = region.shape[1]
+    convex face region); None otherwise.  Empty rows get left = right = 0.  Cached by content."""
+    return _row_spans_of(region.tobytes(), region.shape, region.dtype.str)
+
+
+@functools.lru_cache(maxsize=16)
+def _row_spans_of(data: bytes, shape: tuple[int, int], dtype: str) -> tuple[np.ndarray, np.ndarray] | None:
+    region = np.frombuffer(data, dtype).reshape(shape)
+    W = shape[1]
     filled = region.any(axis=1)
     left = np.where(filled, np.argmax(region, axis=1), 0)
     right = np.where(filled, W - np.argmax(region[:, ::-1], axis=1), 0)
-    spans = (left, right) if np.array_equal(np.count_nonzero(region, axis=1), right - left) else None
-    if not region.flags.writeable:
-        _SPANS[key] = spans
-    return spans
-
-
-_SPANS: dict = {}
+    return (left, right) if np.array_equal(np.count_nonzero(region, axis=1), right - left) else None
 
 
 def _last_overlapping_shift(binary: np.ndarray, region: np.ndarray, start: int, fixed: int, axis: str,

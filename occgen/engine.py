@@ -33,31 +33,24 @@ def one_thread_per_library():
     sets ``OPENBLAS_NUM_THREADS=1`` when imported before NumPy; this covers the other order.  One
     worker then uses one core, which is what ``--workers`` promises.
     """
-    try:
-        import cv2
-    except ImportError:  # pragma: no cover
-        cv2 = None
-    before = cv2.getNumThreads() if cv2 is not None else None
-    if cv2 is not None:
-        cv2.setNumThreads(1)
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     try:
         with threadpool_limits(limits=1, user_api="blas"):
             yield
     finally:
-        if cv2 is not None:
-            cv2.setNumThreads(before)
+        cv2.setNumThreads(before)
 
 
 def _init_worker(task) -> None:
     global _TASK
     _TASK = task
-    threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
-    try:
-        import cv2
+    import cv2
 
-        cv2.setNumThreads(1)
-    except ImportError:  # pragma: no cover
-        pass
+    threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
+    cv2.setNumThreads(1)
 
 
 def _run_index(index: int):

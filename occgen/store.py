@@ -102,9 +102,6 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
     Encoded image bytes (JPEG, compressed PNG) are stored as they are: zstd cannot shrink them
     further and only costs time.  The image columns named in ``raw_images`` hold uncompressed
     PNG, and zstd compresses those (several times faster than PNG's own deflate, to and from).
-    Shards carry min/max statistics for every column but image bytes (where they mean nothing and
-    cost time).  Dictionary encoding stays on for every column: it stores each image that ``pairs``
-    repeats on a scene's trial rows once (writing ``pairs`` takes half the time it does without).
     """
     tschema = schemas.load(table)
     empty = io.BytesIO()
@@ -126,7 +123,10 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
     ``table`` in ``out_dir``; return its manifest entry.
 
     The shard is written to a temporary file and renamed when complete.  Columns are compressed
-    with zstd, except encoded image bytes (see :func:`column_compression`).
+    with zstd, except encoded image bytes (see :func:`column_compression`).  Every column but
+    image bytes carries min/max statistics (on image bytes they mean nothing and cost time).
+    Dictionary encoding stays on for every column: it stores each image that ``pairs`` repeats on
+    a scene's trial rows once (writing ``pairs`` takes half the time it does without).
     """
     out_dir = Path(out_dir)
     tschema = schemas.load(table)

@@ -9,25 +9,13 @@ from pycocotools import mask as mask_utils
 from occgen import rle
 from occgen.objects import BadMask, decode_mask
 
-from conftest import COCO_TINY
+from conftest import COCO_TINY, _rle_uncompressed
 
 
 def _placed(mask, x, y, shape):
     full = np.zeros(shape, np.uint8)
     full[y:y + mask.shape[0], x:x + mask.shape[1]] = mask
     return full
-
-
-def _runs_of(flat):
-    """Run lengths of a 0/1 sequence, one value at a time, starting with a (maybe empty) run of 0s."""
-    runs, value, length = [], 0, 0
-    for v in flat:
-        if v == value:
-            length += 1
-        else:
-            runs.append(length)
-            value, length = v, 1
-    return runs + [length]
 
 
 def _is_tight(mask):
@@ -65,7 +53,7 @@ def test_random_masks_round_trip_through_compressed_and_plain_runs(seed):
         full[h // 2, w // 2] = 1
     encoded = mask_utils.encode(np.asfortranarray(full))
     runs = rle.counts_from_string(encoded["counts"])
-    assert runs.tolist() == _runs_of(full.flatten(order="F"))
+    assert runs.tolist() == _rle_uncompressed(full)["counts"]  # counted one pixel at a time
     mask, x, y = rle.decode_window(runs, h, w)
     assert _is_tight(mask)
     assert np.array_equal(_placed(mask, x, y, (h, w)), full)
