@@ -5,9 +5,11 @@
 All three run here, in one process on one core, over the same faces and objects (``--repeat`` interleaved rounds, the best of each kept):
 
 * floor: the codec work the stages cannot avoid, per sample: decode the face JPEG and the object
-  PNG; encode the face, x_t and the K trial views and the target view as JPEG, the mask and the
-  occluder as PNG;
-* occgen: the compose and render shard functions (placement, rendering, needed distance, Parquet);
+  PNG; encode x_t and the K trial views and the target view as JPEG, the mask and the occluder as
+  PNG; decode the stored face and occluder again in render (the sample's faces are aligned JPEGs,
+  which compose stores as they come);
+* occgen: the compose and render shard functions (placement, rendering, needed distance, Parquet),
+  with no reuse of decoded faces and objects between samples, as at scale;
 * plain: a straightforward per-sample PIL implementation of the same job, which places the object
   by trying every pixel offset and finds the needed move by stepping a pixel at a time, encodes
   the same images (PNG at zlib level 1) and writes the same rows to one Parquet file.
@@ -16,6 +18,7 @@ All three run here, in one process on one core, over the same faces and objects 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import sys
@@ -113,7 +116,9 @@ def main():
                           images=str(SAMPLE / "coco" / "images")), str(tmp / "objects"))
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(tmp / "objects"), num=args.num,
                         samples_per_shard=args.num, none_fraction=0.0)
-    task = prepare_compose(cfg, str(tmp / "scenes"))
+    # no reuse of decoded faces and objects, as at scale (each of millions of faces drawn about
+    # once, objects from a bank far larger than the cache): every sample decodes its inputs
+    task = dataclasses.replace(prepare_compose(cfg, str(tmp / "scenes")), face_cache=0, object_cache=0)
     out = store.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
     task.objects.open_pack(tmp)
 
@@ -136,12 +141,14 @@ def main():
     rows = store.read_table(tmp / "scenes").to_pylist()
     face_files = sorted((SAMPLE / "faces").glob("*/*.jpg"))
 
+    object_index = {oid: j for j, oid in enumerate(task.objects.ids)}
+
     def run_floor():  # the codec work of the same samples
         t0 = time.perf_counter()
         for r in rows:
-            face = imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
-            imageio.decode_any(task.objects.png(task.objects.ids.index(r["object_id"])))
-            imageio.encode_jpeg(face)
+            # compose: the sample faces are aligned JPEGs, stored as they come (decoded, not encoded)
+            imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
+            imageio.decode_any(task.objects.png(object_index[r["object_id"]]))
             x_t = imageio.decode_rgb(r["image"]["bytes"])
             imageio.encode_jpeg(x_t)
             imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]), level=0)  # as compose stores them

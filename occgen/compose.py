@@ -309,10 +309,13 @@ class ComposeTask:
     faces: object
     face_indices: np.ndarray
     out_dir: str
+    #: decoded faces and objects kept for reuse within a worker (0: decode every draw)
+    face_cache: int = 4096
+    object_cache: int = 2048
 
     def __post_init__(self):
-        self._faces = _LRU(4096)
-        self._objects = _LRU(2048)
+        self._faces = _LRU(self.face_cache)
+        self._objects = _LRU(self.object_cache)
 
     @property
     def num_shards(self) -> int:
@@ -330,8 +333,10 @@ class ComposeTask:
                 rec = self.faces.get(i)
             except BadFace as e:
                 return e
+            if rec.jpeg is not None:  # already the aligned crop as a JPEG: stored as it came
+                return rec, rec.jpeg, rec.image
             jpeg = imageio.encode_jpeg(rec.image, self.cfg.jpeg_quality)
-            return rec, jpeg, imageio.decode_rgb(jpeg)
+            return rec, jpeg, imageio.decode_rgb(jpeg)  # the face's pixels as render will decode them
         result = self._faces.get_or(i, load)
         if isinstance(result, BadFace):
             raise result

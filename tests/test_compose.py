@@ -195,6 +195,33 @@ def test_tsv_reader(tmp_path):
         src.get(3)
 
 
+def test_aligned_jpeg_faces_are_stored_as_they_came(sample_objects, tmp_path):
+    """A source face that already is the aligned crop as a JPEG keeps its bytes in the scenes; one
+    in another format (PNG here) is encoded once, and the views are composed on what is stored."""
+    from occgen.compose import ComposeConfig, compose
+
+    person = tmp_path / "faces" / "Someone"
+    person.mkdir(parents=True)
+    jpeg = _face_jpeg(7)
+    png = imageio.encode_png(np.random.default_rng(8).integers(0, 255, (112, 112, 3), dtype=np.uint8))
+    (person / "Someone_0001.jpg").write_bytes(jpeg)
+    (person / "Someone_0002.png").write_bytes(png)
+    src = open_faces(tmp_path / "faces")
+    assert src.get(0).jpeg == jpeg and src.get(1).jpeg is None
+    compose(ComposeConfig(faces=str(tmp_path / "faces"), objects=str(sample_objects), num=40, seed=1,
+                          none_fraction=0.5), str(tmp_path / "scenes"))
+    rows = store.read_table(tmp_path / "scenes").to_pylist()
+    by_file = {r["face_id"]: r for r in rows}
+    assert set(by_file) == {"Someone/Someone_0001.jpg", "Someone/Someone_0002.png"}
+    assert by_file["Someone/Someone_0001.jpg"]["face"]["bytes"] == jpeg
+    encoded = by_file["Someone/Someone_0002.png"]["face"]["bytes"]
+    assert imageio.sniff_format(encoded) == "jpeg"
+    for r in rows:
+        if r["occluder"] is None:  # no object: the view is the stored face's pixels
+            assert np.array_equal(imageio.decode_rgb(r["image"]["bytes"]), imageio.decode_rgb(
+                imageio.encode_jpeg(imageio.decode_rgb(r["face"]["bytes"]))))
+
+
 def test_preview_writes_a_sheet(scenes_dir, tmp_path):
     out = tmp_path / "sheet.png"
     run_cli("preview", scenes_dir, "--out", out, "--n", 16)

@@ -6,7 +6,8 @@
 * :class:`~occgen.faces.tsv.TsvFaces`: MS-Celeb-1M ``FaceImageCroppedWithAlignment.tsv``.
 
 Crops that are already 112x112 pass through as aligned; anything else is aligned with dlib
-(:mod:`occgen.faces.align`).
+(:mod:`occgen.faces.align`).  A crop that is already a 112x112 colour JPEG keeps its own bytes
+(:attr:`FaceRecord.jpeg`), so compose stores it as it came, without a second JPEG generation.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ class FaceRecord:
     face_id: str
     identity: str
     image: np.ndarray  # (112, 112, 3) uint8 RGB, aligned
+    #: the source bytes when they already are the aligned crop as a plain colour JPEG (``image`` is
+    #: their decoding); None when the face was aligned, converted or came in another format
+    jpeg: bytes | None = None
 
 
 class FaceSource(Protocol):
@@ -78,6 +82,18 @@ def to_canonical(data: bytes) -> np.ndarray:
         return align.canonical(rgb)
     except align.NoFace as e:
         raise BadFace.wrap("photo", e) from None
+
+
+def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRecord:
+    """The record of a face from its photo bytes (see :func:`to_canonical`); ``jpeg`` is set when
+    the bytes pass through unchanged.  Raises :class:`BadFace`."""
+    from .. import imageio
+
+    image = to_canonical(data)
+    w, h = image.shape[1], image.shape[0]
+    passes = imageio.probe(data) == (w, h, "") and imageio.sniff_format(data) == "jpeg" \
+        and b"Exif\x00\x00" not in data[:65536]  # an EXIF orientation would turn it in some readers
+    return FaceRecord(index, face_id, identity, image, data if passes else None)
 
 
 def detect_format(path: str | Path) -> str:

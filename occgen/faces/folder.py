@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator
 
-from . import BadFace, FaceRecord, to_canonical
+from . import BadFace, FaceRecord, face_record
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 
@@ -38,10 +38,9 @@ class FolderFaces:
         except OSError as e:
             raise BadFace(f"{self.face_id(index)}: unreadable ({e.strerror})", reason="unreadable") from None
         try:
-            image = to_canonical(data)
+            return face_record(index, self.face_id(index), self.identity(index), data)
         except BadFace as e:
             raise BadFace.wrap(self.face_id(index), e) from None
-        return FaceRecord(index, self.face_id(index), self.identity(index), image)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
         for i in range(len(self)):

@@ -25,7 +25,7 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
-from . import BadFace, FaceRecord, to_canonical
+from . import BadFace, FaceRecord, face_record
 
 MAGIC = 0xCED7230A
 _MAGIC_BYTES = struct.pack("<I", MAGIC)
@@ -222,10 +222,9 @@ class RecordIOFaces:
         except RecordError as e:
             raise BadFace.wrap(f"record {key}", e) from None
         try:
-            face = to_canonical(image)
+            return face_record(index, f"rec-{key}", _label_identity(header), image)
         except BadFace as e:
             raise BadFace.wrap(f"record {key}", e) from None
-        return FaceRecord(index, f"rec-{key}", _label_identity(header), face)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
         """Stream the records in file order, without the index (header record 0 is skipped)."""
@@ -247,7 +246,7 @@ class RecordIOFaces:
                         continue
                     if self.header0 is not None and key >= self.header0[0]:
                         return  # identity records follow the images
-                    yield FaceRecord(index, f"rec-{key}", _label_identity(header), to_canonical(image))
+                    yield face_record(index, f"rec-{key}", _label_identity(header), image)
                 except (RecordError, BadFace) as e:
                     yield BadFace.wrap(f"record {key}", e, index)
                 index += 1

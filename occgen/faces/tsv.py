@@ -14,7 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
-from . import BadFace, FaceRecord, to_canonical
+from . import BadFace, FaceRecord, face_record
 
 COLUMNS = ("mid", "image_search_rank", "image_url", "page_url", "face_id", "face_rectangle", "face_data")
 
@@ -77,10 +77,9 @@ class TsvFaces:
         except BadFace as e:
             raise BadFace.wrap(f"line {index + 1}", e) from None
         try:
-            image = to_canonical(data)
+            return face_record(index, face_id, mid, data)
         except BadFace as e:
             raise BadFace.wrap(face_id, e) from None
-        return FaceRecord(index, face_id, mid, image)
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
         with open(self.path, "rb") as f:
@@ -90,7 +89,7 @@ class TsvFaces:
                     continue
                 try:
                     mid, face_id, data = parse_line(line)
-                    yield FaceRecord(index, face_id, mid, to_canonical(data))
+                    yield face_record(index, face_id, mid, data)
                 except BadFace as e:
                     yield BadFace.wrap(f"line {index + 1}", e, index)
                 index += 1
