@@ -46,18 +46,27 @@ class Scene:
     def layer(self) -> np.ndarray:
         """The occluder as premultiplied float32 RGBA with a one-pixel border of zeros, computed
         once per scene however many views are rendered from it."""
-        occ = self.occluder.astype(np.float32)
-        keep = occ[..., 3] / 255.0
-        premultiplied = cv2.multiply(occ, cv2.merge([keep, keep, keep, np.ones_like(keep)]))
-        return cv2.copyMakeBorder(premultiplied, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+        occ = self.occluder
+        h, w = occ.shape[:2]
+        padded = np.zeros((h + 2, w + 2, 4), np.float32)
+        alpha = cv2.extractChannel(occ, 3)
+        cv2.multiply(occ, cv2.merge([alpha, alpha, alpha, np.full_like(alpha, 255)]), dst=padded[1:-1, 1:-1],
+                     scale=1 / 255, dtype=cv2.CV_32F)
+        return padded
+
+    @functools.cached_property
+    def alpha_layer(self) -> np.ndarray:
+        """The layer's alpha plane alone, contiguous: (h + 2, w + 2, 1) float32."""
+        return np.ascontiguousarray(self.layer[..., 3:])
 
 
 def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: float = 0.8) -> np.ndarray:
     """Resize an object to ``width`` x ``height`` and soften its edges; return straight RGBA uint8.
 
     Resizing is done on premultiplied colour, so the transparent surroundings never bleed into
-    the edge.  Softening blurs the alpha with a Gaussian of ``soften`` pixels and keeps the smaller
-    of the blurred and the original alpha: edges fade inwards, never outwards.
+    the edge (see :func:`shrink`).  Softening blurs the alpha with a Gaussian of ``soften`` pixels
+    (truncated at 2.5 sigma) and keeps the smaller of the blurred and the original alpha: edges
+    fade inwards, never outwards.
     """
     src_h, src_w = object_rgba.shape[:2]
     # premultiply in uint8 at the source size (exact for extract's binary alpha, where it only
@@ -68,14 +77,36 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
     else:
         opaque = np.full_like(alpha8, 255)
         pm8 = cv2.multiply(object_rgba, cv2.merge([alpha8, alpha8, alpha8, opaque]), scale=1 / 255)
-    interp = cv2.INTER_AREA if width * height < src_w * src_h else cv2.INTER_LINEAR
-    resized = cv2.resize(pm8, (int(width), int(height)), interpolation=interp)
+    resized = shrink(pm8, int(width), int(height))
     colour, alpha = cv2.cvtColor(resized, cv2.COLOR_RGBA2RGB), cv2.extractChannel(resized, 3)
     # back to straight colour: round(colour * 255 / alpha), and 0 where alpha is 0
     straight = cv2.divide(colour, cv2.merge([alpha, alpha, alpha]), scale=255)
     if soften > 0:
-        alpha = cv2.min(alpha, cv2.GaussianBlur(alpha, (0, 0), soften))
+        k = 2 * math.ceil(2.5 * soften) + 1  # truncated at 2.5 sigma: OpenCV's default 3 is 2x slower here
+        alpha = cv2.min(alpha, cv2.GaussianBlur(alpha, (k, k), soften))
     return cv2.merge([*cv2.split(straight), alpha])
+
+
+def shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``image`` resized to ``width`` x ``height``: bilinear, with anti-aliasing when it gets more
+    than twice smaller.
+
+    A reduction by 2**n or more (n >= 1, on both axes) is a bilinear resize to 2**n times the
+    output size, then n halvings by 2x2 averages (OpenCV's fast whole-factor area path), as a
+    mipmap does.  It keeps area resampling's anti-aliasing at a fraction of the cost of OpenCV's
+    fractional-factor area path (0.7 ms for a 426x149 object shrunk to 90x100).
+    """
+    src_h, src_w = image.shape[:2]
+    halvings = 0
+    while src_w >= (width << (halvings + 1)) and src_h >= (height << (halvings + 1)):
+        halvings += 1
+    w, h = width << halvings, height << halvings
+    if (src_w, src_h) != (w, h):
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
+    for _ in range(halvings):
+        w, h = w // 2, h // 2
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    return image
 
 
 def _window(padded: np.ndarray, x: float, y: float, shape: tuple[int, int]
@@ -100,8 +131,10 @@ def _window(padded: np.ndarray, x: float, y: float, shape: tuple[int, int]
     r0, c0 = y0 - iy, x0 - ix
     r1, c1 = y1 - iy, x1 - ix
     p = padded[r0:r1 + 1, c0:c1 + 1]
-    p = (1 - fx) * p[:, 1:] + fx * p[:, :-1] if fx else p[:, 1:]
-    p = (1 - fy) * p[1:] + fy * p[:-1] if fy else p[1:]
+    channels = p.shape[2]
+    p = cv2.addWeighted(p[:, 1:], 1 - fx, p[:, :-1], fx, 0.0) if fx else p[:, 1:]
+    p = cv2.addWeighted(p[1:], 1 - fy, p[:-1], fy, 0.0) if fy else p[1:]
+    p = p.reshape(p.shape[0], p.shape[1], channels)  # OpenCV drops a single channel's axis
     return p, x0, y0, x1, y1
 
 
@@ -112,7 +145,7 @@ def occluder_alpha(scene: Scene, offset: tuple[float, float] = (0.0, 0.0)) -> np
     if scene.occluder is None:
         return alpha
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
-    placed = _window(scene.layer[..., 3:], px, py, (H, W))
+    placed = _window(scene.alpha_layer, px, py, (H, W))
     if placed is not None:
         win, x0, y0, x1, y1 = placed
         alpha[y0:y1, x0:x1] = win[..., 0]
@@ -158,7 +191,7 @@ def overlap_after(scene: Scene, offset: tuple[float, float]) -> int:
     if scene.occluder is None:
         return 0
     px, py = scene.x - scene.gain * offset[0], scene.y - scene.gain * offset[1]
-    placed = _window(scene.layer[..., 3:], px, py, scene.face.shape[:2])
+    placed = _window(scene.alpha_layer, px, py, scene.face.shape[:2])
     if placed is None:
         return 0
     win, x0, y0, x1, y1 = placed
