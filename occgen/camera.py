@@ -175,12 +175,12 @@ def view(scene: Scene, offset: tuple[float, float] = (0.0, 0.0), *, with_mask: b
     blended = face[y0:y1, x0:x1].astype(np.float32)
     blended *= cv2.merge([keep, keep, keep])
     blended += cv2.cvtColor(win, cv2.COLOR_RGBA2RGB)
+    # round half up by truncation: the values lie in [0, 255] up to float error (premultiplied
+    # colour never exceeds its alpha, and alpha never exceeds 255), so no clipping is needed
     blended += 0.5
-    np.clip(blended, 0, 255.5, out=blended)
     image[y0:y1, x0:x1] = blended
     if with_mask:
         alpha += 0.5
-        np.clip(alpha, 0, 255.5, out=alpha)
         mask[y0:y1, x0:x1] = alpha
     return image, mask
 

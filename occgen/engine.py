@@ -20,6 +20,11 @@ from threadpoolctl import threadpool_limits
 
 
 _TASK = None
+#: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
+#: is there because pyarrow imports it (when installed) the first time it builds an array from
+#: Python objects, a quarter of a second; modules that are not installed are skipped.
+PRELOAD = ["numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.objects",
+           "occgen.compose", "occgen.render"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -59,6 +64,16 @@ def _run_index(index: int):
 
 
 
+def _context(task) -> mp.context.BaseContext:
+    method = getattr(task, "start_method", "forkserver")
+    for name in _THREAD_VARIABLES:  # one thread per library in every worker: workers are the parallelism
+        os.environ.setdefault(name, "1")
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
               ) -> Iterator[tuple]:
     """Yield ``task(i)`` for each index, as they finish, in a pool of ``workers`` processes.
@@ -77,12 +92,7 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     # child forked from a process with running threads (Arrow's allocator and thread pool after a
     # Parquet read, PyTorch's pool, a Ray driver) can deadlock before it starts.  A task may ask
     # for another start method in its ``start_method`` attribute.
-    method = getattr(task, "start_method", "forkserver")
-    for name in _THREAD_VARIABLES:  # one thread per library in every worker: workers are the parallelism
-        os.environ.setdefault(name, "1")
-    ctx = mp.get_context(method)
-    if method == "forkserver":
-        ctx.set_forkserver_preload(["numpy", "cv2", "pyarrow.parquet", "occgen.store"])
+    ctx = _context(task)
     # the task reaches each worker once, when it starts, not with every shard
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(task,)) as pool:

@@ -21,6 +21,7 @@ class FolderFaces:
                             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.files:
             raise ValueError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
+        self._prefix = len(str(self.files[0].parent.parent)) + 1
 
     def __len__(self) -> int:
         return len(self.files)
@@ -29,7 +30,9 @@ class FolderFaces:
         return self.files[index].parent.name
 
     def face_id(self, index: int) -> str:
-        return str(self.files[index].relative_to(self.root))
+        """``Name/Name_0001.jpg``: the file's path inside the folder (a string slice, since
+        ``Path.relative_to`` costs more than decoding a small face)."""
+        return str(self.files[index])[self._prefix:]
 
     def get(self, index: int) -> FaceRecord:
         path = self.files[index]
