@@ -1,11 +1,11 @@
 """Worker scaling, peak memory, and shard read throughput into a PyTorch loop.
 
-    python bench/bench_scale.py [--num 4000] [--memory 2000,10000] [--objects N]
+    python bench/bench_scale.py [--num 4000] [--rounds 3] [--memory 2000,10000] [--objects N]
 
 In one run, on the shipped sample's faces and train objects:
 
-* compose + render of ``--num`` samples with 1 and with 2 local workers (wall time; the ratio is
-  the scaling);
+* compose + render of ``--num`` samples with 1 and with 2 local workers (wall time, best of
+  ``--rounds`` interleaved rounds; the ratio is the scaling);
 * peak RSS of the whole process tree (the largest process, and the sum of the main process and
   its largest worker) for compose + render runs of each ``--memory`` size, one worker each, run
   in fresh subprocesses;
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -73,6 +74,7 @@ def memory_child(objects_dir: str, out: str, num: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--num", type=int, default=4000)
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the scaling runs")
     ap.add_argument("--memory", default="2000,10000")
     ap.add_argument("--objects", type=int, default=0,
                     help="measure memory with a bank of this many objects (the sample's, repeated)")
@@ -84,10 +86,18 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     objs = objects(tmp)
     if args.num:
-        t1 = compose_render(objs, tmp / "w1", args.num, 1)
-        t2 = compose_render(objs, tmp / "w2", args.num, 2)
-        print(f"compose + render of {args.num} samples: 1 worker {t1:.1f}s ({args.num / t1:.0f}/s), "
-              f"2 workers {t2:.1f}s ({args.num / t2:.0f}/s): {t1 / t2:.2f}x")
+        # interleaved rounds, the best of each kept: this shared machine's speed drifts by up to 2x
+        # within minutes, and a slow spell then hits both worker counts alike
+        t1 = t2 = float("inf")
+        for r in range(args.rounds):
+            for w in (1, 2):
+                out = tmp / f"w{w}" if r == 0 else Path(tempfile.mkdtemp(dir=tmp))
+                t = compose_render(objs, out, args.num, w)
+                t1, t2 = (min(t1, t), t2) if w == 1 else (t1, min(t2, t))
+                if r:
+                    shutil.rmtree(out)
+        print(f"compose + render of {args.num} samples, best of {args.rounds}: 1 worker {t1:.1f}s "
+              f"({args.num / t1:.0f}/s), 2 workers {t2:.1f}s ({args.num / t2:.0f}/s): {t1 / t2:.2f}x")
     if args.objects:
         objs = many_objects(objs, tmp / "many_objects", args.objects)
         size = sum(p.stat().st_size for p in objs.glob("part-*.parquet")) / 1e6

@@ -85,6 +85,18 @@ def staged(path: Path):
         raise
 
 
+def _flush_to_disk(path: Path) -> None:
+    """fsync a file or a folder, as a :class:`WriteFailed` naming it when that fails."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     with staged(path) as tmp:
         with open(tmp, "wb") as f:
@@ -122,7 +134,8 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
     """Write ``rows`` (dicts, or an Arrow table of the table's schema) as shard ``index`` of
     ``table`` in ``out_dir``; return its manifest entry.
 
-    The shard is written to a temporary file and renamed when complete.  Columns are compressed
+    The shard is written to a temporary file and renamed when complete; it is flushed to disk when
+    the whole run completes (see :meth:`Output.record`).  Columns are compressed
     with zstd, except encoded image bytes (see :func:`column_compression`).  Every column but
     image bytes carries min/max statistics (on image bytes they mean nothing and cost time).
     Dictionary encoding stays on for every column: it stores each image that ``pairs`` repeats on
@@ -147,8 +160,6 @@ def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[d
     with staged(path) as tmp:
         pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)),
                        write_statistics=[c for c in compression if not c.endswith(".bytes")])
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
         faults.reached("shard_written")
         os.replace(tmp, path)
         faults.reached("shard_renamed")
@@ -181,9 +192,19 @@ class Output:
         return set(self.shards)
 
     def record(self, entry: dict, counters: dict) -> None:
-        """Record a finished shard and rewrite the manifest."""
+        """Record a finished shard and rewrite the manifest.
+
+        When it is the last one, every shard is flushed to disk before the manifest says the run
+        is complete.  Shards are not flushed one by one: waiting for the disk after each shard
+        cost two workers a tenth of their speed here, and a shard lost to a power cut before that
+        is found by its size and sha256 when the run is resumed, and made again.
+        """
         entry = dict(entry, counters=counters)
         self.shards[entry["index"]] = entry
+        if self.complete:
+            for e in self.shards.values():
+                _flush_to_disk(self.path / e["file"])
+            _flush_to_disk(self.path)  # the renames
         self._write_manifest()
 
     def counters(self) -> dict:
