@@ -18,9 +18,11 @@ All three run here, in one process on one core, over the same faces and objects 
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import io
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -112,6 +114,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=5, help="rounds of every measure; the best of each is kept")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
+    atexit.register(shutil.rmtree, tmp, True)  # the shards of every round
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
                           images=str(SAMPLE / "coco" / "images")), str(tmp / "objects"))
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(tmp / "objects"), num=args.num,

@@ -17,7 +17,9 @@ All run here, in one process on one core, over the same coco-tiny photos:
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -86,7 +88,9 @@ def main():
     args = ap.parse_args()
 
     cfg = objects.ExtractConfig(annotations=args.annotations, images=args.images, png_level=args.png_level)
-    task = objects.prepare(cfg, tempfile.mkdtemp())
+    tmp = tempfile.mkdtemp()
+    atexit.register(shutil.rmtree, tmp, True)
+    task = objects.prepare(cfg, tempfile.mkdtemp(dir=tmp))
     photos = task.photos
     results = [objects.extract_photo(p, task.categories, cfg) for p in photos]
     kept_rows = [r for rows, _ in results for r in rows]
@@ -109,7 +113,7 @@ def main():
             objects.extract_photo(p, task.categories, cfg)
 
     def full_shard():
-        out = tempfile.mkdtemp()
+        out = tempfile.mkdtemp(dir=tmp)
         objects.ExtractTask(cfg=objects.ExtractConfig(**{**cfg.to_dict(), "photos_per_shard": len(photos)}),
                             photos=photos, categories=task.categories, out_dir=out)(0)
 

@@ -16,6 +16,7 @@ In one run, on the shipped sample's faces and train objects:
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import resource
 import shutil
@@ -84,6 +85,7 @@ def main() -> None:
         memory_child(args.child[0], args.child[1], int(args.child[2]))
         return
     tmp = Path(tempfile.mkdtemp())
+    atexit.register(shutil.rmtree, tmp, True)  # several GB of shards at --num 24000
     objs = objects(tmp)
     if args.num:
         # interleaved rounds, the best of each kept: this shared machine's speed drifts by up to 2x

@@ -422,8 +422,11 @@ class ComposeTask:
     def __call__(self, index: int) -> tuple[dict, dict]:
         n = self.cfg.samples_per_shard
         counters = _counters()
-        rows = [self.draw(i, counters) for i in range(index * n, min(self.cfg.num, (index + 1) * n))]
-        return store.write_shard(self.out_dir, index, TABLE, rows, raw_images=RAW_IMAGES), counters
+        first, end = index * n, min(self.cfg.num, (index + 1) * n)
+        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES) as writer:
+            for start in range(first, end, store.PART_ROWS):
+                writer.write([self.draw(i, counters) for i in range(start, min(end, start + store.PART_ROWS))])
+        return writer.entry, counters
 
 
 def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:

@@ -154,24 +154,23 @@ class RenderTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
-        carried, added = [], []
-        pf = pq.ParquetFile(self.shards[index])
-        for batch in pf.iter_batches(batch_size=256):
-            rows_of = []
-            for i, row in enumerate(batch.select(SCENE_INPUTS).to_pylist()):
-                for pair in self.pairs_of(row, counters):
-                    rows_of.append(i)
-                    added.append(pair)
-            # the scene columns go over in Arrow, never through Python objects
-            carried.append(batch.take(pa.array(rows_of, pa.int64())))
-        scenes = pa.Table.from_batches(carried, schema=pf.schema_arrow).combine_chunks()
         schema = schemas.load(TABLE).arrow_schema()
-        columns = {name: scenes.column(name) for name in scenes.column_names}
-        for name in schema.names:
-            if name not in columns:
-                columns[name] = pa.array([pair[name] for pair in added], schema.field(name).type)
-        table = pa.Table.from_arrays([columns[name] for name in schema.names], schema=schema)
-        return store.write_shard(self.out_dir, index, TABLE, table, raw_images=RAW_IMAGES), counters
+        pf = pq.ParquetFile(self.shards[index])
+        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES) as writer:
+            for batch in pf.iter_batches(batch_size=store.PART_ROWS):
+                rows_of, added = [], []
+                for i, row in enumerate(batch.select(SCENE_INPUTS).to_pylist()):
+                    for pair in self.pairs_of(row, counters):
+                        rows_of.append(i)
+                        added.append(pair)
+                # the scene columns go over in Arrow, never through Python objects
+                carried = batch.take(pa.array(rows_of, pa.int64()))
+                columns = {name: carried.column(name) for name in carried.schema.names}
+                for name in schema.names:
+                    if name not in columns:
+                        columns[name] = pa.array([pair[name] for pair in added], schema.field(name).type)
+                writer.write(pa.Table.from_arrays([columns[name] for name in schema.names], schema=schema))
+        return writer.entry, counters
 
 
 def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:

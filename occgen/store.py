@@ -132,39 +132,92 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict] | pa.Table,
                 raw_images: Iterable[str] = ()) -> dict:
     """Write ``rows`` (dicts, or an Arrow table of the table's schema) as shard ``index`` of
-    ``table`` in ``out_dir``; return its manifest entry.
+    ``table`` in ``out_dir``, in one go; return its manifest entry (see :class:`ShardWriter`)."""
+    with ShardWriter(out_dir, index, table, raw_images) as writer:
+        writer.write(rows)
+    return writer.entry
 
-    The shard is written to a temporary file and renamed when complete; it is flushed to disk when
-    the whole run completes (see :meth:`Output.record`).  Columns are compressed
-    with zstd, except encoded image bytes (see :func:`column_compression`).  Every column but
-    image bytes carries min/max statistics (on image bytes they mean nothing and cost time).
-    Dictionary encoding stays on for every column: it stores each image that ``pairs`` repeats on
-    a scene's trial rows once (writing ``pairs`` takes half the time it does without).
+
+#: samples (or scenes) a stage builds and writes at a time: one row group.  Small parts keep a
+#: worker's data in its core's cache; 250-sample parts cost two workers a sixth more CPU per
+#: sample than 64-sample ones on a 2-core machine.
+PART_ROWS = 64
+
+
+class ShardWriter:
+    """Write shard ``index`` of ``table`` in ``out_dir`` a part at a time, each part one Parquet
+    row group, so that a worker holds one part in memory and not the whole shard.
+
+    Use as a context manager; :attr:`entry` is the shard's manifest entry once the block ends.
+    The shard is written to a temporary file and renamed when complete (an error inside the block
+    leaves nothing); it is flushed to disk when the whole run completes (see
+    :meth:`Output.record`).  Columns are compressed with zstd, except encoded image bytes (see
+    :func:`column_compression`).  Every column but image bytes carries min/max statistics (on
+    image bytes they mean nothing and cost time).  Dictionary encoding stays on for every column:
+    it stores each image that ``pairs`` repeats on a scene's trial rows once (writing ``pairs``
+    takes half the time it does without), as long as a scene's rows are in one part.
     """
-    out_dir = Path(out_dir)
-    tschema = schemas.load(table)
-    arrow_schema = tschema.arrow_schema()
-    compression = column_compression(table, frozenset(raw_images))
-    if isinstance(rows, pa.Table):
-        why = tschema.mismatch(rows.schema)
-        if why:
-            raise ValueError(f"table {table!r}: {why}")
-        data = pa.Table.from_arrays(rows.columns, schema=arrow_schema)
-    else:
-        columns = {name: [r[name] for r in rows] for name in arrow_schema.names}
-        data = pa.table(columns, schema=arrow_schema)
-    for name in tschema.required():
-        if data.column(name).null_count:
-            raise ValueError(f"table {table!r}: column {name!r} holds nulls")
-    path = out_dir / shard_name(index)
-    with staged(path) as tmp:
-        pq.write_table(data, tmp, compression=compression, row_group_size=max(1, min(len(rows), 1024)),
-                       write_statistics=[c for c in compression if not c.endswith(".bytes")])
-        faults.reached("shard_written")
-        os.replace(tmp, path)
-        faults.reached("shard_renamed")
-    return {"index": index, "file": path.name, "rows": data.num_rows, "bytes": path.stat().st_size,
-            "sha256": file_sha256(path)}
+
+    def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = ()):
+        self.table, self.index = table, index
+        self.path = Path(out_dir) / shard_name(index)
+        self.tschema = schemas.load(table)
+        self.arrow_schema = self.tschema.arrow_schema()
+        self.compression = column_compression(table, frozenset(raw_images))
+        self.rows = 0
+        self.entry: dict | None = None
+
+    def __enter__(self) -> "ShardWriter":
+        self._staged = staged(self.path)
+        tmp = self._staged.__enter__()
+        try:
+            self._writer = pq.ParquetWriter(tmp, self.arrow_schema, compression=self.compression,
+                                            write_statistics=[c for c in self.compression if not c.endswith(".bytes")])
+        except BaseException:
+            self._staged.__exit__(*sys.exc_info())
+            raise
+        self._tmp = tmp
+        return self
+
+    def write(self, rows: list[dict] | pa.Table) -> None:
+        """Append ``rows`` (dicts, or an Arrow table of the table's schema) as one row group."""
+        if isinstance(rows, pa.Table):
+            why = self.tschema.mismatch(rows.schema)
+            if why:
+                raise ValueError(f"table {self.table!r}: {why}")
+            data = pa.Table.from_arrays(rows.columns, schema=self.arrow_schema)
+        else:
+            data = pa.table({name: [r[name] for r in rows] for name in self.arrow_schema.names},
+                            schema=self.arrow_schema)
+        for name in self.tschema.required():
+            if data.column(name).null_count:
+                raise ValueError(f"table {self.table!r}: column {name!r} holds nulls")
+        if data.num_rows:
+            self._writer.write_table(data, row_group_size=min(data.num_rows, 1024))
+            self.rows += data.num_rows
+
+    def __exit__(self, kind, error, tb):
+        if kind is None:
+            try:
+                if not self.rows:  # a shard with no rows still holds the schema
+                    self._writer.write_table(self.arrow_schema.empty_table())
+                self._writer.close()
+                faults.reached("shard_written")
+                os.replace(self._tmp, self.path)
+                faults.reached("shard_renamed")
+            except BaseException:
+                kind, error, tb = sys.exc_info()
+        else:
+            try:
+                self._writer.close()
+            except Exception:
+                pass  # the error that ended the block is the one to report
+        if kind is not None:  # removes the temporary file; an OSError becomes WriteFailed
+            return self._staged.__exit__(kind, error, tb)
+        self._staged.__exit__(None, None, None)
+        self.entry = {"index": self.index, "file": self.path.name, "rows": self.rows,
+                      "bytes": self.path.stat().st_size, "sha256": file_sha256(self.path)}
+        return False
 
 
 def add_counters(total: dict, part: dict) -> dict:

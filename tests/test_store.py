@@ -87,3 +87,33 @@ def test_resume_keeps_matching_shards_and_redoes_damaged(objects_dir, tmp_path):
     assert not store.verify(out)
     assert not list(out.glob("*.tmp-*"))
     assert (out / "part-00003.parquet").read_bytes() == (objects_dir / "part-00003.parquet").read_bytes()
+
+
+def test_shard_writer_writes_parts_as_row_groups_and_nothing_on_error(objects_dir, tmp_path):
+    rows = store.read_table(objects_dir).to_pylist()[:10]
+    with store.ShardWriter(tmp_path, 0, "objects") as writer:
+        writer.write(rows[:4])
+        writer.write(rows[4:4])  # an empty part adds nothing
+        writer.write(rows[4:])
+    entry = writer.entry
+    shard = tmp_path / entry["file"]
+    meta = pq.ParquetFile(shard).metadata
+    assert [meta.row_group(i).num_rows for i in range(meta.num_row_groups)] == [4, 6]
+    assert entry["rows"] == 10 and entry["bytes"] == shard.stat().st_size
+    assert entry["sha256"] == store.file_sha256(shard)
+    assert pq.read_table(shard).to_pylist() == rows
+
+    # a failure inside the block leaves neither the shard nor its temporary file
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds nulls"):
+        with store.ShardWriter(tmp_path / "bad", 0, "objects") as writer:
+            writer.write(rows[:2])
+            writer.write([dict(rows[0], object_id=None)])
+    assert not list((tmp_path / "bad").iterdir())
+
+    # a shard with no rows still opens, with the table's schema
+    with store.ShardWriter(tmp_path / "empty", 0, "objects") as writer:
+        pass
+    empty = pq.read_table(tmp_path / "empty" / writer.entry["file"])
+    assert empty.num_rows == 0 and empty.schema.names == schema.load("objects").arrow_schema().names
