@@ -5,7 +5,8 @@
 In one run, on the shipped sample's faces and train objects:
 
 * compose + render of ``--num`` samples with 1 and with 2 local workers (wall time, best of
-  ``--rounds`` interleaved rounds; the ratio is the scaling);
+  ``--rounds`` interleaved rounds; the ratio is the scaling), and for each run how many cores
+  were busy and the CPU time a sample took (the whole machine's, from /proc/stat);
 * peak RSS of the whole process tree (the largest process, and the sum of the main process and
   its largest worker) for compose + render runs of each ``--memory`` size, one worker each, run
   in fresh subprocesses;
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -67,6 +69,17 @@ def compose_render(objects_dir: Path, out: Path, num: int, workers: int) -> floa
     return time.perf_counter() - t
 
 
+def machine_busy_seconds() -> float | None:
+    """CPU time the whole machine has spent busy (user, nice, system, interrupts), from
+    /proc/stat; None where there is none.  Counts the pool's workers, which are not this
+    process's children (they come from the fork server)."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except OSError:
+        return None
+    return (fields[0] + fields[1] + fields[2] + fields[5] + fields[6]) / os.sysconf("SC_CLK_TCK")
+
+
 def memory_child(objects_dir: str, out: str, num: int) -> None:
     compose_render(Path(objects_dir), Path(out), num, 1)
     print(json.dumps({"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -94,7 +107,12 @@ def main() -> None:
         for r in range(args.rounds):
             for w in (1, 2):
                 out = tmp / f"w{w}" if r == 0 else Path(tempfile.mkdtemp(dir=tmp))
+                busy = machine_busy_seconds()
                 t = compose_render(objs, out, args.num, w)
+                if busy is not None:
+                    busy = machine_busy_seconds() - busy
+                    print(f"  round {r + 1}, {w} worker(s): {t:.1f}s, cores busy {busy / t:.2f}, "
+                          f"CPU {busy / args.num * 1e3:.2f} ms a sample")
                 t1, t2 = (min(t1, t), t2) if w == 1 else (t1, min(t2, t))
                 if r:
                     shutil.rmtree(out)

@@ -12,7 +12,9 @@ truth (the shard writer builds its Arrow schema from them and `occgen inspect --
 against them).
 
 Every output folder holds `part-NNNNN.parquet` shards and a `manifest.json`. Columns are compressed
-with zstd, except image bytes that are already JPEG or deflated PNG. Image columns are
+with zstd, except image bytes that are already JPEG or deflated PNG. compose and render write
+each shard as row groups of 64 samples (a sample's pair rows stay in one row group); extract and
+embed write row groups of up to 1,024 rows. Image columns are
 Hugging Face `Image` structs `struct<bytes: binary, path: string>`; the features are stored in the
 Parquet schema metadata under the key `huggingface`, so
 `datasets.load_dataset("parquet", data_files="DIR/*.parquet")` returns decoded PIL images (RGBA stays
