@@ -70,11 +70,15 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _temporary_name(path: Path) -> Path:
+    return path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
+
+
 @contextmanager
 def staged(path: Path):
     """A temporary name beside ``path`` for the block to write and rename; on any failure it is
     removed, and an OSError becomes a :class:`WriteFailed` naming ``path``."""
-    tmp = path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
+    tmp = _temporary_name(path)
     try:
         yield tmp
     except OSError as e:
@@ -168,15 +172,13 @@ class ShardWriter:
         self.entry: dict | None = None
 
     def __enter__(self) -> "ShardWriter":
-        self._staged = staged(self.path)
-        tmp = self._staged.__enter__()
+        self._tmp = _temporary_name(self.path)
         try:
-            self._writer = pq.ParquetWriter(tmp, self.arrow_schema, compression=self.compression,
+            self._writer = pq.ParquetWriter(self._tmp, self.arrow_schema, compression=self.compression,
                                             write_statistics=[c for c in self.compression if not c.endswith(".bytes")])
-        except BaseException:
-            self._staged.__exit__(*sys.exc_info())
-            raise
-        self._tmp = tmp
+        except OSError as e:
+            self._tmp.unlink(missing_ok=True)
+            raise WriteFailed(self.path, e) from None
         return self
 
     def write(self, rows: list[dict] | pa.Table) -> None:
@@ -193,28 +195,36 @@ class ShardWriter:
             if data.column(name).null_count:
                 raise ValueError(f"table {self.table!r}: column {name!r} holds nulls")
         if data.num_rows:
-            self._writer.write_table(data, row_group_size=min(data.num_rows, 1024))
+            try:
+                self._writer.write_table(data, row_group_size=min(data.num_rows, 1024))
+            except OSError as e:
+                raise WriteFailed(self.path, e) from None
             self.rows += data.num_rows
 
     def __exit__(self, kind, error, tb):
-        if kind is None:
-            try:
-                if not self.rows:  # a shard with no rows still holds the schema
-                    self._writer.write_table(self.arrow_schema.empty_table())
-                self._writer.close()
-                faults.reached("shard_written")
-                os.replace(self._tmp, self.path)
-                faults.reached("shard_renamed")
-            except BaseException:
-                kind, error, tb = sys.exc_info()
-        else:
+        """Rename the finished shard; on any error remove the temporary file and let the error
+        through (an error of the block itself unchanged: an OSError only becomes
+        :class:`WriteFailed` when writing the shard raised it)."""
+        if kind is not None:
             try:
                 self._writer.close()
             except Exception:
                 pass  # the error that ended the block is the one to report
-        if kind is not None:  # removes the temporary file; an OSError becomes WriteFailed
-            return self._staged.__exit__(kind, error, tb)
-        self._staged.__exit__(None, None, None)
+            self._tmp.unlink(missing_ok=True)
+            return False
+        try:
+            if not self.rows:  # a shard with no rows still holds the schema
+                self._writer.write_table(self.arrow_schema.empty_table())
+            self._writer.close()
+            faults.reached("shard_written")
+            os.replace(self._tmp, self.path)
+            faults.reached("shard_renamed")
+        except OSError as e:
+            self._tmp.unlink(missing_ok=True)
+            raise WriteFailed(self.path, e) from None
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
         self.entry = {"index": self.index, "file": self.path.name, "rows": self.rows,
                       "bytes": self.path.stat().st_size, "sha256": file_sha256(self.path)}
         return False

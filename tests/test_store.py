@@ -111,6 +111,13 @@ def test_shard_writer_writes_parts_as_row_groups_and_nothing_on_error(objects_di
             writer.write(rows[:2])
             writer.write([dict(rows[0], object_id=None)])
     assert not list((tmp_path / "bad").iterdir())
+    # an OSError of the stage's own work is not taken for a failed write
+    with pytest.raises(OSError) as raised:
+        with store.ShardWriter(tmp_path / "bad", 0, "objects") as writer:
+            writer.write(rows[:2])
+            raise FileNotFoundError("an input went missing")
+    assert not isinstance(raised.value, store.WriteFailed)
+    assert not list((tmp_path / "bad").iterdir())
 
     # a shard with no rows still opens, with the table's schema
     with store.ShardWriter(tmp_path / "empty", 0, "objects") as writer:
