@@ -16,7 +16,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store
-from . import schema as schemas
 from .compose import RAW_IMAGES
 from .camera import DIRECTIONS, Scene
 
@@ -154,9 +153,9 @@ class RenderTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
-        schema = schemas.load(TABLE).arrow_schema()
         pf = pq.ParquetFile(self.shards[index])
         with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES) as writer:
+            schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
                 rows_of, added = [], []
                 for i, row in enumerate(batch.select(SCENE_INPUTS).to_pylist()):

@@ -4,7 +4,6 @@ each active-perception policy), written as report.json, report.md, a plot and a 
 from __future__ import annotations
 
 import tempfile
-
 import time
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache

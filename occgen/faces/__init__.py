@@ -91,7 +91,7 @@ def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRec
 
     image = to_canonical(data)
     w, h = image.shape[1], image.shape[0]
-    passes = imageio.probe(data) == (w, h, "") and imageio.sniff_format(data) == "jpeg" \
+    passes = imageio.sniff_format(data) == "jpeg" and imageio.probe(data) == (w, h, "") \
         and b"Exif\x00\x00" not in data[:65536]  # an EXIF orientation would turn it in some readers
     return FaceRecord(index, face_id, identity, image, data if passes else None)
 
