@@ -41,7 +41,7 @@ cv2.setNumThreads(1)
 from occgen.engine import one_thread_per_library  # noqa: E402
 from occgen import imageio, store, template  # noqa: E402
 from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
-from occgen.objects import ExtractConfig, extract  # noqa: E402
+from occgen.extract import ExtractConfig, extract  # noqa: E402
 from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
 
 SAMPLE = ROOT / "occgen" / "sample"

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
 from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import imageio, objects  # noqa: E402
+from occgen import extract as objects, imageio  # noqa: E402
 from timing import best_of  # noqa: E402
 
 COCO = ROOT.parent / "shared" / "data" / "coco-tiny"

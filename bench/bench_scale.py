@@ -35,7 +35,7 @@ SAMPLE = ROOT / "occgen" / "sample"
 
 
 def objects(tmp: Path) -> Path:
-    from occgen.objects import ExtractConfig, extract
+    from occgen.extract import ExtractConfig, extract
 
     out = tmp / "objects"
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),

@@ -5,14 +5,7 @@ Sample, then apply: every random choice of sample ``i`` is drawn first, from a g
 ``(seed, COMPOSE_STAGE, i)``, into a plain record; rendering is then a pure function of that record
 and the pixels (:func:`occgen.camera.view`).  Output therefore never depends on worker count.
 
-Placement.  An occluder comes from one side of the image (the label is the move that clears it:
-from the left -> move right, and so on).  Its extent across the direction of approach is drawn
-relative to the face region's extent on that axis, and its offset across that axis is drawn too.
-Then it slides in from its side: the overlap with the face region at every whole-pixel position is
-computed at once (one matrix product of the binary alpha with the region), and the position whose
-occlusion is nearest the target is taken, before the peak and while the occluder's centre is still
-on its own side of the face region's centre.  When the object cannot reach the
-target within ``tolerance`` it is enlarged (``rescales``), then replaced (``redraws``).
+Placement (where an object goes to reach its target occlusion) is :mod:`occgen.placement`.
 """
 
 from __future__ import annotations
@@ -21,15 +14,18 @@ import hashlib
 import math
 import os
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
+from .errors import OccgenError
 from . import camera, faults, imageio, store, template
+from .config import Config, setting
 from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
+from .placement import across_extent, occlude, place_beside, sized_occluder
 from .objectpack import ObjectPack, PackError, write_pack
 
 TABLE = "scenes"
@@ -40,36 +36,52 @@ COMPOSE_STAGE = 1
 SIDES = ("left", "right", "top", "bottom")
 
 
-class ComposeError(ValueError):
+class ComposeError(OccgenError, ValueError):
     """Input that makes a compose run meaningless (no objects, no faces)."""
 
 
 @dataclass(frozen=True)
-class ComposeConfig:
-    faces: str
-    objects: str
-    num: int
-    seed: int = 0
-    faces_format: str | None = None
-    occlusion: tuple[float, float] = (0.2, 0.6)
-    none_fraction: float = 0.2
-    none_beside: float = 0.5
-    object_split: str = "train"
-    gain: tuple[float, float] = (1.5, 4.0)
-    scale: tuple[float, float] = (0.9, 1.5)
-    across: float = 0.25
-    soften: float = 0.8
-    tolerance: float = 0.02
-    max_rescales: int = 3
-    max_redraws: int = 10
-    jpeg_quality: int = 95
-    samples_per_shard: int = 1000
-    identities: tuple[str, ...] | None = None
-    exclude_identities: tuple[str, ...] = ()
-    inputs: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+class ComposeConfig(Config):
+    faces: str = setting(help="Face source: an image folder Name/Name_0001.jpg, an insightface train.rec (or its "
+                              "folder), or an MS-Celeb TSV. Crops of 112x112 pass through as aligned; other photos "
+                              "are aligned with dlib.", kind="path", metavar="PATH")
+    objects: str = setting(help="An objects folder made by occgen extract.", kind="path", metavar="DIR")
+    num: int = setting(help="Number of samples to compose.", kind="int", min=1, max=10**10)
+    seed: int = setting(0, "Seed of every random draw.", kind="int", min=0)
+    faces_format: str | None = setting(None, "Name the face source's format instead of detecting it.", kind="str",
+                                       choices=("folder", "recordio", "tsv"))
+    occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of the face "
+                                             "region) for occluded samples.", kind="range", min=0, max=1,
+                                             min_open=True, max_open=True)
+    none_fraction: float = setting(0.2, "Fraction of samples labelled none (no occluder on the face region).",
+                                   kind="float", min=0, max=1)
+    none_beside: float = setting(0.5, "Fraction of none samples that still show an object close beside the face.",
+                                 kind="float", min=0, max=1)
+    object_split: str = setting("train", "Use objects of this split (train for training data, val for evaluation).",
+                                kind="str", choices=("train", "val"), option="--split", aliases=("--object-split",))
+    gain: tuple[float, float] = setting((1.5, 4.0), "Range a:b of the parallax gain g (face-crop pixels per unit of "
+                                        "camera movement).", kind="range", min=0, max=1000, min_open=True)
+    scale: tuple[float, float] = setting((0.9, 1.5), "Range a:b of the occluder's extent across its approach, "
+                                         "relative to the face region's.", kind="range", min=0, max=10, min_open=True)
+    across: float = setting(0.25, "Largest offset of the occluder across its approach, as a fraction of the face "
+                                  "region's extent.", kind="float", min=0, max=1)
+    soften: float = setting(0.8, "Sigma (pixels) of the blur that softens the occluder's edge.", kind="float",
+                            min=0, max=10)
+    tolerance: float = setting(0.02, "Accepted distance of a sample's occlusion from its target (fraction).",
+                               kind="float", min=0.001, max=0.2)
+    max_rescales: int = setting(3, "Enlargements of an object that cannot reach its target, before it is replaced.",
+                                kind="int", min=0, max=20)
+    max_redraws: int = setting(10, "Objects tried for a sample before compose gives up on it.", kind="int",
+                               min=1, max=1000)
+    jpeg_quality: int = setting(95, "JPEG quality of the occluded view.", kind="int", min=1, max=100)
+    samples_per_shard: int = setting(1000, "Samples per output shard (the unit of parallel work and of resume).",
+                                     kind="int", min=1, max=100_000)
+    identities: tuple[str, ...] | None = setting(None, "File of identities (one per line) to take faces from; "
+                                                 "others are not used.", kind="names", nonempty=True, metavar="FILE")
+    exclude_identities: tuple[str, ...] = setting((), "File of identities (one per line) never to use, e.g. the "
+                                                  "evaluation's people.", kind="names", metavar="FILE")
+    inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
+                           factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -100,7 +112,7 @@ class ObjectBank:
         return self.pack[j]
 
     def pack_path(self, directory: str | os.PathLike) -> Path:
-        return Path(directory) / f"objects-{self.split}.pack"
+        return Path(directory) / f"_objects-{self.split}.pack"
 
     def open_pack(self, directory: str | os.PathLike) -> Path:
         """Open this bank's pack in ``directory``, writing it first unless a whole one for the
@@ -128,9 +140,9 @@ class ObjectBank:
 def load_objects(folder: str, split: str) -> ObjectBank:
     """The objects of ``split`` from an extract output folder, in shard order (without their
     pixels: see :meth:`ObjectBank.open_pack`)."""
-    manifest = store.read_manifest(folder)
-    if manifest.get("table") != "objects":
-        raise ComposeError(f"{folder} holds table {manifest.get('table')!r}, not objects")
+    from .stage import open_input
+
+    manifest = open_input(folder, ["objects"])
     table = store.read_table(folder, columns=["object_id", "split", "category"])
     ids, cats = [], []
     for oid, sp, cat in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category"])):
@@ -146,135 +158,10 @@ def load_objects(folder: str, split: str) -> ObjectBank:
 
 def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
     """What identifies the inputs, so a resumed run can tell they did not change."""
-    manifest = store.read_manifest(cfg.objects)
-    objects_hash = hashlib.sha256("".join(e["sha256"] for e in manifest["shards"]).encode()).hexdigest()
-    return {"objects_sha256": objects_hash, "faces_format": faces.format, "faces_count": len(faces)}
+    from .stage import folder_fingerprint
 
-
-# ---------------------------------------------------------------------------------------------
-# placement
-
-def _across_position(side: str, h: int, w: int, across_offset: float) -> int:
-    """The occluder's fixed coordinate across its approach: centred on the face region, then offset."""
-    rx0, ry0, rx1, ry1 = template.face_region_box()
-    if side in ("left", "right"):
-        return int(round((ry0 + ry1) / 2 + across_offset - h / 2))
-    return int(round((rx0 + rx1) / 2 + across_offset - w / 2))
-
-
-def across_extent(side: str) -> int:
-    """The face region's extent across the approach from ``side``."""
-    rx0, ry0, rx1, ry1 = template.face_region_box()
-    return ry1 - ry0 if side in ("left", "right") else rx1 - rx0
-
-
-def slide_positions(binary: np.ndarray, side: str, fixed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Whole-pixel positions along the approach axis, in approach order, and the overlap at each."""
-    region = template.face_region()
-    H, W = region.shape
-    h, w = binary.shape
-    if side == "left":
-        pos = np.arange(-w, W + 1)
-    elif side == "right":
-        pos = np.arange(W, -w - 1, -1)
-    elif side == "top":
-        pos = np.arange(-h, H + 1)
-    else:
-        pos = np.arange(H, -h - 1, -1)
-    axis = "x" if side in ("left", "right") else "y"
-    return pos, camera.overlaps_along(binary, region, fixed, pos, axis)
-
-
-def place(occluder: np.ndarray, side: str, across_offset: float, target: float, tolerance: float
-          ) -> tuple[int, int, float] | None:
-    """Slide ``occluder`` in from ``side`` to the position whose occlusion is nearest ``target``.
-
-    Returns ``(x, y, occlusion)`` or None when no position comes within ``tolerance``.
-    """
-    binary = (occluder[..., 3] >= 128).astype(np.uint8)
-    h, w = binary.shape
-    rx0, ry0, rx1, ry1 = template.face_region_box()
-    fixed = _across_position(side, h, w, across_offset)
-    pos, counts = slide_positions(binary, side, fixed)
-    occ = counts / template.face_region_area()
-    # the occluder's centre stays on its own side of the face region's centre, so the label is
-    # the unambiguous, shorter way out
-    centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,
-              "top": pos + h / 2 <= (ry0 + ry1) / 2, "bottom": pos + h / 2 >= (ry0 + ry1) / 2}[side]
-    allowed = np.flatnonzero(centre)
-    if not len(allowed):
-        return None
-    last = min(int(np.argmax(occ)), int(allowed[-1]))
-    best = int(np.argmin(np.abs(occ[:last + 1] - target)))
-    if abs(occ[best] - target) > tolerance:
-        return None
-    p = int(pos[best])
-    x, y = (p, fixed) if side in ("left", "right") else (fixed, p)
-    return x, y, float(occ[best])
-
-
-def place_beside(occluder: np.ndarray, side: str, across_offset: float, margin: int) -> tuple[int, int] | None:
-    """A position ``margin`` pixels short of touching the face region, coming from ``side``."""
-    binary = (occluder[..., 3] >= 128).astype(np.uint8)
-    fixed = _across_position(side, *binary.shape, across_offset)
-    pos, counts = slide_positions(binary, side, fixed)
-    touching = np.flatnonzero(counts)
-    if not len(touching):
-        return None
-    i = max(0, int(touching[0]) - margin)
-    if counts[: i + 1].any():
-        return None
-    p = int(pos[i])
-    return (p, fixed) if side in ("left", "right") else (fixed, p)
-
-
-# ---------------------------------------------------------------------------------------------
-# the shard function
-
-def sized_occluder(obj: np.ndarray, side: str, factor: float, soften: float) -> np.ndarray:
-    """The occluder, ``factor`` times the face region's extent across its approach."""
-    h, w = obj.shape[:2]
-    s = factor * across_extent(side) / (h if side in ("left", "right") else w)
-    nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
-    return camera.make_occluder(obj, nw, nh, soften)
-
-
-@dataclass
-class Occlusion:
-    """An object placed to reach a target occlusion (``occluder`` None when none could)."""
-
-    object_index: int
-    occluder: np.ndarray | None
-    x: int
-    y: int
-    scale: float
-    rescales: int
-    redraws: int
-
-
-def occlude(rng: np.random.Generator, cfg: ComposeConfig, side: str, target: float, n_objects: int,
-            get_object) -> Occlusion:
-    """Draw an object (``get_object(j)`` gives object j's RGBA), its scale and its offset across the
-    approach, and slide it in from ``side`` until the face region is ``target`` occluded.
-
-    An object that cannot reach the target is enlarged (up to ``cfg.max_rescales`` times by 1.25),
-    then another is drawn (up to ``cfg.max_redraws`` times).
-    """
-    rescales = redraws = 0
-    for _ in range(cfg.max_redraws + 1):
-        j = int(rng.integers(n_objects))
-        obj = get_object(j)
-        factor = float(rng.uniform(*cfg.scale))
-        offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
-        for _ in range(cfg.max_rescales + 1):
-            occluder = sized_occluder(obj, side, factor, cfg.soften)
-            placed = place(occluder, side, offset, target, cfg.tolerance)
-            if placed is not None:
-                return Occlusion(j, occluder, placed[0], placed[1], factor, rescales, redraws)
-            factor *= 1.25
-            rescales += 1
-        redraws += 1
-    return Occlusion(-1, None, 0, 0, 0.0, rescales, redraws)
+    return {"objects_sha256": folder_fingerprint(cfg.objects), "faces_format": faces.format,
+            "faces_count": len(faces)}
 
 
 class _LRU(OrderedDict):
@@ -430,11 +317,6 @@ class ComposeTask:
 
 
 def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:
-    if cfg.num < 1:
-        raise ComposeError("--num must be at least 1")
-    a, b = cfg.occlusion
-    if not 0 < a <= b < 1:
-        raise ComposeError(f"--occlusion {a}:{b} must satisfy 0 < a <= b < 1")
     objects = load_objects(cfg.objects, cfg.object_split)
     faces = faces if faces is not None else open_faces(cfg.faces, cfg.faces_format)
     indices = np.arange(len(faces))
@@ -455,20 +337,17 @@ def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -
     return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)
 
 
-def compose(cfg: ComposeConfig, out_dir: str, *, workers: int = 1, engine: str = "local",
-            overwrite: bool = False, command: str | None = None, progress=None, on_plan=None) -> dict:
-    """Run (or resume) ``compose`` into ``out_dir``; return the final manifest."""
-    from .runner import run_stage
+def compose(cfg: ComposeConfig, out_dir: str, **run) -> dict:
+    """Run (or resume) ``compose`` into ``out_dir``; return the final manifest (``run``: the
+    options of :func:`occgen.stage.run_stage`)."""
+    from .stage import run_stage
 
     faces = open_faces(cfg.faces, cfg.faces_format)  # once: opening a TSV reads the whole file
     if not cfg.inputs:
-        cfg = ComposeConfig(**{**cfg.to_dict(), "inputs": fingerprint(cfg, faces)})
+        cfg = cfg.replace(inputs=fingerprint(cfg, faces))
     task = prepare(cfg, out_dir, faces)
-    if on_plan is not None:
-        on_plan(cfg.num)
-    manifest = run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.samples_in,
-                         workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
-                         progress=progress, before=lambda: task.objects.open_pack(out_dir))
     # the pack is kept while shards remain to be done (a resumed run reuses it), then removed
-    task.objects.pack_path(out_dir).unlink(missing_ok=True)
-    return manifest
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],
+                     units=task.samples_in, total=cfg.num, seed=cfg.seed,
+                     before=lambda: task.objects.open_pack(out_dir),
+                     after=lambda: task.objects.pack_path(out_dir).unlink(missing_ok=True), **run)

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Callable
 
 from .compose import ComposeConfig, compose
-from .objects import ExtractConfig, extract
+from .extract import ExtractConfig, extract
 from .preview import write_sheet
 from .render import RenderConfig, render
 
@@ -30,7 +30,7 @@ class DemoResult:
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
-             progress_factory: Callable[[str, str], object] | None = None,
+             quick: bool = False, progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
@@ -38,6 +38,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
     With ``train`` (the default) the demo goes on to embed x_t with dlib and train both models,
     and with ``evaluate`` to verify pairs of the held-out people under occlusion (Tables I, II).
+    ``quick`` runs every stage on a few samples (a check that the pipeline works end to end, not a
+    result to read).
     """
     out = Path(out)
     sample = sample_dir()
@@ -61,8 +63,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         c = manifests[f"objects_{split}"]["counters"]
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
-    ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=600, seed=0,
-                         exclude_identities=EVAL_IDENTITIES, samples_per_shard=200)
+    ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
+                         seed=0, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200)
     manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
     manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=0),
@@ -70,17 +72,18 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     log(f"pairs: {manifests['pairs']['rows']} rows")
     if train:
         manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs")), out / "features")
-        metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features")),
-                                 out, progress_factory, log)
-        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs")), out, progress_factory, log)
+        epochs = {"epochs": 2} if quick else {}
+        metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features"),
+                                                    **epochs), out, progress_factory, log)
+        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs"), **epochs), out, progress_factory, log)
         if evaluate:
-            metrics["eval"] = _evaluate(out, sample, progress_factory, log)
+            metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
 
 
-def _evaluate(out: Path, sample: Path, progress_factory, log) -> dict:
+def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     from .evaluation.evaluate import EvalConfig, evaluate
     from .evaluation.protocols import write_lfw_pairs
@@ -88,9 +91,9 @@ def _evaluate(out: Path, sample: Path, progress_factory, log) -> dict:
     pairs = out / "eval_pairs.txt"
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
-                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"))
+                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), max_pairs=max_pairs)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
-    report = evaluate(cfg, str(out / "eval"), progress=bars)
+    report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())
     return report
 

@@ -9,13 +9,14 @@ direction classifier's training data for free.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from . import faults, imageio, store
+from .config import Config, setting
 
 TABLE = "features"
 #: label of the mirrored image, by label: none, left<->right, up, down
@@ -24,17 +25,21 @@ _READ = ["sample_id", "identity", "label", "image"]
 
 
 @dataclass(frozen=True)
-class EmbedConfig:
-    data: str
-    recognizer: str = "dlib"
-    feature_map: str | None = None  # the recognizer's default map when None
-    mirror: bool = True
-    batch_size: int = 64
-    recognizer_options: dict = field(default_factory=dict)
-    inputs: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+class EmbedConfig(Config):
+    data: str = setting(help="A pairs (or scenes) folder; each scene's x_t is embedded once.", kind="path",
+                        metavar="DIR", option="--pairs", aliases=("--data",))
+    recognizer: str = setting("dlib", "dlib (dlib's ResNet, offline) or onnx:PATH (an ArcFace-style ONNX model).",
+                              kind="str", nonempty=True)
+    feature_map: str | None = setting(None, "Which spatial map to keep (dlib: level1..level5; default level3, "
+                                            "128x8x8). For ONNX the --feature-output tensor.", kind="str",
+                                      metavar="NAME")
+    mirror: bool = setting(True, "Also embed x_t mirrored left to right (its label swaps left and right).",
+                           kind="bool")
+    batch_size: int = setting(64, "Faces per forward pass of the recognizer.", kind="int", min=1, max=4096)
+    recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
+                                       cli=False, factory=dict)
+    inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
+                           factory=dict)
 
 
 @lru_cache(maxsize=2)
@@ -105,44 +110,38 @@ class EmbedTask:
 
 
 def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
-    manifest = store.read_manifest(cfg.data)
-    if manifest.get("table") not in ("pairs", "scenes"):
-        raise ValueError(f"{cfg.data} holds table {manifest.get('table')!r}; embed reads pairs or scenes")
-    if not manifest.get("complete"):
-        raise ValueError(f"{cfg.data} is an incomplete run; finish it first")
+    from .stage import input_shards, open_input
+
+    open_input(cfg.data, ["pairs", "scenes"])
     rec = recognizer_of(cfg)
     name = rec.check_map(cfg.feature_map) if cfg.feature_map else rec.default_map()
-    entries = sorted(manifest["shards"], key=lambda e: e["index"])
-    return EmbedTask(cfg=cfg, feature_map=name, shards=[str(p) for p in store.shard_paths(cfg.data)],
-                     out_dir=out_dir, rows_per_shard=[e["rows"] for e in entries],
+    shards, rows = input_shards(cfg.data)
+    return EmbedTask(cfg=cfg, feature_map=name, shards=shards, out_dir=out_dir, rows_per_shard=rows,
                      threads=1 if workers > 1 else None)
 
 
-def embed(cfg: EmbedConfig, out_dir: str, *, workers: int = 1, engine: str = "local", overwrite: bool = False,
-          command: str | None = None, progress=None, on_plan=None) -> dict:
-    """Run (or resume) ``embed`` into ``out_dir``; return the final manifest.
+def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
+    """Run (or resume) ``embed`` into ``out_dir``; return the final manifest (``run``: the options
+    of :func:`occgen.stage.run_stage`).
 
     The manifest's config records the recognizer id and the feature map's name and shape.
     """
-    from .runner import run_stage
+    from .stage import folder_fingerprint, run_stage
 
-    task = prepare(cfg, out_dir, workers)
+    task = prepare(cfg, out_dir, run.get("workers", 1))
     rec = recognizer_of(cfg)
-    manifest = store.read_manifest(cfg.data)
     config = dict(cfg.to_dict(), feature_map=task.feature_map, recognizer_id=rec.id,
                   map_shape=list(rec.map_shape(task.feature_map)), embedding_size=rec.embedding_size,
-                  inputs={"data_sha256": [e["sha256"] for e in manifest["shards"]]})
-    if on_plan is not None:
-        on_plan(sum(task.rows_per_shard))
-    return run_stage(task, TABLE, config, out_dir, task.num_shards, units=task.rows_in, workers=workers,
-                     engine=engine, overwrite=overwrite, command=command, progress=progress)
+                  inputs={"data_sha256": folder_fingerprint(cfg.data)})
+    return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
+                     total=sum(task.rows_per_shard), **run)
 
 
 def feature_info(features_dir: str) -> dict:
     """The recognizer id, feature map name and shape recorded by an embed run."""
-    manifest = store.read_manifest(features_dir)
-    if manifest.get("table") != TABLE:
-        raise ValueError(f"{features_dir} holds table {manifest.get('table')!r}, not features")
-    c = manifest["config"]
+    from .stage import open_input
+
+    c = open_input(features_dir, [TABLE], complete=False)["config"]
     return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
-            "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"]}
+            "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
+            "data_sha256": (c.get("inputs") or {}).get("data_sha256")}

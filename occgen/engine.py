@@ -18,12 +18,14 @@ from typing import Callable, Iterable, Iterator
 
 from threadpoolctl import threadpool_limits
 
+from .errors import ConfigError
+
 
 _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
 #: is there because pyarrow imports it (when installed) the first time it builds an array from
 #: Python objects, a quarter of a second; modules that are not installed are skipped.
-PRELOAD = ["numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.objects",
+PRELOAD = ["numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.stage", "occgen.coco", "occgen.extract",
            "occgen.compose", "occgen.render"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -167,4 +169,4 @@ def run(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1,
         return run_local(task, indices, workers)
     if engine == "ray":
         return run_ray(task, indices, workers, **options)
-    raise ValueError(f"unknown engine {engine!r} (available: {', '.join(ENGINES)})")
+    raise ConfigError("engine", engine, f"must be one of {', '.join(ENGINES)}")

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import struct
 
+from .errors import OccgenError
+
 import cv2
 import numpy as np
 
 MAX_PIXELS = 100_000_000  # refuse photos above this before decoding them
 
 
-class BadImage(ValueError):
+class BadImage(OccgenError, ValueError):
     """Bytes that are not a usable photo; the message is the one-line reason."""
 
 

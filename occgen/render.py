@@ -8,7 +8,7 @@ Every random choice of a scene's trials is drawn from a generator seeded by
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -16,6 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store
+from .config import Config, setting
+from .errors import ConfigError
 from .compose import RAW_IMAGES
 from .camera import DIRECTIONS, Scene
 
@@ -26,27 +28,36 @@ SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "
 
 
 @dataclass(frozen=True)
-class Realism:
+class Realism(Config):
     """Differences between the two views that a real robot sees; all off by default."""
 
-    brightness: float = 0.0  # max absolute brightness offset (0..255 scale)
-    contrast: float = 0.0  # max absolute contrast change (fraction)
-    noise: float = 0.0  # max sensor-noise sigma (0..255 scale)
-    recrop: float = 0.0  # max re-crop jitter (pixels)
-    jpeg_quality: int = 95
+    brightness: float = setting(0.0, "Realism: max brightness offset of x_t+1 (0..255 scale).", kind="float",
+                                min=0, max=255)
+    contrast: float = setting(0.0, "Realism: max contrast change of x_t+1 (fraction).", kind="float", min=0, max=1)
+    noise: float = setting(0.0, "Realism: max sigma of Gaussian sensor noise on x_t+1 (0..255 scale).",
+                           kind="float", min=0, max=255)
+    recrop: float = setting(0.0, "Realism: max re-crop jitter of x_t+1, in pixels (detectors never re-crop "
+                                 "exactly).", kind="float", min=0, max=28)
+    jpeg_quality: int = setting(95, "JPEG quality of x_t+1 and the target view.", kind="int", min=1, max=100)
 
 
 @dataclass(frozen=True)
-class RenderConfig:
-    scenes: str
-    trials: int = 3
-    trial_fraction: tuple[float, float] = (0.1, 1.25)
-    seed: int = 0
-    realism: Realism = field(default_factory=Realism)
-    inputs: dict = field(default_factory=dict)
+class RenderConfig(Config):
+    scenes: str = setting(help="A scenes folder made by occgen compose.", kind="path", metavar="DIR")
+    trials: int = setting(3, "Trial moves drawn per occluded scene (one pairs row each).", kind="int", min=1,
+                          max=100)
+    trial_fraction: tuple[float, float] = setting((0.1, 1.25), "Range a:b of each trial move as a fraction of the "
+                                                  "needed move; values >= 1 give ratio 1.", kind="range", min=0,
+                                                  max=10, min_open=True)
+    seed: int = setting(0, "Seed of the trial draws.", kind="int", min=0)
+    realism: Realism = setting(help="Differences between the two views (see Realism).", kind="record", cli=False,
+                               factory=Realism)
+    inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
+                           factory=dict)
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+    def check(self) -> None:
+        if not isinstance(self.realism, Realism):
+            raise ConfigError("realism", self.realism, "must be a Realism")
 
 
 def scene_from_row(row: dict) -> Scene:
@@ -173,30 +184,21 @@ class RenderTask:
 
 
 def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
-    manifest = store.read_manifest(cfg.scenes)
-    if manifest.get("table") != "scenes":
-        raise ValueError(f"{cfg.scenes} holds table {manifest.get('table')!r}, not scenes")
-    if not manifest.get("complete"):
-        raise ValueError(f"{cfg.scenes} is an incomplete compose run; finish it first")
-    if cfg.trials < 1:
-        raise ValueError("--trials must be at least 1")
-    entries = sorted(manifest["shards"], key=lambda e: e["index"])
-    return RenderTask(cfg=cfg, shards=[str(p) for p in store.shard_paths(cfg.scenes)], out_dir=out_dir,
-                      rows_per_shard=[e["rows"] for e in entries])
+    from .stage import input_shards, open_input
+
+    open_input(cfg.scenes, ["scenes"])
+    shards, rows = input_shards(cfg.scenes)
+    return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows)
 
 
-def render(cfg: RenderConfig, out_dir: str, *, workers: int = 1, engine: str = "local", overwrite: bool = False,
-           command: str | None = None, progress=None, on_plan=None) -> dict:
-    """Run (or resume) ``render`` into ``out_dir``; return the final manifest."""
-    from .runner import run_stage
+def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
+    """Run (or resume) ``render`` into ``out_dir``; return the final manifest (``run``: the options
+    of :func:`occgen.stage.run_stage`)."""
+    from .stage import folder_fingerprint, open_input, run_stage
 
+    open_input(cfg.scenes, ["scenes"])
     if not cfg.inputs:
-        manifest = store.read_manifest(cfg.scenes)
-        cfg = RenderConfig(**{**cfg.to_dict(), "realism": cfg.realism,
-                              "inputs": {"scenes_sha256": [e["sha256"] for e in manifest["shards"]]}})
+        cfg = cfg.replace(inputs={"scenes_sha256": folder_fingerprint(cfg.scenes)})
     task = prepare(cfg, out_dir)
-    if on_plan is not None:
-        on_plan(sum(task.rows_per_shard))
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, units=task.scenes_in,
-                     workers=workers, engine=engine, overwrite=overwrite, command=command, seed=cfg.seed,
-                     progress=progress)
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.scenes],
+                     units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)

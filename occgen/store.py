@@ -1,8 +1,10 @@
-"""The shard store: Parquet shards, ``manifest.json``, resume and verification.
+"""The shard store: Parquet shards, ``_manifest.json``, the folder lock, resume and verification.
 
-An output folder holds ``part-NNNNN.parquet`` shards and one ``manifest.json``.  A shard is always
-written under a temporary name in the same folder and renamed when whole, so a shard that is visible
-is complete.  The manifest is rewritten (also through a temporary file and a rename) after each
+An output folder holds ``part-NNNNN.parquet`` shards and one ``_manifest.json``.  Every side file
+starts with ``_`` or ``.`` (the manifest, the lock ``.occgen.lock``, temporary files), so pyarrow,
+pandas, Spark and Hugging Face ``datasets`` open the folder as a dataset as it is.  A shard is
+always written under a temporary name in the same folder and renamed when whole, so a shard that
+is visible is complete.  The manifest is rewritten (also through a temporary file and a rename) after each
 shard, and records for every finished shard its rows, bytes, sha256 and counters.
 
 Running a stage again on the same folder with the same configuration resumes it: shards that exist
@@ -16,8 +18,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import io
+import fcntl
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -29,20 +33,29 @@ from typing import Iterable, Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .errors import OccgenError
 from . import __version__, faults
 from . import schema as schemas
 
-MANIFEST = "manifest.json"
+MANIFEST = "_manifest.json"
+#: the manifest's name before occgen 0.2; such folders are still read, and renamed on resume
+LEGACY_MANIFEST = "manifest.json"
+LOCK = ".occgen.lock"
 SHARD_PATTERN = "part-{:05d}.parquet"
+_SHARD_NAME = re.compile(r"part-(\d{5})\.parquet")
 _TMP_MARK = ".tmp-"
 
 
-class OutputConflict(Exception):
+class OutputConflict(OccgenError):
     """The output folder holds something that this run must not overwrite."""
 
 
-class StoreError(Exception):
+class StoreError(OccgenError):
     """A folder is not a readable occgen output."""
+
+
+class OutputLocked(OutputConflict):
+    """Another run holds the output folder."""
 
 
 class WriteFailed(StoreError):
@@ -71,7 +84,8 @@ def file_sha256(path: Path) -> str:
 
 
 def _temporary_name(path: Path) -> Path:
-    return path.with_name(f"{path.name}{_TMP_MARK}{os.getpid()}")
+    """A hidden name beside ``path`` (readers of the folder skip it) for writing it whole."""
+    return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
 
 
 @contextmanager
@@ -249,6 +263,13 @@ class Output:
     job: dict
     num_shards: int
     shards: dict[int, dict] = field(default_factory=dict)
+    lock: "FolderLock | None" = None
+
+    def close(self) -> None:
+        """Release the folder's lock (the kernel does it too, should the process die)."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
     @property
     def done(self) -> set[int]:
@@ -303,9 +324,83 @@ class Output:
         _atomic_write_bytes(self.path / MANIFEST, text.encode())
 
 
-def _ours(name: str) -> bool:
-    return name == MANIFEST or name.startswith("part-") or _TMP_MARK in name or \
-        (name.startswith("objects-") and name.endswith(".pack"))
+class FolderLock:
+    """An exclusive lock on a folder (``fcntl.flock`` on its ``.occgen.lock``), so that one run at
+    a time writes there.  The kernel releases it when the process ends, however it ends; the lock
+    file itself stays (hidden, and harmless)."""
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self._fd: int | None = None
+
+    def acquire(self) -> "FolderLock":
+        if self.folder.exists() and not self.folder.is_dir():
+            raise OutputConflict(f"{self.folder} exists and is not a folder")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / LOCK
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise WriteFailed(path, e) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+            os.close(fd)
+            raise OutputLocked(f"{self.folder} is in use by another occgen run"
+                               + (f" (pid {holder})" if holder else "")
+                               + "; wait for it to finish, or choose another output folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "FolderLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def check_apart(out: str | os.PathLike, inputs) -> None:
+    """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
+    (with ``overwrite`` or not) must never touch what it reads."""
+    o = Path(out).resolve()
+    for given in inputs:
+        if given is None or given == "":
+            continue
+        i = Path(given).resolve()
+        if o == i:
+            raise OutputConflict(f"the output folder {out} is the input {given}; choose another output folder")
+        if i in o.parents:
+            raise OutputConflict(f"the output folder {out} lies inside the input {given}; choose a folder outside it")
+        if o in i.parents:
+            raise OutputConflict(f"the output folder {out} contains the input {given}; choose a folder that does not")
+
+
+def _base_of_temporary(name: str) -> str | None:
+    """The name a temporary file stands for (``.part-00001.parquet.tmp-123`` -> ``part-00001.parquet``),
+    or None when ``name`` is not one of ours."""
+    if _TMP_MARK not in name:
+        return None
+    base = name[:name.index(_TMP_MARK)]
+    return base[1:] if base.startswith(".") else base
+
+
+def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
+    """The files among ``names`` that occgen made: its manifest, the shards its manifest or the
+    run's own naming accounts for (``shard_files``), object packs and temporary files of those."""
+    def ours(name: str) -> bool:
+        return name in (MANIFEST, LEGACY_MANIFEST) or name in shard_files or \
+            (name.startswith("_objects-") and name.endswith(".pack"))
+
+    return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]
 
 
 def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: int,
@@ -313,43 +408,53 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
                 overwrite: bool = False) -> Output:
     """Open ``path`` for a run of ``table`` with ``config``, resuming when the config matches.
 
+    The folder's lock is taken first (:class:`OutputLocked` when another run holds it) and held
+    until :meth:`Output.close`.  Then:
+
     * empty or missing folder: start fresh;
     * a manifest with the same table and config: keep every shard whose file matches its manifest
       entry (size and sha256), redo the rest;
     * anything else: refuse with :class:`OutputConflict`, unless ``overwrite`` is set, in which case
-      occgen's own files in the folder are removed first.
+      occgen's own files in the folder are removed first (never anything else).
     """
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputConflict(f"{path} exists and is not a folder")
-    path.mkdir(parents=True, exist_ok=True)
+    lock = FolderLock(path).acquire()
+    try:
+        out = _open_locked(path, table, config, num_shards, command, seed, overwrite)
+    except BaseException:
+        lock.release()
+        raise
+    out.lock = lock
+    return out
+
+
+def _open_locked(path: Path, table: str, config: dict, num_shards: int, command, seed, overwrite) -> Output:
     config = json.loads(json.dumps(config))  # normalise tuples etc. as the manifest stores them
     job = {"command": command or " ".join(["occgen"] + sys.argv[1:]), "config": config, "seed": seed}
-    manifest_path = path / MANIFEST
-    existing = sorted(p.name for p in path.iterdir())
     out = Output(path=path, table=table, job=job, num_shards=num_shards)
+    names = lambda: sorted(p.name for p in path.iterdir() if p.name != LOCK)  # noqa: E731
+    old = _manifest_of(path)
+    shard_files = {shard_name(i) for i in range(num_shards)} | \
+        {e.get("file") for e in (old or {}).get("shards", []) if isinstance(e, dict)}
 
     if overwrite:
-        for name in existing:
-            if _ours(name):
-                p = path / name
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
-        existing = sorted(p.name for p in path.iterdir())
-    for name in existing:  # leftovers of a killed writer are never valid
-        if _TMP_MARK in name:
+        for name in _our_files(names(), shard_files):
+            p = path / name
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        old = None
+    for name in names():  # leftovers of a killed writer are never valid
+        if _base_of_temporary(name) is not None and _our_files([name], shard_files):
             (path / name).unlink()
-    existing = [n for n in existing if _TMP_MARK not in n]
+    existing = names()
 
     if not existing:
         out._write_manifest()
         return out
-    if MANIFEST not in existing:
+    if MANIFEST not in existing and LEGACY_MANIFEST not in existing:
         raise OutputConflict(f"{path} is not empty and holds no occgen manifest; "
                              "choose an empty folder or pass --overwrite")
-    try:
-        old = json.loads(manifest_path.read_text())
-    except (OSError, ValueError) as e:
-        raise OutputConflict(f"{manifest_path} is unreadable ({e}); pass --overwrite to start again") from None
+    if old is None:
+        raise OutputConflict(f"the manifest in {path} is unreadable; pass --overwrite to start again")
     if old.get("table") != table or old.get("config") != config:
         diff = _config_diff(old.get("config") or {}, config) if old.get("table") == table else \
             f"it holds table {old.get('table')!r}"
@@ -361,7 +466,22 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
                 and entry["index"] < num_shards:
             out.shards[entry["index"]] = entry
     out._write_manifest()
+    (path / LEGACY_MANIFEST).unlink(missing_ok=True)  # the folder now has its manifest under the new name
     return out
+
+
+def _manifest_of(path: Path) -> dict | None:
+    """The folder's manifest (under its current or its old name), or None when it has none or it
+    does not parse."""
+    for name in (MANIFEST, LEGACY_MANIFEST):
+        p = path / name
+        if p.is_file():
+            try:
+                data = json.loads(p.read_text())
+            except (OSError, ValueError):
+                return None
+            return data if isinstance(data, dict) else None
+    return None
 
 
 def _config_diff(old: dict, new: dict) -> str:
@@ -376,13 +496,23 @@ def _config_diff(old: dict, new: dict) -> str:
 
 def read_manifest(path: str | os.PathLike) -> dict:
     path = Path(path)
+    if not path.is_dir():
+        raise StoreError(f"{path} is not a folder")
     mpath = path / MANIFEST
+    if not mpath.is_file() and (path / LEGACY_MANIFEST).is_file():
+        mpath = path / LEGACY_MANIFEST
     if not mpath.is_file():
         raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
     try:
-        return json.loads(mpath.read_text())
-    except ValueError as e:
+        data = json.loads(mpath.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
         raise StoreError(f"{mpath} is not valid JSON: {e}") from None
+    except OSError as e:
+        raise StoreError(f"{mpath}: {e.strerror}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("table"), str) or \
+            not isinstance(data.get("shards"), list):
+        raise StoreError(f"{mpath} is not an occgen manifest (no table or shard list)")
+    return data
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path]:
@@ -411,17 +541,26 @@ def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pa.
 
 
 def verify(path: str | os.PathLike) -> list[str]:
-    """Check every shard against the manifest (presence, rows, bytes, sha256, schema).
+    """Check every shard against the manifest (presence, rows, bytes, sha256, schema), and look for
+    shards the manifest does not list.
 
-    Returns one line per problem; an empty list means the folder is intact.
+    Returns one line per problem; an empty list means the folder is intact.  A damaged folder
+    gives problems, never an exception (only a folder with no readable manifest raises
+    :class:`StoreError`).
     """
     path = Path(path)
     manifest = read_manifest(path)
     problems = []
-    tschema = schemas.load(manifest["table"])
+    try:
+        tschema = schemas.load(manifest["table"])
+    except (OSError, ValueError, KeyError):
+        return [f"{MANIFEST}: table {manifest['table']!r} is not one occgen writes"]
     listed = set()
-    for entry in manifest["shards"]:
-        shard = path / entry["file"]
+    for k, entry in enumerate(manifest["shards"]):
+        if not isinstance(entry, dict) or not all(key in entry for key in ("file", "rows", "bytes", "sha256")):
+            problems.append(f"{MANIFEST}: shard entry {k} is malformed")
+            continue
+        shard = path / str(entry["file"])
         listed.add(entry["file"])
         if not shard.is_file():
             problems.append(f"{entry['file']}: missing")
@@ -444,9 +583,11 @@ def verify(path: str | os.PathLike) -> list[str]:
         if why:
             problems.append(f"{entry['file']}: schema mismatch: {why}")
     if not manifest.get("complete"):
-        missing = manifest.get("num_shards", 0) - len(manifest["shards"])
-        problems.append(f"run incomplete: {missing} of {manifest.get('num_shards')} shards not written")
-    for extra in sorted(p.name for p in path.glob("part-*.parquet")):
+        total = manifest.get("num_shards")
+        missing = (total - len(manifest["shards"])) if isinstance(total, int) else "some"
+        problems.append(f"run incomplete: {missing} of {total} shards not written")
+    for extra in sorted(p.name for p in path.glob("*.parquet")):
         if extra not in listed:
-            problems.append(f"{extra}: not in the manifest")
+            problems.append(f"{extra}: not in the manifest (not read as data; remove it, or readers that "
+                            "open the whole folder will)")
     return problems

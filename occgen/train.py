@@ -14,23 +14,25 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from . import embed as embedding, imageio, schema as schemas, store
+from .config import Config, setting
+from .errors import OccgenError
 from .models import APDC, LABELS, MovementRegressor
 
 CHECKPOINT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(OccgenError, ValueError):
     """A checkpoint is missing, of the wrong kind, or does not fit what it is used with."""
 
 
-class TrainError(ValueError):
+class TrainError(OccgenError, ValueError):
     """The training data cannot give a meaningful run."""
 
 
@@ -155,20 +157,18 @@ def _fit(model, opt, step, batches, epochs: int, bar=None, sched=None) -> list[f
 # --------------------------------------------------------------------------------------- APDC
 
 @dataclass(frozen=True)
-class ApdcConfig:
-    data: str
-    features: str
-    hidden: int = 256
-    epochs: int = 30
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    val_fraction: float = 0.25
-    mirror: bool = True
-    seed: int = 0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+class ApdcConfig(Config):
+    data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
+    features: str = setting(help="Its features folder, made by occgen embed.", kind="path", metavar="DIR")
+    hidden: int = setting(256, "Width of the hidden layer.", kind="int", min=1, max=65536)
+    epochs: int = setting(30, "Passes over the training set.", kind="int", min=1, max=100_000)
+    batch_size: int = setting(64, "Samples per optimisation step.", kind="int", min=1, max=65536)
+    lr: float = setting(1e-3, "Adam learning rate.", kind="float", min=0, max=10, min_open=True)
+    weight_decay: float = setting(0.0, "Adam weight decay.", kind="float", min=0, max=10)
+    val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
+                                  min_open=True, max_open=True)
+    mirror: bool = setting(True, "Train on the mirrored features too, with left and right swapped.", kind="bool")
+    seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
 
 
 def load_features(features_dir: str, data_dir: str | None = None) -> dict:
@@ -271,20 +271,18 @@ def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
 # ----------------------------------------------------------------------------------------- MR
 
 @dataclass(frozen=True)
-class MrConfig:
-    data: str
-    size: int = 64
-    width: int = 16
-    epochs: int = 15
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    val_fraction: float = 0.25
-    mirror: bool = True
-    seed: int = 0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+class MrConfig(Config):
+    data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
+    size: int = setting(64, "Input side the views are resized to.", kind="int", min=16, max=512)
+    width: int = setting(16, "Channels of the first conv block.", kind="int", min=4, max=1024)
+    epochs: int = setting(15, "Passes over the training set.", kind="int", min=1, max=100_000)
+    batch_size: int = setting(32, "Pairs per optimisation step.", kind="int", min=1, max=65536)
+    lr: float = setting(1e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
+    weight_decay: float = setting(1e-4, "AdamW weight decay.", kind="float", min=0, max=10)
+    val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
+                                  min_open=True, max_open=True)
+    mirror: bool = setting(True, "Mirror random pairs in training.", kind="bool")
+    seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
 
 
 def load_pairs(data_dir: str, size: int) -> dict:

@@ -17,7 +17,7 @@ PROTOCOLS = SHARED / "protocols"
 
 def run_cli(*args, check=True, **kwargs):
     """Run the ``occgen`` CLI in a subprocess; return the CompletedProcess."""
-    proc = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
                           capture_output=True, text=True, **kwargs)
     if check and proc.returncode != 0:
         raise AssertionError(f"occgen {' '.join(map(str, args))} failed ({proc.returncode}):\n"
@@ -122,7 +122,7 @@ SAMPLE = ROOT / "occgen" / "sample"
 @pytest.fixture(scope="session")
 def sample_objects(tmp_path_factory):
     """Objects extracted from the shipped sample's train photos."""
-    from occgen.objects import ExtractConfig, extract
+    from occgen.extract import ExtractConfig, extract
 
     out = tmp_path_factory.mktemp("sample_objects")
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),

@@ -223,7 +223,7 @@ def test_aligned_jpeg_faces_are_stored_as_they_came(sample_objects, tmp_path):
 
 
 def test_preview_writes_a_sheet(scenes_dir, tmp_path):
-    out = tmp_path / "sheet.png"
-    run_cli("preview", scenes_dir, "--out", out, "--n", 16)
+    run_cli("preview", scenes_dir, "--out", tmp_path, "--n", 16)
+    out = tmp_path / "preview.png"
     sheet = cv2.imread(str(out))
     assert sheet is not None and sheet.shape[0] > 112 * 2 and sheet.shape[1] > 112 * 7

@@ -27,7 +27,7 @@ def test_demo_runs_on_shipped_sample(tmp_path):
     proc = run_cli("demo", "--out", tmp_path / "demo")
     assert "demo finished" in proc.stdout
     for stage in ["objects_train", "objects_val", "scenes", "pairs", "features"]:
-        assert (tmp_path / "demo" / stage / "manifest.json").is_file()
+        assert (tmp_path / "demo" / stage / "_manifest.json").is_file()
     assert "apdc on level3: val accuracy" in proc.stdout and "mr: val MAE" in proc.stdout
     for model in ["apdc.pt", "apdc.metrics.json", "mr.pt", "mr.metrics.json"]:
         assert (tmp_path / "demo" / model).is_file()

@@ -5,7 +5,7 @@ import pytest
 from conftest import SAMPLE, shard_bytes
 
 from occgen.compose import ComposeConfig, compose
-from occgen.objects import ExtractConfig, extract
+from occgen.extract import ExtractConfig, extract
 from occgen.render import RenderConfig, render
 
 ray = pytest.importorskip("ray")
@@ -30,5 +30,5 @@ def test_ray_and_local_engines_write_identical_shards(tmp_path):
 def test_unknown_engine_is_refused():
     from occgen import engine
 
-    with pytest.raises(ValueError, match="unknown engine 'spark'"):
+    with pytest.raises(ValueError, match="engine: must be one of local, ray \\(got 'spark'\\)"):
         list(engine.run(abs, [0, 1], engine="spark"))

@@ -139,7 +139,7 @@ def test_write_lfw_pairs_uses_the_real_file_numbers(tmp_path):
 def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     pytest.importorskip("torch")
     pytest.importorskip("dlib")
-    from occgen.objects import ExtractConfig, extract
+    from occgen.extract import ExtractConfig, extract
     from conftest import SAMPLE
 
     objects_val = tmp_path / "objects_val"

@@ -11,7 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from occgen import imageio, store
-from occgen.objects import ExtractConfig, count_blobs, extract, load_coco, trim_to_coverage, CocoFormatError
+from occgen.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
+from occgen.extract import ExtractConfig, extract
 
 from conftest import COCO_TINY, ROOT, run_cli, shard_bytes
 
@@ -129,7 +130,7 @@ def test_kill_and_resume_gives_same_bytes(tmp_path):
     ref = tmp_path / "ref"
     run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", ref, "--photos-per-shard", 1)
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "cli.main", "extract", "--annotations", str(TRAIN), "--images", str(IMAGES),
+    args = [sys.executable, "-m", "occgen.cli.main", "extract", "--annotations", str(TRAIN), "--images", str(IMAGES),
             "--out", str(out), "--photos-per-shard", "1"]
     killed_mid_run = False
     for attempt in range(5):
@@ -137,7 +138,7 @@ def test_kill_and_resume_gives_same_bytes(tmp_path):
         deadline = time.time() + 60
         while time.time() < deadline and proc.poll() is None:
             try:
-                m = json.loads((out / "manifest.json").read_text())
+                m = json.loads((out / "_manifest.json").read_text())
             except (OSError, ValueError):
                 m = None
             if m and 2 <= len(m["shards"]) < m["num_shards"]:

@@ -23,7 +23,7 @@ def _commands(root):
         "compose": ["compose", "--faces", SAMPLE / "faces", "--objects", root / "objects", "--out", root / "scenes",
                     "--num", 96, "--seed", 2, "--samples-per-shard", 24],
         "render": ["render", "--scenes", root / "scenes", "--out", root / "pairs", "--seed", 2],
-        "embed": ["embed", "--data", root / "pairs", "--out", root / "features", "--batch-size", 16],
+        "embed": ["embed", "--pairs", root / "pairs", "--out", root / "features", "--batch-size", 16],
     }
 
 
@@ -57,14 +57,14 @@ def test_sigkill_then_resume_gives_the_uninterrupted_bytes(stage, point, referen
     order = list(commands)
     for before in order[:order.index(stage)]:  # inputs, copied from the reference run
         (tmp_path / OUTPUT[before]).symlink_to(reference / OUTPUT[before])
-    args = [sys.executable, "-m", "cli.main", *map(str, commands[stage])]
+    args = [sys.executable, "-m", "occgen.cli.main", *map(str, commands[stage])]
     env = dict(os.environ, OCCGEN_KILL_AT=point)
     killed = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True)
     assert killed.returncode == -9, killed.stderr
     out = tmp_path / OUTPUT[stage]
     for shard in out.glob("part-*.parquet"):  # nothing partial is visible
         pq.read_metadata(shard)
-    if (out / "manifest.json").exists():  # killed during the very first manifest write: none yet
+    if (out / "_manifest.json").exists():  # killed during the very first manifest write: none yet
         assert not store.read_manifest(out)["complete"]
     run_cli(*commands[stage])
     assert shard_bytes(out) == shard_bytes(reference / OUTPUT[stage])
@@ -83,7 +83,7 @@ def test_full_disk_names_the_path_and_keeps_the_output(tmp_path, reference):
 
     command = _commands(tmp_path)["extract"]
     out = tmp_path / "objects"
-    args = [sys.executable, "-m", "cli.main", *map(str, command)]
+    args = [sys.executable, "-m", "occgen.cli.main", *map(str, command)]
     killed = subprocess.run(args, cwd=ROOT, env=dict(os.environ, OCCGEN_KILL_AT="extract_photo:5"), capture_output=True)
     assert killed.returncode == -9
     before = shard_bytes(out)

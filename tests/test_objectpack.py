@@ -74,4 +74,4 @@ def test_bank_serves_the_objects_tables_bytes(tmp_path, sample_objects):
 def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
     out = tmp_path / "scenes"
     compose_sample(sample_objects, out, num=20, seed=1, samples_per_shard=10)
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "part-00000.parquet", "part-00001.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == [".occgen.lock", "_manifest.json", "part-00000.parquet", "part-00001.parquet"]

@@ -117,8 +117,8 @@ def test_realism_options_are_recorded(scenes_dir, tmp_path):
 
 
 def test_preview_of_pairs(pairs_dir, tmp_path):
-    run_cli("preview", pairs_dir, "--out", tmp_path / "p.png", "--n", 8)
-    assert (tmp_path / "p.png").stat().st_size > 1000
+    run_cli("preview", pairs_dir, "--out", tmp_path, "--n", 8)
+    assert (tmp_path / "preview.png").stat().st_size > 1000
 
 
 @pytest.mark.parametrize("axis,sign", [("x", -1), ("x", 1), ("y", -1), ("y", 1)])

@@ -7,7 +7,7 @@ import pytest
 from pycocotools import mask as mask_utils
 
 from occgen import rle
-from occgen.objects import BadMask, decode_mask
+from occgen.coco import BadMask, decode_mask
 
 from conftest import COCO_TINY, _rle_uncompressed
 

@@ -4,7 +4,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from occgen import schema, store
-from occgen.objects import ExtractConfig, extract
+from occgen.extract import ExtractConfig, extract
 
 from conftest import COCO_TINY, run_cli
 
@@ -72,7 +72,7 @@ def test_inspect_json_and_verify(objects_dir, tmp_path):
     assert "part-00001.parquet: sha256 differs" in proc.stdout
     assert "part-00002.parquet: missing" in proc.stdout
     proc = run_cli("inspect", tmp_path, check=False)
-    assert proc.returncode != 0 and "no manifest.json" in proc.stderr
+    assert proc.returncode != 0 and "no _manifest.json" in proc.stderr
 
 
 def test_resume_keeps_matching_shards_and_redoes_damaged(objects_dir, tmp_path):

@@ -45,11 +45,11 @@ def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, t
 
 def test_embed_other_map_without_mirror(pairs, tmp_path):
     out = tmp_path / "f"
-    run_cli("embed", "--data", pairs, "--out", out, "--feature-map", "level4", "--no-mirror")
+    run_cli("embed", "--pairs", pairs, "--out", out, "--feature-map", "level4", "--no-mirror")
     table = store.read_table(out, ["feature_map", "mirror_feature_map"])
     assert len(table.column("feature_map")[0]) == 256 * 4 * 4
     assert table.column("mirror_feature_map").null_count == table.num_rows
-    bad = run_cli("embed", "--data", pairs, "--out", tmp_path / "g", "--feature-map", "level9", check=False)
+    bad = run_cli("embed", "--pairs", pairs, "--out", tmp_path / "g", "--feature-map", "level9", check=False)
     assert bad.returncode != 0 and "no feature map 'level9'" in bad.stderr
 
 
@@ -106,7 +106,7 @@ def test_mismatched_checkpoints_are_refused_with_the_reason(pairs, features, tmp
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
         load_checkpoint(str(tmp_path / "junk.pt"), "apdc")
-    proc = run_cli("train", "mr", "--data", features, "--out", tmp_path / "mr.pt", check=False)
+    proc = run_cli("train", "mr", "--pairs", features, "--out", tmp_path / "models", check=False)
     assert proc.returncode != 0 and "train mr reads pairs" in proc.stderr
 
 
@@ -117,7 +117,7 @@ def test_training_needs_more_than_one_person(tmp_path, sample_objects):
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=20, seed=0,
                           identities=("Tony_Blair",)), str(tmp_path / "scenes"))
     render(RenderConfig(scenes=str(tmp_path / "scenes")), str(tmp_path / "pairs"))
-    proc = run_cli("train", "mr", "--data", tmp_path / "pairs", "--out", tmp_path / "mr.pt", check=False)
+    proc = run_cli("train", "mr", "--pairs", tmp_path / "pairs", "--out", tmp_path / "models", check=False)
     assert proc.returncode != 0 and "held out by identity" in proc.stderr
 
 

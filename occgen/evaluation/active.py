@@ -25,7 +25,8 @@ import numpy as np
 
 from .. import camera
 from ..camera import DIRECTIONS, SIDE_OF_LABEL, Scene
-from ..compose import ComposeConfig, occlude
+from ..compose import ComposeConfig
+from ..placement import occlude
 from ..recognizers import normalise
 
 _DIRS = np.array([DIRECTIONS[k] for k in range(5)], np.float64)

@@ -3,17 +3,20 @@ each active-perception policy), written as report.json, report.md, a plot and a 
 
 from __future__ import annotations
 
+import json
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .. import imageio
+from .. import imageio, store
 from ..compose import ComposeConfig, load_objects
+from ..config import Config, setting
+from ..errors import ConfigError
 from ..faces.align import NoFace, canonical
 from . import active, protocols
 from .verification import squared_distance, ten_fold_accuracy
@@ -25,26 +28,42 @@ PAPER_GAP_RECOVERED = 0.98
 
 
 @dataclass(frozen=True)
-class EvalConfig:
-    protocol: str
-    pairs: str
-    images: str | None
-    objects: str
-    recognizer: str = "dlib"
-    apdc: str | None = None
-    mr: str | None = None
-    seed: int = 0
-    step: float = 8.0
-    levels: tuple[float, ...] = (0.0, 0.3, 0.4, 0.5, 0.6)
-    spread: tuple[float, float] = (0.2, 0.6)
-    apdc_steps: tuple[int, ...] = (1, 2, 3)
-    flip: bool = False
-    object_split: str = "val"
-    max_pairs: int | None = None
-    recognizer_options: dict = field(default_factory=dict)
+class EvalConfig(Config):
+    protocol: str = setting(help="lfw: pairs.txt; cplfw: 'Name_N.jpg label' list; bin: an insightface .bin.",
+                            kind="str", choices=("lfw", "cplfw", "bin"))
+    pairs: str = setting(help="The pair list (pairs.txt, pairs_CPLFW.txt or the .bin file).", kind="path",
+                         metavar="FILE")
+    objects: str = setting(help="An objects folder with val-split objects, the probes' occluders.", kind="path",
+                           metavar="DIR")
+    images: str | None = setting(None, "Folder of the protocol's photos (lfw, cplfw); unaligned photos are aligned "
+                                       "with dlib.", kind="path", metavar="DIR")
+    recognizer: str = setting("dlib", "dlib (dlib's ResNet, offline) or onnx:PATH (an ArcFace-style ONNX model).",
+                              kind="str", nonempty=True)
+    apdc: str | None = setting(None, "APDC checkpoint (occgen train apdc).", kind="path", metavar="FILE")
+    mr: str | None = setting(None, "MR checkpoint (occgen train mr).", kind="path", metavar="FILE")
+    seed: int = setting(0, "Seed of the probes' occlusions (the same for every method).", kind="int", min=0)
+    step: float = setting(8.0, "Fixed move of the APDC-only policies and trial move of APDC + MR, in camera units.",
+                          kind="float", min=0, max=1000, min_open=True)
+    levels: tuple[float, ...] = setting((0.0, 0.3, 0.4, 0.5, 0.6), "Table I occlusion levels, comma-separated "
+                                        "fractions.", kind="floats", min=0, max=1, max_open=True)
+    spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
+                                          min_open=True, max_open=True)
+    apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
+                                          cli=False)
+    mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
+    object_split: str = setting("val", "Split of the occluding objects.", kind="str", choices=("train", "val"),
+                                option="--split", aliases=("--object-split",))
+    max_pairs: int | None = setting(None, "Use only the first N pairs (at least 10, for 10 folds).", kind="int",
+                                    min=10, metavar="N")
+    recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
+                                       cli=False, factory=dict)
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+    def check(self) -> None:
+        steps = self.apdc_steps
+        if isinstance(steps, (str, bytes)) or not hasattr(steps, "__iter__") or not tuple(steps) or \
+                any(isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 100 for k in steps):
+            raise ConfigError("apdc_steps", steps, "must be step counts from 1 to 100")
+        object.__setattr__(self, "apdc_steps", tuple(steps))
 
 
 class _Objects:
@@ -86,13 +105,30 @@ def _load_models(cfg: EvalConfig, rec):
 
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
-             progress: Callable[[str, int], object] | None = None) -> dict:
-    """Run the evaluation; write the report files into ``out_dir`` and return the report."""
+             progress: Callable[[str, int], object] | None = None, overwrite: bool = False) -> dict:
+    """Run the evaluation; write the report files into ``out_dir`` and return the report.
+
+    ``out_dir`` is locked for the run and must be apart from the inputs.  A report there that a
+    different config made is refused unless ``overwrite``; one made by the same config is made again.
+    """
+    store.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
+    with store.FolderLock(out_dir):
+        earlier = Path(out_dir) / "report.json"
+        if earlier.is_file() and not overwrite:
+            try:
+                made_by = json.loads(earlier.read_text()).get("config")
+            except (OSError, ValueError, AttributeError):
+                made_by = None
+            if made_by != json.loads(json.dumps(cfg.to_dict())):
+                raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
+                                           "to replace it, or choose another folder")
+        return _evaluate(cfg, Path(out_dir), log, progress)
+
+
+def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
     from .. import recognizers
 
     started = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
     skipped = list(getattr(pairs, "skipped", []))
     for reason in skipped:
@@ -102,8 +138,8 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
     apdc, mr, feature_map = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split)
-    occ_cfg = ComposeConfig(faces="", objects=cfg.objects, num=0, object_split=cfg.object_split)
-    session = active.Session(rec, feature_map, apdc, mr, cfg.flip)
+    occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split)
+    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror)
 
     # the faces, aligned once each
     faces: dict[str, np.ndarray | None] = {}

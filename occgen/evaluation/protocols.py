@@ -15,6 +15,8 @@
 from __future__ import annotations
 
 import io
+
+from ..errors import OccgenError
 import os
 import pickle
 from dataclasses import dataclass
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 
-class ProtocolError(ValueError):
+class ProtocolError(OccgenError, ValueError):
     """A pair list that cannot be read."""
 
 

@@ -18,10 +18,12 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from ..errors import OccgenError
+
 FORMATS = ("folder", "recordio", "tsv")
 
 
-class BadFace(ValueError):
+class BadFace(OccgenError, ValueError):
     """A face that could not be used; the message is the one-line reason.
 
     ``index`` is the face's index in its source when known (streaming readers set it).

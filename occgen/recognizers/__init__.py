@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import OccgenError
 
-class RecognizerError(ValueError):
+
+class RecognizerError(OccgenError, ValueError):
     """A recognizer could not be loaded or was asked for something it does not have."""
 
 

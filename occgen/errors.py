@@ -1,0 +1,32 @@
+"""The errors occgen raises on purpose, under one root.
+
+Every failure that a user's input or environment can cause (a bad option, a malformed annotation
+file, an output folder held by another run, a disk that is full) is an :class:`OccgenError`.  The
+CLI prints those as one line; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class OccgenError(Exception):
+    """Root of every error that occgen raises about its inputs, options or outputs."""
+
+
+class InputError(OccgenError, ValueError):
+    """An input folder or file that a stage cannot use (wrong table, incomplete run, ...)."""
+
+
+class ConfigError(OccgenError, ValueError):
+    """A config field with a value it cannot take.  ``field`` is the field's name (the CLI shows
+    the option it comes from), ``value`` the value given, ``reason`` what is wrong with it."""
+
+    def __init__(self, field: str, value, reason: str):
+        self.field, self.value, self.reason = field, value, reason
+        super().__init__(self.message(field))
+
+    def message(self, name: str) -> str:
+        """The error's one line, with the field called ``name`` (its option, in the CLI)."""
+        return f"{name}: {self.reason} (got {self.value!r})"
+
+    def __reduce__(self):  # travels back from worker processes intact
+        return (type(self), (self.field, self.value, self.reason))

@@ -1,0 +1,252 @@
+"""``extract``: COCO instances cut out as RGBA occluders, filtered as the paper does.
+
+For every instance, in this order (each instance is counted under the first rule that drops it):
+
+1. ``crowd``: ``iscrowd = 1`` annotations are skipped.
+2. ``too_small``: the annotation box is narrower or shorter than ``min_size`` pixels.
+3. ``bad_mask``: the segmentation cannot be decoded (malformed polygon, RLE of the wrong size,
+   empty mask).
+4. ``multi_blob``: the mask has more than one external contour (OpenCV ``findContours``).
+5. ``coverage_not_reached``: trimming (below) cannot bring the object's coverage of its crop to
+   ``min_coverage`` while keeping at least ``min_kept`` of the object, or trimming splits it.
+6. ``bad_image``: the photo is missing, unreadable, escapes the images folder, or its size differs
+   from the annotation's.
+
+The rest are ``kept``.  See ``docs/extract.md`` for the trimming rule.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import faults, imageio
+from .coco import BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
+from .config import Config, setting
+from .store import file_sha256, write_shard
+
+TABLE = "objects"
+DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image")
+
+
+
+@dataclass(frozen=True)
+class ExtractConfig(Config):
+    annotations: str = setting(help="COCO instances JSON, e.g. instances_train2017.json.", kind="path", metavar="FILE")
+    images: str = setting(help="Folder of the photos the file_name fields refer to, e.g. train2017/.", kind="path",
+                          metavar="DIR")
+    split: str = setting("train", "Split recorded for every object: train (COCO train2017) or val (val2017).",
+                         kind="str", choices=("train", "val"))
+    min_size: int = setting(50, "Drop instances whose annotation box is narrower or shorter than this (pixels).",
+                            kind="int", min=1, max=100_000)
+    min_coverage: float = setting(0.7, "Trim each crop until the object covers at least this fraction of it.",
+                                  kind="float", min=0, max=1)
+    min_kept: float = setting(0.5, "Drop an object when trimming would keep less than this fraction of its pixels.",
+                              kind="float", min=0, max=1)
+    exclude_categories: tuple[str, ...] = setting(
+        (), "Skip instances of this COCO category (repeatable), e.g. --exclude-category person.", kind="names",
+        option="--exclude-category", metavar="NAME")
+    photos_per_shard: int = setting(256, "Photos per output shard (the unit of parallel work and of resume).",
+                                    kind="int", min=1, max=100_000)
+    png_level: int = setting(0, "PNG compression of the objects: 0 stores the pixels without deflate and lets the "
+                                "shard's zstd compress them (fastest to write and to read, about 18% larger); 1 is "
+                                "zlib's fast run-length mode, up to 9 smallest.", kind="int", min=0, max=9)
+    annotations_sha256: str = setting("", "The annotation file's sha256 (filled in by the run).", kind="str",
+                                      cli=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# one photo, one shard
+
+def resolve_photo(images_dir: str, file_name: str) -> Path:
+    """The photo's path inside ``images_dir``; ValueError when ``file_name`` escapes it."""
+    root = Path(images_dir).resolve()
+    if os.path.isabs(file_name):
+        raise ValueError(f"file_name {file_name!r} is an absolute path")
+    path = (root / file_name).resolve()
+    if root != path and root not in path.parents:
+        raise ValueError(f"file_name {file_name!r} escapes the images folder")
+    return path
+
+
+def _empty_counters(categories: dict[int, str] | None = None) -> dict:
+    c = {"instances": 0, "kept": 0, "excluded_category": 0, "photos_read": 0, "photos_decoded": 0}
+    for r in DROP_REASONS:
+        c[r] = 0
+    c["kept_per_category"] = {}
+    c["reasons"] = {}
+    c["converted"] = {}  # photos decoded from grayscale, CMYK or 16-bit to 8-bit RGB, by kind
+    return c
+
+
+def _drop(counters: dict, reason: str, detail: str) -> None:
+    counters[reason] += 1
+    key = f"{reason}: {detail}"
+    counters["reasons"][key] = counters["reasons"].get(key, 0) + 1
+
+
+def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -> tuple[list[dict], dict]:
+    """The kept objects of one photo, and its counters."""
+    counters = _empty_counters()
+    counters["photos_read"] = 1
+    h, w = photo["height"], photo["width"]
+    excluded = set(cfg.exclude_categories)
+    candidates = []
+    for ann in photo["anns"]:
+        counters["instances"] += 1
+        if ann.get("iscrowd", 0):
+            _drop(counters, "crowd", "iscrowd annotation")
+            continue
+        if categories.get(int(ann["category_id"])) in excluded:
+            counters["excluded_category"] += 1
+            continue
+        bbox = ann["bbox"]
+        try:
+            bw, bh = float(bbox[2]), float(bbox[3])
+        except (TypeError, ValueError, IndexError):
+            _drop(counters, "bad_mask", "malformed bbox")
+            continue
+        if bw < cfg.min_size or bh < cfg.min_size:
+            _drop(counters, "too_small", f"box under {cfg.min_size}x{cfg.min_size}")
+            continue
+        try:
+            mask, mx, my = decode_mask(ann.get("segmentation"), h, w)
+        except BadMask as e:
+            _drop(counters, "bad_mask", str(e))
+            continue
+        if count_blobs(mask) > 1:
+            _drop(counters, "multi_blob", "more than one blob")
+            continue
+        crop = trim_to_coverage(mask, cfg.min_coverage, cfg.min_kept)
+        if crop is None:
+            _drop(counters, "coverage_not_reached", f"cannot reach {cfg.min_coverage:g} coverage")
+            continue
+        x0, y0, x1, y1 = crop
+        trimmed = crop != (0, 0, mask.shape[1], mask.shape[0])  # the mask is the tight box
+        if trimmed and count_blobs(mask[y0:y1, x0:x1]) > 1:
+            _drop(counters, "coverage_not_reached", "trimming splits the object")
+            continue
+        candidates.append((ann, mask, crop, mx, my))
+    if not candidates:
+        return [], counters
+
+    try:
+        path = resolve_photo(cfg.images, photo["file_name"])
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise imageio.BadImage("photo file is missing") from None
+        except OSError as e:
+            raise imageio.BadImage(f"photo unreadable ({e.strerror})") from None
+        imageio.check_name(photo["file_name"], data)
+        kind = (imageio.probe(data) or (0, 0, ""))[2]
+        rgb = imageio.decode_rgb(data)
+        counters["photos_decoded"] = 1
+        if kind:  # decoded, converted to 8-bit RGB, and counted
+            counters["converted"][kind] = 1
+        if rgb.shape[:2] != (h, w):
+            raise imageio.BadImage(f"photo is {rgb.shape[1]}x{rgb.shape[0]}, annotation says {w}x{h}")
+    except (ValueError, imageio.BadImage) as e:
+        for _ in candidates:
+            _drop(counters, "bad_image", str(e))
+        return [], counters
+
+    rows = []
+    for ann, mask, (x0, y0, x1, y1), mx, my in candidates:
+        sub = mask[y0:y1, x0:x1]
+        png = imageio.encode_cutout_png(rgb[my + y0:my + y1, mx + x0:mx + x1], sub, cfg.png_level)
+        object_pixels = int(np.count_nonzero(sub))
+        whole = int(np.count_nonzero(mask))
+        cat = categories.get(int(ann["category_id"]), str(ann["category_id"]))
+        rows.append({
+            "object_id": f"{cfg.split}-{int(ann['id'])}",
+            "split": cfg.split,
+            "image_id": int(photo["image_id"]),
+            "ann_id": int(ann["id"]),
+            "category_id": int(ann["category_id"]),
+            "category": cat,
+            "file_name": photo["file_name"],
+            "bbox": [float(v) for v in ann["bbox"][:4]],
+            "crop_box": [mx + x0, my + y0, x1 - x0, y1 - y0],
+            "width": x1 - x0,
+            "height": y1 - y0,
+            "object_pixels": object_pixels,
+            "kept_fraction": object_pixels / whole,
+            "coverage": object_pixels / ((x1 - x0) * (y1 - y0)),
+            "image": imageio.image_cell(png, f"{cfg.split}-{int(ann['id'])}.png"),
+        })
+        counters["kept"] += 1
+        counters["kept_per_category"][cat] = counters["kept_per_category"].get(cat, 0) + 1
+    return rows, counters
+
+
+@dataclass
+class ExtractTask:
+    """The pure shard function of ``extract``: shard ``i`` holds photos ``[i*n, (i+1)*n)``."""
+
+    cfg: ExtractConfig
+    photos: list[dict]
+    categories: dict[int, str]
+    out_dir: str
+    orphans: list[dict] = field(default_factory=list)
+
+    @property
+    def num_shards(self) -> int:
+        return max(1, math.ceil(len(self.photos) / self.cfg.photos_per_shard))
+
+    def photos_in(self, index: int) -> int:
+        n = self.cfg.photos_per_shard
+        return len(self.photos[index * n:(index + 1) * n])
+
+    def __call__(self, index: int) -> tuple[dict, dict]:
+        from .store import add_counters
+
+        n = self.cfg.photos_per_shard
+        rows: list[dict] = []
+        counters = _empty_counters()
+        for photo in self.photos[index * n:(index + 1) * n]:
+            photo_rows, c = extract_photo(photo, self.categories, self.cfg)
+            faults.reached("extract_photo")
+            rows.extend(photo_rows)
+            add_counters(counters, c)
+        if index == 0:  # instances that point at no image are counted once, with shard 0
+            for _ in self.orphans:
+                counters["instances"] += 1
+                _drop(counters, "bad_image", "image_id not among the file's images")
+        entry = write_shard(self.out_dir, index, TABLE, rows,
+                            raw_images=("image",) if self.cfg.png_level == 0 else ())
+        return entry, counters
+
+
+def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
+    """Read the annotation file and plan the shards of an extract run."""
+    coco = load_coco(cfg.annotations)
+    categories = {int(c["id"]): str(c["name"]) for c in coco["categories"]}
+    unknown = sorted(set(cfg.exclude_categories) - set(categories.values()))
+    if unknown:
+        raise CocoFormatError(f"--exclude-category names no category of this file: {', '.join(unknown)}")
+    if not Path(cfg.images).is_dir():
+        raise CocoFormatError(f"images folder {cfg.images} does not exist")
+    photos, orphans = plan_photos(coco)
+    return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, orphans=orphans)
+
+
+def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
+    """Run (or resume) ``extract`` into ``out_dir``; return the final manifest.
+
+    ``run`` takes the options of :func:`occgen.stage.run_stage` (``workers``, ``engine``,
+    ``ray_address``, ``overwrite``, ``command``, ``progress``, ``on_plan``).  ``on_plan(photos)`` is
+    called once the annotation file is read, with the number of photos that have instances;
+    ``progress(n)`` with the number of photos of each shard as it finishes.
+    """
+    from .stage import run_stage
+
+    if not cfg.annotations_sha256:
+        cfg = cfg.replace(annotations_sha256=file_sha256(cfg.annotations))
+    task = prepare(cfg, out_dir)
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
+                     units=task.photos_in, total=len(task.photos), **run)

@@ -1,0 +1,76 @@
+"""The one stage shell: every stage is a table name, a config and a pure shard task; opening its
+input folders, fingerprinting them, taking the output folder's lock, resuming and passing the
+engine's options happen here, once, for all of them."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Callable, Iterable
+
+from . import engine as engines
+from . import store
+from .errors import InputError
+
+
+def open_input(folder: str, tables: Iterable[str], *, complete: bool = True) -> dict:
+    """The manifest of the input ``folder``, which must hold one of ``tables`` (and, with
+    ``complete``, a finished run); :class:`InputError` naming the folder otherwise."""
+    tables = tuple(tables)
+    manifest = store.read_manifest(folder)
+    if manifest.get("table") not in tables:
+        raise InputError(f"{folder} holds table {manifest.get('table')!r}, not {' or '.join(tables)}")
+    if complete and not manifest.get("complete"):
+        raise InputError(f"{folder} is an incomplete {manifest.get('table')} run; finish it first")
+    return manifest
+
+
+def folder_fingerprint(folder: str) -> str:
+    """What identifies an occgen folder's content: a sha256 over its shards' sha256, in order."""
+    manifest = store.read_manifest(folder)
+    entries = sorted(manifest["shards"], key=lambda e: e["index"])
+    return hashlib.sha256("".join(e["sha256"] for e in entries).encode()).hexdigest()
+
+
+def input_shards(folder: str) -> tuple[list[str], list[int]]:
+    """The shard paths of an input folder and their row counts, in index order."""
+    manifest = store.read_manifest(folder)
+    entries = sorted(manifest["shards"], key=lambda e: e["index"])
+    return [str(Path(folder) / e["file"]) for e in entries], [e["rows"] for e in entries]
+
+
+def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: str, num_shards: int,
+              *, inputs: Iterable[str | None] = (), units: Callable[[int], int] | None = None,
+              total: int | None = None, workers: int = 1, engine: str = "local", ray_address: str | None = None,
+              overwrite: bool = False, command: str | None = None, seed: int | None = None,
+              progress: Callable[[int], None] | None = None, on_plan: Callable[[int], None] | None = None,
+              before: Callable[[], object] | None = None, after: Callable[[], object] | None = None) -> dict:
+    """Compute every shard of ``task`` not already finished in ``out_dir``; return the manifest.
+
+    ``out_dir`` must be apart from every path in ``inputs`` (:func:`occgen.store.check_apart`) and
+    is locked for the run.  ``on_plan(total)`` is called once with the number of input units (photos,
+    samples) of the run; ``units(i)`` is how many shard ``i`` covers, and ``progress`` is called
+    with it as each shard finishes (and once up front for the shards kept from an earlier run).
+    ``before()`` runs once the output is open and before the first shard, when any remain;
+    ``after()`` once the run is complete, before the lock is released.
+    """
+    store.check_apart(out_dir, inputs)
+    if on_plan is not None and total is not None:
+        on_plan(total)
+    out = store.open_output(out_dir, table, config, num_shards, command=command, seed=seed, overwrite=overwrite)
+    try:
+        todo = [i for i in range(num_shards) if i not in out.done]
+        if progress is not None and units is not None and out.done:
+            progress(sum(units(i) for i in out.done))
+        if todo and before is not None:
+            before()
+        options = {"address": ray_address} if engine == "ray" else {}
+        for entry, counters in engines.run(task, todo, workers=workers, engine=engine, **options):
+            out.record(entry, counters)
+            if progress is not None and units is not None:
+                progress(units(entry["index"]))
+        if after is not None:
+            after()
+        return out.manifest()
+    finally:
+        out.close()
