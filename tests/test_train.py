@@ -138,3 +138,39 @@ def test_torch_datasets_over_shards(pairs):
     assert len(seen) == len(set(seen)) == store.read_manifest(pairs)["rows"]
     with pytest.raises(ValueError, match="has no column"):
         ShardDataset(str(pairs), columns=["nope"])
+
+
+def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs):
+    from torch.utils.data import DataLoader
+
+    from occgen.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
+
+    data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "occluder"], cache_groups=4)
+    reads = []
+    original = data._folder.read_group_table
+    data._folder.read_group_table = lambda k: reads.append(k) or original(k)
+    sampler = RowGroupShuffleSampler(data, seed=3, window=4)
+    order = list(sampler)
+    assert sorted(order) == list(range(len(data))) and order != list(range(len(data)))
+    seen = [(int(r["sample_id"]), r["trial_index"]) for r in (data[i] for i in order)]
+    assert len(set(seen)) == len(data) == store.read_manifest(pairs)["rows"]
+    assert sorted(reads) == list(range(len(data._folder.groups)))  # each row group read once
+    sampler.set_epoch(1)
+    assert list(sampler) != order
+
+    # the shuffle buffer yields every kept row once, in an order that depends on seed and epoch
+    keep = lambda r: r["ratio"] is not None  # noqa: E731
+    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index", "ratio"], shuffle_seed=5,
+                                  buffer_rows=50, where=keep)
+    first = [(int(r["sample_id"]), r["trial_index"]) for r in stream]
+    expected = {(int(r["sample_id"]), r["trial_index"]) for r in store.iter_rows(pairs, ["sample_id", "trial_index", "ratio"])
+                if keep(r)}
+    assert len(first) == len(set(first)) and set(first) == expected
+    stream.set_epoch(1)
+    assert [(int(r["sample_id"]), r["trial_index"]) for r in stream] != first
+
+    # collate keeps nullable and variable-size columns as lists, stacks the rest
+    batch = next(iter(DataLoader(data, batch_size=16, collate_fn=collate)))
+    assert isinstance(batch["sample_id"], torch.Tensor) and batch["sample_id"].shape == (16,)
+    assert isinstance(batch["occluder"], list) and len(batch["occluder"]) == 16
+    assert isinstance(batch["ratio"], (list, torch.Tensor))
