@@ -281,15 +281,6 @@ def _bar(total: int, desc: str) -> Progress:
     return Progress("step", desc, total)
 
 
-def _checkpoint_path(out: str, kind: str, overwrite: bool) -> str:
-    """OUT/KIND.pt, refused when it is there already and --overwrite is not given."""
-    path = Path(out) / f"{kind}.pt"
-    if path.exists() and not overwrite:
-        raise click.ClickException(f"{path} exists; pass --overwrite to replace it, or choose another --out")
-    Path(out).mkdir(parents=True, exist_ok=True)
-    return str(path)
-
-
 @train.command("apdc")
 @config_options(ApdcConfig)
 @output_options("apdc.pt and apdc.metrics.json")
@@ -301,11 +292,10 @@ def train_apdc(out, overwrite, **values):
     entropy and Adam.  People are held out for validation.  Writes OUT/apdc.pt and
     OUT/apdc.metrics.json, with the same figures for a head on the embedding alone.
     """
-    from occgen.train import train_apdc as run
+    from occgen.api import run
 
-    cfg = build(ApdcConfig, values)
-    path = _checkpoint_path(out, "apdc", overwrite)
-    m = run(cfg, path, progress_factory=_bar)
+    m = run(build(ApdcConfig, values), out, overwrite=overwrite, progress_factory=_bar)
+    path = Path(out) / "apdc.pt"
     click.echo(f"apdc on {m['feature_map']}: val accuracy {m['val_accuracy']:.3f} "
                f"(embedding head {m['embedding_head']['val_accuracy']:.3f}, constant {m['constant_accuracy']:.3f}); "
                f"train {m['train_size']}, val {m['val_size']} ({', '.join(m['val_identities'])})")
@@ -323,11 +313,10 @@ def train_mr(out, overwrite, **values):
     validation.  Writes OUT/mr.pt and OUT/mr.metrics.json: validation MAE of the ratio and the
     median relative error of the total move d_trial / ratio it implies.
     """
-    from occgen.train import train_mr as run
+    from occgen.api import run
 
-    cfg = build(MrConfig, values)
-    path = _checkpoint_path(out, "mr", overwrite)
-    m = run(cfg, path, progress_factory=_bar)
+    m = run(build(MrConfig, values), out, overwrite=overwrite, progress_factory=_bar)
+    path = Path(out) / "mr.pt"
     click.echo(f"mr: val MAE {m['val_mae']:.3f} (constant {m['constant']['val_mae']:.3f}), median move error "
                f"{m['median_move_error']:.3f}; train {m['train_size']}, val {m['val_size']}")
     click.echo(f"wrote {path} in {m['seconds']:.1f}s")
@@ -407,7 +396,7 @@ def preview(folder, out, overwrite, n):
 @friendly_errors
 def inspect(folder, n_rows, as_json, verify):
     """Show an output folder: rows, shards, schema, counters and a few sample rows."""
-    from occgen.describe import describe
+    from occgen.summary import describe
 
     info = describe(folder, n_rows=n_rows, verify=verify)
     if as_json:

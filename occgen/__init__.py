@@ -8,3 +8,26 @@ import os as _os
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __version__ = "0.1.0"
+
+#: the public surface: the stages' configs and :func:`run`, the readers, the errors.  Imported on
+#: first use, so that ``import occgen`` stays light (PyTorch loads only with the names that need it).
+_PUBLIC = {
+    "ExtractConfig": "extract", "ComposeConfig": "compose", "RenderConfig": "render", "Realism": "render",
+    "EmbedConfig": "embed", "ApdcConfig": "train", "MrConfig": "train", "EvalConfig": "evaluation.evaluate",
+    "run": "api", "run_demo": "demo", "load_apdc": "train", "load_mr": "train",
+    "read_manifest": "store", "read_table": "store", "iter_rows": "store", "verify": "store", "describe": "summary",
+    "ShardDataset": "dataset", "ShardIterableDataset": "dataset", "RowGroupShuffleSampler": "dataset",
+    "collate": "dataset",
+    "OccgenError": "errors", "ConfigError": "errors", "InputError": "errors",
+}
+__all__ = sorted(_PUBLIC) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'occgen' has no attribute {name!r}")

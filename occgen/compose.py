@@ -34,6 +34,8 @@ TABLE = "scenes"
 RAW_IMAGES = ("mask", "occluder")
 COMPOSE_STAGE = 1
 SIDES = ("left", "right", "top", "bottom")
+#: targets drawn for a sample, each with up to max_redraws objects, before compose gives up on it
+TARGET_REDRAWS = 20
 
 
 class ComposeError(OccgenError, ValueError):
@@ -186,7 +188,7 @@ class _LRU(OrderedDict):
 def _counters() -> dict:
     return {"samples": 0, "labels": {n: 0 for n in camera.LABELS}, "occlusion_histogram": {},
             "face_rejections": 0, "face_rejection_reasons": {}, "rescales": 0, "redraws": 0,
-            "none_with_object": 0, "unplaceable": 0}
+            "none_with_object": 0, "target_redraws": 0}
 
 
 @dataclass
@@ -256,15 +258,22 @@ class ComposeTask:
         occluder = None
         if label:
             side = SIDE_OF_LABEL[label]
-            target = float(rng.uniform(*cfg.occlusion))
+            rescales = redraws = 0
+            for attempt in range(TARGET_REDRAWS):
+                # a target that no drawn object reaches is drawn again, from the same stream
+                target = float(rng.uniform(*cfg.occlusion))
+                placed = occlude(rng, cfg, side, target, len(self.objects), self._object)
+                rescales, redraws = rescales + placed.rescales, redraws + placed.redraws
+                if placed.occluder is not None:
+                    break
+                counters["target_redraws"] += 1
+            else:
+                raise ComposeError(f"sample {sample_id}: no object reached any of {TARGET_REDRAWS} occlusion targets "
+                                   f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within --tolerance {cfg.tolerance}; "
+                                   "widen --occlusion or --scale, or raise --tolerance")
             row["occlusion_target"] = target
             row["side"] = side
-            placed = occlude(rng, cfg, side, target, len(self.objects), self._object)
-            row["rescales"], row["redraws"] = placed.rescales, placed.redraws
-            if placed.occluder is None:
-                counters["unplaceable"] += 1
-                raise ComposeError(f"sample {sample_id}: no object reached occlusion {target:.2f} "
-                                   f"after {cfg.max_redraws} redraws")
+            row["rescales"], row["redraws"] = rescales, redraws
             j, occluder, x, y, factor = placed.object_index, placed.occluder, placed.x, placed.y, placed.scale
         elif rng.random() < cfg.none_beside:
             side = SIDES[int(rng.integers(4))]

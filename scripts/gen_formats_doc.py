@@ -11,7 +11,11 @@ Generated from the files in `schemas/` by `scripts/gen_formats_doc.py`; those fi
 truth (the shard writer builds its Arrow schema from them and `occgen inspect --verify` checks shards
 against them).
 
-Every output folder holds `part-NNNNN.parquet` shards and a `manifest.json`. Columns are compressed
+Every output folder holds `part-NNNNN.parquet` shards and a `_manifest.json` (folders written
+before occgen 0.2 call it `manifest.json`; they are still read, and renamed when a run resumes
+them). Every side file starts with `_` or `.` (the manifest, the lock `.occgen.lock`, temporary
+files while a shard is written), so pyarrow, pandas, Spark and Hugging Face `datasets` open a
+folder as it is; polars and duckdb take the glob `DIR/*.parquet`. Columns are compressed
 with zstd, except image bytes that are already JPEG or deflated PNG. compose and render write
 each shard as row groups of 64 samples (a sample's pair rows stay in one row group); extract and
 embed write row groups of up to 1,024 rows. Image columns are
@@ -20,7 +24,7 @@ Parquet schema metadata under the key `huggingface`, so
 `datasets.load_dataset("parquet", data_files="DIR/*.parquet")` returns decoded PIL images (RGBA stays
 RGBA) and `label` columns as `ClassLabel`. With pyarrow, `pq.read_table(...)` gives the raw bytes.
 
-## manifest.json
+## _manifest.json
 
 | key | meaning |
 |---|---|

@@ -227,3 +227,23 @@ def test_preview_writes_a_sheet(scenes_dir, tmp_path):
     out = tmp_path / "preview.png"
     sheet = cv2.imread(str(out))
     assert sheet is not None and sheet.shape[0] > 112 * 2 and sheet.shape[1] > 112 * 7
+
+
+def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_path):
+    """A target that no drawn object reaches is drawn again from the sample's own stream: the run
+    completes, counts the redraws, and gives the same bytes on any number of workers."""
+    from occgen.compose import ComposeConfig, compose
+    from occgen.errors import OccgenError
+
+    cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=40, none_fraction=0.0,
+                        scale=(0.5, 0.7), occlusion=(0.4, 0.6), max_redraws=1, max_rescales=0, samples_per_shard=10)
+    one = compose(cfg, str(tmp_path / "one"))
+    two = compose(cfg, str(tmp_path / "two"), workers=2)
+    assert one["counters"]["target_redraws"] > 0 and one["counters"]["samples"] == 40
+    assert shard_bytes(tmp_path / "one") == shard_bytes(tmp_path / "two")
+    achieved = store.read_table(tmp_path / "one", ["occlusion", "occlusion_target"]).to_pylist()
+    assert all(abs(r["occlusion"] - r["occlusion_target"]) <= 0.02 + 1e-9 for r in achieved)
+    # objects too small for any target: one clear line naming what to change, no shard left
+    with pytest.raises(OccgenError, match="widen --occlusion or --scale"):
+        compose(cfg.replace(scale=(0.3, 0.5), occlusion=(0.5, 0.6)), str(tmp_path / "never"))
+    assert not list((tmp_path / "never").glob("*.parquet"))

@@ -15,6 +15,14 @@ def test_formats_doc_is_generated_from_schemas():
         "docs/formats.md is stale: run python scripts/gen_formats_doc.py"
 
 
+def test_cli_doc_is_generated_from_the_commands():
+    spec = importlib.util.spec_from_file_location("gen_cli", ROOT / "scripts" / "gen_cli_doc.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert (ROOT / "docs" / "cli.md").read_text() == gen.render(), \
+        "docs/cli.md is stale: run python scripts/gen_cli_doc.py"
+
+
 def test_help_explains_every_command():
     top = run_cli("--help").stdout
     for cmd in ["extract", "compose", "render", "embed", "train apdc", "train mr", "eval", "preview", "inspect", "demo"]:

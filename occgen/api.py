@@ -1,0 +1,44 @@
+"""``occgen.run(config, out)``: any stage, by its config, the way the CLI runs it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def run(config, out: str | os.PathLike, **options) -> dict:
+    """Run the stage that ``config`` configures into the folder ``out``; return what it made.
+
+    * :class:`~occgen.ExtractConfig`, :class:`~occgen.ComposeConfig`, :class:`~occgen.RenderConfig`,
+      :class:`~occgen.EmbedConfig`: the shard stages; ``options`` are those of
+      :func:`occgen.stage.run_stage` (``workers``, ``engine``, ``ray_address``, ``overwrite``,
+      ``progress``, ``on_plan``); returns the folder's manifest.
+    * :class:`~occgen.ApdcConfig`, :class:`~occgen.MrConfig`: train into ``out/apdc.pt`` or
+      ``out/mr.pt`` (and its ``.metrics.json``), refusing an existing checkpoint unless
+      ``overwrite=True``; ``progress_factory`` as in :mod:`occgen.train`; returns the metrics.
+    * :class:`~occgen.EvalConfig`: the evaluation's report files in ``out``; ``log``,
+      ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
+      the report.
+    """
+    from . import compose, embed, extract, render, store, train
+    from .errors import InputError
+    from .evaluation import evaluate
+
+    stages = {extract.ExtractConfig: extract.extract, compose.ComposeConfig: compose.compose,
+              render.RenderConfig: render.render, embed.EmbedConfig: embed.embed}
+    kind = type(config)
+    if kind in stages:
+        return stages[kind](config, str(out), **options)
+    if kind in (train.ApdcConfig, train.MrConfig):
+        name = "apdc" if kind is train.ApdcConfig else "mr"
+        path = Path(out) / f"{name}.pt"
+        store.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
+        with store.FolderLock(out):
+            if path.exists() and not options.get("overwrite"):
+                raise store.OutputConflict(f"{path} exists; pass --overwrite to replace it, or choose another "
+                                           "output folder")
+            fit = train.train_apdc if name == "apdc" else train.train_mr
+            return fit(config, str(path), progress_factory=options.get("progress_factory"))
+    if kind is evaluate.EvalConfig:
+        return evaluate.evaluate(config, str(out), **options)
+    raise InputError(f"occgen.run takes a stage's config, not {kind.__name__}")
