@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,11 @@ from occgen.extract import ExtractConfig
 from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
+from . import _interrupted_while_starting
 from .options import build, config_options, error_line
+
+if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:  # loaded: Ctrl-C is KeyboardInterrupt again
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _command_line() -> str:
@@ -35,6 +40,9 @@ def friendly_errors(fn):
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            click.echo("\ninterrupted; run the same command again to resume", err=True)
+            sys.exit(130)
         except ConfigError as e:
             raise click.ClickException(error_line(e)) from None
         except OccgenError as e:

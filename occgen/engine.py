@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator
@@ -56,6 +57,10 @@ def _init_worker(task) -> None:
     _TASK = task
     import cv2
 
+    # Ctrl-C reaches the whole process group; the main process alone handles it (it stops the
+    # workers), so a worker never prints a KeyboardInterrupt traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
     cv2.setNumThreads(1)
 
@@ -73,7 +78,29 @@ def _context(task) -> mp.context.BaseContext:
     ctx = mp.get_context(method)
     if method == "forkserver":
         ctx.set_forkserver_preload(PRELOAD)
+        from multiprocessing import forkserver
+
+        with _sigint_deferred():  # the server, and every worker forked from it, never sees Ctrl-C
+            forkserver.ensure_running()
     return ctx
+
+
+@contextmanager
+def _sigint_deferred():
+    """Hold SIGINT back while the block starts processes, and start them with SIGINT ignored: a
+    Ctrl-C never interrupts a worker's (or the fork server's) start-up, and this process gets it
+    as soon as the block ends, so it is never lost.
+
+    Blocked, the signal stays pending here; ignored at exec, the children's Python never installs
+    its KeyboardInterrupt handler, even in threads that their libraries start unblocked.
+    """
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    previous_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
 
 
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
@@ -102,7 +129,8 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
         queue = iter(indices)
         try:
             for i in queue:
-                pending.add(pool.submit(_run_index, i))
+                with _sigint_deferred():  # a submit may start a worker
+                    pending.add(pool.submit(_run_index, i))
                 if len(pending) >= 2 * workers:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for f in finished:
@@ -111,10 +139,26 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in finished:
                     yield f.result()
-        except BaseException:
-            for f in pending:
-                f.cancel()
+        except BaseException:  # Ctrl-C, or a shard that failed: stop the workers now
+            _stop(pool, pending)
             raise
+
+
+def _stop(pool: ProcessPoolExecutor, pending) -> None:
+    """Cancel what is queued and end the workers at once; a shard they were writing leaves only a
+    temporary file, which the next run removes."""
+    for f in pending:
+        f.cancel()
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(timeout=5)
+    if manager is not None:  # it notices the ended workers and closes the pool's pipes
+        manager.join(timeout=5)
 
 
 def _ray_call(task, index: int):

@@ -65,10 +65,14 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
         if todo and before is not None:
             before()
         options = {"address": ray_address} if engine == "ray" else {}
-        for entry, counters in engines.run(task, todo, workers=workers, engine=engine, **options):
-            out.record(entry, counters)
-            if progress is not None and units is not None:
-                progress(units(entry["index"]))
+        results = engines.run(task, todo, workers=workers, engine=engine, **options)
+        try:
+            for entry, counters in results:
+                out.record(entry, counters)
+                if progress is not None and units is not None:
+                    progress(units(entry["index"]))
+        finally:  # on Ctrl-C or an error, the workers stop now, not when the generator is collected
+            results.close()
         if after is not None:
             after()
         return out.manifest()

@@ -586,8 +586,14 @@ def verify(path: str | os.PathLike) -> list[str]:
         total = manifest.get("num_shards")
         missing = (total - len(manifest["shards"])) if isinstance(total, int) else "some"
         problems.append(f"run incomplete: {missing} of {total} shards not written")
+    total = manifest.get("num_shards") if isinstance(manifest.get("num_shards"), int) else 0
     for extra in sorted(p.name for p in path.glob("*.parquet")):
-        if extra not in listed:
+        if extra in listed:
+            continue
+        match = _SHARD_NAME.fullmatch(extra)
+        if match and int(match.group(1)) < total and not manifest.get("complete"):
+            problems.append(f"{extra}: written but not recorded before the run stopped (resuming makes it again)")
+        else:
             problems.append(f"{extra}: not in the manifest (not read as data; remove it, or readers that "
                             "open the whole folder will)")
     return problems

@@ -16,14 +16,17 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from . import embed as embedding, imageio, schema as schemas, store
 from .config import Config, setting
 from .errors import OccgenError
-from .models import APDC, LABELS, MovementRegressor
+from .camera import LABELS
+
+if TYPE_CHECKING:
+    from .models import APDC, MovementRegressor
 
 CHECKPOINT_VERSION = 1
 
@@ -109,6 +112,8 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
 def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
     ck = load_checkpoint(path, "apdc", recognizer_id=recognizer_id)
     c = ck["config"]
+    from .models import APDC
+
     model = APDC(int(np.prod(ck["input_shape"])), c["hidden"])
     model.load_state_dict(ck["state_dict"])
     return model.eval(), ck
@@ -117,6 +122,8 @@ def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
 def load_mr(path: str) -> tuple[MovementRegressor, dict]:
     ck = load_checkpoint(path, "mr")
     c = ck["config"]
+    from .models import MovementRegressor
+
     model = MovementRegressor(size=c["size"], width=c["width"])
     model.load_state_dict(ck["state_dict"])
     return model.eval(), ck
@@ -202,6 +209,8 @@ def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_fac
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    from .models import APDC
+
     model = APDC(x.shape[1], cfg.hidden)
     model.set_normalisation(xt.mean(0), xt.std(0))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -339,6 +348,8 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     tr = np.flatnonzero(~val)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
+    from .models import MovementRegressor
+
     model = MovementRegressor(size=cfg.size, width=cfg.width)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
