@@ -9,7 +9,7 @@ def _interrupted_while_starting(signum, frame):
     raise SystemExit(130)
 
 
-# Ctrl-C before the commands are ready (while the CLI's modules load) ends quietly too;
-# ``main`` hands SIGINT back to Python's own handler once it is loaded.
+# Ctrl-C before a command starts (while the CLI's modules load, while click parses) ends quietly
+# too; each command hands SIGINT back to Python's own handler as it starts (``friendly_errors``).
 if _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler:
     _signal.signal(_signal.SIGINT, _interrupted_while_starting)

@@ -25,8 +25,6 @@ from occgen.train import ApdcConfig, MrConfig
 from . import _interrupted_while_starting
 from .options import build, config_options, error_line
 
-if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:  # loaded: Ctrl-C is KeyboardInterrupt again
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _command_line() -> str:
@@ -39,6 +37,8 @@ def friendly_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
+            if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:  # Ctrl-C is KeyboardInterrupt again
+                signal.signal(signal.SIGINT, signal.default_int_handler)
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
             click.echo("\ninterrupted; run the same command again to resume", err=True)

@@ -6,6 +6,9 @@ import os as _os
 # them down (about 2x on 2 cores) and fight with the worker processes.  Set before NumPy loads;
 # an explicit setting in the environment wins.
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# OpenCV refuses to decode any image above this many pixels, whatever its format (occgen reads
+# JPEG, PNG, WebP, GIF and BMP sizes from the header first, with the same limit: imageio.MAX_PIXELS).
+_os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", "100000000")
 
 __version__ = "0.1.0"
 

@@ -163,7 +163,7 @@ def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
     from .stage import folder_fingerprint
 
     return {"objects_sha256": folder_fingerprint(cfg.objects), "faces_format": faces.format,
-            "faces_count": len(faces)}
+            "faces_count": len(faces), "faces_files": faces.fingerprint()}
 
 
 class _LRU(OrderedDict):

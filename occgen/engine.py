@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator
@@ -26,7 +27,7 @@ _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
 #: is there because pyarrow imports it (when installed) the first time it builds an array from
 #: Python objects, a quarter of a second; modules that are not installed are skipped.
-PRELOAD = ["numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.stage", "occgen.coco", "occgen.extract",
+PRELOAD = ["occgen.worker_signals", "numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.stage", "occgen.coco", "occgen.extract",
            "occgen.compose", "occgen.render"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -78,8 +79,11 @@ def _context(task) -> mp.context.BaseContext:
     ctx = mp.get_context(method)
     if method == "forkserver":
         ctx.set_forkserver_preload(PRELOAD)
-        from multiprocessing import forkserver
+        from multiprocessing import forkserver, resource_tracker
 
+        # the resource tracker first: starting it unblocks SIGINT (it holds the signal back for its
+        # own start only), which would let it through to the fork server's start-up
+        resource_tracker.ensure_running()
         with _sigint_deferred():  # the server, and every worker forked from it, never sees Ctrl-C
             forkserver.ensure_running()
     return ctx
@@ -87,20 +91,28 @@ def _context(task) -> mp.context.BaseContext:
 
 @contextmanager
 def _sigint_deferred():
-    """Hold SIGINT back while the block starts processes, and start them with SIGINT ignored: a
-    Ctrl-C never interrupts a worker's (or the fork server's) start-up, and this process gets it
-    as soon as the block ends, so it is never lost.
+    """Hold Ctrl-C back while the block starts processes; raise it once the block is over.
 
-    Blocked, the signal stays pending here; ignored at exec, the children's Python never installs
-    its KeyboardInterrupt handler, even in threads that their libraries start unblocked.
-    """
+    A KeyboardInterrupt in the middle of starting a worker would leave that worker unknown to the
+    pool, so nothing would stop it.  During the block SIGINT is only noted; the processes started
+    inherit it blocked, so none is interrupted during its start-up, before it ignores SIGINT for
+    good (``occgen.worker_signals``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    noted = []
+    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    previous_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous_handler)
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+        signal.signal(signal.SIGINT, previous_handler)
+    if noted:
+        if callable(previous_handler):
+            previous_handler(signal.SIGINT, None)
+        elif previous_handler == signal.SIG_DFL:
+            raise KeyboardInterrupt
 
 
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
@@ -123,8 +135,9 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     # for another start method in its ``start_method`` attribute.
     ctx = _context(task)
     # the task reaches each worker once, when it starts, not with every shard
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(task,)) as pool:
+    with _sigint_deferred():
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(task,))
+    with pool:
         pending = set()
         queue = iter(indices)
         try:

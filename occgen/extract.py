@@ -27,6 +27,7 @@ import numpy as np
 from . import faults, imageio
 from .coco import BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
+from .stage import files_fingerprint
 from .store import file_sha256, write_shard
 
 TABLE = "objects"
@@ -57,6 +58,8 @@ class ExtractConfig(Config):
                                 "zlib's fast run-length mode, up to 9 smallest.", kind="int", min=0, max=9)
     annotations_sha256: str = setting("", "The annotation file's sha256 (filled in by the run).", kind="str",
                                       cli=False)
+    images_files: str = setting("", "The photos' names, sizes and modification times, hashed (filled in by the "
+                                    "run).", kind="str", cli=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -248,5 +251,8 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     if not cfg.annotations_sha256:
         cfg = cfg.replace(annotations_sha256=file_sha256(cfg.annotations))
     task = prepare(cfg, out_dir)
+    if not cfg.images_files:  # a replaced or renamed photo changes the run: resume notices it
+        cfg = cfg.replace(images_files=files_fingerprint(Path(cfg.images) / p["file_name"] for p in task.photos))
+        task.cfg = cfg
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
                      units=task.photos_in, total=len(task.photos), **run)

@@ -38,13 +38,14 @@ def sniff_format(data: bytes) -> str | None:
 
 
 def probe_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) read from a JPEG or PNG header without decoding, or None if not found."""
+    """(width, height) read from the header without decoding (see :func:`probe`), or None."""
     found = probe(data)
     return None if found is None else found[:2]
 
 
 def probe(data: bytes) -> tuple[int, int, str] | None:
-    """(width, height, kind) from a JPEG or PNG header without decoding, or None if not found.
+    """(width, height, kind) from a JPEG, PNG, WebP, GIF or BMP header without decoding, or None
+    if not found.
 
     ``kind`` names what decoding converts to 8-bit RGB: ``grayscale``, ``CMYK`` (JPEG with four
     components), ``16-bit`` (PNG), or ``""`` for plain 8-bit colour.
@@ -54,6 +55,25 @@ def probe(data: bytes) -> tuple[int, int, str] | None:
         w, h = struct.unpack(">II", data[16:24])
         depth, colour = data[24], data[25]
         return w, h, "16-bit" if depth == 16 else ("grayscale" if colour in (0, 4) else "")
+    if fmt == "gif" and len(data) >= 10:
+        w, h = struct.unpack("<HH", data[6:10])
+        return w, h, ""
+    if fmt == "bmp" and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(w), abs(h), ""
+    if fmt == "webp" and len(data) >= 30:
+        chunk = data[12:16]
+        if chunk == b"VP8X":
+            w = 1 + int.from_bytes(data[24:27], "little")
+            h = 1 + int.from_bytes(data[27:30], "little")
+            return w, h, ""
+        if chunk == b"VP8 ":
+            w, h = struct.unpack("<HH", data[26:30])
+            return w & 0x3FFF, h & 0x3FFF, ""
+        if chunk == b"VP8L" and len(data) >= 25:
+            bits = int.from_bytes(data[21:25], "little")
+            return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1, ""
+        return None
     if fmt == "jpeg":
         i = 2
         n = len(data)
@@ -84,10 +104,20 @@ def check_name(name: str, data: bytes) -> None:
         raise BadImage(f"{fmt.upper()} bytes under a .{ext} name")
 
 
+#: the colour that transparent parts of a photo with an alpha channel are flattened onto (black,
+#: as the padding of aligned face crops is), so a face is never read as whatever colour happens to
+#: sit under its transparent pixels
+ALPHA_BACKGROUND = (0, 0, 0)
+
+
 def decode_rgb(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode a photo to RGB uint8 (grayscale and 16-bit inputs are converted).
+    """Decode a photo to RGB uint8: grayscale and 16-bit inputs are converted, and a photo with an
+    alpha channel is flattened onto :data:`ALPHA_BACKGROUND`.
 
     Raises :class:`BadImage` with a one-line reason for empty, unknown, oversized or broken bytes.
+    The size is read from the header first (JPEG, PNG, WebP, GIF, BMP) and refused above
+    ``max_pixels`` before anything is decoded; OpenCV itself refuses any other format above the
+    same limit (``OPENCV_IO_MAX_IMAGE_PIXELS``, which importing occgen sets).
     """
     if not data:
         raise BadImage("empty file")
@@ -104,9 +134,21 @@ def decode_rgb(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray:
     if fmt == "jpeg" and b"\xff\xd9" not in data[-4096:]:
         raise BadImage("truncated JPEG (no end-of-image marker)")
     arr = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
+    try:
+        img = cv2.imdecode(arr, cv2.IMREAD_COLOR if fmt == "jpeg" else cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # OpenCV's own size limit, or a decoder that gave up
+        raise BadImage(f"{fmt} bytes could not be decoded ({str(e).strip().splitlines()[-1][:120]})") from None
     if img is None:
         raise BadImage(f"{fmt} bytes could not be decoded")
+    if img.dtype != np.uint8:
+        img = (img / 257).astype(np.uint8)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB).astype(np.float32)
+        alpha = img[:, :, 3:4].astype(np.float32) / 255.0
+        background = np.asarray(ALPHA_BACKGROUND, np.float32)
+        return np.clip(rgb * alpha + background * (1.0 - alpha) + 0.5, 0, 255).astype(np.uint8)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -32,6 +32,21 @@ def folder_fingerprint(folder: str) -> str:
     return hashlib.sha256("".join(e["sha256"] for e in entries).encode()).hexdigest()
 
 
+def files_fingerprint(paths: Iterable[Path], root: Path | None = None) -> str:
+    """What identifies a set of input files without reading them: a sha256 over each file's name
+    (relative to ``root``), size and modification time.  A renamed, replaced, added or removed
+    file changes it; a missing file is recorded as missing."""
+    h = hashlib.sha256()
+    for path in paths:
+        name = str(path.relative_to(root)) if root is not None else str(path)
+        try:
+            st = path.stat()
+            h.update(f"{name}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{name}\tmissing\n".encode())
+    return h.hexdigest()
+
+
 def input_shards(folder: str) -> tuple[list[str], list[int]]:
     """The shard paths of an input folder and their row counts, in index order."""
     manifest = store.read_manifest(folder)

@@ -372,16 +372,17 @@ def check_apart(out: str | os.PathLike, inputs) -> None:
     """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
     (with ``overwrite`` or not) must never touch what it reads."""
     o = Path(out).resolve()
-    for given in inputs:
-        if given is None or given == "":
-            continue
-        i = Path(given).resolve()
+    given = [g for g in inputs if g is not None and g != ""]
+    resolved = [(g, Path(g).resolve()) for g in given]
+    for g, i in resolved:
         if o == i:
-            raise OutputConflict(f"the output folder {out} is the input {given}; choose another output folder")
+            raise OutputConflict(f"the output folder {out} is the input {g}; choose another output folder")
+    for g, i in resolved:
         if i in o.parents:
-            raise OutputConflict(f"the output folder {out} lies inside the input {given}; choose a folder outside it")
+            raise OutputConflict(f"the output folder {out} lies inside the input {g}; choose a folder outside it")
+    for g, i in resolved:
         if o in i.parents:
-            raise OutputConflict(f"the output folder {out} contains the input {given}; choose a folder that does not")
+            raise OutputConflict(f"the output folder {out} contains the input {g}; choose a folder that does not")
 
 
 def _base_of_temporary(name: str) -> str | None:
@@ -451,7 +452,12 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
         out._write_manifest()
         return out
     if MANIFEST not in existing and LEGACY_MANIFEST not in existing:
-        raise OutputConflict(f"{path} is not empty and holds no occgen manifest; "
+        foreign = [n for n in existing if not _our_files([n], shard_files)]
+        listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        if overwrite:
+            raise OutputConflict(f"{path} holds files occgen did not make ({listed}); occgen never removes "
+                                 "those: move them, or choose another folder")
+        raise OutputConflict(f"{path} is not empty and holds no occgen manifest ({listed}); "
                              "choose an empty folder or pass --overwrite")
     if old is None:
         raise OutputConflict(f"the manifest in {path} is unreadable; pass --overwrite to start again")
@@ -518,8 +524,11 @@ def read_manifest(path: str | os.PathLike) -> dict:
 def shard_paths(path: str | os.PathLike) -> list[Path]:
     """The shard files of a finished (or partly finished) output folder, in index order."""
     path = Path(path)
-    manifest = read_manifest(path)
-    return [path / e["file"] for e in sorted(manifest["shards"], key=lambda e: e["index"])]
+    entries = read_manifest(path)["shards"]
+    if not all(isinstance(e, dict) and isinstance(e.get("index"), int) and isinstance(e.get("file"), str)
+               for e in entries):
+        raise StoreError(f"{path / MANIFEST} has malformed shard entries; occgen inspect --verify lists them")
+    return [path / e["file"] for e in sorted(entries, key=lambda e: e["index"])]
 
 
 def iter_rows(path: str | os.PathLike, columns: list[str] | None = None,

@@ -25,13 +25,20 @@ def _short(value):
 
 def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
     manifest = store.read_manifest(folder)
-    tschema = schemas.load(manifest["table"])
+    try:
+        columns = [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}
+                   for c in schemas.load(manifest["table"]).columns]
+    except (OSError, ValueError, KeyError):
+        columns = []
     samples = []
-    for shard in store.shard_paths(folder)[:1]:
-        table = pq.ParquetFile(shard).read_row_group(0) if n_rows else None
-        if table is not None:
-            for row in table.slice(0, n_rows).to_pylist():
-                samples.append({k: _short(v) for k, v in row.items()})
+    try:
+        for shard in store.shard_paths(folder)[:1]:
+            table = pq.ParquetFile(shard).read_row_group(0) if n_rows else None
+            if table is not None:
+                for row in table.slice(0, n_rows).to_pylist():
+                    samples.append({k: _short(v) for k, v in row.items()})
+    except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
+        samples = []
     return {
         "path": str(Path(folder)),
         "table": manifest["table"],
@@ -43,8 +50,7 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
         "shards": len(manifest.get("shards", [])),
         "num_shards": manifest.get("num_shards"),
         "complete": manifest.get("complete", False),
-        "columns": [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}
-                    for c in tschema.columns],
+        "columns": columns,
         "counters": manifest.get("counters", {}),
         "sample_rows": samples,
         "problems": store.verify(folder) if verify else None,

@@ -58,8 +58,11 @@ def _torch():
 
 
 def data_fingerprint(*folders: str) -> list[str]:
-    """The sha256 of every shard of ``folders``: what a checkpoint was trained from."""
-    return [e["sha256"] for f in folders for e in store.read_manifest(f)["shards"]]
+    """The fingerprint of each of ``folders`` (:func:`occgen.stage.folder_fingerprint`): what a
+    checkpoint was trained from."""
+    from .stage import folder_fingerprint
+
+    return [folder_fingerprint(f) for f in folders]
 
 
 def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
@@ -185,6 +188,13 @@ def load_features(features_dir: str, data_dir: str | None = None) -> dict:
     if table.num_rows == 0:
         raise TrainError(f"{features_dir} holds no rows")
     if data_dir is not None:
+        from .stage import folder_fingerprint
+
+        made_from = info.get("data_sha256")
+        if isinstance(made_from, str) and made_from != folder_fingerprint(data_dir):
+            raise TrainError(f"{features_dir} was embedded from another pairs folder than {data_dir} "
+                             "(its manifest records the pairs it came from); embed this pairs folder, "
+                             "or pass the pairs folder it was made from")
         data_ids = set(store.read_table(data_dir, ["sample_id"]).column("sample_id").to_pylist())
         missing = set(table.column("sample_id").to_pylist()) - data_ids
         if missing:

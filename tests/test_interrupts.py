@@ -58,7 +58,7 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
     (tmp_path / "ref_scenes").symlink_to(reference / "ref_scenes")
     out = tmp_path / ("scenes" if stage == "compose" else "pairs")
     args = [sys.executable, "-m", "occgen.cli.main", *map(str, _stage_args(tmp_path, stage))]
-    interrupted = 0
+    interrupted, slowest = 0, 0.0
     for k in range(ROUNDS):
         proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 start_new_session=True)
@@ -80,6 +80,7 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
             interrupted += 1
             assert "interrupted; run the same command again to resume" in err
         assert took < 5
+        slowest = max(slowest, took)
         deadline = time.perf_counter() + 3
         while _alive_in_session(proc.pid) and time.perf_counter() < deadline:
             time.sleep(0.05)
@@ -92,6 +93,7 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
         if proc.returncode == 0 or rng.random() < 0.3:  # finished first, or now and then: start afresh
             for p in out.iterdir():
                 p.unlink()
+    print(f"{stage}: {interrupted} of {ROUNDS} rounds interrupted, the slowest stop took {slowest:.2f} s")
     assert interrupted >= ROUNDS // 3  # a good share of the rounds stopped it mid-run
     run_cli(*_stage_args(tmp_path, stage))  # the folder resumes to the uninterrupted bytes
     assert not store.verify(out)

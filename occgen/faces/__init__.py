@@ -18,6 +18,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from ..errors import InputError
 from ..errors import OccgenError
 
 FORMATS = ("folder", "recordio", "tsv")
@@ -60,6 +61,9 @@ class FaceSource(Protocol):
     format: str
 
     def __len__(self) -> int: ...
+
+    def fingerprint(self) -> str:
+        """What identifies the source's files (names, sizes, modification times), for resume."""
 
     def identity(self, index: int) -> str:
         """The identity of face ``index``, without decoding it."""
@@ -109,8 +113,8 @@ def detect_format(path: str | Path) -> str:
     if path.suffix in (".tsv", ".txt"):
         return "tsv"
     if not path.exists():
-        raise FileNotFoundError(f"face source {path} does not exist")
-    raise ValueError(f"cannot tell the format of {path}; name it with --faces-format ({', '.join(FORMATS)})")
+        raise InputError(f"face source {path} does not exist")
+    raise InputError(f"cannot tell the format of {path}; name it with --faces-format ({', '.join(FORMATS)})")
 
 
 def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
@@ -128,4 +132,4 @@ def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
         from .tsv import TsvFaces
 
         return TsvFaces(path)
-    raise ValueError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")
+    raise InputError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")

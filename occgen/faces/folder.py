@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator
 
+from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
@@ -16,15 +17,21 @@ class FolderFaces:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         if not self.root.is_dir():
-            raise FileNotFoundError(f"face folder {self.root} does not exist")
+            raise InputError(f"face folder {self.root} does not exist")
         self.files = sorted(p for p in self.root.glob("*/*")
                             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.files:
-            raise ValueError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
+            raise InputError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
         self._prefix = len(str(self.files[0].parent.parent)) + 1
 
     def __len__(self) -> int:
         return len(self.files)
+
+    def fingerprint(self) -> str:
+        """Every image's path, size and modification time (see :func:`occgen.stage.files_fingerprint`)."""
+        from ..stage import files_fingerprint
+
+        return files_fingerprint(self.files, self.root)
 
     def identity(self, index: int) -> str:
         return self.files[index].parent.name

@@ -25,6 +25,7 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
+from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
 MAGIC = 0xCED7230A
@@ -52,7 +53,7 @@ def pack_record(data: bytes) -> bytes:
     out = bytearray()
     n = len(data)
     if n >= 1 << 29:
-        raise ValueError("a RecordIO record must be shorter than 2**29 bytes")
+        raise InputError("a RecordIO record must be shorter than 2**29 bytes")
     start = 0
     for i in range(0, n - n % 4, 4):
         if data[i:i + 4] == _MAGIC_BYTES:
@@ -145,13 +146,19 @@ class RecordIOFaces:
         self.rec = path / "train.rec" if path.is_dir() else path
         self.idx = self.rec.with_suffix(".idx")
         if not self.rec.is_file():
-            raise FileNotFoundError(f"{self.rec} does not exist")
+            raise InputError(f"{self.rec} does not exist")
         self.size = self.rec.stat().st_size
         self.offsets = self._read_index() if self.idx.is_file() else None
         self._f = None
         self.header0 = None
         self.keys = self._image_keys()
         self._identity_cache: dict[int, str] = {}
+
+    def fingerprint(self) -> str:
+        """The .rec and .idx files' sizes and modification times."""
+        from ..stage import files_fingerprint
+
+        return files_fingerprint([self.rec, self.idx])
 
     def _read_index(self) -> dict[int, int]:
         offsets = {}
@@ -162,7 +169,7 @@ class RecordIOFaces:
                 key, off = line.split("\t")
                 offsets[int(key)] = int(off)
             except ValueError:
-                raise ValueError(f"{self.idx}:{n}: not 'key<TAB>offset'") from None
+                raise InputError(f"{self.idx}:{n}: not 'key<TAB>offset'") from None
         return offsets
 
     def _file(self) -> BinaryIO:

@@ -14,6 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
 COLUMNS = ("mid", "image_search_rank", "image_url", "page_url", "face_id", "face_rectangle", "face_data")
@@ -39,9 +40,15 @@ class TsvFaces:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"{self.path} does not exist")
+            raise InputError(f"{self.path} does not exist")
         self.offsets = self._index()
         self._f = None
+
+    def fingerprint(self) -> str:
+        """The TSV file's size and modification time."""
+        from ..stage import files_fingerprint
+
+        return files_fingerprint([self.path])
 
     def _index(self) -> np.ndarray:
         offsets = [0]
