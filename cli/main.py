@@ -8,6 +8,7 @@ import shlex
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import click
@@ -16,7 +17,7 @@ from tqdm import tqdm
 from occgen import __version__
 from occgen.compose import ComposeConfig
 from occgen.embed import EmbedConfig
-from occgen.errors import ConfigError, OccgenError
+from occgen.errors import ConfigError, OccgenError, OccgenWarning
 from occgen.evaluation.evaluate import EvalConfig
 from occgen.extract import ExtractConfig
 from occgen.render import Realism, RenderConfig
@@ -29,6 +30,18 @@ from .options import build, config_options, error_line
 
 def _command_line() -> str:
     return " ".join(["occgen"] + [shlex.quote(a) for a in sys.argv[1:]])
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """occgen's warnings as one line each; anyone else's as Python shows them."""
+    if issubclass(category, OccgenWarning):
+        click.echo(f"warning: {message}", err=True)
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
+
+
+_python_showwarning = warnings.showwarning
+warnings.showwarning = _show_warning
 
 
 def friendly_errors(fn):

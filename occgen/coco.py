@@ -7,6 +7,7 @@ See ``docs/extract.md`` for the trimming rule.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -30,8 +31,23 @@ class BadMask(ValueError):
 # ---------------------------------------------------------------------------------------------
 # the annotation file
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_size(v) -> bool:
+    return _is_int(v) and v > 0
+
+
 def load_coco(path: str | os.PathLike) -> dict:
-    """Read and check a COCO instances file; raise :class:`CocoFormatError` when it is not one."""
+    """Read a COCO instances file and check every record that the whole run depends on.
+
+    File-level problems stop the run with a :class:`CocoFormatError` naming the record (its index
+    and id) and the field: not JSON, a missing list, an image without a positive integer width and
+    height or a file name, duplicate image, category or annotation ids, an annotation without an
+    integer id.  An annotation's own problems are left for :func:`plan_photos`, which counts each
+    and skips it.
+    """
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -50,70 +66,142 @@ def load_coco(path: str | os.PathLike) -> dict:
             raise CocoFormatError(f"{path}: {key!r} is {type(data[key]).__name__}, expected a list")
     if not data["images"]:
         raise CocoFormatError(f"{path}: 'images' is empty")
-    for i, img in enumerate(data["images"][:1] + data["images"][-1:]):
-        missing = [k for k in ("id", "file_name", "width", "height") if k not in img]
-        if missing:
-            raise CocoFormatError(f"{path}: images entry lacks {missing}")
-    for ann in data["annotations"][:1] + data["annotations"][-1:]:
-        missing = [k for k in ("id", "image_id", "category_id", "bbox") if k not in ann]
-        if missing:
-            raise CocoFormatError(f"{path}: annotations entry lacks {missing}")
-        if "segmentation" not in ann:
-            raise CocoFormatError(f"{path}: annotations have no 'segmentation'; "
-                                  "not an instances file (captions or keypoints?)")
-    for cat in data["categories"][:1]:
-        if "id" not in cat or "name" not in cat:
-            raise CocoFormatError(f"{path}: categories entry lacks 'id' or 'name'")
+
+    def fail(kind: str, index: int, record, field: str, why: str):
+        rid = record.get("id") if isinstance(record, dict) else None
+        raise CocoFormatError(f"{path}: {kind}[{index}] (id {rid!r}): {field!r} {why}")
+
+    seen: set[int] = set()
+    for i, img in enumerate(data["images"]):
+        if not isinstance(img, dict):
+            fail("images", i, img, "entry", "is not an object")
+        if not _is_int(img.get("id")):
+            fail("images", i, img, "id", "is missing or not an integer")
+        if not isinstance(img.get("file_name"), str) or not img["file_name"]:
+            fail("images", i, img, "file_name", "is missing or not a non-empty string")
+        for field in ("width", "height"):
+            if not _is_size(img.get(field)):
+                fail("images", i, img, field, "is missing or not a positive integer")
+        if img["id"] in seen:
+            fail("images", i, img, "id", "repeats an earlier image's id")
+        seen.add(img["id"])
+    seen = set()
+    for i, cat in enumerate(data["categories"]):
+        if not isinstance(cat, dict) or not _is_int(cat.get("id")):
+            fail("categories", i, cat, "id", "is missing or not an integer")
+        if not isinstance(cat.get("name"), str):
+            fail("categories", i, cat, "name", "is missing or not a string")
+        if cat["id"] in seen:
+            fail("categories", i, cat, "id", "repeats an earlier category's id")
+        seen.add(cat["id"])
+    seen = set()
+    segmented = 0
+    for i, ann in enumerate(data["annotations"]):
+        if not isinstance(ann, dict) or not _is_int(ann.get("id")):
+            fail("annotations", i, ann, "id", "is missing or not an integer")
+        if ann["id"] in seen:
+            fail("annotations", i, ann, "id", "repeats an earlier annotation's id")
+        seen.add(ann["id"])
+        segmented += "segmentation" in ann
+    if data["annotations"] and not segmented:
+        raise CocoFormatError(f"{path}: annotations have no 'segmentation'; "
+                              "not an instances file (captions or keypoints?)")
     return data
 
 
-def plan_photos(coco: dict) -> tuple[list[dict], list[dict]]:
-    """Group instances by photo, in image-id order.
+#: why an annotation record is skipped before its mask is looked at (see :func:`plan_photos`)
+RECORD_REASONS = ("malformed_record", "unknown_image", "unknown_category", "bad_box")
 
-    Returns ``(photos, orphans)``: each photo is ``{"image_id", "file_name", "width", "height",
-    "anns"}`` with its annotations in id order; ``orphans`` are annotations whose ``image_id`` is not
-    among the images.
+
+def check_annotation(ann: dict, images: dict, categories: dict) -> tuple[str, str] | None:
+    """``(reason, detail)`` when the annotation cannot be used, else None."""
+    for field in ("image_id", "category_id"):
+        if not _is_int(ann.get(field)):
+            return "malformed_record", f"{field!r} is missing or not an integer"
+    if "segmentation" not in ann:
+        return "malformed_record", "'segmentation' is missing"
+    bbox = ann.get("bbox")
+    if not isinstance(bbox, list) or len(bbox) != 4 or \
+            not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in bbox):
+        return "malformed_record", "'bbox' is not four numbers"
+    if ann["image_id"] not in images:
+        return "unknown_image", "image_id not among the file's images"
+    if ann["category_id"] not in categories:
+        return "unknown_category", "category_id not among the file's categories"
+    if not all(math.isfinite(v) for v in bbox):
+        return "bad_box", "non-finite box"
+    if min(bbox) < 0:
+        return "bad_box", "negative box"
+    return None
+
+
+def plan_photos(coco: dict) -> tuple[list[dict], list[tuple[str, str, int]]]:
+    """Group the usable instances by photo, in image-id order.
+
+    Returns ``(photos, skipped)``: each photo is ``{"image_id", "file_name", "width", "height",
+    "anns"}`` with its annotations in id order; ``skipped`` lists ``(reason, detail, ann_id)`` for
+    every annotation :func:`check_annotation` refuses, in id order.
     """
     by_image: dict[int, list[dict]] = {}
-    images = {int(img["id"]): img for img in coco["images"]}
-    orphans = []
+    images = {img["id"]: img for img in coco["images"]}
+    categories = {c["id"]: c for c in coco["categories"]}
+    skipped = []
     for ann in coco["annotations"]:
-        if int(ann["image_id"]) in images:
-            by_image.setdefault(int(ann["image_id"]), []).append(ann)
+        problem = check_annotation(ann, images, categories)
+        if problem is None:
+            by_image.setdefault(ann["image_id"], []).append(ann)
         else:
-            orphans.append(ann)
+            skipped.append((*problem, ann["id"]))
     photos = []
     for image_id in sorted(by_image):
         img = images[image_id]
-        photos.append({"image_id": image_id, "file_name": str(img["file_name"]),
-                       "width": int(img["width"]), "height": int(img["height"]),
-                       "anns": sorted(by_image[image_id], key=lambda a: int(a["id"]))})
-    return photos, sorted(orphans, key=lambda a: int(a["id"]))
+        photos.append({"image_id": image_id, "file_name": img["file_name"],
+                       "width": img["width"], "height": img["height"],
+                       "anns": sorted(by_image[image_id], key=lambda a: a["id"])})
+    return photos, sorted(skipped, key=lambda s: s[2])
 
 
 # ---------------------------------------------------------------------------------------------
 # masks and trimming
 
+#: polygons with more vertices are refused (counted as bad_mask) before the self-intersection test
+MAX_POLYGON_VERTICES = 20_000
+_BLOCK = 1024
+
+
 def self_intersects(points: np.ndarray) -> bool:
     """Whether two non-adjacent edges of the closed polygon ``points`` (n, 2) properly cross.
 
-    Edge ``i`` runs from vertex ``i`` to vertex ``i + 1``.  ``turn[i, j]`` is the sign of the turn
-    from edge ``i`` to vertex ``j``; edges ``i`` and ``j`` cross when each one's end points lie
-    strictly on opposite sides of the other, which is one n x n matrix and its transpose.
+    Edge ``i`` runs from vertex ``i`` to vertex ``i + 1``.  Edges ``i`` and ``j`` cross when each
+    one's end points lie strictly on opposite sides of the other.  The test goes block by block
+    (1,024 edges against 1,024), so its memory stays a few MB whatever the polygon's size.
     """
     n = len(points)
     if n < 4:
         return False
     ring = np.concatenate([points, points[:1]])  # vertex 0 again at the end
-    a = ring[:-1]
-    d = ring[1:] - a
-    rel_x = ring[None, :, 0] - a[:, None, 0]
-    rel_y = ring[None, :, 1] - a[:, None, 1]
-    turn = np.sign(d[:, None, 0] * rel_y - d[:, None, 1] * rel_x)  # (n, n + 1)
-    splits = turn[:, :-1] * turn[:, 1:] < 0  # edge i separates the ends of edge j
-    crosses = np.triu(splits & splits.T, k=2)
-    crosses[0, n - 1] = False  # the first and last edges share a vertex
-    return bool(crosses.any())
+    a, d = ring[:-1], ring[1:] - ring[:-1]
+
+    def splits(rows: slice, cols: slice) -> np.ndarray:
+        """``[i, j]``: edge i (of ``rows``) separates the two ends of edge j (of ``cols``)."""
+        ends = ring[cols.start:cols.stop + 1]
+        rel_x = ends[None, :, 0] - a[rows, None, 0]
+        rel_y = ends[None, :, 1] - a[rows, None, 1]
+        turn = np.sign(d[rows, None, 0] * rel_y - d[rows, None, 1] * rel_x)
+        return turn[:, :-1] * turn[:, 1:] < 0
+
+    for r0 in range(0, n, _BLOCK):
+        rows = slice(r0, min(n, r0 + _BLOCK))
+        for c0 in range(r0, n, _BLOCK):
+            cols = slice(c0, min(n, c0 + _BLOCK))
+            crosses = splits(rows, cols) & splits(cols, rows).T
+            i = np.arange(rows.start, rows.stop)[:, None]
+            j = np.arange(cols.start, cols.stop)[None, :]
+            crosses &= j >= i + 2  # neither the same edge nor neighbours
+            crosses &= ~((i == 0) & (j == n - 1))  # the first and last edges share a vertex
+            if crosses.any():
+                return True
+    return False
 
 
 def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int, int]:
@@ -140,6 +228,8 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
                 raise BadMask("polygon with non-numeric coordinates") from None
             if not np.all(np.isfinite(coords)):
                 raise BadMask("polygon with non-finite coordinates")
+            if len(coords) // 2 > MAX_POLYGON_VERTICES:
+                raise BadMask(f"polygon of {len(coords) // 2} vertices, over the {MAX_POLYGON_VERTICES} vertex limit")
             if self_intersects(coords.reshape(-1, 2)):
                 raise BadMask("self-intersecting polygon")
             polys.append(coords)
@@ -148,9 +238,9 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
     elif isinstance(segmentation, dict):
         size = segmentation.get("size")
         counts = segmentation.get("counts")
-        if not isinstance(size, list) or len(size) != 2 or counts is None:
-            raise BadMask("RLE without 'size' or 'counts'")
-        if [int(size[0]), int(size[1])] != [height, width]:
+        if not isinstance(size, list) or len(size) != 2 or counts is None or not all(_is_int(v) for v in size):
+            raise BadMask("RLE without an integer 'size' or without 'counts'")
+        if [size[0], size[1]] != [height, width]:
             raise BadMask(f"RLE size {size} differs from the image's [{height}, {width}]")
         if isinstance(counts, list):
             try:

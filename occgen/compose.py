@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ import pyarrow.parquet as pq
 from .errors import OccgenError
 from . import camera, faults, imageio, store, template
 from .config import Config, setting
+from .errors import OccgenWarning
 from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
 from .placement import across_extent, occlude, place_beside, sized_occluder
@@ -82,6 +84,8 @@ class ComposeConfig(Config):
                                                  "others are not used.", kind="names", nonempty=True, metavar="FILE")
     exclude_identities: tuple[str, ...] = setting((), "File of identities (one per line) never to use, e.g. the "
                                                   "evaluation's people.", kind="names", metavar="FILE")
+    strict: bool = setting(False, "Refuse identities or exclude_identities that name people the face source does "
+                                  "not have (without it, a warning).", kind="bool")
     inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
                            factory=dict)
 
@@ -269,8 +273,8 @@ class ComposeTask:
                 counters["target_redraws"] += 1
             else:
                 raise ComposeError(f"sample {sample_id}: no object reached any of {TARGET_REDRAWS} occlusion targets "
-                                   f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within --tolerance {cfg.tolerance}; "
-                                   "widen --occlusion or --scale, or raise --tolerance")
+                                   f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within tolerance {cfg.tolerance}; "
+                                   "widen occlusion or scale, or raise tolerance")
             row["occlusion_target"] = target
             row["side"] = side
             row["rescales"], row["redraws"] = rescales, redraws
@@ -325,6 +329,25 @@ class ComposeTask:
         return writer.entry, counters
 
 
+def _check_named_people(cfg: ComposeConfig, faces: FaceSource) -> None:
+    """Warn (or, with ``strict``, refuse) when the identity lists name people the source lacks."""
+    present = set()
+    for i in range(len(faces)):
+        try:
+            present.add(faces.identity(i))
+        except BadFace:
+            continue
+    for field_name in ("identities", "exclude_identities"):
+        unknown = sorted(set(getattr(cfg, field_name) or ()) - present)
+        if not unknown:
+            continue
+        message = (f"{field_name}: {len(unknown)} of the people named are not in {cfg.faces} "
+                   f"({', '.join(unknown[:5])}{', ...' if len(unknown) > 5 else ''})")
+        if cfg.strict:
+            raise ComposeError(message + "; strict refuses the run")
+        warnings.warn(OccgenWarning(message), stacklevel=3)
+
+
 def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:
     objects = load_objects(cfg.objects, cfg.object_split)
     faces = faces if faces is not None else open_faces(cfg.faces, cfg.faces_format)
@@ -341,6 +364,7 @@ def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -
             if (keep is None or ident in keep) and ident not in drop:
                 chosen.append(i)
         indices = np.asarray(chosen, dtype=np.int64)
+        _check_named_people(cfg, faces)
     if not len(indices):
         raise ComposeError(f"{cfg.faces} holds no faces to use")
     return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)

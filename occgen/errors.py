@@ -30,3 +30,7 @@ class ConfigError(OccgenError, ValueError):
 
     def __reduce__(self):  # travels back from worker processes intact
         return (type(self), (self.field, self.value, self.reason))
+
+
+class OccgenWarning(UserWarning):
+    """Something a run can go on with but a user should hear of (the CLI prints it as one line)."""

@@ -1,6 +1,11 @@
 """``extract``: COCO instances cut out as RGBA occluders, filtered as the paper does.
 
-For every instance, in this order (each instance is counted under the first rule that drops it):
+Before anything else, an annotation record that cannot be used is counted and skipped:
+``malformed_record`` (a missing or mistyped field), ``unknown_image`` (its image id is not among
+the file's images), ``unknown_category``, ``bad_box`` (a non-finite or negative box).  Problems
+that make the whole file doubtful stop the run instead (see :func:`occgen.coco.load_coco`).
+
+Then, for every instance, in this order (each instance is counted under the first rule that drops it):
 
 1. ``crowd``: ``iscrowd = 1`` annotations are skipped.
 2. ``too_small``: the annotation box is narrower or shorter than ``min_size`` pixels.
@@ -25,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from . import faults, imageio
-from .coco import BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
+from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
 from .stage import files_fingerprint
 from .store import file_sha256, write_shard
 
 TABLE = "objects"
-DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image")
+DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
 
 
 
@@ -195,7 +200,7 @@ class ExtractTask:
     photos: list[dict]
     categories: dict[int, str]
     out_dir: str
-    orphans: list[dict] = field(default_factory=list)
+    skipped: list[tuple[str, str, int]] = field(default_factory=list)
 
     @property
     def num_shards(self) -> int:
@@ -216,10 +221,10 @@ class ExtractTask:
             faults.reached("extract_photo")
             rows.extend(photo_rows)
             add_counters(counters, c)
-        if index == 0:  # instances that point at no image are counted once, with shard 0
-            for _ in self.orphans:
+        if index == 0:  # records skipped when planning are counted once, with shard 0
+            for reason, detail, _ in self.skipped:
                 counters["instances"] += 1
-                _drop(counters, "bad_image", "image_id not among the file's images")
+                _drop(counters, reason, detail)
         entry = write_shard(self.out_dir, index, TABLE, rows,
                             raw_images=("image",) if self.cfg.png_level == 0 else ())
         return entry, counters
@@ -234,8 +239,8 @@ def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
         raise CocoFormatError(f"--exclude-category names no category of this file: {', '.join(unknown)}")
     if not Path(cfg.images).is_dir():
         raise CocoFormatError(f"images folder {cfg.images} does not exist")
-    photos, orphans = plan_photos(coco)
-    return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, orphans=orphans)
+    photos, skipped = plan_photos(coco)
+    return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, skipped=skipped)
 
 
 def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:

@@ -95,7 +95,7 @@ def known_coco(tmp_path):
     add(10, 2, [[10, 10, 150, 10, 10, 150]], [10, 10, 140, 140], "kept")  # triangle: trimmed
     add(11, 3, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # photo file missing
     add(12, 4, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # file_name escapes
-    add(13, 99, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # no such image id
+    add(13, 99, square(10, 10, 60), [10, 10, 60, 60], "unknown_image")  # no such image id
     add(14, 5, square(10, 10, 60), [10, 10, 60, 60], "bad_image")  # not a JPEG at all
     (images / "broken.jpg").write_bytes(b"this is not an image")
 

@@ -143,3 +143,142 @@ def test_malformed_pairs_line_through_eval(tmp_path, sample_objects):
     report = json.loads((out / "report.json").read_text())
     assert report["pairs"] == 40 and report["lines_skipped"] == 2  # the line, and the header's count
     assert "line 4" in report["skipped"][0]
+
+
+# --------------------------------------------------------------------------- every COCO record
+
+def _coco_with(tmp_path, images=None, annotations=None, categories=None):
+    """A one-photo COCO file (a good square instance, id 1) with records added or replaced."""
+    (tmp_path / "images").mkdir(exist_ok=True)
+    (tmp_path / "images" / "a.jpg").write_bytes(_jpeg(_photo(1)))
+    coco = {"images": [{"id": 1, "file_name": "a.jpg", "width": W, "height": H}],
+            "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "segmentation": SQUARE,
+                             "bbox": [20, 20, 100, 100], "area": 1e4, "iscrowd": 0}],
+            "categories": [{"id": 1, "name": "thing"}]}
+    coco["images"] += images or []
+    coco["annotations"] += annotations or []
+    coco["categories"] = categories if categories is not None else coco["categories"]
+    path = tmp_path / "instances.json"
+    path.write_text(json.dumps(coco))  # NaN is written as JSON's common NaN extension
+    return path
+
+
+def _ann(i, **fields):
+    return {"id": i, "image_id": 1, "category_id": 1, "segmentation": SQUARE, "bbox": [20, 20, 100, 100],
+            "iscrowd": 0, **fields}
+
+
+BIG_POLYGON = [list(np.stack([60 + 50 * np.cos(t), 60 + 50 * np.sin(t)], 1).ravel())
+               for t in [np.linspace(0, 2 * np.pi, 25_000, endpoint=False)]]
+
+# (annotation, counter, reason fragment): each counted and skipped, the good instance kept
+RECORD_CASES = [
+    ({k: v for k, v in _ann(2).items() if k != "image_id"}, "malformed_record", "'image_id' is missing or not"),
+    (_ann(3, category_id="1"), "malformed_record", "'category_id' is missing or not an integer"),
+    ({k: v for k, v in _ann(4).items() if k != "segmentation"}, "malformed_record", "'segmentation' is missing"),
+    (_ann(5, bbox=[1, 2, 3]), "malformed_record", "'bbox' is not four numbers"),
+    (_ann(6, category_id=7), "unknown_category", "category_id not among the file's categories"),
+    (_ann(7, image_id=42), "unknown_image", "image_id not among the file's images"),
+    (_ann(8, bbox=[20, 20, float("nan"), 100]), "bad_box", "non-finite box"),
+    (_ann(9, bbox=[-5, 20, 100, 100]), "bad_box", "negative box"),
+    (_ann(10, segmentation={"size": ["200", "240"], "counts": [1]}), "bad_mask", "RLE without an integer 'size'"),
+    (_ann(11, segmentation=BIG_POLYGON), "bad_mask", "polygon of 25000 vertices, over the 20000 vertex limit"),
+]
+
+
+def test_every_annotation_record_is_checked_counted_and_skipped(tmp_path):
+    ann = _coco_with(tmp_path, annotations=[case[0] for case in RECORD_CASES])
+    out = tmp_path / "objects"
+    run_cli("extract", "--annotations", ann, "--images", tmp_path / "images", "--out", out)
+    c = store.read_manifest(out)["counters"]
+    for record, counter, reason in RECORD_CASES:
+        assert any(key.startswith(f"{counter}: ") and reason in key for key in c["reasons"]), (record["id"], c["reasons"])
+    assert c["kept"] == 1 and c["instances"] == 1 + len(RECORD_CASES)
+    assert store.read_table(out, ["object_id"]).column("object_id").to_pylist() == ["train-1"]
+
+
+# (records to add, the line's fragment): the file is refused, naming the record and the field
+FILE_CASES = [
+    (dict(images=[{"id": 1, "file_name": "b.jpg", "width": W, "height": H}]),
+     "images[1] (id 1): 'id' repeats an earlier image's id"),
+    (dict(annotations=[_ann(1)]), "annotations[1] (id 1): 'id' repeats an earlier annotation's id"),
+    (dict(images=[{"id": 2, "file_name": "b.jpg", "height": H}]), "images[1] (id 2): 'width' is missing"),
+    (dict(images=[{"id": 3, "file_name": "b.jpg", "width": "240", "height": H}]),
+     "images[1] (id 3): 'width' is missing or not a positive integer"),
+    (dict(images=[{"id": 4, "file_name": "", "width": W, "height": H}]), "images[1] (id 4): 'file_name'"),
+    (dict(annotations=[{k: v for k, v in _ann(0).items() if k != "id"}]), "annotations[1] (id None): 'id'"),
+    (dict(categories=[{"id": 1}]), "categories[0] (id 1): 'name' is missing"),
+    (dict(categories=[{"id": 1, "name": "a"}, {"id": 1, "name": "b"}]), "categories[1] (id 1): 'id' repeats"),
+]
+
+
+@pytest.mark.parametrize("records,line", FILE_CASES, ids=[c[1][:28] for c in FILE_CASES])
+def test_a_file_level_problem_stops_the_run_naming_the_record(records, line, tmp_path):
+    ann = _coco_with(tmp_path, **records)
+    proc = run_cli("extract", "--annotations", ann, "--images", tmp_path / "images", "--out", tmp_path / "o",
+                   check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert line in proc.stderr.strip().splitlines()[-1]
+    assert not list((tmp_path / "o").glob("*.parquet")) if (tmp_path / "o").exists() else True
+
+
+def test_self_intersection_test_memory_does_not_grow_with_the_polygon():
+    import tracemalloc
+
+    from occgen.coco import self_intersects
+
+    t = np.linspace(0, 2 * np.pi, 12_000, endpoint=False)
+    ring = np.stack([100 + 90 * np.cos(t), 100 + 90 * np.sin(t)], 1)
+    tracemalloc.start()
+    assert not self_intersects(ring)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 64 * 2**20  # an n x n matrix would take 12,000^2 bytes and more
+    bowtie = ring.copy()
+    bowtie[[10, 5000]] = bowtie[[5000, 10]]
+    assert self_intersects(bowtie)
+
+
+# ------------------------------------------------------------------- folders and lists, each stage
+
+def test_bad_folders_and_lists_through_each_stage(tmp_path, sample_objects, small_pairs):
+    scenes = small_pairs.parent / "scenes"
+    incomplete = tmp_path / "incomplete"
+    import shutil
+    shutil.copytree(scenes, incomplete)
+    m = json.loads((incomplete / store.MANIFEST).read_text())
+    m["complete"], m["shards"] = False, m["shards"][:1]
+    (incomplete / store.MANIFEST).write_text(json.dumps(m))
+    latin = tmp_path / "pairs_latin1.txt"
+    latin.write_bytes("10\t300\nJos\xe9\t1\t2\n".encode("latin-1"))
+    cases = [
+        (["render", "--scenes", incomplete, "--out", tmp_path / "r1"], "is an incomplete scenes run; finish it first"),
+        (["render", "--scenes", sample_objects, "--out", tmp_path / "r2"], "holds table 'objects', not scenes"),
+        (["embed", "--pairs", sample_objects, "--out", tmp_path / "e"], "holds table 'objects', not pairs or scenes"),
+        (["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--out", tmp_path / "c",
+          "--num", 5, "--split", "val"], "holds no objects of split 'val'"),
+        (["compose", "--faces", SAMPLE / "faces", "--objects", scenes, "--out", tmp_path / "c2", "--num", 5],
+         "holds table 'scenes', not objects"),
+        (["train", "apdc", "--pairs", small_pairs, "--features", scenes, "--out", tmp_path / "m"],
+         "holds table 'scenes', not features"),
+        (["eval", "--protocol", "lfw", "--pairs", latin, "--images", SAMPLE / "faces", "--objects", sample_objects,
+          "--out", tmp_path / "ev"], "pairs_latin1.txt is not UTF-8 text"),
+        (["inspect", tmp_path], "holds no _manifest.json: not an occgen output folder"),
+    ]
+    for args, line in cases:
+        proc = run_cli(*args, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, (args[0], proc.stderr)
+        assert line in proc.stderr.strip().splitlines()[-1], (args[0], proc.stderr)
+
+
+def test_identity_lists_naming_unknown_people_warn_or_under_strict_refuse(tmp_path, sample_objects):
+    names = tmp_path / "people.txt"
+    names.write_text("George_W_Bush\nNobody_Here\nAlso_Missing\n")
+    args = ["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 10,
+            "--exclude-identities", names]
+    proc = run_cli(*args, "--out", tmp_path / "s")
+    assert "warning: exclude_identities: 2 of the people named are not in" in proc.stderr
+    assert "Also_Missing, Nobody_Here" in proc.stderr
+    strict = run_cli(*args, "--out", tmp_path / "s2", "--strict", check=False)
+    assert strict.returncode == 1 and "strict refuses the run" in strict.stderr
+    assert not list((tmp_path / "s2").glob("*.parquet")) if (tmp_path / "s2").exists() else True

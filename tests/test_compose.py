@@ -244,6 +244,6 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     achieved = store.read_table(tmp_path / "one", ["occlusion", "occlusion_target"]).to_pylist()
     assert all(abs(r["occlusion"] - r["occlusion_target"]) <= 0.02 + 1e-9 for r in achieved)
     # objects too small for any target: one clear line naming what to change, no shard left
-    with pytest.raises(OccgenError, match="widen --occlusion or --scale"):
+    with pytest.raises(OccgenError, match="widen occlusion or scale"):
         compose(cfg.replace(scale=(0.3, 0.5), occlusion=(0.5, 0.6)), str(tmp_path / "never"))
     assert not list((tmp_path / "never").glob("*.parquet"))

@@ -51,7 +51,7 @@ def test_real_coco_tiny(tmp_path, ann_file, split):
     n_instances = len(json.loads(ann_file.read_text())["annotations"])
     assert c["instances"] == n_instances
     parts = ["kept", "crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image",
-             "excluded_category"]
+             "excluded_category", "malformed_record", "unknown_image", "unknown_category", "bad_box"]
     assert sum(c[p] for p in parts) == n_instances
     assert c["kept"] == len(rows) == manifest["rows"]
     assert sum(c["kept_per_category"].values()) == c["kept"]
@@ -66,7 +66,8 @@ def test_known_answers(tmp_path, known_coco):
     manifest = extract(ExtractConfig(annotations=str(ann), images=str(images)), str(out))
     c = manifest["counters"]
     want = Counter(expect.values())
-    for reason in ["kept", "crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image"]:
+    for reason in ["kept", "crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image",
+                   "unknown_image"]:
         assert c[reason] == want.get(reason, 0), (reason, c)
     rows = _objects(out)
     assert sorted(r["ann_id"] for r in rows) == sorted(k for k, v in expect.items() if v == "kept")

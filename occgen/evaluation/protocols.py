@@ -72,7 +72,7 @@ def _lfw_path(images: str, name: str, number: str) -> Face:
 
 
 def read_lfw(pairs_path: str, images: str) -> list[Pair]:
-    lines = Path(pairs_path).read_text().splitlines()
+    lines = read_text_lines(pairs_path)
     if not lines:
         raise ProtocolError(f"{pairs_path} is empty")
     header = lines[0].split()
@@ -109,7 +109,7 @@ def _cplfw_face(images: str, name: str) -> Face:
 
 def read_cplfw(list_path: str, images: str) -> list[Pair]:
     rows = []  # (name, label or None when unreadable, line number, text)
-    for n, line in enumerate(Path(list_path).read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_lines(list_path), start=1):
         f = line.split()
         if not f:
             continue
@@ -177,6 +177,14 @@ def read_bin(path: str) -> list[Pair]:
         raise ProtocolError(f"{path}: {len(images)} images for {len(issame)} pairs (expected two per pair)")
     return [Pair(Face(f"{2 * i}", data=images[2 * i]), Face(f"{2 * i + 1}", data=images[2 * i + 1]), s)
             for i, s in enumerate(issame)]
+
+
+def read_text_lines(path: str) -> list[str]:
+    """The lines of a text pair list; :class:`ProtocolError` naming the file when it is not UTF-8."""
+    try:
+        return Path(path).read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as e:
+        raise ProtocolError(f"{path} is not UTF-8 text (byte {e.start}: {e.reason})") from None
 
 
 def read_pairs(protocol: str, pairs: str, images: str | None = None) -> list[Pair]:
