@@ -108,16 +108,30 @@ def test_a_second_run_on_a_held_folder_is_refused_and_the_first_completes(refere
     deadline = time.perf_counter() + 30
     while not (lock.exists() and lock.read_text().strip()) and time.perf_counter() < deadline:
         time.sleep(0.02)
-    # the same command, and a different one with --overwrite: both refused, nothing touched
-    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "scenes").iterdir()}
+    # the same command, and a different one with --overwrite: both refused
     same = run_cli(*_stage_args(tmp_path, "compose"), check=False)
     other = run_cli(*_stage_args(tmp_path, "compose")[:-2], "--seed", 5, "--overwrite", check=False)
     for proc in (same, other):
         assert proc.returncode == 1
         assert f"is in use by another occgen run (pid {first.pid})" in proc.stderr
-    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "scenes").iterdir()}
-    assert all(after.get(name) == mtime for name, mtime in before.items() if name != store.MANIFEST)
     _, err = first.communicate(timeout=120)
     assert first.returncode == 0, err
     assert not store.verify(tmp_path / "scenes")
     assert shard_bytes(tmp_path / "scenes") == shard_bytes(reference / "ref_scenes")
+
+
+def test_a_refused_run_touches_nothing_in_the_held_folder(sample_objects, tmp_path):
+    import shutil
+
+    out = tmp_path / "objects"
+    shutil.copytree(sample_objects, out)
+    cfg = store.read_manifest(out)["config"]
+    with store.FolderLock(out):  # another run holds the folder
+        before = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in out.iterdir()}
+        for extra in ([], ["--min-size", "70", "--overwrite"]):
+            proc = run_cli("extract", "--annotations", cfg["annotations"], "--images", cfg["images"], "--out", out,
+                           *extra, check=False)
+            assert proc.returncode == 1 and f"(pid {os.getpid()})" in proc.stderr
+            assert "wait for it to finish, or choose another output folder" in proc.stderr
+        after = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in out.iterdir()}
+    assert after == before
