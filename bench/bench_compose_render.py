@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
 from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import imageio, store, template  # noqa: E402
+from occgen import imageio, output, store, template  # noqa: E402
 from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
 from occgen.extract import ExtractConfig, extract  # noqa: E402
 from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
@@ -122,7 +122,7 @@ def main():
     # no reuse of decoded faces and objects, as at scale (each of millions of faces drawn about
     # once, objects from a bank far larger than the cache): every sample decodes its inputs
     task = dataclasses.replace(prepare_compose(cfg, str(tmp / "scenes")), face_cache=0, object_cache=0)
-    out = store.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
+    out = output.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
     task.objects.open_pack(tmp)
 
     (tmp / "pairs").mkdir()

@@ -20,7 +20,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
       ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
       the report.
     """
-    from . import compose, embed, extract, render, store, train
+    from . import compose, embed, extract, output, render, store, train
     from .errors import InputError
     from .evaluation import evaluate
 
@@ -32,8 +32,8 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     if kind in (train.ApdcConfig, train.MrConfig):
         name = "apdc" if kind is train.ApdcConfig else "mr"
         path = Path(out) / f"{name}.pt"
-        store.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
-        with store.FolderLock(out):
+        output.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
+        with output.FolderLock(out):
             if path.exists() and not options.get("overwrite"):
                 raise store.OutputConflict(f"{path} exists; pass --overwrite to replace it, or choose another "
                                            "output folder")

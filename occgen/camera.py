@@ -82,7 +82,7 @@ def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: floa
     # back to straight colour: round(colour * 255 / alpha), and 0 where alpha is 0
     straight = cv2.divide(colour, cv2.merge([alpha, alpha, alpha]), scale=255)
     if soften > 0:
-        k = 2 * math.ceil(2.5 * soften) + 1  # truncated at 2.5 sigma: OpenCV's default 3 is 2x slower here
+        k = 2 * math.ceil(2.5 * soften) + 1  # truncated at 2.5 sigma (see docs/PERFORMANCE.md)
         alpha = cv2.min(alpha, cv2.GaussianBlur(alpha, (k, k), soften))
     return cv2.merge([*cv2.split(straight), alpha])
 
@@ -94,7 +94,7 @@ def shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
     A reduction by 2**n or more (n >= 1, on both axes) is a bilinear resize to 2**n times the
     output size, then n halvings by 2x2 averages (OpenCV's fast whole-factor area path), as a
     mipmap does.  It keeps area resampling's anti-aliasing at a fraction of the cost of OpenCV's
-    fractional-factor area path (0.7 ms for a 426x149 object shrunk to 90x100).
+    fractional-factor area path (the figures are in docs/PERFORMANCE.md).
     """
     src_h, src_w = image.shape[:2]
     halvings = 0

@@ -26,7 +26,7 @@ from .errors import ConfigError
 _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
 #: is there because pyarrow imports it (when installed) the first time it builds an array from
-#: Python objects, a quarter of a second; modules that are not installed are skipped.
+#: Python objects; modules that are not installed are skipped.
 PRELOAD = ["occgen.worker_signals", "numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.store", "occgen.stage", "occgen.coco", "occgen.extract",
            "occgen.compose", "occgen.render"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")

@@ -186,8 +186,8 @@ def _png_bytes(bgr_or_gray: np.ndarray, level: int) -> bytes:
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     """PNG bytes of an RGB, RGBA or gray uint8 array.
 
-    Level 1 uses zlib's run-length strategy with the Sub filter: about twice as fast as OpenCV's
-    default at the same size for cut-out objects.  Level 0 stores the pixels uncompressed (and
+    Level 1 uses zlib's run-length strategy with the Sub filter: faster than OpenCV's default at
+    the same size for cut-out objects.  Level 0 stores the pixels uncompressed (and
     leaves compression to the Parquet shard's zstd); 2-9 are zlib's usual levels.
     """
     if img.ndim == 3 and img.shape[2] == 4:

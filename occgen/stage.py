@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from . import engine as engines
-from . import store
+from . import output, store
 from .errors import InputError
 
 
@@ -62,17 +62,17 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
               before: Callable[[], object] | None = None, after: Callable[[], object] | None = None) -> dict:
     """Compute every shard of ``task`` not already finished in ``out_dir``; return the manifest.
 
-    ``out_dir`` must be apart from every path in ``inputs`` (:func:`occgen.store.check_apart`) and
+    ``out_dir`` must be apart from every path in ``inputs`` (:func:`occgen.output.check_apart`) and
     is locked for the run.  ``on_plan(total)`` is called once with the number of input units (photos,
     samples) of the run; ``units(i)`` is how many shard ``i`` covers, and ``progress`` is called
     with it as each shard finishes (and once up front for the shards kept from an earlier run).
     ``before()`` runs once the output is open and before the first shard, when any remain;
     ``after()`` once the run is complete, before the lock is released.
     """
-    store.check_apart(out_dir, inputs)
+    output.check_apart(out_dir, inputs)
     if on_plan is not None and total is not None:
         on_plan(total)
-    out = store.open_output(out_dir, table, config, num_shards, command=command, seed=seed, overwrite=overwrite)
+    out = output.open_output(out_dir, table, config, num_shards, command=command, seed=seed, overwrite=overwrite)
     try:
         todo = [i for i in range(num_shards) if i not in out.done]
         if progress is not None and units is not None and out.done:

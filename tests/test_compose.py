@@ -238,7 +238,7 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=40, none_fraction=0.0,
                         scale=(0.5, 0.7), occlusion=(0.4, 0.6), max_redraws=1, max_rescales=0, samples_per_shard=10)
     one = compose(cfg, str(tmp_path / "one"))
-    two = compose(cfg, str(tmp_path / "two"), workers=2)
+    compose(cfg, str(tmp_path / "two"), workers=2)
     assert one["counters"]["target_redraws"] > 0 and one["counters"]["samples"] == 40
     assert shard_bytes(tmp_path / "one") == shard_bytes(tmp_path / "two")
     achieved = store.read_table(tmp_path / "one", ["occlusion", "occlusion_target"]).to_pylist()

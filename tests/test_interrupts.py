@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import store
+from occgen import output, store
 
 #: rounds of the SIGINT loop (the acceptance run uses 50: OCCGEN_SIGINT_ROUNDS=50)
 ROUNDS = int(os.environ.get("OCCGEN_SIGINT_ROUNDS", "10"))
@@ -126,7 +126,7 @@ def test_a_refused_run_touches_nothing_in_the_held_folder(sample_objects, tmp_pa
     out = tmp_path / "objects"
     shutil.copytree(sample_objects, out)
     cfg = store.read_manifest(out)["config"]
-    with store.FolderLock(out):  # another run holds the folder
+    with output.FolderLock(out):  # another run holds the folder
         before = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in out.iterdir()}
         for extra in ([], ["--min-size", "70", "--overwrite"]):
             proc = run_cli("extract", "--annotations", cfg["annotations"], "--images", cfg["images"], "--out", out,

@@ -1,8 +1,6 @@
 """Every output folder opens, as it is, in the readers ML teams use: pyarrow, pandas, polars,
 duckdb and Hugging Face datasets (by data files and by folder)."""
 
-import json
-
 import pytest
 import pyarrow.parquet as pq
 

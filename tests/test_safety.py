@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import SAMPLE, run_cli, shard_bytes
+from conftest import SAMPLE, run_cli
 
 from occgen import store
 

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, store
+from .. import imageio, output, store
 from ..compose import ComposeConfig, load_objects
 from ..config import Config, setting
 from ..errors import ConfigError
@@ -111,8 +111,8 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     ``out_dir`` is locked for the run and must be apart from the inputs.  A report there that a
     different config made is refused unless ``overwrite``; one made by the same config is made again.
     """
-    store.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
-    with store.FolderLock(out_dir):
+    output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
+    with output.FolderLock(out_dir):
         earlier = Path(out_dir) / "report.json"
         if earlier.is_file() and not overwrite:
             try:
