@@ -1,26 +1,21 @@
 import importlib.util
 import json
 
+import pytest
+
 from conftest import ROOT, run_cli
 
 from occgen import store
 from occgen.demo import EVAL_IDENTITIES
 
 
-def test_formats_doc_is_generated_from_schemas():
-    spec = importlib.util.spec_from_file_location("gen", ROOT / "scripts" / "gen_formats_doc.py")
+@pytest.mark.parametrize("doc,script", [("formats.md", "gen_formats_doc.py"), ("cli.md", "gen_cli_doc.py")])
+def test_generated_docs_are_current(doc, script):
+    """docs/formats.md comes from schemas/, docs/cli.md from the commands: neither may drift."""
+    spec = importlib.util.spec_from_file_location(script[:-3], ROOT / "scripts" / script)
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
-    assert (ROOT / "docs" / "formats.md").read_text() == gen.render(), \
-        "docs/formats.md is stale: run python scripts/gen_formats_doc.py"
-
-
-def test_cli_doc_is_generated_from_the_commands():
-    spec = importlib.util.spec_from_file_location("gen_cli", ROOT / "scripts" / "gen_cli_doc.py")
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
-    assert (ROOT / "docs" / "cli.md").read_text() == gen.render(), \
-        "docs/cli.md is stale: run python scripts/gen_cli_doc.py"
+    assert (ROOT / "docs" / doc).read_text() == gen.render(), f"docs/{doc} is stale: run python scripts/{script}"
 
 
 def test_help_explains_every_command():
