@@ -241,11 +241,14 @@ def evaluate(out, overwrite, threads, **values):
     \b
     Table I:  accuracy with the second image of every pair occluded at each --levels value.
     Table II: occlusion spread over --spread, then no movement, APDC alone for 1, 2 and 3
-              steps of --step (stopping on none), APDC + trial move + MR (two moves), the
-              oracle (true direction and needed distance) and the clean probe.
-    Each move re-renders the probe with the camera simulator.  --apdc and --mr take the
-    checkpoint or the folder `occgen train` wrote it into.  Pairs whose face is not found
-    count as errors.
+              steps (stopping on none), APDC + trial move + MR (two moves), the oracle
+              (true direction and needed distance) and the clean probe; one table per
+              --steps value.
+    Each accuracy comes with its 95% interval, each method with McNemar's exact test
+    against no movement and against APDC-1, and the paper's figures beside them (lfw,
+    cplfw).  Each move re-renders the probe with the camera simulator.  --apdc and --mr
+    take the checkpoint or the folder `occgen train` wrote it into.  Pairs whose face is
+    not found count as errors.
     """
     from occgen.evaluation.evaluate import evaluate as run
 

@@ -36,7 +36,8 @@ def test_demo_runs_on_shipped_sample(tmp_path):
         assert (tmp_path / "demo" / model).is_file()
     assert "Table I" in proc.stdout and "Table II" in proc.stdout
     report = json.loads((tmp_path / "demo" / "eval" / "report.json").read_text())
-    assert report["pairs"] > 100 and report["table2"]["clean"]["mean"] >= 0.9
+    assert report["pairs"] > 100 and report["table2"]["8"]["clean"]["mean"] >= 0.9
+    assert set(report["table2"]) == {"4", "8", "12"} and "### step 12 camera units" in proc.stdout
     assert (tmp_path / "demo" / "pairs_preview.png").is_file() and "preview:" in proc.stdout
     scenes = store.read_table(tmp_path / "demo" / "scenes", columns=["identity"]).column("identity").to_pylist()
     assert not set(scenes) & set(EVAL_IDENTITIES)

@@ -153,18 +153,78 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     apdc, mr = small_models
     out = tmp_path / "report"
     proc = run_cli("eval", "--protocol", "lfw", "--pairs", pairs, "--images", LFW, "--objects", objects_val,
-                   "--apdc", apdc, "--mr", mr, "--out", out, "--levels", "0,0.5", "--max-pairs", "120")
+                   "--apdc", apdc, "--mr", mr, "--out", out, "--levels", "0,0.5", "--max-pairs", "120",
+                   "--steps", "4,8")
     assert "Table I" in proc.stdout and "Table II" in proc.stdout
+    assert "### step 4 camera units" in proc.stdout and "### step 8 camera units" in proc.stdout
     report = json.loads((out / "report.json").read_text())
     assert report["pairs"] == 120 and report["pairs_failed"] == 1 and report["failed_pairs"] == [0]
     assert set(report["table1"]) == {"0", "0.5"}
-    assert set(report["table2"]) == {"baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "oracle", "clean"}
-    t1, t2 = report["table1"], report["table2"]
+    assert set(report["table2"]) == {"4", "8"}
+    t1 = report["table1"]
     assert t1["0"]["mean"] > t1["0.5"]["mean"]
-    assert t2["clean"]["mean"] == t1["0"]["mean"]  # the same clean probes
-    assert t2["clean"]["mean"] >= 0.9
-    assert t2["baseline"]["moves"] == 0 and 1 <= t2["apdc_mr"]["moves"] <= 2 and t2["oracle"]["moves"] <= 1
-    assert t2["apdc_3"]["moves"] >= t2["apdc_1"]["moves"]
+    assert t1["0"]["paper"] == 99.81 and t1["0.5"]["paper"] == 89.75
+    for step, t2 in report["table2"].items():
+        assert set(t2) == {"baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "oracle", "clean"}
+        assert t2["clean"]["mean"] == t1["0"]["mean"]  # the same clean probes
+        assert t2["clean"]["mean"] >= 0.9
+        assert t2["baseline"]["moves"] == 0 and 1 <= t2["apdc_mr"]["moves"] <= 2 and t2["oracle"]["moves"] <= 1
+        assert t2["apdc_3"]["moves"] >= t2["apdc_1"]["moves"]
+        for name, row in t2.items():
+            lo, hi = row["ci95"]
+            assert 0 <= lo <= row["mean"] + 0.05 and row["mean"] - 0.05 <= hi <= 1
+            assert 0 <= row["p_vs_baseline"] <= 1
+        assert t2["baseline"]["p_vs_baseline"] == 1.0 and t2["apdc_1"]["p_vs_apdc_1"] == 1.0
+        assert t2["apdc_mr"]["paper"] == 99.8 and abs(t2["apdc_mr"]["paper_gap_recovered"] - 0.998) < 1e-3
+    # the steps share one embedding cache: baseline, oracle and clean are the same in both
+    assert report["table2"]["4"]["oracle"] == report["table2"]["8"]["oracle"]
+    assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
+    assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
     assert report["views_reused"] > 0
+    assert report["paper"]["gap_recovered"]["apdc_mr"] > 0.99
     for name in ["report.md", "accuracy.png", "preview.png"]:
         assert (out / name).stat().st_size > 0
+
+
+def test_paired_statistics_against_direct_computations():
+    from scipy import stats as scipy_stats
+
+    from occgen.evaluation import statistics
+
+    rng = np.random.default_rng(0)
+    a = rng.random(300) < 0.9
+    b = a.copy()
+    flip = rng.choice(300, 25, replace=False)
+    b[flip] = ~b[flip]
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    expected = scipy_stats.binomtest(min(only_a, only_b), only_a + only_b, 0.5).pvalue
+    assert abs(statistics.mcnemar_exact(a, b) - expected) < 1e-12
+    assert statistics.mcnemar_exact(a, a) == 1.0
+    lo, hi = statistics.wilson_interval(a)
+    ci = scipy_stats.binomtest(int(a.sum()), len(a)).proportion_ci(0.95, method="wilson")
+    assert abs(lo - ci.low) < 1e-9 and abs(hi - ci.high) < 1e-9
+
+    # per-pair correctness averages, fold by fold, to the protocol's accuracy
+    dist = rng.random(200) * 2
+    same = rng.random(200) < 0.5
+    dist[same] *= 0.6
+    valid = np.ones(200, bool)
+    valid[[3, 50]] = False
+    right = statistics.correct_per_pair(dist, same, valid)
+    r = ten_fold_accuracy(dist, same, valid)
+    assert np.allclose([right[f].mean() for f in np.array_split(np.arange(200), 10)], r["folds"])
+    assert not right[3] and not right[50]
+
+
+def test_max_pairs_takes_a_balanced_subset_spread_over_the_folds():
+    from occgen.evaluation.statistics import balanced_subset
+
+    same = np.array(([True] * 30 + [False] * 30) * 10)  # LFW's layout: each fold matched, then mismatched
+    chosen = balanced_subset(same, 40)
+    assert len(chosen) == 40 and same[chosen].sum() == 20
+    folds = np.array_split(np.arange(600), 10)
+    per_fold = [np.isin(chosen, f).sum() for f in folds]
+    assert per_fold == [4] * 10
+    sub_folds = np.array_split(chosen, 10)  # the subset's own folds fall inside the original ones
+    assert all(np.isin(sf, f).all() for sf, f in zip(sub_folds, folds))
+    assert [int(same[sf].sum()) for sf in sub_folds] == [2] * 10

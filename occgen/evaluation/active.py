@@ -35,23 +35,35 @@ _DIRS = np.array([DIRECTIONS[k] for k in range(5)], np.float64)
 @dataclass(frozen=True)
 class Probe:
     scene: Scene
-    label: int  # the move that clears it (0 when the level is 0 or no object could be placed)
+    label: int  # the move that clears it (0 when the level is 0, or when it could not be placed)
     needed: float  # the exact needed distance along the label's direction
     occlusion: float  # occlusion of the face region at the starting pose
+    placed: bool = True  # False: no object reached the level after every redraw (counted, reported)
+
+
+#: sides and objects drawn for a probe before it counts as not placed
+PROBE_REDRAWS = 20
 
 
 def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, occ_cfg: ComposeConfig,
                objects) -> Probe:
-    """``face`` occluded to ``level`` by an object of ``objects`` (a list of RGBA arrays)."""
+    """``face`` occluded to ``level`` by an object of ``objects`` (a list of RGBA arrays).
+
+    A probe no drawn object can bring to ``level`` is drawn again, side and objects, from the same
+    stream, as compose redraws its samples; one that still fails is returned with ``placed``
+    False (and no occluder), for the report to count, never passed off as an occluded probe."""
     from .. import template
 
     gain = float(rng.uniform(*occ_cfg.gain))
     if level <= 0:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
-    label = int(rng.integers(1, 5))
-    placed = occlude(rng, occ_cfg, SIDE_OF_LABEL[label], level, len(objects), objects.__getitem__)
-    if placed.occluder is None:
-        return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
+    for _ in range(PROBE_REDRAWS):
+        label = int(rng.integers(1, 5))
+        placed = occlude(rng, occ_cfg, SIDE_OF_LABEL[label], level, len(objects), objects.__getitem__)
+        if placed.occluder is not None:
+            break
+    else:
+        return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0, placed=False)
     scene = Scene(face, placed.occluder, float(placed.x), float(placed.y), gain)
     _, mask = camera.view(scene)
     return Probe(scene, label, camera.needed_distance(scene, label), template.occlusion(mask))

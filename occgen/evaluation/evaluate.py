@@ -18,15 +18,10 @@ from ..compose import ComposeConfig, load_objects
 from ..config import Config, setting
 from ..errors import ConfigError
 from ..faces.align import NoFace, canonical
-from . import active, protocols
+from . import active, paper, protocols, statistics
 from .verification import squared_distance, ten_fold_accuracy
 
 EVAL_STAGE = 3
-#: the paper's figures on CPLFW with ArcFace R50 (Table II): the full method recovers about 98%
-#: of the gap between no movement and a clean probe
-PAPER_GAP_RECOVERED = 0.98
-
-
 @dataclass(frozen=True)
 class EvalConfig(Config):
     protocol: str = setting(help="lfw: pairs.txt; cplfw: 'Name_N.jpg label' list; bin: an insightface .bin.",
@@ -42,8 +37,10 @@ class EvalConfig(Config):
     apdc: str | None = setting(None, "APDC checkpoint (occgen train apdc).", kind="path", metavar="FILE")
     mr: str | None = setting(None, "MR checkpoint (occgen train mr).", kind="path", metavar="FILE")
     seed: int = setting(0, "Seed of the probes' occlusions (the same for every method).", kind="int", min=0)
-    step: float = setting(8.0, "Fixed move of the APDC-only policies and trial move of APDC + MR, in camera units.",
-                          kind="float", min=0, max=1000, min_open=True)
+    steps: tuple[float, ...] = setting((4.0, 8.0, 12.0), "Step sizes of Table II, comma-separated: the fixed move of "
+                                       "the APDC-only policies and the trial move of APDC + MR, in camera units. One "
+                                       "Table II per step (the methods' order depends on it).", kind="floats", min=0,
+                                       max=1000, min_open=True, aliases=("--step",))
     levels: tuple[float, ...] = setting((0.0, 0.3, 0.4, 0.5, 0.6), "Table I occlusion levels, comma-separated "
                                         "fractions.", kind="floats", min=0, max=1, max_open=True)
     spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
@@ -53,8 +50,8 @@ class EvalConfig(Config):
     mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
     object_split: str = setting("val", "Split of the occluding objects.", kind="str", choices=("train", "val"),
                                 option="--split", aliases=("--object-split",))
-    max_pairs: int | None = setting(None, "Use only the first N pairs (at least 10, for 10 folds).", kind="int",
-                                    min=10, metavar="N")
+    max_pairs: int | None = setting(None, "Use N pairs (at least 20): half matched, half mismatched, taken evenly "
+                                          "from the protocol's 10 folds.", kind="int", min=20, metavar="N")
     recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
                                        cli=False, factory=dict)
 
@@ -133,8 +130,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
     skipped = list(getattr(pairs, "skipped", []))
     for reason in skipped:
         log(f"skipped: {reason}")
-    if cfg.max_pairs:
-        pairs = pairs[:cfg.max_pairs]
+    if cfg.max_pairs and cfg.max_pairs < len(pairs):
+        pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
     apdc, mr, feature_map = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split)
@@ -172,39 +169,56 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
             probes.append(active.make_probe(face, level_of(i, rng), rng, occ_cfg, objects))
         return probes
 
-    def accuracy(emb: np.ndarray) -> dict:
-        r = ten_fold_accuracy(squared_distance(first_emb, emb), same, valid)
-        return {"mean": r["mean"], "std": r["std"]}
+    figures = paper.figures(cfg.protocol)
+
+    def accuracy(emb: np.ndarray) -> tuple[dict, np.ndarray]:
+        dist = squared_distance(first_emb, emb)
+        r = ten_fold_accuracy(dist, same, valid)
+        right = statistics.correct_per_pair(dist, same, valid)
+        return {"mean": r["mean"], "std": r["std"], "ci95": list(statistics.wilson_interval(right))}, right
 
     # Table I: the probe occluded at each level, no movement
-    table1, achieved = {}, {}
+    table1, achieved, unplaced = {}, {}, {}
     for li, level in enumerate(cfg.levels):
         probes = probes_at(lambda i, rng, level=level: level, li + 1)
-        table1[f"{level:g}"] = accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))))
-        achieved[f"{level:g}"] = float(np.mean([q.occlusion for q in probes]))
-        log(f"table I  occlusion {level:.0%}: {table1[f'{level:g}']['mean']:.4f} +- {table1[f'{level:g}']['std']:.4f}")
+        key = f"{level:g}"
+        table1[key] = accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))))[0]
+        table1[key]["paper"] = (figures["table1"].get(key) if figures else None)
+        achieved[key] = float(np.mean([q.occlusion for q in probes if q.placed] or [0.0]))
+        unplaced[key] = sum(not q.placed for q in probes)
+        log(f"table I  occlusion {level:.0%}: {table1[key]['mean']:.4f} +- {table1[key]['std']:.4f}")
 
-    # Table II: occlusion spread over cfg.spread, then each policy
+    # Table II: occlusion spread over cfg.spread, then each policy at each step (one embedding cache)
     probes = probes_at(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
+    unplaced["table2"] = sum(not q.placed for q in probes)
     n = len(probes)
-    outcomes = {"baseline": active.stay(n)}
-    if apdc is not None:
-        for k in cfg.apdc_steps:
-            outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, cfg.step)
-        if mr is not None:
-            outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", cfg.step, max_travel=10 * cfg.step)
-    outcomes["oracle"] = active.run_oracle(probes)
+    fixed = {"baseline": active.stay(n), "oracle": active.run_oracle(probes)}
+    clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0])
     table2, final = {}, {}
-    for name, o in outcomes.items():
-        final[name] = o
-        emb = active.final_embeddings(session, probes, "t2", o)
-        table2[name] = {**accuracy(emb), "moves": float(o.moves[valid].mean()), "travel": float(o.travel[valid].mean())}
-    clean_emb = session.features([("clean", p.second.key) for p in pairs], aligned)[0]
-    table2["clean"] = {**accuracy(clean_emb), "moves": 0.0, "travel": 0.0}
-    base, clean = table2["baseline"]["mean"], table2["clean"]["mean"]
-    gap = clean - base
-    for name, row in table2.items():
-        row["gap_recovered"] = float((row["mean"] - base) / gap) if gap > 1e-9 else None
+    for step in cfg.steps:
+        outcomes = {"baseline": fixed["baseline"]}
+        if apdc is not None:
+            for k in cfg.apdc_steps:
+                outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, step)
+            if mr is not None:
+                outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", step, max_travel=10 * step)
+        outcomes["oracle"] = fixed["oracle"]
+        rows, right = {}, {}
+        for name, o in outcomes.items():
+            rows[name], right[name] = accuracy(active.final_embeddings(session, probes, "t2", o))
+            rows[name].update(moves=float(o.moves[valid].mean()), travel=float(o.travel[valid].mean()))
+        rows["clean"], right["clean"] = dict(clean_row, moves=0.0, travel=0.0), clean_right
+        base, clean = rows["baseline"]["mean"], rows["clean"]["mean"]
+        for name, row in rows.items():
+            row["gap_recovered"] = float((row["mean"] - base) / (clean - base)) if clean - base > 1e-9 else None
+            row["p_vs_baseline"] = statistics.mcnemar_exact(right[name], right["baseline"])
+            row["p_vs_apdc_1"] = statistics.mcnemar_exact(right[name], right["apdc_1"]) if "apdc_1" in right else None
+            row["paper"] = figures["table2"].get(name) if figures else None
+            row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
+        table2[f"{step:g}"] = rows
+        if not final:
+            final = outcomes  # the preview shows the first step's moves
+        log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
     labels = np.array([q.label for q in probes])
     direction_accuracy = None
     if apdc is not None:
@@ -216,14 +230,12 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         "lines_skipped": len(skipped), "skipped": skipped[:100],
         "recognizer": rec.id, "feature_map": feature_map,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
-        "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes])),
+        "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
+        "probes_not_placed": unplaced,
         "apdc_direction_accuracy": direction_accuracy,
         "views_embedded": session.computed, "views_reused": session.reused,
-        "paper": {"gap_recovered_by_full_method": PAPER_GAP_RECOVERED},
-        "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
+        "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }
-    if table2.get("apdc_mr", {}).get("gap_recovered") is not None:
-        report["paper"]["remaining_to_paper"] = float(PAPER_GAP_RECOVERED - table2["apdc_mr"]["gap_recovered"])
     from . import report as reporting
 
     reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, outcomes=final)

@@ -20,37 +20,67 @@ def _cell(r: dict) -> str:
     return f"{100 * r['mean']:.2f} ± {100 * r['std']:.2f}"
 
 
+def _ci(r: dict) -> str:
+    lo, hi = r["ci95"]
+    return f"{100 * lo:.1f}-{100 * hi:.1f}"
+
+
+def _p(value) -> str:
+    if value is None:
+        return ""
+    return "<0.001" if value < 0.001 else f"{value:.3f}"
+
+
+def _paper(value, percent: bool = False) -> str:
+    if value is None:
+        return ""
+    return f"{value:.0%}" if percent else f"{value:.2f}"
+
+
 def markdown(report: dict) -> str:
     t1, t2 = report["table1"], report["table2"]
+    figures = report.get("paper")
+    unplaced = report.get("probes_not_placed", {})
     lines = [f"# Verification under occlusion: {report['protocol']}", "",
              f"{report['pairs']} pairs ({report['pairs_failed']} with a face not found, counted as errors), "
-             f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std).", "",
+             f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std over the folds; "
+             "95% CI: Wilson interval over the pairs).", "",
              "## Table I: accuracy against occlusion of the second image", "",
              "| occlusion | " + " | ".join(f"{float(k):.0%}" for k in t1) + " |",
              "|---|" + "---|" * len(t1),
              "| accuracy | " + " | ".join(_cell(v) for v in t1.values()) + " |",
+             "| 95% CI | " + " | ".join(_ci(v) for v in t1.values()) + " |",
              "| achieved occlusion (mean) | " + " | ".join(f"{v:.1%}" for v in report["table1_achieved_occlusion"].values()) + " |",
-             "", "## Table II: active perception",
-             "", f"Occlusion spread evenly over {report['config']['spread'][0]:.0%}-{report['config']['spread'][1]:.0%} "
-             f"(mean achieved {report['table2_mean_occlusion']:.1%}); fixed step {report['config']['step']:g} camera units.", "",
-             "| method | accuracy | moves | travel | gap recovered |", "|---|---|---|---|---|"]
-    for name, r in t2.items():
-        gap = "" if r.get("gap_recovered") is None else f"{r['gap_recovered']:.0%}"
-        lines.append(f"| {METHOD_NAMES.get(name, name)} | {_cell(r)} | {r['moves']:.2f} | {r['travel']:.1f} | {gap} |")
+             "| probes not placed | " + " | ".join(str(unplaced.get(k, 0)) for k in t1) + " |"]
+    if figures:
+        lines.append("| the paper (ArcFace R50) | " + " | ".join(_paper(v.get("paper")) for v in t1.values()) + " |")
+    lines += ["", "## Table II: active perception", "",
+              f"Occlusion spread evenly over {report['config']['spread'][0]:.0%}-{report['config']['spread'][1]:.0%} "
+              f"(mean achieved {report['table2_mean_occlusion']:.1%}; {unplaced.get('table2', 0)} probes not placed). "
+              "One table per step size: the methods' order depends on it. p: McNemar's exact test on per-pair "
+              "correctness against no movement and against APDC, 1 step."]
+    for step, rows in t2.items():
+        lines += ["", f"### step {step} camera units", "",
+                  "| method | accuracy | 95% CI | p vs none | p vs APDC-1 | moves | travel | gap recovered | the paper | "
+                  "paper's gap |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, r in rows.items():
+            gap = "" if r.get("gap_recovered") is None else f"{r['gap_recovered']:.0%}"
+            lines.append(f"| {METHOD_NAMES.get(name, name)} | {_cell(r)} | {_ci(r)} | {_p(r['p_vs_baseline'])} | "
+                         f"{_p(r['p_vs_apdc_1'])} | {r['moves']:.2f} | {r['travel']:.1f} | {gap} | "
+                         f"{_paper(r.get('paper'))} | {_paper(r.get('paper_gap_recovered'), True)} |")
     lines.append("")
     if report.get("apdc_direction_accuracy") is not None:
         lines.append(f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes.")
     lines.append(f"Views embedded: {report['views_embedded']}; reused from the cache: {report['views_reused']}.")
-    paper = report["paper"]
-    if "remaining_to_paper" in paper:
-        lines += ["", f"The paper's full method recovers about {paper['gap_recovered_by_full_method']:.0%} of the gap "
-                  f"between no movement and a clean probe on CPLFW (ArcFace R50). Here it recovers "
-                  f"{t2['apdc_mr']['gap_recovered']:.0%}: {paper['remaining_to_paper']:+.0%} to go."]
+    if figures:
+        lines += ["", f"The paper's figures are its ArcFace R50's on {report['protocol'].upper()}; its full method "
+                  f"recovers {figures['gap_recovered']['apdc_mr']:.0%} of the gap between no movement and a clean "
+                  "probe. Compare the gaps recovered, not the accuracies: the recognizers differ."]
     return "\n".join(lines) + "\n"
 
 
 def plot(report: dict, path: Path) -> bool:
-    """Accuracy against occlusion (Table I) and against moves per method (Table II)."""
+    """Accuracy against occlusion (Table I) and each method's accuracy against the step (Table II)."""
     try:
         import matplotlib
 
@@ -67,13 +97,19 @@ def plot(report: dict, path: Path) -> bool:
     a.set_ylabel("verification accuracy (%)")
     a.set_title("Table I")
     a.grid(alpha=0.3)
-    for name, r in report["table2"].items():
-        b.errorbar(r["moves"], 100 * r["mean"], yerr=100 * r["std"], marker="o", capsize=3, label=name)
-    b.set_xlabel("mean moves")
+    steps = [float(k) for k in report["table2"]]
+    methods = list(next(iter(report["table2"].values())))
+    for name in methods:
+        rows = [report["table2"][k][name] for k in report["table2"]]
+        lo = [100 * (r["mean"] - r["ci95"][0]) for r in rows]
+        hi = [100 * (r["ci95"][1] - r["mean"]) for r in rows]
+        b.errorbar(steps, [100 * r["mean"] for r in rows], yerr=[lo, hi], marker="o", capsize=3,
+                   label=METHOD_NAMES.get(name, name))
+    b.set_xlabel("step (camera units)")
     b.set_ylabel("verification accuracy (%)")
-    b.set_title("Table II")
+    b.set_title("Table II (95% CI)")
     b.grid(alpha=0.3)
-    b.legend(fontsize=8)
+    b.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
