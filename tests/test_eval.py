@@ -165,7 +165,9 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert t1["0"]["mean"] > t1["0.5"]["mean"]
     assert t1["0"]["paper"] == 99.81 and t1["0.5"]["paper"] == 89.75
     for step, t2 in report["table2"].items():
-        assert set(t2) == {"baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "oracle", "clean"}
+        assert set(t2) == {"baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean"}
+        # the closed loop starts as the full method does, and only goes on where the APDC asks
+        assert t2["apdc_mr_3"]["moves"] >= t2["apdc_mr"]["moves"] and t2["apdc_mr_3"]["moves"] <= 6
         assert t2["clean"]["mean"] == t1["0"]["mean"]  # the same clean probes
         assert t2["clean"]["mean"] >= 0.9
         assert t2["baseline"]["moves"] == 0 and 1 <= t2["apdc_mr"]["moves"] <= 2 and t2["oracle"]["moves"] <= 1

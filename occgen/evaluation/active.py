@@ -13,6 +13,8 @@ of the full method):
 ``apdc_mr``   the APDC picks a direction, the camera makes a trial move of ``step``, the MR gives
               the ratio from (x_t, x_t+1) and the camera moves the rest of ``step / ratio``:
               two moves in all (one when the APDC says none or the ratio is 1).
+``apdc_mr_k`` beyond the paper: the same, then the APDC is asked again from where the camera
+              stands, up to k rounds in all (a closed loop).
 ``oracle``    the true direction and the exact needed distance: a ceiling for any policy.
 ``clean``     the face without occlusion.
 """
@@ -156,22 +158,33 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
     return Outcome(off, moves, travel)
 
 
-def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float) -> Outcome:
+def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float,
+                rounds: int = 1) -> Outcome:
+    """The full method: the APDC's direction, a trial move of ``step``, the MR's ratio, the rest of
+    ``step / ratio``.  With ``rounds`` > 1 the loop closes: from where the camera ends up the APDC
+    is asked again, and the method repeats until it says none or ``rounds`` are done
+    (``max_travel`` bounds each round's move)."""
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     render = _view(probes)
-    _, flat = session.features([_key(tag, i, (0.0, 0.0)) for i in range(n)], render)
-    d = session.directions(flat)
-    go = np.flatnonzero(d != 0)
-    if len(go):
-        x_t = np.stack([render(_key(tag, i, (0.0, 0.0))) for i in go])
-        x_next = np.stack([render(_key(tag, i, _DIRS[d[i]] * step)) for i in go])
+    active = np.arange(n)
+    for _ in range(rounds):
+        if not len(active):
+            break
+        _, flat = session.features([_key(tag, i, off[i]) for i in active], render)
+        d = session.directions(flat)
+        go, dirs = active[d != 0], d[d != 0]
+        if not len(go):
+            break
+        x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
+        x_next = np.stack([render(_key(tag, i, off[i] + _DIRS[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next)
         total = np.minimum(step / np.maximum(ratio, 1e-3), max_travel)
         total = np.maximum(total, step)  # the trial move has been made already
-        off[go] = _DIRS[d[go]] * total[:, None]
-        moves[go] = 1 + (total > step + 1e-9)
-        travel[go] = total
+        off[go] += _DIRS[dirs] * total[:, None]
+        moves[go] += 1 + (total > step + 1e-9)
+        travel[go] += total
+        active = go
     return Outcome(off, moves, travel)
 
 

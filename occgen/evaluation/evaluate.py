@@ -47,6 +47,9 @@ class EvalConfig(Config):
                                           min_open=True, max_open=True)
     apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
                                           cli=False)
+    mr_rounds: int = setting(3, "Rounds of the closed-loop policy apdc_mr_k (beyond the paper): after the full "
+                                "method's two moves the APDC is asked again, up to this many rounds; 1 leaves it "
+                                "out.", kind="int", min=1, max=10)
     mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
     object_split: str = setting("val", "Split of the occluding objects.", kind="str", choices=("train", "val"),
                                 option="--split", aliases=("--object-split",))
@@ -202,6 +205,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
                 outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, step)
             if mr is not None:
                 outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", step, max_travel=10 * step)
+                if cfg.mr_rounds > 1:
+                    outcomes[f"apdc_mr_{cfg.mr_rounds}"] = active.run_apdc_mr(
+                        session, probes, "t2", step, max_travel=10 * step, rounds=cfg.mr_rounds)
         outcomes["oracle"] = fixed["oracle"]
         rows, right = {}, {}
         for name, o in outcomes.items():

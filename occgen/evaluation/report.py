@@ -16,6 +16,12 @@ METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "a
                 "oracle": "oracle (true direction and distance)", "clean": "clean (no occlusion)"}
 
 
+def method_name(name: str) -> str:
+    if name.startswith("apdc_mr_"):
+        return f"APDC + MR, up to {name.rsplit('_', 1)[1]} rounds (closed loop)"
+    return METHOD_NAMES.get(name, name)
+
+
 def _cell(r: dict) -> str:
     return f"{100 * r['mean']:.2f} ± {100 * r['std']:.2f}"
 
@@ -65,7 +71,7 @@ def markdown(report: dict) -> str:
                   "paper's gap |", "|---|---|---|---|---|---|---|---|---|---|"]
         for name, r in rows.items():
             gap = "" if r.get("gap_recovered") is None else f"{r['gap_recovered']:.0%}"
-            lines.append(f"| {METHOD_NAMES.get(name, name)} | {_cell(r)} | {_ci(r)} | {_p(r['p_vs_baseline'])} | "
+            lines.append(f"| {method_name(name)} | {_cell(r)} | {_ci(r)} | {_p(r['p_vs_baseline'])} | "
                          f"{_p(r['p_vs_apdc_1'])} | {r['moves']:.2f} | {r['travel']:.1f} | {gap} | "
                          f"{_paper(r.get('paper'))} | {_paper(r.get('paper_gap_recovered'), True)} |")
     lines.append("")
@@ -104,7 +110,7 @@ def plot(report: dict, path: Path) -> bool:
         lo = [100 * (r["mean"] - r["ci95"][0]) for r in rows]
         hi = [100 * (r["ci95"][1] - r["mean"]) for r in rows]
         b.errorbar(steps, [100 * r["mean"] for r in rows], yerr=[lo, hi], marker="o", capsize=3,
-                   label=METHOD_NAMES.get(name, name))
+                   label=method_name(name))
     b.set_xlabel("step (camera units)")
     b.set_ylabel("verification accuracy (%)")
     b.set_title("Table II (95% CI)")
