@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -58,21 +60,56 @@ class SmallCNN(nn.Module):
         return self.features(x).flatten(1)
 
 
+#: backbones of the MR by name: ``factory(in_channels, size, width)`` returns a module taking
+#: (N, in_channels, size, size) with an ``out_features`` attribute
+BACKBONES: dict[str, Callable[[int, int, int], nn.Module]] = {"small_cnn": SmallCNN}
+#: the entry-point group through which an installed package adds backbones, e.g. in its
+#: pyproject.toml: [project.entry-points."occgen.backbones"] mynet = "mypackage.nets:MyNet"
+ENTRY_POINTS = "occgen.backbones"
+
+
+def register_backbone(name: str, factory: Callable[[int, int, int], nn.Module]) -> None:
+    """Make ``name`` a backbone that ``occgen train mr --backbone NAME`` trains and any MR
+    checkpoint that records it loads."""
+    BACKBONES[name] = factory
+
+
+def backbone_names() -> list[str]:
+    """Every backbone available: the built-in ones, those registered, those installed packages add."""
+    from importlib.metadata import entry_points
+
+    return sorted(set(BACKBONES) | {ep.name for ep in entry_points(group=ENTRY_POINTS)})
+
+
+def make_backbone(name: str, in_channels: int, size: int, width: int) -> nn.Module:
+    """The backbone ``name`` (see :func:`backbone_names`); KeyError naming the ones there are."""
+    if name not in BACKBONES:
+        from importlib.metadata import entry_points
+
+        for ep in entry_points(group=ENTRY_POINTS):
+            if ep.name == name:
+                BACKBONES[name] = ep.load()
+                break
+        else:
+            raise KeyError(f"no MR backbone named {name!r} (there are: {', '.join(backbone_names())})")
+    return BACKBONES[name](in_channels, size, width)
+
+
 class MovementRegressor(nn.Module):
     """Ratio from a pair of views.
 
     The input is x_t, x_t+1 and their difference (9 channels, scaled to about -1..1), resized to
     ``size``, plus two channels of pixel coordinates, since the face sits at a fixed place in the
-    aligned crop.  To plug in a bigger backbone, pass ``backbone``: a module taking
-    (N, 11, size, size) with an ``out_features`` attribute.
+    aligned crop.  ``backbone`` is a registered backbone's name (:func:`register_backbone`) or a
+    module taking (N, 11, size, size) with an ``out_features`` attribute.
     """
 
     in_channels = 11
 
-    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | None = None):
+    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "small_cnn"):
         super().__init__()
         self.size = size
-        self.backbone = backbone or SmallCNN(self.in_channels, size, width)
+        self.backbone = make_backbone(backbone, self.in_channels, size, width) if isinstance(backbone, str) else backbone
         self.head = nn.Sequential(nn.Dropout(0.3), nn.Linear(self.backbone.out_features, 128), nn.ReLU(inplace=True),
                                   nn.Linear(128, 1))
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")

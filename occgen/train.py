@@ -127,7 +127,12 @@ def load_mr(path: str) -> tuple[MovementRegressor, dict]:
     c = ck["config"]
     from .models import MovementRegressor
 
-    model = MovementRegressor(size=c["size"], width=c["width"])
+    name = c.get("backbone", "small_cnn")  # checkpoints from before backbones had names
+    try:
+        model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
+    except KeyError as e:
+        raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
+                              f"{e.args[0]}; install or register it") from None
     model.load_state_dict(ck["state_dict"])
     return model.eval(), ck
 
@@ -294,6 +299,9 @@ class MrConfig(Config):
     data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
     size: int = setting(64, "Input side the views are resized to.", kind="int", min=16, max=512)
     width: int = setting(16, "Channels of the first conv block.", kind="int", min=4, max=1024)
+    backbone: str = setting("small_cnn", "The MR's backbone, by name: small_cnn, or one that occgen.models."
+                                         "register_backbone or an installed package's 'occgen.backbones' entry point "
+                                         "adds.", kind="str", nonempty=True)
     epochs: int = setting(15, "Passes over the training set.", kind="int", min=1, max=100_000)
     batch_size: int = setting(32, "Pairs per optimisation step.", kind="int", min=1, max=65536)
     lr: float = setting(1e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
@@ -360,7 +368,10 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     gen = torch.Generator().manual_seed(cfg.seed)
     from .models import MovementRegressor
 
-    model = MovementRegressor(size=cfg.size, width=cfg.width)
+    try:
+        model = MovementRegressor(size=cfg.size, width=cfg.width, backbone=cfg.backbone)
+    except KeyError as e:
+        raise TrainError(e.args[0]) from None
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, steps))

@@ -174,3 +174,46 @@ def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs)
     assert isinstance(batch["sample_id"], torch.Tensor) and batch["sample_id"].shape == (16,)
     assert isinstance(batch["occluder"], list) and len(batch["occluder"]) == 16
     assert isinstance(batch["ratio"], (list, torch.Tensor))
+
+
+def test_an_installed_backbone_trains_and_evaluates_through_the_cli(pairs, small_models, sample_objects, tmp_path):
+    """A package that declares an 'occgen.backbones' entry point adds an MR backbone by name;
+    the checkpoint records it and eval rebuilds it, and says so when it is not installed."""
+    import os
+    import sys
+
+    from occgen.evaluation.protocols import write_lfw_pairs
+
+    from conftest import SAMPLE
+
+    site = tmp_path / "site"
+    (site / "tinynet-0.1.dist-info").mkdir(parents=True)
+    (site / "tinynet.py").write_text(
+        "from torch import nn\n\n"
+        "class TinyNet(nn.Module):\n"
+        "    def __init__(self, in_channels, size, width):\n"
+        "        super().__init__()\n"
+        "        self.net = nn.Sequential(nn.Conv2d(in_channels, 4, 3, stride=4), nn.ReLU(), nn.Flatten())\n"
+        "        self.out_features = 4 * ((size - 3) // 4 + 1) ** 2\n\n"
+        "    def forward(self, x):\n"
+        "        return self.net(x)\n")
+    (site / "tinynet-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: tinynet\nVersion: 0.1\n")
+    (site / "tinynet-0.1.dist-info" / "entry_points.txt").write_text("[occgen.backbones]\ntiny = tinynet:TinyNet\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site)] + sys.path))
+    proc = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "models", "--backbone", "tiny",
+                   "--epochs", 1, env=env)
+    assert "mr: val MAE" in proc.stdout
+    ck = torch.load(tmp_path / "models" / "mr.pt", weights_only=True)
+    assert ck["config"]["backbone"] == "tiny" and any(k.startswith("backbone.net.") for k in ck["state_dict"])
+
+    eval_pairs = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(eval_pairs), str(SAMPLE / "faces"), ["George_W_Bush", "Tony_Blair"], seed=0)
+    args = ["eval", "--protocol", "lfw", "--pairs", eval_pairs, "--images", SAMPLE / "faces", "--objects",
+            sample_objects, "--split", "train", "--apdc", small_models[0], "--mr", tmp_path / "models",
+            "--levels", "0", "--steps", "8", "--mr-rounds", "1", "--max-pairs", 20]
+    proc = run_cli(*args, "--out", tmp_path / "report", env=env)
+    assert "APDC + MR (full method)" in proc.stdout
+    missing = run_cli(*args, "--out", tmp_path / "report2", check=False)  # without the package
+    assert missing.returncode == 1 and "backbone 'tiny', which is not available here" in missing.stderr
+    bad = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "m2", "--backbone", "nope", check=False)
+    assert bad.returncode == 1 and "no MR backbone named 'nope' (there are: small_cnn" in bad.stderr
