@@ -74,6 +74,23 @@ def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
     return ck["config"] == json.loads(json.dumps(config)) and ck.get("inputs") == data_fingerprint(*folders)
 
 
+#: the compose settings that make a scene's occluder: what the evaluation's probes copy
+OCCLUDER_SETTINGS = ("gain", "scale", "occlusion", "across", "soften", "tolerance", "max_rescales", "max_redraws")
+
+
+def scene_distribution(pairs_dir: str) -> dict | None:
+    """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
+    scenes folder), or None when that folder is no longer there to say."""
+    try:
+        scenes = store.read_manifest(pairs_dir)["config"].get("scenes")
+        config = store.read_manifest(scenes)["config"] if scenes else None
+    except (store.StoreError, TypeError, KeyError):
+        return None
+    if not config or not all(k in config for k in OCCLUDER_SETTINGS):
+        return None
+    return {k: config[k] for k in OCCLUDER_SETTINGS}
+
+
 def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **extra) -> None:
     torch = _torch()
     plain = json.loads(json.dumps({"config": config, "metrics": metrics, **extra}))  # loadable with weights_only
@@ -279,7 +296,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
     save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data, cfg.features),
-                    recognizer=info["recognizer"],
+                    recognizer=info["recognizer"], scene_distribution=scene_distribution(cfg.data),
                     recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
                     input_shape=list(info["map_shape"]))
     _write_metrics(out_path, "apdc", metrics)

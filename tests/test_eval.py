@@ -182,6 +182,9 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert report["table2"]["4"]["oracle"] == report["table2"]["8"]["oracle"]
     assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
     assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
+    dist = report["probe_distribution"]  # by default the APDC's training scenes', every value recorded
+    assert set(dist["source"].values()) == {"the APDC's training scenes"}
+    assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == [0.9, 1.5]
     assert report["views_reused"] > 0
     assert report["paper"]["gap_recovered"]["apdc_mr"] > 0.99
     for name in ["report.md", "accuracy.png", "preview.png"]:
@@ -230,3 +233,16 @@ def test_max_pairs_takes_a_balanced_subset_spread_over_the_folds():
     sub_folds = np.array_split(chosen, 10)  # the subset's own folds fall inside the original ones
     assert all(np.isin(sf, f).all() for sf, f in zip(sub_folds, folds))
     assert [int(same[sf].sum()) for sf in sub_folds] == [2] * 10
+
+
+def test_probe_distribution_follows_the_apdc_then_the_options():
+    from occgen.evaluation.evaluate import EvalConfig, probe_distribution
+
+    cfg = EvalConfig(protocol="lfw", pairs="p.txt", objects="o", gain=(2.0, 3.0))
+    trained = {"gain": [1.0, 1.2], "scale": [1.1, 1.3], "occlusion": [0.3, 0.5], "across": 0.1, "soften": 0.5,
+               "tolerance": 0.02, "max_rescales": 3, "max_redraws": 10}
+    occ, used = probe_distribution(cfg, trained)
+    assert occ.gain == (2.0, 3.0) and occ.scale == (1.1, 1.3) and occ.across == 0.1 and occ.soften == 0.5
+    assert used["source"]["gain"] == "option" and used["source"]["scale"] == "the APDC's training scenes"
+    occ, used = probe_distribution(EvalConfig(protocol="lfw", pairs="p.txt", objects="o"), None)
+    assert occ.gain == (1.5, 4.0) and set(used["source"].values()) == {"compose's default"}

@@ -47,6 +47,11 @@ class EvalConfig(Config):
                                           min_open=True, max_open=True)
     apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
                                           cli=False)
+    gain: tuple[float, float] | None = setting(None, "Range a:b of the probes' parallax gain (default: the APDC's "
+                                                     "training scenes', else compose's default).", kind="range",
+                                               min=0, max=1000, min_open=True)
+    scale: tuple[float, float] | None = setting(None, "Range a:b of the probes' occluder extent (default: as --gain).",
+                                                kind="range", min=0, max=10, min_open=True)
     mr_rounds: int = setting(3, "Rounds of the closed-loop policy apdc_mr_k (beyond the paper): after the full "
                                 "method's two moves the APDC is asked again, up to this many rounds; 1 leaves it "
                                 "out.", kind="int", min=1, max=10)
@@ -93,15 +98,32 @@ def _load_models(cfg: EvalConfig, rec):
     from ..train import CheckpointError, load_apdc, load_mr
 
     apdc = mr = None
-    feature_map = None
+    feature_map = trained_on = None
     if cfg.apdc:
         apdc, ck = load_apdc(cfg.apdc, recognizer_id=rec.id)
         feature_map = ck["feature_map"]
+        trained_on = ck.get("scene_distribution")
         if feature_map not in rec.map_names() or list(rec.map_shape(feature_map)) != list(ck["input_shape"]):
             raise CheckpointError(f"{cfg.apdc} reads map {feature_map} {ck['input_shape']}, which {rec.id} does not give")
     if cfg.mr:
         mr, _ = load_mr(cfg.mr)
-    return apdc, mr, feature_map
+    return apdc, mr, feature_map, trained_on
+
+
+def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[ComposeConfig, dict]:
+    """The occluder settings of the probes: the APDC's training scenes' (``trained_on``, from its
+    checkpoint), with ``gain`` and ``scale`` of the config put over them, else compose's
+    defaults; and, for the report, every value used and where it came from."""
+    from ..train import OCCLUDER_SETTINGS
+
+    base = {k: v for k, v in (trained_on or {}).items() if k in OCCLUDER_SETTINGS and k != "occlusion"}
+    given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
+    occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split,
+                            **{**base, **given})
+    used = {k: getattr(occ_cfg, k) for k in OCCLUDER_SETTINGS if k != "occlusion"}
+    source = {k: "option" if k in given else "the APDC's training scenes" if k in base else "compose's default"
+              for k in used}
+    return occ_cfg, {"values": json.loads(json.dumps(used)), "source": source}
 
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
@@ -136,9 +158,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
-    apdc, mr, feature_map = _load_models(cfg, rec)
+    apdc, mr, feature_map, trained_on = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split)
-    occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split)
+    occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror)
 
     # the faces, aligned once each
@@ -237,7 +259,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         "recognizer": rec.id, "feature_map": feature_map,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
-        "probes_not_placed": unplaced,
+        "probes_not_placed": unplaced, "probe_distribution": distribution,
         "apdc_direction_accuracy": direction_accuracy,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
