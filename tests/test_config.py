@@ -52,7 +52,9 @@ def _bad_values(meta: dict):
         if meta["min"] is not None:
             out.append((meta["min"] - 1, mid_b))
     elif kind == "floats":
-        out += [(), (math.nan,), "0,1", (2.0,)]
+        out += [(), (math.nan,), "0,1"]
+        if meta["max"] is not None:
+            out.append((meta["max"] + 1,))
     elif kind == "bool":
         out += ["yes", 1]
     elif kind in ("str", "path"):
@@ -119,8 +121,8 @@ CLI_CASES = [
      0.0, "--lr"),
     (["eval", "--protocol", "lfw", "--pairs", "{ann}", "--objects", "{img}", "--out", "{out}", "--levels", "0,1.5"],
      EvalConfig, "levels", (0.0, 1.5), "--levels"),
-    (["eval", "--protocol", "lfw", "--pairs", "{ann}", "--objects", "{img}", "--out", "{out}", "--step", "-8"],
-     EvalConfig, "step", -8.0, "--step"),
+    (["eval", "--protocol", "lfw", "--pairs", "{ann}", "--objects", "{img}", "--out", "{out}", "--steps", "4,-8"],
+     EvalConfig, "steps", (4.0, -8.0), "--steps"),
 ]
 
 
