@@ -182,6 +182,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert report["table2"]["4"]["oracle"] == report["table2"]["8"]["oracle"]
     assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
     assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
+    assert report["alignment"].get("not_found", 0) == 0 and report["alignment"]["unreadable"] == 1
     dist = report["probe_distribution"]  # by default the APDC's training scenes', every value recorded
     assert set(dist["source"].values()) == {"the APDC's training scenes"}
     assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == [0.9, 1.5]
@@ -246,3 +247,30 @@ def test_probe_distribution_follows_the_apdc_then_the_options():
     assert used["source"]["gain"] == "option" and used["source"]["scale"] == "the APDC's training scenes"
     occ, used = probe_distribution(EvalConfig(protocol="lfw", pairs="p.txt", objects="o"), None)
     assert occ.gain == (1.5, 4.0) and set(used["source"].values()) == {"compose's default"}
+
+
+def test_no_face_is_lost_at_detection_on_real_lfw_photos():
+    """The photos of lfw-dev-fold10 where dlib's HOG detector finds no face: the CNN detector
+    aligns each; a photo with no face at all is aligned at its centre only when asked."""
+    pytest.importorskip("dlib")
+    from conftest import SHARED
+
+    from occgen import imageio, template
+    from occgen.faces import align
+
+    root = SHARED / "lfw-dev-fold10" / "lfw-deepfunneled"
+    for name in ["Micky_Ward/Micky_Ward_0001.jpg", "Pierce_Brosnan/Pierce_Brosnan_0006.jpg",
+                 "Rob_Ramsay/Rob_Ramsay_0001.jpg"]:
+        rgb = imageio.decode_rgb((root / name).read_bytes())
+        detector, _ = align._dlib_models()
+        assert len(detector(rgb, 1)) == 0  # HOG alone loses it
+        crop, how = align.canonical_with_path(rgb)
+        assert how == "cnn" and crop.shape == (*template.size()[::-1], 3)
+        # the crop is a face: its eyes land near the template's (landmarks found again on the crop)
+        points = align.five_points(align.locate_face(cv2.resize(crop, (224, 224)))[0]) / 2
+        assert np.abs(points[:2] - template.landmarks()[:2]).max() < 6
+    blank = np.full((250, 250, 3), 128, np.uint8)
+    with pytest.raises(align.NoFace, match="HOG and CNN"):
+        align.canonical_with_path(blank)
+    _, how = align.canonical_with_path(blank, centre_fallback=True)
+    assert how == "centre"

@@ -17,7 +17,7 @@ from .. import imageio, output, store
 from ..compose import ComposeConfig, load_objects
 from ..config import Config, setting
 from ..errors import ConfigError
-from ..faces.align import NoFace, canonical
+from ..faces.align import NoFace, canonical_with_path
 from . import active, paper, protocols, statistics
 from .verification import squared_distance, ten_fold_accuracy
 
@@ -56,6 +56,9 @@ class EvalConfig(Config):
                                 "method's two moves the APDC is asked again, up to this many rounds; 1 leaves it "
                                 "out.", kind="int", min=1, max=10)
     mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
+    centre_fallback: bool = setting(False, "When neither dlib detector finds a face, assume it at the photo's "
+                                           "centre (for protocols whose photos are centred: LFW, CPLFW).",
+                                    kind="bool")
     object_split: str = setting("val", "Split of the occluding objects.", kind="str", choices=("train", "val"),
                                 option="--split", aliases=("--object-split",))
     max_pairs: int | None = setting(None, "Use N pairs (at least 20): half matched, half mismatched, taken evenly "
@@ -87,11 +90,14 @@ class _Objects:
         return imageio.decode_any(self.bank.png(j))
 
 
-def _aligned(face: protocols.Face) -> np.ndarray | None:
+def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | None, str]:
+    """The face's canonical crop and how it was found, or (None, why not)."""
     try:
-        return canonical(imageio.decode_rgb(face.read()))
-    except (NoFace, imageio.BadImage, OSError):
-        return None
+        return canonical_with_path(imageio.decode_rgb(face.read()), centre_fallback)
+    except NoFace:
+        return None, "not_found"
+    except (imageio.BadImage, OSError):
+        return None, "unreadable"
 
 
 def _load_models(cfg: EvalConfig, rec):
@@ -165,11 +171,13 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
 
     # the faces, aligned once each
     faces: dict[str, np.ndarray | None] = {}
+    alignment: dict[str, int] = {}
     bar = progress("align", len(pairs)) if progress else None
     for p in pairs:
         for f in (p.first, p.second):
             if f.key not in faces:
-                faces[f.key] = _aligned(f)
+                faces[f.key], how = _aligned(f, cfg.centre_fallback)
+                alignment[how] = alignment.get(how, 0) + 1
         if bar:
             bar.update(1)
     if bar:
@@ -259,7 +267,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         "recognizer": rec.id, "feature_map": feature_map,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
-        "probes_not_placed": unplaced, "probe_distribution": distribution,
+        "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
         "apdc_direction_accuracy": direction_accuracy,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),

@@ -16,6 +16,11 @@ METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "a
                 "oracle": "oracle (true direction and distance)", "clean": "clean (no occlusion)"}
 
 
+ALIGNMENT = {"aligned": "already aligned crops", "hog": "by dlib's HOG detector", "cnn": "by dlib's CNN detector "
+             "(HOG found none)", "centre": "at the photo's centre (no detector found one)", "not_found": "not found",
+             "unreadable": "unreadable"}
+
+
 def method_name(name: str) -> str:
     if name.startswith("apdc_mr_"):
         return f"APDC + MR, up to {name.rsplit('_', 1)[1]} rounds (closed loop)"
@@ -78,6 +83,9 @@ def markdown(report: dict) -> str:
     if report.get("apdc_direction_accuracy") is not None:
         lines.append(f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes.")
     lines.append(f"Views embedded: {report['views_embedded']}; reused from the cache: {report['views_reused']}.")
+    if report.get("alignment"):
+        lines.append("Faces aligned: " + ", ".join(f"{n} {ALIGNMENT.get(k, k)}" for k, n in report["alignment"].items())
+                     + ".")
     if figures:
         lines += ["", f"The paper's figures are its ArcFace R50's on {report['protocol'].upper()}; its full method "
                   f"recovers {figures['gap_recovered']['apdc_mr']:.0%} of the gap between no movement and a clean "
