@@ -192,7 +192,7 @@ class _LRU(OrderedDict):
 def _counters() -> dict:
     return {"samples": 0, "labels": {n: 0 for n in camera.LABELS}, "occlusion_histogram": {},
             "face_rejections": 0, "face_rejection_reasons": {}, "rescales": 0, "redraws": 0,
-            "none_with_object": 0, "target_redraws": 0}
+            "none_with_object": 0, "target_redraws": 0, "relabelled": 0}
 
 
 @dataclass
@@ -300,6 +300,13 @@ class ComposeTask:
             scene = Scene(face=face, occluder=occluder, x=float(x), y=float(y), gain=gain)
         else:
             scene = Scene(face=face, occluder=None, x=0.0, y=0.0, gain=gain)
+        row["needed_distances"] = [0.0] * 4
+        if label:
+            row["needed_distances"] = needed_distances(scene)
+            shortest = shortest_way_out(row["needed_distances"], label)
+            if shortest != label:  # a thin occluder on the face's axis can clear sooner the other way
+                counters["relabelled"] += 1
+                label = row["label"] = shortest
         image, mask = camera.view(scene)
         occlusion = template.occlusion(mask)
         row.update(
@@ -327,6 +334,19 @@ class ComposeTask:
             for start in range(first, end, store.PART_ROWS):
                 writer.write([self.draw(i, counters) for i in range(start, min(end, start + store.PART_ROWS))])
         return writer.entry, counters
+
+
+def needed_distances(scene: Scene) -> list[float]:
+    """The needed move for each of left, right, up, down (label order), as float32 values, for the
+    scene as its row stores it (the gain as float32), so that a row gives them back exactly."""
+    stored = Scene(scene.face, scene.occluder, scene.x, scene.y, float(np.float32(scene.gain)))
+    return [float(np.float32(camera.needed_distance(stored, label))) for label in (1, 2, 3, 4)]
+
+
+def shortest_way_out(distances: list[float], drawn: int) -> int:
+    """The move with the shortest way out; a tie goes to ``drawn``, the move away from the side the
+    object came from."""
+    return min((1, 2, 3, 4), key=lambda label: (distances[label - 1], label != drawn))
 
 
 def _check_named_people(cfg: ComposeConfig, faces: FaceSource) -> None:

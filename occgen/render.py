@@ -18,13 +18,14 @@ import pyarrow.parquet as pq
 from . import camera, faults, imageio, store
 from .config import Config, setting
 from .errors import ConfigError
-from .compose import RAW_IMAGES
+from .compose import RAW_IMAGES, needed_distances
 from .camera import DIRECTIONS, Scene
 
 TABLE = "pairs"
 RENDER_STAGE = 2
 #: the scene columns that rendering a scene's pairs reads
-SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "object_y", "parallax_gain"]
+SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "object_y", "parallax_gain",
+                "needed_distances"]
 
 
 @dataclass(frozen=True)
@@ -139,11 +140,14 @@ class RenderTask:
         faults.reached("render_scene")
         if label == 0 or row.get("occluder") is None:
             counters["none_scenes"] += 1
-            return [dict(trial_index=None, trial_distance=None, next_image=None, needed_distance=0.0,
-                         target_image=row["image"], ratio=None, jpeg_quality=q, **NO_REALISM)]
+            return [dict(trial_direction=0, trial_index=None, trial_distance=None, next_image=None,
+                         needed_distance=0.0, target_image=row["image"], ratio=None, jpeg_quality=q,
+                         needed_distances=[0.0] * 4, **NO_REALISM)]
         counters["occluded_scenes"] += 1
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
         scene = scene_from_row(row)
+        # scenes written before schema version 2 lack the four distances: they are made here
+        distances = row["needed_distances"] if row.get("needed_distances") is not None else needed_distances(scene)
         needed = _stored_needed(scene, label)
         target, _ = camera.view(scene, move(label, needed), with_mask=False)
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
@@ -153,7 +157,7 @@ class RenderTask:
             nxt, _ = camera.view(scene, move(label, trial), with_mask=False)
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0
-            out.append(dict(trial_index=k, trial_distance=trial,
+            out.append(dict(trial_direction=label, needed_distances=distances, trial_index=k, trial_distance=trial,
                             next_image=imageio.image_cell(imageio.encode_jpeg(nxt, q), f"{row['sample_id']}_{k}.jpg"),
                             needed_distance=needed, target_image=target_cell, ratio=ratio, jpeg_quality=q, **drawn))
             counters["pairs"] += 1
@@ -169,7 +173,8 @@ class RenderTask:
             schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
                 rows_of, added = [], []
-                for i, row in enumerate(batch.select(SCENE_INPUTS).to_pylist()):
+                inputs = [c for c in SCENE_INPUTS if c in batch.schema.names]
+                for i, row in enumerate(batch.select(inputs).to_pylist()):
                     for pair in self.pairs_of(row, counters):
                         rows_of.append(i)
                         added.append(pair)

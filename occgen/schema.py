@@ -13,7 +13,9 @@ names are:
     an ``int64`` class index, exposed to Hugging Face ``datasets`` as a ``ClassLabel`` whose names
     are the schema's ``label_names``.
 
-Columns marked ``"nullable": true`` may hold nulls; all others never do.
+Columns marked ``"nullable": true`` may hold nulls; all others never do.  A column marked
+``"since": N`` was added in schema version N (a table that extends another moves its version with
+it); :meth:`TableSchema.at` gives the schema an older folder was written with.
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ class TableSchema:
     @property
     def names(self) -> list[str]:
         return [c["name"] for c in self.columns]
+
+    def at(self, version: int | None) -> "TableSchema":
+        """This table's schema as it was at ``version`` (the columns added since left out)."""
+        if version is None or version >= self.version:
+            return self
+        return TableSchema(self.table, version, tuple(c for c in self.columns if c.get("since", 1) <= version),
+                           self.label_names)
 
     def column(self, name: str) -> dict:
         for c in self.columns:

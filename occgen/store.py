@@ -314,7 +314,8 @@ def verify(path: str | os.PathLike) -> list[str]:
     manifest = read_manifest(path)
     problems = []
     try:
-        tschema = schemas.load(manifest["table"])
+        version = manifest.get("schema_version")
+        tschema = schemas.load(manifest["table"]).at(version if isinstance(version, int) else None)
     except (OSError, ValueError, KeyError):
         return [f"{MANIFEST}: table {manifest['table']!r} is not one occgen writes"]
     listed = set()

@@ -45,11 +45,23 @@ def test_occlusion_within_two_points(scenes_dir):
 
 
 def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
+    """The label is the shortest of the four ways out; it is the move away from the side the object
+    came from except where another way is strictly shorter (a thin occluder on the face's axis)."""
     rows = store.read_table(scenes_dir).to_pylist()
     labels = {r["label"] for r in rows}
     assert labels == {0, 1, 2, 3, 4}
+    relabelled = 0
     for r in rows:
         if r["label"] == 0:
+            assert r["needed_distances"] == [0.0] * 4
+            continue
+        d = r["needed_distances"]
+        drawn = {"left": 2, "right": 1, "top": 4, "bottom": 3}[r["side"]]
+        assert all(np.isfinite(d)) and min(d) > 0
+        assert d[r["label"] - 1] == min(d)
+        if r["label"] != drawn:
+            assert d[r["label"] - 1] < d[drawn - 1]  # ties go to the side it came from
+            relabelled += 1
             continue
         m = _mask(r) >= 128
         ys, xs = np.nonzero(m)
@@ -57,14 +69,46 @@ def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
         # the occluder's mass lies on the side it comes from, relative to the region's centre (56, 68)
         expect = {2: cx < 66, 1: cx > 46, 4: cy < 78, 3: cy > 58}[r["label"]]
         assert expect, (r["sample_id"], r["label"], cx, cy)
-        side = {1: "right", 2: "left", 3: "bottom", 4: "top"}[r["label"]]
-        assert r["side"] == side
+        side = r["side"]
         # and the occluder's box centre is on that side of the face region's centre
         bx = r["object_x"] + r["object_width"] / 2
         by = r["object_y"] + r["object_height"] / 2
         ys_r, xs_r = np.nonzero(template.face_region())
         cxr, cyr = (xs_r.min() + xs_r.max() + 1) / 2, (ys_r.min() + ys_r.max() + 1) / 2
         assert {"left": bx <= cxr, "right": bx >= cxr, "top": by <= cyr, "bottom": by >= cyr}[side]
+    assert relabelled == store.read_manifest(scenes_dir)["counters"]["relabelled"]
+
+
+def test_every_needed_distance_clears_the_face_by_an_independent_shift(scenes_dir):
+    """Each of the four stored distances, the wrong ways included, checked without the camera
+    module: the occluder's binary alpha shifted by whole pixels with NumPy against the template's
+    face region.  Just past the distance it is clear; two pixels short of it, it still overlaps."""
+    region = template.face_region().astype(bool)
+    H, W = region.shape
+    rows = [r for r in store.read_table(scenes_dir).to_pylist() if r["label"]][:40]
+
+    def overlaps(binary, x, y):
+        h, w = binary.shape
+        x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
+        if x1 <= x0 or y1 <= y0:
+            return False
+        return bool((binary[y0 - y:y1 - y, x0 - x:x1 - x] & region[y0:y1, x0:x1]).any())
+
+    checked = 0
+    for r in rows:
+        alpha = imageio.decode_any(r["occluder"]["bytes"])[..., 3]
+        binary = alpha >= 128
+        g, x, y = r["parallax_gain"], int(r["object_x"]), int(r["object_y"])
+        assert overlaps(binary, x, y)
+        for label, d in zip((1, 2, 3, 4), r["needed_distances"]):
+            # the camera moves one way, the occluder the other: left -> +x, right -> -x, up -> +y, down -> -y
+            ux, uy = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}[label]
+            past, short = int(np.ceil(g * d)) + 1, int(np.floor(g * d)) - 2
+            assert not overlaps(binary, x + ux * past, y + uy * past), (r["sample_id"], label, d)
+            if short > 0:
+                assert overlaps(binary, x + ux * short, y + uy * short), (r["sample_id"], label, d)
+            checked += 1
+    assert checked == 4 * len(rows) > 100
 
 
 def test_same_bytes_for_workers_and_reruns(sample_objects, tmp_path):

@@ -139,3 +139,36 @@ def test_last_overlapping_shift_agrees_with_counting_every_shift(axis, sign):
     holed = np.ones((112, 112), np.uint8)
     holed[50:60, 50:60] = 0
     assert camera._last_overlapping_shift(binary, holed, 0, 0, "x", -1) is None
+
+
+def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_dir, tmp_path):
+    """A scenes folder written before needed_distances existed: it verifies against the schema of
+    its own version, and render makes the distances itself, the same as compose stores them."""
+    import json
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    old = tmp_path / "old_scenes"
+    shutil.copytree(scenes_dir, old)
+    manifest = json.loads((old / store.MANIFEST).read_text())
+    for entry in manifest["shards"]:
+        path = old / entry["file"]
+        table = pq.read_table(path)
+        table = table.drop_columns(["needed_distances"]).replace_schema_metadata(table.schema.metadata)
+        pq.write_table(table, path)
+        entry.update(bytes=path.stat().st_size, sha256=store.file_sha256(path))
+    manifest["schema_version"] = 1
+    (old / store.MANIFEST).write_text(json.dumps(manifest))
+    assert not store.verify(old)
+    manifest["schema_version"] = 2  # the same shards claimed as version 2: their missing column is reported
+    (old / store.MANIFEST).write_text(json.dumps(manifest))
+    assert any("schema mismatch" in p for p in store.verify(old))
+    manifest["schema_version"] = 1
+    (old / store.MANIFEST).write_text(json.dumps(manifest))
+    render(RenderConfig(scenes=str(old), seed=0), str(tmp_path / "pairs"))
+    got = store.read_table(tmp_path / "pairs", ["sample_id", "needed_distances", "trial_direction", "label"])
+    want = dict(zip(*(store.read_table(scenes_dir, ["sample_id", "needed_distances"]).column(c).to_pylist()
+                      for c in ("sample_id", "needed_distances"))))
+    for sid, d, direction, label in zip(*(got.column(c).to_pylist() for c in got.column_names)):
+        assert d == want[sid] and direction == label
