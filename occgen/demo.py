@@ -36,8 +36,11 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
 
     ``progress_factory(unit, desc, total=None)`` returns a progress object with ``set_total``,
     ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
-    With ``train`` (the default) the demo goes on to embed x_t with dlib and train both models,
-    and with ``evaluate`` to verify pairs of the held-out people under occlusion (Tables I, II).
+    With ``train`` (the default) the demo goes on in the paper's order: embed x_t with dlib, train
+    the APDC, render trial moves the way the frozen APDC points (``pairs_apdc``), train the MR on
+    those (``mr.pt``) and, to compare, one on trials along the label (``mr_label.pt``); and with
+    ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs
+    on the same probes.
     ``quick`` runs every stage on a few samples (a check that the pipeline works end to end, not a
     result to read).
     """
@@ -75,7 +78,16 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         epochs = {"epochs": 2} if quick else {}
         metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features"),
                                                     **epochs), out, progress_factory, log)
-        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs"), **epochs), out, progress_factory, log)
+        # the paper's order: the MR learns from trial moves the way the frozen APDC points
+        rcfg = RenderConfig(scenes=str(out / "scenes"), seed=0, apdc=str(out / "apdc.pt"),
+                            features=str(out / "features"))
+        manifests["pairs_apdc"] = stage("render --apdc", "scene", render, rcfg, out / "pairs_apdc")
+        c = manifests["pairs_apdc"]["counters"]
+        log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
+            f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
+        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs_apdc"), **epochs), out, progress_factory, log)
+        metrics["mr_label"] = _train("mr", MrConfig(data=str(out / "pairs"), **epochs), out, progress_factory, log,
+                                     name="mr_label")
         if evaluate:
             metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
@@ -91,22 +103,25 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
     pairs = out / "eval_pairs.txt"
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
-                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), max_pairs=max_pairs)
+                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
+                     max_pairs=max_pairs)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())
     return report
 
 
-def _train(kind: str, cfg, out: Path, progress_factory, log) -> dict:
-    """Train one model of the demo, or keep the checkpoint an earlier run made from the same data."""
+def _train(kind: str, cfg, out: Path, progress_factory, log, name: str | None = None) -> dict:
+    """Train one model of the demo into ``out/NAME.pt``, or keep the checkpoint an earlier run made
+    from the same data."""
     from . import train as training
 
-    path = out / f"{kind}.pt"
+    name = name or kind
+    path = out / f"{name}.pt"
     folders = [cfg.data] + ([cfg.features] if kind == "apdc" else [])
     if training.is_current(str(path), kind, cfg.to_dict(), *folders):
         metrics = training.load_checkpoint(str(path), kind)["metrics"]
-        log(f"{kind}: kept {path} from an earlier run")
+        log(f"{name}: kept {path} from an earlier run")
     else:
         bars = (lambda total, desc: progress_factory("step", desc, total)) if progress_factory else None
         fit = training.train_apdc if kind == "apdc" else training.train_mr
@@ -116,6 +131,6 @@ def _train(kind: str, cfg, out: Path, progress_factory, log) -> dict:
             f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "
             f"{metrics['constant_accuracy']:.3f}), people held out: {', '.join(metrics['val_identities'])}")
     else:
-        log(f"mr: val MAE {metrics['val_mae']:.3f} (constant {metrics['constant']['val_mae']:.3f}), "
+        log(f"{name} on {Path(cfg.data).name}: val MAE {metrics['val_mae']:.3f} (constant {metrics['constant']['val_mae']:.3f}), "
             f"median error of the implied move {metrics['median_move_error']:.3f}")
     return metrics

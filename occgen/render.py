@@ -17,7 +17,8 @@ import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, store
 from .config import Config, setting
-from .errors import ConfigError
+from .directions import ApdcDirections
+from .errors import ConfigError, InputError
 from .compose import RAW_IMAGES, needed_distances
 from .camera import DIRECTIONS, Scene
 
@@ -51,6 +52,12 @@ class RenderConfig(Config):
                                                   "needed move; values >= 1 give ratio 1.", kind="range", min=0,
                                                   max=10, min_open=True)
     seed: int = setting(0, "Seed of the trial draws.", kind="int", min=0)
+    apdc: str | None = setting(None, "A trained APDC (occgen train apdc): each scene's trial moves go the way it "
+                                     "picks, as the paper trains the MR, wrong picks included. Without it trials "
+                                     "go along the label.", kind="path", metavar="FILE")
+    features: str | None = setting(None, "With --apdc: the features of these scenes (occgen embed of the scenes, or "
+                                         "of pairs made from them); without it the APDC's recognizer runs here.",
+                                   kind="path", metavar="DIR")
     realism: Realism = setting(help="Differences between the two views (see Realism).", kind="record", cli=False,
                                factory=Realism)
     inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
@@ -59,6 +66,8 @@ class RenderConfig(Config):
     def check(self) -> None:
         if not isinstance(self.realism, Realism):
             raise ConfigError("realism", self.realism, "must be a Realism")
+        if self.features is not None and self.apdc is None:
+            raise ConfigError("features", self.features, "is read only with apdc")
 
 
 def scene_from_row(row: dict) -> Scene:
@@ -110,7 +119,8 @@ def _stored_needed(scene: Scene, label: int) -> float:
 
 
 def _counters() -> dict:
-    return {"scenes": 0, "occluded_scenes": 0, "none_scenes": 0, "pairs": 0, "ratio_one": 0,
+    return {"scenes": 0, "occluded_scenes": 0, "none_scenes": 0, "pairs": 0, "ratio_one": 0, "apdc_none": 0,
+            "apdc_wrong": 0,
             "ratio_histogram": {}}
 
 
@@ -120,6 +130,7 @@ class RenderTask:
     shards: list[str]
     out_dir: str
     rows_per_shard: list[int]
+    directions: ApdcDirections | None = None
 
     @property
     def num_shards(self) -> int:
@@ -128,10 +139,15 @@ class RenderTask:
     def scenes_in(self, index: int) -> int:
         return self.rows_per_shard[index]
 
-    def pairs_of(self, row: dict, counters: dict) -> list[dict]:
+    def pairs_of(self, row: dict, counters: dict, direction: int | None = None) -> list[dict]:
         """The pairs columns of a scene's rows (its scene columns are carried over as they are).
 
-        ``row`` needs the columns of :data:`SCENE_INPUTS`.
+        ``row`` needs the columns of :data:`SCENE_INPUTS`.  Trials go along ``direction`` (the
+        APDC's pick), or along the label when it is None.  A wrong direction is physics too: the
+        needed move along it is the scene's (the occluder crosses the face and leaves it on the
+        other side), and so are the target view and the ratio.  An occluded scene the APDC calls
+        none gets one row with no trial: ``trial_direction`` 0, null trial columns and ratio, the
+        label's needed move and target view.
         """
         cfg = self.cfg
         q = cfg.realism.jpeg_quality
@@ -148,9 +164,19 @@ class RenderTask:
         scene = scene_from_row(row)
         # scenes written before schema version 2 lack the four distances: they are made here
         distances = row["needed_distances"] if row.get("needed_distances") is not None else needed_distances(scene)
-        needed = _stored_needed(scene, label)
-        target, _ = camera.view(scene, move(label, needed), with_mask=False)
+        way = label if direction is None else int(direction)
+        if way == 0:  # the APDC sees no occluder: no trial move
+            counters["apdc_none"] += 1
+            way = label
+        needed = _stored_needed(scene, way)
+        target, _ = camera.view(scene, move(way, needed), with_mask=False)
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
+        if direction is not None and int(direction) == 0:
+            return [dict(trial_direction=0, trial_index=None, trial_distance=None, next_image=None,
+                         needed_distance=needed, target_image=target_cell, ratio=None, jpeg_quality=q,
+                         needed_distances=distances, **NO_REALISM)]
+        counters["apdc_wrong"] += way != label
+        label = way
         out = []
         for k in range(cfg.trials):
             trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * needed))  # as stored
@@ -174,8 +200,13 @@ class RenderTask:
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
                 rows_of, added = [], []
                 inputs = [c for c in SCENE_INPUTS if c in batch.schema.names]
-                for i, row in enumerate(batch.select(inputs).to_pylist()):
-                    for pair in self.pairs_of(row, counters):
+                rows = batch.select(inputs).to_pylist()
+                picks: dict[int, int] = {}
+                if self.directions is not None:
+                    occluded = [i for i, r in enumerate(rows) if r["label"] and r.get("occluder") is not None]
+                    picks = dict(zip(occluded, self.directions(index, [rows[i] for i in occluded])))
+                for i, row in enumerate(rows):
+                    for pair in self.pairs_of(row, counters, picks.get(i)):
                         rows_of.append(i)
                         added.append(pair)
                 # the scene columns go over in Arrow, never through Python objects
@@ -193,7 +224,16 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
 
     open_input(cfg.scenes, ["scenes"])
     shards, rows = input_shards(cfg.scenes)
-    return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows)
+    directions = None
+    if cfg.apdc is not None:
+        directions = ApdcDirections(cfg.apdc, cfg.features)
+        directions.check()  # a wrong checkpoint or features folder stops the run here, not in a worker
+        if cfg.features is not None:
+            open_input(cfg.features, ["features"])
+            if input_shards(cfg.features)[1] and len(input_shards(cfg.features)[0]) != len(shards):
+                raise InputError(f"{cfg.features} has {len(input_shards(cfg.features)[0])} shards, {cfg.scenes} "
+                                 f"{len(shards)}: embed these scenes, or pairs rendered from them")
+    return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows, directions=directions)
 
 
 def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
@@ -203,7 +243,12 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
 
     open_input(cfg.scenes, ["scenes"])
     if not cfg.inputs:
-        cfg = cfg.replace(inputs={"scenes_sha256": folder_fingerprint(cfg.scenes)})
+        inputs = {"scenes_sha256": folder_fingerprint(cfg.scenes)}
+        if cfg.apdc is not None:
+            inputs["apdc_sha256"] = store.file_sha256(cfg.apdc)
+        if cfg.features is not None:
+            inputs["features_sha256"] = folder_fingerprint(cfg.features)
+        cfg = cfg.replace(inputs=inputs)
     task = prepare(cfg, out_dir)
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.scenes],
+    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
                      units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)

@@ -304,7 +304,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
 
 
 def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
-    path = Path(out_path).with_name(f"{kind}.metrics.json")
+    path = Path(out_path).with_suffix(".metrics.json")  # apdc.pt -> apdc.metrics.json
     path.write_text(json.dumps(metrics, indent=2) + "\n")
     return path
 

@@ -172,3 +172,53 @@ def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_d
                       for c in ("sample_id", "needed_distances"))))
     for sid, d, direction, label in zip(*(got.column(c).to_pylist() for c in got.column_names)):
         assert d == want[sid] and direction == label
+
+
+def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs, small_features, small_models,
+                                                                    tmp_path):
+    """render --apdc: every trial goes the way the APDC picks.  A wrong pick is stored with the
+    needed move along it, checked here by shifting the occluder by whole pixels with NumPy (not by
+    the camera module), and with the ratio of the trial to that move."""
+    pytest.importorskip("torch")
+    scenes = small_pairs.parent / "scenes"
+    apdc = small_models[0]
+    m = render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc), features=str(small_features)),
+               str(tmp_path / "with_features"))
+    rows = store.read_table(tmp_path / "with_features").to_pylist()
+    assert m["counters"]["apdc_wrong"] > 0
+    region = template.face_region().astype(bool)
+    H, W = region.shape
+
+    def overlaps(binary, x, y):
+        h, w = binary.shape
+        x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
+        return x1 > x0 and y1 > y0 and bool((binary[y0 - y:y1 - y, x0 - x:x1 - x] & region[y0:y1, x0:x1]).any())
+
+    wrong = none_called = 0
+    for r in rows:
+        if r["label"] == 0:
+            assert r["trial_direction"] == 0
+            continue
+        if r["trial_direction"] == 0:  # the APDC saw no occluder: no trial, the label's target
+            none_called += 1
+            assert r["ratio"] is None and r["next_image"] is None and r["trial_distance"] is None
+            continue
+        d = r["trial_direction"]
+        assert abs(r["needed_distance"] - r["needed_distances"][d - 1]) <= 1e-5 * r["needed_distance"]
+        assert abs(r["ratio"] - min(1.0, r["trial_distance"] / r["needed_distance"])) < 1e-6
+        if d != r["label"]:
+            wrong += 1
+            binary = imageio.decode_any(r["occluder"]["bytes"])[..., 3] >= 128
+            g, x, y = r["parallax_gain"], int(r["object_x"]), int(r["object_y"])
+            ux, uy = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}[d]
+            past, short = int(np.ceil(g * r["needed_distance"])) + 1, int(np.floor(g * r["needed_distance"])) - 2
+            assert not overlaps(binary, x + ux * past, y + uy * past)
+            assert short <= 0 or overlaps(binary, x + ux * short, y + uy * short)
+            assert r["needed_distance"] >= r["needed_distances"][r["label"] - 1]  # the label is the shortest way
+    assert wrong == 3 * m["counters"]["apdc_wrong"] and none_called == m["counters"]["apdc_none"]
+
+    # the recognizer run in the stage picks the same directions as the embedded features
+    render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc)), str(tmp_path / "in_stage"))
+    again = store.read_table(tmp_path / "in_stage", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
+    first = [{k: r[k] for k in ("sample_id", "trial_index", "trial_direction")} for r in rows]
+    assert again == first

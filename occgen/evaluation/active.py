@@ -109,11 +109,11 @@ class Session:
         with torch.no_grad():
             return self.apdc(torch.from_numpy(flat)).argmax(1).numpy()
 
-    def ratios(self, x_t: np.ndarray, x_next: np.ndarray) -> np.ndarray:
+    def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
         import torch
 
         with torch.no_grad():
-            return self.mr.predict(torch.from_numpy(x_t), torch.from_numpy(x_next)).numpy().astype(np.float64)
+            return (mr or self.mr).predict(torch.from_numpy(x_t), torch.from_numpy(x_next)).numpy().astype(np.float64)
 
 
 def _key(tag, i: int, offset) -> tuple:
@@ -159,11 +159,11 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
 
 
 def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float,
-                rounds: int = 1) -> Outcome:
+                rounds: int = 1, mr=None) -> Outcome:
     """The full method: the APDC's direction, a trial move of ``step``, the MR's ratio, the rest of
     ``step / ratio``.  With ``rounds`` > 1 the loop closes: from where the camera ends up the APDC
     is asked again, and the method repeats until it says none or ``rounds`` are done
-    (``max_travel`` bounds each round's move)."""
+    (``max_travel`` bounds each round's move).  ``mr`` replaces the session's regressor."""
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     render = _view(probes)
@@ -178,7 +178,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
             break
         x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
         x_next = np.stack([render(_key(tag, i, off[i] + _DIRS[k] * step)) for i, k in zip(go, dirs)])
-        ratio = session.ratios(x_t, x_next)
+        ratio = session.ratios(x_t, x_next, mr)
         total = np.minimum(step / np.maximum(ratio, 1e-3), max_travel)
         total = np.maximum(total, step)  # the trial move has been made already
         off[go] += _DIRS[dirs] * total[:, None]

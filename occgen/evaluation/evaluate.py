@@ -36,6 +36,9 @@ class EvalConfig(Config):
                               kind="str", nonempty=True)
     apdc: str | None = setting(None, "APDC checkpoint (occgen train apdc).", kind="path", metavar="FILE")
     mr: str | None = setting(None, "MR checkpoint (occgen train mr).", kind="path", metavar="FILE")
+    compare_mr: str | None = setting(None, "A second MR, evaluated on the same probes beside --mr (row "
+                                           "apdc_mr_compare): say, one trained on trials along the label beside "
+                                           "one trained on the APDC's trials.", kind="path", metavar="FILE")
     seed: int = setting(0, "Seed of the probes' occlusions (the same for every method).", kind="int", min=0)
     steps: tuple[float, ...] = setting((4.0, 8.0, 12.0), "Step sizes of Table II, comma-separated: the fixed move of "
                                        "the APDC-only policies and the trial move of APDC + MR, in camera units. One "
@@ -113,7 +116,8 @@ def _load_models(cfg: EvalConfig, rec):
             raise CheckpointError(f"{cfg.apdc} reads map {feature_map} {ck['input_shape']}, which {rec.id} does not give")
     if cfg.mr:
         mr, _ = load_mr(cfg.mr)
-    return apdc, mr, feature_map, trained_on
+    compare = load_mr(cfg.compare_mr)[0] if cfg.compare_mr else None
+    return apdc, mr, compare, feature_map, trained_on
 
 
 def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[ComposeConfig, dict]:
@@ -164,7 +168,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
-    apdc, mr, feature_map, trained_on = _load_models(cfg, rec)
+    apdc, mr, compare_mr, feature_map, trained_on = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror)
@@ -238,6 +242,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
                 if cfg.mr_rounds > 1:
                     outcomes[f"apdc_mr_{cfg.mr_rounds}"] = active.run_apdc_mr(
                         session, probes, "t2", step, max_travel=10 * step, rounds=cfg.mr_rounds)
+                if compare_mr is not None:
+                    outcomes["apdc_mr_compare"] = active.run_apdc_mr(session, probes, "t2", step,
+                                                                     max_travel=10 * step, mr=compare_mr)
         outcomes["oracle"] = fixed["oracle"]
         rows, right = {}, {}
         for name, o in outcomes.items():

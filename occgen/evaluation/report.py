@@ -13,6 +13,7 @@ from ..preview import caption, grid
 
 METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
                 "apdc_3": "APDC, 3 steps", "apdc_mr": "APDC + MR (full method)",
+                "apdc_mr_compare": "APDC + the second MR (--compare-mr)",
                 "oracle": "oracle (true direction and distance)", "clean": "clean (no occlusion)"}
 
 
@@ -22,7 +23,7 @@ ALIGNMENT = {"aligned": "already aligned crops", "hog": "by dlib's HOG detector"
 
 
 def method_name(name: str) -> str:
-    if name.startswith("apdc_mr_"):
+    if name.startswith("apdc_mr_") and name.rsplit("_", 1)[1].isdigit():
         return f"APDC + MR, up to {name.rsplit('_', 1)[1]} rounds (closed loop)"
     return METHOD_NAMES.get(name, name)
 
