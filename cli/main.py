@@ -258,7 +258,7 @@ def evaluate(out, overwrite, threads, **values):
         torch.set_num_threads(threads)
     options = _recognizer_kwargs(values)
     cfg = build(EvalConfig, values, apdc=_model_file(values["apdc"], "apdc"), mr=_model_file(values["mr"], "mr"),
-                recognizer_options=options)
+                compare_mr=_model_file(values["compare_mr"], "mr"), recognizer_options=options)
     report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total),
                  overwrite=overwrite)
     click.echo(Path(report["files"]["markdown"]).read_text())
