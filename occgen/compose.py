@@ -349,14 +349,9 @@ def shortest_way_out(distances: list[float], drawn: int) -> int:
     return min((1, 2, 3, 4), key=lambda label: (distances[label - 1], label != drawn))
 
 
-def _check_named_people(cfg: ComposeConfig, faces: FaceSource) -> None:
-    """Warn (or, with ``strict``, refuse) when the identity lists name people the source lacks."""
-    present = set()
-    for i in range(len(faces)):
-        try:
-            present.add(faces.identity(i))
-        except BadFace:
-            continue
+def _check_named_people(cfg: ComposeConfig, present: set[str]) -> None:
+    """Warn (or, with ``strict``, refuse) when the identity lists name people the source
+    (whose identities are ``present``) lacks."""
     for field_name in ("identities", "exclude_identities"):
         unknown = sorted(set(getattr(cfg, field_name) or ()) - present)
         if not unknown:
@@ -375,16 +370,17 @@ def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -
     if cfg.identities is not None or cfg.exclude_identities:
         keep = set(cfg.identities) if cfg.identities is not None else None
         drop = set(cfg.exclude_identities)
-        chosen = []
+        chosen, present = [], set()
         for i in range(len(faces)):
             try:
                 ident = faces.identity(i)
             except BadFace:
                 continue
+            present.add(ident)
             if (keep is None or ident in keep) and ident not in drop:
                 chosen.append(i)
         indices = np.asarray(chosen, dtype=np.int64)
-        _check_named_people(cfg, faces)
+        _check_named_people(cfg, present)
     if not len(indices):
         raise ComposeError(f"{cfg.faces} holds no faces to use")
     return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)

@@ -230,18 +230,18 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
         directions.check()  # a wrong checkpoint or features folder stops the run here, not in a worker
         if cfg.features is not None:
             open_input(cfg.features, ["features"])
-            if input_shards(cfg.features)[1] and len(input_shards(cfg.features)[0]) != len(shards):
-                raise InputError(f"{cfg.features} has {len(input_shards(cfg.features)[0])} shards, {cfg.scenes} "
-                                 f"{len(shards)}: embed these scenes, or pairs rendered from them")
+            feature_shards = input_shards(cfg.features)[0]
+            if len(feature_shards) != len(shards):
+                raise InputError(f"{cfg.features} has {len(feature_shards)} shards, {cfg.scenes} {len(shards)}: "
+                                 "embed these scenes, or pairs rendered from them")
     return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows, directions=directions)
 
 
 def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     """Run (or resume) ``render`` into ``out_dir``; return the final manifest (``run``: the options
     of :func:`occgen.stage.run_stage`)."""
-    from .stage import folder_fingerprint, open_input, run_stage
+    from .stage import folder_fingerprint, run_stage
 
-    open_input(cfg.scenes, ["scenes"])
     if not cfg.inputs:
         inputs = {"scenes_sha256": folder_fingerprint(cfg.scenes)}
         if cfg.apdc is not None:
