@@ -10,7 +10,7 @@ defaults live in one place.
 Kinds of field:
 
 * ``int``, ``float``: a number (``float`` refuses NaN and inf) within ``min``/``max``;
-* ``bool``; ``str`` (with ``choices``, or ``nonempty``);
+* ``bool``; ``str`` (with ``choices``, a regular expression ``pattern`` it must match, or ``nonempty``);
 * ``path``: a ``str`` or ``os.PathLike``, stored as ``str``;
 * ``range``: a pair ``(a, b)`` of finite numbers with ``a <= b``, each within the bounds (the CLI
   writes it ``a:b``);
@@ -28,6 +28,7 @@ import dataclasses
 import math
 import numbers
 import os
+import re
 from dataclasses import MISSING, asdict
 
 from .errors import ConfigError
@@ -36,7 +37,8 @@ KINDS = ("int", "float", "bool", "str", "path", "range", "names", "floats", "dic
 
 
 def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, min_open: bool = False,
-            max_open: bool = False, choices: tuple | None = None, nonempty: bool = False, option: str | None = None,
+            max_open: bool = False, choices: tuple | None = None, nonempty: bool = False, pattern: str | None = None,
+            option: str | None = None,
             aliases: tuple[str, ...] = (), cli: bool = True, metavar: str | None = None, factory=MISSING):
     """A config field: its default, help text and the values it admits (see the module doc).
 
@@ -47,7 +49,7 @@ def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, m
     if kind not in KINDS:
         raise TypeError(f"unknown setting kind {kind!r}")
     meta = {"help": help, "kind": kind, "min": min, "max": max, "min_open": min_open, "max_open": max_open,
-            "choices": tuple(choices) if choices else None, "nonempty": nonempty, "option": option,
+            "choices": tuple(choices) if choices else None, "nonempty": nonempty, "pattern": pattern, "option": option,
             "aliases": tuple(aliases), "cli": cli,
             "metavar": metavar}
     if factory is not MISSING:
@@ -109,6 +111,9 @@ def check_field(name: str, value, meta: dict, default):
             raise ConfigError(name, value, "must not be empty")
         if meta["choices"] and value not in meta["choices"]:
             raise ConfigError(name, value, f"must be one of {', '.join(meta['choices'])}")
+        if meta.get("pattern") and not re.fullmatch(meta["pattern"], value):
+            raise ConfigError(name, value, "must be one of " + meta["pattern"].replace("|", ", ")
+                              .replace(r"(:\d+)?", "[:N]"))
         return value
     if kind == "range":
         if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:

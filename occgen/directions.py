@@ -74,8 +74,11 @@ class ApdcDirections:
         else:
             if self._rec is None:
                 from . import recognizers
+                from .device import resolve
 
-                self._rec = recognizers.load(self._ck["recognizer"])
+                # the arithmetic the APDC's training features were made in
+                self._rec = recognizers.load(self._ck["recognizer"],
+                                             placement=resolve("cpu", self._ck.get("recognizer_precision", "fp32")))
             images = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])
             name = self._ck["feature_map"]
             _, maps = self._rec(images, (name,))

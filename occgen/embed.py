@@ -5,6 +5,10 @@ Features shard i is made from data shard i (a pairs or scenes folder); a scene's
 rows share one x_t, so each scene gives one row.  With ``mirror`` the x_t mirrored left to right
 is embedded as well: its label is the original's with left and right swapped, which doubles the
 direction classifier's training data for free.
+
+The recognizer runs where ``device`` says, in ``precision`` (bf16 by default on a CPU or GPU that
+computes it natively: 3-4x the speed of float32 on such a CPU, see docs/PERFORMANCE.md), and the
+maps are stored as float16 unless ``map_dtype`` asks for float32.
 """
 
 from __future__ import annotations
@@ -17,11 +21,13 @@ import pyarrow.parquet as pq
 
 from . import faults, imageio, store
 from .config import Config, setting
+from .device import device_setting, precision_setting
 
 TABLE = "features"
 #: label of the mirrored image, by label: none, left<->right, up, down
 MIRROR_LABEL = np.array([0, 2, 1, 3, 4])
 _READ = ["sample_id", "identity", "label", "image"]
+MAP_DTYPES = ("float16", "float32")
 
 
 @dataclass(frozen=True)
@@ -36,6 +42,10 @@ class EmbedConfig(Config):
     mirror: bool = setting(True, "Also embed x_t mirrored left to right (its label swaps left and right).",
                            kind="bool")
     batch_size: int = setting(64, "Faces per forward pass of the recognizer.", kind="int", min=1, max=4096)
+    device: str = device_setting("the recognizer")
+    precision: str = precision_setting("the recognizer (dlib)")
+    map_dtype: str = setting("float16", "How the feature maps are stored: float16 (half the bytes) or float32.",
+                             kind="str", choices=MAP_DTYPES)
     recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
                                        cli=False, factory=dict)
     inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
@@ -43,14 +53,25 @@ class EmbedConfig(Config):
 
 
 @lru_cache(maxsize=2)
-def _recognizer(spec: str, options: tuple):
+def _recognizer(spec: str, options: tuple, placement):
     from . import recognizers
 
-    return recognizers.load(spec, **dict(options))
+    return recognizers.load(spec, placement=placement, **dict(options))
+
+
+def placement_of(cfg: EmbedConfig):
+    from .device import resolve
+
+    return resolve(cfg.device, cfg.precision)
 
 
 def recognizer_of(cfg: EmbedConfig):
-    return _recognizer(cfg.recognizer, tuple(sorted(cfg.recognizer_options.items())))
+    return _recognizer(cfg.recognizer, tuple(sorted(cfg.recognizer_options.items())), placement_of(cfg))
+
+
+def map_types(cfg: EmbedConfig) -> dict[str, str]:
+    """The column types the maps are written as."""
+    return {name: f"list<{cfg.map_dtype}>" for name in ("feature_map", "mirror_feature_map")}
 
 
 def _counters() -> dict:
@@ -92,6 +113,7 @@ class EmbedTask:
                 images.append(imageio.decode_rgb(row["image"]["bytes"]))
         rows = []
         names = (self.feature_map,)
+        dtype = np.dtype(self.cfg.map_dtype)
         for start in range(0, len(images), self.cfg.batch_size):
             chunk = np.stack(images[start:start + self.cfg.batch_size])
             emb, maps = rec(chunk, names)
@@ -103,10 +125,11 @@ class EmbedTask:
                 counters["scenes"] += 1
                 counters["labels"][str(label)] = counters["labels"].get(str(label), 0) + 1
                 rows.append({"sample_id": row["sample_id"], "identity": row["identity"], "label": label,
-                             "embedding": emb[k], "feature_map": maps[self.feature_map][k].ravel(),
+                             "embedding": emb[k], "feature_map": maps[self.feature_map][k].ravel().astype(dtype),
                              "mirror_embedding": memb[k] if self.cfg.mirror else None,
-                             "mirror_feature_map": mmaps[self.feature_map][k].ravel() if self.cfg.mirror else None})
-        return store.write_shard(self.out_dir, index, TABLE, rows), counters
+                             "mirror_feature_map": mmaps[self.feature_map][k].ravel().astype(dtype)
+                             if self.cfg.mirror else None})
+        return store.write_shard(self.out_dir, index, TABLE, rows, types=map_types(self.cfg)), counters
 
 
 def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
@@ -124,13 +147,15 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     """Run (or resume) ``embed`` into ``out_dir``; return the final manifest (``run``: the options
     of :func:`occgen.stage.run_stage`).
 
-    The manifest's config records the recognizer id and the feature map's name and shape.
+    The manifest's config records the recognizer id, the feature map's name and shape, and the
+    kind of device and the precision the recognizer ran in (``precision``: fp32, bf16, or ``model``
+    for an ONNX graph's own types).
     """
     from .stage import folder_fingerprint, run_stage
 
     task = prepare(cfg, out_dir, run.get("workers", 1))
     rec = recognizer_of(cfg)
-    config = dict(cfg.to_dict(), feature_map=task.feature_map, recognizer_id=rec.id,
+    config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map, recognizer_id=rec.id,
                   map_shape=list(rec.map_shape(task.feature_map)), embedding_size=rec.embedding_size,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
@@ -144,4 +169,5 @@ def feature_info(features_dir: str) -> dict:
     c = open_input(features_dir, [TABLE], complete=False)["config"]
     return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
             "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
+            "precision": c.get("precision", "fp32"),
             "data_sha256": (c.get("inputs") or {}).get("data_sha256")}

@@ -3,9 +3,9 @@
 Each schema file lists the columns of one table with a type name and a description.  The type
 names are:
 
-``string``, ``bool``, ``int32``, ``int64``, ``float32``, ``float64``
+``string``, ``bool``, ``int32``, ``int64``, ``float16``, ``float32``, ``float64``
     plain scalars;
-``list<int32>``, ``list<float32>``, ``list<float64>``
+``list<int32>``, ``list<float16>``, ``list<float32>``, ``list<float64>``
     variable-length lists;
 ``image``
     a Hugging Face ``Image`` struct ``{bytes: binary, path: string}``;
@@ -15,7 +15,9 @@ names are:
 
 Columns marked ``"nullable": true`` may hold nulls; all others never do.  A column marked
 ``"since": N`` was added in schema version N (a table that extends another moves its version with
-it); :meth:`TableSchema.at` gives the schema an older folder was written with.
+it); :meth:`TableSchema.at` gives the schema an older folder was written with.  A column may
+list ``"types"`` it can also be written as (the first is its ``"type"``); a run picks one with
+:meth:`TableSchema.with_types` and records the choice in its manifest's config.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ _SCALARS = {
     "bool": (pa.bool_(), "bool"),
     "int32": (pa.int32(), "int32"),
     "int64": (pa.int64(), "int64"),
+    "float16": (pa.float16(), "float16"),
     "float32": (pa.float32(), "float32"),
     "float64": (pa.float64(), "float64"),
 }
@@ -58,6 +61,20 @@ class TableSchema:
             return self
         return TableSchema(self.table, version, tuple(c for c in self.columns if c.get("since", 1) <= version),
                            self.label_names)
+
+    def with_types(self, types: dict[str, str] | None) -> "TableSchema":
+        """This schema with the columns of ``types`` written as the type it names, one of the
+        column's ``"types"``."""
+        if not types:
+            return self
+        columns = []
+        for c in self.columns:
+            if c["name"] in types:
+                if types[c["name"]] not in c.get("types", [c["type"]]):
+                    raise ValueError(f"column {c['name']!r} of {self.table!r} cannot be {types[c['name']]}")
+                c = dict(c, type=types[c["name"]])
+            columns.append(c)
+        return TableSchema(self.table, self.version, tuple(columns), self.label_names)
 
     def column(self, name: str) -> dict:
         for c in self.columns:
@@ -92,12 +109,12 @@ class TableSchema:
 
     def mismatch(self, schema: pa.Schema) -> str | None:
         """Why ``schema`` (read from a shard) differs from this table's schema, or None."""
-        want = self.arrow_schema()
-        if schema.names != want.names:
-            return f"columns {schema.names} != expected {want.names}"
-        for a, b in zip(schema, want):
-            if not a.type.equals(b.type):
-                return f"column {a.name!r} has type {a.type}, expected {b.type}"
+        if schema.names != self.names:
+            return f"columns {schema.names} != expected {self.names}"
+        for a, c in zip(schema, self.columns):
+            allowed = [_arrow_type(t) for t in c.get("types", [c["type"]])]
+            if not any(a.type.equals(t) for t in allowed):
+                return f"column {a.name!r} has type {a.type}, expected {' or '.join(map(str, allowed))}"
         return None
 
 
@@ -133,6 +150,9 @@ def load(table: str) -> TableSchema:
     if len(set(names)) != len(names):
         raise ValueError(f"schema {table!r} repeats a column name")
     for c in columns:
-        _arrow_type(c["type"])
+        for t in [c["type"], *c.get("types", [])]:
+            _arrow_type(t)
+        if "types" in c and c["types"][0] != c["type"]:
+            raise ValueError(f"schema {table!r}: column {c['name']!r} must list its type first in types")
     return TableSchema(table=data["table"], version=int(data["version"]), columns=tuple(columns),
                        label_names=label_names)

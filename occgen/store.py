@@ -144,10 +144,10 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
 
 
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict] | pa.Table,
-                raw_images: Iterable[str] = ()) -> dict:
+                raw_images: Iterable[str] = (), types: dict[str, str] | None = None) -> dict:
     """Write ``rows`` (dicts, or an Arrow table of the table's schema) as shard ``index`` of
     ``table`` in ``out_dir``, in one go; return its manifest entry (see :class:`ShardWriter`)."""
-    with ShardWriter(out_dir, index, table, raw_images) as writer:
+    with ShardWriter(out_dir, index, table, raw_images, types) as writer:
         writer.write(rows)
     return writer.entry
 
@@ -159,7 +159,8 @@ PART_ROWS = 64
 
 class ShardWriter:
     """Write shard ``index`` of ``table`` in ``out_dir`` a part at a time, each part one Parquet
-    row group, so that a worker holds one part in memory and not the whole shard.
+    row group, so that a worker holds one part in memory and not the whole shard.  ``types``
+    picks the type of columns that can be written as more than one (:meth:`TableSchema.with_types`).
 
     Use as a context manager; :attr:`entry` is the shard's manifest entry once the block ends.
     The shard is written to a temporary file and renamed when complete (an error inside the block
@@ -171,10 +172,11 @@ class ShardWriter:
     scene's rows are in one part.
     """
 
-    def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = ()):
+    def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = (),
+                 types: dict[str, str] | None = None):
         self.table, self.index = table, index
         self.path = Path(out_dir) / shard_name(index)
-        self.tschema = schemas.load(table)
+        self.tschema = schemas.load(table).with_types(types)
         self.arrow_schema = self.tschema.arrow_schema()
         self.compression = column_compression(table, frozenset(raw_images))
         self.rows = 0

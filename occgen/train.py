@@ -2,7 +2,9 @@
 
 Both hold people out: the validation identities are drawn from the sorted identities with the
 run's seed, and no person is on both sides.  Every random choice (the split, initial weights,
-batch order, dropout) comes from the seed, so a CPU run reproduces.
+batch order, dropout) comes from the seed, so a run reproduces on the same kind of machine.  Both
+run where ``--device`` says, in ``--precision`` (bf16 mixed precision by default where the device
+computes it natively; ``fp32`` gives the float32 results of earlier versions bit for bit).
 
 A checkpoint is a ``torch.save`` of plain data: the kind of model, the checkpoint format version,
 the config, the class names, the recognizer id and feature map (APDC), the weights and the
@@ -22,6 +24,7 @@ import numpy as np
 
 from . import embed as embedding, imageio, schema as schemas, store
 from .config import Config, setting
+from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
 from .camera import LABELS
 
@@ -160,22 +163,24 @@ def _batches(n: int, batch_size: int, gen) -> list:
     return [perm[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def _fit(model, opt, step, batches, epochs: int, bar=None, sched=None) -> list[float]:
-    """Train for ``epochs``: ``step(batch)`` returns the batch's loss; return the mean loss per
-    epoch.  The bar shows the running loss."""
+def _fit(model, opt, step, batches, epochs: int, bar=None, sched=None, placement=None) -> list[float]:
+    """Train for ``epochs``: ``step(batch)`` returns the batch's loss (run under ``placement``'s
+    autocast); return the mean loss per epoch.  The bar shows the running loss."""
     losses = []
     for epoch in range(epochs):
         model.train()
         total, count = 0.0, 0
         for b in batches():
-            loss = step(b)
+            with placement.autocast():
+                loss = step(b).float()
+            n = len(b[0]) if isinstance(b, (tuple, list)) else len(b)
             opt.zero_grad()
             loss.backward()
             opt.step()
             if sched is not None:
                 sched.step()
-            total += float(loss.detach()) * len(b)
-            count += len(b)
+            total += float(loss.detach()) * n
+            count += n
             if bar:
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.4f}")
@@ -201,6 +206,8 @@ class ApdcConfig(Config):
                                   min_open=True, max_open=True)
     mirror: bool = setting(True, "Train on the mirrored features too, with left and right swapped.", kind="bool")
     seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
+    device: str = device_setting("training")
+    precision: str = precision_setting("training")
 
 
 def load_features(features_dir: str, data_dir: str | None = None) -> dict:
@@ -236,22 +243,27 @@ def load_features(features_dir: str, data_dir: str | None = None) -> dict:
             "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
 
 
-def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_factory) -> tuple[APDC, dict]:
+def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_factory,
+                    placement) -> tuple[APDC, dict]:
     torch = _torch()
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
+    device = placement.torch_device()
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     from .models import APDC
 
     model = APDC(x.shape[1], cfg.hidden)
     model.set_normalisation(xt.mean(0), xt.std(0))
+    model, xt, yt = model.to(device), xt.to(device), yt.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bar = progress_factory(cfg.epochs * math.ceil(len(x) / cfg.batch_size), desc) if progress_factory else None
 
     def step(b):
-        return torch.nn.functional.cross_entropy(model(xt[b]), yt[b])
+        b = b.to(device)
+        return torch.nn.functional.cross_entropy(model(xt[b]).float(), yt[b])
 
-    losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, bar)
+    losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, bar, None, placement)
+    model = model.cpu()
     with torch.no_grad():
         pred = model(torch.from_numpy(val_x)).argmax(1).numpy()
     confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
@@ -263,6 +275,7 @@ def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_fac
 def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     started = time.perf_counter()
+    placement = resolve(cfg.device, cfg.precision)
     f = load_features(cfg.features, cfg.data)
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
@@ -277,7 +290,8 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         if use_mirror:
             x = np.concatenate([x, f["mirror_" + key][train]])
             y = np.concatenate([y, mirrored])
-        results[name] = _fit_classifier(x, y, f[key][val], labels[val], cfg, f"apdc on {name}", progress_factory)
+        results[name] = _fit_classifier(x, y, f[key][val], labels[val], cfg, f"apdc on {name}", progress_factory,
+                                        placement)
     model, m = results["feature_map"]
     counts = np.bincount(labels[train], minlength=len(LABELS))
     majority = float((labels[val] == counts.argmax()).mean())
@@ -292,11 +306,13 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"],
+        "device": placement.kind, "precision": placement.precision, "features_precision": info["precision"],
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
     save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data, cfg.features),
-                    recognizer=info["recognizer"], scene_distribution=scene_distribution(cfg.data),
+                    recognizer=info["recognizer"], recognizer_precision=info["precision"],
+                    scene_distribution=scene_distribution(cfg.data),
                     recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
                     input_shape=list(info["map_shape"]))
     _write_metrics(out_path, "apdc", metrics)
@@ -327,42 +343,148 @@ class MrConfig(Config):
                                   min_open=True, max_open=True)
     mirror: bool = setting(True, "Mirror random pairs in training.", kind="bool")
     seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
+    device: str = device_setting("training")
+    precision: str = precision_setting("training")
+    cache: str | None = setting(None, "Folder for the views decoded and resized once (uint8 arrays, read "
+                                      "memory-mapped and reused by later runs on the same pairs); default: "
+                                      ".cache in the --out folder.", kind="path", metavar="DIR")
+    loader_workers: int = setting(0, "Processes that gather batches from the cached views (0: the training "
+                                     "process itself).", kind="int", min=0, max=64)
 
 
-def load_pairs(data_dir: str, size: int) -> dict:
-    """Every trial pair of a pairs folder, decoded and resized to ``size``: x_t, x_t+1 (uint8)."""
+_PAIR_COLUMNS = ["sample_id", "identity", "image", "next_image", "ratio", "trial_distance", "needed_distance",
+                 "label"]
+_VIEW_CACHE_VERSION = 1
+
+
+def _decode_views(data_dir: str, size: int, scenes_out, next_out) -> dict:
+    """Decode every trial pair of ``data_dir`` at ``size``: each scene's x_t once into
+    ``scenes_out(n)``, each row's x_t+1 into ``next_out(n)`` (functions giving writable arrays);
+    return the rows' numbers."""
     import cv2
-
-    manifest = store.read_manifest(data_dir)
-    if manifest.get("table") != "pairs":
-        raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
-    cols = ["identity", "image", "next_image", "ratio", "trial_distance", "needed_distance", "label"]
-    x_t, x_next, meta = [], [], []
 
     def small(cell):
         rgb = imageio.decode_rgb(cell["bytes"])
         return rgb if rgb.shape[0] == size else cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
-    for row in store.iter_rows(data_dir, cols):
+    meta, scene_index, first_rows = [], {}, []
+    for row in store.iter_rows(data_dir, ["sample_id", "ratio"]):
+        if row["ratio"] is not None:
+            first_rows.append(row["sample_id"])
+    if not first_rows:
+        raise TrainError(f"{data_dir} holds no trial pairs (only none scenes)")
+    scenes = scenes_out(len(set(first_rows)))
+    nexts = next_out(len(first_rows))
+    k = 0
+    for row in store.iter_rows(data_dir, _PAIR_COLUMNS):
         if row["ratio"] is None:
             continue
-        x_t.append(small(row["image"]))
-        x_next.append(small(row["next_image"]))
-        meta.append((row["identity"], row["ratio"], row["trial_distance"], row["needed_distance"], row["label"]))
-    if not meta:
-        raise TrainError(f"{data_dir} holds no trial pairs (only none scenes)")
-    ident, ratio, trial, needed, label = zip(*meta)
-    return {"x_t": np.stack(x_t), "x_next": np.stack(x_next), "identities": np.asarray(ident),
+        sid = row["sample_id"]
+        if sid not in scene_index:
+            scene_index[sid] = len(scene_index)
+            scenes[scene_index[sid]] = small(row["image"])
+        nexts[k] = small(row["next_image"])
+        k += 1
+        meta.append((scene_index[sid], row["identity"], row["ratio"], row["trial_distance"], row["needed_distance"],
+                     row["label"]))
+    scene_of, ident, ratio, trial, needed, label = zip(*meta)
+    return {"scene_of": np.asarray(scene_of, np.int64), "identities": np.asarray(ident),
             "ratio": np.asarray(ratio, np.float32), "trial": np.asarray(trial, np.float32),
-            "needed": np.asarray(needed, np.float32), "label": np.asarray(label)}
+            "needed": np.asarray(needed, np.float32), "label": np.asarray(label, np.int64)}
 
 
-def _predict_mr(model, x_t, x_next, batch_size: int = 256) -> np.ndarray:
+def load_pairs(data_dir: str, size: int, cache: str | None = None) -> dict:
+    """Every trial pair of a pairs folder with its views decoded and resized to ``size`` (uint8):
+    ``scenes`` holds each scene's x_t once and ``scene_of`` gives a row's scene; ``x_next`` holds
+    each row's x_t+1.
+
+    With ``cache`` the arrays are written once into ``cache/mr-views-<pairs fingerprint>-<size>``
+    and read memory-mapped, by this run and by later runs on the same pairs, so the views are
+    decoded once and memory holds only the pages a batch touches.
+    """
+    from .stage import folder_fingerprint
+
+    manifest = store.read_manifest(data_dir)
+    if manifest.get("table") != "pairs":
+        raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
+    if cache is None:
+        arrays = {}
+        meta = _decode_views(data_dir, size, lambda n: arrays.setdefault("scenes", np.zeros((n, size, size, 3), np.uint8)),
+                             lambda n: arrays.setdefault("x_next", np.zeros((n, size, size, 3), np.uint8)))
+        return {**arrays, **meta}
+    import os
+    import shutil
+
+    folder = Path(cache) / f"mr-views-{folder_fingerprint(data_dir)[:20]}-{size}-v{_VIEW_CACHE_VERSION}"
+    if not (folder / "meta.npz").is_file():
+        tmp = Path(f"{folder}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        opened = {}
+
+        def array(name):
+            return lambda n: opened.setdefault(name, np.lib.format.open_memmap(
+                tmp / f"{name}.npy", mode="w+", dtype=np.uint8, shape=(n, size, size, 3)))
+
+        try:
+            meta = _decode_views(data_dir, size, array("scenes"), array("x_next"))
+            for a in opened.values():
+                a.flush()
+            np.savez(tmp / "meta.npz", **meta)
+            shutil.rmtree(folder, ignore_errors=True)
+            os.replace(tmp, folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    with np.load(folder / "meta.npz") as meta:
+        out = {k: meta[k] for k in meta.files}
+    for name in ("scenes", "x_next"):
+        out[name] = np.load(folder / f"{name}.npy", mmap_mode="r")
+    return out
+
+
+class _PairBatches:
+    """The uint8 views and ratios of a batch of rows: a map-style dataset indexed by a whole
+    batch's rows, so a DataLoader's workers can gather batches from the memory-mapped views."""
+
+    def __init__(self, p: dict):
+        self.p = p
+
+    def __getitem__(self, rows: np.ndarray):
+        torch = _torch()
+        order = np.argsort(rows, kind="stable")  # memory-mapped reads in file order
+        a = np.empty((len(rows),) + self.p["scenes"].shape[1:], np.uint8)
+        c = np.empty_like(a)
+        a[order] = self.p["scenes"][self.p["scene_of"][rows[order]]]
+        c[order] = self.p["x_next"][rows[order]]
+        return torch.from_numpy(a), torch.from_numpy(c), torch.from_numpy(self.p["ratio"][rows])
+
+
+class _EpochOrder:
+    """The batches of one epoch: ``rows`` in an order drawn from ``gen`` at the epoch's start."""
+
+    def __init__(self, rows: np.ndarray, batch_size: int, gen):
+        self.rows, self.batch_size, self.gen = rows, batch_size, gen
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.rows) / self.batch_size)
+
+    def __iter__(self):
+        for b in _batches(len(self.rows), self.batch_size, self.gen):
+            yield self.rows[b.numpy()]
+
+
+def _predict_mr(model, p: dict, rows: np.ndarray, placement=None, batch_size: int = 256) -> np.ndarray:
+    """The model's ratio for ``rows`` of pairs ``p``, in float32 on ``placement``'s device."""
     torch = _torch()
+    device = placement.device if placement else "cpu"
     out = []
     with torch.no_grad():
-        for i in range(0, len(x_t), batch_size):
-            out.append(model.predict(torch.from_numpy(x_t[i:i + batch_size]), torch.from_numpy(x_next[i:i + batch_size])).numpy())
+        for i in range(0, len(rows), batch_size):
+            r = rows[i:i + batch_size]
+            a = torch.from_numpy(np.asarray(p["scenes"][p["scene_of"][r]])).to(device)
+            c = torch.from_numpy(np.asarray(p["x_next"][r])).to(device)
+            out.append(model.predict(a, c).float().cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0, np.float32)
 
 
@@ -377,7 +499,9 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     """Train the movement regressor on the trial pairs of ``cfg.data``; write checkpoint and metrics."""
     torch = _torch()
     started = time.perf_counter()
-    p = load_pairs(cfg.data, cfg.size)
+    placement = resolve(cfg.device, cfg.precision)
+    p = load_pairs(cfg.data, cfg.size, cfg.cache or str(Path(out_path).parent / ".cache"))
+    loaded = time.perf_counter() - started
     val_ids = split_identities(p["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(p["identities"], sorted(val_ids))
     tr = np.flatnonzero(~val)
@@ -389,34 +513,42 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
         model = MovementRegressor(size=cfg.size, width=cfg.width, backbone=cfg.backbone)
     except KeyError as e:
         raise TrainError(e.args[0]) from None
+    device = placement.torch_device()
+    model = model.to(device)
+    if placement.precision == "bf16":  # oneDNN's and cuDNN's bfloat16 kernels want NHWC
+        model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, steps))
-    x_t, x_next = torch.from_numpy(p["x_t"]), torch.from_numpy(p["x_next"])
-    ratio = torch.from_numpy(p["ratio"])
+    loader = torch.utils.data.DataLoader(_PairBatches(p), sampler=_EpochOrder(tr, cfg.batch_size, gen),
+                                         batch_size=None, num_workers=cfg.loader_workers,
+                                         pin_memory=placement.kind == "cuda",
+                                         persistent_workers=cfg.loader_workers > 0,
+                                         # its own seed source: drawing from the global one would move dropout's
+                                         generator=torch.Generator().manual_seed(cfg.seed))
     bar = progress_factory(steps, "mr") if progress_factory else None
 
-    def step(b):
-        idx = torch.from_numpy(tr[b.numpy()])
-        a, c = x_t[idx], x_next[idx]
+    def step(batch):
+        a, c, ratio = (t.to(device, non_blocking=True) for t in batch)
         if cfg.mirror:  # a mirrored pair needs the same ratio
-            flip = torch.rand(len(idx), generator=gen) < 0.5
+            flip = (torch.rand(len(a), generator=gen) < 0.5).to(device)
             a = torch.where(flip[:, None, None, None], a.flip(2), a)
             c = torch.where(flip[:, None, None, None], c.flip(2), c)
-        return torch.nn.functional.smooth_l1_loss(model.predict(a, c), ratio[idx], beta=0.05)
+        return torch.nn.functional.smooth_l1_loss(model.predict(a, c).float(), ratio, beta=0.05)
 
-    losses = _fit(model, opt, step, lambda: _batches(len(tr), cfg.batch_size, gen), cfg.epochs, bar, sched)
+    losses = _fit(model, opt, step, lambda: loader, cfg.epochs, bar, sched, placement)
     v = np.flatnonzero(val)
-    pred = _predict_mr(model, p["x_t"][v], p["x_next"][v])
+    pred = _predict_mr(model.to(memory_format=torch.contiguous_format), p, v, placement)
     figures = mr_figures(pred, p["ratio"][v], p["trial"][v], p["needed"][v])
     constant = np.full(len(v), p["ratio"][tr].mean(), np.float32)
     metrics = {**figures,
                "constant": mr_figures(constant, p["ratio"][v], p["trial"][v], p["needed"][v]),
                "train_size": int(len(tr)), "val_size": int(len(v)),
                "val_identities": sorted(val_ids), "train_identities": sorted(set(p["identities"][tr])),
-               "loss_per_epoch": [round(x, 5) for x in losses],
+               "loss_per_epoch": [round(x, 5) for x in losses], "device": placement.kind,
+               "precision": placement.precision, "load_seconds": round(loaded, 2),
                "seconds": round(time.perf_counter() - started, 2)}
     metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
-    save_checkpoint(out_path, "mr", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data))
+    save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data))
     _write_metrics(out_path, "mr", metrics)
     return metrics

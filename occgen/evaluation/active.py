@@ -74,8 +74,11 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, occ_cfg
 class Session:
     """The networks and the embedding cache of one evaluation."""
 
-    def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False):
-        self.rec, self.feature_map, self.apdc, self.mr, self.flip = recognizer, feature_map, apdc, mr, flip
+    def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False,
+                 device: str = "cpu"):
+        self.rec, self.feature_map, self.flip, self.device = recognizer, feature_map, flip, device
+        self.apdc = apdc.to(device) if apdc is not None else None
+        self.mr = mr.to(device) if mr is not None else None
         self._cache: dict = {}
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
@@ -107,13 +110,15 @@ class Session:
         import torch
 
         with torch.no_grad():
-            return self.apdc(torch.from_numpy(flat)).argmax(1).numpy()
+            return self.apdc(torch.from_numpy(flat).to(self.device)).argmax(1).cpu().numpy()
 
     def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
         import torch
 
+        mr = (mr or self.mr).to(self.device)
         with torch.no_grad():
-            return (mr or self.mr).predict(torch.from_numpy(x_t), torch.from_numpy(x_next)).numpy().astype(np.float64)
+            ratio = mr.predict(torch.from_numpy(x_t).to(self.device), torch.from_numpy(x_next).to(self.device))
+        return ratio.cpu().numpy().astype(np.float64)
 
 
 def _key(tag, i: int, offset) -> tuple:

@@ -16,6 +16,7 @@ import numpy as np
 from .. import imageio, output, store
 from ..compose import ComposeConfig, load_objects
 from ..config import Config, setting
+from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError
 from ..faces.align import NoFace, canonical_with_path
 from . import active, paper, protocols, statistics
@@ -66,6 +67,8 @@ class EvalConfig(Config):
                                 option="--split", aliases=("--object-split",))
     max_pairs: int | None = setting(None, "Use N pairs (at least 20): half matched, half mismatched, taken evenly "
                                           "from the protocol's 10 folds.", kind="int", min=20, metavar="N")
+    device: str = device_setting("the evaluation (the recognizer, the APDC and the MR)")
+    precision: str = precision_setting("the recognizer (dlib; the APDC and the MR run in fp32)")
     recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
                                        cli=False, factory=dict)
 
@@ -167,11 +170,12 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         log(f"skipped: {reason}")
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
-    rec = recognizers.load(cfg.recognizer, **cfg.recognizer_options)
+    placement = resolve(cfg.device, cfg.precision)
+    rec = recognizers.load(cfg.recognizer, placement=placement, **cfg.recognizer_options)
     apdc, mr, compare_mr, feature_map, trained_on = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
-    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror)
+    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)
 
     # the faces, aligned once each
     faces: dict[str, np.ndarray | None] = {}
@@ -271,7 +275,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
         "lines_skipped": len(skipped), "skipped": skipped[:100],
-        "recognizer": rec.id, "feature_map": feature_map,
+        "recognizer": rec.id, "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,

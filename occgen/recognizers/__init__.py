@@ -28,6 +28,8 @@ class Recognizer:
     id: str = ""
     #: length of the embedding
     embedding_size: int = 0
+    #: the arithmetic it runs in: fp32, bf16, or "model" (an ONNX graph's own types)
+    precision: str = "fp32"
 
     def map_names(self) -> list[str]:
         """Names of the spatial feature maps this recognizer exposes, input side first."""
@@ -56,16 +58,17 @@ class Recognizer:
         return name
 
 
-def load(spec: str, **options) -> Recognizer:
-    """The recognizer named by ``spec``: ``dlib`` or ``onnx:PATH``."""
+def load(spec: str, placement=None, **options) -> Recognizer:
+    """The recognizer named by ``spec``: ``dlib`` or ``onnx:PATH``, run where ``placement``
+    (:func:`occgen.device.resolve`) says; by default the CPU in float32."""
     if spec == "dlib":
         from .dlib import DlibRecognizer
 
-        return DlibRecognizer(**options)
+        return DlibRecognizer(placement=placement, **options)
     if spec.startswith("onnx:"):
         from .onnx import OnnxRecognizer
 
-        return OnnxRecognizer(spec[5:], **options)
+        return OnnxRecognizer(spec[5:], placement=placement, **options)
     raise RecognizerError(f"unknown recognizer {spec!r}: use 'dlib' or 'onnx:PATH'")
 
 

@@ -32,21 +32,36 @@ def crop_to_chip(faces: np.ndarray, size: int = 150) -> np.ndarray:
 
 
 @lru_cache(maxsize=1)
-def _network():
+def _weights():
     from ..faces.align import model_path
 
-    net = DlibResNet(read_dat(model_path(MODEL_FILE)))
-    net.eval()
-    return net
+    return read_dat(model_path(MODEL_FILE))
+
+
+@lru_cache(maxsize=4)
+def _network(device: str = "cpu", channels_last: bool = False):
+    """The network on ``device``; channels-last (NHWC) for the bf16 path, where oneDNN's bfloat16
+    kernels want it (3.4x the speed of the same arithmetic in NCHW here)."""
+    import torch
+
+    net = DlibResNet(_weights()).eval().to(device)
+    return net.to(memory_format=torch.channels_last) if channels_last else net
 
 
 class DlibRecognizer(Recognizer):
+    """``placement`` (:func:`occgen.device.resolve`) says where and in what precision the network
+    runs; by default the CPU in float32, whose descriptors match dlib's own to about 1e-6 L2."""
+
     id = "dlib:resnet_v1"
     embedding_size = 128
 
-    def __init__(self, batch_size: int = 64):
+    def __init__(self, batch_size: int = 64, placement=None):
+        from ..device import Placement
+
         self.batch_size = batch_size
-        self.net = _network()
+        self.placement = placement or Placement("cpu", "fp32")
+        self.precision = self.placement.precision
+        self.net = _network(self.placement.device, self.placement.precision != "fp32")
 
     def map_names(self) -> list[str]:
         return list(MAP_NAMES)
@@ -64,14 +79,17 @@ class DlibRecognizer(Recognizer):
         for name in maps:
             self.check_map(name)
         embs, out = [], {name: [] for name in maps}
-        with torch.inference_mode():
+        device, cuda = self.placement.torch_device(), self.placement.kind == "cuda"
+        with torch.inference_mode(), self.placement.autocast():
             for start in range(0, len(chips), self.batch_size):
                 x = torch.from_numpy(np.ascontiguousarray(chips[start:start + self.batch_size]))
-                x = x.permute(0, 3, 1, 2).float()
+                if cuda:  # uint8 crosses the bus, a quarter of float32
+                    x = x.pin_memory().to(device, non_blocking=True)
+                x = x.permute(0, 3, 1, 2).float()  # NHWC in memory: channels-last already
                 emb, feats = self.net(x, maps=bool(maps))
-                embs.append(emb.numpy())
+                embs.append(emb.float().cpu().numpy())
                 for name in maps:
-                    out[name].append(feats[name].numpy())
+                    out[name].append(feats[name].float().contiguous().cpu().numpy())
         if not embs:
             shapes = map_shapes(self.net.chip_size)
             return (np.zeros((0, 128), np.float32), {n: np.zeros((0, *shapes[n]), np.float32) for n in maps})

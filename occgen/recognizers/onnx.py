@@ -42,7 +42,7 @@ def _with_outputs(model_bytes: bytes, names: list[str]) -> bytes:
 class OnnxRecognizer(Recognizer):
     def __init__(self, path: str, *, feature_output: str | None = None, embedding_output: str | None = None,
                  input_size: int = 112, channels: str = "rgb", mean: float | tuple = 127.5,
-                 std: float | tuple = 127.5, batch_size: int = 64, threads: int | None = None):
+                 std: float | tuple = 127.5, batch_size: int = 64, threads: int | None = None, placement=None):
         try:
             import onnxruntime as ort
         except ImportError:
@@ -54,16 +54,22 @@ class OnnxRecognizer(Recognizer):
         with open(path, "rb") as f:
             model_bytes = f.read()
         self.id = f"onnx:{os.path.basename(path)}:{hashlib.sha256(model_bytes).hexdigest()[:16]}"
+        providers = ["CPUExecutionProvider"]
+        if placement is not None and placement.kind == "cuda":
+            if "CUDAExecutionProvider" not in ort.get_available_providers():
+                raise RecognizerError("this onnxruntime has no CUDA provider: install onnxruntime-gpu, "
+                                      "or run with --device cpu")
+            providers = [("CUDAExecutionProvider", {"device_id": int(placement.device.split(":")[1])})] + providers
+        self.precision = "model"  # the graph runs in its own types; --precision does not apply
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
-        session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(model_bytes, options, providers=providers)
         outputs = [o.name for o in session.get_outputs()]
         self.embedding_output = embedding_output or outputs[0]
         wanted = [n for n in (self.embedding_output, feature_output) if n and n not in outputs]
         if wanted:
-            session = ort.InferenceSession(_with_outputs(model_bytes, wanted), options,
-                                           providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(_with_outputs(model_bytes, wanted), options, providers=providers)
         self.session = session
         self.input_name = session.get_inputs()[0].name
         self.feature_output = feature_output
