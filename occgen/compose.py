@@ -98,8 +98,10 @@ class ObjectBank:
     """The objects of one split of an extract output, drawn by index.
 
     The bank itself holds ids and categories only.  The objects' PNG bytes come from an object
-    pack (:mod:`occgen.objectpack`), written once per run by :meth:`open_pack`, from which every
-    worker reads the objects it draws: memory does not grow with the number of objects.
+    pack (:mod:`occgen.objectpack`) from which every worker reads the objects it draws: memory
+    does not grow with the number of objects.  The pack is made once per objects folder, split and
+    content, in the objects folder itself, and every later compose or eval on those objects reuses
+    it (:meth:`open_pack`).
     """
 
     ids: list[str]
@@ -120,20 +122,28 @@ class ObjectBank:
     def pack_path(self, directory: str | os.PathLike) -> Path:
         return Path(directory) / f"_objects-{self.split}.pack"
 
-    def open_pack(self, directory: str | os.PathLike) -> Path:
-        """Open this bank's pack in ``directory``, writing it first unless a whole one for the
-        same objects is there already (a resumed run)."""
-        path = self.pack_path(directory)
-        try:
-            pack = ObjectPack(path)
-            if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
-                self.pack = pack
-                return path
-        except PackError:
-            pass
-        write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
-        self.pack = ObjectPack(path)
-        return path
+    def open_pack(self, fallback: str | os.PathLike) -> Path:
+        """Open this bank's pack: the one in the objects folder when it holds these objects, else
+        one written there now; where the objects folder cannot be written, one in ``fallback`` (the
+        run's output folder, which removes it when the run is complete)."""
+        for directory in (self.folder, fallback):
+            path = self.pack_path(directory)
+            try:
+                pack = ObjectPack(path)
+                if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
+                    self.pack = pack
+                    return path
+            except PackError:
+                pass
+            try:
+                write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
+            except store.WriteFailed:
+                if directory == fallback:
+                    raise
+                continue
+            self.pack = ObjectPack(path)
+            return path
+        raise AssertionError("unreachable")
 
     def _stream_png(self):
         for shard in store.shard_paths(self.folder):
@@ -189,6 +199,12 @@ class _LRU(OrderedDict):
         return value
 
 
+def useful_cache(size: int, population: int) -> int:
+    """``size``, or 0 where uniform draws from ``population`` items would hit a cache of ``size``
+    less than one time in ten."""
+    return size if size * 10 >= population else 0
+
+
 def _counters() -> dict:
     return {"samples": 0, "labels": {n: 0 for n in camera.LABELS}, "occlusion_histogram": {},
             "face_rejections": 0, "face_rejection_reasons": {}, "rescales": 0, "redraws": 0,
@@ -200,15 +216,22 @@ class ComposeTask:
     cfg: ComposeConfig
     objects: ObjectBank
     faces: object
-    face_indices: np.ndarray
+    face_indices: np.ndarray | None  # the faces drawn from; None: all of them
     out_dir: str
-    #: decoded faces and objects kept for reuse within a worker (0: decode every draw)
+    #: decoded faces and objects kept for reuse within a worker (0: decode every draw); a cache
+    #: that could not reach a tenth of hits (fewer entries than a tenth of what is drawn from,
+    #: drawn uniformly) is left off
     face_cache: int = 4096
     object_cache: int = 2048
 
     def __post_init__(self):
-        self._faces = _LRU(self.face_cache)
-        self._objects = _LRU(self.object_cache)
+        faces = len(self.faces) if self.face_indices is None else len(self.face_indices)
+        self._faces = _LRU(useful_cache(self.face_cache, faces))
+        self._objects = _LRU(useful_cache(self.object_cache, len(self.objects)))
+
+    @property
+    def _population(self) -> int:
+        return len(self.faces) if self.face_indices is None else len(self.face_indices)
 
     @property
     def num_shards(self) -> int:
@@ -245,7 +268,8 @@ class ComposeTask:
         label = 0 if rng.random() < cfg.none_fraction else int(rng.integers(1, 5))
         gain = float(rng.uniform(*cfg.gain))
         for _ in range(64):
-            fi = int(self.face_indices[rng.integers(len(self.face_indices))])
+            k = int(rng.integers(self._population))
+            fi = k if self.face_indices is None else int(self.face_indices[k])
             try:
                 rec, face_jpeg, face = self._face(fi)
                 break
@@ -366,7 +390,7 @@ def _check_named_people(cfg: ComposeConfig, present: set[str]) -> None:
 def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -> ComposeTask:
     objects = load_objects(cfg.objects, cfg.object_split)
     faces = faces if faces is not None else open_faces(cfg.faces, cfg.faces_format)
-    indices = np.arange(len(faces))
+    indices = None
     if cfg.identities is not None or cfg.exclude_identities:
         keep = set(cfg.identities) if cfg.identities is not None else None
         drop = set(cfg.exclude_identities)
@@ -381,7 +405,7 @@ def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -
                 chosen.append(i)
         indices = np.asarray(chosen, dtype=np.int64)
         _check_named_people(cfg, present)
-    if not len(indices):
+    if not (len(faces) if indices is None else len(indices)):
         raise ComposeError(f"{cfg.faces} holds no faces to use")
     return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)
 
@@ -395,7 +419,7 @@ def compose(cfg: ComposeConfig, out_dir: str, **run) -> dict:
     if not cfg.inputs:
         cfg = cfg.replace(inputs=fingerprint(cfg, faces))
     task = prepare(cfg, out_dir, faces)
-    # the pack is kept while shards remain to be done (a resumed run reuses it), then removed
+    # a pack that had to go into the output folder is removed once the run is complete
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],
                      units=task.samples_in, total=cfg.num, seed=cfg.seed,
                      before=lambda: task.objects.open_pack(out_dir),

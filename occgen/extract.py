@@ -192,31 +192,82 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
     return rows, counters
 
 
+#: the shards' photos and annotations, one pickled list per shard, while a run is under way
+PLAN_FILE = "_extract-plan.pickles"
+
+
 @dataclass
 class ExtractTask:
-    """The pure shard function of ``extract``: shard ``i`` holds photos ``[i*n, (i+1)*n)``."""
+    """The pure shard function of ``extract``: shard ``i`` holds photos ``[i*n, (i+1)*n)``.
+
+    Before the workers start, :meth:`write_plan` writes each shard's photos (with their
+    annotations) into a plan file in the output folder; a worker then receives the file's name and
+    offsets, not the whole plan, and reads only the shards it computes, so its memory does not grow
+    with the annotation file.
+    """
 
     cfg: ExtractConfig
-    photos: list[dict]
+    photos: list[dict] | None
     categories: dict[int, str]
     out_dir: str
     skipped: list[tuple[str, str, int]] = field(default_factory=list)
+    shard_photos: list[int] = field(default_factory=list)
+    plan_offsets: list[int] | None = None
+
+    def __post_init__(self):
+        if not self.shard_photos and self.photos is not None:
+            n = self.cfg.photos_per_shard
+            self.shard_photos = [len(self.photos[i * n:(i + 1) * n]) for i in range(self.num_shards)]
 
     @property
     def num_shards(self) -> int:
-        return max(1, math.ceil(len(self.photos) / self.cfg.photos_per_shard))
+        count = len(self.photos) if self.photos is not None else sum(self.shard_photos)
+        return max(1, math.ceil(count / self.cfg.photos_per_shard))
 
     def photos_in(self, index: int) -> int:
-        n = self.cfg.photos_per_shard
-        return len(self.photos[index * n:(index + 1) * n])
+        return self.shard_photos[index]
+
+    @property
+    def plan_path(self) -> Path:
+        return Path(self.out_dir) / PLAN_FILE
+
+    def write_plan(self) -> None:
+        """Write the plan file and let the photos go from this process."""
+        import pickle
+
+        from .store import staged
+
+        n, offsets = self.cfg.photos_per_shard, [0]
+        with staged(self.plan_path) as tmp:
+            with open(tmp, "wb") as f:
+                for i in range(self.num_shards):
+                    f.write(pickle.dumps(self.photos[i * n:(i + 1) * n], protocol=pickle.HIGHEST_PROTOCOL))
+                    offsets.append(f.tell())
+            os.replace(tmp, self.plan_path)
+        self.plan_offsets, self.photos = offsets, None
+
+    def remove_plan(self) -> None:
+        self.plan_path.unlink(missing_ok=True)
+
+    def _photos_of(self, index: int) -> list[dict]:
+        if self.photos is not None:
+            n = self.cfg.photos_per_shard
+            return self.photos[index * n:(index + 1) * n]
+        import pickle
+
+        start, end = self.plan_offsets[index], self.plan_offsets[index + 1]
+        fd = os.open(self.plan_path, os.O_RDONLY)
+        try:
+            return pickle.loads(os.pread(fd, end - start, start))
+        finally:
+            os.close(fd)
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         from .store import add_counters
 
-        n = self.cfg.photos_per_shard
         rows: list[dict] = []
         counters = _empty_counters()
-        for photo in self.photos[index * n:(index + 1) * n]:
+        for photo in self._photos_of(index):
             photo_rows, c = extract_photo(photo, self.categories, self.cfg)
             faults.reached("extract_photo")
             rows.extend(photo_rows)
@@ -259,5 +310,7 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     if not cfg.images_files:  # a replaced or renamed photo changes the run: resume notices it
         cfg = cfg.replace(images_files=files_fingerprint(Path(cfg.images) / p["file_name"] for p in task.photos))
         task.cfg = cfg
+    # the workers read their shards' photos from a plan file, written once the output is locked
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
-                     units=task.photos_in, total=len(task.photos), **run)
+                     units=task.photos_in, total=len(task.photos), before=task.write_plan, after=task.remove_plan,
+                     **run)

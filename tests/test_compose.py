@@ -291,3 +291,35 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     with pytest.raises(OccgenError, match="widen occlusion or scale"):
         compose(cfg.replace(scale=(0.3, 0.5), occlusion=(0.5, 0.6)), str(tmp_path / "never"))
     assert not list((tmp_path / "never").glob("*.parquet"))
+
+
+def test_a_large_recordio_index_is_shared_by_name_not_copied_to_workers(tmp_path, monkeypatch):
+    import pickle
+    import tempfile
+
+    from occgen.faces import recordio
+
+    monkeypatch.setattr(recordio, "SHARED_INDEX_KEYS", 4)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    faces = [_face_jpeg(i) for i in range(40)]
+    # no header record: every key is an image, and the .idx lists them out of order
+    write_recordio(tmp_path / "train.rec", [(IRHeader(0, float(i % 7), i, 0), f) for i, f in enumerate(faces)])
+    lines = (tmp_path / "train.idx").read_text().splitlines()
+    (tmp_path / "train.idx").write_text("\n".join(lines[::-1]) + "\n")
+    src = open_faces(tmp_path)
+    assert isinstance(src._index_keys, np.memmap) and list(src.keys) == list(range(40))
+    (index_file,) = (tmp_path / "tmp").iterdir()
+    state = pickle.dumps(src)
+    assert len(state) < 2000 and str(index_file).encode() in state  # the file's name, not its arrays
+    worker = pickle.loads(state)
+    for i in (0, 17, 39):
+        assert worker.get(i).identity == str(i % 7) and worker.get(i).jpeg == src.get(i).jpeg
+    # a second source of the same .idx reuses the array file
+    stamp = index_file.stat().st_mtime_ns
+    open_faces(tmp_path)
+    assert index_file.stat().st_mtime_ns == stamp
+    # a malformed line is still named
+    (tmp_path / "train.idx").write_text("0\t0\n1 x\n")
+    with pytest.raises(Exception, match=r"train.idx:2: not 'key<TAB>offset'"):
+        open_faces(tmp_path)

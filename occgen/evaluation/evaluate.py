@@ -81,7 +81,8 @@ class EvalConfig(Config):
 
 
 class _Objects:
-    """Val objects decoded on first use, from a pack in a temporary folder."""
+    """Val objects decoded on first use, from the objects folder's pack (or one in a temporary folder
+    where the objects folder cannot be written)."""
 
     def __init__(self, folder: str, split: str):
         self.bank = load_objects(folder, split)

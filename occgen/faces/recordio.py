@@ -148,11 +148,21 @@ class RecordIOFaces:
         if not self.rec.is_file():
             raise InputError(f"{self.rec} does not exist")
         self.size = self.rec.stat().st_size
-        self.offsets = self._read_index() if self.idx.is_file() else None
+        self._index_keys = self._index_offsets = None
+        if self.idx.is_file():
+            self._index_keys, self._index_offsets = _shared_index(self.idx)
         self._f = None
         self.header0 = None
         self.keys = self._image_keys()
         self._identity_cache: dict[int, str] = {}
+
+    @property
+    def offsets(self) -> "RecordIndex | None":
+        """The byte offset of each key (None without an index file)."""
+        return None if self._index_keys is None else RecordIndex(self._index_keys, self._index_offsets)
+
+    def _offset(self, key: int) -> int | None:
+        return RecordIndex(self._index_keys, self._index_offsets).get(key)
 
     def fingerprint(self) -> str:
         """The .rec and .idx files' sizes and modification times."""
@@ -160,34 +170,35 @@ class RecordIOFaces:
 
         return files_fingerprint([self.rec, self.idx])
 
-    def _read_index(self) -> dict[int, int]:
-        offsets = {}
-        for n, line in enumerate(self.idx.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                key, off = line.split("\t")
-                offsets[int(key)] = int(off)
-            except ValueError:
-                raise InputError(f"{self.idx}:{n}: not 'key<TAB>offset'") from None
-        return offsets
-
     def _file(self) -> BinaryIO:
         if self._f is None:
             self._f = open(self.rec, "rb")
         return self._f
 
     def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_f"] = None
+        # a worker gets the index by the name of its memory-mapped file, and no identity cache
+        state = dict(self.__dict__, _f=None, _identity_cache={})
+        if isinstance(self._index_keys, np.memmap):
+            state["_index_keys"] = state["_index_offsets"] = None
+            state["_index_file"] = self._index_keys.filename
+        if isinstance(self.keys, np.memmap):
+            state["keys"] = None
         return state
+
+    def __setstate__(self, state):
+        index_file = state.pop("_index_file", None)
+        self.__dict__.update(state)
+        if index_file is not None:
+            self._index_keys, self._index_offsets = _shared_index(self.idx, index_file)
+            if self.keys is None:
+                self.keys = self._index_keys
 
     def read_key(self, key: int) -> tuple[IRHeader, bytes]:
         if self.offsets is None:
             raise RecordError("random access needs the .idx file")
-        if key not in self.offsets:
+        off = self._offset(key)
+        if off is None:
             raise RecordError(f"key {key} is not in the index")
-        off = self.offsets[key]
         if off + 8 > self.size:
             raise RecordError(f"index points past the end of the file (key {key}, offset {off})")
         f = self._file()
@@ -201,14 +212,14 @@ class RecordIOFaces:
         if self.offsets is None:
             return []
         try:
-            h0, _ = self.read_key(0) if 0 in self.offsets else (None, b"")
+            h0, _ = self.read_key(0) if self._offset(0) is not None else (None, b"")
         except RecordError:
             h0 = None
         if h0 is not None and h0.flag > 0:
             a, b = int(h0.label[0]), int(h0.label[1])
             self.header0 = (a, b)
-            return list(range(1, a))
-        return sorted(self.offsets)
+            return range(1, a)
+        return self._index_keys
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -258,6 +269,94 @@ class RecordIOFaces:
                     yield BadFace.wrap(f"record {key}", e, index)
                 index += 1
                 key += 1
+
+
+class RecordIndex:
+    """Key -> byte offset, over the sorted arrays of an index."""
+
+    def __init__(self, keys: np.ndarray, offsets: np.ndarray):
+        self.keys, self.values = keys, offsets
+
+    def get(self, key: int) -> int | None:
+        pos = int(np.searchsorted(self.keys, key))
+        return int(self.values[pos]) if pos < len(self.keys) and int(self.keys[pos]) == key else None
+
+    def __getitem__(self, key: int) -> int:
+        off = self.get(key)
+        if off is None:
+            raise KeyError(key)
+        return off
+
+    def __contains__(self, key: int) -> bool:
+        return self.get(key) is not None
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+
+def parse_index(idx: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The keys (sorted) and byte offsets of a ``.idx`` file, as int64 arrays."""
+    text = idx.read_bytes()
+    lines = text.count(b"\n") + (1 if text and not text.endswith(b"\n") else 0)
+    values = None
+    if b" " not in text and b"\n\n" not in text and text.count(b"\t") == lines:  # the usual file: parse in C
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                values = np.fromstring(text, dtype=np.int64, sep="\t")
+            except (ValueError, DeprecationWarning):
+                values = None
+        if values is not None and values.size != 2 * lines:
+            values = None
+    if values is None:  # anything unusual: line by line, naming the first bad line
+        pairs = []
+        for n, line in enumerate(text.decode("utf-8", "replace").splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                key, off = line.split("\t")
+                pairs.append((int(key), int(off)))
+            except ValueError:
+                raise InputError(f"{idx}:{n}: not 'key<TAB>offset'") from None
+        values = np.asarray(pairs, np.int64).reshape(-1)
+    keys, offsets = values[0::2], values[1::2]
+    if keys.size and not (np.diff(keys) > 0).all():
+        order = np.argsort(keys, kind="stable")
+        keys, offsets = keys[order], offsets[order]
+        keep = np.append(keys[1:] != keys[:-1], True)  # a repeated key: its last line wins
+        keys, offsets = keys[keep], offsets[keep]
+    return np.ascontiguousarray(keys), np.ascontiguousarray(offsets)
+
+
+#: indexes of more keys than this are kept in a memory-mapped file that every worker shares
+SHARED_INDEX_KEYS = 100_000
+
+
+def _shared_index(idx: Path, path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The index of ``idx``: small ones in memory; large ones memory-mapped from an array file
+    made once per ``.idx`` (by its size and modification time) in the temporary folder, so the
+    workers of a run share its pages instead of each holding a copy."""
+    import hashlib
+    import os
+    import tempfile
+
+    if path is None:
+        st = idx.stat()
+        if st.st_size < SHARED_INDEX_KEYS * 8:  # fewer keys than that, for sure
+            return parse_index(idx)
+        tag = hashlib.sha256(f"{idx.resolve()}\t{st.st_size}\t{st.st_mtime_ns}".encode()).hexdigest()[:24]
+        path = os.path.join(tempfile.gettempdir(), f"occgen-recordio-index-{tag}.npy")
+    if not os.path.isfile(path):
+        keys, offsets = parse_index(idx)
+        if keys.size < SHARED_INDEX_KEYS:
+            return keys, offsets
+        tmp = f"{path}.tmp-{os.getpid()}"
+        np.save(tmp, np.stack([keys, offsets]))
+        os.replace(tmp + ".npy", path)
+    both = np.load(path, mmap_mode="r")
+    return both[0], both[1]
 
 
 def _label_identity(header: IRHeader) -> str:
