@@ -310,7 +310,8 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     if not cfg.images_files:  # a replaced or renamed photo changes the run: resume notices it
         cfg = cfg.replace(images_files=files_fingerprint(Path(cfg.images) / p["file_name"] for p in task.photos))
         task.cfg = cfg
-    # the workers read their shards' photos from a plan file, written once the output is locked
+    # worker processes read their shards' photos from a plan file, written once the output is locked
+    apart = run.get("workers", 1) > 1 or run.get("engine", "local") == "ray"
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
-                     units=task.photos_in, total=len(task.photos), before=task.write_plan, after=task.remove_plan,
-                     **run)
+                     units=task.photos_in, total=len(task.photos), before=task.write_plan if apart else None,
+                     after=task.remove_plan if apart else None, **run)

@@ -125,6 +125,26 @@ def test_workers_give_identical_bytes(tmp_path):
     assert len(sa) == 8 and sa == sb
     ma, mb = store.read_manifest(a), store.read_manifest(b)
     assert ma["counters"] == mb["counters"]
+    assert not (b / "_extract-plan.pickles").exists()  # removed once the run is complete
+
+
+def test_a_worker_gets_the_plan_files_name_not_the_plan(tmp_path):
+    import pickle
+
+    from occgen.extract import prepare
+
+    out = tmp_path / "objects"
+    out.mkdir()
+    task = prepare(ExtractConfig(annotations=str(TRAIN), images=str(IMAGES), photos_per_shard=4), str(out))
+    whole = len(pickle.dumps(task))
+    counts = [task.photos_in(i) for i in range(task.num_shards)]
+    in_process = [task._photos_of(i) for i in range(task.num_shards)]
+    task.write_plan()
+    shipped = pickle.dumps(task)
+    assert task.photos is None and len(shipped) < whole / 5
+    worker = pickle.loads(shipped)
+    assert [worker._photos_of(i) for i in range(worker.num_shards)] == in_process
+    assert [worker.photos_in(i) for i in range(worker.num_shards)] == counts
 
 
 def test_kill_and_resume_gives_same_bytes(tmp_path):
