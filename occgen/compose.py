@@ -120,7 +120,7 @@ class ObjectBank:
         return self.pack[j]
 
     def pack_path(self, directory: str | os.PathLike) -> Path:
-        return Path(directory) / f"_objects-{self.split}.pack"
+        return Path(directory) / f".objects-{self.split}.pack"  # hidden: folder readers skip it
 
     def open_pack(self, fallback: str | os.PathLike) -> Path:
         """Open this bank's pack: the one in the objects folder when it holds these objects, else

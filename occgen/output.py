@@ -172,7 +172,7 @@ def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
     files of those."""
     def ours(name: str) -> bool:
         return name in (MANIFEST, LEGACY_MANIFEST, "_extract-plan.pickles") or name in shard_files or \
-            (name.startswith("_objects-") and name.endswith(".pack"))
+            (name.startswith((".objects-", "_objects-")) and name.endswith(".pack"))
 
     return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]
 

@@ -78,7 +78,7 @@ def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
     compose_sample(sample_objects, out, num=20, seed=1, samples_per_shard=10)
     assert sorted(p.name for p in out.iterdir()) == [".occgen.lock", "_manifest.json", "part-00000.parquet", "part-00001.parquet"]
     # the pack stays with the objects, made once: a later run reuses it
-    pack = sample_objects / "_objects-train.pack"
+    pack = sample_objects / ".objects-train.pack"
     stamp = pack.stat().st_mtime_ns
     compose_sample(sample_objects, tmp_path / "again", num=20, seed=2, samples_per_shard=10)
     assert pack.stat().st_mtime_ns == stamp
