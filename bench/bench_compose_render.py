@@ -54,8 +54,9 @@ def _encoded(image, fmt):
 
 
 def plain_sample(face_path, obj_png, rng, region, trials=3):
-    """One sample the straightforward way, with PIL: the same outputs as compose + render (face,
-    x_t, mask and occluder, the trial views and the target view), as one row per trial."""
+    """One sample the straightforward way, with PIL: the same outputs as compose + render: the
+    scene's row (face, x_t, mask and occluder) and one pairs row per trial (x_t, the trial view,
+    the target view and the numbers, as occgen's slim pairs rows)."""
     face = Image.open(face_path).convert("RGB")
     obj = Image.open(io.BytesIO(obj_png)).convert("RGBA")
     target = rng.uniform(0.2, 0.6)
@@ -102,9 +103,10 @@ def plain_sample(face_path, obj_png, rng, region, trials=3):
     rows = []
     for k in range(trials):
         trial = shift * rng.uniform(0.1, 1.25)
-        rows.append(dict(scene, next_image=_encoded(view(best_x - trial), "JPEG"), target_image=target_view,
-                         trial_distance=trial, needed_distance=float(shift), ratio=min(1.0, trial / max(shift, 1))))
-    return rows
+        rows.append(dict(image=scene["image"], next_image=_encoded(view(best_x - trial), "JPEG"),
+                         target_image=target_view, trial_distance=trial, needed_distance=float(shift),
+                         ratio=min(1.0, trial / max(shift, 1))))
+    return scene, rows
 
 
 def main():
@@ -176,11 +178,14 @@ def main():
     def run_plain():
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
-        plain_rows = []
+        scene_rows, pair_rows = [], []
         for i in range(n_plain):
-            plain_rows += plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)),
-                                       rng, region, args.trials)
-        pq.write_table(pa.Table.from_pylist(plain_rows), tmp / "plain.parquet")
+            scene, pairs = plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)),
+                                        rng, region, args.trials)
+            scene_rows.append(scene)
+            pair_rows += pairs
+        pq.write_table(pa.Table.from_pylist(scene_rows), tmp / "plain-scenes.parquet")
+        pq.write_table(pa.Table.from_pylist(pair_rows), tmp / "plain-pairs.parquet")
         return (time.perf_counter() - t0) * args.num / n_plain
 
     # interleaved rounds, best of each: a slow spell of this shared machine then hits every

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 from . import faults, imageio, store
 from .config import Config, setting
 from .device import device_setting, precision_setting
+from .errors import ConfigError
 
 TABLE = "features"
 #: label of the mirrored image, by label: none, left<->right, up, down
@@ -44,12 +45,19 @@ class EmbedConfig(Config):
     batch_size: int = setting(64, "Faces per forward pass of the recognizer.", kind="int", min=1, max=4096)
     device: str = device_setting("the recognizer")
     precision: str = precision_setting("the recognizer (dlib)")
+    compile: bool = setting(False, "Run dlib's network through torch.compile: about 1.35x faster in bf16 on a CPU, "
+                                   "after about 30 s of compiling in each worker (needs a C++ compiler).",
+                            kind="bool")
     map_dtype: str = setting("float16", "How the feature maps are stored: float16 (half the bytes) or float32.",
                              kind="str", choices=MAP_DTYPES)
     recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
                                        cli=False, factory=dict)
     inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
                            factory=dict)
+
+    def check(self) -> None:
+        if self.compile and self.recognizer != "dlib":
+            raise ConfigError("compile", self.compile, "applies to the dlib recognizer only")
 
 
 @lru_cache(maxsize=2)
@@ -66,7 +74,8 @@ def placement_of(cfg: EmbedConfig):
 
 
 def recognizer_of(cfg: EmbedConfig):
-    return _recognizer(cfg.recognizer, tuple(sorted(cfg.recognizer_options.items())), placement_of(cfg))
+    options = dict(cfg.recognizer_options, **({"compiled": True} if cfg.compile else {}))
+    return _recognizer(cfg.recognizer, tuple(sorted(options.items())), placement_of(cfg))
 
 
 def map_types(cfg: EmbedConfig) -> dict[str, str]:

@@ -52,6 +52,10 @@ class RenderConfig(Config):
                                                   "needed move; values >= 1 give ratio 1.", kind="range", min=0,
                                                   max=10, min_open=True)
     seed: int = setting(0, "Seed of the trial draws.", kind="int", min=0)
+    rows: str = setting("slim", "slim: each row keeps the scene's ids, label, x_t and occlusion, and a join on "
+                                "sample_id with the scenes gives back the rest (face, mask, occluder, placement); "
+                                "full: every scene column on every row, as in schema version 2.", kind="str",
+                        choices=("slim", "full"))
     apdc: str | None = setting(None, "A trained APDC (occgen train apdc): each scene's trial moves go the way it "
                                      "picks, as the paper trains the MR, wrong picks included. Without it trials "
                                      "go along the label.", kind="path", metavar="FILE")
@@ -195,7 +199,7 @@ class RenderTask:
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
         pf = pq.ParquetFile(self.shards[index])
-        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES) as writer:
+        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim") as writer:
             schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
                 rows_of, added = [], []
@@ -210,7 +214,8 @@ class RenderTask:
                         rows_of.append(i)
                         added.append(pair)
                 # the scene columns go over in Arrow, never through Python objects
-                carried = batch.take(pa.array(rows_of, pa.int64()))
+                carried = batch.select([n for n in batch.schema.names if n in schema.names])
+                carried = carried.take(pa.array(rows_of, pa.int64()))
                 columns = {name: carried.column(name) for name in carried.schema.names}
                 for name in schema.names:
                     if name not in columns:

@@ -17,7 +17,9 @@ Columns marked ``"nullable": true`` may hold nulls; all others never do.  A colu
 ``"since": N`` was added in schema version N (a table that extends another moves its version with
 it); :meth:`TableSchema.at` gives the schema an older folder was written with.  A column may
 list ``"types"`` it can also be written as (the first is its ``"type"``); a run picks one with
-:meth:`TableSchema.with_types` and records the choice in its manifest's config.
+:meth:`TableSchema.with_types` and records the choice in its manifest's config.  A table that
+extends others may name the inherited columns its *slim* rows keep (``"slim_keeps"``); a folder
+whose config says ``rows: slim`` holds those and the table's own (:meth:`TableSchema.slim`).
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ class TableSchema:
     version: int
     columns: tuple[dict, ...]
     label_names: tuple[str, ...] = ()
+    #: columns of the extended tables that slim rows leave out (a join gives them back)
+    slim_drops: tuple[str, ...] = ()
 
     @property
     def names(self) -> list[str]:
@@ -60,7 +64,20 @@ class TableSchema:
         if version is None or version >= self.version:
             return self
         return TableSchema(self.table, version, tuple(c for c in self.columns if c.get("since", 1) <= version),
+                           self.label_names, self.slim_drops)
+
+    def slim(self) -> "TableSchema":
+        """The columns of slim rows: this table's own and the extended tables' ``slim_keeps``."""
+        return TableSchema(self.table, self.version, tuple(c for c in self.columns if c["name"] not in self.slim_drops),
                            self.label_names)
+
+    def of_folder(self, manifest: dict) -> "TableSchema":
+        """The schema the shards of a folder with ``manifest`` were written with: its version's,
+        slim where its config says ``rows: slim``."""
+        version = manifest.get("schema_version")
+        out = self.at(version if isinstance(version, int) else None)
+        config = manifest.get("config")
+        return out.slim() if isinstance(config, dict) and config.get("rows") == "slim" else out
 
     def with_types(self, types: dict[str, str] | None) -> "TableSchema":
         """This schema with the columns of ``types`` written as the type it names, one of the
@@ -74,7 +91,7 @@ class TableSchema:
                     raise ValueError(f"column {c['name']!r} of {self.table!r} cannot be {types[c['name']]}")
                 c = dict(c, type=types[c["name"]])
             columns.append(c)
-        return TableSchema(self.table, self.version, tuple(columns), self.label_names)
+        return TableSchema(self.table, self.version, tuple(columns), self.label_names, self.slim_drops)
 
     def column(self, name: str) -> dict:
         for c in self.columns:
@@ -142,10 +159,16 @@ def load(table: str) -> TableSchema:
     data = json.loads(schema_text(table))
     columns = list(data["columns"])
     label_names = tuple(data.get("label_names", ()))
+    inherited: list[str] = []
     for extra in data.get("extends", []):
         base = load(extra)
         columns = list(base.columns) + columns
+        inherited += base.names
         label_names = label_names or base.label_names
+    keeps = data.get("slim_keeps")
+    if keeps is not None and set(keeps) - set(inherited):
+        raise ValueError(f"schema {table!r}: slim_keeps names columns it does not inherit")
+    slim_drops = tuple(n for n in inherited if n not in keeps) if keeps is not None else ()
     names = [c["name"] for c in columns]
     if len(set(names)) != len(names):
         raise ValueError(f"schema {table!r} repeats a column name")
@@ -155,4 +178,4 @@ def load(table: str) -> TableSchema:
         if "types" in c and c["types"][0] != c["type"]:
             raise ValueError(f"schema {table!r}: column {c['name']!r} must list its type first in types")
     return TableSchema(table=data["table"], version=int(data["version"]), columns=tuple(columns),
-                       label_names=label_names)
+                       label_names=label_names, slim_drops=slim_drops)

@@ -160,7 +160,8 @@ PART_ROWS = 64
 class ShardWriter:
     """Write shard ``index`` of ``table`` in ``out_dir`` a part at a time, each part one Parquet
     row group, so that a worker holds one part in memory and not the whole shard.  ``types``
-    picks the type of columns that can be written as more than one (:meth:`TableSchema.with_types`).
+    picks the type of columns that can be written as more than one (:meth:`TableSchema.with_types`);
+    ``slim`` writes the table's slim rows (:meth:`TableSchema.slim`).
 
     Use as a context manager; :attr:`entry` is the shard's manifest entry once the block ends.
     The shard is written to a temporary file and renamed when complete (an error inside the block
@@ -169,24 +170,34 @@ class ShardWriter:
     :func:`column_compression`).  Every column but image bytes carries min/max statistics (on
     image bytes they mean nothing and cost time).  Dictionary encoding stays on for every column:
     it stores each image that ``pairs`` repeats on a scene's trial rows once, as long as a
-    scene's rows are in one part.
+    scene's rows are in one part; only lists of floats (feature maps, embeddings) skip it, and
+    float32 and float64 lists are stored byte-stream-split, which zstd compresses better and
+    faster.  (float16 lists are not: duckdb does not read that encoding for them.)
     """
 
     def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = (),
-                 types: dict[str, str] | None = None):
+                 types: dict[str, str] | None = None, slim: bool = False):
         self.table, self.index = table, index
         self.path = Path(out_dir) / shard_name(index)
         self.tschema = schemas.load(table).with_types(types)
+        if slim:
+            self.tschema = self.tschema.slim()
         self.arrow_schema = self.tschema.arrow_schema()
-        self.compression = column_compression(table, frozenset(raw_images))
+        names = set(self.tschema.names)
+        self.compression = {leaf: codec for leaf, codec in column_compression(table, frozenset(raw_images)).items()
+                            if leaf.split(".")[0] in names}
         self.rows = 0
         self.entry: dict | None = None
 
     def __enter__(self) -> "ShardWriter":
         self._tmp = _temporary_name(self.path)
+        floats = {c["name"] for c in self.tschema.columns if c["type"].startswith("list<float")}
+        wide = {c["name"] for c in self.tschema.columns if c["type"] in ("list<float32>", "list<float64>")}
         try:
             self._writer = pq.ParquetWriter(self._tmp, self.arrow_schema, compression=self.compression,
-                                            write_statistics=[c for c in self.compression if not c.endswith(".bytes")])
+                                            write_statistics=[c for c in self.compression if not c.endswith(".bytes")],
+                                            use_dictionary=[c for c in self.compression if c.split(".")[0] not in floats],
+                                            use_byte_stream_split=[c for c in self.compression if c.split(".")[0] in wide])
         except OSError as e:
             self._tmp.unlink(missing_ok=True)
             raise WriteFailed(self.path, e) from None
@@ -316,8 +327,7 @@ def verify(path: str | os.PathLike) -> list[str]:
     manifest = read_manifest(path)
     problems = []
     try:
-        version = manifest.get("schema_version")
-        tschema = schemas.load(manifest["table"]).at(version if isinstance(version, int) else None)
+        tschema = schemas.load(manifest["table"]).of_folder(manifest)
     except (OSError, ValueError, KeyError):
         return [f"{MANIFEST}: table {manifest['table']!r} is not one occgen writes"]
     listed = set()

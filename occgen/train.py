@@ -32,6 +32,9 @@ if TYPE_CHECKING:
     from .models import APDC, MovementRegressor
 
 CHECKPOINT_VERSION = 1
+#: pairs schema versions whose models this occgen loads: version 3 only slimmed the rows, so what
+#: a model reads (x_t, x_t+1, the ratio, the labels) means what it meant in version 2
+PAIRS_VERSIONS = (2, 3)
 
 
 class CheckpointError(OccgenError, ValueError):
@@ -121,9 +124,9 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
     if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {ck.get('checkpoint_version')}, "
                               f"this occgen reads {CHECKPOINT_VERSION}")
-    if ck.get("schema_version") != schemas.load("pairs").version:
+    if ck.get("schema_version") not in PAIRS_VERSIONS:
         raise CheckpointError(f"{path} was trained on pairs of schema version {ck.get('schema_version')}, "
-                              f"this occgen writes version {schemas.load('pairs').version}")
+                              f"this occgen reads models of versions {', '.join(map(str, PAIRS_VERSIONS))}")
     if list(ck.get("class_names", [])) != list(LABELS):
         raise CheckpointError(f"{path} has classes {ck.get('class_names')}, expected {list(LABELS)}")
     if recognizer_id is not None and ck.get("recognizer_id") != recognizer_id:

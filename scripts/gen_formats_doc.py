@@ -42,7 +42,11 @@ RGBA) and `label` columns as `ClassLabel`. With pyarrow, `pq.read_table(...)` gi
 
 def table_doc(spec: dict) -> str:
     lines = [f"## `{spec['table']}` (schema version {spec['version']})", "", spec.get("description", ""), ""]
-    if spec.get("extends"):
+    if spec.get("extends") and spec.get("slim_keeps"):
+        keeps = ", ".join(f"`{k}`" for k in spec["slim_keeps"])
+        lines += [f"Slim rows (the default) have these columns of {', '.join('`%s`' % e for e in spec['extends'])}: "
+                  f"{keeps}; full rows have every column of it. Then:", ""]
+    elif spec.get("extends"):
         lines += [f"Has every column of {', '.join('`%s`' % e for e in spec['extends'])}, then:", ""]
     if spec.get("label_names"):
         names = ", ".join(f"{i} `{n}`" for i, n in enumerate(spec["label_names"]))

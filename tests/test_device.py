@@ -36,6 +36,8 @@ def test_devices_resolve_and_bad_ones_are_refused_with_the_reason(small_pairs, t
         EmbedConfig(data="x", device="gpu")
     with pytest.raises(ConfigError, match="one of auto, fp32, bf16"):
         MrConfig(data="x", precision="fp16")
+    with pytest.raises(ConfigError, match="compile: applies to the dlib recognizer only"):
+        EmbedConfig(data="x", recognizer="onnx:model.onnx", compile=True)
     bad = run_cli("train", "mr", "--pairs", small_pairs, "--out", tmp_path, "--device", "tpu", check=False)
     assert bad.returncode == 1 and "--device" in bad.stderr and "cuda[:N]" in bad.stderr
     if not torch.cuda.is_available():

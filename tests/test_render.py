@@ -17,7 +17,7 @@ def scenes_dir(sample_objects, tmp_path_factory):
 @pytest.fixture(scope="module")
 def pairs_dir(scenes_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("pairs")
-    render(RenderConfig(scenes=str(scenes_dir), trials=3, seed=2), str(out))
+    render(RenderConfig(scenes=str(scenes_dir), trials=3, seed=2, rows="full"), str(out))
     return out
 
 
@@ -99,11 +99,35 @@ def test_pairs_rows(pairs_dir, scenes_dir):
     assert ratios.min() > 0 and ratios.max() == 1.0 and (ratios < 1).mean() > 0.5
 
 
+def test_slim_rows_and_a_join_on_sample_id_give_back_the_full_rows(scenes_dir, pairs_dir, tmp_path):
+    import pyarrow.parquet as pq
+
+    from occgen import schema
+
+    slim = tmp_path / "slim"
+    run_cli("render", "--scenes", scenes_dir, "--out", slim, "--trials", 3, "--seed", 2, "--workers", 2)
+    manifest = store.read_manifest(slim)
+    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == 3 and store.verify(slim) == []
+    names = pq.read_schema(next(slim.glob("*.parquet"))).names
+    assert "image" in names and "next_image" in names and not {"face", "mask", "occluder", "object_x"} & set(names)
+    full = store.read_table(pairs_dir).to_pylist()
+    scenes = {r["sample_id"]: r for r in store.read_table(scenes_dir).to_pylist()}
+    joined = [{**scenes[r["sample_id"]], **r} for r in store.read_table(slim).to_pylist()]
+    assert len(joined) == len(full) and all(set(r) == set(schema.load("pairs").names) for r in joined)
+    assert joined == full
+    assert sum(e["bytes"] for e in manifest["shards"]) < 0.8 * sum(e["bytes"] for e in store.read_manifest(pairs_dir)["shards"])
+    # a slim folder claimed as full is reported
+    path = slim / store.MANIFEST
+    path.write_text(path.read_text().replace('"rows": "slim"', '"rows": "full"'))
+    assert any("schema mismatch" in p for p in store.verify(slim))
+
+
 def test_render_determinism_and_resume(scenes_dir, pairs_dir, tmp_path):
-    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2, "--workers", 2)
+    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2, "--workers", 2,
+            "--rows", "full")
     assert shard_bytes(tmp_path / "a") == shard_bytes(pairs_dir)
     (tmp_path / "a" / "part-00001.parquet").unlink()
-    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2)
+    run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "a", "--trials", 3, "--seed", 2, "--rows", "full")
     assert shard_bytes(tmp_path / "a") == shard_bytes(pairs_dir)
 
 
@@ -166,7 +190,7 @@ def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_d
     assert any("schema mismatch" in p for p in store.verify(old))
     manifest["schema_version"] = 1
     (old / store.MANIFEST).write_text(json.dumps(manifest))
-    render(RenderConfig(scenes=str(old), seed=0), str(tmp_path / "pairs"))
+    render(RenderConfig(scenes=str(old), seed=0, rows="full"), str(tmp_path / "pairs"))
     got = store.read_table(tmp_path / "pairs", ["sample_id", "needed_distances", "trial_direction", "label"])
     want = dict(zip(*(store.read_table(scenes_dir, ["sample_id", "needed_distances"]).column(c).to_pylist()
                       for c in ("sample_id", "needed_distances"))))
@@ -182,7 +206,7 @@ def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs,
     pytest.importorskip("torch")
     scenes = small_pairs.parent / "scenes"
     apdc = small_models[0]
-    m = render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc), features=str(small_features)),
+    m = render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc), features=str(small_features), rows="full"),
                str(tmp_path / "with_features"))
     rows = store.read_table(tmp_path / "with_features").to_pylist()
     assert m["counters"]["apdc_wrong"] > 0

@@ -145,7 +145,7 @@ def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs)
 
     from occgen.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
 
-    data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "occluder"], cache_groups=4)
+    data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "next_image"], cache_groups=4)
     reads = []
     original = data._folder.read_group_table
     data._folder.read_group_table = lambda k: reads.append(k) or original(k)
@@ -170,9 +170,11 @@ def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs)
     assert [(int(r["sample_id"]), r["trial_index"]) for r in stream] != first
 
     # collate keeps nullable and variable-size columns as lists, stacks the rest
-    batch = next(iter(DataLoader(data, batch_size=16, collate_fn=collate)))
+    scenes = ShardDataset(str(pairs.parent / "scenes"), columns=["sample_id", "occluder", "label"])
+    batch = next(iter(DataLoader(scenes, batch_size=16, collate_fn=collate)))
     assert isinstance(batch["sample_id"], torch.Tensor) and batch["sample_id"].shape == (16,)
     assert isinstance(batch["occluder"], list) and len(batch["occluder"]) == 16
+    batch = next(iter(DataLoader(data, batch_size=16, collate_fn=collate)))
     assert isinstance(batch["ratio"], (list, torch.Tensor))
 
 

@@ -39,13 +39,15 @@ def _weights():
 
 
 @lru_cache(maxsize=4)
-def _network(device: str = "cpu", channels_last: bool = False):
+def _network(device: str = "cpu", channels_last: bool = False, compiled: bool = False):
     """The network on ``device``; channels-last (NHWC) for the bf16 path, where oneDNN's bfloat16
-    kernels want it (3.4x the speed of the same arithmetic in NCHW here)."""
+    kernels want it (3.4x the speed of the same arithmetic in NCHW here); with ``compiled``,
+    through ``torch.compile`` (its kernels are built on the first batch of each process)."""
     import torch
 
     net = DlibResNet(_weights()).eval().to(device)
-    return net.to(memory_format=torch.channels_last) if channels_last else net
+    net = net.to(memory_format=torch.channels_last) if channels_last else net
+    return torch.compile(net, dynamic=False) if compiled else net
 
 
 class DlibRecognizer(Recognizer):
@@ -55,19 +57,21 @@ class DlibRecognizer(Recognizer):
     id = "dlib:resnet_v1"
     embedding_size = 128
 
-    def __init__(self, batch_size: int = 64, placement=None):
+    def __init__(self, batch_size: int = 64, placement=None, compiled: bool = False):
         from ..device import Placement
 
         self.batch_size = batch_size
         self.placement = placement or Placement("cpu", "fp32")
         self.precision = self.placement.precision
-        self.net = _network(self.placement.device, self.placement.precision != "fp32")
+        self.compiled = compiled
+        self.net = _network(self.placement.device, self.placement.precision != "fp32", compiled)
+        self.chip_size = _weights().chip_size
 
     def map_names(self) -> list[str]:
         return list(MAP_NAMES)
 
     def map_shape(self, name: str) -> tuple[int, int, int]:
-        return map_shapes(self.net.chip_size)[self.check_map(name)]
+        return map_shapes(self.chip_size)[self.check_map(name)]
 
     def default_map(self) -> str:
         return "level3"
@@ -83,15 +87,18 @@ class DlibRecognizer(Recognizer):
         with torch.inference_mode(), self.placement.autocast():
             for start in range(0, len(chips), self.batch_size):
                 x = torch.from_numpy(np.ascontiguousarray(chips[start:start + self.batch_size]))
+                n = len(x)
+                if self.compiled and n < self.batch_size:  # one shape, compiled once
+                    x = torch.cat([x, x.new_zeros((self.batch_size - n, *x.shape[1:]))])
                 if cuda:  # uint8 crosses the bus, a quarter of float32
                     x = x.pin_memory().to(device, non_blocking=True)
                 x = x.permute(0, 3, 1, 2).float()  # NHWC in memory: channels-last already
                 emb, feats = self.net(x, maps=bool(maps))
-                embs.append(emb.float().cpu().numpy())
+                embs.append(emb[:n].float().cpu().numpy())
                 for name in maps:
-                    out[name].append(feats[name].float().contiguous().cpu().numpy())
+                    out[name].append(feats[name][:n].float().contiguous().cpu().numpy())
         if not embs:
-            shapes = map_shapes(self.net.chip_size)
+            shapes = map_shapes(self.chip_size)
             return (np.zeros((0, 128), np.float32), {n: np.zeros((0, *shapes[n]), np.float32) for n in maps})
         return np.concatenate(embs), {n: np.concatenate(v) for n, v in out.items()}
 
@@ -99,4 +106,4 @@ class DlibRecognizer(Recognizer):
         faces = np.asarray(faces)
         if faces.ndim != 4 or faces.shape[1:] != (112, 112, 3):
             raise ValueError(f"expected aligned faces (N, 112, 112, 3), got {faces.shape}")
-        return self.chips(crop_to_chip(faces, self.net.chip_size), maps)
+        return self.chips(crop_to_chip(faces, self.chip_size), maps)

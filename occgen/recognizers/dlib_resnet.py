@@ -165,7 +165,7 @@ def expected_sequence() -> list[str]:
 def _add_prev(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """dlib's add_prev: sum of two tensors, the smaller zero-padded at the top-left."""
     if a.shape == b.shape:
-        return a + b
+        return a.add_(b)  # a is a fresh convolution output: adding in place saves a pass over memory
     shape = [max(x, y) for x, y in zip(a.shape, b.shape)]
     out = a.new_zeros(shape)
     out[:, :a.shape[1], :a.shape[2], :a.shape[3]] += a
@@ -196,9 +196,9 @@ class _Block(nn.Module):
         self.first, self.second, self.down = first, second, down
 
     def forward(self, x):
-        y = self.second(F.relu(self.first(x)))
+        y = self.second(F.relu(self.first(x), inplace=True))
         shortcut = F.avg_pool2d(x, 2, 2) if self.down else x
-        return F.relu(_add_prev(y, shortcut))
+        return F.relu(_add_prev(y, shortcut), inplace=True)
 
 
 class DlibResNet(nn.Module):
@@ -223,7 +223,7 @@ class DlibResNet(nn.Module):
 
     def forward(self, rgb: torch.Tensor, maps: bool = True):
         x = (rgb - self.mean) / 256.0
-        x = F.max_pool2d(F.relu(self.stem(x)), 3, 2)
+        x = F.max_pool2d(F.relu(self.stem(x), inplace=True), 3, 2)
         out = {}
         for name, level in zip(MAP_NAMES, self.levels):
             x = level(x)
