@@ -63,7 +63,7 @@ def main() -> None:
         print(f"{name}: {m['seconds']} s, tree RSS {m['peak_rss_mb']} MB, PSS {m['peak_pss_mb']} MB", flush=True)
     from occgen import store
 
-    counts = {"photos": store.read_manifest(work / "objects")["counters"].get("photos", 0) or 36,
+    counts = {"photos": store.read_manifest(work / "objects")["counters"]["photos_read"],
               "scenes": args.num, "pairs": store.read_manifest(work / "pairs")["rows"]}
     total = sum(m["seconds"] for _, _, m, _ in rows)
     print()

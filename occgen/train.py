@@ -4,7 +4,7 @@ Both hold people out: the validation identities are drawn from the sorted identi
 run's seed, and no person is on both sides.  Every random choice (the split, initial weights,
 batch order, dropout) comes from the seed, so a run reproduces on the same kind of machine.  Both
 run where ``--device`` says, in ``--precision`` (bf16 mixed precision by default where the device
-computes it natively; ``fp32`` gives the float32 results of earlier versions bit for bit).
+computes it natively; with ``fp32`` the MR's weights are those of earlier versions bit for bit).
 
 A checkpoint is a ``torch.save`` of plain data: the kind of model, the checkpoint format version,
 the config, the class names, the recognizer id and feature map (APDC), the weights and the
@@ -211,17 +211,26 @@ class ApdcConfig(Config):
     seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
     device: str = device_setting("training")
     precision: str = precision_setting("training")
+    cache: str | None = setting(None, "Folder for the feature maps as arrays (read memory-mapped, and reused by "
+                                      "later runs on the same features); default: .cache in the --out folder.",
+                                kind="path", metavar="DIR")
 
 
-def load_features(features_dir: str, data_dir: str | None = None) -> dict:
-    """The features table as arrays: maps (N, C*H*W), embeddings, labels, identities, sample ids."""
+def load_features(features_dir: str, data_dir: str | None = None, cache: str | None = None) -> dict:
+    """The features table as arrays: maps (N, C*H*W) as stored (float16 or float32), embeddings,
+    labels, identities, sample ids; the mirrored maps and embeddings, or None.
+
+    With ``cache`` the maps are written once into ``cache/apdc-maps-<features fingerprint>`` and
+    read memory-mapped, by this run and by later ones on the same features: memory holds the
+    pages a batch touches, not every map.
+    """
+    from .stage import folder_fingerprint
+
     info = embedding.feature_info(features_dir)
-    table = store.read_table(features_dir)
+    table = store.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
     if table.num_rows == 0:
         raise TrainError(f"{features_dir} holds no rows")
     if data_dir is not None:
-        from .stage import folder_fingerprint
-
         made_from = info.get("data_sha256")
         if isinstance(made_from, str) and made_from != folder_fingerprint(data_dir):
             raise TrainError(f"{features_dir} was embedded from another pairs folder than {data_dir} "
@@ -233,42 +242,144 @@ def load_features(features_dir: str, data_dir: str | None = None) -> dict:
             raise TrainError(f"{features_dir} has {len(missing)} sample ids that {data_dir} does not "
                              f"(e.g. {sorted(missing)[:3]}): the features were made from other data")
 
-    def stack(name):
+    def small(name):
         col = table.column(name)
         if col.null_count:
             return None
         return np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), np.float32).reshape(table.num_rows, -1)
 
-    return {"info": info, "maps": stack("feature_map"), "embeddings": stack("embedding"),
-            "mirror_maps": stack("mirror_feature_map"), "mirror_embeddings": stack("mirror_embedding"),
+    maps = _map_arrays(features_dir, table.num_rows, cache)
+    return {"info": info, "maps": maps["feature_map"], "embeddings": small("embedding"),
+            "mirror_maps": maps["mirror_feature_map"], "mirror_embeddings": small("mirror_embedding"),
             "labels": np.asarray(table.column("label").to_numpy(), np.int64),
             "identities": np.asarray(table.column("identity").to_pylist()),
             "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
 
 
-def _fit_classifier(x, y, val_x, val_y, cfg: ApdcConfig, desc: str, progress_factory,
+_MAPS = ("feature_map", "mirror_feature_map")
+
+
+def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
+    """Both map columns as (rows, C*H*W) arrays in their stored dtype (None for a null column),
+    read shard by shard; in memory, or memory-mapped from ``cache``."""
+    import os
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from .stage import folder_fingerprint
+
+    folder = None
+    if cache is not None:
+        folder = Path(cache) / f"apdc-maps-{folder_fingerprint(features_dir)[:20]}"
+        if (folder / "done").is_file():
+            return {name: np.load(folder / f"{name}.npy", mmap_mode="r") if (folder / f"{name}.npy").is_file()
+                    else None for name in _MAPS}
+    out: dict = {}
+    tmp = Path(f"{folder}.tmp-{os.getpid()}") if folder is not None else None
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    try:
+        start = 0
+        for shard in store.shard_paths(features_dir):
+            for batch in pq.ParquetFile(shard).iter_batches(batch_size=1024, columns=list(_MAPS)):
+                for name in _MAPS:
+                    col = batch.column(name)
+                    if col.null_count or name in out and out[name] is None:
+                        out[name] = None
+                        continue
+                    values = col.flatten().to_numpy(zero_copy_only=False).reshape(len(batch), -1)
+                    if name not in out:
+                        shape = (rows, values.shape[1])
+                        out[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", values.dtype, shape) \
+                            if tmp is not None else np.empty(shape, values.dtype)
+                    out[name][start:start + len(batch)] = values
+                start += len(batch)
+        if tmp is None:
+            return out
+        for name, a in out.items():
+            if a is None:
+                (tmp / f"{name}.npy").unlink(missing_ok=True)
+            else:
+                a.flush()
+        (tmp / "done").write_text("")
+        shutil.rmtree(folder, ignore_errors=True)
+        os.replace(tmp, folder)
+    except BaseException:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return _map_arrays(features_dir, rows, cache)
+
+
+class _Samples:
+    """Training samples that are rows of one or more (memory-mapped) arrays: ``parts`` is a list
+    of (array, row indices); read a batch at a time, as float32."""
+
+    def __init__(self, parts: list[tuple[np.ndarray, np.ndarray]]):
+        self.parts = [(a, np.asarray(r, np.int64)) for a, r in parts]
+        self.starts = np.cumsum([0] + [len(r) for _, r in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    @property
+    def width(self) -> int:
+        return int(self.parts[0][0].shape[1])
+
+    def take(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx, np.int64)
+        out = np.empty((len(idx), self.width), np.float32)
+        part = np.searchsorted(self.starts, idx, side="right") - 1
+        for k, (array, rows) in enumerate(self.parts):
+            mine = np.flatnonzero(part == k)
+            if len(mine):
+                src = rows[idx[mine] - self.starts[k]]
+                order = np.argsort(src, kind="stable")  # memory-mapped reads in file order
+                out[mine[order]] = array[src[order]]
+        return out
+
+    def chunks(self, size: int = 4096):
+        for start in range(0, len(self), size):
+            yield self.take(np.arange(start, min(len(self), start + size)))
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and (unbiased) standard deviation of every column, accumulated in float64."""
+        total = np.zeros(self.width, np.float64)
+        for x in self.chunks():
+            total += x.sum(0, dtype=np.float64)
+        mean = total / len(self)
+        squares = np.zeros(self.width, np.float64)
+        for x in self.chunks():
+            squares += ((x - mean) ** 2).sum(0)
+        return mean.astype(np.float32), np.sqrt(squares / max(1, len(self) - 1)).astype(np.float32)
+
+
+def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress_factory,
                     placement) -> tuple[APDC, dict]:
     torch = _torch()
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     device = placement.torch_device()
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     from .models import APDC
 
-    model = APDC(x.shape[1], cfg.hidden)
-    model.set_normalisation(xt.mean(0), xt.std(0))
-    model, xt, yt = model.to(device), xt.to(device), yt.to(device)
+    model = APDC(x.width, cfg.hidden)
+    mean, std = x.moments()
+    model.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
+    model, yt = model.to(device), torch.from_numpy(y).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     bar = progress_factory(cfg.epochs * math.ceil(len(x) / cfg.batch_size), desc) if progress_factory else None
 
     def step(b):
-        b = b.to(device)
-        return torch.nn.functional.cross_entropy(model(xt[b]).float(), yt[b])
+        rows = b.numpy()
+        batch = torch.from_numpy(x.take(rows)).to(device, non_blocking=True)
+        return torch.nn.functional.cross_entropy(model(batch).float(), yt[b.to(device)])
 
     losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, bar, None, placement)
     model = model.cpu()
     with torch.no_grad():
-        pred = model(torch.from_numpy(val_x)).argmax(1).numpy()
+        pred = np.concatenate([model(torch.from_numpy(v)).argmax(1).numpy() for v in val_x.chunks()])
     confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
     np.add.at(confusion, (val_y, pred), 1)
     return model, {"val_accuracy": float((pred == val_y).mean()), "confusion": confusion.tolist(),
@@ -279,7 +390,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
-    f = load_features(cfg.features, cfg.data)
+    f = load_features(cfg.features, cfg.data, cfg.cache or str(Path(out_path).parent / ".cache"))
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
     train = ~val
@@ -287,14 +398,12 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     mirrored = embedding.MIRROR_LABEL[labels[train]]
     use_mirror = cfg.mirror and f["mirror_maps"] is not None
     results = {}
+    rows, val_rows = np.flatnonzero(train), np.flatnonzero(val)
     for name, key in (("feature_map", "maps"), ("embedding", "embeddings")):
-        x = f[key][train]
-        y = labels[train]
-        if use_mirror:
-            x = np.concatenate([x, f["mirror_" + key][train]])
-            y = np.concatenate([y, mirrored])
-        results[name] = _fit_classifier(x, y, f[key][val], labels[val], cfg, f"apdc on {name}", progress_factory,
-                                        placement)
+        x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if use_mirror else []))
+        y = np.concatenate([labels[train], mirrored]) if use_mirror else labels[train]
+        results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
+                                        progress_factory, placement)
     model, m = results["feature_map"]
     counts = np.bincount(labels[train], minlength=len(LABELS))
     majority = float((labels[val] == counts.argmax()).mean())

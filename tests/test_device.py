@@ -130,3 +130,22 @@ def test_mr_in_bf16_learns_as_fp32_does(small_pairs, tmp_path):
     assert bf16["precision"] == "bf16" and bf16["loss_per_epoch"] != fp32["loss_per_epoch"]
     assert bf16["val_mae"] < 0.75 * bf16["constant"]["val_mae"]
     assert abs(bf16["val_mae"] - fp32["val_mae"]) < 0.25 * fp32["val_mae"]
+
+
+def test_apdc_maps_are_cached_memory_mapped_once_and_read_back_exactly(small_pairs, small_features, tmp_path):
+    from occgen.train import load_features
+
+    plain = load_features(str(small_features), str(small_pairs))
+    cached = load_features(str(small_features), str(small_pairs), str(tmp_path / "cache"))
+    assert isinstance(cached["maps"], np.memmap) and cached["maps"].dtype == np.float16
+    for key in ("maps", "mirror_maps", "embeddings", "labels", "identities", "sample_ids"):
+        assert np.array_equal(np.asarray(plain[key]), np.asarray(cached[key])), key
+    table = store.read_table(small_features, ["feature_map"])
+    assert np.array_equal(np.asarray(cached["maps"][3]), table.column("feature_map")[3].values.to_numpy())
+    (folder,) = (tmp_path / "cache").iterdir()
+    stamp = (folder / "feature_map.npy").stat().st_mtime_ns
+    cfg = ApdcConfig(data=str(small_pairs), features=str(small_features), epochs=3, cache=str(tmp_path / "cache"))
+    a = train_apdc(cfg, str(tmp_path / "a" / "apdc.pt"))
+    b = train_apdc(cfg, str(tmp_path / "b" / "apdc.pt"))
+    assert (folder / "feature_map.npy").stat().st_mtime_ns == stamp
+    assert a["loss_per_epoch"] == b["loss_per_epoch"] and a["confusion"] == b["confusion"]
