@@ -167,31 +167,28 @@ def main() -> None:
     workers = [int(w) for w in args.workers.split(",")]
     results = []
 
-    def row(stage, size, w, m):
-        results.append({"stage": stage, "size": size, "workers": w, **m})
-        print(f"{stage:8} {size:>9} {w} workers: tree RSS {m['peak_rss_mb']:6} MB, tree PSS {m['peak_pss_mb']:6} MB, "
-              f"{m['processes']} processes, {m['seconds']} s{'' if m['finished'] else ' (stopped)'}", flush=True)
+    def run_stage(stage: str, size: int, call: str) -> None:
+        """``call`` (the stage's function call, with ``{out}`` and ``{workers}``) at every worker count."""
+        for w in workers:
+            out = work / f"out-{stage}-{size}-{w}"
+            code = (f"import shutil; shutil.rmtree({str(out)!r}, ignore_errors=True)\n"
+                    f"from occgen.{stage} import *\n" + call.format(out=repr(str(out)), workers=w))
+            m = measure(code, args.seconds, work, Path(args.code))
+            results.append({"stage": stage, "size": size, "workers": w, **m})
+            print(f"{stage:8} {size:>9} {w} workers: tree RSS {m['peak_rss_mb']:6} MB, tree PSS "
+                  f"{m['peak_pss_mb']:6} MB, {m['processes']} processes, {m['seconds']} s"
+                  f"{'' if m['finished'] else ' (stopped)'}", flush=True)
 
     for images in [int(v) for v in args.images.split(",") if v]:
         ann = coco_file(work, images)
-        for w in workers:
-            out = work / f"out-extract-{images}-{w}"
-            code = (f"import shutil; shutil.rmtree({str(out)!r}, ignore_errors=True)\n"
-                    "from occgen.extract import ExtractConfig, extract\n"
-                    f"extract(ExtractConfig(annotations={str(ann)!r}, images={str(SAMPLE / 'coco' / 'images')!r}), "
-                    f"{str(out)!r}, workers={w})")
-            row("extract", images, w, measure(code, args.seconds, work, Path(args.code)))
+        run_stage("extract", images, f"extract(ExtractConfig(annotations={str(ann)!r}, "
+                                     f"images={str(SAMPLE / 'coco' / 'images')!r}), {{out}}, workers={{workers}})")
     if args.keys:
         objs = objects(work)
     for keys in [int(v) for v in args.keys.split(",") if v]:
         rec = recordio(work, keys)
-        for w in workers:
-            out = work / f"out-compose-{keys}-{w}"
-            code = (f"import shutil; shutil.rmtree({str(out)!r}, ignore_errors=True)\n"
-                    "from occgen.compose import ComposeConfig, compose\n"
-                    f"compose(ComposeConfig(faces={str(rec)!r}, objects={str(objs)!r}, num={args.num}, "
-                    f"samples_per_shard=250), {str(out)!r}, workers={w})")
-            row("compose", keys, w, measure(code, args.seconds, work, Path(args.code)))
+        run_stage("compose", keys, f"compose(ComposeConfig(faces={str(rec)!r}, objects={str(objs)!r}, "
+                                   f"num={args.num}, samples_per_shard=250), {{out}}, workers={{workers}})")
     print()
     print("| stage | input | tree RSS 1 / 2 / 4 workers (MB) | tree PSS 1 / 2 / 4 workers (MB) | PSS 4 / 1 | RSS 4 / 1 |")
     print("|---|---|---|---|---|---|")

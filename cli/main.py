@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -52,6 +53,8 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
     from occgen.extract import extract as run_extract
 
     cfg = build(ExtractConfig, values)
+    if os.path.isfile(cfg.annotations) and os.path.getsize(cfg.annotations) > 50e6:  # seconds to read: say so
+        click.echo(f"reading {cfg.annotations} ({os.path.getsize(cfg.annotations) / 1e6:.0f} MB)", err=True)
     manifest, seconds, photos = run_with_bar(run_extract, cfg, out, "photo", "extract", workers=workers, engine=engine,
                                              ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]

@@ -66,19 +66,27 @@ class Progress:
     def __init__(self, unit: str, desc: str, total: int | None = None):
         self.unit, self.desc = unit, desc
         self.bar = None
+        self._noted = False
         self.total = 0
         self.start = time.perf_counter()
         if total is not None:
             self.set_total(total)
 
-    def set_total(self, total: int) -> None:
+    def set_total(self, total: int, note: str = "") -> None:
+        """Open the bar; ``note`` shows beside it until the first update."""
         self.total = total
         self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, dynamic_ncols=True, file=sys.stderr)
+        if note:
+            self.bar.set_postfix_str(note)
+        self._noted = bool(note)
         self.start = time.perf_counter()
 
     def __call__(self, n: int) -> None:
         if self.bar is None:
             self.set_total(0)
+        if self._noted:
+            self.bar.set_postfix_str("", refresh=False)
+            self._noted = False
         self.bar.update(n)
 
     update = __call__
@@ -122,7 +130,8 @@ def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwri
     bar = Progress(unit, desc)
     try:
         manifest = stage(cfg, out, workers=workers, engine=engine, ray_address=ray_address, overwrite=overwrite,
-                         command=_command_line(), progress=bar, on_plan=bar.set_total)
+                         command=_command_line(), progress=bar,
+                         on_plan=lambda total: bar.set_total(total, "starting workers" if workers > 1 else ""))
     finally:
         seconds = bar.close()
     return manifest, seconds, bar.total

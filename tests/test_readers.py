@@ -17,7 +17,7 @@ def _expected(folder):
     """The folder's row count, from its manifest, and its table's columns, from the schema file."""
     m = store.read_manifest(folder)
     assert m["complete"] and (folder / store.MANIFEST).is_file()
-    return m["rows"], schema.load(m["table"]).names
+    return m["rows"], schema.load(m["table"]).of_folder(m).names
 
 
 def test_pyarrow_and_pandas_read_the_folder(folder):
