@@ -225,8 +225,7 @@ class ComposeTask:
     object_cache: int = 2048
 
     def __post_init__(self):
-        faces = len(self.faces) if self.face_indices is None else len(self.face_indices)
-        self._faces = _LRU(useful_cache(self.face_cache, faces))
+        self._faces = _LRU(useful_cache(self.face_cache, self._population))
         self._objects = _LRU(useful_cache(self.object_cache, len(self.objects)))
 
     @property

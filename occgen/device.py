@@ -71,25 +71,25 @@ class Placement:
         return torch.autocast(self.kind, dtype=torch.bfloat16)
 
 
-def resolve(device: str = "auto", precision: str = "auto", field: str = "device") -> Placement:
+def resolve(device: str = "auto", precision: str = "auto") -> Placement:
     """The device and precision ``device``/``precision`` name on this machine; a
     :class:`ConfigError` when the device is not there or cannot compute that precision."""
     import torch
 
     if not re.fullmatch(DEVICE_PATTERN, device or ""):
-        raise ConfigError(field, device, "must be auto, cpu, cuda or cuda:N")
+        raise ConfigError("device", device, "must be auto, cpu, cuda or cuda:N")
     if precision not in PRECISIONS:
         raise ConfigError("precision", precision, f"must be one of {', '.join(PRECISIONS)}")
     if device == "auto":
         device = "cuda:0" if torch.cuda.is_available() else "cpu"
     elif device.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise ConfigError(field, device, "names a CUDA GPU, but PyTorch sees none on this machine "
-                                             "(use --device cpu or auto)")
+            raise ConfigError("device", device, "names a CUDA GPU, but PyTorch sees none on this machine "
+                                               "(use --device cpu or auto)")
         index = int(device.split(":")[1]) if ":" in device else 0
         if index >= torch.cuda.device_count():
-            raise ConfigError(field, device, f"names GPU {index}, but this machine has "
-                                             f"{torch.cuda.device_count()}")
+            raise ConfigError("device", device, f"names GPU {index}, but this machine has "
+                                               f"{torch.cuda.device_count()}")
         device = f"cuda:{index}"
     native = cpu_has_bf16() if device == "cpu" else torch.cuda.is_bf16_supported()
     if precision == "auto":

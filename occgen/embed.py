@@ -164,8 +164,9 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
 
     task = prepare(cfg, out_dir, run.get("workers", 1))
     rec = recognizer_of(cfg)
-    config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map, recognizer_id=rec.id,
-                  map_shape=list(rec.map_shape(task.feature_map)), embedding_size=rec.embedding_size,
+    config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
+                  recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
+                  embedding_size=rec.embedding_size,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
                      total=sum(task.rows_per_shard), **run)

@@ -32,6 +32,7 @@ import numpy as np
 from . import faults, imageio
 from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
+from .output import EXTRACT_PLAN
 from .stage import files_fingerprint
 from .store import file_sha256, write_shard
 
@@ -192,10 +193,6 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
     return rows, counters
 
 
-#: the shards' photos and annotations, one pickled list per shard, while a run is under way
-PLAN_FILE = "_extract-plan.pickles"
-
-
 @dataclass
 class ExtractTask:
     """The pure shard function of ``extract``: shard ``i`` holds photos ``[i*n, (i+1)*n)``.
@@ -211,25 +208,22 @@ class ExtractTask:
     categories: dict[int, str]
     out_dir: str
     skipped: list[tuple[str, str, int]] = field(default_factory=list)
-    shard_photos: list[int] = field(default_factory=list)
     plan_offsets: list[int] | None = None
 
-    def __post_init__(self):
-        if not self.shard_photos and self.photos is not None:
-            n = self.cfg.photos_per_shard
-            self.shard_photos = [len(self.photos[i * n:(i + 1) * n]) for i in range(self.num_shards)]
+    def __post_init__(self):  # the photos of each shard, counted while they are all here
+        shards = max(1, math.ceil(len(self.photos) / self.cfg.photos_per_shard))
+        self.shard_photos = [len(self._photos_of(i)) for i in range(shards)]
 
     @property
     def num_shards(self) -> int:
-        count = len(self.photos) if self.photos is not None else sum(self.shard_photos)
-        return max(1, math.ceil(count / self.cfg.photos_per_shard))
+        return len(self.shard_photos)
 
     def photos_in(self, index: int) -> int:
         return self.shard_photos[index]
 
     @property
     def plan_path(self) -> Path:
-        return Path(self.out_dir) / PLAN_FILE
+        return Path(self.out_dir) / EXTRACT_PLAN
 
     def write_plan(self) -> None:
         """Write the plan file and let the photos go from this process."""
@@ -237,11 +231,11 @@ class ExtractTask:
 
         from .store import staged
 
-        n, offsets = self.cfg.photos_per_shard, [0]
+        offsets = [0]
         with staged(self.plan_path) as tmp:
             with open(tmp, "wb") as f:
                 for i in range(self.num_shards):
-                    f.write(pickle.dumps(self.photos[i * n:(i + 1) * n], protocol=pickle.HIGHEST_PROTOCOL))
+                    f.write(pickle.dumps(self._photos_of(i), protocol=pickle.HIGHEST_PROTOCOL))
                     offsets.append(f.tell())
             os.replace(tmp, self.plan_path)
         self.plan_offsets, self.photos = offsets, None
@@ -250,6 +244,7 @@ class ExtractTask:
         self.plan_path.unlink(missing_ok=True)
 
     def _photos_of(self, index: int) -> list[dict]:
+        """Shard ``index``'s photos: from memory, or from the plan file once it is written."""
         if self.photos is not None:
             n = self.cfg.photos_per_shard
             return self.photos[index * n:(index + 1) * n]

@@ -166,12 +166,17 @@ def _base_of_temporary(name: str) -> str | None:
     return base[1:] if base.startswith(".") else base
 
 
+#: extract's plan file: the shards' photos and annotations, one pickled list a shard, while a run
+#: with worker processes is under way
+EXTRACT_PLAN = "_extract-plan.pickles"
+
+
 def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
     """The files among ``names`` that occgen made: its manifest, the shards its manifest or the
     run's own naming accounts for (``shard_files``), object packs, extract's plan file and temporary
     files of those."""
     def ours(name: str) -> bool:
-        return name in (MANIFEST, LEGACY_MANIFEST, "_extract-plan.pickles") or name in shard_files or \
+        return name in (MANIFEST, LEGACY_MANIFEST, EXTRACT_PLAN) or name in shard_files or \
             (name.startswith((".objects-", "_objects-")) and name.endswith(".pack"))
 
     return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]

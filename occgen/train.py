@@ -172,7 +172,7 @@ def _fused(placement) -> dict:
     return {"fused": True} if placement.precision != "fp32" else {}
 
 
-def _fit(model, opt, step, batches, epochs: int, bar=None, sched=None, placement=None) -> list[float]:
+def _fit(model, opt, step, batches, epochs: int, placement, bar=None, sched=None) -> list[float]:
     """Train for ``epochs``: ``step(batch)`` returns the batch's loss (run under ``placement``'s
     autocast); return the mean loss per epoch.  The bar shows the running loss."""
     losses = []
@@ -222,6 +222,52 @@ class ApdcConfig(Config):
                                 kind="path", metavar="DIR")
 
 
+def _arrays_once(folder: Path | None, build: Callable) -> dict:
+    """The arrays ``build(new)`` makes: ``new(name, shape, dtype)`` gives it a writable array to
+    fill, and it returns smaller arrays to keep beside them.  With ``folder`` they are made once,
+    as ``.npy`` files (under a temporary name, renamed when whole), and read back memory-mapped by
+    this run and later ones; without, they are made in memory."""
+    import os
+    import shutil
+
+    made: dict = {}
+    if folder is None:
+        def in_memory(name, shape, dtype):
+            made[name] = np.zeros(shape, dtype)
+            return made[name]
+        kept = build(in_memory)
+        return {**made, **kept}
+    if not (folder / "meta.npz").is_file():
+        tmp = Path(f"{folder}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+
+        def on_disk(name, shape, dtype):
+            made[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+            return made[name]
+
+        try:
+            kept = build(on_disk)
+            for a in made.values():
+                a.flush()
+            np.savez(tmp / "meta.npz", **kept)
+            shutil.rmtree(folder, ignore_errors=True)
+            os.replace(tmp, folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    with np.load(folder / "meta.npz") as meta:
+        out = {k: meta[k] for k in meta.files}
+    for path in sorted(folder.glob("*.npy")):
+        out[path.stem] = np.load(path, mmap_mode="r")
+    return out
+
+
+def _cache_dir(cache: str | None, out_path: str) -> str:
+    """Where a training keeps its arrays: ``cache``, by default ``.cache`` beside the checkpoint."""
+    return cache or str(Path(out_path).parent / ".cache")
+
+
 def load_features(features_dir: str, data_dir: str | None = None, cache: str | None = None) -> dict:
     """The features table as arrays: maps (N, C*H*W) as stored (float16 or float32), embeddings,
     labels, identities, sample ids; the mirrored maps and embeddings, or None.
@@ -256,7 +302,7 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
 
     maps = _map_arrays(features_dir, table.num_rows, cache)
     return {"info": info, "maps": maps["feature_map"], "embeddings": small("embedding"),
-            "mirror_maps": maps["mirror_feature_map"], "mirror_embeddings": small("mirror_embedding"),
+            "mirror_maps": maps.get("mirror_feature_map"), "mirror_embeddings": small("mirror_embedding"),
             "labels": np.asarray(table.column("label").to_numpy(), np.int64),
             "identities": np.asarray(table.column("identity").to_pylist()),
             "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
@@ -266,57 +312,29 @@ _MAPS = ("feature_map", "mirror_feature_map")
 
 
 def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
-    """Both map columns as (rows, C*H*W) arrays in their stored dtype (None for a null column),
-    read shard by shard; in memory, or memory-mapped from ``cache``."""
-    import os
-    import shutil
-
+    """The map columns as (rows, C*H*W) arrays in their stored dtype, read shard by shard (a
+    column of nulls is left out); in memory, or memory-mapped from ``cache``."""
     import pyarrow.parquet as pq
 
     from .stage import folder_fingerprint
 
-    folder = None
-    if cache is not None:
-        folder = Path(cache) / f"apdc-maps-{folder_fingerprint(features_dir)[:20]}"
-        if (folder / "done").is_file():
-            return {name: np.load(folder / f"{name}.npy", mmap_mode="r") if (folder / f"{name}.npy").is_file()
-                    else None for name in _MAPS}
-    out: dict = {}
-    tmp = Path(f"{folder}.tmp-{os.getpid()}") if folder is not None else None
-    if tmp is not None:
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-    try:
-        start = 0
+    def build(new) -> dict:
+        arrays, start = {}, 0
         for shard in store.shard_paths(features_dir):
             for batch in pq.ParquetFile(shard).iter_batches(batch_size=1024, columns=list(_MAPS)):
                 for name in _MAPS:
                     col = batch.column(name)
-                    if col.null_count or name in out and out[name] is None:
-                        out[name] = None
+                    if col.null_count:  # no mirrored maps (embed --no-mirror)
                         continue
                     values = col.flatten().to_numpy(zero_copy_only=False).reshape(len(batch), -1)
-                    if name not in out:
-                        shape = (rows, values.shape[1])
-                        out[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", "w+", values.dtype, shape) \
-                            if tmp is not None else np.empty(shape, values.dtype)
-                    out[name][start:start + len(batch)] = values
+                    if name not in arrays:
+                        arrays[name] = new(name, (rows, values.shape[1]), values.dtype)
+                    arrays[name][start:start + len(batch)] = values
                 start += len(batch)
-        if tmp is None:
-            return out
-        for name, a in out.items():
-            if a is None:
-                (tmp / f"{name}.npy").unlink(missing_ok=True)
-            else:
-                a.flush()
-        (tmp / "done").write_text("")
-        shutil.rmtree(folder, ignore_errors=True)
-        os.replace(tmp, folder)
-    except BaseException:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return _map_arrays(features_dir, rows, cache)
+        return {}
+
+    folder = Path(cache) / f"apdc-maps-{folder_fingerprint(features_dir)[:20]}" if cache is not None else None
+    return _arrays_once(folder, build)
 
 
 class _Samples:
@@ -351,15 +369,19 @@ class _Samples:
             yield self.take(np.arange(start, min(len(self), start + size)))
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and (unbiased) standard deviation of every column, accumulated in float64."""
+        """Mean and (unbiased) standard deviation of every column, in one pass over the samples,
+        accumulated in float64 (whose 53 bits keep the sum of squares exact enough for inputs of
+        this size)."""
         total = np.zeros(self.width, np.float64)
-        for x in self.chunks():
-            total += x.sum(0, dtype=np.float64)
-        mean = total / len(self)
         squares = np.zeros(self.width, np.float64)
         for x in self.chunks():
-            squares += ((x - mean) ** 2).sum(0)
-        return mean.astype(np.float32), np.sqrt(squares / max(1, len(self) - 1)).astype(np.float32)
+            x = x.astype(np.float64)
+            total += x.sum(0)
+            squares += (x * x).sum(0)
+        n = len(self)
+        mean = total / n
+        var = np.maximum(squares - n * mean * mean, 0.0) / max(1, n - 1)
+        return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
 
 
 def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress_factory,
@@ -382,7 +404,7 @@ def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, des
         batch = torch.from_numpy(x.take(rows)).to(device, non_blocking=True)
         return torch.nn.functional.cross_entropy(model(batch).float(), yt[b.to(device)])
 
-    losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, bar, None, placement)
+    losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, placement, bar)
     model = model.cpu()
     with torch.no_grad():
         pred = np.concatenate([model(torch.from_numpy(v)).argmax(1).numpy() for v in val_x.chunks()])
@@ -396,7 +418,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
-    f = load_features(cfg.features, cfg.data, cfg.cache or str(Path(out_path).parent / ".cache"))
+    f = load_features(cfg.features, cfg.data, _cache_dir(cfg.cache, out_path))
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
     train = ~val
@@ -475,10 +497,10 @@ _PAIR_COLUMNS = ["sample_id", "identity", "image", "next_image", "ratio", "trial
 _VIEW_CACHE_VERSION = 1
 
 
-def _decode_views(data_dir: str, size: int, scenes_out, next_out) -> dict:
-    """Decode every trial pair of ``data_dir`` at ``size``: each scene's x_t once into
-    ``scenes_out(n)``, each row's x_t+1 into ``next_out(n)`` (functions giving writable arrays);
-    return the rows' numbers."""
+def _decode_views(data_dir: str, size: int, new) -> dict:
+    """Decode every trial pair of ``data_dir`` at ``size``: each scene's x_t once into the array
+    ``scenes``, each row's x_t+1 into ``x_next`` (both from ``new(name, shape, dtype)``); return
+    the rows' numbers."""
     import cv2
 
     def small(cell):
@@ -491,8 +513,8 @@ def _decode_views(data_dir: str, size: int, scenes_out, next_out) -> dict:
             first_rows.append(row["sample_id"])
     if not first_rows:
         raise TrainError(f"{data_dir} holds no trial pairs (only none scenes)")
-    scenes = scenes_out(len(set(first_rows)))
-    nexts = next_out(len(first_rows))
+    scenes = new("scenes", (len(set(first_rows)), size, size, 3), np.uint8)
+    nexts = new("x_next", (len(first_rows), size, size, 3), np.uint8)
     k = 0
     for row in store.iter_rows(data_dir, _PAIR_COLUMNS):
         if row["ratio"] is None:
@@ -525,40 +547,10 @@ def load_pairs(data_dir: str, size: int, cache: str | None = None) -> dict:
     manifest = store.read_manifest(data_dir)
     if manifest.get("table") != "pairs":
         raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
-    if cache is None:
-        arrays = {}
-        meta = _decode_views(data_dir, size, lambda n: arrays.setdefault("scenes", np.zeros((n, size, size, 3), np.uint8)),
-                             lambda n: arrays.setdefault("x_next", np.zeros((n, size, size, 3), np.uint8)))
-        return {**arrays, **meta}
-    import os
-    import shutil
-
-    folder = Path(cache) / f"mr-views-{folder_fingerprint(data_dir)[:20]}-{size}-v{_VIEW_CACHE_VERSION}"
-    if not (folder / "meta.npz").is_file():
-        tmp = Path(f"{folder}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        opened = {}
-
-        def array(name):
-            return lambda n: opened.setdefault(name, np.lib.format.open_memmap(
-                tmp / f"{name}.npy", mode="w+", dtype=np.uint8, shape=(n, size, size, 3)))
-
-        try:
-            meta = _decode_views(data_dir, size, array("scenes"), array("x_next"))
-            for a in opened.values():
-                a.flush()
-            np.savez(tmp / "meta.npz", **meta)
-            shutil.rmtree(folder, ignore_errors=True)
-            os.replace(tmp, folder)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-    with np.load(folder / "meta.npz") as meta:
-        out = {k: meta[k] for k in meta.files}
-    for name in ("scenes", "x_next"):
-        out[name] = np.load(folder / f"{name}.npy", mmap_mode="r")
-    return out
+    folder = None
+    if cache is not None:
+        folder = Path(cache) / f"mr-views-{folder_fingerprint(data_dir)[:20]}-{size}-v{_VIEW_CACHE_VERSION}"
+    return _arrays_once(folder, lambda new: _decode_views(data_dir, size, new))
 
 
 class _PairBatches:
@@ -618,7 +610,7 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     torch = _torch()
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
-    p = load_pairs(cfg.data, cfg.size, cfg.cache or str(Path(out_path).parent / ".cache"))
+    p = load_pairs(cfg.data, cfg.size, _cache_dir(cfg.cache, out_path))
     loaded = time.perf_counter() - started
     val_ids = split_identities(p["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(p["identities"], sorted(val_ids))
@@ -654,7 +646,7 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
             c = torch.where(flip[:, None, None, None], c.flip(2), c)
         return torch.nn.functional.smooth_l1_loss(model.predict(a, c).float(), ratio, beta=0.05)
 
-    losses = _fit(model, opt, step, lambda: loader, cfg.epochs, bar, sched, placement)
+    losses = _fit(model, opt, step, lambda: loader, cfg.epochs, placement, bar, sched)
     v = np.flatnonzero(val)
     pred = _predict_mr(model.to(memory_format=torch.contiguous_format), p, v, placement)
     figures = mr_figures(pred, p["ratio"][v], p["trial"][v], p["needed"][v])

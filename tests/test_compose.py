@@ -308,7 +308,7 @@ def test_a_large_recordio_index_is_shared_by_name_not_copied_to_workers(tmp_path
     lines = (tmp_path / "train.idx").read_text().splitlines()
     (tmp_path / "train.idx").write_text("\n".join(lines[::-1]) + "\n")
     src = open_faces(tmp_path)
-    assert isinstance(src._index_keys, np.memmap) and list(src.keys) == list(range(40))
+    assert isinstance(src.offsets.keys, np.memmap) and list(src.keys) == list(range(40))
     (index_file,) = (tmp_path / "tmp").iterdir()
     state = pickle.dumps(src)
     assert len(state) < 2000 and str(index_file).encode() in state  # the file's name, not its arrays

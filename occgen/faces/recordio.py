@@ -148,21 +148,12 @@ class RecordIOFaces:
         if not self.rec.is_file():
             raise InputError(f"{self.rec} does not exist")
         self.size = self.rec.stat().st_size
-        self._index_keys = self._index_offsets = None
-        if self.idx.is_file():
-            self._index_keys, self._index_offsets = _shared_index(self.idx)
+        #: the byte offset of each key (None without an index file)
+        self.offsets = RecordIndex(*_shared_index(self.idx)) if self.idx.is_file() else None
         self._f = None
         self.header0 = None
         self.keys = self._image_keys()
         self._identity_cache: dict[int, str] = {}
-
-    @property
-    def offsets(self) -> "RecordIndex | None":
-        """The byte offset of each key (None without an index file)."""
-        return None if self._index_keys is None else RecordIndex(self._index_keys, self._index_offsets)
-
-    def _offset(self, key: int) -> int | None:
-        return RecordIndex(self._index_keys, self._index_offsets).get(key)
 
     def fingerprint(self) -> str:
         """The .rec and .idx files' sizes and modification times."""
@@ -178,25 +169,23 @@ class RecordIOFaces:
     def __getstate__(self):
         # a worker gets the index by the name of its memory-mapped file, and no identity cache
         state = dict(self.__dict__, _f=None, _identity_cache={})
-        if isinstance(self._index_keys, np.memmap):
-            state["_index_keys"] = state["_index_offsets"] = None
-            state["_index_file"] = self._index_keys.filename
-        if isinstance(self.keys, np.memmap):
-            state["keys"] = None
+        if self.offsets is not None and isinstance(self.offsets.keys, np.memmap):
+            state["offsets"] = self.offsets.keys.filename
+            if self.keys is self.offsets.keys:
+                state["keys"] = None
         return state
 
     def __setstate__(self, state):
-        index_file = state.pop("_index_file", None)
         self.__dict__.update(state)
-        if index_file is not None:
-            self._index_keys, self._index_offsets = _shared_index(self.idx, index_file)
+        if isinstance(self.offsets, str):  # the name of the shared index file
+            self.offsets = RecordIndex(*_shared_index(self.idx, self.offsets))
             if self.keys is None:
-                self.keys = self._index_keys
+                self.keys = self.offsets.keys
 
     def read_key(self, key: int) -> tuple[IRHeader, bytes]:
         if self.offsets is None:
             raise RecordError("random access needs the .idx file")
-        off = self._offset(key)
+        off = self.offsets.get(key)
         if off is None:
             raise RecordError(f"key {key} is not in the index")
         if off + 8 > self.size:
@@ -212,14 +201,14 @@ class RecordIOFaces:
         if self.offsets is None:
             return []
         try:
-            h0, _ = self.read_key(0) if self._offset(0) is not None else (None, b"")
+            h0, _ = self.read_key(0) if 0 in self.offsets else (None, b"")
         except RecordError:
             h0 = None
         if h0 is not None and h0.flag > 0:
             a, b = int(h0.label[0]), int(h0.label[1])
             self.header0 = (a, b)
             return range(1, a)
-        return self._index_keys
+        return self.offsets.keys
 
     def __len__(self) -> int:
         return len(self.keys)
