@@ -19,7 +19,7 @@ from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
 from .options import build, config_options
-from .shell import Progress, engine_options, friendly_errors, output_options, run_with_bar, summary
+from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -71,8 +71,9 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
 @config_options(ComposeConfig)
 @output_options("scenes shards")
 @engine_options
+@cache_option
 @friendly_errors
-def compose(out, workers, engine, ray_address, overwrite, **values):
+def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     """Paste objects on aligned faces at a chosen occlusion; label each with the move that clears it.
 
     \b
@@ -80,10 +81,12 @@ def compose(out, workers, engine, ray_address, overwrite, **values):
     from the image's left is cleared by moving right (parallax), and so on.  The same command
     gives the same bytes whatever --workers is; running it again resumes.
     """
+    import functools
+
     from occgen.compose import compose as run_compose
 
     cfg = build(ComposeConfig, values)
-    manifest, seconds, _ = run_with_bar(run_compose, cfg, out, "sample", "compose", workers=workers, engine=engine,
+    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, "sample", "compose", workers=workers, engine=engine,
                                         ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
@@ -237,8 +240,9 @@ def _model_file(path: str | None, kind: str) -> str | None:
 @recognizer_options
 @output_options("report.json, report.md, accuracy.png and preview.png")
 @click.option("--threads", default=None, type=click.IntRange(1), help="CPU threads for the networks (default: all).")
+@cache_option
 @friendly_errors
-def evaluate(out, overwrite, threads, **values):
+def evaluate(out, overwrite, threads, cache_dir, **values):
     """Face verification under occlusion, with and without active perception.
 
     \b
@@ -263,7 +267,7 @@ def evaluate(out, overwrite, threads, **values):
     cfg = build(EvalConfig, values, apdc=_model_file(values["apdc"], "apdc"), mr=_model_file(values["mr"], "mr"),
                 compare_mr=_model_file(values["compare_mr"], "mr"), recognizer_options=options)
     report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total),
-                 overwrite=overwrite)
+                 overwrite=overwrite, cache_dir=cache_dir)
     click.echo(Path(report["files"]["markdown"]).read_text())
     click.echo("wrote " + ", ".join(report["files"].values()))
 
@@ -280,8 +284,10 @@ def preview(folder, out, overwrite, n):
 
     Pairs show x_t, x_t+1 after the trial move and the target view, with the move and the ratio.
     """
+    from occgen.output import check_apart
     from occgen.preview import write_sheet
 
+    check_apart(out, [folder])  # the sheet is written, the folder it shows never
     path = Path(out) / "preview.png"
     if path.exists() and not overwrite:
         raise click.ClickException(f"{path} exists; pass --overwrite to replace it, or choose another --out")

@@ -67,11 +67,13 @@ def read_names(path) -> tuple[str, ...] | None:
     """The names of a text file, one per line (blank lines skipped)."""
     if path is None:
         return None
+    from occgen import userfiles
+    from occgen.errors import InputError
+
     try:
-        with open(path, encoding="utf-8") as f:
-            return tuple(line.strip() for line in f if line.strip())
-    except UnicodeDecodeError as e:
-        raise click.BadParameter(f"{path} is not UTF-8 text (byte {e.start}: {e.reason})") from None
+        return tuple(line.strip() for line in userfiles.read_lines(path) if line.strip())
+    except InputError as e:
+        raise click.BadParameter(str(e)) from None
 
 
 def _names_file(ctx, param, value):

@@ -34,18 +34,37 @@ _python_showwarning = warnings.showwarning
 warnings.showwarning = _show_warning
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (a scheduler's kill, a preemption, a closed terminal), raised where Ctrl-C
+    would be, so that a run ends the same way: workers stopped, finished shards kept."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminated(signum, frame):
+    raise Terminated(signum)
+
+
 def friendly_errors(fn):
-    """Show the library's own errors (:class:`OccgenError`) as one line; a bug keeps its traceback."""
+    """Show the library's own errors (:class:`OccgenError`) as one line; a bug keeps its traceback.
+    Ctrl-C, SIGTERM and SIGHUP end a run alike, with exit status 128 + the signal's number."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:  # Ctrl-C is KeyboardInterrupt again
                 signal.signal(signal.SIGINT, signal.default_int_handler)
+            for ending in (signal.SIGTERM, signal.SIGHUP):
+                if signal.getsignal(ending) in (_interrupted_while_starting, signal.SIG_DFL):
+                    signal.signal(ending, _terminated)
             return fn(*args, **kwargs)
-        except KeyboardInterrupt:
-            click.echo("\ninterrupted; run the same command again to resume", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as e:
+            signum = e.signum if isinstance(e, Terminated) else signal.SIGINT
+            what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+            click.echo(f"\n{what}; run the same command again to resume", err=True)
+            sys.exit(128 + signum)
         except ConfigError as e:
             raise click.ClickException(error_line(e)) from None
         except OccgenError as e:
@@ -110,6 +129,13 @@ def engine_options(fn):
                            "Both write the same bytes.")(fn)
     return click.option("--workers", default=1, show_default=True, type=click.IntRange(1),
                         help="Worker processes (local) or CPUs in flight (ray).")(fn)
+
+
+def cache_option(fn):
+    """--cache-dir: where the object pack is kept (a cache, shared by later runs)."""
+    return click.option("--cache-dir", default=None, type=click.Path(file_okay=False), metavar="DIR",
+                        help="Folder for caches made from the inputs (the object pack), shared by later runs "
+                             "(default: $OCCGEN_CACHE_DIR, else $XDG_CACHE_HOME/occgen, else ~/.cache/occgen).")(fn)
 
 
 def output_options(kind: str):

@@ -27,6 +27,8 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     stages = {extract.ExtractConfig: extract.extract, compose.ComposeConfig: compose.compose,
               render.RenderConfig: render.render, embed.EmbedConfig: embed.embed}
     kind = type(config)
+    if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
+        raise InputError(f"the output must be a folder path, not {out!r}")
     if kind in stages:
         return stages[kind](config, str(out), **options)
     if kind in (train.ApdcConfig, train.MrConfig):

@@ -16,7 +16,8 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from . import rle
-from .errors import OccgenError
+from . import userfiles
+from .errors import InputError, OccgenError
 
 
 class CocoFormatError(OccgenError, ValueError):
@@ -35,8 +36,14 @@ def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+#: the largest photo side and area an annotation file may declare: what pycocotools and OpenCV
+#: are given is checked against these first (an absurd size must never reach native code)
+MAX_SIDE = 65_535
+MAX_AREA = 100_000_000  # occgen.imageio.MAX_PIXELS
+
+
 def _is_size(v) -> bool:
-    return _is_int(v) and v > 0
+    return _is_int(v) and 0 < v <= MAX_SIDE
 
 
 def load_coco(path: str | os.PathLike) -> dict:
@@ -49,13 +56,14 @@ def load_coco(path: str | os.PathLike) -> dict:
     and skips it.
     """
     path = Path(path)
+    if not path.exists():
+        raise CocoFormatError(f"{path}: no such file")
     try:
-        with open(path, "rb") as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise CocoFormatError(f"{path}: no such file") from None
-    except (ValueError, UnicodeDecodeError) as e:
-        raise CocoFormatError(f"{path}: not JSON ({e})") from None
+        data = userfiles.load_json(path, "annotations", finite=False)
+    except userfiles.UnsafeFile:
+        raise
+    except InputError as e:
+        raise CocoFormatError(str(e)) from None
     if not isinstance(data, dict):
         raise CocoFormatError(f"{path}: top level is {type(data).__name__}, expected a COCO object")
     for key in ("images", "annotations", "categories"):
@@ -81,7 +89,9 @@ def load_coco(path: str | os.PathLike) -> dict:
             fail("images", i, img, "file_name", "is missing or not a non-empty string")
         for field in ("width", "height"):
             if not _is_size(img.get(field)):
-                fail("images", i, img, field, "is missing or not a positive integer")
+                fail("images", i, img, field, f"is missing or not an integer from 1 to {MAX_SIDE}")
+        if img["width"] * img["height"] > MAX_AREA:
+            fail("images", i, img, "width", f"x height is over the {MAX_AREA:,}-pixel limit")
         if img["id"] in seen:
             fail("images", i, img, "id", "repeats an earlier image's id")
         seen.add(img["id"])
@@ -118,6 +128,11 @@ def check_annotation(ann: dict, images: dict, categories: dict) -> tuple[str, st
     for field in ("image_id", "category_id"):
         if not _is_int(ann.get(field)):
             return "malformed_record", f"{field!r} is missing or not an integer"
+    if "iscrowd" in ann and not (_is_int(ann["iscrowd"]) and ann["iscrowd"] in (0, 1)):
+        return "malformed_record", "'iscrowd' is not 0 or 1"
+    if "area" in ann and not (isinstance(ann["area"], (int, float)) and not isinstance(ann["area"], bool)
+                              and math.isfinite(ann["area"])):
+        return "malformed_record", "'area' is not a finite number"
     if "segmentation" not in ann:
         return "malformed_record", "'segmentation' is missing"
     bbox = ann.get("bbox")
@@ -132,6 +147,8 @@ def check_annotation(ann: dict, images: dict, categories: dict) -> tuple[str, st
         return "bad_box", "non-finite box"
     if min(bbox) < 0:
         return "bad_box", "negative box"
+    if max(bbox) > 2 * MAX_SIDE:
+        return "bad_box", "box far larger than any photo"
     return None
 
 
@@ -228,6 +245,10 @@ def decode_mask(segmentation, height: int, width: int) -> tuple[np.ndarray, int,
                 raise BadMask("polygon with non-numeric coordinates") from None
             if not np.all(np.isfinite(coords)):
                 raise BadMask("polygon with non-finite coordinates")
+            xs, ys = coords[0::2], coords[1::2]
+            # coordinates far outside the photo would overflow pycocotools' integer rasteriser
+            if xs.min() < -width or xs.max() > 2 * width or ys.min() < -height or ys.max() > 2 * height:
+                raise BadMask("polygon coordinates far outside the photo")
             if len(coords) // 2 > MAX_POLYGON_VERTICES:
                 raise BadMask(f"polygon of {len(coords) // 2} vertices, over the {MAX_POLYGON_VERTICES} vertex limit")
             if self_intersects(coords.reshape(-1, 2)):

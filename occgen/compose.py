@@ -24,11 +24,11 @@ import pyarrow.parquet as pq
 from .errors import OccgenError
 from . import camera, faults, imageio, store, template
 from .config import Config, setting
-from .errors import OccgenWarning
+from .errors import ConfigError, OccgenWarning
 from .camera import SIDE_OF_LABEL, Scene
 from .faces import BadFace, FaceSource, open_faces
 from .placement import across_extent, occlude, place_beside, sized_occluder
-from .objectpack import ObjectPack, PackError, write_pack
+from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 
 TABLE = "scenes"
 #: image columns written as uncompressed PNG and compressed by the shard's zstd instead: PNG's
@@ -89,6 +89,14 @@ class ComposeConfig(Config):
     inputs: dict = setting(help="What identifies the inputs (filled in by the run).", kind="dict", cli=False,
                            factory=dict)
 
+    def check(self) -> None:
+        shards = math.ceil(self.num / self.samples_per_shard)
+        if shards > store.MAX_SHARDS:  # fails now, not after planning a run that cannot be written
+            raise ConfigError("samples_per_shard", self.samples_per_shard,
+                              f"num {self.num:,} in shards of {self.samples_per_shard:,} makes {shards:,} shards, over "
+                              f"the {store.MAX_SHARDS:,} a folder holds; use at least "
+                              f"{math.ceil(self.num / store.MAX_SHARDS):,}")
+
 
 # ---------------------------------------------------------------------------------------------
 # inputs
@@ -99,9 +107,9 @@ class ObjectBank:
 
     The bank itself holds ids and categories only.  The objects' PNG bytes come from an object
     pack (:mod:`occgen.objectpack`) from which every worker reads the objects it draws: memory
-    does not grow with the number of objects.  The pack is made once per objects folder, split and
-    content, in the objects folder itself, and every later compose or eval on those objects reuses
-    it (:meth:`open_pack`).
+    does not grow with the number of objects.  The pack is a cache: made once per objects folder,
+    split and content, in the cache folder, and every later compose or eval on those objects
+    reuses it (:meth:`open_pack`).
     """
 
     ids: list[str]
@@ -119,35 +127,33 @@ class ObjectBank:
             raise RuntimeError("the object bank has no pack yet: call open_pack(folder) first")
         return self.pack[j]
 
-    def pack_path(self, directory: str | os.PathLike) -> Path:
-        return Path(directory) / f".objects-{self.split}.pack"  # hidden: folder readers skip it
+    def pack_path(self, cache_dir: str | os.PathLike | None = None) -> Path:
+        """Where this bank's pack lives: in the cache folder (:func:`occgen.objectpack.cache_dir`),
+        named by the objects' fingerprint, so runs on the same objects share it."""
+        return Path(cache_dir or default_cache_dir()) / f"objects-{self.fingerprint.hex()[:40]}.pack"
 
-    def open_pack(self, fallback: str | os.PathLike) -> Path:
-        """Open this bank's pack: the one in the objects folder when it holds these objects, else
-        one written there now; where the objects folder cannot be written, one in ``fallback`` (the
-        run's output folder, which removes it when the run is complete)."""
-        for directory in (self.folder, fallback):
-            path = self.pack_path(directory)
-            try:
-                pack = ObjectPack(path)
-                if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
-                    self.pack = pack
-                    return path
-            except PackError:
-                pass
-            try:
-                write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
-            except store.WriteFailed:
-                if directory == fallback:
-                    raise
-                continue
-            self.pack = ObjectPack(path)
-            return path
-        raise AssertionError("unreachable")
+    def open_pack(self, cache_dir: str | os.PathLike | None = None) -> Path:
+        """Open this bank's pack from the cache folder, writing it there first when no pack of these
+        objects is there.  The objects folder is only read: it may be read-only."""
+        path = self.pack_path(cache_dir)
+        try:
+            pack = ObjectPack(path)
+            if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
+                self.pack = pack
+                return path
+        except PackError:
+            pass
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise store.WriteFailed(path.parent, e) from None
+        write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
+        self.pack = ObjectPack(path)
+        return path
 
     def _stream_png(self):
-        for shard in store.shard_paths(self.folder):
-            for batch in pq.ParquetFile(shard).iter_batches(batch_size=64, columns=["split", "image"]):
+        for e in store.shard_entries(self.folder):
+            for batch in store.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=64, columns=["split", "image"]):
                 for split, image in zip(batch.column("split").to_pylist(), batch.column("image").to_pylist()):
                     if split == self.split:
                         yield image["bytes"]
@@ -409,8 +415,9 @@ def prepare(cfg: ComposeConfig, out_dir: str, faces: FaceSource | None = None) -
     return ComposeTask(cfg=cfg, objects=objects, faces=faces, face_indices=indices, out_dir=out_dir)
 
 
-def compose(cfg: ComposeConfig, out_dir: str, **run) -> dict:
-    """Run (or resume) ``compose`` into ``out_dir``; return the final manifest (``run``: the
+def compose(cfg: ComposeConfig, out_dir: str, cache_dir: str | None = None, **run) -> dict:
+    """Run (or resume) ``compose`` into ``out_dir``; return the final manifest (``cache_dir``: where
+    the object pack is kept, by default :func:`occgen.objectpack.default_cache_dir`; ``run``: the
     options of :func:`occgen.stage.run_stage`)."""
     from .stage import run_stage
 
@@ -418,8 +425,10 @@ def compose(cfg: ComposeConfig, out_dir: str, **run) -> dict:
     if not cfg.inputs:
         cfg = cfg.replace(inputs=fingerprint(cfg, faces))
     task = prepare(cfg, out_dir, faces)
-    # a pack that had to go into the output folder is removed once the run is complete
+    cache = cache_dir or default_cache_dir()
+    from .output import check_apart
+
+    check_apart(cache, [cfg.faces, cfg.objects])  # the cache is written: never into an input
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],
                      units=task.samples_in, total=cfg.num, seed=cfg.seed,
-                     before=lambda: task.objects.open_pack(out_dir),
-                     after=lambda: task.objects.pack_path(out_dir).unlink(missing_ok=True), **run)
+                     before=lambda: task.objects.open_pack(cache), **run)

@@ -109,6 +109,9 @@ def check_field(name: str, value, meta: dict, default):
             raise ConfigError(name, value, "must be a path" if kind == "path" else "must be text")
         if (kind == "path" or meta["nonempty"]) and not value.strip():
             raise ConfigError(name, value, "must not be empty")
+        if kind == "path":
+            # one spelling of a path: a trailing slash, a relative path or a symlink is the same input
+            value = os.path.realpath(os.path.expanduser(value))
         if meta["choices"] and value not in meta["choices"]:
             raise ConfigError(name, value, f"must be one of {', '.join(meta['choices'])}")
         if meta.get("pattern") and not re.fullmatch(meta["pattern"], value):

@@ -29,6 +29,7 @@ from collections import OrderedDict
 from typing import Callable, Iterator
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler
@@ -65,16 +66,17 @@ class _Folder:
     def __init__(self, folder: str, columns: list[str] | None):
         manifest = store.read_manifest(folder)
         self.table = manifest["table"]
-        names = schemas.load(self.table).names
+        names = store.table_schema(manifest, folder).names
         self.columns = list(columns) if columns else names
         unknown = [c for c in self.columns if c not in names]
         if unknown:
             raise InputError(f"{folder} (table {self.table}) has no column(s) {unknown}; it has {names}")
-        self.paths = [str(p) for p in store.shard_paths(folder)]
+        entries = store.shard_entries(folder, manifest)
+        self.paths = [str(e["path"]) for e in entries]
         self.groups: list[tuple[int, int]] = []  # (shard, row group) in file order
         self.group_rows: list[int] = []
-        for s, path in enumerate(self.paths):
-            meta = pq.read_metadata(path)
+        for s, e in enumerate(entries):
+            meta = store.shard_metadata(e)
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)
@@ -94,7 +96,10 @@ class _Folder:
             if len(self._files) >= 4:
                 self._files.pop(next(iter(self._files)))
             self._files[s] = pq.ParquetFile(self.paths[s])
-        return self._files[s].read_row_group(g, columns=self.columns)
+        try:
+            return self._files[s].read_row_group(g, columns=self.columns)
+        except (pa.ArrowException, OSError) as e:
+            raise store.StoreError(f"{self.paths[s]}: unreadable ({str(e).splitlines()[0][:120]})") from None
 
     def __getstate__(self):  # open files stay with the process that opened them
         return dict(self.__dict__, _files={})
@@ -262,8 +267,16 @@ def collate(rows: list[dict]) -> dict:
     """Batch decoded rows: a column whose values are all present and of one shape is stacked as
     DataLoader's default does; a column with a ``None`` or with values of different shapes
     (occluders, RGBA objects, the ratio of a ``none`` scene) stays a list of its values."""
+    if not rows or not all(isinstance(r, dict) for r in rows):
+        raise InputError("collate takes a non-empty list of rows (dicts), as a ShardDataset gives them")
+    names = list(rows[0])
+    for k, r in enumerate(rows):
+        if set(r) != set(names):
+            odd = sorted(set(r) ^ set(names))
+            raise InputError(f"collate: row {k} has other columns than row 0 ({', '.join(map(str, odd[:5]))}); "
+                             "rows of one batch come from one folder with the same columns")
     out = {}
-    for name in rows[0]:
+    for name in names:
         values = [r[name] for r in rows]
         if any(v is None for v in values) or (
                 isinstance(values[0], torch.Tensor) and any(v.shape != values[0].shape for v in values)):

@@ -21,6 +21,19 @@ def sample_dir() -> Path:
 EVAL_IDENTITIES = ("George_W_Bush", "Tony_Blair")
 
 
+def _check_demo_folder(out: Path) -> None:
+    """Refuse a demo folder that is, or lies inside, a stage's output folder: the demo writes its
+    own folders in it, which would land among that folder's shards."""
+    from .output import OutputConflict
+    from .store import LEGACY_MANIFEST, MANIFEST
+
+    resolved = out.resolve()
+    for folder in (resolved, *resolved.parents):
+        if (folder / MANIFEST).is_file() or (folder / LEGACY_MANIFEST).is_file():
+            raise OutputConflict(f"{out} {'is' if folder == resolved else 'lies inside'} an occgen output folder "
+                                 f"({folder}); the demo needs a folder of its own")
+
+
 @dataclass
 class DemoResult:
     out: Path
@@ -45,6 +58,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     result to read).
     """
     out = Path(out)
+    _check_demo_folder(out)
     sample = sample_dir()
     manifests, metrics = {}, {}
     if train:

@@ -47,8 +47,8 @@ class ApdcDirections:
         scenes shard, as embed keeps shard i of its input as shard i)."""
         if shard not in self._maps:
             self._maps = {}  # one shard at a time
-            path = store.shard_paths(self.features)[shard]
-            table = pq.read_table(path, columns=["sample_id", "feature_map"])
+            e = store.shard_entries(self.features)[shard]
+            table = store.open_shard(e["path"], e["sha256"]).read(columns=["sample_id", "feature_map"])
             ids = table.column("sample_id").to_pylist()
             maps = table.column("feature_map").to_pylist()
             self._maps[shard] = {int(i): np.asarray(m, np.float32) for i, m in zip(ids, maps)}

@@ -23,6 +23,7 @@ from . import faults, imageio, store
 from .config import Config, setting
 from .device import device_setting, precision_setting
 from .errors import ConfigError
+from .recognizers import run_checked
 
 TABLE = "features"
 #: label of the mirrored image, by label: none, left<->right, up, down
@@ -95,6 +96,7 @@ class EmbedTask:
     out_dir: str
     rows_per_shard: list[int]
     threads: int | None = None
+    hashes: list[str] | None = None  # each input shard's recorded sha256, checked as it is read
     start_method = "spawn"  # workers must not inherit a parent's PyTorch thread pool
 
     @property
@@ -112,7 +114,8 @@ class EmbedTask:
         counters = _counters()
         rec = recognizer_of(self.cfg)
         seen, meta, images = set(), [], []
-        for batch in pq.ParquetFile(self.shards[index]).iter_batches(batch_size=512, columns=_READ):
+        shard = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
+        for batch in shard.iter_batches(batch_size=512, columns=_READ):
             for row in batch.to_pylist():
                 counters["rows_read"] += 1
                 if row["sample_id"] in seen:
@@ -125,10 +128,12 @@ class EmbedTask:
         dtype = np.dtype(self.cfg.map_dtype)
         for start in range(0, len(images), self.cfg.batch_size):
             chunk = np.stack(images[start:start + self.cfg.batch_size])
-            emb, maps = rec(chunk, names)
+            ids = [r["sample_id"] for r in meta[start:start + len(chunk)]]
+            emb, maps = run_checked(rec, chunk, names, ids)
             faults.reached("embed_batch")
             if self.cfg.mirror:
-                memb, mmaps = rec(np.ascontiguousarray(chunk[:, :, ::-1]), names)
+                memb, mmaps = run_checked(rec, np.ascontiguousarray(chunk[:, :, ::-1]), names,
+                                          [f"{i} (mirrored)" for i in ids])
             for k, row in enumerate(meta[start:start + len(chunk)]):
                 label = int(row["label"])
                 counters["scenes"] += 1
@@ -147,9 +152,9 @@ def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
     open_input(cfg.data, ["pairs", "scenes"])
     rec = recognizer_of(cfg)
     name = rec.check_map(cfg.feature_map) if cfg.feature_map else rec.default_map()
-    shards, rows = input_shards(cfg.data)
+    shards, rows, hashes = input_shards(cfg.data)
     return EmbedTask(cfg=cfg, feature_map=name, shards=shards, out_dir=out_dir, rows_per_shard=rows,
-                     threads=1 if workers > 1 else None)
+                     threads=1 if workers > 1 else None, hashes=hashes)
 
 
 def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:

@@ -61,6 +61,9 @@ def _init_worker(task) -> None:
     # Ctrl-C reaches the whole process group; the main process alone handles it (it stops the
     # workers), so a worker never prints a KeyboardInterrupt traceback of its own
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the main process ends a worker with SIGTERM
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # held back while it was started
 
     threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
     cv2.setNumThreads(1)
@@ -89,6 +92,10 @@ def _context(task) -> mp.context.BaseContext:
     return ctx
 
 
+#: the signals that end a run (the CLI turns SIGTERM and SIGHUP into what Ctrl-C does)
+_ENDING = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 @contextmanager
 def _sigint_deferred():
     """Hold Ctrl-C back while the block starts processes; raise it once the block is over.
@@ -101,17 +108,23 @@ def _sigint_deferred():
         yield
         return
     noted = []
-    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    previous = {}
+    for signum in _ENDING:
+        handler = signal.getsignal(signum)
+        if signum == signal.SIGINT or callable(handler):  # a signal the process handles itself
+            previous[signum] = signal.signal(signum, lambda signum, frame: noted.append(signum))
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(previous))
     try:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
-        signal.signal(signal.SIGINT, previous_handler)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     if noted:
-        if callable(previous_handler):
-            previous_handler(signal.SIGINT, None)
-        elif previous_handler == signal.SIG_DFL:
+        handler = previous[noted[0]]
+        if callable(handler):
+            handler(noted[0], None)
+        elif handler == signal.SIG_DFL:
             raise KeyboardInterrupt
 
 

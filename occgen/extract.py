@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import faults, imageio
+from . import faults, imageio, userfiles
 from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
 from .output import EXTRACT_PLAN
@@ -146,7 +146,9 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
     try:
         path = resolve_photo(cfg.images, photo["file_name"])
         try:
-            data = path.read_bytes()
+            data = userfiles.read_bytes(path, "photo")
+        except userfiles.UnsafeFile as e:
+            raise imageio.BadImage(str(e).replace(f"{path} is", "photo is", 1)) from None
         except FileNotFoundError:
             raise imageio.BadImage("photo file is missing") from None
         except OSError as e:
@@ -300,7 +302,7 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     from .stage import run_stage
 
     if not cfg.annotations_sha256:
-        cfg = cfg.replace(annotations_sha256=file_sha256(cfg.annotations))
+        cfg = cfg.replace(annotations_sha256=file_sha256(cfg.annotations, "annotations"))
     task = prepare(cfg, out_dir)
     if not cfg.images_files:  # a replaced or renamed photo changes the run: resume notices it
         cfg = cfg.replace(images_files=files_fingerprint(Path(cfg.images) / p["file_name"] for p in task.photos))

@@ -26,6 +26,15 @@ VERSION = 1
 _HEADER = struct.Struct("<8sII32sQ")
 
 
+def default_cache_dir() -> Path:
+    """occgen's cache folder: ``$OCCGEN_CACHE_DIR``, else ``$XDG_CACHE_HOME/occgen``, else
+    ``~/.cache/occgen`` (object packs live there, named by what they hold)."""
+    if os.environ.get("OCCGEN_CACHE_DIR"):
+        return Path(os.environ["OCCGEN_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "occgen"
+
+
 class PackError(ValueError):
     """A file that is not a whole object pack; the message says what is wrong."""
 
@@ -81,6 +90,8 @@ class ObjectPack:
             self._fd = os.open(self.path, os.O_RDONLY)
         except FileNotFoundError:
             raise PackError(f"{self.path}: no such object pack") from None
+        except OSError as e:
+            raise PackError(f"{self.path}: {e.strerror}") from None
         try:
             self._check()
         except PackError:

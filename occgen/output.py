@@ -11,18 +11,23 @@ accounts for, object packs and temporary files), never anything else.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
-import shutil
+import re
+import socket
+import stat
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
-from . import schema as schemas
-from .store import (LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked, WriteFailed, _TMP_MARK,
+from . import schema as schemas, userfiles
+from .errors import InputError, OccgenError, OccgenWarning
+from .store import (_SHARD_NAME, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked, WriteFailed, _TMP_MARK,
                     _atomic_write_bytes, _flush_to_disk, add_counters, file_sha256, shard_name)
 
 
@@ -98,51 +103,154 @@ class Output:
 
 class FolderLock:
     """An exclusive lock on a folder (``fcntl.flock`` on its ``.occgen.lock``), so that one run at
-    a time writes there.  The kernel releases it when the process ends, however it ends; the lock
-    file itself stays (hidden, and harmless)."""
+    a time writes there.  The kernel releases it when the process ends, however it ends.
+
+    The lock file is opened without following a symlink (``O_NOFOLLOW``) and must be a regular
+    file with no other name (one hard link); it is never truncated: its owner (pid, host, start,
+    command) is written over its first bytes as one fixed-width line, and marked free on release.
+    A lock file whose owner died without releasing it does not block a later run, which warns
+    whose it was.  When the block raises, what the lock itself created (the lock file, the folder
+    if it was made empty) is removed: a refused run leaves nothing behind.
+    """
+
+    RECORD = 512  # bytes of the owner line (padded), written in place
 
     def __init__(self, folder: str | os.PathLike):
-        self.folder = Path(folder)
+        self.folder = Path(os.path.realpath(folder))  # a symlinked folder is the folder it names
         self._fd: int | None = None
+        self._made_folder: Path | None = None
+        self._made_file = False
 
     def acquire(self) -> "FolderLock":
         if self.folder.exists() and not self.folder.is_dir():
             raise OutputConflict(f"{self.folder} exists and is not a folder")
-        self.folder.mkdir(parents=True, exist_ok=True)
+        if not self.folder.exists():
+            self._made_folder = self.folder
+            while not self._made_folder.parent.exists():  # the topmost folder this lock makes
+                self._made_folder = self._made_folder.parent
+            try:
+                self.folder.mkdir(parents=True)
+            except FileExistsError:
+                self._made_folder = None
+            except OSError as e:
+                raise WriteFailed(self.folder, e) from None
         path = self.folder / LOCK
+        flags = os.O_RDWR | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0) | os.O_NONBLOCK
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o644)
+                self._made_file = True
+            except FileExistsError:
+                fd = os.open(path, flags)
         except OSError as e:
+            self._discard()
+            if e.errno == errno.ELOOP:
+                raise OutputConflict(f"{path} is a symlink; occgen never follows one for its lock: "
+                                     "remove it (it is not occgen's)") from None
             raise WriteFailed(path, e) from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_size > 4 * self.RECORD:
+            os.close(fd)
+            self._discard()
+            raise OutputConflict(f"{path} is not a lock file occgen made (a special file, a second name of "
+                                 "another file, or too large); occgen leaves it alone: remove it by hand")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+            holder = _owner(fd)
             os.close(fd)
             raise OutputLocked(f"{self.folder} is in use by another occgen run"
-                               + (f" (pid {holder})" if holder else "")
+                               + (f" {holder}" if holder else "")
                                + "; wait for it to finish, or choose another output folder") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        os.set_blocking(fd, True)
+        previous = _owner_record(fd)
+        if previous.get("state") == "held" and previous.get("pid") != os.getpid():
+            warnings.warn(f"{self.folder}: the run that held it last {_describe(previous)} ended without "
+                          "releasing it; going on", OccgenWarning, stacklevel=2)
         self._fd = fd
+        self._write_record({"state": "held", "pid": os.getpid(), "host": socket.gethostname(),
+                            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                            "command": " ".join(["occgen"] + sys.argv[1:])[:200]})
         return self
 
-    def release(self) -> None:
+    def _write_record(self, record: dict) -> None:
+        line = json.dumps(record, ensure_ascii=True)[:self.RECORD - 1]
+        os.pwrite(self._fd, (line + " " * (self.RECORD - 1 - len(line)) + "\n").encode(), 0)
+
+    def release(self, failed: bool = False) -> None:
+        """Unlock; with ``failed`` (the run was refused or stopped before writing), remove the
+        lock file and the folder where this lock created them and nothing else is there."""
         if self._fd is not None:
+            try:
+                self._write_record({"state": "free", "pid": os.getpid()})
+            except OSError:
+                pass
+            if failed:
+                self._discard()
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
 
+    def _discard(self) -> None:
+        if self._made_file:
+            (self.folder / LOCK).unlink(missing_ok=True)
+            self._made_file = False
+        if self._made_folder is not None:
+            folder = self.folder
+            while True:  # from the run's folder up to the topmost one this lock made, while empty
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+                if folder == self._made_folder:
+                    break
+                folder = folder.parent
+            self._made_folder = None
+
     def __enter__(self) -> "FolderLock":
         return self.acquire()
 
-    def __exit__(self, *exc) -> None:
-        self.release()
+    def __exit__(self, kind, *exc) -> None:
+        self.release(failed=kind is not None and self._untouched())
+
+    def _untouched(self) -> bool:
+        """Whether the folder holds nothing but the lock (the run wrote nothing)."""
+        try:
+            return all(e.name == LOCK for e in os.scandir(self.folder))
+        except OSError:
+            return False
+
+
+def _owner_record(fd: int) -> dict:
+    try:
+        record = json.loads(os.pread(fd, FolderLock.RECORD, 0).decode("ascii", "replace").strip() or "{}")
+    except ValueError:
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def _describe(record: dict) -> str:
+    """``(pid N) on HOST since T, running 'occgen ...'``, as far as the record says."""
+    text = f"(pid {record.get('pid')})"
+    if record.get("host"):
+        text += f" on {record['host']}"
+    if record.get("started"):
+        text += f" since {record['started']}"
+    if record.get("command"):
+        text += f", running {record['command']!r}"
+    return text
+
+
+def _owner(fd: int) -> str:
+    record = _owner_record(fd)
+    return _describe(record) if record.get("pid") else ""
 
 
 def check_apart(out: str | os.PathLike, inputs) -> None:
     """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
     (with ``overwrite`` or not) must never touch what it reads."""
+    if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
+        raise InputError(f"the output must be a folder path, not {out!r}")
     o = Path(out).resolve()
     given = [g for g in inputs if g is not None and g != ""]
     resolved = [(g, Path(g).resolve()) for g in given]
@@ -162,24 +270,92 @@ def _base_of_temporary(name: str) -> str | None:
     or None when ``name`` is not one of ours."""
     if _TMP_MARK not in name:
         return None
-    base = name[:name.index(_TMP_MARK)]
+    base, _, pid = name.rpartition(_TMP_MARK)
+    if not pid.isdigit():
+        return None
     return base[1:] if base.startswith(".") else base
 
 
 #: extract's plan file: the shards' photos and annotations, one pickled list a shard, while a run
 #: with worker processes is under way
 EXTRACT_PLAN = "_extract-plan.pickles"
+_PACK_NAME = re.compile(r"[._]objects-[A-Za-z0-9_-]{1,64}\.pack")
 
 
 def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
-    """The files among ``names`` that occgen made: its manifest, the shards its manifest or the
-    run's own naming accounts for (``shard_files``), object packs, extract's plan file and temporary
-    files of those."""
+    """The names among ``names`` that occgen's own naming accounts for: its manifest, the shards of
+    this run or of its manifest (``shard_files``), object packs, extract's plan file and temporary
+    files of those.  (A name alone is not enough to remove a file: see :func:`survey`.)"""
     def ours(name: str) -> bool:
         return name in (MANIFEST, LEGACY_MANIFEST, EXTRACT_PLAN) or name in shard_files or \
-            (name.startswith((".objects-", "_objects-")) and name.endswith(".pack"))
+            _PACK_NAME.fullmatch(name) is not None
 
     return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]
+
+
+class _ShardNames:
+    """The shard names of a run of ``num_shards`` shards, and those a manifest lists: a test of a
+    name, never a list of them (a run may plan many shards)."""
+
+    def __init__(self, num_shards: int, listed: set[str]):
+        self.num_shards, self.listed = num_shards, listed
+
+    def __contains__(self, name: str) -> bool:
+        match = _SHARD_NAME.fullmatch(name)
+        return name in self.listed or (match is not None and int(match.group(1)) < self.num_shards)
+
+
+@dataclass
+class Survey:
+    """What an output folder holds, sorted before anything in it is touched."""
+
+    ours: list[str]      # regular files, directly in the folder, under occgen's own names
+    foreign: list[str]   # anything else (but the lock): other names, and folders or symlinks under ours
+    unsafe: list[str]    # occgen's own names on something that is not a regular file: never touched
+
+
+def survey(path: Path, shard_files: set[str]) -> Survey:
+    """Sort the entries of ``path`` (without following symlinks) into :class:`Survey`'s classes."""
+    ours, foreign, unsafe = [], [], []
+    with os.scandir(path) as entries:
+        for e in sorted(entries, key=lambda e: e.name):
+            if e.name == LOCK:
+                continue
+            if not _our_files([e.name], shard_files):
+                foreign.append(e.name)
+            elif e.is_file(follow_symlinks=False):
+                ours.append(e.name)
+            else:
+                kind = "a symlink" if e.is_symlink() else ("a folder" if e.is_dir(follow_symlinks=False)
+                                                          else "not a regular file")
+                unsafe.append(f"{e.name} ({kind})")
+                foreign.append(e.name)
+    return Survey(ours, foreign, unsafe)
+
+
+def _listed(names: list[str]) -> str:
+    return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
+def manifest_damage(manifest: dict, where) -> list[str]:
+    """What in ``manifest`` (a parsed ``_manifest.json``) cannot be occgen's: shard entries that
+    are not objects with an integer index and a file named by the shard pattern for that index
+    (a path elsewhere, another name).  A manifest is data, never an instruction."""
+    shards = manifest.get("shards", [])
+    if not isinstance(shards, list):
+        return [f"{where}: 'shards' is not a list"]
+    problems = []
+    for k, entry in enumerate(shards):
+        if not isinstance(entry, dict) or not isinstance(entry.get("index"), int) or \
+                isinstance(entry.get("index"), bool) or entry["index"] < 0:
+            problems.append(f"{where}: shard entry {k} has no valid index")
+        elif entry.get("file") != shard_name(entry["index"]):
+            problems.append(f"{where}: shard entry {k} names {str(entry.get('file'))[:80]!r}, not "
+                            f"{shard_name(entry['index'])!r} in the folder")
+        elif not all(isinstance(entry.get(key), int) for key in ("rows", "bytes")) or \
+                not isinstance(entry.get("sha256"), str):
+            problems.append(f"{where}: shard entry {k} lacks its rows, bytes or sha256")
+    return problems
 
 
 def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: int,
@@ -188,20 +364,25 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
     """Open ``path`` for a run of ``table`` with ``config``, resuming when the config matches.
 
     The folder's lock is taken first (:class:`OutputLocked` when another run holds it) and held
-    until :meth:`Output.close`.  Then:
+    until :meth:`Output.close`.  The whole folder is surveyed (:func:`survey`) and the manifest
+    checked (:func:`manifest_damage`) before anything is removed; then:
 
     * empty or missing folder: start fresh;
     * a manifest with the same table and config: keep every shard whose file matches its manifest
       entry (size and sha256), redo the rest;
     * anything else: refuse with :class:`OutputConflict`, unless ``overwrite`` is set, in which case
-      occgen's own files in the folder are removed first (never anything else).
+      occgen's own files in the folder are removed first: regular files under its own names,
+      directly in the folder.  A folder that holds anything else, or a damaged manifest, is refused
+      with nothing removed.
+
+    A refused run leaves nothing behind: no lock file, no folder that it created.
     """
     path = Path(path)
     lock = FolderLock(path).acquire()
     try:
         out = _open_locked(path, table, config, num_shards, command, seed, overwrite)
     except BaseException:
-        lock.release()
+        lock.release(failed=lock._untouched())
         raise
     out.lock = lock
     return out
@@ -211,34 +392,49 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
     config = json.loads(json.dumps(config))  # normalise tuples etc. as the manifest stores them
     job = {"command": command or " ".join(["occgen"] + sys.argv[1:]), "config": config, "seed": seed}
     out = Output(path=path, table=table, job=job, num_shards=num_shards)
-    names = lambda: sorted(p.name for p in path.iterdir() if p.name != LOCK)  # noqa: E731
+    has_manifest = any((path / n).is_file() or (path / n).is_symlink() for n in (MANIFEST, LEGACY_MANIFEST))
     old = _manifest_of(path)
-    shard_files = {shard_name(i) for i in range(num_shards)} | \
-        {e.get("file") for e in (old or {}).get("shards", []) if isinstance(e, dict)}
+    if old is not None:
+        damage = manifest_damage(old, MANIFEST)
+        if damage:
+            raise OutputConflict(f"the manifest in {path} is damaged ({damage[0]}"
+                                 + (f"; {len(damage) - 1} more" if len(damage) > 1 else "")
+                                 + "); occgen removes nothing on the word of such a manifest: check the folder "
+                                 "(occgen inspect --verify), and remove the manifest by hand to start again")
+    shard_files = _ShardNames(num_shards, {e["file"] for e in (old or {}).get("shards", [])})
+    found = survey(path, shard_files)
+    if found.unsafe:  # decided before anything is touched
+        raise OutputConflict(f"{path} holds {_listed(found.unsafe)} under occgen's own names; occgen never "
+                             "follows, replaces or removes those: move them, or choose another folder")
 
     if overwrite:
-        for name in _our_files(names(), shard_files):
-            p = path / name
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-        old = None
-    for name in names():  # leftovers of a killed writer are never valid
-        if _base_of_temporary(name) is not None and _our_files([name], shard_files):
+        if found.foreign:
+            raise OutputConflict(f"{path} holds files occgen did not make ({_listed(found.foreign)}); occgen "
+                                 "never removes those, and removed nothing: move them, or choose another folder")
+        for name in found.ours:
             (path / name).unlink()
-    existing = names()
+        old, has_manifest, found = None, False, Survey([], [], [])
+    for name in found.ours:  # leftovers of a killed writer are never valid
+        if _base_of_temporary(name) is not None:
+            (path / name).unlink()
+    existing = [n for n in found.ours if _base_of_temporary(n) is None] + found.foreign
 
     if not existing:
         out._write_manifest()
         return out
-    if MANIFEST not in existing and LEGACY_MANIFEST not in existing:
-        foreign = [n for n in existing if not _our_files([n], shard_files)]
-        listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        if overwrite:
-            raise OutputConflict(f"{path} holds files occgen did not make ({listed}); occgen never removes "
-                                 "those: move them, or choose another folder")
-        raise OutputConflict(f"{path} is not empty and holds no occgen manifest ({listed}); "
+    if not has_manifest:
+        raise OutputConflict(f"{path} is not empty and holds no occgen manifest ({_listed(existing)}); "
                              "choose an empty folder or pass --overwrite")
     if old is None:
         raise OutputConflict(f"the manifest in {path} is unreadable; pass --overwrite to start again")
+    if old.get("table") == table and isinstance(old.get("config"), dict) and old["config"] != config:
+        changed = _inputs_changed(old["config"], config)
+        options = {k for k in set(old["config"]) | set(config) if old["config"].get(k) != config.get(k)} - \
+            {"inputs", *_INPUT_WORDS}
+        if changed and not options:
+            raise OutputConflict(f"{path} was made by a different run: the same options on other inputs "
+                                 f"({'; '.join(changed)} changed since), so its shards do not hold for these; "
+                                 "pass --overwrite to make them again, or choose another folder")
     if old.get("table") != table or old.get("config") != config:
         diff = _config_diff(old.get("config") or {}, config) if old.get("table") == table else \
             f"it holds table {old.get('table')!r}"
@@ -246,11 +442,12 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
                              "pass --overwrite to replace it, or choose another folder")
     for entry in old.get("shards", []):
         shard = path / entry["file"]
-        if shard.is_file() and shard.stat().st_size == entry["bytes"] and file_sha256(shard) == entry["sha256"] \
-                and entry["index"] < num_shards:
+        if entry["file"] in found.ours and entry["index"] < num_shards and \
+                shard.stat().st_size == entry["bytes"] and file_sha256(shard) == entry["sha256"]:
             out.shards[entry["index"]] = entry
     out._write_manifest()
-    (path / LEGACY_MANIFEST).unlink(missing_ok=True)  # the folder now has its manifest under the new name
+    if LEGACY_MANIFEST in found.ours:
+        (path / LEGACY_MANIFEST).unlink()  # the folder now has its manifest under the new name
     return out
 
 
@@ -259,13 +456,36 @@ def _manifest_of(path: Path) -> dict | None:
     does not parse."""
     for name in (MANIFEST, LEGACY_MANIFEST):
         p = path / name
-        if p.is_file():
+        if p.is_file() and not p.is_symlink():
             try:
-                data = json.loads(p.read_text())
-            except (OSError, ValueError):
+                data = userfiles.load_json(p, "manifest")
+            except (OSError, OccgenError):
                 return None
             return data if isinstance(data, dict) else None
     return None
+
+
+#: the fingerprints a config records of its inputs, in words
+_INPUT_WORDS = {"objects_sha256": "the objects folder's shards", "faces_files": "the face files (added, removed "
+                "or modified)", "faces_count": "the number of faces", "faces_format": "the face source's format",
+                "scenes_sha256": "the scenes folder's shards", "features_sha256": "the features folder's shards",
+                "apdc_sha256": "the APDC checkpoint", "data_sha256": "the pairs folder's shards",
+                "images_files": "the photos (added, removed or modified)",
+                "annotations_sha256": "the annotation file"}
+
+
+def _inputs_changed(old: dict, new: dict) -> list[str]:
+    """What of the inputs differs between two configs, in words (empty when only options differ)."""
+    changed = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if a == b:
+            continue
+        if key == "inputs" and isinstance(a, dict) and isinstance(b, dict):
+            changed += [_INPUT_WORDS.get(k, k) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif key in _INPUT_WORDS:
+            changed.append(_INPUT_WORDS[key])
+    return changed
 
 
 def _config_diff(old: dict, new: dict) -> str:

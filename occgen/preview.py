@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from . import camera, imageio, store
+from .errors import InputError
 
 _ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move down", 0: "no move"}
 COLOURS = {0: (90, 90, 90), 1: (200, 60, 40), 2: (40, 110, 210), 3: (40, 150, 60), 4: (160, 60, 170)}
@@ -46,13 +47,16 @@ def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: i
     manifest = store.read_manifest(folder)
     table = manifest["table"]
     if table not in ("scenes", "pairs"):
-        raise ValueError(f"preview draws scenes or pairs folders; {folder} holds {table}")
+        raise InputError(f"preview draws scenes or pairs folders; {folder} holds {str(table)[:60]}")
     cols = ["label", "image", "occlusion", "occlusion_target"]
     if table == "pairs":
         cols += ["next_image", "target_image", "trial_distance", "needed_distance", "ratio"]
     tiles = []
     for row in store.iter_rows(folder, columns=cols):
-        tiles.append(_tile(row, table, scale))
+        try:
+            tiles.append(_tile(row, table, scale))
+        except (KeyError, TypeError) as e:
+            raise InputError(f"{folder}: a row that is not a {table} row ({e!r})") from None
         if len(tiles) >= n:
             break
     if not tiles:

@@ -135,6 +135,7 @@ class RenderTask:
     out_dir: str
     rows_per_shard: list[int]
     directions: ApdcDirections | None = None
+    hashes: list[str] | None = None  # each input shard's recorded sha256, checked as it is read
 
     @property
     def num_shards(self) -> int:
@@ -198,7 +199,7 @@ class RenderTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
-        pf = pq.ParquetFile(self.shards[index])
+        pf = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
         with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim") as writer:
             schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
@@ -228,7 +229,7 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
     from .stage import input_shards, open_input
 
     open_input(cfg.scenes, ["scenes"])
-    shards, rows = input_shards(cfg.scenes)
+    shards, rows, hashes = input_shards(cfg.scenes)
     directions = None
     if cfg.apdc is not None:
         directions = ApdcDirections(cfg.apdc, cfg.features)
@@ -239,7 +240,8 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
             if len(feature_shards) != len(shards):
                 raise InputError(f"{cfg.features} has {len(feature_shards)} shards, {cfg.scenes} {len(shards)}: "
                                  "embed these scenes, or pairs rendered from them")
-    return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows, directions=directions)
+    return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows, directions=directions,
+                      hashes=hashes)
 
 
 def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
@@ -250,7 +252,7 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     if not cfg.inputs:
         inputs = {"scenes_sha256": folder_fingerprint(cfg.scenes)}
         if cfg.apdc is not None:
-            inputs["apdc_sha256"] = store.file_sha256(cfg.apdc)
+            inputs["apdc_sha256"] = store.file_sha256(cfg.apdc, "checkpoint")
         if cfg.features is not None:
             inputs["features_sha256"] = folder_fingerprint(cfg.features)
         cfg = cfg.replace(inputs=inputs)

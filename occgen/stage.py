@@ -5,6 +5,8 @@ engine's options happen here, once, for all of them."""
 from __future__ import annotations
 
 import hashlib
+import os
+import stat
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -26,10 +28,25 @@ def open_input(folder: str, tables: Iterable[str], *, complete: bool = True) -> 
 
 
 def folder_fingerprint(folder: str) -> str:
-    """What identifies an occgen folder's content: a sha256 over its shards' sha256, in order."""
-    manifest = store.read_manifest(folder)
-    entries = sorted(manifest["shards"], key=lambda e: e["index"])
-    return hashlib.sha256("".join(e["sha256"] for e in entries).encode()).hexdigest()
+    """What identifies an occgen folder's content, seen from its files and not from its manifest's
+    word alone: a sha256 over each shard's name, size and modification time, as the file has them,
+    and the content hash its writer recorded (which every reader checks as it decodes the shard:
+    :func:`occgen.store.open_shard`).  A shard replaced by another, even a valid one, changes it.
+    The folder is resolved first: a trailing slash, a relative path or a symlink is the same folder.
+    A shard that is missing, or not the size its writer recorded, is refused."""
+    folder = os.path.realpath(folder)
+    h = hashlib.sha256()
+    for e in store.shard_entries(folder):
+        try:
+            st = os.stat(e["path"], follow_symlinks=False)
+        except OSError:
+            raise InputError(f"{e['path']}: missing; the folder is not as its manifest records it "
+                             "(occgen inspect --verify)") from None
+        if not stat.S_ISREG(st.st_mode) or st.st_size != e["bytes"]:
+            raise InputError(f"{e['path']}: {st.st_size} bytes, not the {e['bytes']} its writer recorded"
+                             if stat.S_ISREG(st.st_mode) else f"{e['path']}: not a regular file")
+        h.update(f"{e['file']}\t{st.st_size}\t{st.st_mtime_ns}\t{e['sha256']}\n".encode())
+    return h.hexdigest()
 
 
 def files_fingerprint(paths: Iterable[Path], root: Path | None = None) -> str:
@@ -47,11 +64,11 @@ def files_fingerprint(paths: Iterable[Path], root: Path | None = None) -> str:
     return h.hexdigest()
 
 
-def input_shards(folder: str) -> tuple[list[str], list[int]]:
-    """The shard paths of an input folder and their row counts, in index order."""
-    manifest = store.read_manifest(folder)
-    entries = sorted(manifest["shards"], key=lambda e: e["index"])
-    return [str(Path(folder) / e["file"]) for e in entries], [e["rows"] for e in entries]
+def input_shards(folder: str) -> tuple[list[str], list[int], list[str]]:
+    """The shard paths of an input folder, their row counts and the sha256 each was written
+    with (for :func:`occgen.store.open_shard`), in index order."""
+    entries = store.shard_entries(folder)
+    return [str(e["path"]) for e in entries], [e["rows"] for e in entries], [e["sha256"] for e in entries]
 
 
 def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: str, num_shards: int,
@@ -70,14 +87,18 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
     ``after()`` once the run is complete, before the lock is released.
     """
     output.check_apart(out_dir, inputs)
+    if num_shards > store.MAX_SHARDS:
+        raise InputError(f"the run would write {num_shards:,} shards; a folder holds at most {store.MAX_SHARDS:,} "
+                         "(its manifest lists each): put more in each shard")
     if on_plan is not None and total is not None:
         on_plan(total)
     out = output.open_output(out_dir, table, config, num_shards, command=command, seed=seed, overwrite=overwrite)
     try:
-        todo = [i for i in range(num_shards) if i not in out.done]
+        done = out.done
+        todo = (i for i in range(num_shards) if i not in done)  # planned shard by shard
         if progress is not None and units is not None and out.done:
             progress(sum(units(i) for i in out.done))
-        if todo and before is not None:
+        if len(done) < num_shards and before is not None:
             before()
         options = {"address": ray_address} if engine == "ray" else {}
         results = engines.run(task, todo, workers=workers, engine=engine, **options)

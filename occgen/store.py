@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import OccgenError
-from . import faults
+from . import faults, userfiles
 from . import schema as schemas
 
 MANIFEST = "_manifest.json"
@@ -38,6 +38,8 @@ MANIFEST = "_manifest.json"
 LEGACY_MANIFEST = "manifest.json"
 LOCK = ".occgen.lock"
 SHARD_PATTERN = "part-{:05d}.parquet"
+#: the most shards one folder holds (its manifest lists each, and the names have five digits)
+MAX_SHARDS = 100_000
 _SHARD_NAME = re.compile(r"part-(\d{5})\.parquet")
 _TMP_MARK = ".tmp-"
 
@@ -71,9 +73,10 @@ def shard_name(index: int) -> str:
     return SHARD_PATTERN.format(index)
 
 
-def file_sha256(path: Path) -> str:
+def file_sha256(path: Path, kind: str = "shard") -> str:
+    """The sha256 of a regular file of ``kind`` (a FIFO or a device is refused, never read)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with userfiles.open_regular(path, kind) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -276,43 +279,113 @@ def read_manifest(path: str | os.PathLike) -> dict:
     if not mpath.is_file():
         raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
     try:
-        data = json.loads(mpath.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise StoreError(f"{mpath} is not valid JSON: {e}") from None
+        data = userfiles.load_json(mpath, "manifest")
+    except OccgenError as e:
+        raise StoreError(str(e)) from None
     except OSError as e:
         raise StoreError(f"{mpath}: {e.strerror}") from None
     if not isinstance(data, dict) or not isinstance(data.get("table"), str) or \
             not isinstance(data.get("shards"), list):
         raise StoreError(f"{mpath} is not an occgen manifest (no table or shard list)")
+    if not re.fullmatch(r"[a-z][a-z0-9_]{0,40}", data["table"]):
+        raise StoreError(f"{mpath} names table {data['table'][:60]!r}, not one occgen writes")
     return data
+
+
+def shard_entries(path: str | os.PathLike, manifest: dict | None = None) -> list[dict]:
+    """The shard entries of a finished (or partly finished) output folder's manifest, in index
+    order, each with ``path``: the file in the folder.  A manifest whose entries name anything
+    but the folder's own shard files (``part-NNNNN.parquet`` for their index) is refused."""
+    path = Path(path)
+    manifest = read_manifest(path) if manifest is None else manifest
+    for k, e in enumerate(manifest["shards"]):
+        if not isinstance(e, dict) or not isinstance(e.get("index"), int) or isinstance(e.get("index"), bool) \
+                or e["index"] < 0 or e.get("file") != shard_name(e["index"]) or not isinstance(e.get("sha256"), str) \
+                or not isinstance(e.get("bytes"), int):
+            raise StoreError(f"{path / MANIFEST}: shard entry {k} is malformed or names a file outside the folder's "
+                             "shards; occgen inspect --verify lists every problem")
+    return [dict(e, path=path / e["file"]) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
+
+
+def table_schema(manifest: dict, folder) -> "schemas.TableSchema":
+    """The schema of the table a folder's manifest names; :class:`StoreError` for a table occgen
+    does not write."""
+    try:
+        return schemas.load(manifest["table"]).of_folder(manifest)
+    except (OSError, ValueError, KeyError, TypeError):
+        raise StoreError(f"{folder}: table {str(manifest.get('table'))[:60]!r} is not one occgen writes") from None
+
+
+def shard_metadata(entry: dict) -> pq.FileMetaData:
+    """The Parquet footer of the shard of a manifest entry (:func:`shard_entries`), once its file
+    is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
+    otherwise (a truncated or replaced shard, a FIFO in its place)."""
+    path = entry["path"]
+    try:
+        st = userfiles.check_regular(path, "shard")
+    except userfiles.UnsafeFile as e:
+        raise StoreError(str(e)) from None
+    except OSError as e:
+        raise StoreError(f"{path}: {e.strerror}") from None
+    if st.st_size != entry["bytes"]:
+        raise StoreError(f"{path}: {st.st_size} bytes, its manifest says {entry['bytes']} (truncated or replaced); "
+                         "occgen inspect --verify lists every problem")
+    try:
+        return pq.read_metadata(path)
+    except (pa.ArrowException, OSError) as e:
+        raise StoreError(f"{path}: not a readable Parquet shard ({str(e).splitlines()[0][:120]})") from None
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path]:
     """The shard files of a finished (or partly finished) output folder, in index order."""
-    path = Path(path)
-    entries = read_manifest(path)["shards"]
-    if not all(isinstance(e, dict) and isinstance(e.get("index"), int) and isinstance(e.get("file"), str)
-               for e in entries):
-        raise StoreError(f"{path / MANIFEST} has malformed shard entries; occgen inspect --verify lists them")
-    return [path / e["file"] for e in sorted(entries, key=lambda e: e["index"])]
+    return [e["path"] for e in shard_entries(path)]
+
+
+def open_shard(path: str | os.PathLike, sha256: str | None = None) -> pq.ParquetFile:
+    """A shard opened for reading, its bytes checked against ``sha256`` (the hash its writer
+    recorded) as they are read: the one pass that decoding makes anyway.  A shard that is not a
+    regular file, that changed since it was written, or that is not Parquet gives a
+    :class:`StoreError` naming it."""
+    try:
+        data = userfiles.read_bytes(path, "shard")
+    except userfiles.UnsafeFile as e:
+        raise StoreError(str(e)) from None
+    except OSError as e:
+        raise StoreError(f"{path}: {e.strerror}") from None
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise StoreError(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
+                         "since it was written); make the folder again")
+    try:
+        return pq.ParquetFile(pa.BufferReader(data))
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise StoreError(f"{path}: not a readable Parquet shard ({str(e).splitlines()[0][:120]})") from None
 
 
 def iter_rows(path: str | os.PathLike, columns: list[str] | None = None,
               batch_size: int = 256) -> Iterator[dict]:
     """Stream the rows of an output folder as dicts, shard by shard, in bounded memory."""
-    for shard in shard_paths(path):
-        pf = pq.ParquetFile(shard)
-        for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
-            yield from batch.to_pylist()
+    for e in shard_entries(path):
+        pf = open_shard(e["path"], e["sha256"])
+        try:
+            for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+                yield from batch.to_pylist()
+        except (pa.ArrowException, OSError) as err:
+            raise StoreError(f"{e['path']}: {str(err).splitlines()[0][:160]}") from None
 
 
 def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pa.Table:
     """All shards of an output folder as one Arrow table (for small folders)."""
-    paths = shard_paths(path)
-    if not paths:
+    entries = shard_entries(path)
+    if not entries:
         table = read_manifest(path)["table"]
         return schemas.load(table).arrow_schema().empty_table()
-    return pa.concat_tables([pq.read_table(p, columns=columns) for p in paths])
+    parts = []
+    for e in entries:
+        try:
+            parts.append(open_shard(e["path"], e["sha256"]).read(columns=columns))
+        except (pa.ArrowException, OSError, KeyError) as err:
+            raise StoreError(f"{e['path']}: {str(err).splitlines()[0][:160]}") from None
+    return pa.concat_tables(parts)
 
 
 def verify(path: str | os.PathLike) -> list[str]:
@@ -331,12 +404,22 @@ def verify(path: str | os.PathLike) -> list[str]:
     except (OSError, ValueError, KeyError):
         return [f"{MANIFEST}: table {manifest['table']!r} is not one occgen writes"]
     listed = set()
+    claimed_rows = 0
     for k, entry in enumerate(manifest["shards"]):
         if not isinstance(entry, dict) or not all(key in entry for key in ("file", "rows", "bytes", "sha256")):
             problems.append(f"{MANIFEST}: shard entry {k} is malformed")
             continue
+        if not isinstance(entry.get("index"), int) or entry.get("file") != shard_name(entry["index"]):
+            # a manifest is data: an entry naming anything but the folder's own shards is damage
+            problems.append(f"{MANIFEST}: shard entry {k} names {str(entry['file'])[:80]!r}, not a shard of the "
+                            "folder; it was not read")
+            continue
         shard = path / str(entry["file"])
         listed.add(entry["file"])
+        claimed_rows += entry["rows"] if isinstance(entry["rows"], int) else 0
+        if shard.is_symlink() or (shard.exists() and not shard.is_file()):
+            problems.append(f"{entry['file']}: not a regular file (a symlink, a folder or a special file); not read")
+            continue
         if not shard.is_file():
             problems.append(f"{entry['file']}: missing")
             continue
@@ -357,6 +440,11 @@ def verify(path: str | os.PathLike) -> list[str]:
             problems.append(f"{entry['file']}: {rows} rows, manifest says {entry['rows']}")
         if why:
             problems.append(f"{entry['file']}: schema mismatch: {why}")
+    if isinstance(manifest.get("rows"), int) and manifest["rows"] != claimed_rows:
+        problems.append(f"{MANIFEST}: says {manifest['rows']} rows, its shard entries add up to {claimed_rows}")
+    if manifest.get("complete") and manifest.get("num_shards") != len(manifest["shards"]):
+        problems.append(f"{MANIFEST}: says complete with {manifest.get('num_shards')} shards, lists "
+                        f"{len(manifest['shards'])}")
     if not manifest.get("complete"):
         total = manifest.get("num_shards")
         missing = (total - len(manifest["shards"])) if isinstance(total, int) else "some"

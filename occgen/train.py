@@ -13,6 +13,7 @@ validation metrics.  :func:`load_checkpoint` says why when one does not fit.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -22,7 +23,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from . import embed as embedding, imageio, schema as schemas, store
+from . import embed as embedding, imageio, schema as schemas, store, userfiles
 from .config import Config, setting
 from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
@@ -111,10 +112,14 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **
 def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
     """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
     torch = _torch()
-    if not Path(path).is_file():
+    if not Path(path).exists():
         raise CheckpointError(f"{path}: no such checkpoint")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        data = userfiles.read_bytes(path, "checkpoint")
+    except userfiles.UnsafeFile as e:
+        raise CheckpointError(str(e)) from None
+    try:
+        ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:
         raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     if not isinstance(ck, dict) or "kind" not in ck:
@@ -320,8 +325,8 @@ def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
 
     def build(new) -> dict:
         arrays, start = {}, 0
-        for shard in store.shard_paths(features_dir):
-            for batch in pq.ParquetFile(shard).iter_batches(batch_size=1024, columns=list(_MAPS)):
+        for e in store.shard_entries(features_dir):
+            for batch in store.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=1024, columns=list(_MAPS)):
                 for name in _MAPS:
                     col = batch.column(name)
                     if col.null_count:  # no mirrored maps (embed --no-mirror)
@@ -418,6 +423,9 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
+    from .output import check_apart
+
+    check_apart(_cache_dir(cfg.cache, out_path), [cfg.data, cfg.features])  # the cache is written, the inputs never
     f = load_features(cfg.features, cfg.data, _cache_dir(cfg.cache, out_path))
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
@@ -610,6 +618,9 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     torch = _torch()
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
+    from .output import check_apart
+
+    check_apart(_cache_dir(cfg.cache, out_path), [cfg.data])  # the cache is written, the input never
     p = load_pairs(cfg.data, cfg.size, _cache_dir(cfg.cache, out_path))
     loaded = time.perf_counter() - started
     val_ids = split_identities(p["identities"], cfg.val_fraction, cfg.seed)

@@ -13,3 +13,4 @@ import signal
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGHUP, signal.SIG_IGN)  # a closed terminal: the main process stops the workers

@@ -1,12 +1,17 @@
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
+
+# the object packs that compose and eval cache go to a folder of the test run's own
+os.environ.setdefault("OCCGEN_CACHE_DIR", tempfile.mkdtemp(prefix="occgen-test-cache-"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"

@@ -1,6 +1,7 @@
 """Configs validate themselves: the same one-line error in Python and in the CLI, and any value
 either refused or run to a complete, verifiable folder."""
 
+import os
 import dataclasses
 import math
 from pathlib import Path
@@ -85,7 +86,7 @@ def test_every_config_refuses_a_bad_value_naming_the_field(cls, name, value):
 def test_paths_and_lists_are_accepted_and_normalised():
     cfg = ComposeConfig(faces=Path("faces"), objects=Path("objects"), num=np.int64(5), occlusion=[0.3, 0.5],
                         exclude_identities=["A", "B"], gain=(1, 2))
-    assert cfg.faces == "faces" and cfg.num == 5 and type(cfg.num) is int
+    assert cfg.faces == os.path.realpath("faces") and cfg.num == 5 and type(cfg.num) is int
     assert cfg.occlusion == (0.3, 0.5) and cfg.exclude_identities == ("A", "B") and cfg.gain == (1.0, 2.0)
     assert cfg.replace(num=7).num == 7
     with pytest.raises(ConfigError, match="num: must be in"):

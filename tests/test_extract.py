@@ -113,7 +113,7 @@ def test_not_coco_stops_with_one_line(tmp_path):
     notjson = tmp_path / "x.json"
     notjson.write_text("[1, 2")
     proc = run_cli("extract", "--annotations", notjson, "--images", IMAGES, "--out", tmp_path / "o", check=False)
-    assert proc.returncode != 0 and "not JSON" in proc.stderr
+    assert proc.returncode != 0 and "not valid JSON" in proc.stderr
 
 
 def test_workers_give_identical_bytes(tmp_path):

@@ -55,49 +55,42 @@ def test_a_full_disk_names_the_pack_and_leaves_nothing(tmp_path):
 
 def test_bank_serves_the_objects_tables_bytes(tmp_path, sample_objects):
     bank = load_objects(str(sample_objects), "train")
-    assert bank.open_pack(tmp_path) == bank.pack_path(sample_objects)  # made in the objects folder
+    cache = tmp_path / "cache"
+    path = bank.open_pack(cache)
+    assert path == bank.pack_path(cache) and path.parent == cache  # made in the cache, not the objects folder
     table = store.read_table(sample_objects, columns=["object_id", "split", "image"]).to_pylist()
     expected = {r["object_id"]: r["image"]["bytes"] for r in table if r["split"] == "train"}
     assert len(bank) == len(expected) > 10
     assert all(bank.png(j) == expected[oid] for j, oid in enumerate(bank.ids))
     assert len(pickle.dumps(bank)) < 20 * len(bank) + 2000  # ids and categories, no pixels
-    # a second open reuses the pack; a pack of other objects is rewritten
-    before = bank.pack_path(sample_objects).stat().st_mtime_ns
-    load_objects(str(sample_objects), "train").open_pack(tmp_path / "elsewhere")
-    assert bank.pack_path(sample_objects).stat().st_mtime_ns == before
+    # a second open reuses the pack; other objects get a pack of their own, named by what they hold
+    before = path.stat().st_mtime_ns
+    assert load_objects(str(sample_objects), "train").open_pack(cache) == path
+    assert path.stat().st_mtime_ns == before
     stale = load_objects(str(sample_objects), "train")
     stale.fingerprint = bytes(32)
-    stale.open_pack(tmp_path)
-    assert ObjectPack(bank.pack_path(sample_objects)).fingerprint == bytes(32)
-    load_objects(str(sample_objects), "train").open_pack(tmp_path)  # and back
-    assert not list(tmp_path.iterdir())
+    assert stale.open_pack(cache) != path and ObjectPack(stale.pack_path(cache)).fingerprint == bytes(32)
+    assert ObjectPack(path).fingerprint == bank.fingerprint
+    val = load_objects(str(sample_objects), "val") if "val" in {r["split"] for r in table} else None
+    assert val is None or val.pack_path(cache) != path
 
 
 def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
     out = tmp_path / "scenes"
+    before = sorted(p.name for p in sample_objects.iterdir())
     compose_sample(sample_objects, out, num=20, seed=1, samples_per_shard=10)
     assert sorted(p.name for p in out.iterdir()) == [".occgen.lock", "_manifest.json", "part-00000.parquet", "part-00001.parquet"]
-    # the pack stays with the objects, made once: a later run reuses it
-    pack = sample_objects / ".objects-train.pack"
+    assert sorted(p.name for p in sample_objects.iterdir()) == before  # the objects folder is only read
+    # the pack stays in the cache, made once: a later run reuses it
+    pack = load_objects(str(sample_objects), "train").pack_path()
     stamp = pack.stat().st_mtime_ns
     compose_sample(sample_objects, tmp_path / "again", num=20, seed=2, samples_per_shard=10)
     assert pack.stat().st_mtime_ns == stamp
     assert store.verify(sample_objects) == []
 
 
-def test_a_read_only_objects_folder_gets_its_pack_in_the_output(tmp_path, sample_objects, monkeypatch):
-    from occgen import compose as composing
-
-    real = composing.write_pack
-
-    def refuse_objects_folder(path, *args):
-        if path.parent == sample_objects:
-            raise store.WriteFailed(path, PermissionError(errno.EACCES, "Permission denied"))
-        return real(path, *args)
-
-    monkeypatch.setattr(composing, "write_pack", refuse_objects_folder)
+def test_a_cache_that_cannot_be_written_is_named(tmp_path, sample_objects):
+    (tmp_path / "cache").write_text("a file, not a folder")
     bank = load_objects(str(sample_objects), "train")
-    bank.fingerprint = bytes(range(32))  # not the pack the objects folder holds
-    assert bank.open_pack(tmp_path) == bank.pack_path(tmp_path)
-    table = store.read_table(sample_objects, columns=["object_id", "image"]).to_pylist()
-    assert bank.png(0) == next(r["image"]["bytes"] for r in table if r["object_id"] == bank.ids[0])
+    with pytest.raises(store.WriteFailed, match="cannot write"):
+        bank.open_pack(tmp_path / "cache")

@@ -89,7 +89,7 @@ def test_overwrite_and_resume_touch_only_occgens_files(sample_objects, tmp_path)
     assert proc.returncode == 1 and "holds files occgen did not make" in proc.stderr
     assert "notes.txt" in proc.stderr and "part-00099.parquet" in proc.stderr
     assert stray.is_file() and (out / "notes.txt").read_text() == "mine"
-    assert not (out / store.MANIFEST).exists()  # occgen's own files were the ones removed
+    assert (out / store.MANIFEST).exists() and not store.verify(out)[1:]  # decided first: nothing was removed
     stray.unlink()
     (out / "notes.txt").unlink()
     run_cli(*args, "--min-size", "60", "--overwrite")

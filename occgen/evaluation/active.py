@@ -29,7 +29,12 @@ from .. import camera
 from ..camera import DIRECTIONS, SIDE_OF_LABEL, Scene
 from ..compose import ComposeConfig
 from ..placement import occlude
-from ..recognizers import normalise
+from ..recognizers import normalise, run_checked
+
+
+def _view_name(key) -> str:
+    """A view's cache key as words, for an error that names it."""
+    return "view " + "/".join(str(k) for k in key) if isinstance(key, tuple) else f"view {key}"
 
 _DIRS = np.array([DIRECTIONS[k] for k in range(5)], np.float64)
 
@@ -83,11 +88,12 @@ class Session:
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
-    def _embed(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def _embed(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
         maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
-        emb, m = self.rec(images, maps)
+        emb, m = run_checked(self.rec, images, maps, names)
         if self.flip:
-            emb = normalise(emb) + normalise(self.rec(np.ascontiguousarray(images[:, :, ::-1]))[0])
+            emb = normalise(emb) + normalise(run_checked(self.rec, np.ascontiguousarray(images[:, :, ::-1]), (),
+                                                         names)[0])
         flat = m[self.feature_map].reshape(len(images), -1) if maps else None
         return normalise(emb), flat
 
@@ -98,7 +104,7 @@ class Session:
         self.reused += len(keys) - len(missing)
         for start in range(0, len(missing), 64):
             chunk = missing[start:start + 64]
-            emb, flat = self._embed(np.stack([render(k) for k in chunk]))
+            emb, flat = self._embed(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
             for i, k in enumerate(chunk):
                 self._cache[k] = (emb[i], None if flat is None else flat[i])
             self.computed += len(chunk)

@@ -4,8 +4,8 @@ each active-perception policy), written as report.json, report.md, a plot and a 
 from __future__ import annotations
 
 import json
-import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -13,11 +13,12 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, output, store
+from .. import imageio, output, store, userfiles
+from ..objectpack import default_cache_dir
 from ..compose import ComposeConfig, load_objects
 from ..config import Config, setting
 from ..device import device_setting, precision_setting, resolve
-from ..errors import ConfigError
+from ..errors import ConfigError, OccgenError, OccgenWarning
 from ..faces.align import NoFace, canonical_with_path
 from . import active, paper, protocols, statistics
 from .verification import squared_distance, ten_fold_accuracy
@@ -81,13 +82,11 @@ class EvalConfig(Config):
 
 
 class _Objects:
-    """Val objects decoded on first use, from the objects folder's pack (or one in a temporary folder
-    where the objects folder cannot be written)."""
+    """Val objects decoded on first use, from their pack in the cache folder."""
 
-    def __init__(self, folder: str, split: str):
+    def __init__(self, folder: str, split: str, cache_dir: str | None = None):
         self.bank = load_objects(folder, split)
-        self._pack_dir = tempfile.TemporaryDirectory(prefix="occgen-eval-")
-        self.bank.open_pack(self._pack_dir.name)
+        self.bank.open_pack(cache_dir)
 
     def __len__(self) -> int:
         return len(self.bank)
@@ -141,40 +140,52 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[Compos
 
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
-             progress: Callable[[str, int], object] | None = None, overwrite: bool = False) -> dict:
+             progress: Callable[[str, int], object] | None = None, overwrite: bool = False,
+             cache_dir: str | None = None) -> dict:
     """Run the evaluation; write the report files into ``out_dir`` and return the report.
 
     ``out_dir`` is locked for the run and must be apart from the inputs.  A report there that a
     different config made is refused unless ``overwrite``; one made by the same config is made again.
+    Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
+    hold an input: the pair list, the photos, the objects, the checkpoints' folders.
     """
     output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
+    for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among the checkpoints
+        if model and Path(out_dir).resolve() == Path(model).resolve().parent:
+            raise store.OutputConflict(f"the output folder {out_dir} is the input {Path(model).parent} (the folder of "
+                                       f"{Path(model).name}); choose another output folder")
+    cache = str(cache_dir or default_cache_dir())
+    output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
     with output.FolderLock(out_dir):
         earlier = Path(out_dir) / "report.json"
         if earlier.is_file() and not overwrite:
             try:
-                made_by = json.loads(earlier.read_text()).get("config")
-            except (OSError, ValueError, AttributeError):
+                made_by = userfiles.load_json(earlier, "manifest").get("config")
+            except (OSError, OccgenError, AttributeError):
                 made_by = None
             if made_by != json.loads(json.dumps(cfg.to_dict())):
                 raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
                                            "to replace it, or choose another folder")
-        return _evaluate(cfg, Path(out_dir), log, progress)
+        return _evaluate(cfg, Path(out_dir), log, progress, cache)
 
 
-def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
+def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
     from .. import recognizers
 
     started = time.perf_counter()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
     skipped = list(getattr(pairs, "skipped", []))
+    pair_warnings = list(getattr(pairs, "warnings", []))
     for reason in skipped:
         log(f"skipped: {reason}")
+    for line in pair_warnings:
+        warnings.warn(line, OccgenWarning)
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     placement = resolve(cfg.device, cfg.precision)
     rec = recognizers.load(cfg.recognizer, placement=placement, **cfg.recognizer_options)
     apdc, mr, compare_mr, feature_map, trained_on = _load_models(cfg, rec)
-    objects = _Objects(cfg.objects, cfg.object_split)
+    objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)
 
@@ -276,6 +287,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress) -> dict:
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
         "lines_skipped": len(skipped), "skipped": skipped[:100],
+        "pair_warnings": pair_warnings,
         "recognizer": rec.id, "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),

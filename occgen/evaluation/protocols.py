@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 
+from .. import userfiles
 from ..errors import OccgenError
 import os
 import pickle
@@ -40,8 +41,7 @@ class Face:
     def read(self) -> bytes:
         if self.data is not None:
             return self.data
-        with open(self.path, "rb") as f:
-            return f.read()
+        return userfiles.read_bytes(self.path, "photo")
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,7 @@ class Pairs(list):
     def __init__(self, pairs=(), skipped=()):
         super().__init__(pairs)
         self.skipped = list(skipped)
+        self.warnings: list[str] = []
 
 
 def _nonempty(pairs: Pairs, path: str) -> Pairs:
@@ -156,13 +157,13 @@ def _check_array(a: np.ndarray, path: str) -> None:
 
 
 def read_bin(path: str) -> list[Pair]:
-    with open(path, "rb") as f:
-        try:
-            loaded = _RestrictedUnpickler(io.BytesIO(f.read()), encoding="bytes").load()
-        except ProtocolError:
-            raise
-        except Exception as e:
-            raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {e})") from None
+    data = userfiles.read_bytes(path, "list")
+    try:
+        loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="bytes").load()
+    except ProtocolError:
+        raise
+    except Exception as e:
+        raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {e})") from None
     if not isinstance(loaded, (tuple, list)) or len(loaded) != 2:
         raise ProtocolError(f"{path}: expected a pickle of (images, issame), got {type(loaded).__name__}")
     images, issame = loaded
@@ -172,6 +173,9 @@ def read_bin(path: str) -> list[Pair]:
     images = [bytes(np.asarray(i).tobytes()) if isinstance(i, np.ndarray) else i for i in images]
     if not all(isinstance(i, bytes) for i in images):
         raise ProtocolError(f"{path}: the images are not all encoded bytes")
+    if not all(isinstance(s, (bool, np.bool_)) for s in issame):
+        bad = next(s for s in issame if not isinstance(s, (bool, np.bool_)))
+        raise ProtocolError(f"{path}: the same/different flags must be booleans, found {type(bad).__name__} {bad!r}")
     issame = [bool(s) for s in issame]
     if len(images) != 2 * len(issame):
         raise ProtocolError(f"{path}: {len(images)} images for {len(issame)} pairs (expected two per pair)")
@@ -181,23 +185,54 @@ def read_bin(path: str) -> list[Pair]:
 
 def read_text_lines(path: str) -> list[str]:
     """The lines of a text pair list; :class:`ProtocolError` naming the file when it is not UTF-8."""
+    data = userfiles.read_bytes(path, "list")
     try:
-        return Path(path).read_bytes().decode("utf-8").splitlines()
+        return data.decode("utf-8-sig").splitlines()  # a byte-order mark is not part of the first line
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{path} is not UTF-8 text (byte {e.start}: {e.reason})") from None
 
 
-def read_pairs(protocol: str, pairs: str, images: str | None = None) -> list[Pair]:
-    """The pairs of ``protocol`` (lfw, cplfw or bin), in file order."""
+#: the folds of every protocol's accuracy (insightface's protocol)
+FOLDS = 10
+
+
+def read_pairs(protocol: str, pairs: str, images: str | None = None, folds: int = FOLDS) -> Pairs:
+    """The pairs of ``protocol`` (lfw, cplfw or bin), in file order, checked (:func:`check_pairs`)."""
     if protocol == "bin":
-        return read_bin(pairs)
-    if images is None:
+        found = Pairs(read_bin(pairs))
+    elif images is None:
         raise ProtocolError(f"protocol {protocol} needs --images, the folder of its photos")
-    if protocol == "lfw":
-        return read_lfw(pairs, images)
-    if protocol == "cplfw":
-        return read_cplfw(pairs, images)
-    raise ProtocolError(f"unknown protocol {protocol!r}: use lfw, cplfw or bin")
+    elif protocol == "lfw":
+        found = read_lfw(pairs, images)
+    elif protocol == "cplfw":
+        found = read_cplfw(pairs, images)
+    else:
+        raise ProtocolError(f"unknown protocol {protocol!r}: use lfw, cplfw or bin")
+    return check_pairs(found, pairs, folds)
+
+
+def check_pairs(pairs: Pairs, path: str, folds: int = FOLDS) -> Pairs:
+    """Refuse a list too small for ``folds`` folds (each needs a same and a different pair to
+    choose its threshold from); note in ``pairs.warnings`` repeated pairs and a list badly
+    unbalanced between same and different pairs, which the report shows."""
+    same = sum(p.same for p in pairs)
+    different = len(pairs) - same
+    if same < folds or different < folds:
+        raise ProtocolError(f"{path}: {len(pairs)} pairs ({same} same, {different} different); the protocol's "
+                            f"{folds} folds need at least {2 * folds} pairs, {folds} of each kind")
+    seen: dict[tuple, int] = {}
+    for p in pairs:
+        key = tuple(sorted((p.first.key, p.second.key)))
+        seen[key] = seen.get(key, 0) + 1
+    repeats = sum(n - 1 for n in seen.values() if n > 1)
+    if repeats:
+        example = next(k for k, n in seen.items() if n > 1)
+        pairs.warnings.append(f"{repeats} pairs repeat an earlier pair (for example {example[0]} / {example[1]}); "
+                              "each is counted every time it appears")
+    if min(same, different) < 0.4 * len(pairs):
+        pairs.warnings.append(f"the pairs are unbalanced: {same} same and {different} different; accuracy then "
+                              "rewards a threshold that favours the larger kind")
+    return pairs
 
 
 def write_lfw_pairs(path: str, images: str, people: list[str] | None = None, folds: int = 10, seed: int = 0) -> int:

@@ -56,8 +56,10 @@ def markdown(report: dict) -> str:
     lines = [f"# Verification under occlusion: {report['protocol']}", "",
              f"{report['pairs']} pairs ({report['pairs_failed']} with a face not found, counted as errors), "
              f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std over the folds; "
-             "95% CI: Wilson interval over the pairs).", "",
-             "## Table I: accuracy against occlusion of the second image", "",
+             "95% CI: Wilson interval over the pairs).", ""]
+    lines += [f"**Warning:** {w}" for w in report.get("pair_warnings", [])] + \
+        ([""] if report.get("pair_warnings") else [])
+    lines += ["## Table I: accuracy against occlusion of the second image", "",
              "| occlusion | " + " | ".join(f"{float(k):.0%}" for k in t1) + " |",
              "|---|" + "---|" * len(t1),
              "| accuracy | " + " | ".join(_cell(v) for v in t1.values()) + " |",

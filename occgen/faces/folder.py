@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterator
 
+from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
@@ -19,7 +21,15 @@ class FolderFaces:
         if not self.root.is_dir():
             raise InputError(f"face folder {self.root} does not exist")
         self.files = sorted(p for p in self.root.glob("*/*")
-                            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+                            if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir())
+        for p in self.files:
+            if not p.is_file():  # a FIFO, a device, a socket, or a link to one: never opened
+                userfiles.check_regular(p, "face")
+            try:
+                f"{p.parent.name}/{p.name}".encode("utf-8")
+            except UnicodeEncodeError:
+                raise InputError(f"{self.root}: the name {os.fsencode(p.parent.name + '/' + p.name)!r} is not valid "
+                                 "UTF-8; face ids and identities are recorded as UTF-8 text: rename it") from None
         if not self.files:
             raise InputError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
         self._prefix = len(str(self.files[0].parent.parent)) + 1
@@ -44,7 +54,9 @@ class FolderFaces:
     def get(self, index: int) -> FaceRecord:
         path = self.files[index]
         try:
-            data = path.read_bytes()
+            data = userfiles.read_bytes(path, "face")
+        except userfiles.UnsafeFile as e:
+            raise BadFace(str(e), reason="unreadable") from None
         except OSError as e:
             raise BadFace(f"{self.face_id(index)}: unreadable ({e.strerror})", reason="unreadable") from None
         try:

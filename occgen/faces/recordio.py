@@ -25,6 +25,7 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
+from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
@@ -145,8 +146,11 @@ class RecordIOFaces:
         path = Path(path)
         self.rec = path / "train.rec" if path.is_dir() else path
         self.idx = self.rec.with_suffix(".idx")
-        if not self.rec.is_file():
+        if not self.rec.exists():
             raise InputError(f"{self.rec} does not exist")
+        userfiles.check_regular(self.rec, "face source")
+        if self.idx.exists():
+            userfiles.check_regular(self.idx, "list")
         self.size = self.rec.stat().st_size
         #: the byte offset of each key (None without an index file)
         self.offsets = RecordIndex(*_shared_index(self.idx)) if self.idx.is_file() else None
@@ -285,7 +289,7 @@ class RecordIndex:
 
 def parse_index(idx: Path) -> tuple[np.ndarray, np.ndarray]:
     """The keys (sorted) and byte offsets of a ``.idx`` file, as int64 arrays."""
-    text = idx.read_bytes()
+    text = userfiles.read_bytes(idx, "list")
     lines = text.count(b"\n") + (1 if text and not text.endswith(b"\n") else 0)
     values = None
     if b" " not in text and b"\n\n" not in text and text.count(b"\t") == lines:  # the usual file: parse in C

@@ -14,6 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
+from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
@@ -39,8 +40,9 @@ class TsvFaces:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
+        if not self.path.exists():
             raise InputError(f"{self.path} does not exist")
+        userfiles.check_regular(self.path, "face source")
         self.offsets = self._index()
         self._f = None
 

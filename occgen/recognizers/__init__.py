@@ -72,6 +72,26 @@ def load(spec: str, placement=None, **options) -> Recognizer:
     raise RecognizerError(f"unknown recognizer {spec!r}: use 'dlib' or 'onnx:PATH'")
 
 
+class NonFiniteOutput(RecognizerError):
+    """A recognizer returned NaN or inf: a broken model or export, stopped before anything is written."""
+
+
+def run_checked(rec: Recognizer, faces: np.ndarray, maps: tuple[str, ...] = (), names=None
+                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``rec(faces, maps)``, refused with :class:`NonFiniteOutput` naming the model and the first
+    bad face (``names[k]``, or its place in the batch) when any output is NaN or inf."""
+    emb, out = rec(faces, maps)
+    bad = ~np.isfinite(np.asarray(emb, np.float32)).reshape(len(faces), -1).all(axis=1)
+    for m in out.values():
+        bad |= ~np.isfinite(np.asarray(m, np.float32)).reshape(len(faces), -1).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        face = names[k] if names is not None else f"face {k} of the batch"
+        raise NonFiniteOutput(f"recognizer {rec.id} returned NaN or inf for {face}; "
+                              "nothing was written (check the model or its export)")
+    return emb, out
+
+
 def normalise(embeddings: np.ndarray) -> np.ndarray:
     """L2-normalised rows."""
     e = np.asarray(embeddings, np.float32)

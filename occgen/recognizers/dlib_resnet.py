@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .. import userfiles
+
 MODEL_FILE = "dlib_face_recognition_resnet_model_v1.dat"
 # (filters, blocks, first block halves the resolution) per level, input side first.
 LEVELS = [(32, 3, False), (64, 4, True), (128, 3, True), (256, 3, True), (256, 1, True)]
@@ -108,8 +110,7 @@ class DlibWeights:
 
 def read_dat(path: str) -> DlibWeights:
     """Parse the network file into its layers' parameters, in input-to-output order."""
-    with open(path, "rb") as f:
-        r = _Reader(f.read())
+    r = _Reader(userfiles.read_bytes(path, "model"))
     weights = None
     while (name := r.next_layer()) is not None:
         kind = name.decode()

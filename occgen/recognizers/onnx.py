@@ -15,6 +15,7 @@ import os
 import cv2
 import numpy as np
 
+from .. import userfiles
 from . import Recognizer, RecognizerError
 
 
@@ -47,12 +48,11 @@ class OnnxRecognizer(Recognizer):
             import onnxruntime as ort
         except ImportError:
             raise RecognizerError("the onnx recognizer needs onnxruntime: pip install 'occgen[onnx]'") from None
-        if not os.path.isfile(path):
+        if not os.path.exists(path):
             raise RecognizerError(f"no ONNX model at {path}")
         if channels not in ("rgb", "bgr"):
             raise RecognizerError(f"channels must be rgb or bgr, not {channels!r}")
-        with open(path, "rb") as f:
-            model_bytes = f.read()
+        model_bytes = userfiles.read_bytes(path, "model")
         self.id = f"onnx:{os.path.basename(path)}:{hashlib.sha256(model_bytes).hexdigest()[:16]}"
         providers = ["CPUExecutionProvider"]
         if placement is not None and placement.kind == "cuda":
