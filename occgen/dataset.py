@@ -29,7 +29,6 @@ from collections import OrderedDict
 from typing import Callable, Iterator
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler
@@ -96,10 +95,8 @@ class _Folder:
             if len(self._files) >= 4:
                 self._files.pop(next(iter(self._files)))
             self._files[s] = pq.ParquetFile(self.paths[s])
-        try:
+        with store.shard_errors(self.paths[s]):
             return self._files[s].read_row_group(g, columns=self.columns)
-        except (pa.ArrowException, OSError) as e:
-            raise store.StoreError(f"{self.paths[s]}: unreadable ({str(e).splitlines()[0][:120]})") from None
 
     def __getstate__(self):  # open files stay with the process that opened them
         return dict(self.__dict__, _files={})

@@ -13,6 +13,7 @@ into the data that follows, then the data: the objects' PNG files one after anot
 from __future__ import annotations
 
 import os
+import stat
 import struct
 from pathlib import Path
 from typing import Iterable
@@ -87,7 +88,10 @@ class ObjectPack:
 
     def _open(self) -> None:
         try:
-            self._fd = os.open(self.path, os.O_RDONLY)
+            self._fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO in its place never blocks
+            if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+                os.close(self._fd)
+                raise PackError(f"{self.path}: not a regular file")
         except FileNotFoundError:
             raise PackError(f"{self.path}: no such object pack") from None
         except OSError as e:

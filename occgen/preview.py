@@ -79,6 +79,5 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:
     sheet = contact_sheet(folder, n=n)
-    with open(out, "wb") as f:
-        f.write(imageio.encode_png(sheet, level=6))
+    store.write_whole(out, imageio.encode_png(sheet, level=6))  # never through a symlink
     return out

@@ -22,6 +22,7 @@ import io
 import json
 import os
 import re
+import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -87,11 +88,43 @@ def _temporary_name(path: Path) -> Path:
     return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
 
 
+def _refuse_unsafe_target(path: Path) -> None:
+    """Refuse to write at ``path`` when a symlink, a folder or a special file stands there: occgen
+    never writes through a symlink, nor replaces what it did not write."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a symlink" if stat.S_ISLNK(st.st_mode) else ("a folder" if stat.S_ISDIR(st.st_mode)
+                                                             else "a special file")
+        raise WriteFailed(path, f"{kind} stands there; occgen never writes through or over one")
+
+
+def create_fresh(path: Path) -> None:
+    """Create ``path`` as a new, empty regular file of this process's own (``O_EXCL``, without
+    following a symlink); a stale regular file of that name (a killed run's temporary file) is
+    removed first, anything else there is refused."""
+    _refuse_unsafe_target(path)
+    Path(path).unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
+    os.close(fd)
+
+
 @contextmanager
 def staged(path: Path):
-    """A temporary name beside ``path`` for the block to write and rename; on any failure it is
-    removed, and an OSError becomes a :class:`WriteFailed` naming ``path``."""
+    """A temporary name beside ``path`` for the block to write and rename, created fresh (never
+    through a symlink); on any failure it is removed, and an OSError becomes a
+    :class:`WriteFailed` naming ``path``.  A symlink, folder or special file at ``path`` itself is
+    refused before anything is written."""
     tmp = _temporary_name(path)
+    try:
+        _refuse_unsafe_target(path)
+        create_fresh(tmp)
+    except OSError as e:
+        raise WriteFailed(path, e) from None
     try:
         yield tmp
     except OSError as e:
@@ -112,6 +145,12 @@ def _flush_to_disk(path: Path) -> None:
             os.close(fd)
     except OSError as e:
         raise WriteFailed(path, e) from None
+
+
+def write_whole(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
+    through a symlink; :class:`WriteFailed` naming ``path`` when it cannot."""
+    _atomic_write_bytes(Path(path), data)
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -194,6 +233,11 @@ class ShardWriter:
 
     def __enter__(self) -> "ShardWriter":
         self._tmp = _temporary_name(self.path)
+        try:
+            _refuse_unsafe_target(self.path)
+            create_fresh(self._tmp)
+        except OSError as e:
+            raise WriteFailed(self.path, e) from None
         floats = {c["name"] for c in self.tschema.columns if c["type"].startswith("list<float")}
         wide = {c["name"] for c in self.tschema.columns if c["type"] in ("list<float32>", "list<float64>")}
         try:
@@ -316,24 +360,31 @@ def table_schema(manifest: dict, folder) -> "schemas.TableSchema":
         raise StoreError(f"{folder}: table {str(manifest.get('table'))[:60]!r} is not one occgen writes") from None
 
 
+@contextmanager
+def shard_errors(path):
+    """Any failure to reach or decode the shard at ``path`` as one :class:`StoreError` naming it."""
+    try:
+        yield
+    except StoreError:
+        raise
+    except userfiles.UnsafeFile as e:
+        raise StoreError(str(e)) from None
+    except (pa.ArrowException, OSError, ValueError, KeyError) as e:
+        reason = getattr(e, "strerror", None) or str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+        raise StoreError(f"{path}: not a readable Parquet shard ({reason})") from None
+
+
 def shard_metadata(entry: dict) -> pq.FileMetaData:
     """The Parquet footer of the shard of a manifest entry (:func:`shard_entries`), once its file
     is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
     otherwise (a truncated or replaced shard, a FIFO in its place)."""
     path = entry["path"]
-    try:
+    with shard_errors(path):
         st = userfiles.check_regular(path, "shard")
-    except userfiles.UnsafeFile as e:
-        raise StoreError(str(e)) from None
-    except OSError as e:
-        raise StoreError(f"{path}: {e.strerror}") from None
-    if st.st_size != entry["bytes"]:
-        raise StoreError(f"{path}: {st.st_size} bytes, its manifest says {entry['bytes']} (truncated or replaced); "
-                         "occgen inspect --verify lists every problem")
-    try:
+        if st.st_size != entry["bytes"]:
+            raise StoreError(f"{path}: {st.st_size} bytes, its manifest says {entry['bytes']} (truncated or "
+                             "replaced); occgen inspect --verify lists every problem")
         return pq.read_metadata(path)
-    except (pa.ArrowException, OSError) as e:
-        raise StoreError(f"{path}: not a readable Parquet shard ({str(e).splitlines()[0][:120]})") from None
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path]:
@@ -346,19 +397,12 @@ def open_shard(path: str | os.PathLike, sha256: str | None = None) -> pq.Parquet
     recorded) as they are read: the one pass that decoding makes anyway.  A shard that is not a
     regular file, that changed since it was written, or that is not Parquet gives a
     :class:`StoreError` naming it."""
-    try:
+    with shard_errors(path):
         data = userfiles.read_bytes(path, "shard")
-    except userfiles.UnsafeFile as e:
-        raise StoreError(str(e)) from None
-    except OSError as e:
-        raise StoreError(f"{path}: {e.strerror}") from None
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise StoreError(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
-                         "since it was written); make the folder again")
-    try:
+        if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+            raise StoreError(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
+                             "since it was written); make the folder again")
         return pq.ParquetFile(pa.BufferReader(data))
-    except (pa.ArrowException, OSError, ValueError) as e:
-        raise StoreError(f"{path}: not a readable Parquet shard ({str(e).splitlines()[0][:120]})") from None
 
 
 def iter_rows(path: str | os.PathLike, columns: list[str] | None = None,
@@ -366,11 +410,9 @@ def iter_rows(path: str | os.PathLike, columns: list[str] | None = None,
     """Stream the rows of an output folder as dicts, shard by shard, in bounded memory."""
     for e in shard_entries(path):
         pf = open_shard(e["path"], e["sha256"])
-        try:
+        with shard_errors(e["path"]):
             for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
                 yield from batch.to_pylist()
-        except (pa.ArrowException, OSError) as err:
-            raise StoreError(f"{e['path']}: {str(err).splitlines()[0][:160]}") from None
 
 
 def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pa.Table:
@@ -381,10 +423,8 @@ def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pa.
         return schemas.load(table).arrow_schema().empty_table()
     parts = []
     for e in entries:
-        try:
+        with shard_errors(e["path"]):
             parts.append(open_shard(e["path"], e["sha256"]).read(columns=columns))
-        except (pa.ArrowException, OSError, KeyError) as err:
-            raise StoreError(f"{e['path']}: {str(err).splitlines()[0][:160]}") from None
     return pa.concat_tables(parts)
 
 

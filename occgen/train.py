@@ -104,9 +104,9 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **
     payload = {"kind": kind, "checkpoint_version": CHECKPOINT_VERSION, "class_names": list(LABELS),
                "schema_version": schemas.load("pairs").version, "state_dict": model.state_dict(), **plain}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(f"{path}.tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    store.write_whole(path, buffer.getvalue())  # whole or not at all, never through a symlink
 
 
 def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
@@ -469,7 +469,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
 
 def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
     path = Path(out_path).with_suffix(".metrics.json")  # apdc.pt -> apdc.metrics.json
-    path.write_text(json.dumps(metrics, indent=2) + "\n")
+    store.write_whole(path, (json.dumps(metrics, indent=2) + "\n").encode())
     return path
 
 

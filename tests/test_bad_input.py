@@ -204,7 +204,7 @@ FILE_CASES = [
     (dict(annotations=[_ann(1)]), "annotations[1] (id 1): 'id' repeats an earlier annotation's id"),
     (dict(images=[{"id": 2, "file_name": "b.jpg", "height": H}]), "images[1] (id 2): 'width' is missing"),
     (dict(images=[{"id": 3, "file_name": "b.jpg", "width": "240", "height": H}]),
-     "images[1] (id 3): 'width' is missing or not a positive integer"),
+     "images[1] (id 3): 'width' is missing or not an integer from 1 to 65535"),
     (dict(images=[{"id": 4, "file_name": "", "width": W, "height": H}]), "images[1] (id 4): 'file_name'"),
     (dict(annotations=[{k: v for k, v in _ann(0).items() if k != "id"}]), "annotations[1] (id None): 'id'"),
     (dict(categories=[{"id": 1}]), "categories[0] (id 1): 'name' is missing"),

@@ -765,3 +765,40 @@ def test_the_python_api_refuses_an_output_that_is_not_a_path(out):
     cfg = ExtractConfig(annotations=str(TRAIN), images=str(IMAGES))
     with pytest.raises(InputError, match="the output must be a folder path"):
         occgen.run(cfg, out)
+
+
+# ------------------------------------------------------------- symlinks are never written through
+
+def test_no_write_goes_through_a_symlink(tmp_path):
+    victim = tmp_path / "thesis.txt"
+    victim.write_text("years of work")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.md").symlink_to(victim)
+    with pytest.raises(store.WriteFailed, match="a symlink stands there"):
+        store.write_whole(out / "report.md", b"overwritten")
+    # a temporary name planted as a symlink (the pid is predictable) is refused, not followed
+    (out / f".{store.shard_name(0)}.tmp-{os.getpid()}").symlink_to(victim)
+    with pytest.raises(store.WriteFailed, match="a symlink stands there"):
+        store.write_shard(out, 0, "objects", [])
+    assert victim.read_text() == "years of work" and (out / "report.md").is_symlink()
+
+
+def test_preview_refuses_to_write_through_a_symlink(small_pairs, tmp_path):
+    victim = tmp_path / "thesis.txt"
+    victim.write_text("years of work")
+    (tmp_path / "sheets").mkdir()
+    (tmp_path / "sheets" / "preview.png").symlink_to(victim)
+    line = _one_line(run_cli("preview", small_pairs, "--out", tmp_path / "sheets", "--overwrite", check=False))
+    assert "a symlink stands there" in line and victim.read_text() == "years of work"
+
+
+def test_train_refuses_to_write_its_metrics_through_a_symlink(small_pairs, tmp_path):
+    victim = tmp_path / "thesis.txt"
+    victim.write_text("years of work")
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "mr.metrics.json").symlink_to(victim)
+    line = _one_line(run_cli("train", "mr", "--pairs", small_pairs, "--out", tmp_path / "m", "--epochs", "1",
+                             check=False))
+    assert "mr.metrics.json" in line and "a symlink stands there" in line
+    assert victim.read_text() == "years of work"

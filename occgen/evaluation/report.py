@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .. import camera, imageio
+from .. import camera, imageio, store
 from ..preview import caption, grid
 
 METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
@@ -128,8 +129,10 @@ def plot(report: dict, path: Path) -> bool:
     b.grid(alpha=0.3)
     b.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    image = io.BytesIO()
+    fig.savefig(image, dpi=110, format="png")
     plt.close(fig)
+    store.write_whole(path, image.getvalue())
     return True
 
 
@@ -157,8 +160,9 @@ def write_all(report: dict, out: Path, *, pairs, faces, probes, outcomes) -> dic
              "preview": out / "preview.png"}
     has_plot = plot(report, paths["plot"])
     report["files"] = {k: str(v) for k, v in paths.items() if k != "plot" or has_plot}
-    paths["markdown"].write_text(markdown(report) + ("" if has_plot else "\n(accuracy.png not drawn: "
-                                                     "pip install 'occgen[eval]' for matplotlib)\n"))
-    paths["preview"].write_bytes(imageio.encode_png(preview(pairs, faces, probes, outcomes), level=6))
-    paths["json"].write_text(json.dumps(report, indent=2) + "\n")
+    # each file whole or not at all, and never through a symlink planted in the report folder
+    store.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png not drawn: "
+                                          "pip install 'occgen[eval]' for matplotlib)\n")).encode())
+    store.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, outcomes), level=6))
+    store.write_whole(paths["json"], (json.dumps(report, indent=2) + "\n").encode())
     return report
