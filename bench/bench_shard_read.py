@@ -72,6 +72,24 @@ def main() -> None:
         print(f"occgen / plain: {best['occgen'] / best['plain']:.2f}x the time; "
               f"the check costs {(best['occgen'] - best['plain']) * 1e3 / (size / 1e6):.2f} ms per MB")
 
+        # in context: render's shard task over the scenes, reading its input with and without the check
+        import dataclasses
+        from occgen.render import prepare
+
+        task = prepare(RenderConfig(scenes=str(tmp / "scenes"), seed=0, inputs={"bench": 1}), str(tmp / "again"))
+        (tmp / "again").mkdir()
+        unchecked = dataclasses.replace(task, hashes=None)
+        times = {"checked": float("inf"), "unchecked": float("inf")}
+        for _ in range(args.rounds):
+            for name, t in (("checked", task), ("unchecked", unchecked)):
+                start = time.perf_counter()
+                for i in range(t.num_shards):
+                    t(i)
+                times[name] = min(times[name], time.perf_counter() - start)
+        scenes = sum(task.rows_per_shard)
+        print(f"render over {scenes} scenes: {scenes / times['unchecked']:.0f} scenes/s reading unchecked, "
+              f"{scenes / times['checked']:.0f} checked ({times['checked'] / times['unchecked']:.3f}x the time)")
+
 
 if __name__ == "__main__":
     main()
