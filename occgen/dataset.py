@@ -65,7 +65,8 @@ class _Folder:
     def __init__(self, folder: str, columns: list[str] | None):
         manifest = store.read_manifest(folder)
         self.table = manifest["table"]
-        names = store.table_schema(manifest, folder).names
+        tschema = store.table_schema(manifest, folder)
+        names = tschema.names
         self.columns = list(columns) if columns else names
         unknown = [c for c in self.columns if c not in names]
         if unknown:
@@ -76,6 +77,9 @@ class _Folder:
         self.group_rows: list[int] = []
         for s, e in enumerate(entries):
             meta = store.shard_metadata(e)
+            why = tschema.mismatch(meta.schema.to_arrow_schema())
+            if why:  # a shard of another table under this folder's manifest
+                raise store.StoreError(f"{e['path']}: not a {self.table} shard ({why[:160]})")
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)

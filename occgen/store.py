@@ -320,6 +320,11 @@ def read_manifest(path: str | os.PathLike) -> dict:
     mpath = path / MANIFEST
     if not mpath.is_file() and (path / LEGACY_MANIFEST).is_file():
         mpath = path / LEGACY_MANIFEST
+    if mpath.exists() and not mpath.is_file():  # a FIFO or a device: refused, never opened
+        try:
+            userfiles.check_regular(mpath, "manifest")
+        except OccgenError as e:
+            raise StoreError(str(e)) from None
     if not mpath.is_file():
         raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
     try:

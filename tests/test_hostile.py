@@ -735,6 +735,20 @@ def test_shard_dataset_on_a_folder_of_another_table_gives_one_line(sample_object
         ShardDataset(str(out))
 
 
+def test_shard_dataset_on_shards_of_another_table_names_the_shard(sample_objects, tmp_path):
+    pytest.importorskip("torch")
+    from occgen.dataset import ShardDataset
+
+    out, _ = _objects_copy(sample_objects, tmp_path)
+    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest["table"] = "scenes"  # the manifest of one table over the shards of another
+    (out / store.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(store.StoreError, match="part-00000.parquet: not a scenes shard"):
+        ShardDataset(str(out))
+    line = _one_line(run_cli("preview", out, "--out", tmp_path / "sheet", check=False))
+    assert str(out) in line
+
+
 def test_collate_of_rows_that_do_not_belong_together_gives_one_line():
     pytest.importorskip("torch")
     from occgen.dataset import collate
@@ -802,3 +816,17 @@ def test_train_refuses_to_write_its_metrics_through_a_symlink(small_pairs, tmp_p
                              check=False))
     assert "mr.metrics.json" in line and "a symlink stands there" in line
     assert victim.read_text() == "years of work"
+
+
+def test_a_fifo_as_a_manifest_and_a_model_that_is_not_onnx_give_one_line(small_pairs, tmp_path):
+    (tmp_path / "f").mkdir()
+    _fifo(tmp_path / "f" / store.MANIFEST)
+    assert "is a FIFO" in _refused_quickly("inspect", tmp_path / "f", "--verify")
+    pytest.importorskip("onnxruntime")
+    (tmp_path / "model.onnx").write_text("not a model")
+    line = _refused_quickly("embed", "--pairs", small_pairs, "--recognizer", f"onnx:{tmp_path / 'model.onnx'}",
+                            "--out", tmp_path / "feat")
+    assert "cannot load it as an ONNX model" in line and not (tmp_path / "feat").exists()
+    _fifo(tmp_path / "fifo.onnx")
+    assert "is a FIFO" in _refused_quickly("embed", "--pairs", small_pairs, "--recognizer",
+                                           f"onnx:{tmp_path / 'fifo.onnx'}", "--out", tmp_path / "feat")

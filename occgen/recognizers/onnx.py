@@ -64,7 +64,11 @@ class OnnxRecognizer(Recognizer):
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
-        session = ort.InferenceSession(model_bytes, options, providers=providers)
+        try:
+            session = ort.InferenceSession(model_bytes, options, providers=providers)
+        except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
+            raise RecognizerError(f"{path}: onnxruntime cannot load it as an ONNX model "
+                                  f"({str(e).splitlines()[0][:160]})") from None
         outputs = [o.name for o in session.get_outputs()]
         self.embedding_output = embedding_output or outputs[0]
         wanted = [n for n in (self.embedding_output, feature_output) if n and n not in outputs]
