@@ -14,6 +14,7 @@ validation metrics.  :func:`load_checkpoint` says why when one does not fit.
 from __future__ import annotations
 
 import io
+import os
 import json
 import math
 import time
@@ -227,13 +228,35 @@ class ApdcConfig(Config):
                                 kind="path", metavar="DIR")
 
 
+def _remove_arrays(folder: Path, quiet: bool = False) -> None:
+    """Remove a cache folder of arrays that :func:`_arrays_once` made: its ``.npy`` files and
+    ``meta.npz``, regular files only, then the folder.  Never recursively: a folder that holds
+    anything else, or that is a symlink, is left as it is (:class:`TrainError`, unless ``quiet``)."""
+    if not folder.exists() and not folder.is_symlink():
+        return
+    foreign = []
+    if folder.is_symlink() or not folder.is_dir():
+        foreign = [folder.name]
+    else:
+        for entry in os.scandir(folder):
+            if entry.is_file(follow_symlinks=False) and (entry.name.endswith(".npy") or entry.name == "meta.npz"):
+                os.unlink(entry.path)
+            else:
+                foreign.append(entry.name)
+    if foreign:
+        if quiet:
+            return
+        raise TrainError(f"the cache folder {folder} holds what occgen did not make ({', '.join(foreign[:5])}); "
+                         "it removes nothing else: move it, or pass another --cache")
+    folder.rmdir()
+
+
 def _arrays_once(folder: Path | None, build: Callable) -> dict:
     """The arrays ``build(new)`` makes: ``new(name, shape, dtype)`` gives it a writable array to
     fill, and it returns smaller arrays to keep beside them.  With ``folder`` they are made once,
     as ``.npy`` files (under a temporary name, renamed when whole), and read back memory-mapped by
     this run and later ones; without, they are made in memory."""
     import os
-    import shutil
 
     made: dict = {}
     if folder is None:
@@ -244,7 +267,7 @@ def _arrays_once(folder: Path | None, build: Callable) -> dict:
         return {**made, **kept}
     if not (folder / "meta.npz").is_file():
         tmp = Path(f"{folder}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_arrays(tmp)
         tmp.mkdir(parents=True)
 
         def on_disk(name, shape, dtype):
@@ -256,10 +279,10 @@ def _arrays_once(folder: Path | None, build: Callable) -> dict:
             for a in made.values():
                 a.flush()
             np.savez(tmp / "meta.npz", **kept)
-            shutil.rmtree(folder, ignore_errors=True)
+            _remove_arrays(folder)  # an incomplete cache of an earlier run
             os.replace(tmp, folder)
         except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
+            _remove_arrays(tmp, quiet=True)
             raise
     with np.load(folder / "meta.npz") as meta:
         out = {k: meta[k] for k in meta.files}

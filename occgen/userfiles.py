@@ -13,6 +13,7 @@ import io
 import json
 import math
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -128,31 +129,19 @@ def _finite_float(text: str) -> float:
     return value
 
 
+_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
 def _depth(data: bytes | str) -> int:
-    """The deepest nesting of brackets outside strings, found without parsing."""
+    """The deepest nesting of brackets outside strings, found without parsing (strings dropped by
+    a regular expression, then the brackets' running sum in NumPy)."""
+    import numpy as np
+
     if isinstance(data, str):
         data = data.encode("utf-8", "surrogatepass")
-    depth = deepest = 0
-    in_string = escaped = False
-    for byte in data:
-        if in_string:
-            if escaped:
-                escaped = False
-            elif byte == 0x5C:
-                escaped = True
-            elif byte == 0x22:
-                in_string = False
-        elif byte == 0x22:
-            in_string = True
-        elif byte in (0x5B, 0x7B):
-            depth += 1
-            if depth > deepest:
-                deepest = depth
-                if deepest > MAX_JSON_DEPTH:
-                    return deepest
-        elif byte in (0x5D, 0x7D):
-            depth -= 1
-    return deepest
+    codes = np.frombuffer(_STRING.sub(b'""', data), np.uint8)
+    steps = (np.isin(codes, (0x5B, 0x7B)).astype(np.int64) - np.isin(codes, (0x5D, 0x7D)))
+    return int(np.cumsum(steps).max(initial=0))
 
 
 def parse_json(data: bytes | str, name, finite: bool = True) -> object:
