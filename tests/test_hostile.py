@@ -830,3 +830,26 @@ def test_a_fifo_as_a_manifest_and_a_model_that_is_not_onnx_give_one_line(small_p
     _fifo(tmp_path / "fifo.onnx")
     assert "is a FIFO" in _refused_quickly("embed", "--pairs", small_pairs, "--recognizer",
                                            f"onnx:{tmp_path / 'fifo.onnx'}", "--out", tmp_path / "feat")
+
+
+def test_a_training_cache_is_removed_file_by_file_never_recursively(tmp_path):
+    pytest.importorskip("torch")
+    from occgen.train import TrainError, _remove_arrays
+
+    cache = tmp_path / "apdc-maps-x"
+    cache.mkdir()
+    np.save(cache / "maps.npy", np.zeros(3))
+    (cache / "notes.txt").write_text("mine")
+    with pytest.raises(TrainError, match="holds what occgen did not make"):
+        _remove_arrays(cache)
+    assert (cache / "notes.txt").read_text() == "mine" and not (cache / "maps.npy").exists()
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "maps.npy").write_bytes(b"keep")
+    (tmp_path / "linked").symlink_to(target)
+    with pytest.raises(TrainError):
+        _remove_arrays(tmp_path / "linked")
+    assert (target / "maps.npy").read_bytes() == b"keep"
+    (cache / "notes.txt").unlink()
+    _remove_arrays(cache)
+    assert not cache.exists()
