@@ -224,7 +224,7 @@ class FolderLock:
 def _owner_record(fd: int) -> dict:
     try:
         record = json.loads(os.pread(fd, FolderLock.RECORD, 0).decode("ascii", "replace").strip() or "{}")
-    except ValueError:
+    except (ValueError, RecursionError):
         return {}
     return record if isinstance(record, dict) else {}
 
@@ -411,15 +411,13 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
         if found.foreign:
             raise OutputConflict(f"{path} holds files occgen did not make ({_listed(found.foreign)}); occgen "
                                  "never removes those, and removed nothing: move them, or choose another folder")
-        for name in found.ours:
-            (path / name).unlink()
+        _remove(path, found.ours)
         old, has_manifest, found = None, False, Survey([], [], [])
-    for name in found.ours:  # leftovers of a killed writer are never valid
-        if _base_of_temporary(name) is not None:
-            (path / name).unlink()
+    leftovers = [n for n in found.ours if _base_of_temporary(n) is not None]  # a killed writer's: never valid
     existing = [n for n in found.ours if _base_of_temporary(n) is None] + found.foreign
 
     if not existing:
+        _remove(path, leftovers)
         out._write_manifest()
         return out
     if not has_manifest:
@@ -440,6 +438,7 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
             f"it holds table {old.get('table')!r}"
         raise OutputConflict(f"{path} was made by a different run ({diff}); "
                              "pass --overwrite to replace it, or choose another folder")
+    _remove(path, leftovers)  # decided: this run resumes the folder
     for entry in old.get("shards", []):
         shard = path / entry["file"]
         if entry["file"] in found.ours and entry["index"] < num_shards and \
@@ -449,6 +448,12 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
     if LEGACY_MANIFEST in found.ours:
         (path / LEGACY_MANIFEST).unlink()  # the folder now has its manifest under the new name
     return out
+
+
+def _remove(path: Path, names: list[str]) -> None:
+    """Remove ``names`` (regular files of occgen's own, found by :func:`survey`) from ``path``."""
+    for name in names:
+        (path / name).unlink(missing_ok=True)
 
 
 def _manifest_of(path: Path) -> dict | None:
