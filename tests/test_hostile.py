@@ -853,3 +853,14 @@ def test_a_training_cache_is_removed_file_by_file_never_recursively(tmp_path):
     (cache / "notes.txt").unlink()
     _remove_arrays(cache)
     assert not cache.exists()
+
+
+def test_a_refused_resume_removes_not_even_a_killed_writers_temporary_file(sample_objects, tmp_path):
+    out, cfg = _objects_copy(sample_objects, tmp_path)
+    leftover = out / f".{store.shard_name(0)}.tmp-999999"
+    leftover.write_bytes(b"half a shard")
+    proc = _extract(cfg, out, "--min-size", "60")  # another config, no --overwrite: refused
+    assert proc.returncode == 1 and "made by a different run" in _one_line(proc)
+    assert leftover.exists()
+    _extract(cfg, out, check=True)  # the same config: resumes, and the leftover goes
+    assert not leftover.exists() and not store.verify(out)
