@@ -178,25 +178,19 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
 
 # ------------------------------------------------------------------------------------- 2. the lock
 
-def test_a_lock_that_is_a_symlink_is_not_followed(sample_objects, tmp_path):
+@pytest.mark.parametrize("plant,refusal", [("symlink", "is a symlink"), ("hard link", "not a lock file occgen made")])
+def test_a_lock_planted_as_a_link_to_a_user_file_is_never_followed_nor_truncated(sample_objects, tmp_path,
+                                                                                   plant, refusal):
     out, cfg = _objects_copy(sample_objects, tmp_path)
     victim = tmp_path / "thesis.txt"
     victim.write_text("years of work")
     (out / store.LOCK).unlink(missing_ok=True)
-    (out / store.LOCK).symlink_to(victim)
+    if plant == "symlink":
+        (out / store.LOCK).symlink_to(victim)
+    else:
+        os.link(victim, out / store.LOCK)
     proc = _extract(cfg, out)
-    assert proc.returncode == 1 and "is a symlink" in _one_line(proc)
-    assert victim.read_text() == "years of work"
-
-
-def test_a_lock_that_is_a_second_name_of_a_user_file_is_never_truncated(sample_objects, tmp_path):
-    out, cfg = _objects_copy(sample_objects, tmp_path)
-    victim = tmp_path / "thesis.txt"
-    victim.write_text("years of work")
-    (out / store.LOCK).unlink(missing_ok=True)
-    os.link(victim, out / store.LOCK)
-    proc = _extract(cfg, out)
-    assert proc.returncode == 1 and "not a lock file occgen made" in _one_line(proc)
+    assert proc.returncode == 1 and refusal in _one_line(proc)
     assert victim.read_text() == "years of work"
 
 
