@@ -858,3 +858,14 @@ def test_a_refused_resume_removes_not_even_a_killed_writers_temporary_file(sampl
     assert leftover.exists()
     _extract(cfg, out, check=True)  # the same config: resumes, and the leftover goes
     assert not leftover.exists() and not store.verify(out)
+
+
+def test_a_tsv_line_longer_than_any_face_is_refused_not_read_whole(tmp_path, monkeypatch):
+    from occgen.errors import InputError
+    from occgen.faces import tsv
+
+    path = tmp_path / "faces.tsv"
+    path.write_bytes(b"m.1\t1\turl\tpage\tf1\trect\t" + b"A" * 5000 + b"\n")
+    monkeypatch.setattr(tsv, "MAX_LINE", 4096)
+    with pytest.raises(InputError, match="a line of more than 4,096 bytes at byte 0"):
+        tsv.TsvFaces(path)

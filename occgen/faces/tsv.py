@@ -18,6 +18,23 @@ from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
 
+#: the longest line read (a face of 256 MB in base64): a file with a longer one is refused, not read
+#: into memory whole
+MAX_LINE = 350 << 20
+
+
+def _lines(f):
+    """The lines of the open file ``f``, none longer than :data:`MAX_LINE`."""
+    while True:
+        line = f.readline(MAX_LINE + 1)
+        if not line:
+            return
+        if len(line) > MAX_LINE:
+            raise InputError(f"{f.name}: a line of more than {MAX_LINE:,} bytes at byte {f.tell() - len(line):,}; "
+                             "not an MS-Celeb TSV of faces")
+        yield line
+
+
 COLUMNS = ("mid", "image_search_rank", "image_url", "page_url", "face_id", "face_rectangle", "face_data")
 
 
@@ -56,7 +73,7 @@ class TsvFaces:
         offsets = [0]
         pos = 0
         with open(self.path, "rb") as f:
-            for line in f:
+            for line in _lines(f):
                 pos += len(line)
                 offsets.append(pos)
         starts = np.asarray(offsets[:-1], dtype=np.int64)
@@ -75,7 +92,7 @@ class TsvFaces:
         if self._f is None:
             self._f = open(self.path, "rb")
         self._f.seek(int(self.offsets[index]))
-        return self._f.readline()
+        return self._f.readline(MAX_LINE)
 
     def identity(self, index: int) -> str:
         return self._line(index).split(b"\t", 1)[0].decode("utf-8", "replace")
@@ -93,7 +110,7 @@ class TsvFaces:
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
         with open(self.path, "rb") as f:
             index = 0
-            for line in f:
+            for line in _lines(f):
                 if len(line.strip()) == 0:
                     continue
                 try:
