@@ -869,3 +869,15 @@ def test_a_tsv_line_longer_than_any_face_is_refused_not_read_whole(tmp_path, mon
     monkeypatch.setattr(tsv, "MAX_LINE", 4096)
     with pytest.raises(InputError, match="a line of more than 4,096 bytes at byte 0"):
         tsv.TsvFaces(path)
+
+
+def test_a_recordio_record_longer_than_any_face_is_refused(tmp_path, monkeypatch):
+    import io
+
+    from occgen.faces import recordio
+
+    data = recordio.pack_record(b"x" * 5000)
+    assert recordio.read_record(io.BytesIO(data)) == b"x" * 5000
+    monkeypatch.setattr(recordio, "MAX_RECORD", 4096)
+    with pytest.raises(recordio.RecordError, match="a record of more than 4,096 bytes"):
+        recordio.read_record(io.BytesIO(data))

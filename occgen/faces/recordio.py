@@ -67,9 +67,15 @@ def pack_record(data: bytes) -> bytes:
     return bytes(out)
 
 
+#: the largest record read (a face image with its header): a longer one is refused, not read
+MAX_RECORD = 256 << 20
+
+
 def read_record(f: BinaryIO) -> bytes | None:
-    """The next record's data from ``f``, or None at a clean end of file; RecordError if broken."""
+    """The next record's data from ``f``, or None at a clean end of file; RecordError if broken
+    or longer than :data:`MAX_RECORD` (over all its parts)."""
     parts = []
+    total = 0
     while True:
         head = f.read(8)
         if not head:
@@ -82,6 +88,9 @@ def read_record(f: BinaryIO) -> bytes | None:
         if magic != MAGIC:
             raise RecordError(f"bad magic word 0x{magic:08x}")
         cflag, length = lrec >> 29, lrec & _LEN_MASK
+        total += length
+        if total > MAX_RECORD:
+            raise RecordError(f"a record of more than {MAX_RECORD:,} bytes; no face is that large")
         body = f.read(length)
         if len(body) < length:
             raise RecordError(f"truncated record: {len(body)} of {length} bytes")
