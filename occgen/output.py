@@ -5,8 +5,10 @@ One run at a time writes a folder: :class:`FolderLock` takes ``.occgen.lock`` wi
 ``fcntl.flock`` before anything in the folder is touched, and the kernel releases it when the
 process ends, however it ends.  :func:`open_output` then resumes (same table and config: every
 shard that matches its manifest entry is kept), starts fresh (an empty folder), or refuses;
-``overwrite`` removes occgen's own files only (its manifest, the shards its manifest or its naming
-accounts for, object packs and temporary files), never anything else.
+``overwrite`` removes occgen's own files only: regular files directly in the folder under its own
+names (its manifest, the shards its manifest or its naming accounts for, old object packs,
+temporary files), never anything else, never recursively, and only once the whole folder has been
+surveyed (:func:`survey`) and found to hold nothing foreign.
 """
 
 from __future__ import annotations
