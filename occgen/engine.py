@@ -85,8 +85,16 @@ def _context(task) -> mp.context.BaseContext:
         from multiprocessing import forkserver, resource_tracker
 
         # the resource tracker first: starting it unblocks SIGINT (it holds the signal back for its
-        # own start only), which would let it through to the fork server's start-up
-        resource_tracker.ensure_running()
+        # own start only), which would let it through to the fork server's start-up.  It ignores
+        # SIGINT and SIGTERM itself; it inherits SIGHUP ignored, so that a closed terminal (SIGHUP to
+        # the whole group) does not end it before the main process has stopped the workers
+        in_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGHUP, signal.SIG_IGN) if in_main else None
+        try:
+            resource_tracker.ensure_running()
+        finally:
+            if in_main:
+                signal.signal(signal.SIGHUP, previous)
         with _sigint_deferred():  # the server, and every worker forked from it, never sees Ctrl-C
             forkserver.ensure_running()
     return ctx

@@ -180,8 +180,8 @@ class FolderLock:
         os.pwrite(self._fd, (line + " " * (self.RECORD - 1 - len(line)) + "\n").encode(), 0)
 
     def release(self, failed: bool = False) -> None:
-        """Unlock; with ``failed`` (the run was refused or stopped before writing), remove the
-        lock file and the folder where this lock created them and nothing else is there."""
+        """Unlock; with ``failed`` (the run was refused or stopped), remove the lock file where this
+        lock created it, and the folders it created where they are empty."""
         if self._fd is not None:
             try:
                 self._write_record({"state": "free", "pid": os.getpid()})
@@ -213,14 +213,7 @@ class FolderLock:
         return self.acquire()
 
     def __exit__(self, kind, *exc) -> None:
-        self.release(failed=kind is not None and self._untouched())
-
-    def _untouched(self) -> bool:
-        """Whether the folder holds nothing but the lock (the run wrote nothing)."""
-        try:
-            return all(e.name == LOCK for e in os.scandir(self.folder))
-        except OSError:
-            return False
+        self.release(failed=kind is not None)
 
 
 def _owner_record(fd: int) -> dict:
@@ -384,7 +377,7 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
     try:
         out = _open_locked(path, table, config, num_shards, command, seed, overwrite)
     except BaseException:
-        lock.release(failed=lock._untouched())
+        lock.release(failed=True)  # a refused run leaves nothing of its own: the lock file it made goes
         raise
     out.lock = lock
     return out

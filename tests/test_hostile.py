@@ -207,6 +207,13 @@ def test_a_refused_run_leaves_no_lock_and_no_folder(tmp_path):
                    tmp_path / "img", "--out", target, check=False)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert not target.exists()
+    # a folder that existed, without a lock file: the refused run leaves none behind
+    out = tmp_path / "existing"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", out, check=False)
+    assert proc.returncode == 1 and "holds no occgen manifest" in _one_line(proc)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
 def test_a_lock_left_by_a_dead_run_does_not_block_and_says_whose_it_was(sample_objects, tmp_path):
@@ -603,8 +610,9 @@ def _session_alive(sid: int) -> list[int]:
     return pids
 
 
+@pytest.mark.parametrize("whom", ["main", "group"])
 @pytest.mark.parametrize("signum,code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
-def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, signum, code):
+def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, signum, code, whom):
     args = ["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--out", tmp_path / "s",
             "--num", 2400, "--seed", 4, "--samples-per-shard", 60, "--workers", 2]
     proc = subprocess.Popen([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
@@ -615,7 +623,10 @@ def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, s
         if manifest.is_file() and json.loads(manifest.read_text() or "{}").get("shards"):
             break
         time.sleep(0.05)
-    os.kill(proc.pid, signum)  # the main process alone, as a scheduler's kill does
+    if whom == "main":
+        os.kill(proc.pid, signum)  # the main process alone, as a scheduler's kill does
+    else:
+        os.killpg(proc.pid, signum)  # every process of the run, as a closed terminal or Slurm does
     _, err = proc.communicate(timeout=10)
     assert proc.returncode == code, err
     assert "Traceback" not in err and f"stopped by {signal.Signals(signum).name}" in err
