@@ -164,15 +164,19 @@ class FolderLock:
             raise OutputLocked(f"{self.folder} is in use by another occgen run"
                                + (f" {holder}" if holder else "")
                                + "; wait for it to finish, or choose another output folder") from None
-        os.set_blocking(fd, True)
-        previous = _owner_record(fd)
-        if previous.get("state") == "held" and previous.get("pid") != os.getpid():
-            warnings.warn(f"{self.folder}: the run that held it last {_describe(previous)} ended without "
-                          "releasing it; going on", OccgenWarning, stacklevel=2)
         self._fd = fd
-        self._write_record({"state": "held", "pid": os.getpid(), "host": socket.gethostname(),
-                            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                            "command": " ".join(["occgen"] + sys.argv[1:])[:200]})
+        try:  # from here on, a Ctrl-C releases the lock properly: no record says "held" for a live run
+            os.set_blocking(fd, True)
+            previous = _owner_record(fd)
+            if previous.get("state") == "held" and previous.get("pid") != os.getpid():
+                warnings.warn(f"{self.folder}: the run that held it last {_describe(previous)} ended without "
+                              "releasing it; going on", OccgenWarning, stacklevel=2)
+            self._write_record({"state": "held", "pid": os.getpid(), "host": socket.gethostname(),
+                                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                "command": " ".join(["occgen"] + sys.argv[1:])[:200]})
+        except BaseException:
+            self.release(failed=True)
+            raise
         return self
 
     def _write_record(self, record: dict) -> None:
