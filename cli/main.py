@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -81,12 +82,11 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     from the image's left is cleared by moving right (parallax), and so on.  The same command
     gives the same bytes whatever --workers is; running it again resumes.
     """
-    import functools
-
     from occgen.compose import compose as run_compose
 
     cfg = build(ComposeConfig, values)
-    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, "sample", "compose", workers=workers, engine=engine,
+    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, "sample",
+                                        "compose", workers=workers, engine=engine,
                                         ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())

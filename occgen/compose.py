@@ -128,7 +128,7 @@ class ObjectBank:
         return self.pack[j]
 
     def pack_path(self, cache_dir: str | os.PathLike | None = None) -> Path:
-        """Where this bank's pack lives: in the cache folder (:func:`occgen.objectpack.cache_dir`),
+        """Where this bank's pack lives: in the cache folder (:func:`occgen.objectpack.default_cache_dir`),
         named by the objects' fingerprint, so runs on the same objects share it."""
         return Path(cache_dir or default_cache_dir()) / f"objects-{self.fingerprint.hex()[:40]}.pack"
 

@@ -29,8 +29,8 @@ from pathlib import Path
 from . import __version__
 from . import schema as schemas, userfiles
 from .errors import InputError, OccgenError, OccgenWarning
-from .store import (_SHARD_NAME, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked, WriteFailed, _TMP_MARK,
-                    _atomic_write_bytes, _flush_to_disk, add_counters, file_sha256, shard_name)
+from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
+                    WriteFailed, _flush_to_disk, add_counters, entry_problem, file_sha256, shard_name, write_whole)
 
 
 @dataclass
@@ -100,7 +100,7 @@ class Output:
 
     def _write_manifest(self) -> None:
         text = json.dumps(self.manifest(), indent=2, sort_keys=False) + "\n"
-        _atomic_write_bytes(self.path / MANIFEST, text.encode())
+        write_whole(self.path / MANIFEST, text.encode())
 
 
 class FolderLock:
@@ -337,24 +337,12 @@ def _listed(names: list[str]) -> str:
 
 
 def manifest_damage(manifest: dict, where) -> list[str]:
-    """What in ``manifest`` (a parsed ``_manifest.json``) cannot be occgen's: shard entries that
-    are not objects with an integer index and a file named by the shard pattern for that index
-    (a path elsewhere, another name).  A manifest is data, never an instruction."""
+    """What in ``manifest`` (a parsed ``_manifest.json``) cannot be occgen's: each shard entry that
+    :func:`occgen.store.entry_problem` refuses."""
     shards = manifest.get("shards", [])
     if not isinstance(shards, list):
         return [f"{where}: 'shards' is not a list"]
-    problems = []
-    for k, entry in enumerate(shards):
-        if not isinstance(entry, dict) or not isinstance(entry.get("index"), int) or \
-                isinstance(entry.get("index"), bool) or entry["index"] < 0:
-            problems.append(f"{where}: shard entry {k} has no valid index")
-        elif entry.get("file") != shard_name(entry["index"]):
-            problems.append(f"{where}: shard entry {k} names {str(entry.get('file'))[:80]!r}, not "
-                            f"{shard_name(entry['index'])!r} in the folder")
-        elif not all(isinstance(entry.get(key), int) for key in ("rows", "bytes")) or \
-                not isinstance(entry.get("sha256"), str):
-            problems.append(f"{where}: shard entry {k} lacks its rows, bytes or sha256")
-    return problems
+    return [f"{where}: shard entry {k} {why}" for k, entry in enumerate(shards) if (why := entry_problem(entry))]
 
 
 def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: int,

@@ -103,14 +103,21 @@ def _refuse_unsafe_target(path: Path) -> None:
         raise WriteFailed(path, f"{kind} stands there; occgen never writes through or over one")
 
 
-def create_fresh(path: Path) -> None:
-    """Create ``path`` as a new, empty regular file of this process's own (``O_EXCL``, without
-    following a symlink); a stale regular file of that name (a killed run's temporary file) is
-    removed first, anything else there is refused."""
-    _refuse_unsafe_target(path)
-    Path(path).unlink(missing_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
-    os.close(fd)
+def _fresh_temporary(path: Path) -> Path:
+    """The temporary name beside ``path``, created as a new, empty regular file of this process's
+    own (``O_EXCL``, without following a symlink).  A symlink, folder or special file at ``path``
+    or at the temporary name is refused; a stale regular file of the temporary name (a killed
+    run's) is removed first.  Any failure is a :class:`WriteFailed` naming ``path``."""
+    tmp = _temporary_name(path)
+    try:
+        _refuse_unsafe_target(path)
+        _refuse_unsafe_target(tmp)
+        tmp.unlink(missing_ok=True)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0),
+                         0o644))
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+    return tmp
 
 
 @contextmanager
@@ -119,12 +126,7 @@ def staged(path: Path):
     through a symlink); on any failure it is removed, and an OSError becomes a
     :class:`WriteFailed` naming ``path``.  A symlink, folder or special file at ``path`` itself is
     refused before anything is written."""
-    tmp = _temporary_name(path)
-    try:
-        _refuse_unsafe_target(path)
-        create_fresh(tmp)
-    except OSError as e:
-        raise WriteFailed(path, e) from None
+    tmp = _fresh_temporary(path)
     try:
         yield tmp
     except OSError as e:
@@ -150,10 +152,7 @@ def _flush_to_disk(path: Path) -> None:
 def write_whole(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
     through a symlink; :class:`WriteFailed` naming ``path`` when it cannot."""
-    _atomic_write_bytes(Path(path), data)
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
     with staged(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
@@ -232,12 +231,7 @@ class ShardWriter:
         self.entry: dict | None = None
 
     def __enter__(self) -> "ShardWriter":
-        self._tmp = _temporary_name(self.path)
-        try:
-            _refuse_unsafe_target(self.path)
-            create_fresh(self._tmp)
-        except OSError as e:
-            raise WriteFailed(self.path, e) from None
+        self._tmp = _fresh_temporary(self.path)
         floats = {c["name"] for c in self.tschema.columns if c["type"].startswith("list<float")}
         wide = {c["name"] for c in self.tschema.columns if c["type"] in ("list<float32>", "list<float64>")}
         try:
@@ -341,18 +335,32 @@ def read_manifest(path: str | os.PathLike) -> dict:
     return data
 
 
+def entry_problem(entry) -> str | None:
+    """Why a manifest's shard entry cannot be occgen's, or None: it must be an object with an
+    integer index, name the folder's own shard for that index (``part-NNNNN.parquet``: no other
+    file, no path elsewhere) and record its rows, bytes and sha256.  A manifest is data, never an
+    instruction."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("index"), int) or \
+            isinstance(entry.get("index"), bool) or entry["index"] < 0:
+        return "has no valid index"
+    if entry.get("file") != shard_name(entry["index"]):
+        return f"names {str(entry.get('file'))[:80]!r}, not {shard_name(entry['index'])!r} in the folder"
+    if not all(isinstance(entry.get(key), int) for key in ("rows", "bytes")) or not isinstance(entry.get("sha256"), str):
+        return "lacks its rows, bytes or sha256"
+    return None
+
+
 def shard_entries(path: str | os.PathLike, manifest: dict | None = None) -> list[dict]:
     """The shard entries of a finished (or partly finished) output folder's manifest, in index
-    order, each with ``path``: the file in the folder.  A manifest whose entries name anything
-    but the folder's own shard files (``part-NNNNN.parquet`` for their index) is refused."""
+    order, each with ``path``: the file in the folder.  A manifest with an entry that
+    :func:`entry_problem` refuses is refused."""
     path = Path(path)
     manifest = read_manifest(path) if manifest is None else manifest
     for k, e in enumerate(manifest["shards"]):
-        if not isinstance(e, dict) or not isinstance(e.get("index"), int) or isinstance(e.get("index"), bool) \
-                or e["index"] < 0 or e.get("file") != shard_name(e["index"]) or not isinstance(e.get("sha256"), str) \
-                or not isinstance(e.get("bytes"), int):
+        why = entry_problem(e)
+        if why:
             raise StoreError(f"{path / MANIFEST}: shard entry {k} is malformed or names a file outside the folder's "
-                             "shards; occgen inspect --verify lists every problem")
+                             f"shards ({why}); occgen inspect --verify lists every problem")
     return [dict(e, path=path / e["file"]) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
 
 
@@ -375,7 +383,7 @@ def shard_errors(path):
     except userfiles.UnsafeFile as e:
         raise StoreError(str(e)) from None
     except (pa.ArrowException, OSError, ValueError, KeyError) as e:
-        reason = getattr(e, "strerror", None) or str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+        reason = getattr(e, "strerror", None) or (str(e).splitlines() or [type(e).__name__])[0][:160]
         raise StoreError(f"{path}: not a readable Parquet shard ({reason})") from None
 
 
@@ -454,10 +462,9 @@ def verify(path: str | os.PathLike) -> list[str]:
         if not isinstance(entry, dict) or not all(key in entry for key in ("file", "rows", "bytes", "sha256")):
             problems.append(f"{MANIFEST}: shard entry {k} is malformed")
             continue
-        if not isinstance(entry.get("index"), int) or entry.get("file") != shard_name(entry["index"]):
-            # a manifest is data: an entry naming anything but the folder's own shards is damage
-            problems.append(f"{MANIFEST}: shard entry {k} names {str(entry['file'])[:80]!r}, not a shard of the "
-                            "folder; it was not read")
+        why = entry_problem(entry)
+        if why:  # a manifest is data: an entry naming anything but the folder's own shards is damage
+            problems.append(f"{MANIFEST}: shard entry {k} {why}: not a shard of the folder; it was not read")
             continue
         shard = path / str(entry["file"])
         listed.add(entry["file"])

@@ -28,10 +28,8 @@ LIMITS = {
     "checkpoint": 8 << 30,
     "model": 8 << 30,
     "manifest": 256 << 20,
-    "config": 16 << 20,
     "shard": 64 << 30,
     "face source": 1 << 42,
-    "pack": 64 << 30,
 }
 
 _SPECIAL = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
@@ -97,7 +95,7 @@ def read_bytes(path: str | os.PathLike, kind: str) -> bytes:
             total += len(more)
     data = parts[0] if len(parts) == 1 else b"".join(parts)
     if len(data) > limit:
-        raise UnsafeFile(f"{path} is over the {LIMITS[kind]:,}-byte bound for a {kind} file")
+        raise UnsafeFile(f"{path} is over the {limit:,}-byte bound for a {kind} file")
     return data
 
 
@@ -132,13 +130,11 @@ def _finite_float(text: str) -> float:
 _STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 
-def _depth(data: bytes | str) -> int:
+def _depth(data: bytes) -> int:
     """The deepest nesting of brackets outside strings, found without parsing (strings dropped by
     a regular expression, then the brackets' running sum in NumPy)."""
     import numpy as np
 
-    if isinstance(data, str):
-        data = data.encode("utf-8", "surrogatepass")
     codes = np.frombuffer(_STRING.sub(b'""', data), np.uint8)
     steps = (np.isin(codes, (0x5B, 0x7B)).astype(np.int64) - np.isin(codes, (0x5D, 0x7D)))
     return int(np.cumsum(steps).max(initial=0))
@@ -148,14 +144,12 @@ def parse_json(data: bytes | str, name, finite: bool = True) -> object:
     """JSON from ``data`` (a byte-order mark allowed), with one-line errors: not JSON, nested
     deeper than :data:`MAX_JSON_DEPTH`, or a number that is not finite (``NaN``, ``Infinity``,
     ``1e999``)."""
-    if isinstance(data, bytes):
-        data = decode_text(data, name)
-    elif data.startswith("\ufeff"):
-        data = data[1:]
+    raw = data if isinstance(data, bytes) else data.encode("utf-8", "surrogatepass")
     # the C parser stops deep nesting with a RecursionError itself; small files (manifests,
     # configs, reports) are held to a much shallower depth, which code that walks them relies on
-    if len(data) <= 16 << 20 and _depth(data) > MAX_JSON_DEPTH:
+    if len(raw) <= 16 << 20 and _depth(raw) > MAX_JSON_DEPTH:
         raise InputError(f"{name}: JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    data = decode_text(raw, name) if isinstance(data, bytes) else data.removeprefix("\ufeff")
     try:
         if not finite:  # the caller checks each number where it is used (COCO records are counted, not fatal)
             return json.loads(data)

@@ -242,11 +242,16 @@ def test_a_shard_replaced_by_another_valid_shard_is_caught(sample_objects, tmp_p
     scenes = _scenes(sample_objects, tmp_path / "scenes", 1)
     other = _scenes(sample_objects, tmp_path / "other", 2)
     run_cli("render", "--scenes", scenes, "--out", tmp_path / "pairs")
+    same_size = (other / "part-00000.parquet").stat().st_size == (scenes / "part-00000.parquet").stat().st_size
     shutil.copy(other / "part-00000.parquet", scenes / "part-00000.parquet")  # a valid shard, another run's
     proc = run_cli("render", "--scenes", scenes, "--out", tmp_path / "pairs", check=False)
+    # of another size, the shard is named; of the same size, its modification time changes the fingerprint
     line = _one_line(proc)
     assert proc.returncode == 1
-    assert "part-00000.parquet" in line or "the scenes folder's shards changed" in line
+    if same_size:
+        assert "the scenes folder's shards changed since" in line
+    else:
+        assert "part-00000.parquet: " in line and "its writer recorded" in line
 
 
 def test_a_shard_whose_content_changed_in_place_is_caught_on_read(sample_objects, tmp_path):
@@ -411,8 +416,7 @@ def test_an_absurd_image_size_never_reaches_native_code(tmp_path):
     for width in (2 ** 40, 2 ** 31, 70_000):
         proc = run_cli("extract", "--annotations", _coco(tmp_path, {"width": width}), "--images", IMAGES,
                        "--out", tmp_path / f"o{width}", check=False)
-        assert proc.returncode == 1 and proc.returncode != -11
-        assert "'width'" in _one_line(proc)
+        assert proc.returncode == 1 and "'width'" in _one_line(proc)  # a crash in native code is -11
 
 
 def test_polygon_coordinates_far_outside_the_photo_are_a_bad_mask(tmp_path):
