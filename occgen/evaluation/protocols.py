@@ -17,7 +17,7 @@ from __future__ import annotations
 import io
 
 from .. import userfiles
-from ..errors import OccgenError
+from ..errors import InputError, OccgenError
 import os
 import pickle
 from dataclasses import dataclass
@@ -184,12 +184,14 @@ def read_bin(path: str) -> list[Pair]:
 
 
 def read_text_lines(path: str) -> list[str]:
-    """The lines of a text pair list; :class:`ProtocolError` naming the file when it is not UTF-8."""
-    data = userfiles.read_bytes(path, "list")
+    """The lines of a text pair list (a byte-order mark dropped); :class:`ProtocolError` naming the
+    file when it is not UTF-8."""
     try:
-        return data.decode("utf-8-sig").splitlines()  # a byte-order mark is not part of the first line
-    except UnicodeDecodeError as e:
-        raise ProtocolError(f"{path} is not UTF-8 text (byte {e.start}: {e.reason})") from None
+        return userfiles.read_lines(path)
+    except userfiles.UnsafeFile:
+        raise
+    except InputError as e:
+        raise ProtocolError(str(e)) from None
 
 
 #: the folds of every protocol's accuracy (insightface's protocol)
