@@ -128,7 +128,8 @@ def recognizer_options(fn):
     options = [
         click.option("--feature-output", default=None, metavar="NAME",
                      help="ONNX: the tensor used as the spatial feature map, e.g. the 512x7x7 output of an R50's last stage."),
-        click.option("--input-size", default=112, show_default=True, type=click.IntRange(16), help="ONNX: input side in pixels."),
+        click.option("--input-size", default=None, type=click.IntRange(16),
+                     help="ONNX: input side in pixels (default: the model's own, else 112)."),
         click.option("--channels", default="rgb", show_default=True, type=click.Choice(["rgb", "bgr"]), help="ONNX: channel order."),
         click.option("--input-mean", default=127.5, show_default=True, help="ONNX: subtracted from every pixel."),
         click.option("--input-std", default=127.5, show_default=True, help="ONNX: then divided by this."),
@@ -168,6 +169,8 @@ def embed(out, workers, engine, ray_address, overwrite, **values):
     manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers, engine=engine,
                                            ray_address=ray_address, overwrite=overwrite)
     c = manifest["config"]
+    for note in c.get("recognizer_notes", []):
+        click.echo(f"{c['recognizer_id']}: {note}")
     click.echo(f"{c['recognizer_id']}: map {c['feature_map']} {tuple(c['map_shape'])}, "
                f"embedding {c['embedding_size']}; {manifest['counters']['scenes']} scenes"
                + (" (and their mirrors)" if cfg.mirror else ""))

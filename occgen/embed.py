@@ -36,10 +36,12 @@ MAP_DTYPES = ("float16", "float32")
 class EmbedConfig(Config):
     data: str = setting(help="A pairs (or scenes) folder; each scene's x_t is embedded once.", kind="path",
                         metavar="DIR", option="--pairs", aliases=("--data",))
-    recognizer: str = setting("dlib", "dlib (dlib's ResNet, offline) or onnx:PATH (an ArcFace-style ONNX model).",
+    recognizer: str = setting("dlib", "dlib (dlib's ResNet), sface (SFace, an ArcFace-family network; the sface "
+                                       "extra) or onnx:PATH (an ArcFace-style ONNX model). All run offline.",
                               kind="str", nonempty=True)
-    feature_map: str | None = setting(None, "Which spatial map to keep (dlib: level1..level5; default level3, "
-                                            "128x8x8). For ONNX the --feature-output tensor.", kind="str",
+    feature_map: str | None = setting(None, "Which spatial map to keep (dlib: level1..level5, default level3, "
+                                            "128x8x8; sface: conv_12_relu 512x14x14 or conv_14_relu 1024x7x7, "
+                                            "the default). For ONNX the --feature-output tensor.", kind="str",
                                       metavar="NAME")
     mirror: bool = setting(True, "Also embed x_t mirrored left to right (its label swaps left and right).",
                            kind="bool")
@@ -171,7 +173,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     rec = recognizer_of(cfg)
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
-                  embedding_size=rec.embedding_size,
+                  embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
                      total=sum(task.rows_per_shard), **run)

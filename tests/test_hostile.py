@@ -835,7 +835,7 @@ def test_a_fifo_as_a_manifest_and_a_model_that_is_not_onnx_give_one_line(small_p
     (tmp_path / "model.onnx").write_text("not a model")
     line = _refused_quickly("embed", "--pairs", small_pairs, "--recognizer", f"onnx:{tmp_path / 'model.onnx'}",
                             "--out", tmp_path / "feat")
-    assert "cannot load it as an ONNX model" in line and not (tmp_path / "feat").exists()
+    assert "is not an ONNX model" in line and not (tmp_path / "feat").exists()
     _fifo(tmp_path / "fifo.onnx")
     assert "is a FIFO" in _refused_quickly("embed", "--pairs", small_pairs, "--recognizer",
                                            f"onnx:{tmp_path / 'fifo.onnx'}", "--out", tmp_path / "feat")

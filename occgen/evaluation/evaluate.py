@@ -34,7 +34,8 @@ class EvalConfig(Config):
                            metavar="DIR")
     images: str | None = setting(None, "Folder of the protocol's photos (lfw, cplfw); unaligned photos are aligned "
                                        "with dlib.", kind="path", metavar="DIR")
-    recognizer: str = setting("dlib", "dlib (dlib's ResNet, offline) or onnx:PATH (an ArcFace-style ONNX model).",
+    recognizer: str = setting("dlib", "dlib (dlib's ResNet), sface (SFace, an ArcFace-family network; the sface "
+                                       "extra) or onnx:PATH (an ArcFace-style ONNX model). All run offline.",
                               kind="str", nonempty=True)
     apdc: str | None = setting(None, "APDC checkpoint (occgen train apdc).", kind="path", metavar="FILE")
     mr: str | None = setting(None, "MR checkpoint (occgen train mr).", kind="path", metavar="FILE")
@@ -184,6 +185,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     placement = resolve(cfg.device, cfg.precision)
     rec = recognizers.load(cfg.recognizer, placement=placement, **cfg.recognizer_options)
+    for note in rec.notes:
+        log(f"{rec.id}: {note}")
     apdc, mr, compare_mr, feature_map, trained_on = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
@@ -288,7 +291,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
         "lines_skipped": len(skipped), "skipped": skipped[:100],
         "pair_warnings": pair_warnings,
-        "recognizer": rec.id, "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
+        "recognizer": rec.id, "recognizer_notes": list(rec.notes), "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
