@@ -1,7 +1,7 @@
 # Set-up and entry points.  Every target creates the virtual environment first if it is missing.
 VENV ?= .venv
 PY := $(VENV)/bin/python
-EXTRAS ?= test,faces,train,eval
+EXTRAS ?= test,faces,train,eval,sface
 
 .PHONY: demo test bench clean
 

@@ -143,7 +143,7 @@ def _recognizer_kwargs(values: dict) -> dict:
     """Pop the ONNX options from ``values``; the recognizer's options when it is an ONNX model."""
     names = ("feature_output", "input_size", "channels", "input_mean", "input_std")
     feature_output, input_size, channels, mean, std = (values.pop(k) for k in names)
-    if not values["recognizer"].startswith("onnx:"):
+    if not (values["recognizer"] or "").startswith("onnx:"):
         return {}
     return {"feature_output": feature_output, "input_size": input_size, "channels": channels, "mean": mean,
             "std": std}
@@ -351,20 +351,23 @@ def _format_description(info: dict) -> str:
 @click.option("--overwrite", is_flag=True, help="Replace outputs of an earlier demo made differently.")
 @click.option("--quick", is_flag=True, help="Every stage on a few samples: a check that the pipeline works here "
               "(figures not worth reading). Use a fresh --out, or --overwrite.")
+@click.option("--recognizer", default=None, metavar="NAME",
+              help="dlib or sface: the frozen recognizer the direction classifier reads and eval verifies with "
+                   "(default: occgen's default recognizer).")
 @friendly_errors
-def demo(out, workers, overwrite, quick):
+def demo(out, workers, overwrite, quick, recognizer):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
     \b
     extract (train and val objects) -> compose 600 scenes -> render pairs -> embed x_t with
-    dlib -> train the direction classifier and the movement regressor, with two people held
+    the recognizer -> train the direction classifier and the movement regressor, with two people held
     out for evaluation.  Runs again on the same folder resume (and keep trained checkpoints);
     every output folder can be opened with `occgen inspect`.
     """
     from occgen.demo import run_demo
 
     start = time.perf_counter()
-    result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick,
+    result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
                       progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:

@@ -43,13 +43,14 @@ class DemoResult:
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
-             quick: bool = False, progress_factory: Callable[[str, str], object] | None = None,
+             quick: bool = False, recognizer: str | None = None, progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
     ``progress_factory(unit, desc, total=None)`` returns a progress object with ``set_total``,
     ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
-    With ``train`` (the default) the demo goes on in the paper's order: embed x_t with dlib, train
+    With ``train`` (the default) the demo goes on in the paper's order: embed x_t with
+    ``recognizer`` (``dlib`` or ``sface``; by default :data:`occgen.recognizers.DEFAULT`), train
     the APDC, render trial moves the way the frozen APDC points (``pairs_apdc``), train the MR on
     those (``mr.pt``) and, to compare, one on trials along the label (``mr_label.pt``); and with
     ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs
@@ -59,6 +60,13 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     """
     out = Path(out)
     _check_demo_folder(out)
+    from .recognizers import DEFAULT, OFFLINE
+
+    recognizer = recognizer or DEFAULT
+    if recognizer not in OFFLINE:
+        from .errors import ConfigError
+
+        raise ConfigError("recognizer", recognizer, f"must be one of {', '.join(OFFLINE)} for the demo")
     sample = sample_dir()
     manifests, metrics = {}, {}
     if train:
@@ -88,7 +96,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
                                out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
     if train:
-        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs")), out / "features")
+        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer), out / "features")
         epochs = {"epochs": 2} if quick else {}
         metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features"),
                                                     **epochs), out, progress_factory, log)
@@ -103,13 +111,15 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         metrics["mr_label"] = _train("mr", MrConfig(data=str(out / "pairs"), **epochs), out, progress_factory, log,
                                      name="mr_label")
         if evaluate:
-            metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None)
+            metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None,
+                                        recognizer)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
 
 
-def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None) -> dict:
+def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,
+              recognizer: str) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     from .evaluation.evaluate import EvalConfig, evaluate
     from .evaluation.protocols import write_lfw_pairs
@@ -118,7 +128,7 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
-                     max_pairs=max_pairs)
+                     max_pairs=max_pairs, recognizer=recognizer)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())

@@ -188,6 +188,31 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == [0.9, 1.5]
     assert report["views_reused"] > 0
     assert report["paper"]["gap_recovered"]["apdc_mr"] > 0.99
+    # every method against every other, per step, recomputable from its discordant counts
+    from scipy import stats as scipy_stats
+
+    for step, pw in report["pairwise"].items():
+        names = pw["methods"]
+        assert names == list(report["table2"][step])
+        for i, a in enumerate(names):
+            assert pw["p"][i][i] == 1.0 and pw["only_right"][i][i] == 0
+            for j, b in enumerate(names):
+                k, n = pw["only_right"][i][j], pw["only_right"][i][j] + pw["only_right"][j][i]
+                want = 1.0 if n == 0 else scipy_stats.binomtest(min(k, n - k), n, 0.5).pvalue
+                assert abs(pw["p"][i][j] - want) < 1e-9 and pw["p"][i][j] == pw["p"][j][i]
+        assert pw["p"][names.index("apdc_1")][names.index("baseline")] == report["table2"][step]["apdc_1"]["p_vs_baseline"]
+    # the APDC's confusion on the Table II probes: every probe once, its diagonal the direction accuracy
+    c = np.array(report["apdc_confusion"]["matrix"])
+    assert report["apdc_confusion"]["labels"] == ["none", "left", "right", "up", "down"]
+    assert c.sum() == 120 and abs(np.trace(c) / c.sum() - report["apdc_direction_accuracy"]) < 1e-12
+    # the closed loop's stopping rule is the one the APDC's checkpoint fitted, recorded
+    from occgen.train import load_checkpoint
+
+    rule = report["closed_loop_rule"]
+    assert rule == load_checkpoint(str(apdc), "apdc")["loop_rule"] and 0 < rule["threshold"] < 1
+    md = (out / "report.md").read_text()
+    assert "The paper's claim, that two moves of the full method beat the APDC's three" in md
+    assert "| true way out | none | left | right | up | down |" in md and "stopping rule" in md
     for name in ["report.md", "accuracy.png", "preview.png"]:
         assert (out / name).stat().st_size > 0
 
@@ -274,3 +299,57 @@ def test_no_face_is_lost_at_detection_on_real_lfw_photos():
         align.canonical_with_path(blank)
     _, how = align.canonical_with_path(blank, centre_fallback=True)
     assert how == "centre"
+
+
+def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeyed():
+    pytest.importorskip("torch")
+    from occgen.evaluation import active
+    from occgen.train import fit_loop_rule
+
+    rng = np.random.default_rng(3)
+    labels = np.array([0] * 40 + [1] * 60)
+    p_none = np.concatenate([rng.uniform(0.3, 1.0, 40), rng.uniform(0.0, 0.4, 60)])
+    rule = fit_loop_rule(p_none, labels, rate=0.95)
+    occluded = np.sort(p_none[40:])
+    assert occluded[55] <= rule["threshold"] <= occluded[57]  # the 95% quantile of 60 occluded scenes
+    assert rule["miss_rate"] == float((p_none[40:] >= rule["threshold"]).mean()) <= 0.05
+    assert rule["false_move_rate"] == float((p_none[:40] < rule["threshold"]).mean())
+    assert rule["val_clear_scenes"] == 40 and rule["val_occluded_scenes"] == 60 and rule["accept_only_if_none_rises"]
+    assert fit_loop_rule(np.full(10, 0.9), np.ones(10, int))["threshold"] == 0.5  # never above a coin's toss
+
+    class Fake:
+        """An APDC that says 'left' from everywhere, its probability of none a function of where the
+        camera stands (``none_at``); and an MR that always asks for twice the trial move."""
+        def __init__(self, none_at):
+            self.none_at = none_at
+
+        def features(self, keys, render):
+            return None, np.array([[abs(k[2])] for k in keys], np.float32)
+
+        def probabilities(self, flat):
+            p = np.array([self.none_at(float(x)) for x in flat[:, 0]])
+            return np.stack([p, 1 - p, 0 * p, 0 * p, 0 * p], 1)
+
+        def ratios(self, x_t, x_next, mr=None):
+            return np.full(len(x_t), 0.5)
+
+    scene = active.Scene(np.zeros((112, 112, 3), np.uint8), None, 0.0, 0.0, 2.0)
+    probes = [active.Probe(scene, 1, 8.0, 0.3)]
+    falls = Fake(lambda x: {0.0: 0.1, 8.0: 0.2, 16.0: 0.15}.get(x, 0.0))  # clearest after the first round
+    rises = Fake(lambda x: 0.1 + x / 100)
+    free = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3)
+    assert free.moves[0] == 6 and free.travel[0] == 24.0 and abs(free.offsets[0, 0]) == 24.0
+    # the second round's move makes the APDC less sure of a clear view: undone, and the loop stops
+    undone = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.3,
+                                                                              "accept_only_if_none_rises": True})
+    assert abs(undone.offsets[0, 0]) == 8.0 and undone.moves[0] == 5 and undone.travel[0] == 24.0
+    # the APDC not sure enough of an occlusion after the first round: no second round at all
+    stopped = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.15})
+    assert abs(stopped.offsets[0, 0]) == 8.0 and stopped.moves[0] == 2 and stopped.travel[0] == 8.0
+    # moves after which the APDC grows surer of a clear view are kept
+    kept = active.run_apdc_mr(rises, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.3,
+                                                                            "accept_only_if_none_rises": True})
+    assert abs(kept.offsets[0, 0]) == 24.0 and kept.moves[0] == 6
+    # the first round is the paper's full method, whatever the rule
+    first = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=1, rule={"threshold": 0.0})
+    assert abs(first.offsets[0, 0]) == 8.0 and first.moves[0] == 2

@@ -113,10 +113,14 @@ class Session:
         return emb, flat
 
     def directions(self, flat: np.ndarray) -> np.ndarray:
+        return self.probabilities(flat).argmax(1)
+
+    def probabilities(self, flat: np.ndarray) -> np.ndarray:
+        """The APDC's softmax over the moves, (N, 5)."""
         import torch
 
         with torch.no_grad():
-            return self.apdc(torch.from_numpy(flat).to(self.device)).argmax(1).cpu().numpy()
+            return torch.softmax(self.apdc(torch.from_numpy(flat).to(self.device)).float(), 1).cpu().numpy()
 
     def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
         import torch
@@ -170,23 +174,34 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
 
 
 def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_travel: float,
-                rounds: int = 1, mr=None) -> Outcome:
+                rounds: int = 1, mr=None, rule: dict | None = None) -> Outcome:
     """The full method: the APDC's direction, a trial move of ``step``, the MR's ratio, the rest of
     ``step / ratio``.  With ``rounds`` > 1 the loop closes: from where the camera ends up the APDC
     is asked again, and the method repeats until it says none or ``rounds`` are done
-    (``max_travel`` bounds each round's move).  ``mr`` replaces the session's regressor."""
+    (``max_travel`` bounds each round's move).  ``mr`` replaces the session's regressor.
+
+    ``rule`` (the stopping rule of the APDC's checkpoint, :func:`occgen.train.fit_loop_rule`)
+    governs the rounds after the first: one moves only where the APDC's probability of none is
+    below ``rule["threshold"]``, and, with ``accept_only_if_none_rises``, a move after which that
+    probability has not risen is undone (the camera goes back, which counts as a move and as
+    travel) and the probe stops there."""
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     render = _view(probes)
     active = np.arange(n)
-    for _ in range(rounds):
+    for round_ in range(rounds):
         if not len(active):
             break
         _, flat = session.features([_key(tag, i, off[i]) for i in active], render)
-        d = session.directions(flat)
+        probs = session.probabilities(flat)
+        d = probs.argmax(1)
+        ruled = round_ > 0 and rule is not None
+        if ruled:
+            d = np.where(probs[:, 0] < rule["threshold"], d, 0)
         go, dirs = active[d != 0], d[d != 0]
         if not len(go):
             break
+        before, p_before = off[go].copy(), probs[d != 0, 0]
         x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
         x_next = np.stack([render(_key(tag, i, off[i] + _DIRS[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next, mr)
@@ -195,6 +210,13 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
         off[go] += _DIRS[dirs] * total[:, None]
         moves[go] += 1 + (total > step + 1e-9)
         travel[go] += total
+        if ruled and rule.get("accept_only_if_none_rises"):
+            _, after = session.features([_key(tag, i, off[i]) for i in go], render)
+            back = session.probabilities(after)[:, 0] <= p_before
+            off[go[back]] = before[back]
+            moves[go[back]] += 1
+            travel[go[back]] += total[back]
+            go = go[~back]
         active = go
     return Outcome(off, moves, travel)
 

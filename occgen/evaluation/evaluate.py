@@ -34,9 +34,10 @@ class EvalConfig(Config):
                            metavar="DIR")
     images: str | None = setting(None, "Folder of the protocol's photos (lfw, cplfw); unaligned photos are aligned "
                                        "with dlib.", kind="path", metavar="DIR")
-    recognizer: str = setting("dlib", "dlib (dlib's ResNet), sface (SFace, an ArcFace-family network; the sface "
-                                       "extra) or onnx:PATH (an ArcFace-style ONNX model). All run offline.",
-                              kind="str", nonempty=True)
+    recognizer: str | None = setting(None, "dlib (dlib's ResNet), sface (SFace, an ArcFace-family network; the "
+                                           "sface extra) or onnx:PATH (an ArcFace-style ONNX model). All run "
+                                           "offline. Default: the one the APDC checkpoint was trained on, else "
+                                           "dlib.", kind="str", nonempty=True)
     apdc: str | None = setting(None, "APDC checkpoint (occgen train apdc).", kind="path", metavar="FILE")
     mr: str | None = setting(None, "MR checkpoint (occgen train mr).", kind="path", metavar="FILE")
     compare_mr: str | None = setting(None, "A second MR, evaluated on the same probes beside --mr (row "
@@ -111,17 +112,31 @@ def _load_models(cfg: EvalConfig, rec):
     from ..train import CheckpointError, load_apdc, load_mr
 
     apdc = mr = None
-    feature_map = trained_on = None
+    feature_map = trained_on = loop_rule = None
     if cfg.apdc:
         apdc, ck = load_apdc(cfg.apdc, recognizer_id=rec.id)
         feature_map = ck["feature_map"]
         trained_on = ck.get("scene_distribution")
+        loop_rule = ck.get("loop_rule")
         if feature_map not in rec.map_names() or list(rec.map_shape(feature_map)) != list(ck["input_shape"]):
             raise CheckpointError(f"{cfg.apdc} reads map {feature_map} {ck['input_shape']}, which {rec.id} does not give")
     if cfg.mr:
         mr, _ = load_mr(cfg.mr)
     compare = load_mr(cfg.compare_mr)[0] if cfg.compare_mr else None
-    return apdc, mr, compare, feature_map, trained_on
+    return apdc, mr, compare, feature_map, trained_on, loop_rule
+
+
+def recognizer_spec(cfg: EvalConfig) -> str:
+    """The recognizer the evaluation runs: ``--recognizer``, else the APDC checkpoint's, else the default."""
+    from ..recognizers import DEFAULT
+
+    if cfg.recognizer:
+        return cfg.recognizer
+    if cfg.apdc:
+        from ..train import load_checkpoint
+
+        return load_checkpoint(cfg.apdc, "apdc").get("recognizer") or DEFAULT
+    return DEFAULT
 
 
 def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[ComposeConfig, dict]:
@@ -184,10 +199,10 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     placement = resolve(cfg.device, cfg.precision)
-    rec = recognizers.load(cfg.recognizer, placement=placement, **cfg.recognizer_options)
+    rec = recognizers.load(recognizer_spec(cfg), placement=placement, **cfg.recognizer_options)
     for note in rec.notes:
         log(f"{rec.id}: {note}")
-    apdc, mr, compare_mr, feature_map, trained_on = _load_models(cfg, rec)
+    apdc, mr, compare_mr, feature_map, trained_on, loop_rule = _load_models(cfg, rec)
     objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)
@@ -250,7 +265,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     n = len(probes)
     fixed = {"baseline": active.stay(n), "oracle": active.run_oracle(probes)}
     clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0])
-    table2, final = {}, {}
+    table2, final, pairwise = {}, {}, {}
     for step in cfg.steps:
         outcomes = {"baseline": fixed["baseline"]}
         if apdc is not None:
@@ -260,7 +275,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
                 outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", step, max_travel=10 * step)
                 if cfg.mr_rounds > 1:
                     outcomes[f"apdc_mr_{cfg.mr_rounds}"] = active.run_apdc_mr(
-                        session, probes, "t2", step, max_travel=10 * step, rounds=cfg.mr_rounds)
+                        session, probes, "t2", step, max_travel=10 * step, rounds=cfg.mr_rounds, rule=loop_rule)
                 if compare_mr is not None:
                     outcomes["apdc_mr_compare"] = active.run_apdc_mr(session, probes, "t2", step,
                                                                      max_travel=10 * step, mr=compare_mr)
@@ -278,14 +293,22 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
             row["paper"] = figures["table2"].get(name) if figures else None
             row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
         table2[f"{step:g}"] = rows
+        pairwise[f"{step:g}"] = statistics.pairwise(right)
         if not final:
             final = outcomes  # the preview shows the first step's moves
         log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
     labels = np.array([q.label for q in probes])
-    direction_accuracy = None
+    direction_accuracy = confusion = None
     if apdc is not None:
+        from ..camera import LABELS
+
         _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
-        direction_accuracy = float((session.directions(flat) == labels).mean())
+        chosen = session.directions(flat)
+        direction_accuracy = float((chosen == labels).mean())
+        matrix = np.zeros((len(LABELS), len(LABELS)), np.int64)
+        np.add.at(matrix, (labels, chosen), 1)
+        confusion = {"labels": list(LABELS), "matrix": matrix.tolist(),
+                     "rows": "the true shortest way out", "columns": "the APDC's choice"}
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
@@ -295,7 +318,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
-        "apdc_direction_accuracy": direction_accuracy,
+        "apdc_direction_accuracy": direction_accuracy, "apdc_confusion": confusion, "pairwise": pairwise,
+        "closed_loop_rule": loop_rule if cfg.mr_rounds > 1 and mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }

@@ -83,9 +83,26 @@ def markdown(report: dict) -> str:
             lines.append(f"| {method_name(name)} | {_cell(r)} | {_ci(r)} | {_p(r['p_vs_baseline'])} | "
                          f"{_p(r['p_vs_apdc_1'])} | {r['moves']:.2f} | {r['travel']:.1f} | {gap} | "
                          f"{_paper(r.get('paper'))} | {_paper(r.get('paper_gap_recovered'), True)} |")
+        claim = _paper_claim(rows, (report.get("pairwise") or {}).get(step))
+        if claim:
+            lines += ["", claim]
     lines.append("")
     if report.get("apdc_direction_accuracy") is not None:
         lines.append(f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes.")
+    if report.get("apdc_confusion"):
+        c = report["apdc_confusion"]
+        lines += ["", "The APDC on the Table II probes (rows: the true shortest way out; columns: its choice):", "",
+                  "| true way out | " + " | ".join(c["labels"]) + " |", "|---|" + "---|" * len(c["labels"])]
+        lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c["labels"], c["matrix"])]
+        lines.append("")
+    rule = report.get("closed_loop_rule")
+    if rule:
+        lines.append(f"The closed loop's stopping rule, fitted on the APDC's validation scenes: after the full method's "
+                     f"moves, move again only when the APDC's probability of none is below {rule['threshold']:.3g}"
+                     + (", and keep such a move only when that probability rises after it" if
+                        rule.get("accept_only_if_none_rises") else "")
+                     + f" (on those scenes it would move again from {_share(rule['false_move_rate'])} of the clear "
+                     f"views and stop at {_share(rule['miss_rate'])} of the occluded ones).")
     lines.append(f"Views embedded: {report['views_embedded']}; reused from the cache: {report['views_reused']}.")
     if report.get("alignment"):
         lines.append("Faces aligned: " + ", ".join(f"{n} {ALIGNMENT.get(k, k)}" for k, n in report["alignment"].items())
@@ -95,6 +112,23 @@ def markdown(report: dict) -> str:
                   f"recovers {figures['gap_recovered']['apdc_mr']:.0%} of the gap between no movement and a clean "
                   "probe. Compare the gaps recovered, not the accuracies: the recognizers differ."]
     return "\n".join(lines) + "\n"
+
+
+def _share(value) -> str:
+    return "(none seen)" if value is None else f"{value:.0%}"
+
+
+def _paper_claim(rows: dict, pairwise: dict | None) -> str:
+    """The paper's claim at one step, in words: the full method's two moves against the APDC's three."""
+    if "apdc_mr" not in rows or "apdc_3" not in rows or not pairwise:
+        return ""
+    names = pairwise["methods"]
+    p = pairwise["p"][names.index("apdc_mr")][names.index("apdc_3")]
+    full, three = rows["apdc_mr"], rows["apdc_3"]
+    order = "above" if full["mean"] > three["mean"] else "below" if full["mean"] < three["mean"] else "level with"
+    return (f"The paper's claim, that two moves of the full method beat the APDC's three: here the full method "
+            f"({100 * full['mean']:.2f}, {full['moves']:.2f} moves) is {order} APDC, 3 steps ({100 * three['mean']:.2f}, "
+            f"{three['moves']:.2f} moves), McNemar p = {_p(p)}.")
 
 
 def plot(report: dict, path: Path) -> bool:

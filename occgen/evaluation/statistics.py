@@ -47,6 +47,17 @@ def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(1.0, 2.0 * tail))
 
 
+def pairwise(right: dict[str, np.ndarray]) -> dict:
+    """McNemar's exact test between every two methods on the same pairs (``right``: method ->
+    per-pair correctness): ``p[i][j]`` is the p-value of methods i and j, and ``only_right[i][j]``
+    the number of pairs that method i calls right and method j wrong (the discordant counts the
+    test rests on, so a reader can recompute it)."""
+    names = list(right)
+    p = [[mcnemar_exact(right[a], right[b]) for b in names] for a in names]
+    only = [[int(np.sum(np.asarray(right[a], bool) & ~np.asarray(right[b], bool))) for b in names] for a in names]
+    return {"methods": names, "p": p, "only_right": only}
+
+
 def wilson_interval(correct: np.ndarray, z: float = 1.959963984540054) -> tuple[float, float]:
     """The 95% Wilson score interval of the accuracy over pairs (``correct`` per pair)."""
     correct = np.asarray(correct, bool)

@@ -20,6 +20,11 @@ import numpy as np
 from ..errors import OccgenError
 
 
+#: the recognizers that need no file of the user's, and the one every command uses unless told
+OFFLINE = ("dlib", "sface")
+DEFAULT = "dlib"
+
+
 class RecognizerError(OccgenError, ValueError):
     """A recognizer could not be loaded or was asked for something it does not have."""
 
