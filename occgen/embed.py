@@ -76,8 +76,11 @@ def placement_of(cfg: EmbedConfig):
     return resolve(cfg.device, cfg.precision)
 
 
-def recognizer_of(cfg: EmbedConfig):
+def recognizer_of(cfg: EmbedConfig, threads: int | None = None):
+    """The recognizer ``cfg`` names; ``threads`` bounds an ONNX model's CPU threads (a worker's share)."""
     options = dict(cfg.recognizer_options, **({"compiled": True} if cfg.compile else {}))
+    if threads and cfg.recognizer != "dlib":
+        options["threads"] = threads
     return _recognizer(cfg.recognizer, tuple(sorted(options.items())), placement_of(cfg))
 
 
@@ -114,7 +117,7 @@ class EmbedTask:
 
             torch.set_num_threads(self.threads)
         counters = _counters()
-        rec = recognizer_of(self.cfg)
+        rec = recognizer_of(self.cfg, self.threads)
         seen, meta, images = set(), [], []
         shard = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
         for batch in shard.iter_batches(batch_size=512, columns=_READ):

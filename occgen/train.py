@@ -435,36 +435,38 @@ def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, des
     losses = _fit(model, opt, step, lambda: _batches(len(x), cfg.batch_size, gen), cfg.epochs, placement, bar)
     model = model.cpu()
     with torch.no_grad():
-        probs = np.concatenate([torch.softmax(model(torch.from_numpy(v)).float(), 1).numpy() for v in val_x.chunks()])
-    pred = probs.argmax(1)
+        logp = np.concatenate([torch.log_softmax(model(torch.from_numpy(v)).float(), 1).numpy() for v in val_x.chunks()])
+    pred = logp.argmax(1)
     confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
     np.add.at(confusion, (val_y, pred), 1)
     return model, {"val_accuracy": float((pred == val_y).mean()), "confusion": confusion.tolist(),
-                   "loss_per_epoch": [round(v, 5) for v in losses], "val_none_probability": probs[:, 0]}
+                   "loss_per_epoch": [round(v, 5) for v in losses], "val_log_none": logp[:, 0]}
 
 
 #: the share of the APDC's occluded validation scenes on which the closed loop would still move again
 LOOP_KEEP_RATE = 0.95
 
 
-def fit_loop_rule(p_none: np.ndarray, labels: np.ndarray, rate: float = LOOP_KEEP_RATE) -> dict:
-    """The closed loop's stopping rule, fitted on the APDC's validation scenes only.
+def fit_loop_rule(log_none: np.ndarray, labels: np.ndarray, rate: float = LOOP_KEEP_RATE) -> dict:
+    """The closed loop's stopping rule, fitted on the APDC's validation scenes only (``log_none``:
+    the APDC's log-probability of none on each, natural log; in logs, since a confident softmax
+    saturates to 0 and 1 in float32).
 
     After the full method's moves, the camera moves again only when the APDC picks a direction
-    *and* its probability of none is below ``threshold``: the ``rate`` quantile of that
-    probability over the occluded validation scenes (so the APDC must be as sure of an occlusion
-    as it is on ``rate`` of the occluded scenes it was validated on; at most 0.5).  And such a
-    further move is kept only when the APDC's probability of none rises after it; otherwise the
-    camera goes back to where it was and stops.  ``false_move_rate`` is the share of the clear
-    validation scenes from which the rule would move, ``miss_rate`` that of the occluded ones at
-    which it would stop."""
-    p_none, labels = np.asarray(p_none, np.float64), np.asarray(labels)
-    clear, occluded = p_none[labels == 0], p_none[labels != 0]
-    threshold = min(0.5, float(np.quantile(occluded, rate))) if len(occluded) else 0.5
+    *and* its log-probability of none is below ``log_threshold``: the ``rate`` quantile of it over
+    the occluded validation scenes (so the APDC must be as sure of an occlusion as it is on
+    ``rate`` of the occluded scenes it was validated on; at most log 0.5).  And such a further move
+    is kept only when the APDC's probability of none rises after it; otherwise the camera goes back
+    to where it was and stops.  ``false_move_rate`` is the share of the clear validation scenes
+    from which the rule would move, ``miss_rate`` that of the occluded ones at which it would stop."""
+    log_none, labels = np.asarray(log_none, np.float64), np.asarray(labels)
+    clear, occluded = log_none[labels == 0], log_none[labels != 0]
+    half = float(np.log(0.5))
+    threshold = min(half, float(np.quantile(occluded, rate))) if len(occluded) else half
     return {"rule": "after the full method's moves, move again only when the APDC picks a direction and its "
-                    "probability of none is below threshold; keep such a move only when that probability rises "
-                    "after it, else go back and stop",
-            "threshold": threshold, "keep_rate": rate, "accept_only_if_none_rises": True,
+                    "log-probability of none is below log_threshold; keep such a move only when that probability "
+                    "rises after it, else go back and stop",
+            "log_threshold": threshold, "keep_rate": rate, "accept_only_if_none_rises": True,
             "false_move_rate": float((clear < threshold).mean()) if len(clear) else None,
             "miss_rate": float((occluded >= threshold).mean()) if len(occluded) else None,
             "val_clear_scenes": int(len(clear)), "val_occluded_scenes": int(len(occluded)),
@@ -493,8 +495,8 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
                                         progress_factory, placement)
     model, m = results["feature_map"]
-    loop_rule = fit_loop_rule(m.pop("val_none_probability"), labels[val])
-    results["embedding"][1].pop("val_none_probability")
+    loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
+    results["embedding"][1].pop("val_log_none")
     counts = np.bincount(labels[train], minlength=len(LABELS))
     majority = float((labels[val] == counts.argmax()).mean())
     info = f["info"]

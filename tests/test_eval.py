@@ -209,7 +209,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     from occgen.train import load_checkpoint
 
     rule = report["closed_loop_rule"]
-    assert rule == load_checkpoint(str(apdc), "apdc")["loop_rule"] and 0 < rule["threshold"] < 1
+    assert rule == load_checkpoint(str(apdc), "apdc")["loop_rule"] and rule["log_threshold"] <= np.log(0.5)
     md = (out / "report.md").read_text()
     assert "The paper's claim, that two moves of the full method beat the APDC's three" in md
     assert "| true way out | none | left | right | up | down |" in md and "stopping rule" in md
@@ -308,14 +308,16 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
 
     rng = np.random.default_rng(3)
     labels = np.array([0] * 40 + [1] * 60)
-    p_none = np.concatenate([rng.uniform(0.3, 1.0, 40), rng.uniform(0.0, 0.4, 60)])
-    rule = fit_loop_rule(p_none, labels, rate=0.95)
-    occluded = np.sort(p_none[40:])
-    assert occluded[55] <= rule["threshold"] <= occluded[57]  # the 95% quantile of 60 occluded scenes
-    assert rule["miss_rate"] == float((p_none[40:] >= rule["threshold"]).mean()) <= 0.05
-    assert rule["false_move_rate"] == float((p_none[:40] < rule["threshold"]).mean())
+    log_none = np.log(np.concatenate([rng.uniform(0.3, 1.0, 40), rng.uniform(1e-30, 0.4, 60)]))
+    rule = fit_loop_rule(log_none, labels, rate=0.95)
+    occluded = np.sort(log_none[40:])
+    assert occluded[55] <= rule["log_threshold"] <= occluded[57]  # the 95% quantile of 60 occluded scenes
+    assert rule["miss_rate"] == float((log_none[40:] >= rule["log_threshold"]).mean()) <= 0.05
+    assert rule["false_move_rate"] == float((log_none[:40] < rule["log_threshold"]).mean())
     assert rule["val_clear_scenes"] == 40 and rule["val_occluded_scenes"] == 60 and rule["accept_only_if_none_rises"]
-    assert fit_loop_rule(np.full(10, 0.9), np.ones(10, int))["threshold"] == 0.5  # never above a coin's toss
+    assert fit_loop_rule(np.log(np.full(10, 0.9)), np.ones(10, int))["log_threshold"] == np.log(0.5)  # never above a coin's toss
+    # saturated probabilities keep their order in logs: a rule fitted there still separates them
+    assert fit_loop_rule(np.array([-200.0, -150.0, -100.0, -0.001]), np.array([1, 1, 1, 0]))["false_move_rate"] == 0.0
 
     class Fake:
         """An APDC that says 'left' from everywhere, its probability of none a function of where the
@@ -326,9 +328,9 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
         def features(self, keys, render):
             return None, np.array([[abs(k[2])] for k in keys], np.float32)
 
-        def probabilities(self, flat):
+        def log_probabilities(self, flat):
             p = np.array([self.none_at(float(x)) for x in flat[:, 0]])
-            return np.stack([p, 1 - p, 0 * p, 0 * p, 0 * p], 1)
+            return np.log(np.stack([p, 1 - p, 0 * p + 1e-9, 0 * p + 1e-9, 0 * p + 1e-9], 1))
 
         def ratios(self, x_t, x_next, mr=None):
             return np.full(len(x_t), 0.5)
@@ -340,16 +342,16 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
     free = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3)
     assert free.moves[0] == 6 and free.travel[0] == 24.0 and abs(free.offsets[0, 0]) == 24.0
     # the second round's move makes the APDC less sure of a clear view: undone, and the loop stops
-    undone = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.3,
+    undone = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"log_threshold": np.log(0.3),
                                                                               "accept_only_if_none_rises": True})
     assert abs(undone.offsets[0, 0]) == 8.0 and undone.moves[0] == 5 and undone.travel[0] == 24.0
     # the APDC not sure enough of an occlusion after the first round: no second round at all
-    stopped = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.15})
+    stopped = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=3, rule={"log_threshold": np.log(0.15)})
     assert abs(stopped.offsets[0, 0]) == 8.0 and stopped.moves[0] == 2 and stopped.travel[0] == 8.0
     # moves after which the APDC grows surer of a clear view are kept
-    kept = active.run_apdc_mr(rises, probes, "t", 4.0, 40.0, rounds=3, rule={"threshold": 0.3,
+    kept = active.run_apdc_mr(rises, probes, "t", 4.0, 40.0, rounds=3, rule={"log_threshold": np.log(0.3),
                                                                             "accept_only_if_none_rises": True})
     assert abs(kept.offsets[0, 0]) == 24.0 and kept.moves[0] == 6
     # the first round is the paper's full method, whatever the rule
-    first = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=1, rule={"threshold": 0.0})
+    first = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=1, rule={"log_threshold": -np.inf})
     assert abs(first.offsets[0, 0]) == 8.0 and first.moves[0] == 2

@@ -482,7 +482,7 @@ def test_a_recognizer_returning_nan_is_stopped_at_embed(small_pairs, tmp_path, m
     from occgen import embed as embedding
 
     real = embedding.recognizer_of
-    monkeypatch.setattr(embedding, "recognizer_of", lambda cfg: _NanRecognizer(real(cfg)))
+    monkeypatch.setattr(embedding, "recognizer_of", lambda cfg, threads=None: _NanRecognizer(real(cfg)))
     from occgen.recognizers import NonFiniteOutput
 
     with pytest.raises(NonFiniteOutput, match=r"recognizer onnx:broken.onnx:0 returned NaN or inf for \S+"):

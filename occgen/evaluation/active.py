@@ -113,14 +113,14 @@ class Session:
         return emb, flat
 
     def directions(self, flat: np.ndarray) -> np.ndarray:
-        return self.probabilities(flat).argmax(1)
+        return self.log_probabilities(flat).argmax(1)
 
-    def probabilities(self, flat: np.ndarray) -> np.ndarray:
-        """The APDC's softmax over the moves, (N, 5)."""
+    def log_probabilities(self, flat: np.ndarray) -> np.ndarray:
+        """The APDC's log-softmax over the moves, (N, 5) (in logs: a confident softmax saturates)."""
         import torch
 
         with torch.no_grad():
-            return torch.softmax(self.apdc(torch.from_numpy(flat).to(self.device)).float(), 1).cpu().numpy()
+            return torch.log_softmax(self.apdc(torch.from_numpy(flat).to(self.device)).float(), 1).cpu().numpy()
 
     def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
         import torch
@@ -182,7 +182,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
 
     ``rule`` (the stopping rule of the APDC's checkpoint, :func:`occgen.train.fit_loop_rule`)
     governs the rounds after the first: one moves only where the APDC's probability of none is
-    below ``rule["threshold"]``, and, with ``accept_only_if_none_rises``, a move after which that
+    below ``exp(rule["log_threshold"])``, and, with ``accept_only_if_none_rises``, a move after which that
     probability has not risen is undone (the camera goes back, which counts as a move and as
     travel) and the probe stops there."""
     n = len(probes)
@@ -193,15 +193,15 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
         if not len(active):
             break
         _, flat = session.features([_key(tag, i, off[i]) for i in active], render)
-        probs = session.probabilities(flat)
-        d = probs.argmax(1)
+        logp = session.log_probabilities(flat)
+        d = logp.argmax(1)
         ruled = round_ > 0 and rule is not None
         if ruled:
-            d = np.where(probs[:, 0] < rule["threshold"], d, 0)
+            d = np.where(logp[:, 0] < rule["log_threshold"], d, 0)
         go, dirs = active[d != 0], d[d != 0]
         if not len(go):
             break
-        before, p_before = off[go].copy(), probs[d != 0, 0]
+        before, none_before = off[go].copy(), logp[d != 0, 0]
         x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
         x_next = np.stack([render(_key(tag, i, off[i] + _DIRS[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next, mr)
@@ -212,7 +212,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
         travel[go] += total
         if ruled and rule.get("accept_only_if_none_rises"):
             _, after = session.features([_key(tag, i, off[i]) for i in go], render)
-            back = session.probabilities(after)[:, 0] <= p_before
+            back = session.log_probabilities(after)[:, 0] <= none_before
             off[go[back]] = before[back]
             moves[go[back]] += 1
             travel[go[back]] += total[back]

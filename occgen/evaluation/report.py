@@ -98,7 +98,7 @@ def markdown(report: dict) -> str:
     rule = report.get("closed_loop_rule")
     if rule:
         lines.append(f"The closed loop's stopping rule, fitted on the APDC's validation scenes: after the full method's "
-                     f"moves, move again only when the APDC's probability of none is below {rule['threshold']:.3g}"
+                     f"moves, move again only when the APDC's probability of none is below e^{rule['log_threshold']:.3g}"
                      + (", and keep such a move only when that probability rises after it" if
                         rule.get("accept_only_if_none_rises") else "")
                      + f" (on those scenes it would move again from {_share(rule['false_move_rate'])} of the clear "

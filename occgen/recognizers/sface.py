@@ -23,7 +23,8 @@ MODEL = "face_recognition_sface_2021dec_int8bq.onnx"
 MODEL_SHA256 = "fb143eea07838aa532d1c95df5f69899974ea0140e1fba05e94204be13ed74ee"
 #: the spatial maps offered to the APDC, input side first: the last 14x14 stage and the last stage
 MAPS = ("conv_12_relu", "conv_14_relu")
-DEFAULT_MAP = "conv_14_relu"
+#: chosen by the APDC's validation accuracy on the demo's scenes (bench/bench_dlib_vs_sface.py)
+DEFAULT_MAP = "conv_12_relu"
 
 
 def model_path() -> str:
