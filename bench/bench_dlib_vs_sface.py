@@ -33,6 +33,9 @@ sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
 OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
 METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
+NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
+         "apdc_3": "APDC, 3 steps", "apdc_mr": "APDC + MR (full method)", "apdc_mr_3": "APDC + MR, up to 3 rounds",
+         "oracle": "oracle", "clean": "clean"}
 
 
 def occgen(*args) -> None:
@@ -62,8 +65,12 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench-out" / "recognizers"))
     ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
+    ap.add_argument("--tables", action="store_true", help="print the tables of an earlier run's OUT/summary.json")
     args = ap.parse_args()
     out = Path(args.out)
+    if args.tables:
+        print(tables(json.loads((out / "summary.json").read_text())))
+        return
     summary = {}
     for spec in ("dlib", "sface"):
         demo = out / spec
@@ -115,7 +122,7 @@ def tables(summary: dict) -> str:
         str(summary[s]["faces_per_second_one_core"]) for s in specs) + " |")
     for s in specs:
         t2 = summary[s]["report"]["table2"]
-        lines += ["", f"Table II, {s} (accuracy in percent, gap recovered in brackets):", "",
+        lines += ["", f"Table II, {s} (accuracy in percent, the share of the gap recovered in brackets):", "",
                   "| method | " + " | ".join(f"step {k}" for k in t2) + " |", "|---|" + "---|" * len(t2)]
         for m in METHODS:
             cells = []
@@ -123,7 +130,13 @@ def tables(summary: dict) -> str:
                 r = t2[k].get(m)
                 gap = "" if r is None or r.get("gap_recovered") is None else f" ({r['gap_recovered']:.0%})"
                 cells.append("" if r is None else pct(r["mean"]) + gap)
-            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+            lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+        lines += ["", f"The same, with 95% intervals and mean moves:", "",
+                  "| method | " + " | ".join(f"step {k}" for k in t2) + " |", "|---|" + "---|" * len(t2)]
+        for m in METHODS:
+            cells = [f"{pct(t2[k][m]['mean'])} ({100 * t2[k][m]['ci95'][0]:.1f}-{100 * t2[k][m]['ci95'][1]:.1f}), "
+                     f"{t2[k][m]['moves']:.2f}" if m in t2[k] else "" for k in t2]
+            lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
         pw = summary[s]["report"]["pairwise"]
         lines.append("| p, full method vs APDC 3 steps | " + " | ".join(
             _p(pw[k], "apdc_mr", "apdc_3") for k in t2) + " |")

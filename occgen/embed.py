@@ -40,8 +40,8 @@ class EmbedConfig(Config):
                                        "extra) or onnx:PATH (an ArcFace-style ONNX model). All run offline.",
                               kind="str", nonempty=True)
     feature_map: str | None = setting(None, "Which spatial map to keep (dlib: level1..level5, default level3, "
-                                            "128x8x8; sface: conv_12_relu 512x14x14 or conv_14_relu 1024x7x7, "
-                                            "the default). For ONNX the --feature-output tensor.", kind="str",
+                                            "128x8x8; sface: conv_12_relu 512x14x14, the default, or conv_14_relu "
+                                            "1024x7x7). For ONNX the --feature-output tensor.", kind="str",
                                       metavar="NAME")
     mirror: bool = setting(True, "Also embed x_t mirrored left to right (its label swaps left and right).",
                            kind="bool")

@@ -255,8 +255,8 @@ def test_sface_through_embed_and_train_and_evals_choice_of_recognizer(small_pair
     proc = run_cli("embed", "--pairs", small_pairs, "--recognizer", "sface", "--out", tmp_path / "f")
     assert "sface:2021dec_int8bq: its batch dimension, fixed at 1, was made symbolic" in proc.stdout
     config = json.loads((tmp_path / "f" / "_manifest.json").read_text())["config"]
-    assert config["recognizer"] == "sface" and config["feature_map"] == "conv_14_relu"
-    assert config["map_shape"] == [1024, 7, 7] and config["precision"] == "model"
+    assert config["recognizer"] == "sface" and config["feature_map"] == "conv_12_relu"
+    assert config["map_shape"] == [512, 14, 14] and config["precision"] == "model"
     assert any("no node reads" in n for n in config["recognizer_notes"])
     run_cli("train", "apdc", "--pairs", small_pairs, "--features", tmp_path / "f", "--out", tmp_path / "m",
             "--epochs", "2")
