@@ -354,8 +354,10 @@ def _format_description(info: dict) -> str:
 @click.option("--recognizer", default=None, metavar="NAME",
               help="dlib or sface: the frozen recognizer the direction classifier reads and eval verifies with "
                    "(default: occgen's default recognizer).")
+@click.option("--occlusion-of", default="region", show_default=True, type=click.Choice(["region", "image"]),
+              help="What the scenes' and the tables' occlusion is a fraction of: the face region or the whole crop.")
 @friendly_errors
-def demo(out, workers, overwrite, quick, recognizer):
+def demo(out, workers, overwrite, quick, recognizer, occlusion_of):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
     \b
@@ -368,6 +370,7 @@ def demo(out, workers, overwrite, quick, recognizer):
 
     start = time.perf_counter()
     result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
+                      occlusion_of=occlusion_of,
                       progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:

@@ -38,6 +38,8 @@ COMPOSE_STAGE = 1
 SIDES = ("left", "right", "top", "bottom")
 #: targets drawn for a sample, each with up to max_redraws objects, before compose gives up on it
 TARGET_REDRAWS = 20
+#: the occluders' default extent across their approach (relative to the face region's), by measure
+SCALES = {"region": (0.9, 1.5), "image": (1.5, 2.5)}
 
 
 class ComposeError(OccgenError, ValueError):
@@ -54,9 +56,13 @@ class ComposeConfig(Config):
     seed: int = setting(0, "Seed of every random draw.", kind="int", min=0)
     faces_format: str | None = setting(None, "Name the face source's format instead of detecting it.", kind="str",
                                        choices=("folder", "recordio", "tsv"))
-    occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of the face "
-                                             "region) for occluded samples.", kind="range", min=0, max=1,
-                                             min_open=True, max_open=True)
+    occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of what "
+                                             "--occlusion-of names) for occluded samples.", kind="range", min=0,
+                                             max=1, min_open=True, max_open=True)
+    occlusion_of: str = setting("region", "What an occlusion is a fraction of: region, the face region (about x "
+                                          "22-90, y 26-110 of the crop), or image, the whole 112x112 crop. The "
+                                          "label and the needed moves are the same under both: a move clears the "
+                                          "face region.", kind="str", choices=("region", "image"))
     none_fraction: float = setting(0.2, "Fraction of samples labelled none (no occluder on the face region).",
                                    kind="float", min=0, max=1)
     none_beside: float = setting(0.5, "Fraction of none samples that still show an object close beside the face.",
@@ -65,8 +71,11 @@ class ComposeConfig(Config):
                                 kind="str", choices=("train", "val"), option="--split", aliases=("--object-split",))
     gain: tuple[float, float] = setting((1.5, 4.0), "Range a:b of the parallax gain g (face-crop pixels per unit of "
                                         "camera movement).", kind="range", min=0, max=1000, min_open=True)
-    scale: tuple[float, float] = setting((0.9, 1.5), "Range a:b of the occluder's extent across its approach, "
-                                         "relative to the face region's.", kind="range", min=0, max=10, min_open=True)
+    scale: tuple[float, float] | None = setting(None, "Range a:b of the occluder's extent across its approach, "
+                                                "relative to the face region's (default 0.9:1.5 for "
+                                                "--occlusion-of region, 1.5:2.5 for image, whose targets need "
+                                                "objects about as large as the crop).", kind="range", min=0,
+                                                max=10, min_open=True)
     across: float = setting(0.25, "Largest offset of the occluder across its approach, as a fraction of the face "
                                   "region's extent.", kind="float", min=0, max=1)
     soften: float = setting(0.8, "Sigma (pixels) of the blur that softens the occluder's edge.", kind="float",
@@ -90,6 +99,8 @@ class ComposeConfig(Config):
                            factory=dict)
 
     def check(self) -> None:
+        if self.scale is None:  # the measure's own range, recorded as such
+            object.__setattr__(self, "scale", SCALES[self.occlusion_of])
         shards = math.ceil(self.num / self.samples_per_shard)
         if shards > store.MAX_SHARDS:  # fails now, not after planning a run that cannot be written
             raise ConfigError("samples_per_shard", self.samples_per_shard,
@@ -337,7 +348,7 @@ class ComposeTask:
                 counters["relabelled"] += 1
                 label = row["label"] = shortest
         image, mask = camera.view(scene)
-        occlusion = template.occlusion(mask)
+        occlusion = template.occlusion(mask, cfg.occlusion_of)
         row.update(
             face=imageio.image_cell(face_jpeg, f"{sample_id}_face.jpg"),
             image=imageio.image_cell(imageio.encode_jpeg(image, cfg.jpeg_quality), f"{sample_id}.jpg"),

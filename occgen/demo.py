@@ -43,7 +43,7 @@ class DemoResult:
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
-             quick: bool = False, recognizer: str | None = None, progress_factory: Callable[[str, str], object] | None = None,
+             quick: bool = False, recognizer: str | None = None, occlusion_of: str = "region", progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
@@ -89,7 +89,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
-                         seed=0, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200)
+                         seed=0, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
+                         occlusion_of=occlusion_of)
     manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
     manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=0),
@@ -112,14 +113,14 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
                                      name="mr_label")
         if evaluate:
             metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None,
-                                        recognizer)
+                                        recognizer, occlusion_of)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
 
 
 def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,
-              recognizer: str) -> dict:
+              recognizer: str, occlusion_of: str) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     from .evaluation.evaluate import EvalConfig, evaluate
     from .evaluation.protocols import write_lfw_pairs
@@ -128,7 +129,7 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
-                     max_pairs=max_pairs, recognizer=recognizer)
+                     max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())

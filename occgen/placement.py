@@ -1,4 +1,5 @@
-"""Placement: where an object goes to reach a target occlusion of the face region.
+"""Placement: where an object goes to reach a target occlusion of the face region or of the whole
+crop (``ComposeConfig.occlusion_of``: only what the fraction is counted over differs).
 
 An occluder comes from one side of the image (the label is the move that clears it: from the left
 -> move right, and so on).  Its extent across the direction of approach is drawn relative to the
@@ -39,9 +40,10 @@ def across_extent(side: str) -> int:
     return ry1 - ry0 if side in ("left", "right") else rx1 - rx0
 
 
-def slide_positions(binary: np.ndarray, side: str, fixed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Whole-pixel positions along the approach axis, in approach order, and the overlap at each."""
-    region = template.face_region()
+def slide_positions(binary: np.ndarray, side: str, fixed: int, of: str = "region") -> tuple[np.ndarray, np.ndarray]:
+    """Whole-pixel positions along the approach axis, in approach order, and the overlap at each
+    with the pixels occlusion ``of`` counts (the face region, or the whole crop)."""
+    region = template.measured_area(of)
     H, W = region.shape
     h, w = binary.shape
     if side == "left":
@@ -56,9 +58,10 @@ def slide_positions(binary: np.ndarray, side: str, fixed: int) -> tuple[np.ndarr
     return pos, camera.overlaps_along(binary, region, fixed, pos, axis)
 
 
-def place(occluder: np.ndarray, side: str, across_offset: float, target: float, tolerance: float
-          ) -> tuple[int, int, float] | None:
-    """Slide ``occluder`` in from ``side`` to the position whose occlusion is nearest ``target``.
+def place(occluder: np.ndarray, side: str, across_offset: float, target: float, tolerance: float,
+          of: str = "region") -> tuple[int, int, float] | None:
+    """Slide ``occluder`` in from ``side`` to the position whose occlusion (``of`` the face region
+    or the image) is nearest ``target``.
 
     Returns ``(x, y, occlusion)`` or None when no position comes within ``tolerance``.
     """
@@ -66,8 +69,8 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
     h, w = binary.shape
     rx0, ry0, rx1, ry1 = template.face_region_box()
     fixed = _across_position(side, h, w, across_offset)
-    pos, counts = slide_positions(binary, side, fixed)
-    occ = counts / template.face_region_area()
+    pos, counts = slide_positions(binary, side, fixed, of)
+    occ = counts / np.count_nonzero(template.measured_area(of))
     # the occluder's centre stays on its own side of the face region's centre, so the label is
     # the unambiguous, shorter way out
     centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,
@@ -123,7 +126,8 @@ class Occlusion:
 def occlude(rng: np.random.Generator, cfg: ComposeConfig, side: str, target: float, n_objects: int,
             get_object) -> Occlusion:
     """Draw an object (``get_object(j)`` gives object j's RGBA), its scale and its offset across the
-    approach, and slide it in from ``side`` until the face region is ``target`` occluded.
+    approach, and slide it in from ``side`` until the face region (or, with ``cfg.occlusion_of``
+    ``image``, the whole crop) is ``target`` occluded.
 
     An object that cannot reach the target is enlarged (up to ``cfg.max_rescales`` times by 1.25),
     then another is drawn (up to ``cfg.max_redraws`` times).
@@ -136,7 +140,7 @@ def occlude(rng: np.random.Generator, cfg: ComposeConfig, side: str, target: flo
         offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
         for _ in range(cfg.max_rescales + 1):
             occluder = sized_occluder(obj, side, factor, cfg.soften)
-            placed = place(occluder, side, offset, target, cfg.tolerance)
+            placed = place(occluder, side, offset, target, cfg.tolerance, cfg.occlusion_of)
             if placed is not None:
                 return Occlusion(j, occluder, placed[0], placed[1], factor, rescales, redraws)
             factor *= 1.25

@@ -257,5 +257,7 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
             inputs["features_sha256"] = folder_fingerprint(cfg.features)
         cfg = cfg.replace(inputs=inputs)
     task = prepare(cfg, out_dir)
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
+    # the scenes' occlusion measure, carried for the stages after this one (older scenes: region)
+    occlusion_of = store.read_manifest(cfg.scenes)["config"].get("occlusion_of", "region")
+    return run_stage(task, TABLE, dict(cfg.to_dict(), occlusion_of=occlusion_of), out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
                      units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)

@@ -59,6 +59,26 @@ def face_region_box() -> tuple[int, int, int, int]:
     return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
 
 
-def occlusion(mask: np.ndarray) -> float:
-    """Fraction of face-region pixels under the occluder: ``mask >= 128`` (8-bit alpha)."""
-    return float(np.count_nonzero((mask >= 128) & face_region_bool()) / face_region_area())
+#: what an occlusion percentage is a share of: ``region``, the face region (occgen's measure, and
+#: every folder's before the choice existed), or ``image``, the whole crop
+MEASURES = ("region", "image")
+
+
+@lru_cache(maxsize=None)
+def measured_area(of: str = "region") -> np.ndarray:
+    """The pixels an occlusion of measure ``of`` is counted over, as a read-only (H, W) uint8 0/1 mask."""
+    if of == "region":
+        return face_region()
+    if of != "image":
+        raise ValueError(f"occlusion is of 'region' or 'image', not {of!r}")
+    w, h = size()
+    whole = np.ones((h, w), np.uint8)
+    whole.setflags(write=False)
+    return whole
+
+
+def occlusion(mask: np.ndarray, of: str = "region") -> float:
+    """Fraction of the measured pixels under the occluder (``mask >= 128``, 8-bit alpha): of the
+    face region (``of="region"``) or of the whole crop (``of="image"``)."""
+    area = measured_area(of)
+    return float(np.count_nonzero((mask >= 128) & area.astype(bool)) / np.count_nonzero(area))

@@ -83,7 +83,8 @@ def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
 
 
 #: the compose settings that make a scene's occluder: what the evaluation's probes copy
-OCCLUDER_SETTINGS = ("gain", "scale", "occlusion", "across", "soften", "tolerance", "max_rescales", "max_redraws")
+OCCLUDER_SETTINGS = ("gain", "scale", "occlusion", "occlusion_of", "across", "soften", "tolerance", "max_rescales",
+                     "max_redraws")
 
 
 def scene_distribution(pairs_dir: str) -> dict | None:
@@ -94,7 +95,9 @@ def scene_distribution(pairs_dir: str) -> dict | None:
         config = store.read_manifest(scenes)["config"] if scenes else None
     except (store.StoreError, TypeError, KeyError):
         return None
-    if not config or not all(k in config for k in OCCLUDER_SETTINGS):
+    config = dict(config or {})
+    config.setdefault("occlusion_of", "region")  # scenes composed before the choice existed
+    if not all(k in config for k in OCCLUDER_SETTINGS):
         return None
     return {k: config[k] for k in OCCLUDER_SETTINGS}
 

@@ -44,7 +44,7 @@ class Probe:
     scene: Scene
     label: int  # the move that clears it (0 when the level is 0, or when it could not be placed)
     needed: float  # the exact needed distance along the label's direction
-    occlusion: float  # occlusion of the face region at the starting pose
+    occlusion: float  # occlusion (of the face region or of the crop, as the config says) at the starting pose
     placed: bool = True  # False: no object reached the level after every redraw (counted, reported)
 
 
@@ -73,7 +73,7 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, occ_cfg
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0, placed=False)
     scene = Scene(face, placed.occluder, float(placed.x), float(placed.y), gain)
     _, mask = camera.view(scene)
-    return Probe(scene, label, camera.needed_distance(scene, label), template.occlusion(mask))
+    return Probe(scene, label, camera.needed_distance(scene, label), template.occlusion(mask, occ_cfg.occlusion_of))
 
 
 class Session:

@@ -50,6 +50,11 @@ class EvalConfig(Config):
                                        max=1000, min_open=True, aliases=("--step",))
     levels: tuple[float, ...] = setting((0.0, 0.3, 0.4, 0.5, 0.6), "Table I occlusion levels, comma-separated "
                                         "fractions.", kind="floats", min=0, max=1, max_open=True)
+    occlusion_of: str = setting("region", "What the occlusion levels are fractions of: region (the face region, "
+                                          "occgen's measure) or image (the whole 112x112 crop). The probes' "
+                                          "occluder sizes follow the APDC's training scenes when they were "
+                                          "composed under the same measure, else compose's defaults for it.",
+                                kind="str", choices=("region", "image"))
     spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
                                           min_open=True, max_open=True)
     apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
@@ -145,13 +150,15 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[Compos
     defaults; and, for the report, every value used and where it came from."""
     from ..train import OCCLUDER_SETTINGS
 
-    base = {k: v for k, v in (trained_on or {}).items() if k in OCCLUDER_SETTINGS and k != "occlusion"}
+    same_measure = (trained_on or {}).get("occlusion_of", "region") == cfg.occlusion_of
+    base = {k: v for k, v in (trained_on or {}).items()
+            if k in OCCLUDER_SETTINGS and k not in ("occlusion", "occlusion_of")} if same_measure else {}
     given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
     occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split,
-                            **{**base, **given})
+                            occlusion_of=cfg.occlusion_of, **{**base, **given})
     used = {k: getattr(occ_cfg, k) for k in OCCLUDER_SETTINGS if k != "occlusion"}
-    source = {k: "option" if k in given else "the APDC's training scenes" if k in base else "compose's default"
-              for k in used}
+    source = {k: "option" if k in given or k == "occlusion_of" else "the APDC's training scenes" if k in base
+              else "compose's default" for k in used}
     return occ_cfg, {"values": json.loads(json.dumps(used)), "source": source}
 
 
@@ -314,7 +321,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
         "lines_skipped": len(skipped), "skipped": skipped[:100],
         "pair_warnings": pair_warnings,
-        "recognizer": rec.id, "recognizer_notes": list(rec.notes), "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
+        "occlusion_of": cfg.occlusion_of, "recognizer": rec.id, "recognizer_notes": list(rec.notes), "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,

@@ -23,6 +23,10 @@ ALIGNMENT = {"aligned": "already aligned crops", "hog": "by dlib's HOG detector"
              "unreadable": "unreadable"}
 
 
+MEASURE_WORDS = {"region": "the face region (`--occlusion-of region`)",
+                 "image": "the whole 112x112 crop (`--occlusion-of image`)"}
+
+
 def method_name(name: str) -> str:
     if name.startswith("apdc_mr_") and name.rsplit("_", 1)[1].isdigit():
         return f"APDC + MR, up to {name.rsplit('_', 1)[1]} rounds (closed loop)"
@@ -57,7 +61,8 @@ def markdown(report: dict) -> str:
     lines = [f"# Verification under occlusion: {report['protocol']}", "",
              f"{report['pairs']} pairs ({report['pairs_failed']} with a face not found, counted as errors), "
              f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std over the folds; "
-             "95% CI: Wilson interval over the pairs).", ""]
+             "95% CI: Wilson interval over the pairs). Occlusion is a share of "
+             + MEASURE_WORDS[report.get("occlusion_of", "region")] + ".", ""]
     lines += [f"**Warning:** {w}" for w in report.get("pair_warnings", [])] + \
         ([""] if report.get("pair_warnings") else [])
     lines += ["## Table I: accuracy against occlusion of the second image", "",
@@ -145,7 +150,8 @@ def plot(report: dict, path: Path) -> bool:
     means = [100 * v["mean"] for v in report["table1"].values()]
     stds = [100 * v["std"] for v in report["table1"].values()]
     a.errorbar(levels, means, yerr=stds, marker="o", capsize=3)
-    a.set_xlabel("occlusion of the second image (%)")
+    a.set_xlabel("occlusion of the second image's " + ("crop" if report.get("occlusion_of") == "image"
+                                                         else "face region") + " (%)")
     a.set_ylabel("verification accuracy (%)")
     a.set_title("Table I")
     a.grid(alpha=0.3)
