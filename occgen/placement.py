@@ -79,7 +79,10 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
     if not len(allowed):
         return None
     last = min(int(np.argmax(occ)), int(allowed[-1]))
-    best = int(np.argmin(np.abs(occ[:last + 1] - target)))
+    miss = np.abs(occ[:last + 1] - target)
+    if of != "region":  # a share of the crop can be met beside the face: the face must be covered too
+        miss[slide_positions(binary, side, fixed)[1][:last + 1] == 0] = np.inf
+    best = int(np.argmin(miss))
     if abs(occ[best] - target) > tolerance:
         return None
     p = int(pos[best])

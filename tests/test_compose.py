@@ -323,3 +323,52 @@ def test_a_large_recordio_index_is_shared_by_name_not_copied_to_workers(tmp_path
     (tmp_path / "train.idx").write_text("0\t0\n1 x\n")
     with pytest.raises(Exception, match=r"train.idx:2: not 'key<TAB>offset'"):
         open_faces(tmp_path)
+
+
+def test_under_the_image_measure_only_the_counted_fraction_differs(sample_objects, tmp_path):
+    """--occlusion-of image: each scene's occlusion is the covered share of the whole crop, checked
+    here on the stored mask; it meets its target; the label and every needed distance still clear
+    the face region; the scale range is the measure's own and the folder records the measure."""
+    from occgen.compose import SCALES, ComposeConfig, compose
+
+    cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=120, seed=4,
+                        samples_per_shard=60, occlusion_of="image")
+    assert cfg.scale == SCALES["image"] and ComposeConfig(faces="f", objects="o", num=1).scale == SCALES["region"]
+    compose(cfg, str(tmp_path / "img"))
+    manifest = store.read_manifest(tmp_path / "img")
+    assert manifest["config"]["occlusion_of"] == "image" and manifest["config"]["scale"] == list(SCALES["image"])
+    rows = store.read_table(tmp_path / "img").to_pylist()
+    region = template.face_region().astype(bool)
+    occluded = [r for r in rows if r["label"]]
+    assert len(occluded) > 60
+    for r in occluded:
+        m = _mask(r) >= 128
+        assert abs(m.sum() / m.size - r["occlusion"]) < 1e-6  # of the whole crop
+        assert abs(r["occlusion"] - r["occlusion_target"]) <= 0.02
+        assert (m & region).any() and r["needed_distances"][r["label"] - 1] == min(r["needed_distances"])
+    for r in rows:
+        if r["label"] == 0:
+            assert not ((_mask(r) >= 128) & region).any()
+
+
+def test_older_folders_read_as_the_region_measure(monkeypatch):
+    from occgen import train
+
+    config = {k: 1 for k in train.OCCLUDER_SETTINGS if k != "occlusion_of"}  # a compose config of before
+
+    def manifest(folder):
+        return {"config": {"scenes": "scenes/"} if folder == "pairs/" else config}
+
+    monkeypatch.setattr(store, "read_manifest", manifest)
+    assert train.scene_distribution("pairs/")["occlusion_of"] == "region"
+
+
+def test_the_template_measures():
+    mask = np.zeros((112, 112), np.uint8)
+    assert template.occlusion(mask, "image") == 0.0 == template.occlusion(mask)
+    mask[:, :56] = 255  # the left half of the crop
+    assert template.occlusion(mask, "image") == 0.5
+    region = template.face_region().astype(bool)
+    assert template.occlusion(mask) == region[:, :56].sum() / region.sum()
+    with pytest.raises(ValueError, match="not 'face'"):
+        template.occlusion(mask, "face")

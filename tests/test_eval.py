@@ -211,6 +211,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     rule = report["closed_loop_rule"]
     assert rule == load_checkpoint(str(apdc), "apdc")["loop_rule"] and rule["log_threshold"] <= np.log(0.5)
     md = (out / "report.md").read_text()
+    assert report["occlusion_of"] == "region" and "Occlusion is a share of the face region" in md
     assert "The paper's claim, that two moves of the full method beat the APDC's three" in md
     assert "| true way out | none | left | right | up | down |" in md and "stopping rule" in md
     for name in ["report.md", "accuracy.png", "preview.png"]:
@@ -355,3 +356,17 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
     # the first round is the paper's full method, whatever the rule
     first = active.run_apdc_mr(falls, probes, "t", 4.0, 40.0, rounds=1, rule={"log_threshold": -np.inf})
     assert abs(first.offsets[0, 0]) == 8.0 and first.moves[0] == 2
+
+
+def test_probes_under_another_measure_than_the_apdcs_scenes_take_that_measures_sizes():
+    from occgen.compose import SCALES
+    from occgen.evaluation.evaluate import EvalConfig, probe_distribution
+
+    trained_on = {"gain": [2.0, 3.0], "scale": [0.9, 1.5], "occlusion": [0.2, 0.6], "occlusion_of": "region",
+                  "across": 0.25, "soften": 0.8, "tolerance": 0.02, "max_rescales": 3, "max_redraws": 10}
+    same, dist = probe_distribution(EvalConfig(protocol="lfw", pairs="p", objects="o"), trained_on)
+    assert same.occlusion_of == "region" and same.gain == (2.0, 3.0) and dist["source"]["gain"] == "the APDC's training scenes"
+    other, dist = probe_distribution(EvalConfig(protocol="lfw", pairs="p", objects="o", occlusion_of="image"),
+                                     trained_on)
+    assert other.occlusion_of == "image" and other.scale == SCALES["image"] and other.gain == (1.5, 4.0)
+    assert dist["source"]["scale"] == "compose's default" and dist["values"]["scale"] == list(SCALES["image"])

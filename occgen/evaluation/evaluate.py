@@ -156,9 +156,9 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[Compos
     given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
     occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split,
                             occlusion_of=cfg.occlusion_of, **{**base, **given})
-    used = {k: getattr(occ_cfg, k) for k in OCCLUDER_SETTINGS if k != "occlusion"}
-    source = {k: "option" if k in given or k == "occlusion_of" else "the APDC's training scenes" if k in base
-              else "compose's default" for k in used}
+    used = {k: getattr(occ_cfg, k) for k in OCCLUDER_SETTINGS if k not in ("occlusion", "occlusion_of")}
+    source = {k: "option" if k in given else "the APDC's training scenes" if k in base else "compose's default"
+              for k in used}
     return occ_cfg, {"values": json.loads(json.dumps(used)), "source": source}
 
 
