@@ -4,6 +4,9 @@
 
 For each recognizer, in one run:
 
+Occlusion is measured over the face region (``--occlusion-of region``) throughout: the comparison
+was made under that measure, before eval's default became the crop's.
+
 1. ``occgen demo --recognizer R`` (the same 600 scenes, objects and seeds for both): the APDC's
    validation accuracy on the held-out people of the sample;
 2. for SFace, the APDC trained on each map it offers, on the same scenes (the default map is the
@@ -74,7 +77,7 @@ def main() -> None:
     summary = {}
     for spec in ("dlib", "sface"):
         demo = out / spec
-        occgen("demo", "--recognizer", spec, "--out", demo)
+        occgen("demo", "--recognizer", spec, "--occlusion-of", "region", "--out", demo)
         metrics = json.loads((demo / "apdc.metrics.json").read_text())
         maps = {metrics["feature_map"]: metrics["val_accuracy"]}
         if spec == "sface":  # the APDC on the other map, on the same scenes
@@ -90,6 +93,7 @@ def main() -> None:
                 maps[name] = json.loads((demo / f"apdc_{name}" / "apdc.metrics.json").read_text())["val_accuracy"]
         occgen("eval", "--protocol", "lfw", "--pairs", args.pairs, "--images", args.images, "--objects",
                demo / "objects_val", "--recognizer", spec, "--apdc", demo, "--mr", demo, "--precision", "fp32",
+               "--occlusion-of", "region",
                "--out", demo / "fold10", "--overwrite")
         report = json.loads((demo / "fold10" / "report.json").read_text())
         summary[spec] = {"apdc_val_accuracy_by_map": maps, "apdc_feature_map": metrics["feature_map"],

@@ -354,8 +354,9 @@ def _format_description(info: dict) -> str:
 @click.option("--recognizer", default=None, metavar="NAME",
               help="dlib or sface: the frozen recognizer the direction classifier reads and eval verifies with "
                    "(default: occgen's default recognizer).")
-@click.option("--occlusion-of", default="region", show_default=True, type=click.Choice(["region", "image"]),
-              help="What the scenes' and the tables' occlusion is a fraction of: the face region or the whole crop.")
+@click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(["region", "image"]),
+              help="What the scenes' and the tables' occlusion is a fraction of: the whole crop (eval's default, "
+                   "under which Table I takes the paper's shape) or the face region (compose's default).")
 @friendly_errors
 def demo(out, workers, overwrite, quick, recognizer, occlusion_of):
     """Run the pipeline on the small sample that occgen ships, into OUT.

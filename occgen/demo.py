@@ -43,7 +43,7 @@ class DemoResult:
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
-             quick: bool = False, recognizer: str | None = None, occlusion_of: str = "region", progress_factory: Callable[[str, str], object] | None = None,
+             quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
@@ -55,6 +55,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     those (``mr.pt``) and, to compare, one on trials along the label (``mr_label.pt``); and with
     ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs
     on the same probes.
+    ``occlusion_of`` says what the scenes' and the tables' occlusion is a share of: ``image`` (the
+    whole crop, eval's default) or ``region`` (the face region, compose's default).
     ``quick`` runs every stage on a few samples (a check that the pipeline works end to end, not a
     result to read).
     """

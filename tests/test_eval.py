@@ -179,13 +179,20 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
         assert t2["baseline"]["p_vs_baseline"] == 1.0 and t2["apdc_1"]["p_vs_apdc_1"] == 1.0
         assert t2["apdc_mr"]["paper"] == 99.8 and abs(t2["apdc_mr"]["paper_gap_recovered"] - 0.998) < 1e-3
     # the steps share one embedding cache: baseline, oracle and clean are the same in both
-    assert report["table2"]["4"]["oracle"] == report["table2"]["8"]["oracle"]
+    # (their comparisons with APDC-1, which moves with the step, may differ)
+    shared = ("mean", "std", "ci95", "moves", "travel", "p_vs_baseline")
+    for name in ("baseline", "oracle", "clean"):
+        assert {k: report["table2"]["4"][name][k] for k in shared} == {k: report["table2"]["8"][name][k] for k in shared}
     assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
     assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
     assert report["alignment"].get("not_found", 0) == 0 and report["alignment"]["unreadable"] == 1
-    dist = report["probe_distribution"]  # by default the APDC's training scenes', every value recorded
-    assert set(dist["source"].values()) == {"the APDC's training scenes"}
-    assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == [0.9, 1.5]
+    # eval's default measure is the crop's; the APDC's scenes were composed under compose's, the face
+    # region's: so the probes take the image measure's own sizes, and say so
+    from occgen.compose import SCALES
+
+    dist = report["probe_distribution"]
+    assert report["occlusion_of"] == "image" and set(dist["source"].values()) == {"compose's default"}
+    assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == list(SCALES["image"])
     assert report["views_reused"] > 0
     assert report["paper"]["gap_recovered"]["apdc_mr"] > 0.99
     # every method against every other, per step, recomputable from its discordant counts
@@ -211,7 +218,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     rule = report["closed_loop_rule"]
     assert rule == load_checkpoint(str(apdc), "apdc")["loop_rule"] and rule["log_threshold"] <= np.log(0.5)
     md = (out / "report.md").read_text()
-    assert report["occlusion_of"] == "region" and "Occlusion is a share of the face region" in md
+    assert "Occlusion is a share of the whole 112x112 crop" in md
     assert "The paper's claim, that two moves of the full method beat the APDC's three" in md
     assert "| true way out | none | left | right | up | down |" in md and "stopping rule" in md
     for name in ["report.md", "accuracy.png", "preview.png"]:
@@ -265,7 +272,7 @@ def test_max_pairs_takes_a_balanced_subset_spread_over_the_folds():
 def test_probe_distribution_follows_the_apdc_then_the_options():
     from occgen.evaluation.evaluate import EvalConfig, probe_distribution
 
-    cfg = EvalConfig(protocol="lfw", pairs="p.txt", objects="o", gain=(2.0, 3.0))
+    cfg = EvalConfig(protocol="lfw", pairs="p.txt", objects="o", gain=(2.0, 3.0), occlusion_of="region")
     trained = {"gain": [1.0, 1.2], "scale": [1.1, 1.3], "occlusion": [0.3, 0.5], "across": 0.1, "soften": 0.5,
                "tolerance": 0.02, "max_rescales": 3, "max_redraws": 10}
     occ, used = probe_distribution(cfg, trained)
@@ -364,7 +371,8 @@ def test_probes_under_another_measure_than_the_apdcs_scenes_take_that_measures_s
 
     trained_on = {"gain": [2.0, 3.0], "scale": [0.9, 1.5], "occlusion": [0.2, 0.6], "occlusion_of": "region",
                   "across": 0.25, "soften": 0.8, "tolerance": 0.02, "max_rescales": 3, "max_redraws": 10}
-    same, dist = probe_distribution(EvalConfig(protocol="lfw", pairs="p", objects="o"), trained_on)
+    same, dist = probe_distribution(EvalConfig(protocol="lfw", pairs="p", objects="o", occlusion_of="region"),
+                                    trained_on)
     assert same.occlusion_of == "region" and same.gain == (2.0, 3.0) and dist["source"]["gain"] == "the APDC's training scenes"
     other, dist = probe_distribution(EvalConfig(protocol="lfw", pairs="p", objects="o", occlusion_of="image"),
                                      trained_on)

@@ -50,8 +50,9 @@ class EvalConfig(Config):
                                        max=1000, min_open=True, aliases=("--step",))
     levels: tuple[float, ...] = setting((0.0, 0.3, 0.4, 0.5, 0.6), "Table I occlusion levels, comma-separated "
                                         "fractions.", kind="floats", min=0, max=1, max_open=True)
-    occlusion_of: str = setting("region", "What the occlusion levels are fractions of: region (the face region, "
-                                          "occgen's measure) or image (the whole 112x112 crop). The probes' "
+    occlusion_of: str = setting("image", "What the occlusion levels are fractions of: image (the whole 112x112 "
+                                         "crop: the measure under which Table I takes the paper's shape) or region "
+                                         "(the face region, compose's default). The probes' "
                                           "occluder sizes follow the APDC's training scenes when they were "
                                           "composed under the same measure, else compose's defaults for it.",
                                 kind="str", choices=("region", "image"))
