@@ -177,6 +177,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
+                  occlusion_of=store.read_manifest(cfg.data)["config"].get("occlusion_of", "region"),
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
                      total=sum(task.rows_per_shard), **run)
