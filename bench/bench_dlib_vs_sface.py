@@ -22,28 +22,17 @@ Prints the tables that docs/eval.md shows, and writes them with every figure to
 
 from __future__ import annotations
 
-import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from fold10_runs import NAMES, ROOT, arguments, occgen, printed_earlier
+
 sys.path.insert(0, str(ROOT))
-DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
-OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
 METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
-NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
-         "apdc_3": "APDC, 3 steps", "apdc_mr": "APDC + MR (full method)", "apdc_mr_3": "APDC + MR, up to 3 rounds",
-         "oracle": "oracle", "clean": "clean"}
-
-
-def occgen(*args) -> None:
-    print("+ occgen", " ".join(str(a) for a in args), flush=True)
-    subprocess.run([*OCCGEN, *map(str, args)], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
 
 
 def faces_per_second(spec: str, faces: np.ndarray) -> float:
@@ -64,16 +53,10 @@ def faces_per_second(spec: str, faces: np.ndarray) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(ROOT / "bench-out" / "recognizers"))
-    ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
-    ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
-    ap.add_argument("--tables", action="store_true", help="print the tables of an earlier run's OUT/summary.json")
-    args = ap.parse_args()
-    out = Path(args.out)
-    if args.tables:
-        print(tables(json.loads((out / "summary.json").read_text())))
+    args = arguments(__doc__.splitlines()[0], "recognizers").parse_args()
+    if printed_earlier(args, tables):
         return
+    out = Path(args.out)
     summary = {}
     for spec in ("dlib", "sface"):
         demo = out / spec

@@ -13,37 +13,22 @@ to ``OUT/summary.json``; ``--tables`` prints an earlier run's again.  About 25 m
 
 from __future__ import annotations
 
-import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
-OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
+from fold10_runs import NAMES, arguments, occgen, printed_earlier
+
 PAPER = {"0": 99.81, "0.3": 99.49, "0.4": 97.68, "0.5": 89.75, "0.6": 81.68}
-METHODS = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_3": "APDC, 3 steps",
-           "apdc_mr": "APDC + MR (full method)", "apdc_mr_3": "APDC + MR, up to 3 rounds", "clean": "clean"}
-
-
-def occgen(*args) -> None:
-    print("+ occgen", " ".join(str(a) for a in args), flush=True)
-    subprocess.run([*OCCGEN, *map(str, args)], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+METHODS = {m: NAMES[m] for m in ("baseline", "apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "clean")}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(ROOT / "bench-out" / "measures"))
+    ap = arguments(__doc__.splitlines()[0], "measures")
     ap.add_argument("--recognizers", default="dlib,sface")
-    ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
-    ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
-    ap.add_argument("--tables", action="store_true", help="print the tables of an earlier run's OUT/summary.json")
     args = ap.parse_args()
-    out = Path(args.out)
-    if args.tables:
-        print(tables(json.loads((out / "summary.json").read_text())))
+    if printed_earlier(args, tables):
         return
+    out = Path(args.out)
     summary = {}
     for spec in args.recognizers.split(","):
         for measure in ("region", "image"):

@@ -70,7 +70,7 @@ def place(occluder: np.ndarray, side: str, across_offset: float, target: float, 
     rx0, ry0, rx1, ry1 = template.face_region_box()
     fixed = _across_position(side, h, w, across_offset)
     pos, counts = slide_positions(binary, side, fixed, of)
-    occ = counts / np.count_nonzero(template.measured_area(of))
+    occ = counts / template.measured_pixels(of)
     # the occluder's centre stays on its own side of the face region's centre, so the label is
     # the unambiguous, shorter way out
     centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,

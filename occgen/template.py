@@ -77,8 +77,20 @@ def measured_area(of: str = "region") -> np.ndarray:
     return whole
 
 
+@lru_cache(maxsize=None)
+def _measured_bool(of: str) -> np.ndarray:
+    area = measured_area(of).astype(bool)
+    area.setflags(write=False)
+    return area
+
+
+@lru_cache(maxsize=None)
+def measured_pixels(of: str = "region") -> int:
+    """Number of pixels an occlusion of measure ``of`` is counted over."""
+    return int(np.count_nonzero(measured_area(of)))
+
+
 def occlusion(mask: np.ndarray, of: str = "region") -> float:
     """Fraction of the measured pixels under the occluder (``mask >= 128``, 8-bit alpha): of the
     face region (``of="region"``) or of the whole crop (``of="image"``)."""
-    area = measured_area(of)
-    return float(np.count_nonzero((mask >= 128) & area.astype(bool)) / np.count_nonzero(area))
+    return float(np.count_nonzero((mask >= 128) & _measured_bool(of)) / measured_pixels(of))

@@ -138,20 +138,30 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
                               f"this occgen reads models of versions {', '.join(map(str, PAIRS_VERSIONS))}")
     if list(ck.get("class_names", [])) != list(LABELS):
         raise CheckpointError(f"{path} has classes {ck.get('class_names')}, expected {list(LABELS)}")
-    if recognizer_id is not None and ck.get("recognizer_id") != recognizer_id:
+    if recognizer_id is not None:
+        check_recognizer(ck, path, recognizer_id)
+    return ck
+
+
+def check_recognizer(ck: dict, path: str, recognizer_id: str) -> None:
+    """Refuse checkpoint ``ck`` (read from ``path``) unless it was trained on ``recognizer_id``'s features."""
+    if ck.get("recognizer_id") != recognizer_id:
         raise CheckpointError(f"{path} was trained on features of {ck.get('recognizer_id')}, "
                               f"not {recognizer_id}")
-    return ck
 
 
 def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
     ck = load_checkpoint(path, "apdc", recognizer_id=recognizer_id)
-    c = ck["config"]
+    return apdc_model(ck), ck
+
+
+def apdc_model(ck: dict) -> APDC:
+    """The APDC of a checkpoint read with :func:`load_checkpoint`, in eval mode."""
     from .models import APDC
 
-    model = APDC(int(np.prod(ck["input_shape"])), c["hidden"])
+    model = APDC(int(np.prod(ck["input_shape"])), ck["config"]["hidden"])
     model.load_state_dict(ck["state_dict"])
-    return model.eval(), ck
+    return model.eval()
 
 
 def load_mr(path: str) -> tuple[MovementRegressor, dict]:

@@ -52,9 +52,9 @@ class EvalConfig(Config):
                                         "fractions.", kind="floats", min=0, max=1, max_open=True)
     occlusion_of: str = setting("image", "What the occlusion levels are fractions of: image (the whole 112x112 "
                                          "crop: the measure under which Table I takes the paper's shape) or region "
-                                         "(the face region, compose's default). The probes' "
-                                          "occluder sizes follow the APDC's training scenes when they were "
-                                          "composed under the same measure, else compose's defaults for it.",
+                                         "(the face region, compose's default). The probes' occluder sizes "
+                                         "follow the APDC's training scenes when they were composed under the "
+                                         "same measure, else compose's defaults for it.",
                                 kind="str", choices=("region", "image"))
     spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
                                           min_open=True, max_open=True)
@@ -114,13 +114,15 @@ def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | 
         return None, "unreadable"
 
 
-def _load_models(cfg: EvalConfig, rec):
-    from ..train import CheckpointError, load_apdc, load_mr
+def _load_models(cfg: EvalConfig, rec, ck: dict | None):
+    """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs."""
+    from ..train import CheckpointError, apdc_model, check_recognizer, load_mr
 
     apdc = mr = None
     feature_map = trained_on = loop_rule = None
-    if cfg.apdc:
-        apdc, ck = load_apdc(cfg.apdc, recognizer_id=rec.id)
+    if ck is not None:
+        check_recognizer(ck, cfg.apdc, rec.id)
+        apdc = apdc_model(ck)
         feature_map = ck["feature_map"]
         trained_on = ck.get("scene_distribution")
         loop_rule = ck.get("loop_rule")
@@ -132,8 +134,9 @@ def _load_models(cfg: EvalConfig, rec):
     return apdc, mr, compare, feature_map, trained_on, loop_rule
 
 
-def recognizer_spec(cfg: EvalConfig) -> str:
-    """The recognizer the evaluation runs: ``--recognizer``, else the APDC checkpoint's, else the default."""
+def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str:
+    """The recognizer the evaluation runs: ``--recognizer``, else the APDC checkpoint's (read from
+    ``cfg.apdc`` unless given), else the default."""
     from ..recognizers import DEFAULT
 
     if cfg.recognizer:
@@ -141,7 +144,7 @@ def recognizer_spec(cfg: EvalConfig) -> str:
     if cfg.apdc:
         from ..train import load_checkpoint
 
-        return load_checkpoint(cfg.apdc, "apdc").get("recognizer") or DEFAULT
+        return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or DEFAULT
     return DEFAULT
 
 
@@ -207,10 +210,13 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
     placement = resolve(cfg.device, cfg.precision)
-    rec = recognizers.load(recognizer_spec(cfg), placement=placement, **cfg.recognizer_options)
+    from ..train import load_checkpoint
+
+    apdc_checkpoint = load_checkpoint(cfg.apdc, "apdc") if cfg.apdc else None  # read once
+    rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement, **cfg.recognizer_options)
     for note in rec.notes:
         log(f"{rec.id}: {note}")
-    apdc, mr, compare_mr, feature_map, trained_on, loop_rule = _load_models(cfg, rec)
+    apdc, mr, compare_mr, feature_map, trained_on, loop_rule = _load_models(cfg, rec, apdc_checkpoint)
     objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)

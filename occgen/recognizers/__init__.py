@@ -39,7 +39,7 @@ class Recognizer:
     #: the arithmetic it runs in: fp32, bf16, or "model" (an ONNX graph's own types)
     precision: str = "fp32"
     #: what was done to the model to run it (the ONNX door), for the log
-    notes: list = []
+    notes: tuple | list = ()
 
     def map_names(self) -> list[str]:
         """Names of the spatial feature maps this recognizer exposes, input side first."""
