@@ -357,8 +357,14 @@ def _format_description(info: dict) -> str:
 @click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(["region", "image"]),
               help="What the scenes' and the tables' occlusion is a fraction of: the whole crop (eval's default, "
                    "under which Table I takes the paper's shape) or the face region (compose's default).")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0),
+              help="Seed of every stage: the scenes, the trial moves, the models' training and the probes.")
+@click.option("--precision", default="auto", show_default=True, type=click.Choice(["auto", "fp32", "bf16"]),
+              help="Arithmetic of the recognizer, the training and the evaluation: auto (bf16 where the CPU or "
+                   "GPU computes it natively, else fp32), fp32 or bf16. Recorded in every checkpoint and report; "
+                   "the documented figures are fp32.")
 @friendly_errors
-def demo(out, workers, overwrite, quick, recognizer, occlusion_of):
+def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
     \b
@@ -371,7 +377,7 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of):
 
     start = time.perf_counter()
     result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
-                      occlusion_of=occlusion_of,
+                      occlusion_of=occlusion_of, seed=seed, precision=precision,
                       progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:

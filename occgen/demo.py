@@ -43,7 +43,8 @@ class DemoResult:
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
-             quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", progress_factory: Callable[[str, str], object] | None = None,
+             quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", seed: int = 0,
+             precision: str = "auto", progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
@@ -57,6 +58,9 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     on the same probes.
     ``occlusion_of`` says what the scenes' and the tables' occlusion is a share of: ``image`` (the
     whole crop, eval's default) or ``region`` (the face region, compose's default).
+    ``seed`` seeds every stage (compose, render, training, the probes) and ``precision`` (auto,
+    fp32, bf16) is the arithmetic of the recognizer, the training and the evaluation; both are
+    recorded in every manifest, checkpoint and report.
     ``quick`` runs every stage on a few samples (a check that the pipeline works end to end, not a
     result to read).
     """
@@ -91,20 +95,21 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
-                         seed=0, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
+                         seed=seed, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
                          occlusion_of=occlusion_of)
     manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
-    manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=0),
+    manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=seed),
                                out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
     if train:
-        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer), out / "features")
-        epochs = {"epochs": 2} if quick else {}
+        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
+                                                                          precision=precision), out / "features")
+        epochs = dict({"epochs": 2} if quick else {}, seed=seed, precision=precision)
         metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features"),
                                                     **epochs), out, progress_factory, log)
         # the paper's order: the MR learns from trial moves the way the frozen APDC points
-        rcfg = RenderConfig(scenes=str(out / "scenes"), seed=0, apdc=str(out / "apdc.pt"),
+        rcfg = RenderConfig(scenes=str(out / "scenes"), seed=seed, apdc=str(out / "apdc.pt"),
                             features=str(out / "features"))
         manifests["pairs_apdc"] = stage("render --apdc", "scene", render, rcfg, out / "pairs_apdc")
         c = manifests["pairs_apdc"]["counters"]
@@ -115,14 +120,14 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
                                      name="mr_label")
         if evaluate:
             metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None,
-                                        recognizer, occlusion_of)
+                                        recognizer, occlusion_of, seed, precision)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
 
 
 def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,
-              recognizer: str, occlusion_of: str) -> dict:
+              recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto") -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     from .evaluation.evaluate import EvalConfig, evaluate
     from .evaluation.protocols import write_lfw_pairs
@@ -131,7 +136,8 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
-                     max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of)
+                     max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of, seed=seed,
+                     precision=precision)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())

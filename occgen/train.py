@@ -486,6 +486,45 @@ def fit_loop_rule(log_none: np.ndarray, labels: np.ndarray, rate: float = LOOP_K
             "fitted_on": "the APDC's validation scenes (people held out of its training)"}
 
 
+#: scenes the verification threshold is chosen on, at most (a seeded draw beyond it)
+THRESHOLD_SCENES = 2000
+
+
+def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, labels: np.ndarray,
+                               seed: int = 0) -> dict:
+    """One verification threshold, chosen once on the APDC's training scenes, as a deployed robot
+    uses one (``occgen eval --threshold train``).
+
+    Every two of the scenes whose view is clear (label none; all the scenes when fewer than 20 are,
+    or they show fewer than two people) make a pair, matched when they show the same person.  The
+    threshold on the squared distance of the unit embeddings is the one with the highest balanced
+    accuracy over those pairs (matched and mismatched pairs weigh the same, since mismatched ones
+    far outnumber them)."""
+    from .evaluation.verification import best_threshold
+
+    emb = np.asarray(embeddings, np.float64)
+    emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+    identities, labels = np.asarray(identities), np.asarray(labels)
+    clear = labels == 0
+    on = "the clear views (label none) of the APDC's training scenes"
+    if clear.sum() < 20 or len(set(identities[clear])) < 2:
+        clear, on = np.ones(len(labels), bool), "the APDC's training scenes (too few clear views to choose on)"
+    rows = np.flatnonzero(clear)
+    if len(rows) > THRESHOLD_SCENES:
+        rows = np.sort(np.random.default_rng([seed, 11]).choice(rows, THRESHOLD_SCENES, replace=False))
+    if len(set(identities[rows])) < 2:
+        return {"value": None, "on": on, "why": "the training scenes show one person: no mismatched pair"}
+    i, j = np.triu_indices(len(rows), 1)
+    dist = np.sum((emb[rows[i]] - emb[rows[j]]) ** 2, axis=1)
+    same = identities[rows[i]] == identities[rows[j]]
+    value = best_threshold(dist, same)
+    accept = dist < value
+    return {"value": value, "on": on, "scenes": int(len(rows)), "matched_pairs": int(same.sum()),
+            "mismatched_pairs": int((~same).sum()), "true_accept_rate": float(accept[same].mean()),
+            "true_reject_rate": float((~accept[~same]).mean()),
+            "chosen_by": "the highest balanced accuracy over every two of those scenes"}
+
+
 def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     started = time.perf_counter()
@@ -509,6 +548,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
                                         progress_factory, placement)
     model, m = results["feature_map"]
     loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
+    threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], labels[train], cfg.seed)
     results["embedding"][1].pop("val_log_none")
     counts = np.bincount(labels[train], minlength=len(LABELS))
     majority = float((labels[val] == counts.argmax()).mean())
@@ -523,7 +563,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
-        "device": placement.kind, "precision": placement.precision, "features_precision": info["precision"],
+        "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision, "features_precision": info["precision"],
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
@@ -531,7 +571,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
                     recognizer=info["recognizer"], recognizer_precision=info["precision"],
                     scene_distribution=scene_distribution(cfg.data),
                     recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
-                    input_shape=list(info["map_shape"]), loop_rule=loop_rule)
+                    input_shape=list(info["map_shape"]), loop_rule=loop_rule, verification_threshold=threshold)
     _write_metrics(out_path, "apdc", metrics)
     return metrics
 

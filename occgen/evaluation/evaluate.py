@@ -21,7 +21,9 @@ from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError, OccgenError, OccgenWarning
 from ..faces.align import NoFace, canonical_with_path
 from . import active, paper, protocols, statistics
-from .verification import squared_distance, ten_fold_accuracy
+from . import report as reporting
+from . import verification
+from .verification import squared_distance
 
 EVAL_STAGE = 3
 @dataclass(frozen=True)
@@ -76,6 +78,11 @@ class EvalConfig(Config):
                                 option="--split", aliases=("--object-split",))
     max_pairs: int | None = setting(None, "Use N pairs (at least 20): half matched, half mismatched, taken evenly "
                                           "from the protocol's 10 folds.", kind="int", min=20, metavar="N")
+    threshold: str = setting("auto", "How each pair is called same or different: auto (the 10-fold protocol: each "
+                                     "fold's threshold chosen on the other nine), a number (one fixed threshold on "
+                                     "the squared distance of unit embeddings, 0 to 4, as a deployed robot uses "
+                                     "one) or train (the one threshold train apdc chose on its training scenes, "
+                                     "read from the APDC checkpoint).", kind="str", metavar="auto|VALUE|train")
     device: str = device_setting("the evaluation (the recognizer, the APDC and the MR)")
     precision: str = precision_setting("the recognizer (dlib; the APDC and the MR run in fp32)")
     recognizer_options: dict = setting(help="ONNX: how to feed the model (see occgen.recognizers).", kind="dict",
@@ -87,6 +94,18 @@ class EvalConfig(Config):
                 any(isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 100 for k in steps):
             raise ConfigError("apdc_steps", steps, "must be step counts from 1 to 100")
         object.__setattr__(self, "apdc_steps", tuple(steps))
+        if not isinstance(self.threshold, str):
+            raise ConfigError("threshold", self.threshold, "must be auto, train or a number from 0 to 4")
+        if self.threshold not in ("auto", "train"):
+            try:
+                value = float(self.threshold)
+            except ValueError:
+                raise ConfigError("threshold", self.threshold, "must be auto, train or a number from 0 to 4") from None
+            if not 0 <= value <= 4:
+                raise ConfigError("threshold", self.threshold, "must be from 0 to 4 (a squared distance of unit "
+                                                               "embeddings)")
+        if self.threshold == "train" and not self.apdc:
+            raise ConfigError("threshold", self.threshold, "needs --apdc: the threshold is the APDC checkpoint's")
 
 
 class _Objects:
@@ -196,8 +215,42 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
         return _evaluate(cfg, Path(out_dir), log, progress, cache)
 
 
+def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float | None, dict]:
+    """The fixed threshold ``cfg.threshold`` asks for (None: the 10-fold protocol chooses one per
+    fold), and what the report says of it."""
+    if cfg.threshold == "auto":
+        return None, {"kind": "auto", "rule": "each fold's threshold is the most accurate on the other nine folds"}
+    if cfg.threshold == "train":
+        from ..train import CheckpointError
+
+        chosen = (apdc_checkpoint or {}).get("verification_threshold") or {}
+        if chosen.get("value") is None:
+            raise CheckpointError(f"{cfg.apdc} records no verification threshold ("
+                                  + (chosen.get("why") or "it was trained before train apdc chose one")
+                                  + "); train it again, or pass --threshold auto or a number")
+        return float(chosen["value"]), {"kind": "train", **chosen}
+    return float(cfg.threshold), {"kind": "fixed", "value": float(cfg.threshold)}
+
+
+def _bins(spread: tuple[float, float], width: float = 0.1) -> np.ndarray:
+    """Bin edges over Table II's spread, ``width`` apart (the last bin takes what is left)."""
+    lo, hi = spread
+    edges = list(np.round(np.arange(lo, hi - 1e-9, width), 6)) + [hi]
+    return np.asarray(edges, np.float64)
+
+
+def _breakdown(groups: np.ndarray, names: list[str], per_pair: dict[str, np.ndarray]) -> dict:
+    """Each method's accuracy in each group of pairs (``groups``: a group index per pair), with
+    the group's pair count; an empty group's accuracy is None."""
+    counts = [int((groups == g).sum()) for g in range(len(names))]
+    return {"groups": names, "pairs": counts,
+            "accuracy": {m: [float(np.mean(v[groups == g])) if counts[g] else None for g in range(len(names))]
+                         for m, v in per_pair.items()}}
+
+
 def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
     from .. import recognizers
+    from ..camera import LABELS
 
     started = time.perf_counter()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
@@ -207,12 +260,15 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         log(f"skipped: {reason}")
     for line in pair_warnings:
         warnings.warn(line, OccgenWarning)
+    index = np.arange(len(pairs))  # each pair's place in the protocol's list: its probes' seed
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
-        pairs = [pairs[i] for i in statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)]
+        index = statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)
+        pairs = [pairs[i] for i in index]
     placement = resolve(cfg.device, cfg.precision)
     from ..train import load_checkpoint
 
     apdc_checkpoint = load_checkpoint(cfg.apdc, "apdc") if cfg.apdc else None  # read once
+    fixed, threshold_info = threshold_of(cfg, apdc_checkpoint)
     rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement, **cfg.recognizer_options)
     for note in rec.notes:
         log(f"{rec.id}: {note}")
@@ -223,13 +279,14 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
 
     # the faces, aligned once each
     faces: dict[str, np.ndarray | None] = {}
+    how_found: dict[str, str] = {}
     alignment: dict[str, int] = {}
     bar = progress("align", len(pairs)) if progress else None
     for p in pairs:
         for f in (p.first, p.second):
             if f.key not in faces:
-                faces[f.key], how = _aligned(f, cfg.centre_fallback)
-                alignment[how] = alignment.get(how, 0) + 1
+                faces[f.key], how_found[f.key] = _aligned(f, cfg.centre_fallback)
+                alignment[how_found[f.key]] = alignment.get(how_found[f.key], 0) + 1
         if bar:
             bar.update(1)
     if bar:
@@ -246,42 +303,67 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
 
     first_emb = session.features([("first", p.first.key) for p in pairs], aligned)[0]
 
-    def probes_at(level_of: Callable[[int, np.random.Generator], float], tag: int) -> list[active.Probe]:
-        probes = []
+    def probes_at(level_of: Callable[[int, np.random.Generator], float], tag: int) -> tuple[list, np.ndarray]:
+        probes, levels = [], []
         for i, p in enumerate(pairs):
-            rng = np.random.default_rng([cfg.seed, EVAL_STAGE, i, tag])
+            rng = np.random.default_rng([cfg.seed, EVAL_STAGE, int(index[i]), tag])
             face = faces[p.second.key] if faces[p.second.key] is not None else blank
-            probes.append(active.make_probe(face, level_of(i, rng), rng, occ_cfg, objects))
-        return probes
+            levels.append(level_of(i, rng))
+            probes.append(active.make_probe(face, levels[-1], rng, occ_cfg, objects))
+        return probes, np.asarray(levels)
 
     figures = paper.figures(cfg.protocol)
+    # the per-pair table (report/pairs.parquet): one row per pair, columns added as methods are scored
+    failure = ["" if valid[i] else "; ".join(f"{role} face {how_found[f.key].replace('_', ' ')}"
+                                             for role, f in (("first", p.first), ("second", p.second))
+                                             if faces[f.key] is None) for i, p in enumerate(pairs)]
+    columns: dict[str, object] = {"pair": index.astype(np.int64), "fold": verification.fold_of(len(pairs)),
+                                  "first": [p.first.key for p in pairs], "second": [p.second.key for p in pairs],
+                                  "same": same, "failure": failure}
 
-    def accuracy(emb: np.ndarray) -> tuple[dict, np.ndarray]:
+    def accuracy(emb: np.ndarray, prefix: str) -> tuple[dict, np.ndarray]:
         dist = squared_distance(first_emb, emb)
-        r = ten_fold_accuracy(dist, same, valid)
-        right = statistics.correct_per_pair(dist, same, valid)
-        return {"mean": r["mean"], "std": r["std"], "ci95": list(statistics.wilson_interval(right))}, right
+        r = verification.verify(dist, same, valid, fixed=fixed)
+        roc = verification.roc_figures(dist, same, valid)
+        roc.pop("curve")
+        columns[f"{prefix}_distance"] = np.where(valid, dist, np.nan)
+        columns[f"{prefix}_threshold"] = r["threshold"]
+        columns[f"{prefix}_correct"] = r["right"]
+        return {"mean": r["mean"], "std": r["std"], "ci95": list(statistics.wilson_interval(r["right"])),
+                "fold_thresholds": r["thresholds"], "roc": roc}, r["right"]
 
     # Table I: the probe occluded at each level, no movement
     table1, achieved, unplaced = {}, {}, {}
     for li, level in enumerate(cfg.levels):
-        probes = probes_at(lambda i, rng, level=level: level, li + 1)
-        key = f"{level:g}"
-        table1[key] = accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))))[0]
+        probes, _ = probes_at(lambda i, rng, level=level: level, li + 1)
+        key, prefix = f"{level:g}", reporting.level_prefix(level)
+        table1[key] = accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))),
+                               prefix)[0]
+        columns[f"{prefix}_occlusion"] = np.array([q.occlusion for q in probes])
         table1[key]["paper"] = (figures["table1"].get(key) if figures else None)
         achieved[key] = float(np.mean([q.occlusion for q in probes if q.placed] or [0.0]))
         unplaced[key] = sum(not q.placed for q in probes)
         log(f"table I  occlusion {level:.0%}: {table1[key]['mean']:.4f} +- {table1[key]['std']:.4f}")
 
     # Table II: occlusion spread over cfg.spread, then each policy at each step (one embedding cache)
-    probes = probes_at(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
+    probes, drawn = probes_at(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
     unplaced["table2"] = sum(not q.placed for q in probes)
     n = len(probes)
-    fixed = {"baseline": active.stay(n), "oracle": active.run_oracle(probes)}
-    clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0])
-    table2, final, pairwise = {}, {}, {}
+    labels = np.array([q.label for q in probes])
+    columns.update(t2_level=drawn, t2_occlusion=np.array([q.occlusion for q in probes]),
+                   t2_placed=np.array([q.placed for q in probes]), t2_way_out=[LABELS[k] for k in labels],
+                   t2_needed=np.array([q.needed for q in probes]))
+    chosen = None
+    if apdc is not None:
+        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
+        chosen = session.directions(flat)
+        columns["t2_apdc_choice"] = [LABELS[k] for k in chosen]
+    fixed_outcomes = {"baseline": active.stay(n), "oracle": active.run_oracle(probes)}
+    clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0],
+                                      "t2_clean")
+    table2, final, pairwise, right_by_step = {}, {}, {}, {}
     for step in cfg.steps:
-        outcomes = {"baseline": fixed["baseline"]}
+        outcomes = {"baseline": fixed_outcomes["baseline"]}
         if apdc is not None:
             for k in cfg.apdc_steps:
                 outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, step)
@@ -293,11 +375,13 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
                 if compare_mr is not None:
                     outcomes["apdc_mr_compare"] = active.run_apdc_mr(session, probes, "t2", step,
                                                                      max_travel=10 * step, mr=compare_mr)
-        outcomes["oracle"] = fixed["oracle"]
+        outcomes["oracle"] = fixed_outcomes["oracle"]
         rows, right = {}, {}
         for name, o in outcomes.items():
-            rows[name], right[name] = accuracy(active.final_embeddings(session, probes, "t2", o))
+            prefix = reporting.method_prefix(step, name)
+            rows[name], right[name] = accuracy(active.final_embeddings(session, probes, "t2", o), prefix)
             rows[name].update(moves=float(o.moves[valid].mean()), travel=float(o.travel[valid].mean()))
+            columns[f"{prefix}_moves"], columns[f"{prefix}_travel"] = o.moves.astype(np.int64), o.travel
         rows["clean"], right["clean"] = dict(clean_row, moves=0.0, travel=0.0), clean_right
         base, clean = rows["baseline"]["mean"], rows["clean"]["mean"]
         for name, row in rows.items():
@@ -308,36 +392,64 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
             row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
         table2[f"{step:g}"] = rows
         pairwise[f"{step:g}"] = statistics.pairwise(right)
+        right_by_step[f"{step:g}"] = right
         if not final:
-            final = outcomes  # the preview shows the first step's moves
+            final = {"step": f"{step:g}", "outcomes": outcomes, "right": right}  # the preview shows the first step
         log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
-    labels = np.array([q.label for q in probes])
-    direction_accuracy = confusion = None
-    if apdc is not None:
-        from ..camera import LABELS
 
-        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
-        chosen = session.directions(flat)
-        direction_accuracy = float((chosen == labels).mean())
+    # Table II broken down by the probe's occlusion level and by its true way out
+    edges = _bins(cfg.spread)
+    level_names = [f"{100 * a:g}-{100 * b:g}%" for a, b in zip(edges[:-1], edges[1:])]
+    level_group = np.clip(np.digitize(drawn, edges[1:-1]), 0, len(level_names) - 1)
+    way_out_names = [name for k, name in enumerate(LABELS) if (labels == k).any()]
+    way_out_group = np.array([way_out_names.index(LABELS[k]) for k in labels])
+    by_level = {"bins": level_names, "of": "the level each probe was drawn at (t2_level)", "steps": {}}
+    by_way_out = {"directions": way_out_names, "steps": {}}
+    for step, right in right_by_step.items():
+        by_level["steps"][step] = _breakdown(level_group, level_names, right)
+        by_way_out["steps"][step] = _breakdown(way_out_group, way_out_names, right)
+    direction_accuracy = confusion = None
+    if chosen is not None:
+        hit = {"apdc": chosen == labels}
+        by_level["apdc_direction_accuracy"] = _breakdown(level_group, level_names, hit)["accuracy"]["apdc"]
+        by_way_out["apdc_direction_accuracy"] = _breakdown(way_out_group, way_out_names, hit)["accuracy"]["apdc"]
+        direction_accuracy = float(hit["apdc"].mean())
         matrix = np.zeros((len(LABELS), len(LABELS)), np.int64)
         np.add.at(matrix, (labels, chosen), 1)
         confusion = {"labels": list(LABELS), "matrix": matrix.tolist(),
                      "rows": "the true shortest way out", "columns": "the APDC's choice"}
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
-        "failed_pairs": [i for i in range(len(pairs)) if not valid[i]][:100],
+        "failed_pairs": [int(index[i]) for i in range(len(pairs)) if not valid[i]][:100],
         "lines_skipped": len(skipped), "skipped": skipped[:100],
         "pair_warnings": pair_warnings,
-        "occlusion_of": cfg.occlusion_of, "recognizer": rec.id, "recognizer_notes": list(rec.notes), "feature_map": feature_map, "device": placement.kind, "precision": rec.precision,
+        "occlusion_of": cfg.occlusion_of, "recognizer": rec.id, "recognizer_notes": list(rec.notes),
+        "feature_map": feature_map, "device": placement.kind, "precision": rec.precision, "seed": cfg.seed,
+        "threshold": threshold_info, "models": _model_records(cfg, apdc_checkpoint),
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
+        "table2_by_level": by_level, "table2_by_way_out": by_way_out,
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
         "apdc_direction_accuracy": direction_accuracy, "apdc_confusion": confusion, "pairwise": pairwise,
         "closed_loop_rule": loop_rule if cfg.mr_rounds > 1 and mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }
-    from . import report as reporting
-
-    reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, outcomes=final)
+    reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=final, columns=columns)
     return report
+
+
+def _model_records(cfg: EvalConfig, apdc_checkpoint: dict | None) -> dict:
+    """How each model was made: its file, training seed and precision, and the precision of the
+    features it was trained on."""
+    from ..train import load_checkpoint
+
+    out = {}
+    for kind, path in (("apdc", cfg.apdc), ("mr", cfg.mr), ("compare_mr", cfg.compare_mr)):
+        if not path:
+            continue
+        ck = apdc_checkpoint if kind == "apdc" else load_checkpoint(path, "mr")
+        m = ck.get("metrics") or {}
+        out[kind] = {"file": Path(path).name, "seed": (ck.get("config") or {}).get("seed"),
+                     "precision": m.get("precision"), "features_precision": m.get("features_precision")}
+    return out

@@ -1,4 +1,5 @@
-"""The evaluation's files: report.json, report.md, accuracy.png and preview.png."""
+"""The evaluation's files: report.json, report.md, pairs.parquet (one row per pair), accuracy.png,
+roc.png and preview.png."""
 
 from __future__ import annotations
 
@@ -62,7 +63,9 @@ def markdown(report: dict) -> str:
              f"{report['pairs']} pairs ({report['pairs_failed']} with a face not found, counted as errors), "
              f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std over the folds; "
              "95% CI: Wilson interval over the pairs). Occlusion is a share of "
-             + MEASURE_WORDS[report.get("occlusion_of", "region")] + ".", ""]
+             + MEASURE_WORDS[report.get("occlusion_of", "region")] + ". " + threshold_words(report.get("threshold"))
+             + f" Probe seed {report.get('seed', report['config'].get('seed'))}, recognizer precision "
+             f"{report.get('precision')}" + _models_words(report.get("models")) + ".", ""]
     lines += [f"**Warning:** {w}" for w in report.get("pair_warnings", [])] + \
         ([""] if report.get("pair_warnings") else [])
     lines += ["## Table I: accuracy against occlusion of the second image", "",
@@ -91,6 +94,10 @@ def markdown(report: dict) -> str:
         claim = _paper_claim(rows, (report.get("pairwise") or {}).get(step))
         if claim:
             lines += ["", claim]
+        if any((r.get("gap_recovered") or 0) > 1 for r in rows.values()):
+            lines += ["", GAP_ABOVE_100]
+    lines += _by_group(report)
+    lines += _operating_points(report)
     lines.append("")
     if report.get("apdc_direction_accuracy") is not None:
         lines.append(f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes.")
@@ -136,73 +143,269 @@ def _paper_claim(rows: dict, pairwise: dict | None) -> str:
             f"{three['moves']:.2f} moves), McNemar p = {_p(p)}.")
 
 
-def plot(report: dict, path: Path) -> bool:
-    """Accuracy against occlusion (Table I) and each method's accuracy against the step (Table II)."""
+GAP_ABOVE_100 = ("A share of the gap above 100% is no error: a moved view can score better than the original "
+                 "probe, since the clean probe is one photo and the camera's view of it after a move is another.")
+
+
+def threshold_words(threshold: dict | None) -> str:
+    """How the report's pairs were called same or different, in one sentence."""
+    kind = (threshold or {}).get("kind", "auto")
+    if kind == "fixed":
+        return f"Threshold: fixed at {threshold['value']:g} (squared distance of unit embeddings) in every fold."
+    if kind == "train":
+        return (f"Threshold: {threshold['value']:g}, chosen once on {threshold.get('on', 'the training scenes')} "
+                f"({threshold.get('matched_pairs', 0)} matched and {threshold.get('mismatched_pairs', 0)} "
+                "mismatched pairs), the same in every fold.")
+    return "Threshold: each fold's, the most accurate on the other nine folds (`fold_thresholds` in report.json)."
+
+
+def _models_words(models: dict | None) -> str:
+    parts = [f"{kind} trained with seed {m.get('seed')} in {m.get('precision')} on {m.get('features_precision')} "
+             "features" if kind == "apdc" else f"{kind} seed {m.get('seed')}, {m.get('precision')}"
+             for kind, m in (models or {}).items()]
+    return ("; " + "; ".join(parts)) if parts else ""
+
+
+def _group_table(title: str, names: list[str], block: dict, methods: list[str], apdc: list | None) -> list[str]:
+    lines = ["", title, "", "| method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
+             "| pairs | " + " | ".join(str(c) for c in block["pairs"]) + " |"]
+    for m in methods:
+        lines.append(f"| {method_name(m)} | " + " | ".join("" if v is None else f"{100 * v:.1f}"
+                                                          for v in block["accuracy"][m]) + " |")
+    if apdc is not None:
+        lines.append("| the APDC's direction right | " + " | ".join("" if v is None else f"{100 * v:.1f}"
+                                                                     for v in apdc) + " |")
+    return lines
+
+
+def _by_group(report: dict) -> list[str]:
+    """Table II by occlusion level and by the true way out, per step (percent correct, counts)."""
+    by_level, by_way = report.get("table2_by_level"), report.get("table2_by_way_out")
+    if not by_level:
+        return []
+    lines = ["", "## Table II by occlusion level and by way out", "",
+             "Per-pair accuracy (percent of the pairs called right at their fold's threshold) in each bin of the "
+             "level a probe was drawn at, and in each true shortest way out; small cells are noisy, so each "
+             "column gives its pair count."]
+    for step, block in by_level["steps"].items():
+        methods = list(block["accuracy"])
+        lines += _group_table(f"### step {step}, by occlusion level", by_level["bins"], block, methods,
+                              by_level.get("apdc_direction_accuracy"))
+        way = by_way["steps"][step]
+        lines += _group_table(f"### step {step}, by way out", by_way["directions"], way, methods,
+                              by_way.get("apdc_direction_accuracy"))
+    return lines
+
+
+def _operating_points(report: dict) -> list[str]:
+    """ROC AUC, EER and TAR at FAR for each Table I level and each Table II method."""
+    rows = [(f"Table I, {float(k):.0%}", v["roc"]) for k, v in report["table1"].items() if v.get("roc")]
+    for step, methods in report["table2"].items():
+        rows += [(f"step {step}, {method_name(name)}", r["roc"]) for name, r in methods.items()
+                 if r.get("roc") and not (name == "clean" and step != next(iter(report["table2"])))]
+    if not rows:
+        return []
+    fars = [pt["far"] for pt in rows[0][1]["tar_at_far"]]
+    roc = rows[0][1]
+    lines = ["", "## ROC and operating points", "",
+             f"Over the {roc['pairs']} pairs with both faces found ({roc['genuine']} matched, {roc['impostors']} "
+             "mismatched). TAR at FAR f: the highest share of matched pairs accepted at a threshold that accepts "
+             "at most floor(f x mismatched) mismatched pairs; "
+             + ", ".join(f"at {f:g} that is {int(np.floor(f * roc['impostors'] + 1e-9))}" for f in fars)
+             + (" (so a figure at a FAR that allows none rests on no accepted impostor at all)"
+                if any(np.floor(f * roc['impostors'] + 1e-9) == 0 for f in fars) else "") + ".", "",
+             "| | AUC | EER | " + " | ".join(f"TAR@FAR={f:g}" for f in fars) + " |",
+             "|---|---|---|" + "---|" * len(fars)]
+    for name, r in rows:
+        if r.get("auc") is None:
+            continue
+        lines.append(f"| {name} | {r['auc']:.4f} | {100 * r['eer']:.2f}% | "
+                     + " | ".join(f"{100 * pt['tar']:.1f}%" for pt in r["tar_at_far"]) + " |")
+    return lines
+
+
+def _pyplot():
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return False
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    levels = [float(k) * 100 for k in report["table1"]]
-    means = [100 * v["mean"] for v in report["table1"].values()]
-    stds = [100 * v["std"] for v in report["table1"].values()]
-    a.errorbar(levels, means, yerr=stds, marker="o", capsize=3)
-    a.set_xlabel("occlusion of the second image's " + ("crop" if report.get("occlusion_of") == "image"
-                                                         else "face region") + " (%)")
-    a.set_ylabel("verification accuracy (%)")
-    a.set_title("Table I")
-    a.grid(alpha=0.3)
-    steps = [float(k) for k in report["table2"]]
-    methods = list(next(iter(report["table2"].values())))
-    for name in methods:
-        rows = [report["table2"][k][name] for k in report["table2"]]
-        lo = [100 * (r["mean"] - r["ci95"][0]) for r in rows]
-        hi = [100 * (r["ci95"][1] - r["mean"]) for r in rows]
-        b.errorbar(steps, [100 * r["mean"] for r in rows], yerr=[lo, hi], marker="o", capsize=3,
-                   label=method_name(name))
-    b.set_xlabel("step (camera units)")
-    b.set_ylabel("verification accuracy (%)")
-    b.set_title("Table II (95% CI)")
-    b.grid(alpha=0.3)
-    b.legend(fontsize=7)
-    fig.tight_layout()
+        return None
+    return plt
+
+
+def _title(report: dict) -> str:
+    return (f"{report['protocol'].upper()}: {report['pairs']} pairs, recognizer {report['recognizer']}, "
+            f"occlusion of the {'crop' if report.get('occlusion_of') == 'image' else 'face region'}")
+
+
+def _save(fig, plt, path: Path) -> None:
     image = io.BytesIO()
     fig.savefig(image, dpi=110, format="png")
     plt.close(fig)
     store.write_whole(path, image.getvalue())
+
+
+def _interval(rows: list[dict]) -> list[list[float]]:
+    return [[100 * (r["mean"] - r["ci95"][0]) for r in rows], [100 * (r["ci95"][1] - r["mean"]) for r in rows]]
+
+
+def plot(report: dict, path: Path) -> bool:
+    """Table I (accuracy against occlusion) and one small panel per Table II step, every error bar a
+    95% interval (Wilson, over the pairs), the paper's figures as a reference series."""
+    plt = _pyplot()
+    if plt is None:
+        return False
+    steps = list(report["table2"])
+    fig, axes = plt.subplots(1, 1 + len(steps), figsize=(4.2 + 3.4 * len(steps), 4.2), squeeze=False)
+    a = axes[0][0]
+    t1 = report["table1"]
+    levels = [float(k) * 100 for k in t1]
+    a.errorbar(levels, [100 * v["mean"] for v in t1.values()], yerr=_interval(list(t1.values())), marker="o",
+               capsize=3, label="occgen")
+    paper_t1 = [(lv, v["paper"]) for lv, v in zip(levels, t1.values()) if v.get("paper") is not None]
+    if paper_t1:
+        a.plot(*zip(*paper_t1), "s--", color="grey", label="the paper (ArcFace R50)")
+    a.set_xlabel("occlusion (%)")
+    a.set_ylabel("verification accuracy (%)")
+    a.set_title("Table I: no movement")
+    a.grid(alpha=0.3)
+    a.legend(fontsize=7)
+    for ax, step in zip(axes[0][1:], steps):
+        rows = report["table2"][step]
+        names = list(rows)
+        x = np.arange(len(names))
+        ax.errorbar(x, [100 * r["mean"] for r in rows.values()], yerr=_interval(list(rows.values())), fmt="o",
+                    capsize=3, label="occgen")
+        ref = [(i, r["paper"]) for i, r in enumerate(rows.values()) if r.get("paper") is not None]
+        if ref:
+            ax.plot(*zip(*ref), "s", color="grey", mfc="none", label="the paper")
+        ax.set_xticks(x)
+        ax.set_xticklabels([short_name(n) for n in names], rotation=60, ha="right", fontsize=7)
+        ax.set_title(f"Table II, step {step}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(_title(report) + "; error bars: 95% interval over the pairs", fontsize=9)
+    fig.tight_layout()
+    _save(fig, plt, path)
     return True
 
 
-def preview(pairs, faces, probes, outcomes, n: int = 6) -> np.ndarray:
-    """A few probes: the first image, the probe, the view after each policy, the clean face."""
-    rows = []
-    for i, p in enumerate(pairs):
-        if faces[p.first.key] is None or faces[p.second.key] is None or probes[i].label == 0:
+def short_name(name: str) -> str:
+    """A method's name in a few characters, for a plot's axis or a preview's tile."""
+    if name.startswith("apdc_mr_") and name.rsplit("_", 1)[1].isdigit():
+        return f"loop-{name.rsplit('_', 1)[1]}"
+    return _SHORT.get(name, name)
+
+
+_SHORT = {"baseline": "none", "apdc_1": "APDC-1", "apdc_2": "APDC-2", "apdc_3": "APDC-3", "apdc_mr": "APDC+MR",
+          "apdc_mr_compare": "APDC+MR'", "oracle": "oracle", "clean": "clean"}
+
+
+def roc_plot(report: dict, columns: dict, path: Path) -> bool:
+    """The ROC of each Table I level and of each Table II method at the first step, from the
+    per-pair distances, on a log FAR axis."""
+    from .verification import roc_figures
+
+    plt = _pyplot()
+    if plt is None:
+        return False
+    same, ok = np.asarray(columns["same"], bool), np.array([not f for f in columns["failure"]])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    step = next(iter(report["table2"]))
+    curves = [(axes[0], f"Table I, {float(k):.0%}", level_prefix(float(k))) for k in report["table1"]]
+    curves += [(axes[1], method_name(m), method_prefix(float(step), m)) for m in report["table2"][step]]
+    for ax, label, prefix in curves:
+        c = roc_figures(np.asarray(columns[f"{prefix}_distance"]), same, ok)
+        if c["auc"] is None:
             continue
-        tiles = [caption(cv2.resize(faces[p.first.key], (112, 112)), ["first image", "same" if p.same else "different"], (30, 30, 30))]
+        far, tar = np.asarray(c["curve"]["far"]), np.asarray(c["curve"]["tar"])
+        floor = 0.5 / max(c["impostors"], 1)
+        ax.step(np.maximum(far, floor), 100 * tar, where="post", label=f"{label} (AUC {c['auc']:.3f})")
+    for ax, title in zip(axes, ("Table I: no movement", f"Table II, step {step}")):
+        ax.set_xscale("log")
+        ax.set_xlabel("false accept rate (log; 0 drawn at half of one impostor)")
+        ax.set_ylabel("true accept rate (%)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=6, loc="lower right")
+    fig.suptitle(_title(report), fontsize=9)
+    fig.tight_layout()
+    _save(fig, plt, path)
+    return True
+
+
+def preview(pairs, faces, probes, final: dict, columns: dict, n: int = 6) -> np.ndarray:
+    """Probes of the first Table II step, matched and mismatched pairs in turn: the first image,
+    the view after each method (green: called right, red: wrong, with its distance), the clean
+    face."""
+    step, outcomes = final["step"], final["outcomes"]
+    shown = [i for i, p in enumerate(pairs) if faces[p.first.key] is not None and faces[p.second.key] is not None
+             and probes[i].label != 0]
+    matched, mismatched = [i for i in shown if pairs[i].same], [i for i in shown if not pairs[i].same]
+    order = [i for both in zip(matched, mismatched) for i in both] + matched[len(mismatched):] + mismatched[len(matched):]
+    rows = []
+    for i in order[:n]:
+        p = pairs[i]
+        tiles = [caption(cv2.resize(faces[p.first.key], (112, 112)),
+                         [f"step {step}", "first image", "same person" if p.same else "different people"],
+                         (30, 30, 30))]
         for name, o in outcomes.items():
+            prefix = method_prefix(float(step), name)
+            right = bool(columns[f"{prefix}_correct"][i])
             view = camera.view(probes[i].scene, tuple(o.offsets[i]), with_mask=False)[0]
-            tiles.append(caption(view, [name, f"moves {int(o.moves[i])}, {o.travel[i]:.1f}"], (40, 110, 210)))
-        tiles.append(caption(probes[i].scene.face, ["clean", f"need {camera.LABELS[probes[i].label]} {probes[i].needed:.1f}"], (40, 150, 60)))
+            tiles.append(caption(view, [f"{short_name(name)}: {'right' if right else 'wrong'}",
+                                        f"d {columns[prefix + '_distance'][i]:.3f} / {columns[prefix + '_threshold'][i]:.2f}",
+                                        f"moves {int(o.moves[i])}, {o.travel[i]:.1f}"],
+                                 (40, 150, 60) if right else (200, 40, 40)))
+        right = bool(columns["t2_clean_correct"][i])
+        tiles.append(caption(probes[i].scene.face, [f"clean: {'right' if right else 'wrong'}",
+                                                    f"d {columns['t2_clean_distance'][i]:.3f}",
+                                                    f"need {camera.LABELS[probes[i].label]} {probes[i].needed:.1f}"],
+                             (40, 150, 60) if right else (200, 40, 40)))
         rows.append(tiles)
-        if len(rows) >= n:
-            break
     if not rows:
         return np.full((40, 200, 3), 235, np.uint8)
     return grid([t for r in rows for t in r], len(rows[0]))
 
 
-def write_all(report: dict, out: Path, *, pairs, faces, probes, outcomes) -> dict:
-    paths = {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "accuracy.png",
-             "preview": out / "preview.png"}
-    has_plot = plot(report, paths["plot"])
-    report["files"] = {k: str(v) for k, v in paths.items() if k != "plot" or has_plot}
+def pairs_table(columns: dict):
+    """The per-pair results as an Arrow table (see docs/formats.md, report/pairs.parquet)."""
+    import pyarrow as pa
+
+    return pa.table({k: pa.array(list(v) if isinstance(v, list) else np.asarray(v)) for k, v in columns.items()})
+
+
+def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, columns: dict) -> dict:
+    import pyarrow.parquet as pq
+
+    paths = {"json": out / "report.json", "markdown": out / "report.md", "pairs": out / "pairs.parquet",
+             "plot": out / "accuracy.png", "roc": out / "roc.png", "preview": out / "preview.png"}
+    has_plot = plot(report, paths["plot"]) and roc_plot(report, columns, paths["roc"])
+    report["files"] = {k: str(v) for k, v in paths.items() if k not in ("plot", "roc") or has_plot}
     # each file whole or not at all, and never through a symlink planted in the report folder
-    store.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png not drawn: "
-                                          "pip install 'occgen[eval]' for matplotlib)\n")).encode())
-    store.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, outcomes), level=6))
+    table = io.BytesIO()
+    pq.write_table(pairs_table(columns), table, compression="zstd")
+    store.write_whole(paths["pairs"], table.getvalue())
+    store.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png and roc.png not "
+                                          "drawn: pip install 'occgen[eval]' for matplotlib)\n")).encode())
+    store.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, final, columns), level=6))
     store.write_whole(paths["json"], (json.dumps(report, indent=2) + "\n").encode())
     return report
+
+
+def _token(x: float) -> str:
+    """A level or step as it appears in a column name: 30 (percent), 4, 2p5."""
+    return f"{x:g}".replace(".", "p")
+
+
+def level_prefix(level: float) -> str:
+    """The pairs.parquet columns of Table I at ``level`` (a fraction) start with this."""
+    return f"t1_{_token(100 * float(level))}"
+
+
+def method_prefix(step: float, name: str) -> str:
+    """The pairs.parquet columns of Table II method ``name`` at ``step`` start with this (the clean
+    probe's, the same at every step, with ``t2_clean``)."""
+    return "t2_clean" if name == "clean" else f"t2_s{_token(float(step))}_{name}"

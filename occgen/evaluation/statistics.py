@@ -13,25 +13,15 @@ import math
 
 import numpy as np
 
-from .verification import THRESHOLDS, fold_indices
+from .verification import THRESHOLDS, fold_indices, verify
 
 
 def correct_per_pair(dist: np.ndarray, same: np.ndarray, valid: np.ndarray, folds: int = 10,
                      thresholds: np.ndarray = THRESHOLDS) -> np.ndarray:
     """Whether each pair is called right at its fold's threshold (chosen on the other folds, as
-    :func:`occgen.evaluation.verification.ten_fold_accuracy` chooses it); a pair whose face was
-    not found is never right."""
-    dist = np.asarray(dist, np.float64)
-    same = np.asarray(same, bool)
-    valid = np.asarray(valid, bool)
-    correct = ((dist[None, :] < thresholds[:, None]) == same[None, :]) & valid[None, :]
-    out = np.zeros(len(dist), bool)
-    for test in fold_indices(len(dist), folds):
-        train = np.ones(len(dist), bool)
-        train[test] = False
-        best = int(np.argmax(correct[:, train].mean(axis=1)))
-        out[test] = correct[best, test]
-    return out
+    :func:`occgen.evaluation.verification.verify` chooses it); a pair whose face was not found is
+    never right."""
+    return verify(dist, same, valid, folds, thresholds)["right"]
 
 
 def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
