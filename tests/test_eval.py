@@ -221,8 +221,114 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert "Occlusion is a share of the whole 112x112 crop" in md
     assert "The paper's claim, that two moves of the full method beat the APDC's three" in md
     assert "| true way out | none | left | right | up | down |" in md and "stopping rule" in md
-    for name in ["report.md", "accuracy.png", "preview.png"]:
+    for name in ["report.md", "accuracy.png", "roc.png", "preview.png"]:
         assert (out / name).stat().st_size > 0
+    _check_pairs_table(out, report)
+
+
+def _check_pairs_table(out, report):
+    """report/pairs.parquet holds every figure of the report, pair by pair: the accuracies, each
+    fold's threshold and every McNemar p-value are recomputed from it alone."""
+    import pyarrow.parquet as pq
+    from scipy import stats as scipy_stats
+
+    from occgen.evaluation.report import level_prefix, method_prefix
+
+    t = pq.read_table(out / "pairs.parquet").to_pandas()
+    assert len(t) == report["pairs"] and list(t["pair"]) == sorted(t["pair"])
+    failed = t[t["failure"] != ""]
+    assert list(failed["pair"]) == report["failed_pairs"] and failed["failure"].iloc[0] == "second face unreadable"
+    assert failed.filter(like="_distance").isna().all().all() and not failed.filter(like="_correct").any().any()
+    folds = np.array_split(np.arange(len(t)), 10)
+    assert [int(t["fold"].iloc[f[0]]) for f in folds] == list(range(10))
+
+    def figures(prefix, row):
+        correct = t[f"{prefix}_correct"].to_numpy()
+        accs = [correct[f].mean() for f in folds]
+        assert abs(np.mean(accs) - row["mean"]) < 1e-12 and abs(np.std(accs) - row["std"]) < 1e-12
+        assert [float(t[f"{prefix}_threshold"].iloc[f[0]]) for f in folds] == row["fold_thresholds"]
+        # the call is the distance against the fold's threshold
+        d, thr, same = t[f"{prefix}_distance"], t[f"{prefix}_threshold"], t["same"]
+        ok = d.notna()
+        assert (((d[ok] < thr[ok]) == same[ok]) == t.loc[ok, f"{prefix}_correct"]).all()
+        return correct
+
+    for level, row in report["table1"].items():
+        figures(level_prefix(float(level)), row)
+    for step, rows in report["table2"].items():
+        right = {name: figures(method_prefix(float(step), name), row) for name, row in rows.items()}
+        for name in rows:
+            if name != "clean":
+                moves = t[f"{method_prefix(float(step), name)}_moves"][t["failure"] == ""]
+                assert abs(moves.mean() - rows[name]["moves"]) < 1e-9
+        pw = report["pairwise"][step]
+        for i, a in enumerate(pw["methods"]):
+            for j, b in enumerate(pw["methods"]):
+                k, m = int(np.sum(right[a] & ~right[b])), int(np.sum(~right[a] & right[b]))
+                want = 1.0 if k + m == 0 else scipy_stats.binomtest(min(k, m), k + m, 0.5).pvalue
+                assert abs(pw["p"][i][j] - want) < 1e-9
+        # Table II by level and by way out: the same per-pair calls, grouped; every pair in one group
+        by_level = report["table2_by_level"]["steps"][step]
+        assert sum(by_level["pairs"]) == len(t)
+        by_way = report["table2_by_way_out"]["steps"][step]
+        for g, name in enumerate(by_way["groups"]):
+            rows_g = t["t2_way_out"] == name
+            assert by_way["pairs"][g] == rows_g.sum()
+            assert abs(by_way["accuracy"]["apdc_mr"][g] - right["apdc_mr"][rows_g.to_numpy()].mean()) < 1e-12
+    # the APDC's accuracy per way out is its confusion matrix's recall
+    c = np.array(report["apdc_confusion"]["matrix"])
+    names = report["apdc_confusion"]["labels"]
+    for g, name in enumerate(report["table2_by_way_out"]["directions"]):
+        k = names.index(name)
+        assert abs(report["table2_by_way_out"]["apdc_direction_accuracy"][g] - c[k, k] / c[k].sum()) < 1e-12
+    # operating points rest on the pairs with both faces found, and say how many impostors
+    roc = report["table2"]["4"]["apdc_mr"]["roc"]
+    assert roc["pairs"] == len(t) - len(failed) and roc["impostors"] == int((~t["same"][t["failure"] == ""]).sum())
+    assert [p["false_accepts_allowed"] for p in roc["tar_at_far"]] == [int(f * roc["impostors"] + 1e-9)
+                                                                        for f in (0.1, 0.01, 0.001)]
+
+
+def test_operating_points_against_direct_computations():
+    from occgen.evaluation.verification import roc_figures
+
+    rng = np.random.default_rng(3)
+    same = rng.random(400) < 0.5
+    dist = np.round(rng.random(400) * 2, 2)  # rounded: ties between matched and mismatched pairs
+    dist[same] *= 0.7
+    valid = np.ones(400, bool)
+    valid[[5, 9]] = False
+    r = roc_figures(dist, same, valid)
+    d, s = dist[valid], same[valid]
+    g, i = d[s], d[~s]
+    assert r["genuine"] == len(g) and r["impostors"] == len(i) and r["pairs"] == 398
+    # AUC: the share of (matched, mismatched) couples in which the matched pair is closer, ties half
+    auc = (np.sum(g[:, None] < i[None, :]) + 0.5 * np.sum(g[:, None] == i[None, :])) / (len(g) * len(i))
+    assert abs(r["auc"] - auc) < 1e-12
+    # TAR at FAR: the best accept rate over every threshold that accepts few enough impostors
+    for pt in r["tar_at_far"]:
+        allowed = int(np.floor(pt["far"] * len(i) + 1e-9))
+        best = max([np.mean(g <= t) for t in np.unique(d) if np.sum(i <= t) <= allowed] or [0.0])
+        assert abs(pt["tar"] - best) < 1e-12 and pt["false_accepts_allowed"] == allowed
+    # EER: between the two error rates at the thresholds around their crossing
+    cuts = np.unique(d)
+    far = np.array([np.mean(i <= t) for t in cuts])
+    frr = np.array([np.mean(g > t) for t in cuts])
+    k = int(np.argmax(far >= frr))
+    assert min(far[k], frr[k - 1]) - 1e-12 <= r["eer"] <= max(far[k - 1], frr[k]) + 1e-12
+    # a perfect separation: AUC 1, EER 0, TAR 1 at every FAR
+    perfect = roc_figures(np.r_[np.zeros(50), np.ones(50)], np.r_[np.ones(50, bool), np.zeros(50, bool)])
+    assert perfect["auc"] == 1.0 and perfect["eer"] == 0.0 and all(p["tar"] == 1.0 for p in perfect["tar_at_far"])
+
+
+def test_a_fixed_threshold_is_used_in_every_fold():
+    from occgen.evaluation.verification import verify
+
+    rng = np.random.default_rng(4)
+    same = rng.random(100) < 0.5
+    dist = rng.random(100) * (1.5 - same)
+    r = verify(dist, same, fixed=0.4)
+    assert r["thresholds"] == [0.4] * 10 and (r["right"] == ((dist < 0.4) == same)).all()
+    assert abs(r["mean"] - np.mean([r["right"][f].mean() for f in np.array_split(np.arange(100), 10)])) < 1e-12
 
 
 def test_paired_statistics_against_direct_computations():
@@ -378,3 +484,57 @@ def test_probes_under_another_measure_than_the_apdcs_scenes_take_that_measures_s
                                      trained_on)
     assert other.occlusion_of == "image" and other.scale == SCALES["image"] and other.gain == (1.5, 4.0)
     assert dist["source"]["scale"] == "compose's default" and dist["values"]["scale"] == list(SCALES["image"])
+
+
+def test_the_trained_threshold_is_chosen_on_training_scenes_and_used_by_eval(tmp_path, small_models, small_features,
+                                                                               sample_objects):
+    pytest.importorskip("dlib")
+    import pyarrow.parquet as pq
+
+    from occgen import store
+    from occgen.train import load_checkpoint
+
+    apdc, mr = small_models
+    ck = load_checkpoint(str(apdc), "apdc")
+    chosen = ck["verification_threshold"]
+    assert ck["metrics"]["verification_threshold"] == chosen
+    # recomputed from the features: every two clear training scenes, the best balanced accuracy
+    t = store.read_table(str(small_features), ["identity", "label", "embedding"]).to_pandas()
+    t = t[t["identity"].isin(ck["metrics"]["train_identities"]) & (t["label"] == 0)]
+    emb = np.stack(t["embedding"].to_numpy()).astype(np.float64)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    ids = t["identity"].to_numpy()
+    i, j = np.triu_indices(len(t), 1)
+    d = ((emb[i] - emb[j]) ** 2).sum(1)
+    same = ids[i] == ids[j]
+    assert chosen["matched_pairs"] == same.sum() and chosen["mismatched_pairs"] == (~same).sum()
+    balanced = [((d[same] < x).mean() + (d[~same] >= x).mean()) / 2 for x in THRESHOLDS]
+    assert abs(balanced[int(np.argmax(balanced))] - balanced[int(round(chosen["value"] / 0.01))]) < 1e-12
+
+    pairs = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(pairs), str(LFW), ["George_W_Bush", "Tony_Blair", "Colin_Powell"])
+    common = ["eval", "--protocol", "lfw", "--pairs", pairs, "--images", LFW, "--objects", sample_objects,
+              "--split", "train", "--apdc", apdc, "--levels", "0,0.5", "--max-pairs", "40", "--steps", "4"]
+    for option, value in (("train", chosen["value"]), ("0.37", 0.37)):
+        out = tmp_path / f"report-{option}"
+        run_cli(*common, "--threshold", option, "--out", out)
+        report = json.loads((out / "report.json").read_text())
+        assert report["threshold"]["kind"] == ("train" if option == "train" else "fixed")
+        assert report["table1"]["0.5"]["fold_thresholds"] == [value] * 10
+        table = pq.read_table(out / "pairs.parquet").to_pandas()
+        assert (table["t2_s4_apdc_1_threshold"] == value).all()
+        assert "the same in every fold" in (out / "report.md").read_text() or option != "train"
+    # the probes are those of the pair, whatever the threshold and the subset
+    a = pq.read_table(tmp_path / "report-train" / "pairs.parquet").to_pandas()
+    b = pq.read_table(tmp_path / "report-0.37" / "pairs.parquet").to_pandas()
+    assert np.array_equal(a["t1_50_distance"], b["t1_50_distance"])
+    common[common.index("40")] = "20"
+    run_cli(*common, "--out", tmp_path / "report-20")
+    c = pq.read_table(tmp_path / "report-20" / "pairs.parquet").to_pandas().set_index("pair")
+    assert set(c.index) < set(a["pair"])
+    a = a.set_index("pair").loc[c.index]
+    for column in ("t1_50_distance", "t2_level", "t2_way_out", "t2_s4_apdc_1_distance", "t2_s4_apdc_1_moves"):
+        assert (a[column] == c[column]).all(), column
+    for bad, words in (("-1", "from 0 to 4"), ("often", "auto, train or a number")):
+        proc = run_cli(*common, "--threshold", bad, "--out", tmp_path / "bad", check=False)
+        assert proc.returncode != 0 and words in proc.stderr and not (tmp_path / "bad" / "report.json").exists()
