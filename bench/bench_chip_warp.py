@@ -3,6 +3,7 @@ against dlib's own pipeline, on the same LFW pairs.
 
     python bench/bench_chip_warp.py [--pairs ../shared/data/lfw-dev-fold10/pairs.txt]
                                     [--images ../shared/data/lfw-dev-fold10/lfw-deepfunneled]
+                                    [--precision fp32] [--json OUT.json]
 
 For every photo, one detection and one set of 68 landmarks (occgen's: HOG, then dlib's CNN
 detector), then two descriptors:
@@ -34,6 +35,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
+    ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
+                    help="the PyTorch port's arithmetic (dlib's own network is float32)")
+    ap.add_argument("--json", help="also write the figures to this file (scripts/gen_eval_doc.py reads it)")
     args = ap.parse_args()
 
     import dlib
@@ -47,7 +51,9 @@ def main() -> None:
     keys = sorted({f.key: f for p in pairs for f in (p.first, p.second)}.items())
     _, predictor = align._dlib_models()
     dlib_net = dlib.face_recognition_model_v1(align.model_path("dlib_face_recognition_resnet_model_v1.dat"))
-    ours = recognizers.load("dlib")
+    from occgen.device import resolve
+
+    ours = recognizers.load("dlib", placement=resolve("cpu", args.precision))
     own, port, paths = {}, {}, {}
     t0 = time.perf_counter()
     for key, face in keys:
@@ -79,6 +85,15 @@ def main() -> None:
     (_, a), (_, b) = results.values()
     print(f"  McNemar's exact test between them: p = {statistics.mcnemar_exact(a, b):.3f} "
           f"({int(np.sum(a & ~b))} pairs right only with dlib's chips, {int(np.sum(~a & b))} only with occgen's)")
+    if args.json:
+        import json
+
+        Path(args.json).write_text(json.dumps({
+            "pairs": len(pairs), "photos": len(keys), "aligned": paths, "precision": args.precision,
+            "methods": {name: {"mean": r["mean"], "std": r["std"], "ci95": list(statistics.wilson_interval(right))}
+                        for name, (r, right) in results.items()},
+            "p": statistics.mcnemar_exact(a, b), "only_dlib": int(np.sum(a & ~b)), "only_occgen": int(np.sum(~a & b)),
+            "seconds": round(seconds, 1)}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,494 @@
+"""The evaluation figures of the docs, regenerated from the commands the docs show.
+
+    python scripts/gen_eval_doc.py            # run every documented command, store the figures, write the docs
+    python scripts/gen_eval_doc.py --write    # write the docs again from the stored figures only
+    python scripts/gen_eval_doc.py --check    # fail if a doc's tables differ from the stored figures
+    python scripts/gen_eval_doc.py --cheap    # run the default demo and eval on 40 of the pairs, and fail if
+                                              # any of their per-pair figures differ from the stored run's
+
+Every run is float32 with seed 0, on LFW's fold 10 (``../shared/data/lfw-dev-fold10``, 600 pairs).
+The figures are stored in ``docs/eval-results.json``, with the commit, the time and the commands
+that made them; the docs' tables sit between ``<!-- eval-doc:NAME -->`` and
+``<!-- /eval-doc:NAME -->`` markers and are written from that file alone, so a table is never
+typed.  ``--check`` and ``--cheap`` are what the tests run.  The full run takes about 35 minutes
+on two cores (the SFace runs are most of it); ``--runs`` picks some of the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
+RESULTS = ROOT / "docs" / "eval-results.json"
+DOCS = [ROOT / "docs" / "eval.md", ROOT / "docs" / "PERFORMANCE.md"]
+OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
+SEED, PRECISION = 0, "fp32"
+#: the documented runs: the demo made with this recognizer and measure, then eval on fold 10
+RUNS = {"dlib-image": ("dlib", "image"), "dlib-region": ("dlib", "region"),
+        "sface-image": ("sface", "image"), "sface-region": ("sface", "region")}
+DEFAULT_RUN = "dlib-image"
+#: the pairs the cheap check runs again (a balanced subset, as --max-pairs takes it)
+CHEAP_PAIRS = 40
+CHECKED = ("distance", "moves", "travel")
+MAIN_METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
+
+
+def demo_command(run: str, out: Path) -> list[str]:
+    recognizer, measure = RUNS[run]
+    return ["demo", "--recognizer", recognizer, "--occlusion-of", measure, "--seed", str(SEED), "--precision",
+            PRECISION, "--out", str(out)]
+
+
+def eval_command(run: str, demo: Path, report: Path, pairs: Path, images: Path, *extra: str) -> list[str]:
+    measure = RUNS[run][1]
+    return ["eval", "--protocol", "lfw", "--pairs", str(pairs), "--images", str(images), "--objects",
+            str(demo / "objects_val"), "--apdc", str(demo / "apdc.pt"), "--mr", str(demo / "mr.pt"),
+            "--compare-mr", str(demo / "mr_label.pt"), "--occlusion-of", measure, "--seed", str(SEED),
+            "--precision", PRECISION, "--out", str(report), "--overwrite", *extra]
+
+
+def shown(args: list[str], work: Path) -> str:
+    """A command as the docs show it: paths relative to the work folder and the data."""
+    text = " ".join(args)
+    return text.replace(str(work) + "/", "").replace(str(DATA.parent) + "/", "")
+
+
+def occgen(*args: str) -> None:
+    print("+ occgen", " ".join(args), flush=True)
+    subprocess.run([*OCCGEN, *args], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+
+
+def commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return head + ("+changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+KEEP = ("pairs", "pairs_failed", "recognizer", "occlusion_of", "precision", "seed", "threshold", "table1",
+        "table1_achieved_occlusion", "table2", "table2_mean_occlusion", "table2_by_level", "table2_by_way_out",
+        "probes_not_placed", "alignment", "apdc_direction_accuracy", "pairwise", "seconds")
+
+
+def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
+    """Run each documented command; the figures, with what made them."""
+    import pyarrow.parquet as pq
+
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
+    for run in runs:
+        demo, report = work / run, work / run / "fold10"
+        started = time.time()
+        commands = [demo_command(run, demo), eval_command(run, demo, report, pairs, images)]
+        for c in commands:
+            occgen(*c)
+        full = json.loads((report / "report.json").read_text())
+        apdc = json.loads((demo / "apdc.metrics.json").read_text())
+        entry = {"commands": [shown(["occgen", *c], work) for c in commands],
+                 "report": {k: full[k] for k in KEEP if k in full},
+                 "apdc": {k: apdc[k] for k in ("val_accuracy", "feature_map", "precision", "features_precision")},
+                 "minutes": round((time.time() - started) / 60, 1)}
+        if run == DEFAULT_RUN:
+            table = pq.read_table(report / "pairs.parquet").to_pandas()
+            from occgen.evaluation.statistics import balanced_subset
+
+            rows = balanced_subset(table["same"].to_numpy(), CHEAP_PAIRS)
+            columns = ["pair", "t2_way_out"] + [c for c in table.columns if c.endswith(CHECKED)]
+            entry["check"] = {c: table[c].iloc[rows].tolist() for c in columns}
+            bf16 = work / run / "fold10-bf16"
+            command = eval_command(run, demo, bf16, pairs, images, "--steps", "8")
+            command[command.index("--precision") + 1] = "bf16"
+            occgen(*command)
+            entry["bf16"] = {"command": shown(["occgen", *command], work),
+                             "report": {k: v for k, v in json.loads((bf16 / "report.json").read_text()).items()
+                                        if k in ("table1", "precision", "table2")}}
+            chip = work / "chip_warp.json"
+            print("+ python bench/bench_chip_warp.py", flush=True)
+            subprocess.run([sys.executable, str(ROOT / "bench" / "bench_chip_warp.py"), "--pairs", str(pairs),
+                            "--images", str(images), "--json", str(chip)], check=True, stdout=subprocess.DEVNULL)
+            entry["chip_warp"] = json.loads(chip.read_text())
+        entry["made"] = {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                         "precision": PRECISION, "seed": SEED, "recognizer": RUNS[run][0]}
+        results["runs"][run] = entry
+        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    return results
+
+
+# ----------------------------------------------------------------------------------- the tables
+
+
+def pct(v) -> str:
+    return "" if v is None else f"{100 * v:.2f}"
+
+
+def ci(r: dict) -> str:
+    return f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}"
+
+
+def p_text(v: float) -> str:
+    return "<0.001" if v < 0.001 else f"{v:.3f}" if v < 0.1 else f"{v:.2f}"
+
+
+def stamp(entry: dict) -> str:
+    m = entry["made"]
+    return (f"*Generated by `scripts/gen_eval_doc.py` from commit {m['commit']}, {m['time']}: {m['precision']}, "
+            f"seed {m['seed']}, recognizer {m['recognizer']}, occlusion of the "
+            f"{'crop' if entry['report']['occlusion_of'] == 'image' else 'face region'}, "
+            f"{entry['report']['pairs']} pairs.*")
+
+
+def p_of(report: dict, step: str, a: str, b: str) -> float:
+    pw = report["pairwise"][step]
+    return pw["p"][pw["methods"].index(a)][pw["methods"].index(b)]
+
+
+def name_of(method: str) -> str:
+    from occgen.evaluation.report import method_name
+
+    return method_name(method)
+
+
+def block_commands(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    r = e["report"]
+    aligned = ", ".join(f"{n} {k}" for k, n in r["alignment"].items())
+    return "\n".join([stamp(e), "", "```", *e["commands"], "```", "",
+                      f"Faces aligned: {aligned} (hog: dlib's HOG detector; cnn: its CNN detector, where HOG found "
+                      f"none). Pairs with a face not found: {r['pairs_failed']}. The APDC's validation accuracy on "
+                      f"the demo's held-out people: {e['apdc']['val_accuracy']:.3f} (map {e['apdc']['feature_map']}); "
+                      f"it picked the right direction for {100 * r['apdc_direction_accuracy']:.1f}% of the Table II "
+                      f"probes. Eval took {r['seconds'] / 60:.1f} minutes on two cores."])
+
+
+def block_table1(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    t1 = e["report"]["table1"]
+    return "\n".join([stamp(e), "", "| occlusion | " + " | ".join(f"{float(k):.0%}" for k in t1) + " |",
+                      "|---|" + "---|" * len(t1),
+                      "| occgen (dlib) | " + " | ".join(pct(v["mean"]) for v in t1.values()) + " |",
+                      "| 95% interval | " + " | ".join(ci(v) for v in t1.values()) + " |",
+                      "| the paper (ArcFace R50) | " + " | ".join(f"{v['paper']:.2f}" for v in t1.values()) + " |"])
+
+
+def table2_lines(report: dict, methods, with_moves: bool = False, paper: bool = True) -> list[str]:
+    t2 = report["table2"]
+    steps = list(t2)
+    head = "| method | " + " | ".join(f"step {s}" for s in steps) + (" | the paper |" if paper else " |")
+    lines = [head, "|---|" + "---|" * (len(steps) + (1 if paper else 0))]
+    for m in methods:
+        if m not in t2[steps[0]]:
+            continue
+        cells = []
+        for s in steps:
+            r = t2[s][m]
+            cells.append(f"{pct(r['mean'])} ({ci(r)})" + (f", {r['moves']:.2f}" if with_moves else ""))
+        ref = t2[steps[0]][m].get("paper")
+        lines.append(f"| {name_of(m)} | " + " | ".join(cells) + (f" | {'' if ref is None else f'{ref:.2f}'} |"
+                                                                  if paper else " |"))
+    return lines
+
+
+def block_table2(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    return "\n".join([stamp(e), "", "Accuracy in percent (95% interval), mean moves after the comma:", "",
+                      *table2_lines(e["report"], MAIN_METHODS, with_moves=True)])
+
+
+def block_claims(results: dict) -> str:
+    """The sentences that read the default run's Table II, made from its figures."""
+    r = results["runs"][DEFAULT_RUN]["report"]
+    t2 = r["table2"]
+    steps = list(t2)
+    gaps = lambda m: ", ".join(f"{t2[s][m]['gap_recovered']:.0%}" for s in steps)  # noqa: E731
+    out = [f"Share of the gap recovered at steps {', '.join(steps)}: APDC with one step {gaps('apdc_1')}; the full "
+           f"method {gaps('apdc_mr')}; the closed loop {gaps('apdc_mr_3')}; the oracle {gaps('oracle')}."]
+    if any(t2[s][m]["gap_recovered"] > 1 for s in steps for m in t2[s]):
+        out.append("A share above 100% is no error: a moved view can score better than the original probe.")
+    significant = [(s, m) for s in steps for m in t2[s] if m not in ("baseline", "clean")
+                   and t2[s][m]["p_vs_baseline"] < 0.01]
+    active = [(s, m) for s in steps for m in t2[s] if m not in ("baseline", "clean", "oracle")]
+    not_sig = [f"{name_of(m)} at step {s}" for s, m in active if (s, m) not in significant]
+    out.append(f"Against no movement, {len([x for x in significant if x[1] != 'oracle'])} of the {len(active)} "
+               "active method-step cells are significant (McNemar p < 0.01)"
+               + (f"; not: {', '.join(not_sig)}." if not_sig else "."))
+    holds = [(s, p_of(r, s, "apdc_mr", "apdc_3")) for s in steps if t2[s]["apdc_mr"]["mean"] > t2[s]["apdc_3"]["mean"]]
+    fails = [(s, p_of(r, s, "apdc_mr", "apdc_3")) for s in steps if t2[s]["apdc_mr"]["mean"] <= t2[s]["apdc_3"]["mean"]]
+    words = lambda xs: ", ".join(f"{s} (p = {p_text(p)})" for s, p in xs)  # noqa: E731
+    claim = "The paper's claim, the full method's two moves above the APDC's three: "
+    claim += (f"it holds here at step{'s' if len(holds) > 1 else ''} {words(holds)}" if holds else "it holds at no step")
+    claim += (f", and not at step{'s' if len(fails) > 1 else ''} {words(fails)}" if fails else "")
+    any_sig = any(p < 0.05 for _, p in holds + fails)
+    out.append(claim + ("." if any_sig else f"; on {r['pairs']} pairs no difference between the two is significant."))
+    loop = [(s, t2[s]["apdc_mr_3"]["mean"] - t2[s]["apdc_mr"]["mean"], p_of(r, s, "apdc_mr_3", "apdc_mr"),
+             t2[s]["apdc_mr_3"]["moves"] - t2[s]["apdc_mr"]["moves"]) for s in steps]
+    out.append("The closed loop against the full method: " + "; ".join(
+        f"step {s} {'+' if d >= 0 else ''}{100 * d:.2f} points (p = {p_text(p)}, {dm:+.2f} moves)"
+        for s, d, p, dm in loop) + ".")
+    return " ".join(out)
+
+
+def block_by_level(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    r = e["report"]
+    step = "8" if "8" in r["table2"] else list(r["table2"])[0]
+    lines = [stamp(e), "", f"Step {step}; percent of the pairs called right in each group, with its pair count:", ""]
+    for title, block, groups in (("occlusion level drawn", r["table2_by_level"], r["table2_by_level"]["bins"]),
+                                 ("true way out", r["table2_by_way_out"], r["table2_by_way_out"]["directions"])):
+        b = block["steps"][step]
+        lines += [f"| {title} | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups),
+                  "| pairs | " + " | ".join(map(str, b["pairs"])) + " |"]
+        for m in ("baseline", "apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "clean"):
+            lines.append(f"| {name_of(m)} | " + " | ".join("" if v is None else f"{100 * v:.1f}"
+                                                          for v in b["accuracy"][m]) + " |")
+        lines += ["| the APDC's direction right | " + " | ".join(
+            "" if v is None else f"{100 * v:.1f}" for v in block["apdc_direction_accuracy"]) + " |", ""]
+    return "\n".join(lines).rstrip()
+
+
+def block_operating_points(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    r = e["report"]
+    step = "8" if "8" in r["table2"] else list(r["table2"])[0]
+    rows = [(f"Table I, {float(k):.0%}", v["roc"]) for k, v in r["table1"].items()]
+    rows += [(f"step {step}, {name_of(m)}", r["table2"][step][m]["roc"])
+             for m in ("baseline", "apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle")]
+    roc = rows[0][1]
+    fars = [p["far"] for p in roc["tar_at_far"]]
+    lines = [stamp(e), "", f"Over {roc['pairs']} pairs ({roc['genuine']} matched, {roc['impostors']} mismatched); a "
+             "TAR at FAR f allows floor(f x mismatched) accepted impostors: "
+             + ", ".join(f"{p['false_accepts_allowed']} at {p['far']:g}" for p in roc["tar_at_far"]) + ".", "",
+             "| | AUC | EER | " + " | ".join(f"TAR@FAR={f:g}" for f in fars) + " |",
+             "|---|---|---|" + "---|" * len(fars)]
+    for name, x in rows:
+        lines.append(f"| {name} | {x['auc']:.4f} | {100 * x['eer']:.2f}% | "
+                     + " | ".join(f"{100 * p['tar']:.1f}%" for p in x["tar_at_far"]) + " |")
+    return "\n".join(lines)
+
+
+def block_both_mrs(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    r = e["report"]
+    lines = [stamp(e), "", "| step | MR on the APDC's trials | travel | MR on the label's trials | travel | p | "
+             "no movement |", "|---|---|---|---|---|---|---|"]
+    for s, t in r["table2"].items():
+        a, b = t["apdc_mr"], t["apdc_mr_compare"]
+        lines.append(f"| {s} | {pct(a['mean'])} ({ci(a)}) | {a['travel']:.1f} | {pct(b['mean'])} ({ci(b)}) | "
+                     f"{b['travel']:.1f} | {p_text(p_of(r, s, 'apdc_mr', 'apdc_mr_compare'))} | "
+                     f"{pct(t['baseline']['mean'])} |")
+    return "\n".join(lines)
+
+
+def block_chip_warp(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    c = e["chip_warp"]
+    (own, ro), (port, rp) = c["methods"].items()
+    return "\n".join([stamp(e).replace("occlusion of the crop, ", ""), "",
+                      "| descriptors | accuracy | 95% CI |", "|---|---|---|",
+                      f"| dlib's own chips (`get_face_chip` from the photo, dlib's network) | {pct(ro['mean'])} ± "
+                      f"{pct(ro['std'])} | {ci(ro)} |",
+                      f"| occgen: 112 crop, fixed chip warp, the PyTorch port | {pct(rp['mean'])} ± {pct(rp['std'])} | "
+                      f"{ci(rp)} |", "",
+                      f"{c['only_dlib']} pair{'s are' if c['only_dlib'] != 1 else ' is'} right only with dlib's "
+                      f"chips, {c['only_occgen']} only with occgen's (McNemar p = {p_text(c['p'])})."])
+
+
+def block_recognizers(results: dict) -> str:
+    runs = [r for r in ("dlib-image", "sface-image") if r in results["runs"]]
+    es = [results["runs"][r] for r in runs]
+    levels = list(es[0]["report"]["table1"])
+    lines = [stamp(es[0]).replace("recognizer dlib", "recognizers " + " and ".join(RUNS[r][0] for r in runs)), "",
+             "| | " + " | ".join(RUNS[r][0] for r in runs) + " |", "|---|" + "---|" * len(runs)]
+    for k in levels:
+        lines.append(f"| Table I, {float(k):.0%} | " + " | ".join(pct(e["report"]["table1"][k]["mean"]) for e in es)
+                     + " |")
+    lines.append("| baseline gap (clean minus no movement, Table II) | " + " | ".join(
+        f"{100 * (e['report']['table2']['4']['clean']['mean'] - e['report']['table2']['4']['baseline']['mean']):.2f}"
+        for e in es) + " |")
+    lines.append("| APDC validation accuracy (demo scenes) | " + " | ".join(
+        f"{e['apdc']['val_accuracy']:.3f} ({e['apdc']['feature_map']})" for e in es) + " |")
+    lines.append("| APDC direction accuracy on the Table II probes | " + " | ".join(
+        f"{100 * e['report']['apdc_direction_accuracy']:.1f}%" for e in es) + " |")
+    if "sface-image" in results["runs"]:
+        e = results["runs"]["sface-image"]
+        lines += ["", "Table II with SFace (accuracy in percent, 95% interval, mean moves):", "",
+                  *table2_lines(e["report"], MAIN_METHODS, with_moves=True, paper=False),
+                  "| p, full method vs APDC 3 steps | " + " | ".join(
+                      p_text(p_of(e["report"], s, "apdc_mr", "apdc_3")) for s in e["report"]["table2"]) + " |",
+                  "| p, closed loop vs full method | " + " | ".join(
+                      p_text(p_of(e["report"], s, "apdc_mr_3", "apdc_mr")) for s in e["report"]["table2"]) + " |"]
+    return "\n".join(lines)
+
+
+def shape(table1: dict) -> tuple[str, float]:
+    """The first level below 90%, and the fall from 40% to 60%, in points."""
+    below = next((f"{float(k):.0%}" for k, v in table1.items() if float(k) > 0 and 100 * v["mean"] < 90), "none")
+    return below, 100 * (table1["0.4"]["mean"] - table1["0.6"]["mean"])
+
+
+def block_measures(results: dict) -> str:
+    runs = [r for r in RUNS if r in results["runs"]]
+    first = results["runs"][runs[0]]
+    levels = list(first["report"]["table1"])
+    lines = [stamp(first).split(":")[0] + f": {PRECISION}, seed {SEED}, each run as its section says.*", "",
+             "| run | " + " | ".join(f"{float(k):.0%}" for k in levels) + " | below 90% from | fall 40%→60% | "
+             "baseline gap |", "|---|" + "---|" * (len(levels) + 3)]
+    for run in runs:
+        r = results["runs"][run]["report"]
+        below, fall = shape(r["table1"])
+        gap = 100 * (r["table2"]["4"]["clean"]["mean"] - r["table2"]["4"]["baseline"]["mean"])
+        lines.append(f"| {run.replace('-', ' ')} | " + " | ".join(pct(r["table1"][k]["mean"]) for k in levels)
+                     + f" | {below} | {fall:.2f} | {gap:.2f} |")
+    paper = {k: v["paper"] for k, v in first["report"]["table1"].items()}
+    below = next((f"{float(k):.0%}" for k, v in paper.items() if float(k) > 0 and v < 90), "none")
+    lines.append("| the paper (ArcFace R50) | " + " | ".join(f"{paper[k]:.2f}" for k in levels)
+                 + f" | {below} | {paper['0.4'] - paper['0.6']:.2f} | {99.81 - 95.04:.2f} |")
+    for run in runs:
+        r = results["runs"][run]["report"]
+        t2 = r["table2"]
+        lines += ["", f"Table II, {run.replace('-', ' ')} (accuracy in percent; the share of the gap recovered "
+                  "in brackets):", "", "| method | " + " | ".join(f"step {s}" for s in t2) + " |",
+                  "|---|" + "---|" * len(t2)]
+        for m in ("baseline", "apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "clean"):
+            lines.append(f"| {name_of(m)} | " + " | ".join(
+                f"{pct(t2[s][m]['mean'])} ({t2[s][m]['gap_recovered']:.0%})" for s in t2) + " |")
+    return "\n".join(lines)
+
+
+def block_measures_reading(results: dict) -> str:
+    """The sentences that compare the measures, made from the figures."""
+    out = []
+    for rec in ("dlib", "sface"):
+        if f"{rec}-region" not in results["runs"] or f"{rec}-image" not in results["runs"]:
+            continue
+        region, image = (shape(results["runs"][f"{rec}-{m}"]["report"]["table1"]) for m in ("region", "image"))
+        out.append(f"With {rec}, accuracy first falls below 90% at {region[0]} over the face region and at "
+                   f"{image[0]} over the crop, and loses {region[1]:.2f} points from 40% to 60% over the region "
+                   f"against {image[1]:.2f} over the crop.")
+    paper = results["runs"][DEFAULT_RUN]["report"]["table1"]
+    out.append(f"The paper's ArcFace falls below 90% at 50% and loses {paper['0.4']['paper'] - paper['0.6']['paper']:.2f} "
+               "points from 40% to 60%.")
+    return " ".join(out)
+
+
+def block_bf16(results: dict) -> str:
+    e = results["runs"][DEFAULT_RUN]
+    fp32, bf16 = e["report"]["table1"], e["bf16"]["report"]["table1"]
+    worst = max(abs(fp32[k]["mean"] - bf16[k]["mean"]) for k in fp32)
+    clean = abs(fp32["0"]["mean"] - bf16["0"]["mean"])
+    return "\n".join([stamp(e), "", "```", e["commands"][0], e["commands"][1], e["bf16"]["command"], "```", "",
+                      "| LFW fold 10, Table I | " + " | ".join(f"{float(k):.0%}" for k in fp32) + " |",
+                      "|---|" + "---|" * len(fp32),
+                      "| fp32 | " + " | ".join(pct(v["mean"]) for v in fp32.values()) + " |",
+                      "| bf16 (the recognizer; the same fp32 models) | " + " | ".join(pct(v["mean"]) for v in bf16.values())
+                      + " |", "",
+                      f"The clean accuracy moves by {100 * clean:.2f} points in bf16 (the target: within 0.1, "
+                      f"{'met' if 100 * clean <= 0.1 + 1e-9 else 'not met'}); the largest move at any level is "
+                      f"{100 * worst:.2f} points."])
+
+
+BLOCKS = {"fold10-commands": block_commands, "fold10-table1": block_table1, "fold10-table2": block_table2,
+          "fold10-claims": block_claims, "fold10-by-group": block_by_level,
+          "fold10-operating-points": block_operating_points, "fold10-both-mrs": block_both_mrs,
+          "chip-warp": block_chip_warp, "recognizers": block_recognizers, "measures": block_measures,
+          "measures-reading": block_measures_reading, "bf16": block_bf16}
+MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
+
+
+def rendered(text: str, results: dict) -> str:
+    def fill(m: re.Match) -> str:
+        return f"<!-- eval-doc:{m.group(1)} -->\n{BLOCKS[m.group(1)](results)}\n<!-- /eval-doc:{m.group(1)} -->"
+    return MARKER.sub(fill, text)
+
+
+def write_docs(results: dict) -> None:
+    for doc in DOCS:
+        doc.write_text(rendered(doc.read_text(), results))
+
+
+def check_docs(results: dict) -> list[str]:
+    """The docs' blocks that differ from what the stored figures give (and unknown blocks)."""
+    stale = []
+    for doc in DOCS:
+        text = doc.read_text()
+        for m in MARKER.finditer(text):
+            if m.group(1) not in BLOCKS:
+                stale.append(f"{doc.name}: unknown block {m.group(1)}")
+            elif m.group(2).rstrip("\n") != BLOCKS[m.group(1)](results):
+                stale.append(f"{doc.name}: block {m.group(1)}")
+    return stale
+
+
+def cheap(work: Path, results: dict, pairs: Path, images: Path) -> list[str]:
+    """The default demo again, then eval on 40 of the pairs: their per-pair figures must be the
+    stored run's (the probes of a pair do not depend on the subset)."""
+    import pyarrow.parquet as pq
+
+    stored = results["runs"][DEFAULT_RUN]["check"]
+    demo, report = work / DEFAULT_RUN, work / DEFAULT_RUN / "fold10-cheap"
+    occgen(*demo_command(DEFAULT_RUN, demo))
+    occgen(*eval_command(DEFAULT_RUN, demo, report, pairs, images, "--max-pairs", str(CHEAP_PAIRS)))
+    table = pq.read_table(report / "pairs.parquet").to_pandas()
+    differ = []
+    if list(table["pair"]) != stored["pair"]:
+        return [f"the subset's pairs differ: {list(table['pair'])[:5]}... against {stored['pair'][:5]}..."]
+    for column, want in stored.items():
+        got = table[column].to_numpy()
+        want = np.asarray(want, dtype=got.dtype)
+        same = np.array_equal(got, want) if got.dtype.kind in "OUSib" else \
+            np.allclose(got, want, rtol=0, atol=1e-4, equal_nan=True)
+        if not same:
+            differ.append(column)
+    return differ
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--write", action="store_true", help="write the docs from the stored figures only")
+    mode.add_argument("--check", action="store_true", help="fail if the docs differ from the stored figures")
+    mode.add_argument("--cheap", action="store_true", help="rerun the default run on a few pairs and compare")
+    ap.add_argument("--work", default=str(ROOT / "bench-out" / "eval-doc"), help="folder for the runs' outputs")
+    ap.add_argument("--runs", default=",".join(RUNS), help="which runs, comma-separated: " + ", ".join(RUNS))
+    ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
+    ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
+    args = ap.parse_args()
+    work, pairs, images = Path(args.work), Path(args.pairs), Path(args.images)
+    if args.check or args.write:
+        results = json.loads(RESULTS.read_text())
+        if args.write:
+            write_docs(results)
+            return
+        stale = check_docs(results)
+        if stale:
+            sys.exit("the docs' evaluation figures differ from docs/eval-results.json (run python "
+                     "scripts/gen_eval_doc.py --write): " + "; ".join(stale))
+        return
+    if args.cheap:
+        differ = cheap(work, json.loads(RESULTS.read_text()), pairs, images)
+        if differ:
+            sys.exit("the documented run's per-pair figures are not what the code computes now: " + ", ".join(differ)
+                     + "; regenerate them: python scripts/gen_eval_doc.py")
+        print(f"the {CHEAP_PAIRS} pairs' figures match the documented run")
+        return
+    runs = args.runs.split(",")
+    unknown = [r for r in runs if r not in RUNS]
+    if unknown:
+        sys.exit(f"unknown runs {unknown}; known: {', '.join(RUNS)}")
+    write_docs(run_all(work, runs, pairs, images))
+
+
+if __name__ == "__main__":
+    main()
