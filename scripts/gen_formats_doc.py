@@ -64,7 +64,25 @@ def render() -> str:
     specs = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "schemas").glob("*.json"))
              if "columns" in json.loads(p.read_text())}
     names = [n for n in order if n in specs] + sorted(set(specs) - set(order))
-    return HEADER + "\n" + "\n".join(table_doc(specs[n]) for n in names)
+    return HEADER + "\n" + "\n".join(table_doc(specs[n]) for n in names) + "\n" + pairs_report_doc()
+
+
+def pairs_report_doc() -> str:
+    """report/pairs.parquet, from the column list the evaluation writes it by."""
+    import sys
+
+    sys.path.insert(0, str(ROOT))
+    from occgen.evaluation.report import PAIR_COLUMNS
+
+    lines = ["## `pairs.parquet` of an evaluation report", "",
+             "`occgen eval` writes one row per pair of the protocol (see [eval](eval.md#outputs)), so that any "
+             "figure of `report.json` can be recomputed: a method's accuracy is the mean over the folds of the "
+             "mean of its `_correct` column in each fold, and McNemar's test between two methods rests on the "
+             "pairs where exactly one of their `_correct` columns is true. One plain Parquet file (zstd), no "
+             "manifest; `pd.read_parquet`, `pq.read_table` and `datasets.load_dataset(\"parquet\", ...)` open it.",
+             "", "| column | type | meaning |", "|---|---|---|"]
+    lines += [f"| `{name}` | {kind} | {meaning} |" for name, kind, meaning in PAIR_COLUMNS]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

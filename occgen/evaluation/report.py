@@ -370,6 +370,36 @@ def preview(pairs, faces, probes, final: dict, columns: dict, n: int = 6) -> np.
     return grid([t for r in rows for t in r], len(rows[0]))
 
 
+#: the columns of report/pairs.parquet: (name or pattern, type, meaning); LEVEL is a Table I level in
+#: percent (30), STEP a Table II step (4, or 2p5 for 2.5), METHOD a Table II method's name
+PAIR_COLUMNS = [
+    ("pair", "int64", "the pair's place in the protocol's list (0-based; with --max-pairs, in the whole list)"),
+    ("fold", "int64", "the fold of the 10-fold protocol the pair is scored in (0-9)"),
+    ("first", "string", "the first image's key (LFW: Name/Name_0001.jpg; CPLFW: the file name; bin: its index)"),
+    ("second", "string", "the second image's key: the probe"),
+    ("same", "bool", "whether the two images show the same person"),
+    ("failure", "string", "why the pair failed, e.g. 'second face not found' (empty when both faces were found); "
+                          "a failed pair is an error for every method, and its distances are null"),
+    ("t1_LEVEL_distance", "double", "Table I at LEVEL: the squared distance of the two unit embeddings"),
+    ("t1_LEVEL_threshold", "double", "the threshold the pair's fold used (a pair is called the same person when "
+                                     "its distance is below it)"),
+    ("t1_LEVEL_correct", "bool", "whether the pair was called right"),
+    ("t1_LEVEL_occlusion", "double", "the probe's occlusion as placed (a fraction, of what --occlusion-of says)"),
+    ("t2_level", "double", "Table II: the occlusion level the probe was drawn at, within --spread"),
+    ("t2_occlusion", "double", "the probe's occlusion as placed"),
+    ("t2_placed", "bool", "whether an object reached the level (false: the probe is unoccluded, and counted)"),
+    ("t2_way_out", "string", "the probe's shortest way out: none, left, right, up or down"),
+    ("t2_needed", "double", "the exact camera move along it, in camera units"),
+    ("t2_apdc_choice", "string", "the APDC's choice at the starting view (with --apdc)"),
+    ("t2_clean_distance, _threshold, _correct", "double, double, bool", "the clean probe, as Table I's columns"),
+    ("t2_sSTEP_METHOD_distance, _threshold, _correct", "double, double, bool",
+     "Table II at STEP after METHOD's moves (baseline, apdc_1, apdc_2, apdc_3, apdc_mr, apdc_mr_K, "
+     "apdc_mr_compare, oracle), as Table I's columns"),
+    ("t2_sSTEP_METHOD_moves", "int64", "the camera moves METHOD made (a move undone counts)"),
+    ("t2_sSTEP_METHOD_travel", "double", "the camera travel, in camera units"),
+]
+
+
 def pairs_table(columns: dict):
     """The per-pair results as an Arrow table (see docs/formats.md, report/pairs.parquet)."""
     import pyarrow as pa
