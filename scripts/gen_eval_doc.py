@@ -332,6 +332,19 @@ def block_recognizers(results: dict) -> str:
     return "\n".join(lines)
 
 
+def block_recognizers_reading(results: dict) -> str:
+    """The sentence that compares the two recognizers, made from the figures."""
+    if "sface-image" not in results["runs"]:
+        return ""
+    d, f = (results["runs"][r]["report"] for r in ("dlib-image", "sface-image"))
+    gap = lambda r: 100 * (r["table2"]["4"]["clean"]["mean"] - r["table2"]["4"]["baseline"]["mean"])  # noqa: E731
+    more = "more" if f["table1"]["0.6"]["mean"] > d["table1"]["0.6"]["mean"] else "less"
+    return (f"At 60% occlusion SFace keeps {pct(f['table1']['0.6']['mean'])}% against dlib's "
+            f"{pct(d['table1']['0.6']['mean'])}% ({more} robust to occlusion as occgen measures it); its clean "
+            f"accuracy is {pct(f['table1']['0']['mean'])}% against {pct(d['table1']['0']['mean'])}%, and its baseline "
+            f"gap, what active perception can recover, is {gap(f):.2f} points against dlib's {gap(d):.2f}.")
+
+
 def shape(table1: dict) -> tuple[str, float]:
     """The first level below 90%, and the fall from 40% to 60%, in points."""
     below = next((f"{float(k):.0%}" for k, v in table1.items() if float(k) > 0 and 100 * v["mean"] < 90), "none")
@@ -402,7 +415,8 @@ def block_bf16(results: dict) -> str:
 BLOCKS = {"fold10-commands": block_commands, "fold10-table1": block_table1, "fold10-table2": block_table2,
           "fold10-claims": block_claims, "fold10-by-group": block_by_level,
           "fold10-operating-points": block_operating_points, "fold10-both-mrs": block_both_mrs,
-          "chip-warp": block_chip_warp, "recognizers": block_recognizers, "measures": block_measures,
+          "chip-warp": block_chip_warp, "recognizers": block_recognizers,
+          "recognizers-reading": block_recognizers_reading, "measures": block_measures,
           "measures-reading": block_measures_reading, "bf16": block_bf16}
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
 
@@ -431,14 +445,16 @@ def check_docs(results: dict) -> list[str]:
     return stale
 
 
-def cheap(work: Path, results: dict, pairs: Path, images: Path) -> list[str]:
-    """The default demo again, then eval on 40 of the pairs: their per-pair figures must be the
-    stored run's (the probes of a pair do not depend on the subset)."""
+def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool = True) -> list[str]:
+    """The default demo again (``make_demo``; else the one already in ``work``), then eval on 40
+    of the pairs: their per-pair figures must be the stored run's (the probes of a pair do not
+    depend on the subset).  Returns the columns that differ."""
     import pyarrow.parquet as pq
 
     stored = results["runs"][DEFAULT_RUN]["check"]
     demo, report = work / DEFAULT_RUN, work / DEFAULT_RUN / "fold10-cheap"
-    occgen(*demo_command(DEFAULT_RUN, demo))
+    if make_demo:
+        occgen(*demo_command(DEFAULT_RUN, demo))
     occgen(*eval_command(DEFAULT_RUN, demo, report, pairs, images, "--max-pairs", str(CHEAP_PAIRS)))
     table = pq.read_table(report / "pairs.parquet").to_pandas()
     differ = []

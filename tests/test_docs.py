@@ -26,23 +26,58 @@ def test_help_explains_every_command():
         assert "Usage:" in text and len(text.splitlines()) > 5
 
 
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_docs_evaluation_tables_are_the_stored_figures():
+    """Every evaluation table of the docs is written from docs/eval-results.json by
+    scripts/gen_eval_doc.py: none is typed, and none has drifted from the stored figures."""
+    gen = _script("gen_eval_doc")
+    results = json.loads(gen.RESULTS.read_text())
+    assert gen.check_docs(results) == []
+    found = {m.group(1) for doc in gen.DOCS for m in gen.MARKER.finditer(doc.read_text())}
+    assert found == set(gen.BLOCKS)  # every block is shown somewhere
+    for name, entry in results["runs"].items():
+        assert entry["made"]["precision"] == "fp32" and entry["made"]["seed"] == 0 and entry["made"]["commit"]
+        assert entry["report"]["precision"] == "fp32" and entry["report"]["seed"] == 0
+
+
 def test_demo_runs_on_shipped_sample(tmp_path):
-    proc = run_cli("demo", "--out", tmp_path / "demo")
+    # the documented run's demo (seed 0, float32): afterwards 40 of its fold-10 pairs are run again
+    gen = _script("gen_eval_doc")
+    demo = tmp_path / gen.DEFAULT_RUN
+    proc = run_cli(*gen.demo_command(gen.DEFAULT_RUN, demo))
     assert "demo finished" in proc.stdout
     for stage in ["objects_train", "objects_val", "scenes", "pairs", "features", "pairs_apdc"]:
-        assert (tmp_path / "demo" / stage / "_manifest.json").is_file()
+        assert (demo / stage / "_manifest.json").is_file()
     assert "apdc on level3: val accuracy" in proc.stdout and "mr on pairs_apdc: val MAE" in proc.stdout
     assert "mr_label on pairs: val MAE" in proc.stdout and "the APDC pointed the wrong way for" in proc.stdout
     for model in ["apdc.pt", "apdc.metrics.json", "mr.pt", "mr.metrics.json", "mr_label.pt", "mr_label.metrics.json"]:
-        assert (tmp_path / "demo" / model).is_file()
+        assert (demo / model).is_file()
     assert "Table I" in proc.stdout and "Table II" in proc.stdout
-    report = json.loads((tmp_path / "demo" / "eval" / "report.json").read_text())
+    report = json.loads((demo / "eval" / "report.json").read_text())
     assert report["pairs"] > 100 and report["table2"]["8"]["clean"]["mean"] >= 0.9
     assert set(report["table2"]) == {"4", "8", "12"} and "### step 12 camera units" in proc.stdout
     assert "apdc_mr_compare" in report["table2"]["8"]  # both MRs on the same probes
-    assert (tmp_path / "demo" / "pairs_preview.png").is_file() and "preview:" in proc.stdout
-    scenes = store.read_table(tmp_path / "demo" / "scenes", columns=["identity"]).column("identity").to_pylist()
+    assert (demo / "pairs_preview.png").is_file() and "preview:" in proc.stdout
+    scenes = store.read_table(demo / "scenes", columns=["identity"]).column("identity").to_pylist()
     assert not set(scenes) & set(EVAL_IDENTITIES)
-    again = run_cli("demo", "--out", tmp_path / "demo")  # resumes, same result
+    # the seed and the precision are recorded in every checkpoint and in the report
+    from occgen.train import load_checkpoint
+
+    for model, kind in (("apdc.pt", "apdc"), ("mr.pt", "mr"), ("mr_label.pt", "mr")):
+        ck = load_checkpoint(str(demo / model), kind)
+        assert ck["config"]["seed"] == 0 and ck["metrics"]["precision"] == "fp32"
+    assert report["seed"] == 0 and report["precision"] == "fp32" and report["models"]["apdc"]["precision"] == "fp32"
+    again = run_cli(*gen.demo_command(gen.DEFAULT_RUN, demo))  # resumes, same result
     assert "demo finished" in again.stdout
+    # 40 of the documented fold-10 pairs, run again with this demo's models, give the stored figures
+    if gen.DATA.is_dir():
+        differ = gen.cheap(tmp_path, json.loads(gen.RESULTS.read_text()), gen.DATA / "pairs.txt",
+                           gen.DATA / "lfw-deepfunneled", make_demo=False)
+        assert differ == [], f"re-run pairs differ from docs/eval-results.json in {differ}: run scripts/gen_eval_doc.py"
     assert "apdc: kept" in again.stdout and "mr: kept" in again.stdout

@@ -538,3 +538,51 @@ def test_the_trained_threshold_is_chosen_on_training_scenes_and_used_by_eval(tmp
     for bad, words in (("-1", "from 0 to 4"), ("often", "auto, train or a number")):
         proc = run_cli(*common, "--threshold", bad, "--out", tmp_path / "bad", check=False)
         assert proc.returncode != 0 and words in proc.stderr and not (tmp_path / "bad" / "report.json").exists()
+
+
+def test_the_documented_cplfw_and_bin_examples_run(tmp_path, small_models, sample_objects):
+    """docs/eval.md's worked examples: a CPLFW folder (flat Name_N.jpg files and a two-lines-a-pair
+    list) and an insightface .bin of aligned crops, each built from the shipped photos."""
+    pytest.importorskip("dlib")
+    import shutil
+
+    from occgen import imageio
+    from occgen.faces.align import canonical_with_path
+
+    lfw_list = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(lfw_list), str(LFW), ["George_W_Bush", "Tony_Blair", "Colin_Powell"], seed=0)
+    pairs = read_lfw(str(lfw_list), str(LFW))[:40]
+    flat = tmp_path / "cplfw" / "images"
+    flat.mkdir(parents=True)
+    lines = []
+    for p in pairs:
+        for f in (p.first, p.second):
+            name = f"{f.key.split('/')[0]}_{int(f.key.rsplit('_', 1)[1][:4])}.jpg"
+            shutil.copyfile(f.path, flat / name)
+            lines.append(f"{name} {int(p.same)}")
+    (tmp_path / "cplfw" / "pairs_CPLFW.txt").write_text("\n".join(lines) + "\n")
+    apdc, mr = small_models
+    models = ["--objects", sample_objects, "--split", "train", "--apdc", apdc, "--mr", mr, "--levels", "0,0.5",
+              "--steps", "8"]
+    run_cli("eval", "--protocol", "cplfw", "--pairs", tmp_path / "cplfw" / "pairs_CPLFW.txt", "--images", flat,
+            *models, "--out", tmp_path / "report-cplfw", "--centre-fallback")
+    cplfw = json.loads((tmp_path / "report-cplfw" / "report.json").read_text())
+    assert cplfw["protocol"] == "cplfw" and cplfw["pairs"] == len(pairs) and cplfw["pairs_failed"] == 0
+    assert cplfw["table1"]["0"]["paper"] == 92.23  # the paper's CPLFW figures stand beside
+    # the same photos as an insightface .bin: aligned crops, no --images, no paper figures
+    crops = []
+    for p in pairs:
+        for f in (p.first, p.second):
+            crop, _ = canonical_with_path(imageio.decode_rgb(f.read()), False)
+            crops.append(cv2.imencode(".png", crop[:, :, ::-1])[1].tobytes())
+    (tmp_path / "lfw.bin").write_bytes(pickle.dumps((crops, [p.same for p in pairs])))
+    run_cli("eval", "--protocol", "bin", "--pairs", tmp_path / "lfw.bin", *models, "--out", tmp_path / "report-bin")
+    binary = json.loads((tmp_path / "report-bin" / "report.json").read_text())
+    assert binary["paper"] is None and binary["alignment"] == {"aligned": 2 * len(pairs)}
+    # the same faces, so the same clean verification, pair by pair
+    import pyarrow.parquet as pq
+
+    a = pq.read_table(tmp_path / "report-cplfw" / "pairs.parquet").to_pandas()
+    b = pq.read_table(tmp_path / "report-bin" / "pairs.parquet").to_pandas()
+    assert list(a["same"]) == list(b["same"])
+    assert np.allclose(a["t1_0_distance"], b["t1_0_distance"], atol=1e-3)
