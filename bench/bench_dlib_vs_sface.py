@@ -1,38 +1,41 @@
-"""dlib and SFace side by side, for the job: the same objects, scenes, seeds and LFW pairs.
+"""dlib and SFace side by side, for the job: the APDC's validation accuracy on each map, and speed.
 
-    python bench/bench_dlib_vs_sface.py [--out bench-out/recognizers] [--pairs ...] [--images ...]
+    python bench/bench_dlib_vs_sface.py [--out bench-out/recognizers] [--tables]
 
 For each recognizer, in one run:
 
-Occlusion is measured over the face region (``--occlusion-of region``) throughout: the comparison
-was made under that measure, before eval's default became the crop's.
-
-1. ``occgen demo --recognizer R`` (the same 600 scenes, objects and seeds for both): the APDC's
+1. ``occgen demo --recognizer R --occlusion-of region`` (the same 600 scenes, objects and seeds
+   for both; the face region's measure, under which the comparison was first made): the APDC's
    validation accuracy on the held-out people of the sample;
 2. for SFace, the APDC trained on each map it offers, on the same scenes (the default map is the
    one with the better validation accuracy);
-3. ``occgen eval`` on LFW fold 10 (``../shared/data/lfw-dev-fold10``) with the demo's models, in
-   float32: clean accuracy, Table I, Table II at steps 4, 8 and 12, the APDC's direction accuracy
-   on the probes, and the closed loop against the full method;
-4. embed speed: faces per second on one core, on 256 aligned crops of the sample.
+3. embed speed: faces per second on one core, on 256 aligned crops of the sample.
 
-Prints the tables that docs/eval.md shows, and writes them with every figure to
-``OUT/summary.json``.  About 20 minutes on two cores.
+The two recognizers' verification figures on LFW fold 10 are made by ``scripts/gen_eval_doc.py``
+with the other documented evaluations.  Prints a table and writes it with every figure to
+``OUT/summary.json`` (``--tables`` prints an earlier run's).  About 8 minutes on two cores.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from fold10_runs import NAMES, ROOT, arguments, occgen, printed_earlier
-
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
+
+
+def occgen(*args) -> None:
+    """Run one occgen command from the repository, echoing it; its own output is not shown."""
+    print("+ occgen", " ".join(str(a) for a in args), flush=True)
+    subprocess.run([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT, check=True,
+                   stdout=subprocess.DEVNULL)
 
 
 def faces_per_second(spec: str, faces: np.ndarray) -> float:
@@ -53,10 +56,14 @@ def faces_per_second(spec: str, faces: np.ndarray) -> float:
 
 
 def main() -> None:
-    args = arguments(__doc__.splitlines()[0], "recognizers").parse_args()
-    if printed_earlier(args, tables):
-        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "bench-out" / "recognizers"))
+    ap.add_argument("--tables", action="store_true", help="print the table of an earlier run's OUT/summary.json")
+    args = ap.parse_args()
     out = Path(args.out)
+    if args.tables:
+        print(tables(json.loads((out / "summary.json").read_text())))
+        return
     summary = {}
     for spec in ("dlib", "sface"):
         demo = out / spec
@@ -74,14 +81,7 @@ def main() -> None:
                 occgen("train", "apdc", "--pairs", demo / "pairs", "--features", demo / f"features_{name}",
                        "--out", demo / f"apdc_{name}", "--overwrite")
                 maps[name] = json.loads((demo / f"apdc_{name}" / "apdc.metrics.json").read_text())["val_accuracy"]
-        occgen("eval", "--protocol", "lfw", "--pairs", args.pairs, "--images", args.images, "--objects",
-               demo / "objects_val", "--recognizer", spec, "--apdc", demo, "--mr", demo, "--precision", "fp32",
-               "--occlusion-of", "region",
-               "--out", demo / "fold10", "--overwrite")
-        report = json.loads((demo / "fold10" / "report.json").read_text())
-        summary[spec] = {"apdc_val_accuracy_by_map": maps, "apdc_feature_map": metrics["feature_map"],
-                         "report": {k: report[k] for k in ("recognizer", "table1", "table2", "pairwise", "apdc_confusion",
-                                                           "apdc_direction_accuracy", "closed_loop_rule", "seconds")}}
+        summary[spec] = {"apdc_val_accuracy_by_map": maps, "apdc_feature_map": metrics["feature_map"]}
     from occgen.demo import sample_dir
     from occgen.imageio import decode_rgb
 
@@ -95,49 +95,12 @@ def main() -> None:
 
 def tables(summary: dict) -> str:
     specs = list(summary)
-    pct = lambda v: f"{100 * v:.2f}"  # noqa: E731
     lines = ["| | " + " | ".join(specs) + " |", "|---|" + "---|" * len(specs)]
-    t1 = {s: summary[s]["report"]["table1"] for s in specs}
-    lines.append("| clean accuracy (Table I, 0%) | " + " | ".join(pct(t1[s]["0"]["mean"]) for s in specs) + " |")
-    for level in list(t1[specs[0]])[1:]:
-        lines.append(f"| Table I, {float(level):.0%} | " + " | ".join(pct(t1[s][level]["mean"]) for s in specs) + " |")
     lines.append("| APDC validation accuracy (demo scenes) | " + " | ".join(
         ", ".join(f"{v:.3f} ({m})" for m, v in summary[s]["apdc_val_accuracy_by_map"].items()) for s in specs) + " |")
-    lines.append("| APDC direction accuracy on the Table II probes | " + " | ".join(
-        f"{summary[s]['report']['apdc_direction_accuracy']:.1%}" for s in specs) + " |")
     lines.append("| embed, faces/s on one core | " + " | ".join(
         str(summary[s]["faces_per_second_one_core"]) for s in specs) + " |")
-    for s in specs:
-        t2 = summary[s]["report"]["table2"]
-        lines += ["", f"Table II, {s} (accuracy in percent, the share of the gap recovered in brackets):", "",
-                  "| method | " + " | ".join(f"step {k}" for k in t2) + " |", "|---|" + "---|" * len(t2)]
-        for m in METHODS:
-            cells = []
-            for k in t2:
-                r = t2[k].get(m)
-                gap = "" if r is None or r.get("gap_recovered") is None else f" ({r['gap_recovered']:.0%})"
-                cells.append("" if r is None else pct(r["mean"]) + gap)
-            lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
-        lines += ["", f"The same, with 95% intervals and mean moves:", "",
-                  "| method | " + " | ".join(f"step {k}" for k in t2) + " |", "|---|" + "---|" * len(t2)]
-        for m in METHODS:
-            cells = [f"{pct(t2[k][m]['mean'])} ({100 * t2[k][m]['ci95'][0]:.1f}-{100 * t2[k][m]['ci95'][1]:.1f}), "
-                     f"{t2[k][m]['moves']:.2f}" if m in t2[k] else "" for k in t2]
-            lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
-        pw = summary[s]["report"]["pairwise"]
-        lines.append("| p, full method vs APDC 3 steps | " + " | ".join(
-            _p(pw[k], "apdc_mr", "apdc_3") for k in t2) + " |")
-        lines.append("| p, closed loop vs full method | " + " | ".join(
-            _p(pw[k], "apdc_mr_3", "apdc_mr") for k in t2) + " |")
     return "\n".join(lines)
-
-
-def _p(pairwise: dict, a: str, b: str) -> str:
-    names = pairwise["methods"]
-    if a not in names or b not in names:
-        return ""
-    p = pairwise["p"][names.index(a)][names.index(b)]
-    return "<0.001" if p < 0.001 else f"{p:.3f}"
 
 
 if __name__ == "__main__":
