@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 EXTRAS ?= test,faces,train,eval,sface
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench eval-doc clean
 
 $(VENV)/.installed: pyproject.toml setup.py
 	python3 -m venv $(VENV)
@@ -18,6 +18,10 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) bench/run_all.py
+
+# the docs' evaluation figures, from the documented commands (about 35 minutes on two cores)
+eval-doc: $(VENV)/.installed
+	$(PY) scripts/gen_eval_doc.py
 
 clean:
 	rm -rf $(VENV) demo-out

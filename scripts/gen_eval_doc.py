@@ -72,7 +72,9 @@ def commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+        # changes to the code that makes the figures (not to the docs this script writes)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "occgen", "cli",
+                                "scripts", "bench", "schemas", "pyproject.toml", "setup.py"], cwd=ROOT,
                                capture_output=True, text=True).stdout.strip()
         return head + ("+changes" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
@@ -424,9 +426,10 @@ def block_measures_reading(results: dict) -> str:
         if f"{rec}-region" not in results["runs"] or f"{rec}-image" not in results["runs"]:
             continue
         region, image = (shape(results["runs"][f"{rec}-{m}"]["report"]["table1"]) for m in ("region", "image"))
-        out.append(f"With {rec}, accuracy first falls below 90% at {region[0]} over the face region and at "
-                   f"{image[0]} over the crop, and loses {region[1]:.2f} points from 40% to 60% over the region "
-                   f"against {image[1]:.2f} over the crop.")
+        where = lambda level: "never falls below 90%" if level == "none" else f"falls below 90% at {level}"  # noqa: E731
+        out.append(f"With {rec}, accuracy {where(region[0])} over the face region and {where(image[0])} over the "
+                   f"crop, and loses {region[1]:.2f} points from 40% to 60% over the region against {image[1]:.2f} "
+                   "over the crop.")
     paper = results["runs"][DEFAULT_RUN]["report"]["table1"]
     below = next((f"{float(k):.0%}" for k, v in paper.items() if float(k) > 0 and v["paper"] < 90), "no level")
     out.append(f"The paper's ArcFace falls below 90% at {below} and loses "
@@ -486,7 +489,10 @@ def check_docs(results: dict) -> list[str]:
 def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool = True) -> list[str]:
     """The default demo again (``make_demo``; else the one already in ``work``), then eval on 40
     of the pairs: their per-pair figures must be the stored run's (the probes of a pair do not
-    depend on the subset).  Returns the columns that differ."""
+    depend on the subset).  Returns the columns that differ: in a moves or a way-out column by
+    anything, in a distance or travel column by more than 1e-4 (relative, and absolute near 0; the
+    views are embedded in other batches than in the whole run, which moves float32 results by
+    about 1e-6)."""
     import pyarrow.parquet as pq
 
     stored = results["runs"][DEFAULT_RUN]["check"]
@@ -502,7 +508,7 @@ def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool 
         got = table[column].to_numpy()
         want = np.asarray(want, dtype=got.dtype)
         same = np.array_equal(got, want) if got.dtype.kind in "OUSib" else \
-            np.allclose(got, want, rtol=0, atol=1e-4, equal_nan=True)
+            np.allclose(got, want, rtol=1e-4, atol=1e-4, equal_nan=True)  # views batched otherwise: float noise
         if not same:
             differ.append(column)
     return differ

@@ -43,7 +43,9 @@ def test_the_docs_evaluation_tables_are_the_stored_figures():
     assert found == set(gen.BLOCKS)  # every block is shown somewhere
     for name, entry in results["runs"].items():
         assert entry["made"]["precision"] == "fp32" and entry["made"]["seed"] == 0 and entry["made"]["commit"]
-        assert entry["report"]["precision"] == "fp32" and entry["report"]["seed"] == 0
+        # dlib runs in the precision asked for; SFace in its own (int8) weights, whatever is asked
+        want = "fp32" if entry["made"]["recognizer"] == "dlib" else "model"
+        assert entry["report"]["precision"] == want and entry["report"]["seed"] == 0
 
 
 def test_demo_runs_on_shipped_sample(tmp_path):
