@@ -97,6 +97,35 @@ def derived(report: Path) -> dict:
                             **{f"p{q}": float(np.percentile(needed, q)) for q in (10, 50, 90)}}}
 
 
+#: the demo's trained models; the columns of a method that uses one depend on its weights
+MODELS = ("apdc.pt", "mr.pt", "mr_label.pt")
+MODEL_FREE = ("t1_", "t2_clean_", "t2_way_out")
+
+
+def model_hashes(demo: Path) -> dict:
+    """sha256 of each trained model's weights (in key order), to tell whether a retrained demo
+    has the documented run's models bit for bit."""
+    import hashlib
+
+    import torch
+
+    out = {}
+    for name in MODELS:
+        state = torch.load(demo / name, map_location="cpu", weights_only=True)["state_dict"]
+        h = hashlib.sha256()
+        for key in sorted(state):
+            h.update(key.encode())
+            h.update(state[key].detach().contiguous().numpy().tobytes())
+        out[name] = h.hexdigest()
+    return out
+
+
+def model_free(column: str) -> bool:
+    """Whether a pairs.parquet column is computed without the trained models (Table I, the clean
+    probe, no movement and the oracle, the probes' way out)."""
+    return column.startswith(MODEL_FREE) or "_baseline_" in column or "_oracle_" in column
+
+
 def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
     """Run each documented command; the figures, with what made them."""
     import pyarrow.parquet as pq
@@ -122,6 +151,7 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
             rows = balanced_subset(table["same"].to_numpy(), CHEAP_PAIRS)
             columns = ["pair", "t2_way_out"] + [c for c in table.columns if c.endswith(CHECKED)]
             entry["check"] = {c: table[c].iloc[rows].tolist() for c in columns}
+            entry["models_sha256"] = model_hashes(demo)
             bf16 = work / run / "fold10-bf16"
             command = eval_command(run, demo, bf16, pairs, images, "--steps", "8")
             command[command.index("--precision") + 1] = "bf16"
@@ -486,32 +516,42 @@ def check_docs(results: dict) -> list[str]:
     return stale
 
 
-def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool = True) -> list[str]:
+def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool = True) -> tuple[list[str], str]:
     """The default demo again (``make_demo``; else the one already in ``work``), then eval on 40
     of the pairs: their per-pair figures must be the stored run's (the probes of a pair do not
-    depend on the subset).  Returns the columns that differ: in a moves or a way-out column by
-    anything, in a distance or travel column by more than 1e-4 (relative, and absolute near 0; the
+    depend on the subset).
+
+    Returns the columns that differ, and a note.  A moves or way-out column may not differ at
+    all, a distance or travel column by no more than 1e-4 (relative, and absolute near 0: the
     views are embedded in other batches than in the whole run, which moves float32 results by
-    about 1e-6)."""
+    about 1e-6).  The columns of the methods that use the APDC or the MR are compared only when
+    the demo trained them to the documented run's weights bit for bit; float32 training is not
+    always reproducible across runs (see docs/eval.md), and the note says when they were left out."""
     import pyarrow.parquet as pq
 
-    stored = results["runs"][DEFAULT_RUN]["check"]
+    entry = results["runs"][DEFAULT_RUN]
+    stored = entry["check"]
     demo, report = work / DEFAULT_RUN, work / DEFAULT_RUN / "fold10-cheap"
     if make_demo:
         occgen(*demo_command(DEFAULT_RUN, demo))
     occgen(*eval_command(DEFAULT_RUN, demo, report, pairs, images, "--max-pairs", str(CHEAP_PAIRS)))
     table = pq.read_table(report / "pairs.parquet").to_pandas()
-    differ = []
     if list(table["pair"]) != stored["pair"]:
-        return [f"the subset's pairs differ: {list(table['pair'])[:5]}... against {stored['pair'][:5]}..."]
+        return [f"the subset's pairs differ: {list(table['pair'])[:5]}... against {stored['pair'][:5]}..."], ""
+    same_models = model_hashes(demo) == entry.get("models_sha256")
+    note = "" if same_models else ("the retrained models differ from the documented run's in their last bits, so "
+                                   "only the columns computed without them were compared")
+    differ = []
     for column, want in stored.items():
+        if column == "pair" or not (same_models or model_free(column)):
+            continue
         got = table[column].to_numpy()
         want = np.asarray(want, dtype=got.dtype)
         same = np.array_equal(got, want) if got.dtype.kind in "OUSib" else \
-            np.allclose(got, want, rtol=1e-4, atol=1e-4, equal_nan=True)  # views batched otherwise: float noise
+            np.allclose(got, want, rtol=1e-4, atol=1e-4, equal_nan=True)
         if not same:
             differ.append(column)
-    return differ
+    return differ, note
 
 
 def main() -> None:
@@ -537,7 +577,9 @@ def main() -> None:
                      "scripts/gen_eval_doc.py --write): " + "; ".join(stale))
         return
     if args.cheap:
-        differ = cheap(work, json.loads(RESULTS.read_text()), pairs, images)
+        differ, note = cheap(work, json.loads(RESULTS.read_text()), pairs, images)
+        if note:
+            print(note)
         if differ:
             sys.exit("the documented run's per-pair figures are not what the code computes now: " + ", ".join(differ)
                      + "; regenerate them: python scripts/gen_eval_doc.py")

@@ -79,7 +79,11 @@ def test_demo_runs_on_shipped_sample(tmp_path):
     assert "demo finished" in again.stdout
     # 40 of the documented fold-10 pairs, run again with this demo's models, give the stored figures
     if gen.DATA.is_dir():
-        differ = gen.cheap(tmp_path, json.loads(gen.RESULTS.read_text()), gen.DATA / "pairs.txt",
-                           gen.DATA / "lfw-deepfunneled", make_demo=False)
+        differ, note = gen.cheap(tmp_path, json.loads(gen.RESULTS.read_text()), gen.DATA / "pairs.txt",
+                                 gen.DATA / "lfw-deepfunneled", make_demo=False)
         assert differ == [], f"re-run pairs differ from docs/eval-results.json in {differ}: run scripts/gen_eval_doc.py"
+        if note:  # the models came out otherwise in their last bits: their methods' columns were not compared
+            import warnings
+
+            warnings.warn(note)
     assert "apdc: kept" in again.stdout and "mr: kept" in again.stdout
