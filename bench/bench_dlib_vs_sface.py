@@ -13,7 +13,7 @@ For each recognizer, in one run:
 
 The two recognizers' verification figures on LFW fold 10 are made by ``scripts/gen_eval_doc.py``
 with the other documented evaluations.  Prints a table and writes it with every figure to
-``OUT/summary.json`` (``--tables`` prints an earlier run's).  About 8 minutes on two cores.
+``OUT/summary.json`` (``--tables`` prints an earlier run's).
 """
 
 from __future__ import annotations

@@ -515,7 +515,8 @@ def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, l
     if len(set(identities[rows])) < 2:
         return {"value": None, "on": on, "why": "the training scenes show one person: no mismatched pair"}
     i, j = np.triu_indices(len(rows), 1)
-    dist = np.sum((emb[rows[i]] - emb[rows[j]]) ** 2, axis=1)
+    chosen = emb[rows]  # unit vectors: |a - b|^2 = 2 - 2 a.b, from one Gram matrix, not a row per pair
+    dist = np.maximum(2.0 - 2.0 * (chosen @ chosen.T)[i, j], 0.0)
     same = identities[rows[i]] == identities[rows[j]]
     value = best_threshold(dist, same)
     accept = dist < value
@@ -563,7 +564,8 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
-        "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision, "features_precision": info["precision"],
+        "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision,
+        "features_precision": info["precision"],
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)

@@ -86,12 +86,9 @@ KEEP = ("pairs", "pairs_failed", "recognizer", "occlusion_of", "precision", "see
         "probes_not_placed", "alignment", "apdc_direction_accuracy", "pairwise", "seconds")
 
 
-def derived(report: Path) -> dict:
-    """Figures of a report folder's pairs.parquet that the report does not hold: the spread of
-    the Table II probes' needed moves."""
-    import pyarrow.parquet as pq
-
-    t = pq.read_table(report / "pairs.parquet").to_pandas()
+def derived(t) -> dict:
+    """Figures of a report's pairs.parquet (``t``, as a DataFrame) that the report does not hold:
+    the spread of the Table II probes' needed moves."""
     needed = t.loc[t["t2_placed"] & (t["t2_way_out"] != "none"), "t2_needed"].to_numpy()
     return {"needed_move": {"probes": int(len(needed)),
                             **{f"p{q}": float(np.percentile(needed, q)) for q in (10, 50, 90)}}}
@@ -143,9 +140,9 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
                  "report": {k: full[k] for k in KEEP if k in full},
                  "apdc": {k: apdc[k] for k in ("val_accuracy", "feature_map", "precision", "features_precision")},
                  "minutes": round((time.time() - started) / 60, 1)}
-        entry.update(derived(report))
+        table = pq.read_table(report / "pairs.parquet").to_pandas()
+        entry.update(derived(table))
         if run == DEFAULT_RUN:
-            table = pq.read_table(report / "pairs.parquet").to_pandas()
             from occgen.evaluation.statistics import balanced_subset
 
             rows = balanced_subset(table["same"].to_numpy(), CHEAP_PAIRS)

@@ -9,12 +9,17 @@ from occgen import store
 from occgen.demo import EVAL_IDENTITIES
 
 
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.mark.parametrize("doc,script", [("formats.md", "gen_formats_doc.py"), ("cli.md", "gen_cli_doc.py")])
 def test_generated_docs_are_current(doc, script):
     """docs/formats.md comes from schemas/, docs/cli.md from the commands: neither may drift."""
-    spec = importlib.util.spec_from_file_location(script[:-3], ROOT / "scripts" / script)
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
+    gen = _script(script[:-3])
     assert (ROOT / "docs" / doc).read_text() == gen.render(), f"docs/{doc} is stale: run python scripts/{script}"
 
 
@@ -24,13 +29,6 @@ def test_help_explains_every_command():
         assert cmd.split()[0] in top
         text = run_cli(*cmd.split(), "--help").stdout
         assert "Usage:" in text and len(text.splitlines()) > 5
-
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_docs_evaluation_tables_are_the_stored_figures():

@@ -134,7 +134,8 @@ def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | 
 
 
 def _load_models(cfg: EvalConfig, rec, ck: dict | None):
-    """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs."""
+    """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs, and how each model was
+    made (for the report: its file, training seed and precision, its features' precision)."""
     from ..train import CheckpointError, apdc_model, check_recognizer, load_mr
 
     apdc = mr = None
@@ -147,10 +148,19 @@ def _load_models(cfg: EvalConfig, rec, ck: dict | None):
         loop_rule = ck.get("loop_rule")
         if feature_map not in rec.map_names() or list(rec.map_shape(feature_map)) != list(ck["input_shape"]):
             raise CheckpointError(f"{cfg.apdc} reads map {feature_map} {ck['input_shape']}, which {rec.id} does not give")
+    checkpoints = {"apdc": (cfg.apdc, ck)}
+    compare = None
     if cfg.mr:
-        mr, _ = load_mr(cfg.mr)
-    compare = load_mr(cfg.compare_mr)[0] if cfg.compare_mr else None
-    return apdc, mr, compare, feature_map, trained_on, loop_rule
+        mr, mr_ck = load_mr(cfg.mr)
+        checkpoints["mr"] = (cfg.mr, mr_ck)
+    if cfg.compare_mr:
+        compare, compare_ck = load_mr(cfg.compare_mr)
+        checkpoints["compare_mr"] = (cfg.compare_mr, compare_ck)
+    records = {kind: {"file": Path(path).name, "seed": (c.get("config") or {}).get("seed"),
+                      "precision": (c.get("metrics") or {}).get("precision"),
+                      "features_precision": (c.get("metrics") or {}).get("features_precision")}
+               for kind, (path, c) in checkpoints.items() if c is not None}
+    return apdc, mr, compare, feature_map, trained_on, loop_rule, records
 
 
 def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str:
@@ -272,7 +282,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement, **cfg.recognizer_options)
     for note in rec.notes:
         log(f"{rec.id}: {note}")
-    apdc, mr, compare_mr, feature_map, trained_on, loop_rule = _load_models(cfg, rec, apdc_checkpoint)
+    apdc, mr, compare_mr, feature_map, trained_on, loop_rule, models = _load_models(cfg, rec, apdc_checkpoint)
     objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
     occ_cfg, distribution = probe_distribution(cfg, trained_on)
     session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)
@@ -320,12 +330,13 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     columns: dict[str, object] = {"pair": index.astype(np.int64), "fold": verification.fold_of(len(pairs)),
                                   "first": [p.first.key for p in pairs], "second": [p.second.key for p in pairs],
                                   "same": same, "failure": failure}
+    curves: dict[str, dict] = {}
 
     def accuracy(emb: np.ndarray, prefix: str) -> tuple[dict, np.ndarray]:
         dist = squared_distance(first_emb, emb)
         r = verification.verify(dist, same, valid, fixed=fixed)
         roc = verification.roc_figures(dist, same, valid)
-        roc.pop("curve")
+        curves[prefix] = dict(roc.pop("curve"), auc=roc["auc"], impostors=roc["impostors"])  # for roc.png
         columns[f"{prefix}_distance"] = np.where(valid, dist, np.nan)
         columns[f"{prefix}_threshold"] = r["threshold"]
         columns[f"{prefix}_correct"] = r["right"]
@@ -394,7 +405,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         pairwise[f"{step:g}"] = statistics.pairwise(right)
         right_by_step[f"{step:g}"] = right
         if not final:
-            final = {"step": f"{step:g}", "outcomes": outcomes, "right": right}  # the preview shows the first step
+            final = {"step": f"{step:g}", "outcomes": outcomes}  # the preview shows the first step
         log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
 
     # Table II broken down by the probe's occlusion level and by its true way out
@@ -425,7 +436,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "pair_warnings": pair_warnings,
         "occlusion_of": cfg.occlusion_of, "recognizer": rec.id, "recognizer_notes": list(rec.notes),
         "feature_map": feature_map, "device": placement.kind, "precision": rec.precision, "seed": cfg.seed,
-        "threshold": threshold_info, "models": _model_records(cfg, apdc_checkpoint),
+        "threshold": threshold_info, "models": models,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": table2,
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "table2_by_level": by_level, "table2_by_way_out": by_way_out,
@@ -435,21 +446,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }
-    reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=final, columns=columns)
+    reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=final, columns=columns,
+                        curves=curves)
     return report
 
-
-def _model_records(cfg: EvalConfig, apdc_checkpoint: dict | None) -> dict:
-    """How each model was made: its file, training seed and precision, and the precision of the
-    features it was trained on."""
-    from ..train import load_checkpoint
-
-    out = {}
-    for kind, path in (("apdc", cfg.apdc), ("mr", cfg.mr), ("compare_mr", cfg.compare_mr)):
-        if not path:
-            continue
-        ck = apdc_checkpoint if kind == "apdc" else load_checkpoint(path, "mr")
-        m = ck.get("metrics") or {}
-        out[kind] = {"file": Path(path).name, "seed": (ck.get("config") or {}).get("seed"),
-                     "precision": m.get("precision"), "features_precision": m.get("features_precision")}
-    return out

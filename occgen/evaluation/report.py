@@ -28,9 +28,15 @@ MEASURE_WORDS = {"region": "the face region (`--occlusion-of region`)",
                  "image": "the whole 112x112 crop (`--occlusion-of image`)"}
 
 
+def _rounds(name: str) -> str | None:
+    """K of the closed loop's name apdc_mr_K, else None."""
+    last = name.rsplit("_", 1)[-1]
+    return last if name.startswith("apdc_mr_") and last.isdigit() else None
+
+
 def method_name(name: str) -> str:
-    if name.startswith("apdc_mr_") and name.rsplit("_", 1)[1].isdigit():
-        return f"APDC + MR, up to {name.rsplit('_', 1)[1]} rounds (closed loop)"
+    if _rounds(name):
+        return f"APDC + MR, up to {_rounds(name)} rounds (closed loop)"
     return METHOD_NAMES.get(name, name)
 
 
@@ -169,12 +175,10 @@ def _models_words(models: dict | None) -> str:
 def _group_table(title: str, names: list[str], block: dict, methods: list[str], apdc: list | None) -> list[str]:
     lines = ["", title, "", "| method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
              "| pairs | " + " | ".join(str(c) for c in block["pairs"]) + " |"]
-    for m in methods:
-        lines.append(f"| {method_name(m)} | " + " | ".join("" if v is None else f"{100 * v:.1f}"
-                                                          for v in block["accuracy"][m]) + " |")
+    cells = lambda values: " | ".join("" if v is None else f"{100 * v:.1f}" for v in values)  # noqa: E731
+    lines += [f"| {method_name(m)} | {cells(block['accuracy'][m])} |" for m in methods]
     if apdc is not None:
-        lines.append("| the APDC's direction right | " + " | ".join("" if v is None else f"{100 * v:.1f}"
-                                                                     for v in apdc) + " |")
+        lines.append(f"| the APDC's direction right | {cells(apdc)} |")
     return lines
 
 
@@ -211,9 +215,9 @@ def _operating_points(report: dict) -> list[str]:
              f"Over the {roc['pairs']} pairs with both faces found ({roc['genuine']} matched, {roc['impostors']} "
              "mismatched). TAR at FAR f: the highest share of matched pairs accepted at a threshold that accepts "
              "at most floor(f x mismatched) mismatched pairs; "
-             + ", ".join(f"at {f:g} that is {int(np.floor(f * roc['impostors'] + 1e-9))}" for f in fars)
+             + ", ".join(f"at {pt['far']:g} that is {pt['false_accepts_allowed']}" for pt in roc["tar_at_far"])
              + (" (so a figure at a FAR that allows none rests on no accepted impostor at all)"
-                if any(np.floor(f * roc['impostors'] + 1e-9) == 0 for f in fars) else "") + ".", "",
+                if any(pt["false_accepts_allowed"] == 0 for pt in roc["tar_at_far"]) else "") + ".", "",
              "| | AUC | EER | " + " | ".join(f"TAR@FAR={f:g}" for f in fars) + " |",
              "|---|---|---|" + "---|" * len(fars)]
     for name, r in rows:
@@ -294,33 +298,28 @@ def plot(report: dict, path: Path) -> bool:
 
 def short_name(name: str) -> str:
     """A method's name in a few characters, for a plot's axis or a preview's tile."""
-    if name.startswith("apdc_mr_") and name.rsplit("_", 1)[1].isdigit():
-        return f"loop-{name.rsplit('_', 1)[1]}"
-    return _SHORT.get(name, name)
+    return f"loop-{_rounds(name)}" if _rounds(name) else _SHORT.get(name, name)
 
 
 _SHORT = {"baseline": "none", "apdc_1": "APDC-1", "apdc_2": "APDC-2", "apdc_3": "APDC-3", "apdc_mr": "APDC+MR",
           "apdc_mr_compare": "APDC+MR'", "oracle": "oracle", "clean": "clean"}
 
 
-def roc_plot(report: dict, columns: dict, path: Path) -> bool:
-    """The ROC of each Table I level and of each Table II method at the first step, from the
-    per-pair distances, on a log FAR axis."""
-    from .verification import roc_figures
-
+def roc_plot(report: dict, curves: dict, path: Path) -> bool:
+    """The ROC of each Table I level and of each Table II method at the first step (``curves``:
+    the evaluation's, by column prefix), on a log FAR axis."""
     plt = _pyplot()
     if plt is None:
         return False
-    same, ok = np.asarray(columns["same"], bool), np.array([not f for f in columns["failure"]])
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     step = next(iter(report["table2"]))
-    curves = [(axes[0], f"Table I, {float(k):.0%}", level_prefix(float(k))) for k in report["table1"]]
-    curves += [(axes[1], method_name(m), method_prefix(float(step), m)) for m in report["table2"][step]]
-    for ax, label, prefix in curves:
-        c = roc_figures(np.asarray(columns[f"{prefix}_distance"]), same, ok)
+    panels = [(axes[0], f"Table I, {float(k):.0%}", level_prefix(float(k))) for k in report["table1"]]
+    panels += [(axes[1], method_name(m), method_prefix(float(step), m)) for m in report["table2"][step]]
+    for ax, label, prefix in panels:
+        c = curves[prefix]
         if c["auc"] is None:
             continue
-        far, tar = np.asarray(c["curve"]["far"]), np.asarray(c["curve"]["tar"])
+        far, tar = np.asarray(c["far"]), np.asarray(c["tar"])
         floor = 0.5 / max(c["impostors"], 1)
         ax.step(np.maximum(far, floor), 100 * tar, where="post", label=f"{label} (AUC {c['auc']:.3f})")
     for ax, title in zip(axes, ("Table I: no movement", f"Table II, step {step}")):
@@ -334,6 +333,10 @@ def roc_plot(report: dict, columns: dict, path: Path) -> bool:
     fig.tight_layout()
     _save(fig, plt, path)
     return True
+
+
+#: a preview tile's word and colour, by whether its pair was called right
+_VERDICT = {True: ("right", (40, 150, 60)), False: ("wrong", (200, 40, 40))}
 
 
 def preview(pairs, faces, probes, final: dict, columns: dict, n: int = 6) -> np.ndarray:
@@ -355,15 +358,14 @@ def preview(pairs, faces, probes, final: dict, columns: dict, n: int = 6) -> np.
             prefix = method_prefix(float(step), name)
             right = bool(columns[f"{prefix}_correct"][i])
             view = camera.view(probes[i].scene, tuple(o.offsets[i]), with_mask=False)[0]
-            tiles.append(caption(view, [f"{short_name(name)}: {'right' if right else 'wrong'}",
+            tiles.append(caption(view, [f"{short_name(name)}: {_VERDICT[right][0]}",
                                         f"d {columns[prefix + '_distance'][i]:.3f} / {columns[prefix + '_threshold'][i]:.2f}",
-                                        f"moves {int(o.moves[i])}, {o.travel[i]:.1f}"],
-                                 (40, 150, 60) if right else (200, 40, 40)))
+                                        f"moves {int(o.moves[i])}, {o.travel[i]:.1f}"], _VERDICT[right][1]))
         right = bool(columns["t2_clean_correct"][i])
-        tiles.append(caption(probes[i].scene.face, [f"clean: {'right' if right else 'wrong'}",
+        tiles.append(caption(probes[i].scene.face, [f"clean: {_VERDICT[right][0]}",
                                                     f"d {columns['t2_clean_distance'][i]:.3f}",
                                                     f"need {camera.LABELS[probes[i].label]} {probes[i].needed:.1f}"],
-                             (40, 150, 60) if right else (200, 40, 40)))
+                             _VERDICT[right][1]))
         rows.append(tiles)
     if not rows:
         return np.full((40, 200, 3), 235, np.uint8)
@@ -407,12 +409,12 @@ def pairs_table(columns: dict):
     return pa.table({k: pa.array(list(v) if isinstance(v, list) else np.asarray(v)) for k, v in columns.items()})
 
 
-def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, columns: dict) -> dict:
+def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, columns: dict, curves: dict) -> dict:
     import pyarrow.parquet as pq
 
     paths = {"json": out / "report.json", "markdown": out / "report.md", "pairs": out / "pairs.parquet",
              "plot": out / "accuracy.png", "roc": out / "roc.png", "preview": out / "preview.png"}
-    has_plot = plot(report, paths["plot"]) and roc_plot(report, columns, paths["roc"])
+    has_plot = plot(report, paths["plot"]) and roc_plot(report, curves, paths["roc"])
     report["files"] = {k: str(v) for k, v in paths.items() if k not in ("plot", "roc") or has_plot}
     # each file whole or not at all, and never through a symlink planted in the report folder
     table = io.BytesIO()

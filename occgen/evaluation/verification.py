@@ -47,8 +47,8 @@ def verify(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | None = None, 
     dist = np.asarray(dist, np.float64)
     same = np.asarray(same, bool)
     valid = np.ones(len(dist), bool) if valid is None else np.asarray(valid, bool)
-    # correct[t, i]: pair i is called right at threshold t
-    correct = ((dist[None, :] < thresholds[:, None]) == same[None, :]) & valid[None, :]
+    if fixed is None:  # correct[t, i]: pair i is called right at threshold t
+        correct = ((dist[None, :] < thresholds[:, None]) == same[None, :]) & valid[None, :]
     accs, chosen = [], []
     per_pair = np.zeros(len(dist))
     right = np.zeros(len(dist), bool)
@@ -59,8 +59,7 @@ def verify(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | None = None, 
             t = float(thresholds[int(np.argmax(correct[:, train].mean(axis=1)))])
         else:
             t = float(fixed)
-        right[test] = (dist[test] < t) == same[test]
-        right[test] &= valid[test]
+        right[test] = ((dist[test] < t) == same[test]) & valid[test]
         per_pair[test] = t
         chosen.append(t)
         accs.append(float(right[test].mean()))
@@ -79,9 +78,10 @@ def best_threshold(dist: np.ndarray, same: np.ndarray, thresholds: np.ndarray = 
     """The threshold of ``thresholds`` with the highest balanced accuracy (the mean of the true
     accept and true reject rates) on pairs of distances ``dist``: one threshold, chosen once."""
     dist, same = np.asarray(dist, np.float64), np.asarray(same, bool)
-    accept = dist[None, :] < thresholds[:, None]
-    tar = accept[:, same].mean(axis=1)
-    trr = (~accept[:, ~same]).mean(axis=1)
+    # by counts over the sorted distances: memory of the pairs, not of pairs x thresholds
+    genuine, impostor = np.sort(dist[same]), np.sort(dist[~same])
+    tar = np.searchsorted(genuine, thresholds, side="left") / len(genuine)
+    trr = 1 - np.searchsorted(impostor, thresholds, side="left") / len(impostor)
     return float(thresholds[int(np.argmax((tar + trr) / 2))])
 
 
@@ -110,7 +110,8 @@ def roc_figures(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | None = N
     auc = float(np.sum((n_imp - not_above) + 0.5 * (not_above - below)) / (n_gen * n_imp))
     cuts = np.unique(np.concatenate([genuine, impostor]))
     tar = np.searchsorted(genuine, cuts, side="right") / n_gen
-    far = np.searchsorted(impostor, cuts, side="right") / n_imp
+    accepted = np.searchsorted(impostor, cuts, side="right")  # impostors accepted at each cut
+    far = accepted / n_imp
     frr = 1 - tar
     # EER: the first cut where FAR >= FRR, interpolated with the one before it
     k = int(np.argmax(far >= frr))
@@ -123,7 +124,7 @@ def roc_figures(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | None = N
     points = []
     for f in fars:
         allowed = int(np.floor(f * n_imp + 1e-9))
-        ok = np.searchsorted(impostor, cuts, side="right") <= allowed
+        ok = accepted <= allowed
         best = float(tar[ok].max()) if ok.any() else 0.0
         threshold = float(cuts[ok][np.argmax(tar[ok])]) if ok.any() else None
         points.append({"far": f, "tar": best, "threshold": threshold, "impostors": n_imp,
