@@ -12,7 +12,10 @@ All three run here, in one process on one core, over the same faces and objects 
   with no reuse of decoded faces and objects between samples, as at scale;
 * plain: a straightforward per-sample PIL implementation of the same job, which places the object
   by trying every pixel offset and finds the needed move by stepping a pixel at a time, encodes
-  the same images (PNG at zlib level 1) and writes the same rows to one Parquet file.
+  the same images (PNG at zlib level 1) and writes the same rows to one Parquet file; and its
+  scene part alone (the plain composer), beside occgen's compose;
+* compose with diagonal moves and with several occluders, against the default (axis moves, one
+  occluder), on the same faces and objects.
 """
 
 from __future__ import annotations
@@ -53,10 +56,11 @@ def _encoded(image, fmt):
     return buf.getvalue()
 
 
-def plain_sample(face_path, obj_png, rng, region, trials=3):
+def plain_sample(face_path, obj_png, rng, region, trials=3, compose_only=False):
     """One sample the straightforward way, with PIL: the same outputs as compose + render: the
     scene's row (face, x_t, mask and occluder) and one pairs row per trial (x_t, the trial view,
-    the target view and the numbers, as occgen's slim pairs rows)."""
+    the target view and the numbers, as occgen's slim pairs rows); ``compose_only``: the scene's
+    row alone (the plain composer, beside occgen's compose)."""
     face = Image.open(face_path).convert("RGB")
     obj = Image.open(io.BytesIO(obj_png)).convert("RGBA")
     target = rng.uniform(0.2, 0.6)
@@ -88,6 +92,8 @@ def plain_sample(face_path, obj_png, rng, region, trials=3):
 
     scene = {"face": _encoded(face, "JPEG"), "image": _encoded(view(best_x), "JPEG"),
              "mask": _encoded(mask_at(best_x), "PNG"), "occluder": _encoded(obj, "PNG")}
+    if compose_only:
+        return scene, []
     shift = 0
     while True:  # step a pixel at a time until the face region is clear
         canvas = np.zeros((112, 112), bool)
@@ -175,26 +181,49 @@ def main():
     region = template.face_region().astype(bool)
     n_plain = min(args.num, 100)
 
-    def run_plain():
+    def run_plain(compose_only=False):
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         scene_rows, pair_rows = [], []
         for i in range(n_plain):
             scene, pairs = plain_sample(face_files[i % len(face_files)], task.objects.png(i % len(task.objects)),
-                                        rng, region, args.trials)
+                                        rng, region, args.trials, compose_only)
             scene_rows.append(scene)
             pair_rows += pairs
         pq.write_table(pa.Table.from_pylist(scene_rows), tmp / "plain-scenes.parquet")
-        pq.write_table(pa.Table.from_pylist(pair_rows), tmp / "plain-pairs.parquet")
+        if pair_rows:
+            pq.write_table(pa.Table.from_pylist(pair_rows), tmp / "plain-pairs.parquet")
         return (time.perf_counter() - t0) * args.num / n_plain
+
+    # compose's cost with diagonal moves and with several occluders, against the default
+    variants = {}
+    for moves_name, occluders in (("diagonal", (1, 1)), ("axis", (2, 2)), ("diagonal", (2, 2)), ("axis", (1, 3))):
+        vcfg = cfg.replace(moves=moves_name, occluders=occluders)
+        name = f"{moves_name}, {occluders[0]}" + (f"-{occluders[1]}" if occluders[1] != occluders[0] else "")
+        vtask = dataclasses.replace(prepare_compose(vcfg, str(tmp / f"scenes-{len(variants)}")), face_cache=0,
+                                    object_cache=0)
+        vtask.objects.open_pack(tmp)
+        (tmp / f"scenes-{len(variants)}").mkdir()
+        variants[name] = vtask
+
+    def run_variant(vtask):
+        def run():
+            t0 = time.perf_counter()
+            vtask(0)
+            return time.perf_counter() - t0
+        return run
 
     # interleaved rounds, best of each: a slow spell of this shared machine then hits every
     # measure alike instead of one of them
-    times = {"compose": [], "render": [], "floor": [], "plain": []}
+    measures = [("compose", run_compose), ("render", run_render), ("floor", run_floor), ("plain", run_plain),
+                ("plain_compose", lambda: run_plain(compose_only=True))]
+    measures += [(f"compose ({name})", run_variant(v)) for name, v in variants.items()]
+    times = {name: [] for name, _ in measures}
     for _ in range(args.repeat):
-        for name, fn in (("compose", run_compose), ("render", run_render), ("floor", run_floor), ("plain", run_plain)):
+        for name, fn in measures:
             times[name].append(fn())
     t_compose, t_render, t_floor, t_plain = (min(times[k]) for k in ("compose", "render", "floor", "plain"))
+    t_plain_compose = min(times["plain_compose"])
     t_occgen = t_compose + t_render
 
     n = args.num
@@ -207,8 +236,14 @@ def main():
         "plain_samples_per_s": n / t_plain,
         "occgen_vs_floor": t_floor / t_occgen,
         "occgen_vs_plain": t_plain / t_occgen,
+        "plain_compose_samples_per_s": n / t_plain_compose,
+        "compose_vs_plain_compose": t_plain_compose / t_compose,
+        "compose_cost_against_axis_one_occluder": {name: min(times[f"compose ({name})"]) / t_compose
+                                                   for name in variants},
     }
-    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in result.items()}, indent=2))
+    rounded = {k: round(v, 3) if isinstance(v, float) else {a: round(b, 3) for a, b in v.items()}
+               if isinstance(v, dict) else v for k, v in result.items()}
+    print(json.dumps(rounded, indent=2))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from occgen.extract import ExtractConfig
 from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
-from .options import build, config_options
+from .options import counts_text, build, config_options
 from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
@@ -363,8 +363,14 @@ def _format_description(info: dict) -> str:
               help="Arithmetic of the recognizer, the training and the evaluation: auto (bf16 where the CPU or "
                    "GPU computes it natively, else fp32), fp32 or bf16. Recorded in every checkpoint and report; "
                    "the documented figures are fp32.")
+@click.option("--moves", default="axis", show_default=True, type=click.Choice(["axis", "diagonal"]),
+              help="The camera moves of the scenes and the models: axis (the paper's left, right, up, down) or "
+                   "diagonal (those and the four diagonals).")
+@click.option("--occluders", default="1", show_default=True, metavar="N|A-B",
+              help="Objects per occluded scene and per probe, N or a range A-B (at most 3), each from its own "
+                   "side.")
 @friendly_errors
-def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision):
+def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision, moves, occluders):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
     \b
@@ -377,7 +383,8 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
 
     start = time.perf_counter()
     result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
-                      occlusion_of=occlusion_of, seed=seed, precision=precision,
+                      occlusion_of=occlusion_of, seed=seed, precision=precision, moves=moves,
+                      occluders=counts_text(None, None, occluders),
                       progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:

@@ -29,6 +29,8 @@ def _shown(default, kind: str):
         return f"{default[0]:g}:{default[1]:g}"
     if kind == "floats":
         return ",".join(f"{v:g}" for v in default)
+    if kind == "counts":
+        return str(default[0]) if default[0] == default[1] else f"{default[0]}-{default[1]}"
     return default
 
 
@@ -38,8 +40,8 @@ def _help(field: dataclasses.Field) -> str:
     extra = []
     if meta["choices"]:
         extra.append("one of " + ", ".join(meta["choices"]))
-    if meta["kind"] in ("int", "float", "range", "floats") and bounds_text(meta):
-        extra.append(("each " if meta["kind"] in ("range", "floats") else "") + bounds_text(meta))
+    if meta["kind"] in ("int", "float", "range", "counts", "floats") and bounds_text(meta):
+        extra.append(("each " if meta["kind"] in ("range", "counts", "floats") else "") + bounds_text(meta))
     return text + (f" [{'; '.join(extra)}]" if extra else "")
 
 
@@ -52,6 +54,18 @@ def _range_text(ctx, param, value):
         return tuple(float(v) for v in parts) if len(parts) == 2 else value
     except ValueError:
         return value
+
+
+def counts_text(ctx, param, value):
+    """'N' or 'A-B' as a pair of whole numbers; other text goes to the config, to be refused."""
+    if value is None or isinstance(value, tuple):
+        return value
+    parts = value.split("-")
+    try:
+        numbers = tuple(int(v) for v in parts)
+    except ValueError:
+        return value
+    return (numbers[0], numbers[0]) if len(numbers) == 1 else numbers if len(numbers) == 2 else value
 
 
 def _floats_text(ctx, param, value):
@@ -104,6 +118,9 @@ def _option(field: dataclasses.Field, required: bool | None, input_path: bool):
     if kind == "range":
         common.setdefault("metavar", "A:B")
         return click.option(*names, field.name, callback=_range_text, **common)
+    if kind == "counts":
+        common.setdefault("metavar", "N|A-B")
+        return click.option(*names, field.name, callback=counts_text, **common)
     if kind == "floats":
         common.setdefault("metavar", "X,Y,...")
         return click.option(*names, field.name, callback=_floats_text, **common)

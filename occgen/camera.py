@@ -8,8 +8,10 @@ camera movement (``g = f (1/z_occluder - 1/z_face)`` for a pinhole camera).  A c
 the detector re-crops it.  Sub-pixel positions are rendered by exact bilinear interpolation of the
 premultiplied occluder, so nothing is rounded to whole pixels.
 
-Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down.  Moving right (dx > 0) slides the
-occluder left, so an occluder that comes from the image's left is cleared by moving right.
+Labels are camera moves (:mod:`occgen.moves`): 0 none, 1 left, 2 right, 3 up, 4 down, and with the
+diagonal set 5-8 the diagonals.  Moving right (dx > 0) slides the occluder left, so an occluder
+that comes from the image's left is cleared by moving right.  A scene with several occluders holds
+them as one layer (they are composited once, at composing): they move together, with one gain.
 """
 
 from __future__ import annotations
@@ -21,14 +23,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from . import template
+from . import moves as move_table, template
+from .moves import Move
 
-LABELS = ("none", "left", "right", "up", "down")
-#: camera direction (dx, dy) of each label, in the camera's frame (image x right, y down)
-DIRECTIONS = {0: (0.0, 0.0), 1: (-1.0, 0.0), 2: (1.0, 0.0), 3: (0.0, -1.0), 4: (0.0, 1.0)}
-#: the side of the image an occluder comes from, for each label that clears it
-SIDE_OF_LABEL = {1: "right", 2: "left", 3: "bottom", 4: "top"}
-LABEL_OF_SIDE = {v: k for k, v in SIDE_OF_LABEL.items()}
 THRESHOLD = 127.5  # alpha >= 0.5 on the 0..255 scale: the stored 8-bit mask is >= 128
 
 
@@ -230,93 +227,192 @@ def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions
     return np.where(ok, totals[np.clip(idx, 0, len(totals) - 1)], 0)
 
 
-def _row_spans(region: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(left, right) columns of each row of a 0/1 region, when every row is one run (as for the
-    convex face region); None otherwise.  Empty rows get left = right = 0.  Cached by content."""
-    return _row_spans_of(region.tobytes(), region.shape, region.dtype.str)
+#: how far beyond the crop the cached reach maps extend (pixels on each side): occluders and
+#: positions beyond it are handled point by point
+REACH_MARGIN = 384
 
 
 @functools.lru_cache(maxsize=16)
-def _row_spans_of(data: bytes, shape: tuple[int, int], dtype: str) -> tuple[np.ndarray, np.ndarray] | None:
-    region = np.frombuffer(data, dtype).reshape(shape)
-    W = shape[1]
-    filled = region.any(axis=1)
-    left = np.where(filled, np.argmax(region, axis=1), 0)
-    right = np.where(filled, W - np.argmax(region[:, ::-1], axis=1), 0)
-    return (left, right) if np.array_equal(np.count_nonzero(region, axis=1), right - left) else None
-
-
-def _last_overlapping_shift(binary: np.ndarray, region: np.ndarray, start: int, fixed: int, axis: str,
-                            sign: int) -> int | None:
-    """The largest whole-pixel shift ``s >= 0`` at which a binary occluder, at ``start + sign * s``
-    along ``axis`` (``fixed`` across it), still overlaps the region; -1 when it does not overlap at
-    ``s = 0``; None when the region is not one run per line (the caller counts instead).
-
-    With one run ``[left, right)`` per region row, the occluder's row ``i`` leaves row ``fixed + i``
-    of the region when its pixel nearest the direction of travel does, so the answer comes from the
-    first and last pixel of each occluder row.
-    """
-    if axis == "y":
-        return _last_overlapping_shift(binary.T, region.T, start, fixed, "x", sign)
-    spans = _row_spans(region)
-    if spans is None:
-        return None
-    h, w = binary.shape
+def _reach_map(step: tuple[int, int]) -> np.ndarray:
+    """For every pixel q of the crop grown by :data:`REACH_MARGIN` on each side: the largest k >= 0
+    with ``q + k * step`` on the face region, -1 where there is none (int16).  One sweep against
+    the step's direction, once per direction."""
+    region = template.face_region_bool()
     H, W = region.shape
-    r0, r1 = max(0, fixed), min(H, fixed + h)
-    c0, c1 = max(0, start), min(W, start + w)
-    if r1 <= r0 or c1 <= c0 or not (binary[r0 - fixed:r1 - fixed, c0 - start:c1 - start]
-                                    & region[r0:r1, c0:c1]).any():
-        return -1
-    left, right = spans
-    rows = binary[r0 - fixed:r1 - fixed]
-    used = rows.any(axis=1) & (right[r0:r1] > left[r0:r1])
-    if sign < 0:  # moving left: the row's rightmost pixel leaves the run's left end last
-        last_col = w - 1 - np.argmax(rows[:, ::-1], axis=1)
-        shifts = start + last_col - left[r0:r1]
-    else:  # moving right: the leftmost pixel leaves the run's right end last
-        first_col = np.argmax(rows, axis=1)
-        shifts = right[r0:r1] - 1 - start - first_col
-    return int(shifts[used].max())
+    M = REACH_MARGIN
+    grown = np.zeros((H + 2 * M, W + 2 * M), bool)
+    grown[M:M + H, M:M + W] = region
+    sx, sy = step
+    if sy == 0:  # a horizontal step: the transposed sweep of a vertical one
+        grown, (sx, sy) = grown.T, (sy, sx)
+    rows, cols = grown.shape
+    out = np.full(grown.shape, -1, np.int16)
+    ahead = np.full(cols, -1, np.int16)  # the reach of q + step, for each column of the row in hand
+    nxt = np.full(cols, -1, np.int16)  # the reach of the row before (past the grown edge: none)
+    for r in (range(rows - 1, -1, -1) if sy > 0 else range(rows)):
+        ahead[:] = -1
+        if sx > 0:
+            ahead[:-1] = nxt[1:]
+        elif sx < 0:
+            ahead[1:] = nxt[:-1]
+        else:
+            ahead[:] = nxt
+        out[r] = np.where(ahead >= 0, ahead + 1, np.where(grown[r], 0, -1))
+        nxt = out[r]
+    out = out.T if step[1] == 0 else out
+    out = np.ascontiguousarray(out)
+    out.setflags(write=False)
+    return out
 
 
-def needed_distance(scene: Scene, label: int) -> float:
-    """The smallest camera move along ``label``'s direction that leaves no occluder pixel
-    (alpha >= 0.5) on the face region, in camera units.  Exact to float precision: between two
-    whole-pixel positions the rendered alpha is linear in the move, so the crossing is solved for.
-    Needs a scene whose starting position is whole pixels (as composed scenes are).
+def reach(xs: np.ndarray, ys: np.ndarray, step: tuple[int, int]) -> np.ndarray:
+    """For whole-pixel points (xs, ys), anywhere on or off the crop: the largest k >= 0 with
+    ``point + k * step`` on the face region, or -1 where none (int64)."""
+    H, W = template.face_region().shape
+    M = REACH_MARGIN
+    grown = _reach_map(tuple(step))
+    xs, ys = np.asarray(xs, np.int64), np.asarray(ys, np.int64)
+    # a point beyond the grown map first walks along the step to its edge, if it ever gets there
+    lower = np.zeros(len(xs), np.int64)
+    upper = np.full(len(xs), 1 << 40, np.int64)
+    ok = np.ones(len(xs), bool)
+    for coord, s, size in ((xs, step[0], W), (ys, step[1], H)):
+        lo_edge, hi_edge = -M, size + M - 1
+        if s == 0:
+            ok &= (coord >= lo_edge) & (coord <= hi_edge)
+        elif s > 0:
+            lower = np.maximum(lower, lo_edge - coord)
+            upper = np.minimum(upper, hi_edge - coord)
+        else:
+            lower = np.maximum(lower, coord - hi_edge)
+            upper = np.minimum(upper, coord - lo_edge)
+    ok &= lower <= upper
+    m = np.where(ok, lower, 0)
+    gx = np.clip(xs + m * step[0] + M, 0, W + 2 * M - 1)
+    gy = np.clip(ys + m * step[1] + M, 0, H + 2 * M - 1)
+    inner = grown[gy, gx].astype(np.int64)
+    return np.where(ok & (inner >= 0), inner + m, -1)
+
+
+def _last_reach(binary: np.ndarray, x: int, y: int, step: tuple[int, int]) -> int:
+    """The largest k >= 0 at which some pixel of ``binary`` (its top-left at whole pixel (x, y))
+    lies on the face region after k whole steps of ``step``; -1 where none ever does."""
+    h, w = binary.shape
+    H, W = template.face_region().shape
+    M = REACH_MARGIN
+    if -M <= x and x + w <= W + M and -M <= y and y + h <= H + M:  # one masked max over the map
+        window = _reach_map(tuple(step))[y + M:y + M + h, x + M:x + M + w]
+        return int(np.max(window, where=binary, initial=-1))
+    ys, xs = np.nonzero(binary)
+    return int(reach(xs + x, ys + y, step).max(initial=-1))
+
+
+def _crossing(alpha: np.ndarray, x: int, y: int, step: tuple[int, int], last: int) -> float | None:
+    """The largest fraction f in [0, 1] at which a face-region pixel still reaches the threshold
+    when the occluder (``alpha`` at whole pixel (x, y)) has moved ``last + f`` whole pixels along
+    each axis of ``step``: the rendered alpha is linear (one axis) or bilinear (both) in f.  None
+    when no pixel does in that interval.  Read on the box the occluder sweeps in that interval,
+    within the face region's box: at whole-pixel shifts the alpha is the occluder's own, exactly
+    as the renderer gives it."""
+    sx, sy = step
+    h, w = alpha.shape
+    shifts = [(last * abs(sx), last * abs(sy)), ((last + 1) * abs(sx), (last + 1) * abs(sy))]
+    if sx and sy:
+        shifts += [(last + 1, last), (last, last + 1)]
+    rx0, ry0, rx1, ry1 = template.face_region_box()
+    corners = [(x + sx * kx, y + sy * ky) for kx, ky in shifts]
+    X0, Y0 = max(rx0, min(cx for cx, _ in corners)), max(ry0, min(cy for _, cy in corners))
+    X1, Y1 = min(rx1, max(cx for cx, _ in corners) + w), min(ry1, max(cy for _, cy in corners) + h)
+    if X1 <= X0 or Y1 <= Y0:
+        return None
+    on = template.face_region_bool()[Y0:Y1, X0:X1]
+
+    def at(ox: int, oy: int) -> np.ndarray:  # the alpha on the box's region pixels, top-left at (ox, oy)
+        box = np.zeros((Y1 - Y0, X1 - X0), np.float32)
+        u0, v0, u1, v1 = max(X0, ox), max(Y0, oy), min(X1, ox + w), min(Y1, oy + h)
+        if u1 > u0 and v1 > v0:
+            box[v0 - Y0:v1 - Y0, u0 - X0:u1 - X0] = alpha[v0 - oy:v1 - oy, u0 - ox:u1 - ox]
+        return box[on]
+
+    a, d, *rest = (at(cx, cy) for cx, cy in corners)
+    if not (sx and sy):
+        hit = a >= THRESHOLD
+        if not hit.any():
+            return None
+        t = (a[hit] - THRESHOLD) / np.maximum(a[hit] - d[hit], 1e-12)
+        return float(np.clip(t.max(), 0.0, 1.0))
+    b, c = rest
+    near = np.maximum(np.maximum(a, b), np.maximum(c, d)) >= THRESHOLD  # alpha(f) can reach it only here
+    if not near.any():
+        return None
+    a, b, c, d = (v[near].astype(np.float64) for v in (a, b, c, d))
+    # alpha(f) = a (1-f)^2 + (b + c) f (1-f) + d f^2; solve alpha(f) = THRESHOLD for its largest root
+    q2, q1, q0 = a - b - c + d, b + c - 2 * a, a - THRESHOLD
+    disc = q1 * q1 - 4 * q2 * q0
+    real = disc >= 0
+    root = np.sqrt(np.where(real, disc, 0.0))
+    flat = np.abs(q2) < 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r1 = np.where(flat, np.where(q1 == 0, -np.inf, -q0 / q1), (-q1 + root) / (2 * q2))
+        r2 = np.where(flat, -np.inf, (-q1 - root) / (2 * q2))
+    roots = np.stack([r1, r2])
+    roots[:, ~real] = -np.inf
+    roots[(roots < 0) | (roots > 1) | ~np.isfinite(roots)] = -np.inf
+    best = roots.max(axis=0)
+    best[a >= THRESHOLD] = np.maximum(best[a >= THRESHOLD], 0.0)
+    return float(best.max()) if best.max() >= 0 else None
+
+
+def needed_distances(scene: Scene, moves) -> list[float]:
+    """The needed move along each of ``moves`` (:class:`occgen.moves.Move`), in camera units: the
+    smallest move after which no occluder pixel (alpha >= 0.5) is on the face region, nor comes
+    back onto it further along.  Exact to float precision.
+
+    One pass: the occluder's alpha is read once.  Along a move each occluder pixel is on the region
+    for the last time after a whole number of pixel steps, read from a map of the crop computed
+    once per direction (:func:`reach`); the largest over the occluder gives the last whole step
+    with overlap.  Between two whole steps the rendered alpha is linear (an axis move) or bilinear
+    (a diagonal move) in the move, and the crossing is solved for.  Needs a scene whose starting
+    position is whole pixels (as composed scenes are).
     """
-    if label == 0 or scene.occluder is None:
-        return 0.0
+    if scene.occluder is None:
+        return [0.0] * len(moves)
     if scene.x != int(scene.x) or scene.y != int(scene.y):
-        raise ValueError("needed_distance needs a scene at whole-pixel starting position")
-    dx, dy = DIRECTIONS[label]
-    axis = "x" if dx else "y"
-    sign = -int(dx if dx else dy)  # the occluder moves opposite to the camera
-    region = template.face_region()
-    binary = (scene.occluder[..., 3] >= 128).astype(np.uint8)
-    start = int(scene.x if axis == "x" else scene.y)
-    fixed = int(scene.y if axis == "x" else scene.x)
-    extent = (binary.shape[1] if axis == "x" else binary.shape[0]) + region.shape[1 if axis == "x" else 0] + 2
-    last = _last_overlapping_shift(binary, region, start, fixed, axis, sign)
-    if last is None:  # a region that is not one run per line: count the overlap at every shift
-        steps = np.arange(extent + 1)
-        counts = overlaps_along(binary, region, fixed, start + sign * steps.astype(np.int64), axis)
-        last = int(np.flatnonzero(counts)[-1]) if counts[0] else -1
-    if last < 0:
-        return 0.0
-    g = scene.gain
-    unit = (dx, dy)
+        raise ValueError("needed_distances needs a scene at whole-pixel starting position")
+    if not overlap_after(scene, (0.0, 0.0)):
+        return [0.0] * len(moves)
+    x, y = int(scene.x), int(scene.y)
+    alpha = scene.alpha_layer[1:-1, 1:-1, 0]  # float32, as the renderer reads it
+    binary = alpha >= THRESHOLD
+    out = []
+    for move in moves:
+        if move.label == 0:
+            out.append(0.0)
+            continue
+        step = move.pixel_step
+        sx, sy = step
+        last = _last_reach(binary, x, y, step)
+        if sx and sy:  # the bilinear corners off the diagonal can reach the region one step later
+            last = max(last, _last_reach(binary, x + sx, y, step), _last_reach(binary, x, y + sy, step))
+        shift = None
+        while last >= 0 and shift is None:
+            f = _crossing(alpha, x, y, step, last)
+            shift = None if f is None else last + f
+            last -= f is None
+        shift = 0.0 if shift is None else shift
+        g = scene.gain * move.pixels_per_unit
+        vx, vy = move.vector
+        # guard against float rounding in the renderer: step just past the crossing
+        eps = 1e-6
+        while overlap_after(scene, (vx * (shift + eps) / g, vy * (shift + eps) / g)) and eps < 1:
+            eps *= 4
+        out.append((shift + eps) / g)
+    return out
 
-    def alpha_at(shift_px):
-        return occluder_alpha(scene, (unit[0] * shift_px / g, unit[1] * shift_px / g))
 
-    a0, a1 = alpha_at(last), alpha_at(last + 1)
-    on = (a0 >= THRESHOLD) & template.face_region_bool()
-    t = (a0[on] - THRESHOLD) / np.maximum(a0[on] - a1[on], 1e-12)
-    shift = last + float(np.clip(t.max(), 0.0, 1.0)) if on.any() else float(last)
-    # guard against float rounding in the renderer: step just past the crossing
-    eps = 1e-6
-    while overlap_after(scene, (unit[0] * (shift + eps) / g, unit[1] * (shift + eps) / g)) and eps < 1:
-        eps *= 4
-    return (shift + eps) / g
+def needed_distance(scene: Scene, move: Move | int) -> float:
+    """The needed move along one move (a :class:`occgen.moves.Move`, or a label of the diagonal
+    set, which holds every move): see :func:`needed_distances`."""
+    if not isinstance(move, Move):
+        move = move_table.ALL.moves[int(move)]
+    return needed_distances(scene, [move])[0]

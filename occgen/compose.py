@@ -5,7 +5,8 @@ Sample, then apply: every random choice of sample ``i`` is drawn first, from a g
 ``(seed, COMPOSE_STAGE, i)``, into a plain record; rendering is then a pure function of that record
 and the pixels (:func:`occgen.camera.view`).  Output therefore never depends on worker count.
 
-Placement (where an object goes to reach its target occlusion) is :mod:`occgen.placement`.
+Drawing a scene's occluders, its needed moves and its label are :mod:`occgen.scene`'s; placing
+one object is :mod:`occgen.placement`'s.
 """
 
 from __future__ import annotations
@@ -21,13 +22,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from .errors import OccgenError
-from . import camera, faults, imageio, store, template
+from . import camera, faults, imageio, moves, placement, scene, store, template
+from .camera import Scene
 from .config import Config, setting
-from .errors import ConfigError, OccgenWarning
-from .camera import SIDE_OF_LABEL, Scene
+from .errors import ConfigError, OccgenError, OccgenWarning
 from .faces import BadFace, FaceSource, open_faces
-from .placement import across_extent, occlude, place_beside, sized_occluder
+from .moves import MoveSet
 from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 
 TABLE = "scenes"
@@ -35,7 +35,6 @@ TABLE = "scenes"
 #: own deflate is several times slower to encode and to decode
 RAW_IMAGES = ("mask", "occluder")
 COMPOSE_STAGE = 1
-SIDES = ("left", "right", "top", "bottom")
 #: targets drawn for a sample, each with up to max_redraws objects, before compose gives up on it
 TARGET_REDRAWS = 20
 #: the occluders' default extent across their approach (relative to the face region's), by measure
@@ -86,6 +85,15 @@ class ComposeConfig(Config):
                                 kind="int", min=0, max=20)
     max_redraws: int = setting(10, "Objects tried for a sample before compose gives up on it.", kind="int",
                                min=1, max=1000)
+    moves: str = setting("axis", "The camera moves: axis, the paper's four (left, right, up, down), or diagonal, "
+                                 "the four and up-left, up-right, down-left, down-right as unit camera vectors. "
+                                 "The label is the shortest way out over them, and every later stage, model and "
+                                 "evaluation follows the set the folder records.", kind="str",
+                         choices=tuple(moves.MOVE_SETS))
+    occluders: tuple[int, int] = setting((1, 1), "Objects per occluded sample, N or a range A-B: each comes from its "
+                                                 "own side, and their union brings the face to the target occlusion "
+                                                 "(they move together, with one parallax gain).", kind="counts",
+                                         min=1, max=3)
     jpeg_quality: int = setting(95, "JPEG quality of the occluded view.", kind="int", min=1, max=100)
     samples_per_shard: int = setting(1000, "Samples per output shard (the unit of parallel work and of resume).",
                                      kind="int", min=1, max=100_000)
@@ -222,8 +230,8 @@ def useful_cache(size: int, population: int) -> int:
     return size if size * 10 >= population else 0
 
 
-def _counters() -> dict:
-    return {"samples": 0, "labels": {n: 0 for n in camera.LABELS}, "occlusion_histogram": {},
+def _counters(move_set: MoveSet) -> dict:
+    return {"samples": 0, "labels": {n: 0 for n in move_set.names}, "occluders": {}, "occlusion_histogram": {},
             "face_rejections": 0, "face_rejection_reasons": {}, "rescales": 0, "redraws": 0,
             "none_with_object": 0, "target_redraws": 0, "relabelled": 0}
 
@@ -242,6 +250,8 @@ class ComposeTask:
     object_cache: int = 2048
 
     def __post_init__(self):
+        self.settings = scene.SceneSettings.of(self.cfg)
+        self.move_set = moves.move_set(self.cfg.moves)
         self._faces = _LRU(useful_cache(self.face_cache, self._population))
         self._objects = _LRU(useful_cache(self.object_cache, len(self.objects)))
 
@@ -280,8 +290,9 @@ class ComposeTask:
     def draw(self, sample_id: int, counters: dict) -> dict:
         """Draw and render sample ``sample_id``; return its row."""
         cfg = self.cfg
+        settings, move_set = self.settings, self.move_set
         rng = np.random.default_rng([cfg.seed, COMPOSE_STAGE, sample_id])
-        label = 0 if rng.random() < cfg.none_fraction else int(rng.integers(1, 5))
+        label = 0 if rng.random() < cfg.none_fraction else int(rng.integers(1, len(move_set)))
         gain = float(rng.uniform(*cfg.gain))
         for _ in range(64):
             k = int(rng.integers(self._population))
@@ -299,16 +310,16 @@ class ComposeTask:
                "object_id": "", "category": "", "label": label, "side": "", "occlusion_target": 0.0,
                "parallax_gain": gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
                "object_height": 0, "object_scale": 0.0, "soften": cfg.soften, "rescales": 0, "redraws": 0}
-        occluder = None
+        placed: list = []
         if label:
-            side = SIDE_OF_LABEL[label]
             rescales = redraws = 0
             for attempt in range(TARGET_REDRAWS):
-                # a target that no drawn object reaches is drawn again, from the same stream
+                # a target (and sides) that no drawn object reaches is drawn again, from the same stream
                 target = float(rng.uniform(*cfg.occlusion))
-                placed = occlude(rng, cfg, side, target, len(self.objects), self._object)
-                rescales, redraws = rescales + placed.rescales, redraws + placed.redraws
-                if placed.occluder is not None:
+                sides = scene.draw_sides(rng, settings, move_set.side_of(label), move_set.sides)
+                drawn = scene.occlude(rng, settings, sides, target, len(self.objects), self._object)
+                rescales, redraws = rescales + drawn.rescales, redraws + drawn.redraws
+                if drawn.placed:
                     break
                 counters["target_redraws"] += 1
             else:
@@ -316,38 +327,37 @@ class ComposeTask:
                                    f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within tolerance {cfg.tolerance}; "
                                    "widen occlusion or scale, or raise tolerance")
             row["occlusion_target"] = target
-            row["side"] = side
             row["rescales"], row["redraws"] = rescales, redraws
-            j, occluder, x, y, factor = placed.object_index, placed.occluder, placed.x, placed.y, placed.scale
+            placed = drawn.placed
         elif rng.random() < cfg.none_beside:
-            side = SIDES[int(rng.integers(4))]
+            sides = move_set.sides
+            side = sides[int(rng.integers(len(sides)))]
             j = int(rng.integers(len(self.objects)))
             factor = float(rng.uniform(*cfg.scale))
-            offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
+            offset = float(rng.uniform(-cfg.across, cfg.across)) * placement.across_extent(side)
             margin = int(rng.integers(1, 12))
-            occluder = sized_occluder(self._object(j), side, factor, cfg.soften)
-            spot = place_beside(occluder, side, offset, margin)
-            if spot is None:
-                occluder = None
-            else:
-                x, y = spot
-                row["side"] = side
+            occluder = placement.sized_occluder(self._object(j), side, factor, cfg.soften)
+            spot = placement.place_beside(occluder, side, offset, margin)
+            if spot is not None:
+                placed = [scene.Placed(j, side, occluder, spot[0], spot[1], factor)]
                 counters["none_with_object"] += 1
-        if occluder is not None:
-            row.update(object_id=self.objects.ids[j], category=self.objects.categories[j], object_x=float(x),
-                       object_y=float(y), object_width=int(occluder.shape[1]), object_height=int(occluder.shape[0]),
-                       object_scale=factor)
-            scene = Scene(face=face, occluder=occluder, x=float(x), y=float(y), gain=gain)
-        else:
-            scene = Scene(face=face, occluder=None, x=0.0, y=0.0, gain=gain)
-        row["needed_distances"] = [0.0] * 4
+        occluder, x, y = scene.union(placed)
+        if placed:
+            first = placed[0]
+            row.update(object_id=self.objects.ids[first.object_index], category=self.objects.categories[first.object_index],
+                       side=first.side, object_x=float(x), object_y=float(y), object_width=int(occluder.shape[1]),
+                       object_height=int(occluder.shape[0]), object_scale=first.scale)
+        row["occluder_ids"] = [self.objects.ids[p.object_index] for p in placed]
+        row["occluder_sides"] = [p.side for p in placed]
+        view_of = Scene(face=face, occluder=occluder, x=float(x), y=float(y), gain=gain)
+        row["needed_distances"] = [0.0] * len(move_set.occluding)
         if label:
-            row["needed_distances"] = needed_distances(scene)
-            shortest = shortest_way_out(row["needed_distances"], label)
+            row["needed_distances"] = scene.stored_distances(view_of, move_set)
+            shortest = scene.way_out(row["needed_distances"], label, move_set)
             if shortest != label:  # a thin occluder on the face's axis can clear sooner the other way
                 counters["relabelled"] += 1
                 label = row["label"] = shortest
-        image, mask = camera.view(scene)
+        image, mask = camera.view(view_of)
         occlusion = template.occlusion(mask, cfg.occlusion_of)
         row.update(
             face=imageio.image_cell(face_jpeg, f"{sample_id}_face.jpg"),
@@ -358,7 +368,8 @@ class ComposeTask:
             occlusion=occlusion,
         )
         counters["samples"] += 1
-        counters["labels"][camera.LABELS[label]] += 1
+        counters["labels"][move_set.names[label]] += 1
+        counters["occluders"][str(len(placed))] = counters["occluders"].get(str(len(placed)), 0) + 1
         counters["rescales"] += row["rescales"]
         counters["redraws"] += row["redraws"]
         bucket = f"{math.floor(occlusion * 10) / 10:.1f}"
@@ -368,25 +379,12 @@ class ComposeTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         n = self.cfg.samples_per_shard
-        counters = _counters()
+        counters = _counters(self.move_set)
         first, end = index * n, min(self.cfg.num, (index + 1) * n)
-        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES) as writer:
+        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, labels=self.move_set.names) as writer:
             for start in range(first, end, store.PART_ROWS):
                 writer.write([self.draw(i, counters) for i in range(start, min(end, start + store.PART_ROWS))])
         return writer.entry, counters
-
-
-def needed_distances(scene: Scene) -> list[float]:
-    """The needed move for each of left, right, up, down (label order), as float32 values, for the
-    scene as its row stores it (the gain as float32), so that a row gives them back exactly."""
-    stored = Scene(scene.face, scene.occluder, scene.x, scene.y, float(np.float32(scene.gain)))
-    return [float(np.float32(camera.needed_distance(stored, label))) for label in (1, 2, 3, 4)]
-
-
-def shortest_way_out(distances: list[float], drawn: int) -> int:
-    """The move with the shortest way out; a tie goes to ``drawn``, the move away from the side the
-    object came from."""
-    return min((1, 2, 3, 4), key=lambda label: (distances[label - 1], label != drawn))
 
 
 def _check_named_people(cfg: ComposeConfig, present: set[str]) -> None:

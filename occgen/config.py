@@ -33,7 +33,7 @@ from dataclasses import MISSING, asdict
 
 from .errors import ConfigError
 
-KINDS = ("int", "float", "bool", "str", "path", "range", "names", "floats", "dict", "record")
+KINDS = ("int", "float", "bool", "str", "path", "range", "counts", "names", "floats", "dict", "record")
 
 
 def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, min_open: bool = False,
@@ -122,6 +122,15 @@ def check_field(name: str, value, meta: dict, default):
         if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
             raise ConfigError(name, value, "must be a pair (a, b)")
         a, b = (_number(name, v, meta, False, shown=tuple(value)) for v in value)
+        if a > b:
+            raise ConfigError(name, tuple(value), "the start must not be after the end")
+        return (a, b)
+    if kind == "counts":  # a whole number N, or a range (a, b) of whole numbers
+        if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+            value = (value, value)
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+            raise ConfigError(name, value, "must be a whole number N or a range A-B")
+        a, b = (_number(name, v, meta, True, shown=tuple(value)) for v in value)
         if a > b:
             raise ConfigError(name, tuple(value), "the start must not be after the end")
         return (a, b)

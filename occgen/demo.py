@@ -44,7 +44,7 @@ class DemoResult:
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
              quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", seed: int = 0,
-             precision: str = "auto", progress_factory: Callable[[str, str], object] | None = None,
+             precision: str = "auto", moves: str = "axis", occluders: tuple[int, int] = (1, 1), progress_factory: Callable[[str, str], object] | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
@@ -60,7 +60,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     whole crop, eval's default) or ``region`` (the face region, compose's default).
     ``seed`` seeds every stage (compose, render, training, the probes) and ``precision`` (auto,
     fp32, bf16) is the arithmetic of the recognizer, the training and the evaluation; both are
-    recorded in every manifest, checkpoint and report.
+    recorded in every manifest, checkpoint and report.  ``moves`` (axis or diagonal) and
+    ``occluders`` (a range of objects per scene) go to compose, and ``occluders`` to eval's probes.
     ``quick`` runs every stage on a few samples (a check that the pipeline works end to end, not a
     result to read).
     """
@@ -96,7 +97,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
 
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
                          seed=seed, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
-                         occlusion_of=occlusion_of)
+                         occlusion_of=occlusion_of, moves=moves, occluders=occluders)
     manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
     manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=seed),
@@ -120,14 +121,15 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
                                      name="mr_label")
         if evaluate:
             metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None,
-                                        recognizer, occlusion_of, seed, precision)
+                                        recognizer, occlusion_of, seed, precision, occluders)
     sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
               write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
 
 
 def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,
-              recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto") -> dict:
+              recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto",
+              occluders: tuple[int, int] = (1, 1)) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     from .evaluation.evaluate import EvalConfig, evaluate
     from .evaluation.protocols import write_lfw_pairs
@@ -137,7 +139,7 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
     cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
                      max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of, seed=seed,
-                     precision=precision)
+                     precision=precision, occluders=occluders)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
     log((out / "eval" / "report.md").read_text())

@@ -3,8 +3,9 @@ once and kept in ``features`` shards keyed by ``sample_id`` for training.
 
 Features shard i is made from data shard i (a pairs or scenes folder); a scene's several trial
 rows share one x_t, so each scene gives one row.  With ``mirror`` the x_t mirrored left to right
-is embedded as well: its label is the original's with left and right swapped, which doubles the
-direction classifier's training data for free.
+is embedded as well: its label is the original's mirror image (left and right swapped, and
+up-left and up-right, ...: :mod:`occgen.moves`), which doubles the direction classifier's training
+data for free.
 
 The recognizer runs where ``device`` says, in ``precision`` (bf16 by default on a CPU or GPU that
 computes it natively: 3-4x the speed of float32 on such a CPU, see docs/PERFORMANCE.md), and the
@@ -19,15 +20,13 @@ from functools import lru_cache
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import faults, imageio, store
+from . import faults, imageio, moves, store
 from .config import Config, setting
 from .device import device_setting, precision_setting
 from .errors import ConfigError
 from .recognizers import run_checked
 
 TABLE = "features"
-#: label of the mirrored image, by label: none, left<->right, up, down
-MIRROR_LABEL = np.array([0, 2, 1, 3, 4])
 _READ = ["sample_id", "identity", "label", "image"]
 MAP_DTYPES = ("float16", "float32")
 
@@ -102,6 +101,7 @@ class EmbedTask:
     rows_per_shard: list[int]
     threads: int | None = None
     hashes: list[str] | None = None  # each input shard's recorded sha256, checked as it is read
+    labels: tuple[str, ...] = moves.AXIS.names  # the input's move set's label names
     start_method = "spawn"  # workers must not inherit a parent's PyTorch thread pool
 
     @property
@@ -148,7 +148,7 @@ class EmbedTask:
                              "mirror_embedding": memb[k] if self.cfg.mirror else None,
                              "mirror_feature_map": mmaps[self.feature_map][k].ravel().astype(dtype)
                              if self.cfg.mirror else None})
-        return store.write_shard(self.out_dir, index, TABLE, rows, types=map_types(self.cfg)), counters
+        return store.write_shard(self.out_dir, index, TABLE, rows, types=map_types(self.cfg), labels=self.labels), counters
 
 
 def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
@@ -159,7 +159,8 @@ def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
     name = rec.check_map(cfg.feature_map) if cfg.feature_map else rec.default_map()
     shards, rows, hashes = input_shards(cfg.data)
     return EmbedTask(cfg=cfg, feature_map=name, shards=shards, out_dir=out_dir, rows_per_shard=rows,
-                     threads=1 if workers > 1 else None, hashes=hashes)
+                     threads=1 if workers > 1 else None, hashes=hashes,
+                     labels=moves.of_config(store.read_manifest(cfg.data)["config"]).names)
 
 
 def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
@@ -178,6 +179,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
                   occlusion_of=store.read_manifest(cfg.data)["config"].get("occlusion_of", "region"),
+                  moves=moves.of_names(task.labels).name,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
                      total=sum(task.rows_per_shard), **run)

@@ -2,7 +2,8 @@
 
 ``APDC``
     the Active Perception Direction Classifier: two linear layers on the flattened frozen feature
-    map of the recognizer, ending in five logits (none, left, right, up, down).  The features are
+    map of the recognizer, ending in one logit per move of its move set (:mod:`occgen.moves`: five
+    for the axis moves, nine for the diagonal).  The features are
     standardised with the training set's mean and standard deviation, kept in the module.
 ``MovementRegressor``
     (x_t, x_t+1) in, the ratio of the trial move to the needed move out, through a sigmoid.  The
@@ -18,11 +19,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .camera import LABELS
+from .moves import AXIS
 
 
 class APDC(nn.Module):
-    def __init__(self, in_features: int, hidden: int = 256, classes: int = len(LABELS), dropout: float = 0.5):
+    def __init__(self, in_features: int, hidden: int = 256, classes: int = len(AXIS), dropout: float = 0.5):
         super().__init__()
         self.register_buffer("mean", torch.zeros(in_features))
         self.register_buffer("std", torch.ones(in_features))

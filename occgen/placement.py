@@ -1,154 +1,168 @@
-"""Placement: where an object goes to reach a target occlusion of the face region or of the whole
-crop (``ComposeConfig.occlusion_of``: only what the fraction is counted over differs).
+"""Placement: where one object goes to reach a target occlusion of the face region or of the
+whole crop (``occlusion_of``: only what the fraction is counted over differs).
 
-An occluder comes from one side of the image (the label is the move that clears it: from the left
--> move right, and so on).  Its extent across the direction of approach is drawn relative to the
-face region's extent on that axis, and its offset across that axis is drawn too.  Then it slides
-in from its side: the overlap with the face region at every whole-pixel position is computed at
-once (one matrix product of the binary alpha with the region), and the position whose occlusion
-is nearest the target is taken, before the peak and while the occluder's centre is still on its
-own side of the face region's centre.  When the object cannot reach the target within
-``tolerance`` it is enlarged (``rescales``), then replaced (``redraws``).
+An occluder comes from one side of the image: an edge (left, right, top, bottom) or, for the
+diagonal moves, a corner (top-left, ...).  The label is the move that clears it (from the left ->
+move right, from the top-left -> move down-right; :mod:`occgen.moves`).  Its extent across the
+direction of approach is drawn relative to the face region's extent across it, and its offset
+across it is drawn too.  Then it slides in along its approach: the overlap with the measured
+pixels at every whole-pixel position is computed at once (an edge: one matrix product of the
+binary alpha with the region; a corner: one cross-correlation of the two), and the position whose
+occlusion is nearest the target is taken, before the peak and while the occluder's centre is
+still on its own side of the face region's centre.
 
-``compose`` places the objects of training scenes with it, and the evaluation its probes'.
+Pixels that earlier occluders of the same scene already cover (``covered``) count as occluded
+and are not counted again: the occlusion is the union's.
+
+:mod:`occgen.scene` draws the objects, scales and offsets, and redraws; this module only
+places one object.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+import math
 
+import cv2
 import numpy as np
 
-from . import camera, template
+from . import camera, moves, template
 
-if TYPE_CHECKING:
-    from .compose import ComposeConfig
+EDGES = ("left", "right", "top", "bottom")
+
+
+def approach(side: str) -> tuple[int, int]:
+    """The whole-pixel step of an occluder sliding in from ``side`` (the opposite of the way the
+    move that clears it slides it out)."""
+    for m in moves.ALL.occluding:
+        if m.side == side:
+            sx, sy = m.pixel_step
+            return -sx, -sy
+    raise ValueError(f"no occluder comes from {side!r}")
+
+
+def _centre() -> tuple[float, float]:
+    rx0, ry0, rx1, ry1 = template.face_region_box()
+    return (rx0 + rx1) / 2, (ry0 + ry1) / 2
 
 
 def _across_position(side: str, h: int, w: int, across_offset: float) -> int:
-    """The occluder's fixed coordinate across its approach: centred on the face region, then offset."""
+    """An edge occluder's fixed coordinate across its approach: centred on the face region, then offset."""
+    cx, cy = _centre()
+    if side in ("left", "right"):
+        return int(round(cy + across_offset - h / 2))
+    return int(round(cx + across_offset - w / 2))
+
+
+def across_extent(side: str) -> int | float:
+    """The face region's extent across the approach from ``side`` (a corner: its extent along the
+    other diagonal)."""
     rx0, ry0, rx1, ry1 = template.face_region_box()
     if side in ("left", "right"):
-        return int(round((ry0 + ry1) / 2 + across_offset - h / 2))
-    return int(round((rx0 + rx1) / 2 + across_offset - w / 2))
+        return ry1 - ry0
+    if side in ("top", "bottom"):
+        return rx1 - rx0
+    return (rx1 - rx0 + ry1 - ry0) / math.sqrt(2)
 
 
-def across_extent(side: str) -> int:
-    """The face region's extent across the approach from ``side``."""
-    rx0, ry0, rx1, ry1 = template.face_region_box()
-    return ry1 - ry0 if side in ("left", "right") else rx1 - rx0
+def occluder_across(side: str, h: int, w: int) -> float:
+    """An ``h`` x ``w`` occluder's extent across the approach from ``side``."""
+    if side in ("left", "right"):
+        return h
+    if side in ("top", "bottom"):
+        return w
+    return (w + h) / math.sqrt(2)
 
 
-def slide_positions(binary: np.ndarray, side: str, fixed: int, of: str = "region") -> tuple[np.ndarray, np.ndarray]:
-    """Whole-pixel positions along the approach axis, in approach order, and the overlap at each
-    with the pixels occlusion ``of`` counts (the face region, or the whole crop)."""
-    region = template.measured_area(of)
-    H, W = region.shape
+def _area(of: str, covered: np.ndarray | None) -> np.ndarray:
+    area = template.measured_area(of)
+    return area if covered is None else (area.astype(bool) & ~covered).astype(np.uint8)
+
+
+def _correlate(binary: np.ndarray, area: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Overlap counts of ``binary`` with ``area`` with its top-left at each (xs, ys): read from one
+    cross-correlation over every position where the two can meet."""
     h, w = binary.shape
-    if side == "left":
-        pos = np.arange(-w, W + 1)
-    elif side == "right":
-        pos = np.arange(W, -w - 1, -1)
-    elif side == "top":
-        pos = np.arange(-h, H + 1)
-    else:
-        pos = np.arange(H, -h - 1, -1)
-    axis = "x" if side in ("left", "right") else "y"
-    return pos, camera.overlaps_along(binary, region, fixed, pos, axis)
+    H, W = area.shape
+    padded = cv2.copyMakeBorder(area.astype(np.float32), h, h, w, w, cv2.BORDER_CONSTANT, value=0)
+    table = np.rint(cv2.matchTemplate(padded, binary.astype(np.float32), cv2.TM_CCORR)).astype(np.int64)
+    i, j = ys + h, xs + w  # table[i, j]: top-left at (j - w, i - h)
+    ok = (i >= 0) & (i < table.shape[0]) & (j >= 0) & (j < table.shape[1])
+    return np.where(ok, table[np.clip(i, 0, table.shape[0] - 1), np.clip(j, 0, table.shape[1] - 1)], 0)
+
+
+def slide(binary: np.ndarray, side: str, across_offset: float, of: str = "region",
+          covered: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The whole-pixel positions (xs, ys) of the occluder's top-left along its approach from
+    ``side``, in approach order, and the overlap at each with the pixels occlusion ``of`` counts
+    (less those ``covered`` already)."""
+    area = _area(of, covered)
+    H, W = area.shape
+    h, w = binary.shape
+    if side in EDGES:
+        fixed = _across_position(side, h, w, across_offset)
+        pos = {"left": np.arange(-w, W + 1), "right": np.arange(W, -w - 1, -1),
+               "top": np.arange(-h, H + 1), "bottom": np.arange(H, -h - 1, -1)}[side]
+        axis = "x" if side in ("left", "right") else "y"
+        counts = camera.overlaps_along(binary, area, fixed, pos, axis)
+        xs, ys = (pos, np.full_like(pos, fixed)) if axis == "x" else (np.full_like(pos, fixed), pos)
+        return xs, ys, counts
+    ax, ay = approach(side)
+    cx, cy = _centre()
+    # the line of the occluder's centre: through the region's centre, offset across the approach
+    px, py = -ay / math.sqrt(2), ax / math.sqrt(2)
+    x0, y0 = int(round(cx + across_offset * px - w / 2)), int(round(cy + across_offset * py - h / 2))
+    reach = max(H, W) + max(h, w) + 1
+    k = np.arange(-reach, reach + 1)
+    xs, ys = x0 + k * ax, y0 + k * ay
+    return xs, ys, _correlate(binary, area, xs, ys)
 
 
 def place(occluder: np.ndarray, side: str, across_offset: float, target: float, tolerance: float,
-          of: str = "region") -> tuple[int, int, float] | None:
+          of: str = "region", covered: np.ndarray | None = None) -> tuple[int, int, float] | None:
     """Slide ``occluder`` in from ``side`` to the position whose occlusion (``of`` the face region
-    or the image) is nearest ``target``.
+    or the image, with what ``covered`` holds counted as occluded) is nearest ``target``.
 
     Returns ``(x, y, occlusion)`` or None when no position comes within ``tolerance``.
     """
     binary = (occluder[..., 3] >= 128).astype(np.uint8)
     h, w = binary.shape
-    rx0, ry0, rx1, ry1 = template.face_region_box()
-    fixed = _across_position(side, h, w, across_offset)
-    pos, counts = slide_positions(binary, side, fixed, of)
-    occ = counts / template.measured_pixels(of)
+    xs, ys, counts = slide(binary, side, across_offset, of, covered)
+    already = 0 if covered is None else int(np.count_nonzero(covered & template.measured_area(of).astype(bool)))
+    occ = (counts + already) / template.measured_pixels(of)
     # the occluder's centre stays on its own side of the face region's centre, so the label is
     # the unambiguous, shorter way out
-    centre = {"left": pos + w / 2 <= (rx0 + rx1) / 2, "right": pos + w / 2 >= (rx0 + rx1) / 2,
-              "top": pos + h / 2 <= (ry0 + ry1) / 2, "bottom": pos + h / 2 >= (ry0 + ry1) / 2}[side]
+    cx, cy = _centre()
+    ax, ay = approach(side)
+    centre = (xs + w / 2 - cx) * ax + (ys + h / 2 - cy) * ay <= 0
     allowed = np.flatnonzero(centre)
     if not len(allowed):
         return None
     last = min(int(np.argmax(occ)), int(allowed[-1]))
     miss = np.abs(occ[:last + 1] - target)
     if of != "region":  # a share of the crop can be met beside the face: the face must be covered too
-        miss[slide_positions(binary, side, fixed)[1][:last + 1] == 0] = np.inf
+        miss[slide(binary, side, across_offset, "region", covered)[2][:last + 1] == 0] = np.inf
     best = int(np.argmin(miss))
     if abs(occ[best] - target) > tolerance:
         return None
-    p = int(pos[best])
-    x, y = (p, fixed) if side in ("left", "right") else (fixed, p)
-    return x, y, float(occ[best])
+    return int(xs[best]), int(ys[best]), float(occ[best])
 
 
 def place_beside(occluder: np.ndarray, side: str, across_offset: float, margin: int) -> tuple[int, int] | None:
     """A position ``margin`` pixels short of touching the face region, coming from ``side``."""
     binary = (occluder[..., 3] >= 128).astype(np.uint8)
-    fixed = _across_position(side, *binary.shape, across_offset)
-    pos, counts = slide_positions(binary, side, fixed)
+    xs, ys, counts = slide(binary, side, across_offset)
     touching = np.flatnonzero(counts)
     if not len(touching):
         return None
     i = max(0, int(touching[0]) - margin)
     if counts[: i + 1].any():
         return None
-    p = int(pos[i])
-    return (p, fixed) if side in ("left", "right") else (fixed, p)
+    return int(xs[i]), int(ys[i])
 
 
 def sized_occluder(obj: np.ndarray, side: str, factor: float, soften: float) -> np.ndarray:
     """The occluder, ``factor`` times the face region's extent across its approach."""
     h, w = obj.shape[:2]
-    s = factor * across_extent(side) / (h if side in ("left", "right") else w)
+    s = factor * across_extent(side) / occluder_across(side, h, w)
     nw, nh = max(2, int(round(w * s))), max(2, int(round(h * s)))
     return camera.make_occluder(obj, nw, nh, soften)
-
-
-@dataclass
-class Occlusion:
-    """An object placed to reach a target occlusion (``occluder`` None when none could)."""
-
-    object_index: int
-    occluder: np.ndarray | None
-    x: int
-    y: int
-    scale: float
-    rescales: int
-    redraws: int
-
-
-def occlude(rng: np.random.Generator, cfg: ComposeConfig, side: str, target: float, n_objects: int,
-            get_object) -> Occlusion:
-    """Draw an object (``get_object(j)`` gives object j's RGBA), its scale and its offset across the
-    approach, and slide it in from ``side`` until the face region (or, with ``cfg.occlusion_of``
-    ``image``, the whole crop) is ``target`` occluded.
-
-    An object that cannot reach the target is enlarged (up to ``cfg.max_rescales`` times by 1.25),
-    then another is drawn (up to ``cfg.max_redraws`` times).
-    """
-    rescales = redraws = 0
-    for _ in range(cfg.max_redraws + 1):
-        j = int(rng.integers(n_objects))
-        obj = get_object(j)
-        factor = float(rng.uniform(*cfg.scale))
-        offset = float(rng.uniform(-cfg.across, cfg.across)) * across_extent(side)
-        for _ in range(cfg.max_rescales + 1):
-            occluder = sized_occluder(obj, side, factor, cfg.soften)
-            placed = place(occluder, side, offset, target, cfg.tolerance, cfg.occlusion_of)
-            if placed is not None:
-                return Occlusion(j, occluder, placed[0], placed[1], factor, rescales, redraws)
-            factor *= 1.25
-            rescales += 1
-        redraws += 1
-    return Occlusion(-1, None, 0, 0, 0.0, rescales, redraws)
-
-

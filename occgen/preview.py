@@ -7,11 +7,14 @@ import math
 import cv2
 import numpy as np
 
-from . import camera, imageio, store
+from . import imageio, moves, store
 from .errors import InputError
 
-_ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move down", 0: "no move"}
-COLOURS = {0: (90, 90, 90), 1: (200, 60, 40), 2: (40, 110, 210), 3: (40, 150, 60), 4: (160, 60, 170)}
+#: the caption of each label (the labels of every move set: axis labels are the diagonal set's first)
+_ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move down", 0: "no move",
+           **{m.label: f"move {m.name}" for m in moves.ALL.moves[5:]}}
+COLOURS = {0: (90, 90, 90), 1: (200, 60, 40), 2: (40, 110, 210), 3: (40, 150, 60), 4: (160, 60, 170),
+           5: (190, 120, 20), 6: (20, 150, 150), 7: (120, 90, 40), 8: (200, 60, 130)}
 
 
 def caption(tile: np.ndarray, lines: list[str], colour) -> np.ndarray:
@@ -27,7 +30,7 @@ def _tile(row: dict, table: str, scale: int) -> np.ndarray:
     image = imageio.decode_rgb(row["image"]["bytes"])
     size = (image.shape[1] * scale, image.shape[0] * scale)
     big = lambda im: cv2.resize(im, size, interpolation=cv2.INTER_NEAREST)  # noqa: E731
-    head = f"{camera.LABELS[label]}: {_ARROWS[label]}"
+    head = f"{moves.ALL.names[label]}: {_ARROWS[label]}"
     occ = f"{row['occlusion']:.0%}"
     if table == "pairs" and row.get("next_image") is not None:
         nxt = imageio.decode_rgb(row["next_image"]["bytes"])

@@ -15,18 +15,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import camera, faults, imageio, store
+from . import camera, faults, imageio, moves, scene, store
 from .config import Config, setting
-from .directions import ApdcDirections
+from .inference import ApdcDirections
 from .errors import ConfigError, InputError
-from .compose import RAW_IMAGES, needed_distances
-from .camera import DIRECTIONS, Scene
+from .compose import RAW_IMAGES
+from .camera import Scene
+from .moves import MoveSet
 
 TABLE = "pairs"
 RENDER_STAGE = 2
 #: the scene columns that rendering a scene's pairs reads
 SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "object_y", "parallax_gain",
-                "needed_distances"]
+                "needed_distances", "object_id", "side"]
 
 
 @dataclass(frozen=True)
@@ -74,18 +75,10 @@ class RenderConfig(Config):
             raise ConfigError("features", self.features, "is read only with apdc")
 
 
-def scene_from_row(row: dict) -> Scene:
-    """The scene of a scenes (or pairs) row, ready for :func:`occgen.camera.view`."""
-    face = imageio.decode_rgb(row["face"]["bytes"])
-    occ = row.get("occluder")
-    occluder = imageio.decode_any(occ["bytes"]) if occ and occ.get("bytes") else None
-    return Scene(face=face, occluder=occluder, x=float(row["object_x"]), y=float(row["object_y"]),
-                 gain=float(row["parallax_gain"]))
-
-
-def move(label: int, distance: float) -> tuple[float, float]:
-    dx, dy = DIRECTIONS[int(label)]
-    return dx * distance, dy * distance
+def move(move_set: MoveSet, label: int, distance: float) -> tuple[float, float]:
+    """The camera offset of a move of ``distance`` along ``label``'s direction."""
+    dx, dy = move_set.vectors[int(label)]
+    return float(dx) * distance, float(dy) * distance
 
 
 #: the realism columns of a row when every option is off
@@ -114,10 +107,10 @@ def apply_realism(image: np.ndarray, rng: np.random.Generator, realism: Realism)
     return np.clip(np.floor(out + 0.5), 0, 255).astype(np.uint8), drawn
 
 
-def _stored_needed(scene: Scene, label: int) -> float:
+def _stored_needed(view_of: Scene, move_set: MoveSet, label: int) -> float:
     """The needed distance as the float32 the row stores, never short of clearing the face."""
-    needed = np.float32(camera.needed_distance(scene, label))
-    while camera.overlap_after(scene, move(label, float(needed))):
+    needed = np.float32(camera.needed_distance(view_of, move_set.moves[label]))
+    while camera.overlap_after(view_of, move(move_set, label, float(needed))):
         needed = np.nextafter(needed, np.float32(np.inf))
     return float(needed)
 
@@ -136,6 +129,7 @@ class RenderTask:
     rows_per_shard: list[int]
     directions: ApdcDirections | None = None
     hashes: list[str] | None = None  # each input shard's recorded sha256, checked as it is read
+    move_set: MoveSet = moves.AXIS  # the scenes' (read from their folder)
 
     @property
     def num_shards(self) -> int:
@@ -154,27 +148,29 @@ class RenderTask:
         none gets one row with no trial: ``trial_direction`` 0, null trial columns and ratio, the
         label's needed move and target view.
         """
-        cfg = self.cfg
+        cfg, move_set = self.cfg, self.move_set
         q = cfg.realism.jpeg_quality
         label = int(row["label"])
+        no_distances = [0.0] * len(move_set.occluding)
         counters["scenes"] += 1
         faults.reached("render_scene")
         if label == 0 or row.get("occluder") is None:
             counters["none_scenes"] += 1
             return [dict(trial_direction=0, trial_index=None, trial_distance=None, next_image=None,
                          needed_distance=0.0, target_image=row["image"], ratio=None, jpeg_quality=q,
-                         needed_distances=[0.0] * 4, **NO_REALISM)]
+                         needed_distances=no_distances, **NO_REALISM)]
         counters["occluded_scenes"] += 1
         rng = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"])])
-        scene = scene_from_row(row)
-        # scenes written before schema version 2 lack the four distances: they are made here
-        distances = row["needed_distances"] if row.get("needed_distances") is not None else needed_distances(scene)
+        view_of = scene.from_row(row)
+        # scenes written before schema version 2 lack the distances: they are made here
+        distances = row["needed_distances"] if row.get("needed_distances") is not None else \
+            scene.stored_distances(view_of, move_set)
         way = label if direction is None else int(direction)
         if way == 0:  # the APDC sees no occluder: no trial move
             counters["apdc_none"] += 1
             way = label
-        needed = _stored_needed(scene, way)
-        target, _ = camera.view(scene, move(way, needed), with_mask=False)
+        needed = _stored_needed(view_of, move_set, way)
+        target, _ = camera.view(view_of, move(move_set, way, needed), with_mask=False)
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
         if direction is not None and int(direction) == 0:
             return [dict(trial_direction=0, trial_index=None, trial_distance=None, next_image=None,
@@ -185,7 +181,7 @@ class RenderTask:
         out = []
         for k in range(cfg.trials):
             trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * needed))  # as stored
-            nxt, _ = camera.view(scene, move(label, trial), with_mask=False)
+            nxt, _ = camera.view(view_of, move(move_set, label, trial), with_mask=False)
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0
             out.append(dict(trial_direction=label, needed_distances=distances, trial_index=k, trial_distance=trial,
@@ -200,7 +196,8 @@ class RenderTask:
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
         pf = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
-        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim") as writer:
+        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim",
+                               labels=self.move_set.names) as writer:
             schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=store.PART_ROWS):
                 rows_of, added = [], []
@@ -218,6 +215,12 @@ class RenderTask:
                 carried = batch.select([n for n in batch.schema.names if n in schema.names])
                 carried = carried.take(pa.array(rows_of, pa.int64()))
                 columns = {name: carried.column(name) for name in carried.schema.names}
+                if "occluder_ids" in schema.names and "occluder_ids" not in columns:
+                    # scenes written before schema version 4: one occluder, or none
+                    columns["occluder_ids"] = pa.array([[rows[i]["object_id"]] if rows[i]["object_id"] else []
+                                                        for i in rows_of], pa.list_(pa.string()))
+                    columns["occluder_sides"] = pa.array([[rows[i]["side"]] if rows[i]["object_id"] else []
+                                                          for i in rows_of], pa.list_(pa.string()))
                 for name in schema.names:
                     if name not in columns:
                         columns[name] = pa.array([pair[name] for pair in added], schema.field(name).type)
@@ -240,8 +243,12 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
             if len(feature_shards) != len(shards):
                 raise InputError(f"{cfg.features} has {len(feature_shards)} shards, {cfg.scenes} {len(shards)}: "
                                  "embed these scenes, or pairs rendered from them")
+    move_set = moves.of_config(store.read_manifest(cfg.scenes)["config"])
+    if directions is not None and tuple(directions.classes) != move_set.names:
+        raise InputError(f"{cfg.apdc} picks among {', '.join(directions.classes)}; {cfg.scenes} was composed with the "
+                         f"{move_set.name} moves ({', '.join(move_set.names)})")
     return RenderTask(cfg=cfg, shards=shards, out_dir=out_dir, rows_per_shard=rows, directions=directions,
-                      hashes=hashes)
+                      hashes=hashes, move_set=move_set)
 
 
 def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
@@ -257,7 +264,9 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
             inputs["features_sha256"] = folder_fingerprint(cfg.features)
         cfg = cfg.replace(inputs=inputs)
     task = prepare(cfg, out_dir)
-    # the scenes' occlusion measure, carried for the stages after this one (older scenes: region)
+    # the scenes' occlusion measure and move set, carried for the stages after this one (older
+    # scenes: region, axis)
     occlusion_of = store.read_manifest(cfg.scenes)["config"].get("occlusion_of", "region")
-    return run_stage(task, TABLE, dict(cfg.to_dict(), occlusion_of=occlusion_of), out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
+    config = dict(cfg.to_dict(), occlusion_of=occlusion_of, moves=task.move_set.name)
+    return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
                      units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)

@@ -24,6 +24,7 @@ whose config says ``rows: slim`` holds those and the table's own (:meth:`TableSc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from functools import lru_cache
@@ -77,7 +78,20 @@ class TableSchema:
         version = manifest.get("schema_version")
         out = self.at(version if isinstance(version, int) else None)
         config = manifest.get("config")
-        return out.slim() if isinstance(config, dict) and config.get("rows") == "slim" else out
+        if not isinstance(config, dict):
+            return out
+        if out.label_names and isinstance(config.get("moves"), str):
+            from . import moves
+
+            out = out.with_labels(moves.move_set(config["moves"]).names)
+        return out.slim() if config.get("rows") == "slim" else out
+
+    def with_labels(self, names: tuple[str, ...] | None) -> "TableSchema":
+        """This schema with the ClassLabel names ``names`` (a folder's move set,
+        :mod:`occgen.moves`); None keeps the schema file's."""
+        if names is None or tuple(names) == self.label_names:
+            return self
+        return dataclasses.replace(self, label_names=tuple(names))
 
     def with_types(self, types: dict[str, str] | None) -> "TableSchema":
         """This schema with the columns of ``types`` written as the type it names, one of the

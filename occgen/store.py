@@ -185,10 +185,11 @@ def column_compression(table: str, raw_images: frozenset[str] = frozenset(), cod
 
 
 def write_shard(out_dir: str | os.PathLike, index: int, table: str, rows: list[dict] | pa.Table,
-                raw_images: Iterable[str] = (), types: dict[str, str] | None = None) -> dict:
+                raw_images: Iterable[str] = (), types: dict[str, str] | None = None,
+                labels: tuple[str, ...] | None = None) -> dict:
     """Write ``rows`` (dicts, or an Arrow table of the table's schema) as shard ``index`` of
     ``table`` in ``out_dir``, in one go; return its manifest entry (see :class:`ShardWriter`)."""
-    with ShardWriter(out_dir, index, table, raw_images, types) as writer:
+    with ShardWriter(out_dir, index, table, raw_images, types, labels=labels) as writer:
         writer.write(rows)
     return writer.entry
 
@@ -202,7 +203,8 @@ class ShardWriter:
     """Write shard ``index`` of ``table`` in ``out_dir`` a part at a time, each part one Parquet
     row group, so that a worker holds one part in memory and not the whole shard.  ``types``
     picks the type of columns that can be written as more than one (:meth:`TableSchema.with_types`);
-    ``slim`` writes the table's slim rows (:meth:`TableSchema.slim`).
+    ``slim`` writes the table's slim rows (:meth:`TableSchema.slim`); ``labels`` names the label
+    classes (the folder's move set's names, :mod:`occgen.moves`).
 
     Use as a context manager; :attr:`entry` is the shard's manifest entry once the block ends.
     The shard is written to a temporary file and renamed when complete (an error inside the block
@@ -217,10 +219,10 @@ class ShardWriter:
     """
 
     def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = (),
-                 types: dict[str, str] | None = None, slim: bool = False):
+                 types: dict[str, str] | None = None, slim: bool = False, labels: tuple[str, ...] | None = None):
         self.table, self.index = table, index
         self.path = Path(out_dir) / shard_name(index)
-        self.tschema = schemas.load(table).with_types(types)
+        self.tschema = schemas.load(table).with_types(types).with_labels(labels)
         if slim:
             self.tschema = self.tschema.slim()
         self.arrow_schema = self.tschema.arrow_schema()

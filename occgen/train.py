@@ -6,9 +6,8 @@ batch order, dropout) comes from the seed, so a run reproduces on the same kind 
 run where ``--device`` says, in ``--precision`` (bf16 mixed precision by default where the device
 computes it natively; with ``fp32`` the MR's weights are those of earlier versions bit for bit).
 
-A checkpoint is a ``torch.save`` of plain data: the kind of model, the checkpoint format version,
-the config, the class names, the recognizer id and feature map (APDC), the weights and the
-validation metrics.  :func:`load_checkpoint` says why when one does not fit.
+A checkpoint (:mod:`occgen.checkpoints`) records the config, the class names (the move set of the
+training data, :mod:`occgen.moves`), the weights and the validation metrics.
 """
 
 from __future__ import annotations
@@ -24,23 +23,36 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from . import embed as embedding, imageio, schema as schemas, store, userfiles
+from . import embed as embedding, imageio, moves, scene, store
 from .config import Config, setting
 from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
-from .camera import LABELS
+from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
+                          load_checkpoint, load_mr, save_checkpoint)
 
 if TYPE_CHECKING:
     from .models import APDC, MovementRegressor
 
-CHECKPOINT_VERSION = 1
-#: pairs schema versions whose models this occgen loads: version 3 only slimmed the rows, so what
-#: a model reads (x_t, x_t+1, the ratio, the labels) means what it meant in version 2
-PAIRS_VERSIONS = (2, 3)
+#: the compose settings that make a scene's occluders: what the evaluation's probes copy
+OCCLUDER_SETTINGS = scene.SETTINGS + ("occlusion",)
+#: the value of a setting that compose runs of before it did not record
+_BEFORE = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}
 
 
-class CheckpointError(OccgenError, ValueError):
-    """A checkpoint is missing, of the wrong kind, or does not fit what it is used with."""
+def scene_distribution(pairs_dir: str) -> dict | None:
+    """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
+    scenes folder), or None when that folder is no longer there to say."""
+    try:
+        scenes = store.read_manifest(pairs_dir)["config"].get("scenes")
+        config = store.read_manifest(scenes)["config"] if scenes else None
+    except (store.StoreError, TypeError, KeyError):
+        return None
+    config = dict(config or {})
+    for k, v in _BEFORE.items():  # scenes composed before the choice existed
+        config.setdefault(k, v)
+    if not all(k in config for k in OCCLUDER_SETTINGS):
+        return None
+    return {k: config[k] for k in OCCLUDER_SETTINGS}
 
 
 class TrainError(OccgenError, ValueError):
@@ -63,120 +75,6 @@ def _torch():
     except ImportError:
         raise ImportError("training needs PyTorch: pip install 'occgen[train]'") from None
     return torch
-
-
-def data_fingerprint(*folders: str) -> list[str]:
-    """The fingerprint of each of ``folders`` (:func:`occgen.stage.folder_fingerprint`): what a
-    checkpoint was trained from."""
-    from .stage import folder_fingerprint
-
-    return [folder_fingerprint(f) for f in folders]
-
-
-def is_current(path: str, kind: str, config: dict, *folders: str) -> bool:
-    """Whether ``path`` is a ``kind`` checkpoint trained with ``config`` on the data now in ``folders``."""
-    try:
-        ck = load_checkpoint(path, kind)
-    except CheckpointError:
-        return False
-    return ck["config"] == json.loads(json.dumps(config)) and ck.get("inputs") == data_fingerprint(*folders)
-
-
-#: the compose settings that make a scene's occluder: what the evaluation's probes copy
-OCCLUDER_SETTINGS = ("gain", "scale", "occlusion", "occlusion_of", "across", "soften", "tolerance", "max_rescales",
-                     "max_redraws")
-
-
-def scene_distribution(pairs_dir: str) -> dict | None:
-    """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
-    scenes folder), or None when that folder is no longer there to say."""
-    try:
-        scenes = store.read_manifest(pairs_dir)["config"].get("scenes")
-        config = store.read_manifest(scenes)["config"] if scenes else None
-    except (store.StoreError, TypeError, KeyError):
-        return None
-    config = dict(config or {})
-    config.setdefault("occlusion_of", "region")  # scenes composed before the choice existed
-    if not all(k in config for k in OCCLUDER_SETTINGS):
-        return None
-    return {k: config[k] for k in OCCLUDER_SETTINGS}
-
-
-def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict, **extra) -> None:
-    torch = _torch()
-    plain = json.loads(json.dumps({"config": config, "metrics": metrics, **extra}))  # loadable with weights_only
-    payload = {"kind": kind, "checkpoint_version": CHECKPOINT_VERSION, "class_names": list(LABELS),
-               "schema_version": schemas.load("pairs").version, "state_dict": model.state_dict(), **plain}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    store.write_whole(path, buffer.getvalue())  # whole or not at all, never through a symlink
-
-
-def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
-    """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
-    torch = _torch()
-    if not Path(path).exists():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        data = userfiles.read_bytes(path, "checkpoint")
-    except userfiles.UnsafeFile as e:
-        raise CheckpointError(str(e)) from None
-    try:
-        ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
-    if not isinstance(ck, dict) or "kind" not in ck:
-        raise CheckpointError(f"{path}: not an occgen checkpoint")
-    if ck["kind"] != kind:
-        raise CheckpointError(f"{path} is a {ck['kind']} checkpoint, not {kind}")
-    if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint format {ck.get('checkpoint_version')}, "
-                              f"this occgen reads {CHECKPOINT_VERSION}")
-    if ck.get("schema_version") not in PAIRS_VERSIONS:
-        raise CheckpointError(f"{path} was trained on pairs of schema version {ck.get('schema_version')}, "
-                              f"this occgen reads models of versions {', '.join(map(str, PAIRS_VERSIONS))}")
-    if list(ck.get("class_names", [])) != list(LABELS):
-        raise CheckpointError(f"{path} has classes {ck.get('class_names')}, expected {list(LABELS)}")
-    if recognizer_id is not None:
-        check_recognizer(ck, path, recognizer_id)
-    return ck
-
-
-def check_recognizer(ck: dict, path: str, recognizer_id: str) -> None:
-    """Refuse checkpoint ``ck`` (read from ``path``) unless it was trained on ``recognizer_id``'s features."""
-    if ck.get("recognizer_id") != recognizer_id:
-        raise CheckpointError(f"{path} was trained on features of {ck.get('recognizer_id')}, "
-                              f"not {recognizer_id}")
-
-
-def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
-    ck = load_checkpoint(path, "apdc", recognizer_id=recognizer_id)
-    return apdc_model(ck), ck
-
-
-def apdc_model(ck: dict) -> APDC:
-    """The APDC of a checkpoint read with :func:`load_checkpoint`, in eval mode."""
-    from .models import APDC
-
-    model = APDC(int(np.prod(ck["input_shape"])), ck["config"]["hidden"])
-    model.load_state_dict(ck["state_dict"])
-    return model.eval()
-
-
-def load_mr(path: str) -> tuple[MovementRegressor, dict]:
-    ck = load_checkpoint(path, "mr")
-    c = ck["config"]
-    from .models import MovementRegressor
-
-    name = c.get("backbone", "small_cnn")  # checkpoints from before backbones had names
-    try:
-        model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
-    except KeyError as e:
-        raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
-                              f"{e.args[0]}; install or register it") from None
-    model.load_state_dict(ck["state_dict"])
-    return model.eval(), ck
 
 
 def _batches(n: int, batch_size: int, gen) -> list:
@@ -426,14 +324,14 @@ class _Samples:
 
 
 def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress_factory,
-                    placement) -> tuple[APDC, dict]:
+                    placement, classes: int) -> tuple[APDC, dict]:
     torch = _torch()
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     device = placement.torch_device()
     from .models import APDC
 
-    model = APDC(x.width, cfg.hidden)
+    model = APDC(x.width, cfg.hidden, classes=classes)
     mean, std = x.moments()
     model.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
     model, yt = model.to(device), torch.from_numpy(y).to(device)
@@ -450,7 +348,7 @@ def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, des
     with torch.no_grad():
         logp = np.concatenate([torch.log_softmax(model(torch.from_numpy(v)).float(), 1).numpy() for v in val_x.chunks()])
     pred = logp.argmax(1)
-    confusion = np.zeros((len(LABELS), len(LABELS)), np.int64)
+    confusion = np.zeros((classes, classes), np.int64)
     np.add.at(confusion, (val_y, pred), 1)
     return model, {"val_accuracy": float((pred == val_y).mean()), "confusion": confusion.tolist(),
                    "loss_per_epoch": [round(v, 5) for v in losses], "val_log_none": logp[:, 0]}
@@ -538,7 +436,11 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     val = np.isin(f["identities"], sorted(val_ids))
     train = ~val
     labels = f["labels"]
-    mirrored = embedding.MIRROR_LABEL[labels[train]]
+    move_set = moves.of_config(store.read_manifest(cfg.data)["config"])
+    if len(labels) and int(labels.max()) >= len(move_set):
+        raise TrainError(f"{cfg.features} holds label {int(labels.max())}, which the {move_set.name} moves of "
+                         f"{cfg.data} do not have")
+    mirrored = move_set.mirror_labels[labels[train]]
     use_mirror = cfg.mirror and f["mirror_maps"] is not None
     results = {}
     rows, val_rows = np.flatnonzero(train), np.flatnonzero(val)
@@ -546,16 +448,17 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if use_mirror else []))
         y = np.concatenate([labels[train], mirrored]) if use_mirror else labels[train]
         results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
-                                        progress_factory, placement)
+                                        progress_factory, placement, len(move_set))
     model, m = results["feature_map"]
     loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
     threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], labels[train], cfg.seed)
     results["embedding"][1].pop("val_log_none")
-    counts = np.bincount(labels[train], minlength=len(LABELS))
+    counts = np.bincount(labels[train], minlength=len(move_set))
     majority = float((labels[val] == counts.argmax()).mean())
     info = f["info"]
     metrics = {
-        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(LABELS),
+        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(move_set.names),
+        "moves": move_set.name,
         "constant_accuracy": majority,
         "embedding_head": {"val_accuracy": results["embedding"][1]["val_accuracy"],
                            "confusion": results["embedding"][1]["confusion"]},
@@ -569,7 +472,8 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
-    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data, cfg.features),
+    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, move_set.names,
+                    inputs=data_fingerprint(cfg.data, cfg.features),
                     recognizer=info["recognizer"], recognizer_precision=info["precision"],
                     scene_distribution=scene_distribution(cfg.data),
                     recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
@@ -781,6 +685,7 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
                "precision": placement.precision, "load_seconds": round(loaded, 2),
                "seconds": round(time.perf_counter() - started, 2)}
     metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
-    save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics, inputs=data_fingerprint(cfg.data))
+    save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics,
+                    moves.of_config(store.read_manifest(cfg.data)["config"]).names, inputs=data_fingerprint(cfg.data))
     _write_metrics(out_path, "mr", metrics)
     return metrics

@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
+from occgen import moves
+
 from conftest import LFW, PROTOCOLS, run_cli
 
 from occgen.evaluation import protocols
@@ -436,6 +438,8 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
     class Fake:
         """An APDC that says 'left' from everywhere, its probability of none a function of where the
         camera stands (``none_at``); and an MR that always asks for twice the trial move."""
+        move_set = moves.AXIS
+
         def __init__(self, none_at):
             self.none_at = none_at
 

@@ -3,7 +3,10 @@ import pytest
 
 from occgen import camera, imageio, store, template
 from occgen.camera import Scene
-from occgen.render import RenderConfig, move, render, scene_from_row
+from occgen.moves import AXIS
+from occgen.render import RenderConfig, render
+from occgen.render import move as move_along
+from occgen.scene import from_row as scene_from_row
 
 from conftest import compose_sample, run_cli, shard_bytes
 
@@ -32,9 +35,9 @@ def test_needed_distance_clears_and_97_percent_does_not(scenes_dir):
         scene = scene_from_row(r)
         d = camera.needed_distance(scene, r["label"])
         assert d > 0
-        _, mask = camera.view(scene, move(r["label"], d))
+        _, mask = camera.view(scene, move_along(AXIS, r["label"], d))
         assert template.occlusion(mask) == 0.0
-        _, mask97 = camera.view(scene, move(r["label"], 0.97 * d))
+        _, mask97 = camera.view(scene, move_along(AXIS, r["label"], 0.97 * d))
         assert template.occlusion(mask97) > 0.0
 
 
@@ -42,7 +45,7 @@ def test_target_image_is_the_view_at_the_needed_move(pairs_dir):
     rows = [r for r in store.read_table(pairs_dir).to_pylist() if r["ratio"] is not None]
     for r in rows[:40]:
         scene = scene_from_row(r)
-        view, _ = camera.view(scene, move(r["label"], r["needed_distance"]))
+        view, _ = camera.view(scene, move_along(AXIS, r["label"], r["needed_distance"]))
         assert imageio.encode_jpeg(view, r["jpeg_quality"]) == r["target_image"]["bytes"]
         assert r["ratio"] == pytest.approx(min(1.0, r["trial_distance"] / r["needed_distance"]), rel=1e-6)
 
@@ -55,7 +58,7 @@ def test_ratio_and_pixels_do_not_depend_on_the_gain(scenes_dir):
         scene = Scene(face=base.face, occluder=base.occluder, x=base.x, y=base.y, gain=g)
         needed = camera.needed_distance(scene, r["label"])
         trial = 0.6 * needed
-        image, _ = camera.view(scene, move(r["label"], trial))
+        image, _ = camera.view(scene, move_along(AXIS, r["label"], trial))
         results.append((min(1.0, trial / needed), image, needed * g))
     for ratio, image, pixels in results[1:]:
         assert ratio == pytest.approx(results[0][0], abs=1e-9)
@@ -68,7 +71,7 @@ def test_next_view_differs_only_where_the_occluder_was_or_is(scenes_dir):
         scene = scene_from_row(r)
         d = camera.needed_distance(scene, r["label"])
         before, mask0 = camera.view(scene)
-        after, mask1 = camera.view(scene, move(r["label"], 0.5 * d))
+        after, mask1 = camera.view(scene, move_along(AXIS, r["label"], 0.5 * d))
         touched = (mask0 > 0) | (mask1 > 0)
         assert np.array_equal(before[~touched], after[~touched])
         assert np.array_equal(before[~touched], scene.face[~touched])
@@ -78,12 +81,12 @@ def test_next_view_differs_only_where_the_occluder_was_or_is(scenes_dir):
 def test_subpixel_moves_are_not_rounded(scenes_dir):
     r = _occluded(store.read_table(scenes_dir).to_pylist())[0]
     scene = scene_from_row(r)
-    a = camera.occluder_alpha(scene, move(r["label"], 0.1 / scene.gain))
-    b = camera.occluder_alpha(scene, move(r["label"], 0.2 / scene.gain))
-    c = camera.occluder_alpha(scene, move(r["label"], 0.0))
+    a = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 0.1 / scene.gain))
+    b = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 0.2 / scene.gain))
+    c = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 0.0))
     assert not np.array_equal(a, b) and not np.array_equal(a, c)
     # bilinear: a tenth of a pixel is a tenth of the way to the whole-pixel shift
-    whole = camera.occluder_alpha(scene, move(r["label"], 1.0 / scene.gain))
+    whole = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 1.0 / scene.gain))
     assert np.allclose(a, 0.9 * c + 0.1 * whole, atol=1e-3)
 
 
@@ -107,7 +110,7 @@ def test_slim_rows_and_a_join_on_sample_id_give_back_the_full_rows(scenes_dir, p
     slim = tmp_path / "slim"
     run_cli("render", "--scenes", scenes_dir, "--out", slim, "--trials", 3, "--seed", 2, "--workers", 2)
     manifest = store.read_manifest(slim)
-    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == 3 and store.verify(slim) == []
+    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == schema.load("pairs").version == 4 and store.verify(slim) == []
     names = pq.read_schema(next(slim.glob("*.parquet"))).names
     assert "image" in names and "next_image" in names and not {"face", "mask", "occluder", "object_x"} & set(names)
     full = store.read_table(pairs_dir).to_pylist()
@@ -145,24 +148,27 @@ def test_preview_of_pairs(pairs_dir, tmp_path):
     assert (tmp_path / "preview.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("axis,sign", [("x", -1), ("x", 1), ("y", -1), ("y", 1)])
-def test_last_overlapping_shift_agrees_with_counting_every_shift(axis, sign):
-    region = template.face_region()
+@pytest.mark.parametrize("step", [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, 1), (1, -1), (-1, -1)])
+def test_last_overlapping_step_agrees_with_counting_every_step(step):
+    """The last whole step along a move at which a binary occluder still overlaps the face region,
+    read from the cached reach map, against counting the overlap at every step."""
+    region = template.face_region().astype(bool)
     rng = np.random.default_rng(7)
-    for _ in range(150):
+    sx, sy = step
+    for trial in range(120):
         h, w = int(rng.integers(2, 150)), int(rng.integers(2, 150))
-        binary = (rng.random((h, w)) < rng.uniform(0.05, 1.0)).astype(np.uint8)
-        start, fixed = int(rng.integers(-w, 112)), int(rng.integers(-h, 112))
-        if axis == "y":
-            start, fixed = int(rng.integers(-h, 112)), int(rng.integers(-w, 112))
-        steps = np.arange(400)
-        counts = camera.overlaps_along(binary, region, fixed, start + sign * steps, axis)
-        expected = int(np.flatnonzero(counts)[-1]) if counts[0] else -1
-        assert camera._last_overlapping_shift(binary, region, start, fixed, axis, sign) == expected
-    # a region that is not one run per row is left to the counting path
-    holed = np.ones((112, 112), np.uint8)
-    holed[50:60, 50:60] = 0
-    assert camera._last_overlapping_shift(binary, holed, 0, 0, "x", -1) is None
+        binary = rng.random((h, w)) < rng.uniform(0.05, 1.0)
+        far = trial % 10 == 0  # now and then far off the crop, beyond the cached map
+        x = int(rng.integers(-w - (500 if far else 0), 112))
+        y = int(rng.integers(-h - (500 if far else 0), 112))
+        ys, xs = np.nonzero(binary)
+        last = -1
+        for k in range(800):
+            px, py = xs + x + k * sx, ys + y + k * sy
+            inside = (px >= 0) & (px < 112) & (py >= 0) & (py < 112)
+            if region[py[inside], px[inside]].any():
+                last = k
+        assert camera._last_reach(binary, x, y, step) == last
 
 
 def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_dir, tmp_path):
@@ -179,7 +185,8 @@ def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_d
     for entry in manifest["shards"]:
         path = old / entry["file"]
         table = pq.read_table(path)
-        table = table.drop_columns(["needed_distances"]).replace_schema_metadata(table.schema.metadata)
+        table = table.drop_columns(["needed_distances", "occluder_ids", "occluder_sides"]).replace_schema_metadata(
+            table.schema.metadata)
         pq.write_table(table, path)
         entry.update(bytes=path.stat().st_size, sha256=store.file_sha256(path))
     manifest["schema_version"] = 1

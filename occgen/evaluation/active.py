@@ -1,7 +1,9 @@
 """Probes occluded by the simulator, and the movement policies of the paper's Table II.
 
-A probe is the second face of a verification pair with a val-split object slid over it from one
-side (the compose stage's placement), at a parallax gain drawn like compose's.  Every policy moves
+A probe is the second face of a verification pair with val-split objects slid over it, one from
+each of one or more edges (:mod:`occgen.scene`, as compose draws them), at a parallax gain drawn
+like compose's.  Its way out is the shortest over the evaluation's move set (the APDC's); the
+probes themselves do not depend on the move set, so two sets are compared on the same probes.  Every policy moves
 the simulated camera and re-renders the probe from its scene with :func:`occgen.camera.view`;
 a view's embedding is computed once and reused by every policy that reaches the same offset.
 
@@ -25,18 +27,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import camera
-from ..camera import DIRECTIONS, SIDE_OF_LABEL, Scene
-from ..compose import ComposeConfig
-from ..placement import occlude
+from .. import camera, moves, scene as scenes
+from ..camera import Scene
+from ..moves import MoveSet
 from ..recognizers import normalise, run_checked
+from ..scene import SceneSettings
 
 
 def _view_name(key) -> str:
     """A view's cache key as words, for an error that names it."""
     return "view " + "/".join(str(k) for k in key) if isinstance(key, tuple) else f"view {key}"
 
-_DIRS = np.array([DIRECTIONS[k] for k in range(5)], np.float64)
+#: the sides a probe's occluders come from, whatever the move set: the paper's edges
+PROBE_SIDES = moves.AXIS.sides
 
 
 @dataclass(frozen=True)
@@ -46,42 +49,51 @@ class Probe:
     needed: float  # the exact needed distance along the label's direction
     occlusion: float  # occlusion (of the face region or of the crop, as the config says) at the starting pose
     placed: bool = True  # False: no object reached the level after every redraw (counted, reported)
+    occluders: int = 0  # objects placed on it
 
 
 #: sides and objects drawn for a probe before it counts as not placed
 PROBE_REDRAWS = 20
 
 
-def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, occ_cfg: ComposeConfig,
-               objects) -> Probe:
-    """``face`` occluded to ``level`` by an object of ``objects`` (a list of RGBA arrays).
+def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, settings: SceneSettings,
+               objects, move_set: MoveSet = moves.AXIS) -> Probe:
+    """``face`` occluded to ``level`` by objects of ``objects`` (a list of RGBA arrays), drawn with
+    ``settings`` (its ``occluders`` says how many); labelled with the shortest way out over
+    ``move_set``.
 
-    A probe no drawn object can bring to ``level`` is drawn again, side and objects, from the same
+    A probe no drawn object can bring to ``level`` is drawn again, sides and objects, from the same
     stream, as compose redraws its samples; one that still fails is returned with ``placed``
     False (and no occluder), for the report to count, never passed off as an occluded probe."""
     from .. import template
 
-    gain = float(rng.uniform(*occ_cfg.gain))
+    gain = float(rng.uniform(*settings.gain))
     if level <= 0:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
     for _ in range(PROBE_REDRAWS):
-        label = int(rng.integers(1, 5))
-        placed = occlude(rng, occ_cfg, SIDE_OF_LABEL[label], level, len(objects), objects.__getitem__)
-        if placed.occluder is not None:
+        drawn = int(rng.integers(1, len(PROBE_SIDES) + 1))
+        sides = scenes.draw_sides(rng, settings, moves.AXIS.side_of(drawn), PROBE_SIDES)
+        occlusion = scenes.occlude(rng, settings, sides, level, len(objects), objects.__getitem__)
+        if occlusion.placed:
             break
     else:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0, placed=False)
-    scene = Scene(face, placed.occluder, float(placed.x), float(placed.y), gain)
+    occluder, x, y = occlusion.layer()
+    scene = Scene(face, occluder, float(x), float(y), gain)
     _, mask = camera.view(scene)
-    return Probe(scene, label, camera.needed_distance(scene, label), template.occlusion(mask, occ_cfg.occlusion_of))
+    distances = camera.needed_distances(scene, move_set.occluding)
+    label = scenes.way_out(distances, drawn, move_set)
+    return Probe(scene, label, distances[label - 1], template.occlusion(mask, settings.occlusion_of),
+                 occluders=len(occlusion.placed))
 
 
 class Session:
     """The networks and the embedding cache of one evaluation."""
 
     def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False,
-                 device: str = "cpu"):
+                 device: str = "cpu", move_set: MoveSet = moves.AXIS):
         self.rec, self.feature_map, self.flip, self.device = recognizer, feature_map, flip, device
+        self.move_set = move_set  # the APDC's classes
         self.apdc = apdc.to(device) if apdc is not None else None
         self.mr = mr.to(device) if mr is not None else None
         self._cache: dict = {}
@@ -116,7 +128,7 @@ class Session:
         return self.log_probabilities(flat).argmax(1)
 
     def log_probabilities(self, flat: np.ndarray) -> np.ndarray:
-        """The APDC's log-softmax over the moves, (N, 5) (in logs: a confident softmax saturates)."""
+        """The APDC's log-softmax over the moves, (N, moves) (in logs: a confident softmax saturates)."""
         import torch
 
         with torch.no_grad():
@@ -157,6 +169,7 @@ def stay(n: int) -> Outcome:
 def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float) -> Outcome:
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    vectors = session.move_set.vectors
     active = np.ones(n, bool)
     render = _view(probes)
     for _ in range(steps):
@@ -167,7 +180,7 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
         d = session.directions(flat)
         active[idx[d == 0]] = False
         go, dirs = idx[d != 0], d[d != 0]
-        off[go] += _DIRS[dirs] * step
+        off[go] += vectors[dirs] * step
         moves[go] += 1
         travel[go] += step
     return Outcome(off, moves, travel)
@@ -187,6 +200,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     travel) and the probe stops there."""
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    vectors = session.move_set.vectors
     render = _view(probes)
     active = np.arange(n)
     for round_ in range(rounds):
@@ -203,11 +217,11 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
             break
         before, none_before = off[go].copy(), logp[d != 0, 0]
         x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
-        x_next = np.stack([render(_key(tag, i, off[i] + _DIRS[k] * step)) for i, k in zip(go, dirs)])
+        x_next = np.stack([render(_key(tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next, mr)
         total = np.minimum(step / np.maximum(ratio, 1e-3), max_travel)
         total = np.maximum(total, step)  # the trial move has been made already
-        off[go] += _DIRS[dirs] * total[:, None]
+        off[go] += vectors[dirs] * total[:, None]
         moves[go] += 1 + (total > step + 1e-9)
         travel[go] += total
         if ruled and rule.get("accept_only_if_none_rises"):
@@ -221,10 +235,11 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     return Outcome(off, moves, travel)
 
 
-def run_oracle(probes: list[Probe]) -> Outcome:
-    labels = np.array([p.label for p in probes])
+def run_oracle(probes: list[Probe], move_set: MoveSet = moves.AXIS) -> Outcome:
+    """The true way out (over ``move_set``, the probes' labels) and the exact needed distance."""
+    labels = np.array([p.label for p in probes], np.int64)
     needed = np.array([p.needed for p in probes])
-    return Outcome(_DIRS[labels] * needed[:, None], (needed > 0).astype(float), needed)
+    return Outcome(move_set.vectors[labels] * needed[:, None], (needed > 0).astype(float), needed)
 
 
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:

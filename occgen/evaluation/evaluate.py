@@ -15,7 +15,9 @@ import numpy as np
 
 from .. import imageio, output, store, userfiles
 from ..objectpack import default_cache_dir
-from ..compose import ComposeConfig, load_objects
+from .. import moves
+from ..compose import load_objects
+from ..scene import SceneSettings
 from ..config import Config, setting
 from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError, OccgenError, OccgenWarning
@@ -70,6 +72,9 @@ class EvalConfig(Config):
     mr_rounds: int = setting(3, "Rounds of the closed-loop policy apdc_mr_k (beyond the paper): after the full "
                                 "method's two moves the APDC is asked again, up to this many rounds; 1 leaves it "
                                 "out.", kind="int", min=1, max=10)
+    occluders: tuple[int, int] = setting((1, 1), "Objects per probe, N or a range A-B, each from its own edge; their "
+                                                 "union brings the face to the probe's level (as compose "
+                                                 "--occluders).", kind="counts", min=1, max=3)
     mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
     centre_fallback: bool = setting(False, "When neither dlib detector finds a face, assume it at the photo's "
                                            "centre (for protocols whose photos are centred: LFW, CPLFW).",
@@ -136,7 +141,7 @@ def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | 
 def _load_models(cfg: EvalConfig, rec, ck: dict | None):
     """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs, and how each model was
     made (for the report: its file, training seed and precision, its features' precision)."""
-    from ..train import CheckpointError, apdc_model, check_recognizer, load_mr
+    from ..checkpoints import CheckpointError, apdc_model, check_recognizer, load_mr
 
     apdc = mr = None
     feature_map = trained_on = loop_rule = None
@@ -171,28 +176,38 @@ def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str
     if cfg.recognizer:
         return cfg.recognizer
     if cfg.apdc:
-        from ..train import load_checkpoint
+        from ..checkpoints import load_checkpoint
 
         return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or DEFAULT
     return DEFAULT
 
 
-def probe_distribution(cfg: EvalConfig, trained_on: dict | None) -> tuple[ComposeConfig, dict]:
+#: the compose settings the probes' occluders are drawn with (their measure is eval's own)
+PROBE_SETTINGS = ("gain", "scale", "across", "soften", "tolerance", "max_rescales", "max_redraws")
+
+
+def probe_distribution(cfg: EvalConfig, trained_on: dict | None,
+                       move_set: moves.MoveSet = moves.AXIS) -> tuple[SceneSettings, dict]:
     """The occluder settings of the probes: the APDC's training scenes' (``trained_on``, from its
     checkpoint), with ``gain`` and ``scale`` of the config put over them, else compose's
-    defaults; and, for the report, every value used and where it came from."""
-    from ..train import OCCLUDER_SETTINGS
+    defaults, and eval's own measure and ``occluders``; and, for the report, every value used and
+    where it came from."""
+    import dataclasses
+
+    from ..compose import SCALES, ComposeConfig
 
     same_measure = (trained_on or {}).get("occlusion_of", "region") == cfg.occlusion_of
-    base = {k: v for k, v in (trained_on or {}).items()
-            if k in OCCLUDER_SETTINGS and k not in ("occlusion", "occlusion_of")} if same_measure else {}
+    base = {k: v for k, v in (trained_on or {}).items() if k in PROBE_SETTINGS} if same_measure else {}
     given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
-    occ_cfg = ComposeConfig(faces=cfg.pairs, objects=cfg.objects, num=1, object_split=cfg.object_split,
-                            occlusion_of=cfg.occlusion_of, **{**base, **given})
-    used = {k: getattr(occ_cfg, k) for k in OCCLUDER_SETTINGS if k not in ("occlusion", "occlusion_of")}
+    defaults = {f.name: f.default for f in dataclasses.fields(ComposeConfig) if f.name in PROBE_SETTINGS}
+    defaults["scale"] = SCALES[cfg.occlusion_of]
+    used = {k: tuple(v) if isinstance(v, list) else v for k, v in {**defaults, **base, **given}.items()}
+    settings = SceneSettings(**used, occlusion_of=cfg.occlusion_of, moves=move_set.name, occluders=cfg.occluders)
+    used["occluders"] = cfg.occluders
+    given = {**given, **({"occluders": cfg.occluders} if cfg.occluders != (1, 1) else {})}
     source = {k: "option" if k in given else "the APDC's training scenes" if k in base else "compose's default"
               for k in used}
-    return occ_cfg, {"values": json.loads(json.dumps(used)), "source": source}
+    return settings, {"values": json.loads(json.dumps(used)), "source": source}
 
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
@@ -231,7 +246,7 @@ def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float |
     if cfg.threshold == "auto":
         return None, {"kind": "auto", "rule": "each fold's threshold is the most accurate on the other nine folds"}
     if cfg.threshold == "train":
-        from ..train import CheckpointError
+        from ..checkpoints import CheckpointError
 
         chosen = (apdc_checkpoint or {}).get("verification_threshold") or {}
         if chosen.get("value") is None:
@@ -260,7 +275,7 @@ def _breakdown(groups: np.ndarray, names: list[str], per_pair: dict[str, np.ndar
 
 def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
     from .. import recognizers
-    from ..camera import LABELS
+    from ..checkpoints import load_checkpoint, move_set_of
 
     started = time.perf_counter()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
@@ -275,17 +290,18 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         index = statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)
         pairs = [pairs[i] for i in index]
     placement = resolve(cfg.device, cfg.precision)
-    from ..train import load_checkpoint
-
     apdc_checkpoint = load_checkpoint(cfg.apdc, "apdc") if cfg.apdc else None  # read once
+    # the moves: the APDC's classes (the way out of each probe is the shortest over them)
+    move_set = move_set_of(apdc_checkpoint) if apdc_checkpoint else moves.AXIS
+    labels_of = move_set.names
     fixed, threshold_info = threshold_of(cfg, apdc_checkpoint)
     rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement, **cfg.recognizer_options)
     for note in rec.notes:
         log(f"{rec.id}: {note}")
     apdc, mr, compare_mr, feature_map, trained_on, loop_rule, models = _load_models(cfg, rec, apdc_checkpoint)
     objects = _Objects(cfg.objects, cfg.object_split, cache_dir)
-    occ_cfg, distribution = probe_distribution(cfg, trained_on)
-    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device)
+    settings, distribution = probe_distribution(cfg, trained_on, move_set)
+    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device, move_set=move_set)
 
     # the faces, aligned once each
     faces: dict[str, np.ndarray | None] = {}
@@ -319,7 +335,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
             rng = np.random.default_rng([cfg.seed, EVAL_STAGE, int(index[i]), tag])
             face = faces[p.second.key] if faces[p.second.key] is not None else blank
             levels.append(level_of(i, rng))
-            probes.append(active.make_probe(face, levels[-1], rng, occ_cfg, objects))
+            probes.append(active.make_probe(face, levels[-1], rng, settings, objects, move_set))
         return probes, np.asarray(levels)
 
     figures = paper.figures(cfg.protocol)
@@ -362,14 +378,14 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     n = len(probes)
     labels = np.array([q.label for q in probes])
     columns.update(t2_level=drawn, t2_occlusion=np.array([q.occlusion for q in probes]),
-                   t2_placed=np.array([q.placed for q in probes]), t2_way_out=[LABELS[k] for k in labels],
+                   t2_placed=np.array([q.placed for q in probes]), t2_way_out=[labels_of[k] for k in labels],
                    t2_needed=np.array([q.needed for q in probes]))
     chosen = None
     if apdc is not None:
         _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
         chosen = session.directions(flat)
-        columns["t2_apdc_choice"] = [LABELS[k] for k in chosen]
-    fixed_outcomes = {"baseline": active.stay(n), "oracle": active.run_oracle(probes)}
+        columns["t2_apdc_choice"] = [labels_of[k] for k in chosen]
+    fixed_outcomes = {"baseline": active.stay(n), "oracle": active.run_oracle(probes, move_set)}
     clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0],
                                       "t2_clean")
     table2, final, pairwise, right_by_step = {}, {}, {}, {}
@@ -412,8 +428,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     edges = _bins(cfg.spread)
     level_names = [f"{100 * a:g}-{100 * b:g}%" for a, b in zip(edges[:-1], edges[1:])]
     level_group = np.clip(np.digitize(drawn, edges[1:-1]), 0, len(level_names) - 1)
-    way_out_names = [name for k, name in enumerate(LABELS) if (labels == k).any()]
-    way_out_group = np.array([way_out_names.index(LABELS[k]) for k in labels])
+    way_out_names = [name for k, name in enumerate(labels_of) if (labels == k).any()]
+    way_out_group = np.array([way_out_names.index(labels_of[k]) for k in labels])
     by_level = {"bins": level_names, "of": "the level each probe was drawn at (t2_level)", "steps": {}}
     by_way_out = {"directions": way_out_names, "steps": {}}
     for step, right in right_by_step.items():
@@ -425,9 +441,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         by_level["apdc_direction_accuracy"] = _breakdown(level_group, level_names, hit)["accuracy"]["apdc"]
         by_way_out["apdc_direction_accuracy"] = _breakdown(way_out_group, way_out_names, hit)["accuracy"]["apdc"]
         direction_accuracy = float(hit["apdc"].mean())
-        matrix = np.zeros((len(LABELS), len(LABELS)), np.int64)
+        matrix = np.zeros((len(labels_of), len(labels_of)), np.int64)
         np.add.at(matrix, (labels, chosen), 1)
-        confusion = {"labels": list(LABELS), "matrix": matrix.tolist(),
+        confusion = {"labels": list(labels_of), "matrix": matrix.tolist(),
                      "rows": "the true shortest way out", "columns": "the APDC's choice"}
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import camera, imageio, store
+from .. import camera, imageio, moves, store
 from ..preview import caption, grid
 
 METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
@@ -364,7 +364,7 @@ def preview(pairs, faces, probes, final: dict, columns: dict, n: int = 6) -> np.
         right = bool(columns["t2_clean_correct"][i])
         tiles.append(caption(probes[i].scene.face, [f"clean: {_VERDICT[right][0]}",
                                                     f"d {columns['t2_clean_distance'][i]:.3f}",
-                                                    f"need {camera.LABELS[probes[i].label]} {probes[i].needed:.1f}"],
+                                                    f"need {moves.ALL.names[probes[i].label]} {probes[i].needed:.1f}"],
                              _VERDICT[right][1]))
         rows.append(tiles)
     if not rows:

@@ -1,4 +1,6 @@
-"""Trial directions from a frozen APDC, for ``render --apdc``.
+"""Inference with a frozen APDC, for the data path: the trial directions of ``render --apdc``.
+
+It reads checkpoints through :mod:`occgen.checkpoints` and needs nothing of the training code.
 
 The paper trains the movement regressor on trial moves in the direction the frozen direction
 classifier picks, wrong picks included, since that is what the regressor meets when it is used.
@@ -30,7 +32,7 @@ class ApdcDirections:
 
     def check(self) -> dict:
         """Load the checkpoint; check that a features folder fits it.  Returns the checkpoint."""
-        from .train import load_apdc
+        from .checkpoints import load_apdc
 
         self._model, self._ck = load_apdc(self.checkpoint)
         if self.features is not None:
@@ -54,8 +56,15 @@ class ApdcDirections:
             self._maps[shard] = {int(i): np.asarray(m, np.float32) for i, m in zip(ids, maps)}
         return self._maps[shard]
 
+    @property
+    def classes(self) -> tuple[str, ...]:
+        """The moves the APDC picks among (its checkpoint's class names)."""
+        if self._ck is None:
+            self.check()
+        return tuple(self._ck["class_names"])
+
     def __call__(self, shard: int, rows: list[dict]) -> np.ndarray:
-        """The APDC's direction (0-4) for each of ``rows`` (scene rows with ``sample_id`` and
+        """The APDC's direction (a label of its move set) for each of ``rows`` (scene rows with ``sample_id`` and
         ``image``)."""
         import torch
 
