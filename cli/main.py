@@ -78,8 +78,9 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     """Paste objects on aligned faces at a chosen occlusion; label each with the move that clears it.
 
     \b
-    Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down.  An occluder that comes
-    from the image's left is cleared by moving right (parallax), and so on.  The same command
+    Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down, and with --moves diagonal
+    5 up-left, 6 up-right, 7 down-left, 8 down-right.  An occluder that comes from the image's
+    left is cleared by moving right (parallax), and so on.  The same command
     gives the same bytes whatever --workers is; running it again resumes.
     """
     from occgen.compose import compose as run_compose
@@ -195,7 +196,8 @@ def _bar(total: int, desc: str) -> Progress:
 def train_apdc(out, overwrite, **values):
     """Train the Active Perception Direction Classifier on frozen feature maps.
 
-    Two linear layers on the flattened map, five logits (none, left, right, up, down), cross
+    Two linear layers on the flattened map, one logit per move of the data's move set (five for
+    the axis moves: none, left, right, up, down; nine for the diagonal), cross
     entropy and Adam.  People are held out for validation.  Writes OUT/apdc.pt and
     OUT/apdc.metrics.json, with the same figures for a head on the embedding alone.
     """

@@ -307,6 +307,15 @@ def _last_reach(binary: np.ndarray, x: int, y: int, step: tuple[int, int]) -> in
     return int(reach(xs + x, ys + y, step).max(initial=-1))
 
 
+def _overlaps(binary: np.ndarray, x: int, y: int) -> bool:
+    """Whether ``binary`` with its top-left at whole pixel (x, y) covers a face-region pixel."""
+    h, w = binary.shape
+    H, W = template.face_region().shape
+    x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
+    return x1 > x0 and y1 > y0 and bool((binary[y0 - y:y1 - y, x0 - x:x1 - x]
+                                          & template.face_region_bool()[y0:y1, x0:x1]).any())
+
+
 def _crossing(alpha: np.ndarray, x: int, y: int, step: tuple[int, int], last: int) -> float | None:
     """The largest fraction f in [0, 1] at which a face-region pixel still reaches the threshold
     when the occluder (``alpha`` at whole pixel (x, y)) has moved ``last + f`` whole pixels along
@@ -379,11 +388,11 @@ def needed_distances(scene: Scene, moves) -> list[float]:
         return [0.0] * len(moves)
     if scene.x != int(scene.x) or scene.y != int(scene.y):
         raise ValueError("needed_distances needs a scene at whole-pixel starting position")
-    if not overlap_after(scene, (0.0, 0.0)):
-        return [0.0] * len(moves)
     x, y = int(scene.x), int(scene.y)
     alpha = scene.alpha_layer[1:-1, 1:-1, 0]  # float32, as the renderer reads it
     binary = alpha >= THRESHOLD
+    if not _overlaps(binary, x, y):
+        return [0.0] * len(moves)
     out = []
     for move in moves:
         if move.label == 0:

@@ -89,6 +89,16 @@ def _number(name: str, value, meta: dict, integer: bool, shown=None):
     return value
 
 
+def _pair(name: str, value, meta: dict, integer: bool, what: str) -> tuple:
+    """``value`` as an ordered pair (a, b) of numbers within the field's bounds."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise ConfigError(name, value, what)
+    a, b = (_number(name, v, meta, integer, shown=tuple(value)) for v in value)
+    if a > b:
+        raise ConfigError(name, tuple(value), "the start must not be after the end")
+    return (a, b)
+
+
 def check_field(name: str, value, meta: dict, default):
     """``value`` checked and normalised for the field ``name`` described by ``meta``."""
     kind = meta["kind"]
@@ -119,21 +129,11 @@ def check_field(name: str, value, meta: dict, default):
                               .replace(r"(:\d+)?", "[:N]"))
         return value
     if kind == "range":
-        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
-            raise ConfigError(name, value, "must be a pair (a, b)")
-        a, b = (_number(name, v, meta, False, shown=tuple(value)) for v in value)
-        if a > b:
-            raise ConfigError(name, tuple(value), "the start must not be after the end")
-        return (a, b)
+        return _pair(name, value, meta, False, "must be a pair (a, b)")
     if kind == "counts":  # a whole number N, or a range (a, b) of whole numbers
         if isinstance(value, numbers.Integral) and not isinstance(value, bool):
             value = (value, value)
-        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
-            raise ConfigError(name, value, "must be a whole number N or a range A-B")
-        a, b = (_number(name, v, meta, True, shown=tuple(value)) for v in value)
-        if a > b:
-            raise ConfigError(name, tuple(value), "the start must not be after the end")
-        return (a, b)
+        return _pair(name, value, meta, True, "must be a whole number N or a range A-B")
     if kind == "floats":
         if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
             raise ConfigError(name, value, "must be a list of numbers")

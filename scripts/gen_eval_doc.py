@@ -37,16 +37,22 @@ SEED, PRECISION = 0, "fp32"
 RUNS = {"dlib-image": ("dlib", "image"), "dlib-region": ("dlib", "region"),
         "sface-image": ("sface", "image"), "sface-region": ("sface", "region")}
 DEFAULT_RUN = "dlib-image"
+#: the runs that compare the move sets and several occluders (dlib, the crop's measure): a demo
+#: composed with these moves and occluders, then eval on fold 10 with one and with two occluders
+#: per probe; the default run is evaluated with two occluders per probe too
+MOVE_RUNS = {"axis-multi": ("axis", "1-3"), "diagonal-multi": ("diagonal", "1-3")}
+PROBE_OCCLUDERS = ("1", "2")
+COMPARED = ("apdc_mr", "apdc_mr_3")
 #: the pairs the cheap check runs again (a balanced subset, as --max-pairs takes it)
 CHEAP_PAIRS = 40
 CHECKED = ("distance", "moves", "travel")
 MAIN_METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
 
 
-def demo_command(run: str, out: Path) -> list[str]:
+def demo_command(run: str, out: Path, *extra: str) -> list[str]:
     recognizer, measure = RUNS[run]
     return ["demo", "--recognizer", recognizer, "--occlusion-of", measure, "--seed", str(SEED), "--precision",
-            PRECISION, "--out", str(out)]
+            PRECISION, "--out", str(out), *extra]
 
 
 def eval_command(run: str, demo: Path, report: Path, pairs: Path, images: Path, *extra: str) -> list[str]:
@@ -165,6 +171,87 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
                          "precision": PRECISION, "seed": SEED, "recognizer": RUNS[run][0]}
         results["runs"][run] = entry
         RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    return results
+
+
+def per_pair(table, step: str) -> dict:
+    """What the move-set comparison reads of one report's pairs.parquet (``table``, a DataFrame)."""
+    out = {"way_out": table["t2_way_out"].tolist(), "needed": table["t2_needed"].tolist(),
+           "placed": table["t2_placed"].tolist()}
+    for m in COMPARED:
+        out[m] = {k: table[f"t2_s{step}_{m}_{k}"].tolist() for k in ("correct", "moves", "travel")}
+    return out
+
+
+def run_moves(work: Path, pairs: Path, images: Path, results: dict) -> dict:
+    """The move-set and several-occluder runs: demos composed with MOVE_RUNS' settings, each
+    evaluated with one and two occluders per probe, and the default run's demo with two."""
+    import pyarrow.parquet as pq
+
+    from occgen import store
+    from occgen.evaluation.statistics import mcnemar_exact
+
+    moves_results = {"runs": {}}
+    demos = {DEFAULT_RUN: (work / DEFAULT_RUN, None)}
+    for name, (move_set, occluders) in MOVE_RUNS.items():
+        demos[name] = (work / name, demo_command(DEFAULT_RUN, work / name, "--moves", move_set, "--occluders",
+                                                 occluders))
+    for name, (demo, command) in demos.items():
+        started = time.time()
+        commands = [command] if command else []
+        if command:
+            occgen(*command)
+        entry = {"probes": {}}
+        for k in PROBE_OCCLUDERS:
+            if name == DEFAULT_RUN and k == "1":
+                report = demo / "fold10"  # the default run's own evaluation
+            else:
+                report = demo / f"fold10-occluders{k}"
+                c = eval_command(DEFAULT_RUN, demo, report, pairs, images, "--occluders", k)
+                occgen(*c)
+                commands.append(c)
+            full = json.loads((report / "report.json").read_text())
+            table = pq.read_table(report / "pairs.parquet").to_pandas()
+            entry["probes"][k] = {"report": {key: full[key] for key in ("pairs", "table2", "apdc_direction_accuracy",
+                                                                        "table2_by_way_out", "probes_not_placed")},
+                                  "per_pair": {step: per_pair(table, step) for step in full["table2"]}}
+        apdc = json.loads((demo / "apdc.metrics.json").read_text())
+        entry.update(commands=[shown(["occgen", *c], work) for c in commands],
+                     apdc={key: apdc[key] for key in ("val_accuracy", "class_names")},
+                     scenes=store.read_manifest(demo / "scenes")["counters"],
+                     minutes=round((time.time() - started) / 60, 1))
+        entry["made"] = {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                         "precision": PRECISION, "seed": SEED, "recognizer": "dlib"}
+        moves_results["runs"][name] = entry
+    # axis against diagonal moves, on the same probes
+    axis, diagonal = (moves_results["runs"][n]["probes"] for n in MOVE_RUNS)
+    compare = {}
+    for k in PROBE_OCCLUDERS:
+        a, d = axis[k]["per_pair"], diagonal[k]["per_pair"]
+        steps = {}
+        for step in a:
+            steps[step] = {m: {"p": mcnemar_exact(a[step][m]["correct"], d[step][m]["correct"]),
+                               "axis_only_right": int(np.sum(np.array(a[step][m]["correct"]) & ~np.array(d[step][m]["correct"]))),
+                               "diagonal_only_right": int(np.sum(~np.array(a[step][m]["correct"]) & np.array(d[step][m]["correct"]))),
+                               **{f"{side}_{key}": float(np.mean(src[step][m][key])) for side, src in (("axis", a), ("diagonal", d))
+                                  for key in ("correct", "moves", "travel")}}
+                           for m in COMPARED}
+        first = next(iter(a))
+        occluded = np.array([w != "none" for w in a[first]["way_out"]]) & np.array(a[first]["placed"])
+        na, nd = np.array(a[first]["needed"])[occluded], np.array(d[first]["needed"])[occluded]
+        shorter = (na - nd) / na
+        diagonal_way = np.array([w in ("up-left", "up-right", "down-left", "down-right") for w in d[first]["way_out"]])
+        compare[k] = {"steps": steps, "probes": int(occluded.sum()),
+                      "needed_axis": {f"p{q}": float(np.percentile(na, q)) for q in (50, 90)},
+                      "needed_diagonal": {f"p{q}": float(np.percentile(nd, q)) for q in (50, 90)},
+                      "shorter": {f"p{q}": float(np.percentile(shorter, q)) for q in (50, 90)},
+                      "diagonal_shorter": float(np.mean(diagonal_way[occluded]))}
+    moves_results["compare"] = compare
+    for entry in moves_results["runs"].values():  # the per-pair arrays were for the comparison only
+        for probes in entry["probes"].values():
+            probes.pop("per_pair")
+    results["moves"] = moves_results
+    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     return results
 
 
@@ -480,12 +567,84 @@ def block_bf16(results: dict) -> str:
                       f"{100 * worst:.2f} points."])
 
 
+def moves_stamp(results: dict) -> str:
+    return stamp_runs([{**e, "report": {"pairs": e["probes"]["1"]["report"]["pairs"]}}
+                       for e in results["moves"]["runs"].values()])
+
+
+def block_moves_commands(results: dict) -> str:
+    runs = results["moves"]["runs"]
+    lines = [moves_stamp(results), "", "```"]
+    for name in MOVE_RUNS:
+        lines += runs[name]["commands"]
+    lines += [c for c in runs[DEFAULT_RUN]["commands"]] + ["```", ""]
+    for name, (move_set, occluders) in MOVE_RUNS.items():
+        e = runs[name]
+        n = e["scenes"]["occluders"]
+        lines.append(f"- `{name}`: {move_set} moves, {occluders} occluders per scene "
+                     f"({', '.join(f'{v} with {k}' for k, v in sorted(n.items()))} of "
+                     f"{e['scenes']['samples']} scenes); the APDC's validation accuracy "
+                     f"{e['apdc']['val_accuracy']:.3f} over {len(e['apdc']['class_names'])} classes.")
+    return "\n".join(lines)
+
+
+def probes_word(k: str) -> str:
+    return f"{k} occluder{'s' if k != '1' else ''}"
+
+
+def block_moves_axis_diagonal(results: dict) -> str:
+    compare = results["moves"]["compare"]
+    lines = [moves_stamp(results), ""]
+    for k, c in compare.items():
+        lines += [f"**{probes_word(k)} per probe** ({c['probes']} occluded probes):", "",
+                  "| method | step | axis: accuracy, moves, travel | diagonal: accuracy, moves, travel | "
+                  "McNemar p (axis right only / diagonal right only) |", "|---|---|---|---|---|"]
+        for step, methods in c["steps"].items():
+            for m, r in methods.items():
+                lines.append(f"| {name_of(m)} | {step} | {pct(r['axis_correct'])}, {r['axis_moves']:.2f}, "
+                             f"{r['axis_travel']:.1f} | {pct(r['diagonal_correct'])}, {r['diagonal_moves']:.2f}, "
+                             f"{r['diagonal_travel']:.1f} | {p_text(r['p'])} ({r['axis_only_right']} / "
+                             f"{r['diagonal_only_right']}) |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def block_moves_way_out(results: dict) -> str:
+    compare = results["moves"]["compare"]
+    lines = [moves_stamp(results), "", "| probes | occluded | shortest way out, axis moves (median, 90th pct) | "
+             "with diagonal moves | shorter by (median, 90th pct) | diagonal is the shortest |", "|---|---|---|---|---|---|"]
+    for k, c in compare.items():
+        lines.append(f"| {probes_word(k)} | {c['probes']} | {c['needed_axis']['p50']:.1f}, "
+                     f"{c['needed_axis']['p90']:.1f} | {c['needed_diagonal']['p50']:.1f}, "
+                     f"{c['needed_diagonal']['p90']:.1f} | {100 * c['shorter']['p50']:.0f}%, "
+                     f"{100 * c['shorter']['p90']:.0f}% | {100 * c['diagonal_shorter']:.0f}% |")
+    return "\n".join(lines)
+
+
+def block_moves_multi(results: dict) -> str:
+    runs = results["moves"]["runs"]
+    columns = [("baseline", "4")] + [(m, step) for m in COMPARED for step in ("4", "12")] + [("oracle", "4")]
+    head = " | ".join(name_of(m) if m in ("baseline", "oracle") else f"{name_of(m)}, step {step}"
+                      for m, step in columns)
+    lines = [moves_stamp(results), "", f"| models | probes | APDC picks the way out | {head} |",
+             "|---|---|---|" + "---|" * len(columns)]
+    for name in (DEFAULT_RUN, *MOVE_RUNS):
+        label = "default (axis, 1 occluder)" if name == DEFAULT_RUN else name
+        for k in PROBE_OCCLUDERS:
+            r = runs[name]["probes"][k]["report"]
+            lines.append(f"| {label} | {probes_word(k)} | {100 * r['apdc_direction_accuracy']:.1f}% | "
+                         + " | ".join(pct(r["table2"][step][m]["mean"]) for m, step in columns) + " |")
+    return "\n".join(lines)
+
+
 BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fold10-table1": block_table1, "fold10-table2": block_table2,
           "fold10-claims": block_claims, "fold10-by-group": block_by_level,
           "fold10-operating-points": block_operating_points, "fold10-both-mrs": block_both_mrs,
           "chip-warp": block_chip_warp, "recognizers": block_recognizers,
           "recognizers-reading": block_recognizers_reading, "measures": block_measures,
-          "measures-reading": block_measures_reading, "bf16": block_bf16}
+          "measures-reading": block_measures_reading, "bf16": block_bf16, "moves-commands": block_moves_commands,
+          "moves-axis-diagonal": block_moves_axis_diagonal, "moves-way-out": block_moves_way_out,
+          "moves-multi": block_moves_multi}
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
 
 
@@ -558,7 +717,9 @@ def main() -> None:
     mode.add_argument("--check", action="store_true", help="fail if the docs differ from the stored figures")
     mode.add_argument("--cheap", action="store_true", help="rerun the default run on a few pairs and compare")
     ap.add_argument("--work", default=str(ROOT / "bench-out" / "eval-doc"), help="folder for the runs' outputs")
-    ap.add_argument("--runs", default=",".join(RUNS), help="which runs, comma-separated: " + ", ".join(RUNS))
+    ap.add_argument("--runs", default=",".join([*RUNS, "moves"]),
+                    help="which runs, comma-separated: " + ", ".join(RUNS) + ", moves (the move sets and several "
+                         "occluders, after dlib-image)")
     ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
     args = ap.parse_args()
@@ -583,10 +744,13 @@ def main() -> None:
         print(f"the {CHEAP_PAIRS} pairs' figures match the documented run")
         return
     runs = args.runs.split(",")
-    unknown = [r for r in runs if r not in RUNS]
+    unknown = [r for r in runs if r not in RUNS and r != "moves"]
     if unknown:
-        sys.exit(f"unknown runs {unknown}; known: {', '.join(RUNS)}")
-    write_docs(run_all(work, runs, pairs, images))
+        sys.exit(f"unknown runs {unknown}; known: {', '.join(RUNS)}, moves")
+    results = run_all(work, [r for r in runs if r != "moves"], pairs, images)
+    if "moves" in runs:  # after the default run, whose demo and evaluation it reads
+        results = run_moves(work, pairs, images, results)
+    write_docs(results)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,11 @@
 """Write docs/formats.md from the table schemas in schemas/.  Run: python scripts/gen_formats_doc.py"""
 
 import json
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the package's own tables: the moves, the report's columns
 
 HEADER = """# Formats
 
@@ -64,14 +66,30 @@ def render() -> str:
     specs = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "schemas").glob("*.json"))
              if "columns" in json.loads(p.read_text())}
     names = [n for n in order if n in specs] + sorted(set(specs) - set(order))
-    return HEADER + "\n" + "\n".join(table_doc(specs[n]) for n in names) + "\n" + pairs_report_doc()
+    return (HEADER + "\n" + moves_doc() + "\n" + "\n".join(table_doc(specs[n]) for n in names) + "\n"
+            + pairs_report_doc())
+
+
+def moves_doc() -> str:
+    """The move sets, from the table every stage takes them from (occgen.moves)."""
+    from occgen import moves
+
+    lines = ["## Moves", "",
+             "A folder's `config.moves` names its move set (`compose --moves`; a folder without it is `axis`); "
+             "every later stage, model and evaluation follows it. A label is a move's id; the `label` and "
+             "`trial_direction` columns are `ClassLabel`s named after the folder's set, and `needed_distances` "
+             "holds one entry per move but none, in label order. An axis label means the same in both sets.", "",
+             "| label | move | camera vector (dx, dy) | clears an occluder from | mirror image | sets |",
+             "|---|---|---|---|---|---|"]
+    for m in moves.ALL.moves:
+        sets = ", ".join(name for name, s in moves.MOVE_SETS.items() if m in s.moves)
+        lines.append(f"| {m.label} | `{m.name}` | ({m.vector[0]:.4g}, {m.vector[1]:.4g}) | {m.side or '-'} | "
+                     f"`{m.mirror}` | {sets} |")
+    return "\n".join(lines) + "\n"
 
 
 def pairs_report_doc() -> str:
     """report/pairs.parquet, from the column list the evaluation writes it by."""
-    import sys
-
-    sys.path.insert(0, str(ROOT))
     from occgen.evaluation.report import PAIR_COLUMNS
 
     lines = ["## `pairs.parquet` of an evaluation report", "",

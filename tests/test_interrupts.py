@@ -85,6 +85,9 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
         while _alive_in_session(proc.pid) and time.perf_counter() < deadline:
             time.sleep(0.05)
         assert not _alive_in_session(proc.pid), f"round {k}: processes left behind"
+        if not out.exists():  # interrupted before the run made its folder: it left nothing at all
+            assert proc.returncode == 130 and not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+            continue
         assert not [p for p in out.iterdir() if ".tmp-" in p.name and not p.name.startswith(".")]
         if (out / store.MANIFEST).exists():
             problems = [p for p in store.verify(out) if not p.startswith("run incomplete")

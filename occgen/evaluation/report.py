@@ -390,7 +390,8 @@ PAIR_COLUMNS = [
     ("t2_level", "double", "Table II: the occlusion level the probe was drawn at, within --spread"),
     ("t2_occlusion", "double", "the probe's occlusion as placed"),
     ("t2_placed", "bool", "whether an object reached the level (false: the probe is unoccluded, and counted)"),
-    ("t2_way_out", "string", "the probe's shortest way out: none, left, right, up or down"),
+    ("t2_way_out", "string", "the probe's shortest way out over the APDC's move set: none, left, right, up or "
+                             "down, and with diagonal moves up-left, up-right, down-left or down-right"),
     ("t2_needed", "double", "the exact camera move along it, in camera units"),
     ("t2_apdc_choice", "string", "the APDC's choice at the starting view (with --apdc)"),
     ("t2_clean_distance, _threshold, _correct", "double, double, bool", "the clean probe, as Table I's columns"),
