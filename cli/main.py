@@ -19,13 +19,19 @@ from occgen.extract import ExtractConfig
 from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
+from . import shell
 from .options import counts_text, build, config_options
 from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="occgen")
-def cli():
+@click.option("--progress", type=click.Choice(shell.PROGRESS_MODES), default="auto", show_default=True,
+              envvar="OCCGEN_PROGRESS", show_envvar=True,
+              help="How long work shows its progress: bar (a bar on stderr), log (a plain line every 5% or 30 s, "
+                   "for a scheduler's, CI's or nohup's log), none, or auto (a bar on a terminal, else log lines). "
+                   "Give it before the command: occgen --progress log compose ...")
+def cli(progress):
     """occgen builds training and evaluation data for active perception in face recognition.
 
     \b
@@ -33,6 +39,7 @@ def cli():
     Every stage reads and writes folders of Parquet shards with a _manifest.json, resumes when
     run again on the same folder, and gives the same bytes whatever the number of workers.
     """
+    shell.progress_mode = progress
 
 
 # ------------------------------------------------------------------------------------- extract

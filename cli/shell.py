@@ -79,8 +79,76 @@ def friendly_errors(fn):
     return wrapper
 
 
+#: how progress is shown: bar (a tqdm bar), log (a line per interval, for a log file), none, or
+#: auto (a bar on a terminal, else log lines); set by ``occgen --progress`` or OCCGEN_PROGRESS
+PROGRESS_MODES = ("auto", "bar", "log", "none")
+progress_mode = "auto"
+#: a log line is written when this share of the total more is done, or this many seconds have passed
+LOG_SHARE, LOG_SECONDS = 0.05, 30.0
+
+
+def _shown_mode() -> str:
+    if progress_mode != "auto":
+        return progress_mode
+    return "bar" if sys.stderr.isatty() else "log"
+
+
+class _LogLines:
+    """Progress as plain lines on stderr, one every 5% or every 30 s (whichever comes first), then
+    one at the end: what a scheduler, CI or ``nohup`` log should hold instead of a bar's thousands
+    of carriage-return updates."""
+
+    def __init__(self, total: int, unit: str, desc: str):
+        self.total, self.unit, self.desc = total, unit, desc
+        self.n, self.postfix = 0, ""
+        self.start = self._last_time = time.perf_counter()
+        self._last_n = 0
+
+    def _line(self) -> None:
+        elapsed = time.perf_counter() - self.start
+        rate = self.n / elapsed if elapsed > 0 else 0.0
+        share = f" ({100 * self.n / self.total:.0f}%)" if self.total else ""
+        left = f", {(self.total - self.n) / rate:.0f} s left" if self.total and rate > 0 and self.n < self.total else ""
+        extra = f", {self.postfix}" if self.postfix else ""
+        sys.stderr.write(f"{self.desc}: {self.n:,}{f'/{self.total:,}' if self.total else ''} {self.unit}{share}, "
+                         f"{rate:.1f} {self.unit}/s, {elapsed:.0f} s{left}{extra}\n")
+        sys.stderr.flush()
+        self._last_time, self._last_n = time.perf_counter(), self.n
+
+    def update(self, n: int) -> None:
+        self.n += n
+        if (self.total and self.n - self._last_n >= LOG_SHARE * self.total) or \
+                time.perf_counter() - self._last_time >= LOG_SECONDS:
+            self._line()
+
+    def set_postfix_str(self, text: str, refresh: bool = True) -> None:
+        self.postfix = text
+
+    def set_postfix(self, values: dict, refresh: bool = True) -> None:
+        self.postfix = ", ".join(f"{k}={v}" for k, v in values.items())
+
+    def close(self) -> None:
+        if self.n != self._last_n or not self.n:
+            self._line()
+
+
+class _Silent:
+    def update(self, n: int) -> None:
+        pass
+
+    def set_postfix_str(self, text: str, refresh: bool = True) -> None:
+        pass
+
+    def set_postfix(self, values: dict, refresh: bool = True) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 class Progress:
-    """A tqdm bar fed by the library's ``progress(n)`` callbacks; opened once the total is known."""
+    """Progress fed by the library's ``progress(n)`` callbacks, shown as ``occgen --progress``
+    says (a tqdm bar, log lines, or nothing); opened once the total is known."""
 
     def __init__(self, unit: str, desc: str, total: int | None = None):
         self.unit, self.desc = unit, desc
@@ -94,7 +162,13 @@ class Progress:
     def set_total(self, total: int, note: str = "") -> None:
         """Open the bar; ``note`` shows beside it until the first update."""
         self.total = total
-        self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, dynamic_ncols=True, file=sys.stderr)
+        mode = _shown_mode()
+        if mode == "bar":
+            self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, dynamic_ncols=True, file=sys.stderr)
+        elif mode == "log":
+            self.bar = _LogLines(total, self.unit, self.desc)
+        else:
+            self.bar = _Silent()
         if note:
             self.bar.set_postfix_str(note)
         self._noted = bool(note)
