@@ -284,6 +284,40 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
     click.echo("wrote " + ", ".join(report["files"].values()))
 
 
+# -------------------------------------------------------------------------------------- export
+
+@cli.command()
+@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["webdataset"]), default="webdataset", show_default=True,
+              help="The format to write: webdataset, tar shards for streaming training (the webdataset extra).")
+@output_options("the tar shards and _export.json")
+@click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1),
+              help="Samples per tar shard.")
+@click.option("--join-scenes", default=None, type=click.Path(exists=True, file_okay=False), metavar="SCENES",
+              help="For a pairs folder: add each pair's scene columns (the clean face, mask, occluder, placement) "
+                   "from the scenes folder it was rendered from; slim pairs rows carry ids only.")
+@friendly_errors
+def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
+    """Write an occgen folder in another format for training: WebDataset tar shards.
+
+    \b
+    Each row is one sample keyed by its sample_id (a pairs row adds _tN, its trial, or _n for a
+    none scene): its image columns are members KEY.COLUMN.jpg or .png with the stored bytes,
+    the other columns KEY.json.  _export.json, written last, records the source, its
+    fingerprint, the shards and the sample count; the same folder gives the same bytes.
+    """
+    from occgen.export import export_webdataset
+
+    bar = Progress("row", "export")
+    try:
+        record = export_webdataset(folder, out, samples_per_shard, join_scenes, overwrite, progress=bar,
+                                   on_plan=bar.set_total)
+    finally:
+        seconds = bar.close()
+    click.echo(f"wrote {record['samples']} samples in {len(record['shards'])} tar shards "
+               f"({record['bytes'] / 1e6:.1f} MB) in {seconds:.1f}s to {out}")
+
+
 # ------------------------------------------------------------------------------------- preview
 
 @cli.command()
