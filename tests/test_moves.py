@@ -210,3 +210,31 @@ def test_older_scenes_folders_read_as_axis(tmp_path):
     assert old.label_names == moves.AXIS.names and "occluder_ids" not in old.names
     new = load("scenes").of_folder({"schema_version": 4, "config": {"moves": "diagonal"}})
     assert new.label_names == moves.MOVE_SETS["diagonal"].names
+
+
+def test_a_diagonal_apdc_has_nine_classes_and_render_follows_it(diagonal_scenes, small_models, tmp_path):
+    """train apdc on a diagonal folder gets one output per move; render --apdc with it picks among
+    the nine, and refuses scenes of the other set."""
+    pytest.importorskip("torch")
+    from occgen import checkpoints
+    from occgen.embed import EmbedConfig, embed
+    from occgen.errors import InputError
+    from occgen.render import RenderConfig, render
+    from occgen.train import ApdcConfig, train_apdc
+
+    render(RenderConfig(scenes=str(diagonal_scenes), seed=1), str(tmp_path / "pairs"))
+    embed(EmbedConfig(data=str(tmp_path / "pairs"), recognizer="dlib", precision="fp32"), str(tmp_path / "features"))
+    assert store.read_manifest(tmp_path / "features")["config"]["moves"] == "diagonal"
+    metrics = train_apdc(ApdcConfig(data=str(tmp_path / "pairs"), features=str(tmp_path / "features"), epochs=2),
+                         str(tmp_path / "apdc.pt"))
+    diagonal = moves.MOVE_SETS["diagonal"]
+    assert metrics["class_names"] == list(diagonal.names) and len(metrics["confusion"]) == 9
+    model, ck = checkpoints.load_apdc(str(tmp_path / "apdc.pt"))
+    assert checkpoints.move_set_of(ck) is diagonal and model.fc2.out_features == 9
+    render(RenderConfig(scenes=str(diagonal_scenes), seed=1, apdc=str(tmp_path / "apdc.pt"),
+                        features=str(tmp_path / "features")), str(tmp_path / "pairs_apdc"))
+    picks = store.read_table(tmp_path / "pairs_apdc", columns=["trial_direction"]).column(0).to_pylist()
+    assert set(picks) <= set(range(9))
+    # an axis APDC cannot pick the trial moves of diagonal scenes
+    with pytest.raises(InputError, match="composed with the diagonal moves"):
+        render(RenderConfig(scenes=str(diagonal_scenes), seed=1, apdc=str(small_models[0])), str(tmp_path / "bad"))
