@@ -32,7 +32,11 @@ in Python as here, with the field called by its option.
 - **`--mirror`** everywhere a mirrored image is used (embed, both trainings, eval).
 - **`--split`** names the objects' split everywhere (`extract`: the split recorded; `compose` and
   `eval`: the split drawn from).
-- Ranges are written `a:b`, lists `x,y,z`; name lists are files with one name a line.
+- **`--progress auto|bar|log|none`** comes before the command (`occgen --progress log compose ...`,
+  or `OCCGEN_PROGRESS=log`): `auto`, the default, draws a bar on a terminal and writes a plain line
+  every 5% or 30 s where there is none (a scheduler, CI, `nohup`); `none` shows nothing.
+- Ranges are written `a:b`, counts `N` or `A-B` (`--occluders 1-3`), lists `x,y,z`; name lists are
+  files with one name a line.
 """
 
 
