@@ -251,7 +251,7 @@ class ComposeTask:
 
     def __post_init__(self):
         self.settings = scene.SceneSettings.of(self.cfg)
-        self.move_set = moves.move_set(self.cfg.moves)
+        self.move_set = self.settings.move_set
         self._faces = _LRU(useful_cache(self.face_cache, self._population))
         self._objects = _LRU(useful_cache(self.object_cache, len(self.objects)))
 

@@ -91,11 +91,9 @@ def test_hugging_face_datasets_reads_the_shards(small_pairs, exported, tmp_path,
         row = want[sample["__key__"]]
         assert sample["json"]["sample_id"] == row["sample_id"] and sample["json"]["label"] == row["label"]
         image = sample["image.jpg"]  # decoded by datasets
-        buffer = io.BytesIO()
         from PIL import Image
 
         assert np.array_equal(np.asarray(image), np.asarray(Image.open(io.BytesIO(row["image"]["bytes"]))))
-        assert buffer is not None
 
 
 def test_ray_data_reads_the_shards(small_pairs, exported):
