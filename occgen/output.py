@@ -27,22 +27,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
-from . import schema as schemas, userfiles
+from . import schema as schemas, storage, userfiles
 from .errors import InputError, OccgenError, OccgenWarning
 from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
-                    WriteFailed, _flush_to_disk, add_counters, entry_problem, file_sha256, shard_name, write_whole)
+                    WriteFailed, add_counters, entry_problem, shard_name)
 
 
 @dataclass
 class Output:
     """An output folder opened for one run of a stage."""
 
-    path: Path
+    path: Path | str
     table: str
     job: dict
     num_shards: int
     shards: dict[int, dict] = field(default_factory=dict)
-    lock: "FolderLock | None" = None
+    lock: "FolderLock | ObjectLock | None" = None
+
+    @property
+    def folder(self) -> storage.Folder:
+        return storage.folder(self.path)
 
     def close(self) -> None:
         """Release the folder's lock (the kernel does it too, should the process die)."""
@@ -65,9 +69,9 @@ class Output:
         entry = dict(entry, counters=counters)
         self.shards[entry["index"]] = entry
         if self.complete:
-            for e in self.shards.values():
-                _flush_to_disk(self.path / e["file"])
-            _flush_to_disk(self.path)  # the renames
+            self.folder.sync(e["file"] for e in self.shards.values())
+        if self.lock is not None:
+            self.lock.refresh()
         self._write_manifest()
 
     def counters(self) -> dict:
@@ -100,7 +104,7 @@ class Output:
 
     def _write_manifest(self) -> None:
         text = json.dumps(self.manifest(), indent=2, sort_keys=False) + "\n"
-        write_whole(self.path / MANIFEST, text.encode())
+        self.folder.put(MANIFEST, text.encode())
 
 
 class FolderLock:
@@ -213,6 +217,9 @@ class FolderLock:
                 folder = folder.parent
             self._made_folder = None
 
+    def refresh(self) -> None:
+        """Nothing to renew: the kernel holds this lock for as long as the process lives."""
+
     def __enter__(self) -> "FolderLock":
         return self.acquire()
 
@@ -245,23 +252,125 @@ def _owner(fd: int) -> str:
     return _describe(record) if record.get("pid") else ""
 
 
+#: how long an object-store lock holds without being renewed (seconds); a run renews it each time
+#: it records a shard and at least every third of this, from a thread
+LOCK_TTL = float(os.environ.get("OCCGEN_LOCK_TTL", "600"))
+
+
+class ObjectLock:
+    """One writer per output prefix in an object store: the object ``.occgen.lock``, created with a
+    conditional write (``If-None-Match: *``), so that of two runs that try at once exactly one
+    succeeds.  It records its owner (a random token, pid, host, start, command) and an expiry, which
+    the run pushes forward while it works (each recorded shard, and a thread every ``LOCK_TTL / 3``).
+
+    A run that finds the lock held by another, unexpired, is refused in one line naming the owner.
+    A run that died holding it (SIGKILL, a lost node) leaves the object behind: the prefix stays
+    locked until the expiry passes (``OCCGEN_LOCK_TTL`` seconds, 600 by default, after its last
+    renewal); then the next run deletes it, warns whose it was, and takes the lock.  Deleting
+    ``.occgen.lock`` by hand frees the prefix at once, for whoever knows its writer is gone.
+    """
+
+    def __init__(self, location: str, ttl: float | None = None):
+        self.folder = storage.folder(location)
+        self.ttl = LOCK_TTL if ttl is None else ttl
+        self.token = os.urandom(12).hex()
+        self.record: dict | None = None
+        self._stop = None
+
+    def _body(self) -> bytes:
+        self.record["expires"] = time.time() + self.ttl
+        return (json.dumps(self.record, sort_keys=True) + "\n").encode()
+
+    def acquire(self) -> "ObjectLock":
+        if isinstance(self.folder, storage.RemoteFolder):
+            self.folder.check_bucket()
+        self.record = {"state": "held", "token": self.token, "pid": os.getpid(), "host": socket.gethostname(),
+                       "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                       "command": " ".join(["occgen"] + sys.argv[1:])[:200]}
+        for _ in range(3):
+            if self.folder.create(LOCK, self._body()):
+                self._start_renewing()
+                return self
+            holder = self._holder()
+            if holder is None:  # gone between the two calls, or unreadable: try again
+                continue
+            if holder.get("expires", 0) > time.time():
+                raise OutputLocked(f"{self.folder.location} is in use by another occgen run {_describe(holder)}, "
+                                   f"its lock held until {time.strftime('%H:%M:%SZ', time.gmtime(holder['expires']))}; "
+                                   "wait for it to finish, or choose another output prefix")
+            warnings.warn(f"{self.folder.location}: the run that held it last {_describe(holder)} let its lock "
+                          "expire without releasing it; taking it over", OccgenWarning, stacklevel=2)
+            self.folder.delete([LOCK])
+        raise OutputLocked(f"{self.folder.location}: could not take its lock (another run is taking it at the same "
+                           "time); try again")
+
+    def _holder(self) -> dict | None:
+        try:
+            record = userfiles.parse_json(self.folder.read(LOCK, "manifest"), self.folder.where(LOCK))
+        except (OccgenError, ValueError):
+            return None if LOCK not in {e.name for e in self.folder.list()} else {"expires": 0}
+        if not isinstance(record, dict) or not isinstance(record.get("expires"), (int, float)):
+            return {"expires": 0}
+        return record
+
+    def _start_renewing(self) -> None:
+        import threading
+
+        self._stop = threading.Event()
+
+        def renew():
+            while not self._stop.wait(self.ttl / 3):
+                try:
+                    self.refresh()
+                except OccgenError:
+                    pass  # the next record's refresh reports it
+
+        threading.Thread(target=renew, name="occgen-lock", daemon=True).start()
+
+    def refresh(self) -> None:
+        """Push the expiry forward; refused when another run has taken the lock since."""
+        if self.record is None:
+            return
+        holder = self._holder()
+        if holder is None or holder.get("token") != self.token:
+            raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
+                               f"{_describe(holder or {})}; stopping")
+        self.folder.put(LOCK, self._body())
+
+    def release(self, failed: bool = False) -> None:
+        if self._stop is not None:
+            self._stop.set()
+        if self.record is not None:
+            holder = self._holder()
+            if holder is not None and holder.get("token") == self.token:
+                self.folder.delete([LOCK])
+            self.record = None
+
+    def __enter__(self) -> "ObjectLock":
+        return self.acquire()
+
+    def __exit__(self, kind, *exc) -> None:
+        self.release(failed=kind is not None)
+
+
+def lock_for(path) -> "FolderLock | ObjectLock":
+    """The lock of an output location: :class:`FolderLock` on a local disk, :class:`ObjectLock` in a store."""
+    return ObjectLock(path) if storage.is_url(path) else FolderLock(path)
+
+
 def check_apart(out: str | os.PathLike, inputs) -> None:
     """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
     (with ``overwrite`` or not) must never touch what it reads."""
     if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
-        raise InputError(f"the output must be a folder path, not {out!r}")
-    o = Path(out).resolve()
+        raise InputError(f"the output must be a folder path or a URL, not {out!r}")
     given = [g for g in inputs if g is not None and g != ""]
-    resolved = [(g, Path(g).resolve()) for g in given]
-    for g, i in resolved:
-        if o == i:
-            raise OutputConflict(f"the output folder {out} is the input {g}; choose another output folder")
-    for g, i in resolved:
-        if i in o.parents:
-            raise OutputConflict(f"the output folder {out} lies inside the input {g}; choose a folder outside it")
-    for g, i in resolved:
-        if o in i.parents:
-            raise OutputConflict(f"the output folder {out} contains the input {g}; choose a folder that does not")
+    words = {"same": "is the input {g}; choose another output folder",
+             "inside": "lies inside the input {g}; choose a folder outside it",
+             "contains": "contains the input {g}; choose a folder that does not"}
+    for relation in ("same", "inside", "contains"):
+        for g in given:
+            if storage.same_or_inside(out, g) == relation:
+                raise OutputConflict(f"the output folder {out} " + words[relation].format(g=g))
 
 
 def _base_of_temporary(name: str) -> str | None:
@@ -313,22 +422,20 @@ class Survey:
     unsafe: list[str]    # occgen's own names on something that is not a regular file: never touched
 
 
-def survey(path: Path, shard_files: set[str]) -> Survey:
-    """Sort the entries of ``path`` (without following symlinks) into :class:`Survey`'s classes."""
+def survey(entries: list[storage.Entry], shard_files: set[str]) -> Survey:
+    """Sort a folder's entries (:meth:`occgen.storage.Folder.list`) into :class:`Survey`'s classes."""
     ours, foreign, unsafe = [], [], []
-    with os.scandir(path) as entries:
-        for e in sorted(entries, key=lambda e: e.name):
-            if e.name == LOCK:
-                continue
-            if not _our_files([e.name], shard_files):
-                foreign.append(e.name)
-            elif e.is_file(follow_symlinks=False):
-                ours.append(e.name)
-            else:
-                kind = "a symlink" if e.is_symlink() else ("a folder" if e.is_dir(follow_symlinks=False)
-                                                          else "not a regular file")
-                unsafe.append(f"{e.name} ({kind})")
-                foreign.append(e.name)
+    for e in entries:
+        if e.name == LOCK:
+            continue
+        if not _our_files([e.name], shard_files):
+            foreign.append(e.name)
+        elif e.kind == "file":
+            ours.append(e.name)
+        else:
+            kind = {"symlink": "a symlink", "folder": "a folder"}.get(e.kind, "not a regular file")
+            unsafe.append(f"{e.name} ({kind})")
+            foreign.append(e.name)
     return Survey(ours, foreign, unsafe)
 
 
@@ -364,8 +471,8 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
 
     A refused run leaves nothing behind: no lock file, no folder that it created.
     """
-    path = Path(path)
-    lock = FolderLock(path).acquire()
+    path = path if storage.is_url(path) else Path(path)
+    lock = lock_for(path).acquire()
     try:
         out = _open_locked(path, table, config, num_shards, command, seed, overwrite)
     except BaseException:
@@ -375,12 +482,15 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
     return out
 
 
-def _open_locked(path: Path, table: str, config: dict, num_shards: int, command, seed, overwrite) -> Output:
+def _open_locked(path, table: str, config: dict, num_shards: int, command, seed, overwrite) -> Output:
     config = json.loads(json.dumps(config))  # normalise tuples etc. as the manifest stores them
     job = {"command": command or " ".join(["occgen"] + sys.argv[1:]), "config": config, "seed": seed}
     out = Output(path=path, table=table, job=job, num_shards=num_shards)
-    has_manifest = any((path / n).is_file() or (path / n).is_symlink() for n in (MANIFEST, LEGACY_MANIFEST))
-    old = _manifest_of(path)
+    folder = out.folder
+    entries = folder.list()
+    kinds = {e.name: e for e in entries}
+    has_manifest = any(n in kinds and kinds[n].kind in ("file", "symlink") for n in (MANIFEST, LEGACY_MANIFEST))
+    old = _manifest_of(folder, kinds)
     if old is not None:
         damage = manifest_damage(old, MANIFEST)
         if damage:
@@ -389,7 +499,7 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
                                  + "); occgen removes nothing on the word of such a manifest: check the folder "
                                  "(occgen inspect --verify), and remove the manifest by hand to start again")
     shard_files = _ShardNames(num_shards, {e["file"] for e in (old or {}).get("shards", [])})
-    found = survey(path, shard_files)
+    found = survey(entries, shard_files)
     if found.unsafe:  # decided before anything is touched
         raise OutputConflict(f"{path} holds {_listed(found.unsafe)} under occgen's own names; occgen never "
                              "follows, replaces or removes those: move them, or choose another folder")
@@ -398,13 +508,13 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
         if found.foreign:
             raise OutputConflict(f"{path} holds files occgen did not make ({_listed(found.foreign)}); occgen "
                                  "never removes those, and removed nothing: move them, or choose another folder")
-        _remove(path, found.ours)
+        folder.delete(found.ours)
         old, has_manifest, found = None, False, Survey([], [], [])
     leftovers = [n for n in found.ours if _base_of_temporary(n) is not None]  # a killed writer's: never valid
     existing = [n for n in found.ours if _base_of_temporary(n) is None] + found.foreign
 
     if not existing:
-        _remove(path, leftovers)
+        folder.delete(leftovers)
         out._write_manifest()
         return out
     if not has_manifest:
@@ -425,32 +535,29 @@ def _open_locked(path: Path, table: str, config: dict, num_shards: int, command,
             f"it holds table {old.get('table')!r}"
         raise OutputConflict(f"{path} was made by a different run ({diff}); "
                              "pass --overwrite to replace it, or choose another folder")
-    _remove(path, leftovers)  # decided: this run resumes the folder
+    folder.delete(leftovers)  # decided: this run resumes the folder
     for entry in old.get("shards", []):
-        shard = path / entry["file"]
-        if entry["file"] in found.ours and entry["index"] < num_shards and \
-                shard.stat().st_size == entry["bytes"] and file_sha256(shard) == entry["sha256"]:
+        name = entry["file"]
+        if name in found.ours and entry["index"] < num_shards and kinds[name].size == entry["bytes"] and \
+                folder.sha256(name) == entry["sha256"]:
             out.shards[entry["index"]] = entry
     out._write_manifest()
     if LEGACY_MANIFEST in found.ours:
-        (path / LEGACY_MANIFEST).unlink()  # the folder now has its manifest under the new name
+        folder.delete([LEGACY_MANIFEST])  # the folder now has its manifest under the new name
     return out
 
 
-def _remove(path: Path, names: list[str]) -> None:
-    """Remove ``names`` (regular files of occgen's own, found by :func:`survey`) from ``path``."""
-    for name in names:
-        (path / name).unlink(missing_ok=True)
-
-
-def _manifest_of(path: Path) -> dict | None:
-    """The folder's manifest (under its current or its old name), or None when it has none or it
-    does not parse."""
+def _manifest_of(folder, entries: dict | None = None) -> dict | None:
+    """The manifest of ``folder`` (a :class:`~occgen.storage.Folder` or a location; ``entries``: its
+    listing by name), under its current or its old name, or None when it has none or it does not
+    parse."""
+    folder = storage.folder(folder)
+    if entries is None:
+        entries = {e.name: e for e in folder.list()}
     for name in (MANIFEST, LEGACY_MANIFEST):
-        p = path / name
-        if p.is_file() and not p.is_symlink():
+        if name in entries and entries[name].kind == "file":
             try:
-                data = userfiles.load_json(p, "manifest")
+                data = userfiles.parse_json(folder.read(name, "manifest"), folder.where(name))
             except (OSError, OccgenError):
                 return None
             return data if isinstance(data, dict) else None

@@ -31,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import OccgenError
-from . import faults, userfiles
+from . import faults, storage, userfiles
 from . import schema as schemas
 
 MANIFEST = "_manifest.json"
@@ -221,7 +221,9 @@ class ShardWriter:
     def __init__(self, out_dir: str | os.PathLike, index: int, table: str, raw_images: Iterable[str] = (),
                  types: dict[str, str] | None = None, slim: bool = False, labels: tuple[str, ...] | None = None):
         self.table, self.index = table, index
-        self.path = Path(out_dir) / shard_name(index)
+        self.folder = storage.folder(out_dir)
+        self.name = shard_name(index)
+        self.path = storage.join(out_dir, self.name)
         self.tschema = schemas.load(table).with_types(types).with_labels(labels)
         if slim:
             self.tschema = self.tschema.slim()
@@ -233,7 +235,7 @@ class ShardWriter:
         self.entry: dict | None = None
 
     def __enter__(self) -> "ShardWriter":
-        self._tmp = _fresh_temporary(self.path)
+        self._tmp = self.folder.staging(self.name)
         floats = {c["name"] for c in self.tschema.columns if c["type"].startswith("list<float")}
         wide = {c["name"] for c in self.tschema.columns if c["type"] in ("list<float32>", "list<float64>")}
         try:
@@ -282,7 +284,8 @@ class ShardWriter:
                 self._writer.write_table(self.arrow_schema.empty_table())
             self._writer.close()
             faults.reached("shard_written")
-            os.replace(self._tmp, self.path)
+            size, digest = self._tmp.stat().st_size, file_sha256(self._tmp)
+            self.folder.commit(self._tmp, self.name)  # a rename, or an upload: visible only whole
             faults.reached("shard_renamed")
         except OSError as e:
             self._tmp.unlink(missing_ok=True)
@@ -290,8 +293,7 @@ class ShardWriter:
         except BaseException:
             self._tmp.unlink(missing_ok=True)
             raise
-        self.entry = {"index": self.index, "file": self.path.name, "rows": self.rows,
-                      "bytes": self.path.stat().st_size, "sha256": file_sha256(self.path)}
+        self.entry = {"index": self.index, "file": self.name, "rows": self.rows, "bytes": size, "sha256": digest}
         return False
 
 
@@ -310,6 +312,21 @@ def add_counters(total: dict, part: dict) -> dict:
 # reading
 
 def read_manifest(path: str | os.PathLike) -> dict:
+    """The manifest of the output folder ``path`` (a local folder or a URL), checked to be one."""
+    if storage.is_url(path):
+        folder = storage.folder(path)
+        names = {e.name: e for e in folder.list()}
+        mname = MANIFEST if MANIFEST in names else (LEGACY_MANIFEST if LEGACY_MANIFEST in names else None)
+        if mname is None or names[mname].kind != "file":
+            raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
+        mpath = folder.where(mname)
+        if names[mname].size > userfiles.LIMITS["manifest"]:
+            raise StoreError(f"{mpath}: larger than a manifest can be")
+        try:
+            data = userfiles.parse_json(folder.read(mname), mpath)
+        except OccgenError as e:
+            raise StoreError(str(e)) from None
+        return _checked_manifest(data, mpath)
     path = Path(path)
     if not path.is_dir():
         raise StoreError(f"{path} is not a folder")
@@ -329,6 +346,10 @@ def read_manifest(path: str | os.PathLike) -> dict:
         raise StoreError(str(e)) from None
     except OSError as e:
         raise StoreError(f"{mpath}: {e.strerror}") from None
+    return _checked_manifest(data, mpath)
+
+
+def _checked_manifest(data, mpath) -> dict:
     if not isinstance(data, dict) or not isinstance(data.get("table"), str) or \
             not isinstance(data.get("shards"), list):
         raise StoreError(f"{mpath} is not an occgen manifest (no table or shard list)")
@@ -356,14 +377,13 @@ def shard_entries(path: str | os.PathLike, manifest: dict | None = None) -> list
     """The shard entries of a finished (or partly finished) output folder's manifest, in index
     order, each with ``path``: the file in the folder.  A manifest with an entry that
     :func:`entry_problem` refuses is refused."""
-    path = Path(path)
     manifest = read_manifest(path) if manifest is None else manifest
     for k, e in enumerate(manifest["shards"]):
         why = entry_problem(e)
         if why:
-            raise StoreError(f"{path / MANIFEST}: shard entry {k} is malformed or names a file outside the folder's "
+            raise StoreError(f"{storage.join(path, MANIFEST)}: shard entry {k} is malformed or names a file outside the folder's "
                              f"shards ({why}); occgen inspect --verify lists every problem")
-    return [dict(e, path=path / e["file"]) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
+    return [dict(e, path=storage.join(path, e["file"])) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
 
 
 def table_schema(manifest: dict, folder) -> "schemas.TableSchema":
@@ -394,6 +414,9 @@ def shard_metadata(entry: dict) -> pq.FileMetaData:
     is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
     otherwise (a truncated or replaced shard, a FIFO in its place)."""
     path = entry["path"]
+    if storage.is_url(path):
+        with shard_errors(path):
+            return pq.ParquetFile(pa.BufferReader(storage.read_member(path))).metadata
     with shard_errors(path):
         st = userfiles.check_regular(path, "shard")
         if st.st_size != entry["bytes"]:
@@ -413,7 +436,7 @@ def open_shard(path: str | os.PathLike, sha256: str | None = None) -> pq.Parquet
     regular file, that changed since it was written, or that is not Parquet gives a
     :class:`StoreError` naming it."""
     with shard_errors(path):
-        data = userfiles.read_bytes(path, "shard")
+        data = storage.read_member(path, "shard")
         if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
             raise StoreError(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
                              "since it was written); make the folder again")
@@ -451,8 +474,9 @@ def verify(path: str | os.PathLike) -> list[str]:
     gives problems, never an exception (only a folder with no readable manifest raises
     :class:`StoreError`).
     """
-    path = Path(path)
     manifest = read_manifest(path)
+    folder = storage.folder(path)
+    present = {e.name: e for e in folder.list()}
     problems = []
     try:
         tschema = schemas.load(manifest["table"]).of_folder(manifest)
@@ -468,32 +492,38 @@ def verify(path: str | os.PathLike) -> list[str]:
         if why:  # a manifest is data: an entry naming anything but the folder's own shards is damage
             problems.append(f"{MANIFEST}: shard entry {k} {why}: not a shard of the folder; it was not read")
             continue
-        shard = path / str(entry["file"])
-        listed.add(entry["file"])
+        name = str(entry["file"])
+        listed.add(name)
         claimed_rows += entry["rows"] if isinstance(entry["rows"], int) else 0
-        if shard.is_symlink() or (shard.exists() and not shard.is_file()):
-            problems.append(f"{entry['file']}: not a regular file (a symlink, a folder or a special file); not read")
+        found = present.get(name)
+        if found is None:
+            problems.append(f"{name}: missing")
             continue
-        if not shard.is_file():
-            problems.append(f"{entry['file']}: missing")
+        if found.kind != "file":
+            problems.append(f"{name}: not a regular file (a symlink, a folder or a special file); not read")
             continue
-        if shard.stat().st_size != entry["bytes"]:
-            problems.append(f"{entry['file']}: {shard.stat().st_size} bytes, manifest says {entry['bytes']}")
+        if found.size != entry["bytes"]:
+            problems.append(f"{name}: {found.size} bytes, manifest says {entry['bytes']}")
             continue
-        if file_sha256(shard) != entry["sha256"]:
-            problems.append(f"{entry['file']}: sha256 differs from the manifest")
+        if folder.remote:
+            blob = folder.read(name)
+            digest, source = hashlib.sha256(blob).hexdigest(), pa.BufferReader(blob)
+        else:
+            digest, source = file_sha256(Path(folder.where(name))), folder.where(name)
+        if digest != entry["sha256"]:
+            problems.append(f"{name}: sha256 differs from the manifest")
             continue
         try:
-            meta = pq.read_metadata(shard)
+            meta = pq.read_metadata(source)
             rows = meta.num_rows
             why = tschema.mismatch(meta.schema.to_arrow_schema())
         except Exception as e:  # noqa: BLE001 - any unreadable shard is a problem to report
-            problems.append(f"{entry['file']}: unreadable Parquet ({e})")
+            problems.append(f"{name}: unreadable Parquet ({e})")
             continue
         if rows != entry["rows"]:
-            problems.append(f"{entry['file']}: {rows} rows, manifest says {entry['rows']}")
+            problems.append(f"{name}: {rows} rows, manifest says {entry['rows']}")
         if why:
-            problems.append(f"{entry['file']}: schema mismatch: {why}")
+            problems.append(f"{name}: schema mismatch: {why}")
     if isinstance(manifest.get("rows"), int) and manifest["rows"] != claimed_rows:
         problems.append(f"{MANIFEST}: says {manifest['rows']} rows, its shard entries add up to {claimed_rows}")
     if manifest.get("complete") and manifest.get("num_shards") != len(manifest["shards"]):
@@ -504,7 +534,7 @@ def verify(path: str | os.PathLike) -> list[str]:
         missing = (total - len(manifest["shards"])) if isinstance(total, int) else "some"
         problems.append(f"run incomplete: {missing} of {total} shards not written")
     total = manifest.get("num_shards") if isinstance(manifest.get("num_shards"), int) else 0
-    for extra in sorted(p.name for p in path.glob("*.parquet")):
+    for extra in sorted(n for n in present if n.endswith(".parquet") and not n.startswith(".")):
         if extra in listed:
             continue
         match = _SHARD_NAME.fullmatch(extra)
@@ -514,4 +544,3 @@ def verify(path: str | os.PathLike) -> list[str]:
             problems.append(f"{extra}: not in the manifest (not read as data; remove it, or readers that "
                             "open the whole folder will)")
     return problems
-
