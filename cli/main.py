@@ -20,7 +20,7 @@ from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
-from .options import counts_text, build, config_options
+from .options import Location, counts_text, build, config_options
 from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
@@ -287,13 +287,13 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
 # -------------------------------------------------------------------------------------- export
 
 @cli.command()
-@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.argument("folder", type=Location(exists=True, file_okay=False))
 @click.option("--format", "fmt", type=click.Choice(["webdataset"]), default="webdataset", show_default=True,
               help="The format to write: webdataset, tar shards for streaming training (the webdataset extra).")
 @output_options("the tar shards and _export.json")
 @click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1),
               help="Samples per tar shard.")
-@click.option("--join-scenes", default=None, type=click.Path(exists=True, file_okay=False), metavar="SCENES",
+@click.option("--join-scenes", default=None, type=Location(exists=True, file_okay=False), metavar="SCENES",
               help="For a pairs folder: add each pair's scene columns (the clean face, mask, occluder, placement) "
                    "from the scenes folder it was rendered from; slim pairs rows carry ids only.")
 @friendly_errors
@@ -322,7 +322,7 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
 
 @cli.command()
 @click.argument("folder", type=click.Path(exists=True, file_okay=False))
-@output_options("the contact sheet, preview.png")
+@output_options("the contact sheet, preview.png", remote=False)
 @click.option("--n", default=64, show_default=True, type=click.IntRange(1, 1024), help="Samples to show.")
 @friendly_errors
 def preview(folder, out, overwrite, n):
@@ -344,7 +344,7 @@ def preview(folder, out, overwrite, n):
 # ------------------------------------------------------------------------------------- inspect
 
 @cli.command()
-@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.argument("folder", type=Location(exists=True, file_okay=False))
 @click.option("--rows", "n_rows", default=3, show_default=True, help="Sample rows to show.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
 @click.option("--verify", is_flag=True, help="Check every shard against the manifest (rows, sha256, schema); "

@@ -13,11 +13,28 @@ from dataclasses import MISSING
 
 import click
 
+from occgen import storage
 from occgen.config import bounds_text, settings
 from occgen.errors import ConfigError
 
 #: option names that stand for a config field everywhere, filled as options are generated
 FLAGS: dict[str, str] = {}
+
+
+
+class Location(click.ParamType):
+    """A local path (checked as ``click.Path`` checks it) or an object-store URL (``s3://bucket/prefix``,
+    ``gs://...``: passed on as it is, and checked when the store is reached)."""
+
+    name = "path"
+
+    def __init__(self, **path_checks):
+        self.path = click.Path(**path_checks)
+
+    def convert(self, value, param, ctx):
+        if storage.is_url(value):
+            return value
+        return self.path.convert(value, param, ctx)
 
 
 def flag(field: dataclasses.Field) -> str:
@@ -132,7 +149,7 @@ def _option(field: dataclasses.Field, required: bool | None, input_path: bool):
         common.pop("default", None), common.pop("show_default", None)
         return click.option(*names, field.name, multiple=True, **common)
     if kind == "path":
-        return click.option(*names, field.name, type=click.Path(exists=input_path), **common)
+        return click.option(*names, field.name, type=Location(exists=input_path), **common)
     if meta["choices"] and "metavar" not in common:
         common["metavar"] = "[" + "|".join(meta["choices"]) + "]"
     return click.option(*names, field.name, **common)

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from occgen.errors import ConfigError, OccgenError, OccgenWarning
 
 from . import _interrupted_while_starting
-from .options import error_line
+from .options import Location, error_line
 
 
 def _command_line() -> str:
@@ -212,14 +212,19 @@ def cache_option(fn):
                              "(default: $OCCGEN_CACHE_DIR, else $XDG_CACHE_HOME/occgen, else ~/.cache/occgen).")(fn)
 
 
-def output_options(kind: str):
-    """--out (always a folder) and --overwrite, for a command that writes ``kind``."""
+def output_options(kind: str, remote: bool = True):
+    """--out (always a folder; with ``remote``, a local one or a URL) and --overwrite, for a command
+    that writes ``kind``."""
 
     def decorate(fn):
         fn = click.option("--overwrite", is_flag=True,
                           help="Replace an output that a different run made (only occgen's own files in it).")(fn)
-        return click.option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR",
-                            help=f"Output folder for {kind}.")(fn)
+        if not remote:
+            return click.option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR",
+                                help=f"Output folder for {kind}.")(fn)
+        return click.option("--out", required=True, type=Location(file_okay=False), metavar="DIR|URL",
+                            help=f"Output folder for {kind}: a local folder, or a URL in object storage "
+                                 "(s3://bucket/prefix, gs://..., with the store's own credentials).")(fn)
 
     return decorate
 

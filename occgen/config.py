@@ -31,6 +31,7 @@ import os
 import re
 from dataclasses import MISSING, asdict
 
+from . import storage
 from .errors import ConfigError
 
 KINDS = ("int", "float", "bool", "str", "path", "range", "counts", "names", "floats", "dict", "record")
@@ -119,7 +120,9 @@ def check_field(name: str, value, meta: dict, default):
             raise ConfigError(name, value, "must be a path" if kind == "path" else "must be text")
         if (kind == "path" or meta["nonempty"]) and not value.strip():
             raise ConfigError(name, value, "must not be empty")
-        if kind == "path":
+        if kind == "path" and storage.is_url(value):
+            value = value.rstrip("/")  # one spelling of a URL: with or without its trailing slash
+        elif kind == "path":
             # one spelling of a path: a trailing slash, a relative path or a symlink is the same input
             value = os.path.realpath(os.path.expanduser(value))
         if meta["choices"] and value not in meta["choices"]:

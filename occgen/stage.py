@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from . import engine as engines
-from . import output, store
+from . import output, storage, store
 from .errors import InputError
 
 
@@ -34,8 +34,17 @@ def folder_fingerprint(folder: str) -> str:
     :func:`occgen.store.open_shard`).  A shard replaced by another, even a valid one, changes it.
     The folder is resolved first: a trailing slash, a relative path or a symlink is the same folder.
     A shard that is missing, or not the size its writer recorded, is refused."""
-    folder = os.path.realpath(folder)
     h = hashlib.sha256()
+    if storage.is_url(folder):  # a store's listing gives each object's size and ETag
+        present = {e.name: e for e in storage.folder(folder).list()}
+        for e in store.shard_entries(folder):
+            found = present.get(e["file"])
+            if found is None or found.kind != "file" or found.size != e["bytes"]:
+                raise InputError(f"{e['path']}: " + ("missing" if found is None else
+                                 f"{found.size} bytes, not the {e['bytes']} its writer recorded"))
+            h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
+        return h.hexdigest()
+    folder = os.path.realpath(folder)
     for e in store.shard_entries(folder):
         try:
             st = os.stat(e["path"], follow_symlinks=False)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from . import schema as schemas
+from . import storage, schema as schemas
 from . import store
 
 
@@ -32,15 +32,15 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
         columns = []
     samples = []
     try:
-        for shard in store.shard_paths(folder)[:1]:
-            table = pq.ParquetFile(shard).read_row_group(0) if n_rows else None
+        for entry in store.shard_entries(folder)[:1]:
+            table = store.open_shard(entry["path"]).read_row_group(0) if n_rows else None
             if table is not None:
                 for row in table.slice(0, n_rows).to_pylist():
                     samples.append({k: _short(v) for k, v in row.items()})
     except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
         samples = []
     return {
-        "path": str(Path(folder)),
+        "path": folder if storage.is_url(folder) else str(Path(folder)),
         "table": manifest["table"],
         "schema_version": manifest.get("schema_version"),
         "command": manifest.get("command"),
