@@ -55,6 +55,18 @@ def load_coco(path: str | os.PathLike) -> dict:
     integer id.  An annotation's own problems are left for :func:`plan_photos`, which counts each
     and skips it.
     """
+    from . import storage
+
+    if storage.is_url(path):
+        try:
+            data = userfiles.parse_json(storage.read_member(path, "annotations"), path, finite=False)
+        except storage.StorageError as e:
+            raise CocoFormatError(str(e)) from None
+        except userfiles.UnsafeFile:
+            raise
+        except InputError as e:
+            raise CocoFormatError(str(e)) from None
+        return _checked_coco(data, path)
     path = Path(path)
     if not path.exists():
         raise CocoFormatError(f"{path}: no such file")
@@ -64,6 +76,10 @@ def load_coco(path: str | os.PathLike) -> dict:
         raise
     except InputError as e:
         raise CocoFormatError(str(e)) from None
+    return _checked_coco(data, path)
+
+
+def _checked_coco(data, path) -> dict:
     if not isinstance(data, dict):
         raise CocoFormatError(f"{path}: top level is {type(data).__name__}, expected a COCO object")
     for key in ("images", "annotations", "categories"):

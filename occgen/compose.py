@@ -137,13 +137,22 @@ class ObjectBank:
     split: str
     fingerprint: bytes
     pack: ObjectPack | None = None
+    #: the cache folder the pack was opened from; a worker on another node, where no pack of these
+    #: objects is yet, makes its own there (once per node) from the objects folder
+    cache_dir: str | None = None
+    opened: bool = False
 
     def __len__(self) -> int:
         return len(self.ids)
 
+    def __getstate__(self):  # the pack travels as its path; on a node without it, it is made again
+        return dict(self.__dict__, pack=None)
+
     def png(self, j: int) -> bytes:
         if self.pack is None:
-            raise RuntimeError("the object bank has no pack yet: call open_pack(folder) first")
+            if not self.opened:
+                raise RuntimeError("the object bank has no pack yet: call open_pack(folder) first")
+            self.open_pack(self.cache_dir)
         return self.pack[j]
 
     def pack_path(self, cache_dir: str | os.PathLike | None = None) -> Path:
@@ -154,6 +163,7 @@ class ObjectBank:
     def open_pack(self, cache_dir: str | os.PathLike | None = None) -> Path:
         """Open this bank's pack from the cache folder, writing it there first when no pack of these
         objects is there.  The objects folder is only read: it may be read-only."""
+        self.cache_dir, self.opened = (str(cache_dir) if cache_dir is not None else None), True
         path = self.pack_path(cache_dir)
         try:
             pack = ObjectPack(path)

@@ -29,12 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import faults, imageio, userfiles
+from . import faults, imageio, storage, userfiles
 from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
 from .output import EXTRACT_PLAN
 from .stage import files_fingerprint
-from .store import file_sha256, write_shard
+from .store import WriteFailed, write_shard
 
 TABLE = "objects"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
@@ -82,6 +82,15 @@ def resolve_photo(images_dir: str, file_name: str) -> Path:
     return path
 
 
+def photo_name(file_name: str) -> str:
+    """``file_name`` as a name inside an images prefix in object storage; ValueError when it is
+    absolute or climbs out of it."""
+    parts = file_name.replace("\\", "/").split("/")
+    if file_name.startswith("/") or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"file_name {file_name!r} escapes the images folder")
+    return "/".join(parts)
+
+
 def _empty_counters(categories: dict[int, str] | None = None) -> dict:
     c = {"instances": 0, "kept": 0, "excluded_category": 0, "photos_read": 0, "photos_decoded": 0}
     for r in DROP_REASONS:
@@ -98,8 +107,11 @@ def _drop(counters: dict, reason: str, detail: str) -> None:
     counters["reasons"][key] = counters["reasons"].get(key, 0) + 1
 
 
-def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -> tuple[list[dict], dict]:
-    """The kept objects of one photo, and its counters."""
+def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig,
+                  fetched: bytes | BaseException | None = None) -> tuple[list[dict], dict]:
+    """The kept objects of one photo, and its counters.  ``fetched``: the photo's bytes already
+    read from object storage (or the error reading them raised); else the photo is read from
+    the images folder when one of its instances needs it."""
     counters = _empty_counters()
     counters["photos_read"] = 1
     h, w = photo["height"], photo["width"]
@@ -144,9 +156,13 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig) -
         return [], counters
 
     try:
-        path = resolve_photo(cfg.images, photo["file_name"])
+        path = resolve_photo(cfg.images, photo["file_name"]) if fetched is None else photo_name(photo["file_name"])
         try:
-            data = userfiles.read_bytes(path, "photo")
+            if isinstance(fetched, BaseException):
+                raise fetched
+            data = userfiles.read_bytes(path, "photo") if fetched is None else fetched
+        except storage.NotFound:  # any other failure of the store stops the run; resuming redoes the shard
+            raise imageio.BadImage("photo file is missing") from None
         except userfiles.UnsafeFile as e:
             raise imageio.BadImage(str(e).replace(f"{path} is", "photo is", 1)) from None
         except FileNotFoundError:
@@ -223,49 +239,51 @@ class ExtractTask:
     def photos_in(self, index: int) -> int:
         return self.shard_photos[index]
 
-    @property
-    def plan_path(self) -> Path:
-        return Path(self.out_dir) / EXTRACT_PLAN
-
     def write_plan(self) -> None:
-        """Write the plan file and let the photos go from this process."""
+        """Write the plan file into the output folder and let the photos go from this process."""
         import pickle
 
-        from .store import staged
-
+        folder = storage.folder(self.out_dir)
         offsets = [0]
-        with staged(self.plan_path) as tmp:
+        tmp = folder.staging(EXTRACT_PLAN)
+        try:
             with open(tmp, "wb") as f:
                 for i in range(self.num_shards):
                     f.write(pickle.dumps(self._photos_of(i), protocol=pickle.HIGHEST_PROTOCOL))
                     offsets.append(f.tell())
-            os.replace(tmp, self.plan_path)
+            folder.commit(tmp, EXTRACT_PLAN)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise WriteFailed(folder.where(EXTRACT_PLAN), e) from None
         self.plan_offsets, self.photos = offsets, None
 
     def remove_plan(self) -> None:
-        self.plan_path.unlink(missing_ok=True)
+        storage.folder(self.out_dir).delete([EXTRACT_PLAN])
 
     def _photos_of(self, index: int) -> list[dict]:
-        """Shard ``index``'s photos: from memory, or from the plan file once it is written."""
+        """Shard ``index``'s photos: from memory, or from the plan file once it is written (a
+        byte range of it: a worker reads only its own shards)."""
         if self.photos is not None:
             n = self.cfg.photos_per_shard
             return self.photos[index * n:(index + 1) * n]
         import pickle
 
         start, end = self.plan_offsets[index], self.plan_offsets[index + 1]
-        fd = os.open(self.plan_path, os.O_RDONLY)
-        try:
-            return pickle.loads(os.pread(fd, end - start, start))
-        finally:
-            os.close(fd)
+        return pickle.loads(storage.folder(self.out_dir).read_range(EXTRACT_PLAN, start, end))
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         from .store import add_counters
 
         rows: list[dict] = []
         counters = _empty_counters()
-        for photo in self._photos_of(index):
-            photo_rows, c = extract_photo(photo, self.categories, self.cfg)
+        photos = self._photos_of(index)
+        if storage.is_url(self.cfg.images):  # fetched concurrently, a bounded window at a time
+            fetched = (data for _, data in storage.fetch_many(
+                storage.folder(self.cfg.images), (_safe_photo_name(p["file_name"]) for p in photos), "photo"))
+        else:
+            fetched = (None for _ in photos)
+        for photo, data in zip(photos, fetched):
+            photo_rows, c = extract_photo(photo, self.categories, self.cfg, data)
             faults.reached("extract_photo")
             rows.extend(photo_rows)
             add_counters(counters, c)
@@ -278,6 +296,29 @@ class ExtractTask:
         return entry, counters
 
 
+def _safe_photo_name(file_name: str) -> str:
+    try:
+        return photo_name(file_name)
+    except ValueError:
+        return "\0invalid"  # read as missing; extract_photo names the reason
+
+
+def photos_fingerprint(images: str, file_names: list[str]) -> str:
+    """What identifies the photos without reading them (:func:`occgen.stage.files_fingerprint`); in
+    object storage, from one listing of the images prefix (each object's size and ETag)."""
+    if not storage.is_url(images):
+        return files_fingerprint(Path(images) / name for name in file_names)
+    import hashlib
+
+    depth = 1 + max((name.count("/") for name in file_names), default=0)
+    present = {e.name: e for e in storage.folder(images).tree(depth)}
+    h = hashlib.sha256()
+    for name in file_names:
+        e = present.get(_safe_photo_name(name))
+        h.update((f"{name}\t{e.size}\t{e.version}\n" if e else f"{name}\tmissing\n").encode())
+    return h.hexdigest()
+
+
 def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
     """Read the annotation file and plan the shards of an extract run."""
     coco = load_coco(cfg.annotations)
@@ -285,7 +326,9 @@ def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
     unknown = sorted(set(cfg.exclude_categories) - set(categories.values()))
     if unknown:
         raise CocoFormatError(f"--exclude-category names no category of this file: {', '.join(unknown)}")
-    if not Path(cfg.images).is_dir():
+    if storage.is_url(cfg.images):
+        storage.folder(cfg.images).check_bucket()
+    elif not Path(cfg.images).is_dir():
         raise CocoFormatError(f"images folder {cfg.images} does not exist")
     photos, skipped = plan_photos(coco)
     return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, skipped=skipped)
@@ -302,10 +345,10 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     from .stage import run_stage
 
     if not cfg.annotations_sha256:
-        cfg = cfg.replace(annotations_sha256=file_sha256(cfg.annotations, "annotations"))
+        cfg = cfg.replace(annotations_sha256=storage.member_sha256(cfg.annotations, "annotations"))
     task = prepare(cfg, out_dir)
     if not cfg.images_files:  # a replaced or renamed photo changes the run: resume notices it
-        cfg = cfg.replace(images_files=files_fingerprint(Path(cfg.images) / p["file_name"] for p in task.photos))
+        cfg = cfg.replace(images_files=photos_fingerprint(cfg.images, [p["file_name"] for p in task.photos]))
         task.cfg = cfg
     # worker processes read their shards' photos from a plan file, written once the output is locked
     apart = run.get("workers", 1) > 1 or run.get("engine", "local") == "ray"

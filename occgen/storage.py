@@ -41,6 +41,10 @@ class StorageError(OccgenError):
     that does not answer.  The message is one line naming the location."""
 
 
+class NotFound(StorageError):
+    """No object of that name (in a bucket that exists)."""
+
+
 def is_url(location) -> bool:
     """Whether ``location`` names an object-store prefix (a URL with a scheme other than ``file``)."""
     if not isinstance(location, str):
@@ -278,7 +282,7 @@ class RemoteFolder(Folder):
             if not self._bucket_exists(bucket):
                 return StorageError(f"{self.where(name)}: the bucket {bucket!r} does not exist (or these credentials "
                                     "cannot see it)")
-            return StorageError(f"{self.where(name)}: not found")
+            return NotFound(f"{self.where(name)}: not found")
         if isinstance(error, PermissionError):
             return StorageError(f"{self.where(name)}: {what} refused ({describe_error(error)}); check the store's "
                                 "credentials (AWS_ACCESS_KEY_ID, AWS_PROFILE, ...)")
@@ -367,6 +371,30 @@ class RemoteFolder(Folder):
         except Exception as e:  # noqa: BLE001
             raise self._fail("delete", e, names[0]) from None
 
+    def tree(self, depth: int) -> list[Entry]:
+        """Every object down to ``depth`` levels below the prefix, named by its path under it."""
+        try:
+            found = self.fs.find(self.root, maxdepth=depth, detail=True)
+        except FileNotFoundError:
+            found = {}
+        except Exception as e:  # noqa: BLE001
+            raise self._fail("list", e) from None
+        if not found:
+            self.check_bucket()
+        out = []
+        for key, info in found.items():
+            name = key[len(self.root) + 1:] if key.startswith(self.root + "/") else None
+            if name and info.get("type") == "file":
+                out.append(Entry(name, "file", int(info.get("size") or 0),
+                                 str(info.get("ETag") or info.get("etag") or info.get("LastModified") or "")))
+        return sorted(out, key=lambda e: e.name)
+
+    def size(self, name: str) -> int:
+        try:
+            return int(self.fs.info(self._key(name))["size"])
+        except Exception as e:  # noqa: BLE001
+            raise self._fail("read", e, name) from None
+
     def staging(self, name: str) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".occgen-{name}-", dir=staging_dir())
         os.close(fd)
@@ -395,6 +423,60 @@ def folder(location) -> Folder:
 
 
 def read_member(location, kind: str = "shard") -> bytes:
-    """The bytes of the file or object at ``location`` (a path or a URL)."""
+    """The bytes of the file or object at ``location`` (a path or a URL): a user's file of ``kind``
+    read safely (:func:`occgen.userfiles.read_bytes`), or an object within the bound of its kind."""
+    if not is_url(location):
+        from . import userfiles
+
+        return userfiles.read_bytes(local_path(location), kind)
     head, name = split(location)
-    return folder(head).read(name, kind)
+    remote = RemoteFolder(head)
+    from .userfiles import LIMITS, UnsafeFile
+
+    if kind != "shard" and remote.size(name) > LIMITS.get(kind, LIMITS["shard"]):
+        raise UnsafeFile(f"{location} is larger than a {kind} can be ({LIMITS[kind]:,} bytes)")
+    return remote.read(name, kind)
+
+
+def member_sha256(location, kind: str) -> str:
+    """The sha256 of the file or object at ``location``, read in blocks."""
+    if not is_url(location):
+        from .store import file_sha256
+
+        return file_sha256(local_path(location), kind)
+    head, name = split(location)
+    remote = RemoteFolder(head)
+    h = hashlib.sha256()
+    try:
+        with remote.fs.open(remote._key(name), "rb", block_size=8 << 20) as f:
+            for block in iter(lambda: f.read(8 << 20), b""):
+                h.update(block)
+    except Exception as e:  # noqa: BLE001
+        raise remote._fail("read", e, name) from None
+    return h.hexdigest()
+
+
+def fetch_many(folder: Folder, names, kind: str, in_flight: int = 16):
+    """Yield ``(name, bytes or the OSError/StorageError it raised)`` for each of ``names``, in order,
+    reading up to ``in_flight`` at once (threads): a store's latency overlaps, and at most
+    ``in_flight`` objects are held at a time."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    def get(name):
+        try:
+            return folder.read(name, kind)
+        except (OSError, OccgenError) as e:
+            return e
+
+    names = iter(names)
+    with ThreadPoolExecutor(max_workers=in_flight) as pool:
+        window = deque()
+        for name in names:
+            window.append((name, pool.submit(get, name)))
+            if len(window) >= in_flight:
+                done_name, future = window.popleft()
+                yield done_name, future.result()
+        while window:
+            done_name, future = window.popleft()
+            yield done_name, future.result()

@@ -103,6 +103,14 @@ def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRec
 
 
 def detect_format(path: str | Path) -> str:
+    from .. import storage
+
+    if storage.is_url(path):
+        if str(path).rstrip("/").endswith((".rec", ".tsv", ".txt")) or \
+                "train.rec" in {e.name for e in storage.folder(path).list()}:
+            raise InputError(f"{path}: RecordIO and TSV face sources are read from a local disk only; copy it "
+                             "to a local folder, or give an image folder in the store")
+        return "folder"
     path = Path(path)
     if path.is_dir():
         if (path / "train.rec").is_file():
@@ -121,9 +129,10 @@ def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
     """Open a face source, detecting its format unless ``fmt`` names it."""
     fmt = fmt or detect_format(path)
     if fmt == "folder":
-        from .folder import FolderFaces
+        from .. import storage
+        from .folder import FolderFaces, RemoteFolderFaces
 
-        return FolderFaces(path)
+        return RemoteFolderFaces(path) if storage.is_url(path) else FolderFaces(path)
     if fmt == "recordio":
         from .recordio import RecordIOFaces
 

@@ -70,3 +70,55 @@ class FolderFaces:
                 yield self.get(i)
             except BadFace as e:
                 yield BadFace(str(e), i, getattr(e, "reason", None))
+
+
+class RemoteFolderFaces:
+    """Faces from an image prefix in object storage, in the same identity layout
+    (``s3://bucket/faces/Name/Name_0001.jpg``): listed once, each face read when drawn."""
+
+    format = "folder"
+
+    def __init__(self, url: str):
+        from .. import storage
+
+        self.root = url.rstrip("/")
+        self.folder = storage.folder(self.root)
+        self.entries = [e for e in self.folder.tree(2)
+                        if e.name.count("/") == 1 and os.path.splitext(e.name)[1].lower() in IMAGE_SUFFIXES]
+        if not self.entries:
+            raise InputError(f"{self.root} holds no images in the layout Name/Name_0001.jpg")
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def fingerprint(self) -> str:
+        """Every image's name, size and ETag, from the listing."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for e in self.entries:
+            h.update(f"{e.name}\t{e.size}\t{e.version}\n".encode())
+        return h.hexdigest()
+
+    def identity(self, index: int) -> str:
+        return self.entries[index].name.split("/", 1)[0]
+
+    def face_id(self, index: int) -> str:
+        return self.entries[index].name
+
+    def get(self, index: int) -> FaceRecord:
+        from .. import storage
+
+        name = self.entries[index].name
+        if self.entries[index].size > userfiles.LIMITS["face"]:
+            raise BadFace(f"{name}: larger than a face can be", reason="unreadable")
+        try:
+            data = self.folder.read(name, "face")
+        except storage.NotFound:
+            raise BadFace(f"{name}: unreadable (gone since it was listed)", reason="unreadable") from None
+        try:
+            return face_record(index, name, self.identity(index), data)
+        except BadFace as e:
+            raise BadFace.wrap(name, e) from None
+
+    __iter__ = FolderFaces.__iter__
