@@ -361,15 +361,15 @@ class RemoteFolder(Folder):
         return True
 
     def delete(self, names) -> None:
-        names = list(names)
-        if not names:
-            return
-        try:
-            self.fs.rm([self._key(n) for n in names])
-        except FileNotFoundError:
-            pass
-        except Exception as e:  # noqa: BLE001
-            raise self._fail("delete", e, names[0]) from None
+        # one DeleteObject each: a batch delete reports a refused key inside a 200 answer, which
+        # fsspec does not raise, and occgen must know that what it removes is gone
+        for name in names:
+            try:
+                self.fs.rm_file(self._key(name))
+            except FileNotFoundError:
+                pass
+            except Exception as e:  # noqa: BLE001
+                raise self._fail("delete", e, name) from None
 
     def tree(self, depth: int) -> list[Entry]:
         """Every object down to ``depth`` levels below the prefix, named by its path under it."""

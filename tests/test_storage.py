@@ -1,0 +1,233 @@
+"""Every stage against a real S3 endpoint (moto's server on 127.0.0.1, with authentication on):
+the data path with every input and output in a bucket, byte for byte the local run; the readers
+straight from the bucket; kill and resume; one writer per prefix; foreign objects; a missing
+bucket, wrong credentials and a read-only input bucket; a server that goes away."""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, SAMPLE, run_cli, shard_bytes
+
+pytest.importorskip("s3fs")
+pytest.importorskip("moto")
+
+from s3server import S3Server  # noqa: E402
+
+FACES, COCO = SAMPLE / "faces", SAMPLE / "coco"
+NUM = 160
+
+
+@pytest.fixture(scope="module")
+def s3():
+    server = S3Server()
+    old = {k: os.environ.get(k) for k in server.env()}
+    os.environ.update(server.env("rw"))  # this process (readers, the lock test) is the rw user
+    c = server.client()
+    for bucket in ("inputs", "out"):
+        c.create_bucket(Bucket=bucket)
+    server.upload(COCO, "inputs", "coco")
+    server.upload(FACES, "inputs", "faces")
+    yield server
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    server.stop()
+
+
+def cli(s3, *args, user="rw", check=True, extra_env=None):
+    env = dict(os.environ, **s3.env(user), OCCGEN_PROGRESS="none", **(extra_env or {}))
+    return run_cli(*args, check=check, env=env)
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    """extract, compose and render of the sample on a local disk: what the bucket runs must equal."""
+    root = tmp_path_factory.mktemp("local")
+    run_cli("extract", "--annotations", COCO / "instances_train2017.json", "--images", COCO / "images",
+            "--out", root / "objects")
+    run_cli("compose", "--faces", FACES, "--objects", root / "objects", "--num", NUM, "--samples-per-shard", 32,
+            "--out", root / "scenes")
+    run_cli("render", "--scenes", root / "scenes", "--out", root / "pairs")
+    return root
+
+
+def in_bucket(s3, prefix):
+    return {k: v for k, v in s3.objects("out", prefix).items() if k.startswith("part-")}
+
+
+@pytest.fixture(scope="module")
+def bucket_run(s3):
+    """The same three stages with every input and output in the bucket, run as a user who may only
+    read the input bucket."""
+    inputs_before = s3.objects("inputs")
+    cli(s3, "extract", "--annotations", "s3://inputs/coco/instances_train2017.json", "--images",
+        "s3://inputs/coco/images", "--out", "s3://out/run/objects", "--workers", 2, user="writer")
+    cli(s3, "compose", "--faces", "s3://inputs/faces", "--objects", "s3://out/run/objects", "--num", NUM,
+        "--samples-per-shard", 32, "--out", "s3://out/run/scenes", "--workers", 2, user="writer")
+    cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/run/pairs", user="writer")
+    return inputs_before
+
+
+def test_every_input_and_output_in_a_bucket_gives_the_local_bytes(s3, local_run, bucket_run):
+    for table in ("objects", "scenes", "pairs"):
+        local = shard_bytes(local_run / table)
+        assert local and in_bucket(s3, f"run/{table}") == local, table
+        names = set(s3.objects("out", f"run/{table}"))
+        assert names == set(local) | {"_manifest.json"}, names  # no lock, no plan, no temporary object left
+    assert s3.objects("inputs") == bucket_run  # the inputs were read, never written
+    proc = cli(s3, "inspect", "s3://out/run/pairs", "--verify", "--rows", "0")
+    assert "complete" in proc.stdout and "problems" not in proc.stdout.lower().replace("no problems", "")
+
+
+def test_the_input_bucket_is_read_only_for_that_user(s3, bucket_run):
+    """The setup is real: the user that ran the stages cannot write the input bucket."""
+    from botocore.exceptions import ClientError
+
+    with pytest.raises(ClientError, match="AccessDenied"):
+        s3.client("writer").put_object(Bucket="inputs", Key="coco/x", Body=b"x")
+
+
+def test_readers_open_the_shards_straight_from_the_bucket(s3, local_run, bucket_run):
+    import pyarrow.fs as pafs
+    import pyarrow.parquet as pq
+
+    import occgen
+
+    want = pq.read_table(local_run / "pairs")
+    n = want.num_rows
+    fs = pafs.S3FileSystem(endpoint_override=s3.endpoint, scheme="http", access_key=os.environ["AWS_ACCESS_KEY_ID"],
+                           secret_key=os.environ["AWS_SECRET_ACCESS_KEY"], region="us-east-1")
+    got = pq.read_table("out/run/pairs/", filesystem=fs)
+    assert got.num_rows == n and got.column("sample_id").to_pylist() == want.column("sample_id").to_pylist()
+
+    import pandas as pd
+
+    df = pd.read_parquet("s3://out/run/pairs/", columns=["sample_id", "ratio"])
+    assert len(df) == n and df["sample_id"].tolist() == want.column("sample_id").to_pylist()
+
+    import polars as pl
+
+    options = {"aws_endpoint_url": s3.endpoint, "aws_access_key_id": os.environ["AWS_ACCESS_KEY_ID"],
+               "aws_secret_access_key": os.environ["AWS_SECRET_ACCESS_KEY"], "aws_region": "us-east-1",
+               "aws_allow_http": "true"}
+    frame = pl.read_parquet("s3://out/run/pairs/*.parquet", storage_options=options, columns=["sample_id"])
+    assert frame.height == n
+
+    import datasets
+
+    ds = datasets.load_dataset("parquet", data_files="s3://out/run/pairs/*.parquet", split="train",
+                               storage_options={"client_kwargs": {"endpoint_url": s3.endpoint}})
+    assert len(ds) == n and ds.features["label"].names[:2] == ["none", "left"]
+
+    rows = list(occgen.iter_rows("s3://out/run/pairs", columns=["sample_id"]))
+    assert [r["sample_id"] for r in rows] == want.column("sample_id").to_pylist()
+    pytest.importorskip("torch")
+    from occgen.dataset import ShardDataset
+
+    data = ShardDataset("s3://out/run/pairs", columns=["sample_id", "ratio"])
+    assert len(data) == n and data[n - 1]["sample_id"] == want.column("sample_id")[n - 1].as_py()
+
+
+@pytest.mark.parametrize("point", ["shard_renamed:2", "manifest_written:3"])
+def test_killed_on_s3_then_resumed_gives_the_local_bytes(s3, local_run, point):
+    prefix = f"killed-{point.split(':')[0]}"
+    args = ("compose", "--faces", "s3://inputs/faces", "--objects", "s3://out/run/objects", "--num", NUM,
+            "--samples-per-shard", 32, "--out", f"s3://out/{prefix}")
+    ensure_objects(s3)
+    proc = cli(s3, *args, check=False, extra_env={"OCCGEN_KILL_AT": point, "OCCGEN_LOCK_TTL": "1"})
+    assert proc.returncode == -9, proc.stderr
+    assert ".occgen.lock" in s3.objects("out", prefix)  # SIGKILL left its lock behind
+    refused = cli(s3, *args, check=False)  # the lock has not expired yet... or has: either way nothing breaks
+    if refused.returncode != 0:
+        assert "in use by another occgen run" in refused.stderr
+    time.sleep(1.5)
+    resumed = cli(s3, *args)
+    assert "expire" in resumed.stderr or refused.returncode == 0
+    assert in_bucket(s3, prefix) == shard_bytes(local_run / "scenes")
+    assert ".occgen.lock" not in s3.objects("out", prefix)
+
+
+def ensure_objects(s3):
+    if "_manifest.json" not in s3.objects("out", "run/objects"):
+        cli(s3, "extract", "--annotations", "s3://inputs/coco/instances_train2017.json", "--images",
+            "s3://inputs/coco/images", "--out", "s3://out/run/objects")
+
+
+def test_a_second_writer_on_a_prefix_is_refused_in_one_line(s3):
+    from occgen.output import ObjectLock
+
+    ensure_objects(s3)
+    args = ("render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/locked")
+    with ObjectLock("s3://out/locked"):
+        proc = cli(s3, *args, check=False)
+        assert proc.returncode == 1
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "in use by another occgen run" in lines[0] and "pid" in lines[0]
+        assert set(s3.objects("out", "locked")) == {".occgen.lock"}
+    assert s3.objects("out", "locked") == {}
+    cli(s3, *args)  # free again
+
+
+def test_a_foreign_object_in_the_output_prefix_is_refused_and_named(s3):
+    s3.client().put_object(Bucket="out", Key="foreign/notes.txt", Body=b"mine")
+    for extra in ((), ("--overwrite",)):
+        proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/foreign", *extra, check=False)
+        assert proc.returncode == 1 and "notes.txt" in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+    assert s3.objects("out", "foreign") == {"notes.txt": b"mine"}  # nothing removed, nothing written
+
+
+def test_overwrite_removes_only_what_occgen_wrote(s3):
+    cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/over", "--trials", 1)
+    before = s3.objects("out", "over")
+    proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/over", check=False)
+    assert proc.returncode == 1 and "different run" in proc.stderr
+    cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/over", "--overwrite")
+    after = s3.objects("out", "over")
+    assert set(after) == set(before) and after != before
+
+
+def test_a_missing_bucket_and_wrong_credentials_are_one_line_each(s3):
+    proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://no-such-bucket/pairs", check=False)
+    assert proc.returncode == 1 and "no-such-bucket" in proc.stderr and "does not exist" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    names = [b["Name"] for b in s3.client().list_buckets()["Buckets"]]
+    assert "no-such-bucket" not in names
+    proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/wrong", user="nobody", check=False)
+    assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "credentials" in proc.stderr
+    assert s3.objects("out", "wrong") == {}
+
+
+def test_a_server_that_goes_away_stops_the_run_and_resume_completes_it(s3, local_run):
+    ensure_objects(s3)
+    args = ["compose", "--faces", "s3://inputs/faces", "--objects", "s3://out/run/objects", "--num", NUM,
+            "--samples-per-shard", 32, "--out", "s3://out/away"]
+    env = dict(os.environ, **s3.env(), OCCGEN_PROGRESS="none", AWS_MAX_ATTEMPTS="2", OCCGEN_LOCK_TTL="1")
+    proc = subprocess.Popen([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not any(k.startswith("part-") for k in s3.objects("out", "away")):
+            time.sleep(0.05)
+        s3.stop()
+        try:
+            _, err = proc.communicate(timeout=240)
+        finally:
+            s3.restart()
+    finally:
+        proc.kill()
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the server went away")
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and "s3://out/away" in lines[0], err
+    time.sleep(1.2)  # its lock expires
+    cli(s3, *args)
+    assert in_bucket(s3, "away") == shard_bytes(local_run / "scenes")
