@@ -21,11 +21,13 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from . import store
+from . import storage, store
 from .errors import InputError, OccgenError
 
 EXPORT_MANIFEST = "_export.json"
@@ -73,23 +75,30 @@ def sample_key(table: str, row: dict) -> str:
     return key
 
 
-def _prepare_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"{out} is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    ours = [p for p in out.iterdir() if p.name == EXPORT_MANIFEST or
-            (p.name.startswith("shard-") and p.name.endswith(".tar"))]
-    foreign = sorted(p.name for p in out.iterdir() if p not in ours)
+def _prepare_out(target: storage.Folder, overwrite: bool) -> None:
+    out = target.location
+    if target.remote:
+        target.check_bucket()
+    else:
+        if Path(out).exists() and not Path(out).is_dir():
+            raise ExportError(f"{out} is not a folder")
+        Path(out).mkdir(parents=True, exist_ok=True)
+    entries = target.list()
+    ours = [e for e in entries if e.name == EXPORT_MANIFEST or (e.name.startswith("shard-") and e.name.endswith(".tar"))]
+    foreign = sorted(e.name for e in entries if e not in ours)
     if foreign:
         raise ExportError(f"{out} holds files an export did not write ({', '.join(foreign[:5])}); "
                           "export into an empty folder")
     if ours and not overwrite:
         raise ExportError(f"{out} holds an earlier export; pass --overwrite to replace it")
-    for p in ours:
-        if p.is_file() and not p.is_symlink():
-            p.unlink()
-        else:
-            raise ExportError(f"{p} is not a regular file; it is left as it is")
+    unsafe = [e for e in ours if e.kind != "file"]
+    if unsafe:
+        raise ExportError(f"{target.where(unsafe[0].name)} is not a regular file; it is left as it is")
+    target.delete(e.name for e in ours)
+
+
+def _where(location: str) -> str:
+    return location if storage.is_url(location) else os.path.realpath(location)
 
 
 def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join_scenes: str | None = None,
@@ -120,15 +129,44 @@ def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join
     from .output import check_apart
 
     check_apart(out, [folder] + ([join_scenes] if join_scenes else []))  # the export never writes into an input
-    out_path = Path(out)
-    _prepare_out(out_path, overwrite)
+    target = storage.folder(out)
+    _prepare_out(target, overwrite)
     if on_plan is not None:
         on_plan(int(manifest.get("rows") or 0))
     written: list[str] = []
+    sizes: dict[str, int] = {}
+    # a bucket's shards are written in a local staging folder and uploaded whole as each is finished
+    staging = Path(tempfile.mkdtemp(prefix=".occgen-export-", dir=storage.staging_dir())) if target.remote \
+        else Path(out)
+
+    def finished(name: str) -> None:
+        base = os.path.basename(name)
+        sizes[base] = os.path.getsize(name)
+        if target.remote:
+            target.commit(Path(name), base)
+        written.append(base)
+
+    try:
+        count = _write_shards(wds, str(staging / SHARD_PATTERN), samples_per_shard, finished, folder, table, images,
+                      scenes_entries, join_scenes, progress)
+    finally:
+        if target.remote:
+            shutil.rmtree(staging, ignore_errors=True)
+    record = {"format": "webdataset", "source": _where(folder), "table": table,
+              "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and _where(join_scenes),
+              "samples": count, "samples_per_shard": samples_per_shard, "shards": written,
+              "bytes": sum(sizes[n] for n in written)}
+    target.put(EXPORT_MANIFEST, (json.dumps(record, indent=1) + "\n").encode())
+    return record
+
+
+def _write_shards(wds, pattern, samples_per_shard, finished, folder, table, images, scenes_entries, join_scenes,
+                  progress) -> int:
+    """Write every row of ``folder`` into tar shards named by ``pattern``; ``finished(path)`` is
+    called as each shard is closed.  Returns the number of samples."""
     count = 0
-    pattern = str(out_path / SHARD_PATTERN)
     with wds.ShardWriter(pattern, maxcount=samples_per_shard, verbose=0, encoder=False, mtime=0.0,
-                         post=lambda name: written.append(os.path.basename(name))) as sink:
+                         post=finished) as sink:
         for index, entry in enumerate(store.shard_entries(folder)):
             scenes = None
             if scenes_entries is not None:
@@ -157,9 +195,4 @@ def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join
                     count += 1
                 if progress is not None:
                     progress(batch.num_rows)
-    record = {"format": "webdataset", "source": os.path.realpath(folder), "table": table,
-              "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and os.path.realpath(join_scenes),
-              "samples": count, "samples_per_shard": samples_per_shard, "shards": written,
-              "bytes": sum((out_path / n).stat().st_size for n in written)}
-    store.write_whole(out_path / EXPORT_MANIFEST, (json.dumps(record, indent=1) + "\n").encode())
-    return record
+    return count

@@ -231,3 +231,21 @@ def test_a_server_that_goes_away_stops_the_run_and_resume_completes_it(s3, local
     time.sleep(1.2)  # its lock expires
     cli(s3, *args)
     assert in_bucket(s3, "away") == shard_bytes(local_run / "scenes")
+
+
+def test_export_to_a_bucket_writes_the_local_tars(s3, local_run, bucket_run, tmp_path):
+    pytest.importorskip("webdataset")
+    run_cli("export", local_run / "pairs", "--join-scenes", local_run / "scenes", "--out", tmp_path / "wds",
+            "--samples-per-shard", 100)
+    cli(s3, "export", "s3://out/run/pairs", "--join-scenes", "s3://out/run/scenes", "--out", "s3://out/wds",
+        "--samples-per-shard", 100)
+    got = s3.objects("out", "wds")
+    local = {p.name: p.read_bytes() for p in (tmp_path / "wds").glob("shard-*.tar")}
+    assert len(local) > 1 and {k: v for k, v in got.items() if k.endswith(".tar")} == local
+    import json
+
+    record = json.loads(got["_export.json"])
+    assert record["source"] == "s3://out/run/pairs" and record["shards"] == sorted(local)
+    assert record["samples"] == json.loads((tmp_path / "wds" / "_export.json").read_text())["samples"]
+    again = cli(s3, "export", "s3://out/run/pairs", "--out", "s3://out/wds", check=False)
+    assert again.returncode == 1 and "--overwrite" in again.stderr
