@@ -47,6 +47,7 @@ class ComposeError(OccgenError, ValueError):
 
 @dataclass(frozen=True)
 class ComposeConfig(Config):
+    takes_urls = frozenset({"faces", "objects"})
     faces: str = setting(help="Face source: an image folder Name/Name_0001.jpg, an insightface train.rec (or its "
                               "folder), or an MS-Celeb TSV. Crops of 112x112 pass through as aligned; other photos "
                               "are aligned with dlib.", kind="path", metavar="PATH")

@@ -29,6 +29,7 @@ import math
 import numbers
 import os
 import re
+from typing import ClassVar
 from dataclasses import MISSING, asdict
 
 from . import storage
@@ -163,13 +164,20 @@ def check_field(name: str, value, meta: dict, default):
 
 class Config:
     """Base of the stages' configs: checks every :func:`setting` field when the config is made,
-    then :meth:`check` (the config's own rules between fields)."""
+    then :meth:`check` (the config's own rules between fields).  ``takes_urls``: the path
+    fields that the stage reads through :mod:`occgen.storage` (object-store URLs); any other path
+    field refuses a URL in one line, naming the field."""
+
+    takes_urls: ClassVar[frozenset] = frozenset()
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             if "kind" not in f.metadata:
                 continue
             default = f.default if f.default is not MISSING else (None if f.default_factory is MISSING else MISSING)
+            if f.metadata["kind"] == "path" and f.name not in self.takes_urls and storage.is_url(getattr(self, f.name)):
+                raise ConfigError(f.name, getattr(self, f.name), "must be a local path: this command does not read "
+                                  "object storage (docs/pipeline.md#object-storage lists those that do)")
             value = check_field(f.name, getattr(self, f.name), f.metadata, default)
             object.__setattr__(self, f.name, value)
         self.check()

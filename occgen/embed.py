@@ -33,6 +33,7 @@ MAP_DTYPES = ("float16", "float32")
 
 @dataclass(frozen=True)
 class EmbedConfig(Config):
+    takes_urls = frozenset({"data"})
     data: str = setting(help="A pairs (or scenes) folder; each scene's x_t is embedded once.", kind="path",
                         metavar="DIR", option="--pairs", aliases=("--data",))
     recognizer: str = setting("dlib", "dlib (dlib's ResNet), sface (SFace, an ArcFace-family network; the sface "

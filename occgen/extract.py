@@ -43,6 +43,7 @@ DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_re
 
 @dataclass(frozen=True)
 class ExtractConfig(Config):
+    takes_urls = frozenset({"annotations", "images"})
     annotations: str = setting(help="COCO instances JSON, e.g. instances_train2017.json.", kind="path", metavar="FILE")
     images: str = setting(help="Folder of the photos the file_name fields refer to, e.g. train2017/.", kind="path",
                           metavar="DIR")

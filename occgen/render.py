@@ -46,6 +46,7 @@ class Realism(Config):
 
 @dataclass(frozen=True)
 class RenderConfig(Config):
+    takes_urls = frozenset({"scenes", "features"})
     scenes: str = setting(help="A scenes folder made by occgen compose.", kind="path", metavar="DIR")
     trials: int = setting(3, "Trial moves drawn per occluded scene (one pairs row each).", kind="int", min=1,
                           max=100)
