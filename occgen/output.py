@@ -28,6 +28,7 @@ from pathlib import Path
 
 from . import __version__
 from . import schema as schemas, storage, userfiles
+from .card import NAMES as CARD_NAMES
 from .errors import InputError, OccgenError, OccgenWarning
 from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
                     WriteFailed, add_counters, entry_problem, shard_name)
@@ -68,11 +69,19 @@ class Output:
         """
         entry = dict(entry, counters=counters)
         self.shards[entry["index"]] = entry
-        if self.complete:
-            self.folder.sync(e["file"] for e in self.shards.values())
         if self.lock is not None:
             self.lock.refresh()
+        if self.complete:
+            self.folder.sync(e["file"] for e in self.shards.values())
+            self.write_card()
         self._write_manifest()
+
+    def write_card(self) -> None:
+        """Write the folder's dataset card (:mod:`occgen.card`), before the manifest that ends the run."""
+        from . import card
+
+        for name, data in card.files(self.manifest()).items():
+            self.folder.put(name, data, point=None)
 
     def counters(self) -> dict:
         total: dict = {}
@@ -335,7 +344,7 @@ class ObjectLock:
         if holder is None or holder.get("token") != self.token:
             raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
                                f"{_describe(holder or {})}; stopping")
-        self.folder.put(LOCK, self._body())
+        self.folder.put(LOCK, self._body(), point=None)
 
     def release(self, failed: bool = False) -> None:
         if self._stop is not None:
@@ -395,7 +404,7 @@ def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
     this run or of its manifest (``shard_files``), object packs, extract's plan file and temporary
     files of those.  (A name alone is not enough to remove a file: see :func:`survey`.)"""
     def ours(name: str) -> bool:
-        return name in (MANIFEST, LEGACY_MANIFEST, EXTRACT_PLAN) or name in shard_files or \
+        return name in (MANIFEST, LEGACY_MANIFEST, EXTRACT_PLAN, *CARD_NAMES) or name in shard_files or \
             _PACK_NAME.fullmatch(name) is not None
 
     return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]

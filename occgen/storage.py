@@ -135,7 +135,10 @@ class Folder:
     def exists(self) -> bool: ...
     def read(self, name: str, kind: str = "shard") -> bytes: ...
     def read_range(self, name: str, start: int, end: int) -> bytes: ...
-    def put(self, name: str, data: bytes) -> None: ...
+    def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
+        """Write the object ``name`` whole; ``point``: the kill point reached just before it is
+        visible (:mod:`occgen.faults`)."""
+
     def create(self, name: str, data: bytes) -> bool: ...
     def delete(self, names) -> None: ...
 
@@ -192,10 +195,10 @@ class LocalFolder(Folder):
             f.seek(start)
             return f.read(end - start)
 
-    def put(self, name: str, data: bytes) -> None:
+    def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
         from .store import write_whole
 
-        write_whole(self.path / name, data)
+        write_whole(self.path / name, data, point)
 
     def create(self, name: str, data: bytes) -> bool:
         try:
@@ -342,10 +345,11 @@ class RemoteFolder(Folder):
         except Exception as e:  # noqa: BLE001
             raise self._fail("read", e, name) from None
 
-    def put(self, name: str, data: bytes) -> None:
+    def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
         from . import faults
 
-        faults.reached("manifest_written")  # the kill point before a manifest becomes visible
+        if point:
+            faults.reached(point)
         try:
             self.fs.pipe_file(self._key(name), data)
         except Exception as e:  # noqa: BLE001

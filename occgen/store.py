@@ -149,16 +149,18 @@ def _flush_to_disk(path: Path) -> None:
         raise WriteFailed(path, e) from None
 
 
-def write_whole(path: str | os.PathLike, data: bytes) -> None:
+def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manifest_written") -> None:
     """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
-    through a symlink; :class:`WriteFailed` naming ``path`` when it cannot."""
+    through a symlink; :class:`WriteFailed` naming ``path`` when it cannot.  ``point``: the kill
+    point (:mod:`occgen.faults`) reached when the temporary file is whole."""
     path = Path(path)
     with staged(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        faults.reached("manifest_written")
+        if point:
+            faults.reached(point)
         os.replace(tmp, path)
 
 

@@ -80,7 +80,9 @@ def test_every_input_and_output_in_a_bucket_gives_the_local_bytes(s3, local_run,
         local = shard_bytes(local_run / table)
         assert local and in_bucket(s3, f"run/{table}") == local, table
         names = set(s3.objects("out", f"run/{table}"))
-        assert names == set(local) | {"_manifest.json"}, names  # no lock, no plan, no temporary object left
+        # no lock, no plan, no temporary object left: the shards, the card and the manifest
+        assert names == set(local) | {"_manifest.json", "_README.md", ".huggingface.yaml"}, names
+        assert s3.objects("out", f"run/{table}")["_README.md"].startswith(b"---\n")
     assert s3.objects("inputs") == bucket_run  # the inputs were read, never written
     proc = cli(s3, "inspect", "s3://out/run/pairs", "--verify", "--rows", "0")
     assert "complete" in proc.stdout and "problems" not in proc.stdout.lower().replace("no problems", "")
