@@ -15,9 +15,9 @@ against them).
 
 Every output folder holds `part-NNNNN.parquet` shards and a `_manifest.json` (folders written
 before occgen 0.2 call it `manifest.json`; they are still read, and renamed when a run resumes
-them). Every side file starts with `_` or `.` (the manifest, the lock `.occgen.lock`, temporary
-files while a shard is written), so pyarrow, pandas, Spark and Hugging Face `datasets` open a
-folder as it is; polars and duckdb take the glob `DIR/*.parquet`. Columns are compressed
+them). Every side file starts with `_` or `.` (the manifest, the lock `.occgen.lock`, the dataset card
+`_README.md` and `.huggingface.yaml`, temporary files while a shard is written), so pyarrow,
+pandas, Spark and Hugging Face `datasets` open a folder as it is; polars and duckdb take the glob `DIR/*.parquet`. Columns are compressed
 with zstd, except image bytes that are already JPEG or deflated PNG. compose and render write
 each shard as row groups of 64 samples (a sample's pair rows stay in one row group); extract and
 embed write row groups of up to 1,024 rows. Image columns are
