@@ -285,6 +285,9 @@ class ObjectLock:
         self.token = os.urandom(12).hex()
         self.record: dict | None = None
         self._stop = None
+        import threading
+
+        self._guard = threading.Lock()  # a renewal never writes the lock back after its release
 
     def _body(self) -> bytes:
         self.record["expires"] = time.time() + self.ttl
@@ -338,22 +341,24 @@ class ObjectLock:
 
     def refresh(self) -> None:
         """Push the expiry forward; refused when another run has taken the lock since."""
-        if self.record is None:
-            return
-        holder = self._holder()
-        if holder is None or holder.get("token") != self.token:
-            raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
-                               f"{_describe(holder or {})}; stopping")
-        self.folder.put(LOCK, self._body(), point=None)
+        with self._guard:
+            if self.record is None:
+                return
+            holder = self._holder()
+            if holder is None or holder.get("token") != self.token:
+                raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
+                                   f"{_describe(holder or {})}; stopping")
+            self.folder.put(LOCK, self._body(), point=None)
 
     def release(self, failed: bool = False) -> None:
         if self._stop is not None:
             self._stop.set()
-        if self.record is not None:
-            holder = self._holder()
-            if holder is not None and holder.get("token") == self.token:
-                self.folder.delete([LOCK])
-            self.record = None
+        with self._guard:
+            if self.record is not None:
+                holder = self._holder()
+                if holder is not None and holder.get("token") == self.token:
+                    self.folder.delete([LOCK])
+                self.record = None
 
     def __enter__(self) -> "ObjectLock":
         return self.acquire()

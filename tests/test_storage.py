@@ -251,3 +251,48 @@ def test_export_to_a_bucket_writes_the_local_tars(s3, local_run, bucket_run, tmp
     assert record["samples"] == json.loads((tmp_path / "wds" / "_export.json").read_text())["samples"]
     again = cli(s3, "export", "s3://out/run/pairs", "--out", "s3://out/wds", check=False)
     assert again.returncode == 1 and "--overwrite" in again.stderr
+
+
+def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
+    from occgen.errors import OccgenWarning
+    from occgen.output import ObjectLock, OutputLocked
+
+    first = ObjectLock("s3://out/expiry", ttl=0.6).acquire()
+    with pytest.raises(OutputLocked, match="in use by another occgen run"):
+        ObjectLock("s3://out/expiry").acquire()
+    first._stop.set()  # its owner stops renewing, as a killed run does
+    time.sleep(0.8)
+    with pytest.warns(OccgenWarning, match="let its lock expire"):
+        second = ObjectLock("s3://out/expiry").acquire()
+    with pytest.raises(OutputLocked, match="taken over"):
+        first.refresh()
+    first.release()  # not its lock any more: left alone
+    assert ".occgen.lock" in s3.objects("out", "expiry")
+    second.release()
+    assert s3.objects("out", "expiry") == {}
+
+
+def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
+    import threading
+
+    from occgen.output import ObjectLock, OutputLocked
+
+    for attempt in range(3):
+        prefix = f"s3://out/race-{attempt}"
+        results, start = [], threading.Barrier(4)
+
+        def take():
+            start.wait()
+            try:
+                results.append(ObjectLock(prefix).acquire())
+            except OutputLocked:
+                results.append(None)
+
+        threads = [threading.Thread(target=take) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        winners = [r for r in results if r is not None]
+        assert len(winners) == 1, results
+        winners[0].release()
