@@ -296,3 +296,40 @@ def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
         winners = [r for r in results if r is not None]
         assert len(winners) == 1, results
         winners[0].release()
+
+
+def _recordio(folder, n):
+    import numpy as np
+
+    from occgen import imageio
+    from occgen.faces.recordio import IRHeader, write_recordio
+
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (112, 112, 3), dtype=np.uint8)
+    items = []
+    for i in range(n):  # noisy 112x112 crops: aligned already, stored as they are
+        face = np.clip(base.astype(int) + rng.integers(-40, 40, base.shape), 0, 255).astype(np.uint8)
+        items.append((IRHeader(0, float(i % 10), i, 0), imageio.encode_jpeg(face, 95)))
+    folder.mkdir()
+    write_recordio(folder / "train.rec", items)
+    return folder
+
+
+def test_a_recordio_in_a_bucket_is_read_by_byte_ranges(s3, tmp_path, local_run):
+    from occgen.faces import open_faces
+
+    rec = _recordio(tmp_path / "ms1m", 300)
+    s3.upload(rec, "inputs", "ms1m")
+    size = (rec / "train.rec").stat().st_size
+    faces = open_faces("s3://inputs/ms1m")
+    assert type(faces).__name__ == "RemoteRecordIOFaces" and len(faces) == 300
+    local = open_faces(rec)
+    for i in (0, 150, 299):
+        assert faces.get(i).jpeg == local.get(i).jpeg and faces.identity(i) == local.identity(i)
+    fetched = faces._file().cache.total_requested_bytes
+    assert 0 < fetched < size / 4, (fetched, size)  # three records' ranges, not the file
+    assert [f.face_id for f in faces][:5] == [f.face_id for f in local][:5]  # streaming in order
+    args = ("--objects", local_run / "objects", "--num", 96, "--samples-per-shard", 32)
+    run_cli("compose", "--faces", rec, *args, "--out", tmp_path / "scenes")
+    cli(s3, "compose", "--faces", "s3://inputs/ms1m/train.rec", *args, "--workers", 2, "--out", "s3://out/rec-scenes")
+    assert in_bucket(s3, "rec-scenes") == shard_bytes(tmp_path / "scenes")

@@ -106,10 +106,11 @@ def detect_format(path: str | Path) -> str:
     from .. import storage
 
     if storage.is_url(path):
-        if str(path).rstrip("/").endswith((".rec", ".tsv", ".txt")) or \
-                "train.rec" in {e.name for e in storage.folder(path).list()}:
-            raise InputError(f"{path}: RecordIO and TSV face sources are read from a local disk only; copy it "
-                             "to a local folder, or give an image folder in the store")
+        if str(path).rstrip("/").endswith((".tsv", ".txt")):
+            raise InputError(f"{path}: a TSV face source is read from a local disk only; copy it to a local "
+                             "folder (it is read whole either way)")
+        if str(path).rstrip("/").endswith(".rec") or "train.rec" in {e.name for e in storage.folder(path).list()}:
+            return "recordio"
         return "folder"
     path = Path(path)
     if path.is_dir():
@@ -134,11 +135,16 @@ def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
 
         return RemoteFolderFaces(path) if storage.is_url(path) else FolderFaces(path)
     if fmt == "recordio":
-        from .recordio import RecordIOFaces
+        from .. import storage
+        from .recordio import RecordIOFaces, RemoteRecordIOFaces
 
-        return RecordIOFaces(path)
+        return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)
     if fmt == "tsv":
+        from .. import storage
         from .tsv import TsvFaces
+
+        if storage.is_url(path):
+            raise InputError(f"{path}: a TSV face source is read from a local disk only; copy it to a local folder")
 
         return TsvFaces(path)
     raise InputError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")

@@ -179,6 +179,9 @@ class RecordIOFaces:
             self._f = open(self.rec, "rb")
         return self._f
 
+    def _stream(self) -> BinaryIO:
+        return open(self.rec, "rb")
+
     def __getstate__(self):
         # a worker gets the index by the name of its memory-mapped file, and no identity cache
         state = dict(self.__dict__, _f=None, _identity_cache={})
@@ -248,7 +251,7 @@ class RecordIOFaces:
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
         """Stream the records in file order, without the index (header record 0 is skipped)."""
-        with open(self.rec, "rb") as f:
+        with self._stream() as f:
             index = 0
             key = 0
             while True:
@@ -365,3 +368,88 @@ def _label_identity(header: IRHeader) -> str:
     label = header.label
     value = float(label[0]) if isinstance(label, np.ndarray) else float(label)
     return str(int(value)) if value.is_integer() else str(value)
+
+
+class RemoteRecordIOFaces(RecordIOFaces):
+    """An insightface RecordIO in object storage (``s3://bucket/ms1m/train.rec``, or the prefix
+    that holds ``train.rec``), read where it is: each face is one ranged read of its record (a
+    block of :data:`RANGE_BYTES` from its offset), never the whole file.  The ``.idx`` is copied
+    once per node into the local cache folder (:func:`occgen.objectpack.default_cache_dir`), by its
+    URL, size and ETag, and used from there as a local index is."""
+
+    #: bytes fetched per random read: one record (an aligned 112x112 JPEG is 5-15 KB) in one request
+    RANGE_BYTES = 64 << 10
+    #: bytes fetched per read while streaming the whole file in order
+    STREAM_BYTES = 16 << 20
+
+    def __init__(self, url: str):
+        from .. import storage
+
+        url = url.rstrip("/")
+        self.url = url if url.endswith(".rec") else url + "/train.rec"
+        head, name = storage.split(self.url)
+        self.folder = storage.folder(head)
+        self.name = name
+        listing = {e.name: e for e in self.folder.list()}
+        if name not in listing:
+            raise InputError(f"{self.url} does not exist")
+        self.entry = listing[name]
+        self.idx_entry = listing.get(name[:-len(".rec")] + ".idx")
+        self.size = self.entry.size
+        self.rec = self.url
+        self.idx = self._local_index()
+        self.offsets = RecordIndex(*_shared_index(self.idx)) if self.idx is not None else None
+        self._f = None
+        self.header0 = None
+        self.keys = self._image_keys()
+        self._identity_cache = {}
+
+    def _local_index(self) -> Path | None:
+        """The ``.idx``'s local copy in this node's cache folder, made when it is not there."""
+        import hashlib
+
+        from ..objectpack import default_cache_dir
+        from ..store import write_whole
+        from ..userfiles import LIMITS
+
+        if self.idx_entry is None:
+            return None
+        e = self.idx_entry
+        tag = hashlib.sha256(f"{self.url}\t{e.size}\t{e.version}".encode()).hexdigest()[:24]
+        path = Path(default_cache_dir()) / f"recordio-index-{tag}.idx"
+        if not (path.is_file() and path.stat().st_size == e.size):
+            if e.size > LIMITS["list"]:
+                raise InputError(f"{self.folder.where(e.name)} is larger than an index can be")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_whole(path, self.folder.read(e.name, "list"), point=None)
+        return path
+
+    def fingerprint(self) -> str:
+        """The .rec and .idx objects' names, sizes and ETags."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for e in (self.entry, self.idx_entry):
+            h.update((f"{e.name}\t{e.size}\t{e.version}\n" if e else "idx\tmissing\n").encode())
+        return h.hexdigest()
+
+    def _open(self, block: int):
+        key = self.folder._key(self.name)
+        try:
+            return self.folder.fs.open(key, "rb", block_size=block, cache_type="readahead")
+        except Exception as e:  # noqa: BLE001
+            raise self.folder._fail("read", e, self.name) from None
+
+    def _file(self) -> BinaryIO:
+        if self._f is None:
+            self._f = self._open(self.RANGE_BYTES)
+        return self._f
+
+    def __getstate__(self):
+        return {"url": self.url}
+
+    def __setstate__(self, state):  # on a worker or another node: its own listing and index copy
+        self.__init__(state["url"])
+
+    def _stream(self) -> BinaryIO:
+        return self._open(self.STREAM_BYTES)  # in order, in large blocks
