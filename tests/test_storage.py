@@ -122,6 +122,16 @@ def test_readers_open_the_shards_straight_from_the_bucket(s3, local_run, bucket_
     frame = pl.read_parquet("s3://out/run/pairs/*.parquet", storage_options=options, columns=["sample_id"])
     assert frame.height == n
 
+    duckdb = pytest.importorskip("duckdb")
+    httpfs = pytest.importorskip("duckdb_extension_httpfs")  # the extension as a wheel: no download at run time
+    con = duckdb.connect()
+    con.execute(f"LOAD '{next(Path(httpfs.__file__).parent.rglob('httpfs.duckdb_extension'))}'")
+    con.execute(f"CREATE SECRET (TYPE s3, KEY_ID '{os.environ['AWS_ACCESS_KEY_ID']}', "
+                f"SECRET '{os.environ['AWS_SECRET_ACCESS_KEY']}', ENDPOINT '{s3.endpoint.split('://')[1]}', "
+                "URL_STYLE 'path', USE_SSL false, REGION 'us-east-1')")
+    [(count,)] = con.execute("SELECT count(*) FROM 's3://out/run/pairs/*.parquet'").fetchall()
+    assert count == n
+
     import datasets
 
     ds = datasets.load_dataset("parquet", data_files="s3://out/run/pairs/*.parquet", split="train",
