@@ -79,7 +79,8 @@ def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
     out = tmp_path / "scenes"
     before = sorted(p.name for p in sample_objects.iterdir())
     compose_sample(sample_objects, out, num=20, seed=1, samples_per_shard=10)
-    assert sorted(p.name for p in out.iterdir()) == [".occgen.lock", "_manifest.json", "part-00000.parquet", "part-00001.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == [".huggingface.yaml", ".occgen.lock", "_README.md", "_manifest.json",
+                                                     "part-00000.parquet", "part-00001.parquet"]
     assert sorted(p.name for p in sample_objects.iterdir()) == before  # the objects folder is only read
     # the pack stays in the cache, made once: a later run reuses it
     pack = load_objects(str(sample_objects), "train").pack_path()
