@@ -25,6 +25,13 @@ class S3Server:
         host, self.port = self._server.get_host_and_port()
         self.endpoint = f"http://{host}:{self.port}"
         base = {"AWS_ENDPOINT_URL": self.endpoint, "AWS_DEFAULT_REGION": "us-east-1", "AWS_EC2_METADATA_DISABLED": "true"}
+        import moto.settings
+        import urllib.request
+
+        # moto's stores live in this process: a server started after another begins empty, and
+        # unauthenticated until its users exist
+        moto.settings.INITIAL_NO_AUTH_ACTION_COUNT = float("inf")
+        urllib.request.urlopen(urllib.request.Request(f"{self.endpoint}/moto-api/reset", method="POST")).read()
         with _environ(dict(base, AWS_ACCESS_KEY_ID="setup", AWS_SECRET_ACCESS_KEY="setup")):
             import boto3
 
@@ -37,8 +44,6 @@ class S3Server:
                 "writer": self._user(iam, "writer", [read, {"Effect": "Allow", "Action": ["s3:PutObject", "s3:DeleteObject"],
                                                             "Resource": "arn:aws:s3:::out/*"}]),
             }
-        import moto.settings
-
         moto.settings.INITIAL_NO_AUTH_ACTION_COUNT = 0  # from now on every request is authenticated
         self.base = base
 
