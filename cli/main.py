@@ -20,7 +20,7 @@ from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
-from .options import Location, counts_text, build, config_options
+from .options import LocalPath, Location, counts_text, build, config_options
 from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
@@ -198,7 +198,7 @@ def _bar(total: int, desc: str) -> Progress:
 
 @train.command("apdc")
 @config_options(ApdcConfig)
-@output_options("apdc.pt and apdc.metrics.json")
+@output_options("apdc.pt and apdc.metrics.json", remote=False)
 @friendly_errors
 def train_apdc(out, overwrite, **values):
     """Train the Active Perception Direction Classifier on frozen feature maps.
@@ -220,7 +220,7 @@ def train_apdc(out, overwrite, **values):
 
 @train.command("mr")
 @config_options(MrConfig)
-@output_options("mr.pt and mr.metrics.json")
+@output_options("mr.pt and mr.metrics.json", remote=False)
 @friendly_errors
 def train_mr(out, overwrite, **values):
     """Train the Movement Regressor: (x_t, x_t+1) in, ratio = d_trial / d_needed out.
@@ -250,7 +250,7 @@ def _model_file(path: str | None, kind: str) -> str | None:
 @cli.command("eval")
 @config_options(EvalConfig)
 @recognizer_options
-@output_options("report.json, report.md, accuracy.png and preview.png")
+@output_options("report.json, report.md, accuracy.png and preview.png", remote=False)
 @click.option("--threads", default=None, type=click.IntRange(1), help="CPU threads for the networks (default: all).")
 @cache_option
 @friendly_errors
@@ -321,7 +321,7 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
 # ------------------------------------------------------------------------------------- preview
 
 @cli.command()
-@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.argument("folder", type=LocalPath(exists=True, file_okay=False))
 @output_options("the contact sheet, preview.png", remote=False)
 @click.option("--n", default=64, show_default=True, type=click.IntRange(1, 1024), help="Samples to show.")
 @friendly_errors
@@ -388,7 +388,7 @@ def _format_description(info: dict) -> str:
 # ---------------------------------------------------------------------------------------- demo
 
 @cli.command()
-@click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False),
+@click.option("--out", default="demo-out", show_default=True, type=LocalPath(file_okay=False),
               help="Folder for every stage's output.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
 @click.option("--overwrite", is_flag=True, help="Replace outputs of an earlier demo made differently.")

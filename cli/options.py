@@ -22,6 +22,16 @@ FLAGS: dict[str, str] = {}
 
 
 
+class LocalPath(click.Path):
+    """A local path; a URL is refused in one line (the command does not write object storage)."""
+
+    def convert(self, value, param, ctx):
+        if storage.is_url(value):
+            self.fail(f"{value} is a URL; this command reads and writes local paths only "
+                      "(docs/pipeline.md#object-storage lists those that take URLs)", param, ctx)
+        return super().convert(value, param, ctx)
+
+
 class Location(click.ParamType):
     """A local path (checked as ``click.Path`` checks it) or an object-store URL (``s3://bucket/prefix``,
     ``gs://...``: passed on as it is, and checked when the store is reached)."""

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from occgen.errors import ConfigError, OccgenError, OccgenWarning
 
 from . import _interrupted_while_starting
-from .options import Location, error_line
+from .options import LocalPath, Location, error_line
 
 
 def _command_line() -> str:
@@ -220,7 +220,7 @@ def output_options(kind: str, remote: bool = True):
         fn = click.option("--overwrite", is_flag=True,
                           help="Replace an output that a different run made (only occgen's own files in it).")(fn)
         if not remote:
-            return click.option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR",
+            return click.option("--out", required=True, type=LocalPath(file_okay=False), metavar="DIR",
                                 help=f"Output folder for {kind}.")(fn)
         return click.option("--out", required=True, type=Location(file_okay=False), metavar="DIR|URL",
                             help=f"Output folder for {kind}: a local folder, or a URL in object storage "

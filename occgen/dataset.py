@@ -34,7 +34,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler
 from torch.utils.data import default_collate
 
-from . import imageio, schema as schemas, store
+from . import imageio, schema as schemas, storage, store
 from .errors import InputError
 
 
@@ -98,7 +98,7 @@ class _Folder:
         if s not in self._files:
             if len(self._files) >= 4:
                 self._files.pop(next(iter(self._files)))
-            self._files[s] = pq.ParquetFile(self.paths[s])
+            self._files[s] = pq.ParquetFile(storage.random_access(self.paths[s]))
         with store.shard_errors(self.paths[s]):
             return self._files[s].read_row_group(g, columns=self.columns)
 

@@ -131,6 +131,9 @@ class FolderLock:
     RECORD = 512  # bytes of the owner line (padded), written in place
 
     def __init__(self, folder: str | os.PathLike):
+        if storage.is_url(folder):
+            raise InputError(f"{folder} is a URL; this command writes a local folder only "
+                             "(docs/pipeline.md#object-storage lists those that take URLs)")
         self.folder = Path(os.path.realpath(folder))  # a symlinked folder is the folder it names
         self._fd: int | None = None
         self._made_folder: Path | None = None

@@ -81,6 +81,9 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:
+    from . import storage
+
+    storage.local_only(out, "the contact sheet")
     sheet = contact_sheet(folder, n=n)
     store.write_whole(out, imageio.encode_png(sheet, level=6))  # never through a symlink
     return out

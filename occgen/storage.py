@@ -53,6 +53,14 @@ def is_url(location) -> bool:
     return match is not None and match.group(1).lower() != "file"
 
 
+def local_only(location, what: str) -> None:
+    """Refuse, before any work, a URL where ``what`` (a checkpoint, a report folder) is written to
+    a local disk only."""
+    if is_url(location):
+        raise InputError(f"{location} is a URL; {what} is written to a local disk only "
+                         "(docs/pipeline.md#object-storage lists what takes URLs)")
+
+
 def local_path(location) -> Path:
     """The local path of a location that is not a URL (``file://`` stripped)."""
     text = os.fspath(location)
@@ -440,6 +448,20 @@ def read_member(location, kind: str = "shard") -> bytes:
     if kind != "shard" and remote.size(name) > LIMITS.get(kind, LIMITS["shard"]):
         raise UnsafeFile(f"{location} is larger than a {kind} can be ({LIMITS[kind]:,} bytes)")
     return remote.read(name, kind)
+
+
+def random_access(location):
+    """What ``pyarrow.parquet.ParquetFile`` should open for ``location``: a local path as it is (read
+    natively), or a seekable file over the object that reads only the byte ranges asked for (a
+    footer, then row groups)."""
+    if not is_url(location):
+        return str(local_path(location))
+    head, name = split(location)
+    remote = RemoteFolder(head)
+    try:
+        return remote.fs.open(remote._key(name), "rb", block_size=1 << 20, cache_type="readahead")
+    except Exception as e:  # noqa: BLE001
+        raise remote._fail("read", e, name) from None
 
 
 def member_sha256(location, kind: str) -> str:

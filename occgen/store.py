@@ -152,7 +152,10 @@ def _flush_to_disk(path: Path) -> None:
 def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manifest_written") -> None:
     """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
     through a symlink; :class:`WriteFailed` naming ``path`` when it cannot.  ``point``: the kill
-    point (:mod:`occgen.faults`) reached when the temporary file is whole."""
+    point (:mod:`occgen.faults`) reached when the temporary file is whole.  A URL is refused: what
+    is written this way (checkpoints, reports, sheets) goes to a local disk."""
+    if storage.is_url(path):
+        raise StoreError(f"{path} is a URL; this file is written to a local disk only")
     path = Path(path)
     with staged(path) as tmp:
         with open(tmp, "wb") as f:
@@ -416,9 +419,13 @@ def shard_metadata(entry: dict) -> pq.FileMetaData:
     is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
     otherwise (a truncated or replaced shard, a FIFO in its place)."""
     path = entry["path"]
-    if storage.is_url(path):
+    if storage.is_url(path):  # the footer alone, by byte ranges
         with shard_errors(path):
-            return pq.ParquetFile(pa.BufferReader(storage.read_member(path))).metadata
+            source = storage.random_access(path)
+            if source.size != entry["bytes"]:
+                raise StoreError(f"{path}: {source.size} bytes, its manifest says {entry['bytes']} (truncated or "
+                                 "replaced); occgen inspect --verify lists every problem")
+            return pq.read_metadata(source)
     with shard_errors(path):
         st = userfiles.check_regular(path, "shard")
         if st.st_size != entry["bytes"]:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from . import embed as embedding, imageio, moves, scene, store
+from . import embed as embedding, imageio, moves, scene, storage, store
 from .config import Config, setting
 from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
@@ -121,6 +121,7 @@ def _fit(model, opt, step, batches, epochs: int, placement, bar=None, sched=None
 
 @dataclass(frozen=True)
 class ApdcConfig(Config):
+    takes_urls = frozenset({"data", "features"})
     data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
     features: str = setting(help="Its features folder, made by occgen embed.", kind="path", metavar="DIR")
     hidden: int = setting(256, "Width of the hidden layer.", kind="int", min=1, max=65536)
@@ -426,6 +427,7 @@ def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, l
 
 def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
+    storage.local_only(out_path, "the checkpoint")
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
     from .output import check_apart
@@ -492,6 +494,7 @@ def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
 
 @dataclass(frozen=True)
 class MrConfig(Config):
+    takes_urls = frozenset({"data"})
     data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
     size: int = setting(64, "Input side the views are resized to.", kind="int", min=16, max=512)
     width: int = setting(16, "Channels of the first conv block.", kind="int", min=4, max=1024)
@@ -630,6 +633,7 @@ def mr_figures(pred: np.ndarray, ratio: np.ndarray, trial: np.ndarray, needed: n
 
 def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
     """Train the movement regressor on the trial pairs of ``cfg.data``; write checkpoint and metrics."""
+    storage.local_only(out_path, "the checkpoint")
     torch = _torch()
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)

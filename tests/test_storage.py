@@ -343,3 +343,22 @@ def test_a_recordio_in_a_bucket_is_read_by_byte_ranges(s3, tmp_path, local_run):
     run_cli("compose", "--faces", rec, *args, "--out", tmp_path / "scenes")
     cli(s3, "compose", "--faces", "s3://inputs/ms1m/train.rec", *args, "--workers", 2, "--out", "s3://out/rec-scenes")
     assert in_bucket(s3, "rec-scenes") == shard_bytes(tmp_path / "scenes")
+
+
+def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, small_features, tmp_path):
+    pytest.importorskip("torch")
+    s3.upload(small_pairs, "out", "ml/pairs")
+    cli(s3, "embed", "--data", "s3://out/ml/pairs", "--out", "s3://out/ml/features")
+    assert in_bucket(s3, "ml/features") == shard_bytes(small_features)
+    cli(s3, "train", "apdc", "--pairs", "s3://out/ml/pairs", "--features", "s3://out/ml/features", "--epochs", 2,
+        "--out", tmp_path / "models")
+    cli(s3, "train", "mr", "--pairs", "s3://out/ml/pairs", "--epochs", 1, "--out", tmp_path / "models")
+    import json
+
+    metrics = json.loads((tmp_path / "models" / "apdc.metrics.json").read_text())
+    assert (tmp_path / "models" / "apdc.pt").is_file() and (tmp_path / "models" / "mr.pt").is_file()
+    assert metrics["class_names"] == ["none", "left", "right", "up", "down"]
+    for command in (["train", "mr", "--pairs", "s3://out/ml/pairs"], ["preview", "s3://out/ml/pairs"]):
+        proc = cli(s3, *command, "--out", "s3://out/ml/models", check=False)
+        assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # a model folder is local
+    assert not (ROOT / "s3:").exists()

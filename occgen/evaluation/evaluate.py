@@ -220,6 +220,9 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.
     """
+    from .. import storage
+
+    storage.local_only(out_dir, "the report")
     output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
     for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among the checkpoints
         if model and Path(out_dir).resolve() == Path(model).resolve().parent:
