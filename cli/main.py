@@ -321,7 +321,7 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
 # ------------------------------------------------------------------------------------- preview
 
 @cli.command()
-@click.argument("folder", type=LocalPath(exists=True, file_okay=False))
+@click.argument("folder", type=Location(exists=True, file_okay=False))
 @output_options("the contact sheet, preview.png", remote=False)
 @click.option("--n", default=64, show_default=True, type=click.IntRange(1, 1024), help="Samples to show.")
 @friendly_errors

@@ -362,3 +362,5 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
         proc = cli(s3, *command, "--out", "s3://out/ml/models", check=False)
         assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # a model folder is local
     assert not (ROOT / "s3:").exists()
+    cli(s3, "preview", "s3://out/ml/pairs", "--out", tmp_path / "sheet", "--n", 8)  # read from the bucket
+    assert (tmp_path / "sheet" / "preview.png").stat().st_size > 1000
