@@ -280,6 +280,11 @@ class ObjectLock:
     locked until the expiry passes (``OCCGEN_LOCK_TTL`` seconds, 600 by default, after its last
     renewal); then the next run deletes it, warns whose it was, and takes the lock.  Deleting
     ``.occgen.lock`` by hand frees the prefix at once, for whoever knows its writer is gone.
+
+    Taking over an expired lock is a delete and a conditional create, not one atomic step: two runs
+    that find the same expired lock at the same moment can both take it in turn.  The first then
+    finds the other's token at its next renewal, before it records anything, and stops
+    (:class:`OutputLocked`); a shard it uploaded before that has the bytes the other run writes too.
     """
 
     def __init__(self, location: str, ttl: float | None = None):
