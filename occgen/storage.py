@@ -342,10 +342,18 @@ class RemoteFolder(Folder):
         return sorted(out, key=lambda e: e.name)
 
     def read(self, name: str, kind: str = "shard") -> bytes:
+        """The object ``name`` whole, within the bound of its ``kind`` (one ranged GET that stops one
+        byte past the bound: a larger object is refused without being fetched)."""
+        from .userfiles import LIMITS, UnsafeFile
+
+        limit = LIMITS.get(kind, LIMITS["shard"])
         try:
-            return self.fs.cat_file(self._key(name))
+            data = self.fs.cat_file(self._key(name), start=0, end=limit + 1)
         except Exception as e:  # noqa: BLE001
             raise self._fail("read", e, name) from None
+        if len(data) > limit:
+            raise UnsafeFile(f"{self.where(name)} is larger than a {kind} can be ({limit:,} bytes)")
+        return data
 
     def read_range(self, name: str, start: int, end: int) -> bytes:
         try:
@@ -442,12 +450,7 @@ def read_member(location, kind: str = "shard") -> bytes:
 
         return userfiles.read_bytes(local_path(location), kind)
     head, name = split(location)
-    remote = RemoteFolder(head)
-    from .userfiles import LIMITS, UnsafeFile
-
-    if kind != "shard" and remote.size(name) > LIMITS.get(kind, LIMITS["shard"]):
-        raise UnsafeFile(f"{location} is larger than a {kind} can be ({LIMITS[kind]:,} bytes)")
-    return remote.read(name, kind)
+    return RemoteFolder(head).read(name, kind)
 
 
 def random_access(location):

@@ -364,3 +364,13 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
     assert not (ROOT / "s3:").exists()
     cli(s3, "preview", "s3://out/ml/pairs", "--out", tmp_path / "sheet", "--n", 8)  # read from the bucket
     assert (tmp_path / "sheet" / "preview.png").stat().st_size > 1000
+
+
+def test_an_object_larger_than_its_kind_is_refused_without_being_fetched(s3, monkeypatch):
+    from occgen import storage, userfiles
+
+    s3.client().put_object(Bucket="out", Key="big/photo.jpg", Body=b"x" * 5000)
+    monkeypatch.setitem(userfiles.LIMITS, "photo", 1000)
+    with pytest.raises(userfiles.UnsafeFile, match="larger than a photo can be"):
+        storage.folder("s3://out/big").read("photo.jpg", "photo")
+    assert storage.folder("s3://out/big").read("photo.jpg", "face") == b"x" * 5000
