@@ -262,6 +262,38 @@ def test_export_to_a_bucket_writes_the_local_tars(s3, local_run, bucket_run, tmp
     again = cli(s3, "export", "s3://out/run/pairs", "--out", "s3://out/wds", check=False)
     assert again.returncode == 1 and "--overwrite" in again.stderr
 
+    # read back straight from the bucket, every sample against its Parquet row
+    import webdataset as wds
+
+    from test_export import _check, _expected
+
+    want = _expected(local_run / "pairs", local_run / "scenes")
+    fetch = "import sys, fsspec; sys.stdout.buffer.write(fsspec.open(sys.argv[1]).open().read())"
+    urls = [f"pipe:{sys.executable} -c '{fetch}' s3://out/wds/{name}" for name in record["shards"]]
+    seen = [sample["__key__"] for sample in wds.WebDataset(urls, shardshuffle=False)
+            if _check(sample, want[sample["__key__"]]) is None]
+    assert sorted(seen) == sorted(want)
+    import datasets
+
+    ds = datasets.load_dataset("webdataset", data_files={"train": [f"s3://out/wds/{n}" for n in record["shards"]]},
+                               split="train", storage_options={"client_kwargs": {"endpoint_url": s3.endpoint}})
+    assert len(ds) == len(want) and {r["__key__"] for r in ds.select_columns(["__key__"])} == set(want)
+    import pyarrow.fs as pafs
+    import ray
+    import ray.data
+
+    fs = pafs.S3FileSystem(endpoint_override=s3.endpoint, scheme="http", access_key=os.environ["AWS_ACCESS_KEY_ID"],
+                           secret_key=os.environ["AWS_SECRET_ACCESS_KEY"], region="us-east-1")
+    ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
+    try:
+        rows = ray.data.read_webdataset([f"out/wds/{n}" for n in record["shards"]], filesystem=fs,
+                                        decoder=None).take_all()
+    finally:
+        ray.shutdown()
+    assert len(rows) == len(want)
+    for r in rows[::13]:
+        _check(r, want[r["__key__"]])
+
 
 def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
     from occgen.errors import OccgenWarning
