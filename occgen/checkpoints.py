@@ -74,10 +74,14 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict,
 def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
     """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
     torch = _torch()
-    if not Path(path).exists():
+    from . import storage
+
+    if not storage.is_url(path) and not Path(path).exists():
         raise CheckpointError(f"{path}: no such checkpoint")
     try:
-        data = userfiles.read_bytes(path, "checkpoint")
+        data = storage.read_member(path, "checkpoint")
+    except storage.NotFound:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
     except userfiles.UnsafeFile as e:
         raise CheckpointError(str(e)) from None
     try:

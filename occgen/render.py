@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import camera, faults, imageio, moves, scene, store
+from . import camera, faults, imageio, moves, scene, storage, store
 from .config import Config, setting
 from .inference import ApdcDirections
 from .errors import ConfigError, InputError
@@ -46,7 +46,7 @@ class Realism(Config):
 
 @dataclass(frozen=True)
 class RenderConfig(Config):
-    takes_urls = frozenset({"scenes", "features"})
+    takes_urls = frozenset({"scenes", "features", "apdc"})
     scenes: str = setting(help="A scenes folder made by occgen compose.", kind="path", metavar="DIR")
     trials: int = setting(3, "Trial moves drawn per occluded scene (one pairs row each).", kind="int", min=1,
                           max=100)
@@ -260,7 +260,7 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     if not cfg.inputs:
         inputs = {"scenes_sha256": folder_fingerprint(cfg.scenes)}
         if cfg.apdc is not None:
-            inputs["apdc_sha256"] = store.file_sha256(cfg.apdc, "checkpoint")
+            inputs["apdc_sha256"] = storage.member_sha256(cfg.apdc, "checkpoint")
         if cfg.features is not None:
             inputs["features_sha256"] = folder_fingerprint(cfg.features)
         cfg = cfg.replace(inputs=inputs)

@@ -406,3 +406,38 @@ def test_an_object_larger_than_its_kind_is_refused_without_being_fetched(s3, mon
     with pytest.raises(userfiles.UnsafeFile, match="larger than a photo can be"):
         storage.folder("s3://out/big").read("photo.jpg", "photo")
     assert storage.folder("s3://out/big").read("photo.jpg", "face") == b"x" * 5000
+
+
+def test_eval_reads_its_pair_list_photos_objects_and_models_from_the_bucket(s3, small_models, tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("dlib")
+    import json
+
+    from conftest import LFW
+    from occgen.evaluation.protocols import write_lfw_pairs
+    from occgen.extract import ExtractConfig, extract
+
+    objects = tmp_path / "objects_val"
+    extract(ExtractConfig(annotations=str(COCO / "instances_val2017.json"), images=str(COCO / "images"),
+                          split="val"), str(objects))
+    pairs = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(pairs), str(LFW), ["George_W_Bush", "Tony_Blair", "Colin_Powell"])
+    lines = pairs.read_text().splitlines()
+    lines[1] = "George_W_Bush\t1\t999"  # a photo that is not there: counted, in both runs
+    pairs.write_text("\n".join(lines) + "\n")
+    apdc, mr = small_models
+    s3.upload(LFW, "inputs", "lfw")
+    s3.upload(objects, "inputs", "objects_val")
+    c = s3.client()
+    c.put_object(Bucket="inputs", Key="eval/pairs.txt", Body=pairs.read_bytes())
+    c.put_object(Bucket="inputs", Key="models/apdc.pt", Body=apdc.read_bytes())
+    c.put_object(Bucket="inputs", Key="models/mr.pt", Body=mr.read_bytes())
+    common = ["--protocol", "lfw", "--levels", "0,0.5", "--max-pairs", 40, "--steps", 4]
+    run_cli("eval", *common, "--pairs", pairs, "--images", LFW, "--objects", objects, "--apdc", apdc, "--mr", mr,
+            "--out", tmp_path / "local")
+    cli(s3, "eval", *common, "--pairs", "s3://inputs/eval/pairs.txt", "--images", "s3://inputs/lfw",
+        "--objects", "s3://inputs/objects_val", "--apdc", "s3://inputs/models/apdc.pt",
+        "--mr", "s3://inputs/models/mr.pt", "--out", tmp_path / "bucket")
+    local, bucket = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("local", "bucket"))
+    assert bucket["pairs_failed"] == local["pairs_failed"] == 1
+    assert bucket["table1"] == local["table1"] and bucket["table2"] == local["table2"]

@@ -13,7 +13,8 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, output, store, userfiles
+from .. import imageio, output, storage, store, userfiles
+from ..storage import NotFound
 from ..objectpack import default_cache_dir
 from .. import moves
 from ..compose import load_objects
@@ -30,6 +31,7 @@ from .verification import squared_distance
 EVAL_STAGE = 3
 @dataclass(frozen=True)
 class EvalConfig(Config):
+    takes_urls = frozenset({"pairs", "objects", "images", "apdc", "mr", "compare_mr"})
     protocol: str = setting(help="lfw: pairs.txt; cplfw: 'Name_N.jpg label' list; bin: an insightface .bin.",
                             kind="str", choices=("lfw", "cplfw", "bin"))
     pairs: str = setting(help="The pair list (pairs.txt, pairs_CPLFW.txt or the .bin file).", kind="path",
@@ -134,7 +136,7 @@ def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | 
         return canonical_with_path(imageio.decode_rgb(face.read()), centre_fallback)
     except NoFace:
         return None, "not_found"
-    except (imageio.BadImage, OSError):
+    except (imageio.BadImage, OSError, NotFound):  # a missing photo is counted; a store that fails stops the run
         return None, "unreadable"
 
 
@@ -220,12 +222,10 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.
     """
-    from .. import storage
-
     storage.local_only(out_dir, "the report")
     output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
     for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among the checkpoints
-        if model and Path(out_dir).resolve() == Path(model).resolve().parent:
+        if model and not storage.is_url(model) and Path(out_dir).resolve() == Path(model).resolve().parent:
             raise store.OutputConflict(f"the output folder {out_dir} is the input {Path(model).parent} (the folder of "
                                        f"{Path(model).name}); choose another output folder")
     cache = str(cache_dir or default_cache_dir())

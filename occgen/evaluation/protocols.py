@@ -39,9 +39,12 @@ class Face:
     data: bytes | None = None
 
     def read(self) -> bytes:
+        """The image's bytes: from the ``.bin``, or the photo at its path or URL."""
+        from .. import storage
+
         if self.data is not None:
             return self.data
-        return userfiles.read_bytes(self.path, "photo")
+        return storage.read_member(self.path, "photo")
 
 
 @dataclass(frozen=True)
@@ -98,17 +101,24 @@ def read_lfw(pairs_path: str, images: str) -> list[Pair]:
     return _nonempty(pairs, pairs_path)
 
 
-def _cplfw_face(images: str, name: str) -> Face:
+def _cplfw_face(images: str, name: str, present: set[str] | None = None) -> Face:
+    """A CPLFW image, in the folder itself or in its person's subfolder; ``present``: the names
+    under an images prefix in object storage (from one listing)."""
+    exists = os.path.exists if present is None else (lambda p: p[len(images) + 1:] in present)
     flat = os.path.join(images, name)
-    if not os.path.exists(flat):
+    if not exists(flat):
         person = name.rsplit("_", 1)[0]
         nested = os.path.join(images, person, name)
-        if os.path.exists(nested):
+        if exists(nested):
             return Face(name, nested)
     return Face(name, flat)
 
 
 def read_cplfw(list_path: str, images: str) -> list[Pair]:
+    from .. import storage
+
+    images = images.rstrip("/") if storage.is_url(images) else images
+    present = {e.name for e in storage.folder(images).tree(2)} if storage.is_url(images) else None
     rows = []  # (name, label or None when unreadable, line number, text)
     for n, line in enumerate(read_text_lines(list_path), start=1):
         f = line.split()
@@ -129,7 +139,7 @@ def read_cplfw(list_path: str, images: str) -> list[Pair]:
         elif la != lb:
             pairs.skipped.append(f"lines {na}-{nb}: the two lines of a pair disagree on the label")
         else:
-            pairs.append(Pair(_cplfw_face(images, a), _cplfw_face(images, b), la))
+            pairs.append(Pair(_cplfw_face(images, a, present), _cplfw_face(images, b, present), la))
     return _nonempty(pairs, list_path)
 
 
@@ -157,7 +167,9 @@ def _check_array(a: np.ndarray, path: str) -> None:
 
 
 def read_bin(path: str) -> list[Pair]:
-    data = userfiles.read_bytes(path, "list")
+    from .. import storage
+
+    data = storage.read_member(path, "list")
     try:
         loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="bytes").load()
     except ProtocolError:
@@ -186,8 +198,12 @@ def read_bin(path: str) -> list[Pair]:
 def read_text_lines(path: str) -> list[str]:
     """The lines of a text pair list (a byte-order mark dropped); :class:`ProtocolError` naming the
     file when it is not UTF-8."""
+    from .. import storage
+
     try:
-        return userfiles.read_lines(path)
+        return userfiles.decode_text(storage.read_member(path, "list"), path).splitlines()
+    except storage.StorageError as e:
+        raise ProtocolError(str(e)) from None
     except userfiles.UnsafeFile:
         raise
     except InputError as e:
