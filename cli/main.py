@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from occgen import __version__
+from occgen import __version__, storage
 from occgen.compose import ComposeConfig
 from occgen.embed import EmbedConfig
 from occgen.evaluation.evaluate import EvalConfig
@@ -198,7 +198,7 @@ def _bar(total: int, desc: str) -> Progress:
 
 @train.command("apdc")
 @config_options(ApdcConfig)
-@output_options("apdc.pt and apdc.metrics.json", remote=False)
+@output_options("apdc.pt and apdc.metrics.json")
 @friendly_errors
 def train_apdc(out, overwrite, **values):
     """Train the Active Perception Direction Classifier on frozen feature maps.
@@ -211,7 +211,7 @@ def train_apdc(out, overwrite, **values):
     from occgen.api import run
 
     m = run(build(ApdcConfig, values), out, overwrite=overwrite, progress_factory=_bar)
-    path = Path(out) / "apdc.pt"
+    path = storage.join(out, "apdc.pt")
     click.echo(f"apdc on {m['feature_map']}: val accuracy {m['val_accuracy']:.3f} "
                f"(embedding head {m['embedding_head']['val_accuracy']:.3f}, constant {m['constant_accuracy']:.3f}); "
                f"train {m['train_size']}, val {m['val_size']} ({', '.join(m['val_identities'])})")
@@ -220,7 +220,7 @@ def train_apdc(out, overwrite, **values):
 
 @train.command("mr")
 @config_options(MrConfig)
-@output_options("mr.pt and mr.metrics.json", remote=False)
+@output_options("mr.pt and mr.metrics.json")
 @friendly_errors
 def train_mr(out, overwrite, **values):
     """Train the Movement Regressor: (x_t, x_t+1) in, ratio = d_trial / d_needed out.
@@ -232,7 +232,7 @@ def train_mr(out, overwrite, **values):
     from occgen.api import run
 
     m = run(build(MrConfig, values), out, overwrite=overwrite, progress_factory=_bar)
-    path = Path(out) / "mr.pt"
+    path = storage.join(out, "mr.pt")
     click.echo(f"mr: val MAE {m['val_mae']:.3f} (constant {m['constant']['val_mae']:.3f}), median move error "
                f"{m['median_move_error']:.3f}; train {m['train_size']}, val {m['val_size']}")
     click.echo(f"wrote {path} in {m['seconds']:.1f}s")
@@ -241,7 +241,9 @@ def train_mr(out, overwrite, **values):
 # ---------------------------------------------------------------------------------------- eval
 
 def _model_file(path: str | None, kind: str) -> str | None:
-    """A checkpoint given as the file or as the folder that `occgen train` wrote it into."""
+    """A checkpoint given as the file or as the folder (or prefix) that `occgen train` wrote it into."""
+    if path and storage.is_url(path) and not path.endswith(".pt"):
+        return str(storage.join(path, f"{kind}.pt"))
     if path and Path(path).is_dir():
         return str(Path(path) / f"{kind}.pt")
     return path
@@ -250,7 +252,7 @@ def _model_file(path: str | None, kind: str) -> str | None:
 @cli.command("eval")
 @config_options(EvalConfig)
 @recognizer_options
-@output_options("report.json, report.md, accuracy.png and preview.png", remote=False)
+@output_options("report.json, report.md, accuracy.png and preview.png")
 @click.option("--threads", default=None, type=click.IntRange(1), help="CPU threads for the networks (default: all).")
 @cache_option
 @friendly_errors
@@ -280,7 +282,7 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
                 compare_mr=_model_file(values["compare_mr"], "mr"), recognizer_options=options)
     report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total),
                  overwrite=overwrite, cache_dir=cache_dir)
-    click.echo(Path(report["files"]["markdown"]).read_text())
+    click.echo(storage.read_member(report["files"]["markdown"], "list").decode())
     click.echo("wrote " + ", ".join(report["files"].values()))
 
 

@@ -435,6 +435,27 @@ def staging_dir() -> str:
     return os.environ.get("OCCGEN_STAGING_DIR") or tempfile.gettempdir()
 
 
+def publish(location: str, make, *, last: str | None = None):
+    """Make files locally and put them in the prefix ``location`` of an object store: ``make(stage)``
+    writes them into a new local staging folder (:func:`staging_dir`) and returns its result;
+    every regular file it left there whose name does not start with ``.`` is then uploaded whole,
+    ``last`` (the file that says the others are complete) after the rest.  The staging folder is
+    removed, whatever happens.  The caller holds the prefix's lock."""
+    import shutil
+
+    target = folder(location)
+    stage = Path(tempfile.mkdtemp(prefix=".occgen-publish-", dir=staging_dir()))
+    try:
+        result = make(stage)
+        files = sorted((p for p in stage.iterdir() if p.is_file() and not p.name.startswith(".")),
+                       key=lambda p: (p.name == last, p.name))
+        for p in files:
+            target.commit(p, p.name)
+        return result
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
 def folder(location) -> Folder:
     """The folder at ``location``: a :class:`RemoteFolder` for a URL, else a :class:`LocalFolder`."""
     if isinstance(location, Folder):

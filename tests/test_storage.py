@@ -390,9 +390,14 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
     metrics = json.loads((tmp_path / "models" / "apdc.metrics.json").read_text())
     assert (tmp_path / "models" / "apdc.pt").is_file() and (tmp_path / "models" / "mr.pt").is_file()
     assert metrics["class_names"] == ["none", "left", "right", "up", "down"]
-    for command in (["train", "mr", "--pairs", "s3://out/ml/pairs"], ["preview", "s3://out/ml/pairs"]):
-        proc = cli(s3, *command, "--out", "s3://out/ml/models", check=False)
-        assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # a model folder is local
+    # the model folder in the bucket: trained in a local staging folder, the checkpoint uploaded last
+    cli(s3, "train", "mr", "--pairs", "s3://out/ml/pairs", "--epochs", 1, "--out", "s3://out/ml/models")
+    assert set(s3.objects("out", "ml/models")) == {"mr.pt", "mr.metrics.json"}
+    again = cli(s3, "train", "mr", "--pairs", "s3://out/ml/pairs", "--epochs", 1, "--out", "s3://out/ml/models",
+                check=False)
+    assert again.returncode == 1 and "--overwrite" in again.stderr
+    proc = cli(s3, "preview", "s3://out/ml/pairs", "--out", "s3://out/ml/sheet", check=False)
+    assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # the sheet is local
     assert not (ROOT / "s3:").exists()
     cli(s3, "preview", "s3://out/ml/pairs", "--out", tmp_path / "sheet", "--n", 8)  # read from the bucket
     assert (tmp_path / "sheet" / "preview.png").stat().st_size > 1000
@@ -435,9 +440,43 @@ def test_eval_reads_its_pair_list_photos_objects_and_models_from_the_bucket(s3, 
     common = ["--protocol", "lfw", "--levels", "0,0.5", "--max-pairs", 40, "--steps", 4]
     run_cli("eval", *common, "--pairs", pairs, "--images", LFW, "--objects", objects, "--apdc", apdc, "--mr", mr,
             "--out", tmp_path / "local")
-    cli(s3, "eval", *common, "--pairs", "s3://inputs/eval/pairs.txt", "--images", "s3://inputs/lfw",
-        "--objects", "s3://inputs/objects_val", "--apdc", "s3://inputs/models/apdc.pt",
-        "--mr", "s3://inputs/models/mr.pt", "--out", tmp_path / "bucket")
-    local, bucket = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("local", "bucket"))
+    proc = cli(s3, "eval", *common, "--pairs", "s3://inputs/eval/pairs.txt", "--images", "s3://inputs/lfw",
+               "--objects", "s3://inputs/objects_val", "--apdc", "s3://inputs/models",  # the prefix train wrote
+               "--mr", "s3://inputs/models/mr.pt", "--out", "s3://out/report")
+    assert "Table I" in proc.stdout
+    written = s3.objects("out", "report")
+    assert {"report.json", "report.md", "pairs.parquet", "preview.png"} <= set(written)
+    local = json.loads((tmp_path / "local" / "report.json").read_text())
+    bucket = json.loads(written["report.json"])
+    assert bucket["files"]["json"] == "s3://out/report/report.json"
     assert bucket["pairs_failed"] == local["pairs_failed"] == 1
     assert bucket["table1"] == local["table1"] and bucket["table2"] == local["table2"]
+
+
+def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path, local_run):
+    import base64
+
+    import numpy as np
+
+    from occgen import imageio
+    from occgen.faces import open_faces
+
+    rng = np.random.default_rng(1)
+    rect = base64.b64encode(np.array([0, 0, 112, 112], np.float32).tobytes()).decode()
+    lines = []
+    for i in range(200):
+        face = imageio.encode_jpeg(rng.integers(0, 255, (112, 112, 3), dtype=np.uint8), 95)
+        lines.append(f"m.0p{i % 8}\t{i}\thttp://x/{i}.jpg\thttp://x/{i}\tFaceId-{i}\t{rect}\t"
+                     f"{base64.b64encode(face).decode()}")
+    path = tmp_path / "FaceImageCroppedWithAlignment.tsv"
+    path.write_text("\n".join(lines) + "\n")
+    s3.client().put_object(Bucket="inputs", Key="ms1m/faces.tsv", Body=path.read_bytes())
+    faces, local = open_faces("s3://inputs/ms1m/faces.tsv"), open_faces(path)
+    assert type(faces).__name__ == "RemoteTsvFaces" and len(faces) == len(local) == 200
+    for i in (3, 120, 199):
+        assert faces.get(i).jpeg == local.get(i).jpeg and faces.identity(i) == local.identity(i)
+    assert faces._f.raw.cache.total_requested_bytes < path.stat().st_size / 4  # ranges, not the file
+    args = ("--objects", local_run / "objects", "--num", 64, "--samples-per-shard", 32)
+    run_cli("compose", "--faces", path, *args, "--out", tmp_path / "scenes")
+    cli(s3, "compose", "--faces", "s3://inputs/ms1m/faces.tsv", *args, "--workers", 2, "--out", "s3://out/tsv-scenes")
+    assert in_bucket(s3, "tsv-scenes") == shard_bytes(tmp_path / "scenes")

@@ -222,7 +222,6 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.
     """
-    storage.local_only(out_dir, "the report")
     output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
     for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among the checkpoints
         if model and not storage.is_url(model) and Path(out_dir).resolve() == Path(model).resolve().parent:
@@ -230,6 +229,8 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
                                        f"{Path(model).name}); choose another output folder")
     cache = str(cache_dir or default_cache_dir())
     output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
+    if storage.is_url(out_dir):
+        return _evaluate_into_bucket(cfg, out_dir, log, progress, overwrite, cache)
     with output.FolderLock(out_dir):
         earlier = Path(out_dir) / "report.json"
         if earlier.is_file() and not overwrite:
@@ -241,6 +242,31 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
                 raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
                                            "to replace it, or choose another folder")
         return _evaluate(cfg, Path(out_dir), log, progress, cache)
+
+
+def _evaluate_into_bucket(cfg: EvalConfig, out_dir: str, log, progress, overwrite: bool, cache: str) -> dict:
+    """:func:`evaluate` with the report folder in object storage: its lock is the prefix's
+    (:class:`occgen.output.ObjectLock`); the report is made in a local staging folder, its file
+    names are the prefix's, and ``report.json`` is uploaded last."""
+    folder = storage.folder(out_dir)
+    with output.ObjectLock(out_dir):
+        if "report.json" in {e.name for e in folder.list()} and not overwrite:
+            try:
+                made_by = userfiles.parse_json(folder.read("report.json", "manifest"), folder.where("report.json"))
+                made_by = made_by.get("config")
+            except (OccgenError, AttributeError):
+                made_by = None
+            if made_by != json.loads(json.dumps(cfg.to_dict())):
+                raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
+                                           "to replace it, or choose another prefix")
+
+        def make(stage: Path) -> dict:
+            report = _evaluate(cfg, stage, log, progress, cache)
+            report["files"] = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
+            store.write_whole(stage / "report.json", (json.dumps(report, indent=2) + "\n").encode())
+            return report
+
+        return storage.publish(out_dir, make, last="report.json")
 
 
 def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float | None, dict]:

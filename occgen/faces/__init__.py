@@ -107,8 +107,7 @@ def detect_format(path: str | Path) -> str:
 
     if storage.is_url(path):
         if str(path).rstrip("/").endswith((".tsv", ".txt")):
-            raise InputError(f"{path}: a TSV face source is read from a local disk only; copy it to a local "
-                             "folder (it is read whole either way)")
+            return "tsv"
         if str(path).rstrip("/").endswith(".rec") or "train.rec" in {e.name for e in storage.folder(path).list()}:
             return "recordio"
         return "folder"
@@ -141,10 +140,10 @@ def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
         return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)
     if fmt == "tsv":
         from .. import storage
-        from .tsv import TsvFaces
+        from .tsv import RemoteTsvFaces, TsvFaces
 
         if storage.is_url(path):
-            raise InputError(f"{path}: a TSV face source is read from a local disk only; copy it to a local folder")
+            return RemoteTsvFaces(path)
 
         return TsvFaces(path)
     raise InputError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")

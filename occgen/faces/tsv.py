@@ -23,14 +23,14 @@ from . import BadFace, FaceRecord, face_record
 MAX_LINE = 350 << 20
 
 
-def _lines(f):
-    """The lines of the open file ``f``, none longer than :data:`MAX_LINE`."""
+def _lines(f, where):
+    """The lines of the open file ``f`` (of ``where``), none longer than :data:`MAX_LINE`."""
     while True:
         line = f.readline(MAX_LINE + 1)
         if not line:
             return
         if len(line) > MAX_LINE:
-            raise InputError(f"{f.name}: a line of more than {MAX_LINE:,} bytes at byte {f.tell() - len(line):,}; "
+            raise InputError(f"{where}: a line of more than {MAX_LINE:,} bytes at byte {f.tell() - len(line):,}; "
                              "not an MS-Celeb TSV of faces")
         yield line
 
@@ -69,11 +69,15 @@ class TsvFaces:
 
         return files_fingerprint([self.path])
 
+    def _open(self, random: bool = False):
+        """The file, for streaming through it or (``random``) for reading one line at an offset."""
+        return open(self.path, "rb")
+
     def _index(self) -> np.ndarray:
         offsets = [0]
         pos = 0
-        with open(self.path, "rb") as f:
-            for line in _lines(f):
+        with self._open() as f:
+            for line in _lines(f, self.path):
                 pos += len(line)
                 offsets.append(pos)
         starts = np.asarray(offsets[:-1], dtype=np.int64)
@@ -90,7 +94,7 @@ class TsvFaces:
 
     def _line(self, index: int) -> bytes:
         if self._f is None:
-            self._f = open(self.path, "rb")
+            self._f = self._open(random=True)
         self._f.seek(int(self.offsets[index]))
         return self._f.readline(MAX_LINE)
 
@@ -108,9 +112,9 @@ class TsvFaces:
             raise BadFace.wrap(face_id, e) from None
 
     def __iter__(self) -> Iterator[FaceRecord | BadFace]:
-        with open(self.path, "rb") as f:
+        with self._open() as f:
             index = 0
-            for line in _lines(f):
+            for line in _lines(f, self.path):
                 if len(line.strip()) == 0:
                     continue
                 try:
@@ -119,3 +123,39 @@ class TsvFaces:
                 except BadFace as e:
                     yield BadFace.wrap(f"line {index + 1}", e, index)
                 index += 1
+
+
+class RemoteTsvFaces(TsvFaces):
+    """An MS-Celeb TSV in object storage, read where it is: indexed by streaming it once in large
+    blocks, then each face one ranged read (a block of :data:`RANGE_BYTES` from its line's offset)."""
+
+    RANGE_BYTES = 64 << 10
+    STREAM_BYTES = 16 << 20
+
+    def __init__(self, url: str):
+        from .. import storage
+
+        self.path = url
+        head, self.name = storage.split(url)
+        self.folder = storage.folder(head)
+        self.entry = next((e for e in self.folder.list() if e.name == self.name), None)
+        if self.entry is None:
+            raise InputError(f"{url} does not exist")
+        self.offsets = self._index()
+        self._f = None
+
+    def fingerprint(self) -> str:
+        """The object's name, size and ETag."""
+        import hashlib
+
+        return hashlib.sha256(f"{self.entry.name}\t{self.entry.size}\t{self.entry.version}\n".encode()).hexdigest()
+
+    def _open(self, random: bool = False):
+        import io
+
+        block = self.RANGE_BYTES if random else self.STREAM_BYTES
+        try:
+            raw = self.folder.fs.open(self.folder._key(self.name), "rb", cache_type="readahead", block_size=block)
+        except Exception as e:  # noqa: BLE001
+            raise self.folder._fail("read", e, self.name) from None
+        return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
