@@ -324,7 +324,7 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
 
 @cli.command()
 @click.argument("folder", type=Location(exists=True, file_okay=False))
-@output_options("the contact sheet, preview.png", remote=False)
+@output_options("the contact sheet, preview.png")
 @click.option("--n", default=64, show_default=True, type=click.IntRange(1, 1024), help="Samples to show.")
 @friendly_errors
 def preview(folder, out, overwrite, n):
@@ -336,10 +336,12 @@ def preview(folder, out, overwrite, n):
     from occgen.preview import write_sheet
 
     check_apart(out, [folder])  # the sheet is written, the folder it shows never
-    path = Path(out) / "preview.png"
-    if path.exists() and not overwrite:
+    path = storage.join(out, "preview.png")
+    exists = "preview.png" in {e.name for e in storage.folder(out).list()} if storage.is_url(out) else path.exists()
+    if exists and not overwrite:
         raise click.ClickException(f"{path} exists; pass --overwrite to replace it, or choose another --out")
-    Path(out).mkdir(parents=True, exist_ok=True)
+    if not storage.is_url(out):
+        Path(out).mkdir(parents=True, exist_ok=True)
     click.echo(write_sheet(folder, str(path), n=n))
 
 

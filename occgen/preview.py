@@ -81,9 +81,13 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:
+    """Draw the contact sheet of ``folder`` and write it at ``out`` (a path, or a URL: one object)."""
     from . import storage
 
-    storage.local_only(out, "the contact sheet")
-    sheet = contact_sheet(folder, n=n)
-    store.write_whole(out, imageio.encode_png(sheet, level=6))  # never through a symlink
+    data = imageio.encode_png(contact_sheet(folder, n=n), level=6)
+    if storage.is_url(out):
+        head, name = storage.split(out)
+        storage.folder(head).put(name, data, point=None)  # a PUT: whole or not at all
+    else:
+        store.write_whole(out, data)  # never through a symlink
     return out

@@ -396,11 +396,12 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
     again = cli(s3, "train", "mr", "--pairs", "s3://out/ml/pairs", "--epochs", 1, "--out", "s3://out/ml/models",
                 check=False)
     assert again.returncode == 1 and "--overwrite" in again.stderr
-    proc = cli(s3, "preview", "s3://out/ml/pairs", "--out", "s3://out/ml/sheet", check=False)
-    assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # the sheet is local
-    assert not (ROOT / "s3:").exists()
     cli(s3, "preview", "s3://out/ml/pairs", "--out", tmp_path / "sheet", "--n", 8)  # read from the bucket
-    assert (tmp_path / "sheet" / "preview.png").stat().st_size > 1000
+    cli(s3, "preview", "s3://out/ml/pairs", "--out", "s3://out/ml/sheet", "--n", 8)  # and written to it
+    assert s3.objects("out", "ml/sheet")["preview.png"] == (tmp_path / "sheet" / "preview.png").read_bytes()
+    proc = cli(s3, "demo", "--out", "s3://out/demo", check=False)
+    assert proc.returncode == 2 and "is a URL" in proc.stderr, proc.stderr  # the demo's folder is local
+    assert not (ROOT / "s3:").exists()
 
 
 def test_an_object_larger_than_its_kind_is_refused_without_being_fetched(s3, monkeypatch):
