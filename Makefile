@@ -3,11 +3,13 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 EXTRAS ?= test,faces,train,eval,sface
 
-.PHONY: demo test bench eval-doc clean
+.PHONY: demo test test-latest bench eval-doc clean
 
-$(VENV)/.installed: pyproject.toml setup.py
+# the versions in constraints.txt were tested together; test-latest tries the newest releases in a
+# venv of its own, so that a release that breaks occgen shows as a failing check, not a broken build
+$(VENV)/.installed: pyproject.toml setup.py constraints.txt
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[$(EXTRAS)]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $@
 
 demo: $(VENV)/.installed
@@ -15,6 +17,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+test-latest:
+	python3 -m venv .venv-latest
+	.venv-latest/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e ".[$(EXTRAS)]"
+	.venv-latest/bin/python -m pytest -q
 
 bench: $(VENV)/.installed
 	$(PY) bench/run_all.py
@@ -24,4 +31,4 @@ eval-doc: $(VENV)/.installed
 	$(PY) scripts/gen_eval_doc.py
 
 clean:
-	rm -rf $(VENV) demo-out
+	rm -rf $(VENV) .venv-latest demo-out

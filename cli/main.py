@@ -12,6 +12,8 @@ from pathlib import Path
 import click
 
 from occgen import __version__, storage
+from occgen.checkpoints import checkpoint_file
+from occgen.config import SEED_MAX
 from occgen.compose import ComposeConfig
 from occgen.embed import EmbedConfig
 from occgen.evaluation.evaluate import EvalConfig
@@ -240,15 +242,6 @@ def train_mr(out, overwrite, **values):
 
 # ---------------------------------------------------------------------------------------- eval
 
-def _model_file(path: str | None, kind: str) -> str | None:
-    """A checkpoint given as the file or as the folder (or prefix) that `occgen train` wrote it into."""
-    if path and storage.is_url(path) and not path.endswith(".pt"):
-        return str(storage.join(path, f"{kind}.pt"))
-    if path and Path(path).is_dir():
-        return str(Path(path) / f"{kind}.pt")
-    return path
-
-
 @cli.command("eval")
 @config_options(EvalConfig)
 @recognizer_options
@@ -278,8 +271,8 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
 
         torch.set_num_threads(threads)
     options = _recognizer_kwargs(values)
-    cfg = build(EvalConfig, values, apdc=_model_file(values["apdc"], "apdc"), mr=_model_file(values["mr"], "mr"),
-                compare_mr=_model_file(values["compare_mr"], "mr"), recognizer_options=options)
+    cfg = build(EvalConfig, values, apdc=checkpoint_file(values["apdc"], "apdc"), mr=checkpoint_file(values["mr"], "mr"),
+                compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
     report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total),
                  overwrite=overwrite, cache_dir=cache_dir)
     click.echo(storage.read_member(report["files"]["markdown"], "list").decode())
@@ -404,7 +397,7 @@ def _format_description(info: dict) -> str:
 @click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(["region", "image"]),
               help="What the scenes' and the tables' occlusion is a fraction of: the whole crop (eval's default, "
                    "under which Table I takes the paper's shape) or the face region (compose's default).")
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(0),
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0, SEED_MAX),
               help="Seed of every stage: the scenes, the trial moves, the models' training and the probes.")
 @click.option("--precision", default="auto", show_default=True, type=click.Choice(["auto", "fp32", "bf16"]),
               help="Arithmetic of the recognizer, the training and the evaluation: auto (bf16 where the CPU or "

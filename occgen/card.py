@@ -91,6 +91,15 @@ def yaml_text(manifest: dict) -> str:
     return "\n".join(_yaml(header(manifest))) + "\n" + LICENSE_NOTE + "\n"
 
 
+def fenced(text: str, info: str = "") -> list[str]:
+    """``text`` as a fenced code block whose fence is longer than any run of backticks in it, so
+    that nothing in the text (a path holding a newline and a fence, say) can close the block and
+    be read as markdown or HTML."""
+    runs = [len(r) for r in re.findall(r"`+", text)]
+    fence = "`" * max(3, max(runs, default=0) + 1)
+    return [fence + info, text, fence]
+
+
 def card_text(manifest: dict) -> str:
     """The card, ``_README.md``, for the finished folder of ``manifest``."""
     table, config = manifest["table"], manifest.get("config") or {}
@@ -102,17 +111,17 @@ def card_text(manifest: dict) -> str:
              f"by occgen {manifest.get('occgen_version', __version__)}. Table `{table}`, schema version "
              f"{manifest.get('schema_version')}: its columns are described in occgen's `docs/formats.md` "
              f"(section `{table}`) and below. `_manifest.json` lists every shard with its rows, bytes and sha256.",
-             "", "## Made by", "", "```", str(manifest.get("command") or ""), "```", "",
+             "", "## Made by", "", *fenced(str(manifest.get("command") or "")), "",
              "## Inputs and their fingerprints", ""]
     if inputs:
-        lines += ["```json", json.dumps(inputs, indent=2, sort_keys=True), "```"]
+        lines += fenced(json.dumps(inputs, indent=2, sort_keys=True), "json")
     else:
         lines.append("None recorded.")
-    lines += ["", "## Counters", "", "```json", json.dumps(manifest.get("counters") or {}, indent=2), "```", "",
+    lines += ["", "## Counters", "", *fenced(json.dumps(manifest.get("counters") or {}, indent=2), "json"), "",
               "## Columns", "", "| column | type | meaning |", "|---|---|---|"]
     for c in tschema.columns:
         lines.append(f"| `{c['name']}` | {c['type']} | {c.get('description', '').replace('|', '/')} |")
-    lines += ["", "## Config", "", "```json", json.dumps(config, indent=2, sort_keys=True), "```", "",
+    lines += ["", "## Config", "", *fenced(json.dumps(config, indent=2, sort_keys=True), "json"), "",
               "## Reading it", "",
               "`pyarrow.parquet.read_table(DIR)`, `pandas.read_parquet(DIR)`, `datasets.load_dataset(DIR)` "
               "(which reads `.huggingface.yaml`), `occgen.ShardDataset(DIR)`.", "",

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import moves, schema as schemas, store, userfiles
-from .errors import OccgenError
+from . import moves, schema as schemas, storage, store, userfiles
+from .errors import OccgenError, first_line
 
 if TYPE_CHECKING:
     from .models import APDC, MovementRegressor
@@ -71,11 +71,20 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict,
     store.write_whole(path, buffer.getvalue())  # whole or not at all, never through a symlink
 
 
+def checkpoint_file(location: str | None, kind: str) -> str | None:
+    """A checkpoint given as the file, or as the folder (or prefix) that ``occgen train`` wrote it
+    into (``DIR`` is ``DIR/apdc.pt`` or ``DIR/mr.pt``): the same in every option that takes one."""
+    if not location:
+        return location
+    location = str(location)
+    if storage.is_url(location):
+        return location if location.endswith(".pt") else str(storage.join(location, f"{kind}.pt"))
+    return str(Path(location) / f"{kind}.pt") if Path(location).is_dir() else location
+
+
 def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
     """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
     torch = _torch()
-    from . import storage
-
     if not storage.is_url(path) and not Path(path).exists():
         raise CheckpointError(f"{path}: no such checkpoint")
     try:
@@ -87,7 +96,7 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
     try:
         ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {first_line(e)})") from None
     if not isinstance(ck, dict) or "kind" not in ck:
         raise CheckpointError(f"{path}: not an occgen checkpoint")
     if ck["kind"] != kind:

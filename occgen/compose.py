@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, moves, placement, scene, store, template
 from .camera import Scene
-from .config import Config, setting
+from .config import Config, seed_setting, setting
 from .errors import ConfigError, OccgenError, OccgenWarning
 from .faces import BadFace, FaceSource, open_faces
 from .moves import MoveSet
@@ -53,7 +53,7 @@ class ComposeConfig(Config):
                               "are aligned with dlib.", kind="path", metavar="PATH")
     objects: str = setting(help="An objects folder made by occgen extract.", kind="path", metavar="DIR")
     num: int = setting(help="Number of samples to compose.", kind="int", min=1, max=10**10)
-    seed: int = setting(0, "Seed of every random draw.", kind="int", min=0)
+    seed: int = seed_setting("Seed of every random draw.")
     faces_format: str | None = setting(None, "Name the face source's format instead of detecting it.", kind="str",
                                        choices=("folder", "recordio", "tsv"))
     occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of what "
@@ -169,10 +169,12 @@ class ObjectBank:
         try:
             pack = ObjectPack(path)
             if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
+                pack.verify()  # a cache folder may be shared: its pack is checked like an input
                 self.pack = pack
                 return path
-        except PackError:
-            pass
+        except PackError as e:
+            if path.exists():
+                warnings.warn(f"{e}; making the object pack again", OccgenWarning, stacklevel=2)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:

@@ -59,6 +59,16 @@ def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, m
     return dataclasses.field(default=default, metadata=meta)
 
 
+#: the largest seed: every stage that takes one accepts it (numpy's generators take any
+#: non-negative integer, torch's at most 2**64 - 1, and a reader of a manifest in int64)
+SEED_MAX = 2 ** 63 - 1
+
+
+def seed_setting(help: str):
+    """The ``seed`` field of a config: an integer in [0, :data:`SEED_MAX`], the same in every stage."""
+    return setting(0, help, kind="int", min=0, max=SEED_MAX)
+
+
 def bounds_text(meta: dict) -> str:
     """The admitted range of a numeric setting in words, e.g. 'at least 1', 'in [0, 1]'."""
     lo, hi = meta["min"], meta["max"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import secrets
 import signal
 import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -21,6 +22,7 @@ from typing import Callable, Iterable, Iterator
 from threadpoolctl import threadpool_limits
 
 from .errors import ConfigError
+from .objectpack import default_cache_dir
 
 
 _TASK = None
@@ -200,6 +202,26 @@ def _ray_call(task, index: int):
     return task(index)
 
 
+def local_cluster_token() -> None:
+    """Ray (2.61 on) authenticates every connection to a cluster with a token, and a local cluster
+    it starts would write one into the user's home (``~/.ray/auth_token``).  occgen keeps it in its
+    own cache folder instead: ``RAY_AUTH_TOKEN_PATH`` is pointed at ``ray-auth-token`` there
+    (made once, readable by its owner only), unless the user set ``RAY_AUTH_TOKEN`` or
+    ``RAY_AUTH_TOKEN_PATH`` already.  A cluster started by hand (``--ray-address``) uses the token
+    its nodes were started with: docs/pipeline.md's cluster recipe."""
+    if os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        return
+    path = default_cache_dir() / "ray-auth-token"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32))
+        os.replace(tmp, path)
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(path)
+
+
 def run_ray(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1,
             address: str | None = None) -> Iterator[tuple]:
     """Yield ``task(i)`` for each index, as they finish, as Ray tasks.
@@ -219,6 +241,8 @@ def run_ray(task: Callable[[int], tuple], indices: Iterable[int], workers: int =
     if started:
         address = address or os.environ.get("RAY_ADDRESS")
         options = {"address": address} if address else {"num_cpus": workers}
+        if not address:
+            local_cluster_token()
         ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)

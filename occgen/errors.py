@@ -34,3 +34,10 @@ class ConfigError(OccgenError, ValueError):
 
 class OccgenWarning(UserWarning):
     """Something a run can go on with but a user should hear of (the CLI prints it as one line)."""
+
+
+def first_line(error: BaseException, limit: int = 160) -> str:
+    """The first line of an error's message, at most ``limit`` characters; its type's name when
+    the message is empty (as a library's error may be)."""
+    lines = str(error).strip().splitlines()
+    return (lines[0] if lines else type(error).__name__)[:limit]

@@ -7,7 +7,7 @@
     standardised with the training set's mean and standard deviation, kept in the module.
 ``MovementRegressor``
     (x_t, x_t+1) in, the ratio of the trial move to the needed move out, through a sigmoid.  The
-    backbone is a small CNN that trains on a CPU in minutes; any module mapping a
+    backbone is a small CNN that trains on a CPU in seconds to minutes; any module mapping a
     (N, in_channels, S, S) tensor to (N, F) features can replace it (see :class:`MovementRegressor`).
 """
 
@@ -61,9 +61,34 @@ class SmallCNN(nn.Module):
         return self.features(x).flatten(1)
 
 
+def _conv(c_in: int, c_out: int) -> list[nn.Module]:
+    return [nn.Conv2d(c_in, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+
+
+class LeanCNN(nn.Module):
+    """The MR's default backbone: about a quarter of :class:`SmallCNN`'s arithmetic, at its
+    accuracy (docs/PERFORMANCE.md).  The input is first folded into four times the channels at
+    half the side (``PixelUnshuffle(2)``, which loses nothing: every pixel is still there, as a
+    channel); then two 3x3 convolutions at that side, and one at each of the next two, each
+    followed by batch norm and ReLU, with a 2x2 max pool after each side.  The flattened map keeps
+    positions, as :class:`SmallCNN`'s does (``size / 16`` on a side)."""
+
+    def __init__(self, in_channels: int, size: int, width: int = 16):
+        super().__init__()
+        first = width + width // 2
+        self.features = nn.Sequential(nn.PixelUnshuffle(2),
+                                      *_conv(4 * in_channels, first), *_conv(first, first), nn.MaxPool2d(2),
+                                      *_conv(first, 2 * width), nn.MaxPool2d(2),
+                                      *_conv(2 * width, 4 * width), nn.MaxPool2d(2))
+        self.out_features = 4 * width * (size // 16) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x).flatten(1)
+
+
 #: backbones of the MR by name: ``factory(in_channels, size, width)`` returns a module taking
 #: (N, in_channels, size, size) with an ``out_features`` attribute
-BACKBONES: dict[str, Callable[[int, int, int], nn.Module]] = {"small_cnn": SmallCNN}
+BACKBONES: dict[str, Callable[[int, int, int], nn.Module]] = {"small_cnn": SmallCNN, "lean_cnn": LeanCNN}
 #: the entry-point group through which an installed package adds backbones, e.g. in its
 #: pyproject.toml: [project.entry-points."occgen.backbones"] mynet = "mypackage.nets:MyNet"
 ENTRY_POINTS = "occgen.backbones"
@@ -102,12 +127,13 @@ class MovementRegressor(nn.Module):
     The input is x_t, x_t+1 and their difference (9 channels, scaled to about -1..1), resized to
     ``size``, plus two channels of pixel coordinates, since the face sits at a fixed place in the
     aligned crop.  ``backbone`` is a registered backbone's name (:func:`register_backbone`) or a
-    module taking (N, 11, size, size) with an ``out_features`` attribute.
+    module taking (N, 11, size, size) with an ``out_features`` attribute; a checkpoint records
+    which (those from before backbones had names are ``small_cnn``).
     """
 
     in_channels = 11
 
-    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "small_cnn"):
+    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "lean_cnn"):
         super().__init__()
         self.size = size
         self.backbone = make_backbone(backbone, self.in_channels, size, width) if isinstance(backbone, str) else backbone

@@ -6,12 +6,21 @@ them in one file from which the workers read one object at a time, so the bytes 
 operating system's page cache, shared by all workers.  An object's bytes are found by index.
 
 Layout, little-endian: the magic ``OCCGENPK``, the format version (u32), a reserved u32, a
-32-byte fingerprint of what was packed, the object count ``n`` (u64), ``n + 1`` offsets (u64)
-into the data that follows, then the data: the objects' PNG files one after another.
+32-byte fingerprint of what was packed, the object count ``n`` (u64), the sha256 of everything
+after the header (32 bytes), ``n + 1`` offsets (u64) into the data that follows, then the data:
+the objects' PNG files one after another.
+
+A cache folder may be shared by users or nodes, so a pack found there is an input like any
+other: :meth:`ObjectPack.verify` reads it whole and checks its body against the digest its maker
+wrote (a pack whose objects were permuted, replaced or cut is refused, and compose makes it
+again, with a warning).  The digest is the maker's word: it catches a damaged or mismatched pack,
+not a forger with write access to the cache folder, who could write a matching digest; keep a
+shared cache folder writable by trusted users only.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 import struct
@@ -23,8 +32,9 @@ import numpy as np
 from .store import staged
 
 MAGIC = b"OCCGENPK"
-VERSION = 1
-_HEADER = struct.Struct("<8sII32sQ")
+VERSION = 2
+_HEADER = struct.Struct("<8sII32sQ32s")
+_BLOCK = 1 << 20
 
 
 def default_cache_dir() -> Path:
@@ -52,7 +62,7 @@ def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: I
     offsets = np.zeros(count + 1, "<u8")
     data_start = _HEADER.size + offsets.nbytes
     with staged(path) as tmp:  # a full disk or a missing permission: WriteFailed naming the path
-        with open(tmp, "wb") as f:
+        with open(tmp, "w+b") as f:
             f.write(b"\0" * data_start)
             n = 0
             for blob in blobs:
@@ -63,13 +73,28 @@ def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: I
                 n += 1
             if n != count:
                 raise ValueError(f"{n} objects written, {count} announced")
-            f.seek(0)
-            f.write(_HEADER.pack(MAGIC, VERSION, 0, fingerprint, count))
+            f.seek(data_start - offsets.nbytes)
             f.write(offsets.tobytes())
+            f.flush()
+            digest = _body_digest(f.fileno(), data_start - offsets.nbytes)
+            f.seek(0)
+            f.write(_HEADER.pack(MAGIC, VERSION, 0, fingerprint, count, digest))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     return path
+
+
+def _body_digest(fd: int, start: int) -> bytes:
+    """The sha256 of the file from ``start`` to its end, read in 1 MB blocks."""
+    h = hashlib.sha256()
+    offset = start
+    while True:
+        block = os.pread(fd, _BLOCK, offset)
+        if not block:
+            return h.digest()
+        h.update(block)
+        offset += len(block)
 
 
 class ObjectPack:
@@ -107,7 +132,7 @@ class ObjectPack:
         header = os.pread(self._fd, _HEADER.size, 0)
         if len(header) < _HEADER.size:
             raise PackError(f"{self.path}: too short to be an object pack")
-        magic, version, _, fingerprint, count = _HEADER.unpack(header)
+        magic, version, _, fingerprint, count, digest = _HEADER.unpack(header)
         if magic != MAGIC:
             raise PackError(f"{self.path}: not an object pack (bad magic)")
         if version != VERSION:
@@ -120,6 +145,13 @@ class ObjectPack:
             raise PackError(f"{self.path}: object pack size {size} does not match its offsets")
         self.fingerprint = fingerprint
         self.count = int(count)
+        self.digest = digest
+
+    def verify(self) -> None:
+        """Read the whole pack and check its body against the digest its maker wrote in the header;
+        :class:`PackError` when they differ."""
+        if _body_digest(self._fd, _HEADER.size) != self.digest:
+            raise PackError(f"{self.path}: its content does not match the digest its maker wrote")
 
     def __len__(self) -> int:
         return self.count

@@ -16,6 +16,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import json
+import math
 import os
 import re
 import socket
@@ -29,7 +30,7 @@ from pathlib import Path
 from . import __version__
 from . import schema as schemas, storage, userfiles
 from .card import NAMES as CARD_NAMES
-from .errors import InputError, OccgenError, OccgenWarning
+from .errors import ConfigError, InputError, OccgenError, OccgenWarning
 from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
                     WriteFailed, add_counters, entry_problem, shard_name)
 
@@ -247,15 +248,27 @@ def _owner_record(fd: int) -> dict:
     return record if isinstance(record, dict) else {}
 
 
+def printable(value, limit: int = 120) -> str:
+    """``value`` as one line of at most ``limit`` characters that a terminal shows as it is: a
+    control character, a newline or an escape sequence is written as its escape (``\\n``,
+    ``\\x1b``), never emitted.  For text that comes from storage (a lock's owner, a name)."""
+    text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(value))
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _describe(record: dict) -> str:
-    """``(pid N) on HOST since T, running 'occgen ...'``, as far as the record says."""
-    text = f"(pid {record.get('pid')})"
+    """``(pid N) on HOST since T, running 'occgen ...'``, as far as the record says.  Every field
+    is the lock file's or object's data, so untrusted: a pid that is not a plain integer is
+    unknown, and text is bounded and escaped (:func:`printable`)."""
+    pid = record.get("pid")
+    pid = pid if isinstance(pid, int) and not isinstance(pid, bool) and 0 <= pid < 2 ** 31 else None
+    text = f"(pid {pid if pid is not None else 'unknown'})"
     if record.get("host"):
-        text += f" on {record['host']}"
+        text += f" on {printable(record['host'], 80)}"
     if record.get("started"):
-        text += f" since {record['started']}"
+        text += f" since {printable(record['started'], 40)}"
     if record.get("command"):
-        text += f", running {record['command']!r}"
+        text += f", running '{printable(record['command'], 120)}'"
     return text
 
 
@@ -264,9 +277,43 @@ def _owner(fd: int) -> str:
     return _describe(record) if record.get("pid") else ""
 
 
-#: how long an object-store lock holds without being renewed (seconds); a run renews it each time
-#: it records a shard and at least every third of this, from a thread
-LOCK_TTL = float(os.environ.get("OCCGEN_LOCK_TTL", "600"))
+#: how long an object-store lock holds without being renewed (seconds), by default; a run renews it
+#: each time it records a shard and at least every third of this, from a thread
+LOCK_TTL = 600.0
+#: the range ``OCCGEN_LOCK_TTL`` may take (seconds): long enough to be renewed at least once
+#: between two requests, short enough that a dead writer's prefix frees within a week
+LOCK_TTL_RANGE = (1.0, 7 * 24 * 3600.0)
+
+
+def lock_ttl() -> float:
+    """``OCCGEN_LOCK_TTL`` (seconds), checked: a finite number in :data:`LOCK_TTL_RANGE`, else one
+    :class:`~occgen.errors.ConfigError` line.  Read where an object lock is made, never at import,
+    so that a bad value touches only the runs that take such a lock."""
+    raw = os.environ.get("OCCGEN_LOCK_TTL")
+    if raw is None or not raw.strip():
+        return LOCK_TTL
+    low, high = LOCK_TTL_RANGE
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (low <= value <= high):  # NaN fails both sides
+        raise ConfigError("OCCGEN_LOCK_TTL", printable(raw, 40),
+                          f"must be a number of seconds from {low:g} to {high:g}")
+    return value
+
+
+def _lock_expiry(record: dict) -> float:
+    """When a lock record read from storage expires (seconds since the epoch), as trusted as
+    occgen can make it: a value that is not a finite number, or later than any lock occgen makes
+    could reach (now plus the longest TTL), is a record occgen did not write, and reads as
+    expired (0)."""
+    expires = record.get("expires")
+    if isinstance(expires, bool) or not isinstance(expires, (int, float)):
+        return 0.0
+    if not math.isfinite(expires) or not 0 <= expires <= time.time() + LOCK_TTL_RANGE[1] + 60:
+        return 0.0
+    return float(expires)
 
 
 class ObjectLock:
@@ -289,7 +336,7 @@ class ObjectLock:
 
     def __init__(self, location: str, ttl: float | None = None):
         self.folder = storage.folder(location)
-        self.ttl = LOCK_TTL if ttl is None else ttl
+        self.ttl = lock_ttl() if ttl is None else ttl
         self.token = os.urandom(12).hex()
         self.record: dict | None = None
         self._stop = None
@@ -314,9 +361,10 @@ class ObjectLock:
             holder = self._holder()
             if holder is None:  # gone between the two calls, or unreadable: try again
                 continue
-            if holder.get("expires", 0) > time.time():
+            expires = _lock_expiry(holder)
+            if expires > time.time():
                 raise OutputLocked(f"{self.folder.location} is in use by another occgen run {_describe(holder)}, "
-                                   f"its lock held until {time.strftime('%H:%M:%SZ', time.gmtime(holder['expires']))}; "
+                                   f"its lock held until {time.strftime('%H:%M:%SZ', time.gmtime(expires))}; "
                                    "wait for it to finish, or choose another output prefix")
             warnings.warn(f"{self.folder.location}: the run that held it last {_describe(holder)} let its lock "
                           "expire without releasing it; taking it over", OccgenWarning, stacklevel=2)
@@ -385,6 +433,7 @@ def check_apart(out: str | os.PathLike, inputs) -> None:
     (with ``overwrite`` or not) must never touch what it reads."""
     if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
         raise InputError(f"the output must be a folder path or a URL, not {out!r}")
+    storage.check_prefix(out)
     given = [g for g in inputs if g is not None and g != ""]
     words = {"same": "is the input {g}; choose another output folder",
              "inside": "lies inside the input {g}; choose a folder outside it",
@@ -393,6 +442,21 @@ def check_apart(out: str | os.PathLike, inputs) -> None:
         for g in given:
             if storage.same_or_inside(out, g) == relation:
                 raise OutputConflict(f"the output folder {out} " + words[relation].format(g=g))
+
+
+def check_apart_from_checkpoint(out: str | os.PathLike, checkpoint: str) -> None:
+    """Refuse an output folder that is the folder (or prefix) of ``checkpoint``, or contains it,
+    in a local folder and in a bucket alike.  A folder inside it is allowed: a report folder inside
+    the models' folder (as the demo writes) never touches a checkpoint, since a run writes and
+    removes only its own files in its own folder."""
+    folder, name = storage.split(checkpoint)
+    relation = storage.same_or_inside(out, folder)
+    if relation == "same":
+        raise OutputConflict(f"the output folder {out} is the input {folder} (the folder of {name}); "
+                             "choose another output folder")
+    if relation == "contains":
+        raise OutputConflict(f"the output folder {out} contains the input {folder} (the folder of {name}); "
+                             "choose a folder that does not")
 
 
 def _base_of_temporary(name: str) -> str | None:

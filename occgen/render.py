@@ -16,7 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, moves, scene, storage, store
-from .config import Config, setting
+from .config import Config, seed_setting, setting
+from .checkpoints import checkpoint_file
 from .inference import ApdcDirections
 from .errors import ConfigError, InputError
 from .compose import RAW_IMAGES
@@ -53,7 +54,7 @@ class RenderConfig(Config):
     trial_fraction: tuple[float, float] = setting((0.1, 1.25), "Range a:b of each trial move as a fraction of the "
                                                   "needed move; values >= 1 give ratio 1.", kind="range", min=0,
                                                   max=10, min_open=True)
-    seed: int = setting(0, "Seed of the trial draws.", kind="int", min=0)
+    seed: int = seed_setting("Seed of the trial draws.")
     rows: str = setting("slim", "slim: each row keeps the scene's ids, label, x_t and occlusion, and a join on "
                                 "sample_id with the scenes gives back the rest (face, mask, occluder, placement); "
                                 "full: every scene column on every row, as in schema version 2.", kind="str",
@@ -257,6 +258,8 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     of :func:`occgen.stage.run_stage`)."""
     from .stage import folder_fingerprint, run_stage
 
+    if cfg.apdc:  # the checkpoint, or the folder train wrote it into
+        cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"))
     if not cfg.inputs:
         inputs = {"scenes_sha256": folder_fingerprint(cfg.scenes)}
         if cfg.apdc is not None:

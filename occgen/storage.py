@@ -29,7 +29,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InputError, OccgenError
+from .errors import InputError, OccgenError, first_line
 
 _SCHEME = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.-]*)://")
 #: the extra that installs each scheme's filesystem
@@ -51,6 +51,20 @@ def is_url(location) -> bool:
         return False
     match = _SCHEME.match(location)
     return match is not None and match.group(1).lower() != "file"
+
+
+def check_prefix(location) -> None:
+    """Refuse an output URL that is not a plain prefix: one with a query or a fragment
+    (``s3://b/out?versionId=1``, which a store would write as one odd key), or with an empty path
+    segment (``s3://b/out//x``, whose objects a listing of ``s3://b/out/x`` does not see)."""
+    if not is_url(location):
+        return
+    _, _, rest = location.partition("://")
+    if "?" in rest or "#" in rest:
+        raise InputError(f"{location}: an output URL is a plain prefix, without a query or a fragment "
+                         "('?' or '#')")
+    if "//" in rest.rstrip("/"):
+        raise InputError(f"{location}: an output URL has no empty path segment ('//')")
 
 
 def local_only(location, what: str) -> None:
@@ -256,14 +270,14 @@ def _filesystem(url: str):
     except (ImportError, ValueError) as e:
         extra = EXTRAS.get(scheme)
         hint = f": pip install 'occgen[{extra}]'" if extra else ""
-        raise InputError(f"{url}: no filesystem for {scheme}:// is installed{hint} ({str(e).splitlines()[0][:120]})") \
+        raise InputError(f"{url}: no filesystem for {scheme}:// is installed{hint} ({first_line(e, 120)})") \
             from None
     return fs, path.rstrip("/")
 
 
 def describe_error(error: BaseException) -> str:
     """A store's error in a few words: its code and message when it has them."""
-    text = str(error).splitlines()[0] if str(error) else type(error).__name__
+    text = first_line(error, 200)
     response = getattr(error, "response", None)
     if isinstance(response, dict) and response.get("Error"):
         err = response["Error"]
@@ -333,6 +347,10 @@ class RemoteFolder(Folder):
         out = []
         for info in found:
             name = info["name"].rstrip("/").rpartition("/")[2]
+            if info["name"].rstrip("/") == self.root and info.get("type") == "directory":
+                # keys under ROOT// (an empty path segment) list as the prefix itself: something is there
+                out.append(Entry("/", "folder", 0, ""))
+                continue
             if not name or info["name"].rstrip("/") == self.root:
                 continue
             kind = "file" if info.get("type") == "file" else "folder"

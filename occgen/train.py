@@ -4,7 +4,7 @@ Both hold people out: the validation identities are drawn from the sorted identi
 run's seed, and no person is on both sides.  Every random choice (the split, initial weights,
 batch order, dropout) comes from the seed, so a run reproduces on the same kind of machine.  Both
 run where ``--device`` says, in ``--precision`` (bf16 mixed precision by default where the device
-computes it natively; with ``fp32`` the MR's weights are those of earlier versions bit for bit).
+computes it natively, else float32).
 
 A checkpoint (:mod:`occgen.checkpoints`) records the config, the class names (the move set of the
 training data, :mod:`occgen.moves`), the weights and the validation metrics.
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from . import embed as embedding, imageio, moves, scene, storage, store
-from .config import Config, setting
+from .config import Config, seed_setting, setting
 from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
 from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
@@ -132,7 +132,7 @@ class ApdcConfig(Config):
     val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
                                   min_open=True, max_open=True)
     mirror: bool = setting(True, "Train on the mirrored features too, with left and right swapped.", kind="bool")
-    seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
+    seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
     precision: str = precision_setting("training")
     cache: str | None = setting(None, "Folder for the feature maps as arrays (read memory-mapped, and reused by "
@@ -498,17 +498,18 @@ class MrConfig(Config):
     data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
     size: int = setting(64, "Input side the views are resized to.", kind="int", min=16, max=512)
     width: int = setting(16, "Channels of the first conv block.", kind="int", min=4, max=1024)
-    backbone: str = setting("small_cnn", "The MR's backbone, by name: small_cnn, or one that occgen.models."
-                                         "register_backbone or an installed package's 'occgen.backbones' entry point "
-                                         "adds.", kind="str", nonempty=True)
-    epochs: int = setting(15, "Passes over the training set.", kind="int", min=1, max=100_000)
+    backbone: str = setting("lean_cnn", "The MR's backbone, by name: lean_cnn (the default), small_cnn (the "
+                                        "backbone before it: four times the arithmetic, the same accuracy), or one "
+                                        "that occgen.models.register_backbone or an installed package's "
+                                        "'occgen.backbones' entry point adds.", kind="str", nonempty=True)
+    epochs: int = setting(25, "Passes over the training set.", kind="int", min=1, max=100_000)
     batch_size: int = setting(32, "Pairs per optimisation step.", kind="int", min=1, max=65536)
     lr: float = setting(1e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
     weight_decay: float = setting(1e-4, "AdamW weight decay.", kind="float", min=0, max=10)
     val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
                                   min_open=True, max_open=True)
     mirror: bool = setting(True, "Mirror random pairs in training.", kind="bool")
-    seed: int = setting(0, "Seed of the split, the initialisation and the batches.", kind="int", min=0)
+    seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
     precision: str = precision_setting("training")
     cache: str | None = setting(None, "Folder for the views decoded and resized once (uint8 arrays, read "
@@ -655,8 +656,8 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
         raise TrainError(e.args[0]) from None
     device = placement.torch_device()
     model = model.to(device)
-    if placement.precision == "bf16":  # oneDNN's and cuDNN's bfloat16 kernels want NHWC
-        model = model.to(memory_format=torch.channels_last)
+    # oneDNN's and cuDNN's convolutions are fastest on NHWC, in float32 too (a quarter faster here)
+    model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **_fused(placement))
     steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, steps))
@@ -674,7 +675,8 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
             flip = (torch.rand(len(a), generator=gen) < 0.5).to(device)
             a = torch.where(flip[:, None, None, None], a.flip(2), a)
             c = torch.where(flip[:, None, None, None], c.flip(2), c)
-        return torch.nn.functional.smooth_l1_loss(model.predict(a, c).float(), ratio, beta=0.05)
+        x = model.inputs(a, c).contiguous(memory_format=torch.channels_last)
+        return torch.nn.functional.smooth_l1_loss(model(x).float(), ratio, beta=0.05)
 
     losses = _fit(model, opt, step, lambda: loader, cfg.epochs, placement, bar, sched)
     v = np.flatnonzero(val)

@@ -4,6 +4,7 @@ render with ``--engine ray --ray-address``, every input and output in moto's S3 
 shards equal a local run's, and each node made its own object pack (no shared disk)."""
 
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -38,7 +39,14 @@ def cluster(tmp_path_factory):
     for bucket in ("inputs", "out"):
         c.create_bucket(Bucket=bucket)
     server.upload(SAMPLE / "faces", "inputs", "faces")
-    env = dict(os.environ, **server.env(), OCCGEN_PROGRESS="none", RAY_USAGE_STATS_ENABLED="0")
+    # Ray 2.61 on refuses to start a cluster without an authentication token: one is made for the
+    # test and handed to every node and to the driver, never written into the user's home
+    token = root / "ray-auth-token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    env = dict(os.environ, **server.env(), OCCGEN_PROGRESS="none", RAY_USAGE_STATS_ENABLED="0",
+               RAY_AUTH_TOKEN_PATH=str(token))
+    env.pop("RAY_AUTH_TOKEN", None)
     port = _free_port()
     nodes = {}
     for name, args in (("head", ["--head", "--port", str(port), "--temp-dir", str(root / "ray"),

@@ -95,3 +95,34 @@ def test_a_cache_that_cannot_be_written_is_named(tmp_path, sample_objects):
     bank = load_objects(str(sample_objects), "train")
     with pytest.raises(store.WriteFailed, match="cannot write"):
         bank.open_pack(tmp_path / "cache")
+
+
+def test_a_planted_pack_with_the_right_header_and_permuted_objects_is_made_again(tmp_path, sample_objects):
+    """A cache folder may be shared: a pack there is checked against its maker's digest on open."""
+    import struct
+    import warnings
+
+    from occgen.errors import OccgenWarning
+    from occgen.objectpack import _HEADER
+
+    bank = load_objects(str(sample_objects), "train")
+    cache = tmp_path / "cache"
+    path = bank.open_pack(cache)
+    good = [bank.png(j) for j in range(len(bank))]
+    pack = ObjectPack(path)
+    header = path.read_bytes()[:_HEADER.size]
+    blobs = good[1:] + good[:1]  # the same objects, permuted
+    write_pack(tmp_path / "planted.pack", bank.fingerprint, len(blobs), iter(blobs))
+    planted = bytearray((tmp_path / "planted.pack").read_bytes())
+    planted[:_HEADER.size] = header  # the genuine header, digest and all
+    path.write_bytes(bytes(planted))
+    assert struct.unpack_from("<Q", planted, 48)[0] == len(pack)
+    with pytest.raises(PackError, match="does not match the digest"):
+        ObjectPack(path).verify()
+    again = load_objects(str(sample_objects), "train")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert again.open_pack(cache) == path
+    assert any(issubclass(w.category, OccgenWarning) and "making the object pack again" in str(w.message)
+               for w in caught)
+    assert [again.png(j) for j in range(len(again))] == good

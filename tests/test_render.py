@@ -253,3 +253,8 @@ def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs,
     again = store.read_table(tmp_path / "in_stage", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
     first = [{k: r[k] for k in ("sample_id", "trial_index", "trial_direction")} for r in rows]
     assert again == first
+    # --apdc takes the folder train wrote, as eval's does
+    render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc.parent), features=str(small_features)),
+           str(tmp_path / "from_folder"))
+    folder = store.read_table(tmp_path / "from_folder", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
+    assert folder == first

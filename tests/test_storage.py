@@ -481,3 +481,38 @@ def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path,
     run_cli("compose", "--faces", path, *args, "--out", tmp_path / "scenes")
     cli(s3, "compose", "--faces", "s3://inputs/ms1m/faces.tsv", *args, "--workers", 2, "--out", "s3://out/tsv-scenes")
     assert in_bucket(s3, "tsv-scenes") == shard_bytes(tmp_path / "scenes")
+
+
+def test_a_planted_lock_with_a_far_future_expiry_or_a_hostile_owner_is_handled_in_one_line(s3):
+    import json
+
+    from occgen.errors import OccgenWarning
+    from occgen.output import ObjectLock, OutputLocked
+
+    c = s3.client()
+    c.put_object(Bucket="out", Key="planted/.occgen.lock",
+                 Body=json.dumps({"state": "held", "token": "x", "pid": 1, "expires": 1e300}).encode())
+    with pytest.warns(OccgenWarning, match="let its lock expire"):  # no lock occgen makes lasts that long
+        lock = ObjectLock("s3://out/planted").acquire()
+    lock.release()
+    hostile = {"state": "held", "token": "x", "pid": 1, "host": "h\n\x1b[31mEVIL", "expires": time.time() + 300}
+    c.put_object(Bucket="out", Key="hostile/.occgen.lock", Body=json.dumps(hostile).encode())
+    with pytest.raises(OutputLocked) as refused:
+        ObjectLock("s3://out/hostile").acquire()
+    assert "\n" not in str(refused.value) and "\x1b" not in str(refused.value) and "h\\n\\x1b[31mEVIL" in str(refused.value)
+
+
+def test_an_object_under_an_empty_path_segment_is_seen_and_refused(s3):
+    s3.client().put_object(Bucket="out", Key="dslash//hidden.txt", Body=b"mine")
+    proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/dslash", "--overwrite", check=False)
+    assert proc.returncode == 1 and "did not make" in proc.stderr, proc.stderr
+    assert s3.objects("out", "dslash") == {"hidden.txt": b"mine"}  # nothing removed, nothing written
+
+
+def test_eval_refuses_a_report_prefix_that_is_its_checkpoints_prefix(s3, small_models):
+    apdc, _ = small_models
+    s3.client().put_object(Bucket="out", Key="ckpt/apdc.pt", Body=apdc.read_bytes())
+    proc = cli(s3, "eval", "--protocol", "lfw", "--pairs", "s3://inputs/eval/pairs.txt", "--images", "s3://inputs/lfw",
+               "--objects", "s3://inputs/objects_val", "--apdc", "s3://out/ckpt", "--out", "s3://out/ckpt", check=False)
+    assert proc.returncode == 1 and "is the input" in proc.stderr, proc.stderr
+    assert set(s3.objects("out", "ckpt")) == {"apdc.pt"}

@@ -16,10 +16,12 @@ import numpy as np
 from .. import imageio, output, storage, store, userfiles
 from ..storage import NotFound
 from ..objectpack import default_cache_dir
+from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
+                           move_set_of)
 from .. import moves
 from ..compose import load_objects
 from ..scene import SceneSettings
-from ..config import Config, setting
+from ..config import Config, seed_setting, setting
 from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError, OccgenError, OccgenWarning
 from ..faces.align import NoFace, canonical_with_path
@@ -49,7 +51,7 @@ class EvalConfig(Config):
     compare_mr: str | None = setting(None, "A second MR, evaluated on the same probes beside --mr (row "
                                            "apdc_mr_compare): say, one trained on trials along the label beside "
                                            "one trained on the APDC's trials.", kind="path", metavar="FILE")
-    seed: int = setting(0, "Seed of the probes' occlusions (the same for every method).", kind="int", min=0)
+    seed: int = seed_setting("Seed of the probes' occlusions (the same for every method).")
     steps: tuple[float, ...] = setting((4.0, 8.0, 12.0), "Step sizes of Table II, comma-separated: the fixed move of "
                                        "the APDC-only policies and the trial move of APDC + MR, in camera units. One "
                                        "Table II per step (the methods' order depends on it).", kind="floats", min=0,
@@ -143,8 +145,6 @@ def _aligned(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | 
 def _load_models(cfg: EvalConfig, rec, ck: dict | None):
     """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs, and how each model was
     made (for the report: its file, training seed and precision, its features' precision)."""
-    from ..checkpoints import CheckpointError, apdc_model, check_recognizer, load_mr
-
     apdc = mr = None
     feature_map = trained_on = loop_rule = None
     if ck is not None:
@@ -178,7 +178,6 @@ def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str
     if cfg.recognizer:
         return cfg.recognizer
     if cfg.apdc:
-        from ..checkpoints import load_checkpoint
 
         return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or DEFAULT
     return DEFAULT
@@ -222,11 +221,12 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.
     """
+    cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"), mr=checkpoint_file(cfg.mr, "mr"),
+                      compare_mr=checkpoint_file(cfg.compare_mr, "mr"))  # a file, or the folder train wrote
     output.check_apart(out_dir, [cfg.pairs, cfg.images, cfg.objects])
-    for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among the checkpoints
-        if model and not storage.is_url(model) and Path(out_dir).resolve() == Path(model).resolve().parent:
-            raise store.OutputConflict(f"the output folder {out_dir} is the input {Path(model).parent} (the folder of "
-                                       f"{Path(model).name}); choose another output folder")
+    for model in (cfg.apdc, cfg.mr, cfg.compare_mr):  # the report never lands among or above the checkpoints
+        if model:
+            output.check_apart_from_checkpoint(out_dir, model)
     cache = str(cache_dir or default_cache_dir())
     output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
     if storage.is_url(out_dir):
@@ -275,7 +275,6 @@ def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float |
     if cfg.threshold == "auto":
         return None, {"kind": "auto", "rule": "each fold's threshold is the most accurate on the other nine folds"}
     if cfg.threshold == "train":
-        from ..checkpoints import CheckpointError
 
         chosen = (apdc_checkpoint or {}).get("verification_threshold") or {}
         if chosen.get("value") is None:
@@ -304,7 +303,6 @@ def _breakdown(groups: np.ndarray, names: list[str], per_pair: dict[str, np.ndar
 
 def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
     from .. import recognizers
-    from ..checkpoints import load_checkpoint, move_set_of
 
     started = time.perf_counter()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)

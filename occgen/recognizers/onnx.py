@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from .. import userfiles
+from ..errors import first_line
 from . import Recognizer, RecognizerError
 
 #: ONNX element types occgen can feed, as NumPy types: float32, float16, float64
@@ -233,7 +234,7 @@ class OnnxRecognizer(Recognizer):
         try:
             return ort.InferenceSession(model.SerializeToString(), self._options, providers=self._providers)
         except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
-            raise RecognizerError(f"{self.path}: onnxruntime cannot load it ({str(e).splitlines()[0][:160]})") from None
+            raise RecognizerError(f"{self.path}: onnxruntime cannot load it ({first_line(e)})") from None
 
     def _symbolic_session(self, model, fixed: int, extra: list[str]):
         """A session over the model with its batch made symbolic, or None when the graph does not
@@ -273,7 +274,7 @@ class OnnxRecognizer(Recognizer):
             return [np.concatenate([p[k] for p in parts])[:n] for k in range(len(names))]
         except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
             raise RecognizerError(f"recognizer {self.id} failed on a batch of {len(x)} faces "
-                                  f"({str(e).splitlines()[0][:160]})") from None
+                                  f"({first_line(e)})") from None
 
     def map_names(self) -> list[str]:
         return list(self.feature_outputs)

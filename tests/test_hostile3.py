@@ -1,0 +1,276 @@
+"""Hostile hands, round three: the lock's own settings and records, export as a writer like the
+others, outputs apart from checkpoints in both kinds of location, URLs that are not prefixes, the
+dataset card as user data, and numbers at their limits."""
+
+import json
+import os
+import re
+import shutil
+import tarfile
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import SAMPLE, run_cli
+
+from occgen import output, storage, store
+from occgen.errors import ConfigError, InputError
+
+TRAIN = SAMPLE / "coco" / "instances_train2017.json"
+IMAGES = SAMPLE / "coco" / "images"
+
+
+def _one_line(proc):
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    return lines[-1]
+
+
+# --------------------------------------------------------------- 1. the lock's settings and records
+
+@pytest.mark.parametrize("value", ["0", "-5", "0.5", "inf", "1e400", "nan", "NaN", "ten", "1e9"])
+def test_a_lock_ttl_out_of_its_range_is_refused_in_one_line_where_a_lock_is_made(value, monkeypatch):
+    monkeypatch.setenv("OCCGEN_LOCK_TTL", value)
+    with pytest.raises(ConfigError, match=r"OCCGEN_LOCK_TTL: must be a number of seconds from 1 to 604800"):
+        output.lock_ttl()
+    with pytest.raises(ConfigError):
+        output.ObjectLock("s3://bucket/prefix")  # refused before any request
+
+
+@pytest.mark.parametrize("value", ["1", "600", "86400.5"])
+def test_a_lock_ttl_in_its_range_is_taken(value, monkeypatch):
+    monkeypatch.setenv("OCCGEN_LOCK_TTL", value)
+    assert output.lock_ttl() == float(value)
+
+
+def test_a_bad_lock_ttl_leaves_a_local_run_alone(tmp_path):
+    """Only a run that takes an object lock reads the setting: not at import, not a local run."""
+    proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", tmp_path / "objects",
+                   env=dict(os.environ, OCCGEN_LOCK_TTL="nan", OCCGEN_PROGRESS="none"))
+    assert "Traceback" not in proc.stderr
+    assert store.read_manifest(tmp_path / "objects")["complete"]
+
+
+@pytest.mark.parametrize("field,value", [
+    ("host", "evil\n\x1b[31mred\x1b[0m\r\nsecond line"),
+    ("started", "\x1b]0;title\x07" + "x" * 5000),
+    ("command", "occgen\u2028compose\u0085\x00"),
+    ("pid", "12\n34"),
+    ("pid", 10 ** 30),
+])
+def test_a_lock_records_fields_are_untrusted_text_printed_on_one_escaped_line(field, value):
+    record = {"pid": 7, "host": "h", "started": "2026-01-01T00:00:00Z", "command": "occgen x", field: value}
+    text = output._describe(record)
+    assert "\n" not in text and "\r" not in text and "\x1b" not in text and "\x07" not in text
+    assert all(c.isprintable() for c in text), repr(text)
+    assert len(text) < 400
+    if field == "pid":
+        assert "(pid unknown)" in text
+
+
+@pytest.mark.parametrize("expires", [1e300, float("inf"), float("nan"), "soon", True, -5, None])
+def test_a_lock_expiry_that_occgen_could_not_have_written_reads_as_expired(expires):
+    assert output._lock_expiry({"expires": expires}) == 0.0
+
+
+def test_a_plausible_lock_expiry_is_kept():
+    soon = time.time() + 100
+    assert output._lock_expiry({"expires": soon}) == soon
+
+
+def test_a_local_lock_file_with_a_hostile_owner_gives_a_clean_warning(sample_objects, tmp_path):
+    out = tmp_path / "objects"
+    shutil.copytree(sample_objects, out)
+    record = json.dumps({"state": "held", "pid": 999999, "host": "a\nb\x1b[2J", "started": "t", "command": "c"})
+    (out / store.LOCK).write_text(record.ljust(511) + "\n")
+    proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", out,
+                   env=dict(os.environ, OCCGEN_PROGRESS="none"))
+    assert "\x1b" not in proc.stderr and "a\\nb\\x1b[2J" in proc.stderr
+
+
+# ------------------------------------------------------------------ 3. export is a writer like others
+
+def test_export_takes_the_folder_lock(small_pairs, tmp_path):
+    pytest.importorskip("webdataset")
+    from occgen.export import export_webdataset
+
+    out = tmp_path / "wds"
+    with output.FolderLock(out):
+        with pytest.raises(store.OutputLocked, match="in use by another occgen run"):
+            export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
+    assert not list(out.glob("shard-*.tar"))
+    record = export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
+    assert sorted(p.name for p in out.glob("shard-*.tar")) == record["shards"]
+    assert not [p for p in out.iterdir() if p.name not in record["shards"] + ["_export.json", store.LOCK]]
+
+
+def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(small_pairs, tmp_path, monkeypatch):
+    pytest.importorskip("webdataset")
+    from occgen import export
+
+    out = tmp_path / "wds"
+    real, calls = export.sample_key, []
+
+    def failing(table, row):
+        calls.append(1)
+        if len(calls) == 150:
+            raise OSError(28, "No space left on device")
+        return real(table, row)
+
+    monkeypatch.setattr(export, "sample_key", failing)
+    with pytest.raises(OSError):
+        export.export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
+    shards = sorted(out.glob("shard-*.tar"))
+    assert [p.name for p in shards] == ["shard-000000.tar"]  # the one finished shard, whole
+    with tarfile.open(shards[0]) as tar:
+        assert len({m.name.split(".")[0] for m in tar.getmembers()}) == 100
+    assert not [p for p in out.iterdir() if p.name.startswith(".")  and p.name != store.LOCK]  # no temporary left
+    assert not (out / "_export.json").exists()
+    monkeypatch.setattr(export, "sample_key", real)
+    record = export.export_webdataset(str(small_pairs), str(out), samples_per_shard=100)  # no --overwrite needed
+    assert record["samples"] == store.read_manifest(small_pairs)["rows"]
+
+
+def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs, sample_objects, tmp_path):
+    pytest.importorskip("webdataset")
+    from conftest import compose_sample
+
+    from occgen.export import export_webdataset
+
+    made_dir = small_pairs.parent / "scenes"
+    made = store.read_manifest(made_dir)
+    other = compose_sample(sample_objects, tmp_path / "other", num=made["rows"], seed=4,
+                           samples_per_shard=made["config"]["samples_per_shard"])
+    assert [e["rows"] for e in store.shard_entries(other)] == [e["rows"] for e in store.shard_entries(made_dir)]
+    with pytest.raises(InputError, match="was not rendered from"):
+        export_webdataset(str(small_pairs), str(tmp_path / "wds"), join_scenes=str(other))
+    assert not (tmp_path / "wds" / "_export.json").exists()
+    assert made_dir.exists()
+
+
+# ----------------------------------------------------- 7. outputs apart from checkpoints, both kinds
+
+@pytest.mark.parametrize("out,checkpoint,word", [
+    ("s3://b/models", "s3://b/models/apdc.pt", "is the input"),
+    ("s3://b/models/", "s3://b//models/apdc.pt", "is the input"),
+    ("s3://b", "s3://b/models/apdc.pt", "contains the input"),
+    ("{tmp}/models", "{tmp}/models/apdc.pt", "is the input"),
+    ("{tmp}", "{tmp}/models/apdc.pt", "contains the input"),
+])
+def test_an_output_is_never_the_checkpoints_folder_nor_contains_it(tmp_path, out, checkpoint, word):
+    out, checkpoint = out.format(tmp=tmp_path), checkpoint.format(tmp=tmp_path)
+    with pytest.raises(store.OutputConflict, match=word):
+        output.check_apart_from_checkpoint(out, checkpoint)
+
+
+def test_a_report_folder_inside_the_models_folder_is_allowed(tmp_path):
+    output.check_apart_from_checkpoint(tmp_path / "models" / "eval", str(tmp_path / "models" / "apdc.pt"))
+    output.check_apart_from_checkpoint("s3://b/models/eval", "s3://b/models/apdc.pt")
+
+
+def test_eval_refuses_a_report_folder_that_contains_its_checkpoints(small_models, tmp_path):
+    models = tmp_path / "work" / "models"
+    models.mkdir(parents=True)
+    for p in small_models:
+        shutil.copy(p, models)
+    (tmp_path / "img").mkdir()
+    pairs = tmp_path / "p.txt"
+    pairs.write_text("10\t10\n" + "".join(f"P{i}\t1\t2\n" for i in range(10)) + "".join(f"P{i}\t1\tQ{i}\t1\n" for i in range(10)))
+    line = _one_line(run_cli("eval", "--protocol", "lfw", "--pairs", pairs, "--images", tmp_path / "img",
+                             "--objects", tmp_path / "img", "--apdc", models, "--out", tmp_path / "work", check=False))
+    assert "contains the input" in line and not (tmp_path / "work" / "report.json").exists()
+
+
+# ------------------------------------------------------------------- 8. URLs that are not prefixes
+
+@pytest.mark.parametrize("url", ["s3://b/out?versionId=1", "s3://b/out#frag", "gs://b/a//b", "s3://b//out"])
+def test_an_output_url_that_is_not_a_plain_prefix_is_refused(url):
+    with pytest.raises(InputError, match="plain prefix|empty path segment"):
+        output.check_apart(url, [])
+
+
+def test_the_cli_refuses_a_query_in_an_output_url_in_one_line():
+    proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", "s3://b/out?versionId=1",
+                   check=False)
+    assert proc.returncode != 0
+    assert "plain prefix" in _one_line(proc)
+
+
+# ----------------------------------------------------------------------- 9. the card is user data
+
+def _card_sections(text: str) -> dict:
+    """The card's level-2 sections, as markdown renders them: a fence opens a block that only a
+    fence of at least its length closes; a '## ' line inside a block is text."""
+    sections, name, fence = {}, None, None
+    for line in text.splitlines():
+        m = re.match(r"^(`{3,})", line)
+        if fence is None and m:
+            fence = m.group(1)
+        elif fence is not None and re.fullmatch(r"`{%d,}\s*" % len(fence), line):
+            fence = None
+        elif fence is None and line.startswith("## "):
+            name = line[3:]
+            sections[name] = []
+            continue
+        if name:
+            sections[name].append(line)
+    return sections
+
+
+@pytest.mark.parametrize("hostile", [
+    "faces/x\n```\n## Injected\n<img src=x onerror=alert(1)>\n```",
+    "a````b\n````\n## Injected",
+    "---\ntitle: injected\n---",
+])
+def test_no_input_name_breaks_out_of_the_cards_blocks(sample_objects, hostile):
+    import yaml
+
+    from occgen import card
+
+    manifest = store.read_manifest(sample_objects)
+    benign = card.card_text(manifest)
+    evil = dict(manifest, command=f"occgen extract --images '{hostile}'",
+                config=dict(manifest["config"], images=hostile))
+    text = card.card_text(evil)
+    assert list(_card_sections(text)) == list(_card_sections(benign))  # no section injected
+    head = lambda t: yaml.safe_load(t.split("\n---\n")[0].removeprefix("---\n"))  # noqa: E731
+    assert head(text).keys() == head(benign).keys()
+    assert hostile in text  # the name itself is still shown, in a block
+
+
+# --------------------------------------------------------------------- 10. numbers at their limits
+
+def test_every_seed_has_one_range_that_every_stage_accepts():
+    import torch
+
+    from occgen.compose import ComposeConfig
+    from occgen.config import SEED_MAX, settings
+    from occgen.evaluation.evaluate import EvalConfig
+    from occgen.render import RenderConfig
+    from occgen.train import ApdcConfig, MrConfig
+
+    for cls in (ComposeConfig, RenderConfig, ApdcConfig, MrConfig, EvalConfig):
+        meta = {f.name: f.metadata for f in settings(cls)}["seed"]
+        assert (meta["min"], meta["max"]) == (0, SEED_MAX), cls
+    torch.Generator().manual_seed(SEED_MAX)  # the largest is one that training takes
+    import numpy as np
+
+    np.random.default_rng([SEED_MAX, 7])
+    with pytest.raises(ConfigError, match="seed"):
+        RenderConfig(scenes="x", seed=SEED_MAX + 1)
+
+
+def test_the_demo_refuses_a_seed_beyond_the_range_before_any_work(tmp_path):
+    proc = run_cli("demo", "--quick", "--seed", 2 ** 64, "--out", tmp_path / "demo", check=False)
+    assert proc.returncode == 2 and "--seed" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "demo").exists()
+
+
+def test_an_empty_checkpoint_file_gives_one_line(tmp_path):
+    pytest.importorskip("torch")
+    from occgen.checkpoints import CheckpointError, load_checkpoint
+
+    (tmp_path / "apdc.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
+        load_checkpoint(str(tmp_path / "apdc.pt"), "apdc")
