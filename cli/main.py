@@ -426,6 +426,7 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
                       occlusion_of=occlusion_of, seed=seed, precision=precision, moves=moves,
                       occluders=counts_text(None, None, occluders),
                       progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
+    click.echo("seconds by step: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items() if k != "total"))
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:
         click.echo(f"  {result.out / name}")

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Callable
@@ -40,6 +41,8 @@ class DemoResult:
     manifests: dict
     sheets: list
     metrics: dict
+    #: seconds each step took, in the order they ran (the whole run under ``total``)
+    seconds: dict = field(default_factory=dict)
 
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
@@ -80,10 +83,19 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         from .embed import EmbedConfig, embed
         from .train import ApdcConfig, MrConfig
 
+    seconds: dict[str, float] = {}
+    started = time.perf_counter()
+
+    def timed(step, fn, *args, **kwargs):
+        t = time.perf_counter()
+        result = fn(*args, **kwargs)
+        seconds[step] = round(seconds.get(step, 0.0) + time.perf_counter() - t, 2)
+        return result
+
     def stage(name, unit, fn, cfg, out_dir):
         bar = progress_factory(unit, name) if progress_factory else None
-        result = fn(cfg, str(out_dir), workers=workers, overwrite=overwrite, command=f"occgen demo ({name})",
-                    progress=bar, on_plan=bar.set_total if bar else None)
+        result = timed(name, fn, cfg, str(out_dir), workers=workers, overwrite=overwrite,
+                       command=f"occgen demo ({name})", progress=bar, on_plan=bar.set_total if bar else None)
         if bar:
             bar.close()
         return result
@@ -107,8 +119,8 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
                                                                           precision=precision), out / "features")
         epochs = dict({"epochs": 2} if quick else {}, seed=seed, precision=precision)
-        metrics["apdc"] = _train("apdc", ApdcConfig(data=str(out / "pairs"), features=str(out / "features"),
-                                                    **epochs), out, progress_factory, log)
+        acfg = ApdcConfig(data=str(out / "pairs"), features=str(out / "features"), **epochs)
+        metrics["apdc"] = timed("train apdc", _train, "apdc", acfg, out, progress_factory, log)
         # the paper's order: the MR learns from trial moves the way the frozen APDC points
         rcfg = RenderConfig(scenes=str(out / "scenes"), seed=seed, apdc=str(out / "apdc.pt"),
                             features=str(out / "features"))
@@ -116,15 +128,17 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         c = manifests["pairs_apdc"]["counters"]
         log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
-        metrics["mr"] = _train("mr", MrConfig(data=str(out / "pairs_apdc"), **epochs), out, progress_factory, log)
-        metrics["mr_label"] = _train("mr", MrConfig(data=str(out / "pairs"), **epochs), out, progress_factory, log,
-                                     name="mr_label")
+        metrics["mr"] = timed("train mr", _train, "mr", MrConfig(data=str(out / "pairs_apdc"), **epochs), out,
+                              progress_factory, log)
+        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr", MrConfig(data=str(out / "pairs"), **epochs),
+                                    out, progress_factory, log, name="mr_label")
         if evaluate:
-            metrics["eval"] = _evaluate(out, sample, progress_factory, log, overwrite, 40 if quick else None,
-                                        recognizer, occlusion_of, seed, precision, occluders)
-    sheets = [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
-              write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)]
-    return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics)
+            metrics["eval"] = timed("eval", _evaluate, out, sample, progress_factory, log, overwrite,
+                                    40 if quick else None, recognizer, occlusion_of, seed, precision, occluders)
+    sheets = timed("preview", lambda: [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
+                                       write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)])
+    seconds["total"] = round(time.perf_counter() - started, 2)
+    return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics, seconds=seconds)
 
 
 def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
-from . import schema as schemas, storage, userfiles
+from . import schema as schemas, stopping, storage, userfiles
 from .card import NAMES as CARD_NAMES
-from .errors import ConfigError, InputError, OccgenError, OccgenWarning
+from .errors import InputError, OccgenError, OccgenWarning
 from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
                     WriteFailed, add_counters, entry_problem, shard_name)
 
@@ -289,18 +289,7 @@ def lock_ttl() -> float:
     """``OCCGEN_LOCK_TTL`` (seconds), checked: a finite number in :data:`LOCK_TTL_RANGE`, else one
     :class:`~occgen.errors.ConfigError` line.  Read where an object lock is made, never at import,
     so that a bad value touches only the runs that take such a lock."""
-    raw = os.environ.get("OCCGEN_LOCK_TTL")
-    if raw is None or not raw.strip():
-        return LOCK_TTL
-    low, high = LOCK_TTL_RANGE
-    try:
-        value = float(raw)
-    except ValueError:
-        value = math.nan
-    if not (low <= value <= high):  # NaN fails both sides
-        raise ConfigError("OCCGEN_LOCK_TTL", printable(raw, 40),
-                          f"must be a number of seconds from {low:g} to {high:g}")
-    return value
+    return stopping.seconds("OCCGEN_LOCK_TTL", LOCK_TTL, *LOCK_TTL_RANGE)
 
 
 def _lock_expiry(record: dict) -> float:
@@ -325,12 +314,15 @@ class ObjectLock:
     A run that finds the lock held by another, unexpired, is refused in one line naming the owner.
     A run that died holding it (SIGKILL, a lost node) leaves the object behind: the prefix stays
     locked until the expiry passes (``OCCGEN_LOCK_TTL`` seconds, 600 by default, after its last
-    renewal); then the next run deletes it, warns whose it was, and takes the lock.  Deleting
-    ``.occgen.lock`` by hand frees the prefix at once, for whoever knows its writer is gone.
+    renewal); then the next run takes it over, warning whose it was.  Deleting ``.occgen.lock`` by
+    hand frees the prefix at once, for whoever knows its writer is gone.
 
-    Taking over an expired lock is a delete and a conditional create, not one atomic step: two runs
-    that find the same expired lock at the same moment can both take it in turn.  The first then
-    finds the other's token at its next renewal, before it records anything, and stops
+    A takeover, and every renewal, is a compare-and-swap where the store has one (S3's
+    ``If-Match`` with the ETag of the lock as read): of two runs that take over one expired lock,
+    exactly one wins, and the other is refused.  On a store without it (here: every store but S3)
+    a takeover is a delete and a conditional create, as the run warns in one line: two runs that
+    find the same expired lock at the same moment can both take it in turn; the first then finds
+    the other's token at its next renewal, before it records anything, and stops
     (:class:`OutputLocked`); a shard it uploaded before that has the bytes the other run writes too.
     """
 
@@ -348,6 +340,10 @@ class ObjectLock:
         self.record["expires"] = time.time() + self.ttl
         return (json.dumps(self.record, sort_keys=True) + "\n").encode()
 
+    @property
+    def _swaps(self) -> bool:
+        return bool(getattr(self.folder, "swaps", False))
+
     def acquire(self) -> "ObjectLock":
         if isinstance(self.folder, storage.RemoteFolder):
             self.folder.check_bucket()
@@ -358,7 +354,7 @@ class ObjectLock:
             if self.folder.create(LOCK, self._body()):
                 self._start_renewing()
                 return self
-            holder = self._holder()
+            holder, version = self._holder()
             if holder is None:  # gone between the two calls, or unreadable: try again
                 continue
             expires = _lock_expiry(holder)
@@ -368,18 +364,34 @@ class ObjectLock:
                                    "wait for it to finish, or choose another output prefix")
             warnings.warn(f"{self.folder.location}: the run that held it last {_describe(holder)} let its lock "
                           "expire without releasing it; taking it over", OccgenWarning, stacklevel=2)
+            if self._swaps and version:
+                if self.folder.replace_if(LOCK, self._body(), version):  # exactly one taker wins
+                    self._start_renewing()
+                    return self
+                continue  # another run took it first: its lock is read on the next round
+            warnings.warn(f"{self.folder.location}: this store has no compare-and-swap here, so the takeover is a "
+                          "delete and a conditional create (docs/pipeline.md#object-storage)", OccgenWarning,
+                          stacklevel=2)
             self.folder.delete([LOCK])
         raise OutputLocked(f"{self.folder.location}: could not take its lock (another run is taking it at the same "
                            "time); try again")
 
-    def _holder(self) -> dict | None:
+    def _holder(self) -> tuple[dict | None, str | None]:
+        """The lock's record as read from the store (untrusted data) and its version; (None, None)
+        when it is gone, a record reading as expired when it is not one occgen wrote."""
         try:
-            record = userfiles.parse_json(self.folder.read(LOCK, "manifest"), self.folder.where(LOCK))
+            if self._swaps:
+                data, version = self.folder.read_versioned(LOCK, "manifest")
+            else:
+                data, version = self.folder.read(LOCK, "manifest"), None
+            record = userfiles.parse_json(data, self.folder.where(LOCK))
         except (OccgenError, ValueError):
-            return None if LOCK not in {e.name for e in self.folder.list()} else {"expires": 0}
-        if not isinstance(record, dict) or not isinstance(record.get("expires"), (int, float)):
-            return {"expires": 0}
-        return record
+            if LOCK not in {e.name for e in self.folder.list()}:
+                return None, None
+            return {"expires": 0}, None
+        if not isinstance(record, dict):
+            return {"expires": 0}, version
+        return record, version
 
     def _start_renewing(self) -> None:
         import threading
@@ -396,22 +408,28 @@ class ObjectLock:
         threading.Thread(target=renew, name="occgen-lock", daemon=True).start()
 
     def refresh(self) -> None:
-        """Push the expiry forward; refused when another run has taken the lock since."""
+        """Push the expiry forward; refused when another run has taken the lock since (checked by
+        compare-and-swap where the store has one)."""
         with self._guard:
             if self.record is None:
                 return
-            holder = self._holder()
+            holder, version = self._holder()
             if holder is None or holder.get("token") != self.token:
                 raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
                                    f"{_describe(holder or {})}; stopping")
-            self.folder.put(LOCK, self._body(), point=None)
+            if self._swaps and version:
+                if not self.folder.replace_if(LOCK, self._body(), version):
+                    raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
+                                       "as it was renewed; stopping")
+            else:
+                self.folder.put(LOCK, self._body(), point=None)
 
     def release(self, failed: bool = False) -> None:
         if self._stop is not None:
             self._stop.set()
         with self._guard:
             if self.record is not None:
-                holder = self._holder()
+                holder, _ = self._holder()
                 if holder is not None and holder.get("token") == self.token:
                     self.folder.delete([LOCK])
                 self.record = None

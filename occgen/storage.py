@@ -29,6 +29,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import stopping
 from .errors import InputError, OccgenError, first_line
 
 _SCHEME = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.-]*)://")
@@ -265,8 +266,12 @@ def _filesystem(url: str):
     except ImportError:
         raise InputError(f"{url}: reading and writing object storage needs fsspec: pip install 'occgen[s3]'") from None
     scheme = url.split("://", 1)[0].lower()
+    options = {}
+    if scheme in ("s3", "s3a"):  # every request bounded: a store that stops answering fails the run
+        timeout = stopping.network_timeout()
+        options["config_kwargs"] = {"connect_timeout": timeout, "read_timeout": timeout}
     try:
-        fs, path = fsspec.core.url_to_fs(url)
+        fs, path = fsspec.core.url_to_fs(url, **options)
     except (ImportError, ValueError) as e:
         extra = EXTRAS.get(scheme)
         hint = f": pip install 'occgen[{extra}]'" if extra else ""
@@ -388,6 +393,47 @@ class RemoteFolder(Folder):
             self.fs.pipe_file(self._key(name), data)
         except Exception as e:  # noqa: BLE001
             raise self._fail("write", e, name) from None
+
+    @property
+    def swaps(self) -> bool:
+        """Whether this store replaces an object only if it is still the version read
+        (:meth:`replace_if`): S3's ``If-Match`` on PutObject.  Other stores do not here."""
+        return type(self.fs).__module__.startswith("s3fs")
+
+    def read_versioned(self, name: str, kind: str = "manifest") -> tuple[bytes, str]:
+        """The object ``name`` whole and the version (ETag) those bytes are: read between two
+        HEADs that agree, so the bytes are that version's."""
+        key = self._key(name)
+        for _ in range(5):
+            try:
+                before = self.fs.info(key, refresh=True).get("ETag")
+                data = self.read(name, kind)
+                after = self.fs.info(key, refresh=True).get("ETag")
+            except NotFound:
+                raise
+            except FileNotFoundError as e:
+                raise self._fail("read", e, name) from None
+            except StorageError:
+                raise
+            except Exception as e:  # noqa: BLE001
+                raise self._fail("read", e, name) from None
+            if before == after and before:
+                return data, before
+        raise StorageError(f"{self.where(name)}: changed on every read; try again")
+
+    def replace_if(self, name: str, data: bytes, version: str) -> bool:
+        """Write ``data`` over ``name`` only if the object is still ``version`` (a compare-and-swap,
+        S3's ``If-Match``): True when written, False when another writer changed it first."""
+        bucket, _, key = self._key(name).partition("/")
+        try:
+            self.fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=version)
+        except Exception as e:  # noqa: BLE001
+            text = f"{e} {e.__cause__ or ''}".lower()
+            if "precondition" in text or "pre-condition" in text or isinstance(e, FileNotFoundError):
+                return False
+            raise self._fail("write", e, name) from None
+        self.fs.invalidate_cache(self._key(name))
+        return True
 
     def create(self, name: str, data: bytes) -> bool:
         try:

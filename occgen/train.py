@@ -502,7 +502,7 @@ class MrConfig(Config):
                                         "backbone before it: four times the arithmetic, the same accuracy), or one "
                                         "that occgen.models.register_backbone or an installed package's "
                                         "'occgen.backbones' entry point adds.", kind="str", nonempty=True)
-    epochs: int = setting(25, "Passes over the training set.", kind="int", min=1, max=100_000)
+    epochs: int = setting(30, "Passes over the training set.", kind="int", min=1, max=100_000)
     batch_size: int = setting(32, "Pairs per optimisation step.", kind="int", min=1, max=65536)
     lr: float = setting(1e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
     weight_decay: float = setting(1e-4, "AdamW weight decay.", kind="float", min=0, max=10)

@@ -85,3 +85,14 @@ def test_demo_runs_on_shipped_sample(tmp_path):
 
             warnings.warn(note)
     assert "apdc: kept" in again.stdout and "mr: kept" in again.stdout
+
+
+def test_the_readmes_demo_time_is_the_measured_one():
+    """The README's demo time is rendered from docs/demo-timing.json, which scripts/time_demo.py
+    measures: a generated figure, not a typed one."""
+    gen = _script("time_demo")
+    timing = json.loads(gen.TIMING.read_text())
+    (found,) = [m.group(2) for m in gen.MARKER.finditer(gen.README.read_text())]
+    assert found == gen.sentence(timing), "README.md's demo time is stale: run python scripts/time_demo.py --render"
+    assert timing["command"] == "occgen demo --out demo-out" and timing["seconds"] > 0
+    assert set(timing["steps"]) >= {"compose", "render", "embed", "train apdc", "train mr", "eval"}

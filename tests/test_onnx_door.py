@@ -265,3 +265,68 @@ def test_sface_through_embed_and_train_and_evals_choice_of_recognizer(small_pair
     # eval runs the recognizer the APDC was trained on unless told otherwise
     assert recognizer_spec(EvalConfig(protocol="lfw", pairs=str(ck), objects=str(tmp_path), apdc=str(ck))) == "sface"
     assert recognizer_spec(EvalConfig(protocol="lfw", pairs=str(ck), objects=str(tmp_path))) == "dlib"
+
+
+def _plain(path, w2_location=None):
+    """The plain test model (conv, relu, flatten, gemm), with W2 in an external file when asked."""
+    nodes = [helper.make_node("Conv", ["x", "w1"], ["c1"], strides=[8, 8], pads=[1, 1, 1, 1]),
+             helper.make_node("Relu", ["c1"], ["stage"]), helper.make_node("Flatten", ["stage"], ["flat"]),
+             helper.make_node("Gemm", ["flat", "w2"], ["embedding"], transB=1)]
+    w2 = numpy_helper.from_array(W2, "w2")
+    if w2_location is not None:
+        w2.ClearField("raw_data")
+        w2.ClearField("float_data")
+        w2.data_location = TensorProto.EXTERNAL
+        w2.external_data.add(key="location", value=w2_location)
+    model = helper.make_model(helper.make_graph(nodes, "m", [helper.make_tensor_value_info("x", TensorProto.FLOAT,
+                                                                                           ["N", 3, 112, 112])],
+                                                [helper.make_tensor_value_info("embedding", TensorProto.FLOAT,
+                                                                               ["N", 16])],
+                                                [numpy_helper.from_array(W1, "w1"), w2]),
+                              opset_imports=[helper.make_opsetid("", 21)])
+    model.ir_version = 8
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(model.SerializeToString())
+    return f"onnx:{path}"
+
+
+def test_external_data_is_read_from_the_models_folder_wherever_occgen_runs(tmp_path, monkeypatch):
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "weights.bin").write_bytes(W2.tobytes())
+    spec = _plain(tmp_path / "model" / "net.onnx", "weights.bin")
+    monkeypatch.chdir(tmp_path)  # not the model's folder
+    rec = load(spec)
+    faces = _faces(3)
+    np.testing.assert_allclose(rec(faces)[0], _reference(faces)[0], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("location", ["../secret.bin", "/etc/passwd", "link.bin", ".aws/credentials"])
+def test_external_data_outside_the_models_folder_is_refused_before_it_is_read(tmp_path, monkeypatch, location):
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(W2.tobytes())
+    (tmp_path / ".aws").mkdir()
+    (tmp_path / ".aws" / "credentials").write_bytes(W2.tobytes())  # beside the working folder, not the model
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "link.bin").symlink_to(secret)
+    spec = _plain(tmp_path / "model" / "net.onnx", location)
+    monkeypatch.chdir(tmp_path)
+    if location == ".aws/credentials":  # relative: resolved against the model's folder, where it is not
+        with pytest.raises(RecognizerError, match="cannot read external data"):
+            load(spec)
+        return
+    with pytest.raises(RecognizerError, match="outside the model's folder"):
+        load(spec)
+
+
+def test_a_model_whose_output_has_one_row_for_a_batch_gives_one_line(tmp_path):
+    nodes = [helper.make_node("ReduceMean", ["x", "axes"], ["m"], keepdims=1),  # the batch averaged away
+             helper.make_node("Flatten", ["m"], ["embedding"])]
+    model = helper.make_model(helper.make_graph(
+        nodes, "m", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3, 112, 112])],
+        [helper.make_tensor_value_info("embedding", TensorProto.FLOAT, [1, 3])],
+        [numpy_helper.from_array(np.array([0, 2, 3], np.int64), "axes")]), opset_imports=[helper.make_opsetid("", 21)])
+    model.ir_version = 8
+    (tmp_path / "one.onnx").write_bytes(model.SerializeToString())
+    with pytest.raises(RecognizerError, match="each face needs its own row"):
+        rec = load(f"onnx:{tmp_path / 'one.onnx'}")
+        rec(_faces(4))

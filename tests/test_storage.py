@@ -516,3 +516,41 @@ def test_eval_refuses_a_report_prefix_that_is_its_checkpoints_prefix(s3, small_m
                "--objects", "s3://inputs/objects_val", "--apdc", "s3://out/ckpt", "--out", "s3://out/ckpt", check=False)
     assert proc.returncode == 1 and "is the input" in proc.stderr, proc.stderr
     assert set(s3.objects("out", "ckpt")) == {"apdc.pt"}
+
+
+def test_of_many_runs_taking_over_one_expired_lock_exactly_one_wins(s3):
+    """The takeover is a compare-and-swap (If-Match on the expired lock's ETag): by construction,
+    not by a later renewal finding the other's token."""
+    import json
+    import threading
+    import warnings
+
+    from occgen.output import ObjectLock, OutputLocked
+
+    for attempt in range(4):
+        prefix = f"takeover-{attempt}"
+        expired = {"state": "held", "token": "dead", "pid": 1, "host": "gone", "expires": time.time() - 5}
+        s3.client().put_object(Bucket="out", Key=f"{prefix}/.occgen.lock", Body=json.dumps(expired).encode())
+        results, start = [], threading.Barrier(6)
+
+        def take():
+            start.wait()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    results.append(ObjectLock(f"s3://out/{prefix}", ttl=60).acquire())
+                except OutputLocked:
+                    results.append(None)
+
+        threads = [threading.Thread(target=take) for _ in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        winners = [r for r in results if r is not None]
+        assert len(winners) == 1 and len(results) == 6, results
+        held = json.loads(s3.objects("out", prefix)[".occgen.lock"])
+        assert held["token"] == winners[0].token
+        winners[0].refresh()  # the winner's renewal finds its own lock
+        winners[0].release()
+        assert s3.objects("out", prefix) == {}

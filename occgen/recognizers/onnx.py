@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 
 import cv2
 import numpy as np
 
-from .. import userfiles
+from .. import stopping, userfiles
 from ..errors import first_line
 from . import Recognizer, RecognizerError
 
@@ -72,6 +73,61 @@ def _shape_words(value_info) -> str:
     return "(" + ", ".join(str(d.dim_value) if d.HasField("dim_value") else (d.dim_param or "?") for d in dims) + ")"
 
 
+class ModelTimeout(RecognizerError):
+    """One call of the model ran past ``OCCGEN_MODEL_TIMEOUT`` and was stopped."""
+
+
+def _tensors(graph):
+    """Every tensor a graph holds: its initializers and the tensors in its nodes' attributes
+    (``Constant`` values, ``If`` and ``Loop`` bodies), subgraphs included."""
+    yield from graph.initializer
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.HasField("t"):
+                yield attr.t
+            yield from attr.tensors
+            if attr.HasField("g"):
+                yield from _tensors(attr.g)
+            for sub in attr.graphs:
+                yield from _tensors(sub)
+
+
+def _load_external_data(model, path: str) -> None:
+    """Read the model's external data (tensors stored beside it, ``location`` a path relative to the
+    model's folder) into the model, so that onnxruntime never opens a file itself.  A location that
+    is absolute, or resolves outside the model's folder (``..``, a symlink), is refused before any
+    byte of it is read; so is external data of a model that has no folder (read from a bucket)."""
+    onnx = _onnx()
+    external = [t for t in _tensors(model.graph) if t.data_location == onnx.TensorProto.EXTERNAL]
+    if not external:
+        return
+    if not path or "://" in str(path):
+        raise RecognizerError(f"{path}: its tensors are stored in external files, which occgen reads only beside a "
+                              "model on a local disk")
+    folder = os.path.realpath(os.path.dirname(os.path.abspath(path)))
+    for tensor in external:
+        info = {e.key: e.value for e in tensor.external_data}
+        location = info.get("location", "")
+        target = os.path.realpath(os.path.join(folder, location))
+        if not location or os.path.isabs(location) or os.path.commonpath([folder, target]) != folder:
+            raise RecognizerError(f"{path}: tensor {tensor.name!r} names external data {location!r}, outside the "
+                                  "model's folder; occgen reads external data only from beside the model")
+        try:
+            offset, length = int(info.get("offset", 0)), info.get("length")
+            with open(target, "rb") as f:
+                f.seek(offset)
+                data = f.read(int(length)) if length is not None else f.read(userfiles.LIMITS["model"] + 1)
+        except (OSError, ValueError) as e:
+            raise RecognizerError(f"{path}: cannot read external data {location!r} of tensor {tensor.name!r} "
+                                  f"({first_line(e)})") from None
+        if length is not None and len(data) != int(length):
+            raise RecognizerError(f"{path}: external data {location!r} of tensor {tensor.name!r} is shorter than "
+                                  "the model says")
+        tensor.raw_data = data
+        del tensor.external_data[:]
+        tensor.data_location = onnx.TensorProto.DEFAULT
+
+
 def _prepare(model_bytes: bytes, path: str):
     """The model parsed and cleaned: (model, the input it is fed through, notes)."""
     onnx = _onnx()
@@ -82,6 +138,7 @@ def _prepare(model_bytes: bytes, path: str):
     graph = model.graph
     if not graph.node or not graph.output:
         raise RecognizerError(f"{path} is not an ONNX model with a graph to run (no nodes or no outputs)")
+    _load_external_data(model, path)
     notes = []
     read = _names_read(graph)
     constants = {t.name for t in graph.initializer}
@@ -158,6 +215,7 @@ class OnnxRecognizer(Recognizer):
             import onnxruntime as ort
         except ImportError:
             raise RecognizerError("the onnx recognizer needs onnxruntime: pip install 'occgen[onnx]'") from None
+        ort.set_default_logger_severity(4)  # its own coloured lines stay off stderr: its errors reach the user as one
         if model_bytes is None and not os.path.exists(path):
             raise RecognizerError(f"no ONNX model at {path}")
         if channels not in ("rgb", "bgr"):
@@ -247,6 +305,8 @@ class OnnxRecognizer(Recognizer):
                               np.broadcast_to(np.arange(112, dtype=np.uint8)[:, None, None] * 2, (112, 112, 3))])
             both = self._run(faces, names)
             alone = [self._run(faces[k:k + 1], names) for k in range(2)]
+        except ModelTimeout:
+            raise
         except RecognizerError:
             return None
         for k in range(2):
@@ -267,14 +327,52 @@ class OnnxRecognizer(Recognizer):
         x = ((x.transpose(0, 3, 1, 2).astype(np.float32) - self.mean) / self.std).astype(self.input_dtype)
         try:
             if self.fixed_batch is None:
-                return self.session.run(names, {self.input_name: x})
-            size, n = self.fixed_batch, len(x)
-            padded = np.concatenate([x, np.zeros((-n % size, *x.shape[1:]), x.dtype)])
-            parts = [self.session.run(names, {self.input_name: padded[i:i + size]}) for i in range(0, len(padded), size)]
-            return [np.concatenate([p[k] for p in parts])[:n] for k in range(len(names))]
+                out = self._bounded_run(names, {self.input_name: x})
+            else:
+                size, n = self.fixed_batch, len(x)
+                padded = np.concatenate([x, np.zeros((-n % size, *x.shape[1:]), x.dtype)])
+                parts = [self._bounded_run(names, {self.input_name: padded[i:i + size]})
+                         for i in range(0, len(padded), size)]
+                out = [np.concatenate([p[k] for p in parts])[:n] for k in range(len(names))]
+        except RecognizerError:
+            raise
         except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
             raise RecognizerError(f"recognizer {self.id} failed on a batch of {len(x)} faces "
                                   f"({first_line(e)})") from None
+        for name, value in zip(names, out):
+            if np.ndim(value) == 0 or np.shape(value)[0] != len(x):
+                raise RecognizerError(f"recognizer {self.id}: its output {name!r} has shape {tuple(np.shape(value))} "
+                                      f"for a batch of {len(x)} faces; each face needs its own row")
+        return out
+
+    def _bounded_run(self, names: list[str], feeds: dict) -> list:
+        """One call of the session within ``OCCGEN_MODEL_TIMEOUT`` (:mod:`occgen.stopping`): a timer,
+        or a stop request, sets onnxruntime's ``terminate`` flag, which ends the run between two
+        of its nodes (a ``Loop`` that never ends included), even while Python cannot interrupt it."""
+        import onnxruntime as ort
+
+        options = ort.RunOptions()
+        limit = stopping.model_timeout()
+        timed_out = threading.Event()
+
+        def expire():
+            timed_out.set()
+            options.terminate = True
+
+        timer = threading.Timer(limit, expire)
+        timer.daemon = True
+        remove = stopping.on_stop(lambda: setattr(options, "terminate", True))
+        timer.start()
+        try:
+            return self.session.run(names, feeds, options)
+        except Exception:  # noqa: BLE001 - onnxruntime's errors have no common public root
+            if timed_out.is_set():
+                raise ModelTimeout(f"{self.path}: one call of the model did not finish within {limit:g} s "
+                                      "(OCCGEN_MODEL_TIMEOUT); it was stopped") from None
+            raise
+        finally:
+            timer.cancel()
+            remove()
 
     def map_names(self) -> list[str]:
         return list(self.feature_outputs)

@@ -1,0 +1,84 @@
+"""Time `make demo`'s command from a fresh environment and write the figure the README states.
+
+    python scripts/time_demo.py            # runs the demo (a few minutes), then writes both files
+    python scripts/time_demo.py --render   # rewrites the README's sentence from the stored timing
+
+The demo runs as `occgen demo --out DIR` in a fresh folder with a fresh cache folder
+(``OCCGEN_CACHE_DIR``), as on a machine that has just installed occgen (the install itself is not
+timed).  The seconds of each step and the whole command's wall time, with the CPU and its core
+count, go to docs/demo-timing.json; the README's sentence between its ``demo-time`` markers is
+rendered from that file, and tests/test_docs.py checks that it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING = ROOT / "docs" / "demo-timing.json"
+README = ROOT / "README.md"
+MARKER = re.compile(r"(<!-- demo-time -->)(.*?)(<!-- /demo-time -->)", re.S)
+
+
+def cpu() -> str:
+    with open("/proc/cpuinfo") as f:
+        text = f.read()
+    name = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
+    kind = "AVX-512 and AMX" if "amx_bf16" in text else ("AVX-512" if "avx512f" in text else "AVX2 only")
+    return f"{name} ({kind})"
+
+
+def measure() -> dict:
+    with tempfile.TemporaryDirectory(prefix="occgen-demo-time-") as work:
+        env = dict(os.environ, OCCGEN_CACHE_DIR=str(Path(work) / "cache"), OCCGEN_PROGRESS="none")
+        command = [sys.executable, "-m", "occgen.cli.main", "demo", "--out", str(Path(work) / "demo-out")]
+        started = time.perf_counter()
+        proc = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        raise SystemExit(proc.stderr[-3000:])
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("seconds by step: "))
+    steps = {}
+    for part in line[len("seconds by step: "):].split(", "):
+        name, _, value = part.rpartition(" ")
+        steps[name] = float(value)
+    return {"command": "occgen demo --out demo-out", "seconds": round(wall, 1), "steps": steps, "cpu": cpu(),
+            "cores": os.cpu_count(), "measured": time.strftime("%Y-%m-%d"),
+            "how": "python scripts/time_demo.py (a fresh output folder and cache folder; the install not timed)"}
+
+
+def sentence(timing: dict) -> str:
+    minutes, seconds = divmod(round(timing["seconds"]), 60)
+    longest = sorted(timing["steps"].items(), key=lambda kv: -kv[1])[:3]
+    steps = ", ".join(f"{name} {value:.0f} s" for name, value in longest)
+    return (f"It takes {minutes} min {seconds:02d} s on {timing['cores']} cores of an {timing['cpu']}, from a fresh "
+            f"environment with the install done (the longest steps: {steps}; measured by `scripts/time_demo.py`)")
+
+
+def render(timing: dict) -> None:
+    text = README.read_text()
+    new, count = MARKER.subn(lambda m: m.group(1) + sentence(timing) + m.group(3), text)
+    if count != 1:
+        raise SystemExit("README.md has no <!-- demo-time --> ... <!-- /demo-time --> markers")
+    README.write_text(new)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--render", action="store_true", help="only rewrite the README from the stored timing")
+    args = ap.parse_args()
+    if not args.render:
+        TIMING.write_text(json.dumps(measure(), indent=2) + "\n")
+    render(json.loads(TIMING.read_text()))
+
+
+if __name__ == "__main__":
+    main()
