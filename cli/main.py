@@ -396,7 +396,7 @@ def _format_description(info: dict) -> str:
                    "(default: occgen's default recognizer).")
 @click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(["region", "image"]),
               help="What the scenes' and the tables' occlusion is a fraction of: the whole crop (eval's default, "
-                   "under which Table I takes the paper's shape) or the face region (compose's default).")
+                   "under which Table I takes the paper's shape, every stage's default) or the face region.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, SEED_MAX),
               help="Seed of every stage: the scenes, the trial moves, the models' training and the probes.")
 @click.option("--precision", default="auto", show_default=True, type=click.Choice(["auto", "fp32", "bf16"]),

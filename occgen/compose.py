@@ -59,10 +59,11 @@ class ComposeConfig(Config):
     occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of what "
                                              "--occlusion-of names) for occluded samples.", kind="range", min=0,
                                              max=1, min_open=True, max_open=True)
-    occlusion_of: str = setting("region", "What an occlusion is a fraction of: region, the face region (about x "
-                                          "22-90, y 26-110 of the crop), or image, the whole 112x112 crop. The "
-                                          "label and the needed moves are the same under both: a move clears the "
-                                          "face region.", kind="str", choices=("region", "image"))
+    occlusion_of: str = setting("image", "What an occlusion is a fraction of: image, the whole 112x112 crop (the "
+                                         "default of every stage: the measure under which eval's Table I takes the "
+                                         "paper's shape), or region, the face region (about x 22-90, y 26-110 of "
+                                         "the crop). The label and the needed moves are the same under both: a move "
+                                         "clears the face region.", kind="str", choices=("region", "image"))
     none_fraction: float = setting(0.2, "Fraction of samples labelled none (no occluder on the face region).",
                                    kind="float", min=0, max=1)
     none_beside: float = setting(0.5, "Fraction of none samples that still show an object close beside the face.",

@@ -60,7 +60,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs
     on the same probes.
     ``occlusion_of`` says what the scenes' and the tables' occlusion is a share of: ``image`` (the
-    whole crop, eval's default) or ``region`` (the face region, compose's default).
+    whole crop, every stage's default) or ``region`` (the face region).
     ``seed`` seeds every stage (compose, render, training, the probes) and ``precision`` (auto,
     fp32, bf16) is the arithmetic of the recognizer, the training and the evaluation; both are
     recorded in every manifest, checkpoint and report.  ``moves`` (axis or diagonal) and

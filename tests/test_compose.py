@@ -333,7 +333,9 @@ def test_under_the_image_measure_only_the_counted_fraction_differs(sample_object
 
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=120, seed=4,
                         samples_per_shard=60, occlusion_of="image")
-    assert cfg.scale == SCALES["image"] and ComposeConfig(faces="f", objects="o", num=1).scale == SCALES["region"]
+    assert cfg.scale == SCALES["image"] and ComposeConfig(faces="f", objects="o", num=1).scale == SCALES["image"]
+    assert ComposeConfig(faces="f", objects="o", num=1, occlusion_of="region").scale == SCALES["region"]
+    assert ComposeConfig(faces="f", objects="o", num=1).occlusion_of == "image"  # every stage's default
     compose(cfg, str(tmp_path / "img"))
     manifest = store.read_manifest(tmp_path / "img")
     assert manifest["config"]["occlusion_of"] == "image" and manifest["config"]["scale"] == list(SCALES["image"])

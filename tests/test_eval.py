@@ -188,12 +188,13 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
     assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
     assert report["alignment"].get("not_found", 0) == 0 and report["alignment"]["unreadable"] == 1
-    # eval's default measure is the crop's; the APDC's scenes were composed under compose's, the face
-    # region's: so the probes take the image measure's own sizes, and say so
+    # eval follows the measure of the APDC's training scenes (composed at compose's default, the
+    # crop's): so the probes take those scenes' occluder sizes, and say so
     from occgen.compose import SCALES
 
     dist = report["probe_distribution"]
-    assert report["occlusion_of"] == "image" and set(dist["source"].values()) == {"compose's default"}
+    assert report["occlusion_of"] == "image" and not report["pair_warnings"]
+    assert dist["source"]["gain"] == dist["source"]["scale"] == "the APDC's training scenes"
     assert dist["values"]["gain"] == [1.5, 4.0] and dist["values"]["scale"] == list(SCALES["image"])
     assert report["views_reused"] > 0
     assert report["paper"]["gap_recovered"]["apdc_mr"] > 0.99
@@ -590,3 +591,17 @@ def test_the_documented_cplfw_and_bin_examples_run(tmp_path, small_models, sampl
     b = pq.read_table(tmp_path / "report-bin" / "pairs.parquet").to_pandas()
     assert list(a["same"]) == list(b["same"])
     assert np.allclose(a["t1_0_distance"], b["t1_0_distance"], atol=1e-3)
+
+
+def test_eval_follows_the_measure_of_the_apdcs_training_scenes_and_warns_when_told_otherwise():
+    from occgen.evaluation.evaluate import EvalConfig, measure_of
+
+    cfg = EvalConfig(protocol="lfw", pairs="p", objects="o")
+    region = {"scene_distribution": {"occlusion_of": "region", "gain": [1.5, 4.0]}}
+    assert cfg.occlusion_of is None
+    assert measure_of(cfg, None) == ("image", None)  # no APDC: every stage's default
+    assert measure_of(cfg, region) == ("region", None)  # the APDC's scenes say
+    assert measure_of(cfg, {"scene_distribution": None}) == ("image", None)  # its scenes were gone: unknown
+    measure, warning = measure_of(cfg.replace(occlusion_of="image"), region)
+    assert measure == "image" and "differs from the measure the APDC's training scenes were composed under (region)" in warning
+    assert measure_of(cfg.replace(occlusion_of="region"), region) == ("region", None)

@@ -258,7 +258,9 @@ def test_sface_through_embed_and_train_and_evals_choice_of_recognizer(small_pair
     assert config["recognizer"] == "sface" and config["feature_map"] == "conv_12_relu"
     assert config["map_shape"] == [512, 14, 14] and config["precision"] == "model"
     assert any("no node reads" in n for n in config["recognizer_notes"])
-    assert config["occlusion_of"] == "region"  # carried from the scenes behind the pairs
+    # carried from the scenes behind the pairs (composed at every stage's default, the crop's)
+    assert config["occlusion_of"] == json.loads((small_pairs.parent / "scenes" / "_manifest.json").read_text())[
+        "config"]["occlusion_of"] == "image"
     run_cli("train", "apdc", "--pairs", small_pairs, "--features", tmp_path / "f", "--out", tmp_path / "m",
             "--epochs", "2")
     ck = tmp_path / "m" / "apdc.pt"

@@ -58,12 +58,14 @@ class EvalConfig(Config):
                                        max=1000, min_open=True, aliases=("--step",))
     levels: tuple[float, ...] = setting((0.0, 0.3, 0.4, 0.5, 0.6), "Table I occlusion levels, comma-separated "
                                         "fractions.", kind="floats", min=0, max=1, max_open=True)
-    occlusion_of: str = setting("image", "What the occlusion levels are fractions of: image (the whole 112x112 "
-                                         "crop: the measure under which Table I takes the paper's shape) or region "
-                                         "(the face region, compose's default). The probes' occluder sizes "
-                                         "follow the APDC's training scenes when they were composed under the "
-                                         "same measure, else compose's defaults for it.",
-                                kind="str", choices=("region", "image"))
+    occlusion_of: str | None = setting(None, "What the occlusion levels are fractions of: image (the whole "
+                                              "112x112 crop: the measure under which Table I takes the paper's "
+                                              "shape) or region (the face region). Default: the measure the APDC's "
+                                              "training scenes were composed under, else image; a measure other "
+                                              "than the APDC's is warned about. The probes' occluder sizes follow "
+                                              "the APDC's training scenes when they were composed under the same "
+                                              "measure, else compose's defaults for it.",
+                                       kind="str", choices=("region", "image"))
     spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
                                           min_open=True, max_open=True)
     apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
@@ -185,6 +187,28 @@ def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str
 
 #: the compose settings the probes' occluders are drawn with (their measure is eval's own)
 PROBE_SETTINGS = ("gain", "scale", "across", "soften", "tolerance", "max_rescales", "max_redraws")
+
+
+#: the measure when neither the option nor an APDC says (compose's default too)
+DEFAULT_MEASURE = "image"
+
+
+def measure_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[str, str | None]:
+    """The occlusion measure of the evaluation and a warning, or None: ``--occlusion-of`` when
+    given, else the measure of the APDC's training scenes (as its checkpoint records them; scenes
+    composed before the choice existed measured the face region), else :data:`DEFAULT_MEASURE`.
+    A measure given that differs from the APDC's training scenes' is used, with a warning: the
+    models then meet occluders of other sizes than they were trained on."""
+    trained = None  # unknown without an APDC, or when its scenes folder was gone as it was trained
+    if apdc_checkpoint is not None and apdc_checkpoint.get("scene_distribution"):
+        trained = apdc_checkpoint["scene_distribution"].get("occlusion_of", "region")
+    if cfg.occlusion_of is None:
+        return trained or DEFAULT_MEASURE, None
+    if trained is not None and trained != cfg.occlusion_of:
+        return cfg.occlusion_of, (f"--occlusion-of {cfg.occlusion_of} differs from the measure the APDC's training "
+                                  f"scenes were composed under ({trained}): the probes' occluders are sized for "
+                                  f"{cfg.occlusion_of}, not as the models were trained")
+    return cfg.occlusion_of, None
 
 
 def probe_distribution(cfg: EvalConfig, trained_on: dict | None,
@@ -318,6 +342,12 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         pairs = [pairs[i] for i in index]
     placement = resolve(cfg.device, cfg.precision)
     apdc_checkpoint = load_checkpoint(cfg.apdc, "apdc") if cfg.apdc else None  # read once
+    asked = cfg  # the config as given, which the report records
+    measure, measure_warning = measure_of(cfg, apdc_checkpoint)
+    cfg = cfg.replace(occlusion_of=measure)
+    if measure_warning:
+        warnings.warn(measure_warning, OccgenWarning)
+        pair_warnings.append(measure_warning)
     # the moves: the APDC's classes (the way out of each probe is the shortest over them)
     move_set = move_set_of(apdc_checkpoint) if apdc_checkpoint else moves.AXIS
     labels_of = move_set.names
@@ -487,7 +517,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "apdc_direction_accuracy": direction_accuracy, "apdc_confusion": confusion, "pairwise": pairwise,
         "closed_loop_rule": loop_rule if cfg.mr_rounds > 1 and mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
-        "paper": figures, "config": cfg.to_dict(), "seconds": round(time.perf_counter() - started, 2),
+        "paper": figures, "config": asked.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }
     reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=final, columns=columns,
                         curves=curves)
