@@ -85,9 +85,12 @@ class ApdcDirections:
                 from . import recognizers
                 from .device import resolve
 
-                # the arithmetic the APDC's training features were made in
+                # the arithmetic the APDC's training features were made in ("model": an ONNX graph, which
+                # runs in its own types whatever is asked)
+                precision = self._ck.get("recognizer_precision", "fp32")
                 self._rec = recognizers.load(self._ck["recognizer"],
-                                             placement=resolve("cpu", self._ck.get("recognizer_precision", "fp32")))
+                                             placement=resolve("cpu", precision if precision in ("fp32", "bf16")
+                                                               else "fp32"))
             images = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])
             name = self._ck["feature_map"]
             _, maps = self._rec(images, (name,))

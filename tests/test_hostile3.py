@@ -400,15 +400,21 @@ def test_a_store_that_stops_answering_fails_the_run_in_one_line_within_its_time_
     assert time.monotonic() - started < 100
 
 
-def test_sigterm_stops_a_run_waiting_on_a_silent_store_within_the_grace(silent_store, tmp_path):
+def _waiting_on(store, tmp_path, grace: str):
+    """An extract from the silent store, once it is waiting on the store's answer."""
     proc = _started(["extract", "--annotations", "s3://inputs/coco/instances_train2017.json", "--images",
                      "s3://inputs/coco/images", "--out", tmp_path / "objects"],
-                    silent_store.env(OCCGEN_STOP_GRACE="3", OCCGEN_NETWORK_TIMEOUT="600"))
+                    store.env(OCCGEN_STOP_GRACE=grace, OCCGEN_NETWORK_TIMEOUT="600"))
     deadline = time.monotonic() + 30
-    while not silent_store.held and time.monotonic() < deadline:
+    while not store.held and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert silent_store.held, "the run never reached the store"
+    assert store.held, "the run never reached the store"
     time.sleep(1)
+    return proc
+
+
+def test_sigterm_stops_a_run_waiting_on_a_silent_store_within_the_grace(silent_store, tmp_path):
+    proc = _waiting_on(silent_store, tmp_path, grace="3")
     proc.send_signal(signal.SIGTERM)
     _ends_within(proc, 20)
     err = proc.stderr.read()
@@ -416,13 +422,7 @@ def test_sigterm_stops_a_run_waiting_on_a_silent_store_within_the_grace(silent_s
 
 
 def test_a_second_signal_exits_at_once(silent_store, tmp_path):
-    proc = _started(["extract", "--annotations", "s3://inputs/coco/instances_train2017.json", "--images",
-                     "s3://inputs/coco/images", "--out", tmp_path / "objects"],
-                    silent_store.env(OCCGEN_STOP_GRACE="600", OCCGEN_NETWORK_TIMEOUT="600"))
-    deadline = time.monotonic() + 30
-    while not silent_store.held and time.monotonic() < deadline:
-        time.sleep(0.1)
-    time.sleep(1)
+    proc = _waiting_on(silent_store, tmp_path, grace="600")
     proc.send_signal(signal.SIGTERM)
     time.sleep(1)
     if proc.poll() is None:  # the first asked for a clean stop; the second does not wait for it

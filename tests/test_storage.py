@@ -317,29 +317,37 @@ def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
 
 
 def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
-    import threading
-
-    from occgen.output import ObjectLock, OutputLocked
-
     for attempt in range(3):
-        prefix = f"s3://out/race-{attempt}"
-        results, start = [], threading.Barrier(4)
-
-        def take():
-            start.wait()
-            try:
-                results.append(ObjectLock(prefix).acquire())
-            except OutputLocked:
-                results.append(None)
-
-        threads = [threading.Thread(target=take) for _ in range(4)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        results = _race(f"s3://out/race-{attempt}", 4)
         winners = [r for r in results if r is not None]
         assert len(winners) == 1, results
         winners[0].release()
+
+
+def _race(prefix: str, n: int, ttl=None) -> list:
+    """``n`` threads taking the lock of ``prefix`` at one moment: each one's lock, or None if refused."""
+    import threading
+    import warnings
+
+    from occgen.output import ObjectLock, OutputLocked
+
+    results, start = [], threading.Barrier(n)
+
+    def take():
+        start.wait()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the takeover's warning, once a thread
+            try:
+                results.append(ObjectLock(prefix, ttl=ttl).acquire())
+            except OutputLocked:
+                results.append(None)
+
+    threads = [threading.Thread(target=take) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return results
 
 
 def _recordio(folder, n):
@@ -524,31 +532,12 @@ def test_of_many_runs_taking_over_one_expired_lock_exactly_one_wins(s3):
     """The takeover is a compare-and-swap (If-Match on the expired lock's ETag): by construction,
     not by a later renewal finding the other's token."""
     import json
-    import threading
-    import warnings
-
-    from occgen.output import ObjectLock, OutputLocked
 
     for attempt in range(4):
         prefix = f"takeover-{attempt}"
         expired = {"state": "held", "token": "dead", "pid": 1, "host": "gone", "expires": time.time() - 5}
         s3.client().put_object(Bucket="out", Key=f"{prefix}/.occgen.lock", Body=json.dumps(expired).encode())
-        results, start = [], threading.Barrier(6)
-
-        def take():
-            start.wait()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                try:
-                    results.append(ObjectLock(f"s3://out/{prefix}", ttl=60).acquire())
-                except OutputLocked:
-                    results.append(None)
-
-        threads = [threading.Thread(target=take) for _ in range(6)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        results = _race(f"s3://out/{prefix}", 6, ttl=60)
         winners = [r for r in results if r is not None]
         assert len(winners) == 1 and len(results) == 6, results
         held = json.loads(s3.objects("out", prefix)[".occgen.lock"])
