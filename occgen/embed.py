@@ -193,5 +193,5 @@ def feature_info(features_dir: str) -> dict:
     c = open_input(features_dir, [TABLE], complete=False)["config"]
     return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
             "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
-            "precision": c.get("precision", "fp32"),
+            "precision": c.get("precision", "fp32"), "recognizer_options": dict(c.get("recognizer_options") or {}),
             "data_sha256": (c.get("inputs") or {}).get("data_sha256")}

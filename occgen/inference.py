@@ -88,9 +88,11 @@ class ApdcDirections:
                 # the arithmetic the APDC's training features were made in ("model": an ONNX graph, which
                 # runs in its own types whatever is asked)
                 precision = self._ck.get("recognizer_precision", "fp32")
+                # with the options it was fed with (an ONNX model's feature output, input size, ...)
                 self._rec = recognizers.load(self._ck["recognizer"],
                                              placement=resolve("cpu", precision if precision in ("fp32", "bf16")
-                                                               else "fp32"))
+                                                               else "fp32"),
+                                             **(self._ck.get("recognizer_options") or {}))
             images = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])
             name = self._ck["feature_map"]
             _, maps = self._rec(images, (name,))

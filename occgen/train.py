@@ -477,6 +477,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, move_set.names,
                     inputs=data_fingerprint(cfg.data, cfg.features),
                     recognizer=info["recognizer"], recognizer_precision=info["precision"],
+                    recognizer_options=info["recognizer_options"],
                     scene_distribution=scene_distribution(cfg.data),
                     recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
                     input_shape=list(info["map_shape"]), loop_rule=loop_rule, verification_threshold=threshold)

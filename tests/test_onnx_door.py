@@ -340,3 +340,28 @@ def test_a_model_whose_output_has_one_row_for_a_batch_gives_one_line(tmp_path):
     with pytest.raises(RecognizerError, match="each face needs its own row"):
         rec = load(f"onnx:{tmp_path / 'one.onnx'}")
         rec(_faces(4))
+
+
+def test_an_onnx_checkpoint_rebuilds_its_recognizer_with_the_options_it_was_embedded_with(small_pairs,
+                                                                                         sample_objects, tmp_path):
+    """render --apdc (without features) and eval run an ONNX APDC's recognizer fed as embed fed it:
+    its feature output and input options travel in the checkpoint."""
+    pytest.importorskip("torch")
+    from conftest import compose_sample
+    from occgen.checkpoints import load_checkpoint
+    from occgen.evaluation.evaluate import EvalConfig, recognizer_options
+    from occgen.render import RenderConfig, render
+
+    spec, _ = _exported_like(tmp_path / "exported.onnx")
+    run_cli("embed", "--pairs", small_pairs, "--recognizer", spec, "--feature-output", "stage", "--out", tmp_path / "f")
+    run_cli("train", "apdc", "--pairs", small_pairs, "--features", tmp_path / "f", "--out", tmp_path / "m",
+            "--epochs", "2")
+    ck = load_checkpoint(str(tmp_path / "m" / "apdc.pt"), "apdc")
+    assert ck["recognizer"] == spec and ck["recognizer_options"]["feature_output"] == "stage"
+    scenes = compose_sample(sample_objects, tmp_path / "scenes", num=24, seed=5, samples_per_shard=24)
+    made = render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(tmp_path / "m")), str(tmp_path / "pairs_apdc"))
+    assert made["complete"] and made["counters"]["occluded_scenes"] > 0
+    cfg = EvalConfig(protocol="lfw", pairs="p", objects="o", apdc=str(tmp_path / "m" / "apdc.pt"))
+    assert recognizer_options(cfg, ck)["feature_output"] == "stage"
+    given = cfg.replace(recognizer="dlib")  # another recognizer: its own options, not the checkpoint's
+    assert recognizer_options(given, ck) == {}

@@ -180,9 +180,17 @@ def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str
     if cfg.recognizer:
         return cfg.recognizer
     if cfg.apdc:
-
         return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or DEFAULT
     return DEFAULT
+
+
+def recognizer_options(cfg: EvalConfig, apdc_checkpoint: dict | None) -> dict:
+    """How to feed the recognizer: the options given, else, when eval runs the APDC's own
+    recognizer, the options it was embedded with (as its checkpoint records them)."""
+    given = {k: v for k, v in cfg.recognizer_options.items() if v is not None}
+    if given or cfg.recognizer or apdc_checkpoint is None:
+        return dict(cfg.recognizer_options)
+    return dict(apdc_checkpoint.get("recognizer_options") or {})
 
 
 #: the compose settings the probes' occluders are drawn with (their measure is eval's own)
@@ -352,7 +360,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     move_set = move_set_of(apdc_checkpoint) if apdc_checkpoint else moves.AXIS
     labels_of = move_set.names
     fixed, threshold_info = threshold_of(cfg, apdc_checkpoint)
-    rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement, **cfg.recognizer_options)
+    rec = recognizers.load(recognizer_spec(cfg, apdc_checkpoint), placement=placement,
+                           **recognizer_options(cfg, apdc_checkpoint))
     for note in rec.notes:
         log(f"{rec.id}: {note}")
     apdc, mr, compare_mr, feature_map, trained_on, loop_rule, models = _load_models(cfg, rec, apdc_checkpoint)
