@@ -510,6 +510,12 @@ class MrConfig(Config):
     val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
                                   min_open=True, max_open=True)
     mirror: bool = setting(True, "Mirror random pairs in training.", kind="bool")
+    quantile: float | None = setting(None, "Train for the cost that matters: regress this quantile of the ratio "
+                                           "(the pinball loss) instead of the paper's symmetric loss (the default). "
+                                           "Stopping short costs the recognition, going too far only travel: below "
+                                           "0.5 the MR errs towards going further (0.2: it stops short about a "
+                                           "fifth as often as it would at the median).", kind="float", min=0, max=1,
+                                 min_open=True, max_open=True)
     seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
     precision: str = precision_setting("training")
@@ -627,10 +633,12 @@ def _predict_mr(model, p: dict, rows: np.ndarray, placement=None, batch_size: in
 
 
 def mr_figures(pred: np.ndarray, ratio: np.ndarray, trial: np.ndarray, needed: np.ndarray) -> dict:
-    """Validation MAE of the ratio and the median relative error of the implied total move."""
+    """Validation MAE of the ratio, the median relative error of the implied total move, and the
+    share of the pairs on which that move would stop short of the needed distance."""
     total = trial / np.maximum(pred, 1e-3)
     rel = np.abs(total - needed) / needed
-    return {"val_mae": float(np.abs(pred - ratio).mean()), "median_move_error": float(np.median(rel))}
+    return {"val_mae": float(np.abs(pred - ratio).mean()), "median_move_error": float(np.median(rel)),
+            "val_stops_short": float((total < needed).mean()) if len(total) else None}
 
 
 def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
@@ -677,7 +685,11 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
             a = torch.where(flip[:, None, None, None], a.flip(2), a)
             c = torch.where(flip[:, None, None, None], c.flip(2), c)
         x = model.inputs(a, c).contiguous(memory_format=torch.channels_last)
-        return torch.nn.functional.smooth_l1_loss(model(x).float(), ratio, beta=0.05)
+        pred = model(x).float()
+        if cfg.quantile is None:  # the paper's: symmetric about the true ratio
+            return torch.nn.functional.smooth_l1_loss(pred, ratio, beta=0.05)
+        miss = ratio - pred  # the pinball loss of the quantile: over-predicting the ratio (stopping short) costs more below 0.5
+        return torch.maximum(cfg.quantile * miss, (cfg.quantile - 1) * miss).mean()
 
     losses = _fit(model, opt, step, lambda: loader, cfg.epochs, placement, bar, sched)
     v = np.flatnonzero(val)

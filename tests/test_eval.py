@@ -192,6 +192,20 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     # crop's): so the probes take those scenes' occluder sizes, and say so
     from occgen.compose import SCALES
 
+    # every miss of the full method is put down to one cause, recounted here from the per-pair table
+    import pyarrow.parquet as pq
+
+    from occgen.evaluation.report import method_prefix
+
+    table = pq.read_table(out / "pairs.parquet").to_pydict()
+    for step, block in report["table2_misses"]["steps"].items():
+        full, oracle = method_prefix(float(step), "apdc_mr"), method_prefix(float(step), "oracle")
+        miss = [i for i, (a, b) in enumerate(zip(table[f"{full}_correct"], table[f"{oracle}_correct"])) if b and not a]
+        wrong = [i for i in miss if table["t2_apdc_choice"][i] != table["t2_way_out"][i]]
+        short = [i for i in miss if i not in wrong and table[f"{full}_travel"][i] < table["t2_needed"][i]]
+        assert block["misses"] == len(miss) and block["counts"] == {
+            "wrong_direction": len(wrong), "too_short": len(short), "recognizer": len(miss) - len(wrong) - len(short)}
+    assert "misses (pairs the oracle gets right and it gets wrong)" in (out / "report.md").read_text()
     dist = report["probe_distribution"]
     assert report["occlusion_of"] == "image" and not report["pair_warnings"]
     assert dist["source"]["gain"] == dist["source"]["scale"] == "the APDC's training scenes"

@@ -219,3 +219,15 @@ def test_an_installed_backbone_trains_and_evaluates_through_the_cli(pairs, small
     assert missing.returncode == 1 and "backbone 'tiny', which is not available here" in missing.stderr
     bad = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "m2", "--backbone", "nope", check=False)
     assert bad.returncode == 1 and "no MR backbone named 'nope' (there are: lean_cnn, small_cnn" in bad.stderr
+
+
+def test_a_lower_quantile_stops_short_less_often(small_pairs, tmp_path):
+    """train mr --quantile: the pinball loss of a quantile of the ratio; a low one errs towards
+    going further, so its moves stop short of the needed distance less often than a high one's."""
+    from occgen.train import MrConfig, train_mr
+
+    low = train_mr(MrConfig(data=str(small_pairs), epochs=4, quantile=0.15), str(tmp_path / "low" / "mr.pt"))
+    high = train_mr(MrConfig(data=str(small_pairs), epochs=4, quantile=0.85), str(tmp_path / "high" / "mr.pt"))
+    assert low["val_stops_short"] < high["val_stops_short"]
+    paper = MrConfig(data=str(small_pairs))
+    assert paper.quantile is None  # the paper's symmetric loss stays the default

@@ -25,7 +25,7 @@ from ..config import Config, seed_setting, setting
 from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError, OccgenError, OccgenWarning
 from ..faces.align import NoFace, canonical_with_path
-from . import active, paper, protocols, statistics
+from . import active, misses, paper, protocols, statistics
 from . import report as reporting
 from . import verification
 from .verification import squared_distance
@@ -455,6 +455,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     clean_row, clean_right = accuracy(session.features([("clean", p.second.key) for p in pairs], aligned)[0],
                                       "t2_clean")
     table2, final, pairwise, right_by_step = {}, {}, {}, {}
+    missed = {"method": "apdc_mr", "causes": list(misses.CAUSES), "steps": {}}
     for step in cfg.steps:
         outcomes = {"baseline": fixed_outcomes["baseline"]}
         if apdc is not None:
@@ -484,6 +485,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
             row["paper"] = figures["table2"].get(name) if figures else None
             row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
         table2[f"{step:g}"] = rows
+        if "apdc_mr" in outcomes and chosen is not None:
+            missed["steps"][f"{step:g}"] = misses.breakdown(right["apdc_mr"], right["oracle"], chosen, labels,
+                                                            outcomes["apdc_mr"].travel, columns["t2_needed"])
         pairwise[f"{step:g}"] = statistics.pairwise(right)
         right_by_step[f"{step:g}"] = right
         if not final:
@@ -524,6 +528,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "table2_by_level": by_level, "table2_by_way_out": by_way_out,
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
         "apdc_direction_accuracy": direction_accuracy, "apdc_confusion": confusion, "pairwise": pairwise,
+        "table2_misses": missed if missed["steps"] else None,
         "closed_loop_rule": loop_rule if cfg.mr_rounds > 1 and mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": asked.to_dict(), "seconds": round(time.perf_counter() - started, 2),

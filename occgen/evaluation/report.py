@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from .. import camera, imageio, moves, store
+from . import misses
 from ..preview import caption, grid
 
 METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
@@ -113,6 +114,7 @@ def markdown(report: dict) -> str:
                   "| true way out | " + " | ".join(c["labels"]) + " |", "|---|" + "---|" * len(c["labels"])]
         lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c["labels"], c["matrix"])]
         lines.append("")
+    lines += misses.markdown(report.get("table2_misses"))
     rule = report.get("closed_loop_rule")
     if rule:
         lines.append(f"The closed loop's stopping rule, fitted on the APDC's validation scenes: after the full method's "
