@@ -135,11 +135,11 @@ def sample_objects(tmp_path_factory):
     return out
 
 
-def compose_sample(objects, out, num, seed, samples_per_shard):
+def compose_sample(objects, out, num, seed, samples_per_shard, **settings):
     from occgen.compose import ComposeConfig, compose
 
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=num, seed=seed,
-                          samples_per_shard=samples_per_shard), str(out))
+                          samples_per_shard=samples_per_shard, **settings), str(out))
     return out
 
 

@@ -13,8 +13,6 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.xdist_group("ray")  # Ray is started and stopped machine-wide: one worker
-
 from conftest import SAMPLE, run_cli, shard_bytes
 
 pytest.importorskip("ray")

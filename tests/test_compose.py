@@ -16,7 +16,8 @@ from conftest import LFW, ROOT, SAMPLE, compose_sample, run_cli, shard_bytes
 
 @pytest.fixture(scope="module")
 def scenes_dir(sample_objects, tmp_path_factory):
-    return compose_sample(sample_objects, tmp_path_factory.mktemp("scenes"), 300, 3, 100)
+    # the face region's measure, which these tests measure independently (the crop's has its own test)
+    return compose_sample(sample_objects, tmp_path_factory.mktemp("scenes"), 300, 3, 100, occlusion_of="region")
 
 
 def _mask(row):
@@ -280,7 +281,8 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     from occgen.errors import OccgenError
 
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=40, none_fraction=0.0,
-                        scale=(0.5, 0.7), occlusion=(0.4, 0.6), max_redraws=1, max_rescales=0, samples_per_shard=10)
+                        scale=(0.5, 0.7), occlusion=(0.4, 0.6), max_redraws=1, max_rescales=0, samples_per_shard=10,
+                        occlusion_of="region")  # targets sized for the face region's measure
     one = compose(cfg, str(tmp_path / "one"))
     compose(cfg, str(tmp_path / "two"), workers=2)
     assert one["counters"]["target_redraws"] > 0 and one["counters"]["samples"] == 40

@@ -2,8 +2,6 @@
 
 import pytest
 
-pytestmark = pytest.mark.xdist_group("ray")  # Ray is started and stopped machine-wide: one worker
-
 from conftest import SAMPLE, shard_bytes
 
 from occgen.compose import ComposeConfig, compose

@@ -8,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.xdist_group("ray")  # Ray is started and stopped machine-wide: one worker
-
 from occgen import store
 
 from conftest import run_cli, shard_bytes

@@ -229,13 +229,14 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None,
 
     from ..compose import SCALES, ComposeConfig
 
-    same_measure = (trained_on or {}).get("occlusion_of", "region") == cfg.occlusion_of
+    measure = cfg.occlusion_of or DEFAULT_MEASURE  # a config not yet resolved by measure_of
+    same_measure = (trained_on or {}).get("occlusion_of", "region") == measure
     base = {k: v for k, v in (trained_on or {}).items() if k in PROBE_SETTINGS} if same_measure else {}
     given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
     defaults = {f.name: f.default for f in dataclasses.fields(ComposeConfig) if f.name in PROBE_SETTINGS}
-    defaults["scale"] = SCALES[cfg.occlusion_of]
+    defaults["scale"] = SCALES[measure]
     used = {k: tuple(v) if isinstance(v, list) else v for k, v in {**defaults, **base, **given}.items()}
-    settings = SceneSettings(**used, occlusion_of=cfg.occlusion_of, moves=move_set.name, occluders=cfg.occluders)
+    settings = SceneSettings(**used, occlusion_of=measure, moves=move_set.name, occluders=cfg.occluders)
     used["occluders"] = cfg.occluders
     given = {**given, **({"occluders": cfg.occluders} if cfg.occluders != (1, 1) else {})}
     source = {k: "option" if k in given else "the APDC's training scenes" if k in base else "compose's default"
