@@ -416,7 +416,8 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
     \b
     extract (train and val objects) -> compose 600 scenes -> render pairs -> embed x_t with
     the recognizer -> train the direction classifier and the movement regressor, with two people held
-    out for evaluation.  Runs again on the same folder resume (and keep trained checkpoints);
+    out for evaluation.  Runs again on the same folder resume (and keep trained checkpoints, and
+    the report when its models, objects, pairs and config are the same);
     every output folder can be opened with `occgen inspect`.
     """
     from occgen.demo import run_demo

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 from importlib import resources
@@ -12,6 +14,8 @@ from .compose import ComposeConfig, compose
 from .extract import ExtractConfig, extract
 from .preview import write_sheet
 from .render import RenderConfig, render
+from .stage import folder_fingerprint
+from .store import write_whole
 
 
 def sample_dir() -> Path:
@@ -154,8 +158,25 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
                      max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of, seed=seed,
                      precision=precision, occluders=occluders)
+    # what the report is made from: a resume whose models, objects, pairs and config are all the same
+    # keeps the report an earlier run made, as it keeps the checkpoints
+    made_from = {"config": json.loads(json.dumps(cfg.to_dict())), "objects_val": folder_fingerprint(cfg.objects),
+                 "pairs": hashlib.sha256(pairs.read_bytes()).hexdigest(),
+                 **{name: hashlib.sha256((out / name).read_bytes()).hexdigest()
+                    for name in ("apdc.pt", "mr.pt", "mr_label.pt")}}
+    record, report_file = out / "eval_made_from.json", out / "eval" / "report.json"
+    if not overwrite and record.is_file() and report_file.is_file():
+        try:
+            if json.loads(record.read_text()) == made_from:
+                log(f"eval: kept {report_file} from an earlier run (the same models, objects, pairs and config)")
+                log((out / "eval" / "report.md").read_text())
+                return json.loads(report_file.read_text())
+        except (OSError, ValueError):
+            pass  # an unreadable record: the report is made again
+    record.unlink(missing_ok=True)
     bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
     report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
+    write_whole(record, (json.dumps(made_from, indent=1) + "\n").encode())
     log((out / "eval" / "report.md").read_text())
     return report
 

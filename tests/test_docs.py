@@ -85,6 +85,14 @@ def test_demo_runs_on_shipped_sample(tmp_path):
 
             warnings.warn(note)
     assert "apdc: kept" in again.stdout and "mr: kept" in again.stdout
+    # nothing it is made from changed: the report is kept too, not made again
+    assert "eval: kept" in again.stdout and json.loads((demo / "eval" / "report.json").read_text()) == report
+    import hashlib
+
+    made_from = json.loads((demo / "eval_made_from.json").read_text())  # what "the same" is checked against
+    assert {k: made_from[k] for k in ("apdc.pt", "mr.pt", "mr_label.pt")} == {
+        k: hashlib.sha256((demo / k).read_bytes()).hexdigest() for k in ("apdc.pt", "mr.pt", "mr_label.pt")}
+    assert made_from["config"] == report["config"]
 
 
 def test_the_readmes_demo_time_is_the_measured_one():

@@ -439,3 +439,4 @@ def test_every_time_limit_is_checked_in_one_line(name, monkeypatch):
     with pytest.raises(ConfigError, match=f"{name}: must be a number of seconds"):
         {"OCCGEN_NETWORK_TIMEOUT": stopping.network_timeout, "OCCGEN_MODEL_TIMEOUT": stopping.model_timeout,
          "OCCGEN_STOP_GRACE": stopping.stop_grace}[name]()
+
