@@ -47,7 +47,7 @@ torch.set_num_threads({threads})
 from occgen.models import MovementRegressor
 for backbone in ("small_cnn", "lean_cnn"):
     for layout in ("contiguous", "channels_last"):
-        fmt = getattr(torch, layout + "_format")
+        fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
         model = MovementRegressor(size=64, width=16, backbone=backbone).to(memory_format=fmt)
         opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
         a = torch.randint(0, 255, (32, 64, 64, 3), dtype=torch.uint8)
@@ -85,7 +85,14 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--threads", default="1,2", help="thread counts to measure, comma-separated")
     ap.add_argument("--work", default=None)
+    ap.add_argument("--profile-only", action="store_true", help="only the profile of one step of each backbone")
     args = ap.parse_args()
+    if args.profile_only:
+        for threads in (int(t) for t in args.threads.split(",")):
+            for r in run(PROFILE.format(threads=threads), ROOT, threads):
+                print(f"profile, {threads} thread(s): {r['backbone']} {r['layout']}: {r['samples_per_s']:.0f} "
+                      f"samples/s a step, shares {r['shares']}")
+        return
     work = Path(args.work or tempfile.mkdtemp(prefix="occgen-bench-mr-"))
     data = str(pairs(work, args.scenes))
     checkouts = {"previous": Path(args.previous).resolve(), "this": ROOT}
