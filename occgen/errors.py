@@ -41,3 +41,11 @@ def first_line(error: BaseException, limit: int = 160) -> str:
     the message is empty (as a library's error may be)."""
     lines = str(error).strip().splitlines()
     return (lines[0] if lines else type(error).__name__)[:limit]
+
+
+def printable(value, limit: int = 120) -> str:
+    """``value`` as one line of at most ``limit`` characters that a terminal shows as it is: a
+    control character, a newline or an escape sequence is written as its escape (``\\n``,
+    ``\\x1b``), never emitted.  For text that comes from outside (a lock's owner, a setting)."""
+    text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(value))
+    return text if len(text) <= limit else text[:limit - 3] + "..."

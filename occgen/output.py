@@ -30,7 +30,7 @@ from pathlib import Path
 from . import __version__
 from . import schema as schemas, stopping, storage, userfiles
 from .card import NAMES as CARD_NAMES
-from .errors import InputError, OccgenError, OccgenWarning
+from .errors import InputError, OccgenError, OccgenWarning, printable
 from .store import (_SHARD_NAME, _TMP_MARK, LEGACY_MANIFEST, LOCK, MANIFEST, OutputConflict, OutputLocked,
                     WriteFailed, add_counters, entry_problem, shard_name)
 
@@ -248,14 +248,6 @@ def _owner_record(fd: int) -> dict:
     return record if isinstance(record, dict) else {}
 
 
-def printable(value, limit: int = 120) -> str:
-    """``value`` as one line of at most ``limit`` characters that a terminal shows as it is: a
-    control character, a newline or an escape sequence is written as its escape (``\\n``,
-    ``\\x1b``), never emitted.  For text that comes from storage (a lock's owner, a name)."""
-    text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(value))
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
 def _describe(record: dict) -> str:
     """``(pid N) on HOST since T, running 'occgen ...'``, as far as the record says.  Every field
     is the lock file's or object's data, so untrusted: a pid that is not a plain integer is
@@ -340,10 +332,6 @@ class ObjectLock:
         self.record["expires"] = time.time() + self.ttl
         return (json.dumps(self.record, sort_keys=True) + "\n").encode()
 
-    @property
-    def _swaps(self) -> bool:
-        return bool(getattr(self.folder, "swaps", False))
-
     def acquire(self) -> "ObjectLock":
         if isinstance(self.folder, storage.RemoteFolder):
             self.folder.check_bucket()
@@ -364,7 +352,7 @@ class ObjectLock:
                                    "wait for it to finish, or choose another output prefix")
             warnings.warn(f"{self.folder.location}: the run that held it last {_describe(holder)} let its lock "
                           "expire without releasing it; taking it over", OccgenWarning, stacklevel=2)
-            if self._swaps and version:
+            if self.folder.swaps and version:
                 if self.folder.replace_if(LOCK, self._body(), version):  # exactly one taker wins
                     self._start_renewing()
                     return self
@@ -380,7 +368,7 @@ class ObjectLock:
         """The lock's record as read from the store (untrusted data) and its version; (None, None)
         when it is gone, a record reading as expired when it is not one occgen wrote."""
         try:
-            if self._swaps:
+            if self.folder.swaps:
                 data, version = self.folder.read_versioned(LOCK, "manifest")
             else:
                 data, version = self.folder.read(LOCK, "manifest"), None
@@ -417,7 +405,7 @@ class ObjectLock:
             if holder is None or holder.get("token") != self.token:
                 raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
                                    f"{_describe(holder or {})}; stopping")
-            if self._swaps and version:
+            if self.folder.swaps and version:
                 if not self.folder.replace_if(LOCK, self._body(), version):
                     raise OutputLocked(f"{self.folder.location}: this run's lock was taken over by another run "
                                        "as it was renewed; stopping")

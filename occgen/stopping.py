@@ -24,7 +24,7 @@ import os
 import threading
 from typing import Callable
 
-from .errors import ConfigError
+from .errors import ConfigError, printable
 
 
 def seconds(name: str, default: float, low: float, high: float) -> float:
@@ -38,8 +38,7 @@ def seconds(name: str, default: float, low: float, high: float) -> float:
     except ValueError:
         value = math.nan
     if not (low <= value <= high):  # NaN fails both sides
-        shown = "".join(c if c.isprintable() else "?" for c in raw[:40])
-        raise ConfigError(name, shown, f"must be a number of seconds from {low:g} to {high:g}")
+        raise ConfigError(name, printable(raw, 40), f"must be a number of seconds from {low:g} to {high:g}")
     return value
 
 

@@ -149,6 +149,8 @@ class Folder:
 
     location: str
     remote: bool
+    #: whether :meth:`replace_if` (a compare-and-swap on an object's version) is there
+    swaps: bool = False
 
     def where(self, name: str = "") -> str:
         """The location of ``name`` in this folder, as text for messages."""
@@ -409,11 +411,7 @@ class RemoteFolder(Folder):
                 before = self.fs.info(key, refresh=True).get("ETag")
                 data = self.read(name, kind)
                 after = self.fs.info(key, refresh=True).get("ETag")
-            except NotFound:
-                raise
-            except FileNotFoundError as e:
-                raise self._fail("read", e, name) from None
-            except StorageError:
+            except StorageError:  # NotFound included: read said it in one line
                 raise
             except Exception as e:  # noqa: BLE001
                 raise self._fail("read", e, name) from None
