@@ -33,7 +33,7 @@ import threading
 import cv2
 import numpy as np
 
-from .. import stopping, userfiles
+from .. import stopping, storage, userfiles
 from ..errors import first_line
 from . import Recognizer, RecognizerError
 
@@ -101,10 +101,11 @@ def _load_external_data(model, path: str) -> None:
     external = [t for t in _tensors(model.graph) if t.data_location == onnx.TensorProto.EXTERNAL]
     if not external:
         return
-    if not path or "://" in str(path):
+    if not path or storage.is_url(path):
         raise RecognizerError(f"{path}: its tensors are stored in external files, which occgen reads only beside a "
                               "model on a local disk")
     folder = os.path.realpath(os.path.dirname(os.path.abspath(path)))
+    files: dict[str, bytes] = {}  # each external file read once, as a user's file (bounded, no FIFO), then sliced
     for tensor in external:
         info = {e.key: e.value for e in tensor.external_data}
         location = info.get("location", "")
@@ -113,13 +114,16 @@ def _load_external_data(model, path: str) -> None:
             raise RecognizerError(f"{path}: tensor {tensor.name!r} names external data {location!r}, outside the "
                                   "model's folder; occgen reads external data only from beside the model")
         try:
+            if target not in files:
+                files[target] = userfiles.read_bytes(target, "model")
             offset, length = int(info.get("offset", 0)), info.get("length")
-            with open(target, "rb") as f:
-                f.seek(offset)
-                data = f.read(int(length)) if length is not None else f.read(userfiles.LIMITS["model"] + 1)
-        except (OSError, ValueError) as e:
+            end = offset + int(length) if length is not None else None
+            if offset < 0 or (end is not None and end < offset):
+                raise ValueError(f"offset {offset} and length {length} name no bytes of it")
+        except (OSError, ValueError, userfiles.UnsafeFile) as e:
             raise RecognizerError(f"{path}: cannot read external data {location!r} of tensor {tensor.name!r} "
                                   f"({first_line(e)})") from None
+        data = files[target][offset:end]
         if length is not None and len(data) != int(length):
             raise RecognizerError(f"{path}: external data {location!r} of tensor {tensor.name!r} is shorter than "
                                   "the model says")
