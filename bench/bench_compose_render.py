@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
 from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import imageio, output, store, template  # noqa: E402
+from occgen import imageio, output, template, formats  # noqa: E402
 from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
 from occgen.extract import ExtractConfig, extract  # noqa: E402
 from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
@@ -149,7 +149,7 @@ def main():
         return time.perf_counter() - t0
 
     run_compose()
-    rows = store.read_table(tmp / "scenes").to_pylist()
+    rows = formats.read_table(tmp / "scenes").to_pylist()
     face_files = sorted((SAMPLE / "faces").glob("*/*.jpg"))
 
     object_index = {oid: j for j, oid in enumerate(task.objects.ids)}

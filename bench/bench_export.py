@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import store  # noqa: E402
+from occgen import formats  # noqa: E402
 from occgen.compose import ComposeConfig, compose  # noqa: E402
 from occgen.export import export_webdataset  # noqa: E402
 from occgen.extract import ExtractConfig, extract  # noqa: E402
@@ -54,9 +54,9 @@ def main() -> None:
                 record = export_webdataset(str(folder), str(tmp / "out"), 1000, str(join) if join else None,
                                            overwrite=True)
                 times.append(time.perf_counter() - t0)
-            parquet = sum(e["bytes"] for e in store.read_manifest(folder)["shards"])
+            parquet = sum(e["bytes"] for e in formats.read_manifest(folder)["shards"])
             if join:
-                parquet += sum(e["bytes"] for e in store.read_manifest(join)["shards"])
+                parquet += sum(e["bytes"] for e in formats.read_manifest(join)["shards"])
             result[name] = {"samples": record["samples"], "samples_per_s": round(record["samples"] / min(times), 1),
                             "tar_bytes": record["bytes"], "parquet_bytes": parquet,
                             "tar_over_parquet": round(record["bytes"] / parquet, 2)}

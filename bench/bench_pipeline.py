@@ -61,10 +61,10 @@ def main() -> None:
             raise SystemExit(f"{name} did not finish")
         rows.append((name, unit, m, folder))
         print(f"{name}: {m['seconds']} s, tree RSS {m['peak_rss_mb']} MB, PSS {m['peak_pss_mb']} MB", flush=True)
-    from occgen import store
+    from occgen import formats
 
-    counts = {"photos": store.read_manifest(work / "objects")["counters"]["photos_read"],
-              "scenes": args.num, "pairs": store.read_manifest(work / "pairs")["rows"]}
+    counts = {"photos": formats.read_manifest(work / "objects")["counters"]["photos_read"],
+              "scenes": args.num, "pairs": formats.read_manifest(work / "pairs")["rows"]}
     total = sum(m["seconds"] for _, _, m, _ in rows)
     print()
     print(f"{args.num} samples, {args.workers} workers, {args.epochs} epochs of each training")

@@ -46,15 +46,15 @@ def objects(tmp: Path) -> Path:
 def many_objects(src: Path, out: Path, count: int) -> Path:
     """An objects folder of ``count`` train objects: the sample's objects repeated under new ids,
     to measure compose's memory with a COCO-sized object bank."""
-    from occgen import output as outputs, store
+    from occgen import output as outputs, formats
 
-    rows = [r for r in store.read_table(src).to_pylist() if r["split"] == "train"]
+    rows = [r for r in formats.read_table(src).to_pylist() if r["split"] == "train"]
     per_shard = 2000
     shards = (count + per_shard - 1) // per_shard
     output = outputs.open_output(out, "objects", {"replicated_from": str(src), "count": count}, shards)
     for i in range(shards):
         part = [dict(rows[j % len(rows)], object_id=f"train-copy-{j}") for j in range(i * per_shard, min(count, (i + 1) * per_shard))]
-        output.record(store.write_shard(out, i, "objects", part), {"kept": len(part)})
+        output.record(formats.write_shard(out, i, "objects", part), {"kept": len(part)})
     return out
 
 

@@ -5,7 +5,7 @@ way render and embed read their input, three ways, interleaved, best of each kep
 
 * ``floor``: the file's bytes read, nothing else;
 * ``plain``: ``pyarrow.parquet.ParquetFile(path)`` and its batches (the reader before the check);
-* ``occgen``: :func:`occgen.store.open_shard` with the recorded sha256 (bytes read once, hashed,
+* ``occgen``: :func:`occgen.formats.open_shard` with the recorded sha256 (bytes read once, hashed,
   decoded from memory).
 
     python bench/bench_shard_read.py [--num 600] [--rounds 5]
@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from occgen import store  # noqa: E402
+from occgen import formats  # noqa: E402
 from occgen.compose import ComposeConfig, compose  # noqa: E402
 from occgen.demo import sample_dir  # noqa: E402
 from occgen.extract import ExtractConfig, extract  # noqa: E402
@@ -43,7 +43,7 @@ def main() -> None:
         compose(ComposeConfig(faces=str(sample / "faces"), objects=str(tmp / "objects"), num=args.num, seed=0,
                               samples_per_shard=200), str(tmp / "scenes"), cache_dir=str(tmp / "cache"))
         render(RenderConfig(scenes=str(tmp / "scenes"), seed=0), str(tmp / "pairs"))
-        entries = store.shard_entries(tmp / "pairs")
+        entries = formats.shard_entries(tmp / "pairs")
         size = sum(e["bytes"] for e in entries)
 
         def floor():
@@ -52,12 +52,12 @@ def main() -> None:
 
         def plain():
             for e in entries:
-                for batch in pq.ParquetFile(e["path"]).iter_batches(batch_size=store.PART_ROWS):
+                for batch in pq.ParquetFile(e["path"]).iter_batches(batch_size=formats.PART_ROWS):
                     batch.num_rows
 
         def occgen():
             for e in entries:
-                for batch in store.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=store.PART_ROWS):
+                for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=formats.PART_ROWS):
                     batch.num_rows
 
         best = {"floor": float("inf"), "plain": float("inf"), "occgen": float("inf")}

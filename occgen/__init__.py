@@ -18,7 +18,7 @@ _PUBLIC = {
     "ExtractConfig": "extract", "ComposeConfig": "compose", "RenderConfig": "render", "Realism": "render",
     "EmbedConfig": "embed", "ApdcConfig": "train", "MrConfig": "train", "EvalConfig": "evaluation.evaluate",
     "run": "api", "run_demo": "demo", "load_apdc": "train", "load_mr": "train",
-    "read_manifest": "store", "read_table": "store", "iter_rows": "store", "verify": "store", "describe": "summary",
+    "read_manifest": "formats", "read_table": "formats", "iter_rows": "formats", "verify": "formats", "describe": "summary",
     "ShardDataset": "dataset", "ShardIterableDataset": "dataset", "RowGroupShuffleSampler": "dataset",
     "collate": "dataset",
     "OccgenError": "errors", "ConfigError": "errors", "InputError": "errors",

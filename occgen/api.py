@@ -20,7 +20,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
       ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
       the report.
     """
-    from . import compose, embed, extract, output, render, storage, store, train
+    from . import compose, embed, extract, output, render, storage, train
     from .objectpack import default_cache_dir
     from .errors import InputError
     from .evaluation import evaluate
@@ -36,10 +36,10 @@ def run(config, out: str | os.PathLike, **options) -> dict:
         name = "apdc" if kind is train.ApdcConfig else "mr"
         output.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
         if storage.is_url(out):  # trained in a local staging folder, then the checkpoint uploaded whole
-            with output.ObjectLock(str(out)):
+            with storage.ObjectLock(str(out)):
                 present = {e.name for e in storage.folder(out).list()}
                 if f"{name}.pt" in present and not options.get("overwrite"):
-                    raise store.OutputConflict(f"{storage.join(out, name + '.pt')} exists; pass --overwrite to replace "
+                    raise storage.OutputConflict(f"{storage.join(out, name + '.pt')} exists; pass --overwrite to replace "
                                                "it, or choose another output prefix")
                 if config.cache is None:  # the arrays stay on this machine, in its cache folder
                     config = config.replace(cache=str(Path(default_cache_dir()) / f"train-{name}"))
@@ -47,9 +47,9 @@ def run(config, out: str | os.PathLike, **options) -> dict:
                 return storage.publish(str(out), lambda stage: fit(config, str(stage / f"{name}.pt"),
                                        progress_factory=options.get("progress_factory")), last=f"{name}.pt")
         path = Path(out) / f"{name}.pt"
-        with output.FolderLock(out):
+        with storage.FolderLock(out):
             if path.exists() and not options.get("overwrite"):
-                raise store.OutputConflict(f"{path} exists; pass --overwrite to replace it, or choose another "
+                raise storage.OutputConflict(f"{path} exists; pass --overwrite to replace it, or choose another "
                                            "output folder")
             fit = train.train_apdc if name == "apdc" else train.train_mr
             return fit(config, str(path), progress_factory=options.get("progress_factory"))

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import moves, schema as schemas, storage, store, userfiles
+from . import moves, schema as schemas, storage, userfiles
 from .errors import OccgenError, first_line
 
 if TYPE_CHECKING:
@@ -68,7 +68,7 @@ def save_checkpoint(path: str, kind: str, model, config: dict, metrics: dict,
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
     torch.save(payload, buffer)
-    store.write_whole(path, buffer.getvalue())  # whole or not at all, never through a symlink
+    storage.write_whole(path, buffer.getvalue())  # whole or not at all, never through a symlink
 
 
 def checkpoint_file(location: str | None, kind: str) -> str | None:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import camera, faults, imageio, moves, placement, scene, store, template
+from . import camera, faults, imageio, moves, placement, scene, template, formats, storage
 from .camera import Scene
 from .config import Config, seed_setting, setting
 from .errors import ConfigError, OccgenError, OccgenWarning
@@ -112,11 +112,11 @@ class ComposeConfig(Config):
         if self.scale is None:  # the measure's own range, recorded as such
             object.__setattr__(self, "scale", SCALES[self.occlusion_of])
         shards = math.ceil(self.num / self.samples_per_shard)
-        if shards > store.MAX_SHARDS:  # fails now, not after planning a run that cannot be written
+        if shards > formats.MAX_SHARDS:  # fails now, not after planning a run that cannot be written
             raise ConfigError("samples_per_shard", self.samples_per_shard,
                               f"num {self.num:,} in shards of {self.samples_per_shard:,} makes {shards:,} shards, over "
-                              f"the {store.MAX_SHARDS:,} a folder holds; use at least "
-                              f"{math.ceil(self.num / store.MAX_SHARDS):,}")
+                              f"the {formats.MAX_SHARDS:,} a folder holds; use at least "
+                              f"{math.ceil(self.num / formats.MAX_SHARDS):,}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -179,14 +179,14 @@ class ObjectBank:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise store.WriteFailed(path.parent, e) from None
+            raise storage.WriteFailed(path.parent, e) from None
         write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
         self.pack = ObjectPack(path)
         return path
 
     def _stream_png(self):
-        for e in store.shard_entries(self.folder):
-            for batch in store.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=64, columns=["split", "image"]):
+        for e in formats.shard_entries(self.folder):
+            for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=64, columns=["split", "image"]):
                 for split, image in zip(batch.column("split").to_pylist(), batch.column("image").to_pylist()):
                     if split == self.split:
                         yield image["bytes"]
@@ -198,7 +198,7 @@ def load_objects(folder: str, split: str) -> ObjectBank:
     from .stage import open_input
 
     manifest = open_input(folder, ["objects"])
-    table = store.read_table(folder, columns=["object_id", "split", "category"])
+    table = formats.read_table(folder, columns=["object_id", "split", "category"])
     ids, cats = [], []
     for oid, sp, cat in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category"])):
         if sp == split:
@@ -395,9 +395,9 @@ class ComposeTask:
         n = self.cfg.samples_per_shard
         counters = _counters(self.move_set)
         first, end = index * n, min(self.cfg.num, (index + 1) * n)
-        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, labels=self.move_set.names) as writer:
-            for start in range(first, end, store.PART_ROWS):
-                writer.write([self.draw(i, counters) for i in range(start, min(end, start + store.PART_ROWS))])
+        with formats.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, labels=self.move_set.names) as writer:
+            for start in range(first, end, formats.PART_ROWS):
+                writer.write([self.draw(i, counters) for i in range(start, min(end, start + formats.PART_ROWS))])
         return writer.entry, counters
 
 

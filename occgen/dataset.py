@@ -34,7 +34,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler
 from torch.utils.data import default_collate
 
-from . import imageio, schema as schemas, storage, store
+from . import imageio, schema as schemas, storage, formats
 from .errors import InputError
 
 
@@ -63,23 +63,23 @@ class _Folder:
     """A shard folder's shards and, for each, the row counts of its row groups."""
 
     def __init__(self, folder: str, columns: list[str] | None):
-        manifest = store.read_manifest(folder)
+        manifest = formats.read_manifest(folder)
         self.table = manifest["table"]
-        tschema = store.table_schema(manifest, folder)
+        tschema = formats.table_schema(manifest, folder)
         names = tschema.names
         self.columns = list(columns) if columns else names
         unknown = [c for c in self.columns if c not in names]
         if unknown:
             raise InputError(f"{folder} (table {self.table}) has no column(s) {unknown}; it has {names}")
-        entries = store.shard_entries(folder, manifest)
+        entries = formats.shard_entries(folder, manifest)
         self.paths = [str(e["path"]) for e in entries]
         self.groups: list[tuple[int, int]] = []  # (shard, row group) in file order
         self.group_rows: list[int] = []
         for s, e in enumerate(entries):
-            meta = store.shard_metadata(e)
+            meta = formats.shard_metadata(e)
             why = tschema.mismatch(meta.schema.to_arrow_schema())
             if why:  # a shard of another table under this folder's manifest
-                raise store.StoreError(f"{e['path']}: not a {self.table} shard ({why[:160]})")
+                raise storage.StoreError(f"{e['path']}: not a {self.table} shard ({why[:160]})")
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)
@@ -99,7 +99,7 @@ class _Folder:
             if len(self._files) >= 4:
                 self._files.pop(next(iter(self._files)))
             self._files[s] = pq.ParquetFile(storage.random_access(self.paths[s]))
-        with store.shard_errors(self.paths[s]):
+        with formats.shard_errors(self.paths[s]):
             return self._files[s].read_row_group(g, columns=self.columns)
 
     def __getstate__(self):  # open files stay with the process that opened them

@@ -15,7 +15,8 @@ from .extract import ExtractConfig, extract
 from .preview import write_sheet
 from .render import RenderConfig, render
 from .stage import folder_fingerprint
-from .store import write_whole
+from .formats import LEGACY_MANIFEST, MANIFEST
+from .storage import OutputConflict, write_whole
 
 
 def sample_dir() -> Path:
@@ -29,9 +30,6 @@ EVAL_IDENTITIES = ("George_W_Bush", "Tony_Blair")
 def _check_demo_folder(out: Path) -> None:
     """Refuse a demo folder that is, or lies inside, a stage's output folder: the demo writes its
     own folders in it, which would land among that folder's shards."""
-    from .output import OutputConflict
-    from .store import LEGACY_MANIFEST, MANIFEST
-
     resolved = out.resolve()
     for folder in (resolved, *resolved.parents):
         if (folder / MANIFEST).is_file() or (folder / LEGACY_MANIFEST).is_file():

@@ -20,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import faults, imageio, moves, store
+from . import faults, imageio, moves, formats
 from .config import Config, setting
 from .device import device_setting, precision_setting
 from .errors import ConfigError
@@ -120,7 +120,7 @@ class EmbedTask:
         counters = _counters()
         rec = recognizer_of(self.cfg, self.threads)
         seen, meta, images = set(), [], []
-        shard = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
+        shard = formats.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
         for batch in shard.iter_batches(batch_size=512, columns=_READ):
             for row in batch.to_pylist():
                 counters["rows_read"] += 1
@@ -149,7 +149,7 @@ class EmbedTask:
                              "mirror_embedding": memb[k] if self.cfg.mirror else None,
                              "mirror_feature_map": mmaps[self.feature_map][k].ravel().astype(dtype)
                              if self.cfg.mirror else None})
-        return store.write_shard(self.out_dir, index, TABLE, rows, types=map_types(self.cfg), labels=self.labels), counters
+        return formats.write_shard(self.out_dir, index, TABLE, rows, types=map_types(self.cfg), labels=self.labels), counters
 
 
 def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
@@ -161,7 +161,7 @@ def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
     shards, rows, hashes = input_shards(cfg.data)
     return EmbedTask(cfg=cfg, feature_map=name, shards=shards, out_dir=out_dir, rows_per_shard=rows,
                      threads=1 if workers > 1 else None, hashes=hashes,
-                     labels=moves.of_config(store.read_manifest(cfg.data)["config"]).names)
+                     labels=moves.of_config(formats.read_manifest(cfg.data)["config"]).names)
 
 
 def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
@@ -179,7 +179,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
-                  occlusion_of=store.read_manifest(cfg.data)["config"].get("occlusion_of", "region"),
+                  occlusion_of=formats.read_manifest(cfg.data)["config"].get("occlusion_of", "region"),
                   moves=moves.of_names(task.labels).name,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,

@@ -49,3 +49,28 @@ def printable(value, limit: int = 120) -> str:
     ``\\x1b``), never emitted.  For text that comes from outside (a lock's owner, a setting)."""
     text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(value))
     return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+class StoreError(OccgenError):
+    """A folder is not a readable occgen output (no manifest, a damaged shard, ...)."""
+
+
+class WriteFailed(StoreError):
+    """A shard or manifest could not be written (disk full, no permission, ...); nothing partial
+    is left behind, and what was written before stays as it was."""
+
+    def __init__(self, path, error: OSError | str):
+        reason = error if isinstance(error, str) else (error.strerror or str(error))
+        super().__init__(f"cannot write {path}: {reason}")
+        self.path, self.reason = str(path), reason
+
+    def __reduce__(self):  # travels back from worker processes intact
+        return (type(self), (self.path, self.reason))
+
+
+class OutputConflict(OccgenError):
+    """The output folder holds something that this run must not overwrite."""
+
+
+class OutputLocked(OutputConflict):
+    """Another run holds the output folder."""

@@ -13,7 +13,7 @@ The shards are ``shard-NNNNNN.tar`` in the output folder, with ``samples_per_sha
 and ``_export.json`` beside them, written last: the source folder, its fingerprint, the shard
 names and the sample count.  The tar members carry no time stamps (mtime 0), so an export of the
 same folder gives the same bytes.  An export is a writer like the stages: it holds the output's
-lock (:func:`occgen.output.lock_for`) for the whole run, writes each shard under a temporary name
+lock (:func:`occgen.storage.lock_for`) for the whole run, writes each shard under a temporary name
 (or in a local staging folder, for a bucket) and renames or uploads it whole once closed, so a
 failed or killed export never leaves a truncated ``shard-*.tar``.  An output folder holding
 anything but an export's files is refused; ``overwrite`` replaces an earlier complete export (one
@@ -33,11 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import storage, store
+from . import storage, formats
 from .errors import InputError, OccgenError
 from .output import _base_of_temporary, check_apart, lock_for
 from .stage import folder_fingerprint, open_input
-from .store import _TMP_MARK, LOCK
+from .storage import LOCK, TMP_MARK
 
 EXPORT_MANIFEST = "_export.json"
 SHARD_PATTERN = "shard-%06d.tar"
@@ -122,7 +122,7 @@ def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join
         raise ExportError("samples_per_shard must be at least 1")
     manifest = open_input(folder, ["objects", "scenes", "pairs", "features"])
     table = manifest["table"]
-    schema = store.table_schema(manifest, folder)
+    schema = formats.table_schema(manifest, folder)
     images = [c["name"] for c in schema.columns if c["type"] == "image"]
     scenes_entries = None
     if join_scenes is not None:
@@ -134,11 +134,11 @@ def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join
             raise InputError(f"{folder} was not rendered from {join_scenes}: its manifest records the fingerprint "
                              "of the scenes it was made from, and these differ; join the scenes the pairs were "
                              "rendered from")
-        scenes_entries = store.shard_entries(join_scenes)
-        if len(scenes_entries) != len(store.shard_entries(folder)):
+        scenes_entries = formats.shard_entries(join_scenes)
+        if len(scenes_entries) != len(formats.shard_entries(folder)):
             raise InputError(f"{join_scenes} has {len(scenes_entries)} shards, {folder} "
-                             f"{len(store.shard_entries(folder))}: join the scenes the pairs were rendered from")
-        scene_schema = store.table_schema(store.read_manifest(join_scenes), join_scenes)
+                             f"{len(formats.shard_entries(folder))}: join the scenes the pairs were rendered from")
+        scene_schema = formats.table_schema(formats.read_manifest(join_scenes), join_scenes)
         images += [c["name"] for c in scene_schema.columns if c["type"] == "image" and c["name"] not in images]
     check_apart(out, [folder] + ([join_scenes] if join_scenes else []))  # the export never writes into an input
     with lock_for(out):  # one writer at a time, as every stage
@@ -169,7 +169,7 @@ def _write_staged(wds, target: storage.Folder, samples_per_shard, folder, table,
         pattern = str(staging / SHARD_PATTERN)
     else:
         staging = None
-        pattern = str(Path(target.location) / f".{SHARD_PATTERN}{_TMP_MARK}{os.getpid()}")
+        pattern = str(Path(target.location) / f".{SHARD_PATTERN}{TMP_MARK}{os.getpid()}")
 
     def finished(name: str) -> None:
         if failed:  # the writer closes its open shard on the way out of an error: not a whole shard
@@ -206,13 +206,13 @@ def _write_shards(wds, pattern, samples_per_shard, finished, folder, table, imag
 
 def _write_rows(sink, folder, table, images, scenes_entries, join_scenes, progress) -> int:
     count = 0
-    for index, entry in enumerate(store.shard_entries(folder)):
+    for index, entry in enumerate(formats.shard_entries(folder)):
         scenes = None
         if scenes_entries is not None:
             e = scenes_entries[index]
-            scenes = {r["sample_id"]: r for r in store.open_shard(e["path"], e["sha256"]).read().to_pylist()}
-        shard = store.open_shard(entry["path"], entry["sha256"])
-        for batch in shard.iter_batches(batch_size=store.PART_ROWS):
+            scenes = {r["sample_id"]: r for r in formats.open_shard(e["path"], e["sha256"]).read().to_pylist()}
+        shard = formats.open_shard(entry["path"], entry["sha256"])
+        for batch in shard.iter_batches(batch_size=formats.PART_ROWS):
             for row in batch.to_pylist():
                 if scenes is not None:
                     scene = scenes.get(row["sample_id"])

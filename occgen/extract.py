@@ -34,7 +34,8 @@ from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_
 from .config import Config, setting
 from .output import EXTRACT_PLAN
 from .stage import files_fingerprint
-from .store import WriteFailed, write_shard
+from .formats import add_counters, write_shard
+from .storage import WriteFailed
 
 TABLE = "objects"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
@@ -273,7 +274,6 @@ class ExtractTask:
         return pickle.loads(storage.folder(self.out_dir).read_range(EXTRACT_PLAN, start, end))
 
     def __call__(self, index: int) -> tuple[dict, dict]:
-        from .store import add_counters
 
         rows: list[dict] = []
         counters = _empty_counters()

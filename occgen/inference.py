@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import imageio, store
+from . import imageio, formats
 from .errors import InputError
 
 
@@ -49,8 +49,8 @@ class ApdcDirections:
         scenes shard, as embed keeps shard i of its input as shard i)."""
         if shard not in self._maps:
             self._maps = {}  # one shard at a time
-            e = store.shard_entries(self.features)[shard]
-            table = store.open_shard(e["path"], e["sha256"]).read(columns=["sample_id", "feature_map"])
+            e = formats.shard_entries(self.features)[shard]
+            table = formats.open_shard(e["path"], e["sha256"]).read(columns=["sample_id", "feature_map"])
             ids = table.column("sample_id").to_pylist()
             maps = table.column("feature_map").to_pylist()
             self._maps[shard] = {int(i): np.asarray(m, np.float32) for i, m in zip(ids, maps)}

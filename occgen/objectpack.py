@@ -29,7 +29,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .store import staged
+from .storage import staged
 
 MAGIC = b"OCCGENPK"
 VERSION = 2
@@ -53,7 +53,7 @@ class PackError(ValueError):
 def write_pack(path: str | os.PathLike, fingerprint: bytes, count: int, blobs: Iterable[bytes]) -> Path:
     """Write ``count`` blobs as a pack at ``path`` (under a temporary name, renamed when whole).
 
-    Raises :class:`occgen.store.WriteFailed` naming ``path`` when the disk is full or the folder
+    Raises :class:`occgen.storage.WriteFailed` naming ``path`` when the disk is full or the folder
     cannot be written; nothing partial is left.
     """
     path = Path(path)

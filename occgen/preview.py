@@ -7,7 +7,7 @@ import math
 import cv2
 import numpy as np
 
-from . import imageio, moves, store
+from . import imageio, moves, formats, storage
 from .errors import InputError
 
 #: the caption of each label (the labels of every move set: axis labels are the diagonal set's first)
@@ -47,7 +47,7 @@ def _tile(row: dict, table: str, scale: int) -> np.ndarray:
 
 def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: int = 1) -> np.ndarray:
     """An RGB contact sheet of the first ``n`` rows of a scenes or pairs folder."""
-    manifest = store.read_manifest(folder)
+    manifest = formats.read_manifest(folder)
     table = manifest["table"]
     if table not in ("scenes", "pairs"):
         raise InputError(f"preview draws scenes or pairs folders; {folder} holds {str(table)[:60]}")
@@ -55,7 +55,7 @@ def contact_sheet(folder: str, n: int = 64, columns: int | None = None, scale: i
     if table == "pairs":
         cols += ["next_image", "target_image", "trial_distance", "needed_distance", "ratio"]
     tiles = []
-    for row in store.iter_rows(folder, columns=cols):
+    for row in formats.iter_rows(folder, columns=cols):
         try:
             tiles.append(_tile(row, table, scale))
         except (KeyError, TypeError) as e:
@@ -82,12 +82,7 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:
     """Draw the contact sheet of ``folder`` and write it at ``out`` (a path, or a URL: one object)."""
-    from . import storage
-
     data = imageio.encode_png(contact_sheet(folder, n=n), level=6)
-    if storage.is_url(out):
-        head, name = storage.split(out)
-        storage.folder(head).put(name, data, point=None)  # a PUT: whole or not at all
-    else:
-        store.write_whole(out, data)  # never through a symlink
+    head, name = storage.split(out)
+    storage.folder(head).put(name, data, point=None)  # whole or not at all, never through a symlink
     return out

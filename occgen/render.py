@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import camera, faults, imageio, moves, scene, storage, store
+from . import camera, faults, imageio, moves, scene, storage, formats
 from .config import Config, seed_setting, setting
 from .checkpoints import checkpoint_file
 from .inference import ApdcDirections
@@ -197,11 +197,11 @@ class RenderTask:
 
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
-        pf = store.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
-        with store.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim",
+        pf = formats.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
+        with formats.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim",
                                labels=self.move_set.names) as writer:
             schema = writer.arrow_schema
-            for batch in pf.iter_batches(batch_size=store.PART_ROWS):
+            for batch in pf.iter_batches(batch_size=formats.PART_ROWS):
                 rows_of, added = [], []
                 inputs = [c for c in SCENE_INPUTS if c in batch.schema.names]
                 rows = batch.select(inputs).to_pylist()
@@ -245,7 +245,7 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
             if len(feature_shards) != len(shards):
                 raise InputError(f"{cfg.features} has {len(feature_shards)} shards, {cfg.scenes} {len(shards)}: "
                                  "embed these scenes, or pairs rendered from them")
-    move_set = moves.of_config(store.read_manifest(cfg.scenes)["config"])
+    move_set = moves.of_config(formats.read_manifest(cfg.scenes)["config"])
     if directions is not None and tuple(directions.classes) != move_set.names:
         raise InputError(f"{cfg.apdc} picks among {', '.join(directions.classes)}; {cfg.scenes} was composed with the "
                          f"{move_set.name} moves ({', '.join(move_set.names)})")
@@ -270,7 +270,7 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     task = prepare(cfg, out_dir)
     # the scenes' occlusion measure and move set, carried for the stages after this one (older
     # scenes: region, axis)
-    occlusion_of = store.read_manifest(cfg.scenes)["config"].get("occlusion_of", "region")
+    occlusion_of = formats.read_manifest(cfg.scenes)["config"].get("occlusion_of", "region")
     config = dict(cfg.to_dict(), occlusion_of=occlusion_of, moves=task.move_set.name)
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
                      units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from . import engine as engines
-from . import output, storage, store
+from . import output, storage, formats
 from .errors import InputError
 
 
@@ -19,7 +19,7 @@ def open_input(folder: str, tables: Iterable[str], *, complete: bool = True) -> 
     """The manifest of the input ``folder``, which must hold one of ``tables`` (and, with
     ``complete``, a finished run); :class:`InputError` naming the folder otherwise."""
     tables = tuple(tables)
-    manifest = store.read_manifest(folder)
+    manifest = formats.read_manifest(folder)
     if manifest.get("table") not in tables:
         raise InputError(f"{folder} holds table {manifest.get('table')!r}, not {' or '.join(tables)}")
     if complete and not manifest.get("complete"):
@@ -31,13 +31,13 @@ def folder_fingerprint(folder: str) -> str:
     """What identifies an occgen folder's content, seen from its files and not from its manifest's
     word alone: a sha256 over each shard's name, size and modification time, as the file has them,
     and the content hash its writer recorded (which every reader checks as it decodes the shard:
-    :func:`occgen.store.open_shard`).  A shard replaced by another, even a valid one, changes it.
+    :func:`occgen.formats.open_shard`).  A shard replaced by another, even a valid one, changes it.
     The folder is resolved first: a trailing slash, a relative path or a symlink is the same folder.
     A shard that is missing, or not the size its writer recorded, is refused."""
     h = hashlib.sha256()
     if storage.is_url(folder):  # a store's listing gives each object's size and ETag
         present = {e.name: e for e in storage.folder(folder).list()}
-        for e in store.shard_entries(folder):
+        for e in formats.shard_entries(folder):
             found = present.get(e["file"])
             if found is None or found.kind != "file" or found.size != e["bytes"]:
                 raise InputError(f"{e['path']}: " + ("missing" if found is None else
@@ -45,7 +45,7 @@ def folder_fingerprint(folder: str) -> str:
             h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
         return h.hexdigest()
     folder = os.path.realpath(folder)
-    for e in store.shard_entries(folder):
+    for e in formats.shard_entries(folder):
         try:
             st = os.stat(e["path"], follow_symlinks=False)
         except OSError:
@@ -75,8 +75,8 @@ def files_fingerprint(paths: Iterable[Path], root: Path | None = None) -> str:
 
 def input_shards(folder: str) -> tuple[list[str], list[int], list[str]]:
     """The shard paths of an input folder, their row counts and the sha256 each was written
-    with (for :func:`occgen.store.open_shard`), in index order."""
-    entries = store.shard_entries(folder)
+    with (for :func:`occgen.formats.open_shard`), in index order."""
+    entries = formats.shard_entries(folder)
     return [str(e["path"]) for e in entries], [e["rows"] for e in entries], [e["sha256"] for e in entries]
 
 
@@ -96,8 +96,8 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
     ``after()`` once the run is complete, before the lock is released.
     """
     output.check_apart(out_dir, inputs)
-    if num_shards > store.MAX_SHARDS:
-        raise InputError(f"the run would write {num_shards:,} shards; a folder holds at most {store.MAX_SHARDS:,} "
+    if num_shards > formats.MAX_SHARDS:
+        raise InputError(f"the run would write {num_shards:,} shards; a folder holds at most {formats.MAX_SHARDS:,} "
                          "(its manifest lists each): put more in each shard")
     if on_plan is not None and total is not None:
         on_plan(total)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from . import storage, schema as schemas
-from . import store
+from . import formats, storage
 
 
 def _short(value):
@@ -24,7 +24,7 @@ def _short(value):
 
 
 def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
-    manifest = store.read_manifest(folder)
+    manifest = formats.read_manifest(folder)
     try:
         columns = [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}
                    for c in schemas.load(manifest["table"]).columns]
@@ -32,8 +32,8 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
         columns = []
     samples = []
     try:
-        for entry in store.shard_entries(folder)[:1]:
-            table = store.open_shard(entry["path"]).read_row_group(0) if n_rows else None
+        for entry in formats.shard_entries(folder)[:1]:
+            table = formats.open_shard(entry["path"]).read_row_group(0) if n_rows else None
             if table is not None:
                 for row in table.slice(0, n_rows).to_pylist():
                     samples.append({k: _short(v) for k, v in row.items()})
@@ -53,5 +53,5 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
         "columns": columns,
         "counters": manifest.get("counters", {}),
         "sample_rows": samples,
-        "problems": store.verify(folder) if verify else None,
+        "problems": formats.verify(folder) if verify else None,
     }

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from . import embed as embedding, imageio, moves, scene, storage, store
+from . import embed as embedding, imageio, moves, scene, storage, formats
 from .config import Config, seed_setting, setting
 from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
@@ -43,9 +43,9 @@ def scene_distribution(pairs_dir: str) -> dict | None:
     """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
     scenes folder), or None when that folder is no longer there to say."""
     try:
-        scenes = store.read_manifest(pairs_dir)["config"].get("scenes")
-        config = store.read_manifest(scenes)["config"] if scenes else None
-    except (store.StoreError, TypeError, KeyError):
+        scenes = formats.read_manifest(pairs_dir)["config"].get("scenes")
+        config = formats.read_manifest(scenes)["config"] if scenes else None
+    except (storage.StoreError, TypeError, KeyError):
         return None
     config = dict(config or {})
     for k, v in _BEFORE.items():  # scenes composed before the choice existed
@@ -219,7 +219,7 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
     from .stage import folder_fingerprint
 
     info = embedding.feature_info(features_dir)
-    table = store.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
+    table = formats.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
     if table.num_rows == 0:
         raise TrainError(f"{features_dir} holds no rows")
     if data_dir is not None:
@@ -228,7 +228,7 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
             raise TrainError(f"{features_dir} was embedded from another pairs folder than {data_dir} "
                              "(its manifest records the pairs it came from); embed this pairs folder, "
                              "or pass the pairs folder it was made from")
-        data_ids = set(store.read_table(data_dir, ["sample_id"]).column("sample_id").to_pylist())
+        data_ids = set(formats.read_table(data_dir, ["sample_id"]).column("sample_id").to_pylist())
         missing = set(table.column("sample_id").to_pylist()) - data_ids
         if missing:
             raise TrainError(f"{features_dir} has {len(missing)} sample ids that {data_dir} does not "
@@ -260,8 +260,8 @@ def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
 
     def build(new) -> dict:
         arrays, start = {}, 0
-        for e in store.shard_entries(features_dir):
-            for batch in store.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=1024, columns=list(_MAPS)):
+        for e in formats.shard_entries(features_dir):
+            for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=1024, columns=list(_MAPS)):
                 for name in _MAPS:
                     col = batch.column(name)
                     if col.null_count:  # no mirrored maps (embed --no-mirror)
@@ -438,7 +438,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     val = np.isin(f["identities"], sorted(val_ids))
     train = ~val
     labels = f["labels"]
-    move_set = moves.of_config(store.read_manifest(cfg.data)["config"])
+    move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
     if len(labels) and int(labels.max()) >= len(move_set):
         raise TrainError(f"{cfg.features} holds label {int(labels.max())}, which the {move_set.name} moves of "
                          f"{cfg.data} do not have")
@@ -487,7 +487,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
 
 def _write_metrics(out_path: str, kind: str, metrics: dict) -> Path:
     path = Path(out_path).with_suffix(".metrics.json")  # apdc.pt -> apdc.metrics.json
-    store.write_whole(path, (json.dumps(metrics, indent=2) + "\n").encode())
+    storage.write_whole(path, (json.dumps(metrics, indent=2) + "\n").encode())
     return path
 
 
@@ -542,7 +542,7 @@ def _decode_views(data_dir: str, size: int, new) -> dict:
         return rgb if rgb.shape[0] == size else cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
     meta, scene_index, first_rows = [], {}, []
-    for row in store.iter_rows(data_dir, ["sample_id", "ratio"]):
+    for row in formats.iter_rows(data_dir, ["sample_id", "ratio"]):
         if row["ratio"] is not None:
             first_rows.append(row["sample_id"])
     if not first_rows:
@@ -550,7 +550,7 @@ def _decode_views(data_dir: str, size: int, new) -> dict:
     scenes = new("scenes", (len(set(first_rows)), size, size, 3), np.uint8)
     nexts = new("x_next", (len(first_rows), size, size, 3), np.uint8)
     k = 0
-    for row in store.iter_rows(data_dir, _PAIR_COLUMNS):
+    for row in formats.iter_rows(data_dir, _PAIR_COLUMNS):
         if row["ratio"] is None:
             continue
         sid = row["sample_id"]
@@ -578,7 +578,7 @@ def load_pairs(data_dir: str, size: int, cache: str | None = None) -> dict:
     """
     from .stage import folder_fingerprint
 
-    manifest = store.read_manifest(data_dir)
+    manifest = formats.read_manifest(data_dir)
     if manifest.get("table") != "pairs":
         raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
     folder = None
@@ -705,6 +705,6 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
                "seconds": round(time.perf_counter() - started, 2)}
     metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
     save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics,
-                    moves.of_config(store.read_manifest(cfg.data)["config"]).names, inputs=data_fingerprint(cfg.data))
+                    moves.of_config(formats.read_manifest(cfg.data)["config"]).names, inputs=data_fingerprint(cfg.data))
     _write_metrics(out_path, "mr", metrics)
     return metrics

@@ -188,7 +188,7 @@ def run_moves(work: Path, pairs: Path, images: Path, results: dict) -> dict:
     evaluated with one and two occluders per probe, and the default run's demo with two."""
     import pyarrow.parquet as pq
 
-    from occgen import store
+    from occgen import formats
     from occgen.evaluation.statistics import mcnemar_exact
 
     moves_results = {"runs": {}}
@@ -218,7 +218,7 @@ def run_moves(work: Path, pairs: Path, images: Path, results: dict) -> dict:
         apdc = json.loads((demo / "apdc.metrics.json").read_text())
         entry.update(commands=[shown(["occgen", *c], work) for c in commands],
                      apdc={key: apdc[key] for key in ("val_accuracy", "class_names")},
-                     scenes=store.read_manifest(demo / "scenes")["counters"],
+                     scenes=formats.read_manifest(demo / "scenes")["counters"],
                      minutes=round((time.time() - started) / 60, 1))
         entry["made"] = {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                          "precision": PRECISION, "seed": SEED, "recognizer": "dlib"}

@@ -29,7 +29,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "occlusion-measures.png"))
     args = ap.parse_args()
 
-    from occgen import camera, imageio, store
+    from occgen import camera, imageio, storage
     from occgen.compose import ComposeConfig
     from occgen.demo import sample_dir
     from occgen.evaluation.active import make_probe
@@ -53,7 +53,7 @@ def main() -> None:
                     tiles.append(caption(view, [f"{level:.0%} of the {'crop' if of == 'image' else 'region'}",
                                                 f"covers {probe.occlusion:.0%}"],
                                          (40, 110, 210) if of == "region" else (200, 90, 30)))
-    store.write_whole(args.out, imageio.encode_png(grid(tiles, 2 * len(LEVELS)), level=9))
+    storage.write_whole(args.out, imageio.encode_png(grid(tiles, 2 * len(LEVELS)), level=9))
     print(f"wrote {args.out}")
 
 

@@ -12,7 +12,7 @@ from PIL import Image
 
 from conftest import SAMPLE, run_cli
 
-from occgen import imageio, store
+from occgen import imageio, formats
 from occgen.faces.recordio import IRHeader, RecordIOFaces, write_recordio
 
 W, H = 240, 200
@@ -74,18 +74,18 @@ def test_bad_photos_and_masks_through_extract(tmp_path):
     ann.write_text(json.dumps(coco))
     out = tmp_path / "objects"
     proc = run_cli("extract", "--annotations", ann, "--images", images, "--out", out)
-    c = store.read_manifest(out)["counters"]
+    c = formats.read_manifest(out)["counters"]
     reasons = " | ".join(c["reasons"])
     for name, (_, _, reason) in PHOTOS.items():
         if reason:
             assert reason in reasons, (name, reasons)
     assert c["bad_image"] + c["bad_mask"] == sum(1 for v in PHOTOS.values() if v[2])
-    kept = sorted(store.read_table(out, ["object_id"]).column("object_id").to_pylist())
+    kept = sorted(formats.read_table(out, ["object_id"]).column("object_id").to_pylist())
     keep_ids = [k for k, v in enumerate(PHOTOS.values(), start=1) if v[2] is None]
     assert kept == sorted(f"train-{k}" for k in keep_ids)  # the good photos, converted ones included
     assert c["converted"] == {"grayscale": 1, "CMYK": 1, "16-bit": 1}
     assert "kept 4" in proc.stdout
-    for row in store.read_table(out, ["image"]).column("image").to_pylist():
+    for row in formats.read_table(out, ["image"]).column("image").to_pylist():
         assert imageio.decode_any(row["bytes"]).shape[2] == 4
 
 
@@ -108,11 +108,11 @@ def test_bad_recordio_and_tsv_faces_through_compose(tmp_path, sample_objects):
         f.write("8\t99999999\n")  # an index entry past the end of the file
     out = tmp_path / "scenes"
     run_cli("compose", "--faces", rec_dir, "--objects", sample_objects, "--out", out, "--num", 60)
-    c = store.read_manifest(out)["counters"]
+    c = formats.read_manifest(out)["counters"]
     reasons = " | ".join(c["face_rejection_reasons"])
     assert "bad magic" in reasons and "truncated" in reasons and "past the end" in reasons, reasons
     assert c["samples"] == 60 and c["face_rejections"] >= 3
-    used = set(store.read_table(out, ["face_index"]).column("face_index").to_pylist())
+    used = set(formats.read_table(out, ["face_index"]).column("face_index").to_pylist())
     assert used and not used & {2, 7, 8}  # only readable faces made it into scenes
 
     lines = []
@@ -123,7 +123,7 @@ def test_bad_recordio_and_tsv_faces_through_compose(tmp_path, sample_objects):
     tsv = tmp_path / "FaceImageCroppedWithAlignment.tsv"
     tsv.write_text("\n".join(lines) + "\n")
     run_cli("compose", "--faces", tsv, "--objects", sample_objects, "--out", tmp_path / "tsv_scenes", "--num", 30)
-    c = store.read_manifest(tmp_path / "tsv_scenes")["counters"]
+    c = formats.read_manifest(tmp_path / "tsv_scenes")["counters"]
     assert c["samples"] == 30 and any("base64" in r for r in c["face_rejection_reasons"])
 
 
@@ -190,11 +190,11 @@ def test_every_annotation_record_is_checked_counted_and_skipped(tmp_path):
     ann = _coco_with(tmp_path, annotations=[case[0] for case in RECORD_CASES])
     out = tmp_path / "objects"
     run_cli("extract", "--annotations", ann, "--images", tmp_path / "images", "--out", out)
-    c = store.read_manifest(out)["counters"]
+    c = formats.read_manifest(out)["counters"]
     for record, counter, reason in RECORD_CASES:
         assert any(key.startswith(f"{counter}: ") and reason in key for key in c["reasons"]), (record["id"], c["reasons"])
     assert c["kept"] == 1 and c["instances"] == 1 + len(RECORD_CASES)
-    assert store.read_table(out, ["object_id"]).column("object_id").to_pylist() == ["train-1"]
+    assert formats.read_table(out, ["object_id"]).column("object_id").to_pylist() == ["train-1"]
 
 
 # (records to add, the line's fragment): the file is refused, naming the record and the field
@@ -246,9 +246,9 @@ def test_bad_folders_and_lists_through_each_stage(tmp_path, sample_objects, smal
     incomplete = tmp_path / "incomplete"
     import shutil
     shutil.copytree(scenes, incomplete)
-    m = json.loads((incomplete / store.MANIFEST).read_text())
+    m = json.loads((incomplete / formats.MANIFEST).read_text())
     m["complete"], m["shards"] = False, m["shards"][:1]
-    (incomplete / store.MANIFEST).write_text(json.dumps(m))
+    (incomplete / formats.MANIFEST).write_text(json.dumps(m))
     latin = tmp_path / "pairs_latin1.txt"
     latin.write_bytes("10\t300\nJos\xe9\t1\t2\n".encode("latin-1"))
     cases = [

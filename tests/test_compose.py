@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from occgen import imageio, store, template
+from occgen import imageio, template, formats, errors
 from occgen.faces import BadFace, open_faces
 from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
 from occgen.faces.tsv import TsvFaces
@@ -25,7 +25,7 @@ def _mask(row):
 
 
 def test_occlusion_within_two_points(scenes_dir):
-    rows = store.read_table(scenes_dir).to_pylist()
+    rows = formats.read_table(scenes_dir).to_pylist()
     # measured independently: the template's polygon rasterised here, and the stored mask
     spec = json.loads((ROOT / "schemas" / "face_template.json").read_text())
     region = np.zeros((112, 112), np.uint8)
@@ -48,7 +48,7 @@ def test_occlusion_within_two_points(scenes_dir):
 def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
     """The label is the shortest of the four ways out; it is the move away from the side the object
     came from except where another way is strictly shorter (a thin occluder on the face's axis)."""
-    rows = store.read_table(scenes_dir).to_pylist()
+    rows = formats.read_table(scenes_dir).to_pylist()
     labels = {r["label"] for r in rows}
     assert labels == {0, 1, 2, 3, 4}
     relabelled = 0
@@ -77,7 +77,7 @@ def test_labels_agree_with_the_side_the_occluder_comes_from(scenes_dir):
         ys_r, xs_r = np.nonzero(template.face_region())
         cxr, cyr = (xs_r.min() + xs_r.max() + 1) / 2, (ys_r.min() + ys_r.max() + 1) / 2
         assert {"left": bx <= cxr, "right": bx >= cxr, "top": by <= cyr, "bottom": by >= cyr}[side]
-    assert relabelled == store.read_manifest(scenes_dir)["counters"]["relabelled"]
+    assert relabelled == formats.read_manifest(scenes_dir)["counters"]["relabelled"]
 
 
 def test_every_needed_distance_clears_the_face_by_an_independent_shift(scenes_dir):
@@ -86,7 +86,7 @@ def test_every_needed_distance_clears_the_face_by_an_independent_shift(scenes_di
     face region.  Just past the distance it is clear; two pixels short of it, it still overlaps."""
     region = template.face_region().astype(bool)
     H, W = region.shape
-    rows = [r for r in store.read_table(scenes_dir).to_pylist() if r["label"]][:40]
+    rows = [r for r in formats.read_table(scenes_dir).to_pylist() if r["label"]][:40]
 
     def overlaps(binary, x, y):
         h, w = binary.shape
@@ -129,7 +129,7 @@ def test_exclude_identities(sample_objects, tmp_path):
     names.write_text("George_W_Bush\nTony_Blair\n")
     run_cli("compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 60, "--out", tmp_path / "s",
             "--exclude-identities", names)
-    ids = set(store.read_table(tmp_path / "s", columns=["identity"]).column("identity").to_pylist())
+    ids = set(formats.read_table(tmp_path / "s", columns=["identity"]).column("identity").to_pylist())
     assert ids and not ids & {"George_W_Bush", "Tony_Blair"}
 
 
@@ -255,7 +255,7 @@ def test_aligned_jpeg_faces_are_stored_as_they_came(sample_objects, tmp_path):
     assert src.get(0).jpeg == jpeg and src.get(1).jpeg is None
     compose(ComposeConfig(faces=str(tmp_path / "faces"), objects=str(sample_objects), num=40, seed=1,
                           none_fraction=0.5), str(tmp_path / "scenes"))
-    rows = store.read_table(tmp_path / "scenes").to_pylist()
+    rows = formats.read_table(tmp_path / "scenes").to_pylist()
     by_file = {r["face_id"]: r for r in rows}
     assert set(by_file) == {"Someone/Someone_0001.jpg", "Someone/Someone_0002.png"}
     assert by_file["Someone/Someone_0001.jpg"]["face"]["bytes"] == jpeg
@@ -287,7 +287,7 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     compose(cfg, str(tmp_path / "two"), workers=2)
     assert one["counters"]["target_redraws"] > 0 and one["counters"]["samples"] == 40
     assert shard_bytes(tmp_path / "one") == shard_bytes(tmp_path / "two")
-    achieved = store.read_table(tmp_path / "one", ["occlusion", "occlusion_target"]).to_pylist()
+    achieved = formats.read_table(tmp_path / "one", ["occlusion", "occlusion_target"]).to_pylist()
     assert all(abs(r["occlusion"] - r["occlusion_target"]) <= 0.02 + 1e-9 for r in achieved)
     # objects too small for any target: one clear line naming what to change, no shard left
     with pytest.raises(OccgenError, match="widen occlusion or scale"):
@@ -339,9 +339,9 @@ def test_under_the_image_measure_only_the_counted_fraction_differs(sample_object
     assert ComposeConfig(faces="f", objects="o", num=1, occlusion_of="region").scale == SCALES["region"]
     assert ComposeConfig(faces="f", objects="o", num=1).occlusion_of == "image"  # every stage's default
     compose(cfg, str(tmp_path / "img"))
-    manifest = store.read_manifest(tmp_path / "img")
+    manifest = formats.read_manifest(tmp_path / "img")
     assert manifest["config"]["occlusion_of"] == "image" and manifest["config"]["scale"] == list(SCALES["image"])
-    rows = store.read_table(tmp_path / "img").to_pylist()
+    rows = formats.read_table(tmp_path / "img").to_pylist()
     region = template.face_region().astype(bool)
     occluded = [r for r in rows if r["label"]]
     assert len(occluded) > 60
@@ -363,7 +363,7 @@ def test_older_folders_read_as_the_region_measure(monkeypatch):
     def manifest(folder):
         return {"config": {"scenes": "scenes/"} if folder == "pairs/" else config}
 
-    monkeypatch.setattr(store, "read_manifest", manifest)
+    monkeypatch.setattr(formats, "read_manifest", manifest)
     assert train.scene_distribution("pairs/")["occlusion_of"] == "region"
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from occgen import config, store
+from occgen import config, formats
 from occgen.compose import ComposeConfig
 from occgen.embed import EmbedConfig
 from occgen.errors import ConfigError, OccgenError
@@ -184,12 +184,12 @@ def test_random_options_are_refused_in_one_line_or_make_a_complete_folder(sample
             compose(cfg, str(tmp_path / f"s{k}"))
         except OccgenError as e:  # a run may still find the values meaningless, in one line
             assert "\n" not in str(e)
-            assert not list((tmp_path / f"s{k}").glob("*.parquet")) or store.verify(tmp_path / f"s{k}")
+            assert not list((tmp_path / f"s{k}").glob("*.parquet")) or formats.verify(tmp_path / f"s{k}")
             continue
-        assert not store.verify(tmp_path / f"s{k}")
+        assert not formats.verify(tmp_path / f"s{k}")
         render(rcfg, str(tmp_path / f"p{k}"))
-        assert not store.verify(tmp_path / f"p{k}")
-        ratios = [r for r in store.read_table(tmp_path / f"p{k}", ["ratio"]).column("ratio").to_pylist() if r is not None]
+        assert not formats.verify(tmp_path / f"p{k}")
+        ratios = [r for r in formats.read_table(tmp_path / f"p{k}", ["ratio"]).column("ratio").to_pylist() if r is not None]
         assert all(0 < r <= 1 for r in ratios)
         ran += 1
     assert refused and ran  # both outcomes were exercised

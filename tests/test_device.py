@@ -11,7 +11,7 @@ from conftest import run_cli, shard_bytes
 torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
 
-from occgen import device, store  # noqa: E402
+from occgen import device, formats  # noqa: E402
 from occgen.embed import EmbedConfig, embed, feature_info  # noqa: E402
 from occgen.errors import ConfigError  # noqa: E402
 from occgen.recognizers.dlib import DlibRecognizer  # noqa: E402
@@ -19,7 +19,7 @@ from occgen.train import ApdcConfig, MrConfig, load_pairs, train_apdc, train_mr 
 
 
 def _column(folder, name) -> np.ndarray:
-    table = store.read_table(folder, ["sample_id", name]).sort_by("sample_id")
+    table = formats.read_table(folder, ["sample_id", name]).sort_by("sample_id")
     return np.stack(table.column(name).to_numpy(zero_copy_only=False)).astype(np.float32)
 
 
@@ -49,7 +49,7 @@ def test_devices_resolve_and_bad_ones_are_refused_with_the_reason(small_pairs, t
 def test_fp32_on_the_cpu_is_the_reference_port_and_bf16_stays_near_it(small_pairs):
     from occgen import imageio
 
-    rows = store.read_table(small_pairs, ["image"]).slice(0, 24).to_pylist()
+    rows = formats.read_table(small_pairs, ["image"]).slice(0, 24).to_pylist()
     faces = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])
     ref_emb, ref_maps = DlibRecognizer()(faces, ("level3",))
     emb, maps = DlibRecognizer(placement=device.resolve("cpu", "fp32"))(faces, ("level3",))
@@ -63,16 +63,16 @@ def test_fp32_on_the_cpu_is_the_reference_port_and_bf16_stays_near_it(small_pair
 
 
 def test_embed_precision_and_map_dtype_are_recorded_and_resume_checks_them(small_pairs, small_features, tmp_path):
-    config = store.read_manifest(small_features)["config"]
+    config = formats.read_manifest(small_features)["config"]
     assert config["device"] == "cpu" and config["precision"] == device.resolve("cpu").precision
     assert config["map_dtype"] == "float16"
-    maps = store.read_table(small_features, ["feature_map"]).schema.field("feature_map").type
+    maps = formats.read_table(small_features, ["feature_map"]).schema.field("feature_map").type
     assert str(maps.value_type) == "halffloat"
     exact = tmp_path / "f32"
     embed(EmbedConfig(data=str(small_pairs), precision="fp32", map_dtype="float32"), str(exact))
-    assert store.read_manifest(exact)["config"]["precision"] == "fp32"
-    assert str(store.read_table(exact, ["feature_map"]).schema.field("feature_map").type.value_type) == "float"
-    assert store.verify(exact) == [] and store.verify(small_features) == []
+    assert formats.read_manifest(exact)["config"]["precision"] == "fp32"
+    assert str(formats.read_table(exact, ["feature_map"]).schema.field("feature_map").type.value_type) == "float"
+    assert formats.verify(exact) == [] and formats.verify(small_features) == []
     rel = np.linalg.norm(_column(small_features, "feature_map") - _column(exact, "feature_map")) / \
         np.linalg.norm(_column(exact, "feature_map"))
     assert rel < 0.03
@@ -81,12 +81,12 @@ def test_embed_precision_and_map_dtype_are_recorded_and_resume_checks_them(small
     assert bad.returncode != 0 and "precision" in bad.stderr and "--overwrite" in bad.stderr
     assert shard_bytes(exact) == before
     # a folder from before schema version 2 (float32 maps, no precision recorded) verifies and reads
-    path = exact / store.MANIFEST
+    path = exact / formats.MANIFEST
     manifest = json.loads(path.read_text())
     manifest["schema_version"] = 1
     del manifest["config"]["precision"]
     path.write_text(json.dumps(manifest))
-    assert store.verify(exact) == []
+    assert formats.verify(exact) == []
     assert feature_info(str(exact))["precision"] == "fp32"
 
 
@@ -140,7 +140,7 @@ def test_apdc_maps_are_cached_memory_mapped_once_and_read_back_exactly(small_pai
     assert isinstance(cached["maps"], np.memmap) and cached["maps"].dtype == np.float16
     for key in ("maps", "mirror_maps", "embeddings", "labels", "identities", "sample_ids"):
         assert np.array_equal(np.asarray(plain[key]), np.asarray(cached[key])), key
-    table = store.read_table(small_features, ["feature_map"])
+    table = formats.read_table(small_features, ["feature_map"])
     assert np.array_equal(np.asarray(cached["maps"][3]), table.column("feature_map")[3].values.to_numpy())
     (folder,) = (tmp_path / "cache").iterdir()
     stamp = (folder / "feature_map.npy").stat().st_mtime_ns

@@ -5,7 +5,7 @@ import pytest
 
 from conftest import ROOT, run_cli
 
-from occgen import store
+from occgen import formats
 from occgen.demo import EVAL_IDENTITIES
 
 
@@ -64,7 +64,7 @@ def test_demo_runs_on_shipped_sample(tmp_path):
     assert set(report["table2"]) == {"4", "8", "12"} and "### step 12 camera units" in proc.stdout
     assert "apdc_mr_compare" in report["table2"]["8"]  # both MRs on the same probes
     assert (demo / "pairs_preview.png").is_file() and "preview:" in proc.stdout
-    scenes = store.read_table(demo / "scenes", columns=["identity"]).column("identity").to_pylist()
+    scenes = formats.read_table(demo / "scenes", columns=["identity"]).column("identity").to_pylist()
     assert not set(scenes) & set(EVAL_IDENTITIES)
     # the seed and the precision are recorded in every checkpoint and in the report
     from occgen.train import load_checkpoint

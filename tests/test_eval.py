@@ -510,7 +510,7 @@ def test_the_trained_threshold_is_chosen_on_training_scenes_and_used_by_eval(tmp
     pytest.importorskip("dlib")
     import pyarrow.parquet as pq
 
-    from occgen import store
+    from occgen import formats
     from occgen.train import load_checkpoint
 
     apdc, mr = small_models
@@ -518,7 +518,7 @@ def test_the_trained_threshold_is_chosen_on_training_scenes_and_used_by_eval(tmp
     chosen = ck["verification_threshold"]
     assert ck["metrics"]["verification_threshold"] == chosen
     # recomputed from the features: every two clear training scenes, the best balanced accuracy
-    t = store.read_table(str(small_features), ["identity", "label", "embedding"]).to_pandas()
+    t = formats.read_table(str(small_features), ["identity", "label", "embedding"]).to_pandas()
     t = t[t["identity"].isin(ck["metrics"]["train_identities"]) & (t["label"] == 0)]
     emb = np.stack(t["embedding"].to_numpy()).astype(np.float64)
     emb /= np.linalg.norm(emb, axis=1, keepdims=True)

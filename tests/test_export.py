@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from occgen import store
+from occgen import formats
 
 from conftest import run_cli, shard_bytes
 
@@ -19,10 +19,10 @@ def _expected(folder, scenes=None):
     """key -> the Parquet row (joined with its scene), as the export should hold it."""
     from occgen.export import sample_key
 
-    table = store.read_manifest(folder)["table"]
-    joined = {r["sample_id"]: r for r in store.read_table(scenes).to_pylist()} if scenes else {}
+    table = formats.read_manifest(folder)["table"]
+    joined = {r["sample_id"]: r for r in formats.read_table(scenes).to_pylist()} if scenes else {}
     out = {}
-    for row in store.read_table(folder).to_pylist():
+    for row in formats.read_table(folder).to_pylist():
         row = {**joined.get(row.get("sample_id"), {}), **row}
         out[sample_key(table, row)] = row
     return out
@@ -55,7 +55,7 @@ def exported(small_pairs, tmp_path_factory):
 def test_every_sample_is_its_parquet_row_read_with_webdataset(small_pairs, exported):
     record = json.loads((exported / "_export.json").read_text())
     want = _expected(small_pairs, small_pairs.parent / "scenes")
-    assert record["samples"] == len(want) == store.read_manifest(small_pairs)["rows"]
+    assert record["samples"] == len(want) == formats.read_manifest(small_pairs)["rows"]
     tars = sorted(str(p) for p in exported.glob("shard-*.tar"))
     assert [Path(t).name for t in tars] == record["shards"] and len(tars) == -(-len(want) // 100)
     seen = 0

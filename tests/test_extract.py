@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from occgen import imageio, store
+from occgen import imageio, formats
 from occgen.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
 from occgen.extract import ExtractConfig, extract
 
@@ -22,7 +22,7 @@ IMAGES = COCO_TINY / "images"
 
 
 def _objects(folder):
-    return store.read_table(folder).to_pylist()
+    return formats.read_table(folder).to_pylist()
 
 
 def _check_kept(rows, min_size=50, min_coverage=0.7):
@@ -57,7 +57,7 @@ def test_real_coco_tiny(tmp_path, ann_file, split):
     assert sum(c["kept_per_category"].values()) == c["kept"]
     crowd = sum(a.get("iscrowd", 0) for a in json.loads(ann_file.read_text())["annotations"])
     assert c["crowd"] == crowd
-    assert not store.verify(out)
+    assert not formats.verify(out)
 
 
 def test_known_answers(tmp_path, known_coco):
@@ -123,7 +123,7 @@ def test_workers_give_identical_bytes(tmp_path):
             "--workers", 2)
     sa, sb = shard_bytes(a), shard_bytes(b)
     assert len(sa) == 8 and sa == sb
-    ma, mb = store.read_manifest(a), store.read_manifest(b)
+    ma, mb = formats.read_manifest(a), formats.read_manifest(b)
     assert ma["counters"] == mb["counters"]
     assert not (b / "_extract-plan.pickles").exists()  # removed once the run is complete
 
@@ -173,14 +173,14 @@ def test_kill_and_resume_gives_same_bytes(tmp_path):
         for p in out.iterdir():  # the run finished before the kill: start again from nothing
             p.unlink()
     assert killed_mid_run
-    partial = store.read_manifest(out)
+    partial = formats.read_manifest(out)
     assert not partial["complete"]
     # no partial shard is visible: every visible shard is whole Parquet
     for p in out.glob("part-*.parquet"):
         pq.read_metadata(p)
     run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", out, "--photos-per-shard", 1)
     assert shard_bytes(out) == shard_bytes(ref)
-    assert store.read_manifest(out)["counters"] == store.read_manifest(ref)["counters"]
+    assert formats.read_manifest(out)["counters"] == formats.read_manifest(ref)["counters"]
     assert not list(out.glob("*.tmp-*"))
 
 
@@ -193,7 +193,7 @@ def test_different_config_is_refused_unless_overwrite(tmp_path):
     assert proc.returncode != 0 and "--overwrite" in proc.stderr and "min_size" in proc.stderr
     assert shard_bytes(out) == before
     run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", out, "--min-size", 60, "--overwrite")
-    assert store.read_manifest(out)["config"]["min_size"] == 60
+    assert formats.read_manifest(out)["config"]["min_size"] == 60
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

@@ -9,7 +9,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import store
+from occgen import formats
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
 IMAGES = SAMPLE / "coco" / "images"
@@ -65,12 +65,12 @@ def test_sigkill_then_resume_gives_the_uninterrupted_bytes(stage, point, referen
     for shard in out.glob("part-*.parquet"):  # nothing partial is visible
         pq.read_metadata(shard)
     if (out / "_manifest.json").exists():  # killed during the very first manifest write: none yet
-        assert not store.read_manifest(out)["complete"]
+        assert not formats.read_manifest(out)["complete"]
     run_cli(*commands[stage])
     assert shard_bytes(out) == shard_bytes(reference / OUTPUT[stage])
-    assert store.read_manifest(out)["counters"] == store.read_manifest(reference / OUTPUT[stage])["counters"]
+    assert formats.read_manifest(out)["counters"] == formats.read_manifest(reference / OUTPUT[stage])["counters"]
     assert not [p for p in out.iterdir() if ".tmp-" in p.name]
-    assert store.verify(out) == []
+    assert formats.verify(out) == []
 
 
 def _error_lines(proc):

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import output, store
+from occgen import output, formats, storage, errors
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
 IMAGES = SAMPLE / "coco" / "images"
@@ -28,7 +28,7 @@ def _state(folder: Path) -> dict:
     file, which every run writes its owner into, aside."""
     out = {}
     for p in sorted(folder.iterdir()):
-        if p.name == store.LOCK and p.is_file() and not p.is_symlink() and p.stat().st_nlink == 1:
+        if p.name == storage.LOCK and p.is_file() and not p.is_symlink() and p.stat().st_nlink == 1:
             continue
         if p.is_symlink():
             out[p.name] = ("link", os.readlink(p))
@@ -44,7 +44,7 @@ def _state(folder: Path) -> dict:
 def _objects_copy(sample_objects, tmp_path, name="objects"):
     out = tmp_path / name
     shutil.copytree(sample_objects, out)
-    return out, store.read_manifest(out)["config"]
+    return out, formats.read_manifest(out)["config"]
 
 
 def _extract(cfg, out, *extra, check=False, **kwargs):
@@ -97,19 +97,19 @@ def test_a_manifest_entry_naming_a_user_file_is_damage_and_removes_nothing(sampl
     out, cfg = _objects_copy(sample_objects, tmp_path)
     (out / "notes.txt").write_text("mine")
     (tmp_path / "outside.txt").write_text("also mine")
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     for k, name in enumerate(["notes.txt", "../outside.txt"]):
         manifest["shards"].append({"index": 50 + k, "file": name, "rows": 1, "bytes": 9, "sha256": "0" * 64})
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
     before = _state(out)
     for extra in ([], ["--overwrite"], ["--min-size", "60", "--overwrite"]):
         proc = _extract(cfg, out, *extra)
         assert proc.returncode == 1 and "manifest" in _one_line(proc) and "damaged" in proc.stderr
         assert _state(out) == before and (tmp_path / "outside.txt").read_text() == "also mine"
-    problems = store.verify(out)
+    problems = formats.verify(out)
     assert any("notes.txt" in p and "not a shard of the folder" in p for p in problems)
-    with pytest.raises(store.StoreError, match="outside the folder's shards"):
-        store.read_table(out)
+    with pytest.raises(storage.StoreError, match="outside the folder's shards"):
+        formats.read_table(out)
 
 
 def _random_folder_state(folder: Path, rng, outside: Path) -> None:
@@ -123,22 +123,22 @@ def _random_folder_state(folder: Path, rng, outside: Path) -> None:
             (folder / f"user-{k}.txt").write_text(f"user {k}")
         elif kind == "link":
             (folder / f"link-{k}").symlink_to(outside)
-        elif kind == "shard_dir" and not (folder / store.shard_name(k + 1)).exists():
-            (folder / store.shard_name(k + 1)).mkdir()
-            (folder / store.shard_name(k + 1) / "inside.txt").write_text("keep")
+        elif kind == "shard_dir" and not (folder / formats.shard_name(k + 1)).exists():
+            (folder / formats.shard_name(k + 1)).mkdir()
+            (folder / formats.shard_name(k + 1) / "inside.txt").write_text("keep")
         elif kind == "fifo":
             os.mkfifo(folder / f"pipe-{k}")
         elif kind == "link_shard":
-            target = folder / store.shard_name(k + 3)
+            target = folder / formats.shard_name(k + 3)
             if not target.exists() and not target.is_symlink():
                 target.symlink_to(outside)
         elif kind == "tmp_dir":
-            (folder / f".{store.shard_name(k)}.tmp-123").mkdir(exist_ok=True)
-        elif kind == "manifest" and (folder / store.MANIFEST).is_file():
-            m = json.loads((folder / store.MANIFEST).read_text())
+            (folder / f".{formats.shard_name(k)}.tmp-123").mkdir(exist_ok=True)
+        elif kind == "manifest" and (folder / formats.MANIFEST).is_file():
+            m = json.loads((folder / formats.MANIFEST).read_text())
             m["shards"].append({"index": 7, "file": str(rng.choice(["user-0.txt", "../x", "/etc/passwd"])),
                                 "rows": 1, "bytes": 1, "sha256": "0" * 64})
-            (folder / store.MANIFEST).write_text(json.dumps(m))
+            (folder / formats.MANIFEST).write_text(json.dumps(m))
 
 
 def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
@@ -154,7 +154,7 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
         folder = tmp_path / f"f{round_}"
         if rng.random() < 0.7:  # an earlier occgen run's folder
             out = output.open_output(folder, "objects", {"n": 1}, 2)
-            out.record(store.write_shard(folder, 0, "objects", []), {})
+            out.record(formats.write_shard(folder, 0, "objects", []), {})
             out.close()
         else:
             folder.mkdir()
@@ -167,7 +167,7 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
         try:
             out = output.open_output(folder, "objects", config, names.num_shards, overwrite=bool(rng.random() < 0.6))
             out.close()
-        except store.OccgenError:
+        except errors.OccgenError:
             pass
         after = _state(folder)
         for name, what in before.items():
@@ -184,11 +184,11 @@ def test_a_lock_planted_as_a_link_to_a_user_file_is_never_followed_nor_truncated
     out, cfg = _objects_copy(sample_objects, tmp_path)
     victim = tmp_path / "thesis.txt"
     victim.write_text("years of work")
-    (out / store.LOCK).unlink(missing_ok=True)
+    (out / storage.LOCK).unlink(missing_ok=True)
     if plant == "symlink":
-        (out / store.LOCK).symlink_to(victim)
+        (out / storage.LOCK).symlink_to(victim)
     else:
-        os.link(victim, out / store.LOCK)
+        os.link(victim, out / storage.LOCK)
     proc = _extract(cfg, out)
     assert proc.returncode == 1 and refusal in _one_line(proc)
     assert victim.read_text() == "years of work"
@@ -197,7 +197,7 @@ def test_a_lock_planted_as_a_link_to_a_user_file_is_never_followed_nor_truncated
 def test_a_refused_run_leaves_no_lock_and_no_folder(tmp_path):
     target = tmp_path / "new" / "report"
     with pytest.raises(RuntimeError):
-        with output.FolderLock(target):
+        with storage.FolderLock(target):
             raise RuntimeError("refused")
     assert not target.parent.exists()  # the folders the lock made, removed again
     pairs = tmp_path / "pairs.txt"
@@ -222,11 +222,11 @@ def test_a_lock_left_by_a_dead_run_does_not_block_and_says_whose_it_was(sample_o
     dead.wait()
     record = json.dumps({"state": "held", "pid": dead.pid, "host": "node7", "started": "2026-01-01T00:00:00Z",
                          "command": "occgen extract (killed)"})
-    (out / store.LOCK).write_text(record.ljust(output.FolderLock.RECORD - 1) + "\n")
+    (out / storage.LOCK).write_text(record.ljust(storage.FolderLock.RECORD - 1) + "\n")
     proc = _extract(cfg, out, check=True)
     assert f"(pid {dead.pid}) on node7 since 2026-01-01T00:00:00Z" in proc.stderr
     assert "ended without releasing it" in proc.stderr
-    assert json.loads((out / store.LOCK).read_text())["state"] == "free"
+    assert json.loads((out / storage.LOCK).read_text())["state"] == "free"
     assert _extract(cfg, out, check=True).stderr.count("without releasing") == 0  # released cleanly this time
 
 
@@ -300,11 +300,11 @@ def test_a_resume_refused_for_changed_inputs_says_what_changed(sample_objects, t
 
 def test_verify_checks_the_manifests_claims_against_the_folder(sample_objects, tmp_path):
     out, _ = _objects_copy(sample_objects, tmp_path)
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["rows"] += 5
     manifest["num_shards"] += 1
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
-    problems = store.verify(out)
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
+    problems = formats.verify(out)
     assert any("its shard entries add up to" in p for p in problems)
     assert any("says complete with" in p for p in problems)
 
@@ -425,21 +425,21 @@ def test_polygon_coordinates_far_outside_the_photo_are_a_bad_mask(tmp_path):
     proc = run_cli("extract", "--annotations", _coco(tmp_path, ann=ann), "--images", IMAGES, "--out", out,
                    check=False)
     assert proc.returncode == 0, proc.stderr
-    assert store.read_manifest(out)["counters"]["bad_mask"] == 1
+    assert formats.read_manifest(out)["counters"]["bad_mask"] == 1
 
 
 @pytest.mark.parametrize("value", ["yes", 2, 1.0, None])
 def test_iscrowd_must_be_the_integer_the_format_defines(tmp_path, value):
     out = tmp_path / "o"
     run_cli("extract", "--annotations", _coco(tmp_path, ann={"iscrowd": value}), "--images", IMAGES, "--out", out)
-    counters = store.read_manifest(out)["counters"]
+    counters = formats.read_manifest(out)["counters"]
     assert counters["malformed_record"] == 1 and counters.get("crowd", 0) == 0
 
 
 def test_a_number_that_overflows_to_inf_in_a_manifest_is_refused(sample_objects, tmp_path):
     out, _ = _objects_copy(sample_objects, tmp_path)
-    text = (out / store.MANIFEST).read_text()
-    (out / store.MANIFEST).write_text(text.replace('"rows": ', '"rows": 1e999, "x": ', 1))
+    text = (out / formats.MANIFEST).read_text()
+    (out / formats.MANIFEST).write_text(text.replace('"rows": ', '"rows": 1e999, "x": ', 1))
     proc = run_cli("inspect", out, check=False)
     assert proc.returncode == 1 and "out of range" in _one_line(proc)
 
@@ -453,7 +453,7 @@ def test_deeply_nested_json_gives_one_line(tmp_path, where):
         proc = run_cli("extract", "--annotations", path, "--images", IMAGES, "--out", tmp_path / "o", check=False)
     else:
         (tmp_path / "f").mkdir()
-        (tmp_path / "f" / store.MANIFEST).write_text(deep)
+        (tmp_path / "f" / formats.MANIFEST).write_text(deep)
         proc = run_cli("inspect", tmp_path / "f", "--verify", check=False)
     assert proc.returncode == 1 and "nested" in _one_line(proc)
 
@@ -551,7 +551,7 @@ def test_a_byte_order_mark_never_keeps_a_held_out_person(sample_objects, tmp_pat
     out = tmp_path / "s"
     run_cli("compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--out", out, "--num", 60,
             "--exclude-identities", names, "--strict")
-    assert people[0] not in set(store.read_table(out, ["identity"]).column("identity").to_pylist())
+    assert people[0] not in set(formats.read_table(out, ["identity"]).column("identity").to_pylist())
 
 
 def test_a_byte_order_mark_in_a_pair_list_is_not_part_of_its_header(tmp_path):
@@ -590,10 +590,10 @@ def test_planning_is_lazy(tmp_path):
 
     def task(i):
         calls.append(i)
-        return store.write_shard(tmp_path / "o", i, "objects", []), {}
+        return formats.write_shard(tmp_path / "o", i, "objects", []), {}
 
-    with pytest.raises(store.OccgenError, match="at most 100,000"):
-        run_stage(task, "objects", {}, str(tmp_path / "o"), store.MAX_SHARDS + 1)
+    with pytest.raises(errors.OccgenError, match="at most 100,000"):
+        run_stage(task, "objects", {}, str(tmp_path / "o"), formats.MAX_SHARDS + 1)
     assert not calls and not (tmp_path / "o").exists()
     run_stage(task, "objects", {}, str(tmp_path / "o"), 3)
     assert calls == [0, 1, 2]
@@ -621,7 +621,7 @@ def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, s
             "--num", 2400, "--seed", 4, "--samples-per-shard", 60, "--workers", 2]
     proc = subprocess.Popen([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    manifest = tmp_path / "s" / store.MANIFEST
+    manifest = tmp_path / "s" / formats.MANIFEST
     deadline = time.perf_counter() + 60
     while time.perf_counter() < deadline:  # until a shard is written: the workers are running
         if manifest.is_file() and json.loads(manifest.read_text() or "{}").get("shards"):
@@ -638,7 +638,7 @@ def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, s
     while _session_alive(proc.pid) and time.perf_counter() < deadline:
         time.sleep(0.05)
     assert not _session_alive(proc.pid), "workers, fork server or resource tracker left behind"
-    problems = [p for p in store.verify(tmp_path / "s") if not p.startswith("run incomplete")
+    problems = [p for p in formats.verify(tmp_path / "s") if not p.startswith("run incomplete")
                 and "written but not recorded" not in p]
     assert not problems
 
@@ -728,7 +728,7 @@ def test_shard_dataset_on_a_truncated_shard_names_it(small_pairs, tmp_path):
     from occgen.dataset import ShardDataset
 
     pairs, shard = _truncated(small_pairs, tmp_path)
-    with pytest.raises(store.StoreError, match=f"{shard.name}: .*truncated or replaced"):
+    with pytest.raises(storage.StoreError, match=f"{shard.name}: .*truncated or replaced"):
         ShardDataset(str(pairs))
 
 
@@ -737,10 +737,10 @@ def test_shard_dataset_on_a_folder_of_another_table_gives_one_line(sample_object
     from occgen.dataset import ShardDataset
 
     out, _ = _objects_copy(sample_objects, tmp_path)
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["table"] = "spreadsheet"
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(store.StoreError, match="table 'spreadsheet' is not one occgen writes"):
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(storage.StoreError, match="table 'spreadsheet' is not one occgen writes"):
         ShardDataset(str(out))
 
 
@@ -749,10 +749,10 @@ def test_shard_dataset_on_shards_of_another_table_names_the_shard(sample_objects
     from occgen.dataset import ShardDataset
 
     out, _ = _objects_copy(sample_objects, tmp_path)
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["table"] = "scenes"  # the manifest of one table over the shards of another
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(store.StoreError, match="part-00000.parquet: not a scenes shard"):
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(storage.StoreError, match="part-00000.parquet: not a scenes shard"):
         ShardDataset(str(out))
     line = _one_line(run_cli("preview", out, "--out", tmp_path / "sheet", check=False))
     assert str(out) in line
@@ -771,9 +771,9 @@ def test_collate_of_rows_that_do_not_belong_together_gives_one_line():
 
 def test_inspect_of_a_manifest_pointing_outside_its_folder_reads_nothing_there(sample_objects, tmp_path):
     out, _ = _objects_copy(sample_objects, tmp_path)
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["shards"][0]["file"] = "../../../../../../etc/hostname"
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
     proc = run_cli("inspect", out, "--verify", check=False)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "not a shard of the folder; it was not read" in proc.stdout
@@ -798,12 +798,12 @@ def test_no_write_goes_through_a_symlink(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "report.md").symlink_to(victim)
-    with pytest.raises(store.WriteFailed, match="a symlink stands there"):
-        store.write_whole(out / "report.md", b"overwritten")
+    with pytest.raises(storage.WriteFailed, match="a symlink stands there"):
+        storage.write_whole(out / "report.md", b"overwritten")
     # a temporary name planted as a symlink (the pid is predictable) is refused, not followed
-    (out / f".{store.shard_name(0)}.tmp-{os.getpid()}").symlink_to(victim)
-    with pytest.raises(store.WriteFailed, match="a symlink stands there"):
-        store.write_shard(out, 0, "objects", [])
+    (out / f".{formats.shard_name(0)}.tmp-{os.getpid()}").symlink_to(victim)
+    with pytest.raises(storage.WriteFailed, match="a symlink stands there"):
+        formats.write_shard(out, 0, "objects", [])
     assert victim.read_text() == "years of work" and (out / "report.md").is_symlink()
 
 
@@ -829,7 +829,7 @@ def test_train_refuses_to_write_its_metrics_through_a_symlink(small_pairs, tmp_p
 
 def test_a_fifo_as_a_manifest_and_a_model_that_is_not_onnx_give_one_line(small_pairs, tmp_path):
     (tmp_path / "f").mkdir()
-    _fifo(tmp_path / "f" / store.MANIFEST)
+    _fifo(tmp_path / "f" / formats.MANIFEST)
     assert "is a FIFO" in _refused_quickly("inspect", tmp_path / "f", "--verify")
     pytest.importorskip("onnxruntime")
     (tmp_path / "model.onnx").write_text("not a model")
@@ -866,13 +866,13 @@ def test_a_training_cache_is_removed_file_by_file_never_recursively(tmp_path):
 
 def test_a_refused_resume_removes_not_even_a_killed_writers_temporary_file(sample_objects, tmp_path):
     out, cfg = _objects_copy(sample_objects, tmp_path)
-    leftover = out / f".{store.shard_name(0)}.tmp-999999"
+    leftover = out / f".{formats.shard_name(0)}.tmp-999999"
     leftover.write_bytes(b"half a shard")
     proc = _extract(cfg, out, "--min-size", "60")  # another config, no --overwrite: refused
     assert proc.returncode == 1 and "made by a different run" in _one_line(proc)
     assert leftover.exists()
     _extract(cfg, out, check=True)  # the same config: resumes, and the leftover goes
-    assert not leftover.exists() and not store.verify(out)
+    assert not leftover.exists() and not formats.verify(out)
 
 
 def test_a_tsv_line_longer_than_any_face_is_refused_not_read_whole(tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli
 
-from occgen import output, storage, store
+from occgen import output, storage, formats
 from occgen.errors import ConfigError, InputError
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
@@ -36,15 +36,15 @@ def _one_line(proc):
 def test_a_lock_ttl_out_of_its_range_is_refused_in_one_line_where_a_lock_is_made(value, monkeypatch):
     monkeypatch.setenv("OCCGEN_LOCK_TTL", value)
     with pytest.raises(ConfigError, match=r"OCCGEN_LOCK_TTL: must be a number of seconds from 1 to 604800"):
-        output.lock_ttl()
+        storage.lock_ttl()
     with pytest.raises(ConfigError):
-        output.ObjectLock("s3://bucket/prefix")  # refused before any request
+        storage.ObjectLock("s3://bucket/prefix")  # refused before any request
 
 
 @pytest.mark.parametrize("value", ["1", "600", "86400.5"])
 def test_a_lock_ttl_in_its_range_is_taken(value, monkeypatch):
     monkeypatch.setenv("OCCGEN_LOCK_TTL", value)
-    assert output.lock_ttl() == float(value)
+    assert storage.lock_ttl() == float(value)
 
 
 def test_a_bad_lock_ttl_leaves_a_local_run_alone(tmp_path):
@@ -52,7 +52,7 @@ def test_a_bad_lock_ttl_leaves_a_local_run_alone(tmp_path):
     proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", tmp_path / "objects",
                    env=dict(os.environ, OCCGEN_LOCK_TTL="nan", OCCGEN_PROGRESS="none"))
     assert "Traceback" not in proc.stderr
-    assert store.read_manifest(tmp_path / "objects")["complete"]
+    assert formats.read_manifest(tmp_path / "objects")["complete"]
 
 
 @pytest.mark.parametrize("field,value", [
@@ -64,7 +64,7 @@ def test_a_bad_lock_ttl_leaves_a_local_run_alone(tmp_path):
 ])
 def test_a_lock_records_fields_are_untrusted_text_printed_on_one_escaped_line(field, value):
     record = {"pid": 7, "host": "h", "started": "2026-01-01T00:00:00Z", "command": "occgen x", field: value}
-    text = output._describe(record)
+    text = storage.lock._describe(record)
     assert "\n" not in text and "\r" not in text and "\x1b" not in text and "\x07" not in text
     assert all(c.isprintable() for c in text), repr(text)
     assert len(text) < 400
@@ -74,19 +74,19 @@ def test_a_lock_records_fields_are_untrusted_text_printed_on_one_escaped_line(fi
 
 @pytest.mark.parametrize("expires", [1e300, float("inf"), float("nan"), "soon", True, -5, None])
 def test_a_lock_expiry_that_occgen_could_not_have_written_reads_as_expired(expires):
-    assert output._lock_expiry({"expires": expires}) == 0.0
+    assert storage.lock._lock_expiry({"expires": expires}) == 0.0
 
 
 def test_a_plausible_lock_expiry_is_kept():
     soon = time.time() + 100
-    assert output._lock_expiry({"expires": soon}) == soon
+    assert storage.lock._lock_expiry({"expires": soon}) == soon
 
 
 def test_a_local_lock_file_with_a_hostile_owner_gives_a_clean_warning(sample_objects, tmp_path):
     out = tmp_path / "objects"
     shutil.copytree(sample_objects, out)
     record = json.dumps({"state": "held", "pid": 999999, "host": "a\nb\x1b[2J", "started": "t", "command": "c"})
-    (out / store.LOCK).write_text(record.ljust(511) + "\n")
+    (out / storage.LOCK).write_text(record.ljust(511) + "\n")
     proc = run_cli("extract", "--annotations", TRAIN, "--images", IMAGES, "--out", out,
                    env=dict(os.environ, OCCGEN_PROGRESS="none"))
     assert "\x1b" not in proc.stderr and "a\\nb\\x1b[2J" in proc.stderr
@@ -99,13 +99,13 @@ def test_export_takes_the_folder_lock(small_pairs, tmp_path):
     from occgen.export import export_webdataset
 
     out = tmp_path / "wds"
-    with output.FolderLock(out):
-        with pytest.raises(store.OutputLocked, match="in use by another occgen run"):
+    with storage.FolderLock(out):
+        with pytest.raises(storage.OutputLocked, match="in use by another occgen run"):
             export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
     assert not list(out.glob("shard-*.tar"))
     record = export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
     assert sorted(p.name for p in out.glob("shard-*.tar")) == record["shards"]
-    assert not [p for p in out.iterdir() if p.name not in record["shards"] + ["_export.json", store.LOCK]]
+    assert not [p for p in out.iterdir() if p.name not in record["shards"] + ["_export.json", storage.LOCK]]
 
 
 def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(small_pairs, tmp_path, monkeypatch):
@@ -128,11 +128,11 @@ def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(sma
     assert [p.name for p in shards] == ["shard-000000.tar"]  # the one finished shard, whole
     with tarfile.open(shards[0]) as tar:
         assert len({m.name.split(".")[0] for m in tar.getmembers()}) == 100
-    assert not [p for p in out.iterdir() if p.name.startswith(".")  and p.name != store.LOCK]  # no temporary left
+    assert not [p for p in out.iterdir() if p.name.startswith(".")  and p.name != storage.LOCK]  # no temporary left
     assert not (out / "_export.json").exists()
     monkeypatch.setattr(export, "sample_key", real)
     record = export.export_webdataset(str(small_pairs), str(out), samples_per_shard=100)  # no --overwrite needed
-    assert record["samples"] == store.read_manifest(small_pairs)["rows"]
+    assert record["samples"] == formats.read_manifest(small_pairs)["rows"]
 
 
 def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs, sample_objects, tmp_path):
@@ -142,10 +142,10 @@ def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs
     from occgen.export import export_webdataset
 
     made_dir = small_pairs.parent / "scenes"
-    made = store.read_manifest(made_dir)
+    made = formats.read_manifest(made_dir)
     other = compose_sample(sample_objects, tmp_path / "other", num=made["rows"], seed=4,
                            samples_per_shard=made["config"]["samples_per_shard"])
-    assert [e["rows"] for e in store.shard_entries(other)] == [e["rows"] for e in store.shard_entries(made_dir)]
+    assert [e["rows"] for e in formats.shard_entries(other)] == [e["rows"] for e in formats.shard_entries(made_dir)]
     with pytest.raises(InputError, match="was not rendered from"):
         export_webdataset(str(small_pairs), str(tmp_path / "wds"), join_scenes=str(other))
     assert not (tmp_path / "wds" / "_export.json").exists()
@@ -163,7 +163,7 @@ def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs
 ])
 def test_an_output_is_never_the_checkpoints_folder_nor_contains_it(tmp_path, out, checkpoint, word):
     out, checkpoint = out.format(tmp=tmp_path), checkpoint.format(tmp=tmp_path)
-    with pytest.raises(store.OutputConflict, match=word):
+    with pytest.raises(storage.OutputConflict, match=word):
         output.check_apart_from_checkpoint(out, checkpoint)
 
 
@@ -231,7 +231,7 @@ def test_no_input_name_breaks_out_of_the_cards_blocks(sample_objects, hostile):
 
     from occgen import card
 
-    manifest = store.read_manifest(sample_objects)
+    manifest = formats.read_manifest(sample_objects)
     benign = card.card_text(manifest)
     evil = dict(manifest, command=f"occgen extract --images '{hostile}'",
                 config=dict(manifest["config"], images=hostile))

@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import output, store
+from occgen import output, formats, storage
 
 #: rounds of the SIGINT loop (the acceptance run uses 50: OCCGEN_SIGINT_ROUNDS=50)
 ROUNDS = int(os.environ.get("OCCGEN_SIGINT_ROUNDS", "10"))
@@ -89,8 +89,8 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
             assert proc.returncode == 130 and not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
             continue
         assert not [p for p in out.iterdir() if ".tmp-" in p.name and not p.name.startswith(".")]
-        if (out / store.MANIFEST).exists():
-            problems = [p for p in store.verify(out) if not p.startswith("run incomplete")
+        if (out / formats.MANIFEST).exists():
+            problems = [p for p in formats.verify(out) if not p.startswith("run incomplete")
                         and "written but not recorded" not in p]
             assert not problems, f"round {k}: {problems}"
         if proc.returncode == 0 or rng.random() < 0.3:  # finished first, or now and then: start afresh
@@ -99,7 +99,7 @@ def test_sigint_at_random_moments_stops_cleanly_and_resumes(stage, reference, tm
     print(f"{stage}: {interrupted} of {ROUNDS} rounds interrupted, the slowest stop took {slowest:.2f} s")
     assert interrupted >= ROUNDS // 3  # a good share of the rounds stopped it mid-run
     run_cli(*_stage_args(tmp_path, stage))  # the folder resumes to the uninterrupted bytes
-    assert not store.verify(out)
+    assert not formats.verify(out)
     assert shard_bytes(out) == shard_bytes(reference / ("ref_scenes" if stage == "compose" else "ref_pairs"))
 
 
@@ -107,7 +107,7 @@ def test_a_second_run_on_a_held_folder_is_refused_and_the_first_completes(refere
     (tmp_path / "objects").symlink_to(reference / "objects")
     args = [sys.executable, "-m", "occgen.cli.main", *map(str, _stage_args(tmp_path, "compose"))]
     first = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lock = tmp_path / "scenes" / store.LOCK
+    lock = tmp_path / "scenes" / storage.LOCK
     deadline = time.perf_counter() + 30
     while not (lock.exists() and lock.read_text().strip()) and time.perf_counter() < deadline:
         time.sleep(0.02)
@@ -119,7 +119,7 @@ def test_a_second_run_on_a_held_folder_is_refused_and_the_first_completes(refere
         assert f"is in use by another occgen run (pid {first.pid})" in proc.stderr
     _, err = first.communicate(timeout=120)
     assert first.returncode == 0, err
-    assert not store.verify(tmp_path / "scenes")
+    assert not formats.verify(tmp_path / "scenes")
     assert shard_bytes(tmp_path / "scenes") == shard_bytes(reference / "ref_scenes")
 
 
@@ -128,8 +128,8 @@ def test_a_refused_run_touches_nothing_in_the_held_folder(sample_objects, tmp_pa
 
     out = tmp_path / "objects"
     shutil.copytree(sample_objects, out)
-    cfg = store.read_manifest(out)["config"]
-    with output.FolderLock(out):  # another run holds the folder
+    cfg = formats.read_manifest(out)["config"]
+    with storage.FolderLock(out):  # another run holds the folder
         before = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in out.iterdir()}
         for extra in ([], ["--min-size", "70", "--overwrite"]):
             proc = run_cli("extract", "--annotations", cfg["annotations"], "--images", cfg["images"], "--out", out,

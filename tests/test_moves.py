@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from occgen import camera, moves, placement, scene as scenes, store, template
+from occgen import camera, moves, placement, scene as scenes, template, formats
 from occgen.camera import Scene
 
 from conftest import SAMPLE
@@ -166,9 +166,9 @@ def diagonal_scenes(sample_objects, tmp_path_factory):
 
 
 def test_a_diagonal_folder_records_its_moves_and_labels(diagonal_scenes):
-    manifest = store.read_manifest(diagonal_scenes)
+    manifest = formats.read_manifest(diagonal_scenes)
     assert manifest["config"]["moves"] == "diagonal" and manifest["config"]["occluders"] == [1, 3]
-    rows = store.read_table(diagonal_scenes).to_pylist()
+    rows = formats.read_table(diagonal_scenes).to_pylist()
     names = moves.MOVE_SETS["diagonal"].names
     features = pq.ParquetFile(next(diagonal_scenes.glob("part-*.parquet"))).schema_arrow.metadata[b"huggingface"]
     assert list(names) == json.loads(features)["info"]["features"]["label"]["names"]
@@ -192,9 +192,9 @@ def test_render_and_train_follow_the_folders_moves(diagonal_scenes, tmp_path):
     from occgen.render import RenderConfig, render
 
     render(RenderConfig(scenes=str(diagonal_scenes), seed=1, rows="full"), str(tmp_path / "pairs"))
-    manifest = store.read_manifest(tmp_path / "pairs")
+    manifest = formats.read_manifest(tmp_path / "pairs")
     assert manifest["config"]["moves"] == "diagonal"
-    rows = store.read_table(tmp_path / "pairs", columns=["label", "trial_direction", "needed_distance",
+    rows = formats.read_table(tmp_path / "pairs", columns=["label", "trial_direction", "needed_distance",
                                                          "needed_distances"]).to_pylist()
     for r in rows:
         assert r["trial_direction"] in (0, r["label"]) and len(r["needed_distances"]) == 8
@@ -224,7 +224,7 @@ def test_a_diagonal_apdc_has_nine_classes_and_render_follows_it(diagonal_scenes,
 
     render(RenderConfig(scenes=str(diagonal_scenes), seed=1), str(tmp_path / "pairs"))
     embed(EmbedConfig(data=str(tmp_path / "pairs"), recognizer="dlib", precision="fp32"), str(tmp_path / "features"))
-    assert store.read_manifest(tmp_path / "features")["config"]["moves"] == "diagonal"
+    assert formats.read_manifest(tmp_path / "features")["config"]["moves"] == "diagonal"
     metrics = train_apdc(ApdcConfig(data=str(tmp_path / "pairs"), features=str(tmp_path / "features"), epochs=2),
                          str(tmp_path / "apdc.pt"))
     diagonal = moves.MOVE_SETS["diagonal"]
@@ -233,7 +233,7 @@ def test_a_diagonal_apdc_has_nine_classes_and_render_follows_it(diagonal_scenes,
     assert checkpoints.move_set_of(ck) is diagonal and model.fc2.out_features == 9
     render(RenderConfig(scenes=str(diagonal_scenes), seed=1, apdc=str(tmp_path / "apdc.pt"),
                         features=str(tmp_path / "features")), str(tmp_path / "pairs_apdc"))
-    picks = store.read_table(tmp_path / "pairs_apdc", columns=["trial_direction"]).column(0).to_pylist()
+    picks = formats.read_table(tmp_path / "pairs_apdc", columns=["trial_direction"]).column(0).to_pylist()
     assert set(picks) <= set(range(9))
     # an axis APDC cannot pick the trial moves of diagonal scenes
     with pytest.raises(InputError, match="composed with the diagonal moves"):

@@ -5,7 +5,7 @@ import pickle
 
 import pytest
 
-from occgen import store
+from occgen import formats, storage
 from occgen.compose import load_objects
 from occgen.objectpack import ObjectPack, PackError, write_pack
 
@@ -48,7 +48,7 @@ def test_a_full_disk_names_the_pack_and_leaves_nothing(tmp_path):
         yield b"abc"
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    with pytest.raises(store.WriteFailed, match="cannot write .*x.pack: No space left on device"):
+    with pytest.raises(storage.WriteFailed, match="cannot write .*x.pack: No space left on device"):
         write_pack(tmp_path / "x.pack", FINGERPRINT, 2, blobs())
     assert list(tmp_path.iterdir()) == []
 
@@ -58,7 +58,7 @@ def test_bank_serves_the_objects_tables_bytes(tmp_path, sample_objects):
     cache = tmp_path / "cache"
     path = bank.open_pack(cache)
     assert path == bank.pack_path(cache) and path.parent == cache  # made in the cache, not the objects folder
-    table = store.read_table(sample_objects, columns=["object_id", "split", "image"]).to_pylist()
+    table = formats.read_table(sample_objects, columns=["object_id", "split", "image"]).to_pylist()
     expected = {r["object_id"]: r["image"]["bytes"] for r in table if r["split"] == "train"}
     assert len(bank) == len(expected) > 10
     assert all(bank.png(j) == expected[oid] for j, oid in enumerate(bank.ids))
@@ -87,13 +87,13 @@ def test_compose_leaves_no_pack_behind(tmp_path, sample_objects):
     stamp = pack.stat().st_mtime_ns
     compose_sample(sample_objects, tmp_path / "again", num=20, seed=2, samples_per_shard=10)
     assert pack.stat().st_mtime_ns == stamp
-    assert store.verify(sample_objects) == []
+    assert formats.verify(sample_objects) == []
 
 
 def test_a_cache_that_cannot_be_written_is_named(tmp_path, sample_objects):
     (tmp_path / "cache").write_text("a file, not a folder")
     bank = load_objects(str(sample_objects), "train")
-    with pytest.raises(store.WriteFailed, match="cannot write"):
+    with pytest.raises(storage.WriteFailed, match="cannot write"):
         bank.open_pack(tmp_path / "cache")
 
 

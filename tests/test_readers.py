@@ -4,7 +4,7 @@ duckdb and Hugging Face datasets (by data files and by folder)."""
 import pytest
 import pyarrow.parquet as pq
 
-from occgen import card, schema, store
+from occgen import card, schema, formats
 
 
 @pytest.fixture(scope="module", params=["objects", "scenes", "pairs", "features"])
@@ -16,8 +16,8 @@ def folder(request, sample_objects, small_pairs, small_features):
 def _expected(folder):
     """The folder's row count, from its manifest, and its table's columns, from the schema file.
     Every reader here reads the folder with its dataset card in place."""
-    m = store.read_manifest(folder)
-    assert m["complete"] and (folder / store.MANIFEST).is_file()
+    m = formats.read_manifest(folder)
+    assert m["complete"] and (folder / formats.MANIFEST).is_file()
     assert (folder / card.CARD).is_file() and (folder / card.HF_YAML).is_file()
     return m["rows"], schema.load(m["table"]).of_folder(m).names
 
@@ -55,7 +55,7 @@ def test_hf_datasets_loads_by_data_files_and_by_folder(folder, tmp_path):
         assert len(ds) == rows and ds.column_names == names
     # the folder's card is what datasets read: its config is named after the table, and its
     # features are the shards' own
-    table = store.read_manifest(folder)["table"]
+    table = formats.read_manifest(folder)["table"]
     builder = datasets.load_dataset_builder(str(folder), cache_dir=str(tmp_path / "c"))
     assert builder.config.name == table
     assert builder.info.features == by_files.features
@@ -73,20 +73,20 @@ def test_old_folders_with_manifest_json_are_read_and_renamed_on_resume(sample_ob
 
     old = tmp_path / "old"
     shutil.copytree(sample_objects, old)
-    (old / store.MANIFEST).rename(old / store.LEGACY_MANIFEST)
-    assert store.read_manifest(old)["rows"] == store.read_manifest(sample_objects)["rows"]
-    assert not store.verify(old)
-    cfg = store.read_manifest(old)["config"]
+    (old / formats.MANIFEST).rename(old / formats.LEGACY_MANIFEST)
+    assert formats.read_manifest(old)["rows"] == formats.read_manifest(sample_objects)["rows"]
+    assert not formats.verify(old)
+    cfg = formats.read_manifest(old)["config"]
     before = {p.name: p.read_bytes() for p in old.glob("part-*.parquet")}
     extract(ExtractConfig(**{k: v for k, v in cfg.items()}), str(old))  # resumes: nothing to redo
-    assert (old / store.MANIFEST).is_file() and not (old / store.LEGACY_MANIFEST).exists()
+    assert (old / formats.MANIFEST).is_file() and not (old / formats.LEGACY_MANIFEST).exists()
     assert {p.name: p.read_bytes() for p in old.glob("part-*.parquet")} == before
 
 
 def test_the_card_records_what_made_the_folder(small_pairs):
     import yaml
 
-    m = store.read_manifest(small_pairs)
+    m = formats.read_manifest(small_pairs)
     text = (small_pairs / card.CARD).read_text()
     head, body = text.split("---\n")[1], text.split("---\n", 2)[2]
     assert yaml.safe_load(head) == yaml.safe_load((small_pairs / card.HF_YAML).read_text())

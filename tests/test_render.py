@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from occgen import camera, imageio, store, template
+from occgen import camera, imageio, template, formats, storage
 from occgen.camera import Scene
 from occgen.moves import AXIS
 from occgen.render import RenderConfig, render
@@ -29,7 +29,7 @@ def _occluded(rows):
 
 
 def test_needed_distance_clears_and_97_percent_does_not(scenes_dir):
-    rows = _occluded(store.read_table(scenes_dir).to_pylist())
+    rows = _occluded(formats.read_table(scenes_dir).to_pylist())
     assert len(rows) > 50
     for r in rows:
         scene = scene_from_row(r)
@@ -42,7 +42,7 @@ def test_needed_distance_clears_and_97_percent_does_not(scenes_dir):
 
 
 def test_target_image_is_the_view_at_the_needed_move(pairs_dir):
-    rows = [r for r in store.read_table(pairs_dir).to_pylist() if r["ratio"] is not None]
+    rows = [r for r in formats.read_table(pairs_dir).to_pylist() if r["ratio"] is not None]
     for r in rows[:40]:
         scene = scene_from_row(r)
         view, _ = camera.view(scene, move_along(AXIS, r["label"], r["needed_distance"]))
@@ -51,7 +51,7 @@ def test_target_image_is_the_view_at_the_needed_move(pairs_dir):
 
 
 def test_ratio_and_pixels_do_not_depend_on_the_gain(scenes_dir):
-    r = _occluded(store.read_table(scenes_dir).to_pylist())[0]
+    r = _occluded(formats.read_table(scenes_dir).to_pylist())[0]
     base = scene_from_row(r)
     results = []
     for g in (1.0, 2.5, 7.0):
@@ -67,7 +67,7 @@ def test_ratio_and_pixels_do_not_depend_on_the_gain(scenes_dir):
 
 
 def test_next_view_differs_only_where_the_occluder_was_or_is(scenes_dir):
-    for r in _occluded(store.read_table(scenes_dir).to_pylist())[:20]:
+    for r in _occluded(formats.read_table(scenes_dir).to_pylist())[:20]:
         scene = scene_from_row(r)
         d = camera.needed_distance(scene, r["label"])
         before, mask0 = camera.view(scene)
@@ -79,7 +79,7 @@ def test_next_view_differs_only_where_the_occluder_was_or_is(scenes_dir):
 
 
 def test_subpixel_moves_are_not_rounded(scenes_dir):
-    r = _occluded(store.read_table(scenes_dir).to_pylist())[0]
+    r = _occluded(formats.read_table(scenes_dir).to_pylist())[0]
     scene = scene_from_row(r)
     a = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 0.1 / scene.gain))
     b = camera.occluder_alpha(scene, move_along(AXIS, r["label"], 0.2 / scene.gain))
@@ -91,8 +91,8 @@ def test_subpixel_moves_are_not_rounded(scenes_dir):
 
 
 def test_pairs_rows(pairs_dir, scenes_dir):
-    scenes = store.read_table(scenes_dir).to_pylist()
-    pairs = store.read_table(pairs_dir).to_pylist()
+    scenes = formats.read_table(scenes_dir).to_pylist()
+    pairs = formats.read_table(pairs_dir).to_pylist()
     n_none = sum(1 for s in scenes if s["label"] == 0 or s["occluder"] is None)
     assert len(pairs) == n_none + 3 * (len(scenes) - n_none)
     nones = [p for p in pairs if p["ratio"] is None]
@@ -109,20 +109,20 @@ def test_slim_rows_and_a_join_on_sample_id_give_back_the_full_rows(scenes_dir, p
 
     slim = tmp_path / "slim"
     run_cli("render", "--scenes", scenes_dir, "--out", slim, "--trials", 3, "--seed", 2, "--workers", 2)
-    manifest = store.read_manifest(slim)
-    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == schema.load("pairs").version == 4 and store.verify(slim) == []
+    manifest = formats.read_manifest(slim)
+    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == schema.load("pairs").version == 4 and formats.verify(slim) == []
     names = pq.read_schema(next(slim.glob("*.parquet"))).names
     assert "image" in names and "next_image" in names and not {"face", "mask", "occluder", "object_x"} & set(names)
-    full = store.read_table(pairs_dir).to_pylist()
-    scenes = {r["sample_id"]: r for r in store.read_table(scenes_dir).to_pylist()}
-    joined = [{**scenes[r["sample_id"]], **r} for r in store.read_table(slim).to_pylist()]
+    full = formats.read_table(pairs_dir).to_pylist()
+    scenes = {r["sample_id"]: r for r in formats.read_table(scenes_dir).to_pylist()}
+    joined = [{**scenes[r["sample_id"]], **r} for r in formats.read_table(slim).to_pylist()]
     assert len(joined) == len(full) and all(set(r) == set(schema.load("pairs").names) for r in joined)
     assert joined == full
-    assert sum(e["bytes"] for e in manifest["shards"]) < 0.8 * sum(e["bytes"] for e in store.read_manifest(pairs_dir)["shards"])
+    assert sum(e["bytes"] for e in manifest["shards"]) < 0.8 * sum(e["bytes"] for e in formats.read_manifest(pairs_dir)["shards"])
     # a slim folder claimed as full is reported
-    path = slim / store.MANIFEST
+    path = slim / formats.MANIFEST
     path.write_text(path.read_text().replace('"rows": "slim"', '"rows": "full"'))
-    assert any("schema mismatch" in p for p in store.verify(slim))
+    assert any("schema mismatch" in p for p in formats.verify(slim))
 
 
 def test_render_determinism_and_resume(scenes_dir, pairs_dir, tmp_path):
@@ -137,7 +137,7 @@ def test_render_determinism_and_resume(scenes_dir, pairs_dir, tmp_path):
 def test_realism_options_are_recorded(scenes_dir, tmp_path):
     run_cli("render", "--scenes", scenes_dir, "--out", tmp_path / "r", "--noise", 3, "--recrop", 1.5,
             "--brightness", 10, "--contrast", 0.1, "--jpeg-quality", 80)
-    rows = [p for p in store.read_table(tmp_path / "r").to_pylist() if p["ratio"] is not None]
+    rows = [p for p in formats.read_table(tmp_path / "r").to_pylist() if p["ratio"] is not None]
     assert all(p["jpeg_quality"] == 80 for p in rows)
     assert any(p["noise_sigma"] > 0 for p in rows) and any(abs(p["recrop_dx"]) > 0 for p in rows)
     assert max(abs(p["recrop_dx"]) for p in rows) <= 1.5
@@ -181,25 +181,25 @@ def test_scenes_from_before_schema_2_still_verify_and_render(scenes_dir, pairs_d
 
     old = tmp_path / "old_scenes"
     shutil.copytree(scenes_dir, old)
-    manifest = json.loads((old / store.MANIFEST).read_text())
+    manifest = json.loads((old / formats.MANIFEST).read_text())
     for entry in manifest["shards"]:
         path = old / entry["file"]
         table = pq.read_table(path)
         table = table.drop_columns(["needed_distances", "occluder_ids", "occluder_sides"]).replace_schema_metadata(
             table.schema.metadata)
         pq.write_table(table, path)
-        entry.update(bytes=path.stat().st_size, sha256=store.file_sha256(path))
+        entry.update(bytes=path.stat().st_size, sha256=storage.file_sha256(path))
     manifest["schema_version"] = 1
-    (old / store.MANIFEST).write_text(json.dumps(manifest))
-    assert not store.verify(old)
+    (old / formats.MANIFEST).write_text(json.dumps(manifest))
+    assert not formats.verify(old)
     manifest["schema_version"] = 2  # the same shards claimed as version 2: their missing column is reported
-    (old / store.MANIFEST).write_text(json.dumps(manifest))
-    assert any("schema mismatch" in p for p in store.verify(old))
+    (old / formats.MANIFEST).write_text(json.dumps(manifest))
+    assert any("schema mismatch" in p for p in formats.verify(old))
     manifest["schema_version"] = 1
-    (old / store.MANIFEST).write_text(json.dumps(manifest))
+    (old / formats.MANIFEST).write_text(json.dumps(manifest))
     render(RenderConfig(scenes=str(old), seed=0, rows="full"), str(tmp_path / "pairs"))
-    got = store.read_table(tmp_path / "pairs", ["sample_id", "needed_distances", "trial_direction", "label"])
-    want = dict(zip(*(store.read_table(scenes_dir, ["sample_id", "needed_distances"]).column(c).to_pylist()
+    got = formats.read_table(tmp_path / "pairs", ["sample_id", "needed_distances", "trial_direction", "label"])
+    want = dict(zip(*(formats.read_table(scenes_dir, ["sample_id", "needed_distances"]).column(c).to_pylist()
                       for c in ("sample_id", "needed_distances"))))
     for sid, d, direction, label in zip(*(got.column(c).to_pylist() for c in got.column_names)):
         assert d == want[sid] and direction == label
@@ -215,7 +215,7 @@ def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs,
     apdc = small_models[0]
     m = render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc), features=str(small_features), rows="full"),
                str(tmp_path / "with_features"))
-    rows = store.read_table(tmp_path / "with_features").to_pylist()
+    rows = formats.read_table(tmp_path / "with_features").to_pylist()
     assert m["counters"]["apdc_wrong"] > 0
     region = template.face_region().astype(bool)
     H, W = region.shape
@@ -250,11 +250,11 @@ def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs,
 
     # the recognizer run in the stage picks the same directions as the embedded features
     render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc)), str(tmp_path / "in_stage"))
-    again = store.read_table(tmp_path / "in_stage", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
+    again = formats.read_table(tmp_path / "in_stage", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
     first = [{k: r[k] for k in ("sample_id", "trial_index", "trial_direction")} for r in rows]
     assert again == first
     # --apdc takes the folder train wrote, as eval's does
     render(RenderConfig(scenes=str(scenes), seed=1, apdc=str(apdc.parent), features=str(small_features)),
            str(tmp_path / "from_folder"))
-    folder = store.read_table(tmp_path / "from_folder", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
+    folder = formats.read_table(tmp_path / "from_folder", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
     assert folder == first

@@ -11,7 +11,7 @@ import pytest
 
 from conftest import SAMPLE, run_cli
 
-from occgen import store
+from occgen import formats, storage
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
 IMAGES = SAMPLE / "coco" / "images"
@@ -70,15 +70,15 @@ def test_an_output_that_is_inside_or_holds_an_input_is_refused(inputs, args, tar
 def test_overwrite_and_resume_touch_only_occgens_files(sample_objects, tmp_path):
     out = tmp_path / "objects"
     shutil.copytree(sample_objects, out)
-    cfg = store.read_manifest(out)["config"]
-    rows = store.read_manifest(out)["rows"]
+    cfg = formats.read_manifest(out)["config"]
+    rows = formats.read_manifest(out)["rows"]
     stray = out / "part-00099.parquet"
     shutil.copy(out / "part-00000.parquet", stray)
     (out / "notes.txt").write_text("mine")
-    problems = store.verify(out)
+    problems = formats.verify(out)
     assert problems == ["part-00099.parquet: not in the manifest (not read as data; remove it, or readers that "
                         "open the whole folder will)"]
-    assert store.read_table(out).num_rows == rows  # occgen's readers go by the manifest
+    assert formats.read_table(out).num_rows == rows  # occgen's readers go by the manifest
     proc = run_cli("inspect", out, "--verify", check=False)
     assert proc.returncode == 1 and "part-00099.parquet: not in the manifest" in proc.stdout
 
@@ -89,11 +89,11 @@ def test_overwrite_and_resume_touch_only_occgens_files(sample_objects, tmp_path)
     assert proc.returncode == 1 and "holds files occgen did not make" in proc.stderr
     assert "notes.txt" in proc.stderr and "part-00099.parquet" in proc.stderr
     assert stray.is_file() and (out / "notes.txt").read_text() == "mine"
-    assert (out / store.MANIFEST).exists() and not store.verify(out)[1:]  # decided first: nothing was removed
+    assert (out / formats.MANIFEST).exists() and not formats.verify(out)[1:]  # decided first: nothing was removed
     stray.unlink()
     (out / "notes.txt").unlink()
     run_cli(*args, "--min-size", "60", "--overwrite")
-    assert not store.verify(out)
+    assert not formats.verify(out)
 
 
 def test_verify_lists_every_problem_of_a_damaged_folder_and_never_crashes(sample_objects, small_pairs, tmp_path):
@@ -103,15 +103,15 @@ def test_verify_lists_every_problem_of_a_damaged_folder_and_never_crashes(sample
     assert len(shards) >= 1
     truncated = shards[0].read_bytes()
     shards[0].write_bytes(truncated[: len(truncated) // 2])
-    foreign = store.shard_paths(small_pairs)[0]
-    manifest = json.loads((out / store.MANIFEST).read_text())
+    foreign = formats.shard_paths(small_pairs)[0]
+    manifest = json.loads((out / formats.MANIFEST).read_text())
     # a foreign shard under a listed name, its size and sha256 made to match the manifest
     manifest["shards"].append({"index": 99, "file": "part-00099.parquet", "rows": 3,
-                               "bytes": foreign.stat().st_size, "sha256": store.file_sha256(foreign)})
+                               "bytes": foreign.stat().st_size, "sha256": storage.file_sha256(foreign)})
     shutil.copy(foreign, out / "part-00099.parquet")
     manifest["shards"].append({"index": 98, "file": "part-00098.parquet", "rows": 1, "bytes": 1, "sha256": "0"})
     manifest["shards"].append({"file": "part-00097.parquet"})
-    (out / store.MANIFEST).write_text(json.dumps(manifest))
+    (out / formats.MANIFEST).write_text(json.dumps(manifest))
     proc = run_cli("inspect", out, "--verify", check=False)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     text = proc.stdout
@@ -122,11 +122,11 @@ def test_verify_lists_every_problem_of_a_damaged_folder_and_never_crashes(sample
 
     empty = tmp_path / "no-shards"
     empty.mkdir()
-    (empty / store.MANIFEST).write_text(json.dumps({"table": "objects", "shards": [], "num_shards": 3,
+    (empty / formats.MANIFEST).write_text(json.dumps({"table": "objects", "shards": [], "num_shards": 3,
                                                     "complete": False}))
     proc = run_cli("inspect", empty, "--verify", check=False)
     assert proc.returncode == 1 and "run incomplete: 3 of 3 shards not written" in proc.stdout
-    (empty / store.MANIFEST).write_text("{not json")
+    (empty / formats.MANIFEST).write_text("{not json")
     proc = run_cli("inspect", empty, "--verify", check=False)
     assert proc.returncode == 1 and "is not valid JSON" in proc.stderr and "Traceback" not in proc.stderr
 

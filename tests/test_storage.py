@@ -173,7 +173,7 @@ def ensure_objects(s3):
 
 
 def test_a_second_writer_on_a_prefix_is_refused_in_one_line(s3):
-    from occgen.output import ObjectLock
+    from occgen.storage import ObjectLock
 
     ensure_objects(s3)
     args = ("render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/locked")
@@ -297,7 +297,7 @@ def test_export_to_a_bucket_writes_the_local_tars(s3, local_run, bucket_run, tmp
 
 def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
     from occgen.errors import OccgenWarning
-    from occgen.output import ObjectLock, OutputLocked
+    from occgen.storage import ObjectLock, OutputLocked
 
     first = ObjectLock("s3://out/expiry", ttl=0.6).acquire()
     with pytest.raises(OutputLocked, match="in use by another occgen run"):
@@ -327,7 +327,7 @@ def _race(prefix: str, n: int, ttl=None) -> list:
     import threading
     import warnings
 
-    from occgen.output import ObjectLock, OutputLocked
+    from occgen.storage import ObjectLock, OutputLocked
 
     results, start = [], threading.Barrier(n)
 
@@ -495,7 +495,7 @@ def test_a_planted_lock_with_a_far_future_expiry_or_a_hostile_owner_is_handled_i
     import json
 
     from occgen.errors import OccgenWarning
-    from occgen.output import ObjectLock, OutputLocked
+    from occgen.storage import ObjectLock, OutputLocked
 
     c = s3.client()
     c.put_object(Bucket="out", Key="planted/.occgen.lock",

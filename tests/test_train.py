@@ -10,7 +10,7 @@ from conftest import run_cli, shard_bytes
 torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
 
-from occgen import store  # noqa: E402
+from occgen import formats  # noqa: E402
 from occgen.embed import EmbedConfig, embed  # noqa: E402
 from occgen.render import RenderConfig, render  # noqa: E402
 from occgen.train import (ApdcConfig, CheckpointError, MrConfig, load_apdc, load_checkpoint, load_mr,  # noqa: E402
@@ -28,11 +28,11 @@ def features(small_features):
 
 
 def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, tmp_path):
-    manifest = store.read_manifest(features)
+    manifest = formats.read_manifest(features)
     assert manifest["config"]["recognizer_id"] == "dlib:resnet_v1"
     assert manifest["config"]["feature_map"] == "level3" and manifest["config"]["map_shape"] == [128, 8, 8]
-    table = store.read_table(features)
-    scene_ids = set(store.read_table(pairs, ["sample_id"]).column("sample_id").to_pylist())
+    table = formats.read_table(features)
+    scene_ids = set(formats.read_table(pairs, ["sample_id"]).column("sample_id").to_pylist())
     assert sorted(table.column("sample_id").to_pylist()) == sorted(scene_ids)
     first = table.slice(0, 1).to_pylist()[0]
     assert len(first["feature_map"]) == 128 * 8 * 8 and len(first["embedding"]) == 128
@@ -46,7 +46,7 @@ def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, t
 def test_embed_other_map_without_mirror(pairs, tmp_path):
     out = tmp_path / "f"
     run_cli("embed", "--pairs", pairs, "--out", out, "--feature-map", "level4", "--no-mirror")
-    table = store.read_table(out, ["feature_map", "mirror_feature_map"])
+    table = formats.read_table(out, ["feature_map", "mirror_feature_map"])
     assert len(table.column("feature_map")[0]) == 256 * 4 * 4
     assert table.column("mirror_feature_map").null_count == table.num_rows
     bad = run_cli("embed", "--pairs", pairs, "--out", tmp_path / "g", "--feature-map", "level9", check=False)
@@ -128,14 +128,14 @@ def test_torch_datasets_over_shards(pairs):
 
     trials = ShardDataset(str(pairs), columns=["image", "next_image", "ratio", "label"],
                           where=lambda row: row["ratio"] is not None)
-    n_trials = sum(r is not None for r in store.read_table(pairs, ["ratio"]).column("ratio").to_pylist())
+    n_trials = sum(r is not None for r in formats.read_table(pairs, ["ratio"]).column("ratio").to_pylist())
     assert len(trials) == n_trials
     batch = next(iter(DataLoader(trials, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))))
     assert batch["image"].shape == (8, 3, 112, 112) and batch["image"].dtype == torch.uint8
     assert bool(((batch["ratio"] > 0) & (batch["ratio"] <= 1)).all())
     stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index"], shuffle_seed=1)
     seen = [(int(r["sample_id"]), r["trial_index"]) for r in DataLoader(stream, batch_size=None, num_workers=2)]
-    assert len(seen) == len(set(seen)) == store.read_manifest(pairs)["rows"]
+    assert len(seen) == len(set(seen)) == formats.read_manifest(pairs)["rows"]
     with pytest.raises(ValueError, match="has no column"):
         ShardDataset(str(pairs), columns=["nope"])
 
@@ -153,7 +153,7 @@ def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs)
     order = list(sampler)
     assert sorted(order) == list(range(len(data))) and order != list(range(len(data)))
     seen = [(int(r["sample_id"]), r["trial_index"]) for r in (data[i] for i in order)]
-    assert len(set(seen)) == len(data) == store.read_manifest(pairs)["rows"]
+    assert len(set(seen)) == len(data) == formats.read_manifest(pairs)["rows"]
     assert sorted(reads) == list(range(len(data._folder.groups)))  # each row group read once
     sampler.set_epoch(1)
     assert list(sampler) != order
@@ -163,7 +163,7 @@ def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs)
     stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index", "ratio"], shuffle_seed=5,
                                   buffer_rows=50, where=keep)
     first = [(int(r["sample_id"]), r["trial_index"]) for r in stream]
-    expected = {(int(r["sample_id"]), r["trial_index"]) for r in store.iter_rows(pairs, ["sample_id", "trial_index", "ratio"])
+    expected = {(int(r["sample_id"]), r["trial_index"]) for r in formats.iter_rows(pairs, ["sample_id", "trial_index", "ratio"])
                 if keep(r)}
     assert len(first) == len(set(first)) and set(first) == expected
     stream.set_epoch(1)

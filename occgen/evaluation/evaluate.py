@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, output, storage, store, userfiles
+from .. import imageio, output, storage, userfiles
 from ..storage import NotFound
 from ..objectpack import default_cache_dir
 from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
@@ -264,7 +264,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
     if storage.is_url(out_dir):
         return _evaluate_into_bucket(cfg, out_dir, log, progress, overwrite, cache)
-    with output.FolderLock(out_dir):
+    with storage.FolderLock(out_dir):
         earlier = Path(out_dir) / "report.json"
         if earlier.is_file() and not overwrite:
             try:
@@ -272,17 +272,17 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
             except (OSError, OccgenError, AttributeError):
                 made_by = None
             if made_by != json.loads(json.dumps(cfg.to_dict())):
-                raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
+                raise storage.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
                                            "to replace it, or choose another folder")
         return _evaluate(cfg, Path(out_dir), log, progress, cache)
 
 
 def _evaluate_into_bucket(cfg: EvalConfig, out_dir: str, log, progress, overwrite: bool, cache: str) -> dict:
     """:func:`evaluate` with the report folder in object storage: its lock is the prefix's
-    (:class:`occgen.output.ObjectLock`); the report is made in a local staging folder, its file
+    (:class:`occgen.storage.ObjectLock`); the report is made in a local staging folder, its file
     names are the prefix's, and ``report.json`` is uploaded last."""
     folder = storage.folder(out_dir)
-    with output.ObjectLock(out_dir):
+    with storage.ObjectLock(out_dir):
         if "report.json" in {e.name for e in folder.list()} and not overwrite:
             try:
                 made_by = userfiles.parse_json(folder.read("report.json", "manifest"), folder.where("report.json"))
@@ -290,13 +290,13 @@ def _evaluate_into_bucket(cfg: EvalConfig, out_dir: str, log, progress, overwrit
             except (OccgenError, AttributeError):
                 made_by = None
             if made_by != json.loads(json.dumps(cfg.to_dict())):
-                raise store.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
+                raise storage.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
                                            "to replace it, or choose another prefix")
 
         def make(stage: Path) -> dict:
             report = _evaluate(cfg, stage, log, progress, cache)
             report["files"] = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
-            store.write_whole(stage / "report.json", (json.dumps(report, indent=2) + "\n").encode())
+            storage.write_whole(stage / "report.json", (json.dumps(report, indent=2) + "\n").encode())
             return report
 
         return storage.publish(out_dir, make, last="report.json")

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import camera, imageio, moves, store
+from .. import camera, imageio, moves, storage
 from . import misses
 from ..preview import caption, grid
 
@@ -250,7 +250,7 @@ def _save(fig, plt, path: Path) -> None:
     image = io.BytesIO()
     fig.savefig(image, dpi=110, format="png")
     plt.close(fig)
-    store.write_whole(path, image.getvalue())
+    storage.write_whole(path, image.getvalue())
 
 
 def _interval(rows: list[dict]) -> list[list[float]]:
@@ -422,11 +422,11 @@ def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, col
     # each file whole or not at all, and never through a symlink planted in the report folder
     table = io.BytesIO()
     pq.write_table(pairs_table(columns), table, compression="zstd")
-    store.write_whole(paths["pairs"], table.getvalue())
-    store.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png and roc.png not "
+    storage.write_whole(paths["pairs"], table.getvalue())
+    storage.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png and roc.png not "
                                           "drawn: pip install 'occgen[eval]' for matplotlib)\n")).encode())
-    store.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, final, columns), level=6))
-    store.write_whole(paths["json"], (json.dumps(report, indent=2) + "\n").encode())
+    storage.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, final, columns), level=6))
+    storage.write_whole(paths["json"], (json.dumps(report, indent=2) + "\n").encode())
     return report
 
 

@@ -409,7 +409,7 @@ class RemoteRecordIOFaces(RecordIOFaces):
         import hashlib
 
         from ..objectpack import default_cache_dir
-        from ..store import write_whole
+        from ..storage import write_whole
         from ..userfiles import LIMITS
 
         if self.idx_entry is None:

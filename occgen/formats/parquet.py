@@ -1,28 +1,14 @@
-"""The shard store: Parquet shards and ``_manifest.json``, written whole and read back, and
-verification.  (An output folder opened for a run, its lock and resume: :mod:`occgen.output`.)
-
-An output folder holds ``part-NNNNN.parquet`` shards and one ``_manifest.json``.  Every side file
-starts with ``_`` or ``.`` (the manifest, the lock ``.occgen.lock``, temporary files), so pyarrow,
-pandas, Spark and Hugging Face ``datasets`` open the folder as a dataset as it is.  A shard is
-always written under a temporary name in the same folder and renamed when whole, so a shard that
-is visible is complete.  The manifest is rewritten (also through a temporary file and a rename) after each
-shard, and records for every finished shard its rows, bytes, sha256 and counters.
-
-Running a stage again on the same folder with the same configuration resumes it: shards that exist
-and match the manifest are kept, the rest are computed again.  Because every shard is a pure
-function of the configuration and its index, a resumed run ends with the same bytes as a run that
-was never interrupted.
-"""
+"""Parquet shards: the format of every occgen folder.  :class:`ShardWriter` writes one shard a part
+(a row group) at a time, compressed per column, and gives its manifest entry; the readers open a
+folder's shards through its manifest, each checked against the sha256 its writer recorded, and
+:func:`verify` checks a whole folder."""
 
 from __future__ import annotations
 
 import functools
 import hashlib
 import io
-import json
 import os
-import re
-import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -30,141 +16,9 @@ from typing import Iterable, Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .errors import OccgenError
-from . import faults, storage, userfiles
-from . import schema as schemas
-
-MANIFEST = "_manifest.json"
-#: the manifest's name before occgen 0.2; such folders are still read, and renamed on resume
-LEGACY_MANIFEST = "manifest.json"
-LOCK = ".occgen.lock"
-SHARD_PATTERN = "part-{:05d}.parquet"
-#: the most shards one folder holds (its manifest lists each, and the names have five digits)
-MAX_SHARDS = 100_000
-_SHARD_NAME = re.compile(r"part-(\d{5})\.parquet")
-_TMP_MARK = ".tmp-"
-
-
-class OutputConflict(OccgenError):
-    """The output folder holds something that this run must not overwrite."""
-
-
-class StoreError(OccgenError):
-    """A folder is not a readable occgen output."""
-
-
-class OutputLocked(OutputConflict):
-    """Another run holds the output folder."""
-
-
-class WriteFailed(StoreError):
-    """A shard or manifest could not be written (disk full, no permission, ...); nothing partial
-    is left behind, and what was written before stays as it was."""
-
-    def __init__(self, path, error: OSError | str):
-        reason = error if isinstance(error, str) else (error.strerror or str(error))
-        super().__init__(f"cannot write {path}: {reason}")
-        self.path, self.reason = str(path), reason
-
-    def __reduce__(self):  # travels back from worker processes intact
-        return (type(self), (self.path, self.reason))
-
-
-def shard_name(index: int) -> str:
-    return SHARD_PATTERN.format(index)
-
-
-def file_sha256(path: Path, kind: str = "shard") -> str:
-    """The sha256 of a regular file of ``kind`` (a FIFO or a device is refused, never read)."""
-    h = hashlib.sha256()
-    with userfiles.open_regular(path, kind) as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _temporary_name(path: Path) -> Path:
-    """A hidden name beside ``path`` (readers of the folder skip it) for writing it whole."""
-    return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
-
-
-def _refuse_unsafe_target(path: Path) -> None:
-    """Refuse to write at ``path`` when a symlink, a folder or a special file stands there: occgen
-    never writes through a symlink, nor replaces what it did not write."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        return
-    except OSError as e:
-        raise WriteFailed(path, e) from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = "a symlink" if stat.S_ISLNK(st.st_mode) else ("a folder" if stat.S_ISDIR(st.st_mode)
-                                                             else "a special file")
-        raise WriteFailed(path, f"{kind} stands there; occgen never writes through or over one")
-
-
-def _fresh_temporary(path: Path) -> Path:
-    """The temporary name beside ``path``, created as a new, empty regular file of this process's
-    own (``O_EXCL``, without following a symlink).  A symlink, folder or special file at ``path``
-    or at the temporary name is refused; a stale regular file of the temporary name (a killed
-    run's) is removed first.  Any failure is a :class:`WriteFailed` naming ``path``."""
-    tmp = _temporary_name(path)
-    try:
-        _refuse_unsafe_target(path)
-        _refuse_unsafe_target(tmp)
-        tmp.unlink(missing_ok=True)
-        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0),
-                         0o644))
-    except OSError as e:
-        raise WriteFailed(path, e) from None
-    return tmp
-
-
-@contextmanager
-def staged(path: Path):
-    """A temporary name beside ``path`` for the block to write and rename, created fresh (never
-    through a symlink); on any failure it is removed, and an OSError becomes a
-    :class:`WriteFailed` naming ``path``.  A symlink, folder or special file at ``path`` itself is
-    refused before anything is written."""
-    tmp = _fresh_temporary(path)
-    try:
-        yield tmp
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise WriteFailed(path, e) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _flush_to_disk(path: Path) -> None:
-    """fsync a file or a folder, as a :class:`WriteFailed` naming it when that fails."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError as e:
-        raise WriteFailed(path, e) from None
-
-
-def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manifest_written") -> None:
-    """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
-    through a symlink; :class:`WriteFailed` naming ``path`` when it cannot.  ``point``: the kill
-    point (:mod:`occgen.faults`) reached when the temporary file is whole.  A URL is refused: what
-    is written this way (checkpoints, reports, sheets) goes to a local disk."""
-    if storage.is_url(path):
-        raise StoreError(f"{path} is a URL; this file is written to a local disk only")
-    path = Path(path)
-    with staged(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        if point:
-            faults.reached(point)
-        os.replace(tmp, path)
+from .. import faults, schema as schemas, storage, userfiles
+from ..errors import StoreError, WriteFailed
+from .manifest import MANIFEST, SHARD_NAME, entry_problem, read_manifest, shard_entries, shard_name
 
 
 @functools.lru_cache(maxsize=None)
@@ -289,7 +143,7 @@ class ShardWriter:
                 self._writer.write_table(self.arrow_schema.empty_table())
             self._writer.close()
             faults.reached("shard_written")
-            size, digest = self._tmp.stat().st_size, file_sha256(self._tmp)
+            size, digest = self._tmp.stat().st_size, storage.file_sha256(self._tmp)
             self.folder.commit(self._tmp, self.name)  # a rename, or an upload: visible only whole
             faults.reached("shard_renamed")
         except OSError as e:
@@ -300,104 +154,6 @@ class ShardWriter:
             raise
         self.entry = {"index": self.index, "file": self.name, "rows": self.rows, "bytes": size, "sha256": digest}
         return False
-
-
-def add_counters(total: dict, part: dict) -> dict:
-    """Add ``part`` into ``total`` (nested dicts of numbers), in place; return ``total``."""
-    for key, value in part.items():
-        if isinstance(value, dict):
-            add_counters(total.setdefault(key, {}), value)
-        else:
-            total[key] = total.get(key, 0) + value
-    return total
-
-
-
-# ---------------------------------------------------------------------------------------------
-# reading
-
-def read_manifest(path: str | os.PathLike) -> dict:
-    """The manifest of the output folder ``path`` (a local folder or a URL), checked to be one."""
-    if storage.is_url(path):
-        folder = storage.folder(path)
-        names = {e.name: e for e in folder.list()}
-        mname = MANIFEST if MANIFEST in names else (LEGACY_MANIFEST if LEGACY_MANIFEST in names else None)
-        if mname is None or names[mname].kind != "file":
-            raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
-        mpath = folder.where(mname)
-        if names[mname].size > userfiles.LIMITS["manifest"]:
-            raise StoreError(f"{mpath}: larger than a manifest can be")
-        try:
-            data = userfiles.parse_json(folder.read(mname), mpath)
-        except OccgenError as e:
-            raise StoreError(str(e)) from None
-        return _checked_manifest(data, mpath)
-    path = Path(path)
-    if not path.is_dir():
-        raise StoreError(f"{path} is not a folder")
-    mpath = path / MANIFEST
-    if not mpath.is_file() and (path / LEGACY_MANIFEST).is_file():
-        mpath = path / LEGACY_MANIFEST
-    if mpath.exists() and not mpath.is_file():  # a FIFO or a device: refused, never opened
-        try:
-            userfiles.check_regular(mpath, "manifest")
-        except OccgenError as e:
-            raise StoreError(str(e)) from None
-    if not mpath.is_file():
-        raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
-    try:
-        data = userfiles.load_json(mpath, "manifest")
-    except OccgenError as e:
-        raise StoreError(str(e)) from None
-    except OSError as e:
-        raise StoreError(f"{mpath}: {e.strerror}") from None
-    return _checked_manifest(data, mpath)
-
-
-def _checked_manifest(data, mpath) -> dict:
-    if not isinstance(data, dict) or not isinstance(data.get("table"), str) or \
-            not isinstance(data.get("shards"), list):
-        raise StoreError(f"{mpath} is not an occgen manifest (no table or shard list)")
-    if not re.fullmatch(r"[a-z][a-z0-9_]{0,40}", data["table"]):
-        raise StoreError(f"{mpath} names table {data['table'][:60]!r}, not one occgen writes")
-    return data
-
-
-def entry_problem(entry) -> str | None:
-    """Why a manifest's shard entry cannot be occgen's, or None: it must be an object with an
-    integer index, name the folder's own shard for that index (``part-NNNNN.parquet``: no other
-    file, no path elsewhere) and record its rows, bytes and sha256.  A manifest is data, never an
-    instruction."""
-    if not isinstance(entry, dict) or not isinstance(entry.get("index"), int) or \
-            isinstance(entry.get("index"), bool) or entry["index"] < 0:
-        return "has no valid index"
-    if entry.get("file") != shard_name(entry["index"]):
-        return f"names {str(entry.get('file'))[:80]!r}, not {shard_name(entry['index'])!r} in the folder"
-    if not all(isinstance(entry.get(key), int) for key in ("rows", "bytes")) or not isinstance(entry.get("sha256"), str):
-        return "lacks its rows, bytes or sha256"
-    return None
-
-
-def shard_entries(path: str | os.PathLike, manifest: dict | None = None) -> list[dict]:
-    """The shard entries of a finished (or partly finished) output folder's manifest, in index
-    order, each with ``path``: the file in the folder.  A manifest with an entry that
-    :func:`entry_problem` refuses is refused."""
-    manifest = read_manifest(path) if manifest is None else manifest
-    for k, e in enumerate(manifest["shards"]):
-        why = entry_problem(e)
-        if why:
-            raise StoreError(f"{storage.join(path, MANIFEST)}: shard entry {k} is malformed or names a file outside the folder's "
-                             f"shards ({why}); occgen inspect --verify lists every problem")
-    return [dict(e, path=storage.join(path, e["file"])) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
-
-
-def table_schema(manifest: dict, folder) -> "schemas.TableSchema":
-    """The schema of the table a folder's manifest names; :class:`StoreError` for a table occgen
-    does not write."""
-    try:
-        return schemas.load(manifest["table"]).of_folder(manifest)
-    except (OSError, ValueError, KeyError, TypeError):
-        raise StoreError(f"{folder}: table {str(manifest.get('table'))[:60]!r} is not one occgen writes") from None
 
 
 @contextmanager
@@ -419,19 +175,14 @@ def shard_metadata(entry: dict) -> pq.FileMetaData:
     is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
     otherwise (a truncated or replaced shard, a FIFO in its place)."""
     path = entry["path"]
-    if storage.is_url(path):  # the footer alone, by byte ranges
-        with shard_errors(path):
-            source = storage.random_access(path)
-            if source.size != entry["bytes"]:
-                raise StoreError(f"{path}: {source.size} bytes, its manifest says {entry['bytes']} (truncated or "
-                                 "replaced); occgen inspect --verify lists every problem")
-            return pq.read_metadata(source)
-    with shard_errors(path):
-        st = userfiles.check_regular(path, "shard")
-        if st.st_size != entry["bytes"]:
-            raise StoreError(f"{path}: {st.st_size} bytes, its manifest says {entry['bytes']} (truncated or "
+    head, name = storage.split(path)
+    folder = storage.folder(head)
+    with shard_errors(path):  # the size from a listing or a HEAD, then the footer alone, by byte ranges
+        size = folder.size(name)
+        if size != entry["bytes"]:
+            raise StoreError(f"{path}: {size} bytes, its manifest says {entry['bytes']} (truncated or "
                              "replaced); occgen inspect --verify lists every problem")
-        return pq.read_metadata(path)
+        return pq.read_metadata(folder.random_access(name))
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path]:
@@ -514,11 +265,7 @@ def verify(path: str | os.PathLike) -> list[str]:
         if found.size != entry["bytes"]:
             problems.append(f"{name}: {found.size} bytes, manifest says {entry['bytes']}")
             continue
-        if folder.remote:
-            blob = folder.read(name)
-            digest, source = hashlib.sha256(blob).hexdigest(), pa.BufferReader(blob)
-        else:
-            digest, source = file_sha256(Path(folder.where(name))), folder.where(name)
+        digest, source = folder.sha256(name), folder.random_access(name)
         if digest != entry["sha256"]:
             problems.append(f"{name}: sha256 differs from the manifest")
             continue
@@ -546,7 +293,7 @@ def verify(path: str | os.PathLike) -> list[str]:
     for extra in sorted(n for n in present if n.endswith(".parquet") and not n.startswith(".")):
         if extra in listed:
             continue
-        match = _SHARD_NAME.fullmatch(extra)
+        match = SHARD_NAME.fullmatch(extra)
         if match and int(match.group(1)) < total and not manifest.get("complete"):
             problems.append(f"{extra}: written but not recorded before the run stopped (resuming makes it again)")
         else:

@@ -1,0 +1,106 @@
+"""The interface every backend gives: a :class:`Folder` lists what is directly in it, reads an
+object whole or a byte range of it, writes one whole, commits a finished local file as one,
+creates one only when it does not exist, and deletes."""
+
+from __future__ import annotations
+
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import OccgenError
+from .location import join
+
+
+class StorageError(OccgenError):
+    """A store that cannot be reached or used: no such bucket, refused credentials, a server
+    that does not answer.  The message is one line naming the location."""
+
+
+class NotFound(StorageError):
+    """No object of that name (in a bucket that exists)."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One thing directly in a folder: ``kind`` is ``file`` for a regular file or an object,
+    else ``symlink``, ``folder`` or ``special``; ``version`` is what changes when it is rewritten
+    (modification time, or the store's ETag)."""
+
+    name: str
+    kind: str
+    size: int
+    version: str
+
+
+class Folder:
+    """The interface both backends give (see the module's text)."""
+
+    location: str
+    remote: bool
+    #: whether :meth:`replace_if` (a compare-and-swap on an object's version) is there
+    swaps: bool = False
+
+    def where(self, name: str = "") -> str:
+        """The location of ``name`` in this folder, as text for messages."""
+        return str(join(self.location, name)) if name else str(self.location)
+
+    def list(self) -> list[Entry]: ...
+    def exists(self) -> bool: ...
+    def read(self, name: str, kind: str = "shard") -> bytes: ...
+    def read_range(self, name: str, start: int, end: int) -> bytes: ...
+    def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
+        """Write the object ``name`` whole; ``point``: the kill point reached just before it is
+        visible (:mod:`occgen.faults`)."""
+
+    def create(self, name: str, data: bytes) -> bool: ...
+    def delete(self, names) -> None: ...
+
+    def staging(self, name: str) -> Path:
+        """A new, empty local file in which to write ``name`` before :meth:`commit`."""
+        ...
+
+    def commit(self, staged: Path, name: str) -> None:
+        """Make the finished local file ``staged`` (from :meth:`staging`) the object ``name``, whole."""
+        ...
+
+    def sync(self, names) -> None:
+        """Make what was committed durable (a local disk's fsync; an object store's PUT already is)."""
+
+    def sha256(self, name: str, kind: str = "shard") -> str:
+        """The sha256 of the object ``name``, read in blocks."""
+        ...
+
+    def size(self, name: str) -> int:
+        """The size in bytes of the object ``name``."""
+        ...
+
+    def random_access(self, name: str):
+        """What ``pyarrow.parquet.ParquetFile`` should open for ``name``: a local path as it is (read
+        natively), or a seekable file over the object that reads only the byte ranges asked for (a
+        footer, then row groups)."""
+        ...
+
+
+def fetch_many(folder: Folder, names, kind: str, in_flight: int = 16):
+    """Yield ``(name, bytes or the OSError/StorageError it raised)`` for each of ``names``, in order,
+    reading up to ``in_flight`` at once (threads): a store's latency overlaps, and at most
+    ``in_flight`` objects are held at a time."""
+    def get(name):
+        try:
+            return folder.read(name, kind)
+        except (OSError, OccgenError) as e:
+            return e
+
+    names = iter(names)
+    with ThreadPoolExecutor(max_workers=in_flight) as pool:
+        window = deque()
+        for name in names:
+            window.append((name, pool.submit(get, name)))
+            if len(window) >= in_flight:
+                done_name, future = window.popleft()
+                yield done_name, future.result()
+        while window:
+            done_name, future = window.popleft()
+            yield done_name, future.result()

@@ -1,0 +1,181 @@
+"""A folder on a local disk: every object written whole under a hidden temporary name and renamed,
+never through a symlink; a listing that tells regular files from symlinks, folders and special
+files, which occgen never touches."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import stat
+from contextlib import contextmanager
+from pathlib import Path
+
+from .. import faults, userfiles
+from ..errors import WriteFailed
+from .folder import Entry, Folder
+from .location import local_path
+
+#: what marks a temporary file: ``.NAME.tmp-PID`` beside the file it becomes
+TMP_MARK = ".tmp-"
+
+
+def file_sha256(path: Path, kind: str = "shard") -> str:
+    """The sha256 of a regular file of ``kind`` (a FIFO or a device is refused, never read)."""
+    h = hashlib.sha256()
+    with userfiles.open_regular(path, kind) as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def temporary_name(path: Path) -> Path:
+    """A hidden name beside ``path`` (readers of the folder skip it) for writing it whole."""
+    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
+
+
+def refuse_unsafe_target(path: Path) -> None:
+    """Refuse to write at ``path`` when a symlink, a folder or a special file stands there: occgen
+    never writes through a symlink, nor replaces what it did not write."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a symlink" if stat.S_ISLNK(st.st_mode) else ("a folder" if stat.S_ISDIR(st.st_mode)
+                                                             else "a special file")
+        raise WriteFailed(path, f"{kind} stands there; occgen never writes through or over one")
+
+
+def fresh_temporary(path: Path) -> Path:
+    """The temporary name beside ``path``, created as a new, empty regular file of this process's
+    own (``O_EXCL``, without following a symlink).  A symlink, folder or special file at ``path``
+    or at the temporary name is refused; a stale regular file of the temporary name (a killed
+    run's) is removed first.  Any failure is a :class:`WriteFailed` naming ``path``."""
+    tmp = temporary_name(path)
+    try:
+        refuse_unsafe_target(path)
+        refuse_unsafe_target(tmp)
+        tmp.unlink(missing_ok=True)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0),
+                         0o644))
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+    return tmp
+
+
+@contextmanager
+def staged(path: Path):
+    """A temporary name beside ``path`` for the block to write and rename, created fresh (never
+    through a symlink); on any failure it is removed, and an OSError becomes a
+    :class:`WriteFailed` naming ``path``.  A symlink, folder or special file at ``path`` itself is
+    refused before anything is written."""
+    tmp = fresh_temporary(path)
+    try:
+        yield tmp
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise WriteFailed(path, e) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def flush_to_disk(path: Path) -> None:
+    """fsync a file or a folder, as a :class:`WriteFailed` naming it when that fails."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        raise WriteFailed(path, e) from None
+
+
+def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manifest_written") -> None:
+    """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
+    through a symlink; :class:`WriteFailed` naming ``path`` when it cannot.  ``point``: the kill
+    point (:mod:`occgen.faults`) reached when the temporary file is whole."""
+    path = Path(path)
+    with staged(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if point:
+            faults.reached(point)
+        os.replace(tmp, path)
+
+
+class LocalFolder(Folder):
+    remote = False
+
+    def __init__(self, location):
+        self.location = str(local_path(location))
+        self.path = Path(self.location)
+
+    def exists(self) -> bool:
+        return self.path.is_dir()
+
+    def list(self) -> list[Entry]:
+        out = []
+        with os.scandir(self.path) as entries:
+            for e in entries:
+                st = e.stat(follow_symlinks=False)
+                if e.is_symlink():
+                    kind = "symlink"
+                elif stat.S_ISDIR(st.st_mode):
+                    kind = "folder"
+                elif stat.S_ISREG(st.st_mode):
+                    kind = "file"
+                else:
+                    kind = "special"
+                out.append(Entry(e.name, kind, st.st_size, str(st.st_mtime_ns)))
+        return sorted(out, key=lambda e: e.name)
+
+    def read(self, name: str, kind: str = "shard") -> bytes:
+        return userfiles.read_bytes(self.path / name, kind)
+
+    def read_range(self, name: str, start: int, end: int) -> bytes:
+        with open(self.path / name, "rb") as f:
+            f.seek(start)
+            return f.read(end - start)
+
+    def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
+        write_whole(self.path / name, data, point)
+
+    def create(self, name: str, data: bytes) -> bool:
+        try:
+            fd = os.open(self.path / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        return True
+
+    def delete(self, names) -> None:
+        for name in names:
+            (self.path / name).unlink(missing_ok=True)
+
+    def sha256(self, name: str, kind: str = "shard") -> str:
+        return file_sha256(self.path / name, kind)
+
+    def size(self, name: str) -> int:
+        """The size of the regular file ``name`` (a FIFO, a device or a folder is refused)."""
+        return userfiles.check_regular(self.path / name, "shard").st_size
+
+    def random_access(self, name: str):
+        return str(self.path / name)
+
+    def staging(self, name: str) -> Path:
+        return fresh_temporary(self.path / name)
+
+    def commit(self, staged: Path, name: str) -> None:
+        os.replace(staged, self.path / name)
+
+    def sync(self, names) -> None:
+        for name in names:
+            flush_to_disk(self.path / name)
+        flush_to_disk(self.path)  # the renames

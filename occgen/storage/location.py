@@ -1,0 +1,104 @@
+"""Where a location is: a local path or an object-store URL, parsed, joined and compared.
+
+A location is a URL when it has a scheme (``s3://bucket/prefix``); ``file://`` URLs and plain
+paths are local folders.  This is the one module of occgen that tells the two apart: everything
+else is handed a :class:`~occgen.storage.Folder`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from ..errors import InputError
+
+_SCHEME = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.-]*)://")
+#: the extra that installs each scheme's filesystem
+EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
+
+
+def is_url(location) -> bool:
+    """Whether ``location`` names an object-store prefix (a URL with a scheme other than ``file``)."""
+    if not isinstance(location, str):
+        return False
+    match = _SCHEME.match(location)
+    return match is not None and match.group(1).lower() != "file"
+
+
+def check_prefix(location) -> None:
+    """Refuse an output URL that is not a plain prefix: one with a query or a fragment
+    (``s3://b/out?versionId=1``, which a store would write as one odd key), or with an empty path
+    segment (``s3://b/out//x``, whose objects a listing of ``s3://b/out/x`` does not see)."""
+    if not is_url(location):
+        return
+    _, _, rest = location.partition("://")
+    if "?" in rest or "#" in rest:
+        raise InputError(f"{location}: an output URL is a plain prefix, without a query or a fragment "
+                         "('?' or '#')")
+    if "//" in rest.rstrip("/"):
+        raise InputError(f"{location}: an output URL has no empty path segment ('//')")
+
+
+def local_only(location, what: str) -> None:
+    """Refuse, before any work, a URL where ``what`` (a checkpoint, a report folder) is written to
+    a local disk only."""
+    if is_url(location):
+        raise InputError(f"{location} is a URL; {what} is written to a local disk only "
+                         "(docs/pipeline.md#object-storage lists what takes URLs)")
+
+
+def local_path(location) -> Path:
+    """The local path of a location that is not a URL (``file://`` stripped)."""
+    text = os.fspath(location)
+    if text.startswith("file://"):
+        text = text[len("file://"):]
+    return Path(text)
+
+
+def join(location, name: str):
+    """The location of ``name`` inside the folder ``location``: a URL string for a URL, a
+    :class:`~pathlib.Path` for a local folder."""
+    if is_url(location):
+        return location.rstrip("/") + "/" + name
+    return local_path(location) / name
+
+
+def split(location) -> tuple[str, str]:
+    """A member's location as (its folder's location, its name)."""
+    if is_url(location):
+        head, _, name = location.rstrip("/").rpartition("/")
+        return head, name
+    path = local_path(location)
+    return str(path.parent), path.name
+
+
+def same_or_inside(a, b) -> str | None:
+    """How location ``a`` stands to ``b``: ``"same"``, ``"inside"`` (a lies inside b),
+    ``"contains"`` (a contains b), or None when they are apart.  A URL and a local path are
+    always apart."""
+    if is_url(a) != is_url(b):
+        return None
+    if is_url(a):
+        x, y = _normal_url(a), _normal_url(b)
+        if x == y:
+            return "same"
+        if x.startswith(y + "/"):
+            return "inside"
+        if y.startswith(x + "/"):
+            return "contains"
+        return None
+    x, y = local_path(a).resolve(), local_path(b).resolve()
+    if x == y:
+        return "same"
+    if y in x.parents:
+        return "inside"
+    if x in y.parents:
+        return "contains"
+    return None
+
+
+def _normal_url(url: str) -> str:
+    scheme, _, rest = url.partition("://")
+    scheme = {"s3a": "s3", "gcs": "gs"}.get(scheme.lower(), scheme.lower())
+    return scheme + "://" + re.sub("/+", "/", rest).strip("/")
