@@ -18,6 +18,7 @@ from occgen.compose import ComposeConfig
 from occgen.embed import EmbedConfig
 from occgen.evaluation.evaluate import EvalConfig
 from occgen.extract import ExtractConfig
+from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as export_summaries
 from occgen.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
@@ -283,33 +284,38 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
 
 @cli.command()
 @click.argument("folder", type=Location(exists=True, file_okay=False))
-@click.option("--format", "fmt", type=click.Choice(["webdataset"]), default="webdataset", show_default=True,
-              help="The format to write: webdataset, tar shards for streaming training (the webdataset extra).")
-@output_options("the tar shards and _export.json")
+@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS.names()), default="webdataset", show_default=True,
+              help="The format to write: " + "; ".join(f"{name}, {text}" for name, text in export_summaries().items())
+                   + ".")
+@output_options("the exported files and _export.json")
 @click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1),
-              help="Samples per tar shard.")
+              help="Samples per tar shard (webdataset) or per data file (lance).")
 @click.option("--join-scenes", default=None, type=Location(exists=True, file_okay=False), metavar="SCENES",
               help="For a pairs folder: add each pair's scene columns (the clean face, mask, occluder, placement) "
                    "from the scenes folder it was rendered from; slim pairs rows carry ids only.")
 @friendly_errors
 def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
-    """Write an occgen folder in another format for training: WebDataset tar shards.
+    """Write an occgen folder in another format for training: WebDataset tar shards, or a Lance
+    dataset.
 
     \b
-    Each row is one sample keyed by its sample_id (a pairs row adds _tN, its trial, or _n for a
-    none scene): its image columns are members KEY.COLUMN.jpg or .png with the stored bytes,
-    the other columns KEY.json.  _export.json, written last, records the source, its
-    fingerprint, the shards and the sample count; the same folder gives the same bytes.
+    webdataset: each row is one sample keyed by its sample_id (a pairs row adds _tN, its trial,
+    or _n for a none scene): its image columns are members KEY.COLUMN.jpg or .png with the
+    stored bytes, the other columns KEY.json; the same folder gives the same bytes.
+    lance: OUT is a Lance dataset (lance.dataset(OUT)), every column with its Parquet type.
+    _export.json, written last, records the format, the source, its fingerprint, the files and
+    the sample count.
     """
-    from occgen.export import export_webdataset
+    from occgen.export import export as export_folder
 
     bar = Progress("row", "export")
     try:
-        record = export_webdataset(folder, out, samples_per_shard, join_scenes, overwrite, progress=bar,
-                                   on_plan=bar.set_total)
+        record = export_folder(folder, out, fmt, samples_per_shard, join_scenes, overwrite, progress=bar,
+                               on_plan=bar.set_total)
     finally:
         seconds = bar.close()
-    click.echo(f"wrote {record['samples']} samples in {len(record['shards'])} tar shards "
+    files = record.get("shards") or record.get("files") or []
+    click.echo(f"wrote {record['samples']} samples in {len(files)} {fmt} files "
                f"({record['bytes'] / 1e6:.1f} MB) in {seconds:.1f}s to {out}")
 
 

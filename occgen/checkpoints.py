@@ -17,6 +17,7 @@ import numpy as np
 
 from . import moves, schema as schemas, storage, userfiles
 from .errors import OccgenError, first_line
+from .stage import folder_fingerprint
 
 if TYPE_CHECKING:
     from .models import APDC, MovementRegressor
@@ -43,8 +44,6 @@ def _torch():
 def data_fingerprint(*folders: str) -> list[str]:
     """The fingerprint of each of ``folders`` (:func:`occgen.stage.folder_fingerprint`): what a
     checkpoint was trained from."""
-    from .stage import folder_fingerprint
-
     return [folder_fingerprint(f) for f in folders]
 
 

@@ -18,6 +18,7 @@ from pycocotools import mask as mask_utils
 from . import rle
 from . import userfiles
 from .errors import InputError, OccgenError
+from . import storage
 
 
 class CocoFormatError(OccgenError, ValueError):
@@ -55,8 +56,6 @@ def load_coco(path: str | os.PathLike) -> dict:
     integer id.  An annotation's own problems are left for :func:`plan_photos`, which counts each
     and skips it.
     """
-    from . import storage
-
     if storage.is_url(path):
         try:
             data = userfiles.parse_json(storage.read_member(path, "annotations"), path, finite=False)

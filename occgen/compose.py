@@ -29,11 +29,12 @@ from .errors import ConfigError, OccgenError, OccgenWarning
 from .faces import BadFace, FaceSource, open_faces
 from .moves import MoveSet
 from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
+from .output import check_apart
+from .stage import folder_fingerprint
+from .stage import open_input
+from .stage import run_stage
 
 TABLE = "scenes"
-#: image columns written as uncompressed PNG and compressed by the shard's zstd instead: PNG's
-#: own deflate is several times slower to encode and to decode
-RAW_IMAGES = ("mask", "occluder")
 COMPOSE_STAGE = 1
 #: targets drawn for a sample, each with up to max_redraws objects, before compose gives up on it
 TARGET_REDRAWS = 20
@@ -195,8 +196,6 @@ class ObjectBank:
 def load_objects(folder: str, split: str) -> ObjectBank:
     """The objects of ``split`` from an extract output folder, in shard order (without their
     pixels: see :meth:`ObjectBank.open_pack`)."""
-    from .stage import open_input
-
     manifest = open_input(folder, ["objects"])
     table = formats.read_table(folder, columns=["object_id", "split", "category"])
     ids, cats = [], []
@@ -213,8 +212,6 @@ def load_objects(folder: str, split: str) -> ObjectBank:
 
 def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
     """What identifies the inputs, so a resumed run can tell they did not change."""
-    from .stage import folder_fingerprint
-
     return {"objects_sha256": folder_fingerprint(cfg.objects), "faces_format": faces.format,
             "faces_count": len(faces), "faces_files": faces.fingerprint()}
 
@@ -395,7 +392,7 @@ class ComposeTask:
         n = self.cfg.samples_per_shard
         counters = _counters(self.move_set)
         first, end = index * n, min(self.cfg.num, (index + 1) * n)
-        with formats.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, labels=self.move_set.names) as writer:
+        with formats.ShardWriter(self.out_dir, index, TABLE, scene.RAW_IMAGES, labels=self.move_set.names) as writer:
             for start in range(first, end, formats.PART_ROWS):
                 writer.write([self.draw(i, counters) for i in range(start, min(end, start + formats.PART_ROWS))])
         return writer.entry, counters
@@ -442,14 +439,11 @@ def compose(cfg: ComposeConfig, out_dir: str, cache_dir: str | None = None, **ru
     """Run (or resume) ``compose`` into ``out_dir``; return the final manifest (``cache_dir``: where
     the object pack is kept, by default :func:`occgen.objectpack.default_cache_dir`; ``run``: the
     options of :func:`occgen.stage.run_stage`)."""
-    from .stage import run_stage
-
     faces = open_faces(cfg.faces, cfg.faces_format)  # once: opening a TSV reads the whole file
     if not cfg.inputs:
         cfg = cfg.replace(inputs=fingerprint(cfg, faces))
     task = prepare(cfg, out_dir, faces)
     cache = cache_dir or default_cache_dir()
-    from .output import check_apart
 
     check_apart(cache, [cfg.faces, cfg.objects])  # the cache is written: never into an input
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],

@@ -25,6 +25,10 @@ from .config import Config, setting
 from .device import device_setting, precision_setting
 from .errors import ConfigError
 from .recognizers import run_checked
+from .device import resolve
+from .stage import folder_fingerprint, run_stage
+from .stage import input_shards, open_input
+from .stage import open_input
 
 TABLE = "features"
 _READ = ["sample_id", "identity", "label", "image"]
@@ -71,8 +75,6 @@ def _recognizer(spec: str, options: tuple, placement):
 
 
 def placement_of(cfg: EmbedConfig):
-    from .device import resolve
-
     return resolve(cfg.device, cfg.precision)
 
 
@@ -153,8 +155,6 @@ class EmbedTask:
 
 
 def prepare(cfg: EmbedConfig, out_dir: str, workers: int = 1) -> EmbedTask:
-    from .stage import input_shards, open_input
-
     open_input(cfg.data, ["pairs", "scenes"])
     rec = recognizer_of(cfg)
     name = rec.check_map(cfg.feature_map) if cfg.feature_map else rec.default_map()
@@ -172,8 +172,6 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     kind of device and the precision the recognizer ran in (``precision``: fp32, bf16, or ``model``
     for an ONNX graph's own types).
     """
-    from .stage import folder_fingerprint, run_stage
-
     task = prepare(cfg, out_dir, run.get("workers", 1))
     rec = recognizer_of(cfg)
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
@@ -188,8 +186,6 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
 
 def feature_info(features_dir: str) -> dict:
     """The recognizer id, feature map name and shape recorded by an embed run."""
-    from .stage import open_input
-
     c = open_input(features_dir, [TABLE], complete=False)["config"]
     return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
             "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],

@@ -1,91 +1,51 @@
-"""``occgen export --format webdataset``: an occgen folder as WebDataset tar shards, for training
-that streams its data.
+"""``occgen export``: an occgen folder written in another format for training, one of
+:data:`occgen.formats.exports.FORMATS` (WebDataset tar shards, a Lance dataset, or one a plug-in
+adds).
 
-Each row becomes one sample of a tar shard, written with the ``webdataset`` library's own
-writer (``wds.ShardWriter``): its key is the row's ``sample_id`` (ten digits; a pairs row adds
-its trial, ``_t0`` ... or ``_n`` for a none scene's row; an objects row uses its ``object_id``),
-each image column is a member ``KEY.COLUMN.jpg`` or ``.png`` holding the stored bytes as they are
-(never decoded or encoded again), and the other columns go in ``KEY.json``.  Slim pairs rows carry
-ids only; ``join_scenes`` adds each pair's scene columns from the scenes folder it was rendered
-from (shard i of pairs is made from shard i of scenes).
+An export is a writer like the stages: it holds the output's lock
+(:func:`occgen.storage.lock_for`) for the whole run, and the format commits each file whole
+(renamed, or uploaded), so a failed or killed export never leaves a truncated file under a final
+name.  ``_export.json``, written last, records the format, the source folder, its fingerprint,
+the files and the sample count.  An output folder holding anything but an export's files is
+refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
+incomplete one is replaced without it, and nothing else is removed.
 
-The shards are ``shard-NNNNNN.tar`` in the output folder, with ``samples_per_shard`` samples each,
-and ``_export.json`` beside them, written last: the source folder, its fingerprint, the shard
-names and the sample count.  The tar members carry no time stamps (mtime 0), so an export of the
-same folder gives the same bytes.  An export is a writer like the stages: it holds the output's
-lock (:func:`occgen.storage.lock_for`) for the whole run, writes each shard under a temporary name
-(or in a local staging folder, for a bucket) and renames or uploads it whole once closed, so a
-failed or killed export never leaves a truncated ``shard-*.tar``.  An output folder holding
-anything but an export's files is refused; ``overwrite`` replaces an earlier complete export (one
-with ``_export.json``), an incomplete one is replaced without it, and nothing else is removed.
-``join_scenes`` must be the scenes folder whose fingerprint the pairs manifest records.
+Slim pairs rows carry ids only; ``join_scenes`` adds each pair's scene columns from the scenes
+folder it was rendered from (shard i of pairs is made from shard i of scenes), which must be the
+scenes folder whose fingerprint the pairs manifest records.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
-import re
-import shutil
-import tempfile
-from pathlib import Path
 
-import numpy as np
+import pyarrow as pa
 
-from . import storage, formats
+from . import formats, storage
 from .errors import InputError, OccgenError
-from .output import _base_of_temporary, check_apart, lock_for
+from .formats.exports import FORMATS, ExportOptions
+from .output import _base_of_temporary, check_apart
 from .stage import folder_fingerprint, open_input
-from .storage import LOCK, TMP_MARK
 
 EXPORT_MANIFEST = "_export.json"
-SHARD_PATTERN = "shard-%06d.tar"
+#: how deep an export's files lie under its folder (a Lance dataset's: ``data/x.lance``)
+DEPTH = 3
 
 
 class ExportError(OccgenError, ValueError):
     """An export that cannot be made as asked (an output folder that holds other files)."""
 
 
-def _webdataset():
-    try:
-        import webdataset
-    except ImportError:
-        raise ImportError("export --format webdataset needs the webdataset library: "
-                          "pip install 'occgen[webdataset]'") from None
-    return webdataset
-
-
-def _extension(cell: dict, column: str) -> str:
-    data = cell["bytes"]
-    if data[:3] == b"\xff\xd8\xff":
-        return "jpg"
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return "png"
-    raise InputError(f"column {column!r} holds an image that is neither JPEG nor PNG")
-
-
-def _plain(value):
-    """A column value as JSON: floats stay floats (NaN as null), lists as lists."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [_plain(v) for v in value]
-    return value
-
-
-def sample_key(table: str, row: dict) -> str:
-    """The sample's key in the tar: its ``sample_id`` (a pairs row adds its trial), or an object's id."""
-    if table == "objects":
-        return str(row["object_id"]).replace(".", "_").replace("/", "_")
-    key = f"{int(row['sample_id']):010d}"
-    if table == "pairs":
-        key += "_n" if row.get("trial_index") is None else f"_t{int(row['trial_index'])}"
-    return key
-
-
-def _is_shard(name: str) -> bool:
-    return bool(re.fullmatch(r"shard-\d{6,}\.tar", name))
+def _ours(name: str) -> bool:
+    """Whether the file ``name`` (its path under the output folder) is one an export writes: its
+    record, a file of any export format, or a staged file or folder of one."""
+    top, _, rest = name.partition("/")
+    if name == EXPORT_MANIFEST or any(FORMATS.get(f).owns(name) for f in FORMATS.names()):
+        return True
+    base = _base_of_temporary(top)
+    return base is not None and (not rest or any(FORMATS.get(f).owns(base) for f in FORMATS.names())
+                                 or base in FORMATS.names())
 
 
 def _prepare_out(target: storage.Folder, overwrite: bool) -> None:
@@ -93,9 +53,8 @@ def _prepare_out(target: storage.Folder, overwrite: bool) -> None:
     earlier complete export without ``overwrite``, then remove an earlier export's files (an
     incomplete one's, which has no ``_export.json``, without ``overwrite`` too)."""
     out = target.location
-    entries = [e for e in target.list() if e.name != LOCK]
-    ours = [e for e in entries if e.name == EXPORT_MANIFEST or _is_shard(e.name)
-            or _is_shard(_base_of_temporary(e.name) or "")]
+    entries = [e for e in target.tree(DEPTH) if e.name != storage.LOCK]
+    ours = [e for e in entries if _ours(e.name)]
     foreign = sorted(e.name for e in entries if e not in ours)
     if foreign:
         raise ExportError(f"{out} holds files an export did not write ({', '.join(foreign[:5])}); "
@@ -112,12 +71,12 @@ def _where(location: str) -> str:
     return location if storage.is_url(location) else os.path.realpath(location)
 
 
-def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join_scenes: str | None = None,
-                      overwrite: bool = False, progress=None, on_plan=None) -> dict:
-    """Write ``folder`` (any occgen output) as WebDataset tar shards into ``out``; return the
-    export's record (what ``_export.json`` holds).  ``on_plan(rows)`` is called once the work is
-    known, ``progress(n)`` as rows go."""
-    wds = _webdataset()
+def export(folder: str, out: str, format: str = "webdataset", samples_per_shard: int = 1000,
+           join_scenes: str | None = None, overwrite: bool = False, progress=None, on_plan=None) -> dict:
+    """Write ``folder`` (any occgen output) in ``format`` into ``out``; return the export's record
+    (what ``_export.json`` holds).  ``on_plan(rows)`` is called once the work is known,
+    ``progress(n)`` as rows go."""
+    writer = FORMATS.get(format)
     if samples_per_shard < 1:
         raise ExportError("samples_per_shard must be at least 1")
     manifest = open_input(folder, ["objects", "scenes", "pairs", "features"])
@@ -141,97 +100,43 @@ def export_webdataset(folder: str, out: str, samples_per_shard: int = 1000, join
         scene_schema = formats.table_schema(formats.read_manifest(join_scenes), join_scenes)
         images += [c["name"] for c in scene_schema.columns if c["type"] == "image" and c["name"] not in images]
     check_apart(out, [folder] + ([join_scenes] if join_scenes else []))  # the export never writes into an input
-    with lock_for(out):  # one writer at a time, as every stage
+    options = ExportOptions(table=table, images=tuple(images), samples_per_shard=samples_per_shard)
+    with storage.lock_for(out):  # one writer at a time, as every stage
         target = storage.folder(out)
         _prepare_out(target, overwrite)
         if on_plan is not None:
             on_plan(int(manifest.get("rows") or 0))
-        count, written, sizes = _write_staged(wds, target, samples_per_shard, folder, table, images, scenes_entries,
-                                              join_scenes, progress)
-        record = {"format": "webdataset", "source": _where(folder), "table": table,
+        result = writer.write(_parts(folder, scenes_entries, join_scenes, progress), target, options)
+        record = {"format": format, "source": _where(folder), "table": table,
                   "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and _where(join_scenes),
-                  "samples": count, "samples_per_shard": samples_per_shard, "shards": written,
-                  "bytes": sum(sizes[n] for n in written)}
+                  **result}
         target.put(EXPORT_MANIFEST, (json.dumps(record, indent=1) + "\n").encode())  # last: the export is whole
     return record
 
 
-def _write_staged(wds, target: storage.Folder, samples_per_shard, folder, table, images, scenes_entries, join_scenes,
-                  progress) -> tuple[int, list[str], dict[str, int]]:
-    """Write the tar shards under temporary names (in the folder itself, or in a local staging
-    folder for a bucket), each renamed or uploaded whole to ``shard-NNNNNN.tar`` once closed; a
-    shard the run did not finish (an error, a signal) is removed, never given its final name."""
-    written: list[str] = []
-    sizes: dict[str, int] = {}
-    failed = []
-    if target.remote:
-        staging = Path(tempfile.mkdtemp(prefix=".occgen-export-", dir=storage.staging_dir()))
-        pattern = str(staging / SHARD_PATTERN)
-    else:
-        staging = None
-        pattern = str(Path(target.location) / f".{SHARD_PATTERN}{TMP_MARK}{os.getpid()}")
-
-    def finished(name: str) -> None:
-        if failed:  # the writer closes its open shard on the way out of an error: not a whole shard
-            Path(name).unlink(missing_ok=True)
-            return
-        base = os.path.basename(name)
-        base = _base_of_temporary(base) or base
-        sizes[base] = os.path.getsize(name)
-        target.commit(Path(name), base)
-        written.append(base)
-
-    try:
-        count = _write_shards(wds, pattern, samples_per_shard, finished, folder, table, images, scenes_entries,
-                              join_scenes, progress, failed)
-    finally:
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
-    return count, written, sizes
-
-
-def _write_shards(wds, pattern, samples_per_shard, finished, folder, table, images, scenes_entries, join_scenes,
-                  progress, failed: list) -> int:
-    """Write every row of ``folder`` into tar shards named by ``pattern``; ``finished(path)`` is
-    called as each shard is closed (after an error, with ``failed`` set).  Returns the number of
-    samples."""
-    with wds.ShardWriter(pattern, maxcount=samples_per_shard, verbose=0, encoder=False, mtime=0.0,
-                         post=finished) as sink:
-        try:
-            return _write_rows(sink, folder, table, images, scenes_entries, join_scenes, progress)
-        except BaseException:
-            failed.append(True)
-            raise
-
-
-def _write_rows(sink, folder, table, images, scenes_entries, join_scenes, progress) -> int:
-    count = 0
+def _parts(folder, scenes_entries, join_scenes, progress):
+    """The rows of ``folder``, a part (:data:`occgen.formats.PART_ROWS` rows) at a time as Arrow
+    tables, each pairs row joined with its scene's columns when ``scenes_entries`` are given (the
+    scene's columns first, a column both have taking the pair's value)."""
     for index, entry in enumerate(formats.shard_entries(folder)):
         scenes = None
         if scenes_entries is not None:
             e = scenes_entries[index]
-            scenes = {r["sample_id"]: r for r in formats.open_shard(e["path"], e["sha256"]).read().to_pylist()}
+            scenes = formats.open_shard(e["path"], e["sha256"]).read()
+            at = {sid: k for k, sid in enumerate(scenes.column("sample_id").to_pylist())}
         shard = formats.open_shard(entry["path"], entry["sha256"])
         for batch in shard.iter_batches(batch_size=formats.PART_ROWS):
-            for row in batch.to_pylist():
-                if scenes is not None:
-                    scene = scenes.get(row["sample_id"])
-                    if scene is None:
-                        raise InputError(f"{join_scenes} has no scene {row['sample_id']} in shard {index}: "
+            part = pa.Table.from_batches([batch])
+            if scenes is not None:
+                rows = []
+                for sid in part.column("sample_id").to_pylist():
+                    if sid not in at:
+                        raise InputError(f"{join_scenes} has no scene {sid} in shard {index}: "
                                          "join the scenes the pairs were rendered from")
-                    row = {**scene, **row}
-                key = sample_key(table, row)
-                sample = {"__key__": key}
-                meta = {}
-                for name, value in row.items():
-                    if name in images:
-                        if value is not None and value.get("bytes"):
-                            sample[f"{name}.{_extension(value, name)}"] = value["bytes"]
-                    else:
-                        meta[name] = _plain(value)
-                sample["json"] = json.dumps(meta, sort_keys=True).encode()
-                sink.write(sample)
-                count += 1
+                    rows.append(at[sid])
+                scene = scenes.take(rows)
+                names = scene.column_names + [n for n in part.column_names if n not in scene.column_names]
+                part = pa.table({n: part.column(n) if n in part.column_names else scene.column(n) for n in names})
+            yield part
             if progress is not None:
                 progress(batch.num_rows)
-    return count

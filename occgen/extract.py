@@ -36,6 +36,7 @@ from .output import EXTRACT_PLAN
 from .stage import files_fingerprint
 from .formats import add_counters, write_shard
 from .storage import WriteFailed
+from .stage import run_stage
 
 TABLE = "objects"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
@@ -343,8 +344,6 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     called once the annotation file is read, with the number of photos that have instances;
     ``progress(n)`` with the number of photos of each shard as it finishes.
     """
-    from .stage import run_stage
-
     if not cfg.annotations_sha256:
         cfg = cfg.replace(annotations_sha256=storage.member_sha256(cfg.annotations, "annotations"))
     task = prepare(cfg, out_dir)

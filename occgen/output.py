@@ -27,6 +27,7 @@ from .card import NAMES as CARD_NAMES
 from .errors import InputError, OccgenError
 from .formats import LEGACY_MANIFEST, MANIFEST, SHARD_NAME, add_counters, entry_problem
 from .storage import LOCK, TMP_MARK, FolderLock, ObjectLock, OutputConflict, lock_for
+from . import card
 
 
 @dataclass
@@ -73,8 +74,6 @@ class Output:
 
     def write_card(self) -> None:
         """Write the folder's dataset card (:mod:`occgen.card`), before the manifest that ends the run."""
-        from . import card
-
         for name, data in card.files(self.manifest()).items():
             self.folder.put(name, data, point=None)
 

@@ -20,9 +20,10 @@ from .config import Config, seed_setting, setting
 from .checkpoints import checkpoint_file
 from .inference import ApdcDirections
 from .errors import ConfigError, InputError
-from .compose import RAW_IMAGES
 from .camera import Scene
 from .moves import MoveSet
+from .stage import folder_fingerprint, run_stage
+from .stage import input_shards, open_input
 
 TABLE = "pairs"
 RENDER_STAGE = 2
@@ -198,7 +199,7 @@ class RenderTask:
     def __call__(self, index: int) -> tuple[dict, dict]:
         counters = _counters()
         pf = formats.open_shard(self.shards[index], self.hashes[index] if self.hashes else None)
-        with formats.ShardWriter(self.out_dir, index, TABLE, RAW_IMAGES, slim=self.cfg.rows == "slim",
+        with formats.ShardWriter(self.out_dir, index, TABLE, scene.RAW_IMAGES, slim=self.cfg.rows == "slim",
                                labels=self.move_set.names) as writer:
             schema = writer.arrow_schema
             for batch in pf.iter_batches(batch_size=formats.PART_ROWS):
@@ -231,8 +232,6 @@ class RenderTask:
 
 
 def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
-    from .stage import input_shards, open_input
-
     open_input(cfg.scenes, ["scenes"])
     shards, rows, hashes = input_shards(cfg.scenes)
     directions = None
@@ -256,8 +255,6 @@ def prepare(cfg: RenderConfig, out_dir: str) -> RenderTask:
 def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     """Run (or resume) ``render`` into ``out_dir``; return the final manifest (``run``: the options
     of :func:`occgen.stage.run_stage`)."""
-    from .stage import folder_fingerprint, run_stage
-
     if cfg.apdc:  # the checkpoint, or the folder train wrote it into
         cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"))
     if not cfg.inputs:

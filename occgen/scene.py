@@ -24,6 +24,11 @@ from . import camera, imageio, moves as move_table, placement, template
 from .camera import Scene
 from .moves import MoveSet
 
+#: a scene's image columns written as uncompressed PNG and compressed by the shard's zstd instead
+#: (PNG's own deflate is several times slower to encode and to decode): by compose, and by render,
+#: which carries them on its rows
+RAW_IMAGES = ("mask", "occluder")
+
 
 @dataclass(frozen=True)
 class SceneSettings:

@@ -31,6 +31,7 @@ from functools import lru_cache
 from importlib import resources
 
 import pyarrow as pa
+from . import moves
 
 _SCALARS = {
     "string": (pa.string(), "string"),
@@ -81,8 +82,6 @@ class TableSchema:
         if not isinstance(config, dict):
             return out
         if out.label_names and isinstance(config.get("moves"), str):
-            from . import moves
-
             out = out.with_labels(moves.move_set(config["moves"]).names)
         return out.slim() if config.get("rows") == "slim" else out
 

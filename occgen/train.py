@@ -29,6 +29,8 @@ from .device import device_setting, precision_setting, resolve
 from .errors import OccgenError
 from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
                           load_checkpoint, load_mr, save_checkpoint)
+from .output import check_apart
+from .stage import folder_fingerprint
 
 if TYPE_CHECKING:
     from .models import APDC, MovementRegressor
@@ -216,8 +218,6 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
     read memory-mapped, by this run and by later ones on the same features: memory holds the
     pages a batch touches, not every map.
     """
-    from .stage import folder_fingerprint
-
     info = embedding.feature_info(features_dir)
     table = formats.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
     if table.num_rows == 0:
@@ -256,7 +256,6 @@ def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
     column of nulls is left out); in memory, or memory-mapped from ``cache``."""
     import pyarrow.parquet as pq
 
-    from .stage import folder_fingerprint
 
     def build(new) -> dict:
         arrays, start = {}, 0
@@ -430,7 +429,6 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
     storage.local_only(out_path, "the checkpoint")
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
-    from .output import check_apart
 
     check_apart(_cache_dir(cfg.cache, out_path), [cfg.data, cfg.features])  # the cache is written, the inputs never
     f = load_features(cfg.features, cfg.data, _cache_dir(cfg.cache, out_path))
@@ -576,8 +574,6 @@ def load_pairs(data_dir: str, size: int, cache: str | None = None) -> dict:
     and read memory-mapped, by this run and by later runs on the same pairs, so the views are
     decoded once and memory holds only the pages a batch touches.
     """
-    from .stage import folder_fingerprint
-
     manifest = formats.read_manifest(data_dir)
     if manifest.get("table") != "pairs":
         raise TrainError(f"{data_dir} holds table {manifest.get('table')!r}; train mr reads pairs")
@@ -647,7 +643,6 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
     torch = _torch()
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
-    from .output import check_apart
 
     check_apart(_cache_dir(cfg.cache, out_path), [cfg.data])  # the cache is written, the input never
     p = load_pairs(cfg.data, cfg.size, _cache_dir(cfg.cache, out_path))

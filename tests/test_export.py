@@ -17,7 +17,7 @@ wds = pytest.importorskip("webdataset")
 
 def _expected(folder, scenes=None):
     """key -> the Parquet row (joined with its scene), as the export should hold it."""
-    from occgen.export import sample_key
+    from occgen.formats.webdataset import sample_key
 
     table = formats.read_manifest(folder)["table"]
     joined = {r["sample_id"]: r for r in formats.read_table(scenes).to_pylist()} if scenes else {}

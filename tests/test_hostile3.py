@@ -96,7 +96,7 @@ def test_a_local_lock_file_with_a_hostile_owner_gives_a_clean_warning(sample_obj
 
 def test_export_takes_the_folder_lock(small_pairs, tmp_path):
     pytest.importorskip("webdataset")
-    from occgen.export import export_webdataset
+    from occgen.export import export as export_webdataset
 
     out = tmp_path / "wds"
     with storage.FolderLock(out):
@@ -111,9 +111,10 @@ def test_export_takes_the_folder_lock(small_pairs, tmp_path):
 def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(small_pairs, tmp_path, monkeypatch):
     pytest.importorskip("webdataset")
     from occgen import export
+    from occgen.formats import webdataset
 
     out = tmp_path / "wds"
-    real, calls = export.sample_key, []
+    real, calls = webdataset.sample_key, []
 
     def failing(table, row):
         calls.append(1)
@@ -121,17 +122,17 @@ def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(sma
             raise OSError(28, "No space left on device")
         return real(table, row)
 
-    monkeypatch.setattr(export, "sample_key", failing)
+    monkeypatch.setattr(webdataset, "sample_key", failing)
     with pytest.raises(OSError):
-        export.export_webdataset(str(small_pairs), str(out), samples_per_shard=100)
+        export.export(str(small_pairs), str(out), samples_per_shard=100)
     shards = sorted(out.glob("shard-*.tar"))
     assert [p.name for p in shards] == ["shard-000000.tar"]  # the one finished shard, whole
     with tarfile.open(shards[0]) as tar:
         assert len({m.name.split(".")[0] for m in tar.getmembers()}) == 100
     assert not [p for p in out.iterdir() if p.name.startswith(".")  and p.name != storage.LOCK]  # no temporary left
     assert not (out / "_export.json").exists()
-    monkeypatch.setattr(export, "sample_key", real)
-    record = export.export_webdataset(str(small_pairs), str(out), samples_per_shard=100)  # no --overwrite needed
+    monkeypatch.setattr(webdataset, "sample_key", real)
+    record = export.export(str(small_pairs), str(out), samples_per_shard=100)  # no --overwrite needed
     assert record["samples"] == formats.read_manifest(small_pairs)["rows"]
 
 
@@ -139,7 +140,7 @@ def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs
     pytest.importorskip("webdataset")
     from conftest import compose_sample
 
-    from occgen.export import export_webdataset
+    from occgen.export import export as export_webdataset
 
     made_dir = small_pairs.parent / "scenes"
     made = formats.read_manifest(made_dir)

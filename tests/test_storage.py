@@ -543,3 +543,25 @@ def test_of_many_runs_taking_over_one_expired_lock_exactly_one_wins(s3):
         winners[0].refresh()  # the winner's renewal finds its own lock
         winners[0].release()
         assert s3.objects("out", prefix) == {}
+
+
+def test_export_lance_to_a_bucket_reads_back_with_lance_from_the_bucket(s3, local_run, bucket_run):
+    lance = pytest.importorskip("lance")
+    import json
+
+    from test_export_lance import check_rows, joined_rows
+
+    cli(s3, "export", "s3://out/run/pairs", "--format", "lance", "--join-scenes", "s3://out/run/scenes",
+        "--out", "s3://out/lance", "--samples-per-shard", 100)
+    got = s3.objects("out", "lance")
+    record = json.loads(got["_export.json"])
+    assert record["format"] == "lance" and sorted(record["files"]) == sorted(k for k in got if k != "_export.json")
+    options = {"aws_endpoint": s3.endpoint, "allow_http": "true", "aws_region": "us-east-1",
+               "aws_access_key_id": os.environ["AWS_ACCESS_KEY_ID"],
+               "aws_secret_access_key": os.environ["AWS_SECRET_ACCESS_KEY"]}
+    ds = lance.dataset("s3://out/lance", storage_options=options)  # straight from the bucket
+    check_rows(ds.to_table().to_pylist(), joined_rows(local_run / "pairs", local_run / "scenes"))
+    again = cli(s3, "export", "s3://out/run/pairs", "--format", "lance", "--out", "s3://out/lance", check=False)
+    assert again.returncode == 1 and "--overwrite" in again.stderr
+    cli(s3, "export", "s3://out/run/pairs", "--format", "webdataset", "--out", "s3://out/lance", "--overwrite")
+    assert not [k for k in s3.objects("out", "lance") if k.split("/")[0] in ("data", "_versions", "_transactions")]

@@ -32,6 +32,7 @@ from ..camera import Scene
 from ..moves import MoveSet
 from ..recognizers import normalise, run_checked
 from ..scene import SceneSettings
+from .. import template
 
 
 def _view_name(key) -> str:
@@ -65,8 +66,6 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, setting
     A probe no drawn object can bring to ``level`` is drawn again, sides and objects, from the same
     stream, as compose redraws its samples; one that still fails is returned with ``placed``
     False (and no occluder), for the report to count, never passed off as an occluded probe."""
-    from .. import template
-
     gain = float(rng.uniform(*settings.gain))
     if level <= 0:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from .. import storage
 
 
 class ProtocolError(OccgenError, ValueError):
@@ -40,8 +41,6 @@ class Face:
 
     def read(self) -> bytes:
         """The image's bytes: from the ``.bin``, or the photo at its path or URL."""
-        from .. import storage
-
         if self.data is not None:
             return self.data
         return storage.read_member(self.path, "photo")
@@ -115,8 +114,6 @@ def _cplfw_face(images: str, name: str, present: set[str] | None = None) -> Face
 
 
 def read_cplfw(list_path: str, images: str) -> list[Pair]:
-    from .. import storage
-
     images = images.rstrip("/") if storage.is_url(images) else images
     present = {e.name for e in storage.folder(images).tree(2)} if storage.is_url(images) else None
     rows = []  # (name, label or None when unreadable, line number, text)
@@ -167,8 +164,6 @@ def _check_array(a: np.ndarray, path: str) -> None:
 
 
 def read_bin(path: str) -> list[Pair]:
-    from .. import storage
-
     data = storage.read_member(path, "list")
     try:
         loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="bytes").load()
@@ -198,8 +193,6 @@ def read_bin(path: str) -> list[Pair]:
 def read_text_lines(path: str) -> list[str]:
     """The lines of a text pair list (a byte-order mark dropped); :class:`ProtocolError` naming the
     file when it is not UTF-8."""
-    from .. import storage
-
     try:
         return userfiles.decode_text(storage.read_member(path, "list"), path).splitlines()
     except storage.StorageError as e:

@@ -18,8 +18,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from ..errors import InputError
-from ..errors import OccgenError
+from .. import imageio, storage
+from ..errors import InputError, OccgenError
 
 FORMATS = ("folder", "recordio", "tsv")
 
@@ -77,7 +77,6 @@ class FaceSource(Protocol):
 
 def to_canonical(data: bytes) -> np.ndarray:
     """Decode photo bytes and return the aligned 112x112 crop; :class:`BadFace` on failure."""
-    from .. import imageio
     from . import align
 
     try:
@@ -93,7 +92,6 @@ def to_canonical(data: bytes) -> np.ndarray:
 def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRecord:
     """The record of a face from its photo bytes (see :func:`to_canonical`); ``jpeg`` is set when
     the bytes pass through unchanged.  Raises :class:`BadFace`."""
-    from .. import imageio
 
     image = to_canonical(data)
     w, h = image.shape[1], image.shape[0]
@@ -103,7 +101,6 @@ def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRec
 
 
 def detect_format(path: str | Path) -> str:
-    from .. import storage
 
     if storage.is_url(path):
         if str(path).rstrip("/").endswith((".tsv", ".txt")):
@@ -129,17 +126,14 @@ def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
     """Open a face source, detecting its format unless ``fmt`` names it."""
     fmt = fmt or detect_format(path)
     if fmt == "folder":
-        from .. import storage
         from .folder import FolderFaces, RemoteFolderFaces
 
         return RemoteFolderFaces(path) if storage.is_url(path) else FolderFaces(path)
     if fmt == "recordio":
-        from .. import storage
         from .recordio import RecordIOFaces, RemoteRecordIOFaces
 
         return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)
     if fmt == "tsv":
-        from .. import storage
         from .tsv import RemoteTsvFaces, TsvFaces
 
         if storage.is_url(path):

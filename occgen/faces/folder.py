@@ -9,6 +9,8 @@ from typing import Iterator
 from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
+from .. import storage
+from ..stage import files_fingerprint
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 
@@ -39,8 +41,6 @@ class FolderFaces:
 
     def fingerprint(self) -> str:
         """Every image's path, size and modification time (see :func:`occgen.stage.files_fingerprint`)."""
-        from ..stage import files_fingerprint
-
         return files_fingerprint(self.files, self.root)
 
     def identity(self, index: int) -> str:
@@ -79,8 +79,6 @@ class RemoteFolderFaces:
     format = "folder"
 
     def __init__(self, url: str):
-        from .. import storage
-
         self.root = url.rstrip("/")
         self.folder = storage.folder(self.root)
         self.entries = [e for e in self.folder.tree(2)
@@ -107,8 +105,6 @@ class RemoteFolderFaces:
         return self.entries[index].name
 
     def get(self, index: int) -> FaceRecord:
-        from .. import storage
-
         name = self.entries[index].name
         if self.entries[index].size > userfiles.LIMITS["face"]:
             raise BadFace(f"{name}: larger than a face can be", reason="unreadable")

@@ -28,6 +28,11 @@ import numpy as np
 from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
+from .. import storage
+from ..objectpack import default_cache_dir
+from ..stage import files_fingerprint
+from ..storage import write_whole
+from ..userfiles import LIMITS
 
 MAGIC = 0xCED7230A
 _MAGIC_BYTES = struct.pack("<I", MAGIC)
@@ -170,8 +175,6 @@ class RecordIOFaces:
 
     def fingerprint(self) -> str:
         """The .rec and .idx files' sizes and modification times."""
-        from ..stage import files_fingerprint
-
         return files_fingerprint([self.rec, self.idx])
 
     def _file(self) -> BinaryIO:
@@ -383,8 +386,6 @@ class RemoteRecordIOFaces(RecordIOFaces):
     STREAM_BYTES = 16 << 20
 
     def __init__(self, url: str):
-        from .. import storage
-
         url = url.rstrip("/")
         self.url = url if url.endswith(".rec") else url + "/train.rec"
         head, name = storage.split(self.url)
@@ -408,9 +409,6 @@ class RemoteRecordIOFaces(RecordIOFaces):
         """The ``.idx``'s local copy in this node's cache folder, made when it is not there."""
         import hashlib
 
-        from ..objectpack import default_cache_dir
-        from ..storage import write_whole
-        from ..userfiles import LIMITS
 
         if self.idx_entry is None:
             return None

@@ -17,6 +17,8 @@ import numpy as np
 from .. import userfiles
 from ..errors import InputError
 from . import BadFace, FaceRecord, face_record
+from .. import storage
+from ..stage import files_fingerprint
 
 #: the longest line read (a face of 256 MB in base64): a file with a longer one is refused, not read
 #: into memory whole
@@ -65,8 +67,6 @@ class TsvFaces:
 
     def fingerprint(self) -> str:
         """The TSV file's size and modification time."""
-        from ..stage import files_fingerprint
-
         return files_fingerprint([self.path])
 
     def _open(self, random: bool = False):
@@ -133,8 +133,6 @@ class RemoteTsvFaces(TsvFaces):
     STREAM_BYTES = 16 << 20
 
     def __init__(self, url: str):
-        from .. import storage
-
         self.path = url
         head, self.name = storage.split(url)
         self.folder = storage.folder(head)

@@ -61,6 +61,15 @@ class Folder:
         """A new, empty local file in which to write ``name`` before :meth:`commit`."""
         ...
 
+    def staging_folder(self, name: str) -> Path:
+        """A new, empty local folder in which to write files before committing each of them
+        (its caller removes it)."""
+        ...
+
+    def tree(self, depth: int) -> list[Entry]:
+        """Every object down to ``depth`` levels below the folder, named by its path under it."""
+        ...
+
     def commit(self, staged: Path, name: str) -> None:
         """Make the finished local file ``staged`` (from :meth:`staging`) the object ``name``, whole."""
         ...

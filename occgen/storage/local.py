@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import stat
 from contextlib import contextmanager
 from pathlib import Path
@@ -120,8 +121,12 @@ class LocalFolder(Folder):
         return self.path.is_dir()
 
     def list(self) -> list[Entry]:
+        return self._scan(self.path, "")
+
+    @staticmethod
+    def _scan(path: Path, prefix: str) -> list[Entry]:
         out = []
-        with os.scandir(self.path) as entries:
+        with os.scandir(path) as entries:
             for e in entries:
                 st = e.stat(follow_symlinks=False)
                 if e.is_symlink():
@@ -132,7 +137,22 @@ class LocalFolder(Folder):
                     kind = "file"
                 else:
                     kind = "special"
-                out.append(Entry(e.name, kind, st.st_size, str(st.st_mtime_ns)))
+                out.append(Entry(prefix + e.name, kind, st.st_size, str(st.st_mtime_ns)))
+        return sorted(out, key=lambda e: e.name)
+
+    def tree(self, depth: int) -> list[Entry]:
+        """Everything down to ``depth`` levels below the folder, named by its path under it: the
+        folders are walked (never through a symlink), and a folder at the last level is listed as one."""
+        out, level = [], [(self.path, "")]
+        for k in range(depth):
+            deeper = []
+            for path, prefix in level:
+                for e in self._scan(path, prefix):
+                    if e.kind == "folder" and k + 1 < depth:
+                        deeper.append((self.path / e.name, e.name + "/"))
+                    else:
+                        out.append(e)
+            level = deeper
         return sorted(out, key=lambda e: e.name)
 
     def read(self, name: str, kind: str = "shard") -> bytes:
@@ -156,8 +176,17 @@ class LocalFolder(Folder):
         return True
 
     def delete(self, names) -> None:
+        """Remove each file ``name`` (a path under the folder), and the folders under it that this
+        leaves empty."""
         for name in names:
             (self.path / name).unlink(missing_ok=True)
+            parent = (self.path / name).parent
+            while parent != self.path and self.path in parent.parents:
+                try:
+                    parent.rmdir()
+                except OSError:
+                    break
+                parent = parent.parent
 
     def sha256(self, name: str, kind: str = "shard") -> str:
         return file_sha256(self.path / name, kind)
@@ -172,8 +201,22 @@ class LocalFolder(Folder):
     def staging(self, name: str) -> Path:
         return fresh_temporary(self.path / name)
 
+    def staging_folder(self, name: str) -> Path:
+        """A new, empty hidden folder inside this one (``.NAME.tmp-PID``) for files to commit."""
+        path = temporary_name(self.path / name)
+        if path.is_dir() and not path.is_symlink():  # a killed run's of this pid: ours
+            shutil.rmtree(path)
+        try:
+            path.mkdir()
+        except OSError as e:
+            raise WriteFailed(path, e) from None
+        return path
+
     def commit(self, staged: Path, name: str) -> None:
-        os.replace(staged, self.path / name)
+        target = self.path / name
+        if target.parent != self.path:  # a file under a folder of the output (a Lance dataset's)
+            target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(staged, target)
 
     def sync(self, names) -> None:
         for name in names:

@@ -253,6 +253,9 @@ class RemoteFolder(Folder):
         os.close(fd)
         return Path(tmp)
 
+    def staging_folder(self, name: str) -> Path:
+        return Path(tempfile.mkdtemp(prefix=f".occgen-{name}-", dir=staging_dir()))
+
     def commit(self, staged: Path, name: str) -> None:
         try:
             self.fs.put_file(str(staged), self._key(name))

@@ -1,0 +1,124 @@
+"""WebDataset tar shards, for training that streams its data (``occgen export --format webdataset``).
+
+Each row becomes one sample of a tar shard, written with the ``webdataset`` library's own tar
+writer: its key is the row's ``sample_id`` (ten digits; a pairs row adds its trial, ``_t0`` ...
+or ``_n`` for a none scene's row; an objects row uses its ``object_id``), each image column is a
+member ``KEY.COLUMN.jpg`` or ``.png`` holding the stored bytes as they are (never decoded or
+encoded again), and the other columns go in ``KEY.json``.  The shards are ``shard-NNNNNN.tar``
+with ``samples_per_shard`` samples each.  The members carry no time stamps (mtime 0), so an
+export of the same folder gives the same bytes.  Each shard is written as a staged file (beside
+it, or locally for a bucket) and renamed or uploaded whole once closed, so a failed or killed
+export never leaves a truncated ``shard-*.tar``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+
+from ..errors import InputError
+
+SUMMARY = "tar shards for streaming training (the webdataset extra)"
+SHARD_PATTERN = "shard-%06d.tar"
+
+
+def owns(name: str) -> bool:
+    return bool(re.fullmatch(r"shard-\d{6,}\.tar", name))
+
+
+def _library():
+    try:
+        import webdataset
+    except ImportError:
+        raise ImportError("export --format webdataset needs the webdataset library: "
+                          "pip install 'occgen[webdataset]'") from None
+    return webdataset
+
+
+def _extension(cell: dict, column: str) -> str:
+    data = cell["bytes"]
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    raise InputError(f"column {column!r} holds an image that is neither JPEG nor PNG")
+
+
+def _plain(value):
+    """A column value as JSON: floats stay floats (NaN as null), lists as lists."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def sample_key(table: str, row: dict) -> str:
+    """The sample's key in the tar: its ``sample_id`` (a pairs row adds its trial), or an object's id."""
+    if table == "objects":
+        return str(row["object_id"]).replace(".", "_").replace("/", "_")
+    key = f"{int(row['sample_id']):010d}"
+    if table == "pairs":
+        key += "_n" if row.get("trial_index") is None else f"_t{int(row['trial_index'])}"
+    return key
+
+
+def sample(table: str, images, row: dict) -> dict:
+    """The WebDataset sample of one row: its key, its images as members, the rest as JSON."""
+    out = {"__key__": sample_key(table, row)}
+    meta = {}
+    for name, value in row.items():
+        if name in images:
+            if value is not None and value.get("bytes"):
+                out[f"{name}.{_extension(value, name)}"] = value["bytes"]
+        else:
+            meta[name] = _plain(value)
+    out["json"] = json.dumps(meta, sort_keys=True).encode()
+    return out
+
+
+def write(parts, target, options) -> dict:
+    """Write the rows of ``parts`` as tar shards into ``target``; each is staged and committed whole."""
+    wds = _library()
+    written, sizes, count = [], {}, 0
+    shard = None  # (name, staged path, file, tar writer, samples in it)
+
+    def open_shard():
+        name = SHARD_PATTERN % len(written)
+        staged = target.staging(name)
+        stream = open(staged, "wb")
+        return [name, staged, stream, wds.TarWriter(stream, encoder=False, mtime=0.0), 0]
+
+    def close_shard():
+        name, staged, stream, tar, _ = shard
+        tar.close()
+        stream.close()
+        sizes[name] = staged.stat().st_size
+        target.commit(staged, name)
+        written.append(name)
+
+    try:
+        shard = open_shard()  # an empty folder still gives one (empty) shard, as a reader expects
+        for part in parts:
+            for row in part.to_pylist():
+                if shard[4] >= options.samples_per_shard:
+                    close_shard()
+                    shard = open_shard()
+                shard[3].write(sample(options.table, options.images, row))
+                shard[4] += 1
+                count += 1
+        close_shard()
+        shard = None
+    finally:
+        if shard is not None:  # cut short: the shard is not whole, and never gets its name
+            try:
+                shard[3].close()
+            except Exception:  # noqa: BLE001 - the error that cut it short is the one to report
+                pass
+            shard[2].close()
+            shard[1].unlink(missing_ok=True)
+    return {"samples": count, "samples_per_shard": options.samples_per_shard, "shards": written,
+            "bytes": sum(sizes[n] for n in written)}

@@ -1,0 +1,134 @@
+"""Count what the code's shape promises, from the import graph of the ``occgen`` package (the CLI
+in ``cli/`` included, as ``occgen.cli``):
+
+* cycles: groups of modules that import each other, at module level;
+* hidden imports: an import of an occgen module inside a function (an import inside a function
+  is for an optional heavy dependency only);
+* URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL;
+* stage-to-stage imports: among extract, compose, render and embed;
+* lock takers: modules outside the output shell (``occgen.output``, ``occgen.stage``,
+  ``occgen.storage``) that take a lock or open an output themselves.
+
+    python scripts/import_graph.py [--list]
+
+``--list`` names each one found.  Each count should be 0.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = {"occgen.extract", "occgen.compose", "occgen.render", "occgen.embed"}
+SHELL = ("occgen.output", "occgen.stage", "occgen.storage")
+LOCKS = {"lock_for", "FolderLock", "ObjectLock", "open_output"}
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for base, package in ((ROOT / "occgen", "occgen"), (ROOT / "cli", "occgen.cli")):
+        for path in sorted(base.rglob("*.py")):
+            parts = list(path.relative_to(base).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join([package, *parts])] = path
+    return out
+
+
+def _resolve(name: str, node: ast.ImportFrom | ast.Import, package: str, known) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names if a.name in known]
+    base = node.module or ""
+    if node.level:
+        parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+        base = ".".join(parts + ([node.module] if node.module else []))
+    found = []
+    for alias in node.names:
+        full = f"{base}.{alias.name}"
+        found.append(full if full in known else base)
+    return [f for f in found if f in known]
+
+
+def graph():
+    known = modules()
+    top, hidden, askers, lockers = {}, [], [], []
+    for name, path in known.items():
+        tree = ast.parse(path.read_text(), str(path))
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        top[name] = set()
+        functions = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+        inner = {id(n) for f in functions for n in ast.walk(f) if isinstance(n, (ast.Import, ast.ImportFrom))}
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                targets = [t for t in _resolve(name, node, package, known) if t != name]
+                if id(node) in inner:
+                    hidden += [(name, t) for t in targets]
+                else:
+                    top[name].update(targets)
+            if not name.startswith("occgen.storage"):
+                called = node.attr if isinstance(node, ast.Attribute) else node.id if isinstance(node, ast.Name) else None
+                if called == "is_url":
+                    askers.append(name)
+                if called in LOCKS and not name.startswith(SHELL):
+                    lockers.append(name)
+    return top, hidden, sorted(set(askers)), sorted(set(lockers))
+
+
+def cycles(top: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected groups of more than one module (Tarjan)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in top.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group))
+
+    sys.setrecursionlimit(10000)
+    for v in top:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _parents(name: str) -> set[str]:
+    parts = name.split(".")
+    return {".".join(parts[:k]) for k in range(1, len(parts))}
+
+
+def main() -> None:
+    top, hidden, askers, lockers = graph()
+    # a package's __init__ that re-exports its own modules is not a cycle with them
+    found = [g for g in cycles({m: {t for t in ts if t not in _parents(m)} for m, ts in top.items()})]
+    stage_imports = sorted((a, b) for a, ts in top.items() for b in ts if a in STAGES and b in STAGES)
+    stage_imports += sorted((a, b) for a, b in hidden if a in STAGES and b in STAGES)
+    rows = [("cycles", found), ("hidden imports of occgen modules", sorted(set(hidden))),
+            ("modules outside storage that ask is_url", askers), ("stage-to-stage imports", stage_imports),
+            ("modules outside the output shell that take a lock or open an output", lockers)]
+    for title, items in rows:
+        print(f"{len(items):4d}  {title}")
+        if "--list" in sys.argv:
+            for item in items:
+                print("        " + (" -> ".join(item) if isinstance(item, (tuple, list)) else item))
+
+
+if __name__ == "__main__":
+    main()
