@@ -35,24 +35,11 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     if kind in (train.ApdcConfig, train.MrConfig):
         name = "apdc" if kind is train.ApdcConfig else "mr"
         output.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
-        if storage.is_url(out):  # trained in a local staging folder, then the checkpoint uploaded whole
-            with storage.ObjectLock(str(out)):
-                present = {e.name for e in storage.folder(out).list()}
-                if f"{name}.pt" in present and not options.get("overwrite"):
-                    raise storage.OutputConflict(f"{storage.join(out, name + '.pt')} exists; pass --overwrite to replace "
-                                               "it, or choose another output prefix")
-                if config.cache is None:  # the arrays stay on this machine, in its cache folder
-                    config = config.replace(cache=str(Path(default_cache_dir()) / f"train-{name}"))
-                fit = train.train_apdc if name == "apdc" else train.train_mr
-                return storage.publish(str(out), lambda stage: fit(config, str(stage / f"{name}.pt"),
-                                       progress_factory=options.get("progress_factory")), last=f"{name}.pt")
-        path = Path(out) / f"{name}.pt"
-        with storage.FolderLock(out):
-            if path.exists() and not options.get("overwrite"):
-                raise storage.OutputConflict(f"{path} exists; pass --overwrite to replace it, or choose another "
-                                           "output folder")
-            fit = train.train_apdc if name == "apdc" else train.train_mr
-            return fit(config, str(path), progress_factory=options.get("progress_factory"))
+        if config.cache is None and storage.folder(out).remote:  # the arrays stay on this machine
+            config = config.replace(cache=str(Path(default_cache_dir()) / f"train-{name}"))
+        fit = train.train_apdc if name == "apdc" else train.train_mr
+        return output.write_files(out, f"{name}.pt", lambda folder: fit(config, str(folder / f"{name}.pt"),
+                                  progress_factory=options.get("progress_factory")), overwrite=options.get("overwrite"))
     if kind is evaluate.EvalConfig:
         return evaluate.evaluate(config, str(out), **options)
     raise InputError(f"occgen.run takes a stage's config, not {kind.__name__}")

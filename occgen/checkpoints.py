@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import moves, schema as schemas, storage, userfiles
-from .errors import OccgenError, first_line
+from .errors import InputError, OccgenError, first_line
 from .stage import folder_fingerprint
 
 if TYPE_CHECKING:
@@ -145,9 +145,9 @@ def load_mr(path: str) -> tuple[MovementRegressor, dict]:
     name = c.get("backbone", "small_cnn")  # checkpoints from before backbones had names
     try:
         model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
-    except KeyError as e:
+    except InputError as e:
         raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
-                              f"{e.args[0]}; install or register it") from None
+                              f"{e}; install or register it") from None
     model.load_state_dict(ck["state_dict"])
     return model.eval(), ck
 

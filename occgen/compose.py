@@ -26,7 +26,7 @@ from . import camera, faults, imageio, moves, placement, scene, template, format
 from .camera import Scene
 from .config import Config, seed_setting, setting
 from .errors import ConfigError, OccgenError, OccgenWarning
-from .faces import BadFace, FaceSource, open_faces
+from .faces import FACE_SOURCES, BadFace, FaceSource, open_faces
 from .moves import MoveSet
 from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 from .output import check_apart
@@ -56,7 +56,7 @@ class ComposeConfig(Config):
     num: int = setting(help="Number of samples to compose.", kind="int", min=1, max=10**10)
     seed: int = seed_setting("Seed of every random draw.")
     faces_format: str | None = setting(None, "Name the face source's format instead of detecting it.", kind="str",
-                                       choices=("folder", "recordio", "tsv"))
+                                       choices=tuple(FACE_SOURCES.names()))
     occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of what "
                                              "--occlusion-of names) for occluded samples.", kind="range", min=0,
                                              max=1, min_open=True, max_open=True)

@@ -14,6 +14,7 @@ from .compose import ComposeConfig, compose
 from .extract import ExtractConfig, extract
 from .preview import write_sheet
 from .render import RenderConfig, render
+from . import output
 from .stage import folder_fingerprint
 from .formats import LEGACY_MANIFEST, MANIFEST
 from .storage import OutputConflict, write_whole
@@ -193,7 +194,9 @@ def _train(kind: str, cfg, out: Path, progress_factory, log, name: str | None = 
     else:
         bars = (lambda total, desc: progress_factory("step", desc, total)) if progress_factory else None
         fit = training.train_apdc if kind == "apdc" else training.train_mr
-        metrics = fit(cfg, str(path), progress_factory=bars)
+        # through the output shell, as train's command: the models folder's lock is held
+        metrics = output.write_files(out, path.name, lambda folder: fit(cfg, str(folder / path.name),
+                                     progress_factory=bars), overwrite=True)
     if kind == "apdc":
         log(f"apdc on {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
             f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "

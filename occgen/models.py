@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .moves import AXIS
+from .registry import Registry
 
 
 class APDC(nn.Module):
@@ -87,38 +88,27 @@ class LeanCNN(nn.Module):
 
 
 #: backbones of the MR by name: ``factory(in_channels, size, width)`` returns a module taking
-#: (N, in_channels, size, size) with an ``out_features`` attribute
-BACKBONES: dict[str, Callable[[int, int, int], nn.Module]] = {"small_cnn": SmallCNN, "lean_cnn": LeanCNN}
-#: the entry-point group through which an installed package adds backbones, e.g. in its
-#: pyproject.toml: [project.entry-points."occgen.backbones"] mynet = "mypackage.nets:MyNet"
-ENTRY_POINTS = "occgen.backbones"
+#: (N, in_channels, size, size) with an ``out_features`` attribute.  An installed package adds
+#: one through the ``occgen.backbones`` entry-point group, e.g. in its pyproject.toml:
+#: [project.entry-points."occgen.backbones"] mynet = "mypackage.nets:MyNet"
+BACKBONES = Registry("MR backbone", "occgen.backbones", {"small_cnn": SmallCNN, "lean_cnn": LeanCNN})
 
 
 def register_backbone(name: str, factory: Callable[[int, int, int], nn.Module]) -> None:
     """Make ``name`` a backbone that ``occgen train mr --backbone NAME`` trains and any MR
     checkpoint that records it loads."""
-    BACKBONES[name] = factory
+    BACKBONES.register(name, factory)
 
 
 def backbone_names() -> list[str]:
     """Every backbone available: the built-in ones, those registered, those installed packages add."""
-    from importlib.metadata import entry_points
-
-    return sorted(set(BACKBONES) | {ep.name for ep in entry_points(group=ENTRY_POINTS)})
+    return BACKBONES.names()
 
 
 def make_backbone(name: str, in_channels: int, size: int, width: int) -> nn.Module:
-    """The backbone ``name`` (see :func:`backbone_names`); KeyError naming the ones there are."""
-    if name not in BACKBONES:
-        from importlib.metadata import entry_points
-
-        for ep in entry_points(group=ENTRY_POINTS):
-            if ep.name == name:
-                BACKBONES[name] = ep.load()
-                break
-        else:
-            raise KeyError(f"no MR backbone named {name!r} (there are: {', '.join(backbone_names())})")
-    return BACKBONES[name](in_channels, size, width)
+    """The backbone ``name`` (see :func:`backbone_names`); :class:`~occgen.errors.InputError` naming
+    the ones there are."""
+    return BACKBONES.get(name)(in_channels, size, width)
 
 
 class MovementRegressor(nn.Module):

@@ -110,6 +110,30 @@ class Output:
         self.folder.put(MANIFEST, text.encode())
 
 
+def write_files(location, record: str, make, *, config: dict | None = None, overwrite: bool = False,
+                what: str = "output"):
+    """The output shell of a set of files (checkpoints, a report): ``make(path)`` writes them into
+    a local folder (the output itself, or a staging folder uploaded whole to a bucket, ``record``
+    last) and its result is returned, with the output's lock held throughout.  An earlier
+    ``record`` there is refused unless ``overwrite``, or unless ``config`` is given and the earlier
+    record's ``config`` is the same (a run again of the same command, which may go on)."""
+    storage.check_prefix(location)
+    target = storage.folder(location)
+    with storage.lock_for(location):
+        if not overwrite and record in {e.name for e in target.list()}:
+            if config is None:
+                raise OutputConflict(f"{target.where(record)} exists; pass --overwrite to replace it, or choose another "
+                                     f"output {target.noun}")
+            try:
+                made_by = userfiles.parse_json(target.read(record, "manifest"), target.where(record)).get("config")
+            except (OSError, OccgenError, AttributeError):
+                made_by = None
+            if made_by != json.loads(json.dumps(config)):
+                raise OutputConflict(f"{location} holds the {what}; pass --overwrite to replace it, or choose another "
+                                     f"{target.noun}")
+        return target.publish(make, last=record)
+
+
 def check_apart(out: str | os.PathLike, inputs) -> None:
     """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
     (with ``overwrite`` or not) must never touch what it reads."""

@@ -26,7 +26,7 @@ import numpy as np
 from . import embed as embedding, imageio, moves, scene, storage, formats
 from .config import Config, seed_setting, setting
 from .device import device_setting, precision_setting, resolve
-from .errors import OccgenError
+from .errors import InputError, OccgenError
 from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
                           load_checkpoint, load_mr, save_checkpoint)
 from .output import check_apart
@@ -656,8 +656,8 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
 
     try:
         model = MovementRegressor(size=cfg.size, width=cfg.width, backbone=cfg.backbone)
-    except KeyError as e:
-        raise TrainError(e.args[0]) from None
+    except InputError as e:
+        raise TrainError(str(e)) from None
     device = placement.torch_device()
     model = model.to(device)
     # oneDNN's and cuDNN's convolutions are fastest on NHWC, in float32 too (a quarter faster here)

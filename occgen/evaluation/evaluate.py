@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, output, storage, userfiles
+from .. import imageio, output, storage
 from ..storage import NotFound
 from ..objectpack import default_cache_dir
 from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
@@ -23,7 +23,7 @@ from ..compose import load_objects
 from ..scene import SceneSettings
 from ..config import Config, seed_setting, setting
 from ..device import device_setting, precision_setting, resolve
-from ..errors import ConfigError, OccgenError, OccgenWarning
+from ..errors import ConfigError, OccgenWarning
 from ..faces.align import NoFace, canonical_with_path
 from . import active, misses, paper, protocols, statistics
 from . import report as reporting
@@ -262,44 +262,17 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
             output.check_apart_from_checkpoint(out_dir, model)
     cache = str(cache_dir or default_cache_dir())
     output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
-    if storage.is_url(out_dir):
-        return _evaluate_into_bucket(cfg, out_dir, log, progress, overwrite, cache)
-    with storage.FolderLock(out_dir):
-        earlier = Path(out_dir) / "report.json"
-        if earlier.is_file() and not overwrite:
-            try:
-                made_by = userfiles.load_json(earlier, "manifest").get("config")
-            except (OSError, OccgenError, AttributeError):
-                made_by = None
-            if made_by != json.loads(json.dumps(cfg.to_dict())):
-                raise storage.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
-                                           "to replace it, or choose another folder")
-        return _evaluate(cfg, Path(out_dir), log, progress, cache)
 
+    def make(folder: Path) -> dict:
+        report = _evaluate(cfg, folder, log, progress, cache)
+        files = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
+        if files != report["files"]:  # made in a staging folder: the report names where its files land
+            report["files"] = files
+            storage.write_whole(folder / "report.json", (json.dumps(report, indent=2) + "\n").encode())
+        return report
 
-def _evaluate_into_bucket(cfg: EvalConfig, out_dir: str, log, progress, overwrite: bool, cache: str) -> dict:
-    """:func:`evaluate` with the report folder in object storage: its lock is the prefix's
-    (:class:`occgen.storage.ObjectLock`); the report is made in a local staging folder, its file
-    names are the prefix's, and ``report.json`` is uploaded last."""
-    folder = storage.folder(out_dir)
-    with storage.ObjectLock(out_dir):
-        if "report.json" in {e.name for e in folder.list()} and not overwrite:
-            try:
-                made_by = userfiles.parse_json(folder.read("report.json", "manifest"), folder.where("report.json"))
-                made_by = made_by.get("config")
-            except (OccgenError, AttributeError):
-                made_by = None
-            if made_by != json.loads(json.dumps(cfg.to_dict())):
-                raise storage.OutputConflict(f"{out_dir} holds the report of a different evaluation; pass --overwrite "
-                                           "to replace it, or choose another prefix")
-
-        def make(stage: Path) -> dict:
-            report = _evaluate(cfg, stage, log, progress, cache)
-            report["files"] = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
-            storage.write_whole(stage / "report.json", (json.dumps(report, indent=2) + "\n").encode())
-            return report
-
-        return storage.publish(out_dir, make, last="report.json")
+    return output.write_files(out_dir, "report.json", make, config=cfg.to_dict(), overwrite=overwrite,
+                              what="report of a different evaluation")
 
 
 def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float | None, dict]:

@@ -20,8 +20,13 @@ import numpy as np
 
 from .. import imageio, storage
 from ..errors import InputError, OccgenError
+from ..registry import Registry
 
-FORMATS = ("folder", "recordio", "tsv")
+#: the face sources by name, each a module with ``open_source(path) -> FaceSource``; a plug-in
+#: adds one in the ``occgen.face_sources`` entry-point group, or with ``FACE_SOURCES.register``
+FACE_SOURCES = Registry("face source", "occgen.face_sources", {
+    "folder": "occgen.faces.folder", "recordio": "occgen.faces.recordio", "tsv": "occgen.faces.tsv"})
+FORMATS = ("folder", "recordio", "tsv")  # the built-in ones, which detect_format tells apart
 
 
 class BadFace(OccgenError, ValueError):
@@ -123,21 +128,9 @@ def detect_format(path: str | Path) -> str:
 
 
 def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:
-    """Open a face source, detecting its format unless ``fmt`` names it."""
+    """Open a face source, detecting its format unless ``fmt`` names it (one of
+    :data:`FACE_SOURCES`: each a module whose ``open_source(path)`` opens it)."""
     fmt = fmt or detect_format(path)
-    if fmt == "folder":
-        from .folder import FolderFaces, RemoteFolderFaces
-
-        return RemoteFolderFaces(path) if storage.is_url(path) else FolderFaces(path)
-    if fmt == "recordio":
-        from .recordio import RecordIOFaces, RemoteRecordIOFaces
-
-        return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)
-    if fmt == "tsv":
-        from .tsv import RemoteTsvFaces, TsvFaces
-
-        if storage.is_url(path):
-            return RemoteTsvFaces(path)
-
-        return TsvFaces(path)
-    raise InputError(f"unknown face format {fmt!r} (one of {', '.join(FORMATS)})")
+    if fmt not in FACE_SOURCES.names():
+        raise InputError(f"unknown face format {fmt!r} (one of {', '.join(FACE_SOURCES.names())})")
+    return FACE_SOURCES.get(fmt).open_source(path)

@@ -118,3 +118,8 @@ class RemoteFolderFaces:
             raise BadFace.wrap(name, e) from None
 
     __iter__ = FolderFaces.__iter__
+
+
+def open_source(path) -> "FolderFaces":
+    """The folder face source at ``path``: a local one, or one in object storage."""
+    return RemoteFolderFaces(path) if storage.is_url(path) else FolderFaces(path)

@@ -451,3 +451,8 @@ class RemoteRecordIOFaces(RecordIOFaces):
 
     def _stream(self) -> BinaryIO:
         return self._open(self.STREAM_BYTES)  # in order, in large blocks
+
+
+def open_source(path) -> "RecordIOFaces":
+    """The recordio face source at ``path``: a local one, or one in object storage."""
+    return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)

@@ -157,3 +157,8 @@ class RemoteTsvFaces(TsvFaces):
         except Exception as e:  # noqa: BLE001
             raise self.folder._fail("read", e, self.name) from None
         return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
+
+
+def open_source(path) -> "TsvFaces":
+    """The tsv face source at ``path``: a local one, or one in object storage."""
+    return RemoteTsvFaces(path) if storage.is_url(path) else TsvFaces(path)

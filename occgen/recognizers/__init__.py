@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import OccgenError
+from ..registry import Registry
 
 
 #: the recognizers that need no file of the user's, and the one every command uses unless told
@@ -36,6 +37,8 @@ class Recognizer:
     id: str = ""
     #: length of the embedding
     embedding_size: int = 0
+    #: what a spec gives after the name and a colon (``onnx:PATH``), or None for a spec that is a name
+    spec_argument: str | None = None
     #: the arithmetic it runs in: fp32, bf16, or "model" (an ONNX graph's own types)
     precision: str = "fp32"
     #: what was done to the model to run it (the ONNX door), for the log
@@ -68,22 +71,37 @@ class Recognizer:
         return name
 
 
+#: the recognizers by name, each a class made as ``cls(placement=..., **options)``; a spec
+#: ``NAME:ARGUMENT`` (``onnx:PATH``) is made as ``cls(ARGUMENT, placement=..., **options)``.  A plug-in
+#: adds one in the ``occgen.recognizers`` entry-point group, or with ``RECOGNIZERS.register``.
+RECOGNIZERS = Registry("recognizer", "occgen.recognizers", {
+    "dlib": "occgen.recognizers.dlib:DlibRecognizer",
+    "sface": "occgen.recognizers.sface:SFaceRecognizer",
+    "onnx": "occgen.recognizers.onnx:OnnxRecognizer",
+})
+
+
 def load(spec: str, placement=None, **options) -> Recognizer:
-    """The recognizer named by ``spec``: ``dlib``, ``sface`` or ``onnx:PATH``, run where ``placement``
-    (:func:`occgen.device.resolve`) says; by default the CPU in float32."""
-    if spec == "dlib":
-        from .dlib import DlibRecognizer
+    """The recognizer named by ``spec`` (``dlib``, ``sface``, ``onnx:PATH``, or one a plug-in
+    registers), run where ``placement`` (:func:`occgen.device.resolve`) says; by default the CPU
+    in float32."""
+    name, colon, argument = spec.partition(":")
+    cls = RECOGNIZERS.get(name) if name in RECOGNIZERS.names() else None
+    if cls is None or bool(colon) != bool(cls.spec_argument):
+        raise RecognizerError(f"unknown recognizer {spec!r}: use {spec_words()}")
+    return cls(argument, placement=placement, **options) if colon else cls(placement=placement, **options)
 
-        return DlibRecognizer(placement=placement, **options)
-    if spec == "sface":
-        from .sface import SFaceRecognizer
 
-        return SFaceRecognizer(placement=placement, **options)
-    if spec.startswith("onnx:"):
-        from .onnx import OnnxRecognizer
-
-        return OnnxRecognizer(spec[5:], placement=placement, **options)
-    raise RecognizerError(f"unknown recognizer {spec!r}: use 'dlib', 'sface' or 'onnx:PATH'")
+def spec_words() -> str:
+    """Every recognizer spec there is, for messages: ``'dlib', 'onnx:PATH' or 'sface'``."""
+    specs = []
+    for name in RECOGNIZERS.names():
+        try:
+            argument = RECOGNIZERS.get(name).spec_argument
+        except Exception:  # noqa: BLE001 - a plug-in that cannot load is refused when chosen
+            argument = None
+        specs.append(f"'{name}:{argument}'" if argument else f"'{name}'")
+    return ", ".join(specs[:-1]) + " or " + specs[-1] if len(specs) > 1 else specs[0]
 
 
 class NonFiniteOutput(RecognizerError):

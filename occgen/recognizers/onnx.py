@@ -210,6 +210,8 @@ def _with_outputs(model, names: list[str]):
 
 
 class OnnxRecognizer(Recognizer):
+    spec_argument = "PATH"
+
     def __init__(self, path: str, *, feature_output: str | tuple | list | None = None,
                  embedding_output: str | None = None, input_size: int | None = None, channels: str = "rgb",
                  mean: float | tuple = 127.5, std: float | tuple = 127.5, batch_size: int = 64,

@@ -41,6 +41,8 @@ def model_path() -> str:
 
 
 class SFaceRecognizer(OnnxRecognizer):
+    spec_argument = None
+
     def __init__(self, placement=None, batch_size: int = 64, threads: int | None = None):
         path = model_path()
         data = userfiles.read_bytes(path, "model")

@@ -20,7 +20,7 @@ from .folder import Entry, Folder, NotFound, StorageError, fetch_many
 from .local import TMP_MARK, LocalFolder, file_sha256, staged, write_whole
 from .location import check_prefix, is_url, join, local_only, local_path, same_or_inside, split
 from .lock import LOCK, FolderLock, ObjectLock, lock_for, lock_ttl
-from .remote import RemoteFolder, describe_error, publish, staging_dir
+from .remote import RemoteFolder, describe_error, staging_dir
 
 __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "ObjectLock", "OutputConflict",
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "check_prefix",
@@ -34,6 +34,11 @@ def folder(location) -> Folder:
     if isinstance(location, Folder):
         return location
     return RemoteFolder(location) if is_url(location) else LocalFolder(location)
+
+
+def publish(location, make, *, last: str | None = None):
+    """The files ``make(path)`` writes, put in the folder or prefix ``location`` (:meth:`Folder.publish`)."""
+    return folder(location).publish(make, last=last)
 
 
 def read_member(location, kind: str = "shard") -> bytes:

@@ -39,6 +39,8 @@ class Folder:
 
     location: str
     remote: bool
+    #: what a user calls it, for messages: "folder" or "prefix"
+    noun: str
     #: whether :meth:`replace_if` (a compare-and-swap on an object's version) is there
     swaps: bool = False
 
@@ -68,6 +70,13 @@ class Folder:
 
     def tree(self, depth: int) -> list[Entry]:
         """Every object down to ``depth`` levels below the folder, named by its path under it."""
+        ...
+
+    def publish(self, make, *, last: str | None = None):
+        """Write a set of files into this folder: ``make(path)`` writes them into a local folder
+        (this one, on a local disk; a staging folder that is then uploaded, for a bucket) and its
+        result is returned; ``last`` (the file that says the others are complete) lands last.
+        The caller holds the folder's lock."""
         ...
 
     def commit(self, staged: Path, name: str) -> None:

@@ -112,6 +112,7 @@ def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manif
 
 class LocalFolder(Folder):
     remote = False
+    noun = "folder"
 
     def __init__(self, location):
         self.location = str(local_path(location))
@@ -211,6 +212,11 @@ class LocalFolder(Folder):
         except OSError as e:
             raise WriteFailed(path, e) from None
         return path
+
+    def publish(self, make, *, last: str | None = None):
+        """``make(folder)`` writes the files straight into this folder, each whole (:func:`write_whole`),
+        ``last`` last."""
+        return make(self.path)
 
     def commit(self, staged: Path, name: str) -> None:
         target = self.path / name

@@ -53,6 +53,7 @@ def describe_error(error: BaseException) -> str:
 
 class RemoteFolder(Folder):
     remote = True
+    noun = "prefix"
 
     def __init__(self, location: str):
         self.location = location.rstrip("/")
@@ -256,6 +257,21 @@ class RemoteFolder(Folder):
     def staging_folder(self, name: str) -> Path:
         return Path(tempfile.mkdtemp(prefix=f".occgen-{name}-", dir=staging_dir()))
 
+    def publish(self, make, *, last: str | None = None):
+        """``make(stage)`` writes the files into a new local staging folder (:func:`staging_dir`);
+        every regular file it left there whose name does not start with ``.`` is then uploaded
+        whole, ``last`` after the rest.  The staging folder is removed, whatever happens."""
+        stage = self.staging_folder("publish")
+        try:
+            result = make(stage)
+            files = sorted((p for p in stage.iterdir() if p.is_file() and not p.name.startswith(".")),
+                           key=lambda p: (p.name == last, p.name))
+            for p in files:
+                self.commit(p, p.name)
+            return result
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+
     def commit(self, staged: Path, name: str) -> None:
         try:
             self.fs.put_file(str(staged), self._key(name))
@@ -271,20 +287,3 @@ def staging_dir() -> str:
     return os.environ.get("OCCGEN_STAGING_DIR") or tempfile.gettempdir()
 
 
-def publish(location: str, make, *, last: str | None = None):
-    """Make files locally and put them in the prefix ``location`` of an object store: ``make(stage)``
-    writes them into a new local staging folder (:func:`staging_dir`) and returns its result;
-    every regular file it left there whose name does not start with ``.`` is then uploaded whole,
-    ``last`` (the file that says the others are complete) after the rest.  The staging folder is
-    removed, whatever happens.  The caller holds the prefix's lock."""
-    target = RemoteFolder(location)
-    stage = Path(tempfile.mkdtemp(prefix=".occgen-publish-", dir=staging_dir()))
-    try:
-        result = make(stage)
-        files = sorted((p for p in stage.iterdir() if p.is_file() and not p.name.startswith(".")),
-                       key=lambda p: (p.name == last, p.name))
-        for p in files:
-            target.commit(p, p.name)
-        return result
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
