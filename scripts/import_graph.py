@@ -1,7 +1,8 @@
 """Count what the code's shape promises, from the import graph of the ``occgen`` package (the CLI
 in ``cli/`` included, as ``occgen.cli``):
 
-* cycles: groups of modules that import each other, at module level;
+* cycles: groups of modules that import each other, at module level, and counting the imports
+  hidden inside functions too;
 * hidden imports: an import of an occgen module inside a function (an import inside a function
   is for an optional heavy dependency only);
 * URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL;
@@ -120,7 +121,12 @@ def main() -> None:
     found = [g for g in cycles({m: {t for t in ts if t not in _parents(m)} for m, ts in top.items()})]
     stage_imports = sorted((a, b) for a, ts in top.items() for b in ts if a in STAGES and b in STAGES)
     stage_imports += sorted((a, b) for a, b in hidden if a in STAGES and b in STAGES)
-    rows = [("cycles", found), ("hidden imports of occgen modules", sorted(set(hidden))),
+    everything = {m: set(ts) for m, ts in top.items()}
+    for a, b in hidden:
+        everything[a].add(b)
+    dodged = cycles({m: {t for t in ts if t not in _parents(m)} for m, ts in everything.items()})
+    rows = [("cycles", found), ("cycles through imports hidden inside functions", dodged),
+            ("hidden imports of occgen modules", sorted(set(hidden))),
             ("modules outside storage that ask is_url", askers), ("stage-to-stage imports", stage_imports),
             ("modules outside the output shell that take a lock or open an output", lockers)]
     for title, items in rows:
