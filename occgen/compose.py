@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, moves, placement, scene, template, formats, storage
 from .camera import Scene
@@ -30,9 +29,7 @@ from .faces import FACE_SOURCES, BadFace, FaceSource, open_faces
 from .moves import MoveSet
 from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 from .output import check_apart
-from .stage import folder_fingerprint
-from .stage import open_input
-from .stage import run_stage
+from .stage import folder_fingerprint, open_input, run_stage
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1

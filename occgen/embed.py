@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from . import faults, imageio, moves, formats
 from .config import Config, setting
@@ -26,9 +25,7 @@ from .device import device_setting, precision_setting
 from .errors import ConfigError
 from .recognizers import run_checked
 from .device import resolve
-from .stage import folder_fingerprint, run_stage
-from .stage import input_shards, open_input
-from .stage import open_input
+from .stage import folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "features"
 _READ = ["sample_id", "identity", "label", "image"]

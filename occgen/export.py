@@ -117,7 +117,9 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
 def _parts(folder, scenes_entries, join_scenes, progress):
     """The rows of ``folder``, a part (:data:`occgen.formats.PART_ROWS` rows) at a time as Arrow
     tables, each pairs row joined with its scene's columns when ``scenes_entries`` are given (the
-    scene's columns first, a column both have taking the pair's value)."""
+    scene's columns first, a column both have taking the pair's value).  A folder with no rows
+    gives one empty part, which carries its schema."""
+    given = False
     for index, entry in enumerate(formats.shard_entries(folder)):
         scenes = None
         if scenes_entries is not None:
@@ -138,5 +140,8 @@ def _parts(folder, scenes_entries, join_scenes, progress):
                 names = scene.column_names + [n for n in part.column_names if n not in scene.column_names]
                 part = pa.table({n: part.column(n) if n in part.column_names else scene.column(n) for n in names})
             yield part
+            given = True
             if progress is not None:
                 progress(batch.num_rows)
+    if not given:
+        yield formats.read_table(folder).slice(0, 0)

@@ -33,10 +33,9 @@ from . import faults, imageio, storage, userfiles
 from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
 from .output import EXTRACT_PLAN
-from .stage import files_fingerprint
+from .stage import files_fingerprint, run_stage
 from .formats import add_counters, write_shard
 from .storage import WriteFailed
-from .stage import run_stage
 
 TABLE = "objects"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS

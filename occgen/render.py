@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from . import camera, faults, imageio, moves, scene, storage, formats
 from .config import Config, seed_setting, setting
@@ -22,8 +21,7 @@ from .inference import ApdcDirections
 from .errors import ConfigError, InputError
 from .camera import Scene
 from .moves import MoveSet
-from .stage import folder_fingerprint, run_stage
-from .stage import input_shards, open_input
+from .stage import folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "pairs"
 RENDER_STAGE = 2

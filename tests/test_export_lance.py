@@ -67,7 +67,7 @@ def test_lance_streams_to_pytorch(small_pairs, exported):
     assert np.allclose(np.array(got["ratio"], dtype=float), np.array(want["ratio"], dtype=float), equal_nan=True)
 
 
-def test_a_lance_export_is_replaced_only_with_overwrite_and_never_over_foreign_files(small_pairs, exported, tmp_path):
+def test_a_lance_export_is_replaced_only_with_overwrite_and_never_over_foreign_files(small_pairs, tmp_path):
     out = tmp_path / "out"
     run_cli("export", small_pairs, "--format", "lance", "--out", out)
     again = run_cli("export", small_pairs, "--format", "lance", "--out", out, check=False)

@@ -6,11 +6,10 @@ import os
 from pathlib import Path
 from typing import Iterator
 
-from .. import userfiles
+from .. import storage, userfiles
 from ..errors import InputError
-from . import BadFace, FaceRecord, face_record
-from .. import storage
 from ..stage import files_fingerprint
+from . import BadFace, FaceRecord, face_record
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 

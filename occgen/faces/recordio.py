@@ -25,14 +25,11 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
-from .. import userfiles
+from .. import storage, userfiles
 from ..errors import InputError
-from . import BadFace, FaceRecord, face_record
-from .. import storage
 from ..objectpack import default_cache_dir
 from ..stage import files_fingerprint
-from ..storage import write_whole
-from ..userfiles import LIMITS
+from . import BadFace, FaceRecord, face_record
 
 MAGIC = 0xCED7230A
 _MAGIC_BYTES = struct.pack("<I", MAGIC)
@@ -416,10 +413,10 @@ class RemoteRecordIOFaces(RecordIOFaces):
         tag = hashlib.sha256(f"{self.url}\t{e.size}\t{e.version}".encode()).hexdigest()[:24]
         path = Path(default_cache_dir()) / f"recordio-index-{tag}.idx"
         if not (path.is_file() and path.stat().st_size == e.size):
-            if e.size > LIMITS["list"]:
+            if e.size > userfiles.LIMITS["list"]:
                 raise InputError(f"{self.folder.where(e.name)} is larger than an index can be")
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_whole(path, self.folder.read(e.name, "list"), point=None)
+            storage.write_whole(path, self.folder.read(e.name, "list"), point=None)
         return path
 
     def fingerprint(self) -> str:

@@ -14,11 +14,10 @@ from typing import Iterator
 
 import numpy as np
 
-from .. import userfiles
+from .. import storage, userfiles
 from ..errors import InputError
-from . import BadFace, FaceRecord, face_record
-from .. import storage
 from ..stage import files_fingerprint
+from . import BadFace, FaceRecord, face_record
 
 #: the longest line read (a face of 256 MB in base64): a file with a longer one is refused, not read
 #: into memory whole

@@ -4,7 +4,7 @@
 * :mod:`.parquet`: the Parquet shards of every stage (writer, readers, :func:`verify`).
 * :mod:`.exports`: the formats ``occgen export`` writes (WebDataset, Lance, and any a plug-in
   registers), each a module with a writer; ``occgen export --format`` takes its choices from
-  :func:`.exports.registry`.
+  :data:`.exports.FORMATS`.
 
 The names of the shard folders' API are here too: ``formats.read_table(folder)``.
 """

@@ -18,8 +18,11 @@ with a time of its own, so two exports differ in those bytes.
 
 from __future__ import annotations
 
+import itertools
 import re
 import shutil
+
+import pyarrow as pa
 
 SUMMARY = "a Lance dataset, columnar with random access (the lance extra)"
 
@@ -45,16 +48,12 @@ def _library():
 def write(parts, target, options) -> dict:
     """Write the rows of ``parts`` as a Lance dataset whose files are committed into ``target``."""
     lance = _library()
-    import pyarrow as pa
-
     parts = iter(parts)
-    first = next(parts, None)
-    if first is None:
-        raise ValueError("no rows to write: an export gets at least one part, empty or not")
+    first = next(parts)  # the export gives at least one part, empty for an empty folder: its schema
     counted = [0]
 
     def batches():
-        for part in _chain(first, parts):
+        for part in itertools.chain([first], parts):
             counted[0] += part.num_rows
             yield from part.to_batches()
 
@@ -75,11 +74,6 @@ def write(parts, target, options) -> dict:
         shutil.rmtree(staging, ignore_errors=True)
     return {"samples": counted[0], "rows_per_file": options.samples_per_shard, "files": files,
             "bytes": sum(sizes.values())}
-
-
-def _chain(first, rest):
-    yield first
-    yield from rest
 
 
 def _rank(name: str) -> int:

@@ -80,45 +80,54 @@ def sample(table: str, images, row: dict) -> dict:
     return out
 
 
+class _Shard:
+    """One tar shard being written: a staged file, committed under its name when whole."""
+
+    def __init__(self, wds, target, name: str):
+        self.target, self.name, self.samples = target, name, 0
+        self.staged = target.staging(name)
+        self.stream = open(self.staged, "wb")
+        self.tar = wds.TarWriter(self.stream, encoder=False, mtime=0.0)
+
+    def write(self, sample: dict) -> None:
+        self.tar.write(sample)
+        self.samples += 1
+
+    def commit(self) -> int:
+        """Close it and give it its name; its size."""
+        self.tar.close()
+        self.stream.close()
+        size = self.staged.stat().st_size
+        self.target.commit(self.staged, self.name)
+        return size
+
+    def discard(self) -> None:
+        """Cut short: it is not whole, and never gets its name."""
+        try:
+            self.tar.close()
+        except Exception:  # noqa: BLE001 - the error that cut it short is the one to report
+            pass
+        self.stream.close()
+        self.staged.unlink(missing_ok=True)
+
+
 def write(parts, target, options) -> dict:
     """Write the rows of ``parts`` as tar shards into ``target``; each is staged and committed whole."""
     wds = _library()
-    written, sizes, count = [], {}, 0
-    shard = None  # (name, staged path, file, tar writer, samples in it)
-
-    def open_shard():
-        name = SHARD_PATTERN % len(written)
-        staged = target.staging(name)
-        stream = open(staged, "wb")
-        return [name, staged, stream, wds.TarWriter(stream, encoder=False, mtime=0.0), 0]
-
-    def close_shard():
-        name, staged, stream, tar, _ = shard
-        tar.close()
-        stream.close()
-        sizes[name] = staged.stat().st_size
-        target.commit(staged, name)
-        written.append(name)
-
+    written, size, count = [], 0, 0
+    shard = _Shard(wds, target, SHARD_PATTERN % 0)  # an empty folder still gives one (empty) shard
     try:
-        shard = open_shard()  # an empty folder still gives one (empty) shard, as a reader expects
         for part in parts:
             for row in part.to_pylist():
-                if shard[4] >= options.samples_per_shard:
-                    close_shard()
-                    shard = open_shard()
-                shard[3].write(sample(options.table, options.images, row))
-                shard[4] += 1
+                if shard.samples >= options.samples_per_shard:
+                    size += shard.commit()
+                    written.append(shard.name)
+                    shard = _Shard(wds, target, SHARD_PATTERN % len(written))
+                shard.write(sample(options.table, options.images, row))
                 count += 1
-        close_shard()
-        shard = None
-    finally:
-        if shard is not None:  # cut short: the shard is not whole, and never gets its name
-            try:
-                shard[3].close()
-            except Exception:  # noqa: BLE001 - the error that cut it short is the one to report
-                pass
-            shard[2].close()
-            shard[1].unlink(missing_ok=True)
-    return {"samples": count, "samples_per_shard": options.samples_per_shard, "shards": written,
-            "bytes": sum(sizes[n] for n in written)}
+        size += shard.commit()
+        written.append(shard.name)
+    except BaseException:
+        shard.discard()
+        raise
+    return {"samples": count, "samples_per_shard": options.samples_per_shard, "shards": written, "bytes": size}

@@ -9,7 +9,7 @@ only when it does not exist, and delete.  :func:`folder` opens one from a local 
   of occgen that asks whether a location is a URL.
 * :mod:`.local`: :class:`LocalFolder`, and atomic writes of local files (:func:`write_whole`,
   :func:`staged`).
-* :mod:`.remote`: :class:`RemoteFolder` over fsspec, staging and :func:`publish`.
+* :mod:`.remote`: :class:`RemoteFolder` over fsspec, and the staging of what it uploads.
 * :mod:`.lock`: one writer per folder or prefix (:func:`lock_for`).
 """
 
@@ -25,7 +25,7 @@ from .remote import RemoteFolder, describe_error, staging_dir
 __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "ObjectLock", "OutputConflict",
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "check_prefix",
            "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only", "local_path",
-           "lock_for", "lock_ttl", "member_sha256", "publish", "random_access", "read_member", "same_or_inside",
+           "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",
            "split", "staged", "staging_dir", "write_whole"]
 
 
@@ -34,11 +34,6 @@ def folder(location) -> Folder:
     if isinstance(location, Folder):
         return location
     return RemoteFolder(location) if is_url(location) else LocalFolder(location)
-
-
-def publish(location, make, *, last: str | None = None):
-    """The files ``make(path)`` writes, put in the folder or prefix ``location`` (:meth:`Folder.publish`)."""
-    return folder(location).publish(make, last=last)
 
 
 def read_member(location, kind: str = "shard") -> bytes:
