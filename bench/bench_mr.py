@@ -45,7 +45,7 @@ import json, time, torch
 import torch.nn.functional as F
 torch.set_num_threads({threads})
 from occgen.models import MovementRegressor
-for backbone in ("small_cnn", "lean_cnn"):
+for backbone in ("small_cnn", "lean_cnn", "patch_cnn"):
     for layout in ("contiguous", "channels_last"):
         fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
         model = MovementRegressor(size=64, width=16, backbone=backbone).to(memory_format=fmt)

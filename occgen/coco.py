@@ -6,7 +6,6 @@ See ``docs/extract.md`` for the trimming rule.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path

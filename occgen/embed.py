@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from . import faults, imageio, moves, formats
+from . import faults, formats, imageio, moves, scene
 from .config import Config, setting
 from .device import device_setting, precision_setting
 from .errors import ConfigError
@@ -174,7 +174,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
-                  occlusion_of=formats.read_manifest(cfg.data)["config"].get("occlusion_of", "region"),
+                  occlusion_of=scene.recorded(formats.read_manifest(cfg.data)["config"], "occlusion_of"),
                   moves=moves.of_names(task.labels).name,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,

@@ -12,7 +12,6 @@ recognizer the checkpoint names, run on each scene's x_t in the stage.
 from __future__ import annotations
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from . import imageio, formats
 from .errors import InputError

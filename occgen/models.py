@@ -67,8 +67,8 @@ def _conv(c_in: int, c_out: int) -> list[nn.Module]:
 
 
 class LeanCNN(nn.Module):
-    """The MR's default backbone: about a quarter of :class:`SmallCNN`'s arithmetic, at its
-    accuracy (docs/PERFORMANCE.md).  The input is first folded into four times the channels at
+    """The MR's backbone before :class:`PatchCNN`: about a quarter of :class:`SmallCNN`'s
+    arithmetic, at its accuracy (docs/PERFORMANCE.md).  The input is first folded into four times the channels at
     half the side (``PixelUnshuffle(2)``, which loses nothing: every pixel is still there, as a
     channel); then two 3x3 convolutions at that side, and one at each of the next two, each
     followed by batch norm and ReLU, with a 2x2 max pool after each side.  The flattened map keeps
@@ -87,11 +87,34 @@ class LeanCNN(nn.Module):
         return self.features(x).flatten(1)
 
 
+class PatchCNN(nn.Module):
+    """The MR's default backbone: about a third of :class:`LeanCNN`'s arithmetic, at its accuracy
+    (docs/PERFORMANCE.md).  Each 2x2 patch of the input is folded into channels
+    (``PixelUnshuffle(2)``, lossless) and mixed by a 1x1 convolution, a patch embedding; a 2x2
+    max pool then brings the map to a quarter of the input's side, where two 3x3 convolutions
+    run, and one more at an eighth, each followed by batch norm and ReLU, with a max pool after
+    each side.  The flattened map keeps positions (``size / 16`` on a side), as the others do."""
+
+    def __init__(self, in_channels: int, size: int, width: int = 16):
+        super().__init__()
+        first = width + width // 2
+        self.features = nn.Sequential(nn.PixelUnshuffle(2),
+                                      nn.Conv2d(4 * in_channels, first, 1, bias=False), nn.BatchNorm2d(first),
+                                      nn.ReLU(inplace=True), nn.MaxPool2d(2),
+                                      *_conv(first, 2 * width), *_conv(2 * width, 2 * width), nn.MaxPool2d(2),
+                                      *_conv(2 * width, 4 * width), nn.MaxPool2d(2))
+        self.out_features = 4 * width * (size // 16) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x).flatten(1)
+
+
 #: backbones of the MR by name: ``factory(in_channels, size, width)`` returns a module taking
 #: (N, in_channels, size, size) with an ``out_features`` attribute.  An installed package adds
 #: one through the ``occgen.backbones`` entry-point group, e.g. in its pyproject.toml:
 #: [project.entry-points."occgen.backbones"] mynet = "mypackage.nets:MyNet"
-BACKBONES = Registry("MR backbone", "occgen.backbones", {"small_cnn": SmallCNN, "lean_cnn": LeanCNN})
+BACKBONES = Registry("MR backbone", "occgen.backbones",
+                     {"small_cnn": SmallCNN, "lean_cnn": LeanCNN, "patch_cnn": PatchCNN})
 
 
 def register_backbone(name: str, factory: Callable[[int, int, int], nn.Module]) -> None:
@@ -123,7 +146,7 @@ class MovementRegressor(nn.Module):
 
     in_channels = 11
 
-    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "lean_cnn"):
+    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "patch_cnn"):
         super().__init__()
         self.size = size
         self.backbone = make_backbone(backbone, self.in_channels, size, width) if isinstance(backbone, str) else backbone

@@ -30,6 +30,17 @@ from .moves import MoveSet
 RAW_IMAGES = ("mask", "occluder")
 
 
+#: the value of a scene setting that a folder made before the setting existed does not record:
+#: what its scenes were drawn with (read through :func:`recorded`, the one place that knows them)
+LEGACY = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}
+
+
+def recorded(config: dict | None, name: str):
+    """The scene setting ``name`` as ``config`` records it (a scenes, pairs or features manifest's
+    config, or the scene distribution a checkpoint keeps), else its :data:`LEGACY` value."""
+    return (config or {}).get(name, LEGACY[name])
+
+
 @dataclass(frozen=True)
 class SceneSettings:
     """How a scene's occluders are drawn: compose's settings, and those of the evaluation's probes."""
@@ -41,9 +52,9 @@ class SceneSettings:
     tolerance: float
     max_rescales: int
     max_redraws: int
-    occlusion_of: str = "region"
-    moves: str = "axis"
-    occluders: tuple[int, int] = (1, 1)
+    occlusion_of: str = LEGACY["occlusion_of"]
+    moves: str = LEGACY["moves"]
+    occluders: tuple[int, int] = tuple(LEGACY["occluders"])
 
     @classmethod
     def of(cls, source) -> "SceneSettings":

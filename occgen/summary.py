@@ -4,10 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
-from . import storage, schema as schemas
-from . import formats, storage
+from . import formats, schema as schemas, storage
 
 
 def _short(value):

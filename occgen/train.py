@@ -12,7 +12,6 @@ training data, :mod:`occgen.moves`), the weights and the validation metrics.
 
 from __future__ import annotations
 
-import io
 import os
 import json
 import math
@@ -37,8 +36,6 @@ if TYPE_CHECKING:
 
 #: the compose settings that make a scene's occluders: what the evaluation's probes copy
 OCCLUDER_SETTINGS = scene.SETTINGS + ("occlusion",)
-#: the value of a setting that compose runs of before it did not record
-_BEFORE = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}
 
 
 def scene_distribution(pairs_dir: str) -> dict | None:
@@ -50,8 +47,8 @@ def scene_distribution(pairs_dir: str) -> dict | None:
     except (storage.StoreError, TypeError, KeyError):
         return None
     config = dict(config or {})
-    for k, v in _BEFORE.items():  # scenes composed before the choice existed
-        config.setdefault(k, v)
+    for k in scene.LEGACY:  # scenes composed before the choice existed
+        config[k] = scene.recorded(config, k)
     if not all(k in config for k in OCCLUDER_SETTINGS):
         return None
     return {k: config[k] for k in OCCLUDER_SETTINGS}
@@ -254,8 +251,6 @@ _MAPS = ("feature_map", "mirror_feature_map")
 def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
     """The map columns as (rows, C*H*W) arrays in their stored dtype, read shard by shard (a
     column of nulls is left out); in memory, or memory-mapped from ``cache``."""
-    import pyarrow.parquet as pq
-
 
     def build(new) -> dict:
         arrays, start = {}, 0
@@ -497,13 +492,14 @@ class MrConfig(Config):
     data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
     size: int = setting(64, "Input side the views are resized to.", kind="int", min=16, max=512)
     width: int = setting(16, "Channels of the first conv block.", kind="int", min=4, max=1024)
-    backbone: str = setting("lean_cnn", "The MR's backbone, by name: lean_cnn (the default), small_cnn (the "
-                                        "backbone before it: four times the arithmetic, the same accuracy), or one "
-                                        "that occgen.models.register_backbone or an installed package's "
-                                        "'occgen.backbones' entry point adds.", kind="str", nonempty=True)
+    backbone: str = setting("patch_cnn", "The MR's backbone, by name: patch_cnn (the default), lean_cnn and "
+                                         "small_cnn (the backbones before it: about three and eight times its "
+                                         "arithmetic, the same accuracy), or one that "
+                                         "occgen.models.register_backbone or an installed package's "
+                                         "'occgen.backbones' entry point adds.", kind="str", nonempty=True)
     epochs: int = setting(30, "Passes over the training set.", kind="int", min=1, max=100_000)
-    batch_size: int = setting(32, "Pairs per optimisation step.", kind="int", min=1, max=65536)
-    lr: float = setting(1e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
+    batch_size: int = setting(64, "Pairs per optimisation step.", kind="int", min=1, max=65536)
+    lr: float = setting(2e-3, "Peak learning rate (one-cycle AdamW).", kind="float", min=0, max=10, min_open=True)
     weight_decay: float = setting(1e-4, "AdamW weight decay.", kind="float", min=0, max=10)
     val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
                                   min_open=True, max_open=True)

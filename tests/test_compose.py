@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from occgen import imageio, template, formats, errors
+from occgen import formats, imageio, template
 from occgen.faces import BadFace, open_faces
 from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
 from occgen.faces.tsv import TsvFaces

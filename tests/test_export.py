@@ -10,7 +10,7 @@ import pytest
 
 from occgen import formats
 
-from conftest import run_cli, shard_bytes
+from conftest import run_cli
 
 wds = pytest.importorskip("webdataset")
 

@@ -11,7 +11,6 @@ import subprocess
 import sys
 import tarfile
 import time
-from pathlib import Path
 
 import pytest
 
@@ -284,7 +283,7 @@ def test_an_empty_checkpoint_file_gives_one_line(tmp_path):
 
 def _never_ending_model(path):
     """An ONNX model whose Loop never ends (no trip count, its condition always true)."""
-    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
     import numpy as np
 

@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import output, formats, storage
+from occgen import formats, storage
 
 #: rounds of the SIGINT loop (the acceptance run uses 50: OCCGEN_SIGINT_ROUNDS=50)
 ROUNDS = int(os.environ.get("OCCGEN_SIGINT_ROUNDS", "10"))

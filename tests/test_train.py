@@ -218,7 +218,7 @@ def test_an_installed_backbone_trains_and_evaluates_through_the_cli(pairs, small
     missing = run_cli(*args, "--out", tmp_path / "report2", check=False)  # without the package
     assert missing.returncode == 1 and "backbone 'tiny', which is not available here" in missing.stderr
     bad = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "m2", "--backbone", "nope", check=False)
-    assert bad.returncode == 1 and "no MR backbone named 'nope' (there are: lean_cnn, small_cnn" in bad.stderr
+    assert bad.returncode == 1 and "no MR backbone named 'nope' (there are: lean_cnn, patch_cnn, small_cnn" in bad.stderr
 
 
 def test_a_lower_quantile_stops_short_less_often(small_pairs, tmp_path):

@@ -20,7 +20,7 @@ from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkp
                            move_set_of)
 from .. import moves
 from ..compose import load_objects
-from ..scene import SceneSettings
+from ..scene import SceneSettings, recorded
 from ..config import Config, seed_setting, setting
 from ..device import device_setting, precision_setting, resolve
 from ..errors import ConfigError, OccgenWarning
@@ -209,7 +209,7 @@ def measure_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[str, str 
     models then meet occluders of other sizes than they were trained on."""
     trained = None  # unknown without an APDC, or when its scenes folder was gone as it was trained
     if apdc_checkpoint is not None and apdc_checkpoint.get("scene_distribution"):
-        trained = apdc_checkpoint["scene_distribution"].get("occlusion_of", "region")
+        trained = recorded(apdc_checkpoint["scene_distribution"], "occlusion_of")
     if cfg.occlusion_of is None:
         return trained or DEFAULT_MEASURE, None
     if trained is not None and trained != cfg.occlusion_of:
@@ -230,7 +230,7 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None,
     from ..compose import SCALES, ComposeConfig
 
     measure = cfg.occlusion_of or DEFAULT_MEASURE  # a config not yet resolved by measure_of
-    same_measure = (trained_on or {}).get("occlusion_of", "region") == measure
+    same_measure = recorded(trained_on, "occlusion_of") == measure
     base = {k: v for k, v in (trained_on or {}).items() if k in PROBE_SETTINGS} if same_measure else {}
     given = {k: getattr(cfg, k) for k in ("gain", "scale") if getattr(cfg, k) is not None}
     defaults = {f.name: f.default for f in dataclasses.fields(ComposeConfig) if f.name in PROBE_SETTINGS}

@@ -13,6 +13,7 @@ import numpy as np
 from .. import camera, imageio, moves, storage
 from . import misses
 from ..preview import caption, grid
+from ..scene import recorded
 
 METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
                 "apdc_3": "APDC, 3 steps", "apdc_mr": "APDC + MR (full method)",
@@ -70,7 +71,7 @@ def markdown(report: dict) -> str:
              f"{report['pairs']} pairs ({report['pairs_failed']} with a face not found, counted as errors), "
              f"recognizer `{report['recognizer']}`, 10-fold accuracy in percent (mean ± std over the folds; "
              "95% CI: Wilson interval over the pairs). Occlusion is a share of "
-             + MEASURE_WORDS[report.get("occlusion_of", "region")] + ". " + threshold_words(report.get("threshold"))
+             + MEASURE_WORDS[recorded(report, "occlusion_of")] + ". " + threshold_words(report.get("threshold"))
              + f" Probe seed {report.get('seed', report['config'].get('seed'))}, recognizer precision "
              f"{report.get('precision')}" + _models_words(report.get("models")) + ".", ""]
     lines += [f"**Warning:** {w}" for w in report.get("pair_warnings", [])] + \
