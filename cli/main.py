@@ -24,7 +24,7 @@ from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
 from .options import LocalPath, Location, counts_text, build, config_options
-from .shell import Progress, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
+from .shell import Bars, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -66,7 +66,7 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
     cfg = build(ExtractConfig, values)
     if os.path.isfile(cfg.annotations) and os.path.getsize(cfg.annotations) > 50e6:  # seconds to read: say so
         click.echo(f"reading {cfg.annotations} ({os.path.getsize(cfg.annotations) / 1e6:.0f} MB)", err=True)
-    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, "photo", "extract", workers=workers, engine=engine,
+    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, workers=workers, engine=engine,
                                              ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"instances {c.get('instances', 0)}: kept {c.get('kept', 0)}, crowd {c.get('crowd', 0)}, "
@@ -96,8 +96,8 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     from occgen.compose import compose as run_compose
 
     cfg = build(ComposeConfig, values)
-    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, "sample",
-                                        "compose", workers=workers, engine=engine,
+    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, workers=workers,
+                                        engine=engine,
                                         ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
@@ -124,7 +124,7 @@ def render(out, workers, engine, ray_address, overwrite, **values):
     from occgen.render import render as run_render
 
     cfg = build(RenderConfig, values, realism=build(Realism, values))
-    manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, "scene", "render", workers=workers,
+    manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, workers=workers,
                                                   engine=engine, ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"scenes {c['scenes']}: occluded {c['occluded_scenes']}, none {c['none_scenes']}; "
@@ -177,7 +177,7 @@ def embed(out, workers, engine, ray_address, overwrite, **values):
     feature_output = values["feature_output"]
     options = _recognizer_kwargs(values)
     cfg = build(EmbedConfig, values, feature_map=values["feature_map"] or feature_output, recognizer_options=options)
-    manifest, seconds, rows = run_with_bar(run_embed, cfg, out, "row", "embed", workers=workers, engine=engine,
+    manifest, seconds, rows = run_with_bar(run_embed, cfg, out, workers=workers, engine=engine,
                                            ray_address=ray_address, overwrite=overwrite)
     c = manifest["config"]
     for note in c.get("recognizer_notes", []):
@@ -195,8 +195,15 @@ def train():
     """Fit the direction classifier (apdc) or the movement regressor (mr)."""
 
 
-def _bar(total: int, desc: str) -> Progress:
-    return Progress("step", desc, total)
+def _trained(cfg, out, overwrite: bool) -> dict:
+    """Train as ``occgen.run`` does, with a bar; return the metrics."""
+    from occgen.api import run
+
+    bars = Bars()
+    try:
+        return run(cfg, out, overwrite=overwrite, progress=bars)
+    finally:
+        bars.close()
 
 
 @train.command("apdc")
@@ -211,9 +218,7 @@ def train_apdc(out, overwrite, **values):
     entropy and Adam.  People are held out for validation.  Writes OUT/apdc.pt and
     OUT/apdc.metrics.json, with the same figures for a head on the embedding alone.
     """
-    from occgen.api import run
-
-    m = run(build(ApdcConfig, values), out, overwrite=overwrite, progress_factory=_bar)
+    m = _trained(build(ApdcConfig, values), out, overwrite)
     path = storage.join(out, "apdc.pt")
     click.echo(f"apdc on {m['feature_map']}: val accuracy {m['val_accuracy']:.3f} "
                f"(embedding head {m['embedding_head']['val_accuracy']:.3f}, constant {m['constant_accuracy']:.3f}); "
@@ -232,9 +237,7 @@ def train_mr(out, overwrite, **values):
     validation.  Writes OUT/mr.pt and OUT/mr.metrics.json: validation MAE of the ratio and the
     median relative error of the total move d_trial / ratio it implies.
     """
-    from occgen.api import run
-
-    m = run(build(MrConfig, values), out, overwrite=overwrite, progress_factory=_bar)
+    m = _trained(build(MrConfig, values), out, overwrite)
     path = storage.join(out, "mr.pt")
     click.echo(f"mr: val MAE {m['val_mae']:.3f} (constant {m['constant']['val_mae']:.3f}), median move error "
                f"{m['median_move_error']:.3f}; train {m['train_size']}, val {m['val_size']}")
@@ -274,8 +277,11 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
     options = _recognizer_kwargs(values)
     cfg = build(EvalConfig, values, apdc=checkpoint_file(values["apdc"], "apdc"), mr=checkpoint_file(values["mr"], "mr"),
                 compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
-    report = run(cfg, out, log=click.echo, progress=lambda desc, total: Progress("pair", desc, total),
-                 overwrite=overwrite, cache_dir=cache_dir)
+    bars = Bars()
+    try:
+        report = run(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
+    finally:
+        bars.close()
     click.echo(storage.read_member(report["files"]["markdown"], "list").decode())
     click.echo("wrote " + ", ".join(report["files"].values()))
 
@@ -308,12 +314,11 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
     """
     from occgen.export import export as export_folder
 
-    bar = Progress("row", "export")
+    bars = Bars()
     try:
-        record = export_folder(folder, out, fmt, samples_per_shard, join_scenes, overwrite, progress=bar,
-                               on_plan=bar.set_total)
+        record = export_folder(folder, out, fmt, samples_per_shard, join_scenes, overwrite, progress=bars)
     finally:
-        seconds = bar.close()
+        seconds = bars.close()
     files = record.get("shards") or record.get("files") or []
     click.echo(f"wrote {record['samples']} samples in {len(files)} {fmt} files "
                f"({record['bytes'] / 1e6:.1f} MB) in {seconds:.1f}s to {out}")
@@ -429,10 +434,13 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
     from occgen.demo import run_demo
 
     start = time.perf_counter()
-    result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
-                      occlusion_of=occlusion_of, seed=seed, precision=precision, moves=moves,
-                      occluders=counts_text(None, None, occluders),
-                      progress_factory=lambda unit, desc, total=None: Progress(unit, desc, total), log=click.echo)
+    bars = Bars()
+    try:
+        result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
+                          occlusion_of=occlusion_of, seed=seed, precision=precision, moves=moves,
+                          occluders=counts_text(None, None, occluders), progress=bars, log=click.echo)
+    finally:
+        bars.close()
     click.echo("seconds by step: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items() if k != "total"))
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:

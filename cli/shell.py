@@ -199,13 +199,14 @@ class _Silent:
 
 
 class Progress:
-    """Progress fed by the library's ``progress(n)`` callbacks, shown as ``occgen --progress``
-    says (a tqdm bar, log lines, or nothing); opened once the total is known."""
+    """One piece of work's progress (a task of :mod:`occgen.progress`), shown as
+    ``occgen --progress`` says (a tqdm bar, log lines, or nothing); opened once the total is known."""
 
     def __init__(self, unit: str, desc: str, total: int | None = None):
         self.unit, self.desc = unit, desc
         self.bar = None
         self._noted = False
+        self._closed = False
         self.total = 0
         self.start = time.perf_counter()
         if total is not None:
@@ -234,15 +235,49 @@ class Progress:
             self._noted = False
         self.bar.update(n)
 
-    update = __call__
+    update = advance = __call__
 
     def set_postfix(self, **values) -> None:
         if self.bar is not None:
             self.bar.set_postfix(values, refresh=False)
 
+    note = set_postfix
+
     def close(self) -> float:
-        if self.bar is not None:
+        """Close the bar (once, however often this is called); the seconds since it opened."""
+        if self.bar is not None and not self._closed:
             self.bar.close()
+            self._closed = True
+        return time.perf_counter() - self.start
+
+
+class Bars:
+    """The CLI's side of :mod:`occgen.progress`: each piece of work the library plans gets its own
+    :class:`Progress`; ``note`` shows beside the first until it moves (``starting workers``)."""
+
+    def __init__(self, note: str = ""):
+        self._note = note
+        self.tasks: list[Progress] = []
+        self.start = time.perf_counter()
+
+    def plan(self, total: int | None, unit: str, desc: str) -> Progress:
+        task = Progress(unit, desc)
+        task.set_total(total or 0, self._note)
+        if not self.tasks:
+            self.start = task.start
+        self._note = ""
+        self.tasks.append(task)
+        return task
+
+    @property
+    def total(self) -> int:
+        """The units of the first piece planned (a stage's photos, samples or rows)."""
+        return self.tasks[0].total if self.tasks else 0
+
+    def close(self) -> float:
+        """Close every bar; the seconds since the first piece was planned."""
+        for task in self.tasks:
+            task.close()
         return time.perf_counter() - self.start
 
 
@@ -281,17 +316,16 @@ def output_options(kind: str, remote: bool = True):
     return decorate
 
 
-def run_with_bar(stage, cfg, out, unit: str, desc: str, *, workers: int, overwrite: bool, engine: str = "local",
+def run_with_bar(stage, cfg, out, *, workers: int, overwrite: bool, engine: str = "local",
                  ray_address: str | None = None) -> tuple[dict, float, int]:
     """Run a library stage with a progress bar; return (manifest, seconds, units)."""
-    bar = Progress(unit, desc)
+    bars = Bars("starting workers" if workers > 1 else "")
     try:
         manifest = stage(cfg, out, workers=workers, engine=engine, ray_address=ray_address, overwrite=overwrite,
-                         command=_command_line(), progress=bar,
-                         on_plan=lambda total: bar.set_total(total, "starting workers" if workers > 1 else ""))
+                         command=_command_line(), progress=bars)
     finally:
-        seconds = bar.close()
-    return manifest, seconds, bar.total
+        seconds = bars.close()
+    return manifest, seconds, bars.total
 
 
 def summary(manifest: dict, seconds: float, unit_count: int, unit: str) -> None:

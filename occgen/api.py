@@ -12,10 +12,12 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     * :class:`~occgen.ExtractConfig`, :class:`~occgen.ComposeConfig`, :class:`~occgen.RenderConfig`,
       :class:`~occgen.EmbedConfig`: the shard stages; ``options`` are those of
       :func:`occgen.stage.run_stage` (``workers``, ``engine``, ``ray_address``, ``overwrite``,
-      ``progress``, ``on_plan``); returns the folder's manifest.
+      ``progress``); returns the folder's manifest.
     * :class:`~occgen.ApdcConfig`, :class:`~occgen.MrConfig`: train into ``out/apdc.pt`` or
       ``out/mr.pt`` (and its ``.metrics.json``), refusing an existing checkpoint unless
-      ``overwrite=True``; ``progress_factory`` as in :mod:`occgen.train`; returns the metrics.
+      ``overwrite=True``; returns the metrics.
+
+    ``progress``, in every case, is an object of the protocol :mod:`occgen.progress` describes.
     * :class:`~occgen.EvalConfig`: the evaluation's report files in ``out``; ``log``,
       ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
       the report.
@@ -39,7 +41,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
             config = config.replace(cache=str(Path(default_cache_dir()) / f"train-{name}"))
         fit = train.train_apdc if name == "apdc" else train.train_mr
         return output.write_files(out, f"{name}.pt", lambda folder: fit(config, str(folder / f"{name}.pt"),
-                                  progress_factory=options.get("progress_factory")), overwrite=options.get("overwrite"))
+                                  progress=options.get("progress")), overwrite=options.get("overwrite"))
     if kind is evaluate.EvalConfig:
         return evaluate.evaluate(config, str(out), **options)
     raise InputError(f"occgen.run takes a stage's config, not {kind.__name__}")

@@ -444,5 +444,5 @@ def compose(cfg: ComposeConfig, out_dir: str, cache_dir: str | None = None, **ru
 
     check_apart(cache, [cfg.faces, cfg.objects])  # the cache is written: never into an input
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],
-                     units=task.samples_in, total=cfg.num, seed=cfg.seed,
+                     units=task.samples_in, total=cfg.num, unit="sample", desc="compose", seed=cfg.seed,
                      before=lambda: task.objects.open_pack(cache_dir), **run)

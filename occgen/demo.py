@@ -15,6 +15,7 @@ from .extract import ExtractConfig, extract
 from .preview import write_sheet
 from .render import RenderConfig, render
 from . import output
+from .progress import Progress, named
 from .stage import folder_fingerprint
 from .formats import LEGACY_MANIFEST, MANIFEST
 from .storage import OutputConflict, write_whole
@@ -50,12 +51,12 @@ class DemoResult:
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
              quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", seed: int = 0,
-             precision: str = "auto", moves: str = "axis", occluders: tuple[int, int] = (1, 1), progress_factory: Callable[[str, str], object] | None = None,
+             precision: str = "auto", moves: str = "axis", occluders: tuple[int, int] = (1, 1), progress: Progress | None = None,
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
-    ``progress_factory(unit, desc, total=None)`` returns a progress object with ``set_total``,
-    ``update(n)``, ``set_postfix`` and ``close`` (as the CLI's bars do), or None for no progress.
+    ``progress`` (:mod:`occgen.progress`) is planned once for each piece of work of each step,
+    named by the step (``extract train``, ``compose``, ...), or None for no progress.
     With ``train`` (the default) the demo goes on in the paper's order: embed x_t with
     ``recognizer`` (``dlib`` or ``sface``; by default :data:`occgen.recognizers.DEFAULT`), train
     the APDC, render trial moves the way the frozen APDC points (``pairs_apdc``), train the MR on
@@ -95,48 +96,43 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         seconds[step] = round(seconds.get(step, 0.0) + time.perf_counter() - t, 2)
         return result
 
-    def stage(name, unit, fn, cfg, out_dir):
-        bar = progress_factory(unit, name) if progress_factory else None
-        result = timed(name, fn, cfg, str(out_dir), workers=workers, overwrite=overwrite,
-                       command=f"occgen demo ({name})", progress=bar, on_plan=bar.set_total if bar else None)
-        if bar:
-            bar.close()
-        return result
+    def stage(name, fn, cfg, out_dir):
+        return timed(name, fn, cfg, str(out_dir), workers=workers, overwrite=overwrite,
+                     command=f"occgen demo ({name})", progress=named(progress, name))
 
     for split in ("train", "val"):
         cfg = ExtractConfig(annotations=str(sample / "coco" / f"instances_{split}2017.json"),
                             images=str(sample / "coco" / "images"), split=split)
-        manifests[f"objects_{split}"] = stage(f"extract {split}", "photo", extract, cfg, out / f"objects_{split}")
+        manifests[f"objects_{split}"] = stage(f"extract {split}", extract, cfg, out / f"objects_{split}")
         c = manifests[f"objects_{split}"]["counters"]
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
                          seed=seed, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
                          occlusion_of=occlusion_of, moves=moves, occluders=occluders)
-    manifests["scenes"] = stage("compose", "sample", compose, ccfg, out / "scenes")
+    manifests["scenes"] = stage("compose", compose, ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
-    manifests["pairs"] = stage("render", "scene", render, RenderConfig(scenes=str(out / "scenes"), seed=seed),
-                               out / "pairs")
+    manifests["pairs"] = stage("render", render, RenderConfig(scenes=str(out / "scenes"), seed=seed), out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
     if train:
-        manifests["features"] = stage("embed", "row", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
-                                                                          precision=precision), out / "features")
+        manifests["features"] = stage("embed", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
+                                                                  precision=precision), out / "features")
         epochs = dict({"epochs": 2} if quick else {}, seed=seed, precision=precision)
         acfg = ApdcConfig(data=str(out / "pairs"), features=str(out / "features"), **epochs)
-        metrics["apdc"] = timed("train apdc", _train, "apdc", acfg, out, progress_factory, log)
+        metrics["apdc"] = timed("train apdc", _train, "apdc", acfg, out, progress, log)
         # the paper's order: the MR learns from trial moves the way the frozen APDC points
         rcfg = RenderConfig(scenes=str(out / "scenes"), seed=seed, apdc=str(out / "apdc.pt"),
                             features=str(out / "features"))
-        manifests["pairs_apdc"] = stage("render --apdc", "scene", render, rcfg, out / "pairs_apdc")
+        manifests["pairs_apdc"] = stage("render --apdc", render, rcfg, out / "pairs_apdc")
         c = manifests["pairs_apdc"]["counters"]
         log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
         metrics["mr"] = timed("train mr", _train, "mr", MrConfig(data=str(out / "pairs_apdc"), **epochs), out,
-                              progress_factory, log)
+                              progress, log)
         metrics["mr_label"] = timed("train mr (label trials)", _train, "mr", MrConfig(data=str(out / "pairs"), **epochs),
-                                    out, progress_factory, log, name="mr_label")
+                                    out, progress, log, name="mr_label")
         if evaluate:
-            metrics["eval"] = timed("eval", _evaluate, out, sample, progress_factory, log, overwrite,
+            metrics["eval"] = timed("eval", _evaluate, out, sample, progress, log, overwrite,
                                     40 if quick else None, recognizer, occlusion_of, seed, precision, occluders)
     sheets = timed("preview", lambda: [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
                                        write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)])
@@ -144,7 +140,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     return DemoResult(out=out, manifests=manifests, sheets=sheets, metrics=metrics, seconds=seconds)
 
 
-def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, max_pairs: int | None,
+def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs: int | None,
               recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto",
               occluders: tuple[int, int] = (1, 1)) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
@@ -173,14 +169,13 @@ def _evaluate(out: Path, sample: Path, progress_factory, log, overwrite: bool, m
         except (OSError, ValueError):
             pass  # an unreadable record: the report is made again
     record.unlink(missing_ok=True)
-    bars = (lambda desc, total: progress_factory("pair", desc, total)) if progress_factory else None
-    report = evaluate(cfg, str(out / "eval"), progress=bars, overwrite=overwrite)
+    report = evaluate(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
     write_whole(record, (json.dumps(made_from, indent=1) + "\n").encode())
     log((out / "eval" / "report.md").read_text())
     return report
 
 
-def _train(kind: str, cfg, out: Path, progress_factory, log, name: str | None = None) -> dict:
+def _train(kind: str, cfg, out: Path, progress, log, name: str | None = None) -> dict:
     """Train one model of the demo into ``out/NAME.pt``, or keep the checkpoint an earlier run made
     from the same data."""
     from . import train as training
@@ -192,11 +187,10 @@ def _train(kind: str, cfg, out: Path, progress_factory, log, name: str | None = 
         metrics = training.load_checkpoint(str(path), kind)["metrics"]
         log(f"{name}: kept {path} from an earlier run")
     else:
-        bars = (lambda total, desc: progress_factory("step", desc, total)) if progress_factory else None
         fit = training.train_apdc if kind == "apdc" else training.train_mr
         # through the output shell, as train's command: the models folder's lock is held
         metrics = output.write_files(out, path.name, lambda folder: fit(cfg, str(folder / path.name),
-                                     progress_factory=bars), overwrite=True)
+                                     progress=progress), overwrite=True)
     if kind == "apdc":
         log(f"apdc on {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
             f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "

@@ -178,7 +178,7 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
                   moves=moves.of_names(task.labels).name,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
-                     total=sum(task.rows_per_shard), **run)
+                     total=sum(task.rows_per_shard), unit="row", desc="embed", **run)
 
 
 def feature_info(features_dir: str) -> dict:

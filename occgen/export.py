@@ -26,6 +26,7 @@ from . import formats, storage
 from .errors import InputError, OccgenError
 from .formats.exports import FORMATS, ExportOptions
 from .output import _base_of_temporary, check_apart
+from .progress import Progress, plan
 from .stage import folder_fingerprint, open_input
 
 EXPORT_MANIFEST = "_export.json"
@@ -72,10 +73,10 @@ def _where(location: str) -> str:
 
 
 def export(folder: str, out: str, format: str = "webdataset", samples_per_shard: int = 1000,
-           join_scenes: str | None = None, overwrite: bool = False, progress=None, on_plan=None) -> dict:
+           join_scenes: str | None = None, overwrite: bool = False, progress: Progress | None = None) -> dict:
     """Write ``folder`` (any occgen output) in ``format`` into ``out``; return the export's record
-    (what ``_export.json`` holds).  ``on_plan(rows)`` is called once the work is known,
-    ``progress(n)`` as rows go."""
+    (what ``_export.json`` holds).  ``progress`` (:mod:`occgen.progress`) is planned in rows once
+    the work is known, and advances as rows go."""
     writer = FORMATS.get(format)
     if samples_per_shard < 1:
         raise ExportError("samples_per_shard must be at least 1")
@@ -104,9 +105,11 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
     with storage.lock_for(out):  # one writer at a time, as every stage
         target = storage.folder(out)
         _prepare_out(target, overwrite)
-        if on_plan is not None:
-            on_plan(int(manifest.get("rows") or 0))
-        result = writer.write(_parts(folder, scenes_entries, join_scenes, progress), target, options)
+        bar = plan(progress, int(manifest.get("rows") or 0), "row", "export")
+        try:
+            result = writer.write(_parts(folder, scenes_entries, join_scenes, bar), target, options)
+        finally:
+            bar.close()
         record = {"format": format, "source": _where(folder), "table": table,
                   "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and _where(join_scenes),
                   **result}
@@ -114,7 +117,7 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
     return record
 
 
-def _parts(folder, scenes_entries, join_scenes, progress):
+def _parts(folder, scenes_entries, join_scenes, bar):
     """The rows of ``folder``, a part (:data:`occgen.formats.PART_ROWS` rows) at a time as Arrow
     tables, each pairs row joined with its scene's columns when ``scenes_entries`` are given (the
     scene's columns first, a column both have taking the pair's value).  A folder with no rows
@@ -141,7 +144,6 @@ def _parts(folder, scenes_entries, join_scenes, progress):
                 part = pa.table({n: part.column(n) if n in part.column_names else scene.column(n) for n in names})
             yield part
             given = True
-            if progress is not None:
-                progress(batch.num_rows)
+            bar.advance(batch.num_rows)
     if not given:
         yield formats.read_table(folder).slice(0, 0)

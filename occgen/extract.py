@@ -339,9 +339,9 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     """Run (or resume) ``extract`` into ``out_dir``; return the final manifest.
 
     ``run`` takes the options of :func:`occgen.stage.run_stage` (``workers``, ``engine``,
-    ``ray_address``, ``overwrite``, ``command``, ``progress``, ``on_plan``).  ``on_plan(photos)`` is
-    called once the annotation file is read, with the number of photos that have instances;
-    ``progress(n)`` with the number of photos of each shard as it finishes.
+    ``ray_address``, ``overwrite``, ``command``, ``progress``).  ``progress``
+    (:mod:`occgen.progress`) is planned once the annotation file is read, with the number of
+    photos that have instances, and advances by the photos of each shard as it finishes.
     """
     if not cfg.annotations_sha256:
         cfg = cfg.replace(annotations_sha256=storage.member_sha256(cfg.annotations, "annotations"))
@@ -352,5 +352,5 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     # worker processes read their shards' photos from a plan file, written once the output is locked
     apart = run.get("workers", 1) > 1 or run.get("engine", "local") == "ray"
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
-                     units=task.photos_in, total=len(task.photos), before=task.write_plan if apart else None,
+                     units=task.photos_in, total=len(task.photos), unit="photo", desc="extract", before=task.write_plan if apart else None,
                      after=task.remove_plan if apart else None, **run)

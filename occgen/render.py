@@ -268,4 +268,5 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     occlusion_of = scene.recorded(formats.read_manifest(cfg.scenes)["config"], "occlusion_of")
     config = dict(cfg.to_dict(), occlusion_of=occlusion_of, moves=task.move_set.name)
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
-                     units=task.scenes_in, total=sum(task.rows_per_shard), seed=cfg.seed, **run)
+                     units=task.scenes_in, total=sum(task.rows_per_shard), unit="scene", desc="render", seed=cfg.seed,
+                     **run)

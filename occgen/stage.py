@@ -13,6 +13,7 @@ from typing import Callable, Iterable
 from . import engine as engines
 from . import output, storage, formats
 from .errors import InputError
+from .progress import Progress, plan
 
 
 def open_input(folder: str, tables: Iterable[str], *, complete: bool = True) -> dict:
@@ -84,29 +85,28 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
               *, inputs: Iterable[str | None] = (), units: Callable[[int], int] | None = None,
               total: int | None = None, workers: int = 1, engine: str = "local", ray_address: str | None = None,
               overwrite: bool = False, command: str | None = None, seed: int | None = None,
-              progress: Callable[[int], None] | None = None, on_plan: Callable[[int], None] | None = None,
+              progress: Progress | None = None, unit: str = "row", desc: str | None = None,
               before: Callable[[], object] | None = None, after: Callable[[], object] | None = None) -> dict:
     """Compute every shard of ``task`` not already finished in ``out_dir``; return the manifest.
 
     ``out_dir`` must be apart from every path in ``inputs`` (:func:`occgen.output.check_apart`) and
-    is locked for the run.  ``on_plan(total)`` is called once with the number of input units (photos,
-    samples) of the run; ``units(i)`` is how many shard ``i`` covers, and ``progress`` is called
-    with it as each shard finishes (and once up front for the shards kept from an earlier run).
-    ``before()`` runs once the output is open and before the first shard, when any remain;
-    ``after()`` once the run is complete, before the lock is released.
+    is locked for the run.  ``progress`` (:mod:`occgen.progress`) is planned once with the run's
+    ``total`` input units (``unit``: photos, samples); ``units(i)`` is how many shard ``i`` covers,
+    and the task advances by it as each shard finishes (and once up front for the shards kept from
+    an earlier run).  ``before()`` runs once the output is open and before the first shard, when
+    any remain; ``after()`` once the run is complete, before the lock is released.
     """
     output.check_apart(out_dir, inputs)
     if num_shards > formats.MAX_SHARDS:
         raise InputError(f"the run would write {num_shards:,} shards; a folder holds at most {formats.MAX_SHARDS:,} "
                          "(its manifest lists each): put more in each shard")
-    if on_plan is not None and total is not None:
-        on_plan(total)
+    bar = plan(progress, total, unit, desc or table)
     out = output.open_output(out_dir, table, config, num_shards, command=command, seed=seed, overwrite=overwrite)
     try:
         done = out.done
         todo = (i for i in range(num_shards) if i not in done)  # planned shard by shard
-        if progress is not None and units is not None and out.done:
-            progress(sum(units(i) for i in out.done))
+        if units is not None and out.done:
+            bar.advance(sum(units(i) for i in out.done))
         if len(done) < num_shards and before is not None:
             before()
         options = {"address": ray_address} if engine == "ray" else {}
@@ -114,8 +114,8 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
         try:
             for entry, counters in results:
                 out.record(entry, counters)
-                if progress is not None and units is not None:
-                    progress(units(entry["index"]))
+                if units is not None:
+                    bar.advance(units(entry["index"]))
         finally:  # on Ctrl-C or an error, the workers stop now, not when the generator is collected
             results.close()
         if after is not None:
@@ -123,3 +123,4 @@ def run_stage(task: Callable[[int], tuple], table: str, config: dict, out_dir: s
         return out.manifest()
     finally:
         out.close()
+        bar.close()

@@ -29,6 +29,7 @@ from .errors import InputError, OccgenError
 from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
                           load_checkpoint, load_mr, save_checkpoint)
 from .output import check_apart
+from .progress import Progress, plan
 from .stage import folder_fingerprint
 
 if TYPE_CHECKING:
@@ -88,9 +89,10 @@ def _fused(placement) -> dict:
     return {"fused": True} if placement.precision != "fp32" else {}
 
 
-def _fit(model, opt, step, batches, epochs: int, placement, bar=None, sched=None) -> list[float]:
+def _fit(model, opt, step, batches, epochs: int, placement, bar, sched=None) -> list[float]:
     """Train for ``epochs``: ``step(batch)`` returns the batch's loss (run under ``placement``'s
-    autocast); return the mean loss per epoch.  The bar shows the running loss."""
+    autocast); return the mean loss per epoch.  ``bar`` (a task of :mod:`occgen.progress`)
+    advances a step at a time and notes the running loss."""
     losses = []
     for epoch in range(epochs):
         model.train()
@@ -106,12 +108,10 @@ def _fit(model, opt, step, batches, epochs: int, placement, bar=None, sched=None
                 sched.step()
             total += float(loss.detach()) * n
             count += n
-            if bar:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.4f}")
+            bar.advance(1)
+            bar.note(epoch=epoch + 1, loss=f"{total / count:.4f}")
         losses.append(total / count)
-    if bar:
-        bar.close()
+    bar.close()
     model.eval()
     return losses
 
@@ -318,7 +318,7 @@ class _Samples:
         return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
 
 
-def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress_factory,
+def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress: Progress | None,
                     placement, classes: int) -> tuple[APDC, dict]:
     torch = _torch()
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -331,7 +331,7 @@ def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, des
     model.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
     model, yt = model.to(device), torch.from_numpy(y).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **_fused(placement))
-    bar = progress_factory(cfg.epochs * math.ceil(len(x) / cfg.batch_size), desc) if progress_factory else None
+    bar = plan(progress, cfg.epochs * math.ceil(len(x) / cfg.batch_size), "step", desc)
 
     def step(b):
         rows = b.numpy()
@@ -419,7 +419,7 @@ def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, l
             "chosen_by": "the highest balanced accuracy over every two of those scenes"}
 
 
-def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
+def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None) -> dict:
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
     storage.local_only(out_path, "the checkpoint")
     started = time.perf_counter()
@@ -443,7 +443,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress_factory: Callable | None
         x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if use_mirror else []))
         y = np.concatenate([labels[train], mirrored]) if use_mirror else labels[train]
         results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
-                                        progress_factory, placement, len(move_set))
+                                        progress, placement, len(move_set))
     model, m = results["feature_map"]
     loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
     threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], labels[train], cfg.seed)
@@ -633,7 +633,7 @@ def mr_figures(pred: np.ndarray, ratio: np.ndarray, trial: np.ndarray, needed: n
             "val_stops_short": float((total < needed).mean()) if len(total) else None}
 
 
-def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = None) -> dict:
+def train_mr(cfg: MrConfig, out_path: str, progress: Progress | None = None) -> dict:
     """Train the movement regressor on the trial pairs of ``cfg.data``; write checkpoint and metrics."""
     storage.local_only(out_path, "the checkpoint")
     torch = _torch()
@@ -667,7 +667,7 @@ def train_mr(cfg: MrConfig, out_path: str, progress_factory: Callable | None = N
                                          persistent_workers=cfg.loader_workers > 0,
                                          # its own seed source: drawing from the global one would move dropout's
                                          generator=torch.Generator().manual_seed(cfg.seed))
-    bar = progress_factory(steps, "mr") if progress_factory else None
+    bar = plan(progress, steps, "step", "mr")
 
     def step(batch):
         a, c, ratio = (t.to(device, non_blocking=True) for t in batch)

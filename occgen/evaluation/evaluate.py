@@ -16,6 +16,7 @@ import numpy as np
 from .. import imageio, output, storage
 from ..storage import NotFound
 from ..objectpack import default_cache_dir
+from ..progress import Progress, plan
 from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
                            move_set_of)
 from .. import moves
@@ -245,14 +246,15 @@ def probe_distribution(cfg: EvalConfig, trained_on: dict | None,
 
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
-             progress: Callable[[str, int], object] | None = None, overwrite: bool = False,
+             progress: Progress | None = None, overwrite: bool = False,
              cache_dir: str | None = None) -> dict:
     """Run the evaluation; write the report files into ``out_dir`` and return the report.
 
     ``out_dir`` is locked for the run and must be apart from the inputs.  A report there that a
     different config made is refused unless ``overwrite``; one made by the same config is made again.
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
-    hold an input: the pair list, the photos, the objects, the checkpoints' folders.
+    hold an input: the pair list, the photos, the objects, the checkpoints' folders.  ``progress``
+    (:mod:`occgen.progress`) is planned in pairs as the faces are aligned.
     """
     cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"), mr=checkpoint_file(cfg.mr, "mr"),
                       compare_mr=checkpoint_file(cfg.compare_mr, "mr"))  # a file, or the folder train wrote
@@ -347,16 +349,14 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     faces: dict[str, np.ndarray | None] = {}
     how_found: dict[str, str] = {}
     alignment: dict[str, int] = {}
-    bar = progress("align", len(pairs)) if progress else None
+    bar = plan(progress, len(pairs), "pair", "align")
     for p in pairs:
         for f in (p.first, p.second):
             if f.key not in faces:
                 faces[f.key], how_found[f.key] = _aligned(f, cfg.centre_fallback)
                 alignment[how_found[f.key]] = alignment.get(how_found[f.key], 0) + 1
-        if bar:
-            bar.update(1)
-    if bar:
-        bar.close()
+        bar.advance(1)
+    bar.close()
     valid = np.array([faces[p.first.key] is not None and faces[p.second.key] is not None for p in pairs])
     if not valid.any():
         raise protocols.ProtocolError("no pair has both faces found; check --images")
