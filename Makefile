@@ -15,8 +15,9 @@ $(VENV)/.installed: pyproject.toml setup.py constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/occgen demo --out demo-out
 
+# two processes (pytest-xdist), each test file in one of them and the Ray tests together: tests/conftest.py
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 test-latest:
 	python3 -m venv .venv-latest

@@ -20,6 +20,20 @@ LFW = SHARED / "lfw-10x10"
 PROTOCOLS = SHARED / "protocols"
 
 
+#: the files whose tests start Ray (a cluster, or a local one): they run one after another in one
+#: process, since `ray stop` ends every Ray process of the machine
+RAY_FILES = {"test_cluster.py", "test_engines.py", "test_export.py", "test_storage.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """When the suite runs in several processes (``make test``: pytest-xdist's ``--dist
+    loadgroup``), each file's tests run in one process, so its module fixtures are made once, and
+    the Ray files share one."""
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("ray" if name in RAY_FILES else name))
+
+
 def run_cli(*args, check=True, **kwargs):
     """Run the ``occgen`` CLI in a subprocess; return the CompletedProcess."""
     proc = subprocess.run([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
