@@ -5,9 +5,11 @@ shards equal a local run's, and each node made its own object pack (no shared di
 
 import os
 import secrets
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -48,7 +50,9 @@ def cluster(tmp_path_factory):
     env.pop("RAY_AUTH_TOKEN", None)
     port = _free_port()
     nodes = {}
-    for name, args in (("head", ["--head", "--port", str(port), "--temp-dir", str(root / "ray"),
+    # Ray's sockets live under its temp dir, and a socket's path may not pass 107 bytes: a short one
+    ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
+    for name, args in (("head", ["--head", "--port", str(port), "--temp-dir", ray_tmp,
                                  "--include-dashboard=false"]),
                        ("second", ["--address", f"127.0.0.1:{port}"])):
         node_env = dict(env, OCCGEN_CACHE_DIR=str(root / f"{name}-cache"),
@@ -59,6 +63,7 @@ def cluster(tmp_path_factory):
         if proc.returncode != 0:
             subprocess.run([RAY, "stop", "--force"], env=env, capture_output=True)
             server.stop()
+            shutil.rmtree(ray_tmp, ignore_errors=True)
             pytest.fail(f"ray start {name} failed:\n{proc.stderr[-2000:]}")
         nodes[name] = node_env
     try:
@@ -66,6 +71,7 @@ def cluster(tmp_path_factory):
     finally:
         subprocess.run([RAY, "stop", "--force"], env=env, capture_output=True, timeout=120)
         server.stop()
+        shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
 def test_compose_and_render_on_two_nodes_write_the_local_bytes_to_the_bucket(cluster, sample_objects, tmp_path):

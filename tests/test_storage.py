@@ -172,7 +172,7 @@ def ensure_objects(s3):
             "s3://inputs/coco/images", "--out", "s3://out/run/objects")
 
 
-def test_a_second_writer_on_a_prefix_is_refused_in_one_line(s3):
+def test_a_second_writer_on_a_prefix_is_refused_in_one_line(s3, bucket_run):  # reads s3://out/run/scenes
     from occgen.storage import ObjectLock
 
     ensure_objects(s3)
@@ -187,7 +187,7 @@ def test_a_second_writer_on_a_prefix_is_refused_in_one_line(s3):
     cli(s3, *args)  # free again
 
 
-def test_a_foreign_object_in_the_output_prefix_is_refused_and_named(s3):
+def test_a_foreign_object_in_the_output_prefix_is_refused_and_named(s3, bucket_run):  # reads s3://out/run/scenes
     s3.client().put_object(Bucket="out", Key="foreign/notes.txt", Body=b"mine")
     for extra in ((), ("--overwrite",)):
         proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/foreign", *extra, check=False)
@@ -196,7 +196,7 @@ def test_a_foreign_object_in_the_output_prefix_is_refused_and_named(s3):
     assert s3.objects("out", "foreign") == {"notes.txt": b"mine"}  # nothing removed, nothing written
 
 
-def test_overwrite_removes_only_what_occgen_wrote(s3):
+def test_overwrite_removes_only_what_occgen_wrote(s3, bucket_run):  # reads s3://out/run/scenes
     cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/over", "--trials", 1)
     before = s3.objects("out", "over")
     proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/over", check=False)
@@ -206,7 +206,7 @@ def test_overwrite_removes_only_what_occgen_wrote(s3):
     assert set(after) == set(before) and after != before
 
 
-def test_a_missing_bucket_and_wrong_credentials_are_one_line_each(s3):
+def test_a_missing_bucket_and_wrong_credentials_are_one_line_each(s3, bucket_run):  # reads s3://out/run/scenes
     proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://no-such-bucket/pairs", check=False)
     assert proc.returncode == 1 and "no-such-bucket" in proc.stderr and "does not exist" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -510,7 +510,7 @@ def test_a_planted_lock_with_a_far_future_expiry_or_a_hostile_owner_is_handled_i
     assert "\n" not in str(refused.value) and "\x1b" not in str(refused.value) and "h\\n\\x1b[31mEVIL" in str(refused.value)
 
 
-def test_an_object_under_an_empty_path_segment_is_seen_and_refused(s3):
+def test_an_object_under_an_empty_path_segment_is_seen_and_refused(s3, bucket_run):  # reads s3://out/run/scenes
     s3.client().put_object(Bucket="out", Key="dslash//hidden.txt", Body=b"mine")
     proc = cli(s3, "render", "--scenes", "s3://out/run/scenes", "--out", "s3://out/dslash", "--overwrite", check=False)
     assert proc.returncode == 1 and "did not make" in proc.stderr, proc.stderr
