@@ -619,8 +619,11 @@ def _session_alive(sid: int) -> list[int]:
 def test_sigterm_and_sighup_end_a_run_as_ctrl_c_does(sample_objects, tmp_path, signum, code, whom):
     args = ["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--out", tmp_path / "s",
             "--num", 2400, "--seed", 4, "--samples-per-shard", 60, "--workers", 2]
+    # a run started with hangups ignored (under nohup) keeps ignoring them, as nohup asks: this one
+    # starts with the default, whatever the suite was started under
     proc = subprocess.Popen([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL))
     manifest = tmp_path / "s" / formats.MANIFEST
     deadline = time.perf_counter() + 60
     while time.perf_counter() < deadline:  # until a shard is written: the workers are running
