@@ -97,8 +97,7 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
 
     cfg = build(ComposeConfig, values)
     manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, workers=workers,
-                                        engine=engine,
-                                        ray_address=ray_address, overwrite=overwrite)
+                                        engine=engine, ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
                + f"; rescales {c['rescales']}, redraws {c['redraws']}, faces rejected {c['face_rejections']}")

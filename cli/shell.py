@@ -200,55 +200,38 @@ class _Silent:
 
 class Progress:
     """One piece of work's progress (a task of :mod:`occgen.progress`), shown as
-    ``occgen --progress`` says (a tqdm bar, log lines, or nothing); opened once the total is known."""
+    ``occgen --progress`` says (a tqdm bar, log lines, or nothing); ``note`` shows beside it until
+    it first advances."""
 
-    def __init__(self, unit: str, desc: str, total: int | None = None):
-        self.unit, self.desc = unit, desc
-        self.bar = None
-        self._noted = False
-        self._closed = False
-        self.total = 0
-        self.start = time.perf_counter()
-        if total is not None:
-            self.set_total(total)
-
-    def set_total(self, total: int, note: str = "") -> None:
-        """Open the bar; ``note`` shows beside it until the first update."""
+    def __init__(self, total: int, unit: str, desc: str, note: str = ""):
         self.total = total
         mode = _shown_mode()
         if mode == "bar":
-            self.bar = tqdm(total=total, unit=self.unit, desc=self.desc, dynamic_ncols=True, file=sys.stderr)
+            self.bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, file=sys.stderr)
         elif mode == "log":
-            self.bar = _LogLines(total, self.unit, self.desc)
+            self.bar = _LogLines(total, unit, desc)
         else:
             self.bar = _Silent()
         if note:
             self.bar.set_postfix_str(note)
         self._noted = bool(note)
+        self._closed = False
         self.start = time.perf_counter()
 
-    def __call__(self, n: int) -> None:
-        if self.bar is None:
-            self.set_total(0)
+    def advance(self, n: int) -> None:
         if self._noted:
             self.bar.set_postfix_str("", refresh=False)
             self._noted = False
         self.bar.update(n)
 
-    update = advance = __call__
+    def note(self, **values) -> None:
+        self.bar.set_postfix(values, refresh=False)
 
-    def set_postfix(self, **values) -> None:
-        if self.bar is not None:
-            self.bar.set_postfix(values, refresh=False)
-
-    note = set_postfix
-
-    def close(self) -> float:
-        """Close the bar (once, however often this is called); the seconds since it opened."""
-        if self.bar is not None and not self._closed:
+    def close(self) -> None:
+        """Close the bar, once however often this is called."""
+        if not self._closed:
             self.bar.close()
             self._closed = True
-        return time.perf_counter() - self.start
 
 
 class Bars:
@@ -258,14 +241,10 @@ class Bars:
     def __init__(self, note: str = ""):
         self._note = note
         self.tasks: list[Progress] = []
-        self.start = time.perf_counter()
+        self._made = time.perf_counter()
 
     def plan(self, total: int | None, unit: str, desc: str) -> Progress:
-        task = Progress(unit, desc)
-        task.set_total(total or 0, self._note)
-        if not self.tasks:
-            self.start = task.start
-        self._note = ""
+        task = Progress(total or 0, unit, desc, "" if self.tasks else self._note)
         self.tasks.append(task)
         return task
 
@@ -278,7 +257,7 @@ class Bars:
         """Close every bar; the seconds since the first piece was planned."""
         for task in self.tasks:
             task.close()
-        return time.perf_counter() - self.start
+        return time.perf_counter() - (self.tasks[0].start if self.tasks else self._made)
 
 
 def engine_options(fn):

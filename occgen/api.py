@@ -16,11 +16,11 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     * :class:`~occgen.ApdcConfig`, :class:`~occgen.MrConfig`: train into ``out/apdc.pt`` or
       ``out/mr.pt`` (and its ``.metrics.json``), refusing an existing checkpoint unless
       ``overwrite=True``; returns the metrics.
-
-    ``progress``, in every case, is an object of the protocol :mod:`occgen.progress` describes.
     * :class:`~occgen.EvalConfig`: the evaluation's report files in ``out``; ``log``,
       ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
       the report.
+
+    ``progress``, in every case, is an object of the protocol :mod:`occgen.progress` describes.
     """
     from . import compose, embed, extract, output, render, storage, train
     from .objectpack import default_cache_dir

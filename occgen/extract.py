@@ -352,5 +352,5 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
     # worker processes read their shards' photos from a plan file, written once the output is locked
     apart = run.get("workers", 1) > 1 or run.get("engine", "local") == "ray"
     return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
-                     units=task.photos_in, total=len(task.photos), unit="photo", desc="extract", before=task.write_plan if apart else None,
-                     after=task.remove_plan if apart else None, **run)
+                     units=task.photos_in, total=len(task.photos), unit="photo", desc="extract",
+                     before=task.write_plan if apart else None, after=task.remove_plan if apart else None, **run)
