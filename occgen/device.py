@@ -8,11 +8,17 @@ the convolutions and matrix products in bfloat16 (``torch.autocast``).
 
 The resolved device and precision are what runs record (an embed manifest's config, a
 checkpoint's config), so a resumed run on another kind of machine is told its results would differ.
+
+Training computes on ``--threads`` CPU threads (:func:`cpu_threads`), whatever the process did
+before: float sums split over another number of threads add in another order, so the same seed
+gives other weights in their last bits.  A checkpoint records the threads and the CPU's vector
+instruction set (:func:`cpu_capability`); a training reproduces bit for bit where both are the same.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -33,6 +39,45 @@ def precision_setting(what: str):
     return setting("auto", f"Arithmetic of {what}: auto (bf16 where the device computes it natively, else "
                            "fp32), fp32, or bf16 (mixed precision: bfloat16 convolutions and products, "
                            "float32 weights).", kind="str", choices=PRECISIONS)
+
+
+def threads_setting(what: str):
+    return setting(0, f"CPU threads {what} computes with (0: every core this process may use). The same seed "
+                      "gives the same weights bit for bit on the same kind of CPU with the same threads; the "
+                      "count used is recorded.", kind="int", min=0, max=4096, metavar="N")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def cpu_threads(threads: int = 0):
+    """Run the block on ``threads`` PyTorch CPU threads (0: :func:`usable_cores`), then give the
+    process its own count back; yields the count used."""
+    import torch
+
+    before = torch.get_num_threads()
+    used = threads or usable_cores()
+    torch.set_num_threads(used)
+    try:
+        yield used
+    finally:
+        torch.set_num_threads(before)
+
+
+def cpu_capability() -> str:
+    """The vector instruction set PyTorch's CPU kernels use here (``AVX2``, ``AVX512``, ...)."""
+    import torch
+
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except AttributeError:
+        return "unknown"
 
 
 @lru_cache(maxsize=1)

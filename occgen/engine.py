@@ -71,6 +71,29 @@ def _init_worker(task) -> None:
     cv2.setNumThreads(1)
 
 
+@contextmanager
+def _one_thread_in_workers():
+    """Start the block's processes with one thread per library (workers are the parallelism), and
+    give this process its own environment back afterwards.
+
+    The variables pass to each process started in the block (and to the fork server, which keeps
+    them for every worker it forks).  They must not stay in this process: a command or a test that
+    runs a pool and then starts another program (or trains in PyTorch, which reads
+    ``OMP_NUM_THREADS`` when its thread pool starts) would otherwise run that on one thread, and
+    a training's float sums in another order.  An explicit setting in the environment wins."""
+    before = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def _run_index(index: int):
     return _TASK(index)
 
@@ -79,8 +102,6 @@ def _run_index(index: int):
 
 def _context(task) -> mp.context.BaseContext:
     method = getattr(task, "start_method", "forkserver")
-    for name in _THREAD_VARIABLES:  # one thread per library in every worker: workers are the parallelism
-        os.environ.setdefault(name, "1")
     ctx = mp.get_context(method)
     if method == "forkserver":
         ctx.set_forkserver_preload(PRELOAD)
@@ -156,6 +177,11 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
     # child forked from a process with running threads (Arrow's allocator and thread pool after a
     # Parquet read, PyTorch's pool, a Ray driver) can deadlock before it starts.  A task may ask
     # for another start method in its ``start_method`` attribute.
+    with _one_thread_in_workers():
+        yield from _run_pool(task, indices, workers)
+
+
+def _run_pool(task, indices: list[int], workers: int) -> Iterator[tuple]:
     ctx = _context(task)
     # the task reaches each worker once, when it starts, not with every shard
     with _sigint_deferred():

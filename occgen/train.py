@@ -24,7 +24,7 @@ import numpy as np
 
 from . import embed as embedding, imageio, moves, scene, storage, formats
 from .config import Config, seed_setting, setting
-from .device import device_setting, precision_setting, resolve
+from .device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
 from .errors import InputError, OccgenError
 from .checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,  # noqa: F401
                           load_checkpoint, load_mr, save_checkpoint)
@@ -134,6 +134,7 @@ class ApdcConfig(Config):
     seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
     precision: str = precision_setting("training")
+    threads: int = threads_setting("training")
     cache: str | None = setting(None, "Folder for the feature maps as arrays (read memory-mapped, and reused by "
                                       "later runs on the same features); default: .cache in the --out folder.",
                                 kind="path", metavar="DIR")
@@ -421,6 +422,11 @@ def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, l
 
 def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None) -> dict:
     """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
+    with cpu_threads(cfg.threads) as threads:
+        return _train_apdc(cfg, out_path, progress, threads)
+
+
+def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
     storage.local_only(out_path, "the checkpoint")
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
@@ -463,7 +469,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None)
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
         "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision,
-        "features_precision": info["precision"],
+        "threads": threads, "cpu": cpu_capability(), "features_precision": info["precision"],
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
@@ -513,6 +519,7 @@ class MrConfig(Config):
     seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
     precision: str = precision_setting("training")
+    threads: int = threads_setting("training")
     cache: str | None = setting(None, "Folder for the views decoded and resized once (uint8 arrays, read "
                                       "memory-mapped and reused by later runs on the same pairs); default: "
                                       ".cache in the --out folder.", kind="path", metavar="DIR")
@@ -635,6 +642,11 @@ def mr_figures(pred: np.ndarray, ratio: np.ndarray, trial: np.ndarray, needed: n
 
 def train_mr(cfg: MrConfig, out_path: str, progress: Progress | None = None) -> dict:
     """Train the movement regressor on the trial pairs of ``cfg.data``; write checkpoint and metrics."""
+    with cpu_threads(cfg.threads) as threads:
+        return _train_mr(cfg, out_path, progress, threads)
+
+
+def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
     storage.local_only(out_path, "the checkpoint")
     torch = _torch()
     started = time.perf_counter()
@@ -692,7 +704,8 @@ def train_mr(cfg: MrConfig, out_path: str, progress: Progress | None = None) -> 
                "train_size": int(len(tr)), "val_size": int(len(v)),
                "val_identities": sorted(val_ids), "train_identities": sorted(set(p["identities"][tr])),
                "loss_per_epoch": [round(x, 5) for x in losses], "device": placement.kind,
-               "precision": placement.precision, "load_seconds": round(loaded, 2),
+               "precision": placement.precision, "threads": threads, "cpu": cpu_capability(),
+               "load_seconds": round(loaded, 2),
                "seconds": round(time.perf_counter() - started, 2)}
     metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
     save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics,

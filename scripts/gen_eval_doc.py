@@ -123,6 +123,13 @@ def model_hashes(demo: Path) -> dict:
     return out
 
 
+def made_on(demo: Path) -> dict:
+    """The CPU kind (PyTorch's vector instruction set) and the thread count the demo trained its
+    models with: where both are the documented run's, its weights must come out bit for bit."""
+    metrics = json.loads((demo / "apdc.metrics.json").read_text())
+    return {"cpu": metrics.get("cpu"), "threads": metrics.get("threads")}
+
+
 def model_free(column: str) -> bool:
     """Whether a pairs.parquet column is computed without the trained models (Table I, the clean
     probe, no movement and the oracle, the probes' way out)."""
@@ -155,6 +162,7 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
             columns = ["pair", "t2_way_out"] + [c for c in table.columns if c.endswith(CHECKED)]
             entry["check"] = {c: table[c].iloc[rows].tolist() for c in columns}
             entry["models_sha256"] = model_hashes(demo)
+            entry["models_made_on"] = made_on(demo)
             bf16 = work / run / "fold10-bf16"
             command = eval_command(run, demo, bf16, pairs, images, "--steps", "8")
             command[command.index("--precision") + 1] = "bf16"
@@ -680,9 +688,10 @@ def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool 
     Returns the columns that differ, and a note.  A moves or way-out column may not differ at
     all, a distance or travel column by no more than 1e-4 (relative, and absolute near 0: the
     views are embedded in other batches than in the whole run, which moves float32 results by
-    about 1e-6).  The columns of the methods that use the APDC or the MR are compared only when
-    the demo trained them to the documented run's weights bit for bit; float32 training is not
-    always reproducible across runs (see docs/eval.md), and the note says when they were left out."""
+    about 1e-6).  The demo's models must be the documented run's bit for bit where they were
+    trained on the same kind of CPU with the same threads (a training reproduces there, see
+    docs/eval.md); on another kind the columns of the methods that use the APDC or the MR are left
+    out, and the note says so."""
     import pyarrow.parquet as pq
 
     entry = results["runs"][DEFAULT_RUN]
@@ -695,9 +704,15 @@ def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool 
     if list(table["pair"]) != stored["pair"]:
         return [f"the subset's pairs differ: {list(table['pair'])[:5]}... against {stored['pair'][:5]}..."], ""
     same_models = model_hashes(demo) == entry.get("models_sha256")
-    note = "" if same_models else ("the retrained models differ from the documented run's in their last bits, so "
-                                   "only the columns computed without them were compared")
-    differ = []
+    here, there = made_on(demo), entry.get("models_made_on")
+    differ, note = [], ""
+    if not same_models and here == there:
+        differ.append(f"the models' weights, trained on the documented run's kind of CPU ({here['cpu']}, "
+                      f"{here['threads']} threads), where they must be the same bits")
+    elif not same_models:
+        note = (f"the models were trained on {here['cpu']} with {here['threads']} threads, the documented run's on "
+                f"{(there or {}).get('cpu')} with {(there or {}).get('threads')}: their weights differ in the last "
+                "bits, so only the columns computed without them were compared")
     for column, want in stored.items():
         if column == "pair" or not (same_models or model_free(column)):
             continue

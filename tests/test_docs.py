@@ -80,7 +80,7 @@ def test_demo_runs_on_shipped_sample(tmp_path):
         differ, note = gen.cheap(tmp_path, json.loads(gen.RESULTS.read_text()), gen.DATA / "pairs.txt",
                                  gen.DATA / "lfw-deepfunneled", make_demo=False)
         assert differ == [], f"re-run pairs differ from docs/eval-results.json in {differ}: run scripts/gen_eval_doc.py"
-        if note:  # the models came out otherwise in their last bits: their methods' columns were not compared
+        if note:  # trained on another kind of CPU or threads: their methods' columns were not compared
             import warnings
 
             warnings.warn(note)

@@ -1,4 +1,8 @@
-"""The Ray engine runs the same shard functions as the local pool and writes the same bytes."""
+"""The Ray engine runs the same shard functions as the local pool and writes the same bytes; the
+local pool's workers compute on one thread each."""
+
+import functools
+import os
 
 import pytest
 
@@ -8,10 +12,9 @@ from occgen.compose import ComposeConfig, compose
 from occgen.extract import ExtractConfig, extract
 from occgen.render import RenderConfig, render
 
-ray = pytest.importorskip("ray")
-
 
 def test_ray_and_local_engines_write_identical_shards(tmp_path):
+    pytest.importorskip("ray")
     stages = []
     for engine in ("local", "ray"):  # the engine starts a local Ray cluster and stops it after each stage
         root = tmp_path / engine
@@ -32,3 +35,19 @@ def test_unknown_engine_is_refused():
 
     with pytest.raises(ValueError, match="engine: must be one of local, ray \\(got 'spark'\\)"):
         list(engine.run(abs, [0, 1], engine="spark"))
+
+
+def test_the_pool_gives_its_workers_one_thread_and_the_caller_its_environment_back(monkeypatch):
+    """The thread variables were left set in the calling process: a test, the demo or a user's
+    script that ran a pool and then started a program or a PyTorch training computed that on one
+    thread (a training's weights differed in their last bits from a fresh process's)."""
+    from occgen import engine
+
+    for name in engine._THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    seen = list(engine.run_local(functools.partial(os.getenv, "OMP_NUM_THREADS"), [0, 1, 2], workers=2))
+    assert seen == ["1", "1", "1"]  # each worker's setting
+    assert [name for name in engine._THREAD_VARIABLES if name in os.environ] == []
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # an explicit setting wins, and stays
+    list(engine.run_local(functools.partial(os.getenv, "OMP_NUM_THREADS"), [0, 1], workers=2))
+    assert os.environ["OMP_NUM_THREADS"] == "3"

@@ -75,6 +75,38 @@ def test_apdc_training_reproduces(pairs, features, tmp_path):
     assert a["loss_per_epoch"] == b["loss_per_epoch"] and a["confusion"] == b["confusion"]
 
 
+def _weights(path) -> bytes:
+    state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    return b"".join(state[k].contiguous().numpy().tobytes() for k in sorted(state))
+
+
+@pytest.mark.skipif(len(__import__("os").sched_getaffinity(0)) < 2, reason="needs two cores to differ")
+def test_training_computes_on_its_own_threads_whatever_the_process_did_before(pairs, features, tmp_path):
+    """A float sum split over other threads adds in another order: a training after something
+    that set PyTorch's threads (an in-process APDC, one-thread workers) gave other weights.  Each
+    training sets its own count, gives the process its count back, and records it."""
+    from occgen.device import cpu_capability, usable_cores
+
+    cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=2)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = train_apdc(cfg, str(tmp_path / "one.pt"))
+        assert torch.get_num_threads() == 1  # given back
+        torch.set_num_threads(usable_cores())
+        full = train_apdc(cfg, str(tmp_path / "full.pt"))
+    finally:
+        torch.set_num_threads(before)
+    assert _weights(tmp_path / "one.pt") == _weights(tmp_path / "full.pt")
+    assert one["threads"] == full["threads"] == usable_cores() and one["cpu"] == cpu_capability()
+    # an explicit count is used and recorded
+    single = train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=2, threads=1),
+                        str(tmp_path / "single.pt"))
+    assert single["threads"] == 1 and load_checkpoint(str(tmp_path / "single.pt"), "apdc")["config"]["threads"] == 1
+    mr = train_mr(MrConfig(data=str(pairs), epochs=1, threads=1), str(tmp_path / "mr.pt"))
+    assert mr["threads"] == 1 and torch.get_num_threads() == before
+
+
 def test_mr_learns(pairs, tmp_path):
     m = train_mr(MrConfig(data=str(pairs), epochs=6), str(tmp_path / "mr.pt"))
     assert m["loss_per_epoch"][-1] < 0.7 * m["loss_per_epoch"][0]
