@@ -11,32 +11,29 @@ one object is :mod:`occgen.placement`'s.
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from . import camera, faults, imageio, moves, placement, scene, template, formats, storage
+from . import camera, faults, imageio, moves, placement, scene, template, formats
 from .camera import Scene
 from .config import Config, seed_setting, setting
 from .errors import ConfigError, OccgenError, OccgenWarning
 from .faces import FACE_SOURCES, BadFace, FaceSource, open_faces
 from .moves import MoveSet
-from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
+from .objectpack import default_cache_dir
+from .objects import ObjectBank, load_objects
+from .scene import DEFAULTS, SCALES
 from .output import check_apart
-from .stage import folder_fingerprint, open_input, run_stage
+from .stage import folder_fingerprint, run_stage
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1
 #: targets drawn for a sample, each with up to max_redraws objects, before compose gives up on it
 TARGET_REDRAWS = 20
-#: the occluders' default extent across their approach (relative to the face region's), by measure
-SCALES = {"region": (0.9, 1.5), "image": (1.5, 2.5)}
 
 
 class ComposeError(OccgenError, ValueError):
@@ -68,23 +65,24 @@ class ComposeConfig(Config):
                                  kind="float", min=0, max=1)
     object_split: str = setting("train", "Use objects of this split (train for training data, val for evaluation).",
                                 kind="str", choices=("train", "val"), option="--split", aliases=("--object-split",))
-    gain: tuple[float, float] = setting((1.5, 4.0), "Range a:b of the parallax gain g (face-crop pixels per unit of "
-                                        "camera movement).", kind="range", min=0, max=1000, min_open=True)
+    gain: tuple[float, float] = setting(DEFAULTS["gain"], "Range a:b of the parallax gain g (face-crop pixels "
+                                        "per unit of camera movement).", kind="range", min=0, max=1000,
+                                        min_open=True)
     scale: tuple[float, float] | None = setting(None, "Range a:b of the occluder's extent across its approach, "
                                                 "relative to the face region's (default 0.9:1.5 for "
                                                 "--occlusion-of region, 1.5:2.5 for image, whose targets need "
                                                 "objects about as large as the crop).", kind="range", min=0,
                                                 max=10, min_open=True)
-    across: float = setting(0.25, "Largest offset of the occluder across its approach, as a fraction of the face "
-                                  "region's extent.", kind="float", min=0, max=1)
-    soften: float = setting(0.8, "Sigma (pixels) of the blur that softens the occluder's edge.", kind="float",
-                            min=0, max=10)
-    tolerance: float = setting(0.02, "Accepted distance of a sample's occlusion from its target (fraction).",
-                               kind="float", min=0.001, max=0.2)
-    max_rescales: int = setting(3, "Enlargements of an object that cannot reach its target, before it is replaced.",
-                                kind="int", min=0, max=20)
-    max_redraws: int = setting(10, "Objects tried for a sample before compose gives up on it.", kind="int",
-                               min=1, max=1000)
+    across: float = setting(DEFAULTS["across"], "Largest offset of the occluder across its approach, as a "
+                                                "fraction of the face region's extent.", kind="float", min=0, max=1)
+    soften: float = setting(DEFAULTS["soften"], "Sigma (pixels) of the blur that softens the occluder's edge.",
+                            kind="float", min=0, max=10)
+    tolerance: float = setting(DEFAULTS["tolerance"], "Accepted distance of a sample's occlusion from its target "
+                                                      "(fraction).", kind="float", min=0.001, max=0.2)
+    max_rescales: int = setting(DEFAULTS["max_rescales"], "Enlargements of an object that cannot reach its target, "
+                                                          "before it is replaced.", kind="int", min=0, max=20)
+    max_redraws: int = setting(DEFAULTS["max_redraws"], "Objects tried for a sample before compose gives up on it.",
+                               kind="int", min=1, max=1000)
     moves: str = setting("axis", "The camera moves: axis, the paper's four (left, right, up, down), or diagonal, "
                                  "the four and up-left, up-right, down-left, down-right as unit camera vectors. "
                                  "The label is the shortest way out over them, and every later stage, model and "
@@ -119,93 +117,6 @@ class ComposeConfig(Config):
 
 # ---------------------------------------------------------------------------------------------
 # inputs
-
-@dataclass
-class ObjectBank:
-    """The objects of one split of an extract output, drawn by index.
-
-    The bank itself holds ids and categories only.  The objects' PNG bytes come from an object
-    pack (:mod:`occgen.objectpack`) from which every worker reads the objects it draws: memory
-    does not grow with the number of objects.  The pack is a cache: made once per objects folder,
-    split and content, in the cache folder, and every later compose or eval on those objects
-    reuses it (:meth:`open_pack`).
-    """
-
-    ids: list[str]
-    categories: list[str]
-    folder: str
-    split: str
-    fingerprint: bytes
-    pack: ObjectPack | None = None
-    #: the cache folder the pack was opened from; a worker on another node, where no pack of these
-    #: objects is yet, makes its own there (once per node) from the objects folder
-    cache_dir: str | None = None
-    opened: bool = False
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def __getstate__(self):  # the pack travels as its path; on a node without it, it is made again
-        return dict(self.__dict__, pack=None)
-
-    def png(self, j: int) -> bytes:
-        if self.pack is None:
-            if not self.opened:
-                raise RuntimeError("the object bank has no pack yet: call open_pack(folder) first")
-            self.open_pack(self.cache_dir)
-        return self.pack[j]
-
-    def pack_path(self, cache_dir: str | os.PathLike | None = None) -> Path:
-        """Where this bank's pack lives: in the cache folder (:func:`occgen.objectpack.default_cache_dir`),
-        named by the objects' fingerprint, so runs on the same objects share it."""
-        return Path(cache_dir or default_cache_dir()) / f"objects-{self.fingerprint.hex()[:40]}.pack"
-
-    def open_pack(self, cache_dir: str | os.PathLike | None = None) -> Path:
-        """Open this bank's pack from the cache folder, writing it there first when no pack of these
-        objects is there.  The objects folder is only read: it may be read-only."""
-        self.cache_dir, self.opened = (str(cache_dir) if cache_dir is not None else None), True
-        path = self.pack_path(cache_dir)
-        try:
-            pack = ObjectPack(path)
-            if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
-                pack.verify()  # a cache folder may be shared: its pack is checked like an input
-                self.pack = pack
-                return path
-        except PackError as e:
-            if path.exists():
-                warnings.warn(f"{e}; making the object pack again", OccgenWarning, stacklevel=2)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise storage.WriteFailed(path.parent, e) from None
-        write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
-        self.pack = ObjectPack(path)
-        return path
-
-    def _stream_png(self):
-        for e in formats.shard_entries(self.folder):
-            for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=64, columns=["split", "image"]):
-                for split, image in zip(batch.column("split").to_pylist(), batch.column("image").to_pylist()):
-                    if split == self.split:
-                        yield image["bytes"]
-
-
-def load_objects(folder: str, split: str) -> ObjectBank:
-    """The objects of ``split`` from an extract output folder, in shard order (without their
-    pixels: see :meth:`ObjectBank.open_pack`)."""
-    manifest = open_input(folder, ["objects"])
-    table = formats.read_table(folder, columns=["object_id", "split", "category"])
-    ids, cats = [], []
-    for oid, sp, cat in zip(*(table.column(c).to_pylist() for c in ["object_id", "split", "category"])):
-        if sp == split:
-            ids.append(oid)
-            cats.append(cat)
-    if not ids:
-        raise ComposeError(f"{folder} holds no objects of split {split!r}")
-    shards = "".join(e["sha256"] for e in sorted(manifest["shards"], key=lambda e: e["index"]))
-    digest = hashlib.sha256(f"{shards}/{split}".encode()).digest()
-    return ObjectBank(ids, cats, str(folder), split, digest)
-
 
 def fingerprint(cfg: ComposeConfig, faces: FaceSource) -> dict:
     """What identifies the inputs, so a resumed run can tell they did not change."""

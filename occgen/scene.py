@@ -30,6 +30,13 @@ from .moves import MoveSet
 RAW_IMAGES = ("mask", "occluder")
 
 
+#: the occluders' default extent across their approach (relative to the face region's), by measure
+SCALES = {"region": (0.9, 1.5), "image": (1.5, 2.5)}
+#: the defaults of the other occluder settings, compose's and the evaluation's probes' alike
+DEFAULTS = {"gain": (1.5, 4.0), "across": 0.25, "soften": 0.8, "tolerance": 0.02, "max_rescales": 3,
+            "max_redraws": 10}
+
+
 #: the value of a scene setting that a folder made before the setting existed does not record:
 #: what its scenes were drawn with (read through :func:`recorded`, the one place that knows them)
 LEGACY = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}

@@ -33,7 +33,7 @@ def main() -> None:
     from occgen.compose import ComposeConfig
     from occgen.demo import sample_dir
     from occgen.evaluation.active import make_probe
-    from occgen.evaluation.evaluate import _Objects
+    from occgen.evaluation.probes import Objects
     from occgen.extract import ExtractConfig, extract
     from occgen.preview import caption, grid
 
@@ -41,7 +41,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         extract(ExtractConfig(annotations=str(sample / "coco" / "instances_val2017.json"),
                               images=str(sample / "coco" / "images"), split="val"), f"{tmp}/objects")
-        objects = _Objects(f"{tmp}/objects", "val", f"{tmp}/cache")
+        objects = Objects(f"{tmp}/objects", "val", f"{tmp}/cache")
         tiles = []
         for k, person in enumerate(PEOPLE):
             face = imageio.decode_rgb(sorted((sample / "faces" / person).glob("*.jpg"))[0].read_bytes())

@@ -393,7 +393,7 @@ def test_max_pairs_takes_a_balanced_subset_spread_over_the_folds():
 
 
 def test_probe_distribution_follows_the_apdc_then_the_options():
-    from occgen.evaluation.evaluate import EvalConfig, probe_distribution
+    from occgen.evaluation.probes import EvalConfig, probe_distribution
 
     cfg = EvalConfig(protocol="lfw", pairs="p.txt", objects="o", gain=(2.0, 3.0), occlusion_of="region")
     trained = {"gain": [1.0, 1.2], "scale": [1.1, 1.3], "occlusion": [0.3, 0.5], "across": 0.1, "soften": 0.5,
@@ -435,7 +435,7 @@ def test_no_face_is_lost_at_detection_on_real_lfw_photos():
 def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeyed():
     pytest.importorskip("torch")
     from occgen.evaluation import active
-    from occgen.train import fit_loop_rule
+    from occgen.evaluation.policy import fit_loop_rule
 
     rng = np.random.default_rng(3)
     labels = np.array([0] * 40 + [1] * 60)
@@ -492,7 +492,7 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
 
 def test_probes_under_another_measure_than_the_apdcs_scenes_take_that_measures_sizes():
     from occgen.compose import SCALES
-    from occgen.evaluation.evaluate import EvalConfig, probe_distribution
+    from occgen.evaluation.probes import EvalConfig, probe_distribution
 
     trained_on = {"gain": [2.0, 3.0], "scale": [0.9, 1.5], "occlusion": [0.2, 0.6], "occlusion_of": "region",
                   "across": 0.25, "soften": 0.8, "tolerance": 0.02, "max_rescales": 3, "max_redraws": 10}
@@ -608,7 +608,7 @@ def test_the_documented_cplfw_and_bin_examples_run(tmp_path, small_models, sampl
 
 
 def test_eval_follows_the_measure_of_the_apdcs_training_scenes_and_warns_when_told_otherwise():
-    from occgen.evaluation.evaluate import EvalConfig, measure_of
+    from occgen.evaluation.probes import EvalConfig, measure_of
 
     cfg = EvalConfig(protocol="lfw", pairs="p", objects="o")
     region = {"scene_distribution": {"occlusion_of": "region", "gain": [1.5, 4.0]}}
@@ -619,3 +619,15 @@ def test_eval_follows_the_measure_of_the_apdcs_training_scenes_and_warns_when_to
     measure, warning = measure_of(cfg.replace(occlusion_of="image"), region)
     assert measure == "image" and "differs from the measure the APDC's training scenes were composed under (region)" in warning
     assert measure_of(cfg.replace(occlusion_of="region"), region) == ("region", None)
+
+
+def test_the_plots_error_bars_are_never_negative_when_the_fold_mean_leaves_the_interval():
+    """The 10-fold mean and the pairs' Wilson interval differ when folds are of unequal size
+    (``--max-pairs 60`` gave a mean above the interval's top): matplotlib refused the negative bar
+    with a traceback, after every figure had been computed."""
+    from occgen.evaluation.report import _interval
+
+    low, high = _interval([{"mean": 0.99, "ci95": [0.90, 0.985]}, {"mean": 0.5, "ci95": [0.55, 0.7]},
+                           {"mean": 0.8, "ci95": [0.7, 0.9]}])
+    assert min(low + high) >= 0
+    assert low[2] == pytest.approx(10) and high[2] == pytest.approx(10) and high[0] == 0 and low[1] == 0

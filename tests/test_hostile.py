@@ -846,7 +846,7 @@ def test_a_fifo_as_a_manifest_and_a_model_that_is_not_onnx_give_one_line(small_p
 
 def test_a_training_cache_is_removed_file_by_file_never_recursively(tmp_path):
     pytest.importorskip("torch")
-    from occgen.train import TrainError, _remove_arrays
+    from occgen.train.arrays import TrainError, remove_arrays as _remove_arrays
 
     cache = tmp_path / "apdc-maps-x"
     cache.mkdir()

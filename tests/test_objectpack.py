@@ -6,7 +6,7 @@ import pickle
 import pytest
 
 from occgen import formats, storage
-from occgen.compose import load_objects
+from occgen.objects import load_objects
 from occgen.objectpack import ObjectPack, PackError, write_pack
 
 from conftest import compose_sample

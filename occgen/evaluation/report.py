@@ -255,7 +255,11 @@ def _save(fig, plt, path: Path) -> None:
 
 
 def _interval(rows: list[dict]) -> list[list[float]]:
-    return [[100 * (r["mean"] - r["ci95"][0]) for r in rows], [100 * (r["ci95"][1] - r["mean"]) for r in rows]]
+    """Error bars from each row's mean to its 95% interval's ends.  The mean is the 10-fold one and
+    the interval is over the pairs, so with folds of unequal size the mean can fall outside it: the
+    bar on that side is then empty, never negative."""
+    return [[100 * max(0.0, r["mean"] - r["ci95"][0]) for r in rows],
+            [100 * max(0.0, r["ci95"][1] - r["mean"]) for r in rows]]
 
 
 def plot(report: dict, path: Path) -> bool:

@@ -1,0 +1,76 @@
+"""Evaluation policy fitted at training time and kept in the APDC's checkpoint: the closed loop's
+stopping rule and the verification threshold a deployed robot uses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .verification import best_threshold
+
+
+#: the share of the APDC's occluded validation scenes on which the closed loop would still move again
+LOOP_KEEP_RATE = 0.95
+
+
+def fit_loop_rule(log_none: np.ndarray, labels: np.ndarray, rate: float = LOOP_KEEP_RATE) -> dict:
+    """The closed loop's stopping rule, fitted on the APDC's validation scenes only (``log_none``:
+    the APDC's log-probability of none on each, natural log; in logs, since a confident softmax
+    saturates to 0 and 1 in float32).
+
+    After the full method's moves, the camera moves again only when the APDC picks a direction
+    *and* its log-probability of none is below ``log_threshold``: the ``rate`` quantile of it over
+    the occluded validation scenes (so the APDC must be as sure of an occlusion as it is on
+    ``rate`` of the occluded scenes it was validated on; at most log 0.5).  And such a further move
+    is kept only when the APDC's probability of none rises after it; otherwise the camera goes back
+    to where it was and stops.  ``false_move_rate`` is the share of the clear validation scenes
+    from which the rule would move, ``miss_rate`` that of the occluded ones at which it would stop."""
+    log_none, labels = np.asarray(log_none, np.float64), np.asarray(labels)
+    clear, occluded = log_none[labels == 0], log_none[labels != 0]
+    half = float(np.log(0.5))
+    threshold = min(half, float(np.quantile(occluded, rate))) if len(occluded) else half
+    return {"rule": "after the full method's moves, move again only when the APDC picks a direction and its "
+                    "log-probability of none is below log_threshold; keep such a move only when that probability "
+                    "rises after it, else go back and stop",
+            "log_threshold": threshold, "keep_rate": rate, "accept_only_if_none_rises": True,
+            "false_move_rate": float((clear < threshold).mean()) if len(clear) else None,
+            "miss_rate": float((occluded >= threshold).mean()) if len(occluded) else None,
+            "val_clear_scenes": int(len(clear)), "val_occluded_scenes": int(len(occluded)),
+            "fitted_on": "the APDC's validation scenes (people held out of its training)"}
+
+
+#: scenes the verification threshold is chosen on, at most (a seeded draw beyond it)
+THRESHOLD_SCENES = 2000
+
+
+def fit_verification_threshold(embeddings: np.ndarray, identities: np.ndarray, labels: np.ndarray,
+                               seed: int = 0) -> dict:
+    """One verification threshold, chosen once on the APDC's training scenes, as a deployed robot
+    uses one (``occgen eval --threshold train``).
+
+    Every two of the scenes whose view is clear (label none; all the scenes when fewer than 20 are,
+    or they show fewer than two people) make a pair, matched when they show the same person.  The
+    threshold on the squared distance of the unit embeddings is the one with the highest balanced
+    accuracy over those pairs (matched and mismatched pairs weigh the same, since mismatched ones
+    far outnumber them)."""
+    emb = np.asarray(embeddings, np.float64)
+    emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+    identities, labels = np.asarray(identities), np.asarray(labels)
+    clear = labels == 0
+    on = "the clear views (label none) of the APDC's training scenes"
+    if clear.sum() < 20 or len(set(identities[clear])) < 2:
+        clear, on = np.ones(len(labels), bool), "the APDC's training scenes (too few clear views to choose on)"
+    rows = np.flatnonzero(clear)
+    if len(rows) > THRESHOLD_SCENES:
+        rows = np.sort(np.random.default_rng([seed, 11]).choice(rows, THRESHOLD_SCENES, replace=False))
+    if len(set(identities[rows])) < 2:
+        return {"value": None, "on": on, "why": "the training scenes show one person: no mismatched pair"}
+    i, j = np.triu_indices(len(rows), 1)
+    chosen = emb[rows]  # unit vectors: |a - b|^2 = 2 - 2 a.b, from one Gram matrix, not a row per pair
+    dist = np.maximum(2.0 - 2.0 * (chosen @ chosen.T)[i, j], 0.0)
+    same = identities[rows[i]] == identities[rows[j]]
+    value = best_threshold(dist, same)
+    accept = dist < value
+    return {"value": value, "on": on, "scenes": int(len(rows)), "matched_pairs": int(same.sum()),
+            "mismatched_pairs": int((~same).sum()), "true_accept_rate": float(accept[same].mean()),
+            "true_reject_rate": float((~accept[~same]).mean()),
+            "chosen_by": "the highest balanced accuracy over every two of those scenes"}

@@ -1,0 +1,162 @@
+"""Tables I and II from the probes: each method scored pair by pair into the per-pair table
+(report/pairs.parquet), then the tables, the breakdowns by occlusion level and by way out, and the
+full method's misses."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from . import active, misses, statistics, verification
+from . import report as reporting
+from .verification import squared_distance
+
+
+class Scores:
+    """The per-pair table as it fills, one column per figure of each method (in the order they
+    are scored), and each method's accuracy against the first faces' embeddings."""
+
+    def __init__(self, pairs: list, index: np.ndarray, valid: np.ndarray, failure: list[str], first_emb: np.ndarray,
+                 fixed: float | None):
+        self.same = np.array([p.same for p in pairs])
+        self.valid, self.first_emb, self.fixed = valid, first_emb, fixed
+        self.columns: dict[str, object] = {
+            "pair": index.astype(np.int64), "fold": verification.fold_of(len(pairs)),
+            "first": [p.first.key for p in pairs], "second": [p.second.key for p in pairs],
+            "same": self.same, "failure": failure}
+        self.curves: dict[str, dict] = {}  # for roc.png
+
+    def accuracy(self, emb: np.ndarray, prefix: str) -> tuple[dict, np.ndarray]:
+        """The accuracy of the second faces' embeddings ``emb`` (its row of a table) and which pairs
+        it calls right; its distances, thresholds and calls go into the columns under ``prefix``."""
+        dist = squared_distance(self.first_emb, emb)
+        r = verification.verify(dist, self.same, self.valid, fixed=self.fixed)
+        roc = verification.roc_figures(dist, self.same, self.valid)
+        self.curves[prefix] = dict(roc.pop("curve"), auc=roc["auc"], impostors=roc["impostors"])
+        self.columns[f"{prefix}_distance"] = np.where(self.valid, dist, np.nan)
+        self.columns[f"{prefix}_threshold"] = r["threshold"]
+        self.columns[f"{prefix}_correct"] = r["right"]
+        return {"mean": r["mean"], "std": r["std"], "ci95": list(statistics.wilson_interval(r["right"])),
+                "fold_thresholds": r["thresholds"], "roc": roc}, r["right"]
+
+
+def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, draw: Callable, figures: dict | None,
+           log: Callable[[str], None]) -> tuple[dict, dict, dict]:
+    """Table I: the probe occluded at each level, no movement; with the occlusion each level
+    reached and the probes that could not be placed.  ``draw(level_of, tag)`` gives the probes."""
+    table, achieved, unplaced = {}, {}, {}
+    for li, level in enumerate(levels):
+        probes, _ = draw(lambda i, rng, level=level: level, li + 1)
+        key, prefix = f"{level:g}", reporting.level_prefix(level)
+        table[key] = scores.accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))),
+                                     prefix)[0]
+        scores.columns[f"{prefix}_occlusion"] = np.array([q.occlusion for q in probes])
+        table[key]["paper"] = (figures["table1"].get(key) if figures else None)
+        achieved[key] = float(np.mean([q.occlusion for q in probes if q.placed] or [0.0]))
+        unplaced[key] = sum(not q.placed for q in probes)
+        log(f"table I  occlusion {level:.0%}: {table[key]['mean']:.4f} +- {table[key]['std']:.4f}")
+    return table, achieved, unplaced
+
+
+def table2(steps: tuple[float, ...], apdc_steps: tuple[int, ...], mr_rounds: int, session: active.Session,
+           scores: Scores, probes: list, labels_of: tuple[str, ...], move_set, models: dict, loop_rule: dict | None,
+           clean_emb: Callable[[], np.ndarray], figures: dict | None, log: Callable[[str], None]) -> dict:
+    """Table II: each policy at each step on the same probes (one embedding cache), the clean
+    probe and the oracle beside; the McNemar tests between methods, and the full method's misses.
+    ``models`` holds the APDC, the MR and the MR to compare (each None when not given)."""
+    n = len(probes)
+    labels = np.array([q.label for q in probes])
+    apdc, mr, compare_mr = models["apdc"], models["mr"], models["compare_mr"]
+    chosen = None
+    if apdc is not None:
+        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
+        chosen = session.directions(flat)
+        scores.columns["t2_apdc_choice"] = [labels_of[k] for k in chosen]
+    fixed_outcomes = {"baseline": active.stay(n), "oracle": active.run_oracle(probes, move_set)}
+    clean_row, clean_right = scores.accuracy(clean_emb(), "t2_clean")
+    table, pairwise, right_by_step, final = {}, {}, {}, {}
+    missed = {"method": "apdc_mr", "causes": list(misses.CAUSES), "steps": {}}
+    for step in steps:
+        outcomes = {"baseline": fixed_outcomes["baseline"]}
+        if apdc is not None:
+            for k in apdc_steps:
+                outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, step)
+            if mr is not None:
+                outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", step, max_travel=10 * step)
+                if mr_rounds > 1:
+                    outcomes[f"apdc_mr_{mr_rounds}"] = active.run_apdc_mr(
+                        session, probes, "t2", step, max_travel=10 * step, rounds=mr_rounds, rule=loop_rule)
+                if compare_mr is not None:
+                    outcomes["apdc_mr_compare"] = active.run_apdc_mr(session, probes, "t2", step,
+                                                                     max_travel=10 * step, mr=compare_mr)
+        outcomes["oracle"] = fixed_outcomes["oracle"]
+        rows, right = {}, {}
+        for name, o in outcomes.items():
+            prefix = reporting.method_prefix(step, name)
+            rows[name], right[name] = scores.accuracy(active.final_embeddings(session, probes, "t2", o), prefix)
+            rows[name].update(moves=float(o.moves[scores.valid].mean()), travel=float(o.travel[scores.valid].mean()))
+            scores.columns[f"{prefix}_moves"], scores.columns[f"{prefix}_travel"] = o.moves.astype(np.int64), o.travel
+        rows["clean"], right["clean"] = dict(clean_row, moves=0.0, travel=0.0), clean_right
+        base, clean = rows["baseline"]["mean"], rows["clean"]["mean"]
+        for name, row in rows.items():
+            row["gap_recovered"] = float((row["mean"] - base) / (clean - base)) if clean - base > 1e-9 else None
+            row["p_vs_baseline"] = statistics.mcnemar_exact(right[name], right["baseline"])
+            row["p_vs_apdc_1"] = statistics.mcnemar_exact(right[name], right["apdc_1"]) if "apdc_1" in right else None
+            row["paper"] = figures["table2"].get(name) if figures else None
+            row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
+        table[f"{step:g}"] = rows
+        if "apdc_mr" in outcomes and chosen is not None:
+            missed["steps"][f"{step:g}"] = misses.breakdown(right["apdc_mr"], right["oracle"], chosen, labels,
+                                                            outcomes["apdc_mr"].travel, scores.columns["t2_needed"])
+        pairwise[f"{step:g}"] = statistics.pairwise(right)
+        right_by_step[f"{step:g}"] = right
+        if not final:
+            final = {"step": f"{step:g}", "outcomes": outcomes}  # the preview shows the first step
+        log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
+    return {"table2": table, "pairwise": pairwise, "right_by_step": right_by_step, "final": final,
+            "misses": missed if missed["steps"] else None, "chosen": chosen, "labels": labels}
+
+
+def _bins(spread: tuple[float, float], width: float = 0.1) -> np.ndarray:
+    """Bin edges over Table II's spread, ``width`` apart (the last bin takes what is left)."""
+    lo, hi = spread
+    edges = list(np.round(np.arange(lo, hi - 1e-9, width), 6)) + [hi]
+    return np.asarray(edges, np.float64)
+
+
+def _breakdown(groups: np.ndarray, names: list[str], per_pair: dict[str, np.ndarray]) -> dict:
+    """Each method's accuracy in each group of pairs (``groups``: a group index per pair), with
+    the group's pair count; an empty group's accuracy is None."""
+    counts = [int((groups == g).sum()) for g in range(len(names))]
+    return {"groups": names, "pairs": counts,
+            "accuracy": {m: [float(np.mean(v[groups == g])) if counts[g] else None for g in range(len(names))]
+                         for m, v in per_pair.items()}}
+
+
+def by_group(spread: tuple[float, float], drawn: np.ndarray, labels: np.ndarray, labels_of: tuple[str, ...],
+             right_by_step: dict, chosen: np.ndarray | None) -> dict:
+    """Table II broken down by the level each probe was drawn at and by its true way out; the
+    APDC's direction accuracy in each group, overall, and its confusion."""
+    edges = _bins(spread)
+    level_names = [f"{100 * a:g}-{100 * b:g}%" for a, b in zip(edges[:-1], edges[1:])]
+    level_group = np.clip(np.digitize(drawn, edges[1:-1]), 0, len(level_names) - 1)
+    way_out_names = [name for k, name in enumerate(labels_of) if (labels == k).any()]
+    way_out_group = np.array([way_out_names.index(labels_of[k]) for k in labels])
+    by_level = {"bins": level_names, "of": "the level each probe was drawn at (t2_level)", "steps": {}}
+    by_way_out = {"directions": way_out_names, "steps": {}}
+    for step, right in right_by_step.items():
+        by_level["steps"][step] = _breakdown(level_group, level_names, right)
+        by_way_out["steps"][step] = _breakdown(way_out_group, way_out_names, right)
+    direction_accuracy = confusion = None
+    if chosen is not None:
+        hit = {"apdc": chosen == labels}
+        by_level["apdc_direction_accuracy"] = _breakdown(level_group, level_names, hit)["accuracy"]["apdc"]
+        by_way_out["apdc_direction_accuracy"] = _breakdown(way_out_group, way_out_names, hit)["accuracy"]["apdc"]
+        direction_accuracy = float(hit["apdc"].mean())
+        matrix = np.zeros((len(labels_of), len(labels_of)), np.int64)
+        np.add.at(matrix, (labels, chosen), 1)
+        confusion = {"labels": list(labels_of), "matrix": matrix.tolist(),
+                     "rows": "the true shortest way out", "columns": "the APDC's choice"}
+    return {"by_level": by_level, "by_way_out": by_way_out, "direction_accuracy": direction_accuracy,
+            "confusion": confusion}

@@ -1,0 +1,272 @@
+"""``train apdc``: the direction classifier, a head on the frozen recognizer's feature maps."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import embed as embedding, formats, moves, scene, storage
+from ..checkpoints import data_fingerprint, save_checkpoint
+from ..config import Config, seed_setting, setting
+from ..device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
+from ..evaluation.policy import fit_loop_rule, fit_verification_threshold
+from ..output import check_apart
+from ..progress import Progress, plan
+from ..stage import folder_fingerprint
+from .arrays import arrays_once, cache_dir
+from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
+
+if TYPE_CHECKING:
+    from ..models import APDC
+
+#: the compose settings that make a scene's occluders: what the evaluation's probes copy
+OCCLUDER_SETTINGS = scene.SETTINGS + ("occlusion",)
+
+
+def scene_distribution(pairs_dir: str) -> dict | None:
+    """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
+    scenes folder), or None when that folder is no longer there to say."""
+    try:
+        scenes = formats.read_manifest(pairs_dir)["config"].get("scenes")
+        config = formats.read_manifest(scenes)["config"] if scenes else None
+    except (storage.StoreError, TypeError, KeyError):
+        return None
+    config = dict(config or {})
+    for k in scene.LEGACY:  # scenes composed before the choice existed
+        config[k] = scene.recorded(config, k)
+    if not all(k in config for k in OCCLUDER_SETTINGS):
+        return None
+    return {k: config[k] for k in OCCLUDER_SETTINGS}
+
+
+@dataclass(frozen=True)
+class ApdcConfig(Config):
+    takes_urls = frozenset({"data", "features"})
+    data: str = setting(help="The pairs folder.", kind="path", metavar="DIR", option="--pairs", aliases=("--data",))
+    features: str = setting(help="Its features folder, made by occgen embed.", kind="path", metavar="DIR")
+    hidden: int = setting(256, "Width of the hidden layer.", kind="int", min=1, max=65536)
+    epochs: int = setting(30, "Passes over the training set.", kind="int", min=1, max=100_000)
+    batch_size: int = setting(64, "Samples per optimisation step.", kind="int", min=1, max=65536)
+    lr: float = setting(1e-3, "Adam learning rate.", kind="float", min=0, max=10, min_open=True)
+    weight_decay: float = setting(0.0, "Adam weight decay.", kind="float", min=0, max=10)
+    val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
+                                  min_open=True, max_open=True)
+    mirror: bool = setting(True, "Train on the mirrored features too, with left and right swapped.", kind="bool")
+    seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
+    device: str = device_setting("training")
+    precision: str = precision_setting("training")
+    threads: int = threads_setting("training")
+    cache: str | None = setting(None, "Folder for the feature maps as arrays (read memory-mapped, and reused by "
+                                      "later runs on the same features); default: .cache in the --out folder.",
+                                kind="path", metavar="DIR")
+
+
+def load_features(features_dir: str, data_dir: str | None = None, cache: str | None = None) -> dict:
+    """The features table as arrays: maps (N, C*H*W) as stored (float16 or float32), embeddings,
+    labels, identities, sample ids; the mirrored maps and embeddings, or None.
+
+    With ``cache`` the maps are written once into ``cache/apdc-maps-<features fingerprint>`` and
+    read memory-mapped, by this run and by later ones on the same features: memory holds the
+    pages a batch touches, not every map.
+    """
+    info = embedding.feature_info(features_dir)
+    table = formats.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
+    if table.num_rows == 0:
+        raise TrainError(f"{features_dir} holds no rows")
+    if data_dir is not None:
+        made_from = info.get("data_sha256")
+        if isinstance(made_from, str) and made_from != folder_fingerprint(data_dir):
+            raise TrainError(f"{features_dir} was embedded from another pairs folder than {data_dir} "
+                             "(its manifest records the pairs it came from); embed this pairs folder, "
+                             "or pass the pairs folder it was made from")
+        data_ids = set(formats.read_table(data_dir, ["sample_id"]).column("sample_id").to_pylist())
+        missing = set(table.column("sample_id").to_pylist()) - data_ids
+        if missing:
+            raise TrainError(f"{features_dir} has {len(missing)} sample ids that {data_dir} does not "
+                             f"(e.g. {sorted(missing)[:3]}): the features were made from other data")
+
+    def small(name):
+        col = table.column(name)
+        if col.null_count:
+            return None
+        return np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), np.float32).reshape(table.num_rows, -1)
+
+    maps = _map_arrays(features_dir, table.num_rows, cache)
+    return {"info": info, "maps": maps["feature_map"], "embeddings": small("embedding"),
+            "mirror_maps": maps.get("mirror_feature_map"), "mirror_embeddings": small("mirror_embedding"),
+            "labels": np.asarray(table.column("label").to_numpy(), np.int64),
+            "identities": np.asarray(table.column("identity").to_pylist()),
+            "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
+
+
+_MAPS = ("feature_map", "mirror_feature_map")
+
+
+def _map_arrays(features_dir: str, rows: int, cache: str | None) -> dict:
+    """The map columns as (rows, C*H*W) arrays in their stored dtype, read shard by shard (a
+    column of nulls is left out); in memory, or memory-mapped from ``cache``."""
+
+    def build(new) -> dict:
+        arrays, start = {}, 0
+        for e in formats.shard_entries(features_dir):
+            for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=1024, columns=list(_MAPS)):
+                for name in _MAPS:
+                    col = batch.column(name)
+                    if col.null_count:  # no mirrored maps (embed --no-mirror)
+                        continue
+                    values = col.flatten().to_numpy(zero_copy_only=False).reshape(len(batch), -1)
+                    if name not in arrays:
+                        arrays[name] = new(name, (rows, values.shape[1]), values.dtype)
+                    arrays[name][start:start + len(batch)] = values
+                start += len(batch)
+        return {}
+
+    folder = Path(cache) / f"apdc-maps-{folder_fingerprint(features_dir)[:20]}" if cache is not None else None
+    return arrays_once(folder, build)
+
+
+class _Samples:
+    """Training samples that are rows of one or more (memory-mapped) arrays: ``parts`` is a list
+    of (array, row indices); read a batch at a time, as float32."""
+
+    def __init__(self, parts: list[tuple[np.ndarray, np.ndarray]]):
+        self.parts = [(a, np.asarray(r, np.int64)) for a, r in parts]
+        self.starts = np.cumsum([0] + [len(r) for _, r in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    @property
+    def width(self) -> int:
+        return int(self.parts[0][0].shape[1])
+
+    def take(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx, np.int64)
+        out = np.empty((len(idx), self.width), np.float32)
+        part = np.searchsorted(self.starts, idx, side="right") - 1
+        for k, (array, rows) in enumerate(self.parts):
+            mine = np.flatnonzero(part == k)
+            if len(mine):
+                src = rows[idx[mine] - self.starts[k]]
+                order = np.argsort(src, kind="stable")  # memory-mapped reads in file order
+                out[mine[order]] = array[src[order]]
+        return out
+
+    def chunks(self, size: int = 4096):
+        for start in range(0, len(self), size):
+            yield self.take(np.arange(start, min(len(self), start + size)))
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and (unbiased) standard deviation of every column, in one pass over the samples,
+        accumulated in float64 (whose 53 bits keep the sum of squares exact enough for inputs of
+        this size)."""
+        total = np.zeros(self.width, np.float64)
+        squares = np.zeros(self.width, np.float64)
+        for x in self.chunks():
+            x = x.astype(np.float64)
+            total += x.sum(0)
+            squares += (x * x).sum(0)
+        n = len(self)
+        mean = total / n
+        var = np.maximum(squares - n * mean * mean, 0.0) / max(1, n - 1)
+        return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
+
+
+def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, desc: str, progress: Progress | None,
+                    placement, classes: int) -> tuple[APDC, dict]:
+    torch = torch_or_error()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    device = placement.torch_device()
+    from ..models import APDC
+
+    model = APDC(x.width, cfg.hidden, classes=classes)
+    mean, std = x.moments()
+    model.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
+    model, yt = model.to(device), torch.from_numpy(y).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **fused_update(placement))
+    bar = plan(progress, cfg.epochs * math.ceil(len(x) / cfg.batch_size), "step", desc)
+
+    def step(b):
+        rows = b.numpy()
+        batch = torch.from_numpy(x.take(rows)).to(device, non_blocking=True)
+        return torch.nn.functional.cross_entropy(model(batch).float(), yt[b.to(device)])
+
+    losses = fit(model, opt, step, lambda: shuffled_batches(len(x), cfg.batch_size, gen), cfg.epochs, placement, bar)
+    model = model.cpu()
+    with torch.no_grad():
+        logp = np.concatenate([torch.log_softmax(model(torch.from_numpy(v)).float(), 1).numpy() for v in val_x.chunks()])
+    pred = logp.argmax(1)
+    confusion = np.zeros((classes, classes), np.int64)
+    np.add.at(confusion, (val_y, pred), 1)
+    return model, {"val_accuracy": float((pred == val_y).mean()), "confusion": confusion.tolist(),
+                   "loss_per_epoch": [round(v, 5) for v in losses], "val_log_none": logp[:, 0]}
+
+
+def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None) -> dict:
+    """Train the APDC on the features of ``cfg.features``; write the checkpoint and its metrics."""
+    with cpu_threads(cfg.threads) as threads:
+        return _train_apdc(cfg, out_path, progress, threads)
+
+
+def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
+    storage.local_only(out_path, "the checkpoint")
+    started = time.perf_counter()
+    placement = resolve(cfg.device, cfg.precision)
+
+    check_apart(cache_dir(cfg.cache, out_path), [cfg.data, cfg.features])  # the cache is written, the inputs never
+    f = load_features(cfg.features, cfg.data, cache_dir(cfg.cache, out_path))
+    val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
+    val = np.isin(f["identities"], sorted(val_ids))
+    train = ~val
+    labels = f["labels"]
+    move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
+    if len(labels) and int(labels.max()) >= len(move_set):
+        raise TrainError(f"{cfg.features} holds label {int(labels.max())}, which the {move_set.name} moves of "
+                         f"{cfg.data} do not have")
+    mirrored = move_set.mirror_labels[labels[train]]
+    use_mirror = cfg.mirror and f["mirror_maps"] is not None
+    results = {}
+    rows, val_rows = np.flatnonzero(train), np.flatnonzero(val)
+    for name, key in (("feature_map", "maps"), ("embedding", "embeddings")):
+        x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if use_mirror else []))
+        y = np.concatenate([labels[train], mirrored]) if use_mirror else labels[train]
+        results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
+                                        progress, placement, len(move_set))
+    model, m = results["feature_map"]
+    loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
+    threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], labels[train], cfg.seed)
+    results["embedding"][1].pop("val_log_none")
+    counts = np.bincount(labels[train], minlength=len(move_set))
+    majority = float((labels[val] == counts.argmax()).mean())
+    info = f["info"]
+    metrics = {
+        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(move_set.names),
+        "moves": move_set.name,
+        "constant_accuracy": majority,
+        "embedding_head": {"val_accuracy": results["embedding"][1]["val_accuracy"],
+                           "confusion": results["embedding"][1]["confusion"]},
+        "train_size": int(train.sum()) * (2 if use_mirror else 1), "val_size": int(val.sum()),
+        "train_scenes": int(train.sum()), "mirror": use_mirror,
+        "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
+        "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
+        "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
+        "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision,
+        "threads": threads, "cpu": cpu_capability(), "features_precision": info["precision"],
+        "seconds": round(time.perf_counter() - started, 2),
+    }
+    metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
+    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, move_set.names,
+                    inputs=data_fingerprint(cfg.data, cfg.features),
+                    recognizer=info["recognizer"], recognizer_precision=info["precision"],
+                    recognizer_options=info["recognizer_options"],
+                    scene_distribution=scene_distribution(cfg.data),
+                    recognizer_id=info["recognizer_id"], feature_map=info["feature_map"],
+                    input_shape=list(info["map_shape"]), loop_rule=loop_rule, verification_threshold=threshold)
+    write_metrics(out_path, "apdc", metrics)
+    return metrics
