@@ -1,0 +1,186 @@
+"""The training scaling curve: the README's pipeline at more scenes and more people, each point
+evaluated on LFW's fold 10 under the whole-crop measure.
+
+Each point composes N scenes from a face set (the shipped sample's 8 training people, or
+``lfw-train``'s 1468 people, whom no official pair names), then runs render, embed (dlib, fp32),
+``train apdc``, ``render --apdc``, ``train mr`` and ``eval`` at their defaults, seed 0, on the
+demo's COCO objects.  It records, per point: the APDC's validation accuracy on its held-out
+people, its direction accuracy on the Table II probes, the MR's validation error, each method's
+share of the gap at steps 4, 8 and 12 with McNemar p-values, and what the point cost in
+minutes of this machine.
+
+    python scripts/scaling_curve.py                      # every point not yet in the results file
+    python scripts/scaling_curve.py --points lfw-train:5000
+    python scripts/scaling_curve.py --write              # the docs' table again, from the results
+
+The figures go to ``docs/scaling-results.json`` (with the machine's CPU) and the table between the
+``scaling:table`` markers of ``docs/eval.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+RESULTS = ROOT / "docs" / "scaling-results.json"
+DOC = ROOT / "docs" / "eval.md"
+MARKER = re.compile(r"(<!-- scaling:table -->\n)(.*?)(<!-- /scaling:table -->)", re.S)
+OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
+POINTS = ("sample:1500", "lfw-train:1500", "sample:5000", "lfw-train:5000")
+FOLD = DATA / "lfw-dev-fold10"
+COMMON = ("--seed", "0")
+FP32 = ("--precision", "fp32")
+
+
+def occgen(*args: str) -> None:
+    print("+ occgen", " ".join(args), flush=True)
+    subprocess.run([*OCCGEN, *args], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+
+
+def cpu() -> str:
+    import torch
+
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "unknown")
+    return f"{model}, {torch.backends.cpu.get_cpu_capability()}"
+
+
+def objects(work: Path) -> Path:
+    """The demo's COCO objects (train and val splits), extracted once."""
+    from occgen.demo import sample_dir
+
+    sample = sample_dir()
+    for split in ("train", "val"):
+        out = work / f"objects_{split}"
+        if not (out / "_manifest.json").is_file():
+            occgen("extract", "--annotations", str(sample / "coco" / f"instances_{split}2017.json"), "--images",
+                   str(sample / "coco" / "images"), "--split", split, "--out", str(out))
+    return work
+
+
+def faces_of(name: str, work: Path) -> tuple[Path, list[str]]:
+    """The face folder of a point and compose's extra options for it."""
+    if name == "lfw-train":
+        return DATA / "lfw-train", []
+    from occgen.demo import EVAL_IDENTITIES, sample_dir
+
+    exclude = work / "eval_identities.txt"  # the demo's evaluation people are never trained on
+    exclude.write_text("\n".join(EVAL_IDENTITIES) + "\n")
+    return sample_dir() / "faces", ["--exclude-identities", str(exclude)]
+
+
+def run_point(point: str, work: Path) -> dict:
+    name, num = point.split(":")
+    base = objects(work)
+    out = work / point.replace(":", "-")
+    faces, extra = faces_of(name, work)
+    started = time.time()
+    steps = [
+        ("scenes", ["compose", "--faces", str(faces), "--objects", str(base / "objects_train"), "--num", num,
+                    *COMMON, "--out", str(out / "scenes"), *extra]),
+        ("pairs", ["render", "--scenes", str(out / "scenes"), *COMMON, "--out", str(out / "pairs")]),
+        ("features", ["embed", "--data", str(out / "pairs"), "--recognizer", "dlib", *FP32, "--out",
+                      str(out / "features")]),
+        ("models/apdc.pt", ["train", "apdc", "--pairs", str(out / "pairs"), "--features", str(out / "features"),
+                            *COMMON, *FP32, "--out", str(out / "models")]),
+        ("pairs_apdc", ["render", "--scenes", str(out / "scenes"), "--apdc", str(out / "models"), "--features",
+                        str(out / "features"), *COMMON, "--out", str(out / "pairs_apdc")]),
+        ("models/mr.pt", ["train", "mr", "--pairs", str(out / "pairs_apdc"), *COMMON, *FP32, "--out",
+                          str(out / "models")]),
+        ("fold10", ["eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
+                    str(FOLD / "lfw-deepfunneled"), "--objects", str(base / "objects_val"), "--apdc",
+                    str(out / "models" / "apdc.pt"), "--mr", str(out / "models" / "mr.pt"), "--occlusion-of",
+                    "image", *COMMON, *FP32, "--out", str(out / "fold10")]),
+    ]
+    minutes = {}
+    for made, command in steps:
+        target = out / made
+        done = (target / "_manifest.json").is_file() or (target / "report.json").is_file() or target.is_file()
+        if not done:
+            t = time.time()
+            occgen(*command)
+            minutes[made] = round((time.time() - t) / 60, 2)
+    report = json.loads((out / "fold10" / "report.json").read_text())
+    apdc = json.loads((out / "models" / "apdc.metrics.json").read_text())
+    mr = json.loads((out / "models" / "mr.metrics.json").read_text())
+    scenes = json.loads((out / "scenes" / "_manifest.json").read_text())
+    people = len(set(apdc["train_identities"]) | set(apdc["val_identities"]))
+    shares = {}
+    for step, rows in report["table2"].items():
+        pick = {m: rows[m] for m in ("apdc_1", "apdc_3", "apdc_mr", "oracle") if m in rows}
+        shares[step] = {m: {"accuracy": r["mean"], "gap_recovered": r["gap_recovered"]} for m, r in pick.items()}
+        pairwise = report["pairwise"][step]
+        shares[step]["p_full_vs_apdc_3"] = _p(pairwise, "apdc_mr", "apdc_3")
+        shares[step]["p_full_vs_apdc_1"] = _p(pairwise, "apdc_mr", "apdc_1")
+    return {"point": point, "faces": name, "scenes": scenes["rows"], "people": people,
+            "apdc_val_accuracy": apdc["val_accuracy"], "apdc_direction_accuracy": report["apdc_direction_accuracy"],
+            "mr_train_pairs": mr["train_size"], "mr_val_mae": mr["val_mae"], "mr_stops_short": mr["val_stops_short"],
+            "baseline": report["table2"]["8"]["baseline"]["mean"], "clean": report["table2"]["8"]["clean"]["mean"],
+            "steps": shares, "minutes": minutes, "total_minutes": round((time.time() - started) / 60, 2)}
+
+
+def _p(pairwise: dict, a: str, b: str) -> float | None:
+    """McNemar's p of methods ``a`` and ``b`` from a report's pairwise block."""
+    names = pairwise["methods"]
+    return pairwise["p"][names.index(a)][names.index(b)] if a in names and b in names else None
+
+
+def table(results: dict) -> str:
+    made = results.get("made", {})
+    lines = [f"*Generated by `scripts/scaling_curve.py` on {made.get('cpu', '?')}, {made.get('time', '?')}: dlib, "
+             "fp32, seed 0, occlusion of the crop, the 600 pairs of fold 10.*", "",
+             "| faces | scenes | people | APDC val acc. | APDC direction on probes | MR val MAE | full method's "
+             "share of the gap, steps 4 / 8 / 12 | APDC 3 steps, 4 / 8 / 12 | p full vs 3 steps, step 8 | "
+             "minutes |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for point in results["points"]:
+        s = point["steps"]
+
+        def share(method: str) -> str:
+            return " / ".join(f"{100 * s[k][method]['gap_recovered']:.0f}%" if s[k][method]["gap_recovered"]
+                              is not None else "-" for k in ("4", "8", "12"))
+
+        p = s["8"]["p_full_vs_apdc_3"]
+        lines.append(f"| {point['faces']} | {point['scenes']:,} | {point['people']:,} | "
+                     f"{point['apdc_val_accuracy']:.3f} | {100 * point['apdc_direction_accuracy']:.1f}% | "
+                     f"{point['mr_val_mae']:.4f} | {share('apdc_mr')} | {share('apdc_3')} | "
+                     f"{'-' if p is None else f'{p:.2f}'} | {point['total_minutes']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_doc(results: dict) -> None:
+    text = DOC.read_text()
+    if not MARKER.search(text):
+        raise SystemExit(f"{DOC} has no scaling:table markers")
+    DOC.write_text(MARKER.sub(lambda m: m.group(1) + table(results) + m.group(3), text))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", default=",".join(POINTS), help="FACES:SCENES, comma-separated (faces: sample or "
+                                                               "lfw-train)")
+    ap.add_argument("--work", default=str(ROOT / "bench-out" / "scaling"))
+    ap.add_argument("--write", action="store_true", help="write the docs' table from the stored results only")
+    args = ap.parse_args()
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"points": []}
+    if not args.write:
+        work = Path(args.work)
+        work.mkdir(parents=True, exist_ok=True)
+        for point in args.points.split(","):
+            figures = run_point(point, work)
+            results["points"] = [p for p in results["points"] if p["point"] != point] + [figures]
+            results["points"].sort(key=lambda p: (p["faces"] != "sample", p["scenes"]))
+            results["made"] = {"cpu": cpu(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+            print(table(results), flush=True)
+    write_doc(results)
+
+
+if __name__ == "__main__":
+    main()
