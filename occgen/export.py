@@ -2,10 +2,10 @@
 :data:`occgen.formats.exports.FORMATS` (WebDataset tar shards, a Lance dataset, or one a plug-in
 adds).
 
-An export is a writer like the stages: it holds the output's lock
-(:func:`occgen.storage.lock_for`) for the whole run, and the format commits each file whole
-(renamed, or uploaded), so a failed or killed export never leaves a truncated file under a final
-name.  ``_export.json``, written last, records the format, the source folder, its fingerprint,
+An export is a writer like the stages: it opens its output through the output shell
+(:func:`occgen.output.committed_files`), which holds the lock for the whole run, and the format
+commits each file whole (renamed, or uploaded), so a failed or killed export never leaves a
+truncated file under a final name.  ``_export.json``, written last, records the format, the source folder, its fingerprint,
 the files and the sample count.  An output folder holding anything but an export's files is
 refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
 incomplete one is replaced without it, and nothing else is removed.
@@ -25,7 +25,7 @@ import pyarrow as pa
 from . import formats, storage
 from .errors import InputError, OccgenError
 from .formats.exports import FORMATS, ExportOptions
-from .output import _base_of_temporary, check_apart
+from .output import _base_of_temporary, check_apart, committed_files
 from .progress import Progress, plan
 from .stage import folder_fingerprint, open_input
 
@@ -102,9 +102,7 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
         images += [c["name"] for c in scene_schema.columns if c["type"] == "image" and c["name"] not in images]
     check_apart(out, [folder] + ([join_scenes] if join_scenes else []))  # the export never writes into an input
     options = ExportOptions(table=table, images=tuple(images), samples_per_shard=samples_per_shard)
-    with storage.lock_for(out):  # one writer at a time, as every stage
-        target = storage.folder(out)
-        _prepare_out(target, overwrite)
+    with committed_files(out, lambda target: _prepare_out(target, overwrite)) as target:  # one writer at a time
         bar = plan(progress, int(manifest.get("rows") or 0), "row", "export")
         try:
             result = writer.write(_parts(folder, scenes_entries, join_scenes, bar), target, options)

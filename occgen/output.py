@@ -18,6 +18,7 @@ import os
 import re
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -132,6 +133,20 @@ def write_files(location, record: str, make, *, config: dict | None = None, over
                 raise OutputConflict(f"{location} holds the {what}; pass --overwrite to replace it, or choose another "
                                      f"{target.noun}")
         return target.publish(make, last=record)
+
+
+@contextmanager
+def committed_files(location, prepare):
+    """The output shell of a set of files that the writer commits one by one through the
+    :class:`~occgen.storage.Folder` it is given (an export's formats write straight into a folder or
+    a bucket, each file renamed or uploaded whole): the output's lock is held throughout, and
+    ``prepare(folder)`` surveys the output first (refusing what the writer does not own, clearing
+    what it replaces).  The writer puts its record last."""
+    storage.check_prefix(location)
+    with storage.lock_for(location):
+        target = storage.folder(location)
+        prepare(target)
+        yield target
 
 
 def check_apart(out: str | os.PathLike, inputs) -> None:
