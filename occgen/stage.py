@@ -5,8 +5,6 @@ engine's options happen here, once, for all of them."""
 from __future__ import annotations
 
 import hashlib
-import os
-import stat
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -36,26 +34,19 @@ def folder_fingerprint(folder: str) -> str:
     The folder is resolved first: a trailing slash, a relative path or a symlink is the same folder.
     A shard that is missing, or not the size its writer recorded, is refused."""
     h = hashlib.sha256()
-    if storage.is_url(folder):  # a store's listing gives each object's size and ETag
-        present = {e.name: e for e in storage.folder(folder).list()}
-        for e in formats.shard_entries(folder):
-            found = present.get(e["file"])
-            if found is None or found.kind != "file" or found.size != e["bytes"]:
-                raise InputError(f"{e['path']}: " + ("missing" if found is None else
-                                 f"{found.size} bytes, not the {e['bytes']} its writer recorded"))
-            h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
-        return h.hexdigest()
-    folder = os.path.realpath(folder)
-    for e in formats.shard_entries(folder):
-        try:
-            st = os.stat(e["path"], follow_symlinks=False)
-        except OSError:
+    entries = formats.shard_entries(folder)
+    # one listing: each file's kind, size and version (its modification time, or the store's ETag)
+    present = {e.name: e for e in storage.folder(folder).list()}
+    for e in entries:
+        found = present.get(e["file"])
+        if found is None:
             raise InputError(f"{e['path']}: missing; the folder is not as its manifest records it "
-                             "(occgen inspect --verify)") from None
-        if not stat.S_ISREG(st.st_mode) or st.st_size != e["bytes"]:
-            raise InputError(f"{e['path']}: {st.st_size} bytes, not the {e['bytes']} its writer recorded"
-                             if stat.S_ISREG(st.st_mode) else f"{e['path']}: not a regular file")
-        h.update(f"{e['file']}\t{st.st_size}\t{st.st_mtime_ns}\t{e['sha256']}\n".encode())
+                             "(occgen inspect --verify)")
+        if found.kind != "file":
+            raise InputError(f"{e['path']}: not a regular file")
+        if found.size != e["bytes"]:
+            raise InputError(f"{e['path']}: {found.size} bytes, not the {e['bytes']} its writer recorded")
+        h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
     return h.hexdigest()
 
 
