@@ -18,7 +18,6 @@ scenes folder whose fingerprint the pairs manifest records.
 from __future__ import annotations
 
 import json
-import os
 
 import pyarrow as pa
 
@@ -68,10 +67,6 @@ def _prepare_out(target: storage.Folder, overwrite: bool) -> None:
     target.delete(e.name for e in ours)
 
 
-def _where(location: str) -> str:
-    return location if storage.is_url(location) else os.path.realpath(location)
-
-
 def export(folder: str, out: str, format: str = "webdataset", samples_per_shard: int = 1000,
            join_scenes: str | None = None, overwrite: bool = False, progress: Progress | None = None) -> dict:
     """Write ``folder`` (any occgen output) in ``format`` into ``out``; return the export's record
@@ -108,8 +103,8 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
             result = writer.write(_parts(folder, scenes_entries, join_scenes, bar), target, options)
         finally:
             bar.close()
-        record = {"format": format, "source": _where(folder), "table": table,
-                  "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and _where(join_scenes),
+        record = {"format": format, "source": storage.spelled(folder, resolve=True), "table": table,
+                  "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and storage.spelled(join_scenes, resolve=True),
                   **result}
         target.put(EXPORT_MANIFEST, (json.dumps(record, indent=1) + "\n").encode())  # last: the export is whole
     return record

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from . import formats, schema as schemas, storage
 
@@ -37,7 +36,7 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
     except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
         samples = []
     return {
-        "path": folder if storage.is_url(folder) else str(Path(folder)),
+        "path": storage.spelled(folder),
         "table": manifest["table"],
         "schema_version": manifest.get("schema_version"),
         "command": manifest.get("command"),

@@ -48,6 +48,14 @@ def local_only(location, what: str) -> None:
                          "(docs/pipeline.md#object-storage lists what takes URLs)")
 
 
+def spelled(location, resolve: bool = False) -> str:
+    """A location as occgen records and shows it: a URL as given; a path normalised, and with
+    ``resolve`` made absolute with its symlinks resolved."""
+    if is_url(location):
+        return location
+    return os.path.realpath(location) if resolve else str(Path(location))
+
+
 def local_path(location) -> Path:
     """The local path of a location that is not a URL (``file://`` stripped)."""
     text = os.fspath(location)
