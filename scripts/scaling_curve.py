@@ -11,10 +11,14 @@ minutes of this machine.
 
     python scripts/scaling_curve.py                      # every point not yet in the results file
     python scripts/scaling_curve.py --points lfw-train:5000
-    python scripts/scaling_curve.py --write              # the docs' table again, from the results
+    python scripts/scaling_curve.py --quantiles sample:1500 --levels 0.2,0.35
+    python scripts/scaling_curve.py --write              # the docs' tables again, from the results
 
-The figures go to ``docs/scaling-results.json`` (with the machine's CPU) and the table between the
-``scaling:table`` markers of ``docs/eval.md``.
+``--quantiles POINT`` trains that point's MR again for each quantile level (``train mr --quantile``,
+the pinball loss) and evaluates each at step 8: the full method's accuracy against its mean travel.
+
+The figures go to ``docs/scaling-results.json`` (with the machine's CPU) and the tables between the
+``scaling:table`` and ``scaling:quantiles`` markers of ``docs/eval.md``.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "docs" / "scaling-results.json"
 DOC = ROOT / "docs" / "eval.md"
-MARKER = re.compile(r"(<!-- scaling:table -->\n)(.*?)(<!-- /scaling:table -->)", re.S)
+MARKER = re.compile(r"(<!-- scaling:(table|quantiles) -->\n)(.*?)(<!-- /scaling:\2 -->)", re.S)
 OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
 POINTS = ("sample:1500", "lfw-train:1500", "sample:5000", "lfw-train:5000")
 FOLD = DATA / "lfw-dev-fold10"
@@ -154,11 +158,49 @@ def table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_quantile(point: str, level: float, work: Path) -> dict:
+    """The point's MR trained for the ``level`` quantile of the ratio, then the full method at step 8."""
+    out = work / point.replace(":", "-")
+    models, report_dir = out / f"models-q{level:g}", out / f"fold10-q{level:g}"
+    if not (models / "mr.pt").is_file():
+        occgen("train", "mr", "--pairs", str(out / "pairs_apdc"), "--quantile", f"{level:g}", *COMMON, *FP32,
+               "--out", str(models))
+    if not (report_dir / "report.json").is_file():
+        occgen("eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
+               str(FOLD / "lfw-deepfunneled"), "--objects", str(work / "objects_val"), "--apdc",
+               str(out / "models" / "apdc.pt"), "--mr", str(models / "mr.pt"), "--occlusion-of", "image", "--steps",
+               "8", "--mr-rounds", "1", *COMMON, *FP32, "--out", str(report_dir))
+    return _mr_row(f"{level:g}", models / "mr.metrics.json", report_dir / "report.json")
+
+
+def _mr_row(level: str, metrics: Path, report: Path) -> dict:
+    mr, rows = json.loads(metrics.read_text()), json.loads(report.read_text())["table2"]["8"]
+    return {"level": level, "mr_val_mae": mr["val_mae"], "val_stops_short": mr["val_stops_short"],
+            "accuracy": rows["apdc_mr"]["mean"], "travel": rows["apdc_mr"]["travel"],
+            "gap_recovered": rows["apdc_mr"]["gap_recovered"], "oracle_travel": rows["oracle"]["travel"]}
+
+
+def quantile_table(results: dict) -> str:
+    lines = []
+    for point, rows in sorted((results.get("quantiles") or {}).items()):
+        lines += [f"Point {point}, step 8 (the paper's loss: the symmetric one, the default):", "",
+                  "| MR trained for | MR val MAE | validation pairs it stops short on | full method's accuracy | "
+                  "share of the gap | mean travel | the oracle's travel |", "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            name = "the paper's loss" if r["level"] == "paper" else f"quantile {r['level']}"
+            lines.append(f"| {name} | {r['mr_val_mae']:.4f} | {100 * r['val_stops_short']:.0f}% | "
+                         f"{100 * r['accuracy']:.2f} | {100 * r['gap_recovered']:.0f}% | {r['travel']:.1f} | "
+                         f"{r['oracle_travel']:.1f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def write_doc(results: dict) -> None:
     text = DOC.read_text()
-    if not MARKER.search(text):
-        raise SystemExit(f"{DOC} has no scaling:table markers")
-    DOC.write_text(MARKER.sub(lambda m: m.group(1) + table(results) + m.group(3), text))
+    if len(MARKER.findall(text)) != 2:
+        raise SystemExit(f"{DOC} needs the scaling:table and scaling:quantiles markers")
+    DOC.write_text(MARKER.sub(lambda m: m.group(1) + (table(results) if m.group(2) == "table" else
+                                                      quantile_table(results)) + m.group(4), text))
 
 
 def main() -> None:
@@ -166,10 +208,20 @@ def main() -> None:
     ap.add_argument("--points", default=",".join(POINTS), help="FACES:SCENES, comma-separated (faces: sample or "
                                                                "lfw-train)")
     ap.add_argument("--work", default=str(ROOT / "bench-out" / "scaling"))
-    ap.add_argument("--write", action="store_true", help="write the docs' table from the stored results only")
+    ap.add_argument("--quantiles", help="POINT: train its MR again at each of --levels and evaluate each")
+    ap.add_argument("--levels", default="0.2,0.35", help="quantile levels for --quantiles, comma-separated")
+    ap.add_argument("--write", action="store_true", help="write the docs' tables from the stored results only")
     args = ap.parse_args()
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"points": []}
-    if not args.write:
+    if args.quantiles:
+        work, point = Path(args.work), args.quantiles
+        out = work / point.replace(":", "-")
+        rows = [_mr_row("paper", out / "models" / "mr.metrics.json", out / "fold10" / "report.json")]
+        rows += [run_quantile(point, float(level), work) for level in args.levels.split(",")]
+        results.setdefault("quantiles", {})[point] = rows
+        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+        print(quantile_table(results), flush=True)
+    elif not args.write:
         work = Path(args.work)
         work.mkdir(parents=True, exist_ok=True)
         for point in args.points.split(","):
