@@ -219,8 +219,9 @@ class ObjectLock:
     hand frees the prefix at once, for whoever knows its writer is gone.
 
     A takeover, and every renewal, is a compare-and-swap where the store has one (S3's
-    ``If-Match`` with the ETag of the lock as read): of two runs that take over one expired lock,
-    exactly one wins, and the other is refused.  On a store without it (here: every store but S3)
+    ``If-Match`` with the ETag of the lock as read, GCS's ``ifGenerationMatch`` with its
+    generation): of two runs that take over one expired lock, exactly one wins, and the other is
+    refused.  On a store without it (here: every store but S3 and GCS)
     a takeover is a delete and a conditional create, as the run warns in one line: two runs that
     find the same expired lock at the same moment can both take it in turn; the first then finds
     the other's token at its next renewal, before it records anything, and stops

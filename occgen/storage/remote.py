@@ -8,6 +8,7 @@ come from the store's own environment (``AWS_ACCESS_KEY_ID``, ``AWS_ENDPOINT_URL
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import tempfile
@@ -153,20 +154,31 @@ class RemoteFolder(Folder):
             raise self._fail("write", e, name) from None
 
     @property
+    def _store(self) -> str:
+        """The fsspec implementation's package (``s3fs``, ``gcsfs``, ...)."""
+        return type(self.fs).__module__.split(".", 1)[0]
+
+    @property
     def swaps(self) -> bool:
         """Whether this store replaces an object only if it is still the version read
-        (:meth:`replace_if`): S3's ``If-Match`` on PutObject.  Other stores do not here."""
-        return type(self.fs).__module__.startswith("s3fs")
+        (:meth:`replace_if`): S3's ``If-Match`` on PutObject, GCS's ``ifGenerationMatch``.  Other
+        stores do not here."""
+        return self._store in ("s3fs", "gcsfs")
+
+    def _version(self, info: dict) -> str | None:
+        """The version a compare-and-swap names: the ETag on S3, the generation on GCS."""
+        value = info.get("generation") if self._store == "gcsfs" else info.get("ETag")
+        return str(value) if value else None
 
     def read_versioned(self, name: str, kind: str = "manifest") -> tuple[bytes, str]:
-        """The object ``name`` whole and the version (ETag) those bytes are: read between two
-        HEADs that agree, so the bytes are that version's."""
+        """The object ``name`` whole and the version those bytes are (:meth:`_version`): read
+        between two HEADs that agree, so the bytes are that version's."""
         key = self._key(name)
         for _ in range(5):
             try:
-                before = self.fs.info(key, refresh=True).get("ETag")
+                before = self._version(self.fs.info(key, refresh=True))
                 data = self.read(name, kind)
-                after = self.fs.info(key, refresh=True).get("ETag")
+                after = self._version(self.fs.info(key, refresh=True))
             except StorageError:  # NotFound included: read said it in one line
                 raise
             except Exception as e:  # noqa: BLE001
@@ -176,18 +188,36 @@ class RemoteFolder(Folder):
         raise StorageError(f"{self.where(name)}: changed on every read; try again")
 
     def replace_if(self, name: str, data: bytes, version: str) -> bool:
-        """Write ``data`` over ``name`` only if the object is still ``version`` (a compare-and-swap,
-        S3's ``If-Match``): True when written, False when another writer changed it first."""
+        """Write ``data`` over ``name`` only if the object is still ``version`` (a compare-and-swap:
+        S3's ``If-Match``, GCS's ``ifGenerationMatch``): True when written, False when another
+        writer changed it first."""
         bucket, _, key = self._key(name).partition("/")
         try:
-            self.fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=version)
+            if self._store == "gcsfs":
+                self._gcs_upload(bucket, key, data, ifGenerationMatch=version)
+            else:
+                self.fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=version)
         except Exception as e:  # noqa: BLE001
             text = f"{e} {e.__cause__ or ''}".lower()
-            if "precondition" in text or "pre-condition" in text or isinstance(e, FileNotFoundError):
+            if ("precondition" in text or "pre-condition" in text or isinstance(e, FileNotFoundError)
+                    or (self._store == "gcsfs" and isinstance(e, FileExistsError))):  # gcsfs's 412
                 return False
             raise self._fail("write", e, name) from None
         self.fs.invalidate_cache(self._key(name))
         return True
+
+    def _gcs_upload(self, bucket: str, key: str, data: bytes, **conditions: str) -> None:
+        """One multipart upload to GCS's JSON API (metadata, then the bytes) with its
+        preconditions as query parameters: gcsfs writes no other condition than "absent"."""
+        from urllib.parse import quote
+
+        boundary = "==occgen=="
+        body = (f"--{boundary}\r\nContent-Type: application/json; charset=UTF-8\r\n\r\n"
+                f"{json.dumps({'name': key})}\r\n--{boundary}\r\nContent-Type: application/octet-stream\r\n\r\n"
+                ).encode() + data + f"\r\n--{boundary}--".encode()
+        self.fs.call("POST", f"{self.fs._location}/upload/storage/v1/b/{quote(bucket)}/o", uploadType="multipart",
+                     headers={"Content-Type": f'multipart/related; boundary="{boundary}"'}, data=body,
+                     json_out=True, **conditions)
 
     def create(self, name: str, data: bytes) -> bool:
         try:
