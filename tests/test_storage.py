@@ -16,6 +16,7 @@ from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 pytest.importorskip("s3fs")
 pytest.importorskip("moto")
 
+import lockchecks  # noqa: E402
 from s3server import S3Server  # noqa: E402
 
 FACES, COCO = SAMPLE / "faces", SAMPLE / "coco"
@@ -295,57 +296,21 @@ def test_export_to_a_bucket_writes_the_local_tars(s3, local_run, bucket_run, tmp
         _check(r, want[r["__key__"]])
 
 
-def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
-    from occgen.errors import OccgenWarning
-    from occgen.storage import ObjectLock, OutputLocked
+def _listing(s3):
+    return lambda url: s3.objects("out", url.split("s3://out/", 1)[1])
 
-    first = ObjectLock("s3://out/expiry", ttl=0.6).acquire()
-    with pytest.raises(OutputLocked, match="in use by another occgen run"):
-        ObjectLock("s3://out/expiry").acquire()
-    first._stop.set()  # its owner stops renewing, as a killed run does
-    time.sleep(0.8)
-    with pytest.warns(OccgenWarning, match="let its lock expire"):
-        second = ObjectLock("s3://out/expiry").acquire()
-    with pytest.raises(OutputLocked, match="taken over"):
-        first.refresh()
-    first.release()  # not its lock any more: left alone
-    assert ".occgen.lock" in s3.objects("out", "expiry")
-    second.release()
-    assert s3.objects("out", "expiry") == {}
+
+def _plant(s3):
+    return lambda url, body: s3.client().put_object(Bucket="out", Key=url.split("s3://out/", 1)[1] + "/.occgen.lock",
+                                                    Body=body)
+
+
+def test_the_lock_expires_is_taken_over_and_never_freed_by_its_old_owner(s3):
+    lockchecks.expires_and_is_taken_over("s3://out/expiry", _listing(s3))
 
 
 def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
-    for attempt in range(3):
-        results = _race(f"s3://out/race-{attempt}", 4)
-        winners = [r for r in results if r is not None]
-        assert len(winners) == 1, results
-        winners[0].release()
-
-
-def _race(prefix: str, n: int, ttl=None) -> list:
-    """``n`` threads taking the lock of ``prefix`` at one moment: each one's lock, or None if refused."""
-    import threading
-    import warnings
-
-    from occgen.storage import ObjectLock, OutputLocked
-
-    results, start = [], threading.Barrier(n)
-
-    def take():
-        start.wait()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the takeover's warning, once a thread
-            try:
-                results.append(ObjectLock(prefix, ttl=ttl).acquire())
-            except OutputLocked:
-                results.append(None)
-
-    threads = [threading.Thread(target=take) for _ in range(n)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return results
+    lockchecks.one_run_gets_it("s3://out/race")
 
 
 def _recordio(folder, n):
@@ -529,20 +494,7 @@ def test_eval_refuses_a_report_prefix_that_is_its_checkpoints_prefix(s3, small_m
 def test_of_many_runs_taking_over_one_expired_lock_exactly_one_wins(s3):
     """The takeover is a compare-and-swap (If-Match on the expired lock's ETag): by construction,
     not by a later renewal finding the other's token."""
-    import json
-
-    for attempt in range(4):
-        prefix = f"takeover-{attempt}"
-        expired = {"state": "held", "token": "dead", "pid": 1, "host": "gone", "expires": time.time() - 5}
-        s3.client().put_object(Bucket="out", Key=f"{prefix}/.occgen.lock", Body=json.dumps(expired).encode())
-        results = _race(f"s3://out/{prefix}", 6, ttl=60)
-        winners = [r for r in results if r is not None]
-        assert len(winners) == 1 and len(results) == 6, results
-        held = json.loads(s3.objects("out", prefix)[".occgen.lock"])
-        assert held["token"] == winners[0].token
-        winners[0].refresh()  # the winner's renewal finds its own lock
-        winners[0].release()
-        assert s3.objects("out", prefix) == {}
+    lockchecks.one_run_takes_over("s3://out/takeover", _plant(s3), _listing(s3))
 
 
 def test_export_lance_to_a_bucket_reads_back_with_lance_from_the_bucket(s3, local_run, bucket_run):
