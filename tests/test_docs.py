@@ -94,6 +94,16 @@ def test_demo_runs_on_shipped_sample(tmp_path):
         k: hashlib.sha256((demo / k).read_bytes()).hexdigest() for k in ("apdc.pt", "mr.pt", "mr_label.pt")}
     assert made_from["config"] == report["config"]
 
+def test_the_scaling_tables_are_the_stored_figures():
+    """docs/eval.md's scaling table, its reading and the quantile curve are written from
+    docs/scaling-results.json by scripts/scaling_curve.py: none is typed or stale."""
+    gen = _script("scaling_curve")
+    results = json.loads(gen.RESULTS.read_text())
+    text = gen.DOC.read_text()
+    assert gen.rendered(text, results) == text, "docs/eval.md is stale: run python scripts/scaling_curve.py --write"
+    assert {p["faces"] for p in results["points"]} == {"sample", "lfw-train"}
+    assert all(p["cpu"] and p["total_minutes"] > 0 for p in results["points"])
+
 
 def test_the_readmes_demo_time_is_the_measured_one():
     """The README's demo time is rendered from docs/demo-timing.json, which scripts/time_demo.py
