@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import os
 import shlex
 import signal
@@ -36,6 +37,18 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 _python_showwarning = warnings.showwarning
 warnings.showwarning = _show_warning
+
+#: what asyncio says of an object store client's background work left behind when a connection
+#: breaks (s3fs and gcsfs run on aiohttp): the failure itself reaches the user as occgen's one line
+ASYNC_LEFTOVERS = ("Task exception was never retrieved", "Future exception was never retrieved",
+                   "Unclosed client session", "Unclosed connector")
+
+
+def _not_async_leftover(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(ASYNC_LEFTOVERS)
+
+
+logging.getLogger("asyncio").addFilter(_not_async_leftover)
 
 
 class Terminated(KeyboardInterrupt):

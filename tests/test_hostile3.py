@@ -431,6 +431,21 @@ def test_a_second_signal_exits_at_once(silent_store, tmp_path):
     assert proc.returncode == 143
 
 
+def test_a_store_clients_orphaned_task_errors_do_not_reach_the_terminal():
+    """When a store's connection breaks, its async client (aiohttp under s3fs and gcsfs) can leave
+    a task whose error nobody retrieves; asyncio then writes a traceback to stderr beside
+    occgen's one line. The CLI keeps those leftovers off the terminal, and only those."""
+    code = ("import asyncio, gc, logging, occgen.cli.shell\n"
+            "async def broken(): raise ConnectionResetError('Cannot write to closing transport')\n"
+            "loop = asyncio.new_event_loop(); task = loop.create_task(broken())\n"
+            "loop.run_until_complete(asyncio.sleep(0.01)); del task; gc.collect(); loop.close()\n"
+            "logging.getLogger('asyncio').error('another asyncio error')\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "never retrieved" not in proc.stderr and "ConnectionResetError" not in proc.stderr, proc.stderr
+    assert "another asyncio error" in proc.stderr  # anything else asyncio says still shows
+
+
 @pytest.mark.parametrize("name", ["OCCGEN_NETWORK_TIMEOUT", "OCCGEN_MODEL_TIMEOUT", "OCCGEN_STOP_GRACE"])
 def test_every_time_limit_is_checked_in_one_line(name, monkeypatch):
     from occgen import stopping
