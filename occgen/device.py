@@ -80,6 +80,19 @@ def cpu_capability() -> str:
         return "unknown"
 
 
+def cpu_description() -> str:
+    """This machine's CPU as figures name it: its model and its widest vector kind, read from
+    ``/proc/cpuinfo`` (``Intel(R) Xeon(R) Processor (AVX-512 and AMX)``, ``AMD EPYC (AVX2 only)``)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+    except OSError:  # not Linux
+        return "unknown CPU"
+    name = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
+    kind = "AVX-512 and AMX" if "amx_bf16" in text else ("AVX-512" if "avx512f" in text else "AVX2 only")
+    return f"{name} ({kind})"
+
+
 @lru_cache(maxsize=1)
 def cpu_has_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX), as oneDNN reports it."""

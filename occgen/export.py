@@ -5,8 +5,8 @@ adds).
 An export is a writer like the stages: it opens its output through the output shell
 (:func:`occgen.output.committed_files`), which holds the lock for the whole run, and the format
 commits each file whole (renamed, or uploaded), so a failed or killed export never leaves a
-truncated file under a final name.  ``_export.json``, written last, records the format, the source folder, its fingerprint,
-the files and the sample count.  An output folder holding anything but an export's files is
+truncated file under a final name.  ``_export.json``, written last, records the format, the
+source folder, its fingerprint, the files and the sample count.  An output folder holding anything but an export's files is
 refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
 incomplete one is replaced without it, and nothing else is removed.
 
@@ -104,8 +104,8 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
         finally:
             bar.close()
         record = {"format": format, "source": storage.spelled(folder, resolve=True), "table": table,
-                  "source_sha256": folder_fingerprint(folder), "joined_scenes": join_scenes and storage.spelled(join_scenes, resolve=True),
-                  **result}
+                  "source_sha256": folder_fingerprint(folder),
+                  "joined_scenes": join_scenes and storage.spelled(join_scenes, resolve=True), **result}
         target.put(EXPORT_MANIFEST, (json.dumps(record, indent=1) + "\n").encode())  # last: the export is whole
     return record
 

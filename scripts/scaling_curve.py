@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from occgen.device import cpu_description
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "docs" / "scaling-results.json"
@@ -46,15 +48,6 @@ FP32 = ("--precision", "fp32")
 def occgen(*args: str) -> None:
     print("+ occgen", " ".join(args), flush=True)
     subprocess.run([*OCCGEN, *args], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-
-
-def cpu() -> str:
-    import torch
-
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), "unknown")
-    flags = Path("/proc/cpuinfo").read_text()
-    return f"{model}, {torch.backends.cpu.get_cpu_capability()}{' and AMX' if 'amx_bf16' in flags else ''}"
 
 
 def objects(work: Path) -> Path:
@@ -124,7 +117,7 @@ def run_point(point: str, work: Path) -> dict:
         pairwise = report["pairwise"][step]
         shares[step]["p_full_vs_apdc_3"] = _p(pairwise, "apdc_mr", "apdc_3")
         shares[step]["p_full_vs_apdc_1"] = _p(pairwise, "apdc_mr", "apdc_1")
-    return {"point": point, "cpu": cpu(), "faces": name, "scenes": scenes["rows"], "people": people,
+    return {"point": point, "cpu": cpu_description(), "faces": name, "scenes": scenes["rows"], "people": people,
             "apdc_val_accuracy": apdc["val_accuracy"], "apdc_direction_accuracy": report["apdc_direction_accuracy"],
             "mr_train_pairs": mr["train_size"], "mr_val_mae": mr["val_mae"], "mr_stops_short": mr["val_stops_short"],
             "baseline": report["table2"]["8"]["baseline"]["mean"], "clean": report["table2"]["8"]["clean"]["mean"],
@@ -295,7 +288,7 @@ def main() -> None:
                 figures.update({k: before[k] for k in ("cpu", "minutes", "total_minutes") if k in before})
             results["points"] = [p for p in results["points"] if p["point"] != point] + [figures]
             results["points"].sort(key=lambda p: (p["faces"] != "sample", p["scenes"]))
-            results["made"] = {"cpu": cpu(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            results["made"] = {"cpu": cpu_description(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
             RESULTS.write_text(json.dumps(results, indent=1) + "\n")
             print(table(results), flush=True)
     write_doc(results)

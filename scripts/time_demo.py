@@ -22,18 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from occgen.device import cpu_description
+
 ROOT = Path(__file__).resolve().parents[1]
 TIMING = ROOT / "docs" / "demo-timing.json"
 README = ROOT / "README.md"
 MARKER = re.compile(r"(<!-- demo-time -->)(.*?)(<!-- /demo-time -->)", re.S)
-
-
-def cpu() -> str:
-    with open("/proc/cpuinfo") as f:
-        text = f.read()
-    name = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
-    kind = "AVX-512 and AMX" if "amx_bf16" in text else ("AVX-512" if "avx512f" in text else "AVX2 only")
-    return f"{name} ({kind})"
 
 
 def measure() -> dict:
@@ -50,7 +44,7 @@ def measure() -> dict:
     for part in line[len("seconds by step: "):].split(", "):
         name, _, value = part.rpartition(" ")
         steps[name] = float(value)
-    return {"command": "occgen demo --out demo-out", "seconds": round(wall, 1), "steps": steps, "cpu": cpu(),
+    return {"command": "occgen demo --out demo-out", "seconds": round(wall, 1), "steps": steps, "cpu": cpu_description(),
             "cores": os.cpu_count(), "measured": time.strftime("%Y-%m-%d"),
             "how": "python scripts/time_demo.py (a fresh output folder and cache folder; the install not timed)"}
 

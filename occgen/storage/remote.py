@@ -13,6 +13,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from urllib.parse import quote
 
 from .. import faults, stopping
 from ..errors import InputError, first_line
@@ -209,8 +210,6 @@ class RemoteFolder(Folder):
     def _gcs_upload(self, bucket: str, key: str, data: bytes, **conditions: str) -> None:
         """One multipart upload to GCS's JSON API (metadata, then the bytes) with its
         preconditions as query parameters: gcsfs writes no other condition than "absent"."""
-        from urllib.parse import quote
-
         boundary = "==occgen=="
         body = (f"--{boundary}\r\nContent-Type: application/json; charset=UTF-8\r\n\r\n"
                 f"{json.dumps({'name': key})}\r\n--{boundary}\r\nContent-Type: application/octet-stream\r\n\r\n"
