@@ -81,6 +81,27 @@ def test_a_plausible_lock_expiry_is_kept():
     assert storage.lock._lock_expiry({"expires": soon}) == soon
 
 
+def test_a_lock_the_store_cannot_read_is_never_taken_for_expired_or_for_another_runs(tmp_path, monkeypatch):
+    """A store that fails to answer (a reset connection, a timeout) while a lock is held: another
+    run is refused in one line rather than taking the lock over, the holder's renewal says the
+    store failed rather than "taken over", and the holder's release leaves the lock to expire."""
+    from occgen.storage import LocalFolder, ObjectLock, StorageError
+
+    held = ObjectLock(LocalFolder(tmp_path), ttl=60).acquire()
+
+    def unanswered(self, name, kind="shard"):
+        raise StorageError(f"{self.where(name)}: cannot read (connection reset by peer)")
+
+    monkeypatch.setattr(LocalFolder, "read", unanswered)
+    with pytest.raises(StorageError, match="cannot read"):
+        ObjectLock(LocalFolder(tmp_path), ttl=60).acquire()
+    with pytest.raises(StorageError, match="cannot read"):
+        held.refresh()
+    held.release()
+    monkeypatch.undo()
+    assert json.loads((tmp_path / ".occgen.lock").read_text())["token"] == held.token  # never replaced
+
+
 def test_a_local_lock_file_with_a_hostile_owner_gives_a_clean_warning(sample_objects, tmp_path):
     out = tmp_path / "objects"
     shutil.copytree(sample_objects, out)

@@ -4,6 +4,7 @@ straight from the bucket; kill and resume; one writer per prefix; foreign object
 bucket, wrong credentials and a read-only input bucket; a server that goes away."""
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -240,7 +241,11 @@ def test_a_server_that_goes_away_stops_the_run_and_resume_completes_it(s3, local
     if proc.returncode == 0:
         pytest.skip("the run finished before the server went away")
     lines = [line for line in err.strip().splitlines() if line.strip()]
-    assert proc.returncode == 1 and len(lines) == 1 and "s3://out/away" in lines[0], err
+    # one line, naming the first request the gone server refused: an output object, or an input
+    # (faces and objects live on the same server); the lock's release never replaces that error
+    assert proc.returncode == 1 and len(lines) == 1, err
+    assert re.search(r"s3://(out/away|inputs/faces/|out/run/objects)", lines[0]), lines[0]
+    assert "Could not connect to the endpoint URL" in lines[0], lines[0]
     time.sleep(1.2)  # its lock expires
     cli(s3, *args)
     assert in_bucket(s3, "away") == shard_bytes(local_run / "scenes")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from .. import stopping, userfiles
 from ..errors import InputError, OccgenError, OccgenWarning, OutputConflict, OutputLocked, WriteFailed, printable
+from .folder import NotFound, StorageError
 from .location import is_url
 from .remote import RemoteFolder
 
@@ -274,17 +275,25 @@ class ObjectLock:
 
     def _holder(self) -> tuple[dict | None, str | None]:
         """The lock's record as read from the store (untrusted data) and its version; (None, None)
-        when it is gone, a record reading as expired when it is not one occgen wrote."""
+        when it is gone, a record reading as expired when it is not one occgen wrote.  A store that
+        fails to answer raises (:class:`StorageError`): a lock that cannot be read is never taken
+        for an expired one, nor for another run's."""
+        version = None
         try:
             if self.folder.swaps:
                 data, version = self.folder.read_versioned(LOCK, "manifest")
             else:
-                data, version = self.folder.read(LOCK, "manifest"), None
+                data = self.folder.read(LOCK, "manifest")
+        except NotFound:
+            return None, None
+        except StorageError:
+            raise
+        except (OccgenError, ValueError):  # larger than a lock can be: not one occgen wrote
+            return {"expires": 0}, None
+        try:
             record = userfiles.parse_json(data, self.folder.where(LOCK))
         except (OccgenError, ValueError):
-            if LOCK not in {e.name for e in self.folder.list()}:
-                return None, None
-            return {"expires": 0}, None
+            return {"expires": 0}, version
         if not isinstance(record, dict):
             return {"expires": 0}, version
         return record, version
@@ -323,7 +332,10 @@ class ObjectLock:
             self._stop.set()
         with self._guard:
             if self.record is not None:
-                holder, _ = self._holder()
+                try:
+                    holder, _ = self._holder()
+                except StorageError:  # the store does not answer: the lock is left to expire
+                    holder = None
                 if holder is not None and holder.get("token") == self.token:
                     self.folder.delete([LOCK])
                 self.record = None
