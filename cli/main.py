@@ -7,19 +7,22 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import click
 
-from occgen import __version__, storage
+from occgen import __version__, api, storage
 from occgen.checkpoints import checkpoint_file
 from occgen.config import SEED_MAX
-from occgen.compose import ComposeConfig
-from occgen.embed import EmbedConfig
-from occgen.evaluation.evaluate import EvalConfig
-from occgen.extract import ExtractConfig
+from occgen.compose import ComposeConfig, compose as run_compose
+from occgen.demo import run_demo
+from occgen.embed import EmbedConfig, embed as run_embed
+from occgen.evaluation.evaluate import EvalConfig, evaluate as run_evaluation
+from occgen.export import export as export_folder
+from occgen.extract import ExtractConfig, extract as run_extract
 from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as export_summaries
-from occgen.render import Realism, RenderConfig
+from occgen.preview import write_preview
+from occgen.render import Realism, RenderConfig, render as run_render
+from occgen.summary import describe
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
@@ -61,8 +64,6 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
     --min-coverage of it, and objects that cannot get there are dropped.  Counters of every
     reason are written to OUT/_manifest.json.  Running the same command again resumes.
     """
-    from occgen.extract import extract as run_extract
-
     cfg = build(ExtractConfig, values)
     if os.path.isfile(cfg.annotations) and os.path.getsize(cfg.annotations) > 50e6:  # seconds to read: say so
         click.echo(f"reading {cfg.annotations} ({os.path.getsize(cfg.annotations) / 1e6:.0f} MB)", err=True)
@@ -93,8 +94,6 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     left is cleared by moving right (parallax), and so on.  The same command
     gives the same bytes whatever --workers is; running it again resumes.
     """
-    from occgen.compose import compose as run_compose
-
     cfg = build(ComposeConfig, values)
     manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, workers=workers,
                                         engine=engine, ray_address=ray_address, overwrite=overwrite)
@@ -120,8 +119,6 @@ def render(out, workers, engine, ray_address, overwrite, **values):
     d_trial with ratio = min(1, d_trial / d_needed).  A robot moves d_trial / ratio in total.
     none scenes are carried over once, with empty trial columns.
     """
-    from occgen.render import render as run_render
-
     cfg = build(RenderConfig, values, realism=build(Realism, values))
     manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, workers=workers,
                                                   engine=engine, ray_address=ray_address, overwrite=overwrite)
@@ -171,8 +168,6 @@ def embed(out, workers, engine, ray_address, overwrite, **values):
     The features shards are keyed by sample_id and are what `occgen train apdc` reads; the
     manifest records the recognizer id and the map's name and shape.
     """
-    from occgen.embed import embed as run_embed
-
     feature_output = values["feature_output"]
     options = _recognizer_kwargs(values)
     cfg = build(EmbedConfig, values, feature_map=values["feature_map"] or feature_output, recognizer_options=options)
@@ -196,11 +191,9 @@ def train():
 
 def _trained(cfg, out, overwrite: bool) -> dict:
     """Train as ``occgen.run`` does, with a bar; return the metrics."""
-    from occgen.api import run
-
     bars = Bars()
     try:
-        return run(cfg, out, overwrite=overwrite, progress=bars)
+        return api.run(cfg, out, overwrite=overwrite, progress=bars)
     finally:
         bars.close()
 
@@ -267,8 +260,6 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
     take the checkpoint or the folder `occgen train` wrote it into.  Pairs whose face is
     not found count as errors.
     """
-    from occgen.evaluation.evaluate import evaluate as run
-
     if threads:
         import torch
 
@@ -278,7 +269,7 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
                 compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
     bars = Bars()
     try:
-        report = run(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
+        report = run_evaluation(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
     finally:
         bars.close()
     click.echo(storage.read_member(report["files"]["markdown"], "list").decode())
@@ -311,8 +302,6 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
     _export.json, written last, records the format, the source, its fingerprint, the files and
     the sample count.
     """
-    from occgen.export import export as export_folder
-
     bars = Bars()
     try:
         record = export_folder(folder, out, fmt, samples_per_shard, join_scenes, overwrite, progress=bars)
@@ -335,17 +324,7 @@ def preview(folder, out, overwrite, n):
 
     Pairs show x_t, x_t+1 after the trial move and the target view, with the move and the ratio.
     """
-    from occgen.output import check_apart
-    from occgen.preview import write_sheet
-
-    check_apart(out, [folder])  # the sheet is written, the folder it shows never
-    path = storage.join(out, "preview.png")
-    exists = "preview.png" in {e.name for e in storage.folder(out).list()} if storage.is_url(out) else path.exists()
-    if exists and not overwrite:
-        raise click.ClickException(f"{path} exists; pass --overwrite to replace it, or choose another --out")
-    if not storage.is_url(out):
-        Path(out).mkdir(parents=True, exist_ok=True)
-    click.echo(write_sheet(folder, str(path), n=n))
+    click.echo(write_preview(folder, out, n=n, overwrite=overwrite))
 
 
 # ------------------------------------------------------------------------------------- inspect
@@ -359,8 +338,6 @@ def preview(folder, out, overwrite, n):
 @friendly_errors
 def inspect(folder, n_rows, as_json, verify):
     """Show an output folder: rows, shards, schema, counters and a few sample rows."""
-    from occgen.summary import describe
-
     info = describe(folder, n_rows=n_rows, verify=verify)
     if as_json:
         click.echo(json.dumps(info, indent=2))
@@ -430,8 +407,6 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
     the report when its models, objects, pairs and config are the same);
     every output folder can be opened with `occgen inspect`.
     """
-    from occgen.demo import run_demo
-
     start = time.perf_counter()
     bars = Bars()
     try:

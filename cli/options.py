@@ -13,9 +13,9 @@ from dataclasses import MISSING
 
 import click
 
-from occgen import storage
+from occgen import storage, userfiles
 from occgen.config import bounds_text, settings
-from occgen.errors import ConfigError
+from occgen.errors import ConfigError, InputError
 
 #: option names that stand for a config field everywhere, filled as options are generated
 FLAGS: dict[str, str] = {}
@@ -108,9 +108,6 @@ def read_names(path) -> tuple[str, ...] | None:
     """The names of a text file, one per line (blank lines skipped)."""
     if path is None:
         return None
-    from occgen import userfiles
-    from occgen.errors import InputError
-
     try:
         return tuple(line.strip() for line in userfiles.read_lines(path) if line.strip())
     except InputError as e:

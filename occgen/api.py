@@ -5,6 +5,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from . import compose, embed, extract, output, render, storage, train
+from .errors import InputError
+from .evaluation import evaluate
+from .objectpack import default_cache_dir
+
 
 def run(config, out: str | os.PathLike, **options) -> dict:
     """Run the stage that ``config`` configures into the folder ``out``; return what it made.
@@ -22,11 +27,6 @@ def run(config, out: str | os.PathLike, **options) -> dict:
 
     ``progress``, in every case, is an object of the protocol :mod:`occgen.progress` describes.
     """
-    from . import compose, embed, extract, output, render, storage, train
-    from .objectpack import default_cache_dir
-    from .errors import InputError
-    from .evaluation import evaluate
-
     stages = {extract.ExtractConfig: extract.extract, compose.ComposeConfig: compose.compose,
               render.RenderConfig: render.render, embed.EmbedConfig: embed.embed}
     kind = type(config)

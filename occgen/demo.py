@@ -10,11 +10,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
+from . import output, train as training
 from .compose import ComposeConfig, compose
+from .embed import EmbedConfig, embed
+from .errors import ConfigError
+from .evaluation import evaluate as evaluation
+from .evaluation.protocols import write_lfw_pairs
 from .extract import ExtractConfig, extract
 from .preview import write_sheet
+from .recognizers import DEFAULT, OFFLINE
 from .render import RenderConfig, render
-from . import output
 from .progress import Progress, named
 from .stage import folder_fingerprint
 from .formats import LEGACY_MANIFEST, MANIFEST
@@ -74,19 +79,11 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     """
     out = Path(out)
     _check_demo_folder(out)
-    from .recognizers import DEFAULT, OFFLINE
-
     recognizer = recognizer or DEFAULT
     if recognizer not in OFFLINE:
-        from .errors import ConfigError
-
         raise ConfigError("recognizer", recognizer, f"must be one of {', '.join(OFFLINE)} for the demo")
     sample = sample_dir()
     manifests, metrics = {}, {}
-    if train:
-        from .embed import EmbedConfig, embed
-        from .train import ApdcConfig, MrConfig
-
     seconds: dict[str, float] = {}
     started = time.perf_counter()
 
@@ -118,7 +115,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         manifests["features"] = stage("embed", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
                                                                   precision=precision), out / "features")
         epochs = dict({"epochs": 2} if quick else {}, seed=seed, precision=precision)
-        acfg = ApdcConfig(data=str(out / "pairs"), features=str(out / "features"), **epochs)
+        acfg = training.ApdcConfig(data=str(out / "pairs"), features=str(out / "features"), **epochs)
         metrics["apdc"] = timed("train apdc", _train, "apdc", acfg, out, progress, log)
         # the paper's order: the MR learns from trial moves the way the frozen APDC points
         rcfg = RenderConfig(scenes=str(out / "scenes"), seed=seed, apdc=str(out / "apdc.pt"),
@@ -127,9 +124,9 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         c = manifests["pairs_apdc"]["counters"]
         log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
-        metrics["mr"] = timed("train mr", _train, "mr", MrConfig(data=str(out / "pairs_apdc"), **epochs), out,
+        metrics["mr"] = timed("train mr", _train, "mr", training.MrConfig(data=str(out / "pairs_apdc"), **epochs), out,
                               progress, log)
-        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr", MrConfig(data=str(out / "pairs"), **epochs),
+        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr", training.MrConfig(data=str(out / "pairs"), **epochs),
                                     out, progress, log, name="mr_label")
         if evaluate:
             metrics["eval"] = timed("eval", _evaluate, out, sample, progress, log, overwrite,
@@ -144,12 +141,9 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
               recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto",
               occluders: tuple[int, int] = (1, 1)) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
-    from .evaluation.evaluate import EvalConfig, evaluate
-    from .evaluation.protocols import write_lfw_pairs
-
     pairs = out / "eval_pairs.txt"
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
-    cfg = EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
+    cfg = evaluation.EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
                      apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
                      max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of, seed=seed,
                      precision=precision, occluders=occluders)
@@ -169,7 +163,7 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
         except (OSError, ValueError):
             pass  # an unreadable record: the report is made again
     record.unlink(missing_ok=True)
-    report = evaluate(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
+    report = evaluation.evaluate(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
     write_whole(record, (json.dumps(made_from, indent=1) + "\n").encode())
     log((out / "eval" / "report.md").read_text())
     return report
@@ -178,8 +172,6 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
 def _train(kind: str, cfg, out: Path, progress, log, name: str | None = None) -> dict:
     """Train one model of the demo into ``out/NAME.pt``, or keep the checkpoint an earlier run made
     from the same data."""
-    from . import train as training
-
     name = name or kind
     path = out / f"{name}.pt"
     folders = [cfg.data] + ([cfg.features] if kind == "apdc" else [])

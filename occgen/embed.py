@@ -19,12 +19,11 @@ from functools import lru_cache
 
 import numpy as np
 
-from . import faults, formats, imageio, moves, scene
+from . import faults, formats, imageio, moves, recognizers, scene
 from .config import Config, setting
-from .device import device_setting, precision_setting
+from .device import device_setting, precision_setting, resolve
 from .errors import ConfigError
 from .recognizers import run_checked
-from .device import resolve
 from .stage import folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "features"
@@ -66,8 +65,6 @@ class EmbedConfig(Config):
 
 @lru_cache(maxsize=2)
 def _recognizer(spec: str, options: tuple, placement):
-    from . import recognizers
-
     return recognizers.load(spec, placement=placement, **dict(options))
 
 

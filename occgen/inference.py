@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import imageio, formats
+from . import formats, imageio, recognizers
+from .checkpoints import load_apdc
+from .device import resolve
+from .embed import feature_info
 from .errors import InputError
 
 
@@ -31,12 +34,8 @@ class ApdcDirections:
 
     def check(self) -> dict:
         """Load the checkpoint; check that a features folder fits it.  Returns the checkpoint."""
-        from .checkpoints import load_apdc
-
         self._model, self._ck = load_apdc(self.checkpoint)
         if self.features is not None:
-            from .embed import feature_info
-
             info = feature_info(self.features)
             if info["recognizer_id"] != self._ck["recognizer_id"] or info["feature_map"] != self._ck["feature_map"]:
                 raise InputError(f"{self.features} holds {info['recognizer_id']} map {info['feature_map']}; "
@@ -81,9 +80,6 @@ class ApdcDirections:
             flat = np.stack([known[int(r["sample_id"])] for r in rows])
         else:
             if self._rec is None:
-                from . import recognizers
-                from .device import resolve
-
                 # the arithmetic the APDC's training features were made in ("model": an ONNX graph, which
                 # runs in its own types whatever is asked)
                 precision = self._ck.get("recognizer_precision", "fp32")

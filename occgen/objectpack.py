@@ -13,7 +13,9 @@ the objects' PNG files one after another.
 A cache folder may be shared by users or nodes, so a pack found there is an input like any
 other: :meth:`ObjectPack.verify` reads it whole and checks its body against the digest its maker
 wrote (a pack whose objects were permuted, replaced or cut is refused, and compose makes it
-again, with a warning).  The digest is the maker's word: it catches a damaged or mismatched pack,
+again, with a warning).  The process that plans a run checks the pack once; its workers on the
+same node open the file it checked (:meth:`ObjectPack.identity`: the same inode, size and times)
+and skip the check, so a run reads the pack whole once per node, not once per worker.  The digest is the maker's word: it catches a damaged or mismatched pack,
 not a forger with write access to the cache folder, who could write a matching digest; keep a
 shared cache folder writable by trusted users only.
 """
@@ -146,6 +148,12 @@ class ObjectPack:
         self.fingerprint = fingerprint
         self.count = int(count)
         self.digest = digest
+
+    def identity(self) -> tuple[int, ...]:
+        """The open file's device, inode, size and modification and change times: a file renamed
+        into its place or written in place since has another (the change time cannot be set back)."""
+        st = os.fstat(self._fd)
+        return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
     def verify(self) -> None:
         """Read the whole pack and check its body against the digest its maker wrote in the header;

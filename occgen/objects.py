@@ -40,6 +40,9 @@ class ObjectBank:
     #: objects is yet, makes its own there (once per node) from the objects folder
     cache_dir: str | None = None
     opened: bool = False
+    #: the identity (:meth:`ObjectPack.identity`) of the pack file this bank checked or made: a copy
+    #: of the bank in a worker that opens the same file does not read it whole again
+    checked: tuple | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -67,8 +70,9 @@ class ObjectBank:
         try:
             pack = ObjectPack(path)
             if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
-                pack.verify()  # a cache folder may be shared: its pack is checked like an input
-                self.pack = pack
+                if pack.identity() != self.checked:  # a worker opening the file its planner checked skips it
+                    pack.verify()  # a cache folder may be shared: its pack is checked like an input
+                self.pack, self.checked = pack, pack.identity()
                 return path
         except PackError as e:
             if path.exists():
@@ -79,6 +83,7 @@ class ObjectBank:
             raise storage.WriteFailed(path.parent, e) from None
         write_pack(path, self.fingerprint, len(self.ids), self._stream_png())
         self.pack = ObjectPack(path)
+        self.checked = self.pack.identity()
         return path
 
     def _stream_png(self):

@@ -7,7 +7,7 @@ import math
 import cv2
 import numpy as np
 
-from . import imageio, moves, formats, storage
+from . import formats, imageio, moves, output, storage
 from .errors import InputError
 
 #: the caption of each label (the labels of every move set: axis labels are the diagonal set's first)
@@ -78,6 +78,27 @@ def grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
         y, x = 6 + r * (h + 6), 6 + c * (w + 6)
         sheet[y:y + t.shape[0], x:x + t.shape[1]] = t
     return sheet
+
+
+#: the file ``occgen preview`` writes into its output folder
+SHEET = "preview.png"
+
+
+def write_preview(folder: str, out: str, n: int = 64, overwrite: bool = False) -> str:
+    """``occgen preview``: draw the contact sheet of ``folder`` into the folder or prefix ``out``
+    as ``preview.png``, through the output shell (``out`` apart from ``folder``, its lock held
+    while the sheet is written, an existing sheet replaced only with ``overwrite``); returns where
+    the sheet is."""
+    output.check_apart(out, [folder])  # the sheet is written, the folder it shows never
+
+    def prepare(target: storage.Folder) -> None:
+        if not overwrite and any(e.name == SHEET for e in target.list()):
+            raise storage.OutputConflict(f"{target.where(SHEET)} exists; pass --overwrite to replace it, or choose "
+                                         "another --out")
+
+    with output.committed_files(out, prepare) as target:
+        target.put(SHEET, imageio.encode_png(contact_sheet(folder, n=n), level=6), point=None)
+    return target.where(SHEET)
 
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:

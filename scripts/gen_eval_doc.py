@@ -28,6 +28,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import scaling_curve  # noqa: E402  (the lfw-train point's pipeline)
 DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
 RESULTS = ROOT / "docs" / "eval-results.json"
 DOCS = [ROOT / "docs" / "eval.md", ROOT / "docs" / "PERFORMANCE.md"]
@@ -37,6 +40,14 @@ SEED, PRECISION = 0, "fp32"
 RUNS = {"dlib-image": ("dlib", "image"), "dlib-region": ("dlib", "region"),
         "sface-image": ("sface", "image"), "sface-region": ("sface", "region")}
 DEFAULT_RUN = "dlib-image"
+#: the README's pipeline before one measure served compose and eval: scenes composed under the
+#: face region (compose's old default) and probes drawn under the crop (eval's old default), i.e.
+#: the dlib-region run's demo evaluated under the crop's measure (eval warns that they differ)
+BEFORE_RUN, BEFORE_DEMO = "dlib-before", "dlib-region"
+#: the best point of scripts/scaling_curve.py's lfw-train curve, trained with each recognizer: its
+#: outputs live in that script's work folder, shared with the curve (dlib's are the curve's point)
+LFW_POINT = "lfw-train:15000"
+LFW_RUNS = {"lfw-dlib": "dlib", "lfw-sface": "sface"}
 #: the runs that compare the move sets and several occluders (dlib, the crop's measure): a demo
 #: composed with these moves and occluders, then eval on fold 10 with one and with two occluders
 #: per probe; the default run is evaluated with two occluders per probe too
@@ -136,23 +147,60 @@ def model_free(column: str) -> bool:
     return column.startswith(MODEL_FREE) or "_baseline_" in column or "_oracle_" in column
 
 
+def entry_of(commands: list[list[str]], work: Path, report: Path, models: Path, started: float) -> dict:
+    """A run's stored figures: its commands as the docs show them, its report, its APDC's."""
+    full = json.loads((report / "report.json").read_text())
+    apdc = json.loads((models / "apdc.metrics.json").read_text())
+    return {"commands": [shown(["occgen", *c], work) for c in commands],
+            "report": {k: full[k] for k in KEEP if k in full},
+            "apdc": {k: apdc[k] for k in ("val_accuracy", "feature_map", "precision", "features_precision")},
+            "minutes": round((time.time() - started) / 60, 1)}
+
+
+def made(recognizer: str) -> dict:
+    return {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "precision": PRECISION,
+            "seed": SEED, "recognizer": recognizer}
+
+
+def run_before(work: Path, pairs: Path, images: Path) -> dict:
+    """The README's pipeline before the one measure: the face-region demo, probes under the crop."""
+    started, demo = time.time(), work / BEFORE_DEMO
+    report = demo / "fold10-image"
+    command = eval_command(BEFORE_DEMO, demo, report, pairs, images)
+    command[command.index("--occlusion-of") + 1] = "image"
+    commands = [demo_command(BEFORE_DEMO, demo), command]
+    for c in commands:
+        occgen(*c)
+    return {**entry_of(commands, work, report, demo, started), "made": made(RUNS[BEFORE_DEMO][0])}
+
+
+def run_lfw(recognizer: str) -> dict:
+    """The best lfw-train point with ``recognizer``: each step of it that has no output yet."""
+    started = time.time()
+    point = scaling_curve.run_point(LFW_POINT, scaling_curve.WORK, recognizer)
+    rec = scaling_curve.point_dir(LFW_POINT, scaling_curve.WORK, recognizer)
+    commands = [c for _, c in scaling_curve.point_steps(LFW_POINT, scaling_curve.WORK, recognizer)]
+    entry = entry_of(commands, scaling_curve.WORK, rec / "fold10", rec / "models", started)
+    entry["point"] = {k: point[k] for k in ("point", "scenes", "people", "mr_val_mae", "cpu")}
+    return {**entry, "made": made(recognizer)}
+
+
 def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
     """Run each documented command; the figures, with what made them."""
     import pyarrow.parquet as pq
 
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     for run in runs:
+        if run == BEFORE_RUN or run in LFW_RUNS:
+            results["runs"][run] = run_before(work, pairs, images) if run == BEFORE_RUN else run_lfw(LFW_RUNS[run])
+            RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+            continue
         demo, report = work / run, work / run / "fold10"
         started = time.time()
         commands = [demo_command(run, demo), eval_command(run, demo, report, pairs, images)]
         for c in commands:
             occgen(*c)
-        full = json.loads((report / "report.json").read_text())
-        apdc = json.loads((demo / "apdc.metrics.json").read_text())
-        entry = {"commands": [shown(["occgen", *c], work) for c in commands],
-                 "report": {k: full[k] for k in KEEP if k in full},
-                 "apdc": {k: apdc[k] for k in ("val_accuracy", "feature_map", "precision", "features_precision")},
-                 "minutes": round((time.time() - started) / 60, 1)}
+        entry = entry_of(commands, work, report, demo, started)
         table = pq.read_table(report / "pairs.parquet").to_pandas()
         entry.update(derived(table))
         if run == DEFAULT_RUN:
@@ -175,8 +223,7 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
             subprocess.run([sys.executable, str(ROOT / "bench" / "bench_chip_warp.py"), "--pairs", str(pairs),
                             "--images", str(images), "--json", str(chip)], check=True, stdout=subprocess.DEVNULL)
             entry["chip_warp"] = json.loads(chip.read_text())
-        entry["made"] = {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                         "precision": PRECISION, "seed": SEED, "recognizer": RUNS[run][0]}
+        entry["made"] = made(RUNS[run][0])
         results["runs"][run] = entry
         RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     return results
@@ -505,6 +552,87 @@ def block_recognizers_reading(results: dict) -> str:
             f"gap, what active perception can recover, is {gap(f):.2f} points against dlib's {gap(d):.2f}.")
 
 
+def gap_text(r: dict) -> str:
+    return "" if r["gap_recovered"] is None else f"{100 * r['gap_recovered']:.0f}%"
+
+
+def share_cells(report: dict, method: str) -> str:
+    """A method's accuracy and share of the gap at each step, one cell per step."""
+    return " | ".join(f"{pct(t[method]['mean'])} ({gap_text(t[method])})" for t in report["table2"].values())
+
+
+SHARED_METHODS = ("baseline", "apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
+
+
+def block_measure_change(results: dict) -> str:
+    """Table II of the README's pipeline before one measure served compose and eval, and after."""
+    if BEFORE_RUN not in results["runs"]:
+        return ""
+    before, after = results["runs"][BEFORE_RUN], results["runs"][DEFAULT_RUN]
+    steps = list(after["report"]["table2"])
+    lines = [stamp_runs([before, after]), "",
+             "Accuracy in percent (share of the gap recovered), on the same pairs and the same probes (drawn under "
+             "the crop's measure):", "",
+             "| method | " + " | ".join(f"before, step {s}" for s in steps) + " | "
+             + " | ".join(f"after, step {s}" for s in steps) + " |", "|---|" + "---|" * (2 * len(steps))]
+    for m in SHARED_METHODS:
+        lines.append(f"| {name_of(m)} | {share_cells(before['report'], m)} | {share_cells(after['report'], m)} |")
+    lines.append("| p, full method vs APDC 3 steps | " + " | ".join(
+        p_text(p_of(e["report"], s, "apdc_mr", "apdc_3")) for e in (before, after) for s in steps) + " |")
+    lines += ["", "| | before | after |", "|---|---|---|",
+              "| the training scenes' measure | the face region | the crop |",
+              "| the APDC's direction accuracy on the probes | " + " | ".join(
+                  f"{100 * e['report']['apdc_direction_accuracy']:.1f}%" for e in (before, after)) + " |"]
+    return "\n".join(lines)
+
+
+LFW_COLUMNS = (("dlib-image", "dlib, demo"), ("lfw-dlib", "dlib, lfw-train"), ("sface-image", "sface, demo"),
+               ("lfw-sface", "sface, lfw-train"))
+
+
+def trained_on(entry: dict) -> str:
+    p = entry.get("point")
+    return f"{p['scenes']:,} scenes of {p['people']:,} people" if p else "600 scenes of 8 people"
+
+
+def block_lfw_train(results: dict) -> str:
+    """The shipped sample's demo models beside the best lfw-train models, with each recognizer."""
+    runs = [(r, label) for r, label in LFW_COLUMNS if r in results["runs"]]
+    if not any(r in LFW_RUNS for r, _ in runs):
+        return ""
+    es = [results["runs"][r] for r, _ in runs]
+    steps = list(es[0]["report"]["table2"])
+
+    def row(title: str, cell) -> str:
+        return f"| {title} | " + " | ".join(cell(e) for e in es) + " |"
+
+    def at(e: dict, s: str, m: str) -> dict:
+        return e["report"]["table2"][s][m]
+
+    lines = [stamp_runs(es), "", "| | " + " | ".join(label for _, label in runs) + " |", "|---|" + "---|" * len(runs),
+             row("trained on", trained_on),
+             row("APDC validation accuracy (its held-out people)", lambda e: f"{e['apdc']['val_accuracy']:.3f}"),
+             row("APDC direction accuracy on the Table II probes",
+                 lambda e: f"{100 * e['report']['apdc_direction_accuracy']:.1f}%"),
+             row("baseline gap, points", lambda e: f"{100 * (at(e, steps[0], 'clean')['mean'] - at(e, steps[0], 'baseline')['mean']):.2f}")]
+    for s in steps:
+        for m in ("apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3"):
+            lines.append(row(f"step {s}, {name_of(m)}", lambda e: f"{pct(at(e, s, m)['mean'])} ({gap_text(at(e, s, m))})"))
+        for a, b in (("apdc_mr", "apdc_3"), ("apdc_mr", "apdc_1")):
+            lines.append(row(f"step {s}, p: full method vs {name_of(b)}", lambda e: p_text(p_of(e["report"], s, a, b))))
+    for r, label in runs:
+        if r in LFW_RUNS:
+            e = results["runs"][r]
+            lines += ["", f"Table II, {label} models ({trained_on(e)}; accuracy in percent, 95% interval, mean "
+                          "moves):", "", *table2_lines(e["report"], MAIN_METHODS, with_moves=True, paper=False)]
+    return "\n".join(lines)
+
+
+def block_lfw_commands(results: dict) -> str:
+    e = results["runs"].get("lfw-dlib") or results["runs"].get("lfw-sface")
+    return "" if e is None else "\n".join(["```", *e["commands"], "```"])
+
+
 def shape(table1: dict) -> tuple[str, float]:
     """The first level below 90%, and the fall from 40% to 60%, in points."""
     below = next((f"{float(k):.0%}" for k, v in table1.items() if float(k) > 0 and 100 * v["mean"] < 90), "none")
@@ -652,7 +780,8 @@ BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fol
           "recognizers-reading": block_recognizers_reading, "measures": block_measures,
           "measures-reading": block_measures_reading, "bf16": block_bf16, "moves-commands": block_moves_commands,
           "moves-axis-diagonal": block_moves_axis_diagonal, "moves-way-out": block_moves_way_out,
-          "moves-multi": block_moves_multi}
+          "moves-multi": block_moves_multi, "measure-change": block_measure_change, "lfw-train": block_lfw_train,
+          "lfw-train-commands": block_lfw_commands}
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
 
 
@@ -732,9 +861,11 @@ def main() -> None:
     mode.add_argument("--check", action="store_true", help="fail if the docs differ from the stored figures")
     mode.add_argument("--cheap", action="store_true", help="rerun the default run on a few pairs and compare")
     ap.add_argument("--work", default=str(ROOT / "bench-out" / "eval-doc"), help="folder for the runs' outputs")
-    ap.add_argument("--runs", default=",".join([*RUNS, "moves"]),
-                    help="which runs, comma-separated: " + ", ".join(RUNS) + ", moves (the move sets and several "
-                         "occluders, after dlib-image)")
+    ap.add_argument("--runs", default=",".join([*RUNS, BEFORE_RUN, *LFW_RUNS, "moves"]),
+                    help="which runs, comma-separated: " + ", ".join(RUNS) + f", {BEFORE_RUN} (the "
+                         f"{BEFORE_DEMO} demo under the crop's measure, after {BEFORE_DEMO}), "
+                         + ", ".join(LFW_RUNS) + f" (the {LFW_POINT} point of scripts/scaling_curve.py, with "
+                         "each recognizer), moves (the move sets and several occluders, after dlib-image)")
     ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
     args = ap.parse_args()
@@ -759,9 +890,10 @@ def main() -> None:
         print(f"the {CHEAP_PAIRS} pairs' figures match the documented run")
         return
     runs = args.runs.split(",")
-    unknown = [r for r in runs if r not in RUNS and r != "moves"]
+    known = [*RUNS, BEFORE_RUN, *LFW_RUNS, "moves"]
+    unknown = [r for r in runs if r not in known]
     if unknown:
-        sys.exit(f"unknown runs {unknown}; known: {', '.join(RUNS)}, moves")
+        sys.exit(f"unknown runs {unknown}; known: {', '.join(known)}")
     results = run_all(work, [r for r in runs if r != "moves"], pairs, images)
     if "moves" in runs:  # after the default run, whose demo and evaluation it reads
         results = run_moves(work, pairs, images, results)

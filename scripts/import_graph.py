@@ -4,7 +4,9 @@ in ``cli/`` included, as ``occgen.cli``):
 * cycles: groups of modules that import each other, at module level, and counting the imports
   hidden inside functions too;
 * hidden imports: an import of an occgen module inside a function (an import inside a function
-  is for an optional heavy dependency only);
+  is for an optional heavy dependency only), and of them those of a module that loads none of
+  the heavy dependencies (``HEAVY``) at import, itself or through what it imports: those should
+  be none;
 * URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL;
 * stage-to-stage imports: among extract, compose, render and embed;
 * lock takers: modules outside the output shell (``occgen.output``, ``occgen.stage``,
@@ -25,6 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 STAGES = {"occgen.extract", "occgen.compose", "occgen.render", "occgen.embed"}
 SHELL = ("occgen.output", "occgen.stage", "occgen.storage")
 LOCKS = {"lock_for", "FolderLock", "ObjectLock", "open_output"}
+#: the dependencies whose import costs the CLI's start (torch alone takes about a second) or that are
+#: optional extras: an occgen module that loads one at import may be imported inside a function
+HEAVY = {"torch", "onnxruntime", "dlib", "ray", "lance", "webdataset", "datasets", "pandas", "matplotlib"}
 
 
 def modules() -> dict[str, Path]:
@@ -54,27 +59,57 @@ def _resolve(name: str, node: ast.ImportFrom | ast.Import, package: str, known) 
 
 def graph():
     known = modules()
-    top, hidden, askers, lockers = {}, [], [], []
+    top, hidden, askers, lockers, outside = {}, [], [], [], {}
     for name, path in known.items():
         tree = ast.parse(path.read_text(), str(path))
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-        top[name] = set()
+        top[name], outside[name] = set(), set()
         functions = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
         inner = {id(n) for f in functions for n in ast.walk(f) if isinstance(n, (ast.Import, ast.ImportFrom))}
+        typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and _type_checking(block.test)
+                       for n in ast.walk(block) if isinstance(n, (ast.Import, ast.ImportFrom))}
         for node in ast.walk(tree):
-            if isinstance(node, (ast.Import, ast.ImportFrom)):
+            if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in typing_only:
                 targets = [t for t in _resolve(name, node, package, known) if t != name]
                 if id(node) in inner:
                     hidden += [(name, t) for t in targets]
                 else:
                     top[name].update(targets)
+                    outside[name].update(_third_party(node))
             if not name.startswith("occgen.storage"):
                 called = node.attr if isinstance(node, ast.Attribute) else node.id if isinstance(node, ast.Name) else None
                 if called == "is_url":
                     askers.append(name)
                 if called in LOCKS and not name.startswith(SHELL):
                     lockers.append(name)
-    return top, hidden, sorted(set(askers)), sorted(set(lockers))
+    return top, hidden, sorted(set(askers)), sorted(set(lockers)), outside
+
+
+def _type_checking(test: ast.expr) -> bool:
+    """Whether an ``if`` tests ``TYPE_CHECKING``: its imports are for type checkers and never run."""
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _third_party(node: ast.Import | ast.ImportFrom) -> set[str]:
+    """The top-level names of the packages outside occgen that an import statement names."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    else:
+        names = [] if node.level or not node.module else [node.module]
+    return {n.split(".")[0] for n in names} - {"occgen"}
+
+
+def heavy_modules(top: dict[str, set[str]], outside: dict[str, set[str]]) -> set[str]:
+    """The occgen modules whose import loads a heavy dependency (HEAVY), themselves or through the
+    occgen modules they import at module level."""
+    heavy = {m for m, names in outside.items() if names & HEAVY}
+    grown = True
+    while grown:
+        more = {m for m, ts in top.items() if m not in heavy and ts & heavy}
+        heavy |= more
+        grown = bool(more)
+    return heavy
 
 
 def cycles(top: dict[str, set[str]]) -> list[list[str]]:
@@ -116,7 +151,9 @@ def _parents(name: str) -> set[str]:
 
 
 def main() -> None:
-    top, hidden, askers, lockers = graph()
+    top, hidden, askers, lockers, outside = graph()
+    heavy = heavy_modules(top, outside)
+    light = sorted({(a, b) for a, b in hidden if b not in heavy})
     # a package's __init__ that re-exports its own modules is not a cycle with them
     found = [g for g in cycles({m: {t for t in ts if t not in _parents(m)} for m, ts in top.items()})]
     stage_imports = sorted((a, b) for a, ts in top.items() for b in ts if a in STAGES and b in STAGES)
@@ -127,6 +164,7 @@ def main() -> None:
     dodged = cycles({m: {t for t in ts if t not in _parents(m)} for m, ts in everything.items()})
     rows = [("cycles", found), ("cycles through imports hidden inside functions", dodged),
             ("hidden imports of occgen modules", sorted(set(hidden))),
+            ("  of them, of modules that load no heavy dependency (" + ", ".join(sorted(HEAVY)) + ")", light),
             ("modules outside storage that ask is_url", askers), ("stage-to-stage imports", stage_imports),
             ("modules outside the output shell that take a lock or open an output", lockers)]
     for title, items in rows:

@@ -36,6 +36,7 @@ from occgen.device import cpu_description
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "docs" / "scaling-results.json"
+WORK = ROOT / "bench-out" / "scaling"
 DOC = ROOT / "docs" / "eval.md"
 MARKER = re.compile(r"(<!-- scaling:(table|reading|quantiles) -->\n)(.*?)(<!-- /scaling:\2 -->)", re.S)
 OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
@@ -74,40 +75,55 @@ def faces_of(name: str, work: Path) -> tuple[Path, list[str]]:
     return sample_dir() / "faces", ["--exclude-identities", str(exclude)]
 
 
-def run_point(point: str, work: Path) -> dict:
+def point_dir(point: str, work: Path, recognizer: str = "dlib") -> Path:
+    """Where a point's recognizer-dependent outputs go (features, models, the APDC's pairs, the
+    report): the point's folder for dlib, a subfolder named by the recognizer for another, beside
+    the scenes and pairs that every recognizer shares."""
+    out = work / point.replace(":", "-")
+    return out if recognizer == "dlib" else out / recognizer
+
+
+def point_steps(point: str, work: Path, recognizer: str = "dlib") -> list[tuple[Path, list[str]]]:
+    """The point's pipeline: each step's output and its occgen command."""
     name, num = point.split(":")
     base = objects(work)
-    out = work / point.replace(":", "-")
+    out, rec = work / point.replace(":", "-"), point_dir(point, work, recognizer)
     faces, extra = faces_of(name, work)
-    started = time.time()
-    steps = [
-        ("scenes", ["compose", "--faces", str(faces), "--objects", str(base / "objects_train"), "--num", num,
-                    *COMMON, "--out", str(out / "scenes"), *extra]),
-        ("pairs", ["render", "--scenes", str(out / "scenes"), *COMMON, "--out", str(out / "pairs")]),
-        ("features", ["embed", "--data", str(out / "pairs"), "--recognizer", "dlib", *FP32, "--out",
-                      str(out / "features")]),
-        ("models/apdc.pt", ["train", "apdc", "--pairs", str(out / "pairs"), "--features", str(out / "features"),
-                            *COMMON, *FP32, "--out", str(out / "models")]),
-        ("pairs_apdc", ["render", "--scenes", str(out / "scenes"), "--apdc", str(out / "models"), "--features",
-                        str(out / "features"), *COMMON, "--out", str(out / "pairs_apdc")]),
-        ("models/mr.pt", ["train", "mr", "--pairs", str(out / "pairs_apdc"), *COMMON, *FP32, "--out",
-                          str(out / "models")]),
-        ("fold10", ["eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
-                    str(FOLD / "lfw-deepfunneled"), "--objects", str(base / "objects_val"), "--apdc",
-                    str(out / "models" / "apdc.pt"), "--mr", str(out / "models" / "mr.pt"), "--occlusion-of",
-                    "image", *COMMON, *FP32, "--out", str(out / "fold10")]),
+    return [
+        (out / "scenes", ["compose", "--faces", str(faces), "--objects", str(base / "objects_train"), "--num", num,
+                          *COMMON, "--out", str(out / "scenes"), *extra]),
+        (out / "pairs", ["render", "--scenes", str(out / "scenes"), *COMMON, "--out", str(out / "pairs")]),
+        (rec / "features", ["embed", "--data", str(out / "pairs"), "--recognizer", recognizer, *FP32, "--out",
+                            str(rec / "features")]),
+        (rec / "models/apdc.pt", ["train", "apdc", "--pairs", str(out / "pairs"), "--features",
+                                  str(rec / "features"), *COMMON, *FP32, "--out", str(rec / "models")]),
+        (rec / "pairs_apdc", ["render", "--scenes", str(out / "scenes"), "--apdc", str(rec / "models"),
+                              "--features", str(rec / "features"), *COMMON, "--out", str(rec / "pairs_apdc")]),
+        (rec / "models/mr.pt", ["train", "mr", "--pairs", str(rec / "pairs_apdc"), *COMMON, *FP32, "--out",
+                                str(rec / "models")]),
+        (rec / "fold10", ["eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
+                          str(FOLD / "lfw-deepfunneled"), "--objects", str(base / "objects_val"), "--apdc",
+                          str(rec / "models" / "apdc.pt"), "--mr", str(rec / "models" / "mr.pt"), "--occlusion-of",
+                          "image", *COMMON, *FP32, "--out", str(rec / "fold10")]),
     ]
+
+
+def run_point(point: str, work: Path, recognizer: str = "dlib") -> dict:
+    """Run the point's pipeline (each step that has no output yet) and read its figures."""
+    name = point.split(":")[0]
+    out, rec = work / point.replace(":", "-"), point_dir(point, work, recognizer)
+    started = time.time()
     minutes = {}
-    for made, command in steps:
-        target = out / made
+    for target, command in point_steps(point, work, recognizer):
+        made = str(target.relative_to(out))
         done = (target / "_manifest.json").is_file() or (target / "report.json").is_file() or target.is_file()
         if not done:
             t = time.time()
             occgen(*command)
             minutes[made] = round((time.time() - t) / 60, 2)
-    report = json.loads((out / "fold10" / "report.json").read_text())
-    apdc = json.loads((out / "models" / "apdc.metrics.json").read_text())
-    mr = json.loads((out / "models" / "mr.metrics.json").read_text())
+    report = json.loads((rec / "fold10" / "report.json").read_text())
+    apdc = json.loads((rec / "models" / "apdc.metrics.json").read_text())
+    mr = json.loads((rec / "models" / "mr.metrics.json").read_text())
     scenes = json.loads((out / "scenes" / "_manifest.json").read_text())
     people = len(set(apdc["train_identities"]) | set(apdc["val_identities"]))
     shares = {}
@@ -117,7 +133,7 @@ def run_point(point: str, work: Path) -> dict:
         pairwise = report["pairwise"][step]
         shares[step]["p_full_vs_apdc_3"] = _p(pairwise, "apdc_mr", "apdc_3")
         shares[step]["p_full_vs_apdc_1"] = _p(pairwise, "apdc_mr", "apdc_1")
-    return {"point": point, "cpu": cpu_description(), "faces": name, "scenes": scenes["rows"], "people": people,
+    return {"point": point, "recognizer": recognizer, "cpu": cpu_description(), "faces": name, "scenes": scenes["rows"], "people": people,
             "apdc_val_accuracy": apdc["val_accuracy"], "apdc_direction_accuracy": report["apdc_direction_accuracy"],
             "mr_train_pairs": mr["train_size"], "mr_val_mae": mr["val_mae"], "mr_stops_short": mr["val_stops_short"],
             "baseline": report["table2"]["8"]["baseline"]["mean"], "clean": report["table2"]["8"]["clean"]["mean"],
@@ -264,7 +280,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", default=",".join(POINTS), help="FACES:SCENES, comma-separated (faces: sample or "
                                                                "lfw-train)")
-    ap.add_argument("--work", default=str(ROOT / "bench-out" / "scaling"))
+    ap.add_argument("--work", default=str(WORK))
     ap.add_argument("--quantiles", help="POINT: train its MR again at each of --levels and evaluate each")
     ap.add_argument("--levels", default="0.2,0.35", help="quantile levels for --quantiles, comma-separated")
     ap.add_argument("--write", action="store_true", help="write the docs' tables from the stored results only")

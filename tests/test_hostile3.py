@@ -418,7 +418,9 @@ def test_a_store_that_stops_answering_fails_the_run_in_one_line_within_its_time_
                    env=silent_store.env(OCCGEN_NETWORK_TIMEOUT="2"))
     assert proc.returncode == 1, proc.stderr
     assert len([line for line in proc.stderr.splitlines() if line.strip()]) == 1 and "Traceback" not in proc.stderr
-    assert time.monotonic() - started < 100
+    # bounded at 2 s a request, the run fails in about 13 s (retries included) on two loaded cores;
+    # with the store client's own timeout (60 s a read), as before the bound, it took 78 s
+    assert time.monotonic() - started < 40
 
 
 def _waiting_on(store, tmp_path, grace: str):

@@ -126,3 +126,36 @@ def test_a_planted_pack_with_the_right_header_and_permuted_objects_is_made_again
     assert any(issubclass(w.category, OccgenWarning) and "making the object pack again" in str(w.message)
                for w in caught)
     assert [again.png(j) for j in range(len(again))] == good
+
+
+def test_a_worker_opening_the_pack_its_planner_checked_does_not_read_it_again(tmp_path, sample_objects, monkeypatch):
+    """A run checks its pack once per node: a copy of the bank (a worker's) that opens the same file
+    skips the check; one that finds the file written since checks it, and makes it again."""
+    import warnings
+
+    from occgen.objectpack import _HEADER
+
+    bank = load_objects(str(sample_objects), "train")
+    cache = tmp_path / "cache"
+    path = bank.open_pack(cache)
+    good = [bank.png(j) for j in range(len(bank))]
+    checks = []
+    real = ObjectPack.verify
+    monkeypatch.setattr(ObjectPack, "verify", lambda self: (checks.append(self.path), real(self))[1])
+    worker = pickle.loads(pickle.dumps(bank))
+    assert worker.pack is None and worker.png(0) == good[0]
+    assert checks == []  # the planner's check holds for the file it checked
+
+    # the same file, written in place since (its objects permuted under the genuine header)
+    blobs = good[1:] + good[:1]
+    write_pack(tmp_path / "planted.pack", bank.fingerprint, len(blobs), iter(blobs))
+    planted = bytearray((tmp_path / "planted.pack").read_bytes())
+    planted[:_HEADER.size] = path.read_bytes()[:_HEADER.size]
+    with open(path, "r+b") as f:
+        f.write(planted)
+    late = pickle.loads(pickle.dumps(bank))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert late.png(0) == good[0]
+    assert checks == [path] and any("making the object pack again" in str(w.message) for w in caught)
+    assert [late.png(j) for j in range(len(late))] == good

@@ -14,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import moves, output, storage
+from .. import moves, output, recognizers, storage
 from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
                            move_set_of)
 from ..device import resolve
@@ -60,13 +60,11 @@ def _load_models(cfg: EvalConfig, rec, ck: dict | None):
 def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str:
     """The recognizer the evaluation runs: ``--recognizer``, else the APDC checkpoint's (read from
     ``cfg.apdc`` unless given), else the default."""
-    from ..recognizers import DEFAULT
-
     if cfg.recognizer:
         return cfg.recognizer
     if cfg.apdc:
-        return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or DEFAULT
-    return DEFAULT
+        return (apdc_checkpoint or load_checkpoint(cfg.apdc, "apdc")).get("recognizer") or recognizers.DEFAULT
+    return recognizers.DEFAULT
 
 
 def recognizer_options(cfg: EvalConfig, apdc_checkpoint: dict | None) -> dict:
@@ -127,8 +125,6 @@ def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float |
 
 
 def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
-    from .. import recognizers
-
     started = time.perf_counter()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
     skipped = list(getattr(pairs, "skipped", []))

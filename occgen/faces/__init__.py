@@ -21,6 +21,7 @@ import numpy as np
 from .. import imageio, storage
 from ..errors import InputError, OccgenError
 from ..registry import Registry
+from . import align
 
 #: the face sources by name, each a module with ``open_source(path) -> FaceSource``; a plug-in
 #: adds one in the ``occgen.face_sources`` entry-point group, or with ``FACE_SOURCES.register``
@@ -82,8 +83,6 @@ class FaceSource(Protocol):
 
 def to_canonical(data: bytes) -> np.ndarray:
     """Decode photo bytes and return the aligned 112x112 crop; :class:`BadFace` on failure."""
-    from . import align
-
     try:
         rgb = imageio.decode_rgb(data)
     except imageio.BadImage as e:

@@ -14,6 +14,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from ..device import Placement
+from ..faces.align import model_path
 from . import Recognizer
 from .dlib_resnet import MAP_NAMES, MODEL_FILE, DlibResNet, map_shapes, read_dat
 
@@ -33,8 +35,6 @@ def crop_to_chip(faces: np.ndarray, size: int = 150) -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _weights():
-    from ..faces.align import model_path
-
     return read_dat(model_path(MODEL_FILE))
 
 
@@ -58,8 +58,6 @@ class DlibRecognizer(Recognizer):
     embedding_size = 128
 
     def __init__(self, batch_size: int = 64, placement=None, compiled: bool = False):
-        from ..device import Placement
-
         self.batch_size = batch_size
         self.placement = placement or Placement("cpu", "fp32")
         self.precision = self.placement.precision
