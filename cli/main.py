@@ -265,7 +265,8 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
 
         torch.set_num_threads(threads)
     options = _recognizer_kwargs(values)
-    cfg = build(EvalConfig, values, apdc=checkpoint_file(values["apdc"], "apdc"), mr=checkpoint_file(values["mr"], "mr"),
+    cfg = build(EvalConfig, values, apdc=checkpoint_file(values["apdc"], "apdc"),
+                mr=checkpoint_file(values["mr"], "mr"),
                 compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
     bars = Bars()
     try:

@@ -44,10 +44,12 @@ DEFAULT_RUN = "dlib-image"
 #: face region (compose's old default) and probes drawn under the crop (eval's old default), i.e.
 #: the dlib-region run's demo evaluated under the crop's measure (eval warns that they differ)
 BEFORE_RUN, BEFORE_DEMO = "dlib-before", "dlib-region"
-#: the best point of scripts/scaling_curve.py's lfw-train curve, trained with each recognizer: its
-#: outputs live in that script's work folder, shared with the curve (dlib's are the curve's point)
-LFW_POINT = "lfw-train:15000"
-LFW_RUNS = {"lfw-dlib": "dlib", "lfw-sface": "sface"}
+#: points of scripts/scaling_curve.py's lfw-train curve, by recognizer: dlib's best point, and the
+#: 5,000-scene point with both (SFace's APDC, on a map 12 times dlib's, trains about 12 times
+#: slower: an hour and more at 15,000 scenes on two cores).  Their outputs live in that script's
+#: work folder, shared with the curve (dlib's are the curve's own points).
+LFW_RUNS = {"lfw-dlib-15000": ("dlib", "lfw-train:15000"), "lfw-dlib-5000": ("dlib", "lfw-train:5000"),
+            "lfw-sface-5000": ("sface", "lfw-train:5000")}
 #: the runs that compare the move sets and several occluders (dlib, the crop's measure): a demo
 #: composed with these moves and occluders, then eval on fold 10 with one and with two occluders
 #: per probe; the default run is evaluated with two occluders per probe too
@@ -174,12 +176,12 @@ def run_before(work: Path, pairs: Path, images: Path) -> dict:
     return {**entry_of(commands, work, report, demo, started), "made": made(RUNS[BEFORE_DEMO][0])}
 
 
-def run_lfw(recognizer: str) -> dict:
-    """The best lfw-train point with ``recognizer``: each step of it that has no output yet."""
+def run_lfw(recognizer: str, where: str) -> dict:
+    """The lfw-train point ``where`` with ``recognizer``: each step of it that has no output yet."""
     started = time.time()
-    point = scaling_curve.run_point(LFW_POINT, scaling_curve.WORK, recognizer)
-    rec = scaling_curve.point_dir(LFW_POINT, scaling_curve.WORK, recognizer)
-    commands = [c for _, c in scaling_curve.point_steps(LFW_POINT, scaling_curve.WORK, recognizer)]
+    point = scaling_curve.run_point(where, scaling_curve.WORK, recognizer)
+    rec = scaling_curve.point_dir(where, scaling_curve.WORK, recognizer)
+    commands = [c for _, c in scaling_curve.point_steps(where, scaling_curve.WORK, recognizer)]
     entry = entry_of(commands, scaling_curve.WORK, rec / "fold10", rec / "models", started)
     entry["point"] = {k: point[k] for k in ("point", "scenes", "people", "mr_val_mae", "cpu")}
     return {**entry, "made": made(recognizer)}
@@ -192,7 +194,7 @@ def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
     for run in runs:
         if run == BEFORE_RUN or run in LFW_RUNS:
-            results["runs"][run] = run_before(work, pairs, images) if run == BEFORE_RUN else run_lfw(LFW_RUNS[run])
+            results["runs"][run] = run_before(work, pairs, images) if run == BEFORE_RUN else run_lfw(*LFW_RUNS[run])
             RESULTS.write_text(json.dumps(results, indent=1) + "\n")
             continue
         demo, report = work / run, work / run / "fold10"
@@ -556,6 +558,12 @@ def gap_text(r: dict) -> str:
     return "" if r["gap_recovered"] is None else f"{100 * r['gap_recovered']:.0f}%"
 
 
+def gap_points(report: dict) -> str:
+    """What active perception can recover: clean minus no movement, at the first step, in points."""
+    t = next(iter(report["table2"].values()))
+    return f"{100 * (t['clean']['mean'] - t['baseline']['mean']):.2f}"
+
+
 def share_cells(report: dict, method: str) -> str:
     """A method's accuracy and share of the gap at each step, one cell per step."""
     return " | ".join(f"{pct(t[method]['mean'])} ({gap_text(t[method])})" for t in report["table2"].values())
@@ -583,11 +591,24 @@ def block_measure_change(results: dict) -> str:
               "| the training scenes' measure | the face region | the crop |",
               "| the APDC's direction accuracy on the probes | " + " | ".join(
                   f"{100 * e['report']['apdc_direction_accuracy']:.1f}%" for e in (before, after)) + " |"]
+
+    def shares(e: dict) -> str:
+        return " / ".join(gap_text(t["apdc_mr"]) for t in e["report"]["table2"].values())
+
+    lines += ["", f"With one measure from compose to eval, the full method recovers {shares(after)} of the gap at "
+              f"steps {' / '.join(steps)}, where the README's pipeline before it recovered {shares(before)}; the "
+              f"APDC picks the true way out for {100 * after['report']['apdc_direction_accuracy']:.0f}% of the "
+              f"probes, against {100 * before['report']['apdc_direction_accuracy']:.0f}%."]
     return "\n".join(lines)
 
 
-LFW_COLUMNS = (("dlib-image", "dlib, demo"), ("lfw-dlib", "dlib, lfw-train"), ("sface-image", "sface, demo"),
-               ("lfw-sface", "sface, lfw-train"))
+LFW_COLUMNS = (("dlib-image", "dlib, demo"), ("lfw-dlib-5000", "dlib, lfw-train 5,000"),
+               ("lfw-dlib-15000", "dlib, lfw-train 15,000"), ("sface-image", "sface, demo"),
+               ("lfw-sface-5000", "sface, lfw-train 5,000"))
+
+
+#: the lfw-train runs whose whole Table II the docs show: the best dlib point, and SFace's
+FULL_TABLES = ("lfw-dlib-15000", "lfw-sface-5000")
 
 
 def trained_on(entry: dict) -> str:
@@ -614,14 +635,16 @@ def block_lfw_train(results: dict) -> str:
              row("APDC validation accuracy (its held-out people)", lambda e: f"{e['apdc']['val_accuracy']:.3f}"),
              row("APDC direction accuracy on the Table II probes",
                  lambda e: f"{100 * e['report']['apdc_direction_accuracy']:.1f}%"),
-             row("baseline gap, points", lambda e: f"{100 * (at(e, steps[0], 'clean')['mean'] - at(e, steps[0], 'baseline')['mean']):.2f}")]
+             row("baseline gap, points", lambda e: gap_points(e["report"]))]
     for s in steps:
         for m in ("apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3"):
-            lines.append(row(f"step {s}, {name_of(m)}", lambda e: f"{pct(at(e, s, m)['mean'])} ({gap_text(at(e, s, m))})"))
-        for a, b in (("apdc_mr", "apdc_3"), ("apdc_mr", "apdc_1")):
-            lines.append(row(f"step {s}, p: full method vs {name_of(b)}", lambda e: p_text(p_of(e["report"], s, a, b))))
+            lines.append(row(f"step {s}, {name_of(m)}",
+                             lambda e: f"{pct(at(e, s, m)['mean'])} ({gap_text(at(e, s, m))})"))
+        for b in ("apdc_3", "apdc_1"):
+            lines.append(row(f"step {s}, p: full method vs {name_of(b)}",
+                             lambda e: p_text(p_of(e["report"], s, "apdc_mr", b))))
     for r, label in runs:
-        if r in LFW_RUNS:
+        if r in FULL_TABLES:
             e = results["runs"][r]
             lines += ["", f"Table II, {label} models ({trained_on(e)}; accuracy in percent, 95% interval, mean "
                           "moves):", "", *table2_lines(e["report"], MAIN_METHODS, with_moves=True, paper=False)]
@@ -629,8 +652,12 @@ def block_lfw_train(results: dict) -> str:
 
 
 def block_lfw_commands(results: dict) -> str:
-    e = results["runs"].get("lfw-dlib") or results["runs"].get("lfw-sface")
-    return "" if e is None else "\n".join(["```", *e["commands"], "```"])
+    """The commands of each lfw-train point, as the docs show them."""
+    lines = []
+    for run in LFW_RUNS:
+        if run in results["runs"]:
+            lines += [f"{run}:", "", "```", *results["runs"][run]["commands"], "```", ""]
+    return "\n".join(lines).rstrip()
 
 
 def shape(table1: dict) -> tuple[str, float]:
@@ -864,8 +891,8 @@ def main() -> None:
     ap.add_argument("--runs", default=",".join([*RUNS, BEFORE_RUN, *LFW_RUNS, "moves"]),
                     help="which runs, comma-separated: " + ", ".join(RUNS) + f", {BEFORE_RUN} (the "
                          f"{BEFORE_DEMO} demo under the crop's measure, after {BEFORE_DEMO}), "
-                         + ", ".join(LFW_RUNS) + f" (the {LFW_POINT} point of scripts/scaling_curve.py, with "
-                         "each recognizer), moves (the move sets and several occluders, after dlib-image)")
+                         + ", ".join(LFW_RUNS) + " (lfw-train points of scripts/scaling_curve.py, by recognizer), "
+                         "moves (the move sets and several occluders, after dlib-image)")
     ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
     args = ap.parse_args()
