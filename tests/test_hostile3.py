@@ -128,6 +128,26 @@ def test_export_takes_the_folder_lock(small_pairs, tmp_path):
     assert not [p for p in out.iterdir() if p.name not in record["shards"] + ["_export.json", storage.LOCK]]
 
 
+def test_preview_takes_the_folder_lock_and_keeps_a_sheet_without_overwrite(small_pairs, tmp_path):
+    """preview is a writer like the others: it waits its turn on its output's lock, and keeps an
+    existing sheet unless told to replace it."""
+    from occgen.preview import write_preview
+
+    out = tmp_path / "sheets"
+    with storage.FolderLock(out):
+        with pytest.raises(storage.OutputLocked, match="in use by another occgen run"):
+            write_preview(str(small_pairs), str(out), n=4)
+    assert not (out / "preview.png").exists()
+    sheet = write_preview(str(small_pairs), str(out), n=4)
+    assert sheet == str(out / "preview.png") and sorted(p.name for p in out.iterdir()) == [storage.LOCK, "preview.png"]
+    first = (out / "preview.png").read_bytes()
+    with pytest.raises(storage.OutputConflict, match="exists; pass --overwrite"):
+        write_preview(str(small_pairs), str(out), n=2)
+    assert (out / "preview.png").read_bytes() == first
+    write_preview(str(small_pairs), str(out), n=2, overwrite=True)
+    assert (out / "preview.png").read_bytes() != first
+
+
 def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(small_pairs, tmp_path, monkeypatch):
     pytest.importorskip("webdataset")
     from occgen import export
