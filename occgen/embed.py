@@ -168,11 +168,11 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
     """
     task = prepare(cfg, out_dir, run.get("workers", 1))
     rec = recognizer_of(cfg)
+    spec = scene.spec(formats.read_manifest(cfg.data)["config"])  # carried on unchanged
     config = dict(cfg.to_dict(), device=placement_of(cfg).kind, precision=rec.precision, feature_map=task.feature_map,
                   recognizer_id=rec.id, map_shape=list(rec.map_shape(task.feature_map)),
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
-                  occlusion_of=scene.recorded(formats.read_manifest(cfg.data)["config"], "occlusion_of"),
-                  moves=moves.of_names(task.labels).name,
+                  occlusion_of=spec["occlusion_of"], moves=moves.of_names(task.labels).name, scene=spec,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
                      total=sum(task.rows_per_shard), unit="row", desc="embed", **run)

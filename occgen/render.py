@@ -263,10 +263,10 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
             inputs["features_sha256"] = folder_fingerprint(cfg.features)
         cfg = cfg.replace(inputs=inputs)
     task = prepare(cfg, out_dir)
-    # the scenes' occlusion measure and move set, carried for the stages after this one (older
-    # scenes: region, axis)
-    occlusion_of = scene.recorded(formats.read_manifest(cfg.scenes)["config"], "occlusion_of")
-    config = dict(cfg.to_dict(), occlusion_of=occlusion_of, moves=task.move_set.name)
+    # the scenes' spec, carried unchanged for the stages after this one, and its measure and move
+    # set at the top as before (older scenes: region, axis)
+    spec = scene.spec(formats.read_manifest(cfg.scenes)["config"])
+    config = dict(cfg.to_dict(), occlusion_of=spec["occlusion_of"], moves=task.move_set.name, scene=spec)
     return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
                      units=task.scenes_in, total=sum(task.rows_per_shard), unit="scene", desc="render", seed=cfg.seed,
                      **run)

@@ -38,14 +38,27 @@ DEFAULTS = {"gain": (1.5, 4.0), "across": 0.25, "soften": 0.8, "tolerance": 0.02
 
 
 #: the value of a scene setting that a folder made before the setting existed does not record:
-#: what its scenes were drawn with (read through :func:`recorded`, the one place that knows them)
+#: what its scenes were drawn with (read through :func:`spec`, the one place that knows them)
 LEGACY = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}
 
 
+def spec(config: dict | None) -> dict:
+    """The scene spec that ``config`` records: a scenes manifest's config holds it at its top (the
+    compose settings of :data:`SPEC`), a pairs or features manifest's config in its ``scene``
+    block (render and embed carry it on unchanged), a checkpoint's scene distribution as it is.
+    A setting that a folder made before it existed lacks is its :data:`LEGACY` value; one that
+    ``config`` does not hold at all (a pairs folder rendered before the block) is left out."""
+    config = config or {}
+    source = config["scene"] if isinstance(config.get("scene"), dict) else config
+    out = {k: source[k] for k in SPEC if k in source}
+    for k, v in LEGACY.items():
+        out.setdefault(k, v)
+    return out
+
+
 def recorded(config: dict | None, name: str):
-    """The scene setting ``name`` as ``config`` records it (a scenes, pairs or features manifest's
-    config, or the scene distribution a checkpoint keeps), else its :data:`LEGACY` value."""
-    return (config or {}).get(name, LEGACY[name])
+    """The scene setting ``name`` (one of :data:`LEGACY`'s) as ``config`` records it (see :func:`spec`)."""
+    return spec(config)[name]
 
 
 @dataclass(frozen=True)
@@ -80,6 +93,8 @@ class SceneSettings:
 
 #: the settings of a scene's occluders that a compose run records, in its config
 SETTINGS = tuple(f.name for f in dataclasses.fields(SceneSettings))
+#: the scene spec: those settings and the occlusion targets' range, what the evaluation's probes copy
+SPEC = SETTINGS + ("occlusion",)
 
 
 @dataclass

@@ -258,3 +258,25 @@ def test_trials_go_where_the_frozen_apdc_points_wrong_ways_included(small_pairs,
            str(tmp_path / "from_folder"))
     folder = formats.read_table(tmp_path / "from_folder", ["sample_id", "trial_index", "trial_direction"]).to_pylist()
     assert folder == first
+
+
+def test_pairs_and_features_carry_the_scenes_spec_and_train_reads_it_there(scenes_dir, tmp_path):
+    """One scene spec: the scenes manifest records it, render and embed carry it unchanged, and the
+    APDC's training reads it from the pairs it trains on, without the scenes folder."""
+    import shutil
+
+    from occgen import scene, train
+    from occgen.embed import EmbedConfig, embed
+    from occgen.render import RenderConfig, render
+
+    scenes = tmp_path / "scenes"
+    shutil.copytree(scenes_dir, scenes)
+    want = scene.spec(formats.read_manifest(scenes)["config"])
+    assert set(want) == set(scene.SPEC)
+    render(RenderConfig(scenes=str(scenes)), str(tmp_path / "pairs"))
+    embed(EmbedConfig(data=str(tmp_path / "pairs"), precision="fp32"), str(tmp_path / "features"))
+    for folder in ("pairs", "features"):
+        config = formats.read_manifest(tmp_path / folder)["config"]
+        assert config["scene"] == want and scene.spec(config) == want
+    shutil.rmtree(scenes)  # the pairs alone say how their scenes were drawn
+    assert train.scene_distribution(str(tmp_path / "pairs")) == want

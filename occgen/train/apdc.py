@@ -24,24 +24,26 @@ from .loop import TrainError, fit, fused_update, shuffled_batches, split_identit
 if TYPE_CHECKING:
     from ..models import APDC
 
-#: the compose settings that make a scene's occluders: what the evaluation's probes copy
-OCCLUDER_SETTINGS = scene.SETTINGS + ("occlusion",)
+#: the scene spec's settings (:data:`occgen.scene.SPEC`), what a checkpoint's scene distribution holds
+OCCLUDER_SETTINGS = scene.SPEC
 
 
 def scene_distribution(pairs_dir: str) -> dict | None:
-    """The occluder settings of the compose run behind a pairs folder (from the pairs manifest's
-    scenes folder), or None when that folder is no longer there to say."""
+    """The scene spec of the compose run behind a pairs folder (:func:`occgen.scene.spec`: what
+    the evaluation's probes copy), as the pairs manifest carries it; for pairs rendered before it
+    carried the spec, from the manifest of the scenes folder it names, or None when that folder is
+    no longer there to say."""
     try:
-        scenes = formats.read_manifest(pairs_dir)["config"].get("scenes")
-        config = formats.read_manifest(scenes)["config"] if scenes else None
+        config = formats.read_manifest(pairs_dir)["config"]
+        if "scene" not in config:
+            scenes = config.get("scenes")
+            config = formats.read_manifest(scenes)["config"] if scenes else None
     except (storage.StoreError, TypeError, KeyError):
         return None
-    config = dict(config or {})
-    for k in scene.LEGACY:  # scenes composed before the choice existed
-        config[k] = scene.recorded(config, k)
-    if not all(k in config for k in OCCLUDER_SETTINGS):
+    spec = scene.spec(config)
+    if not all(k in spec for k in OCCLUDER_SETTINGS):
         return None
-    return {k: config[k] for k in OCCLUDER_SETTINGS}
+    return {k: spec[k] for k in OCCLUDER_SETTINGS}
 
 
 @dataclass(frozen=True)
