@@ -651,6 +651,32 @@ def block_lfw_train(results: dict) -> str:
     return "\n".join(lines)
 
 
+def block_lfw_reading(results: dict) -> str:
+    """What the side-by-side table says of the full method against three APDC steps, by recognizer."""
+    runs = [(r, label) for r, label in LFW_COLUMNS if r in results["runs"]]
+    if not any(r in LFW_RUNS for r, _ in runs):
+        return ""
+    out = []
+    for recognizer in ("dlib", "sface"):
+        mine = [(r, label) for r, label in runs if label.startswith(recognizer)]
+        cells, found = 0, []
+        for r, label in mine:
+            report = results["runs"][r]["report"]
+            for s, t in report["table2"].items():
+                cells += 1
+                p = p_of(report, s, "apdc_mr", "apdc_3")
+                if p < 0.05:
+                    lead = "the full method leads" if t["apdc_mr"]["mean"] > t["apdc_3"]["mean"] else "three steps lead"
+                    found.append(f"{label.split(', ', 1)[1]} at step {s}, where {lead} (p = {p_text(p)})")
+        report = results["runs"][mine[0][0]]["report"]
+        t = next(iter(report["table2"].values()))
+        gap = round((t["clean"]["mean"] - t["baseline"]["mean"]) * report["pairs"])
+        out.append(f"With {recognizer} (a baseline gap of {gap} of the {report['pairs']} pairs), the full method and "
+                   f"three APDC steps differ significantly (McNemar p < 0.05) in {len(found)} of {cells} cells"
+                   + (": " + "; ".join(found) if found else "") + ".")
+    return " ".join(out)
+
+
 def block_lfw_commands(results: dict) -> str:
     """The commands of each lfw-train point, as the docs show them."""
     lines = []
@@ -808,6 +834,7 @@ BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fol
           "measures-reading": block_measures_reading, "bf16": block_bf16, "moves-commands": block_moves_commands,
           "moves-axis-diagonal": block_moves_axis_diagonal, "moves-way-out": block_moves_way_out,
           "moves-multi": block_moves_multi, "measure-change": block_measure_change, "lfw-train": block_lfw_train,
+          "lfw-train-reading": block_lfw_reading,
           "lfw-train-commands": block_lfw_commands}
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
 
