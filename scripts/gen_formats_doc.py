@@ -34,6 +34,7 @@ RGBA) and `label` columns as `ClassLabel`. With pyarrow, `pq.read_table(...)` gi
 | `occgen_version` | the package version that wrote the folder |
 | `command` | the command line that made it |
 | `config` | every setting that affects the output; a run with another config is refused unless `--overwrite` |
+| `config.scene` (pairs, features) | the scene spec, as the scenes folder's config records it and carried on unchanged: the occluders' settings (`gain`, `scale`, `across`, `soften`, `tolerance`, `max_rescales`, `max_redraws`, `occlusion`), the measure (`occlusion_of`), the move set (`moves`) and the occluders per scene (`occluders`); folders made before it lack it, and their scenes folder's config says the same |
 | `seed` | the seed of stages that draw random numbers |
 | `num_shards`, `complete` | how many shards the run has, and whether all are written |
 | `rows`, `bytes` | totals over the finished shards |
