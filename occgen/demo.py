@@ -124,10 +124,11 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         c = manifests["pairs_apdc"]["counters"]
         log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
-        metrics["mr"] = timed("train mr", _train, "mr", training.MrConfig(data=str(out / "pairs_apdc"), **epochs), out,
-                              progress, log)
-        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr", training.MrConfig(data=str(out / "pairs"), **epochs),
-                                    out, progress, log, name="mr_label")
+        metrics["mr"] = timed("train mr", _train, "mr", training.MrConfig(data=str(out / "pairs_apdc"), **epochs),
+                              out, progress, log)
+        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr",
+                                    training.MrConfig(data=str(out / "pairs"), **epochs), out, progress, log,
+                                    name="mr_label")
         if evaluate:
             metrics["eval"] = timed("eval", _evaluate, out, sample, progress, log, overwrite,
                                     40 if quick else None, recognizer, occlusion_of, seed, precision, occluders)
@@ -143,10 +144,10 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     pairs = out / "eval_pairs.txt"
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
-    cfg = evaluation.EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"), objects=str(out / "objects_val"),
-                     apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"), compare_mr=str(out / "mr_label.pt"),
-                     max_pairs=max_pairs, recognizer=recognizer, occlusion_of=occlusion_of, seed=seed,
-                     precision=precision, occluders=occluders)
+    cfg = evaluation.EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"),
+                                objects=str(out / "objects_val"), apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"),
+                                compare_mr=str(out / "mr_label.pt"), max_pairs=max_pairs, recognizer=recognizer,
+                                occlusion_of=occlusion_of, seed=seed, precision=precision, occluders=occluders)
     # what the report is made from: a resume whose models, objects, pairs and config are all the same
     # keeps the report an earlier run made, as it keeps the checkpoints
     made_from = {"config": json.loads(json.dumps(cfg.to_dict())), "objects_val": folder_fingerprint(cfg.objects),

@@ -6,8 +6,8 @@ An export is a writer like the stages: it opens its output through the output sh
 (:func:`occgen.output.committed_files`), which holds the lock for the whole run, and the format
 commits each file whole (renamed, or uploaded), so a failed or killed export never leaves a
 truncated file under a final name.  ``_export.json``, written last, records the format, the
-source folder, its fingerprint, the files and the sample count.  An output folder holding anything but an export's files is
-refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
+source folder, its fingerprint, the files and the sample count.  An output folder holding
+anything but an export's files is refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
 incomplete one is replaced without it, and nothing else is removed.
 
 Slim pairs rows carry ids only; ``join_scenes`` adds each pair's scene columns from the scenes

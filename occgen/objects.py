@@ -70,9 +70,10 @@ class ObjectBank:
         try:
             pack = ObjectPack(path)
             if pack.fingerprint == self.fingerprint and len(pack) == len(self.ids):
-                if pack.identity() != self.checked:  # a worker opening the file its planner checked skips it
+                identity = pack.identity()
+                if identity != self.checked:  # a worker opening the file its planner checked skips it
                     pack.verify()  # a cache folder may be shared: its pack is checked like an input
-                self.pack, self.checked = pack, pack.identity()
+                self.pack, self.checked = pack, identity
                 return path
         except PackError as e:
             if path.exists():

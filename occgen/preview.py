@@ -97,13 +97,18 @@ def write_preview(folder: str, out: str, n: int = 64, overwrite: bool = False) -
                                          "another --out")
 
     with output.committed_files(out, prepare) as target:
-        target.put(SHEET, imageio.encode_png(contact_sheet(folder, n=n), level=6), point=None)
+        target.put(SHEET, sheet_png(folder, n), point=None)
     return target.where(SHEET)
+
+
+def sheet_png(folder: str, n: int = 64) -> bytes:
+    """The contact sheet of ``folder``, as PNG bytes."""
+    return imageio.encode_png(contact_sheet(folder, n=n), level=6)
 
 
 def write_sheet(folder: str, out: str, n: int = 64) -> str:
     """Draw the contact sheet of ``folder`` and write it at ``out`` (a path, or a URL: one object)."""
-    data = imageio.encode_png(contact_sheet(folder, n=n), level=6)
+    data = sheet_png(folder, n)
     head, name = storage.split(out)
     storage.folder(head).put(name, data, point=None)  # whole or not at all, never through a symlink
     return out

@@ -50,10 +50,7 @@ def spec(config: dict | None) -> dict:
     ``config`` does not hold at all (a pairs folder rendered before the block) is left out."""
     config = config or {}
     source = config["scene"] if isinstance(config.get("scene"), dict) else config
-    out = {k: source[k] for k in SPEC if k in source}
-    for k, v in LEGACY.items():
-        out.setdefault(k, v)
-    return out
+    return {k: source.get(k, LEGACY.get(k)) for k in SPEC if k in source or k in LEGACY}  # in SPEC's order
 
 
 def recorded(config: dict | None, name: str):

@@ -65,14 +65,20 @@ def objects(work: Path) -> Path:
 
 
 def faces_of(name: str, work: Path) -> tuple[Path, list[str]]:
-    """The face folder of a point and compose's extra options for it."""
+    """The face folder of a point and compose's extra options for it (the demo's evaluation people
+    excluded from the sample's: :func:`excluded` writes their list)."""
     if name == "lfw-train":
         return DATA / "lfw-train", []
-    from occgen.demo import EVAL_IDENTITIES, sample_dir
+    from occgen.demo import sample_dir
 
-    exclude = work / "eval_identities.txt"  # the demo's evaluation people are never trained on
-    exclude.write_text("\n".join(EVAL_IDENTITIES) + "\n")
-    return sample_dir() / "faces", ["--exclude-identities", str(exclude)]
+    return sample_dir() / "faces", ["--exclude-identities", str(work / "eval_identities.txt")]
+
+
+def excluded(work: Path) -> None:
+    """The list of the demo's evaluation people, whom the sample's points never train on."""
+    from occgen.demo import EVAL_IDENTITIES
+
+    (work / "eval_identities.txt").write_text("\n".join(EVAL_IDENTITIES) + "\n")
 
 
 def point_dir(point: str, work: Path, recognizer: str = "dlib") -> Path:
@@ -86,11 +92,10 @@ def point_dir(point: str, work: Path, recognizer: str = "dlib") -> Path:
 def point_steps(point: str, work: Path, recognizer: str = "dlib") -> list[tuple[Path, list[str]]]:
     """The point's pipeline: each step's output and its occgen command."""
     name, num = point.split(":")
-    base = objects(work)
     out, rec = work / point.replace(":", "-"), point_dir(point, work, recognizer)
     faces, extra = faces_of(name, work)
     return [
-        (out / "scenes", ["compose", "--faces", str(faces), "--objects", str(base / "objects_train"), "--num", num,
+        (out / "scenes", ["compose", "--faces", str(faces), "--objects", str(work / "objects_train"), "--num", num,
                           *COMMON, "--out", str(out / "scenes"), *extra]),
         (out / "pairs", ["render", "--scenes", str(out / "scenes"), *COMMON, "--out", str(out / "pairs")]),
         (rec / "features", ["embed", "--data", str(out / "pairs"), "--recognizer", recognizer, *FP32, "--out",
@@ -102,7 +107,7 @@ def point_steps(point: str, work: Path, recognizer: str = "dlib") -> list[tuple[
         (rec / "models/mr.pt", ["train", "mr", "--pairs", str(rec / "pairs_apdc"), *COMMON, *FP32, "--out",
                                 str(rec / "models")]),
         (rec / "fold10", ["eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
-                          str(FOLD / "lfw-deepfunneled"), "--objects", str(base / "objects_val"), "--apdc",
+                          str(FOLD / "lfw-deepfunneled"), "--objects", str(work / "objects_val"), "--apdc",
                           str(rec / "models" / "apdc.pt"), "--mr", str(rec / "models" / "mr.pt"), "--occlusion-of",
                           "image", *COMMON, *FP32, "--out", str(rec / "fold10")]),
     ]
@@ -113,6 +118,8 @@ def run_point(point: str, work: Path, recognizer: str = "dlib") -> dict:
     name = point.split(":")[0]
     out, rec = work / point.replace(":", "-"), point_dir(point, work, recognizer)
     started = time.time()
+    objects(work)
+    excluded(work)
     minutes = {}
     for target, command in point_steps(point, work, recognizer):
         made = str(target.relative_to(out))

@@ -94,6 +94,7 @@ def test_demo_runs_on_shipped_sample(tmp_path):
         k: hashlib.sha256((demo / k).read_bytes()).hexdigest() for k in ("apdc.pt", "mr.pt", "mr_label.pt")}
     assert made_from["config"] == report["config"]
 
+
 def test_the_scaling_tables_are_the_stored_figures():
     """docs/eval.md's scaling table, its reading and the quantile curve are written from
     docs/scaling-results.json by scripts/scaling_curve.py: none is typed or stale."""

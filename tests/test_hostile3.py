@@ -139,7 +139,8 @@ def test_preview_takes_the_folder_lock_and_keeps_a_sheet_without_overwrite(small
             write_preview(str(small_pairs), str(out), n=4)
     assert not (out / "preview.png").exists()
     sheet = write_preview(str(small_pairs), str(out), n=4)
-    assert sheet == str(out / "preview.png") and sorted(p.name for p in out.iterdir()) == [storage.LOCK, "preview.png"]
+    assert sheet == str(out / "preview.png")
+    assert sorted(p.name for p in out.iterdir()) == [storage.LOCK, "preview.png"]
     first = (out / "preview.png").read_bytes()
     with pytest.raises(storage.OutputConflict, match="exists; pass --overwrite"):
         write_preview(str(small_pairs), str(out), n=2)

@@ -267,12 +267,12 @@ def test_pairs_and_features_carry_the_scenes_spec_and_train_reads_it_there(scene
 
     from occgen import scene, train
     from occgen.embed import EmbedConfig, embed
-    from occgen.render import RenderConfig, render
 
     scenes = tmp_path / "scenes"
     shutil.copytree(scenes_dir, scenes)
-    want = scene.spec(formats.read_manifest(scenes)["config"])
-    assert set(want) == set(scene.SPEC)
+    composed = formats.read_manifest(scenes)["config"]
+    want = {k: composed[k] for k in scene.SPEC}  # compose records every setting of the spec
+    assert scene.spec(composed) == want
     render(RenderConfig(scenes=str(scenes)), str(tmp_path / "pairs"))
     embed(EmbedConfig(data=str(tmp_path / "pairs"), precision="fp32"), str(tmp_path / "features"))
     for folder in ("pairs", "features"):

@@ -40,10 +40,8 @@ def scene_distribution(pairs_dir: str) -> dict | None:
             config = formats.read_manifest(scenes)["config"] if scenes else None
     except (storage.StoreError, TypeError, KeyError):
         return None
-    spec = scene.spec(config)
-    if not all(k in spec for k in OCCLUDER_SETTINGS):
-        return None
-    return {k: spec[k] for k in OCCLUDER_SETTINGS}
+    spec = scene.spec(config)  # in the order of OCCLUDER_SETTINGS
+    return spec if len(spec) == len(OCCLUDER_SETTINGS) else None
 
 
 @dataclass(frozen=True)
