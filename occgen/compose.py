@@ -230,23 +230,19 @@ class ComposeTask:
                "parallax_gain": gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
                "object_height": 0, "object_scale": 0.0, "soften": cfg.soften, "rescales": 0, "redraws": 0}
         placed: list = []
+        drawn = None
         if label:
-            rescales = redraws = 0
-            for attempt in range(TARGET_REDRAWS):
-                # a target (and sides) that no drawn object reaches is drawn again, from the same stream
-                target = float(rng.uniform(*cfg.occlusion))
-                sides = scene.draw_sides(rng, settings, move_set.side_of(label), move_set.sides)
-                drawn = scene.occlude(rng, settings, sides, target, len(self.objects), self._object)
-                rescales, redraws = rescales + drawn.rescales, redraws + drawn.redraws
-                if drawn.placed:
-                    break
-                counters["target_redraws"] += 1
-            else:
+            drawn = scene.draw_scene(rng, settings, face, gain, draw_target=lambda r: r.uniform(*cfg.occlusion),
+                                     draw_move=lambda r: label, sides_of=move_set, move_set=move_set,
+                                     n_objects=len(self.objects), get_object=self._object, tries=TARGET_REDRAWS,
+                                     as_stored=True)
+            if drawn is None:
                 raise ComposeError(f"sample {sample_id}: no object reached any of {TARGET_REDRAWS} occlusion targets "
                                    f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within tolerance {cfg.tolerance}; "
                                    "widen occlusion or scale, or raise tolerance")
-            row["occlusion_target"] = target
-            row["rescales"], row["redraws"] = rescales, redraws
+            counters["target_redraws"] += drawn.target_redraws
+            row["occlusion_target"] = drawn.target
+            row["rescales"], row["redraws"] = drawn.rescales, drawn.redraws
             placed = drawn.placed
         elif rng.random() < cfg.none_beside:
             sides = move_set.sides
@@ -261,6 +257,7 @@ class ComposeTask:
                 placed = [scene.Placed(j, side, occluder, spot[0], spot[1], factor)]
                 counters["none_with_object"] += 1
         occluder, x, y = scene.union(placed)
+        view_of = drawn.view if drawn is not None else Scene(face, occluder, float(x), float(y), gain)
         if placed:
             first = placed[0]
             row.update(object_id=self.objects.ids[first.object_index], category=self.objects.categories[first.object_index],
@@ -268,14 +265,12 @@ class ComposeTask:
                        object_height=int(occluder.shape[0]), object_scale=first.scale)
         row["occluder_ids"] = [self.objects.ids[p.object_index] for p in placed]
         row["occluder_sides"] = [p.side for p in placed]
-        view_of = Scene(face=face, occluder=occluder, x=float(x), y=float(y), gain=gain)
         row["needed_distances"] = [0.0] * len(move_set.occluding)
-        if label:
-            row["needed_distances"] = scene.stored_distances(view_of, move_set)
-            shortest = scene.way_out(row["needed_distances"], label, move_set)
-            if shortest != label:  # a thin occluder on the face's axis can clear sooner the other way
+        if drawn is not None:
+            row["needed_distances"] = drawn.distances
+            if drawn.label != label:  # a thin occluder on the face's axis can clear sooner the other way
                 counters["relabelled"] += 1
-                label = row["label"] = shortest
+                label = row["label"] = drawn.label
         image, mask = camera.view(view_of)
         occlusion = template.occlusion(mask, cfg.occlusion_of)
         row.update(

@@ -214,6 +214,53 @@ def occlude(rng: np.random.Generator, settings: SceneSettings, sides: list[str],
     return out
 
 
+@dataclass
+class DrawnScene:
+    """A scene drawn by :func:`draw_scene`: the view to render, what was placed, and its label."""
+
+    view: Scene  # the face, the occluders' union at its top-left, the parallax gain
+    placed: list[Placed]
+    label: int  # the shortest way out (a tie goes to ``drawn``)
+    distances: list[float]  # the needed move along each occluding move, in label order
+    target: float  # the occlusion the occluders were placed to reach
+    drawn: int  # the move away from the side the first occluder came from
+    rescales: int = 0
+    redraws: int = 0
+    target_redraws: int = 0  # targets (and sides) drawn again because no object reached one
+
+
+def draw_scene(rng: np.random.Generator, settings: SceneSettings, face: np.ndarray, gain: float, *,
+               draw_target, draw_move, sides_of: MoveSet, move_set: MoveSet, n_objects: int, get_object,
+               tries: int, as_stored: bool) -> DrawnScene | None:
+    """Sample, place and label one occluded scene of ``face`` at parallax ``gain``: compose's samples
+    and the evaluation's probes alike.
+
+    Each of up to ``tries`` attempts draws a target (``draw_target(rng)``), the move away from the
+    first occluder's side (``draw_move(rng)``, a label of ``sides_of``), the other occluders' sides
+    (:func:`draw_sides`) and the objects (:func:`occlude`); a target no object reaches is drawn again
+    from the same stream.  None when every attempt fails.
+
+    The label is the shortest way out over ``move_set`` (:func:`way_out`).  ``as_stored``: from the
+    needed moves as a row stores them (:func:`stored_distances`, compose's, so a row gives back its
+    label), else from the exact ones (the probes', which nothing stores)."""
+    rescales = redraws = 0
+    for attempt in range(tries):
+        target = float(draw_target(rng))
+        drawn = int(draw_move(rng))
+        sides = draw_sides(rng, settings, sides_of.side_of(drawn), sides_of.sides)
+        occlusion = occlude(rng, settings, sides, target, n_objects, get_object)
+        rescales, redraws = rescales + occlusion.rescales, redraws + occlusion.redraws
+        if occlusion.placed:
+            break
+    else:
+        return None
+    occluder, x, y = occlusion.layer()
+    view = Scene(face, occluder, float(x), float(y), gain)
+    distances = stored_distances(view, move_set) if as_stored else camera.needed_distances(view, move_set.occluding)
+    return DrawnScene(view, occlusion.placed, way_out(distances, drawn, move_set), distances, target, drawn,
+                      rescales, redraws, attempt)
+
+
 def stored_distances(scene: Scene, move_set: MoveSet) -> list[float]:
     """The needed move along each occluding move of ``move_set`` (label order), as the float32
     values a row stores, rounded up (never short of clearing the face), for the scene as its row

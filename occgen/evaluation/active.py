@@ -69,21 +69,15 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, setting
     gain = float(rng.uniform(*settings.gain))
     if level <= 0:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0)
-    for _ in range(PROBE_REDRAWS):
-        drawn = int(rng.integers(1, len(PROBE_SIDES) + 1))
-        sides = scenes.draw_sides(rng, settings, moves.AXIS.side_of(drawn), PROBE_SIDES)
-        occlusion = scenes.occlude(rng, settings, sides, level, len(objects), objects.__getitem__)
-        if occlusion.placed:
-            break
-    else:
+    drawn = scenes.draw_scene(rng, settings, face, gain, draw_target=lambda r: level,
+                              draw_move=lambda r: r.integers(1, len(PROBE_SIDES) + 1), sides_of=moves.AXIS,
+                              move_set=move_set, n_objects=len(objects), get_object=objects.__getitem__,
+                              tries=PROBE_REDRAWS, as_stored=False)
+    if drawn is None:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0, placed=False)
-    occluder, x, y = occlusion.layer()
-    scene = Scene(face, occluder, float(x), float(y), gain)
-    _, mask = camera.view(scene)
-    distances = camera.needed_distances(scene, move_set.occluding)
-    label = scenes.way_out(distances, drawn, move_set)
-    return Probe(scene, label, distances[label - 1], template.occlusion(mask, settings.occlusion_of),
-                 occluders=len(occlusion.placed))
+    _, mask = camera.view(drawn.view)
+    return Probe(drawn.view, drawn.label, drawn.distances[drawn.label - 1],
+                 template.occlusion(mask, settings.occlusion_of), occluders=len(drawn.placed))
 
 
 class Session:
