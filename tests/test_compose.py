@@ -295,6 +295,30 @@ def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_p
     assert not list((tmp_path / "never").glob("*.parquet"))
 
 
+def test_a_face_folder_is_read_through_its_symlinks_and_its_fingerprint_follows_their_targets(tmp_path):
+    """A user's face folder is read as it looks: a linked identity folder and a linked face are
+    faces, and replacing a link's target changes the fingerprint (a resumed compose sees it)."""
+    import os
+    import shutil
+
+    from occgen.faces import open_faces
+
+    photos = sorted((SAMPLE / "faces").glob("*/*.jpg"))[:3]
+    (tmp_path / "elsewhere" / "Bob").mkdir(parents=True)
+    shutil.copy(photos[0], tmp_path / "elsewhere" / "Bob" / "Bob_0001.jpg")
+    shutil.copy(photos[1], tmp_path / "target.jpg")
+    (tmp_path / "faces" / "Ann").mkdir(parents=True)
+    shutil.copy(photos[2], tmp_path / "faces" / "Ann" / "Ann_0001.jpg")
+    os.symlink(tmp_path / "target.jpg", tmp_path / "faces" / "Ann" / "Ann_0002.jpg")
+    os.symlink(tmp_path / "elsewhere" / "Bob", tmp_path / "faces" / "Bob")
+    src = open_faces(tmp_path / "faces")
+    assert [src.face_id(i) for i in range(len(src))] == ["Ann/Ann_0001.jpg", "Ann/Ann_0002.jpg", "Bob/Bob_0001.jpg"]
+    assert src.get(1).jpeg == photos[1].read_bytes() and src.get(2).identity == "Bob"
+    before = src.fingerprint()
+    shutil.copy(photos[0], tmp_path / "target.jpg")  # the link's target rewritten: another size
+    assert open_faces(tmp_path / "faces").fingerprint() != before
+
+
 def test_a_large_recordio_index_is_shared_by_name_not_copied_to_workers(tmp_path, monkeypatch):
     import pickle
     import tempfile

@@ -335,6 +335,26 @@ def _recordio(folder, n):
     return folder
 
 
+def test_a_face_folder_and_its_copy_in_a_bucket_list_the_same_faces_in_the_same_order(s3, tmp_path):
+    """One face source for both: an identity that begins another's name ("Ali", "Ali-Khan") sorts
+    the same on a disk and in a bucket, so a face's index (which compose records) is the same."""
+    import shutil
+
+    from occgen.faces import open_faces
+
+    photo = next((SAMPLE / "faces").glob("*/*.jpg"))
+    for name in ("Ali", "Ali-Khan", "Ali.B", "Alia"):
+        (tmp_path / "faces" / name).mkdir(parents=True)
+        for k in (1, 2):
+            shutil.copy(photo, tmp_path / "faces" / name / f"{name}_000{k}.jpg")
+    s3.upload(tmp_path / "faces", "inputs", "prefixed")
+    local, remote = open_faces(tmp_path / "faces"), open_faces("s3://inputs/prefixed")
+    ids = [local.face_id(i) for i in range(len(local))]
+    assert ids[:2] == ["Ali/Ali_0001.jpg", "Ali/Ali_0002.jpg"] and len(ids) == 8
+    assert [remote.face_id(i) for i in range(len(remote))] == ids
+    assert [remote.identity(i) for i in range(len(remote))] == [local.identity(i) for i in range(len(local))]
+
+
 def test_a_recordio_in_a_bucket_is_read_by_byte_ranges(s3, tmp_path, local_run):
     from occgen.faces import open_faces
 
@@ -342,11 +362,11 @@ def test_a_recordio_in_a_bucket_is_read_by_byte_ranges(s3, tmp_path, local_run):
     s3.upload(rec, "inputs", "ms1m")
     size = (rec / "train.rec").stat().st_size
     faces = open_faces("s3://inputs/ms1m")
-    assert type(faces).__name__ == "RemoteRecordIOFaces" and len(faces) == 300
+    assert type(faces).__name__ == "RecordIOFaces" and faces.folder.remote and len(faces) == 300
     local = open_faces(rec)
     for i in (0, 150, 299):
         assert faces.get(i).jpeg == local.get(i).jpeg and faces.identity(i) == local.identity(i)
-    fetched = faces._file().cache.total_requested_bytes
+    fetched = faces._file().raw.cache.total_requested_bytes
     assert 0 < fetched < size / 4, (fetched, size)  # three records' ranges, not the file
     assert [f.face_id for f in faces][:5] == [f.face_id for f in local][:5]  # streaming in order
     args = ("--objects", local_run / "objects", "--num", 96, "--samples-per-shard", 32)
@@ -451,7 +471,7 @@ def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path,
     path.write_text("\n".join(lines) + "\n")
     s3.client().put_object(Bucket="inputs", Key="ms1m/faces.tsv", Body=path.read_bytes())
     faces, local = open_faces("s3://inputs/ms1m/faces.tsv"), open_faces(path)
-    assert type(faces).__name__ == "RemoteTsvFaces" and len(faces) == len(local) == 200
+    assert type(faces).__name__ == "TsvFaces" and faces.folder.remote and len(faces) == len(local) == 200
     for i in (3, 120, 199):
         assert faces.get(i).jpeg == local.get(i).jpeg and faces.identity(i) == local.identity(i)
     assert faces._f.raw.cache.total_requested_bytes < path.stat().st_size / 4  # ranges, not the file

@@ -104,26 +104,23 @@ def face_record(index: int, face_id: str, identity: str, data: bytes) -> FaceRec
     return FaceRecord(index, face_id, identity, image, data if passes else None)
 
 
-def detect_format(path: str | Path) -> str:
-
-    if storage.is_url(path):
-        if str(path).rstrip("/").endswith((".tsv", ".txt")):
-            return "tsv"
-        if str(path).rstrip("/").endswith(".rec") or "train.rec" in {e.name for e in storage.folder(path).list()}:
-            return "recordio"
-        return "folder"
-    path = Path(path)
-    if path.is_dir():
-        if (path / "train.rec").is_file():
-            return "recordio"
-        return "folder"
-    if path.suffix == ".rec":
-        return "recordio"
-    if path.suffix in (".tsv", ".txt"):
+def detect_format(location) -> str:
+    """The built-in format of the face source at ``location`` (a path or a URL): by its name's
+    suffix, else a folder (or prefix) that holds ``train.rec`` is a RecordIO, any other an image
+    folder."""
+    text = str(location).rstrip("/")
+    if text.endswith((".tsv", ".txt")):
         return "tsv"
-    if not path.exists():
-        raise InputError(f"face source {path} does not exist")
-    raise InputError(f"cannot tell the format of {path}; name it with --faces-format ({', '.join(FORMATS)})")
+    if text.endswith(".rec"):
+        return "recordio"
+    folder = storage.folder(location)
+    if folder.exists():
+        train = folder.entry("train.rec")
+        return "recordio" if train is not None and train.kind == "file" else "folder"
+    head, name = storage.split(location)
+    if storage.folder(head).entry(name) is None:
+        raise InputError(f"face source {location} does not exist")
+    raise InputError(f"cannot tell the format of {location}; name it with --faces-format ({', '.join(FORMATS)})")
 
 
 def open_faces(path: str | Path, fmt: str | None = None) -> FaceSource:

@@ -18,7 +18,11 @@ The format, as dmlc-core and mxnet write it:
 
 from __future__ import annotations
 
+import hashlib
+import os
 import struct
+import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator
@@ -27,8 +31,6 @@ import numpy as np
 
 from .. import storage, userfiles
 from ..errors import InputError
-from ..objectpack import default_cache_dir
-from ..stage import files_fingerprint
 from . import BadFace, FaceRecord, face_record
 
 MAGIC = 0xCED7230A
@@ -149,38 +151,76 @@ def write_recordio(rec_path: str | Path, items: list[tuple[IRHeader, bytes]]) ->
 # ------------------------------------------------------------------------------------- reader
 
 class RecordIOFaces:
-    """Faces of an insightface RecordIO; random access through the index, or streaming."""
+    """Faces of an insightface RecordIO (``train.rec`` with its ``train.idx``, or the folder or
+    prefix that holds them), on a local disk or in object storage (``s3://bucket/ms1m``), read where
+    it is: random access through the index, each face one read of its record (in object storage a
+    ranged read of :data:`RANGE_BYTES` from its offset, never the whole file), or streaming in order
+    (blocks of :data:`STREAM_BYTES`)."""
 
     format = "recordio"
+    #: bytes fetched per random read: one record (an aligned 112x112 JPEG is 5-15 KB) in one request
+    RANGE_BYTES = 64 << 10
+    #: bytes fetched per read while streaming the whole file in order
+    STREAM_BYTES = 16 << 20
 
-    def __init__(self, path: str | Path):
-        path = Path(path)
-        self.rec = path / "train.rec" if path.is_dir() else path
-        self.idx = self.rec.with_suffix(".idx")
-        if not self.rec.exists():
+    def __init__(self, location):
+        if not str(location).rstrip("/").endswith(".rec") and storage.folder(location).exists():
+            location = storage.join(location, "train.rec")
+        head, self.name = storage.split(location)
+        self.folder = storage.folder(head)
+        self.rec = self.folder.where(self.name)
+        self.entry = self.folder.entry(self.name)
+        if self.entry is None:
             raise InputError(f"{self.rec} does not exist")
-        userfiles.check_regular(self.rec, "face source")
-        if self.idx.exists():
-            userfiles.check_regular(self.idx, "list")
-        self.size = self.rec.stat().st_size
+        if self.entry.kind != "file":
+            userfiles.check_regular(self.rec, "face source")
+        self.idx_entry = self.folder.entry(os.path.splitext(self.name)[0] + ".idx")
+        if self.idx_entry is not None and self.idx_entry.kind != "file":
+            userfiles.check_regular(self.folder.where(self.idx_entry.name), "list")
+        self.size = self.entry.size
         #: the byte offset of each key (None without an index file)
-        self.offsets = RecordIndex(*_shared_index(self.idx)) if self.idx.is_file() else None
+        self.offsets = RecordIndex(*self._index()) if self.idx_entry is not None else None
         self._f = None
         self.header0 = None
         self.keys = self._image_keys()
         self._identity_cache: dict[int, str] = {}
 
     def fingerprint(self) -> str:
-        """The .rec and .idx files' sizes and modification times."""
-        return files_fingerprint([self.rec, self.idx])
+        """The .rec and .idx files' names, sizes and versions (modification times, or the store's ETags)."""
+        h = hashlib.sha256()
+        for e in (self.entry, self.idx_entry):
+            h.update((f"{e.name}\t{e.size}\t{e.version}\n" if e else "idx\tmissing\n").encode())
+        return h.hexdigest()
+
+    def _index(self, path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The index: a small one parsed in memory; a large one memory-mapped from an array file
+        made once per ``.idx`` (by its location, size and version) in the temporary folder, so the
+        workers of a run share its pages instead of each holding a copy (``path``: that file's
+        name, made again where it is not, on another node)."""
+        e = self.idx_entry
+        where = self.folder.where(e.name)
+        if path is None:
+            if e.size < SHARED_INDEX_KEYS * 8:  # fewer keys than that, for sure
+                return parse_index(self.folder.read(e.name, "list"), where)
+            tag = hashlib.sha256(f"{where}\t{e.size}\t{e.version}".encode()).hexdigest()[:24]
+            path = os.path.join(tempfile.gettempdir(), f"occgen-recordio-index-{tag}.npy")
+        if not os.path.isfile(path):
+            keys, offsets = parse_index(self.folder.read(e.name, "list"), where)
+            if keys.size < SHARED_INDEX_KEYS:
+                return keys, offsets
+            tmp = f"{path}.tmp-{os.getpid()}"
+            np.save(tmp, np.stack([keys, offsets]))
+            os.replace(tmp + ".npy", path)
+        both = np.load(path, mmap_mode="r")
+        return both[0], both[1]
 
     def _file(self) -> BinaryIO:
         if self._f is None:
-            self._f = open(self.rec, "rb")
+            self._f = self.folder.open_read(self.name, "face source", self.RANGE_BYTES)
         return self._f
 
     def _stream(self) -> BinaryIO:
-        return open(self.rec, "rb")
+        return self.folder.open_read(self.name, "face source", self.STREAM_BYTES)
 
     def __getstate__(self):
         # a worker gets the index by the name of its memory-mapped file, and no identity cache
@@ -194,7 +234,7 @@ class RecordIOFaces:
     def __setstate__(self, state):
         self.__dict__.update(state)
         if isinstance(self.offsets, str):  # the name of the shared index file
-            self.offsets = RecordIndex(*_shared_index(self.idx, self.offsets))
+            self.offsets = RecordIndex(*self._index(self.offsets))
             if self.keys is None:
                 self.keys = self.offsets.keys
 
@@ -299,14 +339,12 @@ class RecordIndex:
         return len(self.keys)
 
 
-def parse_index(idx: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The keys (sorted) and byte offsets of a ``.idx`` file, as int64 arrays."""
-    text = userfiles.read_bytes(idx, "list")
+def parse_index(text: bytes, idx: str) -> tuple[np.ndarray, np.ndarray]:
+    """The keys (sorted) and byte offsets of the ``.idx`` file ``idx`` whose bytes are ``text``, as
+    int64 arrays."""
     lines = text.count(b"\n") + (1 if text and not text.endswith(b"\n") else 0)
     values = None
     if b" " not in text and b"\n\n" not in text and text.count(b"\t") == lines:  # the usual file: parse in C
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             try:
@@ -339,117 +377,12 @@ def parse_index(idx: Path) -> tuple[np.ndarray, np.ndarray]:
 SHARED_INDEX_KEYS = 100_000
 
 
-def _shared_index(idx: Path, path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The index of ``idx``: small ones in memory; large ones memory-mapped from an array file
-    made once per ``.idx`` (by its size and modification time) in the temporary folder, so the
-    workers of a run share its pages instead of each holding a copy."""
-    import hashlib
-    import os
-    import tempfile
-
-    if path is None:
-        st = idx.stat()
-        if st.st_size < SHARED_INDEX_KEYS * 8:  # fewer keys than that, for sure
-            return parse_index(idx)
-        tag = hashlib.sha256(f"{idx.resolve()}\t{st.st_size}\t{st.st_mtime_ns}".encode()).hexdigest()[:24]
-        path = os.path.join(tempfile.gettempdir(), f"occgen-recordio-index-{tag}.npy")
-    if not os.path.isfile(path):
-        keys, offsets = parse_index(idx)
-        if keys.size < SHARED_INDEX_KEYS:
-            return keys, offsets
-        tmp = f"{path}.tmp-{os.getpid()}"
-        np.save(tmp, np.stack([keys, offsets]))
-        os.replace(tmp + ".npy", path)
-    both = np.load(path, mmap_mode="r")
-    return both[0], both[1]
-
-
 def _label_identity(header: IRHeader) -> str:
     label = header.label
     value = float(label[0]) if isinstance(label, np.ndarray) else float(label)
     return str(int(value)) if value.is_integer() else str(value)
 
 
-class RemoteRecordIOFaces(RecordIOFaces):
-    """An insightface RecordIO in object storage (``s3://bucket/ms1m/train.rec``, or the prefix
-    that holds ``train.rec``), read where it is: each face is one ranged read of its record (a
-    block of :data:`RANGE_BYTES` from its offset), never the whole file.  The ``.idx`` is copied
-    once per node into the local cache folder (:func:`occgen.objectpack.default_cache_dir`), by its
-    URL, size and ETag, and used from there as a local index is."""
-
-    #: bytes fetched per random read: one record (an aligned 112x112 JPEG is 5-15 KB) in one request
-    RANGE_BYTES = 64 << 10
-    #: bytes fetched per read while streaming the whole file in order
-    STREAM_BYTES = 16 << 20
-
-    def __init__(self, url: str):
-        url = url.rstrip("/")
-        self.url = url if url.endswith(".rec") else url + "/train.rec"
-        head, name = storage.split(self.url)
-        self.folder = storage.folder(head)
-        self.name = name
-        listing = {e.name: e for e in self.folder.list()}
-        if name not in listing:
-            raise InputError(f"{self.url} does not exist")
-        self.entry = listing[name]
-        self.idx_entry = listing.get(name[:-len(".rec")] + ".idx")
-        self.size = self.entry.size
-        self.rec = self.url
-        self.idx = self._local_index()
-        self.offsets = RecordIndex(*_shared_index(self.idx)) if self.idx is not None else None
-        self._f = None
-        self.header0 = None
-        self.keys = self._image_keys()
-        self._identity_cache = {}
-
-    def _local_index(self) -> Path | None:
-        """The ``.idx``'s local copy in this node's cache folder, made when it is not there."""
-        import hashlib
-
-
-        if self.idx_entry is None:
-            return None
-        e = self.idx_entry
-        tag = hashlib.sha256(f"{self.url}\t{e.size}\t{e.version}".encode()).hexdigest()[:24]
-        path = Path(default_cache_dir()) / f"recordio-index-{tag}.idx"
-        if not (path.is_file() and path.stat().st_size == e.size):
-            if e.size > userfiles.LIMITS["list"]:
-                raise InputError(f"{self.folder.where(e.name)} is larger than an index can be")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            storage.write_whole(path, self.folder.read(e.name, "list"), point=None)
-        return path
-
-    def fingerprint(self) -> str:
-        """The .rec and .idx objects' names, sizes and ETags."""
-        import hashlib
-
-        h = hashlib.sha256()
-        for e in (self.entry, self.idx_entry):
-            h.update((f"{e.name}\t{e.size}\t{e.version}\n" if e else "idx\tmissing\n").encode())
-        return h.hexdigest()
-
-    def _open(self, block: int):
-        key = self.folder._key(self.name)
-        try:
-            return self.folder.fs.open(key, "rb", block_size=block, cache_type="readahead")
-        except Exception as e:  # noqa: BLE001
-            raise self.folder._fail("read", e, self.name) from None
-
-    def _file(self) -> BinaryIO:
-        if self._f is None:
-            self._f = self._open(self.RANGE_BYTES)
-        return self._f
-
-    def __getstate__(self):
-        return {"url": self.url}
-
-    def __setstate__(self, state):  # on a worker or another node: its own listing and index copy
-        self.__init__(state["url"])
-
-    def _stream(self) -> BinaryIO:
-        return self._open(self.STREAM_BYTES)  # in order, in large blocks
-
-
-def open_source(path) -> "RecordIOFaces":
-    """The recordio face source at ``path``: a local one, or one in object storage."""
-    return RemoteRecordIOFaces(path) if storage.is_url(path) else RecordIOFaces(path)
+def open_source(location) -> RecordIOFaces:
+    """The recordio face source at ``location``: on a local disk, or in object storage."""
+    return RecordIOFaces(location)

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import base64
 import binascii
-from pathlib import Path
+import hashlib
 from typing import Iterator
 
 import numpy as np
 
 from .. import storage, userfiles
 from ..errors import InputError
-from ..stage import files_fingerprint
 from . import BadFace, FaceRecord, face_record
 
 #: the longest line read (a face of 256 MB in base64): a file with a longer one is refused, not read
@@ -54,23 +53,33 @@ def parse_line(line: bytes) -> tuple[str, str, bytes]:
 
 
 class TsvFaces:
-    format = "tsv"
+    """An MS-Celeb TSV on a local disk or in object storage, read where it is: indexed by streaming
+    it once, then each face read from its line's offset (in object storage, one ranged read of
+    :data:`RANGE_BYTES`; the stream in blocks of :data:`STREAM_BYTES`)."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        if not self.path.exists():
-            raise InputError(f"{self.path} does not exist")
-        userfiles.check_regular(self.path, "face source")
+    format = "tsv"
+    RANGE_BYTES = 64 << 10
+    STREAM_BYTES = 16 << 20
+
+    def __init__(self, location):
+        self.path = location
+        head, self.name = storage.split(location)
+        self.folder = storage.folder(head)
+        self.entry = self.folder.entry(self.name)
+        if self.entry is None:
+            raise InputError(f"{location} does not exist")
+        if self.entry.kind != "file":
+            userfiles.check_regular(self.folder.where(self.name), "face source")
         self.offsets = self._index()
         self._f = None
 
     def fingerprint(self) -> str:
-        """The TSV file's size and modification time."""
-        return files_fingerprint([self.path])
+        """The file's name, size and version (its modification time, or the store's ETag)."""
+        return hashlib.sha256(f"{self.entry.name}\t{self.entry.size}\t{self.entry.version}\n".encode()).hexdigest()
 
     def _open(self, random: bool = False):
         """The file, for streaming through it or (``random``) for reading one line at an offset."""
-        return open(self.path, "rb")
+        return self.folder.open_read(self.name, "face source", self.RANGE_BYTES if random else self.STREAM_BYTES)
 
     def _index(self) -> np.ndarray:
         offsets = [0]
@@ -124,40 +133,6 @@ class TsvFaces:
                 index += 1
 
 
-class RemoteTsvFaces(TsvFaces):
-    """An MS-Celeb TSV in object storage, read where it is: indexed by streaming it once in large
-    blocks, then each face one ranged read (a block of :data:`RANGE_BYTES` from its line's offset)."""
-
-    RANGE_BYTES = 64 << 10
-    STREAM_BYTES = 16 << 20
-
-    def __init__(self, url: str):
-        self.path = url
-        head, self.name = storage.split(url)
-        self.folder = storage.folder(head)
-        self.entry = next((e for e in self.folder.list() if e.name == self.name), None)
-        if self.entry is None:
-            raise InputError(f"{url} does not exist")
-        self.offsets = self._index()
-        self._f = None
-
-    def fingerprint(self) -> str:
-        """The object's name, size and ETag."""
-        import hashlib
-
-        return hashlib.sha256(f"{self.entry.name}\t{self.entry.size}\t{self.entry.version}\n".encode()).hexdigest()
-
-    def _open(self, random: bool = False):
-        import io
-
-        block = self.RANGE_BYTES if random else self.STREAM_BYTES
-        try:
-            raw = self.folder.fs.open(self.folder._key(self.name), "rb", cache_type="readahead", block_size=block)
-        except Exception as e:  # noqa: BLE001
-            raise self.folder._fail("read", e, self.name) from None
-        return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
-
-
-def open_source(path) -> "TsvFaces":
-    """The tsv face source at ``path``: a local one, or one in object storage."""
-    return RemoteTsvFaces(path) if storage.is_url(path) else TsvFaces(path)
+def open_source(location) -> TsvFaces:
+    """The tsv face source at ``location``: a local file, or an object in object storage."""
+    return TsvFaces(location)

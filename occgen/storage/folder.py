@@ -25,7 +25,7 @@ class NotFound(StorageError):
 @dataclass(frozen=True)
 class Entry:
     """One thing directly in a folder: ``kind`` is ``file`` for a regular file or an object,
-    else ``symlink``, ``folder`` or ``special``; ``version`` is what changes when it is rewritten
+    else ``symlink``, ``folder``, ``special`` or (a local link followed to nothing) ``missing``; ``version`` is what changes when it is rewritten
     (modification time, or the store's ETag)."""
 
     name: str
@@ -68,8 +68,25 @@ class Folder:
         (its caller removes it)."""
         ...
 
-    def tree(self, depth: int) -> list[Entry]:
-        """Every object down to ``depth`` levels below the folder, named by its path under it."""
+    def tree(self, depth: int, follow_links: bool = False) -> list[Entry]:
+        """Every object down to ``depth`` levels below the folder, named by its path under it.
+        ``follow_links``: as a user's input folder is read, through symlinks (a linked folder is
+        walked, a linked file listed as its target); an object store has none."""
+        ...
+
+    def entry(self, name: str) -> Entry | None:
+        """The object ``name`` as a listing gives it (a local symlink as its target), or None."""
+        return next((e for e in self.list() if e.name == name), None)
+
+    def check_source(self, noun: str) -> None:
+        """Refuse, in one line, a folder a run reads from that cannot be there: a local folder that
+        does not exist (``noun`` names it), a prefix in a bucket that does not exist."""
+        ...
+
+    def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
+        """``name`` opened for reading, buffered and seekable: a local file as it is (a regular file
+        within the bound of ``kind``), an object read ``block`` bytes ahead at a time, never
+        fetched whole."""
         ...
 
     def publish(self, make, *, last: str | None = None):

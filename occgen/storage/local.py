@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from .. import faults, userfiles
-from ..errors import WriteFailed
+from ..errors import InputError, WriteFailed
 from .folder import Entry, Folder
 from .location import local_path
 
@@ -110,6 +110,12 @@ def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manif
         os.replace(tmp, path)
 
 
+def _kind(st: os.stat_result) -> str:
+    if stat.S_ISDIR(st.st_mode):
+        return "folder"
+    return "file" if stat.S_ISREG(st.st_mode) else "special"
+
+
 class LocalFolder(Folder):
     remote = False
     noun = "folder"
@@ -125,36 +131,48 @@ class LocalFolder(Folder):
         return self._scan(self.path, "")
 
     @staticmethod
-    def _scan(path: Path, prefix: str) -> list[Entry]:
+    def _scan(path: Path, prefix: str, follow_links: bool = False) -> list[Entry]:
         out = []
         with os.scandir(path) as entries:
             for e in entries:
-                st = e.stat(follow_symlinks=False)
-                if e.is_symlink():
-                    kind = "symlink"
-                elif stat.S_ISDIR(st.st_mode):
-                    kind = "folder"
-                elif stat.S_ISREG(st.st_mode):
-                    kind = "file"
-                else:
-                    kind = "special"
-                out.append(Entry(prefix + e.name, kind, st.st_size, str(st.st_mtime_ns)))
+                try:
+                    st = e.stat(follow_symlinks=follow_links)
+                except OSError:  # a link to nothing
+                    out.append(Entry(prefix + e.name, "missing", 0, ""))
+                    continue
+                out.append(Entry(prefix + e.name, "symlink" if e.is_symlink() and not follow_links else _kind(st),
+                                 st.st_size, str(st.st_mtime_ns)))
         return sorted(out, key=lambda e: e.name)
 
-    def tree(self, depth: int) -> list[Entry]:
+    def tree(self, depth: int, follow_links: bool = False) -> list[Entry]:
         """Everything down to ``depth`` levels below the folder, named by its path under it: the
-        folders are walked (never through a symlink), and a folder at the last level is listed as one."""
+        folders are walked (through a symlink only with ``follow_links``), and a folder at the
+        last level is listed as one."""
         out, level = [], [(self.path, "")]
         for k in range(depth):
             deeper = []
             for path, prefix in level:
-                for e in self._scan(path, prefix):
+                for e in self._scan(path, prefix, follow_links):
                     if e.kind == "folder" and k + 1 < depth:
                         deeper.append((self.path / e.name, e.name + "/"))
                     else:
                         out.append(e)
             level = deeper
         return sorted(out, key=lambda e: e.name)
+
+    def entry(self, name: str) -> Entry | None:
+        try:
+            st = os.stat(self.path / name)
+        except FileNotFoundError:
+            return None
+        return Entry(name, _kind(st), st.st_size, str(st.st_mtime_ns))
+
+    def check_source(self, noun: str) -> None:
+        if not self.path.is_dir():
+            raise InputError(f"{noun} {self.location} does not exist")
+
+    def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
+        return userfiles.open_regular(self.path / name, kind)
 
     def read(self, name: str, kind: str = "shard") -> bytes:
         return userfiles.read_bytes(self.path / name, kind)

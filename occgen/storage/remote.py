@@ -8,6 +8,7 @@ come from the store's own environment (``AWS_ACCESS_KEY_ID``, ``AWS_ENDPOINT_URL
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -238,7 +239,7 @@ class RemoteFolder(Folder):
             except Exception as e:  # noqa: BLE001
                 raise self._fail("delete", e, name) from None
 
-    def tree(self, depth: int) -> list[Entry]:
+    def tree(self, depth: int, follow_links: bool = False) -> list[Entry]:
         """Every object down to ``depth`` levels below the prefix, named by its path under it."""
         try:
             found = self.fs.find(self.root, maxdepth=depth, detail=True)
@@ -255,6 +256,16 @@ class RemoteFolder(Folder):
                 out.append(Entry(name, "file", int(info.get("size") or 0),
                                  str(info.get("ETag") or info.get("etag") or info.get("LastModified") or "")))
         return sorted(out, key=lambda e: e.name)
+
+    def check_source(self, noun: str) -> None:
+        self.check_bucket()
+
+    def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
+        try:
+            raw = self.fs.open(self._key(name), "rb", block_size=block, cache_type="readahead")
+        except Exception as e:  # noqa: BLE001
+            raise self._fail("read", e, name) from None
+        return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
 
     def size(self, name: str) -> int:
         try:
