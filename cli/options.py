@@ -26,9 +26,10 @@ class LocalPath(click.Path):
     """A local path; a URL is refused in one line (the command does not write object storage)."""
 
     def convert(self, value, param, ctx):
-        if storage.is_url(value):
-            self.fail(f"{value} is a URL; this command reads and writes local paths only "
-                      "(docs/pipeline.md#object-storage lists those that take URLs)", param, ctx)
+        try:
+            storage.local_only(value, "this command reads and writes local paths only")
+        except InputError as e:
+            self.fail(str(e), param, ctx)
         return super().convert(value, param, ctx)
 
 
@@ -42,9 +43,7 @@ class Location(click.ParamType):
         self.path = click.Path(**path_checks)
 
     def convert(self, value, param, ctx):
-        if storage.is_url(value):
-            return value
-        return self.path.convert(value, param, ctx)
+        return storage.unless_url(value, lambda path: self.path.convert(path, param, ctx))
 
 
 def flag(field: dataclasses.Field) -> str:

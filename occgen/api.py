@@ -37,7 +37,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     if kind in (train.ApdcConfig, train.MrConfig):
         name = "apdc" if kind is train.ApdcConfig else "mr"
         output.check_apart(out, [config.data] + ([config.features] if name == "apdc" else []))
-        if config.cache is None and storage.folder(out).remote:  # the arrays stay on this machine
+        if config.cache is None and not storage.folder(out).in_place:  # staged and uploaded: the arrays stay here
             config = config.replace(cache=str(Path(default_cache_dir()) / f"train-{name}"))
         fit = train.train_apdc if name == "apdc" else train.train_mr
         return output.write_files(out, f"{name}.pt", lambda folder: fit(config, str(folder / f"{name}.pt"),

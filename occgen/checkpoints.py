@@ -76,19 +76,17 @@ def checkpoint_file(location: str | None, kind: str) -> str | None:
     if not location:
         return location
     location = str(location)
-    if storage.is_url(location):
-        return location if location.endswith(".pt") else str(storage.join(location, f"{kind}.pt"))
-    return str(Path(location) / f"{kind}.pt") if Path(location).is_dir() else location
+    if location.endswith(".pt") or not storage.folder(location).exists():
+        return location
+    return str(storage.join(location, f"{kind}.pt"))
 
 
 def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
     """Read a checkpoint of ``kind`` (``apdc`` or ``mr``) and check that it fits."""
     torch = _torch()
-    if not storage.is_url(path) and not Path(path).exists():
-        raise CheckpointError(f"{path}: no such checkpoint")
     try:
         data = storage.read_member(path, "checkpoint")
-    except storage.NotFound:
+    except (FileNotFoundError, storage.NotFound):
         raise CheckpointError(f"{path}: no such checkpoint") from None
     except userfiles.UnsafeFile as e:
         raise CheckpointError(str(e)) from None

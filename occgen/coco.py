@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -55,24 +54,13 @@ def load_coco(path: str | os.PathLike) -> dict:
     integer id.  An annotation's own problems are left for :func:`plan_photos`, which counts each
     and skips it.
     """
-    if storage.is_url(path):
-        try:
-            data = userfiles.parse_json(storage.read_member(path, "annotations"), path, finite=False)
-        except storage.StorageError as e:
-            raise CocoFormatError(str(e)) from None
-        except userfiles.UnsafeFile:
-            raise
-        except InputError as e:
-            raise CocoFormatError(str(e)) from None
-        return _checked_coco(data, path)
-    path = Path(path)
-    if not path.exists():
-        raise CocoFormatError(f"{path}: no such file")
     try:
-        data = userfiles.load_json(path, "annotations", finite=False)
+        data = userfiles.parse_json(storage.read_member(path, "annotations"), path, finite=False)
+    except (FileNotFoundError, storage.NotFound):
+        raise CocoFormatError(f"{path}: no such file") from None
     except userfiles.UnsafeFile:
         raise
-    except InputError as e:
+    except (storage.StorageError, InputError) as e:
         raise CocoFormatError(str(e)) from None
     return _checked_coco(data, path)
 

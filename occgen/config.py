@@ -131,11 +131,8 @@ def check_field(name: str, value, meta: dict, default):
             raise ConfigError(name, value, "must be a path" if kind == "path" else "must be text")
         if (kind == "path" or meta["nonempty"]) and not value.strip():
             raise ConfigError(name, value, "must not be empty")
-        if kind == "path" and storage.is_url(value):
-            value = value.rstrip("/")  # one spelling of a URL: with or without its trailing slash
-        elif kind == "path":
-            # one spelling of a path: a trailing slash, a relative path or a symlink is the same input
-            value = os.path.realpath(os.path.expanduser(value))
+        if kind == "path":
+            value = storage.canonical(value)
         if meta["choices"] and value not in meta["choices"]:
             raise ConfigError(name, value, f"must be one of {', '.join(meta['choices'])}")
         if meta.get("pattern") and not re.fullmatch(meta["pattern"], value):
@@ -185,9 +182,11 @@ class Config:
             if "kind" not in f.metadata:
                 continue
             default = f.default if f.default is not MISSING else (None if f.default_factory is MISSING else MISSING)
-            if f.metadata["kind"] == "path" and f.name not in self.takes_urls and storage.is_url(getattr(self, f.name)):
-                raise ConfigError(f.name, getattr(self, f.name), "must be a local path: this command does not read "
-                                  "object storage (docs/pipeline.md#object-storage lists those that do)")
+            if f.metadata["kind"] == "path" and f.name not in self.takes_urls:
+                given = getattr(self, f.name)
+                storage.local_only(given, "this command does not read object storage", error=lambda _: ConfigError(
+                    f.name, given, "must be a local path: this command does not read object storage "
+                    "(docs/pipeline.md#object-storage lists those that do)"))
             value = check_field(f.name, getattr(self, f.name), f.metadata, default)
             object.__setattr__(self, f.name, value)
         self.check()

@@ -23,17 +23,16 @@ The rest are ``kept``.  See ``docs/extract.md`` for the trimming rule.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from . import faults, imageio, storage, userfiles
 from .coco import RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
 from .config import Config, setting
+from .errors import InputError
 from .output import EXTRACT_PLAN
-from .stage import files_fingerprint, run_stage
+from .stage import run_stage
 from .formats import add_counters, write_shard
 from .storage import WriteFailed
 
@@ -73,26 +72,6 @@ class ExtractConfig(Config):
 # ---------------------------------------------------------------------------------------------
 # one photo, one shard
 
-def resolve_photo(images_dir: str, file_name: str) -> Path:
-    """The photo's path inside ``images_dir``; ValueError when ``file_name`` escapes it."""
-    root = Path(images_dir).resolve()
-    if os.path.isabs(file_name):
-        raise ValueError(f"file_name {file_name!r} is an absolute path")
-    path = (root / file_name).resolve()
-    if root != path and root not in path.parents:
-        raise ValueError(f"file_name {file_name!r} escapes the images folder")
-    return path
-
-
-def photo_name(file_name: str) -> str:
-    """``file_name`` as a name inside an images prefix in object storage; ValueError when it is
-    absolute or climbs out of it."""
-    parts = file_name.replace("\\", "/").split("/")
-    if file_name.startswith("/") or any(p in ("", ".", "..") for p in parts):
-        raise ValueError(f"file_name {file_name!r} escapes the images folder")
-    return "/".join(parts)
-
-
 def _empty_counters(categories: dict[int, str] | None = None) -> dict:
     c = {"instances": 0, "kept": 0, "excluded_category": 0, "photos_read": 0, "photos_decoded": 0}
     for r in DROP_REASONS:
@@ -112,8 +91,8 @@ def _drop(counters: dict, reason: str, detail: str) -> None:
 def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig,
                   fetched: bytes | BaseException | None = None) -> tuple[list[dict], dict]:
     """The kept objects of one photo, and its counters.  ``fetched``: the photo's bytes already
-    read from object storage (or the error reading them raised); else the photo is read from
-    the images folder when one of its instances needs it."""
+    read (or the error reading them raised); else the photo is read from the images folder when
+    one of its instances needs it."""
     counters = _empty_counters()
     counters["photos_read"] = 1
     h, w = photo["height"], photo["width"]
@@ -158,15 +137,16 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig,
         return [], counters
 
     try:
-        path = resolve_photo(cfg.images, photo["file_name"]) if fetched is None else photo_name(photo["file_name"])
+        images = storage.folder(cfg.images)
+        name = images.inside(photo["file_name"])
         try:
             if isinstance(fetched, BaseException):
                 raise fetched
-            data = userfiles.read_bytes(path, "photo") if fetched is None else fetched
+            data = images.read(name, "photo") if fetched is None else fetched
         except storage.NotFound:  # any other failure of the store stops the run; resuming redoes the shard
             raise imageio.BadImage("photo file is missing") from None
         except userfiles.UnsafeFile as e:
-            raise imageio.BadImage(str(e).replace(f"{path} is", "photo is", 1)) from None
+            raise imageio.BadImage(str(e).replace(f"{images.where(name)} is", "photo is", 1)) from None
         except FileNotFoundError:
             raise imageio.BadImage("photo file is missing") from None
         except OSError as e:
@@ -278,11 +258,9 @@ class ExtractTask:
         rows: list[dict] = []
         counters = _empty_counters()
         photos = self._photos_of(index)
-        if storage.is_url(self.cfg.images):  # fetched concurrently, a bounded window at a time
-            fetched = (data for _, data in storage.fetch_many(
-                storage.folder(self.cfg.images), (_safe_photo_name(p["file_name"]) for p in photos), "photo"))
-        else:
-            fetched = (None for _ in photos)
+        images = storage.folder(self.cfg.images)  # read concurrently, a bounded window at a time
+        fetched = (data for _, data in storage.fetch_many(images, (_member(images, p["file_name"]) for p in photos),
+                                                           "photo"))
         for photo, data in zip(photos, fetched):
             photo_rows, c = extract_photo(photo, self.categories, self.cfg, data)
             faults.reached("extract_photo")
@@ -297,27 +275,18 @@ class ExtractTask:
         return entry, counters
 
 
-def _safe_photo_name(file_name: str) -> str:
+def _member(images: storage.Folder, file_name: str) -> str | None:
+    """The member ``file_name`` names in the images folder; None (not read) when it names none, which
+    :func:`extract_photo` then gives as the photo's reason."""
     try:
-        return photo_name(file_name)
+        return images.inside(file_name)
     except ValueError:
-        return "\0invalid"  # read as missing; extract_photo names the reason
+        return None
 
 
 def photos_fingerprint(images: str, file_names: list[str]) -> str:
-    """What identifies the photos without reading them (:func:`occgen.stage.files_fingerprint`); in
-    object storage, from one listing of the images prefix (each object's size and ETag)."""
-    if not storage.is_url(images):
-        return files_fingerprint(Path(images) / name for name in file_names)
-    import hashlib
-
-    depth = 1 + max((name.count("/") for name in file_names), default=0)
-    present = {e.name: e for e in storage.folder(images).tree(depth)}
-    h = hashlib.sha256()
-    for name in file_names:
-        e = present.get(_safe_photo_name(name))
-        h.update((f"{name}\t{e.size}\t{e.version}\n" if e else f"{name}\tmissing\n").encode())
-    return h.hexdigest()
+    """What identifies the photos without reading them (:meth:`occgen.storage.Folder.fingerprint`)."""
+    return storage.folder(images).fingerprint(file_names)
 
 
 def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
@@ -327,10 +296,10 @@ def prepare(cfg: ExtractConfig, out_dir: str) -> ExtractTask:
     unknown = sorted(set(cfg.exclude_categories) - set(categories.values()))
     if unknown:
         raise CocoFormatError(f"--exclude-category names no category of this file: {', '.join(unknown)}")
-    if storage.is_url(cfg.images):
-        storage.folder(cfg.images).check_bucket()
-    elif not Path(cfg.images).is_dir():
-        raise CocoFormatError(f"images folder {cfg.images} does not exist")
+    try:
+        storage.folder(cfg.images).check_source("images folder")
+    except InputError as e:
+        raise CocoFormatError(str(e)) from None
     photos, skipped = plan_photos(coco)
     return ExtractTask(cfg=cfg, photos=photos, categories=categories, out_dir=out_dir, skipped=skipped)
 

@@ -278,7 +278,7 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
 
     A refused run leaves nothing behind: no lock file, no folder that it created.
     """
-    path = path if storage.is_url(path) else Path(path)
+    path = storage.spelled(path)
     lock = lock_for(path).acquire()
     try:
         out = _open_locked(path, table, config, num_shards, command, seed, overwrite)

@@ -5,7 +5,6 @@ engine's options happen here, once, for all of them."""
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 from typing import Callable, Iterable
 
 from . import engine as engines
@@ -47,21 +46,6 @@ def folder_fingerprint(folder: str) -> str:
         if found.size != e["bytes"]:
             raise InputError(f"{e['path']}: {found.size} bytes, not the {e['bytes']} its writer recorded")
         h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
-    return h.hexdigest()
-
-
-def files_fingerprint(paths: Iterable[Path], root: Path | None = None) -> str:
-    """What identifies a set of input files without reading them: a sha256 over each file's name
-    (relative to ``root``), size and modification time.  A renamed, replaced, added or removed
-    file changes it; a missing file is recorded as missing."""
-    h = hashlib.sha256()
-    for path in paths:
-        name = str(path.relative_to(root)) if root is not None else str(path)
-        try:
-            st = path.stat()
-            h.update(f"{name}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
-        except OSError:
-            h.update(f"{name}\tmissing\n".encode())
     return h.hexdigest()
 
 

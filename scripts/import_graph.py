@@ -7,7 +7,8 @@ in ``cli/`` included, as ``occgen.cli``):
   is for an optional heavy dependency only), and of them those of a module that loads none of
   the heavy dependencies (``HEAVY``) at import, itself or through what it imports: those should
   be none;
-* URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL;
+* URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL (``is_url``,
+  or a folder's ``remote`` flag);
 * stage-to-stage imports: among extract, compose, render and embed;
 * lock takers: modules outside the output shell (``occgen.output``, ``occgen.stage``,
   ``occgen.storage``) that take a lock or open an output themselves.
@@ -68,6 +69,7 @@ def graph():
         inner = {id(n) for f in functions for n in ast.walk(f) if isinstance(n, (ast.Import, ast.ImportFrom))}
         typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and _type_checking(block.test)
                        for n in ast.walk(block) if isinstance(n, (ast.Import, ast.ImportFrom))}
+        called_funcs = {id(n.func) for n in ast.walk(tree) if isinstance(n, ast.Call)}
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in typing_only:
                 targets = [t for t in _resolve(name, node, package, known) if t != name]
@@ -78,7 +80,9 @@ def graph():
                     outside[name].update(_third_party(node))
             if not name.startswith("occgen.storage"):
                 called = node.attr if isinstance(node, ast.Attribute) else node.id if isinstance(node, ast.Name) else None
-                if called == "is_url":
+                # is_url, or a folder's ``remote`` read (not Ray's ``.remote(...)`` call)
+                if called == "is_url" or (called == "remote" and isinstance(node, ast.Attribute)
+                                          and id(node) not in called_funcs):
                     askers.append(name)
                 if called in LOCKS and not name.startswith(SHELL):
                     lockers.append(name)
@@ -165,7 +169,7 @@ def main() -> None:
     rows = [("cycles", found), ("cycles through imports hidden inside functions", dodged),
             ("hidden imports of occgen modules", sorted(set(hidden))),
             ("  of them, of modules that load no heavy dependency (" + ", ".join(sorted(HEAVY)) + ")", light),
-            ("modules outside storage that ask is_url", askers), ("stage-to-stage imports", stage_imports),
+            ("modules outside storage that ask whether a location is a URL", askers), ("stage-to-stage imports", stage_imports),
             ("modules outside the output shell that take a lock or open an output", lockers)]
     for title, items in rows:
         print(f"{len(items):4d}  {title}")

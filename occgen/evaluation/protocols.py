@@ -100,22 +100,19 @@ def read_lfw(pairs_path: str, images: str) -> list[Pair]:
     return _nonempty(pairs, pairs_path)
 
 
-def _cplfw_face(images: str, name: str, present: set[str] | None = None) -> Face:
-    """A CPLFW image, in the folder itself or in its person's subfolder; ``present``: the names
-    under an images prefix in object storage (from one listing)."""
-    exists = os.path.exists if present is None else (lambda p: p[len(images) + 1:] in present)
-    flat = os.path.join(images, name)
-    if not exists(flat):
-        person = name.rsplit("_", 1)[0]
-        nested = os.path.join(images, person, name)
-        if exists(nested):
-            return Face(name, nested)
-    return Face(name, flat)
+def _cplfw_face(images: storage.Folder, name: str, present: set[str]) -> Face:
+    """A CPLFW image, in the folder itself or in its person's subfolder; ``present``: the names in
+    the images folder (from one listing)."""
+    if name not in present:
+        nested = f"{name.rsplit('_', 1)[0]}/{name}"
+        if nested in present:
+            return Face(name, images.where(nested))
+    return Face(name, images.where(name))
 
 
 def read_cplfw(list_path: str, images: str) -> list[Pair]:
-    images = images.rstrip("/") if storage.is_url(images) else images
-    present = {e.name for e in storage.folder(images).tree(2)} if storage.is_url(images) else None
+    images = storage.folder(images)
+    present = {e.name for e in images.tree(2, follow_links=True)} if images.exists() else set()  # missing: per face
     rows = []  # (name, label or None when unreadable, line number, text)
     for n, line in enumerate(read_text_lines(list_path), start=1):
         f = line.split()

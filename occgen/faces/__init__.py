@@ -23,7 +23,7 @@ from ..errors import InputError, OccgenError
 from ..registry import Registry
 from . import align
 
-#: the face sources by name, each a module with ``open_source(path) -> FaceSource``; a plug-in
+#: the face sources by name, each a module with ``open_source(location) -> FaceSource``; a plug-in
 #: adds one in the ``occgen.face_sources`` entry-point group, or with ``FACE_SOURCES.register``
 FACE_SOURCES = Registry("face source", "occgen.face_sources", {
     "folder": "occgen.faces.folder", "recordio": "occgen.faces.recordio", "tsv": "occgen.faces.tsv"})

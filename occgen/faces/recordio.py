@@ -186,11 +186,8 @@ class RecordIOFaces:
         self._identity_cache: dict[int, str] = {}
 
     def fingerprint(self) -> str:
-        """The .rec and .idx files' names, sizes and versions (modification times, or the store's ETags)."""
-        h = hashlib.sha256()
-        for e in (self.entry, self.idx_entry):
-            h.update((f"{e.name}\t{e.size}\t{e.version}\n" if e else "idx\tmissing\n").encode())
-        return h.hexdigest()
+        """The .rec and .idx files' sizes and versions (modification times, or the store's ETags)."""
+        return self.folder.fingerprint([self.name, os.path.splitext(self.name)[0] + ".idx"])
 
     def _index(self, path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The index: a small one parsed in memory; a large one memory-mapped from an array file

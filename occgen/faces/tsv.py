@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import base64
 import binascii
-import hashlib
 from typing import Iterator
 
 import numpy as np
@@ -74,8 +73,8 @@ class TsvFaces:
         self._f = None
 
     def fingerprint(self) -> str:
-        """The file's name, size and version (its modification time, or the store's ETag)."""
-        return hashlib.sha256(f"{self.entry.name}\t{self.entry.size}\t{self.entry.version}\n".encode()).hexdigest()
+        """The file's size and version (its modification time, or the store's ETag)."""
+        return self.folder.fingerprint([self.name])
 
     def _open(self, random: bool = False):
         """The file, for streaming through it or (``random``) for reading one line at an offset."""

@@ -101,9 +101,10 @@ def _load_external_data(model, path: str) -> None:
     external = [t for t in _tensors(model.graph) if t.data_location == onnx.TensorProto.EXTERNAL]
     if not external:
         return
-    if not path or storage.is_url(path):
-        raise RecognizerError(f"{path}: its tensors are stored in external files, which occgen reads only beside a "
-                              "model on a local disk")
+    reason = "its tensors are stored in external files, which occgen reads only beside a model on a local disk"
+    if not path:
+        raise RecognizerError(f"{path}: {reason}")
+    storage.local_only(path, reason, error=RecognizerError)
     folder = os.path.realpath(os.path.dirname(os.path.abspath(path)))
     files: dict[str, bytes] = {}  # each external file read once, as a user's file (bounded, no FIFO), then sliced
     for tensor in external:

@@ -43,6 +43,9 @@ class Folder:
     noun: str
     #: whether :meth:`replace_if` (a compare-and-swap on an object's version) is there
     swaps: bool = False
+    #: whether :meth:`publish` writes its files where they stay (a local disk), or in a staging
+    #: folder that is uploaded and then removed (an object store)
+    in_place: bool = True
 
     def where(self, name: str = "") -> str:
         """The location of ``name`` in this folder, as text for messages."""
@@ -83,6 +86,19 @@ class Folder:
         does not exist (``noun`` names it), a prefix in a bucket that does not exist."""
         ...
 
+    def inside(self, name: str) -> str:
+        """The member that a user's relative name (a COCO ``file_name``) names in this folder:
+        ValueError when it is absolute or leads out of the folder (on a local disk, through ``..``
+        or a symlink)."""
+        ...
+
+    def fingerprint(self, names) -> str:
+        """What identifies the members ``names`` without reading them: a sha256 over each one's
+        location, size and version (a local file's path, size and modification time, through its
+        links; an object's name, size and ETag, from one listing); a missing one is recorded as
+        missing.  A renamed, replaced, added or removed member changes it."""
+        ...
+
     def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
         """``name`` opened for reading, buffered and seekable: a local file as it is (a regular file
         within the bound of ``kind``), an object read ``block`` bytes ahead at a time, never
@@ -120,9 +136,11 @@ class Folder:
 
 def fetch_many(folder: Folder, names, kind: str, in_flight: int = 16):
     """Yield ``(name, bytes or the OSError/StorageError it raised)`` for each of ``names``, in order,
-    reading up to ``in_flight`` at once (threads): a store's latency overlaps, and at most
+    reading up to ``in_flight`` at once (threads; a name that is None is not read, its bytes are None): a store's latency overlaps, and at most
     ``in_flight`` objects are held at a time."""
     def get(name):
+        if name is None:  # not to be read
+            return None
         try:
             return folder.read(name, kind)
         except (OSError, OccgenError) as e:

@@ -174,6 +174,26 @@ class LocalFolder(Folder):
     def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
         return userfiles.open_regular(self.path / name, kind)
 
+    def inside(self, name: str) -> str:
+        if os.path.isabs(name):
+            raise ValueError(f"file name {name!r} is an absolute path")
+        root = self.path.resolve()
+        path = (root / name).resolve()
+        if root != path and root not in path.parents:
+            raise ValueError(f"file name {name!r} escapes its folder")
+        return path.relative_to(root).as_posix()
+
+    def fingerprint(self, names) -> str:
+        h = hashlib.sha256()
+        for name in names:
+            path = self.path / name
+            try:
+                st = path.stat()
+                h.update(f"{path}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+            except OSError:
+                h.update(f"{path}\tmissing\n".encode())
+        return h.hexdigest()
+
     def read(self, name: str, kind: str = "shard") -> bytes:
         return userfiles.read_bytes(self.path / name, kind)
 

@@ -40,12 +40,25 @@ def check_prefix(location) -> None:
         raise InputError(f"{location}: an output URL has no empty path segment ('//')")
 
 
-def local_only(location, what: str) -> None:
-    """Refuse, before any work, a URL where ``what`` (a checkpoint, a report folder) is written to
-    a local disk only."""
+def local_only(location, reason: str, error=InputError) -> None:
+    """Refuse, before any work, a URL where only a local path will do: ``reason`` says why (what is
+    read or written on a local disk only); ``error`` makes the exception from the message."""
     if is_url(location):
-        raise InputError(f"{location} is a URL; {what} is written to a local disk only "
-                         "(docs/pipeline.md#object-storage lists what takes URLs)")
+        raise error(f"{location} is a URL; {reason} (docs/pipeline.md#object-storage lists what takes URLs)")
+
+
+def unless_url(location, check):
+    """``check(location)`` for a local path; a URL as it is (its store checks it when reached)."""
+    return location if is_url(location) else check(location)
+
+
+def canonical(location) -> str:
+    """One spelling of a location, as a config records it: a URL without its trailing slash; a path
+    absolute, with ``~`` expanded and its symlinks resolved (a trailing slash, a relative path or a
+    link is the same input)."""
+    if is_url(location):
+        return location.rstrip("/")
+    return os.path.realpath(os.path.expanduser(location))
 
 
 def spelled(location, resolve: bool = False) -> str:
@@ -70,6 +83,15 @@ def join(location, name: str):
     if is_url(location):
         return location.rstrip("/") + "/" + name
     return local_path(location) / name
+
+
+def member_name(name: str) -> str:
+    """A user's relative name of a member (a COCO ``file_name``) as a name inside a folder or
+    prefix: backslashes read as slashes; ValueError when it is absolute or climbs out of it."""
+    parts = name.replace("\\", "/").split("/")
+    if name.startswith("/") or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"file name {name!r} escapes its folder")
+    return "/".join(parts)
 
 
 def split(location) -> tuple[str, str]:

@@ -20,7 +20,7 @@ from .. import faults, stopping
 from ..errors import InputError, first_line
 from ..userfiles import LIMITS, UnsafeFile
 from .folder import Entry, Folder, NotFound, StorageError
-from .location import EXTRAS
+from .location import EXTRAS, member_name
 
 
 def _filesystem(url: str):
@@ -57,6 +57,7 @@ def describe_error(error: BaseException) -> str:
 class RemoteFolder(Folder):
     remote = True
     noun = "prefix"
+    in_place = False
 
     def __init__(self, location: str):
         self.location = location.rstrip("/")
@@ -266,6 +267,22 @@ class RemoteFolder(Folder):
         except Exception as e:  # noqa: BLE001
             raise self._fail("read", e, name) from None
         return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
+
+    def inside(self, name: str) -> str:
+        return member_name(name)
+
+    def fingerprint(self, names) -> str:
+        names = list(names)
+        depth = 1 + max((name.count("/") for name in names), default=0)
+        present = {e.name: e for e in self.tree(depth)}
+        h = hashlib.sha256()
+        for name in names:
+            try:
+                e = present.get(member_name(name))
+            except ValueError:
+                e = None
+            h.update((f"{name}\t{e.size}\t{e.version}\n" if e else f"{name}\tmissing\n").encode())
+        return h.hexdigest()
 
     def size(self, name: str) -> int:
         try:

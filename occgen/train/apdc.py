@@ -215,7 +215,7 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None)
 
 
 def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
-    storage.local_only(out_path, "the checkpoint")
+    storage.local_only(out_path, "a checkpoint is written to a local disk only")
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)
 

@@ -177,7 +177,7 @@ def train_mr(cfg: MrConfig, out_path: str, progress: Progress | None = None) -> 
 
 
 def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
-    storage.local_only(out_path, "the checkpoint")
+    storage.local_only(out_path, "a checkpoint is written to a local disk only")
     torch = torch_or_error()
     started = time.perf_counter()
     placement = resolve(cfg.device, cfg.precision)

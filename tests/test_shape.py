@@ -1,0 +1,19 @@
+"""The shape of the code that docs/architecture.md promises, counted by scripts/import_graph.py."""
+
+import re
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def test_the_rooms_stay_apart_and_only_storage_asks_whether_a_location_is_a_url():
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "import_graph.py"), "--list"], cwd=ROOT,
+                          capture_output=True, text=True, check=True)
+    counts = {m.group(2): int(m.group(1)) for m in re.finditer(r"^\s*(\d+)\s+(\S.*)$", proc.stdout, re.M)}
+    must_be_none = ["cycles", "cycles through imports hidden inside functions",
+                    "modules outside storage that ask whether a location is a URL", "stage-to-stage imports",
+                    "modules outside the output shell that take a lock or open an output"]
+    light = next(k for k in counts if k.startswith("of them, of modules that load no heavy dependency"))
+    for title in must_be_none + [light]:
+        assert counts[title] == 0, f"{title}: {counts[title]}\n{proc.stdout}"
