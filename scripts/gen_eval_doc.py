@@ -352,7 +352,7 @@ def p_of(report: dict, step: str, a: str, b: str) -> float:
 
 
 def name_of(method: str) -> str:
-    from occgen.evaluation.report import method_name
+    from occgen.evaluation.names import method_name
 
     return method_name(method)
 

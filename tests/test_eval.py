@@ -195,7 +195,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     # every miss of the full method is put down to one cause, recounted here from the per-pair table
     import pyarrow.parquet as pq
 
-    from occgen.evaluation.report import method_prefix
+    from occgen.evaluation.names import method_prefix
 
     table = pq.read_table(out / "pairs.parquet").to_pydict()
     for step, block in report["table2_misses"]["steps"].items():
@@ -249,7 +249,7 @@ def _check_pairs_table(out, report):
     import pyarrow.parquet as pq
     from scipy import stats as scipy_stats
 
-    from occgen.evaluation.report import level_prefix, method_prefix
+    from occgen.evaluation.names import level_prefix, method_prefix
 
     t = pq.read_table(out / "pairs.parquet").to_pandas()
     assert len(t) == report["pairs"] and list(t["pair"]) == sorted(t["pair"])
@@ -625,7 +625,7 @@ def test_the_plots_error_bars_are_never_negative_when_the_fold_mean_leaves_the_i
     """The 10-fold mean and the pairs' Wilson interval differ when folds are of unequal size
     (``--max-pairs 60`` gave a mean above the interval's top): matplotlib refused the negative bar
     with a traceback, after every figure had been computed."""
-    from occgen.evaluation.report import _interval
+    from occgen.evaluation.figures import _interval
 
     low, high = _interval([{"mean": 0.99, "ci95": [0.90, 0.985]}, {"mean": 0.5, "ci95": [0.55, 0.7]},
                            {"mean": 0.8, "ci95": [0.7, 0.9]}])

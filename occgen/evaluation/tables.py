@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from . import active, misses, statistics, verification
-from . import report as reporting
+from .names import level_prefix, method_prefix
 from .verification import squared_distance
 
 
@@ -48,7 +48,7 @@ def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, d
     table, achieved, unplaced = {}, {}, {}
     for li, level in enumerate(levels):
         probes, _ = draw(lambda i, rng, level=level: level, li + 1)
-        key, prefix = f"{level:g}", reporting.level_prefix(level)
+        key, prefix = f"{level:g}", level_prefix(level)
         table[key] = scores.accuracy(active.final_embeddings(session, probes, ("t1", li), active.stay(len(probes))),
                                      prefix)[0]
         scores.columns[f"{prefix}_occlusion"] = np.array([q.occlusion for q in probes])
@@ -93,7 +93,7 @@ def table2(steps: tuple[float, ...], apdc_steps: tuple[int, ...], mr_rounds: int
         outcomes["oracle"] = fixed_outcomes["oracle"]
         rows, right = {}, {}
         for name, o in outcomes.items():
-            prefix = reporting.method_prefix(step, name)
+            prefix = method_prefix(step, name)
             rows[name], right[name] = scores.accuracy(active.final_embeddings(session, probes, "t2", o), prefix)
             rows[name].update(moves=float(o.moves[scores.valid].mean()), travel=float(o.travel[scores.valid].mean()))
             scores.columns[f"{prefix}_moves"], scores.columns[f"{prefix}_travel"] = o.moves.astype(np.int64), o.travel
