@@ -258,7 +258,7 @@ class ExtractTask:
         rows: list[dict] = []
         counters = _empty_counters()
         photos = self._photos_of(index)
-        images = storage.folder(self.cfg.images)  # read concurrently, a bounded window at a time
+        images = storage.folder(self.cfg.images)  # a bucket's read concurrently, a bounded window at a time
         fetched = (data for _, data in storage.fetch_many(images, (_member(images, p["file_name"]) for p in photos),
                                                            "photo"))
         for photo, data in zip(photos, fetched):

@@ -43,6 +43,9 @@ class Folder:
     noun: str
     #: whether :meth:`replace_if` (a compare-and-swap on an object's version) is there
     swaps: bool = False
+    #: how many reads :func:`fetch_many` keeps in flight: one on a local disk (its page cache reads
+    #: ahead, and threads only cost), several where each read waits on a network's round trip
+    read_ahead: int = 1
     #: whether :meth:`publish` writes its files where they stay (a local disk), or in a staging
     #: folder that is uploaded and then removed (an object store)
     in_place: bool = True
@@ -134,10 +137,14 @@ class Folder:
         ...
 
 
-def fetch_many(folder: Folder, names, kind: str, in_flight: int = 16):
-    """Yield ``(name, bytes or the OSError/StorageError it raised)`` for each of ``names``, in order,
-    reading up to ``in_flight`` at once (threads; a name that is None is not read, its bytes are None): a store's latency overlaps, and at most
-    ``in_flight`` objects are held at a time."""
+def fetch_many(folder: Folder, names, kind: str, in_flight: int | None = None):
+    """Yield ``(name, bytes or the OSError/StorageError it raised)`` for each of ``names``, in order
+    (a name that is None is not read: its bytes are None), reading up to ``in_flight`` at once
+    (threads; by default the folder's :attr:`~Folder.read_ahead`): a store's latency overlaps, and
+    at most ``in_flight`` objects are held at a time.  With one in flight, each is read as it is
+    asked for, in the caller's thread."""
+    in_flight = folder.read_ahead if in_flight is None else in_flight
+
     def get(name):
         if name is None:  # not to be read
             return None
@@ -146,6 +153,10 @@ def fetch_many(folder: Folder, names, kind: str, in_flight: int = 16):
         except (OSError, OccgenError) as e:
             return e
 
+    if in_flight <= 1:
+        for name in names:
+            yield name, get(name)
+        return
     names = iter(names)
     with ThreadPoolExecutor(max_workers=in_flight) as pool:
         window = deque()

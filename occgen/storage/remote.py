@@ -58,6 +58,7 @@ class RemoteFolder(Folder):
     remote = True
     noun = "prefix"
     in_place = False
+    read_ahead = 16
 
     def __init__(self, location: str):
         self.location = location.rstrip("/")
