@@ -22,7 +22,7 @@ from occgen.extract import ExtractConfig, extract as run_extract
 from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as export_summaries
 from occgen.preview import write_preview
 from occgen.render import Realism, RenderConfig, render as run_render
-from occgen.summary import describe
+from occgen.summary import as_text, describe
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
@@ -343,31 +343,9 @@ def inspect(folder, n_rows, as_json, verify):
     if as_json:
         click.echo(json.dumps(info, indent=2))
     else:
-        click.echo(_format_description(info))
+        click.echo(as_text(info))
     if verify and info["problems"]:
         sys.exit(1)
-
-
-def _format_description(info: dict) -> str:
-    lines = [f"{info['path']}: table {info['table']} (schema v{info['schema_version']}), "
-             f"{info['rows']} rows in {info['shards']} of {info['num_shards']} shards, "
-             f"{info['bytes'] / 1e6:.2f} MB, {'complete' if info['complete'] else 'INCOMPLETE'}",
-             f"made by: {info['command']}", "", "columns:"]
-    for col in info["columns"]:
-        lines.append(f"  {col['name']:<20} {col['type']:<16} {col['description']}")
-    lines += ["", "counters:"]
-    lines += ["  " + line for line in json.dumps(info["counters"], indent=2).splitlines()]
-    lines += ["", "sample rows:"]
-    for row in info["sample_rows"]:
-        lines.append("  " + ", ".join(f"{k}={v}" for k, v in row.items()))
-    if info.get("problems") is not None:
-        lines.append("")
-        if info["problems"]:
-            lines.append(f"verify: {len(info['problems'])} problem(s)")
-            lines += ["  " + p for p in info["problems"]]
-        else:
-            lines.append("verify: every shard matches the manifest")
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------- demo

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from . import formats, schema as schemas, storage
 
 
@@ -50,3 +52,26 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
         "sample_rows": samples,
         "problems": formats.verify(folder) if verify else None,
     }
+
+
+def as_text(info: dict) -> str:
+    """What :func:`describe` gives, as ``occgen inspect`` prints it."""
+    lines = [f"{info['path']}: table {info['table']} (schema v{info['schema_version']}), "
+             f"{info['rows']} rows in {info['shards']} of {info['num_shards']} shards, "
+             f"{info['bytes'] / 1e6:.2f} MB, {'complete' if info['complete'] else 'INCOMPLETE'}",
+             f"made by: {info['command']}", "", "columns:"]
+    for col in info["columns"]:
+        lines.append(f"  {col['name']:<20} {col['type']:<16} {col['description']}")
+    lines += ["", "counters:"]
+    lines += ["  " + line for line in json.dumps(info["counters"], indent=2).splitlines()]
+    lines += ["", "sample rows:"]
+    for row in info["sample_rows"]:
+        lines.append("  " + ", ".join(f"{k}={v}" for k, v in row.items()))
+    if info.get("problems") is not None:
+        lines.append("")
+        if info["problems"]:
+            lines.append(f"verify: {len(info['problems'])} problem(s)")
+            lines += ["  " + p for p in info["problems"]]
+        else:
+            lines.append("verify: every shard matches the manifest")
+    return "\n".join(lines)
