@@ -23,6 +23,7 @@ from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as expor
 from occgen.preview import write_preview
 from occgen.render import Realism, RenderConfig, render as run_render
 from occgen.summary import as_text, describe
+from occgen.template import MEASURES
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
@@ -360,7 +361,7 @@ def inspect(folder, n_rows, as_json, verify):
 @click.option("--recognizer", default=None, metavar="NAME",
               help="dlib or sface: the frozen recognizer the direction classifier reads and eval verifies with "
                    "(default: occgen's default recognizer).")
-@click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(["region", "image"]),
+@click.option("--occlusion-of", default="image", show_default=True, type=click.Choice(MEASURES),
               help="What the scenes' and the tables' occlusion is a fraction of: the whole crop (eval's default, "
                    "under which Table I takes the paper's shape, every stage's default) or the face region.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0, SEED_MAX),

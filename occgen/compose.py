@@ -58,7 +58,7 @@ class ComposeConfig(Config):
                                          "default of every stage: the measure under which eval's Table I takes the "
                                          "paper's shape), or region, the face region (about x 22-90, y 26-110 of "
                                          "the crop). The label and the needed moves are the same under both: a move "
-                                         "clears the face region.", kind="str", choices=("region", "image"))
+                                         "clears the face region.", kind="str", choices=template.MEASURES)
     none_fraction: float = setting(0.2, "Fraction of samples labelled none (no occluder on the face region).",
                                    kind="float", min=0, max=1)
     none_beside: float = setting(0.5, "Fraction of none samples that still show an object close beside the face.",

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from ..config import Config, seed_setting, setting
 from ..device import device_setting, precision_setting
 from ..errors import ConfigError
+from ..template import MEASURES
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class EvalConfig(Config):
                                               "than the APDC's is warned about. The probes' occluder sizes follow "
                                               "the APDC's training scenes when they were composed under the same "
                                               "measure, else compose's defaults for it.",
-                                       kind="str", choices=("region", "image"))
+                                       kind="str", choices=MEASURES)
     spread: tuple[float, float] = setting((0.2, 0.6), "Table II occlusion range a:b.", kind="range", min=0, max=1,
                                           min_open=True, max_open=True)
     apdc_steps: tuple[int, ...] = setting((1, 2, 3), "Step counts of the APDC-only policies.", kind="record",
