@@ -256,8 +256,12 @@ class ComposeTask:
             if spot is not None:
                 placed = [scene.Placed(j, side, occluder, spot[0], spot[1], factor)]
                 counters["none_with_object"] += 1
-        occluder, x, y = scene.union(placed)
-        view_of = drawn.view if drawn is not None else Scene(face, occluder, float(x), float(y), gain)
+        if drawn is not None:  # its occluders composited once, by draw_scene
+            view_of = drawn.view
+        else:
+            occluder, x, y = scene.union(placed)
+            view_of = Scene(face, occluder, float(x), float(y), gain)
+        occluder, x, y = view_of.occluder, view_of.x, view_of.y
         if placed:
             first = placed[0]
             row.update(object_id=self.objects.ids[first.object_index], category=self.objects.categories[first.object_index],

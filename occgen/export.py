@@ -7,8 +7,9 @@ An export is a writer like the stages: it opens its output through the output sh
 commits each file whole (renamed, or uploaded), so a failed or killed export never leaves a
 truncated file under a final name.  ``_export.json``, written last, records the format, the
 source folder, its fingerprint, the files and the sample count.  An output folder holding
-anything but an export's files is refused; ``overwrite`` replaces an earlier complete export (one with ``_export.json``), an
-incomplete one is replaced without it, and nothing else is removed.
+anything but an export's files is refused; ``overwrite`` replaces an earlier complete export
+(one with ``_export.json``), an incomplete one is replaced without it, and nothing else is
+removed.
 
 Slim pairs rows carry ids only; ``join_scenes`` adds each pair's scene columns from the scenes
 folder it was rendered from (shard i of pairs is made from shard i of scenes), which must be the

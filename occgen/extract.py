@@ -138,15 +138,16 @@ def extract_photo(photo: dict, categories: dict[int, str], cfg: ExtractConfig,
 
     try:
         images = storage.folder(cfg.images)
-        name = images.inside(photo["file_name"])
         try:
             if isinstance(fetched, BaseException):
                 raise fetched
-            data = images.read(name, "photo") if fetched is None else fetched
+            # the name is checked here only when read here: a shard's task read it by its checked name
+            data = images.read(images.inside(photo["file_name"]), "photo") if fetched is None else fetched
         except storage.NotFound:  # any other failure of the store stops the run; resuming redoes the shard
             raise imageio.BadImage("photo file is missing") from None
         except userfiles.UnsafeFile as e:
-            raise imageio.BadImage(str(e).replace(f"{images.where(name)} is", "photo is", 1)) from None
+            where = images.where(images.inside(photo["file_name"]))
+            raise imageio.BadImage(str(e).replace(f"{where} is", "photo is", 1)) from None
         except FileNotFoundError:
             raise imageio.BadImage("photo file is missing") from None
         except OSError as e:

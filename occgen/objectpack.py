@@ -16,8 +16,9 @@ wrote (a pack whose objects were permuted, replaced or cut is refused, and compo
 again, with a warning).  The process that plans a run checks the pack once; its workers on the
 same node open the file it checked (:meth:`ObjectPack.identity`: the same inode, size and times)
 and skip the check, so a run reads the pack whole once per node, not once per worker.  The
-digest is the maker's word: it catches a damaged or mismatched pack, not a forger with write access to the cache folder, who could write a matching digest; keep a
-shared cache folder writable by trusted users only.
+digest is the maker's word: it catches a damaged or mismatched pack, not a forger with write
+access to the cache folder, who could write a matching digest; keep a shared cache folder
+writable by trusted users only.
 """
 
 from __future__ import annotations

@@ -169,7 +169,8 @@ def main() -> None:
     rows = [("cycles", found), ("cycles through imports hidden inside functions", dodged),
             ("hidden imports of occgen modules", sorted(set(hidden))),
             ("  of them, of modules that load no heavy dependency (" + ", ".join(sorted(HEAVY)) + ")", light),
-            ("modules outside storage that ask whether a location is a URL", askers), ("stage-to-stage imports", stage_imports),
+            ("modules outside storage that ask whether a location is a URL", askers),
+            ("stage-to-stage imports", stage_imports),
             ("modules outside the output shell that take a lock or open an output", lockers)]
     for title, items in rows:
         print(f"{len(items):4d}  {title}")

@@ -24,9 +24,9 @@ from .lock import LOCK, FolderLock, ObjectLock, lock_for, lock_ttl
 from .remote import RemoteFolder, describe_error, staging_dir
 
 __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "ObjectLock", "OutputConflict",
-           "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "check_prefix",
-           "canonical", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only", "local_path",
-           "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",
+           "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "canonical",
+           "check_prefix", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only",
+           "local_path", "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",
            "spelled", "split", "staged", "staging_dir", "unless_url", "write_whole"]
 
 

@@ -25,8 +25,8 @@ class NotFound(StorageError):
 @dataclass(frozen=True)
 class Entry:
     """One thing directly in a folder: ``kind`` is ``file`` for a regular file or an object,
-    else ``symlink``, ``folder``, ``special`` or (a local link followed to nothing) ``missing``; ``version`` is what changes when it is rewritten
-    (modification time, or the store's ETag)."""
+    else ``symlink``, ``folder``, ``special`` or (a local link followed to nothing) ``missing``;
+    ``version`` is what changes when it is rewritten (modification time, or the store's ETag)."""
 
     name: str
     kind: str
