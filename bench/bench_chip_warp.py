@@ -42,16 +42,17 @@ def main() -> None:
 
     import dlib
 
-    from occgen import imageio, recognizers
+    from occgen.inputs import imageio
+    from occgen.models import recognizers
     from occgen.evaluation import protocols, statistics
     from occgen.evaluation.verification import squared_distance, ten_fold_accuracy
-    from occgen.faces import align
+    from occgen.inputs.faces import align
 
     pairs = protocols.read_lfw(args.pairs, args.images)
     keys = sorted({f.key: f for p in pairs for f in (p.first, p.second)}.items())
     _, predictor = align._dlib_models()
     dlib_net = dlib.face_recognition_model_v1(align.model_path("dlib_face_recognition_resnet_model_v1.dat"))
-    from occgen.device import resolve
+    from occgen.models.device import resolve
 
     ours = recognizers.load("dlib", placement=resolve("cpu", args.precision))
     own, port, paths = {}, {}, {}

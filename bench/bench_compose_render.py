@@ -41,11 +41,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
-from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import imageio, output, template, formats  # noqa: E402
-from occgen.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
-from occgen.extract import ExtractConfig, extract  # noqa: E402
-from occgen.render import RenderConfig, prepare as prepare_render  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
+from occgen.inputs import imageio
+from occgen.runtime import output
+from occgen.sim import template
+from occgen import formats  # noqa: E402
+from occgen.stages.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
+from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
+from occgen.stages.render import RenderConfig, prepare as prepare_render  # noqa: E402
 
 SAMPLE = ROOT / "occgen" / "sample"
 
@@ -247,5 +250,5 @@ def main():
 
 
 if __name__ == "__main__":
-    with one_thread_per_library():  # as the stages run: see occgen.engine
+    with one_thread_per_library():  # as the stages run: see occgen.runtime.engine
         main()

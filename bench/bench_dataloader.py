@@ -34,9 +34,9 @@ COLUMNS = ["image", "next_image", "ratio"]
 
 
 def make_pairs(tmp: Path, num: int) -> Path:
-    from occgen.compose import ComposeConfig, compose
-    from occgen.extract import ExtractConfig, extract
-    from occgen.render import RenderConfig, render
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.stages.extract import ExtractConfig, extract
+    from occgen.stages.render import RenderConfig, render
 
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
                           images=str(SAMPLE / "coco" / "images")), str(tmp / "objects"))
@@ -56,7 +56,7 @@ def main() -> None:
     import torch
     from torch.utils.data import DataLoader
 
-    from occgen.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset
+    from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-loader-"))

@@ -42,8 +42,8 @@ def faces_per_second(spec: str, faces: np.ndarray) -> float:
     import threadpoolctl
     import torch
 
-    from occgen import recognizers
-    from occgen.device import resolve
+    from occgen.models import recognizers
+    from occgen.models.device import resolve
 
     torch.set_num_threads(1)
     with threadpoolctl.threadpool_limits(1):
@@ -71,7 +71,7 @@ def main() -> None:
         metrics = json.loads((demo / "apdc.metrics.json").read_text())
         maps = {metrics["feature_map"]: metrics["val_accuracy"]}
         if spec == "sface":  # the APDC on the other map, on the same scenes
-            from occgen.recognizers.sface import MAPS
+            from occgen.models.recognizers.sface import MAPS
 
             for name in MAPS:
                 if name in maps:
@@ -83,7 +83,7 @@ def main() -> None:
                 maps[name] = json.loads((demo / f"apdc_{name}" / "apdc.metrics.json").read_text())["val_accuracy"]
         summary[spec] = {"apdc_val_accuracy_by_map": maps, "apdc_feature_map": metrics["feature_map"]}
     from occgen.demo import sample_dir
-    from occgen.imageio import decode_rgb
+    from occgen.inputs.imageio import decode_rgb
 
     paths = sorted((sample_dir() / "faces").rglob("*.jpg"))
     faces = np.stack([decode_rgb(p.read_bytes()) for p in (paths * 3)[:256]])

@@ -36,8 +36,8 @@ def best(fn, repeat: int) -> float:
 def main() -> None:
     import torch
 
-    from occgen import imageio
-    from occgen.recognizers.dlib import DlibRecognizer, crop_to_chip, _network
+    from occgen.inputs import imageio
+    from occgen.models.recognizers.dlib import DlibRecognizer, crop_to_chip, _network
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--faces", type=int, default=256)

@@ -32,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
-from occgen.engine import one_thread_per_library  # noqa: E402
-from occgen import extract as objects, imageio  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
+from occgen.stages import extract as objects
+from occgen.inputs import imageio  # noqa: E402
 from timing import best_of  # noqa: E402
 
 COCO = ROOT.parent / "shared" / "data" / "coco-tiny"
@@ -147,5 +148,5 @@ def main():
 
 
 if __name__ == "__main__":
-    with one_thread_per_library():  # as the stages run: see occgen.engine
+    with one_thread_per_library():  # as the stages run: see occgen.runtime.engine
         main()

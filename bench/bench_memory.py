@@ -61,7 +61,7 @@ def coco_file(out: Path, images: int) -> Path:
 
 
 def recordio(out: Path, keys: int) -> Path:
-    from occgen.faces.recordio import IRHeader, pack_item, pack_record
+    from occgen.inputs.faces.recordio import IRHeader, pack_item, pack_record
 
     folder = out / f"rec-{keys}"
     if (folder / "train.idx").is_file():
@@ -88,7 +88,7 @@ def recordio(out: Path, keys: int) -> Path:
 
 
 def objects(out: Path) -> Path:
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
 
     folder = out / "objects"
     if not (folder / "_manifest.json").is_file():

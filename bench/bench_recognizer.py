@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from timing import best_of  # noqa: E402
 
-from occgen.device import cpu_description  # noqa: E402
+from occgen.models.device import cpu_description  # noqa: E402
 
 LFW = ROOT.parent / "shared" / "data" / "lfw-10x10"
 
@@ -49,9 +49,9 @@ def main() -> None:
     import dlib
     import torch
 
-    from occgen.faces import align
-    from occgen.imageio import decode_rgb
-    from occgen.recognizers import load
+    from occgen.inputs.faces import align
+    from occgen.inputs.imageio import decode_rgb
+    from occgen.models.recognizers import load
 
     detector = dlib.get_frontal_face_detector()
     sp5 = dlib.shape_predictor(align.model_path("shape_predictor_5_face_landmarks.dat"))

@@ -35,7 +35,7 @@ SAMPLE = ROOT / "occgen" / "sample"
 
 
 def objects(tmp: Path) -> Path:
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
 
     out = tmp / "objects"
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
@@ -46,7 +46,8 @@ def objects(tmp: Path) -> Path:
 def many_objects(src: Path, out: Path, count: int) -> Path:
     """An objects folder of ``count`` train objects: the sample's objects repeated under new ids,
     to measure compose's memory with a COCO-sized object bank."""
-    from occgen import output as outputs, formats
+    from occgen.runtime import output as outputs
+    from occgen import formats
 
     rows = [r for r in formats.read_table(src).to_pylist() if r["split"] == "train"]
     per_shard = 2000
@@ -59,8 +60,8 @@ def many_objects(src: Path, out: Path, count: int) -> Path:
 
 
 def compose_render(objects_dir: Path, out: Path, num: int, workers: int) -> float:
-    from occgen.compose import ComposeConfig, compose
-    from occgen.render import RenderConfig, render
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.stages.render import RenderConfig, render
 
     t = time.perf_counter()
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects_dir), num=num, samples_per_shard=250),
@@ -132,7 +133,7 @@ def main() -> None:
 
     from torch.utils.data import DataLoader
 
-    from occgen.dataset import ShardDataset
+    from occgen.formats.dataset import ShardDataset
 
     data = ShardDataset(str(tmp / "w1" / "pairs"), columns=["image", "next_image", "ratio"],
                         where=lambda r: r["ratio"] is not None)

@@ -24,10 +24,10 @@ import pyarrow.parquet as pq
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from occgen import formats  # noqa: E402
-from occgen.compose import ComposeConfig, compose  # noqa: E402
+from occgen.stages.compose import ComposeConfig, compose  # noqa: E402
 from occgen.demo import sample_dir  # noqa: E402
-from occgen.extract import ExtractConfig, extract  # noqa: E402
-from occgen.render import RenderConfig, render  # noqa: E402
+from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
+from occgen.stages.render import RenderConfig, render  # noqa: E402
 
 
 def main() -> None:
@@ -74,7 +74,7 @@ def main() -> None:
 
         # in context: render's shard task over the scenes, reading its input with and without the check
         import dataclasses
-        from occgen.render import prepare
+        from occgen.stages.render import prepare
 
         task = prepare(RenderConfig(scenes=str(tmp / "scenes"), seed=0, inputs={"bench": 1}), str(tmp / "again"))
         (tmp / "again").mkdir()

@@ -30,9 +30,9 @@ SAMPLE = ROOT / "occgen" / "sample"
 
 
 def pairs(work: Path, scenes: int) -> Path:
-    from occgen.compose import ComposeConfig, compose
-    from occgen.extract import ExtractConfig, extract
-    from occgen.render import RenderConfig, render
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.stages.extract import ExtractConfig, extract
+    from occgen.stages.render import RenderConfig, render
 
     if not (work / "pairs" / "_manifest.json").is_file():
         extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
@@ -47,7 +47,7 @@ EMBED = """
 import json, shutil, time, torch
 torch.set_num_threads({threads})
 from pathlib import Path
-from occgen.embed import EmbedConfig, embed
+from occgen.stages.embed import EmbedConfig, embed
 out = Path({out!r}); shutil.rmtree(out, ignore_errors=True)
 t = time.perf_counter()
 m = embed(EmbedConfig(data={pairs!r}{extra}), str(out))

@@ -12,16 +12,21 @@ _os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", "100000000")
 
 __version__ = "0.1.0"
 
+from . import _moved  # noqa: E402 - the old import paths of the modules that moved into rooms, for one release
+
+_moved.install()
+
 #: the public surface: the stages' configs and :func:`run`, the readers, the errors.  Imported on
 #: first use, so that ``import occgen`` stays light (PyTorch loads only with the names that need it).
 _PUBLIC = {
-    "ExtractConfig": "extract", "ComposeConfig": "compose", "RenderConfig": "render", "Realism": "render",
-    "EmbedConfig": "embed", "ApdcConfig": "train", "MrConfig": "train", "EvalConfig": "evaluation.evaluate",
-    "run": "api", "run_demo": "demo", "load_apdc": "train", "load_mr": "train",
-    "read_manifest": "formats", "read_table": "formats", "iter_rows": "formats", "verify": "formats", "describe": "summary",
-    "ShardDataset": "dataset", "ShardIterableDataset": "dataset", "RowGroupShuffleSampler": "dataset",
-    "collate": "dataset",
-    "OccgenError": "errors", "ConfigError": "errors", "InputError": "errors",
+    "ExtractConfig": "stages.extract", "ComposeConfig": "stages.compose", "RenderConfig": "stages.render",
+    "Realism": "stages.render", "EmbedConfig": "stages.embed", "ApdcConfig": "train", "MrConfig": "train",
+    "EvalConfig": "evaluation.evaluate", "run": "api", "run_demo": "demo", "load_apdc": "train", "load_mr": "train",
+    "read_manifest": "formats", "read_table": "formats", "iter_rows": "formats", "verify": "formats",
+    "describe": "formats.summary",
+    "ShardDataset": "formats.dataset", "ShardIterableDataset": "formats.dataset",
+    "RowGroupShuffleSampler": "formats.dataset", "collate": "formats.dataset",
+    "OccgenError": "core.errors", "ConfigError": "core.errors", "InputError": "core.errors",
 }
 __all__ = sorted(_PUBLIC) + ["__version__"]
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from . import compose, embed, extract, output, render, storage, train
-from .errors import InputError
+from .stages import compose, embed, extract, render
+from .runtime import output
+from . import storage, train
+from .core.errors import InputError
 from .evaluation import evaluate
-from .objectpack import default_cache_dir
+from .inputs.objectpack import default_cache_dir
 
 
 def run(config, out: str | os.PathLike, **options) -> dict:
@@ -16,7 +18,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
 
     * :class:`~occgen.ExtractConfig`, :class:`~occgen.ComposeConfig`, :class:`~occgen.RenderConfig`,
       :class:`~occgen.EmbedConfig`: the shard stages; ``options`` are those of
-      :func:`occgen.stage.run_stage` (``workers``, ``engine``, ``ray_address``, ``overwrite``,
+      :func:`occgen.runtime.stage.run_stage` (``workers``, ``engine``, ``ray_address``, ``overwrite``,
       ``progress``); returns the folder's manifest.
     * :class:`~occgen.ApdcConfig`, :class:`~occgen.MrConfig`: train into ``out/apdc.pt`` or
       ``out/mr.pt`` (and its ``.metrics.json``), refusing an existing checkpoint unless
@@ -25,7 +27,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
       ``progress`` and ``overwrite`` as in :func:`occgen.evaluation.evaluate.evaluate`; returns
       the report.
 
-    ``progress``, in every case, is an object of the protocol :mod:`occgen.progress` describes.
+    ``progress``, in every case, is an object of the protocol :mod:`occgen.core.progress` describes.
     """
     stages = {extract.ExtractConfig: extract.extract, compose.ComposeConfig: compose.compose,
               render.RenderConfig: render.render, embed.EmbedConfig: embed.embed}

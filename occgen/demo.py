@@ -10,18 +10,19 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
-from . import output, train as training
-from .compose import ComposeConfig, compose
-from .embed import EmbedConfig, embed
-from .errors import ConfigError
+from .runtime import output
+from . import train as training
+from .stages.compose import ComposeConfig, compose
+from .stages.embed import EmbedConfig, embed
+from .core.errors import ConfigError
 from .evaluation import evaluate as evaluation
 from .evaluation.protocols import write_lfw_pairs
-from .extract import ExtractConfig, extract
-from .preview import write_sheet
-from .recognizers import DEFAULT, OFFLINE
-from .render import RenderConfig, render
-from .progress import Progress, named
-from .stage import folder_fingerprint
+from .stages.extract import ExtractConfig, extract
+from .stages.preview import write_sheet
+from .models.recognizers import DEFAULT, OFFLINE
+from .stages.render import RenderConfig, render
+from .core.progress import Progress, named
+from .runtime.stage import folder_fingerprint
 from .formats import LEGACY_MANIFEST, MANIFEST
 from .storage import OutputConflict, write_whole
 
@@ -60,10 +61,10 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
              log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
-    ``progress`` (:mod:`occgen.progress`) is planned once for each piece of work of each step,
+    ``progress`` (:mod:`occgen.core.progress`) is planned once for each piece of work of each step,
     named by the step (``extract train``, ``compose``, ...), or None for no progress.
     With ``train`` (the default) the demo goes on in the paper's order: embed x_t with
-    ``recognizer`` (``dlib`` or ``sface``; by default :data:`occgen.recognizers.DEFAULT`), train
+    ``recognizer`` (``dlib`` or ``sface``; by default :data:`occgen.models.recognizers.DEFAULT`), train
     the APDC, render trial moves the way the frozen APDC points (``pairs_apdc``), train the MR on
     those (``mr.pt``) and, to compare, one on trials along the label (``mr_label.pt``); and with
     ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs

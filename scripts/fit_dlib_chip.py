@@ -4,7 +4,7 @@ For every photo of a folder (default: the lfw-10x10 sample photos) it aligns the
 112 crop as occgen does (HOG detector, 68 points, five ArcFace points, similarity), asks dlib
 where each pixel of its own 150x150 chip comes from (5-point model, padding 0.25), maps those
 photo positions into the 112 crop and fits one similarity over all photos.  The result is the
-``CHIP_FROM_CROP`` matrix of ``occgen/recognizers/dlib.py``.
+``CHIP_FROM_CROP`` matrix of ``occgen/models/recognizers/dlib.py``.
 
     python scripts/fit_dlib_chip.py [PHOTO_DIR]
 """
@@ -17,8 +17,8 @@ import sys
 
 import numpy as np
 
-from occgen.faces import align
-from occgen.imageio import decode_rgb
+from occgen.inputs.faces import align
+from occgen.inputs.imageio import decode_rgb
 
 
 def chip_correspondences(rgb: np.ndarray, step: int = 10):

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 HEADER = """# Command line
 
 Generated from the commands themselves by `scripts/gen_cli_doc.py`: every option of a stage comes
-from a field of the stage's config (`occgen/config.py`), with its help, default and admitted
+from a field of the stage's config (`occgen/core/config.py`), with its help, default and admitted
 range, so the CLI and the library cannot drift. A bad value gets the same message from the config
 in Python as here, with the field called by its option.
 

@@ -92,8 +92,8 @@ def commit() -> str:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
         # changes to the code that makes the figures (not to the docs this script writes)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "occgen", "cli",
-                                "scripts", "bench", "schemas", "pyproject.toml", "setup.py"], cwd=ROOT,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "occgen",
+                                "scripts", "bench", "pyproject.toml", "setup.py"], cwd=ROOT,
                                capture_output=True, text=True).stdout.strip()
         return head + ("+changes" if dirty else "")
     except (OSError, subprocess.CalledProcessError):

@@ -64,7 +64,7 @@ def table_doc(spec: dict) -> str:
 
 def render() -> str:
     order = ["objects", "scenes", "pairs", "features"]
-    specs = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "schemas").glob("*.json"))
+    specs = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "occgen" / "schemas").glob("*.json"))
              if "columns" in json.loads(p.read_text())}
     names = [n for n in order if n in specs] + sorted(set(specs) - set(order))
     return (HEADER + "\n" + moves_doc() + "\n" + "\n".join(table_doc(specs[n]) for n in names) + "\n"
@@ -72,8 +72,8 @@ def render() -> str:
 
 
 def moves_doc() -> str:
-    """The move sets, from the table every stage takes them from (occgen.moves)."""
-    from occgen import moves
+    """The move sets, from the table every stage takes them from (occgen.sim.moves)."""
+    from occgen.sim import moves
 
     lines = ["## Moves", "",
              "A folder's `config.moves` names its move set (`compose --moves`; a folder without it is `axis`); "

@@ -10,7 +10,7 @@ in ``cli/`` included, as ``occgen.cli``):
 * URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL (``is_url``,
   or a folder's ``remote`` flag);
 * stage-to-stage imports: among extract, compose, render and embed;
-* lock takers: modules outside the output shell (``occgen.output``, ``occgen.stage``,
+* lock takers: modules outside the output shell (``occgen.runtime.output``, ``occgen.runtime.stage``,
   ``occgen.storage``) that take a lock or open an output themselves.
 
     python scripts/import_graph.py [--list]
@@ -25,8 +25,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = {"occgen.extract", "occgen.compose", "occgen.render", "occgen.embed"}
-SHELL = ("occgen.output", "occgen.stage", "occgen.storage")
+STAGES = {"occgen.stages.extract", "occgen.stages.compose", "occgen.stages.render", "occgen.stages.embed"}
+SHELL = ("occgen.runtime.output", "occgen.runtime.stage", "occgen.storage")
 LOCKS = {"lock_for", "FolderLock", "ObjectLock", "open_output"}
 #: the dependencies whose import costs the CLI's start (torch alone takes about a second) or that are
 #: optional extras: an occgen module that loads one at import may be imported inside a function
@@ -35,7 +35,7 @@ HEAVY = {"torch", "onnxruntime", "dlib", "ray", "lance", "webdataset", "datasets
 
 def modules() -> dict[str, Path]:
     out = {}
-    for base, package in ((ROOT / "occgen", "occgen"), (ROOT / "cli", "occgen.cli")):
+    for base, package in ((ROOT / "occgen", "occgen"),):
         for path in sorted(base.rglob("*.py")):
             parts = list(path.relative_to(base).with_suffix("").parts)
             if parts[-1] == "__init__":

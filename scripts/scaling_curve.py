@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from occgen.device import cpu_description
+from occgen.models.device import cpu_description
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"

@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from occgen.device import cpu_description
+from occgen.models.device import cpu_description
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING = ROOT / "docs" / "demo-timing.json"

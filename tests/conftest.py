@@ -141,7 +141,7 @@ SAMPLE = ROOT / "occgen" / "sample"
 @pytest.fixture(scope="session")
 def sample_objects(tmp_path_factory):
     """Objects extracted from the shipped sample's train photos."""
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
 
     out = tmp_path_factory.mktemp("sample_objects")
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
@@ -150,7 +150,7 @@ def sample_objects(tmp_path_factory):
 
 
 def compose_sample(objects, out, num, seed, samples_per_shard, **settings):
-    from occgen.compose import ComposeConfig, compose
+    from occgen.stages.compose import ComposeConfig, compose
 
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(objects), num=num, seed=seed,
                           samples_per_shard=samples_per_shard, **settings), str(out))
@@ -160,7 +160,7 @@ def compose_sample(objects, out, num, seed, samples_per_shard, **settings):
 @pytest.fixture(scope="session")
 def small_pairs(sample_objects, tmp_path_factory):
     """Pairs rendered from 320 scenes of the shipped sample faces."""
-    from occgen.render import RenderConfig, render
+    from occgen.stages.render import RenderConfig, render
 
     root = tmp_path_factory.mktemp("small")
     compose_sample(sample_objects, root / "scenes", num=320, seed=3, samples_per_shard=160)
@@ -170,7 +170,7 @@ def small_pairs(sample_objects, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def small_features(small_pairs, tmp_path_factory):
-    from occgen.embed import EmbedConfig, embed
+    from occgen.stages.embed import EmbedConfig, embed
 
     out = tmp_path_factory.mktemp("small_features")
     embed(EmbedConfig(data=str(small_pairs)), str(out))

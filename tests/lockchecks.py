@@ -38,7 +38,7 @@ def race(prefix: str, n: int, ttl=None) -> list:
 def expires_and_is_taken_over(url: str, listing) -> None:
     """A lock whose owner stops renewing expires; the next run takes it over, saying whose it was,
     with a compare-and-swap (no "no compare-and-swap" warning); the old owner cannot free it."""
-    from occgen.errors import OccgenWarning
+    from occgen.core.errors import OccgenWarning
     from occgen.storage import ObjectLock, OutputLocked
 
     first = ObjectLock(url, ttl=0.6).acquire()

@@ -12,8 +12,9 @@ from PIL import Image
 
 from conftest import SAMPLE, run_cli
 
-from occgen import imageio, formats
-from occgen.faces.recordio import IRHeader, RecordIOFaces, write_recordio
+from occgen.inputs import imageio
+from occgen import formats
+from occgen.inputs.faces.recordio import IRHeader, RecordIOFaces, write_recordio
 
 W, H = 240, 200
 
@@ -225,7 +226,7 @@ def test_a_file_level_problem_stops_the_run_naming_the_record(records, line, tmp
 def test_self_intersection_test_memory_does_not_grow_with_the_polygon():
     import tracemalloc
 
-    from occgen.coco import self_intersects
+    from occgen.inputs.coco import self_intersects
 
     t = np.linspace(0, 2 * np.pi, 12_000, endpoint=False)
     ring = np.stack([100 + 90 * np.cos(t), 100 + 90 * np.sin(t)], 1)

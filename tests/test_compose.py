@@ -5,10 +5,12 @@ import cv2
 import numpy as np
 import pytest
 
-from occgen import formats, imageio, template
-from occgen.faces import BadFace, open_faces
-from occgen.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
-from occgen.faces.tsv import TsvFaces
+from occgen import formats
+from occgen.inputs import imageio
+from occgen.sim import template
+from occgen.inputs.faces import BadFace, open_faces
+from occgen.inputs.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
+from occgen.inputs.faces.tsv import TsvFaces
 
 from conftest import LFW, ROOT, SAMPLE, compose_sample, run_cli, shard_bytes
 
@@ -27,7 +29,7 @@ def _mask(row):
 def test_occlusion_within_two_points(scenes_dir):
     rows = formats.read_table(scenes_dir).to_pylist()
     # measured independently: the template's polygon rasterised here, and the stored mask
-    spec = json.loads((ROOT / "schemas" / "face_template.json").read_text())
+    spec = json.loads((ROOT / "occgen" / "schemas" / "face_template.json").read_text())
     region = np.zeros((112, 112), np.uint8)
     cv2.fillPoly(region, [np.asarray(spec["face_region"]["polygon"], np.int32)], 1)
     region = region.astype(bool)
@@ -142,7 +144,7 @@ def test_hf_loads_scenes_with_class_labels(scenes_dir):
 
 def test_lfw_photos_align_to_the_template():
     pytest.importorskip("dlib")
-    from occgen.faces import align
+    from occgen.inputs.faces import align
 
     errors = []
     for photo in sorted(LFW.glob("*/*.jpg")):
@@ -243,7 +245,7 @@ def test_tsv_reader(tmp_path):
 def test_aligned_jpeg_faces_are_stored_as_they_came(sample_objects, tmp_path):
     """A source face that already is the aligned crop as a JPEG keeps its bytes in the scenes; one
     in another format (PNG here) is encoded once, and the views are composed on what is stored."""
-    from occgen.compose import ComposeConfig, compose
+    from occgen.stages.compose import ComposeConfig, compose
 
     person = tmp_path / "faces" / "Someone"
     person.mkdir(parents=True)
@@ -277,8 +279,8 @@ def test_preview_writes_a_sheet(scenes_dir, tmp_path):
 def test_unplaceable_targets_are_redrawn_deterministically(sample_objects, tmp_path):
     """A target that no drawn object reaches is drawn again from the sample's own stream: the run
     completes, counts the redraws, and gives the same bytes on any number of workers."""
-    from occgen.compose import ComposeConfig, compose
-    from occgen.errors import OccgenError
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.core.errors import OccgenError
 
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=40, none_fraction=0.0,
                         scale=(0.5, 0.7), occlusion=(0.4, 0.6), max_redraws=1, max_rescales=0, samples_per_shard=10,
@@ -301,7 +303,7 @@ def test_a_face_folder_is_read_through_its_symlinks_and_its_fingerprint_follows_
     import os
     import shutil
 
-    from occgen.faces import open_faces
+    from occgen.inputs.faces import open_faces
 
     photos = sorted((SAMPLE / "faces").glob("*/*.jpg"))[:3]
     (tmp_path / "elsewhere" / "Bob").mkdir(parents=True)
@@ -323,7 +325,7 @@ def test_a_large_recordio_index_is_shared_by_name_not_copied_to_workers(tmp_path
     import pickle
     import tempfile
 
-    from occgen.faces import recordio
+    from occgen.inputs.faces import recordio
 
     monkeypatch.setattr(recordio, "SHARED_INDEX_KEYS", 4)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
@@ -355,7 +357,7 @@ def test_under_the_image_measure_only_the_counted_fraction_differs(sample_object
     """--occlusion-of image: each scene's occlusion is the covered share of the whole crop, checked
     here on the stored mask; it meets its target; the label and every needed distance still clear
     the face region; the scale range is the measure's own and the folder records the measure."""
-    from occgen.compose import SCALES, ComposeConfig, compose
+    from occgen.stages.compose import SCALES, ComposeConfig, compose
 
     cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=120, seed=4,
                         samples_per_shard=60, occlusion_of="image")

@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from occgen import config, formats
-from occgen.compose import ComposeConfig
-from occgen.embed import EmbedConfig
-from occgen.errors import ConfigError, OccgenError
+from occgen.core import config
+from occgen import formats
+from occgen.stages.compose import ComposeConfig
+from occgen.stages.embed import EmbedConfig
+from occgen.core.errors import ConfigError, OccgenError
 from occgen.evaluation.evaluate import EvalConfig
-from occgen.extract import ExtractConfig
-from occgen.render import Realism, RenderConfig
+from occgen.stages.extract import ExtractConfig
+from occgen.stages.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
 
 from conftest import SAMPLE
@@ -159,8 +160,8 @@ def _random_value(rng, f):
 def test_random_options_are_refused_in_one_line_or_make_a_complete_folder(sample_objects, tmp_path):
     """Property-style: draws of compose and render options (NaN, inf, negative, reversed ranges
     among them) are each either refused with a ConfigError or run to a folder that verifies."""
-    from occgen.compose import compose
-    from occgen.render import render
+    from occgen.stages.compose import compose
+    from occgen.stages.render import render
 
     rng = np.random.default_rng(0)
     compose_fields = [f for f in config.settings(ComposeConfig)

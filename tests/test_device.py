@@ -11,10 +11,11 @@ from conftest import run_cli, shard_bytes
 torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
 
-from occgen import device, formats  # noqa: E402
-from occgen.embed import EmbedConfig, embed, feature_info  # noqa: E402
-from occgen.errors import ConfigError  # noqa: E402
-from occgen.recognizers.dlib import DlibRecognizer  # noqa: E402
+from occgen.models import device
+from occgen import formats  # noqa: E402
+from occgen.stages.embed import EmbedConfig, embed, feature_info  # noqa: E402
+from occgen.core.errors import ConfigError  # noqa: E402
+from occgen.models.recognizers.dlib import DlibRecognizer  # noqa: E402
 from occgen.train import ApdcConfig, MrConfig, load_pairs, train_apdc, train_mr  # noqa: E402
 
 
@@ -47,7 +48,7 @@ def test_devices_resolve_and_bad_ones_are_refused_with_the_reason(small_pairs, t
 
 
 def test_fp32_on_the_cpu_is_the_reference_port_and_bf16_stays_near_it(small_pairs):
-    from occgen import imageio
+    from occgen.inputs import imageio
 
     rows = formats.read_table(small_pairs, ["image"]).slice(0, 24).to_pylist()
     faces = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])

@@ -8,9 +8,9 @@ import pytest
 
 from conftest import SAMPLE, shard_bytes
 
-from occgen.compose import ComposeConfig, compose
-from occgen.extract import ExtractConfig, extract
-from occgen.render import RenderConfig, render
+from occgen.stages.compose import ComposeConfig, compose
+from occgen.stages.extract import ExtractConfig, extract
+from occgen.stages.render import RenderConfig, render
 
 
 def test_ray_and_local_engines_write_identical_shards(tmp_path):
@@ -31,7 +31,7 @@ def test_ray_and_local_engines_write_identical_shards(tmp_path):
 
 
 def test_unknown_engine_is_refused():
-    from occgen import engine
+    from occgen.runtime import engine
 
     with pytest.raises(ValueError, match="engine: must be one of local, ray \\(got 'spark'\\)"):
         list(engine.run(abs, [0, 1], engine="spark"))
@@ -41,7 +41,7 @@ def test_the_pool_gives_its_workers_one_thread_and_the_caller_its_environment_ba
     """The thread variables were left set in the calling process: a test, the demo or a user's
     script that ran a pool and then started a program or a PyTorch training computed that on one
     thread (a training's weights differed in their last bits from a fresh process's)."""
-    from occgen import engine
+    from occgen.runtime import engine
 
     for name in engine._THREAD_VARIABLES:
         monkeypatch.delenv(name, raising=False)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from occgen import moves
+from occgen.sim import moves
 
 from conftest import LFW, PROTOCOLS, run_cli
 
@@ -141,7 +141,7 @@ def test_write_lfw_pairs_uses_the_real_file_numbers(tmp_path):
 def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     pytest.importorskip("torch")
     pytest.importorskip("dlib")
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
     from conftest import SAMPLE
 
     objects_val = tmp_path / "objects_val"
@@ -190,7 +190,7 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert report["alignment"].get("not_found", 0) == 0 and report["alignment"]["unreadable"] == 1
     # eval follows the measure of the APDC's training scenes (composed at compose's default, the
     # crop's): so the probes take those scenes' occluder sizes, and say so
-    from occgen.compose import SCALES
+    from occgen.stages.compose import SCALES
 
     # every miss of the full method is put down to one cause, recounted here from the per-pair table
     import pyarrow.parquet as pq
@@ -411,8 +411,9 @@ def test_no_face_is_lost_at_detection_on_real_lfw_photos():
     pytest.importorskip("dlib")
     from conftest import SHARED
 
-    from occgen import imageio, template
-    from occgen.faces import align
+    from occgen.inputs import imageio
+    from occgen.sim import template
+    from occgen.inputs.faces import align
 
     root = SHARED / "lfw-dev-fold10" / "lfw-deepfunneled"
     for name in ["Micky_Ward/Micky_Ward_0001.jpg", "Pierce_Brosnan/Pierce_Brosnan_0006.jpg",
@@ -491,7 +492,7 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
 
 
 def test_probes_under_another_measure_than_the_apdcs_scenes_take_that_measures_sizes():
-    from occgen.compose import SCALES
+    from occgen.stages.compose import SCALES
     from occgen.evaluation.probes import EvalConfig, probe_distribution
 
     trained_on = {"gain": [2.0, 3.0], "scale": [0.9, 1.5], "occlusion": [0.2, 0.6], "occlusion_of": "region",
@@ -565,8 +566,8 @@ def test_the_documented_cplfw_and_bin_examples_run(tmp_path, small_models, sampl
     pytest.importorskip("dlib")
     import shutil
 
-    from occgen import imageio
-    from occgen.faces.align import canonical_with_path
+    from occgen.inputs import imageio
+    from occgen.inputs.faces.align import canonical_with_path
 
     lfw_list = tmp_path / "pairs.txt"
     write_lfw_pairs(str(lfw_list), str(LFW), ["George_W_Bush", "Tony_Blair", "Colin_Powell"], seed=0)

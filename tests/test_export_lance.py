@@ -85,7 +85,7 @@ def test_a_lance_export_is_replaced_only_with_overwrite_and_never_over_foreign_f
 
 
 def test_a_failed_lance_export_leaves_no_dataset(small_pairs, tmp_path, monkeypatch):
-    from occgen import export
+    from occgen.stages import export
     from occgen.formats import lance as lance_format
 
     def failing(*args, **kwargs):

@@ -10,9 +10,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from occgen import imageio, formats
-from occgen.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
-from occgen.extract import ExtractConfig, extract
+from occgen.inputs import imageio
+from occgen import formats
+from occgen.inputs.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
+from occgen.stages.extract import ExtractConfig, extract
 
 from conftest import COCO_TINY, ROOT, run_cli, shard_bytes
 
@@ -131,7 +132,7 @@ def test_workers_give_identical_bytes(tmp_path):
 def test_a_worker_gets_the_plan_files_name_not_the_plan(tmp_path):
     import pickle
 
-    from occgen.extract import prepare
+    from occgen.stages.extract import prepare
 
     out = tmp_path / "objects"
     out.mkdir()

@@ -17,7 +17,9 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli, shard_bytes
 
-from occgen import output, formats, storage, errors
+from occgen.runtime import output
+from occgen import formats, storage
+from occgen.core import errors
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
 IMAGES = SAMPLE / "coco" / "images"
@@ -145,7 +147,7 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
     """The invariant, over random folder states and random runs: no entry outside occgen's own
     pattern is removed or modified, nothing outside the folder is touched, and a folder with a
     folder or symlink under occgen's names is refused whole."""
-    from occgen.output import _our_files, _ShardNames
+    from occgen.runtime.output import _our_files, _ShardNames
 
     rng = np.random.default_rng(20)
     outside = tmp_path / "outside.txt"
@@ -387,7 +389,7 @@ def test_a_fifo_as_an_identity_list_is_refused(sample_objects, tmp_path):
 
 
 def test_every_read_of_a_user_file_has_a_bound_for_its_kind(tmp_path, monkeypatch):
-    from occgen import userfiles
+    from occgen.inputs import userfiles
 
     big = tmp_path / "big.txt"
     big.write_bytes(b"x" * 5000)
@@ -479,11 +481,11 @@ class _NanRecognizer:
 
 
 def test_a_recognizer_returning_nan_is_stopped_at_embed(small_pairs, tmp_path, monkeypatch):
-    from occgen import embed as embedding
+    from occgen.stages import embed as embedding
 
     real = embedding.recognizer_of
     monkeypatch.setattr(embedding, "recognizer_of", lambda cfg, threads=None: _NanRecognizer(real(cfg)))
-    from occgen.recognizers import NonFiniteOutput
+    from occgen.models.recognizers import NonFiniteOutput
 
     with pytest.raises(NonFiniteOutput, match=r"recognizer onnx:broken.onnx:0 returned NaN or inf for \S+"):
         embedding.embed(embedding.EmbedConfig(data=str(small_pairs)), str(tmp_path / "f"))
@@ -492,7 +494,7 @@ def test_a_recognizer_returning_nan_is_stopped_at_embed(small_pairs, tmp_path, m
 
 def test_a_recognizer_returning_inf_is_stopped_in_eval():
     from occgen.evaluation import active
-    from occgen.recognizers import NonFiniteOutput
+    from occgen.models.recognizers import NonFiniteOutput
 
     class Inf:
         id = "onnx:inf.onnx:1"
@@ -584,7 +586,7 @@ def test_a_run_of_billions_of_one_sample_shards_fails_fast(sample_objects, tmp_p
 
 
 def test_planning_is_lazy(tmp_path):
-    from occgen.stage import run_stage
+    from occgen.runtime.stage import run_stage
 
     calls = []
 
@@ -728,7 +730,7 @@ def test_preview_of_a_truncated_shard_names_it(small_pairs, tmp_path):
 
 def test_shard_dataset_on_a_truncated_shard_names_it(small_pairs, tmp_path):
     pytest.importorskip("torch")
-    from occgen.dataset import ShardDataset
+    from occgen.formats.dataset import ShardDataset
 
     pairs, shard = _truncated(small_pairs, tmp_path)
     with pytest.raises(storage.StoreError, match=f"{shard.name}: .*truncated or replaced"):
@@ -737,7 +739,7 @@ def test_shard_dataset_on_a_truncated_shard_names_it(small_pairs, tmp_path):
 
 def test_shard_dataset_on_a_folder_of_another_table_gives_one_line(sample_objects, tmp_path):
     pytest.importorskip("torch")
-    from occgen.dataset import ShardDataset
+    from occgen.formats.dataset import ShardDataset
 
     out, _ = _objects_copy(sample_objects, tmp_path)
     manifest = json.loads((out / formats.MANIFEST).read_text())
@@ -749,7 +751,7 @@ def test_shard_dataset_on_a_folder_of_another_table_gives_one_line(sample_object
 
 def test_shard_dataset_on_shards_of_another_table_names_the_shard(sample_objects, tmp_path):
     pytest.importorskip("torch")
-    from occgen.dataset import ShardDataset
+    from occgen.formats.dataset import ShardDataset
 
     out, _ = _objects_copy(sample_objects, tmp_path)
     manifest = json.loads((out / formats.MANIFEST).read_text())
@@ -763,8 +765,8 @@ def test_shard_dataset_on_shards_of_another_table_names_the_shard(sample_objects
 
 def test_collate_of_rows_that_do_not_belong_together_gives_one_line():
     pytest.importorskip("torch")
-    from occgen.dataset import collate
-    from occgen.errors import InputError
+    from occgen.formats.dataset import collate
+    from occgen.core.errors import InputError
 
     with pytest.raises(InputError, match="non-empty list of rows"):
         collate([])
@@ -785,8 +787,8 @@ def test_inspect_of_a_manifest_pointing_outside_its_folder_reads_nothing_there(s
 @pytest.mark.parametrize("out", [None, 3, ""])
 def test_the_python_api_refuses_an_output_that_is_not_a_path(out):
     import occgen
-    from occgen.errors import InputError
-    from occgen.extract import ExtractConfig
+    from occgen.core.errors import InputError
+    from occgen.stages.extract import ExtractConfig
 
     cfg = ExtractConfig(annotations=str(TRAIN), images=str(IMAGES))
     with pytest.raises(InputError, match="the output must be a folder path"):
@@ -879,8 +881,8 @@ def test_a_refused_resume_removes_not_even_a_killed_writers_temporary_file(sampl
 
 
 def test_a_tsv_line_longer_than_any_face_is_refused_not_read_whole(tmp_path, monkeypatch):
-    from occgen.errors import InputError
-    from occgen.faces import tsv
+    from occgen.core.errors import InputError
+    from occgen.inputs.faces import tsv
 
     path = tmp_path / "faces.tsv"
     path.write_bytes(b"m.1\t1\turl\tpage\tf1\trect\t" + b"A" * 5000 + b"\n")
@@ -892,7 +894,7 @@ def test_a_tsv_line_longer_than_any_face_is_refused_not_read_whole(tmp_path, mon
 def test_a_recordio_record_longer_than_any_face_is_refused(tmp_path, monkeypatch):
     import io
 
-    from occgen.faces import recordio
+    from occgen.inputs.faces import recordio
 
     data = recordio.pack_record(b"x" * 5000)
     assert recordio.read_record(io.BytesIO(data)) == b"x" * 5000

@@ -16,8 +16,9 @@ import pytest
 
 from conftest import ROOT, SAMPLE, run_cli
 
-from occgen import output, storage, formats
-from occgen.errors import ConfigError, InputError
+from occgen.runtime import output
+from occgen import storage, formats
+from occgen.core.errors import ConfigError, InputError
 
 TRAIN = SAMPLE / "coco" / "instances_train2017.json"
 IMAGES = SAMPLE / "coco" / "images"
@@ -116,7 +117,7 @@ def test_a_local_lock_file_with_a_hostile_owner_gives_a_clean_warning(sample_obj
 
 def test_export_takes_the_folder_lock(small_pairs, tmp_path):
     pytest.importorskip("webdataset")
-    from occgen.export import export as export_webdataset
+    from occgen.stages.export import export as export_webdataset
 
     out = tmp_path / "wds"
     with storage.FolderLock(out):
@@ -131,7 +132,7 @@ def test_export_takes_the_folder_lock(small_pairs, tmp_path):
 def test_preview_takes_the_folder_lock_and_keeps_a_sheet_without_overwrite(small_pairs, tmp_path):
     """preview is a writer like the others: it waits its turn on its output's lock, and keeps an
     existing sheet unless told to replace it."""
-    from occgen.preview import write_preview
+    from occgen.stages.preview import write_preview
 
     out = tmp_path / "sheets"
     with storage.FolderLock(out):
@@ -151,7 +152,7 @@ def test_preview_takes_the_folder_lock_and_keeps_a_sheet_without_overwrite(small
 
 def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(small_pairs, tmp_path, monkeypatch):
     pytest.importorskip("webdataset")
-    from occgen import export
+    from occgen.stages import export
     from occgen.formats import webdataset
 
     out = tmp_path / "wds"
@@ -181,7 +182,7 @@ def test_join_scenes_refuses_scenes_the_pairs_were_not_rendered_from(small_pairs
     pytest.importorskip("webdataset")
     from conftest import compose_sample
 
-    from occgen.export import export as export_webdataset
+    from occgen.stages.export import export as export_webdataset
 
     made_dir = small_pairs.parent / "scenes"
     made = formats.read_manifest(made_dir)
@@ -271,7 +272,7 @@ def _card_sections(text: str) -> dict:
 def test_no_input_name_breaks_out_of_the_cards_blocks(sample_objects, hostile):
     import yaml
 
-    from occgen import card
+    from occgen.formats import card
 
     manifest = formats.read_manifest(sample_objects)
     benign = card.card_text(manifest)
@@ -289,10 +290,10 @@ def test_no_input_name_breaks_out_of_the_cards_blocks(sample_objects, hostile):
 def test_every_seed_has_one_range_that_every_stage_accepts():
     import torch
 
-    from occgen.compose import ComposeConfig
-    from occgen.config import SEED_MAX, settings
+    from occgen.stages.compose import ComposeConfig
+    from occgen.core.config import SEED_MAX, settings
     from occgen.evaluation.evaluate import EvalConfig
-    from occgen.render import RenderConfig
+    from occgen.stages.render import RenderConfig
     from occgen.train import ApdcConfig, MrConfig
 
     for cls in (ComposeConfig, RenderConfig, ApdcConfig, MrConfig, EvalConfig):
@@ -314,7 +315,7 @@ def test_the_demo_refuses_a_seed_beyond_the_range_before_any_work(tmp_path):
 
 def test_an_empty_checkpoint_file_gives_one_line(tmp_path):
     pytest.importorskip("torch")
-    from occgen.checkpoints import CheckpointError, load_checkpoint
+    from occgen.models.checkpoints import CheckpointError, load_checkpoint
 
     (tmp_path / "apdc.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
@@ -351,7 +352,7 @@ def _never_ending_model(path):
 
 def test_a_model_that_never_ends_is_stopped_at_its_time_limit(tmp_path, monkeypatch):
     pytest.importorskip("onnxruntime")
-    from occgen.recognizers import RecognizerError, load
+    from occgen.models.recognizers import RecognizerError, load
 
     spec = _never_ending_model(tmp_path / "never.onnx")
     monkeypatch.setenv("OCCGEN_MODEL_TIMEOUT", "2")
@@ -492,7 +493,7 @@ def test_a_store_clients_orphaned_task_errors_do_not_reach_the_terminal():
 
 @pytest.mark.parametrize("name", ["OCCGEN_NETWORK_TIMEOUT", "OCCGEN_MODEL_TIMEOUT", "OCCGEN_STOP_GRACE"])
 def test_every_time_limit_is_checked_in_one_line(name, monkeypatch):
-    from occgen import stopping
+    from occgen.core import stopping
 
     monkeypatch.setenv(name, "nan")
     with pytest.raises(ConfigError, match=f"{name}: must be a number of seconds"):

@@ -9,8 +9,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from occgen import camera, moves, placement, scene as scenes, template, formats
-from occgen.camera import Scene
+from occgen.sim import camera, moves, placement, scene as scenes, template
+from occgen import formats
+from occgen.sim.camera import Scene
 
 from conftest import SAMPLE
 
@@ -157,7 +158,7 @@ def test_union_of_occluders_clears_when_the_last_one_does():
 
 @pytest.fixture(scope="module")
 def diagonal_scenes(sample_objects, tmp_path_factory):
-    from occgen.compose import ComposeConfig, compose
+    from occgen.stages.compose import ComposeConfig, compose
 
     out = tmp_path_factory.mktemp("diagonal")
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=60, seed=4,
@@ -189,7 +190,7 @@ def test_a_diagonal_folder_records_its_moves_and_labels(diagonal_scenes):
 
 
 def test_render_and_train_follow_the_folders_moves(diagonal_scenes, tmp_path):
-    from occgen.render import RenderConfig, render
+    from occgen.stages.render import RenderConfig, render
 
     render(RenderConfig(scenes=str(diagonal_scenes), seed=1, rows="full"), str(tmp_path / "pairs"))
     manifest = formats.read_manifest(tmp_path / "pairs")
@@ -204,7 +205,7 @@ def test_render_and_train_follow_the_folders_moves(diagonal_scenes, tmp_path):
 
 def test_older_scenes_folders_read_as_axis(tmp_path):
     assert moves.of_config({"seed": 0, "occlusion_of": "region"}) is moves.AXIS
-    from occgen.schema import load
+    from occgen.formats.schema import load
 
     old = load("scenes").of_folder({"schema_version": 2, "config": {}})
     assert old.label_names == moves.AXIS.names and "occluder_ids" not in old.names
@@ -216,10 +217,10 @@ def test_a_diagonal_apdc_has_nine_classes_and_render_follows_it(diagonal_scenes,
     """train apdc on a diagonal folder gets one output per move; render --apdc with it picks among
     the nine, and refuses scenes of the other set."""
     pytest.importorskip("torch")
-    from occgen import checkpoints
-    from occgen.embed import EmbedConfig, embed
-    from occgen.errors import InputError
-    from occgen.render import RenderConfig, render
+    from occgen.models import checkpoints
+    from occgen.stages.embed import EmbedConfig, embed
+    from occgen.core.errors import InputError
+    from occgen.stages.render import RenderConfig, render
     from occgen.train import ApdcConfig, train_apdc
 
     render(RenderConfig(scenes=str(diagonal_scenes), seed=1), str(tmp_path / "pairs"))

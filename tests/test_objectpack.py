@@ -6,8 +6,8 @@ import pickle
 import pytest
 
 from occgen import formats, storage
-from occgen.objects import load_objects
-from occgen.objectpack import ObjectPack, PackError, write_pack
+from occgen.inputs.objects import load_objects
+from occgen.inputs.objectpack import ObjectPack, PackError, write_pack
 
 from conftest import compose_sample
 
@@ -102,8 +102,8 @@ def test_a_planted_pack_with_the_right_header_and_permuted_objects_is_made_again
     import struct
     import warnings
 
-    from occgen.errors import OccgenWarning
-    from occgen.objectpack import _HEADER
+    from occgen.core.errors import OccgenWarning
+    from occgen.inputs.objectpack import _HEADER
 
     bank = load_objects(str(sample_objects), "train")
     cache = tmp_path / "cache"
@@ -133,7 +133,7 @@ def test_a_worker_opening_the_pack_its_planner_checked_does_not_read_it_again(tm
     skips the check; one that finds the file written since checks it, and makes it again."""
     import warnings
 
-    from occgen.objectpack import _HEADER
+    from occgen.inputs.objectpack import _HEADER
 
     bank = load_objects(str(sample_objects), "train")
     cache = tmp_path / "cache"

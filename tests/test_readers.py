@@ -4,7 +4,8 @@ duckdb and Hugging Face datasets (by data files and by folder)."""
 import pytest
 import pyarrow.parquet as pq
 
-from occgen import card, schema, formats
+from occgen.formats import card, schema
+from occgen import formats
 
 
 @pytest.fixture(scope="module", params=["objects", "scenes", "pairs", "features"])
@@ -69,7 +70,7 @@ def test_hf_datasets_loads_by_data_files_and_by_folder(folder, tmp_path):
 def test_old_folders_with_manifest_json_are_read_and_renamed_on_resume(sample_objects, tmp_path):
     import shutil
 
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
 
     old = tmp_path / "old"
     shutil.copytree(sample_objects, old)

@@ -5,8 +5,8 @@ import pytest
 
 from conftest import LFW
 
-from occgen.imageio import decode_rgb
-from occgen.recognizers import RecognizerError, load
+from occgen.inputs.imageio import decode_rgb
+from occgen.models.recognizers import RecognizerError, load
 
 dlib = pytest.importorskip("dlib")
 pytest.importorskip("torch")
@@ -20,7 +20,7 @@ def _photos():
 @pytest.fixture(scope="module")
 def dlib_reference():
     """dlib's own chips and descriptors of the photos, and occgen's aligned crops of them."""
-    from occgen.faces import align
+    from occgen.inputs.faces import align
 
     detector = dlib.get_frontal_face_detector()
     sp5 = dlib.shape_predictor(align.model_path("shape_predictor_5_face_landmarks.dat"))
@@ -58,8 +58,8 @@ def test_fixed_chip_warp_from_the_112_crop_is_close_to_dlibs_chip(dlib_reference
 
 
 def test_dat_reader_refuses_other_files(tmp_path):
-    from occgen.faces.align import model_path
-    from occgen.recognizers.dlib_resnet import DatFormatError, read_dat
+    from occgen.inputs.faces.align import model_path
+    from occgen.models.recognizers.dlib_resnet import DatFormatError, read_dat
 
     real = open(model_path("dlib_face_recognition_resnet_model_v1.dat"), "rb").read()
     truncated = tmp_path / "truncated.dat"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from occgen import formats
-from occgen.errors import InputError
-from occgen.registry import Registry
+from occgen.core.errors import InputError
+from occgen.core.registry import Registry
 
 
 def test_a_registry_loads_on_first_use_and_names_its_choices(monkeypatch):
@@ -24,7 +24,7 @@ def test_a_registry_loads_on_first_use_and_names_its_choices(monkeypatch):
 
 
 def test_a_registered_export_format_is_written_through_the_export_shell(small_pairs, tmp_path, monkeypatch):
-    from occgen import export
+    from occgen.stages import export
     from occgen.formats.exports import FORMATS
 
     def write(parts, target, options):
@@ -46,7 +46,7 @@ def test_a_registered_export_format_is_written_through_the_export_shell(small_pa
 
 
 def test_a_registered_recognizer_loads_by_its_spec(monkeypatch):
-    from occgen import recognizers
+    from occgen.models import recognizers
 
     class Constant(recognizers.Recognizer):
         id, embedding_size, spec_argument = "constant", 4, "VALUE"
@@ -65,7 +65,7 @@ def test_a_registered_recognizer_loads_by_its_spec(monkeypatch):
 
 
 def test_a_registered_face_source_is_opened_by_its_name(monkeypatch):
-    from occgen import faces
+    from occgen.inputs import faces
 
     opened = []
     module = types.ModuleType("mirror_faces")

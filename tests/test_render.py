@@ -1,12 +1,14 @@
 import numpy as np
 import pytest
 
-from occgen import camera, imageio, template, formats, storage
-from occgen.camera import Scene
-from occgen.moves import AXIS
-from occgen.render import RenderConfig, render
-from occgen.render import move as move_along
-from occgen.scene import from_row as scene_from_row
+from occgen.sim import camera, template
+from occgen.inputs import imageio
+from occgen import formats, storage
+from occgen.sim.camera import Scene
+from occgen.sim.moves import AXIS
+from occgen.stages.render import RenderConfig, render
+from occgen.stages.render import move as move_along
+from occgen.sim.scene import from_row as scene_from_row
 
 from conftest import compose_sample, run_cli, shard_bytes
 
@@ -105,7 +107,7 @@ def test_pairs_rows(pairs_dir, scenes_dir):
 def test_slim_rows_and_a_join_on_sample_id_give_back_the_full_rows(scenes_dir, pairs_dir, tmp_path):
     import pyarrow.parquet as pq
 
-    from occgen import schema
+    from occgen.formats import schema
 
     slim = tmp_path / "slim"
     run_cli("render", "--scenes", scenes_dir, "--out", slim, "--trials", 3, "--seed", 2, "--workers", 2)
@@ -265,8 +267,9 @@ def test_pairs_and_features_carry_the_scenes_spec_and_train_reads_it_there(scene
     APDC's training reads it from the pairs it trains on, without the scenes folder."""
     import shutil
 
-    from occgen import scene, train
-    from occgen.embed import EmbedConfig, embed
+    from occgen.sim import scene
+    from occgen import train
+    from occgen.stages.embed import EmbedConfig, embed
 
     scenes = tmp_path / "scenes"
     shutil.copytree(scenes_dir, scenes)

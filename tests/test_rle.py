@@ -1,4 +1,4 @@
-"""occgen.rle against pycocotools, on real COCO annotations and on random masks."""
+"""occgen.inputs.rle against pycocotools, on real COCO annotations and on random masks."""
 
 import json
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
 
-from occgen import rle
-from occgen.coco import BadMask, decode_mask
+from occgen.inputs import rle
+from occgen.inputs.coco import BadMask, decode_mask
 
 from conftest import COCO_TINY, _rle_uncompressed
 

@@ -164,8 +164,8 @@ def test_resume_notices_a_renamed_identity_or_a_replaced_photo(sample_objects, t
 
 
 def test_features_from_another_pairs_folder_are_refused(small_pairs, small_features, sample_objects, tmp_path):
-    from occgen.compose import ComposeConfig, compose
-    from occgen.render import RenderConfig, render
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.stages.render import RenderConfig, render
 
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=40, seed=11),
             str(tmp_path / "scenes"))
@@ -187,7 +187,7 @@ def test_text_inputs_in_a_wrong_encoding_name_the_file(sample_objects, tmp_path)
 
 
 def test_faces_with_alpha_are_flattened_onto_black(tmp_path):
-    from occgen import imageio
+    from occgen.inputs import imageio
 
     rgba = np.zeros((112, 112, 4), np.uint8)
     rgba[:, :, :3] = (10, 200, 30)  # a colour under the transparent half that must not show
@@ -200,7 +200,7 @@ def test_faces_with_alpha_are_flattened_onto_black(tmp_path):
 
 
 def test_every_decoded_format_has_a_pixel_limit():
-    from occgen import imageio
+    from occgen.inputs import imageio
 
     big = 20000
     headers = {

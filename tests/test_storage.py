@@ -143,7 +143,7 @@ def test_readers_open_the_shards_straight_from_the_bucket(s3, local_run, bucket_
     rows = list(occgen.iter_rows("s3://out/run/pairs", columns=["sample_id"]))
     assert [r["sample_id"] for r in rows] == want.column("sample_id").to_pylist()
     pytest.importorskip("torch")
-    from occgen.dataset import ShardDataset
+    from occgen.formats.dataset import ShardDataset
 
     data = ShardDataset("s3://out/run/pairs", columns=["sample_id", "ratio"])
     assert len(data) == n and data[n - 1]["sample_id"] == want.column("sample_id")[n - 1].as_py()
@@ -321,8 +321,8 @@ def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
 def _recordio(folder, n):
     import numpy as np
 
-    from occgen import imageio
-    from occgen.faces.recordio import IRHeader, write_recordio
+    from occgen.inputs import imageio
+    from occgen.inputs.faces.recordio import IRHeader, write_recordio
 
     rng = np.random.default_rng(0)
     base = rng.integers(0, 255, (112, 112, 3), dtype=np.uint8)
@@ -340,7 +340,7 @@ def test_a_face_folder_and_its_copy_in_a_bucket_list_the_same_faces_in_the_same_
     the same on a disk and in a bucket, so a face's index (which compose records) is the same."""
     import shutil
 
-    from occgen.faces import open_faces
+    from occgen.inputs.faces import open_faces
 
     photo = next((SAMPLE / "faces").glob("*/*.jpg"))
     for name in ("Ali", "Ali-Khan", "Ali.B", "Alia"):
@@ -356,7 +356,7 @@ def test_a_face_folder_and_its_copy_in_a_bucket_list_the_same_faces_in_the_same_
 
 
 def test_a_recordio_in_a_bucket_is_read_by_byte_ranges(s3, tmp_path, local_run):
-    from occgen.faces import open_faces
+    from occgen.inputs.faces import open_faces
 
     rec = _recordio(tmp_path / "ms1m", 300)
     s3.upload(rec, "inputs", "ms1m")
@@ -403,7 +403,8 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
 
 
 def test_an_object_larger_than_its_kind_is_refused_without_being_fetched(s3, monkeypatch):
-    from occgen import storage, userfiles
+    from occgen import storage
+    from occgen.inputs import userfiles
 
     s3.client().put_object(Bucket="out", Key="big/photo.jpg", Body=b"x" * 5000)
     monkeypatch.setitem(userfiles.LIMITS, "photo", 1000)
@@ -419,7 +420,7 @@ def test_eval_reads_its_pair_list_photos_objects_and_models_from_the_bucket(s3, 
 
     from conftest import LFW
     from occgen.evaluation.protocols import write_lfw_pairs
-    from occgen.extract import ExtractConfig, extract
+    from occgen.stages.extract import ExtractConfig, extract
 
     objects = tmp_path / "objects_val"
     extract(ExtractConfig(annotations=str(COCO / "instances_val2017.json"), images=str(COCO / "images"),
@@ -457,8 +458,8 @@ def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path,
 
     import numpy as np
 
-    from occgen import imageio
-    from occgen.faces import open_faces
+    from occgen.inputs import imageio
+    from occgen.inputs.faces import open_faces
 
     rng = np.random.default_rng(1)
     rect = base64.b64encode(np.array([0, 0, 112, 112], np.float32).tobytes()).decode()
@@ -484,7 +485,7 @@ def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path,
 def test_a_planted_lock_with_a_far_future_expiry_or_a_hostile_owner_is_handled_in_one_line(s3):
     import json
 
-    from occgen.errors import OccgenWarning
+    from occgen.core.errors import OccgenWarning
     from occgen.storage import ObjectLock, OutputLocked
 
     c = s3.client()

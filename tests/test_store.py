@@ -3,8 +3,9 @@ import json
 import pyarrow.parquet as pq
 import pytest
 
-from occgen import schema, formats, storage
-from occgen.extract import ExtractConfig, extract
+from occgen.formats import schema
+from occgen import formats, storage
+from occgen.stages.extract import ExtractConfig, extract
 
 from conftest import COCO_TINY, run_cli
 

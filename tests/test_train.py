@@ -11,10 +11,11 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
 
 from occgen import formats  # noqa: E402
-from occgen.embed import EmbedConfig, embed  # noqa: E402
-from occgen.render import RenderConfig, render  # noqa: E402
-from occgen.train import (ApdcConfig, CheckpointError, MrConfig, load_apdc, load_checkpoint, load_mr,  # noqa: E402
-                          train_apdc, train_mr)
+from occgen.stages.embed import EmbedConfig, embed  # noqa: E402
+from occgen.stages.render import RenderConfig, render  # noqa: E402
+from occgen.train import (
+    ApdcConfig, CheckpointError, MrConfig, load_apdc, load_checkpoint, load_mr, train_apdc, train_mr
+)
 
 
 @pytest.fixture()
@@ -85,7 +86,7 @@ def test_training_computes_on_its_own_threads_whatever_the_process_did_before(pa
     """A float sum split over other threads adds in another order: a training after something
     that set PyTorch's threads (an in-process APDC, one-thread workers) gave other weights.  Each
     training sets its own count, gives the process its count back, and records it."""
-    from occgen.device import cpu_capability, usable_cores
+    from occgen.models.device import cpu_capability, usable_cores
 
     cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=2)
     before = torch.get_num_threads()
@@ -143,7 +144,7 @@ def test_mismatched_checkpoints_are_refused_with_the_reason(pairs, features, tmp
 
 
 def test_training_needs_more_than_one_person(tmp_path, sample_objects):
-    from occgen.compose import ComposeConfig, compose
+    from occgen.stages.compose import ComposeConfig, compose
     from conftest import SAMPLE
 
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=20, seed=0,
@@ -156,7 +157,7 @@ def test_training_needs_more_than_one_person(tmp_path, sample_objects):
 def test_torch_datasets_over_shards(pairs):
     from torch.utils.data import DataLoader
 
-    from occgen.dataset import ShardDataset, ShardIterableDataset
+    from occgen.formats.dataset import ShardDataset, ShardIterableDataset
 
     trials = ShardDataset(str(pairs), columns=["image", "next_image", "ratio", "label"],
                           where=lambda row: row["ratio"] is not None)
@@ -175,7 +176,7 @@ def test_torch_datasets_over_shards(pairs):
 def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs):
     from torch.utils.data import DataLoader
 
-    from occgen.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
+    from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
 
     data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "next_image"], cache_groups=4)
     reads = []

@@ -1,10 +1,10 @@
 """Probes occluded by the simulator, and the movement policies of the paper's Table II.
 
 A probe is the second face of a verification pair with val-split objects slid over it, one from
-each of one or more edges (:mod:`occgen.scene`, as compose draws them), at a parallax gain drawn
+each of one or more edges (:mod:`occgen.sim.scene`, as compose draws them), at a parallax gain drawn
 like compose's.  Its way out is the shortest over the evaluation's move set (the APDC's); the
 probes themselves do not depend on the move set, so two sets are compared on the same probes.  Every policy moves
-the simulated camera and re-renders the probe from its scene with :func:`occgen.camera.view`;
+the simulated camera and re-renders the probe from its scene with :func:`occgen.sim.camera.view`;
 a view's embedding is computed once and reused by every policy that reaches the same offset.
 
 Policies (camera units; ``step`` is the fixed move of the APDC-only policies and the trial move
@@ -27,12 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import camera, moves, scene as scenes
-from ..camera import Scene
-from ..moves import MoveSet
-from ..recognizers import normalise, run_checked
-from ..scene import SceneSettings
-from .. import template
+from ..sim import camera, moves, scene as scenes
+from ..sim.camera import Scene
+from ..sim.moves import MoveSet
+from ..models.recognizers import normalise, run_checked
+from ..sim.scene import SceneSettings
+from ..sim import template
 
 
 def _view_name(key) -> str:

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..config import Config, seed_setting, setting
-from ..device import device_setting, precision_setting
-from ..errors import ConfigError
-from ..template import MEASURES
+from ..core.config import Config, seed_setting, setting
+from ..models.device import device_setting, precision_setting
+from ..core.errors import ConfigError
+from ..sim.template import MEASURES
 
 
 @dataclass(frozen=True)

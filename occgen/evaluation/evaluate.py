@@ -14,13 +14,17 @@ from typing import Callable
 
 import numpy as np
 
-from .. import moves, output, recognizers, storage
-from ..checkpoints import (CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr,
-                           move_set_of)
-from ..device import resolve
-from ..errors import OccgenWarning
-from ..objectpack import default_cache_dir
-from ..progress import Progress
+from ..sim import moves
+from ..runtime import output
+from ..models import recognizers
+from .. import storage
+from ..models.checkpoints import (
+    CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr, move_set_of
+)
+from ..models.device import resolve
+from ..core.errors import OccgenWarning
+from ..inputs.objectpack import default_cache_dir
+from ..core.progress import Progress
 from . import active, paper, protocols, statistics, tables
 from . import report as reporting
 from .config import EvalConfig
@@ -85,7 +89,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     different config made is refused unless ``overwrite``; one made by the same config is made again.
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.  ``progress``
-    (:mod:`occgen.progress`) is planned in pairs as the faces are aligned.
+    (:mod:`occgen.core.progress`) is planned in pairs as the faces are aligned.
     """
     cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"), mr=checkpoint_file(cfg.mr, "mr"),
                       compare_mr=checkpoint_file(cfg.compare_mr, "mr"))  # a file, or the folder train wrote

@@ -9,8 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import camera, moves, storage
-from ..preview import caption, grid
+from ..sim import camera, moves
+from .. import storage
+from ..stages.preview import caption, grid
 from .names import level_prefix, method_name, method_prefix, short_name
 
 

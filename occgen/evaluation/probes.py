@@ -11,11 +11,12 @@ from typing import Callable
 
 import numpy as np
 
-from .. import imageio, moves
-from ..faces.align import NoFace, canonical_with_path
-from ..progress import Progress, plan
-from ..objects import load_objects
-from ..scene import DEFAULTS, SCALES, SceneSettings, recorded
+from ..inputs import imageio
+from ..sim import moves
+from ..inputs.faces.align import NoFace, canonical_with_path
+from ..core.progress import Progress, plan
+from ..inputs.objects import load_objects
+from ..sim.scene import DEFAULTS, SCALES, SceneSettings, recorded
 from ..storage import NotFound
 from . import active, protocols
 from .config import EvalConfig

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import io
 
-from .. import userfiles
-from ..errors import InputError, OccgenError
+from ..inputs import userfiles
+from ..core.errors import InputError, OccgenError
 import os
 import pickle
 from dataclasses import dataclass

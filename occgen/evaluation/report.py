@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import imageio, storage
+from ..inputs import imageio
+from .. import storage
 from . import misses
 from .figures import plot, preview, roc_plot
 from .names import method_name
-from ..scene import recorded
+from ..sim.scene import recorded
 
 
 ALIGNMENT = {"aligned": "already aligned crops", "hog": "by dlib's HOG detector", "cnn": "by dlib's CNN detector "

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..registry import Registry
+from ..core.registry import Registry
 
 FORMATS = Registry("export format", "occgen.export_formats",
                    {"webdataset": "occgen.formats.webdataset", "lance": "occgen.formats.lance"})

@@ -9,8 +9,10 @@ from __future__ import annotations
 import os
 import re
 
-from .. import schema as schemas, storage, userfiles
-from ..errors import OccgenError, StoreError
+from . import schema as schemas
+from .. import storage
+from ..inputs import userfiles
+from ..core.errors import OccgenError, StoreError
 
 MANIFEST = "_manifest.json"
 #: the manifest's name before schema version 1 (still read)

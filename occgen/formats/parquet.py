@@ -16,8 +16,11 @@ from typing import Iterable, Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .. import faults, schema as schemas, storage, userfiles
-from ..errors import StoreError, WriteFailed
+from ..core import faults
+from . import schema as schemas
+from .. import storage
+from ..inputs import userfiles
+from ..core.errors import StoreError, WriteFailed
 from .manifest import MANIFEST, SHARD_NAME, entry_problem, read_manifest, shard_entries, shard_name
 
 
@@ -63,12 +66,12 @@ class ShardWriter:
     row group, so that a worker holds one part in memory and not the whole shard.  ``types``
     picks the type of columns that can be written as more than one (:meth:`TableSchema.with_types`);
     ``slim`` writes the table's slim rows (:meth:`TableSchema.slim`); ``labels`` names the label
-    classes (the folder's move set's names, :mod:`occgen.moves`).
+    classes (the folder's move set's names, :mod:`occgen.sim.moves`).
 
     Use as a context manager; :attr:`entry` is the shard's manifest entry once the block ends.
     The shard is written to a temporary file and renamed when complete (an error inside the block
     leaves nothing); it is flushed to disk when the whole run completes (see
-    :meth:`occgen.output.Output.record`).  Columns are compressed with zstd, except encoded image bytes (see
+    :meth:`occgen.runtime.output.Output.record`).  Columns are compressed with zstd, except encoded image bytes (see
     :func:`column_compression`).  Every column but image bytes carries min/max statistics (on
     image bytes they mean nothing and cost time).  Dictionary encoding stays on for every column:
     it stores each image that ``pairs`` repeats on a scene's trial rows once, as long as a

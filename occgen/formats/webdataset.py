@@ -19,7 +19,7 @@ import re
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 
 SUMMARY = "tar shards for streaming training (the webdataset extra)"
 SHARD_PATTERN = "shard-%06d.tar"

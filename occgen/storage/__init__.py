@@ -15,7 +15,7 @@ only when it does not exist, and delete.  :func:`folder` opens one from a local 
 
 from __future__ import annotations
 
-from ..errors import OutputConflict, OutputLocked, StoreError, WriteFailed
+from ..core.errors import OutputConflict, OutputLocked, StoreError, WriteFailed
 from .folder import Entry, Folder, NotFound, StorageError, fetch_many
 from .local import TMP_MARK, LocalFolder, file_sha256, staged, write_whole
 from .location import (canonical, check_prefix, is_url, join, local_only, local_path, same_or_inside, spelled, split,
@@ -39,7 +39,7 @@ def folder(location) -> Folder:
 
 def read_member(location, kind: str = "shard") -> bytes:
     """The bytes of the file or object at ``location`` (a path or a URL), within the bound of its
-    ``kind`` (a local file read safely: :func:`occgen.userfiles.read_bytes`)."""
+    ``kind`` (a local file read safely: :func:`occgen.inputs.userfiles.read_bytes`)."""
     head, name = split(location)
     return folder(head).read(name, kind)
 

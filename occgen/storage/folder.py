@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import OccgenError
+from ..core.errors import OccgenError
 from .location import join
 
 
@@ -60,7 +60,7 @@ class Folder:
     def read_range(self, name: str, start: int, end: int) -> bytes: ...
     def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
         """Write the object ``name`` whole; ``point``: the kill point reached just before it is
-        visible (:mod:`occgen.faults`)."""
+        visible (:mod:`occgen.core.faults`)."""
 
     def create(self, name: str, data: bytes) -> bool: ...
     def delete(self, names) -> None: ...

@@ -11,8 +11,9 @@ import stat
 from contextlib import contextmanager
 from pathlib import Path
 
-from .. import faults, userfiles
-from ..errors import InputError, WriteFailed
+from ..core import faults
+from ..inputs import userfiles
+from ..core.errors import InputError, WriteFailed
 from .folder import Entry, Folder
 from .location import local_path
 
@@ -98,7 +99,7 @@ def flush_to_disk(path: Path) -> None:
 def write_whole(path: str | os.PathLike, data: bytes, point: str | None = "manifest_written") -> None:
     """Write ``data`` as the file ``path``, whole or not at all (a temporary file renamed), never
     through a symlink; :class:`WriteFailed` naming ``path`` when it cannot.  ``point``: the kill
-    point (:mod:`occgen.faults`) reached when the temporary file is whole."""
+    point (:mod:`occgen.core.faults`) reached when the temporary file is whole."""
     path = Path(path)
     with staged(path) as tmp:
         with open(tmp, "wb") as f:

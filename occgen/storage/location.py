@@ -11,7 +11,7 @@ import os
 import re
 from pathlib import Path
 
-from ..errors import InputError
+from ..core.errors import InputError
 
 _SCHEME = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.-]*)://")
 #: the extra that installs each scheme's filesystem

@@ -17,8 +17,9 @@ import time
 import warnings
 from pathlib import Path
 
-from .. import stopping, userfiles
-from ..errors import InputError, OccgenError, OccgenWarning, OutputConflict, OutputLocked, WriteFailed, printable
+from ..core import stopping
+from ..inputs import userfiles
+from ..core.errors import InputError, OccgenError, OccgenWarning, OutputConflict, OutputLocked, WriteFailed, printable
 from .folder import NotFound, StorageError
 from .location import is_url
 from .remote import RemoteFolder
@@ -189,7 +190,7 @@ LOCK_TTL_RANGE = (1.0, 7 * 24 * 3600.0)
 
 def lock_ttl() -> float:
     """``OCCGEN_LOCK_TTL`` (seconds), checked: a finite number in :data:`LOCK_TTL_RANGE`, else one
-    :class:`~occgen.errors.ConfigError` line.  Read where an object lock is made, never at import,
+    :class:`~occgen.core.errors.ConfigError` line.  Read where an object lock is made, never at import,
     so that a bad value touches only the runs that take such a lock."""
     return stopping.seconds("OCCGEN_LOCK_TTL", LOCK_TTL, *LOCK_TTL_RANGE)
 

@@ -16,9 +16,9 @@ import tempfile
 from pathlib import Path
 from urllib.parse import quote
 
-from .. import faults, stopping
-from ..errors import InputError, first_line
-from ..userfiles import LIMITS, UnsafeFile
+from ..core import faults, stopping
+from ..core.errors import InputError, first_line
+from ..inputs.userfiles import LIMITS, UnsafeFile
 from .folder import Entry, Folder, NotFound, StorageError
 from .location import EXTRAS, member_name
 

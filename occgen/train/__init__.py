@@ -6,12 +6,13 @@ batch order, dropout) comes from the seed, so a run reproduces on the same kind 
 run where ``--device`` says, in ``--precision`` (bf16 mixed precision by default where the device
 computes it natively, else float32).
 
-A checkpoint (:mod:`occgen.checkpoints`) records the config, the class names (the move set of the
-training data, :mod:`occgen.moves`), the weights and the validation metrics.
+A checkpoint (:mod:`occgen.models.checkpoints`) records the config, the class names (the move set of the
+training data, :mod:`occgen.sim.moves`), the weights and the validation metrics.
 """
 
-from ..checkpoints import (CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc,
-                           load_checkpoint, load_mr, save_checkpoint)
+from ..models.checkpoints import (
+    CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc, load_checkpoint, load_mr, save_checkpoint
+)
 from .apdc import OCCLUDER_SETTINGS, ApdcConfig, load_features, scene_distribution, train_apdc
 from .loop import TrainError, split_identities
 from .mr import MrConfig, load_pairs, mr_figures, train_mr

@@ -10,26 +10,28 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import embed as embedding, formats, moves, scene, storage
-from ..checkpoints import data_fingerprint, save_checkpoint
-from ..config import Config, seed_setting, setting
-from ..device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
+from ..stages import embed as embedding
+from .. import formats, storage
+from ..sim import moves, scene
+from ..models.checkpoints import data_fingerprint, save_checkpoint
+from ..core.config import Config, seed_setting, setting
+from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
 from ..evaluation.policy import fit_loop_rule, fit_verification_threshold
-from ..output import check_apart
-from ..progress import Progress, plan
-from ..stage import folder_fingerprint
+from ..runtime.output import check_apart
+from ..core.progress import Progress, plan
+from ..runtime.stage import folder_fingerprint
 from .arrays import arrays_once, cache_dir
 from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
 
 if TYPE_CHECKING:
-    from ..models import APDC
+    from ..models.networks import APDC
 
-#: the scene spec's settings (:data:`occgen.scene.SPEC`), what a checkpoint's scene distribution holds
+#: the scene spec's settings (:data:`occgen.sim.scene.SPEC`), what a checkpoint's scene distribution holds
 OCCLUDER_SETTINGS = scene.SPEC
 
 
 def scene_distribution(pairs_dir: str) -> dict | None:
-    """The scene spec of the compose run behind a pairs folder (:func:`occgen.scene.spec`: what
+    """The scene spec of the compose run behind a pairs folder (:func:`occgen.sim.scene.spec`: what
     the evaluation's probes copy), as the pairs manifest carries it; for pairs rendered before it
     carried the spec, from the manifest of the scenes folder it names, or None when that folder is
     no longer there to say."""
@@ -183,7 +185,7 @@ def _fit_classifier(x: _Samples, y, val_x: _Samples, val_y, cfg: ApdcConfig, des
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     device = placement.torch_device()
-    from ..models import APDC
+    from ..models.networks import APDC
 
     model = APDC(x.width, cfg.hidden, classes=classes)
     mean, std = x.moments()

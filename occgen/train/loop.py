@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import storage
-from ..errors import OccgenError
+from ..core.errors import OccgenError
 
 
 class TrainError(OccgenError, ValueError):
@@ -49,7 +49,7 @@ def fused_update(placement) -> dict:
 
 def fit(model, opt, step, batches, epochs: int, placement, bar, sched=None) -> list[float]:
     """Train for ``epochs``: ``step(batch)`` returns the batch's loss (run under ``placement``'s
-    autocast); return the mean loss per epoch.  ``bar`` (a task of :mod:`occgen.progress`)
+    autocast); return the mean loss per epoch.  ``bar`` (a task of :mod:`occgen.core.progress`)
     advances a step at a time and notes the running loss."""
     losses = []
     for epoch in range(epochs):

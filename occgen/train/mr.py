@@ -10,14 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import formats, imageio, moves, storage
-from ..checkpoints import data_fingerprint, save_checkpoint
-from ..config import Config, seed_setting, setting
-from ..device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
-from ..errors import InputError
-from ..output import check_apart
-from ..progress import Progress, plan
-from ..stage import folder_fingerprint
+from .. import formats, storage
+from ..inputs import imageio
+from ..sim import moves
+from ..models.checkpoints import data_fingerprint, save_checkpoint
+from ..core.config import Config, seed_setting, setting
+from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
+from ..core.errors import InputError
+from ..runtime.output import check_apart
+from ..core.progress import Progress, plan
+from ..runtime.stage import folder_fingerprint
 from .arrays import arrays_once, cache_dir
 from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
 
@@ -190,7 +192,7 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
     tr = np.flatnonzero(~val)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    from ..models import MovementRegressor
+    from ..models.networks import MovementRegressor
 
     try:
         model = MovementRegressor(size=cfg.size, width=cfg.width, backbone=cfg.backbone)

@@ -1,0 +1,78 @@
+"""Describe an output folder: what ``occgen inspect`` shows."""
+
+from __future__ import annotations
+
+import json
+
+from .. import formats, storage
+from . import schema as schemas
+
+
+def _short(value):
+    if isinstance(value, dict) and "bytes" in value:
+        data = value.get("bytes") or b""
+        return f"<image {len(data)} bytes>"
+    if isinstance(value, (bytes, bytearray)):
+        return f"<{len(value)} bytes>"
+    if isinstance(value, float):
+        return round(value, 4)
+    if isinstance(value, list) and len(value) > 8:
+        return f"<list of {len(value)}>"
+    return value
+
+
+def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
+    manifest = formats.read_manifest(folder)
+    try:
+        columns = [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}
+                   for c in schemas.load(manifest["table"]).columns]
+    except (OSError, ValueError, KeyError):
+        columns = []
+    samples = []
+    try:
+        for entry in formats.shard_entries(folder)[:1]:
+            table = formats.open_shard(entry["path"]).read_row_group(0) if n_rows else None
+            if table is not None:
+                for row in table.slice(0, n_rows).to_pylist():
+                    samples.append({k: _short(v) for k, v in row.items()})
+    except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
+        samples = []
+    return {
+        "path": storage.spelled(folder),
+        "table": manifest["table"],
+        "schema_version": manifest.get("schema_version"),
+        "command": manifest.get("command"),
+        "config": manifest.get("config"),
+        "rows": manifest.get("rows", 0),
+        "bytes": manifest.get("bytes", 0),
+        "shards": len(manifest.get("shards", [])),
+        "num_shards": manifest.get("num_shards"),
+        "complete": manifest.get("complete", False),
+        "columns": columns,
+        "counters": manifest.get("counters", {}),
+        "sample_rows": samples,
+        "problems": formats.verify(folder) if verify else None,
+    }
+
+
+def as_text(info: dict) -> str:
+    """What :func:`describe` gives, as ``occgen inspect`` prints it."""
+    lines = [f"{info['path']}: table {info['table']} (schema v{info['schema_version']}), "
+             f"{info['rows']} rows in {info['shards']} of {info['num_shards']} shards, "
+             f"{info['bytes'] / 1e6:.2f} MB, {'complete' if info['complete'] else 'INCOMPLETE'}",
+             f"made by: {info['command']}", "", "columns:"]
+    for col in info["columns"]:
+        lines.append(f"  {col['name']:<20} {col['type']:<16} {col['description']}")
+    lines += ["", "counters:"]
+    lines += ["  " + line for line in json.dumps(info["counters"], indent=2).splitlines()]
+    lines += ["", "sample rows:"]
+    for row in info["sample_rows"]:
+        lines.append("  " + ", ".join(f"{k}={v}" for k, v in row.items()))
+    if info.get("problems") is not None:
+        lines.append("")
+        if info["problems"]:
+            lines.append(f"verify: {len(info['problems'])} problem(s)")
+            lines += ["  " + p for p in info["problems"]]
+        else:
+            lines.append("verify: every shard matches the manifest")
+    return "\n".join(lines)
