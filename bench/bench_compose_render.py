@@ -44,6 +44,7 @@ cv2.setNumThreads(1)
 from occgen.runtime.engine import one_thread_per_library  # noqa: E402
 from occgen.inputs import imageio
 from occgen.runtime import output
+from occgen.runtime.stage import stage_of_table
 from occgen.sim import template
 from occgen import formats  # noqa: E402
 from occgen.stages.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
@@ -133,7 +134,7 @@ def main():
     # no reuse of decoded faces and objects, as at scale (each of millions of faces drawn about
     # once, objects from a bank far larger than the cache): every sample decodes its inputs
     task = dataclasses.replace(prepare_compose(cfg, str(tmp / "scenes")), face_cache=0, object_cache=0)
-    out = output.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
+    out = output.open_output(tmp / "scenes", stage_of_table("scenes"), cfg.to_dict(), 1)
     task.objects.open_pack(tmp)
 
     (tmp / "pairs").mkdir()

@@ -43,6 +43,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from timing import best_of  # noqa: E402
 
 from occgen.runtime import output  # noqa: E402
+from occgen.runtime.stage import stage_of_table  # noqa: E402
 from occgen.stages.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 from occgen.runtime.engine import one_thread_per_library  # noqa: E402
@@ -70,7 +71,7 @@ def main():
         bank = task.objects
         bank.open_pack(tmp)
         pngs = [bank.png(j) for j in range(len(bank))]
-        out = output.open_output(tmp / "scenes", "scenes", cfg.to_dict(), 1)
+        out = output.open_output(tmp / "scenes", stage_of_table("scenes"), cfg.to_dict(), 1)
 
         def one_compose():
             entry, _ = task(0)

@@ -47,12 +47,13 @@ def many_objects(src: Path, out: Path, count: int) -> Path:
     """An objects folder of ``count`` train objects: the sample's objects repeated under new ids,
     to measure compose's memory with a COCO-sized object bank."""
     from occgen.runtime import output as outputs
+    from occgen.runtime.stage import stage_of_table
     from occgen import formats
 
     rows = [r for r in formats.read_table(src).to_pylist() if r["split"] == "train"]
     per_shard = 2000
     shards = (count + per_shard - 1) // per_shard
-    output = outputs.open_output(out, "objects", {"replicated_from": str(src), "count": count}, shards)
+    output = outputs.open_output(out, stage_of_table("objects"), {"replicated_from": str(src), "count": count}, shards)
     for i in range(shards):
         part = [dict(rows[j % len(rows)], object_id=f"train-copy-{j}") for j in range(i * per_shard, min(count, (i + 1) * per_shard))]
         output.record(formats.write_shard(out, i, "objects", part), {"kept": len(part)})

@@ -10,20 +10,20 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
-from .runtime import output
 from . import train as training
-from .stages.compose import ComposeConfig, compose
-from .stages.embed import EmbedConfig, embed
+from .api import run
 from .core.errors import ConfigError
+from .core.progress import Progress, named
 from .evaluation import evaluate as evaluation
 from .evaluation.protocols import write_lfw_pairs
-from .stages.extract import ExtractConfig, extract
-from .stages.preview import write_sheet
-from .models.recognizers import DEFAULT, OFFLINE
-from .stages.render import RenderConfig, render
-from .core.progress import Progress, named
-from .runtime.stage import folder_fingerprint
 from .formats import LEGACY_MANIFEST, MANIFEST
+from .models.recognizers import DEFAULT, OFFLINE
+from .runtime.stage import folder_fingerprint
+from .stages.compose import ComposeConfig
+from .stages.embed import EmbedConfig
+from .stages.extract import ExtractConfig
+from .stages.preview import write_sheet
+from .stages.render import RenderConfig
 from .storage import OutputConflict, write_whole
 
 
@@ -94,26 +94,26 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         seconds[step] = round(seconds.get(step, 0.0) + time.perf_counter() - t, 2)
         return result
 
-    def stage(name, fn, cfg, out_dir):
-        return timed(name, fn, cfg, str(out_dir), workers=workers, overwrite=overwrite,
+    def stage(name, cfg, out_dir):
+        return timed(name, run, cfg, str(out_dir), workers=workers, overwrite=overwrite,
                      command=f"occgen demo ({name})", progress=named(progress, name))
 
     for split in ("train", "val"):
         cfg = ExtractConfig(annotations=str(sample / "coco" / f"instances_{split}2017.json"),
                             images=str(sample / "coco" / "images"), split=split)
-        manifests[f"objects_{split}"] = stage(f"extract {split}", extract, cfg, out / f"objects_{split}")
+        manifests[f"objects_{split}"] = stage(f"extract {split}", cfg, out / f"objects_{split}")
         c = manifests[f"objects_{split}"]["counters"]
         log(f"objects_{split}: kept {c['kept']} of {c['instances']} instances")
 
     ccfg = ComposeConfig(faces=str(sample / "faces"), objects=str(out / "objects_train"), num=120 if quick else 600,
                          seed=seed, exclude_identities=EVAL_IDENTITIES, samples_per_shard=40 if quick else 200,
                          occlusion_of=occlusion_of, moves=moves, occluders=occluders)
-    manifests["scenes"] = stage("compose", compose, ccfg, out / "scenes")
+    manifests["scenes"] = stage("compose", ccfg, out / "scenes")
     log("scenes: " + ", ".join(f"{k} {v}" for k, v in manifests["scenes"]["counters"]["labels"].items()))
-    manifests["pairs"] = stage("render", render, RenderConfig(scenes=str(out / "scenes"), seed=seed), out / "pairs")
+    manifests["pairs"] = stage("render", RenderConfig(scenes=str(out / "scenes"), seed=seed), out / "pairs")
     log(f"pairs: {manifests['pairs']['rows']} rows")
     if train:
-        manifests["features"] = stage("embed", embed, EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
+        manifests["features"] = stage("embed", EmbedConfig(data=str(out / "pairs"), recognizer=recognizer,
                                                                   precision=precision), out / "features")
         epochs = dict({"epochs": 2} if quick else {}, seed=seed, precision=precision)
         acfg = training.ApdcConfig(data=str(out / "pairs"), features=str(out / "features"), **epochs)
@@ -121,7 +121,7 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
         # the paper's order: the MR learns from trial moves the way the frozen APDC points
         rcfg = RenderConfig(scenes=str(out / "scenes"), seed=seed, apdc=str(out / "apdc.pt"),
                             features=str(out / "features"))
-        manifests["pairs_apdc"] = stage("render --apdc", render, rcfg, out / "pairs_apdc")
+        manifests["pairs_apdc"] = stage("render --apdc", rcfg, out / "pairs_apdc")
         c = manifests["pairs_apdc"]["counters"]
         log(f"pairs_apdc: {manifests['pairs_apdc']['rows']} rows; the APDC pointed the wrong way for "
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
@@ -165,7 +165,7 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
         except (OSError, ValueError):
             pass  # an unreadable record: the report is made again
     record.unlink(missing_ok=True)
-    report = evaluation.evaluate(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
+    report = run(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
     write_whole(record, (json.dumps(made_from, indent=1) + "\n").encode())
     log((out / "eval" / "report.md").read_text())
     return report
@@ -180,11 +180,8 @@ def _train(kind: str, cfg, out: Path, progress, log, name: str | None = None) ->
     if training.is_current(str(path), kind, cfg.to_dict(), *folders):
         metrics = training.load_checkpoint(str(path), kind)["metrics"]
         log(f"{name}: kept {path} from an earlier run")
-    else:
-        fit = training.train_apdc if kind == "apdc" else training.train_mr
-        # through the output shell, as train's command: the models folder's lock is held
-        metrics = output.write_files(out, path.name, lambda folder: fit(cfg, str(folder / path.name),
-                                     progress=progress), overwrite=True)
+    else:  # as train's command runs: the models folder's lock is held
+        metrics = run(cfg, str(out), overwrite=True, progress=progress, name=name, beside_inputs=True)
     if kind == "apdc":
         log(f"apdc on {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
             f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "

@@ -148,6 +148,7 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
     pattern is removed or modified, nothing outside the folder is touched, and a folder with a
     folder or symlink under occgen's names is refused whole."""
     from occgen.runtime.output import _our_files, _ShardNames
+    from occgen.stages.extract import STAGE as EXTRACT
 
     rng = np.random.default_rng(20)
     outside = tmp_path / "outside.txt"
@@ -155,7 +156,7 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
         outside.write_text("outside")
         folder = tmp_path / f"f{round_}"
         if rng.random() < 0.7:  # an earlier occgen run's folder
-            out = output.open_output(folder, "objects", {"n": 1}, 2)
+            out = output.open_output(folder, EXTRACT, {"n": 1}, 2)
             out.record(formats.write_shard(folder, 0, "objects", []), {})
             out.close()
         else:
@@ -167,13 +168,13 @@ def test_random_folder_states_never_lose_a_file_that_is_not_occgens(tmp_path):
                                                       if isinstance(e, dict)})
         config = {"n": int(rng.integers(1, 3))}
         try:
-            out = output.open_output(folder, "objects", config, names.num_shards, overwrite=bool(rng.random() < 0.6))
+            out = output.open_output(folder, EXTRACT, config, names.num_shards, overwrite=bool(rng.random() < 0.6))
             out.close()
         except errors.OccgenError:
             pass
         after = _state(folder)
         for name, what in before.items():
-            if not _our_files([name], names) or what[0] != "file":
+            if not _our_files([name], names, EXTRACT) or what[0] != "file":
                 assert after.get(name) == what, (round_, name)
         assert outside.read_text() == "outside"
 

@@ -8,7 +8,7 @@ import types
 import numpy as np
 import pytest
 
-from occgen import formats
+from occgen import formats, storage
 from occgen.core.errors import InputError
 from occgen.core.registry import Registry
 
@@ -38,7 +38,7 @@ def test_a_registered_export_format_is_written_through_the_export_shell(small_pa
     want = formats.read_table(small_pairs, columns=["sample_id"]).column("sample_id").to_pylist()
     assert json.loads((tmp_path / "out" / "ids.json").read_text()) == want
     assert json.loads((tmp_path / "out" / "_export.json").read_text()) == record and record["format"] == "ids"
-    with pytest.raises(export.ExportError, match="--overwrite"):  # the shell's rules hold for it too
+    with pytest.raises(storage.OutputConflict, match="--overwrite"):  # the shell refuses it, as for every stage
         export.export(str(small_pairs), str(tmp_path / "out"), format="ids")
     export.export(str(small_pairs), str(tmp_path / "out"), format="ids", overwrite=True)
     with pytest.raises(InputError, match="no export format named 'nope'"):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import sys
@@ -13,15 +12,15 @@ import click
 from occgen import __version__, api, storage
 from occgen.models.checkpoints import checkpoint_file
 from occgen.core.config import SEED_MAX
-from occgen.stages.compose import ComposeConfig, compose as run_compose
+from occgen.stages.compose import ComposeConfig
 from occgen.demo import run_demo
-from occgen.stages.embed import EmbedConfig, embed as run_embed
-from occgen.evaluation.evaluate import EvalConfig, evaluate as run_evaluation
-from occgen.stages.export import export as export_folder
-from occgen.stages.extract import ExtractConfig, extract as run_extract
+from occgen.stages.embed import EmbedConfig
+from occgen.evaluation.evaluate import EvalConfig
+from occgen.stages.export import ExportConfig
+from occgen.stages.extract import ExtractConfig
 from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as export_summaries
-from occgen.stages.preview import write_preview
-from occgen.stages.render import Realism, RenderConfig, render as run_render
+from occgen.stages.preview import PreviewConfig
+from occgen.stages.render import Realism, RenderConfig
 from occgen.formats.summary import as_text, describe
 from occgen.sim.template import MEASURES
 from occgen.train import ApdcConfig, MrConfig
@@ -68,7 +67,7 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
     cfg = build(ExtractConfig, values)
     if os.path.isfile(cfg.annotations) and os.path.getsize(cfg.annotations) > 50e6:  # seconds to read: say so
         click.echo(f"reading {cfg.annotations} ({os.path.getsize(cfg.annotations) / 1e6:.0f} MB)", err=True)
-    manifest, seconds, photos = run_with_bar(run_extract, cfg, out, workers=workers, engine=engine,
+    manifest, seconds, photos = run_with_bar(cfg, out, workers=workers, engine=engine,
                                              ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"instances {c.get('instances', 0)}: kept {c.get('kept', 0)}, crowd {c.get('crowd', 0)}, "
@@ -96,8 +95,8 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     gives the same bytes whatever --workers is; running it again resumes.
     """
     cfg = build(ComposeConfig, values)
-    manifest, seconds, _ = run_with_bar(functools.partial(run_compose, cache_dir=cache_dir), cfg, out, workers=workers,
-                                        engine=engine, ray_address=ray_address, overwrite=overwrite)
+    manifest, seconds, _ = run_with_bar(cfg, out, workers=workers, engine=engine, ray_address=ray_address,
+                                        overwrite=overwrite, cache_dir=cache_dir)
     c = manifest["counters"]
     click.echo("labels: " + ", ".join(f"{k} {v}" for k, v in c["labels"].items())
                + f"; rescales {c['rescales']}, redraws {c['redraws']}, faces rejected {c['face_rejections']}")
@@ -121,7 +120,7 @@ def render(out, workers, engine, ray_address, overwrite, **values):
     none scenes are carried over once, with empty trial columns.
     """
     cfg = build(RenderConfig, values, realism=build(Realism, values))
-    manifest, seconds, scenes_read = run_with_bar(run_render, cfg, out, workers=workers,
+    manifest, seconds, scenes_read = run_with_bar(cfg, out, workers=workers,
                                                   engine=engine, ray_address=ray_address, overwrite=overwrite)
     c = manifest["counters"]
     click.echo(f"scenes {c['scenes']}: occluded {c['occluded_scenes']}, none {c['none_scenes']}; "
@@ -172,7 +171,7 @@ def embed(out, workers, engine, ray_address, overwrite, **values):
     feature_output = values["feature_output"]
     options = _recognizer_kwargs(values)
     cfg = build(EmbedConfig, values, feature_map=values["feature_map"] or feature_output, recognizer_options=options)
-    manifest, seconds, rows = run_with_bar(run_embed, cfg, out, workers=workers, engine=engine,
+    manifest, seconds, rows = run_with_bar(cfg, out, workers=workers, engine=engine,
                                            ray_address=ray_address, overwrite=overwrite)
     c = manifest["config"]
     for note in c.get("recognizer_notes", []):
@@ -271,7 +270,7 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
                 compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
     bars = Bars()
     try:
-        report = run_evaluation(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
+        report = api.run(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
     finally:
         bars.close()
     click.echo(storage.read_member(report["files"]["markdown"], "list").decode())
@@ -306,7 +305,8 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
     """
     bars = Bars()
     try:
-        record = export_folder(folder, out, fmt, samples_per_shard, join_scenes, overwrite, progress=bars)
+        cfg = ExportConfig(folder=folder, format=fmt, samples_per_shard=samples_per_shard, join_scenes=join_scenes)
+        record = api.run(cfg, out, overwrite=overwrite, progress=bars)
     finally:
         seconds = bars.close()
     files = record.get("shards") or record.get("files") or []
@@ -326,7 +326,7 @@ def preview(folder, out, overwrite, n):
 
     Pairs show x_t, x_t+1 after the trial move and the target view, with the move and the ratio.
     """
-    click.echo(write_preview(folder, out, n=n, overwrite=overwrite))
+    click.echo(api.run(PreviewConfig(folder=folder, n=n), out, overwrite=overwrite)["sheet"])
 
 
 # ------------------------------------------------------------------------------------- inspect

@@ -16,7 +16,9 @@ import warnings
 import click
 from tqdm import tqdm
 
+from occgen import api
 from occgen.core import stopping
+from occgen.runtime.engine import ENGINES
 from occgen.core.errors import ConfigError, OccgenError, OccgenWarning
 
 from . import _interrupted_while_starting
@@ -277,7 +279,7 @@ def engine_options(fn):
     """--workers, --engine and --ray-address, shared by the shard stages."""
     fn = click.option("--ray-address", default=None, metavar="ADDR",
                       help="--engine ray: the cluster to join (default: RAY_ADDRESS, else start a local one).")(fn)
-    fn = click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
+    fn = click.option("--engine", default="local", show_default=True, type=click.Choice(ENGINES.names()),
                       help="local: a process pool on this machine; ray: Ray tasks (pip install 'occgen[ray]'). "
                            "Both write the same bytes.")(fn)
     return click.option("--workers", default=1, show_default=True, type=click.IntRange(1),
@@ -308,13 +310,13 @@ def output_options(kind: str, remote: bool = True):
     return decorate
 
 
-def run_with_bar(stage, cfg, out, *, workers: int, overwrite: bool, engine: str = "local",
-                 ray_address: str | None = None) -> tuple[dict, float, int]:
-    """Run a library stage with a progress bar; return (manifest, seconds, units)."""
+def run_with_bar(cfg, out, *, workers: int, overwrite: bool, engine: str = "local",
+                 ray_address: str | None = None, **options) -> tuple[dict, float, int]:
+    """Run a shard stage through ``occgen.run`` with a progress bar; return (manifest, seconds, units)."""
     bars = Bars("starting workers" if workers > 1 else "")
     try:
-        manifest = stage(cfg, out, workers=workers, engine=engine, ray_address=ray_address, overwrite=overwrite,
-                         command=_command_line(), progress=bars)
+        manifest = api.run(cfg, out, workers=workers, engine=engine, ray_address=ray_address, overwrite=overwrite,
+                           command=_command_line(), progress=bars, **options)
     finally:
         seconds = bars.close()
     return manifest, seconds, bars.total

@@ -235,5 +235,11 @@ def run_oracle(probes: list[Probe], move_set: MoveSet = moves.AXIS) -> Outcome:
     return Outcome(move_set.vectors[labels] * needed[:, None], (needed > 0).astype(float), needed)
 
 
+def directions_at_start(session: Session, probes: list[Probe], tag) -> np.ndarray:
+    """The APDC's pick for every probe from its own pose (offset 0), its views cached under ``tag``."""
+    _, flat = session.features([_key(tag, i, (0.0, 0.0)) for i in range(len(probes))], _view(probes))
+    return session.directions(flat)
+
+
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
     return session.features([_key(tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes))[0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from ..sim import moves
 from ..runtime import output
+from ..runtime.stage import Stage
 from ..models import recognizers
 from .. import storage
 from ..models.checkpoints import (
@@ -25,7 +27,7 @@ from ..models.device import resolve
 from ..core.errors import OccgenWarning
 from ..inputs.objectpack import default_cache_dir
 from ..core.progress import Progress
-from . import active, paper, protocols, statistics, tables
+from . import active, methods, paper, protocols, statistics, tables
 from . import report as reporting
 from .config import EvalConfig
 from .probes import Objects, align_faces, draw_probes, measure_of, probe_distribution
@@ -33,9 +35,27 @@ from .probes import Objects, align_faces, draw_probes, measure_of, probe_distrib
 __all__ = ["EvalConfig", "evaluate", "recognizer_spec", "recognizer_options", "threshold_of"]
 
 
-def _load_models(cfg: EvalConfig, rec, ck: dict | None):
-    """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs, and how each model was
-    made (for the report: its file, training seed and precision, its features' precision)."""
+@dataclass
+class Models:
+    """The evaluation's models: the APDC (its map, the scenes it was trained on, the closed loop's
+    rule it was fitted with) and the MRs, each None when not given; and how each was made (for the
+    report: its file, training seed and precision, its features' precision)."""
+
+    apdc: object = None
+    mr: object = None
+    compare_mr: object = None
+    feature_map: str | None = None
+    trained_on: dict | None = None
+    loop_rule: dict | None = None
+    records: dict = field(default_factory=dict)
+
+    def networks(self) -> dict:
+        """The models by the names Table II's methods need them by."""
+        return {"apdc": self.apdc, "mr": self.mr, "compare_mr": self.compare_mr}
+
+
+def _load_models(cfg: EvalConfig, rec, ck: dict | None) -> Models:
+    """The APDC (of checkpoint ``ck``, read from ``cfg.apdc``) and the MRs."""
     apdc = mr = None
     feature_map = trained_on = loop_rule = None
     if ck is not None:
@@ -58,7 +78,7 @@ def _load_models(cfg: EvalConfig, rec, ck: dict | None):
                       "precision": (c.get("metrics") or {}).get("precision"),
                       "features_precision": (c.get("metrics") or {}).get("features_precision")}
                for kind, (path, c) in checkpoints.items() if c is not None}
-    return apdc, mr, compare, feature_map, trained_on, loop_rule, records
+    return Models(apdc, mr, compare, feature_map, trained_on, loop_rule, records)
 
 
 def recognizer_spec(cfg: EvalConfig, apdc_checkpoint: dict | None = None) -> str:
@@ -108,8 +128,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
             storage.write_whole(folder / "report.json", (json.dumps(report, indent=2) + "\n").encode())
         return report
 
-    return output.write_files(out_dir, "report.json", make, config=cfg.to_dict(), overwrite=overwrite,
-                              what="report of a different evaluation")
+    return output.write_files(out_dir, STAGE, make, config=cfg.to_dict(), overwrite=overwrite)
 
 
 def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float | None, dict]:
@@ -157,10 +176,12 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
                            **recognizer_options(cfg, apdc_checkpoint))
     for note in rec.notes:
         log(f"{rec.id}: {note}")
-    apdc, mr, compare_mr, feature_map, trained_on, loop_rule, models = _load_models(cfg, rec, apdc_checkpoint)
+    models = _load_models(cfg, rec, apdc_checkpoint)
+    feature_map = models.feature_map
     objects = Objects(cfg.objects, cfg.object_split, cache_dir)
-    settings, distribution = probe_distribution(cfg, trained_on, move_set)
-    session = active.Session(rec, feature_map, apdc, mr, cfg.mirror, device=placement.device, move_set=move_set)
+    settings, distribution = probe_distribution(cfg, models.trained_on, move_set)
+    session = active.Session(rec, feature_map, models.apdc, models.mr, cfg.mirror, device=placement.device,
+                             move_set=move_set)
 
     faces, how_found, alignment = align_faces(pairs, cfg.centre_fallback, progress)
     valid = np.array([faces[p.first.key] is not None and faces[p.second.key] is not None for p in pairs])
@@ -190,8 +211,9 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     scores.columns.update(t2_level=drawn, t2_occlusion=np.array([q.occlusion for q in probes]),
                           t2_placed=np.array([q.placed for q in probes]),
                           t2_way_out=[labels_of[q.label] for q in probes], t2_needed=np.array([q.needed for q in probes]))
-    t2 = tables.table2(cfg.steps, cfg.apdc_steps, cfg.mr_rounds, session, scores, probes, labels_of, move_set,
-                       {"apdc": apdc, "mr": mr, "compare_mr": compare_mr}, loop_rule,
+    trial = methods.Trial(session, probes, move_set, models.networks(), cfg.apdc_steps, cfg.mr_rounds,
+                          models.loop_rule)
+    t2 = tables.table2(cfg.steps, trial, scores, labels_of,
                        lambda: session.features([("clean", p.second.key) for p in pairs], aligned)[0], figures, log)
     groups = tables.by_group(cfg.spread, drawn, t2["labels"], labels_of, t2["right_by_step"], t2["chosen"])
     report = {
@@ -201,17 +223,21 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "pair_warnings": pair_warnings,
         "occlusion_of": cfg.occlusion_of, "recognizer": rec.id, "recognizer_notes": list(rec.notes),
         "feature_map": feature_map, "device": placement.kind, "precision": rec.precision, "seed": cfg.seed,
-        "threshold": threshold_info, "models": models,
+        "threshold": threshold_info, "models": models.records,
         "table1": table1, "table1_achieved_occlusion": achieved, "table2": t2["table2"],
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "table2_by_level": groups["by_level"], "table2_by_way_out": groups["by_way_out"],
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
         "apdc_direction_accuracy": groups["direction_accuracy"], "apdc_confusion": groups["confusion"],
         "pairwise": t2["pairwise"], "table2_misses": t2["misses"],
-        "closed_loop_rule": loop_rule if cfg.mr_rounds > 1 and mr is not None else None,
+        "closed_loop_rule": models.loop_rule if cfg.mr_rounds > 1 and models.mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": asked.to_dict(), "seconds": round(time.perf_counter() - started, 2),
     }
     reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=t2["final"],
                         columns=scores.columns, curves=scores.curves)
     return report
+
+
+STAGE = Stage("eval", EvalConfig, evaluate, output="files", record="report.json",
+              sidecars=(r"report\.md", r"pairs\.parquet", r"accuracy\.png", r"roc\.png", r"preview\.png"))

@@ -1,33 +1,18 @@
-"""The names of the evaluation's methods and of its pairs.parquet columns, in one place: the
-tables, the report and its figures read them here."""
+"""The names of the evaluation's methods (declared in :mod:`occgen.evaluation.methods`) and of
+its pairs.parquet columns, in one place: the tables, the report and its figures read them here."""
 
 from __future__ import annotations
 
-METHOD_NAMES = {"baseline": "no active perception", "apdc_1": "APDC, 1 step", "apdc_2": "APDC, 2 steps",
-                "apdc_3": "APDC, 3 steps", "apdc_mr": "APDC + MR (full method)",
-                "apdc_mr_compare": "APDC + the second MR (--compare-mr)",
-                "oracle": "oracle (true direction and distance)", "clean": "clean (no occlusion)"}
-
-
-def rounds(name: str) -> str | None:
-    """K of the closed loop's name apdc_mr_K, else None."""
-    last = name.rsplit("_", 1)[-1]
-    return last if name.startswith("apdc_mr_") and last.isdigit() else None
-
+from . import methods
 
 def method_name(name: str) -> str:
-    if rounds(name):
-        return f"APDC + MR, up to {rounds(name)} rounds (closed loop)"
-    return METHOD_NAMES.get(name, name)
+    """A method's name in the report (:func:`occgen.evaluation.methods.title`)."""
+    return methods.title(name)
 
 
 def short_name(name: str) -> str:
     """A method's name in a few characters, for a plot's axis or a preview's tile."""
-    return f"loop-{rounds(name)}" if rounds(name) else _SHORT.get(name, name)
-
-
-_SHORT = {"baseline": "none", "apdc_1": "APDC-1", "apdc_2": "APDC-2", "apdc_3": "APDC-3", "apdc_mr": "APDC+MR",
-          "apdc_mr_compare": "APDC+MR'", "oracle": "oracle", "clean": "clean"}
+    return methods.short(name)
 
 
 def _token(x: float) -> str:

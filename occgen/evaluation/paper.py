@@ -14,6 +14,10 @@ FIGURES = {
               "table2": {"baseline": 81.61, "apdc_1": 87.43, "apdc_2": 89.93, "apdc_3": 90.91, "apdc_mr": 92.05}},
 }
 
+#: the paper's claim, that two moves of its full method beat the APDC's three fixed steps: the
+#: two methods of Table II it compares
+CLAIM = {"method": "apdc_mr", "against": "apdc_3"}
+
 
 def figures(protocol: str) -> dict | None:
     """The paper's figures for ``protocol`` (lfw, cplfw), with the share of the gap between no

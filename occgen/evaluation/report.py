@@ -13,7 +13,9 @@ from ..inputs import imageio
 from .. import storage
 from . import misses
 from .figures import plot, preview, roc_plot
+from . import methods
 from .names import method_name
+from .paper import CLAIM
 from ..sim.scene import recorded
 
 
@@ -83,7 +85,7 @@ def markdown(report: dict) -> str:
             lines.append(f"| {method_name(name)} | {_cell(r)} | {_ci(r)} | {_p(r['p_vs_baseline'])} | "
                          f"{_p(r['p_vs_apdc_1'])} | {r['moves']:.2f} | {r['travel']:.1f} | {gap} | "
                          f"{_paper(r.get('paper'))} | {_paper(r.get('paper_gap_recovered'), True)} |")
-        claim = _paper_claim(rows, (report.get("pairwise") or {}).get(step))
+        claim = paper_claim(rows, (report.get("pairwise") or {}).get(step))
         if claim:
             lines += ["", claim]
         if any((r.get("gap_recovered") or 0) > 1 for r in rows.values()):
@@ -114,7 +116,7 @@ def markdown(report: dict) -> str:
                      + ".")
     if figures:
         lines += ["", f"The paper's figures are its ArcFace R50's on {report['protocol'].upper()}; its full method "
-                  f"recovers {figures['gap_recovered']['apdc_mr']:.0%} of the gap between no movement and a clean "
+                  f"recovers {figures['gap_recovered'][CLAIM['method']]:.0%} of the gap between no movement and a clean "
                   "probe. Compare the gaps recovered, not the accuracies: the recognizers differ."]
     return "\n".join(lines) + "\n"
 
@@ -123,17 +125,19 @@ def _share(value) -> str:
     return "(none seen)" if value is None else f"{value:.0%}"
 
 
-def _paper_claim(rows: dict, pairwise: dict | None) -> str:
-    """The paper's claim at one step, in words: the full method's two moves against the APDC's three."""
-    if "apdc_mr" not in rows or "apdc_3" not in rows or not pairwise:
+def paper_claim(rows: dict, pairwise: dict | None) -> str:
+    """The paper's claim at one step (:data:`occgen.evaluation.paper.CLAIM`), in words: its full
+    method's two moves against the APDC's three."""
+    method, against = CLAIM["method"], CLAIM["against"]
+    if method not in rows or against not in rows or not pairwise:
         return ""
     names = pairwise["methods"]
-    p = pairwise["p"][names.index("apdc_mr")][names.index("apdc_3")]
-    full, three = rows["apdc_mr"], rows["apdc_3"]
+    p = pairwise["p"][names.index(method)][names.index(against)]
+    full, three = rows[method], rows[against]
     order = "above" if full["mean"] > three["mean"] else "below" if full["mean"] < three["mean"] else "level with"
     return (f"The paper's claim, that two moves of the full method beat the APDC's three: here the full method "
-            f"({100 * full['mean']:.2f}, {full['moves']:.2f} moves) is {order} APDC, 3 steps ({100 * three['mean']:.2f}, "
-            f"{three['moves']:.2f} moves), McNemar p = {_p(p)}.")
+            f"({100 * full['mean']:.2f}, {full['moves']:.2f} moves) is {order} {method_name(against)} "
+            f"({100 * three['mean']:.2f}, {three['moves']:.2f} moves), McNemar p = {_p(p)}.")
 
 
 GAP_ABOVE_100 = ("A share of the gap above 100% is no error: a moved view can score better than the original "
@@ -191,8 +195,8 @@ def _by_group(report: dict) -> list[str]:
 def _operating_points(report: dict) -> list[str]:
     """ROC AUC, EER and TAR at FAR for each Table I level and each Table II method."""
     rows = [(f"Table I, {float(k):.0%}", v["roc"]) for k, v in report["table1"].items() if v.get("roc")]
-    for step, methods in report["table2"].items():
-        rows += [(f"step {step}, {method_name(name)}", r["roc"]) for name, r in methods.items()
+    for step, table in report["table2"].items():
+        rows += [(f"step {step}, {method_name(name)}", r["roc"]) for name, r in table.items()
                  if r.get("roc") and not (name == "clean" and step != next(iter(report["table2"])))]
     if not rows:
         return []
@@ -239,8 +243,9 @@ PAIR_COLUMNS = [
     ("t2_apdc_choice", "string", "the APDC's choice at the starting view (with --apdc)"),
     ("t2_clean_distance, _threshold, _correct", "double, double, bool", "the clean probe, as Table I's columns"),
     ("t2_sSTEP_METHOD_distance, _threshold, _correct", "double, double, bool",
-     "Table II at STEP after METHOD's moves (baseline, apdc_1, apdc_2, apdc_3, apdc_mr, apdc_mr_K, "
-     "apdc_mr_compare, oracle), as Table I's columns"),
+     "Table II at STEP after METHOD's moves ("
+     + ", ".join(m.name.replace("{k}", "K") for m in methods.ordered() if m.outcomes is not None)
+     + "), as Table I's columns"),
     ("t2_sSTEP_METHOD_moves", "int64", "the camera moves METHOD made (a move undone counts)"),
     ("t2_sSTEP_METHOD_travel", "double", "the camera travel, in camera units"),
 ]

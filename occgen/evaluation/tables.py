@@ -8,8 +8,12 @@ from typing import Callable
 
 import numpy as np
 
-from . import active, misses, statistics, verification
+from . import active, methods, misses, statistics, verification
 from .names import level_prefix, method_prefix
+from .paper import CLAIM
+
+#: the method whose misses the report breaks down: the paper's full method
+FULL = CLAIM["method"]
 from .verification import squared_distance
 
 
@@ -59,38 +63,23 @@ def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, d
     return table, achieved, unplaced
 
 
-def table2(steps: tuple[float, ...], apdc_steps: tuple[int, ...], mr_rounds: int, session: active.Session,
-           scores: Scores, probes: list, labels_of: tuple[str, ...], move_set, models: dict, loop_rule: dict | None,
+def table2(steps: tuple[float, ...], trial: methods.Trial, scores: Scores, labels_of: tuple[str, ...],
            clean_emb: Callable[[], np.ndarray], figures: dict | None, log: Callable[[str], None]) -> dict:
-    """Table II: each policy at each step on the same probes (one embedding cache), the clean
-    probe and the oracle beside; the McNemar tests between methods, and the full method's misses.
-    ``models`` holds the APDC, the MR and the MR to compare (each None when not given)."""
-    n = len(probes)
+    """Table II: each method of :mod:`occgen.evaluation.methods` that the models allow, at each
+    step, on the same probes (one embedding cache), the clean probe and the oracle beside; the
+    McNemar tests between methods, and the full method's misses."""
+    session, probes = trial.session, trial.probes
     labels = np.array([q.label for q in probes])
-    apdc, mr, compare_mr = models["apdc"], models["mr"], models["compare_mr"]
     chosen = None
-    if apdc is not None:
-        _, flat = session.features([active._key("t2", i, (0.0, 0.0)) for i in range(n)], active._view(probes))
-        chosen = session.directions(flat)
+    if trial.models.get("apdc") is not None:
+        chosen = methods.first_choice(trial)
         scores.columns["t2_apdc_choice"] = [labels_of[k] for k in chosen]
-    fixed_outcomes = {"baseline": active.stay(n), "oracle": active.run_oracle(probes, move_set)}
+    fixed: dict = {}
     clean_row, clean_right = scores.accuracy(clean_emb(), "t2_clean")
     table, pairwise, right_by_step, final = {}, {}, {}, {}
-    missed = {"method": "apdc_mr", "causes": list(misses.CAUSES), "steps": {}}
+    missed = {"method": FULL, "causes": list(misses.CAUSES), "steps": {}}
     for step in steps:
-        outcomes = {"baseline": fixed_outcomes["baseline"]}
-        if apdc is not None:
-            for k in apdc_steps:
-                outcomes[f"apdc_{k}"] = active.run_apdc(session, probes, "t2", k, step)
-            if mr is not None:
-                outcomes["apdc_mr"] = active.run_apdc_mr(session, probes, "t2", step, max_travel=10 * step)
-                if mr_rounds > 1:
-                    outcomes[f"apdc_mr_{mr_rounds}"] = active.run_apdc_mr(
-                        session, probes, "t2", step, max_travel=10 * step, rounds=mr_rounds, rule=loop_rule)
-                if compare_mr is not None:
-                    outcomes["apdc_mr_compare"] = active.run_apdc_mr(session, probes, "t2", step,
-                                                                     max_travel=10 * step, mr=compare_mr)
-        outcomes["oracle"] = fixed_outcomes["oracle"]
+        outcomes = methods.outcomes(trial, step, fixed)
         rows, right = {}, {}
         for name, o in outcomes.items():
             prefix = method_prefix(step, name)
@@ -106,9 +95,9 @@ def table2(steps: tuple[float, ...], apdc_steps: tuple[int, ...], mr_rounds: int
             row["paper"] = figures["table2"].get(name) if figures else None
             row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
         table[f"{step:g}"] = rows
-        if "apdc_mr" in outcomes and chosen is not None:
-            missed["steps"][f"{step:g}"] = misses.breakdown(right["apdc_mr"], right["oracle"], chosen, labels,
-                                                            outcomes["apdc_mr"].travel, scores.columns["t2_needed"])
+        if FULL in outcomes and chosen is not None:
+            missed["steps"][f"{step:g}"] = misses.breakdown(right[FULL], right["oracle"], chosen, labels,
+                                                            outcomes[FULL].travel, scores.columns["t2_needed"])
         pairwise[f"{step:g}"] = statistics.pairwise(right)
         right_by_step[f"{step:g}"] = right
         if not final:

@@ -22,6 +22,7 @@ from typing import Callable, Iterable, Iterator
 from threadpoolctl import threadpool_limits
 
 from ..core.errors import ConfigError
+from ..core.registry import Registry
 from ..inputs.objectpack import default_cache_dir
 
 
@@ -159,12 +160,13 @@ def _sigint_deferred():
             raise KeyboardInterrupt
 
 
-def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1
+def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1, address: str | None = None
               ) -> Iterator[tuple]:
     """Yield ``task(i)`` for each index, as they finish, in a pool of ``workers`` processes.
 
     At most ``2 * workers`` shards are in flight, so memory stays bounded however many shards
-    there are.  With ``workers <= 1`` the tasks run in this process.
+    there are.  With ``workers <= 1`` the tasks run in this process.  (``address`` is for an
+    engine that joins a cluster: there is none to join here.)
     """
     indices = list(indices)
     if workers <= 1 or len(indices) <= 1:
@@ -287,14 +289,17 @@ def run_ray(task: Callable[[int], tuple], indices: Iterable[int], workers: int =
             ray.shutdown()
 
 
-ENGINES = ("local", "ray")
+#: the engines by name, each ``engine(task, indices, workers=..., address=...) -> iterator`` of
+#: ``(manifest entry, counters)`` as shards finish; an installed package adds one through the
+#: ``occgen.engines`` entry-point group.  ``address`` is the cluster to join, for an engine that
+#: joins one (None: the engine's own default)
+ENGINES = Registry("engine", "occgen.engines", {"local": "occgen.runtime.engine:run_local",
+                                                "ray": "occgen.runtime.engine:run_ray"})
 
 
 def run(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1,
         engine: str = "local", **options) -> Iterator[tuple]:
-    """Run ``task`` over ``indices`` on ``engine`` (``local`` or ``ray``)."""
-    if engine == "local":
-        return run_local(task, indices, workers)
-    if engine == "ray":
-        return run_ray(task, indices, workers, **options)
-    raise ConfigError("engine", engine, f"must be one of {', '.join(ENGINES)}")
+    """Run ``task`` over ``indices`` on ``engine`` (a name in :data:`ENGINES`)."""
+    if not isinstance(engine, str) or engine not in ENGINES.names():
+        raise ConfigError("engine", engine, f"must be one of {', '.join(ENGINES.names())}")
+    return ENGINES.get(engine)(task, indices, workers=workers, **options)

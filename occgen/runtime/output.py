@@ -15,22 +15,23 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .. import __version__
-from ..formats import schema as schemas
-from .. import storage
-from ..inputs import userfiles
-from ..formats.card import NAMES as CARD_NAMES
+from typing import TYPE_CHECKING
+
+from .. import __version__, storage
 from ..core.errors import InputError, OccgenError
-from ..formats import LEGACY_MANIFEST, MANIFEST, SHARD_NAME, add_counters, entry_problem
-from ..storage import LOCK, TMP_MARK, FolderLock, ObjectLock, OutputConflict, lock_for
-from ..formats import card
+from ..formats import LEGACY_MANIFEST, MANIFEST, SHARD_NAME, add_counters, card, entry_problem
+from ..formats import schema as schemas
+from ..inputs import userfiles
+from ..storage import LOCK, FolderLock, ObjectLock, OutputConflict, base_of_temporary, lock_for
+
+if TYPE_CHECKING:
+    from .stage import Stage
 
 
 @dataclass
@@ -38,7 +39,7 @@ class Output:
     """An output folder opened for one run of a stage."""
 
     path: Path | str
-    table: str
+    stage: "Stage"
     job: dict
     num_shards: int
     shards: dict[int, dict] = field(default_factory=dict)
@@ -90,6 +91,10 @@ class Output:
     def complete(self) -> bool:
         return len(self.shards) == self.num_shards
 
+    @property
+    def table(self) -> str:
+        return self.stage.table
+
     def manifest(self) -> dict:
         entries = [self.shards[i] for i in sorted(self.shards)]
         return {
@@ -113,15 +118,17 @@ class Output:
         self.folder.put(MANIFEST, text.encode())
 
 
-def write_files(location, record: str, make, *, config: dict | None = None, overwrite: bool = False,
-                what: str = "output"):
+def write_files(location, stage: "Stage", make, *, config: dict | None = None, overwrite: bool = False,
+                record: str | None = None):
     """The output shell of a set of files (checkpoints, a report): ``make(path)`` writes them into
-    a local folder (the output itself, or a staging folder uploaded whole to a bucket, ``record``
-    last) and its result is returned, with the output's lock held throughout.  An earlier
-    ``record`` there is refused unless ``overwrite``, or unless ``config`` is given and the earlier
-    record's ``config`` is the same (a run again of the same command, which may go on)."""
+    a local folder (the output itself, or a staging folder uploaded whole to a bucket, the stage's
+    ``record`` last) and its result is returned, with the output's lock held throughout.  An
+    earlier record there is refused unless ``overwrite``, or unless ``config`` is given and the
+    earlier record's ``config`` is the same (a run again of the same command, which may go on).
+    ``record`` names the record when it is not the declaration's (a second model in one folder)."""
     storage.check_prefix(location)
     target = storage.folder(location)
+    record = record or stage.record
     with storage.lock_for(location):
         if not overwrite and record in {e.name for e in target.list()}:
             if config is None:
@@ -132,28 +139,46 @@ def write_files(location, record: str, make, *, config: dict | None = None, over
             except (OSError, OccgenError, AttributeError):
                 made_by = None
             if made_by != json.loads(json.dumps(config)):
-                raise OutputConflict(f"{location} holds the {what}; pass --overwrite to replace it, or choose another "
-                                     f"{target.noun}")
+                raise OutputConflict(f"{location} holds the {record} of a different {stage.name}; pass --overwrite to "
+                                     f"replace it, or choose another {target.noun}")
         return target.publish(make, last=record)
 
 
 @contextmanager
-def committed_files(location, prepare):
+def committed_files(location, stage: "Stage", *, overwrite: bool = False, depth: int = 1, alone: bool = True,
+                    clear: bool = True):
     """The output shell of a set of files that the writer commits one by one through the
     :class:`~occgen.storage.Folder` it is given (an export's formats write straight into a folder or
-    a bucket, each file renamed or uploaded whole): the output's lock is held throughout, and
-    ``prepare(folder)`` surveys the output first (refusing what the writer does not own, clearing
-    what it replaces).  The writer puts its record last."""
+    a bucket, each file renamed or uploaded whole; a contact sheet is one file): the output's lock
+    is held throughout, and the output is surveyed first from the stage's declaration
+    (:meth:`Stage.owns <occgen.runtime.stage.Stage.owns>`, down to ``depth`` levels): with
+    ``alone``, a folder that holds anything the stage does not own is refused; an earlier record
+    (``stage.record``) is refused without ``overwrite``; with ``clear``, what the stage owns is
+    removed first (an earlier export's files, which the new one may not all replace), never a file
+    that is not a regular one.  The writer puts its record last."""
     storage.check_prefix(location)
     with storage.lock_for(location):
         target = storage.folder(location)
-        prepare(target)
+        entries = [e for e in target.tree(depth) if e.name != LOCK]
+        ours = [e for e in entries if stage.owns(e.name)]
+        foreign = sorted(e.name for e in entries if e not in ours)
+        if foreign and alone:
+            raise OutputConflict(f"{target.location} holds files {stage.name} did not write "
+                                 f"({', '.join(foreign[:5])}); {stage.name} into an empty folder")
+        if any(e.name == stage.record for e in ours) and not overwrite:
+            raise OutputConflict(f"{target.where(stage.record)} exists; pass --overwrite to replace it, or choose "
+                                 f"another output {target.noun}")
+        unsafe = [e for e in ours if e.kind != "file"]
+        if unsafe:
+            raise OutputConflict(f"{target.where(unsafe[0].name)} is not a regular file; it is left as it is")
+        if clear:
+            target.delete(e.name for e in ours)
         yield target
 
 
-def check_apart(out: str | os.PathLike, inputs) -> None:
-    """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one: a run
-    (with ``overwrite`` or not) must never touch what it reads."""
+def check_apart(out: str | os.PathLike, inputs, *, may_contain: bool = False) -> None:
+    """Refuse an output folder that is one of ``inputs``, lies inside one, or contains one (unless
+    ``may_contain``): a run (with ``overwrite`` or not) must never touch what it reads."""
     if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
         raise InputError(f"the output must be a folder path or a URL, not {out!r}")
     storage.check_prefix(out)
@@ -161,7 +186,7 @@ def check_apart(out: str | os.PathLike, inputs) -> None:
     words = {"same": "is the input {g}; choose another output folder",
              "inside": "lies inside the input {g}; choose a folder outside it",
              "contains": "contains the input {g}; choose a folder that does not"}
-    for relation in ("same", "inside", "contains"):
+    for relation in ("same", "inside") + (() if may_contain else ("contains",)):
         for g in given:
             if storage.same_or_inside(out, g) == relation:
                 raise OutputConflict(f"the output folder {out} " + words[relation].format(g=g))
@@ -182,32 +207,15 @@ def check_apart_from_checkpoint(out: str | os.PathLike, checkpoint: str) -> None
                              "choose a folder that does not")
 
 
-def _base_of_temporary(name: str) -> str | None:
-    """The name a temporary file stands for (``.part-00001.parquet.tmp-123`` -> ``part-00001.parquet``),
-    or None when ``name`` is not one of ours."""
-    if TMP_MARK not in name:
-        return None
-    base, _, pid = name.rpartition(TMP_MARK)
-    if not pid.isdigit():
-        return None
-    return base[1:] if base.startswith(".") else base
-
-
-#: extract's plan file: the shards' photos and annotations, one pickled list a shard, while a run
-#: with worker processes is under way
-EXTRACT_PLAN = "_extract-plan.pickles"
-_PACK_NAME = re.compile(r"[._]objects-[A-Za-z0-9_-]{1,64}\.pack")
-
-
-def _our_files(names: list[str], shard_files: set[str]) -> list[str]:
-    """The names among ``names`` that occgen's own naming accounts for: its manifest, the shards of
-    this run or of its manifest (``shard_files``), object packs, extract's plan file and temporary
-    files of those.  (A name alone is not enough to remove a file: see :func:`survey`.)"""
+def _our_files(names: list[str], shard_files, stage: "Stage") -> list[str]:
+    """The names among ``names`` that occgen's own naming accounts for: the manifest (under its
+    current and its old name) and the dataset card, which the shell writes; the shards of this run
+    or of its manifest (``shard_files``); the stage's sidecar files (its declaration's); and
+    temporary files of those.  (A name alone is not enough to remove a file: see :func:`survey`.)"""
     def ours(name: str) -> bool:
-        return name in (MANIFEST, LEGACY_MANIFEST, EXTRACT_PLAN, *CARD_NAMES) or name in shard_files or \
-            _PACK_NAME.fullmatch(name) is not None
+        return name in (MANIFEST, LEGACY_MANIFEST, *card.NAMES) or name in shard_files or stage.owns(name)
 
-    return [n for n in names if ours(n) or (_base_of_temporary(n) is not None and ours(_base_of_temporary(n)))]
+    return [n for n in names if ours(n) or (base_of_temporary(n) is not None and ours(base_of_temporary(n)))]
 
 
 class _ShardNames:
@@ -231,13 +239,13 @@ class Survey:
     unsafe: list[str]    # occgen's own names on something that is not a regular file: never touched
 
 
-def survey(entries: list[storage.Entry], shard_files: set[str]) -> Survey:
+def survey(entries: list[storage.Entry], shard_files, stage: "Stage") -> Survey:
     """Sort a folder's entries (:meth:`occgen.storage.Folder.list`) into :class:`Survey`'s classes."""
     ours, foreign, unsafe = [], [], []
     for e in entries:
         if e.name == LOCK:
             continue
-        if not _our_files([e.name], shard_files):
+        if not _our_files([e.name], shard_files, stage):
             foreign.append(e.name)
         elif e.kind == "file":
             ours.append(e.name)
@@ -261,14 +269,15 @@ def manifest_damage(manifest: dict, where) -> list[str]:
     return [f"{where}: shard entry {k} {why}" for k, entry in enumerate(shards) if (why := entry_problem(entry))]
 
 
-def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: int,
+def open_output(path: str | os.PathLike, stage: "Stage", config: dict, num_shards: int,
                 command: str | None = None, seed: int | None = None,
                 overwrite: bool = False) -> Output:
-    """Open ``path`` for a run of ``table`` with ``config``, resuming when the config matches.
+    """Open ``path`` for a run of the shards ``stage`` with ``config``, resuming when the config
+    matches.
 
     The folder's lock is taken first (:class:`OutputLocked` when another run holds it) and held
     until :meth:`Output.close`.  The whole folder is surveyed (:func:`survey`) and the manifest
-    checked (:func:`manifest_damage`) before anything is removed; then:
+    checked (:func:`manifest_damage`) before anything is removed (:func:`decide`); then:
 
     * empty or missing folder: start fresh;
     * a manifest with the same table and config: keep every shard whose file matches its manifest
@@ -283,7 +292,14 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
     path = storage.spelled(path)
     lock = lock_for(path).acquire()
     try:
-        out = _open_locked(path, table, config, num_shards, command, seed, overwrite)
+        config = json.loads(json.dumps(config))  # normalise tuples etc. as the manifest stores them
+        job = {"command": command or " ".join(["occgen"] + sys.argv[1:]), "config": config, "seed": seed}
+        out = Output(path=path, stage=stage, job=job, num_shards=num_shards)
+        folder = out.folder
+        entries = folder.list()
+        plan = decide(Request(str(path), stage, config, num_shards, overwrite), entries,
+                      _manifest_of(folder, {e.name: e for e in entries}))
+        carry_out(plan, out)
     except BaseException:
         lock.release(failed=True)  # a refused run leaves nothing of its own: the lock file it made goes
         raise
@@ -291,15 +307,33 @@ def open_output(path: str | os.PathLike, table: str, config: dict, num_shards: i
     return out
 
 
-def _open_locked(path, table: str, config: dict, num_shards: int, command, seed, overwrite) -> Output:
-    config = json.loads(json.dumps(config))  # normalise tuples etc. as the manifest stores them
-    job = {"command": command or " ".join(["occgen"] + sys.argv[1:]), "config": config, "seed": seed}
-    out = Output(path=path, table=table, job=job, num_shards=num_shards)
-    folder = out.folder
-    entries = folder.list()
+@dataclass(frozen=True)
+class Request:
+    """What a run asks of its output folder."""
+
+    path: str
+    stage: "Stage"
+    config: dict
+    num_shards: int
+    overwrite: bool = False
+
+
+@dataclass
+class Plan:
+    """What a run does to its output folder before its first shard, as :func:`decide` chose it."""
+
+    remove: list[str]                                 # occgen's own files to remove first
+    resume: list[dict] = field(default_factory=list)  # manifest entries kept when the file's sha256 holds
+    drop_legacy_manifest: bool = False                # the folder's manifest was under its old name
+
+
+def decide(request: Request, entries: list[storage.Entry], old: dict | None) -> Plan:
+    """What to do with the output folder whose listing is ``entries`` and whose parsed manifest is
+    ``old`` (None: none, or unreadable), for ``request``: a pure decision that reads nothing and
+    changes nothing, or :class:`OutputConflict` saying why the run is refused."""
+    path, table, config, num_shards = request.path, request.stage.table, request.config, request.num_shards
     kinds = {e.name: e for e in entries}
     has_manifest = any(n in kinds and kinds[n].kind in ("file", "symlink") for n in (MANIFEST, LEGACY_MANIFEST))
-    old = _manifest_of(folder, kinds)
     if old is not None:
         damage = manifest_damage(old, MANIFEST)
         if damage:
@@ -308,33 +342,29 @@ def _open_locked(path, table: str, config: dict, num_shards: int, command, seed,
                                  + "); occgen removes nothing on the word of such a manifest: check the folder "
                                  "(occgen inspect --verify), and remove the manifest by hand to start again")
     shard_files = _ShardNames(num_shards, {e["file"] for e in (old or {}).get("shards", [])})
-    found = survey(entries, shard_files)
-    if found.unsafe:  # decided before anything is touched
+    found = survey(entries, shard_files, request.stage)
+    if found.unsafe:
         raise OutputConflict(f"{path} holds {_listed(found.unsafe)} under occgen's own names; occgen never "
                              "follows, replaces or removes those: move them, or choose another folder")
-
-    if overwrite:
+    if request.overwrite:
         if found.foreign:
             raise OutputConflict(f"{path} holds files occgen did not make ({_listed(found.foreign)}); occgen "
                                  "never removes those, and removed nothing: move them, or choose another folder")
-        folder.delete(found.ours)
-        old, has_manifest, found = None, False, Survey([], [], [])
-    leftovers = [n for n in found.ours if _base_of_temporary(n) is not None]  # a killed writer's: never valid
-    existing = [n for n in found.ours if _base_of_temporary(n) is None] + found.foreign
-
+        return Plan(remove=list(found.ours))
+    leftovers = [n for n in found.ours if base_of_temporary(n) is not None]  # a killed writer's: never valid
+    existing = [n for n in found.ours if base_of_temporary(n) is None] + found.foreign
     if not existing:
-        folder.delete(leftovers)
-        out._write_manifest()
-        return out
+        return Plan(remove=leftovers)
     if not has_manifest:
         raise OutputConflict(f"{path} is not empty and holds no occgen manifest ({_listed(existing)}); "
                              "choose an empty folder or pass --overwrite")
     if old is None:
         raise OutputConflict(f"the manifest in {path} is unreadable; pass --overwrite to start again")
+    words = request.stage.inputs
     if old.get("table") == table and isinstance(old.get("config"), dict) and old["config"] != config:
-        changed = _inputs_changed(old["config"], config)
+        changed = _inputs_changed(old["config"], config, words)
         options = {k for k in set(old["config"]) | set(config) if old["config"].get(k) != config.get(k)} - \
-            {"inputs", *_INPUT_WORDS}
+            {"inputs", *words}
         if changed and not options:
             raise OutputConflict(f"{path} was made by a different run: the same options on other inputs "
                                  f"({'; '.join(changed)} changed since), so its shards do not hold for these; "
@@ -344,16 +374,22 @@ def _open_locked(path, table: str, config: dict, num_shards: int, command, seed,
             f"it holds table {old.get('table')!r}"
         raise OutputConflict(f"{path} was made by a different run ({diff}); "
                              "pass --overwrite to replace it, or choose another folder")
-    folder.delete(leftovers)  # decided: this run resumes the folder
-    for entry in old.get("shards", []):
-        name = entry["file"]
-        if name in found.ours and entry["index"] < num_shards and kinds[name].size == entry["bytes"] and \
-                folder.sha256(name) == entry["sha256"]:
+    resume = [entry for entry in old.get("shards", []) if entry["file"] in found.ours
+              and entry["index"] < num_shards and kinds[entry["file"]].size == entry["bytes"]]
+    return Plan(remove=leftovers, resume=resume, drop_legacy_manifest=LEGACY_MANIFEST in found.ours)
+
+
+def carry_out(plan: Plan, out: Output) -> None:
+    """Do what :func:`decide` chose: remove, keep the shards whose content still holds, and write
+    the manifest (the folder's manifest under its current name, the old one removed after it)."""
+    folder = out.folder
+    folder.delete(plan.remove)
+    for entry in plan.resume:
+        if folder.sha256(entry["file"]) == entry["sha256"]:
             out.shards[entry["index"]] = entry
     out._write_manifest()
-    if LEGACY_MANIFEST in found.ours:
-        folder.delete([LEGACY_MANIFEST])  # the folder now has its manifest under the new name
-    return out
+    if plan.drop_legacy_manifest:
+        folder.delete([LEGACY_MANIFEST])
 
 
 def _manifest_of(folder, entries: dict | None = None) -> dict | None:
@@ -373,26 +409,18 @@ def _manifest_of(folder, entries: dict | None = None) -> dict | None:
     return None
 
 
-#: the fingerprints a config records of its inputs, in words
-_INPUT_WORDS = {"objects_sha256": "the objects folder's shards", "faces_files": "the face files (added, removed "
-                "or modified)", "faces_count": "the number of faces", "faces_format": "the face source's format",
-                "scenes_sha256": "the scenes folder's shards", "features_sha256": "the features folder's shards",
-                "apdc_sha256": "the APDC checkpoint", "data_sha256": "the pairs folder's shards",
-                "images_files": "the photos (added, removed or modified)",
-                "annotations_sha256": "the annotation file"}
-
-
-def _inputs_changed(old: dict, new: dict) -> list[str]:
-    """What of the inputs differs between two configs, in words (empty when only options differ)."""
+def _inputs_changed(old: dict, new: dict, words: dict) -> list[str]:
+    """What of the inputs differs between two configs, in ``words`` (a stage's declaration of its
+    input fingerprints; empty when only options differ)."""
     changed = []
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key), new.get(key)
         if a == b:
             continue
         if key == "inputs" and isinstance(a, dict) and isinstance(b, dict):
-            changed += [_INPUT_WORDS.get(k, k) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-        elif key in _INPUT_WORDS:
-            changed.append(_INPUT_WORDS[key])
+            changed += [words.get(k, k) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif key in words:
+            changed.append(words[key])
     return changed
 
 

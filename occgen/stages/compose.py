@@ -31,7 +31,7 @@ from ..inputs.objectpack import default_cache_dir
 from ..inputs.objects import ObjectBank, load_objects
 from ..sim.scene import DEFAULTS, SCALES
 from ..runtime.output import check_apart
-from ..runtime.stage import folder_fingerprint, run_stage
+from ..runtime.stage import ShardWork, Stage, folder_fingerprint, run_stage
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1
@@ -356,6 +356,12 @@ def compose(cfg: ComposeConfig, out_dir: str, cache_dir: str | None = None, **ru
     cache = cache_dir or default_cache_dir()
 
     check_apart(cache, [cfg.faces, cfg.objects])  # the cache is written: never into an input
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.faces, cfg.objects],
-                     units=task.samples_in, total=cfg.num, unit="sample", desc="compose", seed=cfg.seed,
-                     before=lambda: task.objects.open_pack(cache_dir), **run)
+    work = ShardWork(task, task.num_shards, units=task.samples_in, total=cfg.num,
+                     before=lambda: task.objects.open_pack(cache_dir))
+    return run_stage(STAGE, work, cfg.to_dict(), out_dir, inputs=[cfg.faces, cfg.objects], seed=cfg.seed, **run)
+
+
+STAGE = Stage("compose", ComposeConfig, compose, output="shards", table=TABLE, unit="sample",
+              inputs={"objects_sha256": "the objects folder's shards",
+                      "faces_files": "the face files (added, removed or modified)",
+                      "faces_count": "the number of faces", "faces_format": "the face source's format"})

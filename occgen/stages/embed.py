@@ -28,7 +28,7 @@ from ..core.config import Config, setting
 from ..models.device import device_setting, precision_setting, resolve
 from ..core.errors import ConfigError
 from ..models.recognizers import run_checked
-from ..runtime.stage import folder_fingerprint, input_shards, open_input, run_stage
+from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "features"
 _READ = ["sample_id", "identity", "label", "image"]
@@ -178,8 +178,8 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
                   embedding_size=rec.embedding_size, recognizer_notes=list(rec.notes),
                   occlusion_of=spec["occlusion_of"], moves=moves.of_names(task.labels).name, scene=spec,
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
-    return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.data], units=task.rows_in,
-                     total=sum(task.rows_per_shard), unit="row", desc="embed", **run)
+    work = ShardWork(task, task.num_shards, units=task.rows_in, total=sum(task.rows_per_shard))
+    return run_stage(STAGE, work, config, out_dir, inputs=[cfg.data], **run)
 
 
 def feature_info(features_dir: str) -> dict:
@@ -189,3 +189,7 @@ def feature_info(features_dir: str) -> dict:
             "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
             "precision": c.get("precision", "fp32"), "recognizer_options": dict(c.get("recognizer_options") or {}),
             "data_sha256": (c.get("inputs") or {}).get("data_sha256")}
+
+
+STAGE = Stage("embed", EmbedConfig, embed, output="shards", table=TABLE, unit="row",
+              inputs={"data_sha256": "the pairs folder's shards"})

@@ -19,15 +19,17 @@ scenes folder whose fingerprint the pairs manifest records.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import pyarrow as pa
 
 from .. import formats, storage
+from ..core.config import Config, setting
 from ..core.errors import InputError, OccgenError
-from ..formats.exports import FORMATS, ExportOptions
-from ..runtime.output import _base_of_temporary, check_apart, committed_files
 from ..core.progress import Progress, plan
-from ..runtime.stage import folder_fingerprint, open_input
+from ..formats.exports import FORMATS, ExportOptions
+from ..runtime.output import check_apart, committed_files
+from ..runtime.stage import Stage, folder_fingerprint, open_input
 
 EXPORT_MANIFEST = "_export.json"
 #: how deep an export's files lie under its folder (a Lance dataset's: ``data/x.lance``)
@@ -39,40 +41,34 @@ class ExportError(OccgenError, ValueError):
 
 
 def _ours(name: str) -> bool:
-    """Whether the file ``name`` (its path under the output folder) is one an export writes: its
-    record, a file of any export format, or a staged file or folder of one."""
+    """Whether the file ``name`` (its path under the output folder) is one an export writes: a file
+    of any export format, or a staged file or folder of one (its record is the declaration's)."""
     top, _, rest = name.partition("/")
-    if name == EXPORT_MANIFEST or any(FORMATS.get(f).owns(name) for f in FORMATS.names()):
+    if any(FORMATS.get(f).owns(name) for f in FORMATS.names()):
         return True
-    base = _base_of_temporary(top)
+    base = storage.base_of_temporary(top)
     return base is not None and (not rest or any(FORMATS.get(f).owns(base) for f in FORMATS.names())
-                                 or base in FORMATS.names())
+                                 or base in FORMATS.names() or base == EXPORT_MANIFEST)
 
 
-def _prepare_out(target: storage.Folder, overwrite: bool) -> None:
-    """Survey the output folder (its lock taken): refuse what an export did not write, refuse an
-    earlier complete export without ``overwrite``, then remove an earlier export's files (an
-    incomplete one's, which has no ``_export.json``, without ``overwrite`` too)."""
-    out = target.location
-    entries = [e for e in target.tree(DEPTH) if e.name != storage.LOCK]
-    ours = [e for e in entries if _ours(e.name)]
-    foreign = sorted(e.name for e in entries if e not in ours)
-    if foreign:
-        raise ExportError(f"{out} holds files an export did not write ({', '.join(foreign[:5])}); "
-                          "export into an empty folder")
-    if any(e.name == EXPORT_MANIFEST for e in ours) and not overwrite:
-        raise ExportError(f"{out} holds an earlier export; pass --overwrite to replace it")
-    unsafe = [e for e in ours if e.kind != "file"]
-    if unsafe:
-        raise ExportError(f"{target.where(unsafe[0].name)} is not a regular file; it is left as it is")
-    target.delete(e.name for e in ours)
+@dataclass(frozen=True)
+class ExportConfig(Config):
+    takes_urls = frozenset({"folder", "join_scenes"})
+    folder: str = setting(help="The occgen folder to export (objects, scenes, pairs or features).", kind="path",
+                          metavar="DIR")
+    format: str = setting("webdataset", "The format to write (one of occgen.formats.exports.FORMATS).", kind="str")
+    samples_per_shard: int = setting(1000, "Samples per tar shard (webdataset) or per data file (lance).",
+                                     kind="int", min=1)
+    join_scenes: str | None = setting(None, "For a pairs folder: add each pair's scene columns from the scenes "
+                                            "folder it was rendered from.", kind="path", metavar="SCENES")
 
 
 def export(folder: str, out: str, format: str = "webdataset", samples_per_shard: int = 1000,
            join_scenes: str | None = None, overwrite: bool = False, progress: Progress | None = None) -> dict:
     """Write ``folder`` (any occgen output) in ``format`` into ``out``; return the export's record
     (what ``_export.json`` holds).  ``progress`` (:mod:`occgen.core.progress`) is planned in rows once
-    the work is known, and advances as rows go."""
+    the work is known, and advances as rows go.  (``occgen.run(ExportConfig(...), out)`` is the
+    same call.)"""
     writer = FORMATS.get(format)
     if samples_per_shard < 1:
         raise ExportError("samples_per_shard must be at least 1")
@@ -98,7 +94,7 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
         images += [c["name"] for c in scene_schema.columns if c["type"] == "image" and c["name"] not in images]
     check_apart(out, [folder] + ([join_scenes] if join_scenes else []))  # the export never writes into an input
     options = ExportOptions(table=table, images=tuple(images), samples_per_shard=samples_per_shard)
-    with committed_files(out, lambda target: _prepare_out(target, overwrite)) as target:  # one writer at a time
+    with committed_files(out, STAGE, overwrite=overwrite, depth=DEPTH) as target:  # one writer at a time
         bar = plan(progress, int(manifest.get("rows") or 0), "row", "export")
         try:
             result = writer.write(_parts(folder, scenes_entries, join_scenes, bar), target, options)
@@ -141,3 +137,11 @@ def _parts(folder, scenes_entries, join_scenes, bar):
             bar.advance(batch.num_rows)
     if not given:
         yield formats.read_table(folder).slice(0, 0)
+
+
+def _run(cfg: ExportConfig, out: str, *, overwrite: bool = False, progress: Progress | None = None) -> dict:
+    return export(cfg.folder, out, cfg.format, cfg.samples_per_shard, cfg.join_scenes, overwrite=overwrite,
+                  progress=progress)
+
+
+STAGE = Stage("export", ExportConfig, _run, output="committed", record=EXPORT_MANIFEST, claims=_ours)

@@ -23,6 +23,7 @@ The rest are ``kept``.  See ``docs/extract.md`` for the trimming rule.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,12 +36,14 @@ from ..inputs.coco import (
 )
 from ..core.config import Config, setting
 from ..core.errors import InputError
-from ..runtime.output import EXTRACT_PLAN
-from ..runtime.stage import run_stage
+from ..runtime.stage import ShardWork, Stage, run_stage
 from ..formats import add_counters, write_shard
 from ..storage import WriteFailed
 
 TABLE = "objects"
+#: the shards' photos and annotations, one pickled list a shard, while a run with worker processes
+#: is under way
+EXTRACT_PLAN = "_extract-plan.pickles"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
 
 
@@ -325,6 +328,13 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
         task.cfg = cfg
     # worker processes read their shards' photos from a plan file, written once the output is locked
     apart = run.get("workers", 1) > 1 or run.get("engine", "local") == "ray"
-    return run_stage(task, TABLE, cfg.to_dict(), out_dir, task.num_shards, inputs=[cfg.annotations, cfg.images],
-                     units=task.photos_in, total=len(task.photos), unit="photo", desc="extract",
-                     before=task.write_plan if apart else None, after=task.remove_plan if apart else None, **run)
+    work = ShardWork(task, task.num_shards, units=task.photos_in, total=len(task.photos),
+                     before=task.write_plan if apart else None, after=task.remove_plan if apart else None)
+    return run_stage(STAGE, work, cfg.to_dict(), out_dir, inputs=[cfg.annotations, cfg.images], **run)
+
+
+STAGE = Stage("extract", ExtractConfig, extract, output="shards", table=TABLE, unit="photo",
+              # the plan file, and the object packs that extract once kept in its folder
+              sidecars=(re.escape(EXTRACT_PLAN), r"[._]objects-[A-Za-z0-9_-]{1,64}\.pack"),
+              inputs={"images_files": "the photos (added, removed or modified)",
+                      "annotations_sha256": "the annotation file"})

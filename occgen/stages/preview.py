@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .. import formats, storage
-from ..inputs import imageio
-from ..sim import moves
-from ..runtime import output
+from ..core.config import Config, setting
 from ..core.errors import InputError
+from ..inputs import imageio
+from ..runtime import output
+from ..runtime.stage import Stage
+from ..sim import moves
 
 #: the caption of each label (the labels of every move set: axis labels are the diagonal set's first)
 _ARROWS = {1: "<- move left", 2: "move right ->", 3: "^ move up", 4: "v move down", 0: "no move",
@@ -90,18 +93,26 @@ SHEET = "preview.png"
 def write_preview(folder: str, out: str, n: int = 64, overwrite: bool = False) -> str:
     """``occgen preview``: draw the contact sheet of ``folder`` into the folder or prefix ``out``
     as ``preview.png``, through the output shell (``out`` apart from ``folder``, its lock held
-    while the sheet is written, an existing sheet replaced only with ``overwrite``); returns where
-    the sheet is."""
+    while the sheet is written, an existing sheet replaced whole, and only with ``overwrite``; the
+    folder may hold other files); returns where the sheet is."""
     output.check_apart(out, [folder])  # the sheet is written, the folder it shows never
-
-    def prepare(target: storage.Folder) -> None:
-        if not overwrite and any(e.name == SHEET for e in target.list()):
-            raise storage.OutputConflict(f"{target.where(SHEET)} exists; pass --overwrite to replace it, or choose "
-                                         "another --out")
-
-    with output.committed_files(out, prepare) as target:
+    with output.committed_files(out, STAGE, overwrite=overwrite, alone=False, clear=False) as target:
         target.put(SHEET, sheet_png(folder, n), point=None)
     return target.where(SHEET)
+
+
+@dataclass(frozen=True)
+class PreviewConfig(Config):
+    takes_urls = frozenset({"folder"})
+    folder: str = setting(help="A scenes or pairs folder.", kind="path", metavar="DIR")
+    n: int = setting(64, "Samples to show.", kind="int", min=1, max=1024)
+
+
+def _run(cfg: PreviewConfig, out: str, *, overwrite: bool = False) -> dict:
+    return {"sheet": write_preview(cfg.folder, out, n=cfg.n, overwrite=overwrite)}
+
+
+STAGE = Stage("preview", PreviewConfig, _run, output="committed", record=SHEET)
 
 
 def sheet_png(folder: str, n: int = 64) -> bytes:

@@ -24,7 +24,7 @@ from ..models.inference import ApdcDirections
 from ..core.errors import ConfigError, InputError
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet
-from ..runtime.stage import folder_fingerprint, input_shards, open_input, run_stage
+from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "pairs"
 RENDER_STAGE = 2
@@ -270,6 +270,10 @@ def render(cfg: RenderConfig, out_dir: str, **run) -> dict:
     # set at the top as before (older scenes: region, axis)
     spec = scene.spec(formats.read_manifest(cfg.scenes)["config"])
     config = dict(cfg.to_dict(), occlusion_of=spec["occlusion_of"], moves=task.move_set.name, scene=spec)
-    return run_stage(task, TABLE, config, out_dir, task.num_shards, inputs=[cfg.scenes, cfg.apdc, cfg.features],
-                     units=task.scenes_in, total=sum(task.rows_per_shard), unit="scene", desc="render", seed=cfg.seed,
-                     **run)
+    work = ShardWork(task, task.num_shards, units=task.scenes_in, total=sum(task.rows_per_shard))
+    return run_stage(STAGE, work, config, out_dir, inputs=[cfg.scenes, cfg.apdc, cfg.features], seed=cfg.seed, **run)
+
+
+STAGE = Stage("render", RenderConfig, render, output="shards", table=TABLE, unit="scene",
+              inputs={"scenes_sha256": "the scenes folder's shards", "apdc_sha256": "the APDC checkpoint",
+                      "features_sha256": "the features folder's shards"})

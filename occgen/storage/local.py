@@ -21,6 +21,17 @@ from .location import local_path
 TMP_MARK = ".tmp-"
 
 
+def base_of_temporary(name: str) -> str | None:
+    """The name a temporary file stands for (``.part-00001.parquet.tmp-123`` -> ``part-00001.parquet``),
+    or None when ``name`` is not one of occgen's temporary files."""
+    if TMP_MARK not in name:
+        return None
+    base, _, pid = name.rpartition(TMP_MARK)
+    if not pid.isdigit():
+        return None
+    return base[1:] if base.startswith(".") else base
+
+
 def file_sha256(path: Path, kind: str = "shard") -> str:
     """The sha256 of a regular file of ``kind`` (a FIFO or a device is refused, never read)."""
     h = hashlib.sha256()
