@@ -110,7 +110,7 @@ def test_a_manifest_entry_naming_a_user_file_is_damage_and_removes_nothing(sampl
         assert _state(out) == before and (tmp_path / "outside.txt").read_text() == "also mine"
     problems = formats.verify(out)
     assert any("notes.txt" in p and "not a shard of the folder" in p for p in problems)
-    with pytest.raises(storage.StoreError, match="outside the folder's shards"):
+    with pytest.raises(storage.NotReadable, match="outside the folder's shards"):
         formats.read_table(out)
 
 
@@ -734,7 +734,7 @@ def test_shard_dataset_on_a_truncated_shard_names_it(small_pairs, tmp_path):
     from occgen.formats.dataset import ShardDataset
 
     pairs, shard = _truncated(small_pairs, tmp_path)
-    with pytest.raises(storage.StoreError, match=f"{shard.name}: .*truncated or replaced"):
+    with pytest.raises(storage.NotReadable, match=f"{shard.name}: .*truncated or replaced"):
         ShardDataset(str(pairs))
 
 
@@ -746,7 +746,7 @@ def test_shard_dataset_on_a_folder_of_another_table_gives_one_line(sample_object
     manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["table"] = "spreadsheet"
     (out / formats.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(storage.StoreError, match="table 'spreadsheet' is not one occgen writes"):
+    with pytest.raises(storage.NotReadable, match="table 'spreadsheet' is not one occgen writes"):
         ShardDataset(str(out))
 
 
@@ -758,7 +758,7 @@ def test_shard_dataset_on_shards_of_another_table_names_the_shard(sample_objects
     manifest = json.loads((out / formats.MANIFEST).read_text())
     manifest["table"] = "scenes"  # the manifest of one table over the shards of another
     (out / formats.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(storage.StoreError, match="part-00000.parquet: not a scenes shard"):
+    with pytest.raises(storage.NotReadable, match="part-00000.parquet: not a scenes shard"):
         ShardDataset(str(out))
     line = _one_line(run_cli("preview", out, "--out", tmp_path / "sheet", check=False))
     assert str(out) in line

@@ -51,11 +51,28 @@ def printable(value, limit: int = 120) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-class StoreError(OccgenError):
-    """A folder is not a readable occgen output (no manifest, a damaged shard, ...)."""
+# ----------------------------------------------------------------------------------------------
+# storage: one vocabulary, one root.  Every error about where data lives is a StorageError, one line
+# naming the location; its class says what went wrong.
+
+class StorageError(OccgenError):
+    """A store that cannot be reached or used: no such bucket, refused credentials, a server that
+    does not answer (and, through the classes below, everything else storage can refuse)."""
 
 
-class WriteFailed(StoreError):
+class NotFound(StorageError):
+    """No object of that name (in a bucket that exists)."""
+
+
+class NotReadable(StorageError):
+    """A folder is not a readable occgen output (no manifest, a damaged or replaced shard, ...)."""
+
+
+#: the old name of :class:`NotReadable`, kept for one release
+StoreError = NotReadable
+
+
+class WriteFailed(StorageError):
     """A shard or manifest could not be written (disk full, no permission, ...); nothing partial
     is left behind, and what was written before stays as it was."""
 

@@ -81,7 +81,7 @@ class _Folder:
             meta = formats.shard_metadata(e)
             why = tschema.mismatch(meta.schema.to_arrow_schema())
             if why:  # a shard of another table under this folder's manifest
-                raise storage.StoreError(f"{e['path']}: not a {self.table} shard ({why[:160]})")
+                raise storage.NotReadable(f"{e['path']}: not a {self.table} shard ({why[:160]})")
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)

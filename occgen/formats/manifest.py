@@ -12,7 +12,7 @@ import re
 from . import schema as schemas
 from .. import storage
 from ..inputs import userfiles
-from ..core.errors import OccgenError, StoreError
+from ..core.errors import OccgenError, NotReadable
 
 MANIFEST = "_manifest.json"
 #: the manifest's name before schema version 1 (still read)
@@ -43,26 +43,26 @@ def read_manifest(path: str | os.PathLike) -> dict:
     try:
         names = {e.name for e in folder.list()}
     except OSError:  # a local path that is missing, or a file
-        raise StoreError(f"{path} is not a folder") from None
+        raise NotReadable(f"{path} is not a folder") from None
     mname = MANIFEST if MANIFEST in names else (LEGACY_MANIFEST if LEGACY_MANIFEST in names else None)
     if mname is None:
-        raise StoreError(f"{path} holds no {MANIFEST}: not an occgen output folder")
+        raise NotReadable(f"{path} holds no {MANIFEST}: not an occgen output folder")
     mpath = folder.where(mname)
     try:  # read within a manifest's bound, from a regular file only (a FIFO is refused, never opened)
         data = userfiles.parse_json(folder.read(mname, "manifest"), mpath)
     except OccgenError as e:
-        raise StoreError(str(e)) from None
+        raise NotReadable(str(e)) from None
     except OSError as e:
-        raise StoreError(f"{mpath}: {e.strerror}") from None
+        raise NotReadable(f"{mpath}: {e.strerror}") from None
     return _checked_manifest(data, mpath)
 
 
 def _checked_manifest(data, mpath) -> dict:
     if not isinstance(data, dict) or not isinstance(data.get("table"), str) or \
             not isinstance(data.get("shards"), list):
-        raise StoreError(f"{mpath} is not an occgen manifest (no table or shard list)")
+        raise NotReadable(f"{mpath} is not an occgen manifest (no table or shard list)")
     if not re.fullmatch(r"[a-z][a-z0-9_]{0,40}", data["table"]):
-        raise StoreError(f"{mpath} names table {data['table'][:60]!r}, not one occgen writes")
+        raise NotReadable(f"{mpath} names table {data['table'][:60]!r}, not one occgen writes")
     return data
 
 
@@ -89,15 +89,15 @@ def shard_entries(path: str | os.PathLike, manifest: dict | None = None) -> list
     for k, e in enumerate(manifest["shards"]):
         why = entry_problem(e)
         if why:
-            raise StoreError(f"{storage.join(path, MANIFEST)}: shard entry {k} is malformed or names a file outside the folder's "
+            raise NotReadable(f"{storage.join(path, MANIFEST)}: shard entry {k} is malformed or names a file outside the folder's "
                              f"shards ({why}); occgen inspect --verify lists every problem")
     return [dict(e, path=storage.join(path, e["file"])) for e in sorted(manifest["shards"], key=lambda e: e["index"])]
 
 
 def table_schema(manifest: dict, folder) -> "schemas.TableSchema":
-    """The schema of the table a folder's manifest names; :class:`StoreError` for a table occgen
+    """The schema of the table a folder's manifest names; :class:`NotReadable` for a table occgen
     does not write."""
     try:
         return schemas.load(manifest["table"]).of_folder(manifest)
     except (OSError, ValueError, KeyError, TypeError):
-        raise StoreError(f"{folder}: table {str(manifest.get('table'))[:60]!r} is not one occgen writes") from None
+        raise NotReadable(f"{folder}: table {str(manifest.get('table'))[:60]!r} is not one occgen writes") from None

@@ -20,7 +20,7 @@ from ..core import faults
 from . import schema as schemas
 from .. import storage
 from ..inputs import userfiles
-from ..core.errors import StoreError, WriteFailed
+from ..core.errors import NotReadable, WriteFailed
 from .manifest import MANIFEST, SHARD_NAME, entry_problem, read_manifest, shard_entries, shard_name
 
 
@@ -161,21 +161,21 @@ class ShardWriter:
 
 @contextmanager
 def shard_errors(path):
-    """Any failure to reach or decode the shard at ``path`` as one :class:`StoreError` naming it."""
+    """Any failure to reach or decode the shard at ``path`` as one :class:`NotReadable` naming it."""
     try:
         yield
-    except StoreError:
+    except NotReadable:
         raise
     except userfiles.UnsafeFile as e:
-        raise StoreError(str(e)) from None
+        raise NotReadable(str(e)) from None
     except (pa.ArrowException, OSError, ValueError, KeyError) as e:
         reason = getattr(e, "strerror", None) or (str(e).splitlines() or [type(e).__name__])[0][:160]
-        raise StoreError(f"{path}: not a readable Parquet shard ({reason})") from None
+        raise NotReadable(f"{path}: not a readable Parquet shard ({reason})") from None
 
 
 def shard_metadata(entry: dict) -> pq.FileMetaData:
     """The Parquet footer of the shard of a manifest entry (:func:`shard_entries`), once its file
-    is known to be a regular file of the size its writer recorded; :class:`StoreError` naming it
+    is known to be a regular file of the size its writer recorded; :class:`NotReadable` naming it
     otherwise (a truncated or replaced shard, a FIFO in its place)."""
     path = entry["path"]
     head, name = storage.split(path)
@@ -183,7 +183,7 @@ def shard_metadata(entry: dict) -> pq.FileMetaData:
     with shard_errors(path):  # the size from a listing or a HEAD, then the footer alone, by byte ranges
         size = folder.size(name)
         if size != entry["bytes"]:
-            raise StoreError(f"{path}: {size} bytes, its manifest says {entry['bytes']} (truncated or "
+            raise NotReadable(f"{path}: {size} bytes, its manifest says {entry['bytes']} (truncated or "
                              "replaced); occgen inspect --verify lists every problem")
         return pq.read_metadata(folder.random_access(name))
 
@@ -197,11 +197,11 @@ def open_shard(path: str | os.PathLike, sha256: str | None = None) -> pq.Parquet
     """A shard opened for reading, its bytes checked against ``sha256`` (the hash its writer
     recorded) as they are read: the one pass that decoding makes anyway.  A shard that is not a
     regular file, that changed since it was written, or that is not Parquet gives a
-    :class:`StoreError` naming it."""
+    :class:`NotReadable` naming it."""
     with shard_errors(path):
         data = storage.read_member(path, "shard")
         if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-            raise StoreError(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
+            raise NotReadable(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
                              "since it was written); make the folder again")
         return pq.ParquetFile(pa.BufferReader(data))
 
@@ -235,7 +235,7 @@ def verify(path: str | os.PathLike) -> list[str]:
 
     Returns one line per problem; an empty list means the folder is intact.  A damaged folder
     gives problems, never an exception (only a folder with no readable manifest raises
-    :class:`StoreError`).
+    :class:`NotReadable`).
     """
     manifest = read_manifest(path)
     folder = storage.folder(path)

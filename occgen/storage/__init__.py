@@ -15,7 +15,7 @@ only when it does not exist, and delete.  :func:`folder` opens one from a local 
 
 from __future__ import annotations
 
-from ..core.errors import OutputConflict, OutputLocked, StoreError, WriteFailed
+from ..core.errors import NotReadable, OutputConflict, OutputLocked, StoreError, WriteFailed
 from .folder import Entry, Folder, NotFound, StorageError, fetch_many
 from .local import TMP_MARK, LocalFolder, base_of_temporary, file_sha256, staged, write_whole
 from .location import (canonical, check_prefix, is_url, join, local_only, local_path, same_or_inside, spelled, split,
@@ -23,7 +23,7 @@ from .location import (canonical, check_prefix, is_url, join, local_only, local_
 from .lock import LOCK, FolderLock, ObjectLock, lock_for, lock_ttl
 from .remote import RemoteFolder, describe_error, staging_dir
 
-__all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "ObjectLock", "OutputConflict",
+__all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "NotReadable", "ObjectLock", "OutputConflict",
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "base_of_temporary", "canonical",
            "check_prefix", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only",
            "local_path", "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",

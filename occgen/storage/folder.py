@@ -4,22 +4,16 @@ creates one only when it does not exist, and deletes."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core.errors import OccgenError
+from ..core.errors import NotFound, OccgenError, StorageError
 from .location import join
 
-
-class StorageError(OccgenError):
-    """A store that cannot be reached or used: no such bucket, refused credentials, a server
-    that does not answer.  The message is one line naming the location."""
-
-
-class NotFound(StorageError):
-    """No object of that name (in a bucket that exists)."""
+__all__ = ["Entry", "Folder", "NotFound", "StorageError", "fetch_many"]
 
 
 @dataclass(frozen=True)
@@ -34,8 +28,9 @@ class Entry:
     version: str
 
 
-class Folder:
-    """The interface both backends give (see the module's text)."""
+class Folder(ABC):
+    """The interface every backend gives (see the module's text): an abstract base class, so that a
+    backend that leaves a method out cannot be made."""
 
     location: str
     remote: bool
@@ -54,87 +49,106 @@ class Folder:
         """The location of ``name`` in this folder, as text for messages."""
         return str(join(self.location, name)) if name else str(self.location)
 
-    def list(self) -> list[Entry]: ...
-    def exists(self) -> bool: ...
-    def read(self, name: str, kind: str = "shard") -> bytes: ...
-    def read_range(self, name: str, start: int, end: int) -> bytes: ...
+    @abstractmethod
+    def list(self) -> list[Entry]:
+        """What is directly in the folder, one :class:`Entry` each (a missing folder holds nothing)."""
+
+    @abstractmethod
+    def exists(self) -> bool:
+        """Whether the folder (or, in a bucket, anything under the prefix) is there."""
+
+    @abstractmethod
+    def read(self, name: str, kind: str = "shard") -> bytes:
+        """The object ``name`` whole, within the size bound of ``kind``
+        (:mod:`occgen.inputs.userfiles`); :class:`NotFound` when there is none."""
+
+    @abstractmethod
+    def read_range(self, name: str, start: int, end: int) -> bytes:
+        """Bytes ``start`` to ``end`` (exclusive) of the object ``name``."""
+
+    @abstractmethod
     def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
         """Write the object ``name`` whole; ``point``: the kill point reached just before it is
         visible (:mod:`occgen.core.faults`)."""
 
-    def create(self, name: str, data: bytes) -> bool: ...
-    def delete(self, names) -> None: ...
+    @abstractmethod
+    def create(self, name: str, data: bytes) -> bool:
+        """Write the object ``name`` only when there is none; whether it was written."""
 
+    @abstractmethod
+    def delete(self, names) -> None:
+        """Remove the objects ``names`` (those already gone are no error)."""
+
+    @abstractmethod
     def staging(self, name: str) -> Path:
         """A new, empty local file in which to write ``name`` before :meth:`commit`."""
-        ...
 
+    @abstractmethod
     def staging_folder(self, name: str) -> Path:
         """A new, empty local folder in which to write files before committing each of them
         (its caller removes it)."""
-        ...
 
+    @abstractmethod
     def tree(self, depth: int, follow_links: bool = False) -> list[Entry]:
         """Every object down to ``depth`` levels below the folder, named by its path under it.
         ``follow_links``: as a user's input folder is read, through symlinks (a linked folder is
         walked, a linked file listed as its target); an object store has none."""
-        ...
 
     def entry(self, name: str) -> Entry | None:
         """The object ``name`` as a listing gives it (a local symlink as its target), or None."""
         return next((e for e in self.list() if e.name == name), None)
 
+    @abstractmethod
     def check_source(self, noun: str) -> None:
         """Refuse, in one line, a folder a run reads from that cannot be there: a local folder that
         does not exist (``noun`` names it), a prefix in a bucket that does not exist."""
-        ...
 
+    @abstractmethod
     def inside(self, name: str) -> str:
         """The member that a user's relative name (a COCO ``file_name``) names in this folder:
         ValueError when it is absolute or leads out of the folder (on a local disk, through ``..``
         or a symlink)."""
-        ...
 
+    @abstractmethod
     def fingerprint(self, names) -> str:
         """What identifies the members ``names`` without reading them: a sha256 over each one's
         location, size and version (a local file's path, size and modification time, through its
         links; an object's name, size and ETag, from one listing); a missing one is recorded as
         missing.  A renamed, replaced, added or removed member changes it."""
-        ...
 
+    @abstractmethod
     def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
         """``name`` opened for reading, buffered and seekable: a local file as it is (a regular file
         within the bound of ``kind``), an object read ``block`` bytes ahead at a time, never
         fetched whole."""
-        ...
 
+    @abstractmethod
     def publish(self, make, *, last: str | None = None):
         """Write a set of files into this folder: ``make(path)`` writes them into a local folder
         (this one, on a local disk; a staging folder that is then uploaded, for a bucket) and its
         result is returned; ``last`` (the file that says the others are complete) lands last.
         The caller holds the folder's lock."""
-        ...
 
+    @abstractmethod
     def commit(self, staged: Path, name: str) -> None:
         """Make the finished local file ``staged`` (from :meth:`staging`) the object ``name``, whole."""
-        ...
 
     def sync(self, names) -> None:
         """Make what was committed durable (a local disk's fsync; an object store's PUT already is)."""
 
+    @abstractmethod
     def sha256(self, name: str, kind: str = "shard") -> str:
         """The sha256 of the object ``name``, read in blocks."""
-        ...
 
+    @abstractmethod
     def size(self, name: str) -> int:
         """The size in bytes of the object ``name``."""
-        ...
 
+    @abstractmethod
     def random_access(self, name: str):
         """What ``pyarrow.parquet.ParquetFile`` should open for ``name``: a local path as it is (read
         natively), or a seekable file over the object that reads only the byte ranges asked for (a
         footer, then row groups)."""
-        ...
 
 
 def fetch_many(folder: Folder, names, kind: str, in_flight: int | None = None):

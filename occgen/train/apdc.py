@@ -40,7 +40,7 @@ def scene_distribution(pairs_dir: str) -> dict | None:
         if "scene" not in config:
             scenes = config.get("scenes")
             config = formats.read_manifest(scenes)["config"] if scenes else None
-    except (storage.StoreError, TypeError, KeyError):
+    except (storage.NotReadable, TypeError, KeyError):
         return None
     spec = scene.spec(config)  # in the order of OCCLUDER_SETTINGS
     return spec if len(spec) == len(OCCLUDER_SETTINGS) else None
