@@ -42,11 +42,11 @@ def main() -> None:
 
     import dlib
 
-    from occgen.inputs import imageio
-    from occgen.models import recognizers
     from occgen.evaluation import protocols, statistics
     from occgen.evaluation.verification import squared_distance, ten_fold_accuracy
+    from occgen.inputs import imageio
     from occgen.inputs.faces import align
+    from occgen.models import recognizers
 
     pairs = protocols.read_lfw(args.pairs, args.images)
     keys = sorted({f.key: f for p in pairs for f in (p.first, p.second)}.items())

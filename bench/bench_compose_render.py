@@ -41,15 +41,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
-from occgen.runtime.engine import one_thread_per_library  # noqa: E402
-from occgen.inputs import imageio
-from occgen.runtime import output
-from occgen.runtime.stage import stage_of_table
-from occgen.sim import template
 from occgen import formats  # noqa: E402
-from occgen.stages.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
+from occgen.inputs import imageio  # noqa: E402
+from occgen.runtime import output  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
+from occgen.runtime.stage import stage_of_table  # noqa: E402
+from occgen.sim import template  # noqa: E402
+from occgen.stages.compose import ComposeConfig  # noqa: E402
+from occgen.stages.compose import prepare as prepare_compose  # noqa: E402
 from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
-from occgen.stages.render import RenderConfig, prepare as prepare_render  # noqa: E402
+from occgen.stages.render import RenderConfig  # noqa: E402
+from occgen.stages.render import prepare as prepare_render  # noqa: E402
 
 SAMPLE = ROOT / "occgen" / "sample"
 
@@ -111,7 +113,7 @@ def plain_sample(face_path, obj_png, rng, region, trials=3, compose_only=False):
         shift += 1
     target_view = _encoded(view(best_x - shift), "JPEG")
     rows = []
-    for k in range(trials):
+    for _k in range(trials):
         trial = shift * rng.uniform(0.1, 1.25)
         rows.append(dict(image=scene["image"], next_image=_encoded(view(best_x - trial), "JPEG"),
                          target_image=target_view, trial_distance=trial, needed_distance=float(shift),

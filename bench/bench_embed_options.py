@@ -37,7 +37,7 @@ def main() -> None:
     import torch
 
     from occgen.inputs import imageio
-    from occgen.models.recognizers.dlib import DlibRecognizer, crop_to_chip, _network
+    from occgen.models.recognizers.dlib import DlibRecognizer, _network, crop_to_chip
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--faces", type=int, default=256)

@@ -23,8 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from occgen.runtime.engine import one_thread_per_library  # noqa: E402
 from occgen import formats  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
 from occgen.stages.compose import ComposeConfig, compose  # noqa: E402
 from occgen.stages.export import export as export_webdataset  # noqa: E402
 from occgen.stages.extract import ExtractConfig, extract  # noqa: E402

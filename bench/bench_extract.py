@@ -32,10 +32,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
-from occgen.runtime.engine import one_thread_per_library  # noqa: E402
-from occgen.stages import extract as objects
-from occgen.inputs import imageio  # noqa: E402
 from timing import best_of  # noqa: E402
+
+from occgen.inputs import imageio  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
+from occgen.stages import extract as objects  # noqa: E402
 
 COCO = ROOT.parent / "shared" / "data" / "coco-tiny"
 

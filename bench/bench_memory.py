@@ -194,7 +194,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for stage, size in dict.fromkeys((r["stage"], r["size"]) for r in results):
         rs = {r["workers"]: r for r in results if r["stage"] == stage and r["size"] == size}
-        ratio = (lambda k: f"{rs[4][k] / rs[1][k]:.2f}" if 1 in rs and 4 in rs else "")
+        def ratio(k, rs=rs):
+            return f"{rs[4][k] / rs[1][k]:.2f}" if 1 in rs and 4 in rs else ""
+
         print(f"| {stage} | {size:,} | {' / '.join(str(rs[w]['peak_rss_mb']) for w in sorted(rs))} | "
               f"{' / '.join(str(rs[w]['peak_pss_mb']) for w in sorted(rs))} | {ratio('peak_pss_mb')} | "
               f"{ratio('peak_rss_mb')} |")

@@ -103,7 +103,7 @@ def main() -> None:
     for threads in (int(t) for t in args.threads.split(",")):
         best: dict = {}
         mae: dict = {}
-        for rnd in range(args.rounds):
+        for _rnd in range(args.rounds):
             for seed in seeds:
                 for name, checkout in checkouts.items():
                     (r,) = run(TRAIN.format(threads=threads, pairs=data, seed=seed, cache=str(work / f"cache-{name}"),

@@ -42,14 +42,15 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from timing import best_of  # noqa: E402
 
-from occgen.runtime import output  # noqa: E402
-from occgen.runtime.stage import stage_of_table  # noqa: E402
-from occgen.stages.compose import ComposeConfig, prepare as prepare_compose  # noqa: E402
-from occgen.models.device import cpu_description  # noqa: E402
-from occgen.runtime.engine import one_thread_per_library  # noqa: E402
-from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
 from occgen.inputs.objectpack import ObjectPack, write_pack  # noqa: E402
 from occgen.inputs.objects import ObjectBank  # noqa: E402
+from occgen.models.device import cpu_description  # noqa: E402
+from occgen.runtime import output  # noqa: E402
+from occgen.runtime.engine import one_thread_per_library  # noqa: E402
+from occgen.runtime.stage import stage_of_table  # noqa: E402
+from occgen.stages.compose import ComposeConfig  # noqa: E402
+from occgen.stages.compose import prepare as prepare_compose  # noqa: E402
+from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
 
 SAMPLE = ROOT / "occgen" / "sample"
 

@@ -46,9 +46,9 @@ def objects(tmp: Path) -> Path:
 def many_objects(src: Path, out: Path, count: int) -> Path:
     """An objects folder of ``count`` train objects: the sample's objects repeated under new ids,
     to measure compose's memory with a COCO-sized object bank."""
+    from occgen import formats
     from occgen.runtime import output as outputs
     from occgen.runtime.stage import stage_of_table
-    from occgen import formats
 
     rows = [r for r in formats.read_table(src).to_pylist() if r["split"] == "train"]
     per_shard = 2000

@@ -23,11 +23,11 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from occgen import formats  # noqa: E402
-from occgen.stages.compose import ComposeConfig, compose  # noqa: E402
-from occgen.demo import sample_dir  # noqa: E402
-from occgen.stages.extract import ExtractConfig, extract  # noqa: E402
-from occgen.stages.render import RenderConfig, render  # noqa: E402
+from occgen import formats
+from occgen.demo import sample_dir
+from occgen.stages.compose import ComposeConfig, compose
+from occgen.stages.extract import ExtractConfig, extract
+from occgen.stages.render import RenderConfig, render
 
 
 def main() -> None:
@@ -53,12 +53,12 @@ def main() -> None:
         def plain():
             for e in entries:
                 for batch in pq.ParquetFile(e["path"]).iter_batches(batch_size=formats.PART_ROWS):
-                    batch.num_rows
+                    _ = batch.num_rows
 
         def occgen():
             for e in entries:
                 for batch in formats.open_shard(e["path"], e["sha256"]).iter_batches(batch_size=formats.PART_ROWS):
-                    batch.num_rows
+                    _ = batch.num_rows
 
         best = {"floor": float("inf"), "plain": float("inf"), "occgen": float("inf")}
         for _ in range(args.rounds):
@@ -74,6 +74,7 @@ def main() -> None:
 
         # in context: render's shard task over the scenes, reading its input with and without the check
         import dataclasses
+
         from occgen.stages.render import prepare
 
         task = prepare(RenderConfig(scenes=str(tmp / "scenes"), seed=0, inputs={"bench": 1}), str(tmp / "again"))

@@ -47,7 +47,7 @@ EMBED = """
 import json, shutil, time, torch
 torch.set_num_threads({threads})
 from pathlib import Path
-from occgen.stages.embed import EmbedConfig, embed
+from occgen.stages.embed import EmbedConfig, embed  # noqa: E402
 out = Path({out!r}); shutil.rmtree(out, ignore_errors=True)
 t = time.perf_counter()
 m = embed(EmbedConfig(data={pairs!r}{extra}), str(out))

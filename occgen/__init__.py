@@ -12,7 +12,7 @@ _os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", "100000000")
 
 __version__ = "0.1.0"
 
-from . import _moved  # noqa: E402 - the old import paths of the modules that moved into rooms, for one release
+from . import _moved
 
 _moved.install()
 

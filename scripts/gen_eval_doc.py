@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 import scaling_curve  # noqa: E402  (the lfw-train point's pipeline)
+
 DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
 RESULTS = ROOT / "docs" / "eval-results.json"
 DOCS = [ROOT / "docs" / "eval.md", ROOT / "docs" / "PERFORMANCE.md"]
@@ -639,10 +640,10 @@ def block_lfw_train(results: dict) -> str:
     for s in steps:
         for m in ("apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3"):
             lines.append(row(f"step {s}, {name_of(m)}",
-                             lambda e: f"{pct(at(e, s, m)['mean'])} ({gap_text(at(e, s, m))})"))
+                             lambda e, s=s, m=m: f"{pct(at(e, s, m)['mean'])} ({gap_text(at(e, s, m))})"))
         for b in ("apdc_3", "apdc_1"):
             lines.append(row(f"step {s}, p: full method vs {name_of(b)}",
-                             lambda e: p_text(p_of(e["report"], s, "apdc_mr", b))))
+                             lambda e, s=s, b=b: p_text(p_of(e["report"], s, "apdc_mr", b))))
     for r, label in runs:
         if r in FULL_TABLES:
             e = results["runs"][r]

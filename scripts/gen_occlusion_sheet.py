@@ -29,13 +29,13 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "occlusion-measures.png"))
     args = ap.parse_args()
 
-    from occgen.sim import camera
-    from occgen.inputs import imageio
     from occgen import storage
-    from occgen.stages.compose import ComposeConfig
     from occgen.demo import sample_dir
     from occgen.evaluation.active import make_probe
     from occgen.evaluation.probes import Objects
+    from occgen.inputs import imageio
+    from occgen.sim import camera
+    from occgen.stages.compose import ComposeConfig
     from occgen.stages.extract import ExtractConfig, extract
     from occgen.stages.preview import caption, grid
 

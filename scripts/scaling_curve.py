@@ -165,7 +165,7 @@ def table(results: dict) -> str:
     for point in results["points"]:
         s = point["steps"]
 
-        def share(method: str) -> str:
+        def share(method: str, s=s) -> str:
             if method not in s["8"]:
                 return "-"
             return " / ".join(f"{100 * s[k][method]['gap_recovered']:.0f}%" if s[k][method]["gap_recovered"]

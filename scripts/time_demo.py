@@ -7,7 +7,7 @@ The demo runs as `occgen demo --out DIR` in a fresh folder with a fresh cache fo
 (``OCCGEN_CACHE_DIR``), as on a machine that has just installed occgen (the install itself is not
 timed).  The seconds of each step and the whole command's wall time, with the CPU and its core
 count, go to docs/demo-timing.json; the README's sentence between its ``demo-time`` markers is
-rendered from that file, and tests/test_docs.py checks that it is.
+rendered from that file, and tests/docs/test_docs.py checks that it is.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ PROTOCOLS = SHARED / "protocols"
 
 #: the files whose tests start Ray (a cluster, or a local one): they run one after another in one
 #: process, since `ray stop` ends every Ray process of the machine
-RAY_FILES = {"test_cluster.py", "test_engines.py", "test_export.py", "test_storage.py"}
+RAY_FILES = {"test_cluster.py", "test_engines.py", "test_export.py", "test_s3.py"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -10,23 +10,24 @@ import time
 import click
 
 from occgen import __version__, api, storage
-from occgen.models.checkpoints import checkpoint_file
 from occgen.core.config import SEED_MAX
-from occgen.stages.compose import ComposeConfig
 from occgen.demo import run_demo
-from occgen.stages.embed import EmbedConfig
 from occgen.evaluation.evaluate import EvalConfig
+from occgen.formats.exports import FORMATS as EXPORT_FORMATS
+from occgen.formats.exports import summaries as export_summaries
+from occgen.formats.summary import as_text, describe
+from occgen.models.checkpoints import checkpoint_file
+from occgen.sim.template import MEASURES
+from occgen.stages.compose import ComposeConfig
+from occgen.stages.embed import EmbedConfig
 from occgen.stages.export import ExportConfig
 from occgen.stages.extract import ExtractConfig
-from occgen.formats.exports import FORMATS as EXPORT_FORMATS, summaries as export_summaries
 from occgen.stages.preview import PreviewConfig
 from occgen.stages.render import Realism, RenderConfig
-from occgen.formats.summary import as_text, describe
-from occgen.sim.template import MEASURES
 from occgen.train import ApdcConfig, MrConfig
 
 from . import shell
-from .options import LocalPath, Location, counts_text, build, config_options
+from .options import LocalPath, Location, build, config_options, counts_text
 from .shell import Bars, cache_option, engine_options, friendly_errors, output_options, run_with_bar, summary
 
 

@@ -18,8 +18,8 @@ from tqdm import tqdm
 
 from occgen import api
 from occgen.core import stopping
-from occgen.runtime.engine import ENGINES
 from occgen.core.errors import ConfigError, OccgenError, OccgenWarning
+from occgen.runtime.engine import ENGINES
 
 from . import _interrupted_while_starting
 from .options import LocalPath, Location, error_line

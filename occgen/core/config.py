@@ -29,8 +29,8 @@ import math
 import numbers
 import os
 import re
-from typing import ClassVar
 from dataclasses import MISSING, asdict
+from typing import ClassVar
 
 from .. import storage
 from .errors import ConfigError
@@ -184,7 +184,7 @@ class Config:
             default = f.default if f.default is not MISSING else (None if f.default_factory is MISSING else MISSING)
             if f.metadata["kind"] == "path" and f.name not in self.takes_urls:
                 given = getattr(self, f.name)
-                storage.local_only(given, "this command does not read object storage", error=lambda _: ConfigError(
+                storage.local_only(given, "this command does not read object storage", error=lambda _, f=f, given=given: ConfigError(
                     f.name, given, "must be a local path: this command does not read object storage "
                     "(docs/pipeline.md#object-storage lists those that do)"))
             value = check_field(f.name, getattr(self, f.name), f.metadata, default)

@@ -27,12 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sim import camera, moves, scene as scenes
+from ..models.recognizers import normalise, run_checked
+from ..sim import camera, moves, template
+from ..sim import scene as scenes
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet
-from ..models.recognizers import normalise, run_checked
 from ..sim.scene import SceneSettings
-from ..sim import template
 
 
 def _view_name(key) -> str:

@@ -6,8 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..core.config import Config, seed_setting, setting
-from ..models.device import device_setting, precision_setting
 from ..core.errors import ConfigError
+from ..models.device import device_setting, precision_setting
 from ..sim.template import MEASURES
 
 

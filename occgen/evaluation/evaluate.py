@@ -15,18 +15,24 @@ from typing import Callable
 
 import numpy as np
 
-from ..sim import moves
-from ..runtime import output
-from ..runtime.stage import Stage
-from ..models import recognizers
 from .. import storage
+from ..core.errors import OccgenWarning
+from ..core.progress import Progress
+from ..inputs.objectpack import default_cache_dir
+from ..models import recognizers
 from ..models.checkpoints import (
-    CheckpointError, apdc_model, check_recognizer, checkpoint_file, load_checkpoint, load_mr, move_set_of
+    CheckpointError,
+    apdc_model,
+    check_recognizer,
+    checkpoint_file,
+    load_checkpoint,
+    load_mr,
+    move_set_of,
 )
 from ..models.device import resolve
-from ..core.errors import OccgenWarning
-from ..inputs.objectpack import default_cache_dir
-from ..core.progress import Progress
+from ..runtime import output
+from ..runtime.stage import Stage
+from ..sim import moves
 from . import active, methods, paper, protocols, statistics, tables
 from . import report as reporting
 from .config import EvalConfig
@@ -155,7 +161,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     for reason in skipped:
         log(f"skipped: {reason}")
     for line in pair_warnings:
-        warnings.warn(line, OccgenWarning)
+        warnings.warn(line, OccgenWarning, stacklevel=2)
     index = np.arange(len(pairs))  # each pair's place in the protocol's list: its probes' seed
     if cfg.max_pairs and cfg.max_pairs < len(pairs):
         index = statistics.balanced_subset(np.array([p.same for p in pairs]), cfg.max_pairs)
@@ -166,7 +172,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     measure, measure_warning = measure_of(cfg, apdc_checkpoint)
     cfg = cfg.replace(occlusion_of=measure)
     if measure_warning:
-        warnings.warn(measure_warning, OccgenWarning)
+        warnings.warn(measure_warning, OccgenWarning, stacklevel=2)
         pair_warnings.append(measure_warning)
     # the moves: the APDC's classes (the way out of each probe is the shortest over them)
     move_set = move_set_of(apdc_checkpoint) if apdc_checkpoint else moves.AXIS

@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..sim import camera, moves
 from .. import storage
+from ..sim import camera, moves
 from ..stages.preview import caption, grid
 from .names import level_prefix, method_name, method_prefix, short_name
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from . import methods
 
+
 def method_name(name: str) -> str:
     """A method's name in the report (:func:`occgen.evaluation.methods.title`)."""
     return methods.title(name)

@@ -7,7 +7,6 @@ import numpy as np
 
 from .verification import best_threshold
 
-
 #: the share of the APDC's occluded validation scenes on which the closed loop would still move again
 LOOP_KEEP_RATE = 0.95
 

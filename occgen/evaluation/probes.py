@@ -11,11 +11,11 @@ from typing import Callable
 
 import numpy as np
 
-from ..inputs import imageio
-from ..sim import moves
-from ..inputs.faces.align import NoFace, canonical_with_path
 from ..core.progress import Progress, plan
+from ..inputs import imageio
+from ..inputs.faces.align import NoFace, canonical_with_path
 from ..inputs.objects import load_objects
+from ..sim import moves
 from ..sim.scene import DEFAULTS, SCALES, SceneSettings, recorded
 from ..storage import NotFound
 from . import active, protocols
@@ -31,13 +31,15 @@ class Objects:
     def __init__(self, folder: str, split: str, cache_dir: str | None = None):
         self.bank = load_objects(folder, split)
         self.bank.open_pack(cache_dir)
+        # the decoded objects, this evaluation's own: a cache on the class would keep every
+        # evaluation's objects (and the evaluation) alive as long as the process
+        self._decoded = lru_cache(maxsize=4096)(lambda j: imageio.decode_any(self.bank.png(j)))
 
     def __len__(self) -> int:
         return len(self.bank)
 
-    @lru_cache(maxsize=4096)
     def __getitem__(self, j: int) -> np.ndarray:
-        return imageio.decode_any(self.bank.png(j))
+        return self._decoded(j)
 
 
 def aligned_face(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | None, str]:

@@ -15,16 +15,16 @@
 from __future__ import annotations
 
 import io
-
-from ..inputs import userfiles
-from ..core.errors import InputError, OccgenError
 import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from .. import storage
+from ..core.errors import InputError, OccgenError
+from ..inputs import userfiles
 
 
 class ProtocolError(OccgenError, ValueError):
@@ -166,7 +166,7 @@ def read_bin(path: str) -> list[Pair]:
         loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="bytes").load()
     except ProtocolError:
         raise
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - recorded, not fatal
         raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {e})") from None
     if not isinstance(loaded, (tuple, list)) or len(loaded) != 2:
         raise ProtocolError(f"{path}: expected a pickle of (images, issame), got {type(loaded).__name__}")

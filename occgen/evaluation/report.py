@@ -9,15 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..inputs import imageio
 from .. import storage
-from . import misses
+from ..inputs import imageio
+from ..sim.scene import recorded
+from . import methods, misses
 from .figures import plot, preview, roc_plot
-from . import methods
 from .names import method_name
 from .paper import CLAIM
-from ..sim.scene import recorded
-
 
 ALIGNMENT = {"aligned": "already aligned crops", "hog": "by dlib's HOG detector", "cnn": "by dlib's CNN detector "
              "(HOG found none)", "centre": "at the photo's centre (no detector found one)", "not_found": "not found",

@@ -11,10 +11,10 @@ import numpy as np
 from . import active, methods, misses, statistics, verification
 from .names import level_prefix, method_prefix
 from .paper import CLAIM
+from .verification import squared_distance
 
 #: the method whose misses the report breaks down: the paper's full method
 FULL = CLAIM["method"]
-from .verification import squared_distance
 
 
 class Scores:

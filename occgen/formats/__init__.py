@@ -9,10 +9,32 @@
 The names of the shard folders' API are here too: ``formats.read_table(folder)``.
 """
 
-from .manifest import (LEGACY_MANIFEST, MANIFEST, MAX_SHARDS, SHARD_NAME, SHARD_PATTERN, add_counters, entry_problem,
-                       read_manifest, shard_entries, shard_name, table_schema)
-from .parquet import (PART_ROWS, ShardWriter, column_compression, iter_rows, open_shard, read_table, shard_errors,
-                      shard_metadata, shard_paths, verify, write_shard)
+from .manifest import (
+                       LEGACY_MANIFEST,
+                       MANIFEST,
+                       MAX_SHARDS,
+                       SHARD_NAME,
+                       SHARD_PATTERN,
+                       add_counters,
+                       entry_problem,
+                       read_manifest,
+                       shard_entries,
+                       shard_name,
+                       table_schema,
+)
+from .parquet import (
+                       PART_ROWS,
+                       ShardWriter,
+                       column_compression,
+                       iter_rows,
+                       open_shard,
+                       read_table,
+                       shard_errors,
+                       shard_metadata,
+                       shard_paths,
+                       verify,
+                       write_shard,
+)
 
 __all__ = ["LEGACY_MANIFEST", "MANIFEST", "MAX_SHARDS", "PART_ROWS", "SHARD_NAME", "SHARD_PATTERN", "ShardWriter",
            "add_counters", "column_compression", "entry_problem", "iter_rows", "open_shard", "read_manifest",

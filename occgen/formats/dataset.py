@@ -31,13 +31,12 @@ from typing import Callable, Iterator
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-from torch.utils.data import Dataset, IterableDataset, Sampler
-from torch.utils.data import default_collate
+from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
 
+from .. import formats, storage
+from ..core.errors import InputError
 from ..inputs import imageio
 from . import schema as schemas
-from .. import storage, formats
-from ..core.errors import InputError
 
 
 def _decoder(table: str, columns: list[str]) -> Callable[[dict], dict]:

@@ -9,10 +9,10 @@ from __future__ import annotations
 import os
 import re
 
-from . import schema as schemas
 from .. import storage
+from ..core.errors import NotReadable, OccgenError
 from ..inputs import userfiles
-from ..core.errors import OccgenError, NotReadable
+from . import schema as schemas
 
 MANIFEST = "_manifest.json"
 #: the manifest's name before schema version 1 (still read)

@@ -16,11 +16,11 @@ from typing import Iterable, Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..core import faults
-from . import schema as schemas
 from .. import storage
-from ..inputs import userfiles
+from ..core import faults
 from ..core.errors import NotReadable, WriteFailed
+from ..inputs import userfiles
+from . import schema as schemas
 from .manifest import MANIFEST, SHARD_NAME, entry_problem, read_manifest, shard_entries, shard_name
 
 
@@ -137,7 +137,7 @@ class ShardWriter:
         if kind is not None:
             try:
                 self._writer.close()
-            except Exception:
+            except Exception:  # noqa: BLE001 - the server is still starting
                 pass  # the error that ended the block is the one to report
             self._tmp.unlink(missing_ok=True)
             return False
@@ -276,7 +276,7 @@ def verify(path: str | os.PathLike) -> list[str]:
             meta = pq.read_metadata(source)
             rows = meta.num_rows
             why = tschema.mismatch(meta.schema.to_arrow_schema())
-        except Exception as e:  # noqa: BLE001 - any unreadable shard is a problem to report
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             problems.append(f"{name}: unreadable Parquet ({e})")
             continue
         if rows != entry["rows"]:

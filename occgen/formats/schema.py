@@ -31,6 +31,7 @@ from functools import lru_cache
 from importlib import resources
 
 import pyarrow as pa
+
 from ..sim import moves
 
 _SCALARS = {

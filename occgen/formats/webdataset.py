@@ -105,7 +105,7 @@ class _Shard:
         """Cut short: it is not whole, and never gets its name."""
         try:
             self.tar.close()
-        except Exception:  # noqa: BLE001 - the error that cut it short is the one to report
+        except Exception:  # noqa: BLE001 - a hook that fails must not keep the others from running
             pass
         self.stream.close()
         self.staged.unlink(missing_ok=True)

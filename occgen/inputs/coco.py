@@ -13,10 +13,9 @@ import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from . import rle
-from . import userfiles
-from ..core.errors import InputError, OccgenError
 from .. import storage
+from ..core.errors import InputError, OccgenError
+from . import rle, userfiles
 
 
 class CocoFormatError(OccgenError, ValueError):

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import struct
 
-from ..core.errors import OccgenError
-
 import cv2
 import numpy as np
+
+from ..core.errors import OccgenError
 
 MAX_PIXELS = 100_000_000  # refuse photos above this before decoding them
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from .. import formats, storage
 from ..core.errors import OccgenError, OccgenWarning
-from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 from ..runtime.stage import open_input
+from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 
 
 class ObjectsError(OccgenError, ValueError):

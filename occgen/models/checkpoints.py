@@ -15,12 +15,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..sim import moves
-from ..formats import schema as schemas
 from .. import storage
-from ..inputs import userfiles
 from ..core.errors import InputError, OccgenError, first_line
+from ..formats import schema as schemas
+from ..inputs import userfiles
 from ..runtime.stage import folder_fingerprint
+from ..sim import moves
 
 if TYPE_CHECKING:
     from .networks import APDC, MovementRegressor
@@ -95,7 +95,7 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
         raise CheckpointError(str(e)) from None
     try:
         ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - recorded, not fatal
         raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {first_line(e)})") from None
     if not isinstance(ck, dict) or "kind" not in ck:
         raise CheckpointError(f"{path}: not an occgen checkpoint")

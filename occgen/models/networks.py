@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..sim.moves import AXIS
 from ..core.registry import Registry
+from ..sim.moves import AXIS
 
 
 class APDC(nn.Module):

@@ -25,7 +25,6 @@ from ..core.errors import ConfigError
 from ..core.registry import Registry
 from ..inputs.objectpack import default_cache_dir
 
-
 _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
 #: is there because pyarrow imports it (when installed) the first time it builds an array from

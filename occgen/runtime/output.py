@@ -20,7 +20,6 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 from .. import __version__, storage
@@ -170,7 +169,9 @@ def committed_files(location, stage: "Stage", *, overwrite: bool = False, depth:
                                  f"another output {target.noun}")
         unsafe = [e for e in ours if e.kind != "file"]
         if unsafe:
-            raise OutputConflict(f"{target.where(unsafe[0].name)} is not a regular file; it is left as it is")
+            kind = {"symlink": "a symlink", "folder": "a folder"}.get(unsafe[0].kind, "a special file")
+            raise OutputConflict(f"{target.where(unsafe[0].name)}: {kind} stands there; occgen never writes "
+                                 "through, replaces or removes one, and left it as it is")
         if clear:
             target.delete(e.name for e in ours)
         yield target

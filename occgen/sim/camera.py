@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from . import moves as move_table, template
+from . import moves as move_table
+from . import template
 from .moves import Move
 
 THRESHOLD = 127.5  # alpha >= 0.5 on the 0..255 scale: the stored 8-bit mask is >= 128

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import camera, moves as move_table, placement, template
 from ..inputs import imageio
+from . import camera, placement, template
+from . import moves as move_table
 from .camera import Scene
 from .moves import MoveSet
 
@@ -245,7 +246,7 @@ def draw_scene(rng: np.random.Generator, settings: SceneSettings, face: np.ndarr
     needed moves as a row stores them (:func:`stored_distances`, compose's, so a row gives back its
     label), else from the exact ones (the probes', which nothing stores)."""
     rescales = redraws = 0
-    for attempt in range(tries):
+    for attempt in range(tries):  # noqa: B007 - the last attempt is returned with the scene
         target = float(draw_target(rng))
         drawn = int(draw_move(rng))
         sides = draw_sides(rng, settings, sides_of.side_of(drawn), sides_of.sides)

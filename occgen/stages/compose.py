@@ -18,20 +18,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sim import camera, moves, placement, scene, template
-from ..core import faults
-from ..inputs import imageio
 from .. import formats
-from ..sim.camera import Scene
+from ..core import faults
 from ..core.config import Config, seed_setting, setting
 from ..core.errors import ConfigError, OccgenError, OccgenWarning
+from ..inputs import imageio
 from ..inputs.faces import FACE_SOURCES, BadFace, FaceSource, open_faces
-from ..sim.moves import MoveSet
 from ..inputs.objectpack import default_cache_dir
 from ..inputs.objects import ObjectBank, load_objects
-from ..sim.scene import DEFAULTS, SCALES
 from ..runtime.output import check_apart
 from ..runtime.stage import ShardWork, Stage, folder_fingerprint, run_stage
+from ..sim import camera, moves, placement, scene, template
+from ..sim.camera import Scene
+from ..sim.moves import MoveSet
+from ..sim.scene import DEFAULTS, SCALES
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1

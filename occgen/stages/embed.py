@@ -19,16 +19,16 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..core import faults
 from .. import formats
-from ..inputs import imageio
-from ..sim import moves, scene
-from ..models import recognizers
+from ..core import faults
 from ..core.config import Config, setting
-from ..models.device import device_setting, precision_setting, resolve
 from ..core.errors import ConfigError
+from ..inputs import imageio
+from ..models import recognizers
+from ..models.device import device_setting, precision_setting, resolve
 from ..models.recognizers import run_checked
 from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
+from ..sim import moves, scene
 
 TABLE = "features"
 _READ = ["sample_id", "identity", "label", "image"]

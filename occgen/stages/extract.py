@@ -28,16 +28,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core import faults
-from ..inputs import imageio, userfiles
 from .. import storage
-from ..inputs.coco import (
-    RECORD_REASONS, BadMask, CocoFormatError, count_blobs, decode_mask, load_coco, plan_photos, trim_to_coverage
-)
+from ..core import faults
 from ..core.config import Config, setting
 from ..core.errors import InputError
-from ..runtime.stage import ShardWork, Stage, run_stage
 from ..formats import add_counters, write_shard
+from ..inputs import imageio, userfiles
+from ..inputs.coco import (
+    RECORD_REASONS,
+    BadMask,
+    CocoFormatError,
+    count_blobs,
+    decode_mask,
+    load_coco,
+    plan_photos,
+    trim_to_coverage,
+)
+from ..runtime.stage import ShardWork, Stage, run_stage
 from ..storage import WriteFailed
 
 TABLE = "objects"

@@ -14,17 +14,17 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from ..sim import camera, moves, scene
+from .. import formats, storage
 from ..core import faults
-from ..inputs import imageio
-from .. import storage, formats
 from ..core.config import Config, seed_setting, setting
+from ..core.errors import ConfigError, InputError
+from ..inputs import imageio
 from ..models.checkpoints import checkpoint_file
 from ..models.inference import ApdcDirections
-from ..core.errors import ConfigError, InputError
+from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
+from ..sim import camera, moves, scene
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet
-from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
 
 TABLE = "pairs"
 RENDER_STAGE = 2

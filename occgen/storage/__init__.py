@@ -18,8 +18,18 @@ from __future__ import annotations
 from ..core.errors import NotReadable, OutputConflict, OutputLocked, StoreError, WriteFailed
 from .folder import Entry, Folder, NotFound, StorageError, fetch_many
 from .local import TMP_MARK, LocalFolder, base_of_temporary, file_sha256, staged, write_whole
-from .location import (canonical, check_prefix, is_url, join, local_only, local_path, same_or_inside, spelled, split,
-                       unless_url)
+from .location import (
+    canonical,
+    check_prefix,
+    is_url,
+    join,
+    local_only,
+    local_path,
+    same_or_inside,
+    spelled,
+    split,
+    unless_url,
+)
 from .lock import LOCK, FolderLock, ObjectLock, lock_for, lock_ttl
 from .remote import RemoteFolder, describe_error, staging_dir
 

@@ -133,7 +133,7 @@ class Folder(ABC):
     def commit(self, staged: Path, name: str) -> None:
         """Make the finished local file ``staged`` (from :meth:`staging`) the object ``name``, whole."""
 
-    def sync(self, names) -> None:
+    def sync(self, names) -> None:  # noqa: B027 - a no-op where a write is durable once made (a bucket)
         """Make what was committed durable (a local disk's fsync; an object store's PUT already is)."""
 
     @abstractmethod

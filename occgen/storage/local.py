@@ -12,8 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ..core import faults
-from ..inputs import userfiles
 from ..core.errors import InputError, WriteFailed
+from ..inputs import userfiles
 from .folder import Entry, Folder
 from .location import local_path
 

@@ -18,8 +18,8 @@ import warnings
 from pathlib import Path
 
 from ..core import stopping
-from ..inputs import userfiles
 from ..core.errors import InputError, OccgenError, OccgenWarning, OutputConflict, OutputLocked, WriteFailed, printable
+from ..inputs import userfiles
 from .folder import NotFound, StorageError
 from .location import is_url
 from .remote import RemoteFolder

@@ -88,7 +88,7 @@ class RemoteFolder(Folder):
     def _bucket_exists(self, bucket: str) -> bool:
         try:
             return bool(self.fs.exists(bucket))
-        except Exception:  # noqa: BLE001 - unknown is "not seen"
+        except Exception:  # noqa: BLE001 - a hook that fails must not keep the others from running
             return False
 
     def check_bucket(self) -> None:
@@ -99,7 +99,7 @@ class RemoteFolder(Folder):
             self.fs.ls(bucket, detail=False)
         except FileNotFoundError:
             raise StorageError(f"{self.location}: the bucket {bucket!r} does not exist") from None
-        except Exception as e:  # noqa: BLE001 - every failure of the store is one line
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("list the bucket", e) from None
 
     def exists(self) -> bool:
@@ -114,7 +114,7 @@ class RemoteFolder(Folder):
             if "/" not in self.root or not self._bucket_exists(bucket):
                 raise StorageError(f"{self.location}: the bucket {bucket!r} does not exist") from None
             return []
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("list", e) from None
         out = []
         for info in found:
@@ -137,7 +137,7 @@ class RemoteFolder(Folder):
         limit = LIMITS.get(kind, LIMITS["shard"])
         try:
             data = self.fs.cat_file(self._key(name), start=0, end=limit + 1)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
         if len(data) > limit:
             raise UnsafeFile(f"{self.where(name)} is larger than a {kind} can be ({limit:,} bytes)")
@@ -146,7 +146,7 @@ class RemoteFolder(Folder):
     def read_range(self, name: str, start: int, end: int) -> bytes:
         try:
             return self.fs.cat_file(self._key(name), start=start, end=end)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
 
     def put(self, name: str, data: bytes, point: str | None = "manifest_written") -> None:
@@ -154,7 +154,7 @@ class RemoteFolder(Folder):
             faults.reached(point)
         try:
             self.fs.pipe_file(self._key(name), data)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("write", e, name) from None
 
     @property
@@ -201,7 +201,7 @@ class RemoteFolder(Folder):
                 self._gcs_upload(bucket, key, data, ifGenerationMatch=version)
             else:
                 self.fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=version)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             text = f"{e} {e.__cause__ or ''}".lower()
             if ("precondition" in text or "pre-condition" in text or isinstance(e, FileNotFoundError)
                     or (self._store == "gcsfs" and isinstance(e, FileExistsError))):  # gcsfs's 412
@@ -226,7 +226,7 @@ class RemoteFolder(Folder):
             self.fs.pipe_file(self._key(name), data, mode="create")
         except FileExistsError:
             return False
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("write", e, name) from None
         return True
 
@@ -247,7 +247,7 @@ class RemoteFolder(Folder):
             found = self.fs.find(self.root, maxdepth=depth, detail=True)
         except FileNotFoundError:
             found = {}
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("list", e) from None
         if not found:
             self.check_bucket()
@@ -265,7 +265,7 @@ class RemoteFolder(Folder):
     def open_read(self, name: str, kind: str = "shard", block: int = 1 << 20):
         try:
             raw = self.fs.open(self._key(name), "rb", block_size=block, cache_type="readahead")
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
         return io.BufferedReader(raw, buffer_size=block)  # readline with a bound, as a local file has
 
@@ -288,7 +288,7 @@ class RemoteFolder(Folder):
     def size(self, name: str) -> int:
         try:
             return int(self.fs.info(self._key(name))["size"])
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
 
     def sha256(self, name: str, kind: str = "shard") -> str:
@@ -297,14 +297,14 @@ class RemoteFolder(Folder):
             with self.fs.open(self._key(name), "rb", block_size=8 << 20) as f:
                 for block in iter(lambda: f.read(8 << 20), b""):
                     h.update(block)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
         return h.hexdigest()
 
     def random_access(self, name: str):
         try:
             return self.fs.open(self._key(name), "rb", block_size=1 << 20, cache_type="readahead")
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("read", e, name) from None
 
     def staging(self, name: str) -> Path:
@@ -333,7 +333,7 @@ class RemoteFolder(Folder):
     def commit(self, staged: Path, name: str) -> None:
         try:
             self.fs.put_file(str(staged), self._key(name))
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise self._fail("write", e, name) from None
         finally:
             staged.unlink(missing_ok=True)

@@ -11,7 +11,14 @@ training data, :mod:`occgen.sim.moves`), the weights and the validation metrics.
 """
 
 from ..models.checkpoints import (
-    CheckpointError, apdc_model, data_fingerprint, is_current, load_apdc, load_checkpoint, load_mr, save_checkpoint
+    CheckpointError,
+    apdc_model,
+    data_fingerprint,
+    is_current,
+    load_apdc,
+    load_checkpoint,
+    load_mr,
+    save_checkpoint,
 )
 from .apdc import OCCLUDER_SETTINGS, ApdcConfig, load_features, scene_distribution, train_apdc
 from .loop import TrainError, split_identities

@@ -10,16 +10,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..stages import embed as embedding
 from .. import formats, storage
-from ..sim import moves, scene
-from ..models.checkpoints import data_fingerprint, save_checkpoint
 from ..core.config import Config, seed_setting, setting
-from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
-from ..evaluation.policy import fit_loop_rule, fit_verification_threshold
-from ..runtime.output import check_apart
 from ..core.progress import Progress, plan
+from ..evaluation.policy import fit_loop_rule, fit_verification_threshold
+from ..models.checkpoints import data_fingerprint, save_checkpoint
+from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
+from ..runtime.output import check_apart
 from ..runtime.stage import folder_fingerprint
+from ..sim import moves, scene
+from ..stages import embed as embedding
 from .arrays import arrays_once, cache_dir
 from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
 

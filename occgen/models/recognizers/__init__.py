@@ -20,7 +20,6 @@ import numpy as np
 from ...core.errors import OccgenError
 from ...core.registry import Registry
 
-
 #: the recognizers that need no file of the user's, and the one every command uses unless told
 OFFLINE = ("dlib", "sface")
 DEFAULT = "dlib"
@@ -98,7 +97,7 @@ def spec_words() -> str:
     for name in RECOGNIZERS.names():
         try:
             argument = RECOGNIZERS.get(name).spec_argument
-        except Exception:  # noqa: BLE001 - a plug-in that cannot load is refused when chosen
+        except Exception:  # noqa: BLE001 - a hook that fails must not keep the others from running
             argument = None
         specs.append(f"'{name}:{argument}'" if argument else f"'{name}'")
     return ", ".join(specs[:-1]) + " or " + specs[-1] if len(specs) > 1 else specs[0]

@@ -14,8 +14,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from ..device import Placement
 from ...inputs.faces.align import model_path
+from ..device import Placement
 from . import Recognizer
 from .dlib_resnet import MAP_NAMES, MODEL_FILE, DlibResNet, map_shapes, read_dat
 

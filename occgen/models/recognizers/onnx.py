@@ -33,10 +33,10 @@ import threading
 import cv2
 import numpy as np
 
-from ...core import stopping
 from ... import storage
-from ...inputs import userfiles
+from ...core import stopping
 from ...core.errors import first_line
+from ...inputs import userfiles
 from . import Recognizer, RecognizerError
 
 #: ONNX element types occgen can feed, as NumPy types: float32, float16, float64
@@ -140,7 +140,7 @@ def _prepare(model_bytes: bytes, path: str):
     onnx = _onnx()
     try:
         model = onnx.load_from_string(model_bytes)
-    except Exception:  # noqa: BLE001 - protobuf's decode errors have no common public root
+    except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
         raise RecognizerError(f"{path} is not an ONNX model (it does not parse as one)") from None
     graph = model.graph
     if not graph.node or not graph.output:
@@ -202,7 +202,7 @@ def _with_outputs(model, names: list[str]):
     try:
         inferred = shape_inference.infer_shapes(model)
         known = {v.name: v for v in list(inferred.graph.value_info) + list(inferred.graph.output)}
-    except Exception:  # noqa: BLE001 - a model shape inference cannot follow still runs
+    except Exception:  # noqa: BLE001 - a damaged folder still gets described; --verify says what is wrong
         known = {}
     produced = {o for node in model.graph.node for o in node.output}
     for name in names:
@@ -300,7 +300,7 @@ class OnnxRecognizer(Recognizer):
 
         try:
             return ort.InferenceSession(model.SerializeToString(), self._options, providers=self._providers)
-        except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise RecognizerError(f"{self.path}: onnxruntime cannot load it ({first_line(e)})") from None
 
     def _symbolic_session(self, model, fixed: int, extra: list[str]):
@@ -345,7 +345,7 @@ class OnnxRecognizer(Recognizer):
                 out = [np.concatenate([p[k] for p in parts])[:n] for k in range(len(names))]
         except RecognizerError:
             raise
-        except Exception as e:  # noqa: BLE001 - onnxruntime's errors have no common public root
+        except Exception as e:  # noqa: BLE001 - a broken plug-in is listed, and refused when chosen
             raise RecognizerError(f"recognizer {self.id} failed on a batch of {len(x)} faces "
                                   f"({first_line(e)})") from None
         for name, value in zip(names, out):
@@ -374,7 +374,7 @@ class OnnxRecognizer(Recognizer):
         timer.start()
         try:
             return self.session.run(names, feeds, options)
-        except Exception:  # noqa: BLE001 - onnxruntime's errors have no common public root
+        except Exception:
             if timed_out.is_set():
                 raise ModelTimeout(f"{self.path}: one call of the model did not finish within {limit:g} s "
                                       "(OCCGEN_MODEL_TIMEOUT); it was stopped") from None

@@ -1,0 +1,274 @@
+"""embed, the two training loops, checkpoints and the PyTorch datasets."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, shard_bytes
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("dlib")
+
+from occgen import formats  # noqa: E402
+from occgen.stages.embed import EmbedConfig, embed  # noqa: E402
+from occgen.stages.render import RenderConfig, render  # noqa: E402
+from occgen.train import (  # noqa: E402
+    ApdcConfig,
+    CheckpointError,
+    MrConfig,
+    load_apdc,
+    load_checkpoint,
+    load_mr,
+    train_apdc,
+    train_mr,
+)
+
+
+@pytest.fixture()
+def pairs(small_pairs):
+    return small_pairs
+
+
+@pytest.fixture()
+def features(small_features):
+    return small_features
+
+
+def test_embed_keeps_one_row_per_scene_with_the_map_described(pairs, features, tmp_path):
+    manifest = formats.read_manifest(features)
+    assert manifest["config"]["recognizer_id"] == "dlib:resnet_v1"
+    assert manifest["config"]["feature_map"] == "level3" and manifest["config"]["map_shape"] == [128, 8, 8]
+    table = formats.read_table(features)
+    scene_ids = set(formats.read_table(pairs, ["sample_id"]).column("sample_id").to_pylist())
+    assert sorted(table.column("sample_id").to_pylist()) == sorted(scene_ids)
+    first = table.slice(0, 1).to_pylist()[0]
+    assert len(first["feature_map"]) == 128 * 8 * 8 and len(first["embedding"]) == 128
+    assert first["mirror_feature_map"] != first["feature_map"]
+    # a second run resumes with the same bytes
+    before = shard_bytes(features)
+    embed(EmbedConfig(data=str(pairs)), str(features))
+    assert shard_bytes(features) == before
+
+
+def test_embed_other_map_without_mirror(pairs, tmp_path):
+    out = tmp_path / "f"
+    run_cli("embed", "--pairs", pairs, "--out", out, "--feature-map", "level4", "--no-mirror")
+    table = formats.read_table(out, ["feature_map", "mirror_feature_map"])
+    assert len(table.column("feature_map")[0]) == 256 * 4 * 4
+    assert table.column("mirror_feature_map").null_count == table.num_rows
+    bad = run_cli("embed", "--pairs", pairs, "--out", tmp_path / "g", "--feature-map", "level9", check=False)
+    assert bad.returncode != 0 and "no feature map 'level9'" in bad.stderr
+
+
+def test_apdc_learns_and_beats_the_embedding_head(pairs, features, tmp_path):
+    m = train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=12), str(tmp_path / "apdc.pt"))
+    assert m["loss_per_epoch"][-1] < 0.5 * m["loss_per_epoch"][0]
+    assert m["val_accuracy"] > m["constant_accuracy"] + 0.3
+    assert m["val_accuracy"] > m["embedding_head"]["val_accuracy"]
+    assert not set(m["val_identities"]) & set(m["train_identities"])
+    confusion = np.array(m["confusion"])
+    assert confusion.shape == (5, 5) and confusion.sum() == m["val_size"]
+    written = json.loads((tmp_path / "apdc.metrics.json").read_text())
+    assert written["val_accuracy"] == m["val_accuracy"]
+    model, ck = load_apdc(str(tmp_path / "apdc.pt"), recognizer_id="dlib:resnet_v1")
+    assert ck["feature_map"] == "level3" and ck["input_shape"] == [128, 8, 8]
+    assert model(torch.zeros(2, 128 * 8 * 8)).shape == (2, 5)
+
+
+def test_apdc_training_reproduces(pairs, features, tmp_path):
+    cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=2)
+    a = train_apdc(cfg, str(tmp_path / "a.pt"))
+    b = train_apdc(cfg, str(tmp_path / "b.pt"))
+    assert a["loss_per_epoch"] == b["loss_per_epoch"] and a["confusion"] == b["confusion"]
+
+
+def _weights(path) -> bytes:
+    state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    return b"".join(state[k].contiguous().numpy().tobytes() for k in sorted(state))
+
+
+@pytest.mark.skipif(len(__import__("os").sched_getaffinity(0)) < 2, reason="needs two cores to differ")
+def test_training_computes_on_its_own_threads_whatever_the_process_did_before(pairs, features, tmp_path):
+    """A float sum split over other threads adds in another order: a training after something
+    that set PyTorch's threads (an in-process APDC, one-thread workers) gave other weights.  Each
+    training sets its own count, gives the process its count back, and records it."""
+    from occgen.models.device import cpu_capability, usable_cores
+
+    cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=2)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = train_apdc(cfg, str(tmp_path / "one.pt"))
+        assert torch.get_num_threads() == 1  # given back
+        torch.set_num_threads(usable_cores())
+        full = train_apdc(cfg, str(tmp_path / "full.pt"))
+    finally:
+        torch.set_num_threads(before)
+    assert _weights(tmp_path / "one.pt") == _weights(tmp_path / "full.pt")
+    assert one["threads"] == full["threads"] == usable_cores() and one["cpu"] == cpu_capability()
+    # an explicit count is used and recorded
+    single = train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=2, threads=1),
+                        str(tmp_path / "single.pt"))
+    assert single["threads"] == 1 and load_checkpoint(str(tmp_path / "single.pt"), "apdc")["config"]["threads"] == 1
+    mr = train_mr(MrConfig(data=str(pairs), epochs=1, threads=1), str(tmp_path / "mr.pt"))
+    assert mr["threads"] == 1 and torch.get_num_threads() == before
+
+
+def test_mr_learns(pairs, tmp_path):
+    m = train_mr(MrConfig(data=str(pairs), epochs=6), str(tmp_path / "mr.pt"))
+    assert m["loss_per_epoch"][-1] < 0.7 * m["loss_per_epoch"][0]
+    assert m["val_mae"] < 0.75 * m["constant"]["val_mae"]
+    assert m["median_move_error"] < m["constant"]["median_move_error"]
+    model, _ = load_mr(str(tmp_path / "mr.pt"))
+    x = torch.zeros(3, 112, 112, 3, dtype=torch.uint8)
+    out = model.predict(x, x)
+    assert out.shape == (3,) and bool(((out > 0) & (out < 1)).all())
+
+
+def test_mismatched_checkpoints_are_refused_with_the_reason(pairs, features, tmp_path):
+    path = tmp_path / "apdc.pt"
+    train_apdc(ApdcConfig(data=str(pairs), features=str(features), epochs=1), str(path))
+    with pytest.raises(CheckpointError, match="is a apdc checkpoint, not mr"):
+        load_mr(str(path))
+    with pytest.raises(CheckpointError, match="trained on features of dlib:resnet_v1"):
+        load_apdc(str(path), recognizer_id="onnx:r50.onnx:1234")
+    ck = torch.load(path, weights_only=True)
+    ck["checkpoint_version"] = 99
+    torch.save(ck, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="checkpoint format 99"):
+        load_checkpoint(str(tmp_path / "future.pt"), "apdc")
+    ck["checkpoint_version"] = 1
+    ck["schema_version"] = 0
+    torch.save(ck, tmp_path / "old_schema.pt")
+    with pytest.raises(CheckpointError, match="pairs of schema version 0"):
+        load_checkpoint(str(tmp_path / "old_schema.pt"), "apdc")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
+        load_checkpoint(str(tmp_path / "junk.pt"), "apdc")
+    proc = run_cli("train", "mr", "--pairs", features, "--out", tmp_path / "models", check=False)
+    assert proc.returncode != 0 and "train mr reads pairs" in proc.stderr
+
+
+def test_training_needs_more_than_one_person(tmp_path, sample_objects):
+    from occgen.stages.compose import ComposeConfig, compose
+
+    from conftest import SAMPLE
+
+    compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=20, seed=0,
+                          identities=("Tony_Blair",)), str(tmp_path / "scenes"))
+    render(RenderConfig(scenes=str(tmp_path / "scenes")), str(tmp_path / "pairs"))
+    proc = run_cli("train", "mr", "--pairs", tmp_path / "pairs", "--out", tmp_path / "models", check=False)
+    assert proc.returncode != 0 and "held out by identity" in proc.stderr
+
+
+def test_torch_datasets_over_shards(pairs):
+    from torch.utils.data import DataLoader
+
+    from occgen.formats.dataset import ShardDataset, ShardIterableDataset
+
+    trials = ShardDataset(str(pairs), columns=["image", "next_image", "ratio", "label"],
+                          where=lambda row: row["ratio"] is not None)
+    n_trials = sum(r is not None for r in formats.read_table(pairs, ["ratio"]).column("ratio").to_pylist())
+    assert len(trials) == n_trials
+    batch = next(iter(DataLoader(trials, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))))
+    assert batch["image"].shape == (8, 3, 112, 112) and batch["image"].dtype == torch.uint8
+    assert bool(((batch["ratio"] > 0) & (batch["ratio"] <= 1)).all())
+    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index"], shuffle_seed=1)
+    seen = [(int(r["sample_id"]), r["trial_index"]) for r in DataLoader(stream, batch_size=None, num_workers=2)]
+    assert len(seen) == len(set(seen)) == formats.read_manifest(pairs)["rows"]
+    with pytest.raises(ValueError, match="has no column"):
+        ShardDataset(str(pairs), columns=["nope"])
+
+
+def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs):
+    from torch.utils.data import DataLoader
+
+    from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
+
+    data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "next_image"], cache_groups=4)
+    reads = []
+    original = data._folder.read_group_table
+    data._folder.read_group_table = lambda k: reads.append(k) or original(k)
+    sampler = RowGroupShuffleSampler(data, seed=3, window=4)
+    order = list(sampler)
+    assert sorted(order) == list(range(len(data))) and order != list(range(len(data)))
+    seen = [(int(r["sample_id"]), r["trial_index"]) for r in (data[i] for i in order)]
+    assert len(set(seen)) == len(data) == formats.read_manifest(pairs)["rows"]
+    assert sorted(reads) == list(range(len(data._folder.groups)))  # each row group read once
+    sampler.set_epoch(1)
+    assert list(sampler) != order
+
+    # the shuffle buffer yields every kept row once, in an order that depends on seed and epoch
+    keep = lambda r: r["ratio"] is not None  # noqa: E731
+    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index", "ratio"], shuffle_seed=5,
+                                  buffer_rows=50, where=keep)
+    first = [(int(r["sample_id"]), r["trial_index"]) for r in stream]
+    expected = {(int(r["sample_id"]), r["trial_index"]) for r in formats.iter_rows(pairs, ["sample_id", "trial_index", "ratio"])
+                if keep(r)}
+    assert len(first) == len(set(first)) and set(first) == expected
+    stream.set_epoch(1)
+    assert [(int(r["sample_id"]), r["trial_index"]) for r in stream] != first
+
+    # collate keeps nullable and variable-size columns as lists, stacks the rest
+    scenes = ShardDataset(str(pairs.parent / "scenes"), columns=["sample_id", "occluder", "label"])
+    batch = next(iter(DataLoader(scenes, batch_size=16, collate_fn=collate)))
+    assert isinstance(batch["sample_id"], torch.Tensor) and batch["sample_id"].shape == (16,)
+    assert isinstance(batch["occluder"], list) and len(batch["occluder"]) == 16
+    batch = next(iter(DataLoader(data, batch_size=16, collate_fn=collate)))
+    assert isinstance(batch["ratio"], (list, torch.Tensor))
+
+
+def test_an_installed_backbone_trains_and_evaluates_through_the_cli(pairs, small_models, sample_objects, tmp_path):
+    """A package that declares an 'occgen.backbones' entry point adds an MR backbone by name;
+    the checkpoint records it and eval rebuilds it, and says so when it is not installed."""
+    import os
+    import sys
+
+    from occgen.evaluation.protocols import write_lfw_pairs
+
+    from conftest import SAMPLE
+
+    site = tmp_path / "site"
+    (site / "tinynet-0.1.dist-info").mkdir(parents=True)
+    (site / "tinynet.py").write_text(
+        "from torch import nn\n\n"
+        "class TinyNet(nn.Module):\n"
+        "    def __init__(self, in_channels, size, width):\n"
+        "        super().__init__()\n"
+        "        self.net = nn.Sequential(nn.Conv2d(in_channels, 4, 3, stride=4), nn.ReLU(), nn.Flatten())\n"
+        "        self.out_features = 4 * ((size - 3) // 4 + 1) ** 2\n\n"
+        "    def forward(self, x):\n"
+        "        return self.net(x)\n")
+    (site / "tinynet-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: tinynet\nVersion: 0.1\n")
+    (site / "tinynet-0.1.dist-info" / "entry_points.txt").write_text("[occgen.backbones]\ntiny = tinynet:TinyNet\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site)] + sys.path))
+    proc = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "models", "--backbone", "tiny",
+                   "--epochs", 1, env=env)
+    assert "mr: val MAE" in proc.stdout
+    ck = torch.load(tmp_path / "models" / "mr.pt", weights_only=True)
+    assert ck["config"]["backbone"] == "tiny" and any(k.startswith("backbone.net.") for k in ck["state_dict"])
+
+    eval_pairs = tmp_path / "pairs.txt"
+    write_lfw_pairs(str(eval_pairs), str(SAMPLE / "faces"), ["George_W_Bush", "Tony_Blair"], seed=0)
+    args = ["eval", "--protocol", "lfw", "--pairs", eval_pairs, "--images", SAMPLE / "faces", "--objects",
+            sample_objects, "--split", "train", "--apdc", small_models[0], "--mr", tmp_path / "models",
+            "--levels", "0", "--steps", "8", "--mr-rounds", "1", "--max-pairs", 20]
+    proc = run_cli(*args, "--out", tmp_path / "report", env=env)
+    assert "APDC + MR (full method)" in proc.stdout
+    missing = run_cli(*args, "--out", tmp_path / "report2", check=False)  # without the package
+    assert missing.returncode == 1 and "backbone 'tiny', which is not available here" in missing.stderr
+    bad = run_cli("train", "mr", "--pairs", pairs, "--out", tmp_path / "m2", "--backbone", "nope", check=False)
+    assert bad.returncode == 1 and "no MR backbone named 'nope' (there are: lean_cnn, patch_cnn, small_cnn" in bad.stderr
+
+
+def test_a_lower_quantile_stops_short_less_often(small_pairs, tmp_path):
+    """train mr --quantile: the pinball loss of a quantile of the ratio; a low one errs towards
+    going further, so its moves stop short of the needed distance less often than a high one's."""
+    from occgen.train import MrConfig, train_mr
+
+    low = train_mr(MrConfig(data=str(small_pairs), epochs=4, quantile=0.15), str(tmp_path / "low" / "mr.pt"))
+    high = train_mr(MrConfig(data=str(small_pairs), epochs=4, quantile=0.85), str(tmp_path / "high" / "mr.pt"))
+    assert low["val_stops_short"] < high["val_stops_short"]
+    paper = MrConfig(data=str(small_pairs))
+    assert paper.quantile is None  # the paper's symmetric loss stays the default
