@@ -77,8 +77,8 @@ def main() -> None:
     for k, v in rows.items():
         print(f"| {k} | {v:.1f} |")
     base = rows["dlib compute_face_descriptor, one face per call"]
-    print(f"\nport, 1 thread, vs dlib: {rows['occgen torch port on dlib chips, batch 64, 1 thread(s)'] / base:.1f}x; "
-          f"2 threads vs 1: {rows['occgen torch port on dlib chips, batch 64, 2 thread(s)'] / rows['occgen torch port on dlib chips, batch 64, 1 thread(s)']:.2f}x")
+    one, two = (rows[f"occgen torch port on dlib chips, batch 64, {n} thread(s)"] for n in (1, 2))
+    print(f"\nport, 1 thread, vs dlib: {one / base:.1f}x; 2 threads vs 1: {two / one:.2f}x")
     if args.roofline:
         torch.set_num_threads(1)
         macs = multiply_adds(rec.net, torch.from_numpy(chips[:1]))

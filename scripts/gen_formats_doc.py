@@ -1,4 +1,4 @@
-"""Write docs/formats.md from the table schemas in schemas/.  Run: python scripts/gen_formats_doc.py"""
+"""Write docs/formats.md from the table schemas in occgen/schemas/.  Run: python scripts/gen_formats_doc.py"""
 
 import json
 import sys
@@ -40,7 +40,7 @@ RGBA) and `label` columns as `ClassLabel`. With pyarrow, `pq.read_table(...)` gi
 | `rows`, `bytes` | totals over the finished shards |
 | `counters` | the stage's counters, summed over the shards (what was read, kept, dropped and why) |
 | `shards` | one entry per finished shard: `index`, `file`, `rows`, `bytes`, `sha256`, `counters` |
-"""
+"""  # noqa: E501 - a row of a Markdown table is one line
 
 
 def table_doc(spec: dict) -> str:

@@ -222,14 +222,13 @@ def reading(results: dict) -> str:
             total = sum(misses.values())
             line += (f" Of the {total} pairs the oracle gets right and the full method wrong at step 8, "
                      f"{misses['wrong_direction']} went the wrong way, {misses['too_short']} stopped short and "
-                     f"{misses['recognizer']} moved far enough and were still missed: at this point the direction "
-                     "classifier, not the distance, is what the full method lacks. Three fixed steps ask the APDC "
-                     "again from each new view; the full method asks it once"
-                     + (f", and the closed loop, which may ask again for up to 3 rounds, recovers "
-                        f"{pct(s8['apdc_mr_3']['gap_recovered'])}" if "apdc_mr_3" in s8 else "") + ".") if misses["wrong_direction"] * 2 > total else \
-                    (f" Of the {total} pairs the oracle gets right and the full method wrong at step 8, "
-                     f"{misses['wrong_direction']} went the wrong way, {misses['too_short']} stopped short and "
-                     f"{misses['recognizer']} moved far enough and were still missed.")
+                     f"{misses['recognizer']} moved far enough and were still missed")
+            if misses["wrong_direction"] * 2 > total:
+                line += (": at this point the direction classifier, not the distance, is what the full method "
+                         "lacks. Three fixed steps ask the APDC again from each new view; the full method asks it "
+                         "once" + (f", and the closed loop, which may ask again for up to 3 rounds, recovers "
+                                   f"{pct(s8['apdc_mr_3']['gap_recovered'])}" if "apdc_mr_3" in s8 else ""))
+            line += "."
         out.append(line)
     return "\n\n".join(out) + "\n" if out else ""
 

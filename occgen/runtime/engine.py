@@ -3,9 +3,9 @@
 A stage describes its work as ``task(index) -> (manifest_entry, counters)``: a picklable callable
 that computes shard ``index`` from the configuration alone and writes it through
 :func:`occgen.formats.write_shard`.  Local workers are forked from a fork server (or started as
-the task's ``start_method`` attribute says), and the task is pickled to each once.  The engine only decides where those calls run.  Because a shard
-depends on nothing but the configuration and its index, output bytes do not depend on the engine
-or on the number of workers.
+the task's ``start_method`` attribute says), and the task is pickled to each once.  The engine
+only decides where those calls run.  Because a shard depends on nothing but the configuration and
+its index, output bytes do not depend on the engine or on the number of workers.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
 #: is there because pyarrow imports it (when installed) the first time it builds an array from
 #: Python objects; modules that are not installed are skipped.
-PRELOAD = ["occgen.runtime.worker_preload", "numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas", "occgen.formats", "occgen.runtime.stage", "occgen.inputs.coco", "occgen.stages.extract",
+PRELOAD = ["occgen.runtime.worker_preload", "numpy", "cv2", "pyarrow.parquet", "pyarrow.compute", "pandas",
+           "occgen.formats", "occgen.runtime.stage", "occgen.inputs.coco", "occgen.stages.extract",
            "occgen.stages.compose", "occgen.stages.render"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 

@@ -111,7 +111,8 @@ def test_slim_rows_and_a_join_on_sample_id_give_back_the_full_rows(scenes_dir, p
     slim = tmp_path / "slim"
     run_cli("render", "--scenes", scenes_dir, "--out", slim, "--trials", 3, "--seed", 2, "--workers", 2)
     manifest = formats.read_manifest(slim)
-    assert manifest["config"]["rows"] == "slim" and manifest["schema_version"] == schema.load("pairs").version == 4 and formats.verify(slim) == []
+    assert manifest["config"]["rows"] == "slim" and formats.verify(slim) == []
+    assert manifest["schema_version"] == schema.load("pairs").version == 4
     names = pq.read_schema(next(slim.glob("*.parquet"))).names
     assert "image" in names and "next_image" in names and not {"face", "mask", "occluder", "object_x"} & set(names)
     full = formats.read_table(pairs_dir).to_pylist()

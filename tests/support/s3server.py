@@ -11,7 +11,8 @@ from contextlib import contextmanager
 
 class S3Server:
     """moto's server on a free port, with two users: ``rw`` (every S3 action) and ``writer`` (reads
-    every bucket, writes only the bucket ``out``); any other name gets keys the server does not know.  :attr:`env` is the environment of a process that uses it as ``rw``."""
+    every bucket, writes only the bucket ``out``); any other name gets keys the server does not
+    know.  :attr:`env` is the environment of a process that uses it as ``rw``."""
 
     def __init__(self):
         import logging
