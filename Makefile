@@ -15,8 +15,10 @@ $(VENV)/.installed: pyproject.toml setup.py constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/occgen demo --out demo-out
 
-# two processes (pytest-xdist), each test file in one of them and the Ray tests together: tests/conftest.py
+# the linter (ruff, its rules in pyproject.toml), then the suite in two processes (pytest-xdist), each
+# test file in one of them and the Ray tests together: tests/conftest.py
 test: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 test-latest:

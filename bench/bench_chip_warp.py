@@ -42,9 +42,9 @@ def main() -> None:
 
     import dlib
 
+    from occgen.core import imageio
     from occgen.evaluation import protocols, statistics
     from occgen.evaluation.verification import squared_distance, ten_fold_accuracy
-    from occgen.inputs import imageio
     from occgen.inputs.faces import align
     from occgen.models import recognizers
 

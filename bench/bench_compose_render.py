@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 cv2.setNumThreads(1)
 
 from occgen import formats  # noqa: E402
-from occgen.inputs import imageio  # noqa: E402
+from occgen.core import imageio  # noqa: E402
 from occgen.runtime import output  # noqa: E402
 from occgen.runtime.engine import one_thread_per_library  # noqa: E402
 from occgen.runtime.stage import stage_of_table  # noqa: E402

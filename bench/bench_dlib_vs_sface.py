@@ -82,8 +82,8 @@ def main() -> None:
                        "--out", demo / f"apdc_{name}", "--overwrite")
                 maps[name] = json.loads((demo / f"apdc_{name}" / "apdc.metrics.json").read_text())["val_accuracy"]
         summary[spec] = {"apdc_val_accuracy_by_map": maps, "apdc_feature_map": metrics["feature_map"]}
+    from occgen.core.imageio import decode_rgb
     from occgen.demo import sample_dir
-    from occgen.inputs.imageio import decode_rgb
 
     paths = sorted((sample_dir() / "faces").rglob("*.jpg"))
     faces = np.stack([decode_rgb(p.read_bytes()) for p in (paths * 3)[:256]])

@@ -36,7 +36,7 @@ def best(fn, repeat: int) -> float:
 def main() -> None:
     import torch
 
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.models.recognizers.dlib import DlibRecognizer, _network, crop_to_chip
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -34,7 +34,7 @@ cv2.setNumThreads(1)
 
 from timing import best_of  # noqa: E402
 
-from occgen.inputs import imageio  # noqa: E402
+from occgen.core import imageio  # noqa: E402
 from occgen.runtime.engine import one_thread_per_library  # noqa: E402
 from occgen.stages import extract as objects  # noqa: E402
 

@@ -49,8 +49,8 @@ def main() -> None:
     import dlib
     import torch
 
+    from occgen.core.imageio import decode_rgb
     from occgen.inputs.faces import align
-    from occgen.inputs.imageio import decode_rgb
     from occgen.models.recognizers import load
 
     detector = dlib.get_frontal_face_detector()

@@ -23,14 +23,14 @@ MOVED = {
     "occgen.moves": "occgen.sim.moves", "occgen.scene": "occgen.sim.scene", "occgen.camera": "occgen.sim.camera",
     "occgen.placement": "occgen.sim.placement", "occgen.template": "occgen.sim.template",
     "occgen.coco": "occgen.inputs.coco", "occgen.objects": "occgen.inputs.objects",
-    "occgen.objectpack": "occgen.inputs.objectpack", "occgen.imageio": "occgen.inputs.imageio",
-    "occgen.userfiles": "occgen.inputs.userfiles", "occgen.rle": "occgen.inputs.rle",
+    "occgen.objectpack": "occgen.inputs.objectpack", "occgen.imageio": "occgen.core.imageio",
+    "occgen.userfiles": "occgen.core.userfiles", "occgen.rle": "occgen.inputs.rle",
     "occgen.faces": "occgen.inputs.faces", "occgen.recognizers": "occgen.models.recognizers",
     "occgen.extract": "occgen.stages.extract", "occgen.compose": "occgen.stages.compose",
     "occgen.render": "occgen.stages.render", "occgen.embed": "occgen.stages.embed",
     "occgen.export": "occgen.stages.export", "occgen.preview": "occgen.stages.preview",
     "occgen.checkpoints": "occgen.models.checkpoints", "occgen.inference": "occgen.models.inference",
-    "occgen.device": "occgen.models.device",
+    "occgen.device": "occgen.models.device", "occgen.evaluation.policy": "occgen.models.policy",
 }
 # ``occgen.models`` was the networks' module and is now their room: it gives their names itself.
 

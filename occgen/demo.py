@@ -16,9 +16,8 @@ from .core.errors import ConfigError
 from .core.progress import Progress, named
 from .evaluation import evaluate as evaluation
 from .evaluation.protocols import write_lfw_pairs
-from .formats import LEGACY_MANIFEST, MANIFEST
+from .formats import LEGACY_MANIFEST, MANIFEST, folder_fingerprint
 from .models.recognizers import DEFAULT, OFFLINE
-from .runtime.stage import folder_fingerprint
 from .stages.compose import ComposeConfig
 from .stages.embed import EmbedConfig
 from .stages.extract import ExtractConfig

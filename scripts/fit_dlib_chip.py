@@ -17,8 +17,8 @@ import sys
 
 import numpy as np
 
+from occgen.core.imageio import decode_rgb
 from occgen.inputs.faces import align
-from occgen.inputs.imageio import decode_rgb
 
 
 def chip_correspondences(rgb: np.ndarray, step: int = 10):

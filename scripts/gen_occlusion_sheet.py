@@ -30,10 +30,10 @@ def main() -> None:
     args = ap.parse_args()
 
     from occgen import storage
+    from occgen.core import imageio
     from occgen.demo import sample_dir
     from occgen.evaluation.active import make_probe
     from occgen.evaluation.probes import Objects
-    from occgen.inputs import imageio
     from occgen.sim import camera
     from occgen.stages.compose import ComposeConfig
     from occgen.stages.extract import ExtractConfig, extract

@@ -9,7 +9,10 @@ in ``cli/`` included, as ``occgen.cli``):
   be none;
 * URL askers: modules outside ``occgen.storage`` that ask whether a location is a URL (``is_url``,
   or a folder's ``remote`` flag);
-* stage-to-stage imports: among extract, compose, render and embed;
+* stage-to-stage imports: among the stages (``occgen.stages``);
+* imports against the rooms' order: a module of one room (``occgen.core``, ``occgen.storage``, ...)
+  that imports a room above it in :data:`ROOMS`, or a sibling, other than the crossings
+  :data:`CROSSINGS` names with their reasons;
 * lock takers: modules outside the output shell (``occgen.runtime.output``, ``occgen.runtime.stage``,
   ``occgen.storage``) that take a lock or open an output themselves.
 
@@ -25,7 +28,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = {"occgen.stages.extract", "occgen.stages.compose", "occgen.stages.render", "occgen.stages.embed"}
+STAGES = {f"occgen.stages.{name}" for name in ("extract", "compose", "render", "embed", "export", "preview")}
+#: the rooms, from the bottom up: a room imports only the rooms of the groups before its own (the
+#: package root, ``occgen``, is everyone's); rooms in one group are siblings and import none of
+#: each other.  docs/architecture.md draws the same order.
+ROOMS = [{"schemas"}, {"core"}, {"storage"}, {"sim"}, {"formats"}, {"inputs"}, {"runtime"}, {"models"},
+         {"stages"}, {"train", "evaluation"}, {"api"}, {"demo"}, {"cli"}]
+#: imports that go against the order on purpose: (module, the room it imports) and why
+CROSSINGS = {("occgen.core.config", "storage"): "a path field refuses a URL, and only storage says what a URL is"}
 SHELL = ("occgen.runtime.output", "occgen.runtime.stage", "occgen.storage")
 LOCKS = {"lock_for", "FolderLock", "ObjectLock", "open_output"}
 #: the dependencies whose import costs the CLI's start (torch alone takes about a second) or that are
@@ -149,6 +159,29 @@ def cycles(top: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def room_of(module: str) -> str | None:
+    """The room of an occgen module (``occgen.stages.compose`` -> ``stages``); None for the package
+    root and its own modules (``occgen._moved``)."""
+    parts = module.split(".")
+    if len(parts) < 2 or not any(parts[1] in group for group in ROOMS):
+        return None
+    return parts[1]
+
+
+def against_the_order(top: dict[str, set[str]], hidden: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Every import, at module level or inside a function, of a room by a room that may not import it."""
+    level = {room: k for k, group in enumerate(ROOMS) for room in group}
+    edges = {(a, b) for a, ts in top.items() for b in ts} | set(hidden)
+    found = []
+    for a, b in sorted(edges):
+        ra, rb = room_of(a), room_of(b)
+        if ra is None or rb is None or ra == rb or (a, rb) in CROSSINGS:
+            continue
+        if level[rb] >= level[ra]:
+            found.append((a, b))
+    return found
+
+
 def _parents(name: str) -> set[str]:
     parts = name.split(".")
     return {".".join(parts[:k]) for k in range(1, len(parts))}
@@ -171,6 +204,7 @@ def main() -> None:
             ("  of them, of modules that load no heavy dependency (" + ", ".join(sorted(HEAVY)) + ")", light),
             ("modules outside storage that ask whether a location is a URL", askers),
             ("stage-to-stage imports", stage_imports),
+            ("imports against the rooms' order", against_the_order(top, hidden)),
             ("modules outside the output shell that take a lock or open an output", lockers)]
     for title, items in rows:
         print(f"{len(items):4d}  {title}")

@@ -38,7 +38,7 @@ def coco_subset() -> None:
 def aligned_faces() -> None:
     """The lfw-10x10 photos aligned to the ArcFace 112x112 crop by occgen's own aligner (dlib)."""
     sys.path.insert(0, str(ROOT))
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.inputs.faces import align
 
     src = SHARED / "lfw-10x10"

@@ -14,9 +14,9 @@ from dataclasses import MISSING
 import click
 
 from occgen import storage
+from occgen.core import userfiles
 from occgen.core.config import bounds_text, settings
 from occgen.core.errors import ConfigError, InputError
-from occgen.inputs import userfiles
 
 #: option names that stand for a config field everywhere, filled as options are generated
 FLAGS: dict[str, str] = {}

@@ -186,7 +186,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     is asked again, and the method repeats until it says none or ``rounds`` are done
     (``max_travel`` bounds each round's move).  ``mr`` replaces the session's regressor.
 
-    ``rule`` (the stopping rule of the APDC's checkpoint, :func:`occgen.evaluation.policy.fit_loop_rule`)
+    ``rule`` (the stopping rule of the APDC's checkpoint, :func:`occgen.models.policy.fit_loop_rule`)
     governs the rounds after the first: one moves only where the APDC's probability of none is
     below ``exp(rule["log_threshold"])``, and, with ``accept_only_if_none_rises``, a move after which that
     probability has not risen is undone (the camera goes back, which counts as a move and as

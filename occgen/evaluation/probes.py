@@ -11,8 +11,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..core import imageio
 from ..core.progress import Progress, plan
-from ..inputs import imageio
 from ..inputs.faces.align import NoFace, canonical_with_path
 from ..inputs.objects import load_objects
 from ..sim import moves

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import storage
+from ..core import userfiles
 from ..core.errors import InputError, OccgenError
-from ..inputs import userfiles
 
 
 class ProtocolError(OccgenError, ValueError):

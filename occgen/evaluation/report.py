@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import storage
-from ..inputs import imageio
+from ..core import imageio
 from ..sim.scene import recorded
 from . import methods, misses
 from .figures import plot, preview, roc_plot

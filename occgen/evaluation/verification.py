@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: thresholds tried on the squared distance of unit vectors (0..4), as insightface does
-THRESHOLDS = np.arange(0.0, 4.0, 0.01)
+from ..models.policy import THRESHOLDS, best_threshold  # noqa: F401 - best_threshold: its old place
+
 #: the false accept rates at which the true accept rate is reported
 FARS = (1e-1, 1e-2, 1e-3)
 
@@ -72,17 +72,6 @@ def ten_fold_accuracy(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | No
     """Mean and std of the per-fold accuracy, the per-fold figures and thresholds."""
     r = verify(dist, same, valid, folds, thresholds, fixed)
     return {k: r[k] for k in ("mean", "std", "folds", "thresholds")}
-
-
-def best_threshold(dist: np.ndarray, same: np.ndarray, thresholds: np.ndarray = THRESHOLDS) -> float:
-    """The threshold of ``thresholds`` with the highest balanced accuracy (the mean of the true
-    accept and true reject rates) on pairs of distances ``dist``: one threshold, chosen once."""
-    dist, same = np.asarray(dist, np.float64), np.asarray(same, bool)
-    # by counts over the sorted distances: memory of the pairs, not of pairs x thresholds
-    genuine, impostor = np.sort(dist[same]), np.sort(dist[~same])
-    tar = np.searchsorted(genuine, thresholds, side="left") / len(genuine)
-    trr = 1 - np.searchsorted(impostor, thresholds, side="left") / len(impostor)
-    return float(thresholds[int(np.argmax((tar + trr) / 2))])
 
 
 def roc_figures(dist: np.ndarray, same: np.ndarray, valid: np.ndarray | None = None,

@@ -6,9 +6,13 @@
   registers), each a module with a writer; ``occgen export --format`` takes its choices from
   :data:`.exports.FORMATS`.
 
+* :mod:`.inputs`: an occgen folder read as a stage's input (``open_input``,
+  ``folder_fingerprint``, ``input_shards``).
+
 The names of the shard folders' API are here too: ``formats.read_table(folder)``.
 """
 
+from .inputs import folder_fingerprint, input_shards, open_input
 from .manifest import (
                        LEGACY_MANIFEST,
                        MANIFEST,
@@ -36,7 +40,7 @@ from .parquet import (
                        write_shard,
 )
 
-__all__ = ["LEGACY_MANIFEST", "MANIFEST", "MAX_SHARDS", "PART_ROWS", "SHARD_NAME", "SHARD_PATTERN", "ShardWriter",
-           "add_counters", "column_compression", "entry_problem", "iter_rows", "open_shard", "read_manifest",
-           "read_table", "shard_entries", "shard_errors", "shard_metadata", "shard_name", "shard_paths", "table_schema",
-           "verify", "write_shard"]
+__all__ = ["add_counters", "column_compression", "entry_problem", "folder_fingerprint", "input_shards", "iter_rows",
+           "LEGACY_MANIFEST", "MANIFEST", "MAX_SHARDS", "open_input", "open_shard", "PART_ROWS", "read_manifest",
+           "read_table", "shard_entries", "shard_errors", "shard_metadata", "SHARD_NAME", "shard_name",
+           "shard_paths", "SHARD_PATTERN", "ShardWriter", "table_schema", "verify", "write_shard"]

@@ -34,8 +34,8 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
 
 from .. import formats, storage
+from ..core import imageio
 from ..core.errors import InputError
-from ..inputs import imageio
 from . import schema as schemas
 
 

@@ -10,8 +10,8 @@ import os
 import re
 
 from .. import storage
+from ..core import userfiles
 from ..core.errors import NotReadable, OccgenError
-from ..inputs import userfiles
 from . import schema as schemas
 
 MANIFEST = "_manifest.json"

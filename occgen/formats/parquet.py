@@ -17,9 +17,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import storage
-from ..core import faults
+from ..core import faults, userfiles
 from ..core.errors import NotReadable, WriteFailed
-from ..inputs import userfiles
 from . import schema as schemas
 from .manifest import MANIFEST, SHARD_NAME, entry_problem, read_manifest, shard_entries, shard_name
 

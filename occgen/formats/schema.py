@@ -28,10 +28,10 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from functools import lru_cache
-from importlib import resources
 
 import pyarrow as pa
 
+from .. import schemas
 from ..sim import moves
 
 _SCALARS = {
@@ -163,8 +163,8 @@ def _arrow_type(type_name: str) -> pa.DataType:
 
 
 def schema_text(name: str) -> str:
-    """The raw text of ``schemas/<name>.json``."""
-    return resources.files("occgen.schemas").joinpath(f"{name}.json").read_text()
+    """The raw text of ``occgen/schemas/<name>.json``."""
+    return schemas.text(name)
 
 
 @lru_cache(maxsize=None)

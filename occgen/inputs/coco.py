@@ -14,8 +14,9 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from .. import storage
+from ..core import userfiles
 from ..core.errors import InputError, OccgenError
-from . import rle, userfiles
+from . import rle
 
 
 class CocoFormatError(OccgenError, ValueError):
@@ -37,7 +38,7 @@ def _is_int(v) -> bool:
 #: the largest photo side and area an annotation file may declare: what pycocotools and OpenCV
 #: are given is checked against these first (an absurd size must never reach native code)
 MAX_SIDE = 65_535
-MAX_AREA = 100_000_000  # occgen.inputs.imageio.MAX_PIXELS
+MAX_AREA = 100_000_000  # occgen.core.imageio.MAX_PIXELS
 
 
 def _is_size(v) -> bool:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .. import formats, storage
 from ..core.errors import OccgenError, OccgenWarning
-from ..runtime.stage import open_input
+from ..formats import open_input
 from .objectpack import ObjectPack, PackError, default_cache_dir, write_pack
 
 

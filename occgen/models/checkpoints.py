@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import storage
+from ..core import userfiles
 from ..core.errors import InputError, OccgenError, first_line
+from ..formats import folder_fingerprint
 from ..formats import schema as schemas
-from ..inputs import userfiles
-from ..runtime.stage import folder_fingerprint
 from ..sim import moves
 
 if TYPE_CHECKING:
@@ -45,7 +45,7 @@ def _torch():
 
 
 def data_fingerprint(*folders: str) -> list[str]:
-    """The fingerprint of each of ``folders`` (:func:`occgen.runtime.stage.folder_fingerprint`): what a
+    """The fingerprint of each of ``folders`` (:func:`occgen.formats.folder_fingerprint`): what a
     checkpoint was trained from."""
     return [folder_fingerprint(f) for f in folders]
 

@@ -14,12 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from .. import formats
+from ..core import imageio
 from ..core.errors import InputError
-from ..inputs import imageio
-from ..stages.embed import feature_info
 from . import recognizers
 from .checkpoints import load_apdc
 from .device import resolve
+from .recognizers import feature_info
 
 
 class ApdcDirections:

@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .. import __version__, storage
+from ..core import userfiles
 from ..core.errors import InputError, OccgenError
 from ..formats import LEGACY_MANIFEST, MANIFEST, SHARD_NAME, add_counters, card, entry_problem
 from ..formats import schema as schemas
-from ..inputs import userfiles
 from ..storage import LOCK, FolderLock, ObjectLock, OutputConflict, base_of_temporary, lock_for
 
 if TYPE_CHECKING:

@@ -11,15 +11,17 @@ all of them."""
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping
 
-from .. import formats, storage
+from .. import formats
 from ..core.errors import InputError
 from ..core.progress import Progress, plan
 from ..core.registry import Registry
+
+# the input side of a folder, in occgen.formats now; kept here for one release
+from ..formats.inputs import folder_fingerprint, input_shards, open_input  # noqa: F401
 from . import engine as engines
 from . import output
 
@@ -95,49 +97,6 @@ def stage_of_table(table: str) -> Stage:
         if stage.table == table:
             return stage
     raise InputError(f"no stage writes the table {table!r}")
-
-
-def open_input(folder: str, tables: Iterable[str], *, complete: bool = True) -> dict:
-    """The manifest of the input ``folder``, which must hold one of ``tables`` (and, with
-    ``complete``, a finished run); :class:`InputError` naming the folder otherwise."""
-    tables = tuple(tables)
-    manifest = formats.read_manifest(folder)
-    if manifest.get("table") not in tables:
-        raise InputError(f"{folder} holds table {manifest.get('table')!r}, not {' or '.join(tables)}")
-    if complete and not manifest.get("complete"):
-        raise InputError(f"{folder} is an incomplete {manifest.get('table')} run; finish it first")
-    return manifest
-
-
-def folder_fingerprint(folder: str) -> str:
-    """What identifies an occgen folder's content, seen from its files and not from its manifest's
-    word alone: a sha256 over each shard's name, size and modification time, as the file has them,
-    and the content hash its writer recorded (which every reader checks as it decodes the shard:
-    :func:`occgen.formats.open_shard`).  A shard replaced by another, even a valid one, changes it.
-    The folder is resolved first: a trailing slash, a relative path or a symlink is the same folder.
-    A shard that is missing, or not the size its writer recorded, is refused."""
-    h = hashlib.sha256()
-    entries = formats.shard_entries(folder)
-    # one listing: each file's kind, size and version (its modification time, or the store's ETag)
-    present = {e.name: e for e in storage.folder(folder).list()}
-    for e in entries:
-        found = present.get(e["file"])
-        if found is None:
-            raise InputError(f"{e['path']}: missing; the folder is not as its manifest records it "
-                             "(occgen inspect --verify)")
-        if found.kind != "file":
-            raise InputError(f"{e['path']}: not a regular file")
-        if found.size != e["bytes"]:
-            raise InputError(f"{e['path']}: {found.size} bytes, not the {e['bytes']} its writer recorded")
-        h.update(f"{e['file']}\t{found.size}\t{found.version}\t{e['sha256']}\n".encode())
-    return h.hexdigest()
-
-
-def input_shards(folder: str) -> tuple[list[str], list[int], list[str]]:
-    """The shard paths of an input folder, their row counts and the sha256 each was written
-    with (for :func:`occgen.formats.open_shard`), in index order."""
-    entries = formats.shard_entries(folder)
-    return [str(e["path"]) for e in entries], [e["rows"] for e in entries], [e["sha256"] for e in entries]
 
 
 @dataclass

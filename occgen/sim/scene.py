@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..inputs import imageio
+from ..core import imageio
 from . import camera, placement, template
 from . import moves as move_table
 from .camera import Scene

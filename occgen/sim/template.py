@@ -8,7 +8,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from ..formats.schema import schema_text
+from ..schemas import text as schema_text
 
 
 @lru_cache(maxsize=None)

@@ -19,15 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import formats
-from ..core import faults
+from ..core import faults, imageio
 from ..core.config import Config, seed_setting, setting
 from ..core.errors import ConfigError, OccgenError, OccgenWarning
-from ..inputs import imageio
+from ..formats import folder_fingerprint
 from ..inputs.faces import FACE_SOURCES, BadFace, FaceSource, open_faces
 from ..inputs.objectpack import default_cache_dir
 from ..inputs.objects import ObjectBank, load_objects
 from ..runtime.output import check_apart
-from ..runtime.stage import ShardWork, Stage, folder_fingerprint, run_stage
+from ..runtime.stage import ShardWork, Stage, run_stage
 from ..sim import camera, moves, placement, scene, template
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet

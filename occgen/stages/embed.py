@@ -20,14 +20,17 @@ from functools import lru_cache
 import numpy as np
 
 from .. import formats
-from ..core import faults
+from ..core import faults, imageio
 from ..core.config import Config, setting
 from ..core.errors import ConfigError
-from ..inputs import imageio
+from ..formats import folder_fingerprint, input_shards, open_input
 from ..models import recognizers
 from ..models.device import device_setting, precision_setting, resolve
-from ..models.recognizers import run_checked
-from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
+from ..models.recognizers import (
+    feature_info,  # noqa: F401 - its old place, for one release
+    run_checked,
+)
+from ..runtime.stage import ShardWork, Stage, run_stage
 from ..sim import moves, scene
 
 TABLE = "features"
@@ -180,15 +183,6 @@ def embed(cfg: EmbedConfig, out_dir: str, **run) -> dict:
                   inputs={"data_sha256": folder_fingerprint(cfg.data)})
     work = ShardWork(task, task.num_shards, units=task.rows_in, total=sum(task.rows_per_shard))
     return run_stage(STAGE, work, config, out_dir, inputs=[cfg.data], **run)
-
-
-def feature_info(features_dir: str) -> dict:
-    """The recognizer id, feature map name and shape recorded by an embed run."""
-    c = open_input(features_dir, [TABLE], complete=False)["config"]
-    return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
-            "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
-            "precision": c.get("precision", "fp32"), "recognizer_options": dict(c.get("recognizer_options") or {}),
-            "data_sha256": (c.get("inputs") or {}).get("data_sha256")}
 
 
 STAGE = Stage("embed", EmbedConfig, embed, output="shards", table=TABLE, unit="row",

@@ -27,9 +27,10 @@ from .. import formats, storage
 from ..core.config import Config, setting
 from ..core.errors import InputError, OccgenError
 from ..core.progress import Progress, plan
+from ..formats import folder_fingerprint, open_input
 from ..formats.exports import FORMATS, ExportOptions
 from ..runtime.output import check_apart, committed_files
-from ..runtime.stage import Stage, folder_fingerprint, open_input
+from ..runtime.stage import Stage
 
 EXPORT_MANIFEST = "_export.json"
 #: how deep an export's files lie under its folder (a Lance dataset's: ``data/x.lance``)

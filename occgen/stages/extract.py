@@ -29,11 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import storage
-from ..core import faults
+from ..core import faults, imageio, userfiles
 from ..core.config import Config, setting
 from ..core.errors import InputError
 from ..formats import add_counters, write_shard
-from ..inputs import imageio, userfiles
 from ..inputs.coco import (
     RECORD_REASONS,
     BadMask,

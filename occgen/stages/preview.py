@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 
 from .. import formats, storage
+from ..core import imageio
 from ..core.config import Config, setting
 from ..core.errors import InputError
-from ..inputs import imageio
 from ..runtime import output
 from ..runtime.stage import Stage
 from ..sim import moves

@@ -15,13 +15,13 @@ import numpy as np
 import pyarrow as pa
 
 from .. import formats, storage
-from ..core import faults
+from ..core import faults, imageio
 from ..core.config import Config, seed_setting, setting
 from ..core.errors import ConfigError, InputError
-from ..inputs import imageio
+from ..formats import folder_fingerprint, input_shards, open_input
 from ..models.checkpoints import checkpoint_file
 from ..models.inference import ApdcDirections
-from ..runtime.stage import ShardWork, Stage, folder_fingerprint, input_shards, open_input, run_stage
+from ..runtime.stage import ShardWork, Stage, run_stage
 from ..sim import camera, moves, scene
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet

@@ -49,7 +49,7 @@ def folder(location) -> Folder:
 
 def read_member(location, kind: str = "shard") -> bytes:
     """The bytes of the file or object at ``location`` (a path or a URL), within the bound of its
-    ``kind`` (a local file read safely: :func:`occgen.inputs.userfiles.read_bytes`)."""
+    ``kind`` (a local file read safely: :func:`occgen.core.userfiles.read_bytes`)."""
     head, name = split(location)
     return folder(head).read(name, kind)
 

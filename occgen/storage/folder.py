@@ -60,7 +60,7 @@ class Folder(ABC):
     @abstractmethod
     def read(self, name: str, kind: str = "shard") -> bytes:
         """The object ``name`` whole, within the size bound of ``kind``
-        (:mod:`occgen.inputs.userfiles`); :class:`NotFound` when there is none."""
+        (:mod:`occgen.core.userfiles`); :class:`NotFound` when there is none."""
 
     @abstractmethod
     def read_range(self, name: str, start: int, end: int) -> bytes:

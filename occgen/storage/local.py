@@ -11,9 +11,8 @@ import stat
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..core import faults
+from ..core import faults, userfiles
 from ..core.errors import InputError, WriteFailed
-from ..inputs import userfiles
 from .folder import Entry, Folder
 from .location import local_path
 

@@ -17,9 +17,8 @@ import time
 import warnings
 from pathlib import Path
 
-from ..core import stopping
+from ..core import stopping, userfiles
 from ..core.errors import InputError, OccgenError, OccgenWarning, OutputConflict, OutputLocked, WriteFailed, printable
-from ..inputs import userfiles
 from .folder import NotFound, StorageError
 from .location import is_url
 from .remote import RemoteFolder

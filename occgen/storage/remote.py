@@ -18,7 +18,7 @@ from urllib.parse import quote
 
 from ..core import faults, stopping
 from ..core.errors import InputError, first_line
-from ..inputs.userfiles import LIMITS, UnsafeFile
+from ..core.userfiles import LIMITS, UnsafeFile
 from .folder import Entry, Folder, NotFound, StorageError
 from .location import EXTRAS, member_name
 

@@ -13,13 +13,13 @@ import numpy as np
 from .. import formats, storage
 from ..core.config import Config, seed_setting, setting
 from ..core.progress import Progress, plan
-from ..evaluation.policy import fit_loop_rule, fit_verification_threshold
+from ..formats import folder_fingerprint
 from ..models.checkpoints import data_fingerprint, save_checkpoint
 from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
+from ..models.policy import fit_loop_rule, fit_verification_threshold
+from ..models.recognizers import feature_info
 from ..runtime.output import check_apart
-from ..runtime.stage import folder_fingerprint
 from ..sim import moves, scene
-from ..stages import embed as embedding
 from .arrays import arrays_once, cache_dir
 from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
 
@@ -76,7 +76,7 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
     read memory-mapped, by this run and by later ones on the same features: memory holds the
     pages a batch touches, not every map.
     """
-    info = embedding.feature_info(features_dir)
+    info = feature_info(features_dir)
     table = formats.read_table(features_dir, ["sample_id", "identity", "label", "embedding", "mirror_embedding"])
     if table.num_rows == 0:
         raise TrainError(f"{features_dir} holds no rows")

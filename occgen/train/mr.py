@@ -11,14 +11,14 @@ from pathlib import Path
 import numpy as np
 
 from .. import formats, storage
+from ..core import imageio
 from ..core.config import Config, seed_setting, setting
 from ..core.errors import InputError
 from ..core.progress import Progress, plan
-from ..inputs import imageio
+from ..formats import folder_fingerprint
 from ..models.checkpoints import data_fingerprint, save_checkpoint
 from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
 from ..runtime.output import check_apart
-from ..runtime.stage import folder_fingerprint
 from ..sim import moves
 from .arrays import arrays_once, cache_dir
 from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics

@@ -408,7 +408,7 @@ def test_no_face_is_lost_at_detection_on_real_lfw_photos():
     """The photos of lfw-dev-fold10 where dlib's HOG detector finds no face: the CNN detector
     aligns each; a photo with no face at all is aligned at its centre only when asked."""
     pytest.importorskip("dlib")
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.inputs.faces import align
     from occgen.sim import template
 
@@ -435,7 +435,7 @@ def test_no_face_is_lost_at_detection_on_real_lfw_photos():
 def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeyed():
     pytest.importorskip("torch")
     from occgen.evaluation import active
-    from occgen.evaluation.policy import fit_loop_rule
+    from occgen.models.policy import fit_loop_rule
 
     rng = np.random.default_rng(3)
     labels = np.array([0] * 40 + [1] * 60)
@@ -565,7 +565,7 @@ def test_the_documented_cplfw_and_bin_examples_run(tmp_path, small_models, sampl
     pytest.importorskip("dlib")
     import shutil
 
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.inputs.faces.align import canonical_with_path
 
     lfw_list = tmp_path / "pairs.txt"

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from occgen import formats, storage
-from occgen.inputs import imageio
+from occgen.core import imageio
 from occgen.inputs.faces.recordio import IRHeader, RecordIOFaces, write_recordio
 
 from conftest import SAMPLE, run_cli
@@ -148,7 +148,7 @@ def test_text_inputs_in_a_wrong_encoding_name_the_file(sample_objects, tmp_path)
 
 
 def test_faces_with_alpha_are_flattened_onto_black(tmp_path):
-    from occgen.inputs import imageio
+    from occgen.core import imageio
 
     rgba = np.zeros((112, 112, 4), np.uint8)
     rgba[:, :, :3] = (10, 200, 30)  # a colour under the transparent half that must not show

@@ -79,7 +79,7 @@ def test_a_fifo_as_an_identity_list_is_refused(sample_objects, tmp_path):
 
 
 def test_every_read_of_a_user_file_has_a_bound_for_its_kind(tmp_path, monkeypatch):
-    from occgen.inputs import userfiles
+    from occgen.core import userfiles
 
     big = tmp_path / "big.txt"
     big.write_bytes(b"x" * 5000)
@@ -158,7 +158,7 @@ def test_a_recordio_record_longer_than_any_face_is_refused(tmp_path, monkeypatch
 # ----------------------------------------------------------------------- outputs apart from inputs
 
 def test_every_decoded_format_has_a_pixel_limit():
-    from occgen.inputs import imageio
+    from occgen.core import imageio
 
     big = 20000
     headers = {

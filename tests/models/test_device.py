@@ -14,8 +14,9 @@ pytest.importorskip("dlib")
 from occgen import formats  # noqa: E402
 from occgen.core.errors import ConfigError  # noqa: E402
 from occgen.models import device  # noqa: E402
+from occgen.models.recognizers import feature_info  # noqa: E402
 from occgen.models.recognizers.dlib import DlibRecognizer  # noqa: E402
-from occgen.stages.embed import EmbedConfig, embed, feature_info  # noqa: E402
+from occgen.stages.embed import EmbedConfig, embed  # noqa: E402
 from occgen.train import ApdcConfig, MrConfig, load_pairs, train_apdc, train_mr  # noqa: E402
 
 
@@ -48,7 +49,7 @@ def test_devices_resolve_and_bad_ones_are_refused_with_the_reason(small_pairs, t
 
 
 def test_fp32_on_the_cpu_is_the_reference_port_and_bf16_stays_near_it(small_pairs):
-    from occgen.inputs import imageio
+    from occgen.core import imageio
 
     rows = formats.read_table(small_pairs, ["image"]).slice(0, 24).to_pylist()
     faces = np.stack([imageio.decode_rgb(r["image"]["bytes"]) for r in rows])

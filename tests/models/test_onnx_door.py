@@ -199,7 +199,7 @@ def test_non_finite_output_is_stopped_with_the_models_name(tmp_path):
 # ----------------------------------------------------------------------------------------- SFace
 
 def _aligned_sample_faces(n=12):
-    from occgen.inputs.imageio import decode_rgb
+    from occgen.core.imageio import decode_rgb
 
     from conftest import SAMPLE
 

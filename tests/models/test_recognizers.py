@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from occgen.inputs.imageio import decode_rgb
+from occgen.core.imageio import decode_rgb
 from occgen.models.recognizers import RecognizerError, load
 
 from conftest import LFW

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from occgen import formats
-from occgen.inputs import imageio
+from occgen.core import imageio
 from occgen.inputs.faces import BadFace, open_faces
 from occgen.inputs.faces.recordio import IRHeader, RecordIOFaces, pack_record, read_record, write_recordio
 from occgen.inputs.faces.tsv import TsvFaces

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from occgen import formats
-from occgen.inputs import imageio
+from occgen.core import imageio
 from occgen.inputs.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
 from occgen.stages.extract import ExtractConfig, extract
 

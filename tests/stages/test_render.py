@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from occgen import formats, storage
-from occgen.inputs import imageio
+from occgen.core import imageio
 from occgen.sim import camera, template
 from occgen.sim.camera import Scene
 from occgen.sim.moves import AXIS

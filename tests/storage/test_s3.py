@@ -320,7 +320,7 @@ def test_of_two_runs_taking_the_lock_at_once_exactly_one_gets_it(s3):
 def _recordio(folder, n):
     import numpy as np
 
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.inputs.faces.recordio import IRHeader, write_recordio
 
     rng = np.random.default_rng(0)
@@ -403,7 +403,7 @@ def test_embed_and_train_read_their_folders_from_the_bucket(s3, small_pairs, sma
 
 def test_an_object_larger_than_its_kind_is_refused_without_being_fetched(s3, monkeypatch):
     from occgen import storage
-    from occgen.inputs import userfiles
+    from occgen.core import userfiles
 
     s3.client().put_object(Bucket="out", Key="big/photo.jpg", Body=b"x" * 5000)
     monkeypatch.setitem(userfiles.LIMITS, "photo", 1000)
@@ -458,7 +458,7 @@ def test_a_tsv_in_a_bucket_is_indexed_once_and_read_by_byte_ranges(s3, tmp_path,
 
     import numpy as np
 
-    from occgen.inputs import imageio
+    from occgen.core import imageio
     from occgen.inputs.faces import open_faces
 
     rng = np.random.default_rng(1)

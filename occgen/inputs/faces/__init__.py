@@ -19,9 +19,9 @@ from typing import Iterator, Protocol
 import numpy as np
 
 from ... import storage
+from ...core import imageio
 from ...core.errors import InputError, OccgenError
 from ...core.registry import Registry
-from .. import imageio
 from . import align
 
 #: the face sources by name, each a module with ``open_source(location) -> FaceSource``; a plug-in

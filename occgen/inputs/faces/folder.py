@@ -9,8 +9,8 @@ import os
 from typing import Iterator
 
 from ... import storage
+from ...core import userfiles
 from ...core.errors import InputError
-from .. import userfiles
 from . import BadFace, FaceRecord, face_record
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}

@@ -30,8 +30,8 @@ from typing import BinaryIO, Iterator
 import numpy as np
 
 from ... import storage
+from ...core import userfiles
 from ...core.errors import InputError
-from .. import userfiles
 from . import BadFace, FaceRecord, face_record
 
 MAGIC = 0xCED7230A

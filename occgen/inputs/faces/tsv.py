@@ -14,8 +14,8 @@ from typing import Iterator
 import numpy as np
 
 from ... import storage
+from ...core import userfiles
 from ...core.errors import InputError
-from .. import userfiles
 from . import BadFace, FaceRecord, face_record
 
 #: the longest line read (a face of 256 MB in base64): a file with a longer one is refused, not read

@@ -19,6 +19,7 @@ import numpy as np
 
 from ...core.errors import OccgenError
 from ...core.registry import Registry
+from ...formats.inputs import open_input
 
 #: the recognizers that need no file of the user's, and the one every command uses unless told
 OFFLINE = ("dlib", "sface")
@@ -127,3 +128,12 @@ def normalise(embeddings: np.ndarray) -> np.ndarray:
     """L2-normalised rows."""
     e = np.asarray(embeddings, np.float32)
     return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+
+
+def feature_info(features_dir: str) -> dict:
+    """The recognizer id, feature map name and shape recorded by an embed run."""
+    c = open_input(features_dir, ["features"], complete=False)["config"]
+    return {"recognizer": c["recognizer"], "recognizer_id": c["recognizer_id"], "feature_map": c["feature_map"],
+            "map_shape": tuple(c["map_shape"]), "embedding_size": c["embedding_size"],
+            "precision": c.get("precision", "fp32"), "recognizer_options": dict(c.get("recognizer_options") or {}),
+            "data_sha256": (c.get("inputs") or {}).get("data_sha256")}

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...inputs import userfiles
+from ...core import userfiles
 
 MODEL_FILE = "dlib_face_recognition_resnet_model_v1.dat"
 # (filters, blocks, first block halves the resolution) per level, input side first.

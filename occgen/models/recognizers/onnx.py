@@ -34,9 +34,8 @@ import cv2
 import numpy as np
 
 from ... import storage
-from ...core import stopping
+from ...core import stopping, userfiles
 from ...core.errors import first_line
-from ...inputs import userfiles
 from . import Recognizer, RecognizerError
 
 #: ONNX element types occgen can feed, as NumPy types: float32, float16, float64

@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 from importlib import resources
 
-from ...inputs import userfiles
+from ...core import userfiles
 from . import RecognizerError
 from .onnx import OnnxRecognizer
 

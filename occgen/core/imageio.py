@@ -11,7 +11,7 @@ import struct
 import cv2
 import numpy as np
 
-from ..core.errors import OccgenError
+from .errors import OccgenError
 
 MAX_PIXELS = 100_000_000  # refuse photos above this before decoding them
 

@@ -5,7 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from .verification import best_threshold
+#: thresholds tried on the squared distance of unit vectors (0..4), as insightface does
+THRESHOLDS = np.arange(0.0, 4.0, 0.01)
+
+
+def best_threshold(dist: np.ndarray, same: np.ndarray, thresholds: np.ndarray = THRESHOLDS) -> float:
+    """The threshold of ``thresholds`` with the highest balanced accuracy (the mean of the true
+    accept and true reject rates) on pairs of distances ``dist``: one threshold, chosen once."""
+    dist, same = np.asarray(dist, np.float64), np.asarray(same, bool)
+    # by counts over the sorted distances: memory of the pairs, not of pairs x thresholds
+    genuine, impostor = np.sort(dist[same]), np.sort(dist[~same])
+    tar = np.searchsorted(genuine, thresholds, side="left") / len(genuine)
+    trr = 1 - np.searchsorted(impostor, thresholds, side="left") / len(impostor)
+    return float(thresholds[int(np.argmax((tar + trr) / 2))])
+
 
 #: the share of the APDC's occluded validation scenes on which the closed loop would still move again
 LOOP_KEEP_RATE = 0.95

@@ -17,7 +17,7 @@ import re
 import stat
 from pathlib import Path
 
-from ..core.errors import InputError
+from .errors import InputError
 
 #: the largest file of each kind that occgen reads (bytes)
 LIMITS = {
