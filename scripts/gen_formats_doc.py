@@ -9,7 +9,7 @@ sys.path.insert(0, str(ROOT))  # the package's own tables: the moves, the report
 
 HEADER = """# Formats
 
-Generated from the files in `schemas/` by `scripts/gen_formats_doc.py`; those files are the source of
+Generated from the files in `occgen/schemas/` by `scripts/gen_formats_doc.py`; those files are the source of
 truth (the shard writer builds its Arrow schema from them and `occgen inspect --verify` checks shards
 against them).
 

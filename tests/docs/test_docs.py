@@ -1,5 +1,6 @@
 import importlib.util
 import json
+import re
 
 import pytest
 
@@ -115,3 +116,28 @@ def test_the_readmes_demo_time_is_the_measured_one():
     assert found == gen.sentence(timing), "README.md's demo time is stale: run python scripts/time_demo.py --render"
     assert timing["command"] == "occgen demo --out demo-out" and timing["seconds"] > 0
     assert set(timing["steps"]) >= {"compose", "render", "embed", "train apdc", "train mr", "eval"}
+
+
+def test_the_architecture_doc_names_every_module_in_its_room():
+    """docs/architecture.md draws the tree of rooms: a module added, moved or removed shows there."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    tree = text.split("## The rooms", 1)[1].split("```", 2)[1]
+    words: dict[str, set[str]] = {}
+    room = ""
+    for line in tree.splitlines()[1:]:
+        head = line[2:].split(" ", 1)[0]
+        if line.startswith("  ") and not line.startswith("   ") and head.endswith("/"):
+            room = head.rstrip("/")
+        elif line.startswith("  ") and not line.startswith("   "):
+            room = ""  # the package root's line
+        words.setdefault(room, set()).update(w.strip(",()") for w in line.split())
+    for path in sorted((ROOT / "occgen").rglob("*.py")):
+        parts = path.relative_to(ROOT / "occgen").parts
+        if path.name == "__init__.py" and len(parts) > 1 or parts[0] == "sample":
+            continue
+        room = parts[0] if len(parts) > 1 else ""
+        name = path.name if room == "" else ("/".join(parts[1:-1]) + "/" if len(parts) > 2 else "") + path.stem
+        named = words.get(room, set())
+        assert path.stem in named or path.name in named or name in named, f"{path} is not in docs/architecture.md"
+    linked = re.findall(r"\]\(\.\./([^)#]+)", text)
+    assert linked and all((ROOT / link).exists() for link in linked), [p for p in linked if not (ROOT / p).exists()]
