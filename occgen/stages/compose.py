@@ -159,6 +159,24 @@ def _counters(move_set: MoveSet) -> dict:
 
 
 @dataclass
+class Drawn:
+    """A sample's random choices, drawn before anything is rendered: ``label``, the move drawn
+    (the scene's own label may be another, shorter way out); the parallax ``gain``; the face (its
+    index in the source, and its record, JPEG and decoded pixels) and the ``rejected`` faces' reasons
+    before it; an occluded sample's ``scene`` (:class:`occgen.sim.scene.DrawnScene`); the occluders
+    ``placed`` (the scene's, or a none sample's object beside the face)."""
+
+    sample_id: int
+    label: int
+    gain: float
+    face_index: int
+    face: tuple
+    rejected: list
+    scene: object
+    placed: list
+
+
+@dataclass
 class ComposeTask:
     cfg: ComposeConfig
     objects: ObjectBank
@@ -209,33 +227,29 @@ class ComposeTask:
     def _object(self, j: int) -> np.ndarray:
         return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png(j)))
 
-    def draw(self, sample_id: int, counters: dict) -> dict:
-        """Draw and render sample ``sample_id``; return its row."""
-        cfg = self.cfg
-        settings, move_set = self.settings, self.move_set
+    def draw(self, sample_id: int) -> "Drawn":
+        """Every random choice of sample ``sample_id``, from its own stream, in the stream's order:
+        its move, its parallax gain, its face (past unusable ones), and its occluders (placed and
+        labelled by :func:`occgen.sim.scene.draw_scene`), or for a ``none`` sample, maybe an
+        object beside the face."""
+        cfg, settings, move_set = self.cfg, self.settings, self.move_set
         rng = np.random.default_rng([cfg.seed, COMPOSE_STAGE, sample_id])
         label = 0 if rng.random() < cfg.none_fraction else int(rng.integers(1, len(move_set)))
         gain = float(rng.uniform(*cfg.gain))
+        rejected = []
         for _ in range(64):
             k = int(rng.integers(self._population))
             fi = k if self.face_indices is None else int(self.face_indices[k])
             try:
-                rec, face_jpeg, face = self._face(fi)
+                face = self._face(fi)
                 break
             except BadFace as e:
-                counters["face_rejections"] += 1
-                reason = e.reason
-                counters["face_rejection_reasons"][reason] = counters["face_rejection_reasons"].get(reason, 0) + 1
+                rejected.append(e.reason)
         else:
             raise ComposeError("64 face draws in a row were unusable; check the face source")
-        row = {"sample_id": sample_id, "face_id": rec.face_id, "identity": rec.identity, "face_index": fi,
-               "object_id": "", "category": "", "label": label, "side": "", "occlusion_target": 0.0,
-               "parallax_gain": gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
-               "object_height": 0, "object_scale": 0.0, "soften": cfg.soften, "rescales": 0, "redraws": 0}
-        placed: list = []
-        drawn = None
+        drawn, placed = None, []
         if label:
-            drawn = scene.draw_scene(rng, settings, face, gain, draw_target=lambda r: r.uniform(*cfg.occlusion),
+            drawn = scene.draw_scene(rng, settings, face[2], gain, draw_target=lambda r: r.uniform(*cfg.occlusion),
                                      draw_move=lambda r: label, sides_of=move_set, move_set=move_set,
                                      n_objects=len(self.objects), get_object=self._object, tries=TARGET_REDRAWS,
                                      as_stored=True)
@@ -243,9 +257,6 @@ class ComposeTask:
                 raise ComposeError(f"sample {sample_id}: no object reached any of {TARGET_REDRAWS} occlusion targets "
                                    f"in {cfg.occlusion[0]}:{cfg.occlusion[1]} within tolerance {cfg.tolerance}; "
                                    "widen occlusion or scale, or raise tolerance")
-            counters["target_redraws"] += drawn.target_redraws
-            row["occlusion_target"] = drawn.target
-            row["rescales"], row["redraws"] = drawn.rescales, drawn.redraws
             placed = drawn.placed
         elif rng.random() < cfg.none_beside:
             sides = move_set.sides
@@ -258,43 +269,71 @@ class ComposeTask:
             spot = placement.place_beside(occluder, side, offset, margin)
             if spot is not None:
                 placed = [scene.Placed(j, side, occluder, spot[0], spot[1], factor)]
-                counters["none_with_object"] += 1
-        if drawn is not None:  # its occluders composited once, by draw_scene
-            view_of = drawn.view
+        return Drawn(sample_id, label, gain, fi, face, rejected, drawn, placed)
+
+    def row(self, d: "Drawn") -> dict:
+        """The row of a drawn sample: its ids, its placement, its needed moves, and its views
+        rendered and encoded (the clean face, x_t, the occluder's mask and its pixels)."""
+        cfg, move_set = self.cfg, self.move_set
+        rec, face_jpeg, face = d.face
+        row = {"sample_id": d.sample_id, "face_id": rec.face_id, "identity": rec.identity, "face_index": d.face_index,
+               "object_id": "", "category": "", "label": d.label, "side": "", "occlusion_target": 0.0,
+               "parallax_gain": d.gain, "object_x": 0.0, "object_y": 0.0, "object_width": 0,
+               "object_height": 0, "object_scale": 0.0, "soften": cfg.soften, "rescales": 0, "redraws": 0}
+        if d.scene is not None:  # its occluders composited once, by draw_scene
+            view_of = d.scene.view
+            row.update(occlusion_target=d.scene.target, rescales=d.scene.rescales, redraws=d.scene.redraws,
+                       label=d.scene.label)  # a thin occluder on the face's axis can clear sooner the other way
         else:
-            occluder, x, y = scene.union(placed)
-            view_of = Scene(face, occluder, float(x), float(y), gain)
+            occluder, x, y = scene.union(d.placed)
+            view_of = Scene(face, occluder, float(x), float(y), d.gain)
         occluder, x, y = view_of.occluder, view_of.x, view_of.y
-        if placed:
-            first = placed[0]
-            row.update(object_id=self.objects.ids[first.object_index], category=self.objects.categories[first.object_index],
-                       side=first.side, object_x=float(x), object_y=float(y), object_width=int(occluder.shape[1]),
-                       object_height=int(occluder.shape[0]), object_scale=first.scale)
-        row["occluder_ids"] = [self.objects.ids[p.object_index] for p in placed]
-        row["occluder_sides"] = [p.side for p in placed]
-        row["needed_distances"] = [0.0] * len(move_set.occluding)
-        if drawn is not None:
-            row["needed_distances"] = drawn.distances
-            if drawn.label != label:  # a thin occluder on the face's axis can clear sooner the other way
-                counters["relabelled"] += 1
-                label = row["label"] = drawn.label
+        if d.placed:
+            first = d.placed[0]
+            row.update(object_id=self.objects.ids[first.object_index],
+                       category=self.objects.categories[first.object_index], side=first.side, object_x=float(x),
+                       object_y=float(y), object_width=int(occluder.shape[1]), object_height=int(occluder.shape[0]),
+                       object_scale=first.scale)
+        row["occluder_ids"] = [self.objects.ids[p.object_index] for p in d.placed]
+        row["occluder_sides"] = [p.side for p in d.placed]
+        row["needed_distances"] = d.scene.distances if d.scene is not None else [0.0] * len(move_set.occluding)
         image, mask = camera.view(view_of)
-        occlusion = template.occlusion(mask, cfg.occlusion_of)
+        sid = d.sample_id
         row.update(
-            face=imageio.image_cell(face_jpeg, f"{sample_id}_face.jpg"),
-            image=imageio.image_cell(imageio.encode_jpeg(image, cfg.jpeg_quality), f"{sample_id}.jpg"),
-            mask=imageio.image_cell(imageio.encode_png(mask, level=0), f"{sample_id}_mask.png"),
-            occluder=imageio.image_cell(imageio.encode_png(occluder, level=0), f"{sample_id}_occluder.png")
+            face=imageio.image_cell(face_jpeg, f"{sid}_face.jpg"),
+            image=imageio.image_cell(imageio.encode_jpeg(image, cfg.jpeg_quality), f"{sid}.jpg"),
+            mask=imageio.image_cell(imageio.encode_png(mask, level=0), f"{sid}_mask.png"),
+            occluder=imageio.image_cell(imageio.encode_png(occluder, level=0), f"{sid}_occluder.png")
             if occluder is not None else None,
-            occlusion=occlusion,
+            occlusion=template.occlusion(mask, cfg.occlusion_of),
         )
+        return row
+
+    def count(self, d: "Drawn", row: dict, counters: dict) -> None:
+        """Add a sample to its shard's counters: the faces rejected on the way, the redraws and
+        rescales, a relabel, a none sample with an object beside it, its label, its occluders and
+        its occlusion."""
+        for reason in d.rejected:
+            counters["face_rejections"] += 1
+            counters["face_rejection_reasons"][reason] = counters["face_rejection_reasons"].get(reason, 0) + 1
+        if d.scene is not None:
+            counters["target_redraws"] += d.scene.target_redraws
+            counters["relabelled"] += d.scene.label != d.label
+        elif d.placed:
+            counters["none_with_object"] += 1
         counters["samples"] += 1
-        counters["labels"][move_set.names[label]] += 1
-        counters["occluders"][str(len(placed))] = counters["occluders"].get(str(len(placed)), 0) + 1
+        counters["labels"][self.move_set.names[row["label"]]] += 1
+        counters["occluders"][str(len(d.placed))] = counters["occluders"].get(str(len(d.placed)), 0) + 1
         counters["rescales"] += row["rescales"]
         counters["redraws"] += row["redraws"]
-        bucket = f"{math.floor(occlusion * 10) / 10:.1f}"
+        bucket = f"{math.floor(row['occlusion'] * 10) / 10:.1f}"
         counters["occlusion_histogram"][bucket] = counters["occlusion_histogram"].get(bucket, 0) + 1
+
+    def sample(self, sample_id: int, counters: dict) -> dict:
+        """Draw sample ``sample_id``, make its row and count it."""
+        drawn = self.draw(sample_id)
+        row = self.row(drawn)
+        self.count(drawn, row, counters)
         faults.reached("compose_sample")
         return row
 
@@ -304,7 +343,7 @@ class ComposeTask:
         first, end = index * n, min(self.cfg.num, (index + 1) * n)
         with formats.ShardWriter(self.out_dir, index, TABLE, scene.RAW_IMAGES, labels=self.move_set.names) as writer:
             for start in range(first, end, formats.PART_ROWS):
-                writer.write([self.draw(i, counters) for i in range(start, min(end, start + formats.PART_ROWS))])
+                writer.write([self.sample(i, counters) for i in range(start, min(end, start + formats.PART_ROWS))])
         return writer.entry, counters
 
 

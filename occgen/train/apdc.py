@@ -216,46 +216,64 @@ def train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None = None)
         return _train_apdc(cfg, out_path, progress, threads)
 
 
-def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
-    storage.local_only(out_path, "a checkpoint is written to a local disk only")
-    started = time.perf_counter()
-    placement = resolve(cfg.device, cfg.precision)
+@dataclass
+class _Data:
+    """What the APDC learns from: the features (:func:`load_features`), the move set of the
+    pairs, the people held out for validation, and the training rows with their mirrors."""
 
+    features: dict
+    move_set: object
+    val_ids: set
+    train: np.ndarray  # a mask over the rows
+    val: np.ndarray
+    use_mirror: bool
+
+    @property
+    def labels(self) -> np.ndarray:
+        return self.features["labels"]
+
+
+def _data(cfg: ApdcConfig, out_path: str) -> _Data:
     check_apart(cache_dir(cfg.cache, out_path), [cfg.data, cfg.features])  # the cache is written, the inputs never
     f = load_features(cfg.features, cfg.data, cache_dir(cfg.cache, out_path))
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
-    train = ~val
     labels = f["labels"]
     move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
     if len(labels) and int(labels.max()) >= len(move_set):
         raise TrainError(f"{cfg.features} holds label {int(labels.max())}, which the {move_set.name} moves of "
                          f"{cfg.data} do not have")
-    mirrored = move_set.mirror_labels[labels[train]]
-    use_mirror = cfg.mirror and f["mirror_maps"] is not None
-    results = {}
+    return _Data(f, move_set, val_ids, ~val, val, cfg.mirror and f["mirror_maps"] is not None)
+
+
+def _fit_heads(cfg: ApdcConfig, d: _Data, placement, progress: Progress | None) -> dict:
+    """The head on the feature map (the APDC) and, to compare, one on the embedding alone, each
+    on the training rows and their mirrors, scored on the held-out people."""
+    f, labels, train, val = d.features, d.labels, d.train, d.val
+    mirrored = d.move_set.mirror_labels[labels[train]]
     rows, val_rows = np.flatnonzero(train), np.flatnonzero(val)
+    results = {}
     for name, key in (("feature_map", "maps"), ("embedding", "embeddings")):
-        x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if use_mirror else []))
-        y = np.concatenate([labels[train], mirrored]) if use_mirror else labels[train]
+        x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if d.use_mirror else []))
+        y = np.concatenate([labels[train], mirrored]) if d.use_mirror else labels[train]
         results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
-                                        progress, placement, len(move_set))
-    model, m = results["feature_map"]
-    loop_rule = fit_loop_rule(m.pop("val_log_none"), labels[val])
-    threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], labels[train], cfg.seed)
-    results["embedding"][1].pop("val_log_none")
-    counts = np.bincount(labels[train], minlength=len(move_set))
-    majority = float((labels[val] == counts.argmax()).mean())
-    info = f["info"]
+                                        progress, placement, len(d.move_set))
+    return results
+
+
+def _metrics(cfg: ApdcConfig, d: _Data, results: dict, loop_rule: dict, threshold: dict, placement, threads: int,
+             started: float) -> dict:
+    m, train, val, labels, info = results["feature_map"][1], d.train, d.val, d.labels, d.features["info"]
+    counts = np.bincount(labels[train], minlength=len(d.move_set))
     metrics = {
-        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(move_set.names),
-        "moves": move_set.name,
-        "constant_accuracy": majority,
+        "val_accuracy": m["val_accuracy"], "confusion": m["confusion"], "class_names": list(d.move_set.names),
+        "moves": d.move_set.name,
+        "constant_accuracy": float((labels[val] == counts.argmax()).mean()),
         "embedding_head": {"val_accuracy": results["embedding"][1]["val_accuracy"],
                            "confusion": results["embedding"][1]["confusion"]},
-        "train_size": int(train.sum()) * (2 if use_mirror else 1), "val_size": int(val.sum()),
-        "train_scenes": int(train.sum()), "mirror": use_mirror,
-        "val_identities": sorted(val_ids), "train_identities": sorted(set(f["identities"][train])),
+        "train_size": int(train.sum()) * (2 if d.use_mirror else 1), "val_size": int(val.sum()),
+        "train_scenes": int(train.sum()), "mirror": d.use_mirror,
+        "val_identities": sorted(d.val_ids), "train_identities": sorted(set(d.features["identities"][train])),
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
         "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision,
@@ -263,7 +281,26 @@ def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threa
         "seconds": round(time.perf_counter() - started, 2),
     }
     metrics["samples_per_second"] = round(2 * cfg.epochs * metrics["train_size"] / metrics["seconds"], 1)
-    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, move_set.names,
+    return metrics
+
+
+def _train_apdc(cfg: ApdcConfig, out_path: str, progress: Progress | None, threads: int) -> dict:
+    """Load what the APDC learns from, fit both heads, fit the policy the evaluation and a robot
+    use (the closed loop's stopping rule, the verification threshold), then write the checkpoint
+    and its metrics."""
+    storage.local_only(out_path, "a checkpoint is written to a local disk only")
+    started = time.perf_counter()
+    placement = resolve(cfg.device, cfg.precision)
+    d = _data(cfg, out_path)
+    results = _fit_heads(cfg, d, placement, progress)
+    model, m = results["feature_map"]
+    loop_rule = fit_loop_rule(m.pop("val_log_none"), d.labels[d.val])
+    f, train = d.features, d.train
+    threshold = fit_verification_threshold(f["embeddings"][train], f["identities"][train], d.labels[train], cfg.seed)
+    results["embedding"][1].pop("val_log_none")
+    metrics = _metrics(cfg, d, results, loop_rule, threshold, placement, threads, started)
+    info = f["info"]
+    save_checkpoint(out_path, "apdc", model, cfg.to_dict(), metrics, d.move_set.names,
                     inputs=data_fingerprint(cfg.data, cfg.features),
                     recognizer=info["recognizer"], recognizer_precision=info["precision"],
                     recognizer_options=info["recognizer_options"],
