@@ -13,6 +13,8 @@ in ``cli/`` included, as ``occgen.cli``):
 * imports against the rooms' order: a module of one room (``occgen.core``, ``occgen.storage``, ...)
   that imports a room above it in :data:`ROOMS`, or a sibling, other than the crossings
   :data:`CROSSINGS` names with their reasons;
+* signal handlers: modules outside ``occgen.runtime.signals`` that set how a signal is handled
+  (``signal.signal``, ``pthread_sigmask``, ``set_wakeup_fd``);
 * lock takers: modules outside the output shell (``occgen.runtime.output``, ``occgen.runtime.stage``,
   ``occgen.storage``) that take a lock or open an output themselves.
 
@@ -38,6 +40,7 @@ ROOMS = [{"schemas"}, {"core"}, {"storage"}, {"sim"}, {"formats"}, {"inputs"}, {
 CROSSINGS = {("occgen.core.config", "storage"): "a path field refuses a URL, and only storage says what a URL is"}
 SHELL = ("occgen.runtime.output", "occgen.runtime.stage", "occgen.storage")
 LOCKS = {"lock_for", "FolderLock", "ObjectLock", "open_output"}
+SIGNAL_SETTERS = {"signal", "pthread_sigmask", "set_wakeup_fd"}
 #: the dependencies whose import costs the CLI's start (torch alone takes about a second) or that are
 #: optional extras: an occgen module that loads one at import may be imported inside a function
 HEAVY = {"torch", "onnxruntime", "dlib", "ray", "lance", "webdataset", "datasets", "pandas", "matplotlib"}
@@ -71,6 +74,7 @@ def _resolve(name: str, node: ast.ImportFrom | ast.Import, package: str, known) 
 def graph():
     known = modules()
     top, hidden, askers, lockers, outside = {}, [], [], [], {}
+    handlers = []
     for name, path in known.items():
         tree = ast.parse(path.read_text(), str(path))
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
@@ -96,7 +100,10 @@ def graph():
                     askers.append(name)
                 if called in LOCKS and not name.startswith(SHELL):
                     lockers.append(name)
-    return top, hidden, sorted(set(askers)), sorted(set(lockers)), outside
+            if isinstance(node, ast.Attribute) and node.attr in SIGNAL_SETTERS and isinstance(node.value, ast.Name) \
+                    and node.value.id == "signal" and name != "occgen.runtime.signals":
+                handlers.append(name)
+    return top, hidden, sorted(set(askers)), sorted(set(lockers)), outside, sorted(set(handlers))
 
 
 def _type_checking(test: ast.expr) -> bool:
@@ -188,7 +195,7 @@ def _parents(name: str) -> set[str]:
 
 
 def main() -> None:
-    top, hidden, askers, lockers, outside = graph()
+    top, hidden, askers, lockers, outside, handlers = graph()
     heavy = heavy_modules(top, outside)
     light = sorted({(a, b) for a, b in hidden if b not in heavy})
     # a package's __init__ that re-exports its own modules is not a cycle with them
@@ -205,7 +212,8 @@ def main() -> None:
             ("modules outside storage that ask whether a location is a URL", askers),
             ("stage-to-stage imports", stage_imports),
             ("imports against the rooms' order", against_the_order(top, hidden)),
-            ("modules outside the output shell that take a lock or open an output", lockers)]
+            ("modules outside the output shell that take a lock or open an output", lockers),
+            ("modules outside runtime.signals that set how a signal is handled", handlers)]
     for title, items in rows:
         print(f"{len(items):4d}  {title}")
         if "--list" in sys.argv:

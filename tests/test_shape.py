@@ -13,7 +13,7 @@ def test_the_rooms_stay_apart_and_only_storage_asks_whether_a_location_is_a_url(
     counts = {m.group(2): int(m.group(1)) for m in re.finditer(r"^\s*(\d+)\s+(\S.*)$", proc.stdout, re.M)}
     must_be_none = ["cycles", "cycles through imports hidden inside functions",
                     "modules outside storage that ask whether a location is a URL", "stage-to-stage imports",
-                    "imports against the rooms' order",
+                    "imports against the rooms' order", "modules outside runtime.signals that set how a signal is handled",
                     "modules outside the output shell that take a lock or open an output"]
     light = next(k for k in counts if k.startswith("of them, of modules that load no heavy dependency"))
     for title in must_be_none + [light]:

@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 import shlex
 import signal
-import socket
 import sys
-import threading
 import time
 import warnings
 
@@ -17,11 +14,10 @@ import click
 from tqdm import tqdm
 
 from occgen import api
-from occgen.core import stopping
 from occgen.core.errors import ConfigError, OccgenError, OccgenWarning
+from occgen.runtime import signals
 from occgen.runtime.engine import ENGINES
 
-from . import _interrupted_while_starting
 from .options import LocalPath, Location, error_line
 
 
@@ -53,66 +49,6 @@ def _not_async_leftover(record: logging.LogRecord) -> bool:
 logging.getLogger("asyncio").addFilter(_not_async_leftover)
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP (a scheduler's kill, a preemption, a closed terminal), raised where Ctrl-C
-    would be, so that a run ends the same way: workers stopped, finished shards kept."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _terminated(signum, frame):
-    raise Terminated(signum)
-
-
-_ENDINGS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-_watching = False
-_wakeup: list = []
-
-
-def _exit_now(signum: int, why: str) -> None:
-    name = signal.Signals(signum).name
-    sys.stderr.write(f"\nstopped by {name}: {why}; exiting now (run the same command again to resume)\n")
-    sys.stderr.flush()
-    os._exit(128 + signum)
-
-
-def _watch_endings() -> None:
-    """A first SIGINT, SIGTERM or SIGHUP asks for a clean stop (KeyboardInterrupt in the main
-    thread, and :func:`occgen.core.stopping.request_stop` for native work a signal cannot interrupt);
-    if the run has not ended ``OCCGEN_STOP_GRACE`` seconds later, or at a second signal, the
-    process exits at once.  Python's C-level handler writes each signal's number to a wakeup
-    socket as the signal arrives, so this thread hears it even while the main thread is held in
-    native code or in a call to a store that does not answer."""
-    global _watching
-    if _watching:
-        return
-    grace = stopping.stop_grace()  # checked before any work: a bad value is one line
-    ours, theirs = socket.socketpair()
-    theirs.setblocking(False)
-    signal.set_wakeup_fd(theirs.fileno(), warn_on_full_buffer=False)
-    _watching = True
-
-    def watch():
-        first = None
-        while True:
-            data = ours.recv(64)
-            for signum in data:
-                if signum not in _ENDINGS:
-                    continue
-                if first is not None:
-                    _exit_now(signum, "a second signal")
-                first = signum
-                stopping.request_stop()
-                timer = threading.Timer(grace, _exit_now, (signum, f"the run did not stop within {grace:g} s of it"))
-                timer.daemon = True
-                timer.start()
-
-    threading.Thread(target=watch, name="occgen-signals", daemon=True).start()
-    _wakeup.extend((ours, theirs))  # kept open for the life of the process
-
-
 def friendly_errors(fn):
     """Show the library's own errors (:class:`OccgenError`) as one line; a bug keeps its traceback.
     Ctrl-C, SIGTERM and SIGHUP end a run alike, with exit status 128 + the signal's number."""
@@ -120,15 +56,10 @@ def friendly_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:  # Ctrl-C is KeyboardInterrupt again
-                signal.signal(signal.SIGINT, signal.default_int_handler)
-            for ending in (signal.SIGTERM, signal.SIGHUP):
-                if signal.getsignal(ending) in (_interrupted_while_starting, signal.SIG_DFL):
-                    signal.signal(ending, _terminated)
-            _watch_endings()
+            signals.endings_as_ctrl_c()
             return fn(*args, **kwargs)
         except KeyboardInterrupt as e:
-            signum = e.signum if isinstance(e, Terminated) else signal.SIGINT
+            signum = signals.signal_of(e)
             what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
             click.echo(f"\n{what}; run the same command again to resume", err=True)
             sys.exit(128 + signum)

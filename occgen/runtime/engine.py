@@ -13,8 +13,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import secrets
-import signal
-import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator
@@ -24,6 +22,7 @@ from threadpoolctl import threadpool_limits
 from ..core.errors import ConfigError
 from ..core.registry import Registry
 from ..inputs.objectpack import default_cache_dir
+from . import signals
 
 _TASK = None
 #: imported once in the fork server, so that no worker pays for them in its first shard.  pandas
@@ -61,12 +60,7 @@ def _init_worker(task) -> None:
     _TASK = task
     import cv2
 
-    # Ctrl-C reaches the whole process group; the main process alone handles it (it stops the
-    # workers), so a worker never prints a KeyboardInterrupt traceback of its own
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGHUP, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the main process ends a worker with SIGTERM
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # held back while it was started
+    signals.for_worker()  # Ctrl-C is the main process's, which stops the workers; SIGTERM ends one
 
     threadpool_limits(limits=1, user_api="blas")  # for the life of the worker
     cv2.setNumThreads(1)
@@ -112,52 +106,11 @@ def _context(task) -> mp.context.BaseContext:
         # own start only), which would let it through to the fork server's start-up.  It ignores
         # SIGINT and SIGTERM itself; it inherits SIGHUP ignored, so that a closed terminal (SIGHUP to
         # the whole group) does not end it before the main process has stopped the workers
-        in_main = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGHUP, signal.SIG_IGN) if in_main else None
-        try:
+        with signals.sighup_ignored():
             resource_tracker.ensure_running()
-        finally:
-            if in_main:
-                signal.signal(signal.SIGHUP, previous)
-        with _sigint_deferred():  # the server, and every worker forked from it, never sees Ctrl-C
+        with signals.deferred():  # the server, and every worker forked from it, never sees Ctrl-C
             forkserver.ensure_running()
     return ctx
-
-
-#: the signals that end a run (the CLI turns SIGTERM and SIGHUP into what Ctrl-C does)
-_ENDING = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-
-@contextmanager
-def _sigint_deferred():
-    """Hold Ctrl-C back while the block starts processes; raise it once the block is over.
-
-    A KeyboardInterrupt in the middle of starting a worker would leave that worker unknown to the
-    pool, so nothing would stop it.  During the block SIGINT is only noted; the processes started
-    inherit it blocked, so none is interrupted during its start-up, before it ignores SIGINT for
-    good (``occgen.runtime.worker_preload``)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    noted = []
-    previous = {}
-    for signum in _ENDING:
-        handler = signal.getsignal(signum)
-        if signum == signal.SIGINT or callable(handler):  # a signal the process handles itself
-            previous[signum] = signal.signal(signum, lambda signum, frame: noted.append(signum))
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(previous))
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    if noted:
-        handler = previous[noted[0]]
-        if callable(handler):
-            handler(noted[0], None)
-        elif handler == signal.SIG_DFL:
-            raise KeyboardInterrupt
 
 
 def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int = 1, address: str | None = None
@@ -186,14 +139,14 @@ def run_local(task: Callable[[int], tuple], indices: Iterable[int], workers: int
 def _run_pool(task, indices: list[int], workers: int) -> Iterator[tuple]:
     ctx = _context(task)
     # the task reaches each worker once, when it starts, not with every shard
-    with _sigint_deferred():
+    with signals.deferred():
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(task,))
     with pool:
         pending = set()
         queue = iter(indices)
         try:
             for i in queue:
-                with _sigint_deferred():  # a submit may start a worker
+                with signals.deferred():  # a submit may start a worker
                     pending.add(pool.submit(_run_index, i))
                 if len(pending) >= 2 * workers:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)

@@ -8,9 +8,9 @@ It also points Arrow at the system allocator before pyarrow loads in the server:
 (docs/PERFORMANCE.md).  A value the user set is kept."""
 
 import os
-import signal
 
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
-signal.signal(signal.SIGINT, signal.SIG_IGN)
-signal.signal(signal.SIGHUP, signal.SIG_IGN)  # a closed terminal: the main process stops the workers
+from .signals import for_fork_server
+
+for_fork_server()
