@@ -31,7 +31,7 @@ bench: $(VENV)/.installed
 
 # the docs' evaluation figures, from the documented commands (about 35 minutes on two cores)
 eval-doc: $(VENV)/.installed
-	$(PY) scripts/gen_eval_doc.py
+	$(PY) -m scripts.evaldoc
 
 clean:
 	rm -rf $(VENV) .venv-latest demo-out

@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
                     help="the PyTorch port's arithmetic (dlib's own network is float32)")
-    ap.add_argument("--json", help="also write the figures to this file (scripts/gen_eval_doc.py reads it)")
+    ap.add_argument("--json", help="also write the figures to this file (scripts/evaldoc reads it)")
     args = ap.parse_args()
 
     import dlib

@@ -11,7 +11,7 @@ For each recognizer, in one run:
    one with the better validation accuracy);
 3. embed speed: faces per second on one core, on 256 aligned crops of the sample.
 
-The two recognizers' verification figures on LFW fold 10 are made by ``scripts/gen_eval_doc.py``
+The two recognizers' verification figures on LFW fold 10 are made by ``python -m scripts.evaldoc``
 with the other documented evaluations.  Prints a table and writes it with every figure to
 ``OUT/summary.json`` (``--tables`` prints an earlier run's).
 """

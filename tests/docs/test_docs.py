@@ -6,6 +6,7 @@ import pytest
 
 from occgen import formats
 from occgen.demo import EVAL_IDENTITIES
+from scripts.evaldoc import blocks, drift, scaling, settings
 
 from conftest import ROOT, run_cli
 
@@ -34,12 +35,11 @@ def test_help_explains_every_command():
 
 def test_the_docs_evaluation_tables_are_the_stored_figures():
     """Every evaluation table of the docs is written from docs/eval-results.json by
-    scripts/gen_eval_doc.py: none is typed, and none has drifted from the stored figures."""
-    gen = _script("gen_eval_doc")
-    results = json.loads(gen.RESULTS.read_text())
-    assert gen.check_docs(results) == []
-    found = {m.group(1) for doc in gen.DOCS for m in gen.MARKER.finditer(doc.read_text())}
-    assert found == set(gen.BLOCKS)  # every block is shown somewhere
+    scripts.evaldoc: none is typed, and none has drifted from the stored figures."""
+    results = json.loads(settings.RESULTS.read_text())
+    assert blocks.check_docs(results) == []
+    found = {m.group(1) for doc in settings.DOCS for m in blocks.MARKER.finditer(doc.read_text())}
+    assert found == set(blocks.BLOCKS)  # every block is shown somewhere
     for _name, entry in results["runs"].items():
         assert entry["made"]["precision"] == "fp32" and entry["made"]["seed"] == 0 and entry["made"]["commit"]
         # dlib runs in the precision asked for; SFace in its own (int8) weights, whatever is asked
@@ -49,9 +49,8 @@ def test_the_docs_evaluation_tables_are_the_stored_figures():
 
 def test_demo_runs_on_shipped_sample(tmp_path):
     # the documented run's demo (seed 0, float32): afterwards 40 of its fold-10 pairs are run again
-    gen = _script("gen_eval_doc")
-    demo = tmp_path / gen.DEFAULT_RUN
-    proc = run_cli(*gen.demo_command(gen.DEFAULT_RUN, demo))
+    demo = tmp_path / settings.DEFAULT_RUN
+    proc = run_cli(*settings.demo_command(settings.DEFAULT_RUN, demo))
     assert "demo finished" in proc.stdout
     for stage in ["objects_train", "objects_val", "scenes", "pairs", "features", "pairs_apdc"]:
         assert (demo / stage / "_manifest.json").is_file()
@@ -74,13 +73,13 @@ def test_demo_runs_on_shipped_sample(tmp_path):
         ck = load_checkpoint(str(demo / model), kind)
         assert ck["config"]["seed"] == 0 and ck["metrics"]["precision"] == "fp32"
     assert report["seed"] == 0 and report["precision"] == "fp32" and report["models"]["apdc"]["precision"] == "fp32"
-    again = run_cli(*gen.demo_command(gen.DEFAULT_RUN, demo))  # resumes, same result
+    again = run_cli(*settings.demo_command(settings.DEFAULT_RUN, demo))  # resumes, same result
     assert "demo finished" in again.stdout
     # 40 of the documented fold-10 pairs, run again with this demo's models, give the stored figures
-    if gen.DATA.is_dir():
-        differ, note = gen.cheap(tmp_path, json.loads(gen.RESULTS.read_text()), gen.DATA / "pairs.txt",
-                                 gen.DATA / "lfw-deepfunneled", make_demo=False)
-        assert differ == [], f"re-run pairs differ from docs/eval-results.json in {differ}: run scripts/gen_eval_doc.py"
+    if settings.DATA.is_dir():
+        differ, note = drift.cheap(tmp_path, json.loads(settings.RESULTS.read_text()), settings.DATA / "pairs.txt",
+                                 settings.DATA / "lfw-deepfunneled", make_demo=False)
+        assert differ == [], f"re-run pairs differ from docs/eval-results.json in {differ}: run python -m scripts.evaldoc"
         if note:  # trained on another kind of CPU or threads: their methods' columns were not compared
             import warnings
 
@@ -98,11 +97,10 @@ def test_demo_runs_on_shipped_sample(tmp_path):
 
 def test_the_scaling_tables_are_the_stored_figures():
     """docs/eval.md's scaling table, its reading and the quantile curve are written from
-    docs/scaling-results.json by scripts/scaling_curve.py: none is typed or stale."""
-    gen = _script("scaling_curve")
-    results = json.loads(gen.RESULTS.read_text())
-    text = gen.DOC.read_text()
-    assert gen.rendered(text, results) == text, "docs/eval.md is stale: run python scripts/scaling_curve.py --write"
+    docs/scaling-results.json by scripts.evaldoc.scaling: none is typed or stale."""
+    results = json.loads(scaling.RESULTS.read_text())
+    text = scaling.DOC.read_text()
+    assert scaling.rendered(text, results) == text, "docs/eval.md is stale: run python -m scripts.evaldoc.scaling --write"
     assert {p["faces"] for p in results["points"]} == {"sample", "lfw-train"}
     assert all(p["cpu"] and p["total_minutes"] > 0 for p in results["points"])
 

@@ -1,317 +1,14 @@
-"""The evaluation figures of the docs, regenerated from the commands the docs show.
-
-    python scripts/gen_eval_doc.py            # run every documented command, store the figures, write the docs
-    python scripts/gen_eval_doc.py --write    # write the docs again from the stored figures only
-    python scripts/gen_eval_doc.py --check    # fail if a doc's tables differ from the stored figures
-    python scripts/gen_eval_doc.py --cheap    # run the default demo and eval on 40 of the pairs, and fail if
-                                              # any of their per-pair figures differ from the stored run's
-
-Every run is float32 with seed 0, on LFW's fold 10 (``../shared/data/lfw-dev-fold10``, 600 pairs).
-The figures are stored in ``docs/eval-results.json``, with the commit, the time and the commands
-that made them; the docs' tables sit between ``<!-- eval-doc:NAME -->`` and
-``<!-- /eval-doc:NAME -->`` markers and are written from that file alone, so a table is never
-typed.  ``--check`` and ``--cheap`` are what the tests run.  The full run takes about 35 minutes
-on two cores (the SFace runs are most of it); ``--runs`` picks some of the runs.
-"""
+"""The docs' evaluation blocks, each written from the stored figures alone between its
+``<!-- eval-doc:NAME -->`` and ``<!-- /eval-doc:NAME -->`` markers: no table is ever typed."""
 
 from __future__ import annotations
 
-import argparse
-import json
 import re
-import subprocess
-import sys
-import time
-from pathlib import Path
 
-import numpy as np
+from occgen.evaluation.names import method_name
+from occgen.evaluation.paper import CLAIM
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "scripts"))
-
-import scaling_curve  # noqa: E402  (the lfw-train point's pipeline)
-
-DATA = ROOT.parent / "shared" / "data" / "lfw-dev-fold10"
-RESULTS = ROOT / "docs" / "eval-results.json"
-DOCS = [ROOT / "docs" / "eval.md", ROOT / "docs" / "PERFORMANCE.md"]
-OCCGEN = [sys.executable, "-m", "occgen.cli.main"]
-SEED, PRECISION = 0, "fp32"
-#: the documented runs: the demo made with this recognizer and measure, then eval on fold 10
-RUNS = {"dlib-image": ("dlib", "image"), "dlib-region": ("dlib", "region"),
-        "sface-image": ("sface", "image"), "sface-region": ("sface", "region")}
-DEFAULT_RUN = "dlib-image"
-#: the README's pipeline before one measure served compose and eval: scenes composed under the
-#: face region (compose's old default) and probes drawn under the crop (eval's old default), i.e.
-#: the dlib-region run's demo evaluated under the crop's measure (eval warns that they differ)
-BEFORE_RUN, BEFORE_DEMO = "dlib-before", "dlib-region"
-#: points of scripts/scaling_curve.py's lfw-train curve, by recognizer: dlib's best point, and the
-#: 5,000-scene point with both (SFace's APDC, on a map 12 times dlib's, trains about 12 times
-#: slower: an hour and more at 15,000 scenes on two cores).  Their outputs live in that script's
-#: work folder, shared with the curve (dlib's are the curve's own points).
-LFW_RUNS = {"lfw-dlib-15000": ("dlib", "lfw-train:15000"), "lfw-dlib-5000": ("dlib", "lfw-train:5000"),
-            "lfw-sface-5000": ("sface", "lfw-train:5000")}
-#: the runs that compare the move sets and several occluders (dlib, the crop's measure): a demo
-#: composed with these moves and occluders, then eval on fold 10 with one and with two occluders
-#: per probe; the default run is evaluated with two occluders per probe too
-MOVE_RUNS = {"axis-multi": ("axis", "1-3"), "diagonal-multi": ("diagonal", "1-3")}
-PROBE_OCCLUDERS = ("1", "2")
-COMPARED = ("apdc_mr", "apdc_mr_3")
-#: the pairs the cheap check runs again (a balanced subset, as --max-pairs takes it)
-CHEAP_PAIRS = 40
-CHECKED = ("distance", "moves", "travel")
-MAIN_METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle", "clean")
-
-
-def demo_command(run: str, out: Path, *extra: str) -> list[str]:
-    recognizer, measure = RUNS[run]
-    return ["demo", "--recognizer", recognizer, "--occlusion-of", measure, "--seed", str(SEED), "--precision",
-            PRECISION, "--out", str(out), *extra]
-
-
-def eval_command(run: str, demo: Path, report: Path, pairs: Path, images: Path, *extra: str) -> list[str]:
-    measure = RUNS[run][1]
-    return ["eval", "--protocol", "lfw", "--pairs", str(pairs), "--images", str(images), "--objects",
-            str(demo / "objects_val"), "--apdc", str(demo / "apdc.pt"), "--mr", str(demo / "mr.pt"),
-            "--compare-mr", str(demo / "mr_label.pt"), "--occlusion-of", measure, "--seed", str(SEED),
-            "--precision", PRECISION, "--out", str(report), "--overwrite", *extra]
-
-
-def shown(args: list[str], work: Path) -> str:
-    """A command as the docs show it: paths relative to the work folder and the data."""
-    text = " ".join(args)
-    return text.replace(str(work) + "/", "").replace(str(DATA.parent) + "/", "")
-
-
-def occgen(*args: str) -> None:
-    print("+ occgen", " ".join(args), flush=True)
-    subprocess.run([*OCCGEN, *args], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-
-
-def commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        # changes to the code that makes the figures (not to the docs this script writes)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "occgen",
-                                "scripts", "bench", "pyproject.toml", "setup.py"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()
-        return head + ("+changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-KEEP = ("pairs", "pairs_failed", "recognizer", "occlusion_of", "precision", "seed", "threshold", "table1",
-        "table1_achieved_occlusion", "table2", "table2_mean_occlusion", "table2_by_level", "table2_by_way_out",
-        "probes_not_placed", "alignment", "apdc_direction_accuracy", "pairwise", "seconds")
-
-
-def derived(t) -> dict:
-    """Figures of a report's pairs.parquet (``t``, as a DataFrame) that the report does not hold:
-    the spread of the Table II probes' needed moves."""
-    needed = t.loc[t["t2_placed"] & (t["t2_way_out"] != "none"), "t2_needed"].to_numpy()
-    return {"needed_move": {"probes": int(len(needed)),
-                            **{f"p{q}": float(np.percentile(needed, q)) for q in (10, 50, 90)}}}
-
-
-#: the demo's trained models; the columns of a method that uses one depend on its weights
-MODELS = ("apdc.pt", "mr.pt", "mr_label.pt")
-MODEL_FREE = ("t1_", "t2_clean_", "t2_way_out")
-
-
-def model_hashes(demo: Path) -> dict:
-    """sha256 of each trained model's weights (in key order), to tell whether a retrained demo
-    has the documented run's models bit for bit."""
-    import hashlib
-
-    import torch
-
-    out = {}
-    for name in MODELS:
-        state = torch.load(demo / name, map_location="cpu", weights_only=True)["state_dict"]
-        h = hashlib.sha256()
-        for key in sorted(state):
-            h.update(key.encode())
-            h.update(state[key].detach().contiguous().numpy().tobytes())
-        out[name] = h.hexdigest()
-    return out
-
-
-def made_on(demo: Path) -> dict:
-    """The CPU kind (PyTorch's vector instruction set) and the thread count the demo trained its
-    models with: where both are the documented run's, its weights must come out bit for bit."""
-    metrics = json.loads((demo / "apdc.metrics.json").read_text())
-    return {"cpu": metrics.get("cpu"), "threads": metrics.get("threads")}
-
-
-def model_free(column: str) -> bool:
-    """Whether a pairs.parquet column is computed without the trained models (Table I, the clean
-    probe, no movement and the oracle, the probes' way out)."""
-    return column.startswith(MODEL_FREE) or "_baseline_" in column or "_oracle_" in column
-
-
-def entry_of(commands: list[list[str]], work: Path, report: Path, models: Path, started: float) -> dict:
-    """A run's stored figures: its commands as the docs show them, its report, its APDC's."""
-    full = json.loads((report / "report.json").read_text())
-    apdc = json.loads((models / "apdc.metrics.json").read_text())
-    return {"commands": [shown(["occgen", *c], work) for c in commands],
-            "report": {k: full[k] for k in KEEP if k in full},
-            "apdc": {k: apdc[k] for k in ("val_accuracy", "feature_map", "precision", "features_precision")},
-            "minutes": round((time.time() - started) / 60, 1)}
-
-
-def made(recognizer: str) -> dict:
-    return {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "precision": PRECISION,
-            "seed": SEED, "recognizer": recognizer}
-
-
-def run_before(work: Path, pairs: Path, images: Path) -> dict:
-    """The README's pipeline before the one measure: the face-region demo, probes under the crop."""
-    started, demo = time.time(), work / BEFORE_DEMO
-    report = demo / "fold10-image"
-    command = eval_command(BEFORE_DEMO, demo, report, pairs, images)
-    command[command.index("--occlusion-of") + 1] = "image"
-    commands = [demo_command(BEFORE_DEMO, demo), command]
-    for c in commands:
-        occgen(*c)
-    return {**entry_of(commands, work, report, demo, started), "made": made(RUNS[BEFORE_DEMO][0])}
-
-
-def run_lfw(recognizer: str, where: str) -> dict:
-    """The lfw-train point ``where`` with ``recognizer``: each step of it that has no output yet."""
-    started = time.time()
-    point = scaling_curve.run_point(where, scaling_curve.WORK, recognizer)
-    rec = scaling_curve.point_dir(where, scaling_curve.WORK, recognizer)
-    commands = [c for _, c in scaling_curve.point_steps(where, scaling_curve.WORK, recognizer)]
-    entry = entry_of(commands, scaling_curve.WORK, rec / "fold10", rec / "models", started)
-    entry["point"] = {k: point[k] for k in ("point", "scenes", "people", "mr_val_mae", "cpu")}
-    return {**entry, "made": made(recognizer)}
-
-
-def run_all(work: Path, runs: list[str], pairs: Path, images: Path) -> dict:
-    """Run each documented command; the figures, with what made them."""
-    import pyarrow.parquet as pq
-
-    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": {}}
-    for run in runs:
-        if run == BEFORE_RUN or run in LFW_RUNS:
-            results["runs"][run] = run_before(work, pairs, images) if run == BEFORE_RUN else run_lfw(*LFW_RUNS[run])
-            RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-            continue
-        demo, report = work / run, work / run / "fold10"
-        started = time.time()
-        commands = [demo_command(run, demo), eval_command(run, demo, report, pairs, images)]
-        for c in commands:
-            occgen(*c)
-        entry = entry_of(commands, work, report, demo, started)
-        table = pq.read_table(report / "pairs.parquet").to_pandas()
-        entry.update(derived(table))
-        if run == DEFAULT_RUN:
-            from occgen.evaluation.statistics import balanced_subset
-
-            rows = balanced_subset(table["same"].to_numpy(), CHEAP_PAIRS)
-            columns = ["pair", "t2_way_out"] + [c for c in table.columns if c.endswith(CHECKED)]
-            entry["check"] = {c: table[c].iloc[rows].tolist() for c in columns}
-            entry["models_sha256"] = model_hashes(demo)
-            entry["models_made_on"] = made_on(demo)
-            bf16 = work / run / "fold10-bf16"
-            command = eval_command(run, demo, bf16, pairs, images, "--steps", "8")
-            command[command.index("--precision") + 1] = "bf16"
-            occgen(*command)
-            entry["bf16"] = {"command": shown(["occgen", *command], work),
-                             "report": {k: v for k, v in json.loads((bf16 / "report.json").read_text()).items()
-                                        if k in ("table1", "precision", "table2")}}
-            chip = work / "chip_warp.json"
-            print("+ python bench/bench_chip_warp.py", flush=True)
-            subprocess.run([sys.executable, str(ROOT / "bench" / "bench_chip_warp.py"), "--pairs", str(pairs),
-                            "--images", str(images), "--json", str(chip)], check=True, stdout=subprocess.DEVNULL)
-            entry["chip_warp"] = json.loads(chip.read_text())
-        entry["made"] = made(RUNS[run][0])
-        results["runs"][run] = entry
-        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    return results
-
-
-def per_pair(table, step: str) -> dict:
-    """What the move-set comparison reads of one report's pairs.parquet (``table``, a DataFrame)."""
-    out = {"way_out": table["t2_way_out"].tolist(), "needed": table["t2_needed"].tolist(),
-           "placed": table["t2_placed"].tolist()}
-    for m in COMPARED:
-        out[m] = {k: table[f"t2_s{step}_{m}_{k}"].tolist() for k in ("correct", "moves", "travel")}
-    return out
-
-
-def run_moves(work: Path, pairs: Path, images: Path, results: dict) -> dict:
-    """The move-set and several-occluder runs: demos composed with MOVE_RUNS' settings, each
-    evaluated with one and two occluders per probe, and the default run's demo with two."""
-    import pyarrow.parquet as pq
-
-    from occgen import formats
-    from occgen.evaluation.statistics import mcnemar_exact
-
-    moves_results = {"runs": {}}
-    demos = {DEFAULT_RUN: (work / DEFAULT_RUN, None)}
-    for name, (move_set, occluders) in MOVE_RUNS.items():
-        demos[name] = (work / name, demo_command(DEFAULT_RUN, work / name, "--moves", move_set, "--occluders",
-                                                 occluders))
-    for name, (demo, command) in demos.items():
-        started = time.time()
-        commands = [command] if command else []
-        if command:
-            occgen(*command)
-        entry = {"probes": {}}
-        for k in PROBE_OCCLUDERS:
-            if name == DEFAULT_RUN and k == "1":
-                report = demo / "fold10"  # the default run's own evaluation
-            else:
-                report = demo / f"fold10-occluders{k}"
-                c = eval_command(DEFAULT_RUN, demo, report, pairs, images, "--occluders", k)
-                occgen(*c)
-                commands.append(c)
-            full = json.loads((report / "report.json").read_text())
-            table = pq.read_table(report / "pairs.parquet").to_pandas()
-            entry["probes"][k] = {"report": {key: full[key] for key in ("pairs", "table2", "apdc_direction_accuracy",
-                                                                        "table2_by_way_out", "probes_not_placed")},
-                                  "per_pair": {step: per_pair(table, step) for step in full["table2"]}}
-        apdc = json.loads((demo / "apdc.metrics.json").read_text())
-        entry.update(commands=[shown(["occgen", *c], work) for c in commands],
-                     apdc={key: apdc[key] for key in ("val_accuracy", "class_names")},
-                     scenes=formats.read_manifest(demo / "scenes")["counters"],
-                     minutes=round((time.time() - started) / 60, 1))
-        entry["made"] = {"commit": commit(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                         "precision": PRECISION, "seed": SEED, "recognizer": "dlib"}
-        moves_results["runs"][name] = entry
-    # axis against diagonal moves, on the same probes
-    axis, diagonal = (moves_results["runs"][n]["probes"] for n in MOVE_RUNS)
-    compare = {}
-    for k in PROBE_OCCLUDERS:
-        a, d = axis[k]["per_pair"], diagonal[k]["per_pair"]
-        steps = {}
-        for step in a:
-            steps[step] = {m: {"p": mcnemar_exact(a[step][m]["correct"], d[step][m]["correct"]),
-                               "axis_only_right": int(np.sum(np.array(a[step][m]["correct"]) & ~np.array(d[step][m]["correct"]))),
-                               "diagonal_only_right": int(np.sum(~np.array(a[step][m]["correct"]) & np.array(d[step][m]["correct"]))),
-                               **{f"{side}_{key}": float(np.mean(src[step][m][key])) for side, src in (("axis", a), ("diagonal", d))
-                                  for key in ("correct", "moves", "travel")}}
-                           for m in COMPARED}
-        first = next(iter(a))
-        occluded = np.array([w != "none" for w in a[first]["way_out"]]) & np.array(a[first]["placed"])
-        na, nd = np.array(a[first]["needed"])[occluded], np.array(d[first]["needed"])[occluded]
-        shorter = (na - nd) / na
-        diagonal_way = np.array([w in ("up-left", "up-right", "down-left", "down-right") for w in d[first]["way_out"]])
-        compare[k] = {"steps": steps, "probes": int(occluded.sum()),
-                      "needed_axis": {f"p{q}": float(np.percentile(na, q)) for q in (50, 90)},
-                      "needed_diagonal": {f"p{q}": float(np.percentile(nd, q)) for q in (50, 90)},
-                      "shorter": {f"p{q}": float(np.percentile(shorter, q)) for q in (50, 90)},
-                      "diagonal_shorter": float(np.mean(diagonal_way[occluded]))}
-    moves_results["compare"] = compare
-    for entry in moves_results["runs"].values():  # the per-pair arrays were for the comparison only
-        for probes in entry["probes"].values():
-            probes.pop("per_pair")
-    results["moves"] = moves_results
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    return results
-
+from .settings import BEFORE_RUN, COMPARED, DEFAULT_RUN, DOCS, LFW_RUNS, MAIN_METHODS, MOVE_RUNS, PROBE_OCCLUDERS, RUNS
 
 # ----------------------------------------------------------------------------------- the tables
 
@@ -330,7 +27,7 @@ def p_text(v: float) -> str:
 
 def stamp(entry: dict) -> str:
     m = entry["made"]
-    return (f"*Generated by `scripts/gen_eval_doc.py` from commit {m['commit']}, {m['time']}: {m['precision']}, "
+    return (f"*Generated by `python -m scripts.evaldoc` from commit {m['commit']}, {m['time']}: {m['precision']}, "
             f"seed {m['seed']}, recognizer {m['recognizer']}, occlusion of the "
             f"{'crop' if entry['report']['occlusion_of'] == 'image' else 'face region'}, "
             f"{entry['report']['pairs']} pairs.*")
@@ -343,7 +40,7 @@ def stamp_runs(entries: list[dict]) -> str:
     times = sorted(m["time"] for m in made)
     when = times[0] if times[0] == times[-1] else f"{times[0]} to {times[-1]}"
     recognizers = " and ".join(dict.fromkeys(m["recognizer"] for m in made))
-    return (f"*Generated by `scripts/gen_eval_doc.py` from commit {commits}, {when}: {made[0]['precision']}, seed "
+    return (f"*Generated by `python -m scripts.evaldoc` from commit {commits}, {when}: {made[0]['precision']}, seed "
             f"{made[0]['seed']}, recognizers {recognizers}, {entries[0]['report']['pairs']} pairs.*")
 
 
@@ -353,8 +50,6 @@ def p_of(report: dict, step: str, a: str, b: str) -> float:
 
 
 def name_of(method: str) -> str:
-    from occgen.evaluation.names import method_name
-
     return method_name(method)
 
 
@@ -430,8 +125,9 @@ def block_claims(results: dict) -> str:
                    f"are significant (McNemar p < 0.01); not: {', '.join(not_sig)}.")
     else:
         out.append("Against no movement, every active method is significant at every step (McNemar p < 0.01).")
-    holds = [(s, p_of(r, s, "apdc_mr", "apdc_3")) for s in steps if t2[s]["apdc_mr"]["mean"] > t2[s]["apdc_3"]["mean"]]
-    fails = [(s, p_of(r, s, "apdc_mr", "apdc_3")) for s in steps if t2[s]["apdc_mr"]["mean"] <= t2[s]["apdc_3"]["mean"]]
+    full, three = CLAIM["method"], CLAIM["against"]  # the paper's claim, as the report states it
+    holds = [(s, p_of(r, s, full, three)) for s in steps if t2[s][full]["mean"] > t2[s][three]["mean"]]
+    fails = [(s, p_of(r, s, full, three)) for s in steps if t2[s][full]["mean"] <= t2[s][three]["mean"]]
     words = lambda xs: ", ".join(f"{s} (p = {p_text(p)})" for s, p in xs)  # noqa: E731
     claim = "The paper's claim, the full method's two moves above the APDC's three: "
     claim += (f"it holds here at step{'s' if len(holds) > 1 else ''} {words(holds)}" if holds else "it holds at no step")
@@ -439,7 +135,7 @@ def block_claims(results: dict) -> str:
     sig = [(s, p) for s, p in holds + fails if p < 0.05]
     if sig:
         claim += "; significant at the 5% level: " + ", ".join(
-            f"step {s}, where {'the full method' if t2[s]['apdc_mr']['mean'] > t2[s]['apdc_3']['mean'] else 'the APDC with three steps'} "
+            f"step {s}, where {'the full method' if t2[s][full]['mean'] > t2[s][three]['mean'] else 'the APDC with three steps'} "
             "leads" for s, _ in sig)
     out.append(claim + ("." if sig else f"; on {r['pairs']} pairs no difference between the two is significant."))
     loop = [(s, t2[s]["apdc_mr_3"]["mean"] - t2[s]["apdc_mr"]["mean"], p_of(r, s, "apdc_mr_3", "apdc_mr"),
@@ -837,6 +533,8 @@ BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fol
           "moves-multi": block_moves_multi, "measure-change": block_measure_change, "lfw-train": block_lfw_train,
           "lfw-train-reading": block_lfw_reading,
           "lfw-train-commands": block_lfw_commands}
+
+
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)
 
 
@@ -862,98 +560,3 @@ def check_docs(results: dict) -> list[str]:
             elif m.group(2).rstrip("\n") != BLOCKS[m.group(1)](results):
                 stale.append(f"{doc.name}: block {m.group(1)}")
     return stale
-
-
-def cheap(work: Path, results: dict, pairs: Path, images: Path, make_demo: bool = True) -> tuple[list[str], str]:
-    """The default demo again (``make_demo``; else the one already in ``work``), then eval on 40
-    of the pairs: their per-pair figures must be the stored run's (the probes of a pair do not
-    depend on the subset).
-
-    Returns the columns that differ, and a note.  A moves or way-out column may not differ at
-    all, a distance or travel column by no more than 1e-4 (relative, and absolute near 0: the
-    views are embedded in other batches than in the whole run, which moves float32 results by
-    about 1e-6).  The demo's models must be the documented run's bit for bit where they were
-    trained on the same kind of CPU with the same threads (a training reproduces there, see
-    docs/eval.md); on another kind the columns of the methods that use the APDC or the MR are left
-    out, and the note says so."""
-    import pyarrow.parquet as pq
-
-    entry = results["runs"][DEFAULT_RUN]
-    stored = entry["check"]
-    demo, report = work / DEFAULT_RUN, work / DEFAULT_RUN / "fold10-cheap"
-    if make_demo:
-        occgen(*demo_command(DEFAULT_RUN, demo))
-    occgen(*eval_command(DEFAULT_RUN, demo, report, pairs, images, "--max-pairs", str(CHEAP_PAIRS)))
-    table = pq.read_table(report / "pairs.parquet").to_pandas()
-    if list(table["pair"]) != stored["pair"]:
-        return [f"the subset's pairs differ: {list(table['pair'])[:5]}... against {stored['pair'][:5]}..."], ""
-    same_models = model_hashes(demo) == entry.get("models_sha256")
-    here, there = made_on(demo), entry.get("models_made_on")
-    differ, note = [], ""
-    if not same_models and here == there:
-        differ.append(f"the models' weights, trained on the documented run's kind of CPU ({here['cpu']}, "
-                      f"{here['threads']} threads), where they must be the same bits")
-    elif not same_models:
-        note = (f"the models were trained on {here['cpu']} with {here['threads']} threads, the documented run's on "
-                f"{(there or {}).get('cpu')} with {(there or {}).get('threads')}: their weights differ in the last "
-                "bits, so only the columns computed without them were compared")
-    for column, want in stored.items():
-        if column == "pair" or not (same_models or model_free(column)):
-            continue
-        got = table[column].to_numpy()
-        want = np.asarray(want, dtype=got.dtype)
-        same = np.array_equal(got, want) if got.dtype.kind in "OUSib" else \
-            np.allclose(got, want, rtol=1e-4, atol=1e-4, equal_nan=True)
-        if not same:
-            differ.append(column)
-    return differ, note
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    mode = ap.add_mutually_exclusive_group()
-    mode.add_argument("--write", action="store_true", help="write the docs from the stored figures only")
-    mode.add_argument("--check", action="store_true", help="fail if the docs differ from the stored figures")
-    mode.add_argument("--cheap", action="store_true", help="rerun the default run on a few pairs and compare")
-    ap.add_argument("--work", default=str(ROOT / "bench-out" / "eval-doc"), help="folder for the runs' outputs")
-    ap.add_argument("--runs", default=",".join([*RUNS, BEFORE_RUN, *LFW_RUNS, "moves"]),
-                    help="which runs, comma-separated: " + ", ".join(RUNS) + f", {BEFORE_RUN} (the "
-                         f"{BEFORE_DEMO} demo under the crop's measure, after {BEFORE_DEMO}), "
-                         + ", ".join(LFW_RUNS) + " (lfw-train points of scripts/scaling_curve.py, by recognizer), "
-                         "moves (the move sets and several occluders, after dlib-image)")
-    ap.add_argument("--pairs", default=str(DATA / "pairs.txt"))
-    ap.add_argument("--images", default=str(DATA / "lfw-deepfunneled"))
-    args = ap.parse_args()
-    work, pairs, images = Path(args.work), Path(args.pairs), Path(args.images)
-    if args.check or args.write:
-        results = json.loads(RESULTS.read_text())
-        if args.write:
-            write_docs(results)
-            return
-        stale = check_docs(results)
-        if stale:
-            sys.exit("the docs' evaluation figures differ from docs/eval-results.json (run python "
-                     "scripts/gen_eval_doc.py --write): " + "; ".join(stale))
-        return
-    if args.cheap:
-        differ, note = cheap(work, json.loads(RESULTS.read_text()), pairs, images)
-        if note:
-            print(note)
-        if differ:
-            sys.exit("the documented run's per-pair figures are not what the code computes now: " + ", ".join(differ)
-                     + "; regenerate them: python scripts/gen_eval_doc.py")
-        print(f"the {CHEAP_PAIRS} pairs' figures match the documented run")
-        return
-    runs = args.runs.split(",")
-    known = [*RUNS, BEFORE_RUN, *LFW_RUNS, "moves"]
-    unknown = [r for r in runs if r not in known]
-    if unknown:
-        sys.exit(f"unknown runs {unknown}; known: {', '.join(known)}")
-    results = run_all(work, [r for r in runs if r != "moves"], pairs, images)
-    if "moves" in runs:  # after the default run, whose demo and evaluation it reads
-        results = run_moves(work, pairs, images, results)
-    write_docs(results)
-
-
-if __name__ == "__main__":
-    main()
