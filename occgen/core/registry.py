@@ -30,13 +30,18 @@ class Registry:
     def __init__(self, what: str, group: str, builtins: dict):
         self.what, self.group = what, group
         self._entries = dict(builtins)
+        self._installed: dict | None = None
 
     def register(self, name: str, value) -> None:
         """Add (or replace) ``name``: an object, or a ``"module[:attribute]"`` to import on first use."""
         self._entries[name] = value
 
     def _plugins(self) -> dict:
-        return {ep.name: ep for ep in entry_points(group=self.group) if ep.name not in self._entries}
+        # the installed packages' entries, read once a process: scanning every installed package's
+        # metadata takes milliseconds, and a name is looked up for every row of a report
+        if self._installed is None:
+            self._installed = {ep.name: ep for ep in entry_points(group=self.group)}
+        return {name: ep for name, ep in self._installed.items() if name not in self._entries}
 
     def names(self) -> list[str]:
         """Every name: the built-in ones, those registered, those installed packages add."""
