@@ -37,9 +37,13 @@ MOVED = {
 
 def new_name(name: str) -> str | None:
     """Where the module once imported as ``name`` lives now, or None when it did not move."""
-    for old, new in MOVED.items():
-        if name == old or name.startswith(old + "."):
-            return new + name[len(old):]
+    if not name.startswith("occgen."):
+        return None
+    parts = name.split(".")
+    for k in range(len(parts), 1, -1):
+        head = ".".join(parts[:k])
+        if head in MOVED:
+            return MOVED[head] + name[len(head):]
     return None
 
 
@@ -53,13 +57,18 @@ class _Finder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         new = new_name(spec.name)
         warnings.warn(f"{spec.name} has moved to {new}; the old name goes in the next release",
                       DeprecationWarning, stacklevel=2)
-        return importlib.import_module(new)
+        module = importlib.import_module(new)
+        spec.loader_state = module.__spec__  # the module's own, which the import system replaces next
+        return module
 
     def exec_module(self, module):
         # the import system set the old name's spec on the module: give it its own back
-        module.__spec__ = importlib.util.find_spec(module.__name__)
+        module.__spec__ = module.__spec__.loader_state
 
 
 def install() -> None:
+    """First among the finders: a submodule of a moved package (``occgen.faces.folder``) would
+    otherwise be found by the path finder in the package's new folder and loaded a second time,
+    under its old name."""
     if not any(isinstance(f, _Finder) for f in sys.meta_path):
-        sys.meta_path.append(_Finder())
+        sys.meta_path.insert(0, _Finder())

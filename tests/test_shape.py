@@ -18,3 +18,21 @@ def test_the_rooms_stay_apart_and_only_storage_asks_whether_a_location_is_a_url(
     light = next(k for k in counts if k.startswith("of them, of modules that load no heavy dependency"))
     for title in must_be_none + [light]:
         assert counts[title] == 0, f"{title}: {counts[title]}\n{proc.stdout}"
+
+
+def test_every_old_import_path_gives_the_module_at_its_new_place_for_one_release():
+    import importlib
+    import warnings
+
+    from occgen._moved import MOVED
+
+    for old, new in [*MOVED.items(), ("occgen.faces.folder", "occgen.inputs.faces.folder"),
+                     ("occgen.recognizers.dlib", "occgen.models.recognizers.dlib")]:
+        first = old not in sys.modules  # an old name warns the first time it is imported
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            module = importlib.import_module(old)
+        assert module is importlib.import_module(new), old  # one module, never a second copy
+        assert module.__spec__.name == new, old  # its own spec, not the old name's
+        if first:
+            assert any(issubclass(w.category, DeprecationWarning) and new in str(w.message) for w in caught), old
