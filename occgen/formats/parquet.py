@@ -202,7 +202,17 @@ def open_shard(path: str | os.PathLike, sha256: str | None = None) -> pq.Parquet
         if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
             raise NotReadable(f"{path}: its content differs from the sha256 its writer recorded (changed or damaged "
                              "since it was written); make the folder again")
-        return pq.ParquetFile(pa.BufferReader(data))
+        return pq.ParquetFile(pa.BufferReader(_arrow_owned(data)))
+
+
+def _arrow_owned(data: bytes) -> pa.Buffer:
+    """``data`` copied into memory that Arrow allocated.  A reader over Python's own bytes lets
+    go of them from Arrow's decoding threads, which need the interpreter to do it; a process that
+    ends just after a read (a refusal, an error) would then abort in one of those threads as the
+    interpreter shuts down.  The copy costs about a millisecond a megabyte, beside the decoding."""
+    buffer = pa.allocate_buffer(len(data))
+    memoryview(buffer).cast("B")[:] = data
+    return buffer
 
 
 def iter_rows(path: str | os.PathLike, columns: list[str] | None = None,

@@ -125,3 +125,23 @@ def test_shard_writer_writes_parts_as_row_groups_and_nothing_on_error(objects_di
         pass
     empty = pq.read_table(tmp_path / "empty" / writer.entry["file"])
     assert empty.num_rows == 0 and empty.schema.names == schema.load("objects").arrow_schema().names
+
+
+def test_a_read_shard_holds_none_of_pythons_bytes(objects_dir, monkeypatch):
+    """The reader decodes from memory Arrow owns: Arrow's threads never let go of a Python object, so
+    a process that ends right after a read (a refused run) cannot abort as the interpreter shuts down."""
+    import gc
+    import weakref
+
+    class Bytes(bytearray):  # bytes that a weak reference can follow
+        pass
+
+    read = storage.read_member
+    held = []
+    monkeypatch.setattr(storage, "read_member", lambda path, kind: held.append(Bytes(read(path, kind))) or held[-1])
+    entry = formats.shard_entries(objects_dir)[0]
+    shard = formats.open_shard(entry["path"], entry["sha256"])
+    gone = weakref.ref(held.pop())
+    gc.collect()
+    assert gone() is None, "the shard's reader keeps the bytes read from storage"
+    assert shard.read().num_rows == entry["rows"]
