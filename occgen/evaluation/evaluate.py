@@ -66,7 +66,7 @@ def _load_models(cfg: EvalConfig, rec, ck: dict | None) -> Models:
     feature_map = trained_on = loop_rule = None
     if ck is not None:
         check_recognizer(ck, cfg.apdc, rec.id)
-        apdc = apdc_model(ck)
+        apdc = apdc_model(ck, cfg.apdc)
         feature_map = ck["feature_map"]
         trained_on = ck.get("scene_distribution")
         loop_rule = ck.get("loop_rule")

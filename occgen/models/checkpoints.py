@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,10 +18,11 @@ import numpy as np
 
 from .. import storage
 from ..core import userfiles
-from ..core.errors import InputError, OccgenError, first_line
+from ..core.config import check_field, setting
+from ..core.errors import ConfigError, InputError, OccgenError, first_line
 from ..formats import folder_fingerprint
 from ..formats import schema as schemas
-from ..sim import moves
+from ..sim import moves, scene
 
 if TYPE_CHECKING:
     from .networks import APDC, MovementRegressor
@@ -109,12 +111,118 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
                               f"this occgen reads models of versions {', '.join(map(str, PAIRS_VERSIONS))}")
     try:
         moves.of_names(ck.get("class_names", []))
-    except ValueError:
-        raise CheckpointError(f"{path} has classes {ck.get('class_names')}, which no move set of this occgen has "
-                              f"({'; '.join(', '.join(s.names) for s in moves.MOVE_SETS.values())})") from None
+    except (TypeError, ValueError):
+        raise CheckpointError(f"{path} has classes {_shown(ck.get('class_names'))}, which no move set of this "
+                              f"occgen has ({'; '.join(', '.join(s.names) for s in moves.MOVE_SETS.values())})") from None
+    check_fields(ck, path)
     if recognizer_id is not None:
         check_recognizer(ck, path, recognizer_id)
     return ck
+
+
+# ------------------------------------------------------------------------------ the fields checked
+# A checkpoint passed between people is as untrusted as a photo: every field a later user reads is
+# checked here against its type and range, and the weights against the network the config describes
+# (their shapes, and that they are finite), before anything the config sizes is allocated.
+
+#: the most inputs an APDC reads (the flattened map) and the most weights of its first layer
+APDC_MAX_INPUTS = 2 ** 20
+APDC_MAX_WEIGHTS = 2 ** 28
+_ANY = dict(kind="record")
+_RATE = dict(kind="float", min=0, max=1)
+#: every field read from a checkpoint, by kind of checkpoint: (where, name) -> what it admits
+#: (``required``: it must be there; the rest may be absent or None)
+FIELDS = {
+    "common": {("", "config"): dict(kind="dict", required=True), ("", "metrics"): dict(kind="dict"),
+               ("", "state_dict"): dict(kind="dict", required=True), ("", "inputs"): dict(kind="names"),
+               ("config", "seed"): dict(kind="int", min=0)},
+    "apdc": {("", "input_shape"): dict(kind="counts_list", required=True),
+             ("", "feature_map"): dict(kind="str", nonempty=True, required=True),
+             ("", "recognizer"): dict(kind="str", nonempty=True, required=True),
+             ("", "recognizer_id"): dict(kind="str", nonempty=True, required=True),
+             ("", "recognizer_precision"): dict(kind="str", choices=("fp32", "bf16", "model")),
+             ("", "recognizer_options"): dict(kind="options"),
+             ("", "scene_distribution"): dict(kind="dict"), ("", "loop_rule"): dict(kind="dict"),
+             ("", "verification_threshold"): dict(kind="dict"),
+             ("config", "hidden"): dict(kind="int", min=1, max=65536, required=True),
+             ("loop_rule", "log_threshold"): dict(kind="float", max=0, required=True),
+             ("loop_rule", "keep_rate"): _RATE, ("loop_rule", "false_move_rate"): _RATE,
+             ("loop_rule", "miss_rate"): _RATE, ("loop_rule", "accept_only_if_none_rises"): dict(kind="bool"),
+             ("verification_threshold", "value"): dict(kind="float", min=0, max=4),
+             **{("scene_distribution", name): bounds for name, bounds in scene.BOUNDS.items()}},
+    "mr": {("config", "size"): dict(kind="int", min=16, max=512, required=True),
+           ("config", "width"): dict(kind="int", min=4, max=1024, required=True),
+           ("config", "backbone"): dict(kind="str", nonempty=True)},
+}
+
+
+def _shown(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _check_value(path: str, name: str, value, admits: dict):
+    kind = admits["kind"]
+    if kind == "counts_list":  # a shape: a list of 1 to 4 whole numbers, each at least 1
+        if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= 4 or not all(
+                isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= APDC_MAX_INPUTS for v in value):
+            raise CheckpointError(f"{path}: field {name} must be a list of 1 to 4 whole numbers, each at least 1 "
+                                  f"(got {_shown(value)})")
+        if math.prod(value) > APDC_MAX_INPUTS:
+            raise CheckpointError(f"{path}: field {name} {list(value)} has {math.prod(value):,} values, more than "
+                                  f"the {APDC_MAX_INPUTS:,} an APDC reads")
+        return list(value)
+    if kind == "options":  # how to feed a recognizer: names to plain values
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value) or not all(
+                v is None or isinstance(v, (bool, str)) or (isinstance(v, (int, float)) and math.isfinite(v))
+                for v in value.values()):
+            raise CheckpointError(f"{path}: field {name} must map names to plain values (got {_shown(value)})")
+        return value
+    meta = setting(kind=kind, **{k: v for k, v in admits.items() if k not in ("kind", "required")}).metadata
+    try:
+        return check_field(name, value, meta, None)
+    except ConfigError as e:
+        raise CheckpointError(f"{path}: field {name} {e.reason} (got {_shown(value)})") from None
+
+
+def check_fields(ck: dict, path: str) -> None:
+    """Refuse checkpoint ``ck`` (read from ``path``) in one line naming the field, unless every field
+    of :data:`FIELDS` that a later user reads has its type and range."""
+    for (where, name), admits in {**FIELDS["common"], **FIELDS.get(ck["kind"], {})}.items():
+        holder = ck if not where else ck.get(where)
+        if holder is None:  # an optional block that is not there
+            continue
+        shown = f"{where}.{name}" if where else name
+        value = holder.get(name)
+        if value is None:
+            if admits.get("required"):
+                raise CheckpointError(f"{path}: field {shown} is missing")
+            continue
+        holder[name] = _check_value(path, shown, value, admits)
+
+
+def check_weights(model, ck: dict, path: str):
+    """``model`` (built on the meta device, so that nothing is allocated) with ``ck``'s weights, once
+    they are the tensors it has, of its shapes, and finite: the network, in eval mode."""
+    torch = _torch()
+    state = ck["state_dict"]
+    expected = model.state_dict()
+    if not all(isinstance(k, str) for k in state) or set(state) != set(expected):
+        missing, extra = sorted(set(expected) - set(state)), sorted(map(str, set(state) - set(expected)))
+        raise CheckpointError(f"{path}: its weights are not the network its config describes (missing "
+                              f"{_shown(missing)}, unexpected {_shown(extra)})")
+    for name, want in expected.items():
+        got = state[name]
+        if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(want.shape):
+            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise CheckpointError(f"{path}: weight {name} is {shape}, the network its config describes has "
+                                  f"{tuple(want.shape)}")
+        if got.dtype != want.dtype:
+            raise CheckpointError(f"{path}: weight {name} is {got.dtype}, the network has {want.dtype}")
+        if got.is_floating_point() and not bool(torch.isfinite(got).all()):
+            raise CheckpointError(f"{path}: weight {name} holds NaN or inf: not a trained model")
+    model.load_state_dict(state, assign=True)
+    return model.eval()
 
 
 def check_recognizer(ck: dict, path: str, recognizer_id: str) -> None:
@@ -126,16 +234,20 @@ def check_recognizer(ck: dict, path: str, recognizer_id: str) -> None:
 
 def load_apdc(path: str, recognizer_id: str | None = None) -> tuple[APDC, dict]:
     ck = load_checkpoint(path, "apdc", recognizer_id=recognizer_id)
-    return apdc_model(ck), ck
+    return apdc_model(ck, path), ck
 
 
-def apdc_model(ck: dict) -> APDC:
+def apdc_model(ck: dict, path: str = "the APDC checkpoint") -> APDC:
     """The APDC of a checkpoint read with :func:`load_checkpoint`, in eval mode."""
     from .networks import APDC
 
-    model = APDC(int(np.prod(ck["input_shape"])), ck["config"]["hidden"], classes=len(ck["class_names"]))
-    model.load_state_dict(ck["state_dict"])
-    return model.eval()
+    inputs, hidden = int(np.prod(ck["input_shape"])), ck["config"]["hidden"]
+    if inputs * hidden > APDC_MAX_WEIGHTS:
+        raise CheckpointError(f"{path}: config.hidden {hidden} over {inputs:,} inputs makes {inputs * hidden:,} "
+                              f"weights, more than the {APDC_MAX_WEIGHTS:,} an APDC has")
+    with _torch().device("meta"):
+        model = APDC(inputs, hidden, classes=len(ck["class_names"]))
+    return check_weights(model, ck, path)
 
 
 def load_mr(path: str) -> tuple[MovementRegressor, dict]:
@@ -145,12 +257,12 @@ def load_mr(path: str) -> tuple[MovementRegressor, dict]:
 
     name = c.get("backbone", "small_cnn")  # checkpoints from before backbones had names
     try:
-        model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
+        with _torch().device("meta"):
+            model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
     except InputError as e:
         raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
                               f"{e}; install or register it") from None
-    model.load_state_dict(ck["state_dict"])
-    return model.eval(), ck
+    return check_weights(model, ck, path), ck
 
 
 def move_set_of(ck: dict) -> moves.MoveSet:

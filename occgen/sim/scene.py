@@ -39,6 +39,18 @@ DEFAULTS = {"gain": (1.5, 4.0), "across": 0.25, "soften": 0.8, "tolerance": 0.02
             "max_redraws": 10}
 
 
+#: the values each scene setting admits (:func:`occgen.core.config.setting`'s kind and bounds): what
+#: compose's options take, and what a checkpoint's recorded scene distribution is checked against
+BOUNDS = {"occlusion": dict(kind="range", min=0, max=1, min_open=True, max_open=True),
+          "occlusion_of": dict(kind="str", choices=template.MEASURES),
+          "gain": dict(kind="range", min=0, max=1000, min_open=True),
+          "scale": dict(kind="range", min=0, max=10, min_open=True),
+          "across": dict(kind="float", min=0, max=1), "soften": dict(kind="float", min=0, max=10),
+          "tolerance": dict(kind="float", min=0.001, max=0.2), "max_rescales": dict(kind="int", min=0, max=20),
+          "max_redraws": dict(kind="int", min=1, max=1000), "moves": dict(kind="str", choices=tuple(move_table.MOVE_SETS)),
+          "occluders": dict(kind="counts", min=1, max=3)}
+
+
 #: the value of a scene setting that a folder made before the setting existed does not record:
 #: what its scenes were drawn with (read through :func:`spec`, the one place that knows them)
 LEGACY = {"occlusion_of": "region", "moves": "axis", "occluders": [1, 1]}

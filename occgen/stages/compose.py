@@ -28,10 +28,10 @@ from ..inputs.objectpack import default_cache_dir
 from ..inputs.objects import ObjectBank, load_objects
 from ..runtime.output import check_apart
 from ..runtime.stage import ShardWork, Stage, run_stage
-from ..sim import camera, moves, placement, scene, template
+from ..sim import camera, placement, scene, template
 from ..sim.camera import Scene
 from ..sim.moves import MoveSet
-from ..sim.scene import DEFAULTS, SCALES
+from ..sim.scene import BOUNDS, DEFAULTS, SCALES
 
 TABLE = "scenes"
 COMPOSE_STAGE = 1
@@ -55,13 +55,12 @@ class ComposeConfig(Config):
     faces_format: str | None = setting(None, "Name the face source's format instead of detecting it.", kind="str",
                                        choices=tuple(FACE_SOURCES.names()))
     occlusion: tuple[float, float] = setting((0.2, 0.6), "Range a:b of target occlusion (fraction of what "
-                                             "--occlusion-of names) for occluded samples.", kind="range", min=0,
-                                             max=1, min_open=True, max_open=True)
+                                             "--occlusion-of names) for occluded samples.", **BOUNDS["occlusion"])
     occlusion_of: str = setting("image", "What an occlusion is a fraction of: image, the whole 112x112 crop (the "
                                          "default of every stage: the measure under which eval's Table I takes the "
                                          "paper's shape), or region, the face region (about x 22-90, y 26-110 of "
                                          "the crop). The label and the needed moves are the same under both: a move "
-                                         "clears the face region.", kind="str", choices=template.MEASURES)
+                                         "clears the face region.", **BOUNDS["occlusion_of"])
     none_fraction: float = setting(0.2, "Fraction of samples labelled none (no occluder on the face region).",
                                    kind="float", min=0, max=1)
     none_beside: float = setting(0.5, "Fraction of none samples that still show an object close beside the face.",
@@ -69,32 +68,28 @@ class ComposeConfig(Config):
     object_split: str = setting("train", "Use objects of this split (train for training data, val for evaluation).",
                                 kind="str", choices=("train", "val"), option="--split", aliases=("--object-split",))
     gain: tuple[float, float] = setting(DEFAULTS["gain"], "Range a:b of the parallax gain g (face-crop pixels "
-                                        "per unit of camera movement).", kind="range", min=0, max=1000,
-                                        min_open=True)
+                                        "per unit of camera movement).", **BOUNDS["gain"])
     scale: tuple[float, float] | None = setting(None, "Range a:b of the occluder's extent across its approach, "
                                                 "relative to the face region's (default 0.9:1.5 for "
                                                 "--occlusion-of region, 1.5:2.5 for image, whose targets need "
-                                                "objects about as large as the crop).", kind="range", min=0,
-                                                max=10, min_open=True)
+                                                "objects about as large as the crop).", **BOUNDS["scale"])
     across: float = setting(DEFAULTS["across"], "Largest offset of the occluder across its approach, as a "
-                                                "fraction of the face region's extent.", kind="float", min=0, max=1)
+                                                "fraction of the face region's extent.", **BOUNDS["across"])
     soften: float = setting(DEFAULTS["soften"], "Sigma (pixels) of the blur that softens the occluder's edge.",
-                            kind="float", min=0, max=10)
+                            **BOUNDS["soften"])
     tolerance: float = setting(DEFAULTS["tolerance"], "Accepted distance of a sample's occlusion from its target "
-                                                      "(fraction).", kind="float", min=0.001, max=0.2)
+                                                      "(fraction).", **BOUNDS["tolerance"])
     max_rescales: int = setting(DEFAULTS["max_rescales"], "Enlargements of an object that cannot reach its target, "
-                                                          "before it is replaced.", kind="int", min=0, max=20)
+                                                          "before it is replaced.", **BOUNDS["max_rescales"])
     max_redraws: int = setting(DEFAULTS["max_redraws"], "Objects tried for a sample before compose gives up on it.",
-                               kind="int", min=1, max=1000)
+                               **BOUNDS["max_redraws"])
     moves: str = setting("axis", "The camera moves: axis, the paper's four (left, right, up, down), or diagonal, "
                                  "the four and up-left, up-right, down-left, down-right as unit camera vectors. "
                                  "The label is the shortest way out over them, and every later stage, model and "
-                                 "evaluation follows the set the folder records.", kind="str",
-                         choices=tuple(moves.MOVE_SETS))
+                                 "evaluation follows the set the folder records.", **BOUNDS["moves"])
     occluders: tuple[int, int] = setting((1, 1), "Objects per occluded sample, N or a range A-B: each comes from its "
                                                  "own side, and their union brings the face to the target occlusion "
-                                                 "(they move together, with one parallax gain).", kind="counts",
-                                         min=1, max=3)
+                                                 "(they move together, with one parallax gain).", **BOUNDS["occluders"])
     jpeg_quality: int = setting(95, "JPEG quality of the occluded view.", kind="int", min=1, max=100)
     samples_per_shard: int = setting(1000, "Samples per output shard (the unit of parallel work and of resume).",
                                      kind="int", min=1, max=100_000)

@@ -15,6 +15,8 @@ feature maps out.
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
 from ...core.errors import OccgenError
@@ -89,7 +91,23 @@ def load(spec: str, placement=None, **options) -> Recognizer:
     cls = RECOGNIZERS.get(name) if name in RECOGNIZERS.names() else None
     if cls is None or bool(colon) != bool(cls.spec_argument):
         raise RecognizerError(f"unknown recognizer {spec!r}: use {spec_words()}")
+    taken = _options_of(cls)
+    unknown = sorted(set(options) - taken) if taken is not None else []
+    if unknown:
+        raise RecognizerError(f"recognizer {name!r} takes no option {', '.join(map(repr, unknown))}"
+                              + (f" (it takes {', '.join(sorted(taken))})" if taken else " (it takes none)"))
     return cls(argument, placement=placement, **options) if colon else cls(placement=placement, **options)
+
+
+def _options_of(cls) -> set[str] | None:
+    """The options a recognizer class takes: its constructor's keyword arguments, less the placement
+    and the spec's argument (None: any, for a constructor that takes ``**options``)."""
+    parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    if any(p.kind == p.VAR_KEYWORD for p in parameters):
+        return None
+    if cls.spec_argument and parameters:
+        parameters = parameters[1:]
+    return {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"placement"}
 
 
 def spec_words() -> str:
