@@ -21,7 +21,16 @@ from ..models.recognizers import feature_info
 from ..runtime.output import check_apart
 from ..sim import moves, scene
 from .arrays import arrays_once, cache_dir
-from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
+from .loop import (
+    TrainError,
+    check_learned,
+    fit,
+    fused_update,
+    shuffled_batches,
+    split_identities,
+    torch_or_error,
+    write_metrics,
+)
 
 if TYPE_CHECKING:
     from ..models.networks import APDC
@@ -99,11 +108,18 @@ def load_features(features_dir: str, data_dir: str | None = None, cache: str | N
         return np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), np.float32).reshape(table.num_rows, -1)
 
     maps = _map_arrays(features_dir, table.num_rows, cache)
-    return {"info": info, "maps": maps["feature_map"], "embeddings": small("embedding"),
-            "mirror_maps": maps.get("mirror_feature_map"), "mirror_embeddings": small("mirror_embedding"),
-            "labels": np.asarray(table.column("label").to_numpy(), np.int64),
-            "identities": np.asarray(table.column("identity").to_pylist()),
-            "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
+    f = {"info": info, "maps": maps["feature_map"], "embeddings": small("embedding"),
+         "mirror_maps": maps.get("mirror_feature_map"), "mirror_embeddings": small("mirror_embedding"),
+         "labels": np.asarray(table.column("label").to_numpy(), np.int64),
+         "identities": np.asarray(table.column("identity").to_pylist()),
+         "sample_ids": np.asarray(table.column("sample_id").to_numpy())}
+    where = features_dir if cache is None else f"{features_dir} (through the cache in {cache})"
+    for name in ("maps", "embeddings", "mirror_maps", "mirror_embeddings"):
+        if f[name] is not None:
+            if len(f[name]) != table.num_rows:
+                raise TrainError(f"{where}: its {name.replace('_', ' ')} are not one a row")
+            check_learned(where, name.replace("_", " ")[:-1], f[name], "finite", np.isfinite)
+    return f
 
 
 _MAPS = ("feature_map", "mirror_feature_map")
@@ -240,8 +256,9 @@ def _data(cfg: ApdcConfig, out_path: str) -> _Data:
     val = np.isin(f["identities"], sorted(val_ids))
     labels = f["labels"]
     move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
-    if len(labels) and int(labels.max()) >= len(move_set):
-        raise TrainError(f"{cfg.features} holds label {int(labels.max())}, which the {move_set.name} moves of "
+    if len(labels) and (int(labels.max()) >= len(move_set) or int(labels.min()) < 0):
+        bad = int(labels.max()) if int(labels.max()) >= len(move_set) else int(labels.min())
+        raise TrainError(f"{cfg.features} holds label {bad}, which the {move_set.name} moves of "
                          f"{cfg.data} do not have")
     return _Data(f, move_set, val_ids, ~val, val, cfg.mirror and f["mirror_maps"] is not None)
 

@@ -1,15 +1,60 @@
 """The array cache: arrays a training builds once (feature maps, decoded views), kept as ``.npy``
-files and read back memory-mapped by this run and later ones."""
+files and read back memory-mapped by this run and later ones.
+
+A cache is documented as reusable and shareable, so it is an input like the object pack: its maker
+writes the sha256 of each of its files into ``digest.json``, and a reader checks them all before it
+trusts a byte.  A cache that is damaged, truncated or changed is made again, with a warning; the
+values a model learns from are checked again after any read by the training itself.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import warnings
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from ..core.errors import OccgenWarning
 from .loop import TrainError
+
+#: the file of a cache folder that holds the sha256 of each of the others
+DIGEST = "digest.json"
+
+
+def _is_ours(name: str) -> bool:
+    return name.endswith(".npy") or name in ("meta.npz", DIGEST)
+
+
+def _digests(folder: Path) -> dict:
+    """The sha256 of each array file of ``folder``, by name."""
+    out = {}
+    for path in sorted(folder.iterdir()):
+        if path.name != DIGEST and _is_ours(path.name):
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            out[path.name] = h.hexdigest()
+    return out
+
+
+def _read(folder: Path) -> dict:
+    """The arrays of cache ``folder`` once its files are the ones its maker recorded; ValueError why not."""
+    try:
+        recorded = json.loads((folder / DIGEST).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"no readable {DIGEST} ({type(e).__name__})") from None
+    if recorded != _digests(folder):
+        raise ValueError("its files differ from those its maker recorded")
+    with np.load(folder / "meta.npz", allow_pickle=False) as meta:
+        out = {k: meta[k] for k in meta.files}
+    for path in sorted(folder.glob("*.npy")):
+        out[path.stem] = np.load(path, mmap_mode="r", allow_pickle=False)
+    return out
 
 
 def remove_arrays(folder: Path, quiet: bool = False) -> None:
@@ -23,7 +68,7 @@ def remove_arrays(folder: Path, quiet: bool = False) -> None:
         foreign = [folder.name]
     else:
         for entry in os.scandir(folder):
-            if entry.is_file(follow_symlinks=False) and (entry.name.endswith(".npy") or entry.name == "meta.npz"):
+            if entry.is_file(follow_symlinks=False) and _is_ours(entry.name):
                 os.unlink(entry.path)
             else:
                 foreign.append(entry.name)
@@ -47,30 +92,33 @@ def arrays_once(folder: Path | None, build: Callable) -> dict:
             return made[name]
         kept = build(in_memory)
         return {**made, **kept}
-    if not (folder / "meta.npz").is_file():
-        tmp = Path(f"{folder}.tmp-{os.getpid()}")
-        remove_arrays(tmp)
-        tmp.mkdir(parents=True)
-
-        def on_disk(name, shape, dtype):
-            made[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
-            return made[name]
-
+    if (folder / "meta.npz").is_file():
         try:
-            kept = build(on_disk)
-            for a in made.values():
-                a.flush()
-            np.savez(tmp / "meta.npz", **kept)
-            remove_arrays(folder)  # an incomplete cache of an earlier run
-            os.replace(tmp, folder)
-        except BaseException:
-            remove_arrays(tmp, quiet=True)
-            raise
-    with np.load(folder / "meta.npz") as meta:
-        out = {k: meta[k] for k in meta.files}
-    for path in sorted(folder.glob("*.npy")):
-        out[path.stem] = np.load(path, mmap_mode="r")
-    return out
+            return _read(folder)
+        except (OSError, ValueError, EOFError) as e:  # a damaged .npy or .npz raises any of these
+            warnings.warn(f"the training cache {folder} is damaged or changed ({e}); making it again",
+                          OccgenWarning, stacklevel=3)
+    tmp = Path(f"{folder}.tmp-{os.getpid()}")
+    remove_arrays(tmp)
+    tmp.mkdir(parents=True)
+
+    def on_disk(name, shape, dtype):
+        made[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+        return made[name]
+
+    try:
+        kept = build(on_disk)
+        for a in made.values():
+            a.flush()
+        made.clear()  # the maps written are closed before they are hashed and renamed
+        np.savez(tmp / "meta.npz", **kept)
+        (tmp / DIGEST).write_text(json.dumps(_digests(tmp), indent=1))
+        remove_arrays(folder)  # an incomplete or damaged cache of an earlier run
+        os.replace(tmp, folder)
+    except BaseException:
+        remove_arrays(tmp, quiet=True)
+        raise
+    return _read(folder)
 
 
 def cache_dir(cache: str | None, out_path: str) -> str:

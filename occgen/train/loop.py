@@ -15,6 +15,26 @@ class TrainError(OccgenError, ValueError):
     """The training data cannot give a meaningful run."""
 
 
+def check_learned(where: str, name: str, values, admits: str, good) -> None:
+    """Refuse, in one line, values a model would learn from that are not data: ``good(chunk)`` says
+    which of ``values`` (an array, or a memory-mapped one, read in blocks of rows) are ``admits``."""
+    bad, first = 0, None
+    for start in range(0, len(values), 4096):
+        chunk = np.asarray(values[start:start + 4096])
+        ok = np.asarray(good(chunk), bool)
+        if ok.ndim > 1:
+            ok = ok.reshape(len(chunk), -1).all(axis=1)
+        if not ok.all():
+            if first is None:
+                first = start + int(np.flatnonzero(~ok)[0])
+            bad += int((~ok).sum())
+    if bad:
+        shown = values[first]
+        shown = f"{float(shown)!r}" if np.ndim(shown) == 0 else "a row of them"
+        raise TrainError(f"{where}: {bad:,} of {len(values):,} rows have a {name} that is not {admits} "
+                         f"(the first: row {first}, {shown}); a model would learn from numbers that are not data")
+
+
 def split_identities(identities, val_fraction: float, seed: int) -> set[str]:
     """The validation identities: a seeded draw of ``val_fraction`` of the distinct people."""
     people = sorted(set(identities))

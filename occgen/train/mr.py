@@ -21,7 +21,16 @@ from ..models.device import cpu_capability, cpu_threads, device_setting, precisi
 from ..runtime.output import check_apart
 from ..sim import moves
 from .arrays import arrays_once, cache_dir
-from .loop import TrainError, fit, fused_update, shuffled_batches, split_identities, torch_or_error, write_metrics
+from .loop import (
+    TrainError,
+    check_learned,
+    fit,
+    fused_update,
+    shuffled_batches,
+    split_identities,
+    torch_or_error,
+    write_metrics,
+)
 
 
 @dataclass(frozen=True)
@@ -71,6 +80,8 @@ def _decode_views(data_dir: str, size: int, new) -> dict:
     import cv2
 
     def small(cell):
+        if not isinstance(cell, dict) or cell.get("bytes") is None:
+            raise TrainError(f"{data_dir}: sample {row['sample_id']} has a ratio and no view to learn it from")
         rgb = imageio.decode_rgb(cell["bytes"])
         return rgb if rgb.shape[0] == size else cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
@@ -115,7 +126,22 @@ def load_pairs(data_dir: str, size: int, cache: str | None = None) -> dict:
     folder = None
     if cache is not None:
         folder = Path(cache) / f"mr-views-{folder_fingerprint(data_dir)[:20]}-{size}-v{_VIEW_CACHE_VERSION}"
-    return arrays_once(folder, lambda new: _decode_views(data_dir, size, new))
+    p = arrays_once(folder, lambda new: _decode_views(data_dir, size, new))
+    check_pairs(p, data_dir if folder is None else f"{data_dir} (through the cache {folder})")
+    return p
+
+
+def check_pairs(p: dict, where: str) -> None:
+    """Refuse, in one line, pairs whose numbers a model cannot learn from: a ratio outside (0, 1], a
+    trial or needed distance that is not a positive finite number, a scene index that names no view."""
+    rows = len(p["ratio"])
+    if any(len(p[k]) != rows for k in ("scene_of", "identities", "trial", "needed", "label", "x_next")):
+        raise TrainError(f"{where}: its arrays disagree on the number of pairs")
+    check_learned(where, "ratio", p["ratio"], "a number in (0, 1]", lambda v: np.isfinite(v) & (v > 0) & (v <= 1))
+    for name in ("trial", "needed"):
+        check_learned(where, f"{name} distance", p[name], "a positive finite number", lambda v: np.isfinite(v) & (v > 0))
+    check_learned(where, "scene index", p["scene_of"], f"one of its {len(p['scenes'])} views",
+                  lambda v: (v >= 0) & (v < len(p["scenes"])))
 
 
 class _PairBatches:
