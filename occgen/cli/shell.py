@@ -59,7 +59,8 @@ def friendly_errors(fn):
             signals.endings_as_ctrl_c()
             return fn(*args, **kwargs)
         except KeyboardInterrupt as e:
-            signum = signals.signal_of(e)
+            signals.ending()
+            signum = signals.first_ending() or signals.signal_of(e)
             what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
             click.echo(f"\n{what}; run the same command again to resume", err=True)
             sys.exit(128 + signum)

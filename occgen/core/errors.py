@@ -7,6 +7,9 @@ CLI prints those as one line; anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import os
+import re
+
 
 class OccgenError(Exception):
     """Root of every error that occgen raises about its inputs, options or outputs."""
@@ -72,12 +75,22 @@ class NotReadable(StorageError):
 StoreError = NotReadable
 
 
+def os_reason(error: OSError) -> str:
+    """What the system said, in its words: the error's own text, or, for a library that wraps the
+    system's error in its own message (Lance: ``LanceError(IO): File too large (os error 27), at
+    ...``), the system's text for the number it names."""
+    if error.strerror:
+        return error.strerror
+    found = re.search(r"os error (\d+)", str(error))
+    return os.strerror(int(found.group(1))) if found else first_line(error)
+
+
 class WriteFailed(StorageError):
     """A shard or manifest could not be written (disk full, no permission, ...); nothing partial
     is left behind, and what was written before stays as it was."""
 
     def __init__(self, path, error: OSError | str):
-        reason = error if isinstance(error, str) else (error.strerror or str(error))
+        reason = error if isinstance(error, str) else os_reason(error)
         super().__init__(f"cannot write {path}: {reason}")
         self.path, self.reason = str(path), reason
 

@@ -4,11 +4,13 @@
   parses), an ending signal ends the process at once and quietly: nothing is open yet.
 * :func:`endings_as_ctrl_c`: once a command runs, SIGINT is KeyboardInterrupt again, and SIGTERM
   and SIGHUP raise :class:`Terminated` (a KeyboardInterrupt) where Ctrl-C would, so that a run
-  ends the same way whatever ended it: workers stopped, finished shards kept.  A watcher thread
+  ends the same way whatever ended it: workers stopped, finished shards kept.  The exit status is
+  the first signal's (:func:`first_ending`), whatever came after it.  A watcher thread
   turns the first ending signal into a stop request for native work
   (:func:`occgen.core.stopping.request_stop`) and exits at once at a second signal, or when the
   run has not ended ``OCCGEN_STOP_GRACE`` seconds after the first.
-* :func:`deferred` holds the ending signals back while a pool starts its processes, and
+* :func:`deferred` holds the ending signals back while a pool starts its processes,
+  :func:`raised_after` raises them only once native work with threads of its own has returned, and
   :func:`sighup_ignored` keeps SIGHUP away from what a block starts.
 * :func:`for_fork_server` (imported first in the fork server, by
   :mod:`occgen.runtime.worker_preload`) and :func:`for_worker` (in each worker): Ctrl-C and a
@@ -67,7 +69,36 @@ def quiet_while_starting() -> None:
 
 # ------------------------------------------------------------------------------ while a command runs
 
+#: the first ending signal a run got: its exit status is 128 + that signal's number, whatever came
+#: after it (a shell expects 130 from a Ctrl-C, even when a SIGTERM followed)
+_first: list[int] = []
+
+
+def _note(signum: int) -> None:
+    if not _first:
+        _first.append(signum)
+
+
+def first_ending() -> int | None:
+    """The first ending signal this process got since its command started, or None."""
+    return _first[0] if _first else None
+
+
+def ending() -> None:
+    """The process is ending for a signal: any further ending signal is ignored, so that the exit
+    status stays the first signal's (a signal that came during the exit would end the process by
+    itself, with no status of occgen's)."""
+    for signum in ENDINGS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
+def _interrupted(signum, frame):
+    _note(signum)
+    raise KeyboardInterrupt
+
+
 def _terminated(signum, frame):
+    _note(signum)
     raise Terminated(signum)
 
 
@@ -79,7 +110,7 @@ def _exit_now(signum: int, why: str) -> None:
     name = signal.Signals(signum).name
     sys.stderr.write(f"\nstopped by {name}: {why}; exiting now (run the same command again to resume)\n")
     sys.stderr.flush()
-    os._exit(128 + signum)
+    os._exit(128 + (first_ending() or signum))
 
 
 def _watch_endings() -> None:
@@ -105,6 +136,7 @@ def _watch_endings() -> None:
             for signum in data:
                 if signum not in ENDINGS:
                     continue
+                _note(signum)
                 if first is not None:
                     _exit_now(signum, "a second signal")
                 first = signum
@@ -120,8 +152,9 @@ def _watch_endings() -> None:
 def endings_as_ctrl_c() -> None:
     """From here on Ctrl-C is KeyboardInterrupt, SIGTERM and SIGHUP raise :class:`Terminated`
     (where the process has not set a handler of its own), and the watcher of ending signals runs."""
-    if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    _first.clear()  # a command's own signals, not those of one before it in the same process
+    if signal.getsignal(signal.SIGINT) in (_interrupted_while_starting, signal.default_int_handler):
+        signal.signal(signal.SIGINT, _interrupted)
     for ending in (signal.SIGTERM, signal.SIGHUP):
         if signal.getsignal(ending) in (_interrupted_while_starting, signal.SIG_DFL):
             signal.signal(ending, _terminated)
@@ -138,28 +171,62 @@ def deferred():
     pool, so nothing would stop it.  During the block SIGINT is only noted; the processes started
     inherit it blocked, so none is interrupted during its start-up, before it ignores SIGINT for
     good (:func:`for_fork_server`)."""
-    if threading.current_thread() is not threading.main_thread():
+    with _noted(block=True):
         yield
-        return
+
+
+@contextmanager
+def raised_after():
+    """An ending signal during the block is noted, and raised once the block is over, never in the
+    middle of it; the watcher still hears it and asks native work to stop
+    (:func:`occgen.core.stopping.request_stop`); the block's own code asks the function it is given
+    (``with raised_after() as signalled``) whether one came, to end early.
+
+    For native work that calls back into Python from threads of its own (a Lance write pulls its
+    rows from a Python reader): an exception raised in the main thread would let the process end
+    while those threads still hold Python objects, and the interpreter abort as it shuts down."""
+    with _noted(block=False) as signalled:
+        yield signalled
+
+
+@contextmanager
+def _noted(block: bool):
+    """Yields a function that tells whether an ending signal came during the block (noted here, or
+    heard by the watcher, which asks for a stop)."""
     noted = []
+
+    def signalled() -> bool:
+        return bool(noted) or stopping.stop_requested()
+
+    if threading.current_thread() is not threading.main_thread():
+        yield signalled
+        return
     previous = {}
+
+    def note(signum, frame):
+        _note(signum)
+        noted.append(signum)
+
     for signum in ENDINGS:
         handler = signal.getsignal(signum)
         if signum == signal.SIGINT or callable(handler):  # a signal the process handles itself
-            previous[signum] = signal.signal(signum, lambda signum, frame: noted.append(signum))
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(previous))
+            previous[signum] = signal.signal(signum, note)
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(previous)) if block else None
     try:
-        yield
+        yield signalled
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+        if block:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    if noted:
-        handler = previous[noted[0]]
-        if callable(handler):
-            handler(noted[0], None)
-        elif handler == signal.SIG_DFL:
-            raise KeyboardInterrupt
+        # one that only the watcher heard (the main thread was held in native code) counts as well
+        came = noted[0] if noted else first_ending() if stopping.stop_requested() else None
+        if came in previous:
+            handler = previous[came]
+            if callable(handler):
+                handler(came, None)
+            elif handler == signal.SIG_DFL:
+                raise KeyboardInterrupt
 
 
 @contextmanager

@@ -24,11 +24,13 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 from .. import formats, storage
+from ..core import faults
 from ..core.config import Config, setting
-from ..core.errors import InputError, OccgenError
+from ..core.errors import InputError, OccgenError, WriteFailed
 from ..core.progress import Progress, plan
 from ..formats import folder_fingerprint, open_input
 from ..formats.exports import FORMATS, ExportOptions
+from ..runtime import signals
 from ..runtime.output import check_apart, committed_files
 from ..runtime.stage import Stage
 
@@ -98,7 +100,11 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
     with committed_files(out, STAGE, overwrite=overwrite, depth=DEPTH) as target:  # one writer at a time
         bar = plan(progress, int(manifest.get("rows") or 0), "row", "export")
         try:
-            result = writer.write(_parts(folder, scenes_entries, join_scenes, bar), target, options)
+            # a signal is raised once the writer has returned: Lance pulls the rows from threads of its own
+            with signals.raised_after() as signalled:
+                result = writer.write(_parts(folder, scenes_entries, join_scenes, bar, signalled), target, options)
+        except OSError as e:  # the inputs are read through storage, whose errors are its own: this is a write
+            raise WriteFailed(storage.spelled(out), e) from None
         finally:
             bar.close()
         record = {"format": format, "source": storage.spelled(folder, resolve=True), "table": table,
@@ -108,7 +114,7 @@ def export(folder: str, out: str, format: str = "webdataset", samples_per_shard:
     return record
 
 
-def _parts(folder, scenes_entries, join_scenes, bar):
+def _parts(folder, scenes_entries, join_scenes, bar, signalled=lambda: False):
     """The rows of ``folder``, a part (:data:`occgen.formats.PART_ROWS` rows) at a time as Arrow
     tables, each pairs row joined with its scene's columns when ``scenes_entries`` are given (the
     scene's columns first, a column both have taking the pair's value).  A folder with no rows
@@ -133,6 +139,9 @@ def _parts(folder, scenes_entries, join_scenes, bar):
                 scene = scenes.take(rows)
                 names = scene.column_names + [n for n in part.column_names if n not in scene.column_names]
                 part = pa.table({n: part.column(n) if n in part.column_names else scene.column(n) for n in names})
+            faults.reached("export_part")
+            if signalled():  # a signal came: end the write here (it is raised once the writer has returned)
+                raise KeyboardInterrupt
             yield part
             given = True
             bar.advance(batch.num_rows)

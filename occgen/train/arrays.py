@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..core.errors import OccgenWarning
+from ..core.errors import OccgenWarning, WriteFailed
 from .loop import TrainError
 
 #: the file of a cache folder that holds the sha256 of each of the others
@@ -115,6 +115,9 @@ def arrays_once(folder: Path | None, build: Callable) -> dict:
         (tmp / DIGEST).write_text(json.dumps(_digests(tmp), indent=1))
         remove_arrays(folder)  # an incomplete or damaged cache of an earlier run
         os.replace(tmp, folder)
+    except OSError as e:  # the inputs are read through storage, whose errors are its own: this is a write
+        remove_arrays(tmp, quiet=True)
+        raise WriteFailed(folder, e) from None
     except BaseException:
         remove_arrays(tmp, quiet=True)
         raise

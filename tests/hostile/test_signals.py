@@ -240,3 +240,13 @@ def test_every_time_limit_is_checked_in_one_line(name, monkeypatch):
     with pytest.raises(ConfigError, match=f"{name}: must be a number of seconds"):
         {"OCCGEN_NETWORK_TIMEOUT": stopping.network_timeout, "OCCGEN_MODEL_TIMEOUT": stopping.model_timeout,
          "OCCGEN_STOP_GRACE": stopping.stop_grace}[name]()
+
+
+@pytest.mark.parametrize("first,then,code", [(signal.SIGINT, signal.SIGTERM, 130), (signal.SIGTERM, signal.SIGINT, 143)])
+def test_the_exit_status_is_the_first_signals(first, then, code, silent_store, tmp_path):
+    proc = _waiting_on(silent_store, tmp_path, grace="600")
+    proc.send_signal(first)
+    time.sleep(0.05)  # the second comes while the run stops for the first
+    proc.send_signal(then)  # (nothing, if it has already ended)
+    _ends_within(proc, 10)
+    assert proc.returncode == code, proc.stderr.read()

@@ -1,13 +1,18 @@
 """Export and preview are writers like the stages: the folder's lock, whole files only, the inputs
 checked; the dataset card treats every name it prints as user data."""
 
+import os
 import re
+import subprocess
+import sys
 import tarfile
 
 import pytest
 
 from occgen import formats, storage
 from occgen.core.errors import InputError
+
+from conftest import ROOT
 
 # ------------------------------------------------------------------ export is a writer like others
 
@@ -61,7 +66,7 @@ def test_a_failed_export_leaves_no_partial_shard_and_is_replaced_by_the_next(sma
         return real(table, row)
 
     monkeypatch.setattr(webdataset, "sample_key", failing)
-    with pytest.raises(OSError):
+    with pytest.raises(storage.WriteFailed, match=f"cannot write {out}: No space left on device"):
         export.export(str(small_pairs), str(out), samples_per_shard=100)
     shards = sorted(out.glob("shard-*.tar"))
     assert [p.name for p in shards] == ["shard-000000.tar"]  # the one finished shard, whole
@@ -131,3 +136,54 @@ def test_no_input_name_breaks_out_of_the_cards_blocks(sample_objects, hostile):
     head = lambda t: yaml.safe_load(t.split("\n---\n")[0].removeprefix("---\n"))  # noqa: E731
     assert head(text).keys() == head(benign).keys()
     assert hostile in text  # the name itself is still shown, in a block
+
+
+# ------------------------------------------------------------- every writer fails in one line
+
+def _small_files():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536))  # EFBIG: the path a full disk takes
+
+
+@pytest.mark.parametrize("command", ["train mr", "export webdataset", "export lance"])
+def test_a_full_disk_is_one_line_naming_what_could_not_be_written(command, small_pairs, tmp_path):
+    if command == "export lance":
+        pytest.importorskip("lance")
+    out = tmp_path / "out"
+    args = {"train mr": ["train", "mr", "--pairs", small_pairs, "--out", out, "--epochs", 1],
+            "export webdataset": ["export", small_pairs, "--out", out],
+            "export lance": ["export", small_pairs, "--format", "lance", "--out", out]}[command]
+    proc = subprocess.run([sys.executable, "-m", "occgen.cli.main", *map(str, args)], cwd=ROOT,
+                          preexec_fn=_small_files, capture_output=True, text=True)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[-1].startswith(f"Error: cannot write {out}") and lines[-1].endswith("File too large"), lines
+    assert not [p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".occgen")]
+
+
+@pytest.mark.parametrize("signum,code", [("TERM", 143), ("INT", 130)])
+@pytest.mark.parametrize("part", [1, 2, 3])
+def test_a_signal_while_lance_pulls_the_rows_ends_in_one_line(part, signum, code, small_pairs, tmp_path):
+    """The signal is sent from Lance's own thread as it asks for a part: the run ends once the
+    writer has returned, never while Lance's threads still hold Python's objects."""
+    pytest.importorskip("lance")
+    out = tmp_path / "lance"
+    proc = subprocess.run([sys.executable, "-m", "occgen.cli.main", "export", str(small_pairs), "--format", "lance",
+                           "--out", str(out), "--samples-per-shard", "100"], cwd=ROOT, capture_output=True, text=True,
+                          env=dict(os.environ, OCCGEN_KILL_AT=f"export_part:{part}:{signum}", OCCGEN_PROGRESS="none"))
+    assert proc.returncode == code, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].endswith("run the same command again to resume"), proc.stderr
+    assert "Fatal Python error" not in proc.stderr and "Traceback" not in proc.stderr
+    assert not (out / "_export.json").exists()
+    again = subprocess.run([sys.executable, "-m", "occgen.cli.main", "export", str(small_pairs), "--format", "lance",
+                            "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert again.returncode == 0 and (out / "_export.json").exists(), again.stderr
+
+
+def test_a_kill_point_that_is_not_one_is_one_line(small_pairs, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "occgen.cli.main", "render", "--scenes", str(small_pairs.parent / "scenes"),
+                           "--out", str(tmp_path / "p")], cwd=ROOT, capture_output=True, text=True,
+                          env=dict(os.environ, OCCGEN_KILL_AT="render_scene:abc"))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "OCCGEN_KILL_AT: must be POINT" in proc.stderr.strip().splitlines()[-1]
