@@ -2,10 +2,52 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 
-from .core.errors import InputError
-from .runtime.stage import stage_for
+from .core.config import WORKERS_MAX
+from .core.errors import ConfigError, InputError
+from .runtime.engine import ENGINES
+from .runtime.stage import run_stage, stage_for
+
+
+def _text_or_none(v) -> bool:
+    return v is None or isinstance(v, str)
+
+
+#: what each option of :func:`run` takes, and its words for a value it does not
+OPTIONS = {
+    "workers": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= WORKERS_MAX,
+                f"must be a whole number in [1, {WORKERS_MAX}]"),
+    "overwrite": (lambda v: isinstance(v, bool), "must be True or False"),
+    "progress": (lambda v: v is None or callable(getattr(v, "plan", None)),
+                 "must be None or an object with plan(total, unit, desc) (occgen.core.progress)"),
+    "engine": (lambda v: isinstance(v, str) and v in ENGINES.names(), "must be one of " + ", ".join(ENGINES.names())),
+    "ray_address": (_text_or_none, "must be None or an address"),
+    "command": (_text_or_none, "must be None or text"),
+    "cache_dir": (lambda v: v is None or isinstance(v, (str, os.PathLike)), "must be None or a folder path"),
+    "log": (callable, "must be a function of one line of text"),
+    "name": (lambda v: isinstance(v, str) and v.strip() != "", "must be a name"),
+    "beside_inputs": (lambda v: isinstance(v, bool), "must be True or False"),
+}
+
+
+def _check_options(stage, options: dict) -> None:
+    """Refuse, as the CLI's option checks do, an option ``stage`` does not take or a value of the
+    wrong type, before anything runs."""
+    parameters = list(inspect.signature(stage.run).parameters.values())[2:]
+    taken = {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    if any(p.kind == p.VAR_KEYWORD for p in parameters):  # a shard stage: run_stage's options
+        taken |= {p.name for p in inspect.signature(run_stage).parameters.values()
+                  if p.kind == p.KEYWORD_ONLY} - {"inputs", "seed"}
+    unknown = sorted(set(options) - taken)
+    if unknown:
+        raise InputError(f"occgen.run: {stage.name} takes no option {', '.join(map(repr, unknown))} "
+                         f"(it takes {', '.join(sorted(taken))})")
+    for name, value in options.items():
+        good, words = OPTIONS.get(name, (lambda v: True, ""))
+        if not good(value):
+            raise ConfigError(name, value, words)
 
 
 def run(config, out: str | os.PathLike, **options) -> dict:
@@ -30,4 +72,6 @@ def run(config, out: str | os.PathLike, **options) -> dict:
     """
     if not isinstance(out, (str, os.PathLike)) or not os.fspath(out).strip():
         raise InputError(f"the output must be a folder path, not {out!r}")
-    return stage_for(config).run(config, str(out), **options)
+    stage = stage_for(config)
+    _check_options(stage, options)
+    return stage.run(config, str(out), **options)

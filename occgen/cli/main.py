@@ -10,7 +10,7 @@ import time
 import click
 
 from occgen import __version__, api, storage
-from occgen.core.config import SEED_MAX
+from occgen.core.config import SEED_MAX, SHARD_SAMPLES_MAX, THREADS_MAX, WORKERS_MAX
 from occgen.demo import run_demo
 from occgen.evaluation.evaluate import EvalConfig
 from occgen.formats.exports import FORMATS as EXPORT_FORMATS
@@ -136,7 +136,7 @@ def recognizer_options(fn):
     options = [
         click.option("--feature-output", default=None, metavar="NAME",
                      help="ONNX: the tensor used as the spatial feature map, e.g. the 512x7x7 output of an R50's last stage."),
-        click.option("--input-size", default=None, type=click.IntRange(16),
+        click.option("--input-size", default=None, type=click.IntRange(16, 4096),
                      help="ONNX: input side in pixels (default: the model's own, else 112)."),
         click.option("--channels", default="rgb", show_default=True, type=click.Choice(["rgb", "bgr"]), help="ONNX: channel order."),
         click.option("--input-mean", default=127.5, show_default=True, help="ONNX: subtracted from every pixel."),
@@ -243,7 +243,7 @@ def train_mr(out, overwrite, **values):
 @config_options(EvalConfig)
 @recognizer_options
 @output_options("report.json, report.md, accuracy.png and preview.png")
-@click.option("--threads", default=None, type=click.IntRange(1), help="CPU threads for the networks (default: all).")
+@click.option("--threads", default=None, type=click.IntRange(1, THREADS_MAX), help="CPU threads for the networks (default: all).")
 @cache_option
 @friendly_errors
 def evaluate(out, overwrite, threads, cache_dir, **values):
@@ -286,7 +286,7 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
               help="The format to write: " + "; ".join(f"{name}, {text}" for name, text in export_summaries().items())
                    + ".")
 @output_options("the exported files and _export.json")
-@click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1),
+@click.option("--samples-per-shard", default=1000, show_default=True, type=click.IntRange(1, SHARD_SAMPLES_MAX),
               help="Samples per tar shard (webdataset) or per data file (lance).")
 @click.option("--join-scenes", default=None, type=Location(exists=True, file_okay=False), metavar="SCENES",
               help="For a pairs folder: add each pair's scene columns (the clean face, mask, occluder, placement) "
@@ -355,7 +355,7 @@ def inspect(folder, n_rows, as_json, verify):
 @cli.command()
 @click.option("--out", default="demo-out", show_default=True, type=LocalPath(file_okay=False),
               help="Folder for every stage's output.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1), help="Worker processes.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, WORKERS_MAX), help="Worker processes.")
 @click.option("--overwrite", is_flag=True, help="Replace outputs of an earlier demo made differently.")
 @click.option("--quick", is_flag=True, help="Every stage on a few samples: a check that the pipeline works here "
               "(figures not worth reading). Use a fresh --out, or --overwrite.")

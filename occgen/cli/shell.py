@@ -14,6 +14,7 @@ import click
 from tqdm import tqdm
 
 from occgen import api
+from occgen.core.config import WORKERS_MAX
 from occgen.core.errors import ConfigError, OccgenError, OccgenWarning
 from occgen.runtime import signals
 from occgen.runtime.engine import ENGINES
@@ -214,7 +215,7 @@ def engine_options(fn):
     fn = click.option("--engine", default="local", show_default=True, type=click.Choice(ENGINES.names()),
                       help="local: a process pool on this machine; ray: Ray tasks (pip install 'occgen[ray]'). "
                            "Both write the same bytes.")(fn)
-    return click.option("--workers", default=1, show_default=True, type=click.IntRange(1),
+    return click.option("--workers", default=1, show_default=True, type=click.IntRange(1, WORKERS_MAX),
                         help="Worker processes (local) or CPUs in flight (ray).")(fn)
 
 

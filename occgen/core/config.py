@@ -33,7 +33,7 @@ from dataclasses import MISSING, asdict
 from typing import ClassVar
 
 from .. import storage
-from .errors import ConfigError
+from .errors import ConfigError, InputError
 
 KINDS = ("int", "float", "bool", "str", "path", "range", "counts", "names", "floats", "dict", "record")
 
@@ -50,6 +50,8 @@ def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, m
     """
     if kind not in KINDS:
         raise TypeError(f"unknown setting kind {kind!r}")
+    if kind in ("int", "counts") and max is None:  # a number past what the code below can hold fails there, not here
+        raise TypeError("an integer setting needs an upper bound (max)")
     meta = {"help": help, "kind": kind, "min": min, "max": max, "min_open": min_open, "max_open": max_open,
             "choices": tuple(choices) if choices else None, "nonempty": nonempty, "pattern": pattern, "option": option,
             "aliases": tuple(aliases), "cli": cli,
@@ -58,6 +60,12 @@ def setting(default=MISSING, help: str = "", *, kind: str, min=None, max=None, m
         return dataclasses.field(default_factory=factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
+
+#: the most worker processes (or CPUs in flight, on Ray) and the most threads a run takes
+WORKERS_MAX = 4096
+THREADS_MAX = 4096
+#: the most samples an output shard or an exported file holds
+SHARD_SAMPLES_MAX = 1_000_000
 
 #: the largest seed: every stage that takes one accepts it (numpy's generators take any
 #: non-negative integer, torch's at most 2**64 - 1, and a reader of a manifest in int64)
@@ -132,6 +140,13 @@ def check_field(name: str, value, meta: dict, default):
         if (kind == "path" or meta["nonempty"]) and not value.strip():
             raise ConfigError(name, value, "must not be empty")
         if kind == "path":
+            try:
+                storage.check_spelling(value)
+            except InputError:
+                raise ConfigError(name, value, "must be valid UTF-8 text (occgen records every path in its "
+                                  "manifests)") from None
+            if "\0" in value:
+                raise ConfigError(name, value, "must not hold a NUL character")
             value = storage.canonical(value)
         if meta["choices"] and value not in meta["choices"]:
             raise ConfigError(name, value, f"must be one of {', '.join(meta['choices'])}")
@@ -181,7 +196,7 @@ class Config:
         for f in dataclasses.fields(self):
             if "kind" not in f.metadata:
                 continue
-            default = f.default if f.default is not MISSING else (None if f.default_factory is MISSING else MISSING)
+            default = f.default  # a field with no default (a required one) or a factory's takes no None
             if f.metadata["kind"] == "path" and f.name not in self.takes_urls:
                 given = getattr(self, f.name)
                 storage.local_only(given, "this command does not read object storage", error=lambda _, f=f, given=given: ConfigError(

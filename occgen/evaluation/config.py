@@ -68,7 +68,8 @@ class EvalConfig(Config):
     object_split: str = setting("val", "Split of the occluding objects.", kind="str", choices=("train", "val"),
                                 option="--split", aliases=("--object-split",))
     max_pairs: int | None = setting(None, "Use N pairs (at least 20): half matched, half mismatched, taken evenly "
-                                          "from the protocol's 10 folds.", kind="int", min=20, metavar="N")
+                                          "from the protocol's 10 folds.", kind="int", min=20, max=10 ** 8,
+                                  metavar="N")
     threshold: str = setting("auto", "How each pair is called same or different: auto (the 10-fold protocol: each "
                                      "fold's threshold chosen on the other nine), a number (one fixed threshold on "
                                      "the squared distance of unit embeddings, 0 to 4, as a deployed robot uses "

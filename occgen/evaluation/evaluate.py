@@ -125,6 +125,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
             output.check_apart_from_checkpoint(out_dir, model)
     cache = str(cache_dir or default_cache_dir())
     output.check_apart(cache, [cfg.pairs, cfg.images, cfg.objects])
+    output.check_cache_apart(cache, out_dir)
 
     def make(folder: Path) -> dict:
         report = _evaluate(cfg, folder, log, progress, cache)

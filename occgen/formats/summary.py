@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 
 from .. import formats, storage
+from ..core.errors import InputError
 from . import schema as schemas
 
 
@@ -22,6 +24,10 @@ def _short(value):
 
 
 def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
+    if not isinstance(folder, (str, os.PathLike)) or not os.fspath(folder).strip():
+        raise InputError(f"describe takes an output folder's path or URL, not {folder!r}")
+    if isinstance(n_rows, bool) or not isinstance(n_rows, int) or not 0 <= n_rows <= 1000:
+        raise InputError(f"describe shows 0 to 1000 rows, not {n_rows!r}")
     manifest = formats.read_manifest(folder)
     try:
         columns = [{"name": c["name"], "type": c["type"], "description": c.get("description", "")}

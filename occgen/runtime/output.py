@@ -193,6 +193,17 @@ def check_apart(out: str | os.PathLike, inputs, *, may_contain: bool = False) ->
                 raise OutputConflict(f"the output folder {out} " + words[relation].format(g=g))
 
 
+def check_cache_apart(cache: str | os.PathLike, out: str | os.PathLike) -> None:
+    """Refuse a cache folder (``--cache-dir``, ``OCCGEN_CACHE_DIR``) that is the output, lies inside
+    it or holds it: a cache is shared by later runs, an output is a run's own; a pack written into a
+    dataset would be a file the dataset's next ``--overwrite`` refuses to remove."""
+    relation = storage.same_or_inside(cache, out)
+    if relation is not None:
+        where = {"same": "is", "inside": "lies inside", "contains": "contains"}[relation]
+        raise OutputConflict(f"the cache folder {cache} {where} the output {out}: keep caches apart from outputs "
+                             "(--cache-dir, or OCCGEN_CACHE_DIR)")
+
+
 def check_apart_from_checkpoint(out: str | os.PathLike, checkpoint: str) -> None:
     """Refuse an output folder that is the folder (or prefix) of ``checkpoint``, or contains it,
     in a local folder and in a bucket alike.  A folder inside it is allowed: a report folder inside
@@ -290,6 +301,7 @@ def open_output(path: str | os.PathLike, stage: "Stage", config: dict, num_shard
 
     A refused run leaves nothing behind: no lock file, no folder that it created.
     """
+    storage.check_prefix(path)
     path = storage.spelled(path)
     lock = lock_for(path).acquire()
     try:

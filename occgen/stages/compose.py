@@ -26,7 +26,7 @@ from ..formats import folder_fingerprint
 from ..inputs.faces import FACE_SOURCES, BadFace, FaceSource, open_faces
 from ..inputs.objectpack import default_cache_dir
 from ..inputs.objects import ObjectBank, load_objects
-from ..runtime.output import check_apart
+from ..runtime.output import check_apart, check_cache_apart
 from ..runtime.stage import ShardWork, Stage, run_stage
 from ..sim import camera, placement, scene, template
 from ..sim.camera import Scene
@@ -390,6 +390,7 @@ def compose(cfg: ComposeConfig, out_dir: str, cache_dir: str | None = None, **ru
     cache = cache_dir or default_cache_dir()
 
     check_apart(cache, [cfg.faces, cfg.objects])  # the cache is written: never into an input
+    check_cache_apart(cache, out_dir)  # nor into the output, nor around it
     work = ShardWork(task, task.num_shards, units=task.samples_in, total=cfg.num,
                      before=lambda: task.objects.open_pack(cache_dir))
     return run_stage(STAGE, work, cfg.to_dict(), out_dir, inputs=[cfg.faces, cfg.objects], seed=cfg.seed, **run)

@@ -25,7 +25,7 @@ import pyarrow as pa
 
 from .. import formats, storage
 from ..core import faults
-from ..core.config import Config, setting
+from ..core.config import SHARD_SAMPLES_MAX, Config, setting
 from ..core.errors import InputError, OccgenError, WriteFailed
 from ..core.progress import Progress, plan
 from ..formats import folder_fingerprint, open_input
@@ -61,7 +61,7 @@ class ExportConfig(Config):
                           metavar="DIR")
     format: str = setting("webdataset", "The format to write (one of occgen.formats.exports.FORMATS).", kind="str")
     samples_per_shard: int = setting(1000, "Samples per tar shard (webdataset) or per data file (lance).",
-                                     kind="int", min=1)
+                                     kind="int", min=1, max=SHARD_SAMPLES_MAX)
     join_scenes: str | None = setting(None, "For a pairs folder: add each pair's scene columns from the scenes "
                                             "folder it was rendered from.", kind="path", metavar="SCENES")
 

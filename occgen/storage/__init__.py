@@ -21,6 +21,7 @@ from .local import TMP_MARK, LocalFolder, base_of_temporary, file_sha256, staged
 from .location import (
     canonical,
     check_prefix,
+    check_spelling,
     is_url,
     join,
     local_only,
@@ -35,7 +36,7 @@ from .remote import RemoteFolder, describe_error, staging_dir
 
 __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "NotReadable", "ObjectLock", "OutputConflict",
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "base_of_temporary", "canonical",
-           "check_prefix", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only",
+           "check_prefix", "check_spelling", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only",
            "local_path", "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",
            "spelled", "split", "staged", "staging_dir", "unless_url", "write_whole"]
 

@@ -26,10 +26,25 @@ def is_url(location) -> bool:
     return match is not None and match.group(1).lower() != "file"
 
 
+def check_spelling(location) -> None:
+    """Refuse a path or URL that is not valid UTF-8 text (a byte such as ``\\xff`` in a file name):
+    occgen records the paths it reads and writes in its manifests and locks, which are UTF-8 JSON."""
+    text = os.fspath(location)
+    if isinstance(text, str):
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:
+            shown = os.fsencode(text).decode("utf-8", "backslashreplace")
+            raise InputError(f"{shown}: not valid UTF-8 text; occgen records every path in its manifests, as "
+                             "UTF-8: rename it, or choose another") from None
+
+
 def check_prefix(location) -> None:
-    """Refuse an output URL that is not a plain prefix: one with a query or a fragment
-    (``s3://b/out?versionId=1``, which a store would write as one odd key), or with an empty path
-    segment (``s3://b/out//x``, whose objects a listing of ``s3://b/out/x`` does not see)."""
+    """Refuse an output that cannot be one: a path that is not UTF-8 text (:func:`check_spelling`),
+    an output URL with a query or a fragment (``s3://b/out?versionId=1``, which a store would write
+    as one odd key), or with an empty path segment (``s3://b/out//x``, whose objects a listing of
+    ``s3://b/out/x`` does not see)."""
+    check_spelling(location)
     if not is_url(location):
         return
     _, _, rest = location.partition("://")

@@ -201,3 +201,32 @@ def test_every_setting_has_help():
         for f in config.settings(cls):
             assert f.metadata["help"], f"{cls.__name__}.{f.name} has no help"
             assert dataclasses.is_dataclass(cls)
+
+
+def _options(command, path=()):
+    import click
+
+    for param in command.params:
+        yield path + (command.name,), param
+    if isinstance(command, click.Group):
+        for sub in command.commands.values():
+            yield from _options(sub, path + (command.name,))
+
+
+def test_every_integer_option_has_an_upper_bound_that_the_code_below_holds():
+    """An integer past what Python's C code, numpy or Lance can hold is refused at the door, in one
+    line, rather than deep in a library as an OverflowError."""
+    import click
+
+    from occgen.cli.main import cli
+
+    unbounded = [f"{' '.join(p)} {param.name}" for p, param in _options(cli)
+                 if isinstance(param.type, click.IntRange) and param.type.max is None]
+    assert not unbounded
+    with pytest.raises(TypeError, match="upper bound"):
+        config.setting(1, "a count", kind="int", min=1)
+    for args in (["export", SAMPLE, "--out", "x", "--samples-per-shard", 2 ** 64],
+                 ["export", SAMPLE, "--out", "x", "--samples-per-shard", 2 ** 32],
+                 ["compose", "--faces", SAMPLE, "--objects", SAMPLE, "--out", "x", "--num", 1, "--workers", 10 ** 20]):
+        result = CliRunner().invoke(cli, list(map(str, args)))
+        assert result.exit_code == 2 and "is not in the range" in result.output, result.output

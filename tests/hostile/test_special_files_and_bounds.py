@@ -172,3 +172,73 @@ def test_every_decoded_format_has_a_pixel_limit():
         with pytest.raises(imageio.BadImage, match="pixel limit; refused before decoding"):
             imageio.decode_rgb(data)
     assert os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] == str(imageio.MAX_PIXELS)  # every other format
+
+
+# ------------------------------------------------------------ inputs the option checks let through
+
+def _bytes_path(path: Path, name: bytes) -> str:
+    return os.fsdecode(os.path.join(os.fsencode(path), name))
+
+
+@pytest.mark.parametrize("stage", ["compose", "render"])
+def test_an_output_path_that_is_not_utf8_is_refused_before_anything_is_written(stage, small_pairs, sample_objects,
+                                                                               tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    out = _bytes_path(tmp_path, b"out\xff")
+    args = {"compose": ["compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 20],
+            "render": ["render", "--scenes", small_pairs.parent / "scenes"]}[stage]
+    proc = subprocess.run([os.fsencode(sys.executable), b"-m", b"occgen.cli.main", *map(os.fsencode, map(str, args)),
+                           b"--out", os.fsencode(out)], cwd=ROOT, capture_output=True, text=True)
+    line = one_line(proc)
+    assert proc.returncode == 1 and "not valid UTF-8 text" in line and "out\\xff" in line, proc.stderr
+    assert list(tmp_path.iterdir()) == []  # no folder, no lock, no manifest, no temporary shard
+
+
+def test_a_config_path_that_is_not_utf8_or_holds_nul_is_refused_naming_the_field():
+    from occgen.stages.compose import ComposeConfig
+
+    for faces, words in (("a\0b", "NUL"), (os.fsdecode(b"faces\xff"), "UTF-8"), (None, "must be a path")):
+        with pytest.raises(errors.ConfigError, match=words) as caught:
+            ComposeConfig(faces=faces, objects="objects", num=1)
+        assert caught.value.field == "faces"
+
+
+@pytest.mark.parametrize("where", ["the output", "inside it", "by the variable"])
+def test_the_cache_is_kept_apart_from_the_output(where, sample_objects, tmp_path):
+    out = tmp_path / "scenes"
+    cache = {"the output": out, "inside it": out / "cache", "by the variable": out / "c"}[where]
+    env = dict(os.environ, OCCGEN_CACHE_DIR=str(cache)) if where == "by the variable" else None
+    extra = [] if env else ["--cache-dir", cache]
+    proc = run_cli("compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--out", out, "--num", 10,
+                   *extra, check=False, env=env)
+    assert proc.returncode == 1 and "keep caches apart from outputs" in one_line(proc), proc.stderr
+    assert not out.exists()
+
+
+API_CASES = {
+    "workers as text": ({"workers": "2"}, "workers"),
+    "workers as a flag": ({"workers": True}, "workers"),
+    "too many workers": ({"workers": 10 ** 20}, "workers"),
+    "progress a number": ({"progress": 5}, "progress"),
+    "an unknown option": ({"bogus": 1}, "takes no option 'bogus'"),
+    "overwrite as text": ({"overwrite": "no"}, "overwrite"),
+    "an unknown engine": ({"engine": "spark"}, "engine"),
+}
+
+
+@pytest.mark.parametrize("case", API_CASES)
+def test_the_python_api_checks_its_options_at_its_edge(case, sample_objects, tmp_path):
+    import occgen
+    from occgen.stages.compose import ComposeConfig
+
+    options, words = API_CASES[case]
+    cfg = ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(sample_objects), num=10)
+    with pytest.raises(errors.OccgenError, match=words):
+        occgen.run(cfg, str(tmp_path / "out"), **options)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(errors.OccgenError, match="not None"):
+        occgen.describe(None)
