@@ -22,6 +22,8 @@ The rest are ``kept``.  See ``docs/extract.md`` for the trimming rule.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -31,7 +33,7 @@ import numpy as np
 from .. import storage
 from ..core import faults, imageio, userfiles
 from ..core.config import Config, setting
-from ..core.errors import InputError
+from ..core.errors import InputError, NotReadable
 from ..formats import add_counters, write_shard
 from ..inputs.coco import (
     RECORD_REASONS,
@@ -47,9 +49,12 @@ from ..runtime.stage import ShardWork, Stage, run_stage
 from ..storage import WriteFailed
 
 TABLE = "objects"
-#: the shards' photos and annotations, one pickled list a shard, while a run with worker processes
-#: is under way
-EXTRACT_PLAN = "_extract-plan.pickles"
+#: the shards' photos and annotations, one JSON line a shard, while a run with worker processes
+#: is under way: data only (the workers never load code from where the output's writer can write),
+#: and each shard's line checked by a worker against the sha256 the planner sent it
+EXTRACT_PLAN = "_extract-plan.jsonl"
+#: the plan's name before it was JSON: a folder a run of then left one in still owns it
+OLD_EXTRACT_PLAN = "_extract-plan.pickles"
 DROP_REASONS = ("crowd", "too_small", "bad_mask", "multi_blob", "coverage_not_reached", "bad_image") + RECORD_REASONS
 
 
@@ -223,6 +228,7 @@ class ExtractTask:
     out_dir: str
     skipped: list[tuple[str, str, int]] = field(default_factory=list)
     plan_offsets: list[int] | None = None
+    plan_sha256: list[str] | None = None
 
     def __post_init__(self):  # the photos of each shard, counted while they are all here
         shards = max(1, math.ceil(len(self.photos) / self.cfg.photos_per_shard))
@@ -237,21 +243,21 @@ class ExtractTask:
 
     def write_plan(self) -> None:
         """Write the plan file into the output folder and let the photos go from this process."""
-        import pickle
-
         folder = storage.folder(self.out_dir)
-        offsets = [0]
+        offsets, digests = [0], []
         tmp = folder.staging(EXTRACT_PLAN)
         try:
             with open(tmp, "wb") as f:
                 for i in range(self.num_shards):
-                    f.write(pickle.dumps(self._photos_of(i), protocol=pickle.HIGHEST_PROTOCOL))
+                    line = json.dumps(self._photos_of(i), separators=(",", ":")).encode() + b"\n"
+                    f.write(line)
                     offsets.append(f.tell())
+                    digests.append(hashlib.sha256(line).hexdigest())
             folder.commit(tmp, EXTRACT_PLAN)
         except OSError as e:
             tmp.unlink(missing_ok=True)
             raise WriteFailed(folder.where(EXTRACT_PLAN), e) from None
-        self.plan_offsets, self.photos = offsets, None
+        self.plan_offsets, self.plan_sha256, self.photos = offsets, digests, None
 
     def remove_plan(self) -> None:
         storage.folder(self.out_dir).delete([EXTRACT_PLAN])
@@ -262,10 +268,13 @@ class ExtractTask:
         if self.photos is not None:
             n = self.cfg.photos_per_shard
             return self.photos[index * n:(index + 1) * n]
-        import pickle
-
         start, end = self.plan_offsets[index], self.plan_offsets[index + 1]
-        return pickle.loads(storage.folder(self.out_dir).read_range(EXTRACT_PLAN, start, end))
+        folder = storage.folder(self.out_dir)
+        line = folder.read_range(EXTRACT_PLAN, start, end)
+        if hashlib.sha256(line).hexdigest() != self.plan_sha256[index]:
+            raise NotReadable(f"{folder.where(EXTRACT_PLAN)} changed while the run read it (shard {index}'s photos "
+                              "differ from those planned): another writer has the output folder; run again")
+        return json.loads(line)
 
     def __call__(self, index: int) -> tuple[dict, dict]:
 
@@ -341,6 +350,6 @@ def extract(cfg: ExtractConfig, out_dir: str, **run) -> dict:
 
 STAGE = Stage("extract", ExtractConfig, extract, output="shards", table=TABLE, unit="photo",
               # the plan file, and the object packs that extract once kept in its folder
-              sidecars=(re.escape(EXTRACT_PLAN), r"[._]objects-[A-Za-z0-9_-]{1,64}\.pack"),
+              sidecars=(re.escape(EXTRACT_PLAN), re.escape(OLD_EXTRACT_PLAN), r"[._]objects-[A-Za-z0-9_-]{1,64}\.pack"),
               inputs={"images_files": "the photos (added, removed or modified)",
                       "annotations_sha256": "the annotation file"})

@@ -13,7 +13,7 @@ import pytest
 from occgen import formats
 from occgen.core import imageio
 from occgen.inputs.coco import CocoFormatError, count_blobs, load_coco, trim_to_coverage
-from occgen.stages.extract import ExtractConfig, extract
+from occgen.stages.extract import EXTRACT_PLAN, ExtractConfig, extract
 
 from conftest import COCO_TINY, ROOT, run_cli, shard_bytes
 
@@ -126,7 +126,7 @@ def test_workers_give_identical_bytes(tmp_path):
     assert len(sa) == 8 and sa == sb
     ma, mb = formats.read_manifest(a), formats.read_manifest(b)
     assert ma["counters"] == mb["counters"]
-    assert not (b / "_extract-plan.pickles").exists()  # removed once the run is complete
+    assert not (b / EXTRACT_PLAN).exists()  # removed once the run is complete
 
 
 def test_a_worker_gets_the_plan_files_name_not_the_plan(tmp_path):
@@ -146,6 +146,38 @@ def test_a_worker_gets_the_plan_files_name_not_the_plan(tmp_path):
     worker = pickle.loads(shipped)
     assert [worker._photos_of(i) for i in range(worker.num_shards)] == in_process
     assert [worker.photos_in(i) for i in range(worker.num_shards)] == counts
+
+
+def test_the_plan_is_data_and_a_changed_plan_is_refused_never_loaded(tmp_path):
+    """The plan lies in the output folder, which others may write while a run goes on: it is JSON
+    (data only), and each shard's line is checked against the sha256 the planner sent the workers."""
+    import json
+    import pickle
+
+    from occgen.core.errors import NotReadable
+    from occgen.stages.extract import prepare
+
+    out = tmp_path / "objects"
+    out.mkdir()
+    task = prepare(ExtractConfig(annotations=str(TRAIN), images=str(IMAGES), photos_per_shard=4), str(out))
+    task.write_plan()
+    lines = (out / EXTRACT_PLAN).read_bytes().splitlines(keepends=True)
+    assert len(lines) == task.num_shards and all(isinstance(json.loads(line), list) for line in lines)
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    lines[1] = pickle.dumps([Payload()]) + b"\n"  # code, where shard 1's photos were
+    lines[2] = lines[2].replace(b'"width":', b'"width": ')  # the same data, other bytes
+    (out / EXTRACT_PLAN).write_bytes(b"".join(lines))
+    worker = pickle.loads(pickle.dumps(task))
+    assert worker._photos_of(0) == json.loads(lines[0])
+    for shard in (1, 2):
+        with pytest.raises(NotReadable, match="changed while the run read it"):
+            worker._photos_of(shard)
+    assert not marker.exists()
 
 
 def test_kill_and_resume_gives_same_bytes(tmp_path):
