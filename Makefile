@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 EXTRAS ?= test,faces,train,eval,sface
 
-.PHONY: demo test test-latest bench eval-doc clean
+.PHONY: demo test test-latest bench fuzz eval-doc clean
 
 # the versions in constraints.txt were tested together; test-latest tries the newest releases in a
 # venv of its own, so that a release that breaks occgen shows as a failing check, not a broken build
@@ -28,6 +28,10 @@ test-latest:
 
 bench: $(VENV)/.installed
 	$(PY) bench/run_all.py
+
+# the readers' fuzzers at twenty times the suite's share, from fresh random seeds (about 15 minutes)
+fuzz: $(VENV)/.installed
+	OCCGEN_FUZZ_EXAMPLES=6000 OCCGEN_FUZZ_RANDOM=1 $(PY) -m pytest -q -n 2 tests/hostile/test_fuzz.py
 
 # the docs' evaluation figures, from the documented commands (about 35 minutes on two cores)
 eval-doc: $(VENV)/.installed

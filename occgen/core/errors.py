@@ -40,10 +40,10 @@ class OccgenWarning(UserWarning):
 
 
 def first_line(error: BaseException, limit: int = 160) -> str:
-    """The first line of an error's message, at most ``limit`` characters; its type's name when
-    the message is empty (as a library's error may be)."""
-    lines = str(error).strip().splitlines()
-    return (lines[0] if lines else type(error).__name__)[:limit]
+    """An error's message as one line (a library's message over several is joined), at most
+    ``limit`` characters; its type's name when the message is empty (as a library's error may be)."""
+    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
+    return (" ".join(lines) if lines else type(error).__name__)[:limit]
 
 
 def printable(value, limit: int = 120) -> str:

@@ -24,7 +24,7 @@ import numpy as np
 
 from .. import storage
 from ..core import userfiles
-from ..core.errors import InputError, OccgenError
+from ..core.errors import InputError, OccgenError, first_line
 
 
 class ProtocolError(OccgenError, ValueError):
@@ -167,7 +167,7 @@ def read_bin(path: str) -> list[Pair]:
     except ProtocolError:
         raise
     except Exception as e:  # noqa: BLE001 - recorded, not fatal
-        raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {e})") from None
+        raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {first_line(e)})") from None
     if not isinstance(loaded, (tuple, list)) or len(loaded) != 2:
         raise ProtocolError(f"{path}: expected a pickle of (images, issame), got {type(loaded).__name__}")
     images, issame = loaded

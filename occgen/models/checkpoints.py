@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import storage
 from ..core import userfiles
-from ..core.config import check_field, setting
+from ..core.config import SEED_MAX, check_field, setting
 from ..core.errors import ConfigError, InputError, OccgenError, first_line
 from ..formats import folder_fingerprint
 from ..formats import schema as schemas
@@ -99,15 +99,21 @@ def load_checkpoint(path: str, kind: str, *, recognizer_id: str | None = None) -
         ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - recorded, not fatal
         raise CheckpointError(f"{path}: not an occgen checkpoint ({type(e).__name__}: {first_line(e)})") from None
+    return checked(ck, path, kind, recognizer_id=recognizer_id)
+
+
+def checked(ck, path: str, kind: str, *, recognizer_id: str | None = None) -> dict:
+    """Checkpoint ``ck`` as read from ``path``, once it is a ``kind`` checkpoint this occgen reads
+    and every field a later user reads has its type and range (:func:`check_fields`)."""
     if not isinstance(ck, dict) or "kind" not in ck:
         raise CheckpointError(f"{path}: not an occgen checkpoint")
     if ck["kind"] != kind:
-        raise CheckpointError(f"{path} is a {ck['kind']} checkpoint, not {kind}")
+        raise CheckpointError(f"{path} is a {_shown(ck['kind'])} checkpoint, not {kind}")
     if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint format {ck.get('checkpoint_version')}, "
+        raise CheckpointError(f"{path} has checkpoint format {_shown(ck.get('checkpoint_version'))}, "
                               f"this occgen reads {CHECKPOINT_VERSION}")
     if ck.get("schema_version") not in PAIRS_VERSIONS:
-        raise CheckpointError(f"{path} was trained on pairs of schema version {ck.get('schema_version')}, "
+        raise CheckpointError(f"{path} was trained on pairs of schema version {_shown(ck.get('schema_version'))}, "
                               f"this occgen reads models of versions {', '.join(map(str, PAIRS_VERSIONS))}")
     try:
         moves.of_names(ck.get("class_names", []))
@@ -135,7 +141,7 @@ _RATE = dict(kind="float", min=0, max=1)
 FIELDS = {
     "common": {("", "config"): dict(kind="dict", required=True), ("", "metrics"): dict(kind="dict"),
                ("", "state_dict"): dict(kind="dict", required=True), ("", "inputs"): dict(kind="names"),
-               ("config", "seed"): dict(kind="int", min=0)},
+               ("config", "seed"): dict(kind="int", min=0, max=SEED_MAX)},
     "apdc": {("", "input_shape"): dict(kind="counts_list", required=True),
              ("", "feature_map"): dict(kind="str", nonempty=True, required=True),
              ("", "recognizer"): dict(kind="str", nonempty=True, required=True),
@@ -157,7 +163,7 @@ FIELDS = {
 
 
 def _shown(value, limit: int = 60) -> str:
-    text = repr(value)
+    text = " ".join(repr(value).split())  # one line, whatever the value (a tensor's repr has several)
     return text if len(text) <= limit else text[:limit] + "..."
 
 
@@ -252,17 +258,22 @@ def apdc_model(ck: dict, path: str = "the APDC checkpoint") -> APDC:
 
 def load_mr(path: str) -> tuple[MovementRegressor, dict]:
     ck = load_checkpoint(path, "mr")
+    return mr_model(ck, path), ck
+
+
+def mr_model(ck: dict, path: str = "the MR checkpoint") -> MovementRegressor:
+    """The MR of a checkpoint read with :func:`load_checkpoint`, in eval mode."""
     c = ck["config"]
     from .networks import MovementRegressor
 
-    name = c.get("backbone", "small_cnn")  # checkpoints from before backbones had names
+    name = c.get("backbone") or "small_cnn"  # checkpoints from before backbones had names
     try:
         with _torch().device("meta"):
             model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
     except InputError as e:
         raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
                               f"{e}; install or register it") from None
-    return check_weights(model, ck, path), ck
+    return check_weights(model, ck, path)
 
 
 def move_set_of(ck: dict) -> moves.MoveSet:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -17,10 +18,24 @@ from pathlib import Path
 from urllib.parse import quote
 
 from ..core import faults, stopping
-from ..core.errors import InputError, first_line
+from ..core.errors import InputError, WriteFailed, first_line
 from ..core.userfiles import LIMITS, UnsafeFile
 from .folder import Entry, Folder, NotFound, StorageError
 from .location import EXTRAS, member_name
+
+
+class _BucketTypeLookup(logging.Filter):
+    """gcsfs asks a bucket's layout (hierarchical or not) of a control plane, and warns when it
+    cannot (an emulator has none; credentials may not reach it), then goes on as the plain
+    filesystem: what occgen reads and writes is the same either way, so that warning says
+    nothing a user can act on."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        return not ("bucket type" in text or "storage layout api" in text) or "falling back to GCSFileSystem" not in text
+
+
+_QUIET = _BucketTypeLookup()
 
 
 def _filesystem(url: str):
@@ -30,6 +45,8 @@ def _filesystem(url: str):
     except ImportError:
         raise InputError(f"{url}: reading and writing object storage needs fsspec: pip install 'occgen[s3]'") from None
     scheme = url.split("://", 1)[0].lower()
+    if scheme in ("gs", "gcs"):
+        logging.getLogger("gcsfs").addFilter(_QUIET)  # once: a filter added again is not added twice
     options = {}
     if scheme in ("s3", "s3a"):  # every request bounded: a store that stops answering fails the run
         timeout = stopping.network_timeout()
@@ -308,12 +325,20 @@ class RemoteFolder(Folder):
             raise self._fail("read", e, name) from None
 
     def staging(self, name: str) -> Path:
-        fd, tmp = tempfile.mkstemp(prefix=f".occgen-{name}-", dir=staging_dir())
+        where = staging_dir()
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".occgen-{name}-", dir=where)
+        except OSError as e:
+            raise _staging_failed(where, e) from None
         os.close(fd)
         return Path(tmp)
 
     def staging_folder(self, name: str) -> Path:
-        return Path(tempfile.mkdtemp(prefix=f".occgen-{name}-", dir=staging_dir()))
+        where = staging_dir()
+        try:
+            return Path(tempfile.mkdtemp(prefix=f".occgen-{name}-", dir=where))
+        except OSError as e:
+            raise _staging_failed(where, e) from None
 
     def publish(self, make, *, last: str | None = None):
         """``make(stage)`` writes the files into a new local staging folder (:func:`staging_dir`);
@@ -337,6 +362,11 @@ class RemoteFolder(Folder):
             raise self._fail("write", e, name) from None
         finally:
             staged.unlink(missing_ok=True)
+
+
+def _staging_failed(where: str, error: OSError) -> WriteFailed:
+    named = "OCCGEN_STAGING_DIR" if os.environ.get("OCCGEN_STAGING_DIR") else "the system's temporary folder (TMPDIR)"
+    return WriteFailed(f"{where} (the staging folder, from {named})", error)
 
 
 def staging_dir() -> str:

@@ -67,7 +67,8 @@ def test_extract_compose_and_render_in_a_bucket_give_the_local_bytes(gcs, tmp_pa
         "--out", "gs://out/run/objects")
     cli("compose", "--faces", "gs://inputs/faces", "--objects", "gs://out/run/objects", "--num", NUM,
         "--samples-per-shard", 32, "--out", "gs://out/run/scenes", "--workers", 2)
-    cli("render", "--scenes", "gs://out/run/scenes", "--out", "gs://out/run/pairs")
+    proc = cli("render", "--scenes", "gs://out/run/scenes", "--out", "gs://out/run/pairs")
+    assert "bucket type" not in proc.stderr and "credentials" not in proc.stderr, proc.stderr  # no noise of gcsfs's
     for table in ("objects", "scenes", "pairs"):
         want = shard_bytes(local / table)
         got = objects(gcs, f"run/{table}")
@@ -124,3 +125,19 @@ def test_of_many_runs_taking_over_one_expired_lock_exactly_one_wins(gcs):
     lockchecks.one_run_takes_over("gs://out/takeover",
                                   lambda url, body: gcs.pipe_file(url[len("gs://"):] + "/.occgen.lock", body),
                                   _listing(gcs))
+
+
+def test_gcsfs_bucket_type_fallback_warning_is_kept_off_stderr(gcs, caplog):
+    """gcsfs warns when a control plane cannot say a bucket's layout (an emulator has none), then
+    goes on as the plain filesystem; occgen's reads and writes are the same either way."""
+    import logging
+
+    from occgen import storage
+
+    storage.folder("gs://out/quiet").exists()
+    logger = logging.getLogger("gcsfs")
+    logger.warning("Could not determine bucket type for bucket name out: DefaultCredentialsError, falling back to "
+                   "GCSFileSystem")
+    logger.warning("a warning of gcsfs's about something else")
+    shown = " ".join(r.getMessage() for r in caplog.records if r.name == "gcsfs")
+    assert "bucket type" not in shown and "something else" in shown
