@@ -1,6 +1,8 @@
 """The ONNX door, on the quirks of real exported models (each case a small model built here), and
 SFace, the real third-party model it was hardened on, against an independent runtime."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -164,6 +166,22 @@ def test_what_the_door_refuses_it_refuses_in_one_line(small_pairs, tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(lines) == 1 and "is uint8, not float" in lines[0], proc.stderr
     assert not (tmp_path / "feat").exists()
+
+
+def test_a_model_onnxruntime_cannot_initialise_is_one_line_without_its_own_log(small_pairs, tmp_path):
+    """An initializer whose dimensions overflow: onnxruntime fails the session and logs the failure
+    itself, in colour, before it raises; only occgen's one line reaches stderr."""
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 112, 112])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    huge = TensorProto(name="w", data_type=TensorProto.FLOAT, dims=[2 ** 40, 2 ** 40], raw_data=b"\0" * 16)
+    nodes = [helper.make_node("ReduceSum", ["w"], ["s"], keepdims=0), helper.make_node("Add", ["x", "s"], ["y"])]
+    model = helper.make_model(helper.make_graph(nodes, "g", [x], [y], [huge]), opset_imports=[helper.make_opsetid("", 13)])
+    (tmp_path / "huge.onnx").write_bytes(model.SerializeToString())
+    proc = run_cli("embed", "--pairs", small_pairs, "--recognizer", f"onnx:{tmp_path / 'huge.onnx'}",
+                   "--out", tmp_path / "feat", check=False, env=dict(os.environ, OCCGEN_PROGRESS="none"))
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(lines) == 1 and "cannot load it" in lines[0], proc.stderr
+    assert "\x1b[" not in proc.stderr and "onnxruntime:," not in proc.stderr
 
 
 def test_a_square_model_input_sets_the_side_and_another_side_is_refused(tmp_path):

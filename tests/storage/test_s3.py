@@ -543,3 +543,23 @@ def test_export_lance_to_a_bucket_reads_back_with_lance_from_the_bucket(s3, loca
     assert again.returncode == 1 and "--overwrite" in again.stderr
     cli(s3, "export", "s3://out/run/pairs", "--format", "webdataset", "--out", "s3://out/lance", "--overwrite")
     assert not [k for k in s3.objects("out", "lance") if k.split("/")[0] in ("data", "_versions", "_transactions")]
+
+
+@pytest.mark.parametrize("variable", [True, False])
+def test_a_staging_folder_that_cannot_be_written_names_where_it_comes_from(variable, tmp_path, monkeypatch):
+    import tempfile
+
+    from occgen import storage
+
+    missing = tmp_path / "no-such-folder"
+    if variable:
+        monkeypatch.setenv("OCCGEN_STAGING_DIR", str(missing))
+    else:
+        monkeypatch.delenv("OCCGEN_STAGING_DIR", raising=False)
+        monkeypatch.setattr(tempfile, "gettempdir", lambda: str(missing))  # as TMPDIR gives it
+    folder = storage.folder("s3://bucket/prefix")
+    for stage in (folder.staging, folder.staging_folder):
+        with pytest.raises(storage.WriteFailed) as caught:
+            stage("shard")
+        assert str(missing) in str(caught.value)
+        assert ("OCCGEN_STAGING_DIR" if variable else "TMPDIR") in str(caught.value), str(caught.value)

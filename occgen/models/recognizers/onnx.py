@@ -257,7 +257,7 @@ class OnnxRecognizer(Recognizer):
         self._options = ort.SessionOptions()
         if threads:
             self._options.intra_op_num_threads = threads
-        self._options.log_severity_level = 3  # onnxruntime's own warnings are not the user's business here
+        self._options.log_severity_level = 4  # fatal only: its warnings are not the user's business, its errors are raised
         self.embedding_output = embedding_output or model.graph.output[0].name
         extra = [n for n in (self.embedding_output, *self.feature_outputs)
                  if n not in {o.name for o in model.graph.output}]
