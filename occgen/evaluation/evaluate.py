@@ -6,7 +6,6 @@ The run: the pairs read, the models loaded, the faces aligned and the probes dra
 
 from __future__ import annotations
 
-import json
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -132,7 +131,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
         files = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
         if files != report["files"]:  # made in a staging folder: the report names where its files land
             report["files"] = files
-            storage.write_whole(folder / "report.json", (json.dumps(report, indent=2) + "\n").encode())
+            storage.write_whole(folder / "report.json", reporting.report_json(report))
         return report
 
     return output.write_files(out_dir, STAGE, make, config=cfg.to_dict(), overwrite=overwrite)

@@ -11,6 +11,7 @@ import numpy as np
 
 from .. import storage
 from ..core import imageio
+from ..core.errors import OccgenError
 from ..sim.scene import recorded
 from . import methods, misses
 from .figures import plot, preview, roc_plot
@@ -256,6 +257,33 @@ def pairs_table(columns: dict):
     return pa.table({k: pa.array(list(v) if isinstance(v, list) else np.asarray(v)) for k, v in columns.items()})
 
 
+def _first_nan(value, where: str = "report") -> str | None:
+    """Where in ``value`` the first number that is not finite lies (``report.a.b[2]``), or None."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return where
+    if isinstance(value, dict):
+        items = ((f"{where}.{k}", v) for k, v in value.items())
+    elif isinstance(value, (list, tuple)):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    for at, v in items:
+        found = _first_nan(v, at)
+        if found:
+            return found
+    return None
+
+
+def report_json(report: dict) -> bytes:
+    """``report`` as JSON, strictly: a figure that is not a finite number (a broken model, a bug) is
+    refused, naming it, rather than written as a bare ``NaN`` that no JSON reader takes."""
+    found = _first_nan(report)
+    if found:
+        raise OccgenError(f"the evaluation computed {found} as a number that is not finite; nothing was written "
+                          "(check the models it ran)")
+    return (json.dumps(report, indent=2, allow_nan=False) + "\n").encode()
+
+
 def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, columns: dict, curves: dict) -> dict:
     import pyarrow.parquet as pq
 
@@ -264,13 +292,14 @@ def write_all(report: dict, out: Path, *, pairs, faces, probes, final: dict, col
     has_plot = plot(report, paths["plot"]) and roc_plot(report, curves, paths["roc"])
     report["files"] = {k: str(v) for k, v in paths.items() if k not in ("plot", "roc") or has_plot}
     # each file whole or not at all, and never through a symlink planted in the report folder
+    data = report_json(report)  # checked before any file is written
     table = io.BytesIO()
     pq.write_table(pairs_table(columns), table, compression="zstd")
     storage.write_whole(paths["pairs"], table.getvalue())
     storage.write_whole(paths["markdown"], (markdown(report) + ("" if has_plot else "\n(accuracy.png and roc.png not "
                                           "drawn: pip install 'occgen[eval]' for matplotlib)\n")).encode())
     storage.write_whole(paths["preview"], imageio.encode_png(preview(pairs, faces, probes, final, columns), level=6))
-    storage.write_whole(paths["json"], (json.dumps(report, indent=2) + "\n").encode())
+    storage.write_whole(paths["json"], data)
     return report
 
 

@@ -3,6 +3,7 @@ where they appear, and numbers at their limits are refused in one line."""
 
 import json
 import os
+import re
 import shutil
 
 import numpy as np
@@ -219,3 +220,13 @@ def test_an_empty_checkpoint_file_gives_one_line(tmp_path):
     (tmp_path / "apdc.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="not an occgen checkpoint"):
         load_checkpoint(str(tmp_path / "apdc.pt"), "apdc")
+
+
+def test_a_report_with_a_number_that_is_not_finite_is_refused_naming_it():
+    from occgen.core.errors import OccgenError
+    from occgen.evaluation.report import report_json
+
+    assert json.loads(report_json({"a": [1, 0.5], "b": None})) == {"a": [1, 0.5], "b": None}
+    for bad, where in (({"a": [1, float("nan")]}, "report.a[1]"), ({"t": {"x": float("inf")}}, "report.t.x")):
+        with pytest.raises(OccgenError, match=re.escape(where)):
+            report_json(bad)
