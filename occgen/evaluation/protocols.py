@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import io
+import math
 import os
 import pickle
 from dataclasses import dataclass
@@ -143,11 +144,32 @@ _ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray"
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
+    """Only the classes of :data:`_ALLOWED`, and no array larger than the pickle could fill: an
+    array is made at its full size before its data is read, so a few bytes asking for a billion
+    elements (objects, which numpy fills at once) would take gigabytes."""
+
+    def __init__(self, file, size: int, **kwargs):
+        super().__init__(file, **kwargs)
+        self.size = size
+
     def find_class(self, module, name):
-        if (module, name) in _ALLOWED:
-            return super().find_class(module, name)
-        raise ProtocolError(f"the pickle wants {module}.{name}; a .bin holds only bytes, lists, tuples, "
-                            "bools and numpy arrays, so it was refused and nothing was run")
+        if (module, name) not in _ALLOWED:
+            raise ProtocolError(f"the pickle wants {module}.{name}; a .bin holds only bytes, lists, tuples, "
+                                "bools and numpy arrays, so it was refused and nothing was run")
+        found = super().find_class(module, name)
+        if name != "_reconstruct":
+            return found
+
+        def reconstruct(subtype, shape, dtype, *rest):
+            try:
+                elements = math.prod(int(n) for n in (shape if isinstance(shape, tuple) else (shape,)))
+            except (TypeError, ValueError):
+                raise ProtocolError(f"an array of shape {shape!r}: not a shape") from None
+            if elements > self.size:
+                raise ProtocolError(f"an array of {elements:,} elements in a pickle of {self.size:,} bytes: "
+                                    "more than its data could fill, so it was not made")
+            return found(subtype, shape, dtype, *rest)
+        return reconstruct
 
 
 def _check_array(a: np.ndarray, path: str) -> None:
@@ -163,9 +185,9 @@ def _check_array(a: np.ndarray, path: str) -> None:
 def read_bin(path: str) -> list[Pair]:
     data = storage.read_member(path, "list")
     try:
-        loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="bytes").load()
-    except ProtocolError:
-        raise
+        loaded = _RestrictedUnpickler(io.BytesIO(data), len(data), encoding="bytes").load()
+    except ProtocolError as e:
+        raise ProtocolError(f"{path}: {e}") from None
     except Exception as e:  # noqa: BLE001 - recorded, not fatal
         raise ProtocolError(f"{path}: not a readable .bin pickle ({type(e).__name__}: {first_line(e)})") from None
     if not isinstance(loaded, (tuple, list)) or len(loaded) != 2:

@@ -242,3 +242,24 @@ def test_the_python_api_checks_its_options_at_its_edge(case, sample_objects, tmp
     assert not (tmp_path / "out").exists()
     with pytest.raises(errors.OccgenError, match="not None"):
         occgen.describe(None)
+
+
+@pytest.mark.parametrize("dtype", ["O", "bool"])
+def test_a_bin_asking_for_an_array_larger_than_itself_is_refused_before_it_is_made(dtype, tmp_path):
+    """Found by the .bin fuzzer: numpy makes an array at its full size before reading its data, and
+    fills an object array at once; 200 bytes asked for gigabytes."""
+    import pickle
+
+    import numpy as np
+
+    from occgen.evaluation.protocols import ProtocolError, read_bin
+
+    class Huge:
+        def __reduce__(self):
+            return (np._core.multiarray._reconstruct, (np.ndarray, (3 * 10 ** 8,), np.dtype(dtype)))
+
+    path = tmp_path / "huge.bin"
+    path.write_bytes(pickle.dumps(([b"a", b"b"], Huge()), protocol=2))
+    with pytest.raises(ProtocolError, match="more than its data could fill") as caught:
+        read_bin(str(path))
+    assert str(caught.value).startswith(str(path))
