@@ -108,7 +108,7 @@ def checked(ck, path: str, kind: str, *, recognizer_id: str | None = None) -> di
     if not isinstance(ck, dict) or "kind" not in ck:
         raise CheckpointError(f"{path}: not an occgen checkpoint")
     if ck["kind"] != kind:
-        raise CheckpointError(f"{path} is a {_shown(ck['kind'])} checkpoint, not {kind}")
+        raise CheckpointError(f"{path} is a {_word(ck['kind'])} checkpoint, not {kind}")
     if ck.get("checkpoint_version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {_shown(ck.get('checkpoint_version'))}, "
                               f"this occgen reads {CHECKPOINT_VERSION}")
@@ -162,6 +162,13 @@ FIELDS = {
 }
 
 
+def _word(value) -> str:
+    """A short plain name as it is (``apdc``), anything else as :func:`_shown` shows it."""
+    if isinstance(value, str) and value.isidentifier() and len(value) <= 40:
+        return value
+    return _shown(value)
+
+
 def _shown(value, limit: int = 60) -> str:
     text = " ".join(repr(value).split())  # one line, whatever the value (a tensor's repr has several)
     return text if len(text) <= limit else text[:limit] + "..."
@@ -204,7 +211,7 @@ def check_fields(ck: dict, path: str) -> None:
             if admits.get("required"):
                 raise CheckpointError(f"{path}: field {shown} is missing")
             continue
-        holder[name] = _check_value(path, shown, value, admits)
+        _check_value(path, shown, value, admits)  # checked, never rewritten: the checkpoint stays as it was saved
 
 
 def check_weights(model, ck: dict, path: str):

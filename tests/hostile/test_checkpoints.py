@@ -69,16 +69,6 @@ APDC_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", APDC_CASES)
-def test_a_damaged_apdc_checkpoint_gives_one_line_naming_the_field(case, small_models, tmp_path):
-    change, words = APDC_CASES[case]
-    path = _mutated(small_models[0], tmp_path, change)
-    with pytest.raises(CheckpointError) as caught:
-        load_apdc(path)
-    message = str(caught.value)
-    assert words in message and "\n" not in message and message.startswith(path), message
-
-
 MR_CASES = {
     "size missing": (_drop("config", "size"), "config.size is missing"),
     "width huge": (lambda ck: ck["config"].update(width=10 ** 7), "config.width"),
@@ -88,18 +78,22 @@ MR_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", MR_CASES)
-def test_a_damaged_mr_checkpoint_gives_one_line_naming_the_field(case, small_models, tmp_path):
-    change, words = MR_CASES[case]
-    path = _mutated(small_models[1], tmp_path, change)
+@pytest.mark.parametrize("kind,case", [("apdc", c) for c in APDC_CASES] + [("mr", c) for c in MR_CASES])
+def test_a_damaged_checkpoint_gives_one_line_naming_the_field(kind, case, small_models, tmp_path):
+    change, words = (APDC_CASES if kind == "apdc" else MR_CASES)[case]
+    path = _mutated(small_models[0 if kind == "apdc" else 1], tmp_path, change)
     with pytest.raises(CheckpointError) as caught:
-        load_mr(path)
-    assert words in str(caught.value) and "\n" not in str(caught.value), str(caught.value)
+        (load_apdc if kind == "apdc" else load_mr)(path)
+    message = str(caught.value)
+    assert words in message and "\n" not in message and message.startswith(path), message
 
 
 def test_the_real_checkpoints_still_load(small_models):
     model, ck = load_apdc(str(small_models[0]))
     assert not any(p.is_meta for p in model.parameters()) and ck["kind"] == "apdc"
+    saved = torch.load(small_models[0], map_location="cpu", weights_only=True)
+    for key in set(saved) - {"state_dict"}:  # checked, never rewritten (a list kept a list: is_current compares)
+        assert ck[key] == saved[key] and type(ck[key]) is type(saved[key]), key
     mr, _ = load_mr(str(small_models[1]))
     assert not any(p.is_meta for p in mr.parameters()) and not any(b.is_meta for b in mr.buffers())
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from occgen import formats
+from occgen import formats, storage
 
 from conftest import run_cli
 
@@ -92,7 +92,7 @@ def test_a_failed_lance_export_leaves_no_dataset(small_pairs, tmp_path, monkeypa
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(lance, "write_dataset", failing)
-    with pytest.raises(OSError):
+    with pytest.raises(storage.WriteFailed, match="No space left on device"):  # one line, naming the output
         export.export(str(small_pairs), str(tmp_path / "out"), format="lance")
     out = tmp_path / "out"
     left = [p.name for p in out.iterdir() if p.name != ".occgen.lock"] if out.exists() else []
