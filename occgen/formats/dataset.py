@@ -29,6 +29,7 @@ from collections import OrderedDict
 from typing import Callable, Iterator
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
@@ -39,10 +40,20 @@ from ..core.errors import InputError
 from . import schema as schemas
 
 
-def _decoder(table: str, columns: list[str]) -> Callable[[dict], dict]:
+def _decoder(table: str, columns: list[str], stored: pa.Schema) -> Callable[[dict], dict]:
+    """Each row's images decoded to (C, H, W) uint8 tensors, and its numbers in the types the shards
+    store them in (``stored``: a float32 ratio stays float32, an int32 index int32, a float16 map
+    float16), so that a DataLoader's batches have them too; a null stays None."""
     types = {c["name"]: c["type"] for c in schemas.load(table).columns}
     image_cols = [c for c in columns if types.get(c) == "image"]
-    list_cols = [c for c in columns if types.get(c, "").startswith("list<")]
+    numbers, lists = {}, {}
+    for c in columns:
+        kind = stored.field(c).type if c in stored.names else None
+        if kind is not None and (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
+            numbers[c] = np.dtype(kind.to_pandas_dtype()).type
+        elif kind is not None and pa.types.is_list(kind) and (pa.types.is_integer(kind.value_type)
+                                                              or pa.types.is_floating(kind.value_type)):
+            lists[c] = np.dtype(kind.value_type.to_pandas_dtype())
 
     def decode(row: dict) -> dict:
         for c in image_cols:
@@ -52,9 +63,12 @@ def _decoder(table: str, columns: list[str]) -> Callable[[dict], dict]:
                 if pixels.ndim == 2:
                     pixels = pixels[:, :, None]
                 row[c] = torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
-        for c in list_cols:
+        for c, cast in numbers.items():
             if row[c] is not None:
-                row[c] = torch.tensor(row[c], dtype=torch.float32)
+                row[c] = cast(row[c])
+        for c, dtype in lists.items():
+            if row[c] is not None:
+                row[c] = torch.from_numpy(np.asarray(row[c], dtype))
         return row
 
     return decode
@@ -76,11 +90,15 @@ class _Folder:
         self.paths = [str(e["path"]) for e in entries]
         self.groups: list[tuple[int, int]] = []  # (shard, row group) in file order
         self.group_rows: list[int] = []
+        self.stored = tschema.arrow_schema()  # the types the shards hold: the first shard's, below
         for s, e in enumerate(entries):
             meta = formats.shard_metadata(e)
-            why = tschema.mismatch(meta.schema.to_arrow_schema())
+            held = meta.schema.to_arrow_schema()
+            why = tschema.mismatch(held)
             if why:  # a shard of another table under this folder's manifest
                 raise storage.NotReadable(f"{e['path']}: not a {self.table} shard ({why[:160]})")
+            if s == 0:
+                self.stored = held
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)
@@ -122,7 +140,7 @@ class ShardDataset(Dataset):
         self.columns = self._folder.columns
         self.transform = transform
         self.cache_groups = cache_groups
-        self._decode = _decoder(self._folder.table, self.columns)
+        self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
         self._cache: OrderedDict[int, list] = OrderedDict()
         starts = np.cumsum([0] + self._folder.group_rows)
         if where is None:
@@ -218,7 +236,7 @@ class ShardIterableDataset(IterableDataset):
         self.shuffle_seed = shuffle_seed
         self.rank, self.world_size = rank, world_size
         self.buffer_rows = buffer_rows
-        self._decode = _decoder(self._folder.table, self.columns)
+        self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:

@@ -181,6 +181,29 @@ def test_torch_datasets_over_shards(pairs):
         ShardDataset(str(pairs), columns=["nope"])
 
 
+def test_the_loaders_keep_each_columns_stored_type(pairs, features):
+    """A float32 ratio comes out float32 (nn.Linear on it, mse_loss against it, no upcast), an int32
+    index int32, a float16 map float16: the types the shards store, as every other reader gives them."""
+    import pyarrow.parquet as pq
+    from torch.utils.data import DataLoader
+
+    from occgen.formats.dataset import ShardDataset, ShardIterableDataset
+
+    trials = ShardDataset(str(pairs), columns=["ratio", "trial_index", "label", "trial_distance"],
+                          where=lambda row: row["ratio"] is not None)
+    batch = next(iter(DataLoader(trials, batch_size=8)))
+    assert batch["ratio"].dtype == torch.float32 and batch["trial_distance"].dtype == torch.float32
+    assert batch["trial_index"].dtype == torch.int32 and batch["label"].dtype == torch.int64
+    torch.nn.functional.mse_loss(torch.nn.Linear(1, 1)(batch["ratio"][:, None])[:, 0], batch["ratio"])
+    stored = pq.read_schema(formats.shard_entries(features)[0]["path"])
+    maps = ShardDataset(str(features), columns=["feature_map", "embedding"])
+    row = maps[0]
+    assert str(stored.field("feature_map").type.value_type) == "halffloat"  # embed's default map dtype
+    assert row["feature_map"].dtype == torch.float16 and row["embedding"].dtype == torch.float32
+    stream = next(iter(ShardIterableDataset(str(pairs), columns=["ratio", "trial_index"])))
+    assert stream["ratio"] is None or isinstance(stream["ratio"], np.float32)
+
+
 def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs):
     from torch.utils.data import DataLoader
 
