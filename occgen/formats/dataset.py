@@ -4,9 +4,26 @@
   keeps the last few in a small cache, so memory does not grow with the shards.
 * :class:`RowGroupShuffleSampler` shuffles a :class:`ShardDataset` as DataLoader's
   ``shuffle=True`` does, but row group by row group (the row groups in random order, the rows
-  within a window of a few groups in random order): every row group is read once an epoch.
-* :class:`ShardIterableDataset` streams row groups (shards split among DataLoader workers and
-  processes), shuffled through a buffer when ``shuffle_seed`` is given.
+  within a window of a few groups in random order): every row group is read once an epoch.  With
+  ``rank`` and ``world_size`` it is also what ``DistributedSampler`` is for DDP.
+* :class:`ShardIterableDataset` streams row groups, shuffled through a buffer when
+  ``shuffle_seed`` is given, its rows split among processes (``rank``, ``world_size``) and their
+  DataLoader workers.
+
+Under DDP every rank gets the same number of rows an epoch, whatever the folder's shards and row
+groups: an epoch's rows (in the same shuffled order on every rank) are cut into ``world_size``
+equal runs of consecutive rows, one a rank, and a rank's run into near-equal runs, one a worker.
+As with ``DistributedSampler``, ``drop_last=False`` (the default) pads the last runs with rows from
+the start of the epoch, so a few rows are seen twice; ``drop_last=True`` drops the last
+``rows % world_size`` rows instead.  :meth:`set_epoch` reshuffles, the same on every rank.
+
+``where`` keeps only some rows.  It is evaluated once, when the dataset is built, and reads only
+the columns it names (never the images):
+
+* ``where="trials"``: the rows that have a trial (pairs whose ``label`` is a move; a ``none``
+  pair has no trial, and its trial columns are null: ``None`` in a row);
+* a pyarrow expression, e.g. ``pc.field("occlusion") > 0.3``, evaluated by Arrow on those columns;
+* a Python function of a row (a dict of the non-image columns), for what an expression cannot say.
 * :func:`collate` batches rows whose columns are nullable or vary in size (occluders, objects,
   ratios of ``none`` scenes): such columns stay lists, the rest are stacked as DataLoader does.
 
@@ -17,19 +34,19 @@ four channels), list columns become float tensors, labels and numbers stay Pytho
     from torch.utils.data import DataLoader
     from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset
 
-    pairs = ShardDataset("pairs/", columns=["image", "next_image", "ratio"],
-                         where=lambda row: row["ratio"] is not None)
+    pairs = ShardDataset("pairs/", columns=["image", "next_image", "ratio"], where="trials")
     loader = DataLoader(pairs, batch_size=64, sampler=RowGroupShuffleSampler(pairs, seed=0), num_workers=2)
 """
 
 from __future__ import annotations
 
-import bisect
+import re
 from collections import OrderedDict
 from typing import Callable, Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
@@ -74,11 +91,16 @@ def _decoder(table: str, columns: list[str], stored: pa.Schema) -> Callable[[dic
     return decode
 
 
+#: the filters a word names, by table (``where="trials"``)
+WORDS = {"pairs": {"trials": pc.field("trial_index").is_valid()}}
+
+
 class _Folder:
     """A shard folder's shards and, for each, the row counts of its row groups."""
 
     def __init__(self, folder: str, columns: list[str] | None):
         manifest = formats.read_manifest(folder)
+        self.folder = folder
         self.table = manifest["table"]
         tschema = formats.table_schema(manifest, folder)
         names = tschema.names
@@ -86,6 +108,8 @@ class _Folder:
         unknown = [c for c in self.columns if c not in names]
         if unknown:
             raise InputError(f"{folder} (table {self.table}) has no column(s) {unknown}; it has {names}")
+        types = {c["name"]: c["type"] for c in schemas.load(self.table).columns}
+        self.plain = [c for c in names if types.get(c) != "image"]  # what a filter may read
         entries = formats.shard_entries(folder, manifest)
         self.paths = [str(e["path"]) for e in entries]
         self.groups: list[tuple[int, int]] = []  # (shard, row group) in file order
@@ -102,16 +126,13 @@ class _Folder:
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)
-        self.rows = [0] * len(self.paths)
-        for (s, _), n in zip(self.groups, self.group_rows):
-            self.rows[s] += n
         self._files: dict[int, pq.ParquetFile] = {}
 
     def read_group(self, k: int) -> list[dict]:
         """The undecoded rows of row group ``k`` (in :attr:`groups` order)."""
         return self.read_group_table(k).to_pylist()
 
-    def read_group_table(self, k: int):
+    def read_group_table(self, k: int, columns: list[str] | None = None):
         """Row group ``k`` (in :attr:`groups` order) as an Arrow table."""
         s, g = self.groups[k]
         if s not in self._files:
@@ -119,10 +140,92 @@ class _Folder:
                 self._files.pop(next(iter(self._files)))
             self._files[s] = pq.ParquetFile(storage.random_access(self.paths[s]))
         with formats.shard_errors(self.paths[s]):
-            return self._files[s].read_row_group(g, columns=self.columns)
+            return self._files[s].read_row_group(g, columns=self.columns if columns is None else columns)
+
+    def select(self, where) -> tuple[np.ndarray, np.ndarray]:
+        """The (row group, row within it) of each row ``where`` keeps, in file order: every row
+        for None.  A filter reads only the columns it names, a row group at a time."""
+        if where is None:
+            group = np.repeat(np.arange(len(self.group_rows), dtype=np.int64), self.group_rows)
+            row = np.concatenate([np.arange(n, dtype=np.int64) for n in self.group_rows] or [np.zeros(0, np.int64)])
+            return group, row
+        test, columns = self._filter(where)
+        groups, rows = [], []
+        for k in range(len(self.groups)):
+            keep = test(self.read_group_table(k, columns))
+            at = np.flatnonzero(keep)
+            groups.append(np.full(len(at), k, dtype=np.int64))
+            rows.append(at.astype(np.int64))
+        if not groups:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(groups), np.concatenate(rows)
+
+    def _filter(self, where) -> tuple[Callable[[pa.Table], np.ndarray], list[str]]:
+        """``where`` as a test of a row group's table (a boolean array), and the columns it reads."""
+        if isinstance(where, str):
+            words = WORDS.get(self.table, {})
+            if where not in words:
+                known = f"its words are {', '.join(sorted(words))}" if words else "it has no such words"
+                raise InputError(f"where={where!r}: not a filter of {self.table} folders ({known}); "
+                                 "pass a pyarrow expression or a function of a row instead")
+            where = words[where]
+        if isinstance(where, pc.Expression):
+            text = str(where)
+            columns = [c for c in self.plain if _names(text, c)] or self.plain[:1]
+
+            def test(table: pa.Table) -> np.ndarray:
+                try:
+                    mask = table.append_column("__occgen_row", pa.array(np.arange(table.num_rows))).filter(where)
+                except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as e:
+                    raise InputError(f"where={text}: {str(e).splitlines()[0].split(' in ')[0]} (a filter may name the columns "
+                                     f"{', '.join(self.plain)}: not the images)") from None
+                keep = np.zeros(table.num_rows, dtype=bool)
+                keep[mask.column("__occgen_row").to_numpy()] = True
+                return keep
+
+            return test, columns
+        if callable(where):
+            return (lambda table: np.fromiter((bool(where(r)) for r in table.to_pylist()), dtype=bool,
+                                              count=table.num_rows)), self.plain
+        raise InputError(f"where must be a word ({', '.join(WORDS.get(self.table, {})) or 'none for this table'}), "
+                         f"a pyarrow expression or a function of a row, not {type(where).__name__}")
 
     def __getstate__(self):  # open files stay with the process that opened them
         return dict(self.__dict__, _files={})
+
+
+def _names(text: str, column: str) -> bool:
+    """Whether an expression's text names ``column`` (as a whole word)."""
+    return re.search(rf"(?<![A-Za-z0-9_]){re.escape(column)}(?![A-Za-z0-9_])", text) is not None
+
+
+def _check_split(rank: int, world_size: int) -> None:
+    if not isinstance(world_size, int) or isinstance(world_size, bool) or world_size < 1:
+        raise InputError(f"world_size must be a whole number of processes, 1 or more, not {world_size!r}")
+    if not isinstance(rank, int) or isinstance(rank, bool) or not 0 <= rank < world_size:
+        raise InputError(f"rank must be one of 0 to {world_size - 1} (world_size {world_size}), not {rank!r}")
+
+
+def rank_share(order: np.ndarray, rank: int, world_size: int, drop_last: bool) -> np.ndarray:
+    """The rank's run of an epoch's ``order``: the ``rank``-th of ``world_size`` equal runs of
+    consecutive items.  Without ``drop_last`` the order is first padded, cyclically from its start,
+    to a multiple of ``world_size`` (as ``DistributedSampler`` pads); with it, the remainder is
+    dropped.  Every rank gets the same number of items."""
+    n = len(order)
+    per = n // world_size if drop_last else -(-n // world_size)
+    if not drop_last and per * world_size > n and n:
+        order = np.resize(order, per * world_size)
+    return order[rank * per:(rank + 1) * per]
+
+
+def _epoch_order(group: np.ndarray, row: np.ndarray, seed: int | None, epoch: int) -> np.ndarray:
+    """The kept rows' positions in an epoch's order: by row group (shuffled by ``seed`` and
+    ``epoch`` when a seed is given, the same on every rank), file order within a group."""
+    if seed is None or not len(group):
+        return np.arange(len(group))
+    place = np.empty(int(group.max()) + 1, dtype=np.int64)
+    place[np.random.default_rng([seed, epoch]).permutation(len(place))] = np.arange(len(place))
+    return np.lexsort((row, place[group]))
 
 
 class ShardDataset(Dataset):
@@ -130,39 +233,29 @@ class ShardDataset(Dataset):
 
     Rows are read a row group at a time; the last ``cache_groups`` row groups read are kept, so a
     row group is read once when its rows are asked for close together (sequentially, or through
-    :class:`RowGroupShuffleSampler`).  ``where(row) -> bool``, if given, keeps only the matching
-    rows; it is evaluated once, on the undecoded rows, when the dataset is built.
+    :class:`RowGroupShuffleSampler`).  ``where`` (a word, a pyarrow expression or a function of a
+    row: see the module) keeps only the matching rows; it is evaluated once, when the dataset is
+    built, on the columns it names.
     """
 
     def __init__(self, folder: str, columns: list[str] | None = None, transform: Callable | None = None,
-                 where: Callable[[dict], bool] | None = None, cache_groups: int = 8):
+                 where=None, cache_groups: int = 8):
         self._folder = _Folder(folder, columns)
         self.columns = self._folder.columns
         self.transform = transform
         self.cache_groups = cache_groups
         self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
         self._cache: OrderedDict[int, list] = OrderedDict()
-        starts = np.cumsum([0] + self._folder.group_rows)
-        if where is None:
-            self._index = None
-            self._starts = starts
-        else:
-            keep = []
-            for k in range(len(self._folder.groups)):
-                keep += [(k, j) for j, r in enumerate(self._folder.read_group(k)) if where(r)]
-            self._index = keep
+        self._group, self._row = self._folder.select(where)
 
     def __len__(self) -> int:
-        return len(self._index) if self._index is not None else int(self._starts[-1])
+        return len(self._group)
 
     def locate(self, i: int) -> tuple[int, int]:
         """(row group, row within it) of item ``i``."""
-        if self._index is not None:
-            return self._index[i]
-        k = bisect.bisect_right(self._starts, i) - 1
-        return k, i - int(self._starts[k])
+        return int(self._group[i]), int(self._row[i])
 
-    def _row(self, k: int, j: int) -> dict:
+    def _row_of(self, k: int, j: int) -> dict:
         """Row ``j`` of row group ``k``, undecoded.  A group read for one row converts that row
         alone to Python; once a second row of it is asked for, the whole group is converted."""
         entry = self._cache.get(k)
@@ -182,7 +275,7 @@ class ShardDataset(Dataset):
         if not 0 <= i < len(self):
             raise IndexError(i)
         k, j = self.locate(i)
-        row = self._decode(self._row(k, j))
+        row = self._decode(self._row_of(k, j))
         return self.transform(row) if self.transform else row
 
 
@@ -192,84 +285,97 @@ class RowGroupShuffleSampler(Sampler[int]):
     The row groups come in random order; the rows of each window of ``window`` consecutive (in
     that order) row groups are shuffled together.  With ``window`` no larger than the dataset's
     ``cache_groups``, every row group is read once.  Call :meth:`set_epoch` for a new order.
+
+    Under DDP, give each process its ``rank`` and the ``world_size`` (in place of
+    ``DistributedSampler``, which would make every read a random one): each rank gets an equal
+    run of the epoch's order, padded (or, with ``drop_last``, cut) as ``DistributedSampler`` does.
     """
 
-    def __init__(self, dataset: ShardDataset, seed: int = 0, window: int = 4):
+    def __init__(self, dataset: ShardDataset, seed: int = 0, window: int = 4, rank: int = 0, world_size: int = 1,
+                 drop_last: bool = False):
         if window > dataset.cache_groups:
             raise InputError(f"window {window} is larger than the dataset's cache of {dataset.cache_groups} groups")
+        _check_split(rank, world_size)
         self.dataset, self.seed, self.window, self.epoch = dataset, seed, window, 0
-        by_group: dict[int, list[int]] = {}
-        for i in range(len(dataset)):
-            by_group.setdefault(dataset.locate(i)[0], []).append(i)
-        self._by_group = [np.asarray(v, dtype=np.int64) for _, v in sorted(by_group.items())]
+        self.rank, self.world_size, self.drop_last = rank, world_size, drop_last
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def __len__(self) -> int:
-        return len(self.dataset)
+        n = len(self.dataset)
+        return n // self.world_size if self.drop_last else -(-n // self.world_size)
 
     def __iter__(self) -> Iterator[int]:
-        rng = np.random.default_rng([self.seed, self.epoch])
-        order = rng.permutation(len(self._by_group))
-        for start in range(0, len(order), self.window):
-            items = np.concatenate([self._by_group[g] for g in order[start:start + self.window]])
-            yield from (int(i) for i in items[rng.permutation(len(items))])
+        group, row = self.dataset._group, self.dataset._row
+        mine = rank_share(_epoch_order(group, row, self.seed, self.epoch), self.rank, self.world_size,
+                          self.drop_last)
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank])
+        # windows of `window` consecutive row groups of this rank's run, each shuffled
+        change = np.flatnonzero(np.diff(group[mine])) + 1
+        starts = np.concatenate([[0], change[self.window - 1::self.window], [len(mine)]]) if len(mine) else []
+        for a, b in zip(starts[:-1], starts[1:]):
+            yield from (int(i) for i in mine[a:b][rng.permutation(b - a)])
 
 
 class ShardIterableDataset(IterableDataset):
     """Streams the rows of a shard folder a row group at a time (a ``torch.utils.data.IterableDataset``).
 
-    Shards are divided among DataLoader workers (and, with ``rank``/``world_size``, among
-    processes).  ``shuffle_seed`` shuffles the order of the row groups and passes the rows through
-    a shuffle buffer of ``buffer_rows`` rows; call :meth:`set_epoch` for a new order.  ``where(row)``
-    keeps only the matching rows (evaluated on the undecoded row).
+    An epoch's rows are divided among processes (``rank``/``world_size``: equal runs, padded or,
+    with ``drop_last``, cut as ``DistributedSampler`` does) and, within a process, among its
+    DataLoader workers.  ``shuffle_seed`` shuffles the order of the row groups (the same on every
+    rank) and passes each worker's rows through a shuffle buffer of ``buffer_rows`` rows; call
+    :meth:`set_epoch` for a new order.  ``where`` keeps only the matching rows (see the module).
     """
 
     def __init__(self, folder: str, columns: list[str] | None = None, transform: Callable | None = None,
                  shuffle_seed: int | None = None, rank: int = 0, world_size: int = 1, buffer_rows: int = 1024,
-                 where: Callable[[dict], bool] | None = None):
-        self.where = where
+                 where=None, drop_last: bool = False):
+        _check_split(rank, world_size)
         self._folder = _Folder(folder, columns)
         self.columns = self._folder.columns
         self.transform = transform
         self.shuffle_seed = shuffle_seed
-        self.rank, self.world_size = rank, world_size
+        self.rank, self.world_size, self.drop_last = rank, world_size, drop_last
         self.buffer_rows = buffer_rows
         self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
+        self._group, self._row = self._folder.select(where)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
-        """Use a different shuffle for each epoch."""
+        """Use a different shuffle for each epoch (the same on every rank)."""
         self.epoch = epoch
 
     def __len__(self) -> int:
-        """Rows of this process's shards (before ``where``)."""
-        return sum(self._folder.rows[s] for s in self._my_shards())
+        """Rows this process yields an epoch (all its workers together)."""
+        n = len(self._group)
+        return n // self.world_size if self.drop_last else -(-n // self.world_size)
 
-    def _my_shards(self, worker: int = 0, workers: int = 1) -> list[int]:
-        order = list(range(len(self._folder.paths)))
-        if self.shuffle_seed is not None:
-            order = [int(s) for s in np.random.default_rng([self.shuffle_seed, self.epoch]).permutation(len(order))]
-        return order[self.rank * workers + worker::self.world_size * workers]
+    def positions(self, worker: int = 0, workers: int = 1) -> np.ndarray:
+        """The kept rows (their places in the folder's order) that ``worker`` of ``workers`` of this
+        rank reads this epoch, before the shuffle buffer."""
+        mine = rank_share(_epoch_order(self._group, self._row, self.shuffle_seed, self.epoch), self.rank,
+                          self.world_size, self.drop_last)
+        return np.array_split(mine, workers)[worker]
 
     def _rows(self, worker: int, workers: int) -> Iterator[dict]:
-        shards = set(self._my_shards(worker, workers))
-        groups = [k for k, (s, _) in enumerate(self._folder.groups) if s in shards]
+        mine = self.positions(worker, workers)
+        group, row = self._group[mine], self._row[mine]
+        bounds = np.concatenate([[0], np.flatnonzero(np.diff(group)) + 1, [len(mine)]]) if len(mine) else []
+        rows = (r for a, b in zip(bounds[:-1], bounds[1:])
+                for r in self._folder.read_group_table(int(group[a])).take(pa.array(row[a:b])).to_pylist())
         if self.shuffle_seed is None:
-            for k in groups:
-                yield from self._folder.read_group(k)
+            yield from rows
             return
-        rng = np.random.default_rng([self.shuffle_seed, self.epoch, self.rank * workers + worker])
+        rng = np.random.default_rng([self.shuffle_seed, self.epoch, self.rank, worker])
         buffer: list[dict] = []
-        for k in rng.permutation(groups) if groups else []:
-            for row in self._folder.read_group(int(k)):
-                if len(buffer) < self.buffer_rows:
-                    buffer.append(row)
-                    continue
-                j = int(rng.integers(len(buffer)))
-                buffer[j], row = row, buffer[j]
-                yield row
+        for r in rows:
+            if len(buffer) < self.buffer_rows:
+                buffer.append(r)
+                continue
+            j = int(rng.integers(len(buffer)))
+            buffer[j], r = r, buffer[j]
+            yield r
         for j in rng.permutation(len(buffer)):
             yield buffer[j]
 
@@ -277,8 +383,6 @@ class ShardIterableDataset(IterableDataset):
         info = torch.utils.data.get_worker_info()
         worker, workers = (info.id, info.num_workers) if info else (0, 1)
         for row in self._rows(worker, workers):
-            if self.where is not None and not self.where(row):
-                continue
             row = self._decode(row)
             yield self.transform(row) if self.transform else row
 

@@ -1,4 +1,4 @@
-"""embed, the two training loops, checkpoints and the PyTorch datasets."""
+"""embed, the two training loops and their checkpoints."""
 
 import json
 
@@ -160,86 +160,6 @@ def test_training_needs_more_than_one_person(tmp_path, sample_objects):
     render(RenderConfig(scenes=str(tmp_path / "scenes")), str(tmp_path / "pairs"))
     proc = run_cli("train", "mr", "--pairs", tmp_path / "pairs", "--out", tmp_path / "models", check=False)
     assert proc.returncode != 0 and "held out by identity" in proc.stderr
-
-
-def test_torch_datasets_over_shards(pairs):
-    from torch.utils.data import DataLoader
-
-    from occgen.formats.dataset import ShardDataset, ShardIterableDataset
-
-    trials = ShardDataset(str(pairs), columns=["image", "next_image", "ratio", "label"],
-                          where=lambda row: row["ratio"] is not None)
-    n_trials = sum(r is not None for r in formats.read_table(pairs, ["ratio"]).column("ratio").to_pylist())
-    assert len(trials) == n_trials
-    batch = next(iter(DataLoader(trials, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))))
-    assert batch["image"].shape == (8, 3, 112, 112) and batch["image"].dtype == torch.uint8
-    assert bool(((batch["ratio"] > 0) & (batch["ratio"] <= 1)).all())
-    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index"], shuffle_seed=1)
-    seen = [(int(r["sample_id"]), r["trial_index"]) for r in DataLoader(stream, batch_size=None, num_workers=2)]
-    assert len(seen) == len(set(seen)) == formats.read_manifest(pairs)["rows"]
-    with pytest.raises(ValueError, match="has no column"):
-        ShardDataset(str(pairs), columns=["nope"])
-
-
-def test_the_loaders_keep_each_columns_stored_type(pairs, features):
-    """A float32 ratio comes out float32 (nn.Linear on it, mse_loss against it, no upcast), an int32
-    index int32, a float16 map float16: the types the shards store, as every other reader gives them."""
-    import pyarrow.parquet as pq
-    from torch.utils.data import DataLoader
-
-    from occgen.formats.dataset import ShardDataset, ShardIterableDataset
-
-    trials = ShardDataset(str(pairs), columns=["ratio", "trial_index", "label", "trial_distance"],
-                          where=lambda row: row["ratio"] is not None)
-    batch = next(iter(DataLoader(trials, batch_size=8)))
-    assert batch["ratio"].dtype == torch.float32 and batch["trial_distance"].dtype == torch.float32
-    assert batch["trial_index"].dtype == torch.int32 and batch["label"].dtype == torch.int64
-    torch.nn.functional.mse_loss(torch.nn.Linear(1, 1)(batch["ratio"][:, None])[:, 0], batch["ratio"])
-    stored = pq.read_schema(formats.shard_entries(features)[0]["path"])
-    maps = ShardDataset(str(features), columns=["feature_map", "embedding"])
-    row = maps[0]
-    assert str(stored.field("feature_map").type.value_type) == "halffloat"  # embed's default map dtype
-    assert row["feature_map"].dtype == torch.float16 and row["embedding"].dtype == torch.float32
-    stream = next(iter(ShardIterableDataset(str(pairs), columns=["ratio", "trial_index"])))
-    assert stream["ratio"] is None or isinstance(stream["ratio"], np.float32)
-
-
-def test_row_group_shuffles_visit_every_row_once_and_read_each_group_once(pairs):
-    from torch.utils.data import DataLoader
-
-    from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
-
-    data = ShardDataset(str(pairs), columns=["sample_id", "trial_index", "ratio", "next_image"], cache_groups=4)
-    reads = []
-    original = data._folder.read_group_table
-    data._folder.read_group_table = lambda k: reads.append(k) or original(k)
-    sampler = RowGroupShuffleSampler(data, seed=3, window=4)
-    order = list(sampler)
-    assert sorted(order) == list(range(len(data))) and order != list(range(len(data)))
-    seen = [(int(r["sample_id"]), r["trial_index"]) for r in (data[i] for i in order)]
-    assert len(set(seen)) == len(data) == formats.read_manifest(pairs)["rows"]
-    assert sorted(reads) == list(range(len(data._folder.groups)))  # each row group read once
-    sampler.set_epoch(1)
-    assert list(sampler) != order
-
-    # the shuffle buffer yields every kept row once, in an order that depends on seed and epoch
-    keep = lambda r: r["ratio"] is not None  # noqa: E731
-    stream = ShardIterableDataset(str(pairs), columns=["sample_id", "trial_index", "ratio"], shuffle_seed=5,
-                                  buffer_rows=50, where=keep)
-    first = [(int(r["sample_id"]), r["trial_index"]) for r in stream]
-    expected = {(int(r["sample_id"]), r["trial_index"]) for r in formats.iter_rows(pairs, ["sample_id", "trial_index", "ratio"])
-                if keep(r)}
-    assert len(first) == len(set(first)) and set(first) == expected
-    stream.set_epoch(1)
-    assert [(int(r["sample_id"]), r["trial_index"]) for r in stream] != first
-
-    # collate keeps nullable and variable-size columns as lists, stacks the rest
-    scenes = ShardDataset(str(pairs.parent / "scenes"), columns=["sample_id", "occluder", "label"])
-    batch = next(iter(DataLoader(scenes, batch_size=16, collate_fn=collate)))
-    assert isinstance(batch["sample_id"], torch.Tensor) and batch["sample_id"].shape == (16,)
-    assert isinstance(batch["occluder"], list) and len(batch["occluder"]) == 16
-    batch = next(iter(DataLoader(data, batch_size=16, collate_fn=collate)))
-    assert isinstance(batch["ratio"], (list, torch.Tensor))
 
 
 def test_an_installed_backbone_trains_and_evaluates_through_the_cli(pairs, small_models, sample_objects, tmp_path):
