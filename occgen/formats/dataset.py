@@ -24,6 +24,8 @@ the columns it names (never the images):
   pair has no trial, and its trial columns are null: ``None`` in a row);
 * a pyarrow expression, e.g. ``pc.field("occlusion") > 0.3``, evaluated by Arrow on those columns;
 * a Python function of a row (a dict of the non-image columns), for what an expression cannot say.
+* :class:`LanceExportDataset` (map-style) gives the rows of a Lance export, decoded the same
+  way, a DataLoader batch in one Lance ``take``.
 * :func:`collate` batches rows whose columns are nullable or vary in size (occluders, objects,
   ratios of ``none`` scenes): such columns stay lists, the rest are stacked as DataLoader does.
 
@@ -40,6 +42,7 @@ four channels), list columns become float tensors, labels and numbers stay Pytho
 
 from __future__ import annotations
 
+import os
 import re
 from collections import OrderedDict
 from typing import Callable, Iterator
@@ -54,41 +57,45 @@ from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
 from .. import formats, storage
 from ..core import imageio
 from ..core.errors import InputError
-from . import schema as schemas
 
 
-def _decoder(table: str, columns: list[str], stored: pa.Schema) -> Callable[[dict], dict]:
+def _is_image(kind: pa.DataType) -> bool:
+    """Whether a stored column type is an image cell: the struct of ``bytes`` and ``path``."""
+    return pa.types.is_struct(kind) and {kind.field(i).name for i in range(kind.num_fields)} == {"bytes", "path"}
+
+
+class _Decoder:
     """Each row's images decoded to (C, H, W) uint8 tensors, and its numbers in the types the shards
     store them in (``stored``: a float32 ratio stays float32, an int32 index int32, a float16 map
-    float16), so that a DataLoader's batches have them too; a null stays None."""
-    types = {c["name"]: c["type"] for c in schemas.load(table).columns}
-    image_cols = [c for c in columns if types.get(c) == "image"]
-    numbers, lists = {}, {}
-    for c in columns:
-        kind = stored.field(c).type if c in stored.names else None
-        if kind is not None and (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
-            numbers[c] = np.dtype(kind.to_pandas_dtype()).type
-        elif kind is not None and pa.types.is_list(kind) and (pa.types.is_integer(kind.value_type)
-                                                              or pa.types.is_floating(kind.value_type)):
-            lists[c] = np.dtype(kind.value_type.to_pandas_dtype())
+    float16), so that a DataLoader's batches have them too; a null stays None.  (A class, not a
+    closure: a DataLoader's spawned workers receive it pickled.)"""
 
-    def decode(row: dict) -> dict:
-        for c in image_cols:
+    def __init__(self, columns: list[str], stored: pa.Schema):
+        self.images = [c for c in columns if c in stored.names and _is_image(stored.field(c).type)]
+        self.numbers, self.lists = {}, {}
+        for c in columns:
+            kind = stored.field(c).type if c in stored.names else None
+            if kind is not None and (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
+                self.numbers[c] = np.dtype(kind.to_pandas_dtype())
+            elif kind is not None and pa.types.is_list(kind) and (pa.types.is_integer(kind.value_type)
+                                                                  or pa.types.is_floating(kind.value_type)):
+                self.lists[c] = np.dtype(kind.value_type.to_pandas_dtype())
+
+    def __call__(self, row: dict) -> dict:
+        for c in self.images:
             cell = row[c]
             if cell is not None and cell.get("bytes") is not None:
                 pixels = imageio.decode_any(cell["bytes"])
                 if pixels.ndim == 2:
                     pixels = pixels[:, :, None]
                 row[c] = torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
-        for c, cast in numbers.items():
+        for c, dtype in self.numbers.items():
             if row[c] is not None:
-                row[c] = cast(row[c])
-        for c, dtype in lists.items():
+                row[c] = dtype.type(row[c])
+        for c, dtype in self.lists.items():
             if row[c] is not None:
                 row[c] = torch.from_numpy(np.asarray(row[c], dtype))
         return row
-
-    return decode
 
 
 #: the filters a word names, by table (``where="trials"``)
@@ -108,8 +115,6 @@ class _Folder:
         unknown = [c for c in self.columns if c not in names]
         if unknown:
             raise InputError(f"{folder} (table {self.table}) has no column(s) {unknown}; it has {names}")
-        types = {c["name"]: c["type"] for c in schemas.load(self.table).columns}
-        self.plain = [c for c in names if types.get(c) != "image"]  # what a filter may read
         entries = formats.shard_entries(folder, manifest)
         self.paths = [str(e["path"]) for e in entries]
         self.groups: list[tuple[int, int]] = []  # (shard, row group) in file order
@@ -126,6 +131,7 @@ class _Folder:
             for g in range(meta.num_row_groups):
                 self.groups.append((s, g))
                 self.group_rows.append(meta.row_group(g).num_rows)
+        self.plain = [c for c in names if not _is_image(self.stored.field(c).type)]  # what a filter may read
         self._files: dict[int, pq.ParquetFile] = {}
 
     def read_group(self, k: int) -> list[dict]:
@@ -149,7 +155,7 @@ class _Folder:
             group = np.repeat(np.arange(len(self.group_rows), dtype=np.int64), self.group_rows)
             row = np.concatenate([np.arange(n, dtype=np.int64) for n in self.group_rows] or [np.zeros(0, np.int64)])
             return group, row
-        test, columns = self._filter(where)
+        test, columns = row_filter(where, self.table, self.plain)
         groups, rows = [], []
         for k in range(len(self.groups)):
             keep = test(self.read_group_table(k, columns))
@@ -160,38 +166,41 @@ class _Folder:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         return np.concatenate(groups), np.concatenate(rows)
 
-    def _filter(self, where) -> tuple[Callable[[pa.Table], np.ndarray], list[str]]:
-        """``where`` as a test of a row group's table (a boolean array), and the columns it reads."""
-        if isinstance(where, str):
-            words = WORDS.get(self.table, {})
-            if where not in words:
-                known = f"its words are {', '.join(sorted(words))}" if words else "it has no such words"
-                raise InputError(f"where={where!r}: not a filter of {self.table} folders ({known}); "
-                                 "pass a pyarrow expression or a function of a row instead")
-            where = words[where]
-        if isinstance(where, pc.Expression):
-            text = str(where)
-            columns = [c for c in self.plain if _names(text, c)] or self.plain[:1]
-
-            def test(table: pa.Table) -> np.ndarray:
-                try:
-                    mask = table.append_column("__occgen_row", pa.array(np.arange(table.num_rows))).filter(where)
-                except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as e:
-                    raise InputError(f"where={text}: {str(e).splitlines()[0].split(' in ')[0]} (a filter may name the columns "
-                                     f"{', '.join(self.plain)}: not the images)") from None
-                keep = np.zeros(table.num_rows, dtype=bool)
-                keep[mask.column("__occgen_row").to_numpy()] = True
-                return keep
-
-            return test, columns
-        if callable(where):
-            return (lambda table: np.fromiter((bool(where(r)) for r in table.to_pylist()), dtype=bool,
-                                              count=table.num_rows)), self.plain
-        raise InputError(f"where must be a word ({', '.join(WORDS.get(self.table, {})) or 'none for this table'}), "
-                         f"a pyarrow expression or a function of a row, not {type(where).__name__}")
-
     def __getstate__(self):  # open files stay with the process that opened them
         return dict(self.__dict__, _files={})
+
+
+def row_filter(where, table: str, plain: list[str]) -> tuple[Callable[[pa.Table], np.ndarray], list[str]]:
+    """``where`` (a word, a pyarrow expression or a function of a row) as a test of a table of
+    rows (a boolean array), and which of the ``plain`` (non-image) columns it reads."""
+    if isinstance(where, str):
+        words = WORDS.get(table, {})
+        if where not in words:
+            known = f"its words are {', '.join(sorted(words))}" if words else "it has no such words"
+            raise InputError(f"where={where!r}: not a filter of {table} folders ({known}); "
+                             "pass a pyarrow expression or a function of a row instead")
+        where = words[where]
+    if isinstance(where, pc.Expression):
+        text = str(where)
+        columns = [c for c in plain if _names(text, c)] or plain[:1]
+
+        def test(rows: pa.Table) -> np.ndarray:
+            try:
+                mask = rows.append_column("__occgen_row", pa.array(np.arange(rows.num_rows))).filter(where)
+            except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as e:
+                why = str(e).splitlines()[0].split(" in ")[0]
+                raise InputError(f"where={text}: {why} (a filter may name the columns {', '.join(plain)}: "
+                                 "not the images)") from None
+            keep = np.zeros(rows.num_rows, dtype=bool)
+            keep[mask.column("__occgen_row").to_numpy()] = True
+            return keep
+
+        return test, columns
+    if callable(where):
+        return (lambda rows: np.fromiter((bool(where(r)) for r in rows.to_pylist()), dtype=bool,
+                                         count=rows.num_rows)), plain
+    raise InputError(f"where must be a word ({', '.join(WORDS.get(table, {})) or 'none for this table'}), "
+                     f"a pyarrow expression or a function of a row, not {type(where).__name__}")
 
 
 def _names(text: str, column: str) -> bool:
@@ -244,7 +253,7 @@ class ShardDataset(Dataset):
         self.columns = self._folder.columns
         self.transform = transform
         self.cache_groups = cache_groups
-        self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
+        self._decode = _Decoder(self.columns, self._folder.stored)
         self._cache: OrderedDict[int, list] = OrderedDict()
         self._group, self._row = self._folder.select(where)
 
@@ -338,7 +347,7 @@ class ShardIterableDataset(IterableDataset):
         self.shuffle_seed = shuffle_seed
         self.rank, self.world_size, self.drop_last = rank, world_size, drop_last
         self.buffer_rows = buffer_rows
-        self._decode = _decoder(self._folder.table, self.columns, self._folder.stored)
+        self._decode = _Decoder(self.columns, self._folder.stored)
         self._group, self._row = self._folder.select(where)
         self.epoch = 0
 
@@ -385,6 +394,91 @@ class ShardIterableDataset(IterableDataset):
         for row in self._rows(worker, workers):
             row = self._decode(row)
             yield self.transform(row) if self.transform else row
+
+
+class LanceExportDataset(Dataset):
+    """Random access to the rows of a Lance export (``occgen export --format lance``), decoded as
+    :class:`ShardDataset` decodes them (a ``torch.utils.data.Dataset``, the ``lance`` extra).
+
+    A DataLoader asks for a batch's rows in one call (``__getitems__``), which is one Lance
+    ``take``: random batches read at nearly the speed of a scan.  With ``rank`` and
+    ``world_size`` the dataset holds only its rank's equal run of the (filtered) rows, padded or
+    cut as ``DistributedSampler`` does; shuffle within it with the DataLoader's ``shuffle=True``.
+    ``where`` is as for :class:`ShardDataset` (see the module), evaluated once on the columns it
+    names.  Integers stay integers and nulls ``None`` (Lance's own torch reader gives a column
+    with a null as float64 with NaN).  Lance is not safe to fork: give a DataLoader with workers
+    ``multiprocessing_context="spawn"`` (or ``"forkserver"``).
+    """
+
+    def __init__(self, path: str, columns: list[str] | None = None, transform: Callable | None = None,
+                 where=None, rank: int = 0, world_size: int = 1, drop_last: bool = False):
+        from . import lance
+
+        _check_split(rank, world_size)
+        self.path = str(path)
+        self._lance = lance.library()
+        ds = self._dataset()
+        stored = ds.schema
+        self.columns = list(columns) if columns else stored.names
+        unknown = [c for c in self.columns if c not in stored.names]
+        if unknown:
+            raise InputError(f"{path} has no column(s) {unknown}; it has {stored.names}")
+        plain = [c for c in stored.names if not _is_image(stored.field(c).type)]
+        kept = np.arange(ds.count_rows(), dtype=np.int64)
+        if where is not None:
+            test, needed = row_filter(where, self._table(), plain)
+            keep = [test(pa.Table.from_batches([b])) for b in ds.to_batches(columns=needed)]
+            kept = kept[np.concatenate(keep)] if keep else kept[:0]
+        self._rows = rank_share(kept, rank, world_size, drop_last)
+        self.transform = transform
+        self._decode = _Decoder(self.columns, stored)
+
+    def _table(self) -> str:
+        """The table the export was made from, read from its ``_export.json``."""
+        import json
+
+        try:
+            return str(json.loads(storage.folder(self.path).read("_export.json", "manifest"))["table"])
+        except (OSError, ValueError, KeyError, TypeError, storage.StorageError):
+            return ""
+
+    def _dataset(self):
+        if getattr(self, "_ds", None) is None or self._pid != os.getpid():  # a loader worker opens its own
+            try:
+                self._ds, self._pid = self._lance.dataset(self.path), os.getpid()
+            except (OSError, ValueError) as e:
+                raise InputError(f"{self.path}: not a Lance dataset ({str(e).splitlines()[0][:200]})") from None
+        return self._ds
+
+    def __getstate__(self):  # each loader worker opens the dataset itself
+        return dict(self.__dict__, _ds=None, _lance=None)
+
+    def __setstate__(self, state):
+        from . import lance
+
+        self.__dict__.update(state, _lance=lance.library())
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitems__(self, items: list[int]) -> list[dict]:
+        at = []
+        for i in items:
+            i = int(i) + (len(self) if int(i) < 0 else 0)
+            if not 0 <= i < len(self):
+                raise IndexError(i)
+            at.append(i)
+        offsets = self._rows[at]
+        order = np.argsort(offsets, kind="stable")  # one take, in storage order, given back as asked
+        table = self._dataset().take(offsets[order], columns=self.columns)
+        rows: list = [None] * len(at)
+        for k, row in zip(order, table.to_pylist()):
+            row = self._decode(row)
+            rows[k] = self.transform(row) if self.transform else row
+        return rows
+
+    def __getitem__(self, i: int) -> dict:
+        return self.__getitems__([i])[0]
 
 
 def collate(rows: list[dict]) -> dict:

@@ -37,7 +37,7 @@ def owns(name: str) -> bool:
     return bool(_OWN.fullmatch(name))
 
 
-def _library():
+def library():
     try:
         import lance
     except ImportError:
@@ -47,7 +47,7 @@ def _library():
 
 def write(parts, target, options) -> dict:
     """Write the rows of ``parts`` as a Lance dataset whose files are committed into ``target``."""
-    lance = _library()
+    lance = library()
     parts = iter(parts)
     first = next(parts)  # the export gives at least one part, empty for an empty folder: its schema
     counted = [0]

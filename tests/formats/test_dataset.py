@@ -202,3 +202,68 @@ def test_a_real_ddp_run_sees_every_row_once_an_epoch(pairs, one_shard_pairs, wor
                         assert set(rows) == every and len(rows) - len(every) < world
                     orders.append(rows)
                 assert orders[0] != orders[1]
+
+
+def test_a_lance_export_reads_as_the_shards_do_a_batch_in_one_take(pairs, tmp_path):
+    pytest.importorskip("lance")
+    from occgen.formats.dataset import LanceExportDataset
+    from occgen.stages.export import export
+
+    export(str(pairs), str(tmp_path / "lance"), format="lance", samples_per_shard=200)
+    columns = ["sample_id", "trial_index", "image", "next_image", "ratio"]
+    shards = ShardDataset(str(pairs), columns=columns)
+    data = LanceExportDataset(str(tmp_path / "lance"), columns=columns)
+    assert len(data) == len(shards)
+    for i in (0, 1, len(data) // 2, len(data) - 1):
+        got, want = data[i], shards[i]
+        assert torch.equal(got["image"], want["image"]) and got["image"].dtype == torch.uint8
+        assert got["trial_index"] is None or isinstance(got["trial_index"], np.int32)
+        assert (got["next_image"] is None) == (want["next_image"] is None)
+        assert _keys([got]) == _keys([want])
+    nulls = [data[i] for i in range(len(data)) if data[i]["trial_index"] is None]
+    assert nulls and all(r["ratio"] is None and r["next_image"] is None for r in nulls)  # not NaN
+
+    takes = []
+    original = type(data._dataset()).take
+    type(data._dataset()).take = lambda self, *a, **k: takes.append(len(a[0])) or original(self, *a, **k)
+    try:
+        batches = list(DataLoader(data, batch_size=32, shuffle=True, collate_fn=collate,
+                                  generator=torch.Generator().manual_seed(0)))
+    finally:
+        type(data._dataset()).take = original
+    assert len(takes) == len(batches) and sum(takes) == len(data)  # one take a batch
+    seen = [k for b in batches for k in zip(b["sample_id"].tolist(), b["trial_index"])]
+    assert len(set(seen)) == len(data)
+
+    trials = LanceExportDataset(str(tmp_path / "lance"), columns=["sample_id", "trial_index"], where="trials")
+    assert _keys(trials[i] for i in range(len(trials))) == _keys(
+        ShardDataset(str(pairs), columns=["sample_id", "trial_index"], where="trials"))
+    every = set(_keys(shards[i] for i in range(len(shards))))
+    for world in (2, 3):
+        ranks = [LanceExportDataset(str(tmp_path / "lance"), columns=["sample_id", "trial_index"], rank=r,
+                                    world_size=world) for r in range(world)]
+        assert len({len(d) for d in ranks}) == 1 and len(ranks[0]) == -(-len(every) // world)
+        rows = [k for d in ranks for b in DataLoader(d, batch_size=16, shuffle=True, collate_fn=lambda rows: rows)
+                for k in _keys(b)]
+        assert set(rows) == every and len(rows) - len(every) < world  # padded as DistributedSampler pads
+    with pytest.raises(InputError, match="not a Lance dataset"):
+        LanceExportDataset(str(tmp_path))
+
+
+def test_the_datasets_go_to_spawned_loader_workers(pairs, tmp_path):
+    """Spawned (and forkserver) workers receive a dataset pickled: its decoder and filter too.
+    Lance is not safe to fork, so spawn is how its export is read with workers."""
+    pytest.importorskip("lance")
+    from occgen.formats.dataset import LanceExportDataset
+    from occgen.stages.export import export
+
+    export(str(pairs), str(tmp_path / "lance"), format="lance")
+    columns = ["sample_id", "trial_index", "image"]
+    want = sorted(_keys(ShardDataset(str(pairs), columns=columns, where="trials")), key=str)
+    for data in (ShardIterableDataset(str(pairs), columns=columns, where="trials", shuffle_seed=0),
+                 LanceExportDataset(str(tmp_path / "lance"), columns=columns, where="trials")):
+        batches = list(DataLoader(data, batch_size=16, num_workers=2, multiprocessing_context="spawn",
+                                  collate_fn=collate))
+        assert all(b["image"].dtype == torch.uint8 for b in batches)
+        assert sorted([k for b in batches for k in zip(b["sample_id"].tolist(), b["trial_index"].tolist())],
+                      key=str) == want

@@ -1,0 +1,103 @@
+"""What a dataset's ``where`` filter costs to build, and the rows each DDP rank gets.
+
+    python bench/bench_filters.py [--num 2000] [--rounds 3]
+
+Composes ``--num`` scenes from the shipped sample (a quarter of them ``none``) and renders their
+pairs, then builds ``ShardDataset(pairs, columns=[image, next_image, ratio], where=...)`` in one
+run, best of ``--rounds`` interleaved rounds:
+
+* row function over every column: the function tested on each row with all the dataset's columns
+  converted to Python, images included (how ``where`` was evaluated before it read only the
+  columns a filter names);
+* row function: the same function on the non-image columns;
+* ``where="trials"``: the word, a pyarrow expression on ``trial_index`` alone.
+
+Then it prints the rows of each rank of ``ShardIterableDataset`` at world sizes 2, 3 and 4 (and
+each worker's of two), with and without ``drop_last``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.bench_dataloader import COLUMNS  # noqa: E402
+from occgen.models.device import cpu_description  # noqa: E402
+
+
+def make_pairs(tmp: Path, num: int) -> Path:
+    from occgen.stages.compose import ComposeConfig, compose
+    from occgen.stages.extract import ExtractConfig, extract
+    from occgen.stages.render import RenderConfig, render
+
+    sample = ROOT / "occgen" / "sample"
+    extract(ExtractConfig(annotations=str(sample / "coco" / "instances_train2017.json"),
+                          images=str(sample / "coco" / "images")), str(tmp / "objects"))
+    compose(ComposeConfig(faces=str(sample / "faces"), objects=str(tmp / "objects"), num=num, seed=0,
+                          none_fraction=0.25, samples_per_shard=500), str(tmp / "scenes"))
+    render(RenderConfig(scenes=str(tmp / "scenes"), seed=0), str(tmp / "pairs"))
+    return tmp / "pairs"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--num", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+
+    from occgen.formats.dataset import ShardDataset, ShardIterableDataset, _Folder
+
+    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-filters-"))
+    try:
+        pairs = make_pairs(tmp, args.num)
+        keep = lambda r: r["ratio"] is not None  # noqa: E731
+
+        def every_column():  # the filter as it was: each row of every selected column, in Python
+            folder = _Folder(str(pairs), COLUMNS)
+            kept = [(k, j) for k in range(len(folder.groups)) for j, r in enumerate(folder.read_group(k)) if keep(r)]
+            return len(kept)
+
+        ways = {
+            "row function over every column (before)": every_column,
+            "row function, non-image columns": lambda: len(ShardDataset(str(pairs), columns=COLUMNS, where=keep)),
+            'where="trials" (pyarrow expression)': lambda: len(ShardDataset(str(pairs), columns=COLUMNS,
+                                                                             where="trials")),
+        }
+        best = {name: float("inf") for name in ways}
+        counts = {}
+        for _ in range(args.rounds):
+            for name, build in ways.items():
+                t = time.perf_counter()
+                counts[name] = build()
+                best[name] = min(best[name], time.perf_counter() - t)
+        rows = ShardDataset(str(pairs), columns=["sample_id"])
+        total = len(rows)
+        print(f"CPU: {cpu_description()}; {total} pairs rows, {counts[next(iter(counts))]} with a trial")
+        base = best[next(iter(best))]
+        print("| filter | build (s) | ms a row | speed-up |\n|---|---|---|---|")
+        for name, sec in best.items():
+            assert counts[name] == counts[next(iter(counts))]
+            print(f"| {name} | {sec:.3f} | {1000 * sec / total:.4f} | {base / sec:.1f}x |")
+
+        print("\n| world size | drop_last | rows of each rank | rows of each worker (2 a rank) |\n|---|---|---|---|")
+        for world in (2, 3, 4):
+            for drop_last in (False, True):
+                ranks = [ShardIterableDataset(str(pairs), columns=["sample_id"], where="trials", shuffle_seed=0,
+                                              rank=r, world_size=world, drop_last=drop_last) for r in range(world)]
+                workers = sorted({len(d.positions(w, 2)) for d in ranks for w in range(2)})
+                print(f"| {world} | {drop_last} | {', '.join(str(len(d)) for d in ranks)} | "
+                      f"{' or '.join(map(str, workers))} |")
+
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

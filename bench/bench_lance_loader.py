@@ -1,0 +1,96 @@
+"""Random access to a Lance export through ``occgen.LanceExportDataset``, against a scan of it.
+
+    python bench/bench_lance_loader.py [--num 2000] [--rounds 3]
+
+Composes ``--num`` scenes from the shipped sample, renders their pairs (3 trials each), exports
+them with ``occgen export --format lance``, then reads x_t, x_t+1 and the ratio of every row, each
+row's two JPEGs decoded to (C, H, W) uint8 tensors the same way, batch 64, no loader workers, in one
+run (best of ``--rounds`` interleaved rounds):
+
+* scan: Lance's own sequential scan (``to_batches``), each row decoded: the floor;
+* sequential: ``LanceExportDataset`` through a DataLoader with ``shuffle=False``;
+* random: the same with ``shuffle=True`` (each batch one ``take`` of 64 rows from anywhere);
+* random, one take a row: ``dataset[i]`` in a random order, without the batched take.
+
+Each figure is rows per second with its ratio to the scan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
+from occgen.models.device import cpu_description  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--num", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+
+    import lance
+    import numpy as np
+    import pyarrow as pa
+    import torch
+    from torch.utils.data import DataLoader
+
+    from occgen.formats.dataset import LanceExportDataset, _Decoder
+    from occgen.stages.export import export
+
+    torch.set_num_threads(1)
+    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-lance-"))
+    try:
+        pairs = make_pairs(tmp, args.num)
+        export(str(pairs), str(tmp / "lance"), format="lance")
+        path = str(tmp / "lance")
+        data = LanceExportDataset(path, columns=COLUMNS)
+        decode = _Decoder(COLUMNS, lance.dataset(path).schema)
+        rows = len(data)
+
+        def scan():
+            n = 0
+            for batch in lance.dataset(path).to_batches(columns=COLUMNS, batch_size=64):
+                for row in pa.Table.from_batches([batch]).to_pylist():
+                    decode(row)
+                    n += 1
+            return n
+
+        def loader(shuffle):
+            def read():
+                return sum(len(b["ratio"]) for b in DataLoader(
+                    data, batch_size=64, shuffle=shuffle, generator=torch.Generator().manual_seed(0),
+                    collate_fn=lambda batch: {"ratio": [r["ratio"] for r in batch]}))
+            return read
+
+        def one_take_a_row():
+            order = np.random.default_rng(0).permutation(rows)
+            return sum(1 for i in order if data[int(i)] is not None)
+
+        ways = {"scan (Lance to_batches, each row decoded)": scan, "sequential (shuffle=False)": loader(False),
+                "random (shuffle=True, one take a batch)": loader(True), "random, one take a row": one_take_a_row}
+        best = {name: float("inf") for name in ways}
+        for _ in range(args.rounds):
+            for name, read in ways.items():
+                t = time.perf_counter()
+                assert read() == rows
+                best[name] = min(best[name], time.perf_counter() - t)
+        print(f"CPU: {cpu_description()}; {rows} pairs rows (x_t, x_t+1, ratio), batch 64, 0 loader workers")
+        floor = rows / best[next(iter(best))]
+        print("| read | rows/s | of the scan |\n|---|---|---|")
+        for name, sec in best.items():
+            print(f"| {name} | {rows / sec:,.0f} | {rows / sec / floor:.2f} |")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
