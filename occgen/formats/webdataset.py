@@ -19,6 +19,7 @@ import re
 
 import numpy as np
 
+from ..core import imageio
 from ..core.errors import InputError
 
 SUMMARY = "tar shards for streaming training (the webdataset extra)"
@@ -78,6 +79,23 @@ def sample(table: str, images, row: dict) -> dict:
             meta[name] = _plain(value)
     out["json"] = json.dumps(meta, sort_keys=True).encode()
     return out
+
+
+def decode_image(key: str, data: bytes):
+    """A ``webdataset`` decoder handler for occgen's image members: ``.decode(decode_image)``.
+
+    A ``.jpg`` or ``.png`` member becomes a ``torch.uint8`` tensor in (C, H, W) order with every
+    channel the file holds: a face or a view 3, a mask 1, an RGBA occluder or object 4.  (The
+    generic ``.decode("torchrgb8")`` makes every image RGB, so it drops the occluder's alpha and
+    triples the mask.)  Other members are left to the next handler (``json`` to webdataset's own)."""
+    if key.rsplit(".", 1)[-1].lower() not in ("jpg", "jpeg", "png"):
+        return None
+    import torch
+
+    pixels = imageio.decode_any(data)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    return torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
 
 
 class _Shard:

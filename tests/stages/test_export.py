@@ -65,6 +65,32 @@ def test_every_sample_is_its_parquet_row_read_with_webdataset(small_pairs, expor
     assert seen == len(want)
 
 
+def test_occgens_decoder_keeps_every_channel_the_generic_one_drops(small_pairs, exported):
+    """The joined export holds the scene's mask (grey PNG) and occluder (RGBA PNG): decode_image
+    gives them with one and four channels, as ShardDataset does; "torchrgb8" makes both RGB."""
+    torch = pytest.importorskip("torch")
+    from occgen.core import imageio
+    from occgen.formats.webdataset import decode_image
+
+    tars = sorted(str(p) for p in exported.glob("shard-*.tar"))
+    want = _expected(small_pairs, small_pairs.parent / "scenes")
+    checked = 0
+    for sample in wds.WebDataset(tars, shardshuffle=False).decode(decode_image):
+        if "occluder.png" not in sample:
+            continue
+        row = want[sample["__key__"]]
+        for member, column in (("occluder.png", "occluder"), ("mask.png", "mask"), ("image.jpg", "image")):
+            pixels = imageio.decode_any(row[column]["bytes"])
+            expected = torch.from_numpy(pixels if pixels.ndim == 3 else pixels[:, :, None]).permute(2, 0, 1)
+            assert sample[member].dtype == torch.uint8 and torch.equal(sample[member], expected), member
+        assert sample["occluder.png"].shape[0] == 4 and sample["mask.png"].shape[0] == 1
+        assert isinstance(sample["json"], dict)
+        checked += 1
+    assert checked
+    generic = next(s for s in wds.WebDataset(tars, shardshuffle=False).decode("torchrgb8") if "occluder.png" in s)
+    assert generic["occluder.png"].shape[0] == 3  # the alpha the generic decoder drops
+
+
 def test_the_same_folder_exports_to_the_same_bytes_and_foreign_files_are_refused(small_pairs, exported, tmp_path):
     again = tmp_path / "again"
     run_cli("export", small_pairs, "--out", again, "--samples-per-shard", 100, "--join-scenes",
