@@ -67,6 +67,9 @@ def run(config, out: str | os.PathLike, **options) -> dict:
       returns the report.
     * :class:`~occgen.stages.export.ExportConfig`, :class:`~occgen.stages.preview.PreviewConfig`:
       an export's files and its ``_export.json`` (returned), or the contact sheet ``preview.png``.
+    * :class:`~occgen.stages.hub.HubConfig`: the tables laid out as one Hugging Face dataset
+      repository (a config a table, train and validation splits), its ``README.md`` last; returns
+      what the card records.
 
     ``progress``, in every case, is an object of the protocol :mod:`occgen.core.progress` describes.
     """

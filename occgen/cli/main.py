@@ -22,6 +22,7 @@ from occgen.stages.compose import ComposeConfig
 from occgen.stages.embed import EmbedConfig
 from occgen.stages.export import ExportConfig
 from occgen.stages.extract import ExtractConfig
+from occgen.stages.hub import HubConfig
 from occgen.stages.preview import PreviewConfig
 from occgen.stages.render import Realism, RenderConfig
 from occgen.train import ApdcConfig, MrConfig
@@ -313,6 +314,34 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
     files = record.get("shards") or record.get("files") or []
     click.echo(f"wrote {record['samples']} samples in {len(files)} {fmt} files "
                f"({record['bytes'] / 1e6:.1f} MB) in {seconds:.1f}s to {out}")
+
+
+# ----------------------------------------------------------------------------------------- hub
+
+@cli.command()
+@config_options(HubConfig)
+@output_options("the repository's Parquet files and its README.md")
+@friendly_errors
+def hub(out, overwrite, **values):
+    """Lay a pipeline's tables out as one Hugging Face dataset repository, a config a table.
+
+    \b
+    OUT/README.md is the card (licence, task and size categories, one config a table, written
+    last); OUT/TABLE/train-NNNNN.parquet and OUT/TABLE/validation-NNNNN.parquet hold the rows.
+    The validation split holds out whole identities, drawn as occgen train draws them (the same
+    --val-fraction and --seed give the same people), in every table alike; objects keep COCO's
+    split.  Upload OUT as it is; datasets.load_dataset(REPO, "pairs") then loads one table.
+    """
+    cfg = build(HubConfig, values)
+    bars = Bars()
+    try:
+        record = api.run(cfg, out, overwrite=overwrite, progress=bars)
+    finally:
+        seconds = bars.close()
+    for table, c in record["configs"].items():
+        click.echo(f"{table}: " + ", ".join(f"{s} {v['rows']:,} rows" for s, v in c["splits"].items()))
+    click.echo(f"held out {record['validation_identities']} of {record['identities']} identities; "
+               f"wrote the repository in {seconds:.1f}s to {out} (README.md last)")
 
 
 # ------------------------------------------------------------------------------------- preview

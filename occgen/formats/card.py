@@ -27,6 +27,13 @@ CARD = "_README.md"
 HF_YAML = ".huggingface.yaml"
 NAMES = (CARD, HF_YAML)
 
+#: what the Hub files the data under: the APDC is an image classifier (the direction of the move)
+TASK_CATEGORIES = ("image-classification",)
+TAGS = ("occgen", "face-recognition", "occlusion", "active-perception")
+#: the terms of the objects' source, which bind every table made from it
+COCO_TERMS = ("COCO: annotations CC BY 4.0 (cocodataset.org/#termsofuse); each photo under its own "
+              "Flickr licence, listed in the annotation file")
+
 _INPUT_KEYS = ("inputs", "objects_sha256", "scenes_sha256", "features_sha256", "data_sha256", "apdc_sha256",
                "annotations_sha256", "images_files", "faces_files", "faces_count", "faces_format")
 
@@ -49,8 +56,12 @@ def header(manifest: dict) -> dict:
     tschema = schemas.load(table).of_folder(manifest)
     features = json.loads(tschema.arrow_schema().metadata[b"huggingface"])["info"]["features"]
     return {
+        "license": "other",
+        "license_name": "occgen-derived",
+        "task_categories": list(TASK_CATEGORIES),
+        "size_categories": [size_category(int(manifest.get("rows") or 0))],
         "pretty_name": f"occgen {table}",
-        "tags": ["occgen", "face-recognition", "occlusion", "active-perception"],
+        "tags": list(TAGS),
         "configs": [{"config_name": table, "default": True,
                      "data_files": [{"split": "train", "path": "part-*.parquet"}]}],
         "dataset_info": {"config_name": table,
@@ -60,7 +71,14 @@ def header(manifest: dict) -> dict:
     }
 
 
-def _yaml(value, indent: int = 0) -> list[str]:
+def size_category(rows: int) -> str:
+    """The Hub's ``size_categories`` value for a table of ``rows`` rows."""
+    bounds = [(1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
+              (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"), (1_000_000_000, "100M<n<1B")]
+    return next((name for bound, name in bounds if rows < bound), "n>1B")
+
+
+def yaml_lines(value, indent: int = 0) -> list[str]:
     """``value`` (dicts, lists, strings, numbers, booleans) as block YAML lines; strings are
     JSON-quoted, which YAML reads as they are."""
     pad = " " * indent
@@ -70,12 +88,12 @@ def _yaml(value, indent: int = 0) -> list[str]:
             key = str(key) if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", str(key)) else json.dumps(str(key))
             if isinstance(item, (dict, list)) and item:
                 lines.append(f"{pad}{key}:")
-                lines += _yaml(item, indent + 2)
+                lines += yaml_lines(item, indent + 2)
             else:
                 lines.append(f"{pad}{key}: {json.dumps(item)}")
     elif isinstance(value, list):
         for item in value:
-            inner = _yaml(item, indent + 2)
+            inner = yaml_lines(item, indent + 2)
             lines.append(f"{pad}- {inner[0].lstrip()}" if inner else f"{pad}- {json.dumps(item)}")
             lines += inner[1:]
     else:
@@ -83,12 +101,12 @@ def _yaml(value, indent: int = 0) -> list[str]:
     return lines
 
 
-LICENSE_NOTE = ("# license: the terms of your inputs bind this data (COCO: annotations CC BY 4.0, photos their "
-                "Flickr licenses; faces: their dataset's terms). Set it here, e.g. license: other")
+LICENSE_NOTE = ("# license: other: the terms of the inputs bind this data (COCO: annotations CC BY 4.0, photos "
+                "their Flickr licences; faces: their source's terms); occgen hub --license sets another id")
 
 
 def yaml_text(manifest: dict) -> str:
-    return "\n".join(_yaml(header(manifest))) + "\n" + LICENSE_NOTE + "\n"
+    return "\n".join(yaml_lines(header(manifest))) + "\n" + LICENSE_NOTE + "\n"
 
 
 def fenced(text: str, info: str = "") -> list[str]:
@@ -126,8 +144,11 @@ def card_text(manifest: dict) -> str:
               "`pyarrow.parquet.read_table(DIR)`, `pandas.read_parquet(DIR)`, `datasets.load_dataset(DIR)` "
               "(which reads `.huggingface.yaml`), `occgen.ShardDataset(DIR)`.", "",
               "## License", "",
-              "Not set by occgen: this data is derived from your inputs, and their terms apply. Set `license:` in "
-              "the header above and in `.huggingface.yaml`.", ""]
+              "`other`: this data is derived from its inputs, and their terms apply:", "",
+              f"- {COCO_TERMS};",
+              "- faces: the terms of the face photos' source.", "",
+              "`occgen hub` lays a pipeline's tables out as one Hub repository, with the licence id and the faces' "
+              "terms you give it.", ""]
     return "\n".join(lines)
 
 
