@@ -15,6 +15,8 @@ only when it does not exist, and delete.  :func:`folder` opens one from a local 
 
 from __future__ import annotations
 
+import os
+
 from ..core.errors import NotReadable, OutputConflict, OutputLocked, StoreError, WriteFailed
 from .folder import Entry, Folder, NotFound, StorageError, fetch_many
 from .local import TMP_MARK, LocalFolder, base_of_temporary, file_sha256, staged, write_whole
@@ -38,7 +40,7 @@ __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "base_of_temporary", "canonical",
            "check_prefix", "check_spelling", "describe_error", "fetch_many", "file_sha256", "folder", "is_url", "join", "local_only",
            "local_path", "lock_for", "lock_ttl", "member_sha256", "random_access", "read_member", "same_or_inside",
-           "spelled", "split", "staged", "staging_dir", "unless_url", "write_whole"]
+           "spelled", "split", "staged", "staging_dir", "unless_url", "write_whole", "arrow_filesystem"]
 
 
 def folder(location) -> Folder:
@@ -59,6 +61,26 @@ def random_access(location):
     """What ``pyarrow.parquet.ParquetFile`` should open for ``location`` (:meth:`Folder.random_access`)."""
     head, name = split(location)
     return folder(head).random_access(name)
+
+
+def arrow_filesystem(location) -> tuple:
+    """``(filesystem, path)`` for pyarrow's readers, built as occgen reaches ``location``: a local
+    path on pyarrow's local filesystem, a URL through the same fsspec filesystem occgen itself
+    uses (its endpoint, ``AWS_ENDPOINT_URL`` or a GCS emulator's, and credentials from the store's
+    own environment)::
+
+        fs, path = occgen.storage.arrow_filesystem("s3://work/pairs")
+        pq.read_table(path, filesystem=fs)
+
+    (pyarrow's own ``S3FileSystem()`` does not read ``AWS_ENDPOINT_URL``, and goes to AWS.)"""
+    import pyarrow.fs as pafs
+
+    if not is_url(location):
+        return pafs.LocalFileSystem(), os.fspath(location)
+    from .remote import _filesystem
+
+    fs, path = _filesystem(str(location))
+    return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path
 
 
 def member_sha256(location, kind: str = "shard") -> str:

@@ -149,6 +149,22 @@ def test_readers_open_the_shards_straight_from_the_bucket(s3, local_run, bucket_
     assert len(data) == n and data[n - 1]["sample_id"] == want.column("sample_id")[n - 1].as_py()
 
 
+def test_arrow_filesystem_reaches_the_store_occgen_reaches(s3, local_run, bucket_run, monkeypatch):
+    """pyarrow's own S3FileSystem() ignores AWS_ENDPOINT_URL (it would go to AWS); the filesystem
+    occgen builds from its own settings reads the bucket at the endpoint the pipeline used."""
+    import pyarrow.parquet as pq
+
+    from occgen import storage
+
+    want = pq.read_table(local_run / "pairs", columns=["sample_id"])
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3.endpoint)
+    fs, path = storage.arrow_filesystem("s3://out/run/pairs")
+    got = pq.read_table(path, filesystem=fs, columns=["sample_id"])
+    assert got.column("sample_id").to_pylist() == want.column("sample_id").to_pylist()
+    fs, path = storage.arrow_filesystem(local_run / "pairs")
+    assert pq.read_table(path, filesystem=fs, columns=["sample_id"]).num_rows == want.num_rows
+
+
 @pytest.mark.parametrize("point", ["shard_renamed:2", "manifest_written:3"])
 def test_killed_on_s3_then_resumed_gives_the_local_bytes(s3, local_run, point):
     prefix = f"killed-{point.split(':')[0]}"
