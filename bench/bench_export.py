@@ -51,7 +51,7 @@ def main() -> None:
             times = []
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
-                record = export_webdataset(str(folder), str(tmp / "out"), 1000, str(join) if join else None,
+                record = export_webdataset(str(folder), str(tmp / "out"), "webdataset", 1000, str(join) if join else None,
                                            overwrite=True)
                 times.append(time.perf_counter() - t0)
             parquet = sum(e["bytes"] for e in formats.read_manifest(folder)["shards"])

@@ -1,5 +1,6 @@
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -9,6 +10,12 @@ import cv2
 import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
+
+# a suite started in the background of a shell without job control (`make test &`, nohup) inherits
+# SIGINT ignored, and every process it starts would too: the Ctrl-C tests need it delivered.  A
+# handler set here is reset to the default in the processes the tests start.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # the object packs that compose and eval cache go to a folder of the test run's own
 os.environ.setdefault("OCCGEN_CACHE_DIR", tempfile.mkdtemp(prefix="occgen-test-cache-"))

@@ -42,6 +42,7 @@ four channels), list columns become float tensors, labels and numbers stay Pytho
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections import OrderedDict
@@ -57,6 +58,7 @@ from torch.utils.data import Dataset, IterableDataset, Sampler, default_collate
 from .. import formats, storage
 from ..core import imageio
 from ..core.errors import InputError
+from . import lance as lance_format
 
 
 def _is_image(kind: pa.DataType) -> bool:
@@ -412,11 +414,9 @@ class LanceExportDataset(Dataset):
 
     def __init__(self, path: str, columns: list[str] | None = None, transform: Callable | None = None,
                  where=None, rank: int = 0, world_size: int = 1, drop_last: bool = False):
-        from . import lance
-
         _check_split(rank, world_size)
         self.path = str(path)
-        self._lance = lance.library()
+        self._lance = lance_format.library()
         ds = self._dataset()
         stored = ds.schema
         self.columns = list(columns) if columns else stored.names
@@ -435,8 +435,6 @@ class LanceExportDataset(Dataset):
 
     def _table(self) -> str:
         """The table the export was made from, read from its ``_export.json``."""
-        import json
-
         try:
             return str(json.loads(storage.folder(self.path).read("_export.json", "manifest"))["table"])
         except (OSError, ValueError, KeyError, TypeError, storage.StorageError):
@@ -454,9 +452,7 @@ class LanceExportDataset(Dataset):
         return dict(self.__dict__, _ds=None, _lance=None)
 
     def __setstate__(self, state):
-        from . import lance
-
-        self.__dict__.update(state, _lance=lance.library())
+        self.__dict__.update(state, _lance=lance_format.library())
 
     def __len__(self) -> int:
         return len(self._rows)

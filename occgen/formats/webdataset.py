@@ -105,7 +105,7 @@ class _Shard:
         self.target, self.name, self.samples = target, name, 0
         self.staged = target.staging(name)
         self.stream = open(self.staged, "wb")
-        self.tar = wds.TarWriter(self.stream, encoder=False, mtime=0.0)
+        self.tar = wds.TarWriter(self.stream, encoder=False, mtime=0)  # an int: a float mtime costs each member a PAX header
 
     def write(self, sample: dict) -> None:
         self.tar.write(sample)

@@ -3,7 +3,7 @@
 Each table given (objects, scenes, pairs, features) becomes a config of the repository, so that
 ``datasets.load_dataset(REPO, "pairs")`` loads it, with a ``train`` and a ``validation`` split.
 The validation split holds out whole identities, drawn as ``occgen train`` draws them
-(:func:`occgen.train.loop.split_identities`, the same fraction and seed give the same people): a
+(:func:`occgen.core.splits.held_out`, the same fraction and seed give the same people): a
 person is in the validation split of every table or of none.  Objects, which have no identity,
 keep COCO's own split (``split``: train or val).
 
@@ -32,6 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .. import formats, storage
+from ..core import splits as identity_splits
 from ..core.config import SHARD_SAMPLES_MAX, Config, seed_setting, setting
 from ..core.errors import InputError
 from ..core.progress import Progress, plan
@@ -122,8 +123,6 @@ def _validation_mask(table: str, part: pa.Table, held_out: set[str]) -> np.ndarr
 def hub(cfg: HubConfig, out: str, *, overwrite: bool = False, progress: Progress | None = None) -> dict:
     """Lay out the tables of ``cfg`` as one Hugging Face dataset repository in ``out``; return
     what its card records (each config's splits, rows and bytes)."""
-    from ..train.loop import split_identities
-
     given = {t: getattr(cfg, t) for t in TABLES if getattr(cfg, t)}
     if not given:
         raise InputError("hub needs at least one folder: --objects, --scenes, --pairs or --features")
@@ -133,7 +132,7 @@ def hub(cfg: HubConfig, out: str, *, overwrite: bool = False, progress: Progress
     for t, path in given.items():
         if t != "objects":
             people |= {p for p in formats.read_table(path, ["identity"]).column("identity").to_pylist() if p is not None}
-    held_out = split_identities(people, cfg.val_fraction, cfg.seed) if people and cfg.val_fraction > 0 else set()
+    held_out = identity_splits.held_out(people, cfg.val_fraction, cfg.seed) if cfg.val_fraction > 0 else set()
     total = sum(int(m.get("rows") or 0) for m in manifests.values())
     configs = {}
     with committed_files(out, STAGE, overwrite=overwrite, depth=2) as target:

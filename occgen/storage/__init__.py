@@ -34,7 +34,7 @@ from .location import (
     unless_url,
 )
 from .lock import LOCK, FolderLock, ObjectLock, lock_for, lock_ttl
-from .remote import RemoteFolder, describe_error, staging_dir
+from .remote import RemoteFolder, _filesystem, describe_error, staging_dir
 
 __all__ = ["Entry", "Folder", "FolderLock", "LOCK", "LocalFolder", "NotFound", "NotReadable", "ObjectLock", "OutputConflict",
            "OutputLocked", "RemoteFolder", "StorageError", "StoreError", "TMP_MARK", "WriteFailed", "base_of_temporary", "canonical",
@@ -77,8 +77,6 @@ def arrow_filesystem(location) -> tuple:
 
     if not is_url(location):
         return pafs.LocalFileSystem(), os.fspath(location)
-    from .remote import _filesystem
-
     fs, path = _filesystem(str(location))
     return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path
 

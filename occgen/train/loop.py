@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import storage
 from ..core.errors import OccgenError
+from ..core.splits import held_out
 
 
 class TrainError(OccgenError, ValueError):
@@ -36,13 +37,12 @@ def check_learned(where: str, name: str, values, admits: str, good) -> None:
 
 
 def split_identities(identities, val_fraction: float, seed: int) -> set[str]:
-    """The validation identities: a seeded draw of ``val_fraction`` of the distinct people."""
+    """The validation identities: a seeded draw of ``val_fraction`` of the distinct people
+    (:func:`occgen.core.splits.held_out`)."""
     people = sorted(set(identities))
     if len(people) < 2:
         raise TrainError(f"validation is held out by identity, and the data has only {len(people)} person")
-    n_val = min(len(people) - 1, max(1, round(val_fraction * len(people))))
-    order = np.random.default_rng([seed, 7]).permutation(len(people))
-    return {people[i] for i in order[:n_val]}
+    return held_out(people, val_fraction, seed)
 
 
 def torch_or_error():
