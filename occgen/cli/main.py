@@ -9,14 +9,15 @@ import time
 
 import click
 
-from occgen import __version__, api, storage
+from occgen import __version__, api, formats, storage
 from occgen.core.config import SEED_MAX, SHARD_SAMPLES_MAX, THREADS_MAX, WORKERS_MAX
 from occgen.demo import run_demo
 from occgen.evaluation.evaluate import EvalConfig
 from occgen.formats.exports import FORMATS as EXPORT_FORMATS
 from occgen.formats.exports import summaries as export_summaries
-from occgen.formats.summary import as_text, describe
+from occgen.formats.summary import as_text, describe, describe_records
 from occgen.models.checkpoints import checkpoint_file
+from occgen.runtime.stage import STAGES
 from occgen.sim.template import MEASURES
 from occgen.stages.compose import ComposeConfig
 from occgen.stages.embed import EmbedConfig
@@ -44,6 +45,7 @@ def cli(progress):
 
     \b
     Pipeline:  extract -> compose -> render -> embed -> train -> eval
+
     Every stage reads and writes folders of Parquet shards with a _manifest.json, resumes when
     run again on the same folder, and gives the same bytes whatever the number of workers.
     """
@@ -60,7 +62,6 @@ def cli(progress):
 def extract(out, workers, engine, ray_address, overwrite, **values):
     """Cut COCO instances out as RGBA occluders and keep those that pass the paper's filters.
 
-    \b
     Filters, in order: crowd instances are skipped; boxes under --min-size are dropped; masks
     of more than one blob are dropped; each crop is trimmed until the object covers
     --min-coverage of it, and objects that cannot get there are dropped.  Counters of every
@@ -90,7 +91,6 @@ def extract(out, workers, engine, ray_address, overwrite, **values):
 def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
     """Paste objects on aligned faces at a chosen occlusion; label each with the move that clears it.
 
-    \b
     Labels are camera moves: 0 none, 1 left, 2 right, 3 up, 4 down, and with --moves diagonal
     5 up-left, 6 up-right, 7 down-left, 8 down-right.  An occluder that comes from the image's
     left is cleared by moving right (parallax), and so on.  The same command
@@ -115,7 +115,6 @@ def compose(out, workers, engine, ray_address, overwrite, cache_dir, **values):
 def render(out, workers, engine, ray_address, overwrite, **values):
     """Simulate the camera's trial moves: write (x_t, x_t+1, ratio) pairs and the target view.
 
-    \b
     For each occluded scene: the needed move d_needed (the smallest move along the label's
     direction that clears the face region), the target view after it, and --trials trial moves
     d_trial with ratio = min(1, d_trial / d_needed).  A robot moves d_trial / ratio in total.
@@ -325,7 +324,6 @@ def export(folder, fmt, out, overwrite, samples_per_shard, join_scenes):
 def hub(out, overwrite, **values):
     """Lay a pipeline's tables out as one Hugging Face dataset repository, a config a table.
 
-    \b
     OUT/README.md is the card (licence, task and size categories, one config a table, written
     last); OUT/TABLE/train-NNNNN.parquet and OUT/TABLE/validation-NNNNN.parquet hold the rows.
     The validation split holds out whole identities, drawn as occgen train draws them (the same
@@ -369,13 +367,25 @@ def preview(folder, out, overwrite, n):
               "exit 1 naming any that do not match.")
 @friendly_errors
 def inspect(folder, n_rows, as_json, verify):
-    """Show an output folder: rows, shards, schema, counters and a few sample rows."""
-    info = describe(folder, n_rows=n_rows, verify=verify)
+    """Show an output folder: rows, shards, schema, counters and a few sample rows.
+
+    A folder of files (eval's report, training's checkpoints, an export, a hub repository) shows
+    each record it holds, the command that made it and the record's plain fields.
+    """
+    target = storage.folder(folder)
+    if target.entry(formats.MANIFEST) is None and target.entry(formats.LEGACY_MANIFEST) is None:
+        info = describe_records(folder, {s.record: (s.name, s.sidecars) for s in map(STAGES.get, STAGES.names())
+                                         if s.record})
+        if verify:
+            raise click.UsageError("--verify checks the shards of a folder with a _manifest.json; "
+                                   f"{folder} holds files, not shards")
+    else:
+        info = describe(folder, n_rows=n_rows, verify=verify)
     if as_json:
         click.echo(json.dumps(info, indent=2))
     else:
         click.echo(as_text(info))
-    if verify and info["problems"]:
+    if verify and info.get("problems"):
         sys.exit(1)
 
 
@@ -410,12 +420,12 @@ def inspect(folder, n_rows, as_json, verify):
 def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision, moves, occluders):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
-    \b
     extract (train and val objects) -> compose 600 scenes -> render pairs -> embed x_t with
-    the recognizer -> train the direction classifier and the movement regressor, with two people held
-    out for evaluation.  Runs again on the same folder resume (and keep trained checkpoints, and
-    the report when its models, objects, pairs and config are the same);
-    every output folder can be opened with `occgen inspect`.
+    the recognizer -> train the direction classifier and the movement regressor -> eval: face
+    verification on the two people held out, with and without active perception (Tables I and
+    II, into OUT/eval).  Runs again on the same folder resume (and keep trained checkpoints, and
+    the report when its models, objects, pairs and config are the same); every output folder,
+    OUT/eval and OUT itself (the models) included, opens with `occgen inspect`.
     """
     start = time.perf_counter()
     bars = Bars()
@@ -429,8 +439,19 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
     click.echo(f"demo finished in {time.perf_counter() - start:.1f}s; outputs under {result.out}/")
     for name in result.manifests:
         click.echo(f"  {result.out / name}")
+    for name in ("apdc.pt", "mr.pt", "mr_label.pt"):
+        if (result.out / name).is_file():
+            click.echo(f"  model: {result.out / name} (with its .metrics.json)")
+    if (result.out / "eval" / "report.md").is_file():
+        click.echo(f"  eval: {result.out / 'eval'} (report.md, report.json, accuracy.png, roc.png)")
     for sheet in result.sheets:
         click.echo(f"  preview: {sheet}")
+    cache = result.out / ".cache"
+    if cache.is_dir():
+        size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
+        click.echo(f"  cache: {cache} ({size / 1e6:.0f} MB: training's decoded arrays, the APDC's maps and the MR's views; made again when "
+                   "missing: safe to delete)")
+    click.echo(f"every folder opens with: occgen inspect {result.out / 'pairs'}")
 
 
 if __name__ == "__main__":  # pragma: no cover

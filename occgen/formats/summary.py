@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 from .. import formats, storage
 from ..core.errors import InputError
@@ -61,8 +62,50 @@ def describe(folder: str, n_rows: int = 3, verify: bool = False) -> dict:
     }
 
 
+def describe_records(folder: str, records: dict[str, tuple[str, tuple[str, ...]]]) -> dict:
+    """A folder of files rather than shards (a report, checkpoints, an export, a repository): the
+    records it holds of the commands that write them.  ``records`` maps each record's name to the
+    command that writes it and the names of its other files (the stages' declarations); a JSON
+    record, or a checkpoint's ``.metrics.json``, is summed up by its plain fields."""
+    target = storage.folder(folder)
+    found = []
+    for name, (command, beside) in records.items():
+        if target.entry(name) is None:
+            continue
+        data = target.read(name, "manifest" if name.endswith((".json", ".md")) else "checkpoint")
+        entry = {"file": name, "command": command, "bytes": len(data), "fields": {}}
+        plain = [re.sub(r"\\(.)", r"\1", b) for b in beside]  # the sidecars' patterns, where they are names
+        for source in [name] + [b for b in plain if b.endswith(".json") and re.escape(b) in beside]:
+            if source.endswith(".json") and (source == name or target.entry(source) is not None):
+                try:
+                    fields = json.loads(data if source == name else target.read(source, "manifest"))
+                except ValueError:
+                    continue
+                if isinstance(fields, dict):
+                    entry["fields"].update({k: _short(v) for k, v in fields.items()
+                                            if isinstance(v, (str, int, float, bool)) or v is None})
+        found.append(entry)
+    if not found:
+        known = ", ".join(sorted(records))
+        raise storage.NotReadable(f"{storage.spelled(folder)} holds no _manifest.json and none of {known}: "
+                                  "not an occgen output folder")
+    return {"path": storage.spelled(folder), "records": found}
+
+
+def records_text(info: dict) -> str:
+    """What :func:`describe_records` gives, as ``occgen inspect`` prints it."""
+    lines = []
+    for entry in info["records"]:
+        lines.append(f"{info['path']}: {entry['file']} ({entry['bytes']:,} bytes), made by occgen {entry['command']}")
+        for key, value in entry["fields"].items():
+            lines.append(f"  {key}: {value}")
+    return "\n".join(lines)
+
+
 def as_text(info: dict) -> str:
     """What :func:`describe` gives, as ``occgen inspect`` prints it."""
+    if "records" in info:
+        return records_text(info)
     lines = [f"{info['path']}: table {info['table']} (schema v{info['schema_version']}), "
              f"{info['rows']} rows in {info['shards']} of {info['num_shards']} shards, "
              f"{info['bytes'] / 1e6:.2f} MB, {'complete' if info['complete'] else 'INCOMPLETE'}",

@@ -19,9 +19,10 @@ FILES = [p for p in DOCS if _snippets(p)]
 
 @pytest.mark.parametrize("doc", FILES, ids=[p.name for p in FILES])
 def test_snippets_run(doc, sample_objects, small_pairs, small_features, tmp_path, monkeypatch):
-    """The snippets of one file run in order, in a folder where objects/, scenes/, pairs/ and
-    features/ are real occgen outputs."""
-    for name, target in {"objects": sample_objects, "scenes": small_pairs.parent / "scenes", "pairs": small_pairs,
+    """The snippets of one file run in order, in a folder where objects/ (objects_train/ as the
+    demo names it), scenes/, pairs/ and features/ are real occgen outputs."""
+    for name, target in {"objects": sample_objects, "objects_train": sample_objects,  # the demo's name
+                         "scenes": small_pairs.parent / "scenes", "pairs": small_pairs,
                          "features": small_features}.items():
         os.symlink(target, tmp_path / name)
     monkeypatch.chdir(tmp_path)

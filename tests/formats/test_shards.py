@@ -76,6 +76,23 @@ def test_inspect_json_and_verify(objects_dir, tmp_path):
     assert proc.returncode != 0 and "no _manifest.json" in proc.stderr
 
 
+def test_inspect_shows_a_folder_of_files_by_its_records(objects_dir, small_models, tmp_path):
+    """A folder without shards (an export, training's checkpoints) shows the records it holds and
+    the command that made each, with their plain fields; --verify, which checks shards, refuses."""
+    pytest.importorskip("webdataset")
+    run_cli("export", objects_dir, "--out", tmp_path / "wds")
+    text = run_cli("inspect", tmp_path / "wds").stdout
+    assert "_export.json" in text and "made by occgen export" in text and "format: webdataset" in text
+    info = json.loads(run_cli("inspect", tmp_path / "wds", "--json").stdout)
+    assert info["records"][0]["fields"]["samples"] == formats.read_manifest(objects_dir)["rows"]
+    models = small_models[0].parent
+    text = run_cli("inspect", models).stdout
+    assert "apdc.pt" in text and "made by occgen train apdc" in text and "made by occgen train mr" in text
+    assert "val_accuracy:" in text  # from apdc.metrics.json beside it
+    proc = run_cli("inspect", models, "--verify", check=False)
+    assert proc.returncode != 0 and "holds files, not shards" in proc.stderr
+
+
 def test_resume_keeps_matching_shards_and_redoes_damaged(objects_dir, tmp_path):
     import shutil
     out = tmp_path / "o"
