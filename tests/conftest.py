@@ -19,9 +19,14 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 
 # the object packs that compose and eval cache go to a folder of the test run's own
 os.environ.setdefault("OCCGEN_CACHE_DIR", tempfile.mkdtemp(prefix="occgen-test-cache-"))
+# and so does what the libraries keep under the user's cache (onnxruntime's device id and telemetry
+# store, matplotlib's font list, Hugging Face's files): a test touches only its own folders
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="occgen-test-xdg-cache-")
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+#: the real sample data beside the repository (OCCGEN_SHARED_DATA names another copy);
+#: scripts/shared_data.py checks a copy against its recorded digests
+SHARED = Path(os.environ.get("OCCGEN_SHARED_DATA") or ROOT.parent / "shared" / "data")
 COCO_TINY = SHARED / "coco-tiny"
 LFW = SHARED / "lfw-10x10"
 PROTOCOLS = SHARED / "protocols"
@@ -35,10 +40,54 @@ RAY_FILES = {"test_cluster.py", "test_engines.py", "test_export.py", "test_s3.py
 def pytest_collection_modifyitems(config, items):
     """When the suite runs in several processes (``make test``: pytest-xdist's ``--dist
     loadgroup``), each file's tests run in one process, so its module fixtures are made once, and
-    the Ray files share one."""
+    the Ray files share one.  Without the real sample data (``../shared/data``), the tests that
+    read it skip, saying so, and the rest run on the sample occgen ships."""
+    missing = not SHARED.is_dir()
     for item in items:
         name = item.path.name
         item.add_marker(pytest.mark.xdist_group("ray" if name in RAY_FILES else name))
+        if missing and _reads_shared(item):
+            item.add_marker(pytest.mark.skip(reason=f"needs the real sample data in {SHARED} (COCO photos, LFW "
+                                                    "faces, pair lists): python scripts/shared_data.py fetch"))
+
+
+def _under_shared(value) -> bool:
+    try:
+        return isinstance(value, Path) and (value == SHARED or SHARED in value.parents)
+    except TypeError:
+        return False
+
+
+def _code_names(code) -> set[str]:
+    """The global names a function's code (its nested functions and comprehensions too) reads."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if hasattr(const, "co_names"):
+            names |= _code_names(const)
+    return names
+
+
+def _reads_shared(item) -> bool:
+    """Whether a test, a fixture it uses, or a helper of the tests either calls, names a path
+    under the shared data (a constant of its module whose value lies there, or SHARED itself)."""
+    functions = [getattr(item, "function", None)]
+    info = getattr(item, "_fixtureinfo", None)
+    if info is not None:
+        functions += [defs[-1].func for defs in info.name2fixturedefs.values() if defs]
+    seen = set()
+    while functions:
+        fn = functions.pop()
+        fn = getattr(fn, "__wrapped__", fn)
+        code = getattr(fn, "__code__", None)
+        if code is None or code in seen or not code.co_filename.startswith(str(ROOT / "tests")):
+            continue
+        seen.add(code)
+        module = getattr(fn, "__globals__", {})
+        names = _code_names(code)
+        if names & ({k for k, v in module.items() if _under_shared(v)} | {"SHARED"}):
+            return True
+        functions += [module[n] for n in names if callable(module.get(n))]
+    return False
 
 
 def run_cli(*args, check=True, **kwargs):
