@@ -164,7 +164,7 @@ def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs
         except (OSError, ValueError):
             pass  # an unreadable record: the report is made again
     record.unlink(missing_ok=True)
-    report = run(cfg, str(out / "eval"), progress=progress, overwrite=overwrite)
+    report = run(cfg, str(out / "eval"), progress=progress, overwrite=overwrite, log=log)
     write_whole(record, (json.dumps(made_from, indent=1) + "\n").encode())
     log((out / "eval" / "report.md").read_text())
     return report
@@ -182,7 +182,7 @@ def _train(kind: str, cfg, out: Path, progress, log, name: str | None = None) ->
     else:  # as train's command runs: the models folder's lock is held
         metrics = run(cfg, str(out), overwrite=True, progress=progress, name=name, beside_inputs=True)
     if kind == "apdc":
-        log(f"apdc on {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
+        log(f"apdc on the recognizer's feature map {metrics['feature_map']}: val accuracy {metrics['val_accuracy']:.3f} "
             f"(embedding-only head {metrics['embedding_head']['val_accuracy']:.3f}, constant "
             f"{metrics['constant_accuracy']:.3f}), people held out: {', '.join(metrics['val_identities'])}")
     else:

@@ -209,7 +209,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
                                              if faces[f.key] is None) for i, p in enumerate(pairs)]
     first_emb = session.features([("first", p.first.key) for p in pairs], aligned)[0]
     scores = tables.Scores(pairs, index, valid, failure, first_emb, fixed)
-    table1, achieved, unplaced = tables.table1(cfg.levels, session, scores, draw, figures, log)
+    table1, achieved, unplaced = tables.table1(cfg.levels, session, scores, draw, figures, log, progress)
 
     # Table II: occlusion spread over cfg.spread, then each policy at each step
     probes, drawn = draw(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
@@ -220,7 +220,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     trial = methods.Trial(session, probes, move_set, models.networks(), cfg.apdc_steps, cfg.mr_rounds,
                           models.loop_rule)
     t2 = tables.table2(cfg.steps, trial, scores, labels_of,
-                       lambda: session.features([("clean", p.second.key) for p in pairs], aligned)[0], figures, log)
+                       lambda: session.features([("clean", p.second.key) for p in pairs], aligned)[0], figures, log,
+                       progress)
     groups = tables.by_group(cfg.spread, drawn, t2["labels"], labels_of, t2["right_by_step"], t2["chosen"])
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),

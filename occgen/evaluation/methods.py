@@ -114,19 +114,24 @@ def ordered() -> list[Method]:
     return sorted((METHODS.get(n) for n in METHODS.names()), key=lambda m: m.order)
 
 
-def outcomes(trial: Trial, step: float, fixed: dict) -> dict:
+def runnable(trial: Trial) -> list[Method]:
+    """The methods the trial's models allow, in Table II's order."""
+    return [m for m in ordered() if m.runs_with(trial.models)]
+
+
+def outcomes(trial: Trial, step: float, fixed: dict, done: Callable[[Method], None] = lambda m: None) -> dict:
     """Every method's outcomes at ``step`` that its models allow, in Table II's order (``fixed``
-    keeps the outcomes of the methods that do not depend on the step, across steps)."""
+    keeps the outcomes of the methods that do not depend on the step, across steps); ``done(method)``
+    is called as each one has run."""
     found = {}
-    for method in ordered():
-        if not method.runs_with(trial.models):
-            continue
+    for method in runnable(trial):
         if method.fixed:
             if method.name not in fixed:
                 fixed[method.name] = method.outcomes(trial, step)
             found.update(fixed[method.name])
         else:
             found.update(method.outcomes(trial, step))
+        done(method)
     return found
 
 

@@ -8,6 +8,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..core.progress import Progress, plan
 from . import active, methods, misses, statistics, verification
 from .names import level_prefix, method_prefix
 from .paper import CLAIM
@@ -46,10 +47,12 @@ class Scores:
 
 
 def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, draw: Callable, figures: dict | None,
-           log: Callable[[str], None]) -> tuple[dict, dict, dict]:
+           log: Callable[[str], None], progress: Progress | None = None) -> tuple[dict, dict, dict]:
     """Table I: the probe occluded at each level, no movement; with the occlusion each level
-    reached and the probes that could not be placed.  ``draw(level_of, tag)`` gives the probes."""
+    reached and the probes that could not be placed.  ``draw(level_of, tag)`` gives the probes;
+    ``progress`` is planned in levels."""
     table, achieved, unplaced = {}, {}, {}
+    bar = plan(progress, len(levels), "level", "table I")
     for li, level in enumerate(levels):
         probes, _ = draw(lambda i, rng, level=level: level, li + 1)
         key, prefix = f"{level:g}", level_prefix(level)
@@ -60,14 +63,18 @@ def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, d
         achieved[key] = float(np.mean([q.occlusion for q in probes if q.placed] or [0.0]))
         unplaced[key] = sum(not q.placed for q in probes)
         log(f"table I  occlusion {level:.0%}: {table[key]['mean']:.4f} +- {table[key]['std']:.4f}")
+        bar.advance(1)
+    bar.close()
     return table, achieved, unplaced
 
 
 def table2(steps: tuple[float, ...], trial: methods.Trial, scores: Scores, labels_of: tuple[str, ...],
-           clean_emb: Callable[[], np.ndarray], figures: dict | None, log: Callable[[str], None]) -> dict:
+           clean_emb: Callable[[], np.ndarray], figures: dict | None, log: Callable[[str], None],
+           progress: Progress | None = None) -> dict:
     """Table II: each method of :mod:`occgen.evaluation.methods` that the models allow, at each
     step, on the same probes (one embedding cache), the clean probe and the oracle beside; the
-    McNemar tests between methods, and the full method's misses."""
+    McNemar tests between methods, and the full method's misses.  ``progress`` is planned for each
+    step in methods, each counted once as it runs and once as its views are scored."""
     session, probes = trial.session, trial.probes
     labels = np.array([q.label for q in probes])
     chosen = None
@@ -79,9 +86,11 @@ def table2(steps: tuple[float, ...], trial: methods.Trial, scores: Scores, label
     table, pairwise, right_by_step, final = {}, {}, {}, {}
     missed = {"method": FULL, "causes": list(misses.CAUSES), "steps": {}}
     for step in steps:
-        outcomes = methods.outcomes(trial, step, fixed)
+        runnable = methods.runnable(trial)
+        bar = plan(progress, 2 * len(runnable), "method", f"table II step {step:g}")
+        outcomes = methods.outcomes(trial, step, fixed, done=lambda m, bar=bar: bar.advance(1))
         rows, right = {}, {}
-        for name, o in outcomes.items():
+        for name, o in _by_method(outcomes, runnable, bar):
             prefix = method_prefix(step, name)
             rows[name], right[name] = scores.accuracy(active.final_embeddings(session, probes, "t2", o), prefix)
             rows[name].update(moves=float(o.moves[scores.valid].mean()), travel=float(o.travel[scores.valid].mean()))
@@ -102,9 +111,19 @@ def table2(steps: tuple[float, ...], trial: methods.Trial, scores: Scores, label
         right_by_step[f"{step:g}"] = right
         if not final:
             final = {"step": f"{step:g}", "outcomes": outcomes}  # the preview shows the first step
+        bar.close()
         log(f"table II step {step:g}: " + ", ".join(f"{k} {v['mean']:.4f}" for k, v in rows.items()))
     return {"table2": table, "pairwise": pairwise, "right_by_step": right_by_step, "final": final,
             "misses": missed if missed["steps"] else None, "chosen": chosen, "labels": labels}
+
+
+def _by_method(outcomes: dict, runnable: list, bar):
+    """``outcomes``' (name, outcome) pairs in their order, the bar advanced as each method's last
+    one has been scored (a method with none, as the closed loop of one round, at once)."""
+    for method in runnable:
+        for name in [n for n in outcomes if method.matches(n)]:
+            yield name, outcomes[name]
+        bar.advance(1)
 
 
 def _bins(spread: tuple[float, float], width: float = 0.1) -> np.ndarray:

@@ -270,10 +270,11 @@ def _fit_heads(cfg: ApdcConfig, d: _Data, placement, progress: Progress | None) 
     mirrored = d.move_set.mirror_labels[labels[train]]
     rows, val_rows = np.flatnonzero(train), np.flatnonzero(val)
     results = {}
-    for name, key in (("feature_map", "maps"), ("embedding", "embeddings")):
+    for name, key, desc in (("feature_map", "maps", "apdc on the feature map"),
+                            ("embedding", "embeddings", "apdc's embedding-only head (a baseline)")):
         x = _Samples([(f[key], rows)] + ([(f["mirror_" + key], rows)] if d.use_mirror else []))
         y = np.concatenate([labels[train], mirrored]) if d.use_mirror else labels[train]
-        results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, f"apdc on {name}",
+        results[name] = _fit_classifier(x, y, _Samples([(f[key], val_rows)]), labels[val], cfg, desc,
                                         progress, placement, len(d.move_set))
     return results
 

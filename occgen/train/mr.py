@@ -237,7 +237,7 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
                                          persistent_workers=cfg.loader_workers > 0,
                                          # its own seed source: drawing from the global one would move dropout's
                                          generator=torch.Generator().manual_seed(cfg.seed))
-    bar = plan(progress, steps, "step", "mr")
+    bar = plan(progress, steps, "step", f"mr on {Path(str(cfg.data).rstrip('/')).name or cfg.data}")
 
     def step(batch):
         a, c, ratio = (t.to(device, non_blocking=True) for t in batch)

@@ -54,7 +54,7 @@ def test_demo_runs_on_shipped_sample(tmp_path):
     assert "demo finished" in proc.stdout
     for stage in ["objects_train", "objects_val", "scenes", "pairs", "features", "pairs_apdc"]:
         assert (demo / stage / "_manifest.json").is_file()
-    assert "apdc on level3: val accuracy" in proc.stdout and "mr on pairs_apdc: val MAE" in proc.stdout
+    assert "apdc on the recognizer's feature map level3: val accuracy" in proc.stdout and "mr on pairs_apdc: val MAE" in proc.stdout
     assert "mr_label on pairs: val MAE" in proc.stdout and "the APDC pointed the wrong way for" in proc.stdout
     for model in ["apdc.pt", "apdc.metrics.json", "mr.pt", "mr.metrics.json", "mr_label.pt", "mr_label.metrics.json"]:
         assert (demo / model).is_file()
