@@ -8,7 +8,10 @@ interleaved rounds):
 
 * floor: the same rows' bytes already in memory, decoded in a loop by the datasets' own decoder
   (two JPEGs a row to uint8 (C, H, W) tensors, the ratio as float32), then batched;
-* ``ShardDataset`` in file order, and ``ShardIterableDataset``, each with 0 and 2 loader workers.
+* ``ShardDataset`` in file order, and ``ShardIterableDataset``, each with 0 and 2 loader workers;
+* what the handover costs: ``ShardDataset`` with a ``collate_fn`` that keeps the decoded views in
+  the worker and hands over a count only, at 0 and 2 workers, and 2 workers under torch's
+  ``file_system`` sharing strategy.
 
 Each figure is rows per second, with its ratio to the floor and, for 2 workers, to 0.  Run it on
 an otherwise idle machine: workers share its cores with everything else.
@@ -58,18 +61,28 @@ def main() -> None:
                 n += len(batch["ratio"])
             return n
 
-        def loader(data, workers):
+        def loader(data, workers, collate=None, strategy="file_descriptor"):
             def read():
-                return sum(len(b["ratio"]) for b in DataLoader(data, batch_size=64, num_workers=workers,
-                                                               persistent_workers=False))
+                torch.multiprocessing.set_sharing_strategy(strategy)
+                try:
+                    batches = DataLoader(data, batch_size=64, num_workers=workers, collate_fn=collate)
+                    return sum(b if isinstance(b, int) else len(b["ratio"]) for b in batches)
+                finally:
+                    torch.multiprocessing.set_sharing_strategy("file_descriptor")
             return read
+
+        def count(batch):  # the views decoded, then kept in the worker
+            return len(batch)
 
         mapped = ShardDataset(str(pairs), columns=COLUMNS, where="trials")
         stream = ShardIterableDataset(str(pairs), columns=COLUMNS, where="trials")
         ways = {"floor (bytes in memory, decoded in a loop)": floor,
                 "ShardDataset, 0 workers": loader(mapped, 0), "ShardDataset, 2 workers": loader(mapped, 2),
                 "ShardIterableDataset, 0 workers": loader(stream, 0),
-                "ShardIterableDataset, 2 workers": loader(stream, 2)}
+                "ShardIterableDataset, 2 workers": loader(stream, 2),
+                "ShardDataset, views kept in the worker, 0 workers": loader(mapped, 0, count),
+                "ShardDataset, views kept in the worker, 2 workers": loader(mapped, 2, count),
+                "ShardDataset, file_system sharing, 2 workers": loader(mapped, 2, None, "file_system")}
         best = {name: float("inf") for name in ways}
         for _ in range(args.rounds):
             for name, read in ways.items():
@@ -82,7 +95,8 @@ def main() -> None:
         for name, sec in best.items():
             ratio = ""
             if name.endswith("2 workers"):
-                ratio = f"{best[name.replace('2 workers', '0 workers')] / sec:.2f}x"
+                zero = name.replace("2 workers", "0 workers").replace(", file_system sharing", "")
+                ratio = f"{best[zero] / sec:.2f}x"
             print(f"| {name} | {rows / sec:,.0f} | {rows / sec / top:.2f} | {ratio} |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
