@@ -33,7 +33,8 @@ PROTOCOLS = SHARED / "protocols"
 
 
 #: the files whose tests start Ray (a cluster, or a local one): they run one after another in one
-#: process, since `ray stop` ends every Ray process of the machine
+#: process, so that two Ray instances never compete for the two cores (each test ends only the Ray
+#: processes it started)
 RAY_FILES = {"test_cluster.py", "test_engines.py", "test_export.py", "test_s3.py"}
 
 

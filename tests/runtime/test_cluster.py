@@ -26,6 +26,47 @@ NUM = 192
 RAY = str(Path(sys.executable).with_name("ray"))
 
 
+def _stop_our_nodes(ray_tmp: str, port: int, grace: float = 15) -> None:
+    """End this test's Ray nodes, and only them: the processes whose command line names the
+    test's own temp dir (the head's and the second node's GCS, raylets and workers) or its GCS
+    port (the client server), and every process they started (the dashboard and runtime-env
+    agents, which rename themselves).
+    ``ray stop --force`` would end every Ray process of the machine, a user's too."""
+    import signal
+    import time
+
+    def table() -> dict[int, tuple[int, bytes]]:
+        procs = {}
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit():
+                try:
+                    ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                    procs[int(entry.name)] = (ppid, (entry / "cmdline").read_bytes())
+                except (OSError, ValueError, IndexError):  # gone meanwhile
+                    pass
+        return procs
+
+    procs = table()
+    ours = {pid for pid, (_, cmd) in procs.items()
+            if ray_tmp.encode() in cmd or (b"ray" in cmd and f":{port}\0".encode() in cmd)}
+    grown = True
+    while grown:  # and their descendants
+        more = {pid for pid, (ppid, _) in procs.items() if ppid in ours} - ours
+        ours |= more
+        grown = bool(more)
+    ours.discard(os.getpid())
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5)):
+        for pid in ours:
+            try:
+                os.kill(pid, sig)
+            except OSError:
+                pass
+        deadline = time.monotonic() + wait
+        while ours & set(table()) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        ours &= set(table())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -61,7 +102,7 @@ def cluster(tmp_path_factory):
         proc = subprocess.run([RAY, "start", *args, "--num-cpus", "1", "--disable-usage-stats"], env=node_env,
                               capture_output=True, text=True, timeout=120)
         if proc.returncode != 0:
-            subprocess.run([RAY, "stop", "--force"], env=env, capture_output=True)
+            _stop_our_nodes(ray_tmp, port)
             server.stop()
             shutil.rmtree(ray_tmp, ignore_errors=True)
             pytest.fail(f"ray start {name} failed:\n{proc.stderr[-2000:]}")
@@ -69,7 +110,7 @@ def cluster(tmp_path_factory):
     try:
         yield server, env, f"127.0.0.1:{port}", root
     finally:
-        subprocess.run([RAY, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        _stop_our_nodes(ray_tmp, port)
         server.stop()
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
