@@ -35,7 +35,7 @@ STAGES = {f"occgen.stages.{name}" for name in ("extract", "compose", "render", "
 #: package root, ``occgen``, is everyone's); rooms in one group are siblings and import none of
 #: each other.  docs/architecture.md draws the same order.
 ROOMS = [{"schemas"}, {"core"}, {"storage"}, {"sim"}, {"formats"}, {"inputs"}, {"runtime"}, {"models"},
-         {"stages"}, {"train", "evaluation"}, {"api"}, {"demo"}, {"cli"}]
+         {"stages"}, {"train", "evaluation"}, {"robot"}, {"api"}, {"demo"}, {"cli"}]
 #: imports that go against the order on purpose: (module, the room it imports) and why
 CROSSINGS = {("occgen.core.config", "storage"): "a path field refuses a URL, and only storage says what a URL is"}
 SHELL = ("occgen.runtime.output", "occgen.runtime.stage", "occgen.storage")

@@ -17,6 +17,7 @@ from occgen.formats.exports import FORMATS as EXPORT_FORMATS
 from occgen.formats.exports import summaries as export_summaries
 from occgen.formats.summary import as_text, describe, describe_records
 from occgen.models.checkpoints import checkpoint_file
+from occgen.robot import ActivePolicy
 from occgen.runtime.stage import STAGES
 from occgen.sim.template import MEASURES
 from occgen.stages.compose import ComposeConfig
@@ -355,6 +356,63 @@ def preview(folder, out, overwrite, n):
     Pairs show x_t, x_t+1 after the trial move and the target view, with the move and the ratio.
     """
     click.echo(api.run(PreviewConfig(folder=folder, n=n), out, overwrite=overwrite)["sheet"])
+
+
+# ----------------------------------------------------------------------------------------- act
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
+
+
+def _frames(path: str) -> list[str]:
+    """A frame file, or a folder's image files in name order."""
+    if os.path.isdir(path):
+        found = sorted(os.path.join(path, n) for n in os.listdir(path) if n.lower().endswith(IMAGE_SUFFIXES))
+        if not found:
+            raise click.BadParameter(f"{path} holds no image files ({', '.join(IMAGE_SUFFIXES)})")
+        return found
+    return [path]
+
+
+@cli.command()
+@click.argument("frames", type=LocalPath(exists=True))
+@click.option("--models", required=True, type=LocalPath(exists=True),
+              help="The folder occgen train wrote apdc.pt and mr.pt into, or the APDC checkpoint itself.")
+@click.option("--mr", default=None, type=LocalPath(exists=True), metavar="CHECKPOINT",
+              help="The MR checkpoint, when it is not beside the APDC's.")
+@click.option("--after", default=None, type=LocalPath(exists=True), metavar="FRAMES",
+              help="The frame (or folder of frames, one for each, in name order) after the trial move: the MR "
+                   "then says how far to go in all, in trial moves.")
+@click.option("--later-round", is_flag=True,
+              help="These frames come after the full method's first move: the closed loop's fitted rule decides "
+                   "whether to move again.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@friendly_errors
+def act(frames, models, mr, after, later_round, device):
+    """The trained policy on camera frames: one JSON line per frame, as a robot reads it.
+
+    FRAMES is an image file or a folder of them (a whole camera frame: the face is found and
+    aligned as the pipeline aligns photos; a 112x112 crop passes as aligned).  Each line gives
+    the frame, whether a face was found (and why not), its box, the move (none or one of the
+    checkpoint's moves; stop says whether the closed loop would stop), its probability and every
+    move's, and the verification threshold the APDC's checkpoint chose.  With --after, each
+    line is the MR's reading of the trial instead: ratio, the whole move in trial moves, and what
+    is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy.
+    """
+    policy = ActivePolicy(models, mr, device=device)
+    before = _frames(frames)
+    if after is None:
+        for path in before:
+            with open(path, "rb") as f:
+                decision = policy.decide(f.read(), first_round=not later_round)
+            click.echo(json.dumps({"frame": path, **decision.to_dict()}))
+        return
+    later = _frames(after)
+    if len(later) != len(before):
+        raise click.BadParameter(f"{len(before)} frames but {len(later)} after the trial: one after each", param_hint="--after")
+    for path, next_path in zip(before, later):
+        with open(path, "rb") as f, open(next_path, "rb") as g:
+            distance = policy.after_trial(f.read(), g.read())
+        click.echo(json.dumps({"frame": path, "after": next_path, **distance.to_dict()}))
 
 
 # ------------------------------------------------------------------------------------- inspect

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..models import policy
 from ..models.recognizers import normalise, run_checked
 from ..sim import camera, moves, template
 from ..sim import scene as scenes
@@ -93,7 +94,9 @@ class Session:
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
-    def _embed(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
+    def embed(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The unit embeddings of aligned crops ``images`` (N, 112, 112, 3), and their flattened
+        feature maps where an APDC reads one (else None)."""
         maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
         emb, m = run_checked(self.rec, images, maps, names)
         if self.flip:
@@ -109,7 +112,7 @@ class Session:
         self.reused += len(keys) - len(missing)
         for start in range(0, len(missing), 64):
             chunk = missing[start:start + 64]
-            emb, flat = self._embed(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
+            emb, flat = self.embed(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
             for i, k in enumerate(chunk):
                 self._cache[k] = (emb[i], None if flat is None else flat[i])
             self.computed += len(chunk)
@@ -201,10 +204,8 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
             break
         _, flat = session.features([_key(tag, i, off[i]) for i in active], render)
         logp = session.log_probabilities(flat)
-        d = logp.argmax(1)
+        d = policy.loop_direction(logp, rule, first_round=round_ == 0)
         ruled = round_ > 0 and rule is not None
-        if ruled:
-            d = np.where(logp[:, 0] < rule["log_threshold"], d, 0)
         go, dirs = active[d != 0], d[d != 0]
         if not len(go):
             break
@@ -212,8 +213,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
         x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
         x_next = np.stack([render(_key(tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next, mr)
-        total = np.minimum(step / np.maximum(ratio, 1e-3), max_travel)
-        total = np.maximum(total, step)  # the trial move has been made already
+        total = policy.move_after_trial(step, ratio, max_travel)
         off[go] += vectors[dirs] * total[:, None]
         moves[go] += 1 + (total > step + 1e-9)
         travel[go] += total

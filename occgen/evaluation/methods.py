@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.registry import Registry
+from ..models.policy import MAX_MOVE_IN_TRIALS
 from . import active
 
 
@@ -75,19 +76,19 @@ def _apdc_steps(trial: Trial, step: float) -> dict:
 
 
 def _full_method(trial: Trial, step: float) -> dict:
-    return {"apdc_mr": active.run_apdc_mr(trial.session, trial.probes, "t2", step, max_travel=10 * step)}
+    return {"apdc_mr": active.run_apdc_mr(trial.session, trial.probes, "t2", step, max_travel=MAX_MOVE_IN_TRIALS * step)}
 
 
 def _closed_loop(trial: Trial, step: float) -> dict:
     if trial.mr_rounds <= 1:
         return {}
     return {f"apdc_mr_{trial.mr_rounds}": active.run_apdc_mr(trial.session, trial.probes, "t2", step,
-                                                             max_travel=10 * step, rounds=trial.mr_rounds,
+                                                             max_travel=MAX_MOVE_IN_TRIALS * step, rounds=trial.mr_rounds,
                                                              rule=trial.loop_rule)}
 
 
 def _compare_mr(trial: Trial, step: float) -> dict:
-    return {"apdc_mr_compare": active.run_apdc_mr(trial.session, trial.probes, "t2", step, max_travel=10 * step,
+    return {"apdc_mr_compare": active.run_apdc_mr(trial.session, trial.probes, "t2", step, max_travel=MAX_MOVE_IN_TRIALS * step,
                                                   mr=trial.models["compare_mr"])}
 
 

@@ -20,6 +20,28 @@ def best_threshold(dist: np.ndarray, same: np.ndarray, thresholds: np.ndarray = 
     return float(thresholds[int(np.argmax((tar + trr) / 2))])
 
 
+#: the longest move after a trial, in trial moves: a ratio near 0 asks for no more than this
+MAX_MOVE_IN_TRIALS = 10
+
+
+def loop_direction(log_probs: np.ndarray, rule: dict | None, first_round: bool) -> np.ndarray:
+    """The move the full method makes from the APDC's log-probabilities (N, moves): its pick, and,
+    after the first round of a closed loop with ``rule`` (:func:`fit_loop_rule`), none where its
+    log-probability of none is not below the rule's threshold (eval's Table II and the robot's
+    policy decide by this one function)."""
+    d = np.asarray(log_probs).argmax(1)
+    if not first_round and rule is not None:
+        d = np.where(np.asarray(log_probs)[:, 0] < rule["log_threshold"], d, 0)
+    return d
+
+
+def move_after_trial(step, ratio, max_travel) -> np.ndarray:
+    """The whole move of the full method once the MR has read the trial: ``step / ratio``, at most
+    ``max_travel`` and at least the trial ``step`` already made."""
+    total = np.minimum(step / np.maximum(np.asarray(ratio, np.float64), 1e-3), max_travel)
+    return np.maximum(total, step)
+
+
 #: the share of the APDC's occluded validation scenes on which the closed loop would still move again
 LOOP_KEEP_RATE = 0.95
 

@@ -91,6 +91,15 @@ CENTRE_BOX = 1 / 3
 def locate_face(rgb: np.ndarray, upsample: int = 1, centre_fallback: bool = False) -> tuple[np.ndarray, str]:
     """The 68 landmarks of the chosen face in ``rgb`` and how it was found (one of :data:`PATHS`);
     :class:`NoFace` when no detector finds one and ``centre_fallback`` is off."""
+    _, points, how = find_face(rgb, upsample, centre_fallback)
+    return points, how
+
+
+def find_face(rgb: np.ndarray, upsample: int = 1, centre_fallback: bool = False
+              ) -> tuple[tuple[int, int, int, int], np.ndarray, str]:
+    """The chosen face in ``rgb``: its box (left, top, right, bottom), its 68 landmarks and how it
+    was found.  Of several faces, the one nearest the centre among those at least half the size
+    of the largest."""
     import dlib
 
     detector, predictor = _dlib_models()
@@ -108,8 +117,9 @@ def locate_face(rgb: np.ndarray, upsample: int = 1, centre_fallback: bool = Fals
         rect, how = dlib.rectangle(int(w / 2 - half), int(h / 2 - half), int(w / 2 + half), int(h / 2 + half)), "centre"
     else:
         raise NoFace("no face found (HOG and CNN detectors)")
-    shape = predictor(rgb, dlib.rectangle(rect.left(), rect.top(), rect.right(), rect.bottom()))
-    return np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], np.float64), how
+    box = (int(rect.left()), int(rect.top()), int(rect.right()), int(rect.bottom()))
+    shape = predictor(rgb, dlib.rectangle(*box))
+    return box, np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], np.float64), how
 
 
 def detect_landmarks(rgb: np.ndarray, upsample: int = 1) -> np.ndarray:

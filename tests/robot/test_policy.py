@@ -1,0 +1,93 @@
+"""The trained policy on a robot (occgen.robot.ActivePolicy, occgen act): from a frame to a move, the
+same computation as eval's full method."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import SAMPLE, run_cli
+
+pytest.importorskip("torch")
+pytest.importorskip("dlib")
+
+from occgen.core import imageio
+from occgen.evaluation import active
+from occgen.evaluation.config import EvalConfig
+from occgen.evaluation.probes import Objects, probe_distribution
+from occgen.models.checkpoints import apdc_model, load_checkpoint, load_mr
+from occgen.robot import ActivePolicy
+from occgen.sim import camera
+
+
+def _faces(n):
+    return [imageio.decode_rgb(p.read_bytes()) for p in sorted((SAMPLE / "faces").glob("*/*.jpg"))[:n]]
+
+
+def test_the_policy_moves_the_camera_where_evals_full_method_does(small_models, sample_objects):
+    """Probes drawn as eval draws them: from each one's first view the policy's move, then from the
+    trial's two views its distance, land the camera where eval's full method (one round, its own
+    session of the same checkpoints) puts it, probe for probe."""
+    apdc, mr = small_models
+    policy = ActivePolicy(str(apdc), str(mr))
+    cfg = EvalConfig(protocol="lfw", pairs=str(apdc), images=str(SAMPLE / "faces"), objects=str(sample_objects))
+    settings, _ = probe_distribution(cfg, None, policy.move_set)
+    objects = Objects(str(sample_objects), "train")
+    rng = np.random.default_rng(5)
+    probes = [active.make_probe(f, level, rng, settings, objects, policy.move_set)
+              for f, level in zip(_faces(16), [0.0, 0.3, 0.5, 0.6] * 4)]
+    ck = load_checkpoint(str(apdc), "apdc")
+    session = active.Session(policy.recognizer, ck["feature_map"], apdc_model(ck), load_mr(str(mr))[0],
+                             move_set=policy.move_set)
+    step = 8.0
+    want = active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step).offsets
+    moved = 0
+    for probe, expected in zip(probes, want):
+        first = camera.view(probe.scene, (0.0, 0.0), with_mask=False)[0]
+        decision = policy.decide(first)
+        assert decision.face and decision.found_by == "aligned" and decision.box == [0, 0, 112, 112]
+        assert abs(sum(decision.probabilities.values()) - 1) < 1e-5
+        assert decision.probability == max(decision.probabilities.values())
+        if decision.stop:
+            offset = np.zeros(2)
+        else:
+            vector = policy.move_set.vectors[policy.move_set.names.index(decision.move)]
+            after = camera.view(probe.scene, tuple(vector * step), with_mask=False)[0]
+            distance = policy.after_trial(first, after)
+            assert distance.move >= 1 and distance.remaining == pytest.approx(distance.move - 1)
+            offset = vector * step * distance.move
+            moved += 1
+        np.testing.assert_allclose(offset, expected, atol=1e-5)
+    assert moved  # the comparison covered trials, not only stops
+
+
+def test_a_frame_is_found_and_aligned_and_a_frame_without_a_face_is_answered(small_models, tmp_path):
+    apdc, mr = small_models
+    policy = ActivePolicy(str(apdc.parent))  # the folder occgen train wrote both into
+    face = _faces(1)[0]
+    frame = np.zeros((480, 640, 3), np.uint8) + 90  # a VGA frame with the face somewhere in it
+    frame[100:324, 300:524] = cv2.resize(face, (224, 224), interpolation=cv2.INTER_LINEAR)
+    decision = policy.decide(frame)
+    assert decision.face and decision.found_by in ("hog", "cnn")
+    left, top, right, bottom = decision.box
+    assert 280 <= left < right <= 544 and 80 <= top < bottom <= 344  # the box lies on the face
+    assert decision.verification_threshold == load_checkpoint(str(apdc), "apdc")["verification_threshold"]["value"]
+    empty = policy.decide(np.zeros((240, 320, 3), np.uint8))
+    assert not empty.face and "no face" in empty.why and empty.move is None
+    assert not policy.after_trial(frame, np.zeros((240, 320, 3), np.uint8)).face
+
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "a.png"), frame[:, :, ::-1])
+    cv2.imwrite(str(tmp_path / "frames" / "b.png"), np.zeros((240, 320, 3), np.uint8))
+    lines = [json.loads(x) for x in run_cli("act", tmp_path / "frames", "--models", apdc.parent).stdout.splitlines()]
+    assert [line["frame"].endswith(n) for line, n in zip(lines, ("a.png", "b.png"))] == [True, True]
+    assert lines[0]["face"] and lines[0]["move"] == decision.move and not lines[1]["face"]
+    trial = json.loads(run_cli("act", tmp_path / "frames" / "a.png", "--after", tmp_path / "frames" / "a.png",
+                               "--models", apdc.parent).stdout)
+    assert trial["face"] and trial["move"] >= 1
+    mismatch = run_cli("act", tmp_path / "frames", "--after", tmp_path / "frames" / "a.png", "--models", apdc.parent,
+                       check=False)
+    assert mismatch.returncode != 0 and "one after each" in mismatch.stderr
+    with pytest.raises(ValueError, match="RGB image"):
+        policy.decide(np.zeros((10, 10), np.float32))
