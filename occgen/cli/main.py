@@ -386,8 +386,11 @@ def _frames(path: str) -> list[str]:
               help="These frames come after the full method's first move: the closed loop's fitted rule decides "
                    "whether to move again.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@click.option("--upsample", default=1, show_default=True, type=click.IntRange(0, 3),
+              help="How many times the face detector doubles the frame first: 1 (as the pipeline aligns photos) "
+                   "finds faces from about 40 pixels, 0 from about 80, four times faster on a VGA frame.")
 @friendly_errors
-def act(frames, models, mr, after, later_round, device):
+def act(frames, models, mr, after, later_round, device, upsample):
     """The trained policy on camera frames: one JSON line per frame, as a robot reads it.
 
     FRAMES is an image file or a folder of them (a whole camera frame: the face is found and
@@ -398,7 +401,7 @@ def act(frames, models, mr, after, later_round, device):
     line is the MR's reading of the trial instead: ratio, the whole move in trial moves, and what
     is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy.
     """
-    policy = ActivePolicy(models, mr, device=device)
+    policy = ActivePolicy(models, mr, device=device, upsample=upsample)
     before = _frames(frames)
     if after is None:
         for path in before:

@@ -82,9 +82,15 @@ class ActivePolicy:
 
     ``apdc`` and ``mr`` are the checkpoints, or the folder ``occgen train`` wrote them into (give
     the same folder as both); ``device`` and ``precision`` as everywhere (``auto``: a GPU when
-    PyTorch sees one, bf16 where the hardware computes it)."""
+    PyTorch sees one, bf16 where the hardware computes it).  ``upsample`` is how many times the face
+    detector doubles the frame first: 1, as the pipeline aligns photos, finds faces from about 40
+    pixels; 0 finds them from about 80 and is four times faster on a VGA frame."""
 
-    def __init__(self, apdc: str, mr: str | None = None, *, device: str = "cpu", precision: str = "fp32"):
+    def __init__(self, apdc: str, mr: str | None = None, *, device: str = "cpu", precision: str = "fp32",
+                 upsample: int = 1):
+        if isinstance(upsample, bool) or not isinstance(upsample, int) or not 0 <= upsample <= 3:
+            raise InputError(f"upsample is how many times the face detector doubles the frame, 0 to 3; not {upsample!r}")
+        self.upsample = upsample
         self.apdc_path = checkpoint_file(apdc, "apdc")
         self.mr_path = checkpoint_file(mr if mr is not None else apdc, "mr")
         ck = load_checkpoint(self.apdc_path, "apdc")
@@ -115,7 +121,7 @@ class ActivePolicy:
         if rgb.shape[:2] == (h, w):
             return rgb, {"box": [0, 0, w, h], "found_by": "aligned"}
         try:
-            box, points, how = align.find_face(rgb)
+            box, points, how = align.find_face(rgb, self.upsample)
         except align.NoFace as e:
             return None, {"why": str(e)}
         return align.warp_to_template(rgb, align.five_points(points)), {"box": list(box), "found_by": how}
