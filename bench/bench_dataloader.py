@@ -33,7 +33,7 @@ SAMPLE = ROOT / "occgen" / "sample"
 COLUMNS = ["image", "next_image", "ratio"]
 
 
-def make_pairs(tmp: Path, num: int) -> Path:
+def make_pairs(tmp: Path, num: int, none_fraction: float = 0.0) -> Path:
     from occgen.stages.compose import ComposeConfig, compose
     from occgen.stages.extract import ExtractConfig, extract
     from occgen.stages.render import RenderConfig, render
@@ -41,7 +41,7 @@ def make_pairs(tmp: Path, num: int) -> Path:
     extract(ExtractConfig(annotations=str(SAMPLE / "coco" / "instances_train2017.json"),
                           images=str(SAMPLE / "coco" / "images")), str(tmp / "objects"))
     compose(ComposeConfig(faces=str(SAMPLE / "faces"), objects=str(tmp / "objects"), num=num, seed=0,
-                          none_fraction=0.0, samples_per_shard=500), str(tmp / "scenes"))
+                          none_fraction=none_fraction, samples_per_shard=500), str(tmp / "scenes"))
     render(RenderConfig(scenes=str(tmp / "scenes"), seed=0), str(tmp / "pairs"))
     return tmp / "pairs"
 

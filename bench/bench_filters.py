@@ -28,22 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_dataloader import COLUMNS  # noqa: E402
+from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
-
-
-def make_pairs(tmp: Path, num: int) -> Path:
-    from occgen.stages.compose import ComposeConfig, compose
-    from occgen.stages.extract import ExtractConfig, extract
-    from occgen.stages.render import RenderConfig, render
-
-    sample = ROOT / "occgen" / "sample"
-    extract(ExtractConfig(annotations=str(sample / "coco" / "instances_train2017.json"),
-                          images=str(sample / "coco" / "images")), str(tmp / "objects"))
-    compose(ComposeConfig(faces=str(sample / "faces"), objects=str(tmp / "objects"), num=num, seed=0,
-                          none_fraction=0.25, samples_per_shard=500), str(tmp / "scenes"))
-    render(RenderConfig(scenes=str(tmp / "scenes"), seed=0), str(tmp / "pairs"))
-    return tmp / "pairs"
 
 
 def main() -> None:
@@ -56,7 +42,7 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-filters-"))
     try:
-        pairs = make_pairs(tmp, args.num)
+        pairs = make_pairs(tmp, args.num, none_fraction=0.25)
         keep = lambda r: r["ratio"] is not None  # noqa: E731
 
         def every_column():  # the filter as it was: each row of every selected column, in Python

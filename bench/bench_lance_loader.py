@@ -21,13 +21,13 @@ import argparse
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
+from bench.timing import interleaved_best, rates_table  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
@@ -77,17 +77,9 @@ def main() -> None:
 
         ways = {"scan (Lance to_batches, each row decoded)": scan, "sequential (shuffle=False)": loader(False),
                 "random (shuffle=True, one take a batch)": loader(True), "random, one take a row": one_take_a_row}
-        best = {name: float("inf") for name in ways}
-        for _ in range(args.rounds):
-            for name, read in ways.items():
-                t = time.perf_counter()
-                assert read() == rows
-                best[name] = min(best[name], time.perf_counter() - t)
+        best = interleaved_best(ways, args.rounds, rows)
         print(f"CPU: {cpu_description()}; {rows} pairs rows (x_t, x_t+1, ratio), batch 64, 0 loader workers")
-        floor = rows / best[next(iter(best))]
-        print("| read | rows/s | of the scan |\n|---|---|---|")
-        for name, sec in best.items():
-            print(f"| {name} | {rows / sec:,.0f} | {rows / sec / floor:.2f} |")
+        print("\n".join(rates_table(best, rows, "of the scan")))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

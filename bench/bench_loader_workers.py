@@ -23,13 +23,13 @@ import argparse
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
+from bench.timing import interleaved_best  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
@@ -83,12 +83,7 @@ def main() -> None:
                 "ShardDataset, views kept in the worker, 0 workers": loader(mapped, 0, count),
                 "ShardDataset, views kept in the worker, 2 workers": loader(mapped, 2, count),
                 "ShardDataset, file_system sharing, 2 workers": loader(mapped, 2, None, "file_system")}
-        best = {name: float("inf") for name in ways}
-        for _ in range(args.rounds):
-            for name, read in ways.items():
-                t = time.perf_counter()
-                assert read() == rows, name
-                best[name] = min(best[name], time.perf_counter() - t)
+        best = interleaved_best(ways, args.rounds, rows)
         print(f"CPU: {cpu_description()}; {rows} trial rows (x_t, x_t+1, ratio), batch 64")
         top = rows / best[next(iter(best))]
         print("| read | rows/s | of the floor | 2 workers / 0 |\n|---|---|---|---|")

@@ -28,13 +28,13 @@ import json
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import make_pairs  # noqa: E402
+from bench.timing import interleaved_best, rates_table  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
@@ -107,17 +107,9 @@ def main() -> None:
                 "occgen decoder, .batched(64) in the pipeline": batched,
                 "only the two views decoded (.to_tuple, then decode_image in .map_tuple)": views_only,
                 "the tar read alone, nothing decoded": tar_only}
-        best = {name: float("inf") for name in ways}
-        for _ in range(args.rounds):
-            for name, read in ways.items():
-                t = time.perf_counter()
-                assert read() == rows, name
-                best[name] = min(best[name], time.perf_counter() - t)
+        best = interleaved_best(ways, args.rounds, rows)
         print(f"CPU: {cpu_description()}; {rows} trial rows (x_t, x_t+1, ratio), batch 64, 0 loader workers")
-        top = rows / best[next(iter(best))]
-        print("| read | rows/s | of the floor |\n|---|---|---|")
-        for name, sec in best.items():
-            print(f"| {name} | {rows / sec:,.0f} | {rows / sec / top:.2f} |")
+        print("\n".join(rates_table(best, rows, "of the floor")))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

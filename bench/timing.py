@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 
 def best_of(fn, repeat: int = 3) -> float:
@@ -13,3 +14,24 @@ def best_of(fn, repeat: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return min(times)
+
+
+def interleaved_best(ways: dict[str, Callable[[], int]], rounds: int, expect: int) -> dict[str, float]:
+    """The shortest time of each of ``ways`` over ``rounds`` rounds that run them in turn (so that a
+    machine's slow moment falls on all of them alike), in seconds; each must return ``expect``
+    (the rows it read), or the figure would compare unlike work."""
+    best = {name: float("inf") for name in ways}
+    for _ in range(rounds):
+        for name, read in ways.items():
+            t = time.perf_counter()
+            got = read()
+            assert got == expect, f"{name} read {got}, not {expect}"
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
+
+
+def rates_table(best: dict[str, float], rows: int, of: str = "of the floor") -> list[str]:
+    """A markdown table of each way's rows per second and its ratio to the first way's."""
+    top = rows / best[next(iter(best))]
+    return [f"| read | rows/s | {of} |", "|---|---|---|"] + [
+        f"| {name} | {rows / sec:,.0f} | {rows / sec / top:.2f} |" for name, sec in best.items()]
