@@ -18,10 +18,7 @@ each worker's of two), with and without ``drop_last``.
 
 from __future__ import annotations
 
-import argparse
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,19 +26,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
+from bench.timing import rows_and_rounds, scratch  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num", type=int, default=2000)
-    ap.add_argument("--rounds", type=int, default=3)
-    args = ap.parse_args()
+    args = rows_and_rounds(__doc__)
 
     from occgen.formats.dataset import ShardDataset, ShardIterableDataset, _Folder
 
-    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-filters-"))
-    try:
+    with scratch("filters") as tmp:
         pairs = make_pairs(tmp, args.num, none_fraction=0.25)
         keep = lambda r: r["ratio"] is not None  # noqa: E731
 
@@ -81,8 +75,6 @@ def main() -> None:
                 print(f"| {world} | {drop_last} | {', '.join(str(len(d)) for d in ranks)} | "
                       f"{' or '.join(map(str, workers))} |")
 
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

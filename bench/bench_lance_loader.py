@@ -17,25 +17,19 @@ Each figure is rows per second with its ratio to the scan.
 
 from __future__ import annotations
 
-import argparse
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
-from bench.timing import interleaved_best, rates_table  # noqa: E402
+from bench.timing import interleaved_best, rates_table, rows_and_rounds, scratch  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num", type=int, default=2000)
-    ap.add_argument("--rounds", type=int, default=3)
-    args = ap.parse_args()
+    args = rows_and_rounds(__doc__)
 
     import lance
     import numpy as np
@@ -47,8 +41,7 @@ def main() -> None:
     from occgen.stages.export import export
 
     torch.set_num_threads(1)
-    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-lance-"))
-    try:
+    with scratch("lance") as tmp:
         pairs = make_pairs(tmp, args.num)
         export(str(pairs), str(tmp / "lance"), format="lance")
         path = str(tmp / "lance")
@@ -80,8 +73,6 @@ def main() -> None:
         best = interleaved_best(ways, args.rounds, rows)
         print(f"CPU: {cpu_description()}; {rows} pairs rows (x_t, x_t+1, ratio), batch 64, 0 loader workers")
         print("\n".join(rates_table(best, rows, "of the scan")))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -19,25 +19,19 @@ an otherwise idle machine: workers share its cores with everything else.
 
 from __future__ import annotations
 
-import argparse
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import COLUMNS, make_pairs  # noqa: E402
-from bench.timing import interleaved_best  # noqa: E402
+from bench.timing import interleaved_best, rows_and_rounds, scratch  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num", type=int, default=2000)
-    ap.add_argument("--rounds", type=int, default=3)
-    args = ap.parse_args()
+    args = rows_and_rounds(__doc__)
 
     import torch
     from torch.utils.data import DataLoader, default_collate
@@ -46,8 +40,7 @@ def main() -> None:
     from occgen.formats.dataset import ShardDataset, ShardIterableDataset, _Decoder
 
     torch.set_num_threads(1)
-    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-workers-"))
-    try:
+    with scratch("workers") as tmp:
         pairs = make_pairs(tmp, args.num)
         table = formats.read_table(pairs, COLUMNS)
         held = [r for r in table.to_pylist() if r["ratio"] is not None]
@@ -93,8 +86,6 @@ def main() -> None:
                 zero = name.replace("2 workers", "0 workers").replace(", file_system sharing", "")
                 ratio = f"{best[zero] / sec:.2f}x"
             print(f"| {name} | {rows / sec:,.0f} | {rows / sec / top:.2f} | {ratio} |")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -21,28 +21,22 @@ Each figure is rows per second with its ratio to the floor.
 
 from __future__ import annotations
 
-import argparse
 import glob
 import io
 import json
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.bench_dataloader import make_pairs  # noqa: E402
-from bench.timing import interleaved_best, rates_table  # noqa: E402
+from bench.timing import interleaved_best, rates_table, rows_and_rounds, scratch  # noqa: E402
 from occgen.models.device import cpu_description  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num", type=int, default=2000)
-    ap.add_argument("--rounds", type=int, default=3)
-    args = ap.parse_args()
+    args = rows_and_rounds(__doc__)
 
     import numpy as np
     import torch
@@ -55,8 +49,7 @@ def main() -> None:
     from occgen.stages.export import export
 
     torch.set_num_threads(1)
-    tmp = Path(tempfile.mkdtemp(prefix="occgen-bench-wds-"))
-    try:
+    with scratch("wds") as tmp:
         pairs = make_pairs(tmp, args.num)
         export(str(pairs), str(tmp / "wds"), format="webdataset")
         tars = sorted(glob.glob(str(tmp / "wds" / "shard-*.tar")))
@@ -110,8 +103,6 @@ def main() -> None:
         best = interleaved_best(ways, args.rounds, rows)
         print(f"CPU: {cpu_description()}; {rows} trial rows (x_t, x_t+1, ratio), batch 64, 0 loader workers")
         print("\n".join(rates_table(best, rows, "of the floor")))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

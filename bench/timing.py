@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
+import shutil
+import tempfile
 import time
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Callable
 
 
@@ -35,3 +40,21 @@ def rates_table(best: dict[str, float], rows: int, of: str = "of the floor") -> 
     top = rows / best[next(iter(best))]
     return [f"| read | rows/s | {of} |", "|---|---|---|"] + [
         f"| {name} | {rows / sec:,.0f} | {rows / sec / top:.2f} |" for name, sec in best.items()]
+
+
+def rows_and_rounds(doc: str, num: int = 2000, rounds: int = 3) -> argparse.Namespace:
+    """The reading benches' options: ``--num`` scenes to compose, ``--rounds`` interleaved rounds."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--num", type=int, default=num, help="scenes to compose from the shipped sample")
+    ap.add_argument("--rounds", type=int, default=rounds, help="interleaved rounds; each figure is the best")
+    return ap.parse_args()
+
+
+@contextmanager
+def scratch(name: str):
+    """A temporary folder for a bench's data, removed after it whatever happens."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"occgen-bench-{name}-"))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
