@@ -12,7 +12,8 @@ seconds; the default is ``demo-out``).  On one thread (``torch.set_num_threads(1
 * ``decide`` on the aligned crop (the recognizer's embedding and map, the APDC), in fp32 and, where
   the CPU computes it natively, bf16;
 * ``decide`` on the VGA frame, face search included;
-* ``after_trial`` on two aligned crops (the MR).
+* ``after_trial`` on two aligned crops (the MR);
+* the same networks exported to ONNX (``occgen export-models``) on onnxruntime, one thread.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.timing import scratch  # noqa: E402
 
 
 def median_ms(fn, repeat: int) -> float:
@@ -47,9 +50,11 @@ def main() -> None:
     import numpy as np
     import torch
 
+    import occgen
     from occgen.core import imageio
     from occgen.models.device import cpu_description, cpu_has_bf16
     from occgen.robot import ActivePolicy
+    from occgen.robot.onnx import ExportModelsConfig, OnnxPolicy
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -78,6 +83,16 @@ def main() -> None:
     rows, recognizer = measure("fp32")
     if cpu_has_bf16():
         rows += measure("bf16")[0][2:]
+    with scratch("policy") as tmp:  # the same networks exported to ONNX, on onnxruntime's one thread
+        occgen.run(ExportModelsConfig(models=args.models), str(tmp / "onnx"))
+        onnx, quick = OnnxPolicy(str(tmp / "onnx")), OnnxPolicy(str(tmp / "onnx"), upsample=0)
+        crop = onnx.aligned(frame)[0]
+        shifted = np.roll(crop, 4, axis=1)
+        rows.append(("decide, aligned crop", "onnxruntime", median_ms(lambda: onnx.decide(crop), args.repeat)))
+        rows.append(("decide, VGA frame, upsample 0 (face search included)", "onnxruntime",
+                     median_ms(lambda: quick.decide(frame), args.repeat)))
+        rows.append(("after_trial, two aligned crops", "onnxruntime",
+                     median_ms(lambda: onnx.after_trial(crop, shifted), args.repeat)))
     print(f"CPU: {cpu_description()}; one thread; median of {args.repeat}; recognizer {recognizer}")
     print("| call | precision | ms |\n|---|---|---|")
     for name, precision, ms in rows:

@@ -18,6 +18,7 @@ from occgen.formats.exports import summaries as export_summaries
 from occgen.formats.summary import as_text, describe, describe_records
 from occgen.models.checkpoints import checkpoint_file
 from occgen.robot import ActivePolicy
+from occgen.robot.onnx import ExportModelsConfig, OnnxPolicy
 from occgen.runtime.stage import STAGES
 from occgen.sim.template import MEASURES
 from occgen.stages.compose import ComposeConfig
@@ -375,7 +376,7 @@ def _frames(path: str) -> list[str]:
 
 @cli.command()
 @click.argument("frames", type=LocalPath(exists=True))
-@click.option("--models", required=True, type=LocalPath(exists=True),
+@click.option("--models", default=None, type=LocalPath(exists=True),
               help="The folder occgen train wrote apdc.pt and mr.pt into, or the APDC checkpoint itself.")
 @click.option("--mr", default=None, type=LocalPath(exists=True), metavar="CHECKPOINT",
               help="The MR checkpoint, when it is not beside the APDC's.")
@@ -385,12 +386,15 @@ def _frames(path: str) -> list[str]:
 @click.option("--later-round", is_flag=True,
               help="These frames come after the full method's first move: the closed loop's fitted rule decides "
                    "whether to move again.")
-@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@click.option("--onnx", "onnx_folder", default=None, type=LocalPath(exists=True, file_okay=False), metavar="DIR",
+              help="Run the networks that occgen export-models wrote into DIR on onnxruntime, without PyTorch, "
+                   "instead of the checkpoints of --models.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto (the checkpoints only).")
 @click.option("--upsample", default=1, show_default=True, type=click.IntRange(0, 3),
               help="How many times the face detector doubles the frame first: 1 (as the pipeline aligns photos) "
                    "finds faces from about 40 pixels, 0 from about 80, four times faster on a VGA frame.")
 @friendly_errors
-def act(frames, models, mr, after, later_round, device, upsample):
+def act(frames, models, mr, after, later_round, onnx_folder, device, upsample):
     """The trained policy on camera frames: one JSON line per frame, as a robot reads it.
 
     FRAMES is an image file or a folder of them (a whole camera frame: the face is found and
@@ -399,9 +403,15 @@ def act(frames, models, mr, after, later_round, device, upsample):
     checkpoint's moves; stop says whether the closed loop would stop), its probability and every
     move's, and the verification threshold the APDC's checkpoint chose.  With --after, each
     line is the MR's reading of the trial instead: ratio, the whole move in trial moves, and what
-    is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy.
+    is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy
+    (occgen.robot.onnx.OnnxPolicy without PyTorch).
     """
-    policy = ActivePolicy(models, mr, device=device, upsample=upsample)
+    if (models is None) == (onnx_folder is None):
+        raise click.UsageError("give the models: --models (the checkpoints) or --onnx (their export)")
+    if onnx_folder is not None:
+        policy = OnnxPolicy(onnx_folder, upsample=upsample)
+    else:
+        policy = ActivePolicy(models, mr, device=device, upsample=upsample)
     before = _frames(frames)
     if after is None:
         for path in before:
@@ -416,6 +426,24 @@ def act(frames, models, mr, after, later_round, device, upsample):
         with open(path, "rb") as f, open(next_path, "rb") as g:
             distance = policy.after_trial(f.read(), g.read())
         click.echo(json.dumps({"frame": path, "after": next_path, **distance.to_dict()}))
+
+
+@cli.command("export-models")
+@config_options(ExportModelsConfig)
+@output_options("recognizer.onnx, apdc.onnx, mr.onnx and policy.json")
+@friendly_errors
+def export_models(out, overwrite, **values):
+    """Write the trained policy's three networks as ONNX, for a robot without PyTorch.
+
+    The recognizer (the dlib port: from dlib's chip to the embedding and the APDC's map), the
+    APDC and the MR, and policy.json last (what they are, the move set, the closed loop's rule,
+    the verification threshold, every file's sha256).  occgen act --onnx OUT, or
+    occgen.robot.onnx.OnnxPolicy(OUT), then runs on onnxruntime alone: pip install 'occgen[runtime]'.
+    """
+    cfg = build(ExportModelsConfig, values)
+    record = api.run(cfg, out, overwrite=overwrite)
+    click.echo(f"wrote {', '.join(record['files'])} and policy.json to {out} ({record['recognizer_id']}, "
+               f"map {record['feature_map']}, moves {', '.join(record['class_names'])})")
 
 
 # ------------------------------------------------------------------------------------- inspect

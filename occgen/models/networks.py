@@ -162,7 +162,7 @@ class MovementRegressor(nn.Module):
         if a.shape[-1] != self.size:
             a = F.interpolate(a, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
             b = F.interpolate(b, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
-        return torch.cat([a, b, b - a, self.coords.expand(len(a), -1, -1, -1)], 1)
+        return torch.cat([a, b, b - a, self.coords.expand(a.shape[0], -1, -1, -1)], 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The ratio in (0, 1) for prepared inputs (see :meth:`inputs`)."""

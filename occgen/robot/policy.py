@@ -77,39 +77,22 @@ class Distance:
         return asdict(self)
 
 
-class ActivePolicy:
-    """The APDC and the MR that ``occgen train`` wrote, on their recognizer, as one policy.
+class Policy:
+    """What every runtime of the policy shares: the face found and aligned, the decision and the
+    distance made from the networks' answers.  A runtime gives :meth:`log_probabilities` (the
+    APDC's log-softmax for aligned crops) and :meth:`ratios` (the MR's for two batches of them),
+    and sets ``move_set``, ``loop_rule``, ``verification_threshold`` and ``upsample``."""
 
-    ``apdc`` and ``mr`` are the checkpoints, or the folder ``occgen train`` wrote them into (give
-    the same folder as both); ``device`` and ``precision`` as everywhere (``auto``: a GPU when
-    PyTorch sees one, bf16 where the hardware computes it).  ``upsample`` is how many times the face
-    detector doubles the frame first: 1, as the pipeline aligns photos, finds faces from about 40
-    pixels; 0 finds them from about 80 and is four times faster on a VGA frame."""
+    move_set = None
+    loop_rule: dict | None = None
+    verification_threshold: float | None = None
+    upsample = 1
 
-    def __init__(self, apdc: str, mr: str | None = None, *, device: str = "cpu", precision: str = "fp32",
-                 upsample: int = 1):
-        if isinstance(upsample, bool) or not isinstance(upsample, int) or not 0 <= upsample <= 3:
-            raise InputError(f"upsample is how many times the face detector doubles the frame, 0 to 3; not {upsample!r}")
-        self.upsample = upsample
-        self.apdc_path = checkpoint_file(apdc, "apdc")
-        self.mr_path = checkpoint_file(mr if mr is not None else apdc, "mr")
-        ck = load_checkpoint(self.apdc_path, "apdc")
-        placement = resolve(device, precision)
-        self.recognizer = recognizers.load(ck.get("recognizer") or recognizers.DEFAULT, placement=placement,
-                                           **dict(ck.get("recognizer_options") or {}))
-        check_recognizer(ck, self.apdc_path, self.recognizer.id)
-        self.feature_map = ck["feature_map"]
-        if list(self.recognizer.map_shape(self.feature_map)) != list(ck["input_shape"]):
-            raise CheckpointError(f"{self.apdc_path} reads map {self.feature_map} {ck['input_shape']}, which "
-                                  f"{self.recognizer.id} does not give")
-        self.move_set = move_set_of(ck)
-        self.loop_rule = ck.get("loop_rule")
-        self.verification_threshold = (ck.get("verification_threshold") or {}).get("value")
-        mr_model = None
-        if self.mr_path and _exists(self.mr_path):
-            mr_model, _ = load_mr(self.mr_path)
-        self.session = Session(self.recognizer, self.feature_map, apdc_model(ck, self.apdc_path), mr_model,
-                               device=placement.device, move_set=self.move_set)
+    def log_probabilities(self, crops: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def ratios(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
 
     # ---------------------------------------------------------------------------------- the face
 
@@ -137,8 +120,7 @@ class ActivePolicy:
                       log_threshold=(self.loop_rule or {}).get("log_threshold"))
         if crop is None:
             return Decision(face=False, why=where["why"], **common)
-        _, flat = self.session.embed(crop[None])
-        logp = self.session.log_probabilities(flat)
+        logp = self.log_probabilities(crop[None])
         k = int(policy.loop_direction(logp, self.loop_rule, first_round)[0])
         names = self.move_set.names
         probs = np.exp(logp[0].astype(np.float64))
@@ -150,8 +132,6 @@ class ActivePolicy:
         """How far to go in all, in units of the trial move just made, from the frame before it and
         the frame after (the full method's move: ``1 / ratio``, at least 1, at most
         :data:`~occgen.models.policy.MAX_MOVE_IN_TRIALS`)."""
-        if self.session.mr is None:
-            raise InputError(f"no MR: {self.mr_path or 'no checkpoint'} was not found; give the MR checkpoint")
         crops, boxes = [], []
         for f in (frame, frame_after):
             crop, where = self.aligned(f)
@@ -159,9 +139,59 @@ class ActivePolicy:
                 return Distance(face=False, why=where["why"])
             crops.append(crop)
             boxes.append(where["box"])
-        ratio = float(self.session.ratios(crops[0][None], crops[1][None])[0])
+        ratio = float(self.ratios(crops[0][None], crops[1][None])[0])
         move = float(policy.move_after_trial(1.0, ratio, float(policy.MAX_MOVE_IN_TRIALS)))
         return Distance(face=True, ratio=ratio, move=move, remaining=move - 1.0, boxes=boxes)
+
+
+def check_upsample(upsample) -> int:
+    if isinstance(upsample, bool) or not isinstance(upsample, int) or not 0 <= upsample <= 3:
+        raise InputError(f"upsample is how many times the face detector doubles the frame, 0 to 3; not {upsample!r}")
+    return upsample
+
+
+class ActivePolicy(Policy):
+    """The APDC and the MR that ``occgen train`` wrote, on their recognizer, as one policy, in
+    PyTorch (:class:`occgen.robot.onnx.OnnxPolicy` runs the same exported to ONNX, without it).
+
+    ``apdc`` and ``mr`` are the checkpoints, or the folder ``occgen train`` wrote them into (give
+    the same folder as both); ``device`` and ``precision`` as everywhere (``auto``: a GPU when
+    PyTorch sees one, bf16 where the hardware computes it).  ``upsample`` is how many times the face
+    detector doubles the frame first: 1, as the pipeline aligns photos, finds faces from about 40
+    pixels; 0 finds them from about 80 and is four times faster on a VGA frame."""
+
+    def __init__(self, apdc: str, mr: str | None = None, *, device: str = "cpu", precision: str = "fp32",
+                 upsample: int = 1):
+        self.upsample = check_upsample(upsample)
+        self.apdc_path = checkpoint_file(apdc, "apdc")
+        self.mr_path = checkpoint_file(mr if mr is not None else apdc, "mr")
+        ck = load_checkpoint(self.apdc_path, "apdc")
+        self.checkpoint = ck
+        placement = resolve(device, precision)
+        self.recognizer = recognizers.load(ck.get("recognizer") or recognizers.DEFAULT, placement=placement,
+                                           **dict(ck.get("recognizer_options") or {}))
+        check_recognizer(ck, self.apdc_path, self.recognizer.id)
+        self.feature_map = ck["feature_map"]
+        if list(self.recognizer.map_shape(self.feature_map)) != list(ck["input_shape"]):
+            raise CheckpointError(f"{self.apdc_path} reads map {self.feature_map} {ck['input_shape']}, which "
+                                  f"{self.recognizer.id} does not give")
+        self.move_set = move_set_of(ck)
+        self.loop_rule = ck.get("loop_rule")
+        self.verification_threshold = (ck.get("verification_threshold") or {}).get("value")
+        mr_model = None
+        if self.mr_path and _exists(self.mr_path):
+            mr_model, self.mr_checkpoint = load_mr(self.mr_path)
+        self.session = Session(self.recognizer, self.feature_map, apdc_model(ck, self.apdc_path), mr_model,
+                               device=placement.device, move_set=self.move_set)
+
+    def log_probabilities(self, crops: np.ndarray) -> np.ndarray:
+        _, flat = self.session.embed(crops)
+        return self.session.log_probabilities(flat)
+
+    def ratios(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+        if self.session.mr is None:
+            raise InputError(f"no MR: {self.mr_path or 'no checkpoint'} was not found; give the MR checkpoint")
+        return self.session.ratios(before, after)
 
 
 def _rgb(frame) -> np.ndarray:

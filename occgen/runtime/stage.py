@@ -77,7 +77,7 @@ STAGES = Registry("stage", "occgen.stages", {
     "train apdc": "occgen.train.stage:APDC", "train mr": "occgen.train.stage:MR",
     "eval": "occgen.evaluation.evaluate:STAGE",
     "export": "occgen.stages.export:STAGE", "preview": "occgen.stages.preview:STAGE",
-    "hub": "occgen.stages.hub:STAGE",
+    "hub": "occgen.stages.hub:STAGE", "export-models": "occgen.robot.onnx:STAGE",
 })
 
 

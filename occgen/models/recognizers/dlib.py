@@ -11,26 +11,13 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-import cv2
 import numpy as np
 
 from ...inputs.faces.align import model_path
 from ..device import Placement
 from . import Recognizer
+from .chip import CHIP_FROM_CROP, crop_to_chip  # noqa: F401 - their old home
 from .dlib_resnet import MAP_NAMES, MODEL_FILE, DlibResNet, map_shapes, read_dat
-
-#: maps 112-crop pixel coordinates to dlib chip pixel coordinates (fitted on lfw-10x10)
-CHIP_FROM_CROP = np.array([
-    [1.532553, 0.000015, -12.2025],
-    [-0.000015, 1.532553, -34.2086],
-])
-
-
-def crop_to_chip(faces: np.ndarray, size: int = 150) -> np.ndarray:
-    """dlib chips (N, size, size, 3) from canonical crops (N, 112, 112, 3)."""
-    m = CHIP_FROM_CROP * (size / 150.0)
-    return np.stack([cv2.warpAffine(f, m, (size, size), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_REPLICATE) for f in faces])
 
 
 @lru_cache(maxsize=1)
