@@ -19,6 +19,7 @@ from occgen.formats.summary import as_text, describe, describe_records
 from occgen.models.checkpoints import checkpoint_file
 from occgen.robot import ActivePolicy
 from occgen.robot.onnx import ExportModelsConfig, OnnxPolicy
+from occgen.robot.simulate import SimulateConfig
 from occgen.runtime.stage import STAGES
 from occgen.sim.template import MEASURES
 from occgen.stages.compose import ComposeConfig
@@ -444,6 +445,26 @@ def export_models(out, overwrite, **values):
     record = api.run(cfg, out, overwrite=overwrite)
     click.echo(f"wrote {', '.join(record['files'])} and policy.json to {out} ({record['recognizer_id']}, "
                f"map {record['feature_map']}, moves {', '.join(record['class_names'])})")
+
+
+@cli.command()
+@config_options(SimulateConfig)
+@output_options("the contact sheet simulate.png and simulate.json")
+@friendly_errors
+def simulate(out, overwrite, **values):
+    """Play the robot's closed loop on occluded faces and draw what it did, step by step.
+
+    Each face gets an occluder as Table II's probes do; the camera model moves the view. Each
+    round the policy looks and picks a move; the camera makes a trial move of --step, the MR
+    reads the two views, and the camera makes the rest; after the first round a move is kept
+    only when the APDC's probability of none rises. simulate.png has a row for each face, every
+    view with its decision; simulate.json the same, with each face's true way out.  --models
+    takes the checkpoints' folder or an export-models folder (run without PyTorch).
+    """
+    cfg = build(SimulateConfig, values)
+    record = api.run(cfg, out, overwrite=overwrite)
+    moved = sum(any(s["what"] == "trial" for s in e["steps"]) for e in record["episodes"])
+    click.echo(f"played {len(record['episodes'])} faces ({moved} moved); wrote {out}/simulate.png and simulate.json")
 
 
 # ------------------------------------------------------------------------------------- inspect

@@ -78,6 +78,7 @@ STAGES = Registry("stage", "occgen.stages", {
     "eval": "occgen.evaluation.evaluate:STAGE",
     "export": "occgen.stages.export:STAGE", "preview": "occgen.stages.preview:STAGE",
     "hub": "occgen.stages.hub:STAGE", "export-models": "occgen.robot.onnx:STAGE",
+    "simulate": "occgen.robot.simulate:STAGE",
 })
 
 

@@ -91,3 +91,36 @@ def test_a_frame_is_found_and_aligned_and_a_frame_without_a_face_is_answered(sma
     assert mismatch.returncode != 0 and "one after each" in mismatch.stderr
     with pytest.raises(ValueError, match="RGB image"):
         policy.decide(np.zeros((10, 10), np.float32))
+
+
+def test_the_simulated_loop_is_tables_closed_loop_and_draws_each_step(small_models, sample_objects, tmp_path):
+    """play() from each probe's first view ends where eval's closed loop (three rounds, the APDC's
+    fitted rule) ends; occgen simulate draws every step and records it."""
+    from occgen.robot.simulate import play
+
+    apdc, mr = small_models
+    policy = ActivePolicy(str(apdc), str(mr))
+    cfg = EvalConfig(protocol="lfw", pairs=str(apdc), images=str(SAMPLE / "faces"), objects=str(sample_objects))
+    settings, _ = probe_distribution(cfg, None, policy.move_set)
+    objects = Objects(str(sample_objects), "train")
+    rng = np.random.default_rng(9)
+    probes = [active.make_probe(f, level, rng, settings, objects, policy.move_set)
+              for f, level in zip(_faces(12), [0.3, 0.45, 0.6] * 4)]
+    ck = load_checkpoint(str(apdc), "apdc")
+    session = active.Session(policy.recognizer, ck["feature_map"], apdc_model(ck), load_mr(str(mr))[0],
+                             move_set=policy.move_set)
+    step = 8.0
+    want = active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step, rounds=3, rule=ck["loop_rule"]).offsets
+    for probe, expected in zip(probes, want):
+        final, steps = play(policy, lambda off, p=probe: camera.view(p.scene, tuple(off), with_mask=False)[0], step, 3)
+        np.testing.assert_allclose(final, expected, atol=1e-5)
+        assert steps[0].what == "look" and all(s.what in ("look", "trial", "back") for s in steps)
+
+    out = tmp_path / "sim"
+    proc = run_cli("simulate", "--models", apdc.parent, "--faces", SAMPLE / "faces", "--objects", sample_objects,
+                   "--split", "train", "--n", 3, "--out", out)
+    assert "played 3 faces" in proc.stdout
+    record = json.loads((out / "simulate.json").read_text())
+    assert len(record["episodes"]) == 3 and all(e["steps"][0]["what"] == "look" for e in record["episodes"])
+    sheet = cv2.imread(str(out / "simulate.png"))
+    assert sheet is not None and sheet.shape[0] > 3 * 224

@@ -22,7 +22,7 @@ from conftest import ROOT
 def test_every_command_that_makes_an_output_is_a_stage_with_its_config():
     stages = {name: STAGES.get(name) for name in STAGES.names()}
     assert set(stages) == {"extract", "compose", "render", "embed", "train apdc", "train mr", "eval", "export",
-                           "preview", "hub", "export-models"}
+                           "preview", "hub", "export-models", "simulate"}
     configs = [s.config for s in stages.values()]
     assert len(set(configs)) == len(configs)  # occgen.run knows a stage by its config alone
     for name, stage in stages.items():
