@@ -388,8 +388,8 @@ def _frames(path: str) -> list[str]:
               help="These frames come after the full method's first move: the closed loop's fitted rule decides "
                    "whether to move again.")
 @click.option("--onnx", "onnx_folder", default=None, type=LocalPath(exists=True, file_okay=False), metavar="DIR",
-              help="Run the networks that occgen export-models wrote into DIR on onnxruntime, without PyTorch, "
-                   "instead of the checkpoints of --models.")
+              help="Run the networks that occgen export-models wrote into DIR on onnxruntime, without PyTorch; "
+                   "with --models too, refuse them unless they were exported from that APDC.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto (the checkpoints only).")
 @click.option("--upsample", default=1, show_default=True, type=click.IntRange(0, 3),
               help="How many times the face detector doubles the frame first: 1 (as the pipeline aligns photos) "
@@ -407,10 +407,10 @@ def act(frames, models, mr, after, later_round, onnx_folder, device, upsample):
     is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy
     (occgen.robot.onnx.OnnxPolicy without PyTorch).
     """
-    if (models is None) == (onnx_folder is None):
+    if models is None and onnx_folder is None:
         raise click.UsageError("give the models: --models (the checkpoints) or --onnx (their export)")
-    if onnx_folder is not None:
-        policy = OnnxPolicy(onnx_folder, upsample=upsample)
+    if onnx_folder is not None:  # with --models too, the checkpoint must be the one exported
+        policy = OnnxPolicy(onnx_folder, upsample=upsample, checkpoint=models)
     else:
         policy = ActivePolicy(models, mr, device=device, upsample=upsample)
     before = _frames(frames)

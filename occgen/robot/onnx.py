@@ -45,6 +45,7 @@ from ..models.recognizers.chip import crop_to_chip
 from ..runtime.output import check_apart, committed_files
 from ..runtime.stage import Stage
 from ..sim import moves
+from ..sim.scene import recorded
 from .policy import Policy, check_upsample
 
 MANIFEST = "policy.json"
@@ -148,6 +149,7 @@ def export_models(cfg: ExportModelsConfig, out: str, *, overwrite: bool = False)
     record = {"format": FORMAT, "occgen_version": __version__, "opset": OPSET, "recognizer_id": rec.id,
               "feature_map": feature_map, "map_shape": shape, "chip_size": side,
               "class_names": list(move_set_of(ck).names), "loop_rule": ck.get("loop_rule"),
+              "occlusion_of": recorded(ck.get("scene_distribution"), "occlusion_of"),
               "verification_threshold": (ck.get("verification_threshold") or {}).get("value"),
               "max_move_in_trials": policy.MAX_MOVE_IN_TRIALS,
               "checkpoints": {"apdc": storage.member_sha256(apdc_path, "checkpoint"),
@@ -170,7 +172,7 @@ class OnnxPolicy(Policy):
     """The policy of an ``occgen export-models`` folder, on onnxruntime alone: the same answers as
     :class:`~occgen.robot.policy.ActivePolicy` from the checkpoints it was exported from."""
 
-    def __init__(self, folder: str, *, upsample: int = 1, threads: int = 1):
+    def __init__(self, folder: str, *, upsample: int = 1, threads: int = 1, checkpoint: str | None = None):
         try:
             import onnxruntime as ort
         except ImportError:
@@ -200,6 +202,23 @@ class OnnxPolicy(Policy):
         self.loop_rule = record.get("loop_rule")
         self.verification_threshold = record.get("verification_threshold")
         self.chip_size = int(record["chip_size"])
+        if checkpoint is not None:
+            self.check_matches(checkpoint)
+
+    def check_matches(self, checkpoint: str) -> None:
+        """Refuse, in one line, an APDC checkpoint whose recognizer, feature map, measure or move set
+        is not the one these networks were exported from (a robot given models of two trainings)."""
+        path = checkpoint_file(checkpoint, "apdc")
+        ck = load_checkpoint(path, "apdc")
+        theirs = {"recognizer": ck.get("recognizer_id"), "feature map": ck.get("feature_map"),
+                  "occlusion measure": recorded(ck.get("scene_distribution"), "occlusion_of"),
+                  "move set": ", ".join(move_set_of(ck).names)}
+        ours = {"recognizer": self.record.get("recognizer_id"), "feature map": self.record.get("feature_map"),
+                "occlusion measure": self.record.get("occlusion_of"), "move set": ", ".join(self.move_set.names)}
+        for what, value in theirs.items():
+            if value != ours[what]:
+                raise CheckpointError(f"{path} was trained with {what} {value}, and these networks were exported "
+                                      f"with {ours[what]}: export the models of this checkpoint")
 
     def embed(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The recognizer's embeddings and flattened maps of aligned crops (N, 112, 112, 3)."""

@@ -19,6 +19,7 @@ pytest.importorskip("onnx")
 from occgen.core import imageio
 from occgen.robot import ActivePolicy
 from occgen.robot.onnx import OnnxPolicy
+from occgen.sim import moves
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +62,26 @@ def test_the_onnx_policy_runs_where_pytorch_cannot_be_imported(exported, tmp_pat
     assert proc.returncode == 0, proc.stderr[-2000:]
     line = json.loads(proc.stdout.splitlines()[-1])
     assert line["face"] and line["found_by"] == "aligned" and line["move"] in line["probabilities"]
+
+
+def test_networks_of_another_training_are_refused_beside_its_checkpoint(small_models, exported, tmp_path):
+    import shutil
+
+    apdc = str(small_models[0])
+    OnnxPolicy(str(exported), checkpoint=apdc)  # its own checkpoint: accepted
+    record = json.loads((exported / "policy.json").read_text())
+    assert record["occlusion_of"] == "image"
+    for field, value, words in (("class_names", list(moves.ALL.names), "move set"),
+                                ("recognizer_id", "sface:2021dec", "recognizer"),
+                                ("occlusion_of", "region", "occlusion measure")):
+        other = tmp_path / field
+        shutil.copytree(exported, other)
+        (other / "policy.json").write_text(json.dumps({**record, field: value}))
+        with pytest.raises(ValueError, match=f"trained with {words} .*, and these networks were exported with"):
+            OnnxPolicy(str(other), checkpoint=apdc)
+    proc = run_cli("act", SAMPLE / "faces", "--onnx", tmp_path / "class_names", "--models", small_models[0].parent,
+                   check=False)
+    assert proc.returncode == 1 and "export the models of this checkpoint" in proc.stderr
 
 
 def test_a_changed_network_file_is_refused(exported, tmp_path):
