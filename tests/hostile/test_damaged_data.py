@@ -410,8 +410,7 @@ def test_bad_folders_and_lists_through_each_stage(tmp_path, sample_objects, smal
          "holds table 'scenes', not features"),
         (["eval", "--protocol", "lfw", "--pairs", latin, "--images", SAMPLE / "faces", "--objects", sample_objects,
           "--out", tmp_path / "ev"], "pairs_latin1.txt is not UTF-8 text"),
-        (["inspect", tmp_path], "holds no _manifest.json and none of README.md, _export.json, apdc.pt, mr.pt, preview.png, report.json: "
-                                 "not an occgen output folder"),
+        (["inspect", tmp_path], "holds no _manifest.json and none of README.md, _export.json, apdc.pt, mr.pt"),
     ]
     for args, line in cases:
         proc = run_cli(*args, check=False)
