@@ -26,7 +26,7 @@ _PUBLIC = {
     "describe": "formats.summary",
     "ShardDataset": "formats.dataset", "ShardIterableDataset": "formats.dataset",
     "RowGroupShuffleSampler": "formats.dataset", "collate": "formats.dataset",
-    "LanceExportDataset": "formats.dataset",
+    "LanceExportDataset": "formats.dataset", "ActivePolicy": "robot.policy", "OnnxPolicy": "robot.onnx",
     "OccgenError": "core.errors", "ConfigError": "core.errors", "InputError": "core.errors",
 }
 __all__ = sorted(_PUBLIC) + ["__version__"]
