@@ -25,21 +25,29 @@ def _faces(n):
     return [imageio.decode_rgb(p.read_bytes()) for p in sorted((SAMPLE / "faces").glob("*/*.jpg"))[:n]]
 
 
-def test_the_policy_moves_the_camera_where_evals_full_method_does(small_models, sample_objects):
-    """Probes drawn as eval draws them: from each one's first view the policy's move, then from the
-    trial's two views its distance, land the camera where eval's full method (one round, its own
-    session of the same checkpoints) puts it, probe for probe."""
+def _policy_probes_and_eval(small_models, sample_objects, seed: int, levels: list):
+    """The policy of the small models; probes of the sample faces at ``levels``, drawn as eval
+    draws them; and eval's own session of the same checkpoints, with the APDC's checkpoint."""
     apdc, mr = small_models
     policy = ActivePolicy(str(apdc), str(mr))
     cfg = EvalConfig(protocol="lfw", pairs=str(apdc), images=str(SAMPLE / "faces"), objects=str(sample_objects))
     settings, _ = probe_distribution(cfg, None, policy.move_set)
     objects = Objects(str(sample_objects), "train")
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     probes = [active.make_probe(f, level, rng, settings, objects, policy.move_set)
-              for f, level in zip(_faces(16), [0.0, 0.3, 0.5, 0.6] * 4)]
+              for f, level in zip(_faces(len(levels)), levels)]
     ck = load_checkpoint(str(apdc), "apdc")
     session = active.Session(policy.recognizer, ck["feature_map"], apdc_model(ck), load_mr(str(mr))[0],
                              move_set=policy.move_set)
+    return policy, probes, session, ck
+
+
+def test_the_policy_moves_the_camera_where_evals_full_method_does(small_models, sample_objects):
+    """Probes drawn as eval draws them: from each one's first view the policy's move, then from the
+    trial's two views its distance, land the camera where eval's full method (one round, its own
+    session of the same checkpoints) puts it, probe for probe."""
+    apdc, mr = small_models
+    policy, probes, session, ck = _policy_probes_and_eval(small_models, sample_objects, 5, [0.0, 0.3, 0.5, 0.6] * 4)
     step = 8.0
     want = active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step).offsets
     moved = 0
@@ -99,16 +107,7 @@ def test_the_simulated_loop_is_tables_closed_loop_and_draws_each_step(small_mode
     from occgen.robot.simulate import play
 
     apdc, mr = small_models
-    policy = ActivePolicy(str(apdc), str(mr))
-    cfg = EvalConfig(protocol="lfw", pairs=str(apdc), images=str(SAMPLE / "faces"), objects=str(sample_objects))
-    settings, _ = probe_distribution(cfg, None, policy.move_set)
-    objects = Objects(str(sample_objects), "train")
-    rng = np.random.default_rng(9)
-    probes = [active.make_probe(f, level, rng, settings, objects, policy.move_set)
-              for f, level in zip(_faces(12), [0.3, 0.45, 0.6] * 4)]
-    ck = load_checkpoint(str(apdc), "apdc")
-    session = active.Session(policy.recognizer, ck["feature_map"], apdc_model(ck), load_mr(str(mr))[0],
-                             move_set=policy.move_set)
+    policy, probes, session, ck = _policy_probes_and_eval(small_models, sample_objects, 9, [0.3, 0.45, 0.6] * 4)
     step = 8.0
     want = active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step, rounds=3, rule=ck["loop_rule"]).offsets
     for probe, expected in zip(probes, want):
