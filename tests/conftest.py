@@ -85,7 +85,8 @@ def _reads_shared(item) -> bool:
         seen.add(code)
         module = getattr(fn, "__globals__", {})
         names = _code_names(code)
-        if names & ({k for k, v in module.items() if _under_shared(v)} | {"SHARED"}):
+        ours = {k for k, v in globals().items() if _under_shared(v)}  # LFW, COCO_TINY...: imported in a function too
+        if names & ({k for k, v in module.items() if _under_shared(v)} | ours | {"SHARED"}):
             return True
         functions += [module[n] for n in names if callable(module.get(n))]
     return False
