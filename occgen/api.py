@@ -28,6 +28,7 @@ OPTIONS = {
     "cache_dir": (lambda v: v is None or isinstance(v, (str, os.PathLike)), "must be None or a folder path"),
     "log": (callable, "must be a function of one line of text"),
     "name": (lambda v: isinstance(v, str) and v.strip() != "", "must be a name"),
+    "face_cache": (lambda v: isinstance(v, bool), "must be True or False"),
     "beside_inputs": (lambda v: isinstance(v, bool), "must be True or False"),
 }
 
@@ -63,7 +64,7 @@ def run(config, out: str | os.PathLike, **options) -> dict:
       ``out/mr.pt`` (and its ``.metrics.json``), refusing an existing checkpoint unless
       ``overwrite=True``; returns the metrics.
     * :class:`~occgen.EvalConfig`: the evaluation's report files in ``out``; ``log``,
-      ``progress``, ``overwrite`` and ``cache_dir`` as in :func:`occgen.evaluation.evaluate.evaluate`;
+      ``progress``, ``overwrite``, ``cache_dir``, ``workers`` and ``face_cache`` as in :func:`occgen.evaluation.evaluate.evaluate`;
       returns the report.
     * :class:`~occgen.stages.export.ExportConfig`, :class:`~occgen.stages.preview.PreviewConfig`:
       an export's files and its ``_export.json`` (returned), or the contact sheet ``preview.png``.

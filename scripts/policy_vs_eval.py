@@ -36,8 +36,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from occgen.evaluation import active, protocols
+    from occgen.evaluation.aligned import align_faces
     from occgen.evaluation.config import EvalConfig
-    from occgen.evaluation.probes import Objects, align_faces, draw_probes, measure_of, probe_distribution
+    from occgen.evaluation.probes import Objects, draw_probes, measure_of, probe_distribution
     from occgen.models.device import cpu_description
     from occgen.robot import ActivePolicy
     from occgen.robot.onnx import OnnxPolicy
@@ -52,7 +53,7 @@ def main() -> None:
     cfg = cfg.replace(occlusion_of=measure_of(cfg, ck)[0])
     settings, _ = probe_distribution(cfg, ck.get("scene_distribution"), policy.move_set)
     pairs = protocols.read_pairs("lfw", args.pairs, args.images)
-    faces, _, _ = align_faces(pairs, cfg.centre_fallback)
+    faces = align_faces(pairs, cfg.centre_fallback)[0]
     index = np.arange(len(pairs))
     probes, _ = draw_probes(pairs, index, faces, cfg.seed, settings, Objects(objects_dir, cfg.object_split),
                             policy.move_set, lambda i, rng: float(rng.uniform(*cfg.spread)), 0)

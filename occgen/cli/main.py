@@ -247,9 +247,14 @@ def train_mr(out, overwrite, **values):
 @recognizer_options
 @output_options("report.json, report.md, accuracy.png and preview.png")
 @click.option("--threads", default=None, type=click.IntRange(1, THREADS_MAX), help="CPU threads for the networks (default: all).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, WORKERS_MAX),
+              help="Worker processes that align the photos' faces (the figures do not depend on it).")
+@click.option("--face-cache/--no-face-cache", default=True, show_default=True,
+              help="Keep the aligned faces in the cache folder by each photo's fingerprint, and read them back "
+                   "in a later evaluation of the same photos.")
 @cache_option
 @friendly_errors
-def evaluate(out, overwrite, threads, cache_dir, **values):
+def evaluate(out, overwrite, threads, workers, face_cache, cache_dir, **values):
     """Face verification under occlusion, with and without active perception.
 
     \b
@@ -274,7 +279,8 @@ def evaluate(out, overwrite, threads, cache_dir, **values):
                 compare_mr=checkpoint_file(values["compare_mr"], "mr"), recognizer_options=options)
     bars = Bars()
     try:
-        report = api.run(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir)
+        report = api.run(cfg, out, log=click.echo, progress=bars, overwrite=overwrite, cache_dir=cache_dir,
+                         workers=workers, face_cache=face_cache)
     finally:
         bars.close()
     click.echo(storage.read_member(report["files"]["markdown"], "list").decode())

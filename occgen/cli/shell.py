@@ -220,9 +220,10 @@ def engine_options(fn):
 
 
 def cache_option(fn):
-    """--cache-dir: where the object pack is kept (a cache, shared by later runs)."""
+    """--cache-dir: where the object pack (and eval's aligned faces) are kept, shared by later runs."""
     return click.option("--cache-dir", default=None, type=click.Path(file_okay=False), metavar="DIR",
-                        help="Folder for caches made from the inputs (the object pack), shared by later runs "
+                        help="Folder for caches made from the inputs (the object pack; eval's aligned faces), "
+                             "shared by later runs "
                              "(default: $OCCGEN_CACHE_DIR, else $XDG_CACHE_HOME/occgen, else ~/.cache/occgen).")(fn)
 
 

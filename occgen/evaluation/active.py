@@ -36,6 +36,11 @@ from ..sim.moves import MoveSet
 from ..sim.scene import SceneSettings
 
 
+def _mirrored(images: np.ndarray) -> np.ndarray:
+    """Crops (N, H, W, 3) mirrored left to right."""
+    return np.ascontiguousarray(images[:, :, ::-1])
+
+
 def _view_name(key) -> str:
     """A view's cache key as words, for an error that names it."""
     return "view " + "/".join(str(k) for k in key) if isinstance(key, tuple) else f"view {key}"
@@ -52,6 +57,7 @@ class Probe:
     occlusion: float  # occlusion (of the face region or of the crop, as the config says) at the starting pose
     placed: bool = True  # False: no object reached the level after every redraw (counted, reported)
     occluders: int = 0  # objects placed on it
+    face: str | None = None  # the key of the face it occludes: its views without an occluder are that face's
 
 
 #: sides and objects drawn for a probe before it counts as not placed
@@ -85,12 +91,13 @@ class Session:
     """The networks and the embedding cache of one evaluation."""
 
     def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False,
-                 device: str = "cpu", move_set: MoveSet = moves.AXIS):
+                 device: str = "cpu", move_set: MoveSet = moves.AXIS, apdc_mirror: bool = False):
         self.rec, self.feature_map, self.flip, self.device = recognizer, feature_map, flip, device
         self.move_set = move_set  # the APDC's classes
         self.apdc = apdc.to(device) if apdc is not None else None
         self.mr = mr.to(device) if mr is not None else None
-        self._cache: dict = {}
+        self.apdc_mirror = apdc_mirror
+        self._cache: dict = {}  # a view's key -> (unit embedding, the APDC's log-probabilities or None)
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
@@ -100,28 +107,46 @@ class Session:
         maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
         emb, m = run_checked(self.rec, images, maps, names)
         if self.flip:
-            emb = normalise(emb) + normalise(run_checked(self.rec, np.ascontiguousarray(images[:, :, ::-1]), (),
-                                                         names)[0])
+            emb = normalise(emb) + normalise(run_checked(self.rec, _mirrored(images), (), names)[0])
         flat = m[self.feature_map].reshape(len(images), -1) if maps else None
         return normalise(emb), flat
 
+    def read(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The unit embeddings of aligned crops ``images`` and the APDC's log-probabilities over
+        the moves for each (None without an APDC).  With ``apdc_mirror`` the APDC reads each crop
+        and its mirror (left and right swapped back), and the two are averaged in probability:
+        one more forward pass of the recognizer, no move."""
+        maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
+        emb, m = run_checked(self.rec, images, maps, names)
+        mirror_maps = maps if self.apdc_mirror else ()
+        if self.flip or mirror_maps:
+            flipped, fm = run_checked(self.rec, _mirrored(images), mirror_maps, names)
+            if self.flip:
+                emb = normalise(emb) + normalise(flipped)
+        if not maps:
+            return normalise(emb), None
+        logp = self.log_probabilities(m[self.feature_map].reshape(len(images), -1))
+        if mirror_maps:
+            seen = self.log_probabilities(fm[self.feature_map].reshape(len(images), -1))
+            logp = np.logaddexp(logp, seen[:, self.move_set.mirror_labels]) - np.log(2.0)
+        return normalise(emb), logp
+
     def features(self, keys: list, render) -> tuple[np.ndarray, np.ndarray | None]:
-        """Embeddings (and flattened maps) of the views named by ``keys``; ``render(key)`` draws a
-        view that is not cached yet."""
+        """Embeddings (and the APDC's log-probabilities, or None) of the views named by ``keys``;
+        ``render(key)`` draws a view that is not cached yet.  A view is embedded once, whichever
+        method asks for it first; the cache keeps its embedding and the APDC's read of it, not
+        the recognizer's map (tens of kilobytes a view, gigabytes over thousands of pairs)."""
         missing = [k for k in dict.fromkeys(keys) if k not in self._cache]
         self.reused += len(keys) - len(missing)
         for start in range(0, len(missing), 64):
             chunk = missing[start:start + 64]
-            emb, flat = self.embed(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
+            emb, logp = self.read(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
             for i, k in enumerate(chunk):
-                self._cache[k] = (emb[i], None if flat is None else flat[i])
+                self._cache[k] = (emb[i], None if logp is None else logp[i])
             self.computed += len(chunk)
         emb = np.stack([self._cache[k][0] for k in keys])
-        flat = None if self.feature_map is None or self.apdc is None else np.stack([self._cache[k][1] for k in keys])
-        return emb, flat
-
-    def directions(self, flat: np.ndarray) -> np.ndarray:
-        return self.log_probabilities(flat).argmax(1)
+        logp = None if self.feature_map is None or self.apdc is None else np.stack([self._cache[k][1] for k in keys])
+        return emb, logp
 
     def log_probabilities(self, flat: np.ndarray) -> np.ndarray:
         """The APDC's log-softmax over the moves, (N, moves) (in logs: a confident softmax saturates)."""
@@ -139,12 +164,25 @@ class Session:
         return ratio.cpu().numpy().astype(np.float64)
 
 
-def _key(tag, i: int, offset) -> tuple:
+def face_key(key: str) -> tuple:
+    """The cache key of a face's own, unoccluded view: shared by the pair's first face, the clean
+    probe, Table I's level 0 and every probe with no occluder, so that each is embedded once."""
+    return ("face", key)
+
+
+def _key(probes: list[Probe], tag, i: int, offset) -> tuple:
+    """The cache key of probe ``i``'s view at camera ``offset``: its face's when it has no occluder."""
+    if probes[i].scene.occluder is None and probes[i].face is not None:
+        return face_key(probes[i].face)
     return (tag, i, round(float(offset[0]), 6), round(float(offset[1]), 6))
 
 
 def _view(probes: list[Probe]):
+    faces = {q.face: q.scene.face for q in probes if q.face is not None}
+
     def render(key):
+        if key[0] == "face":
+            return faces[key[1]]
         _, i, dx, dy = key
         return camera.view(probes[i].scene, (dx, dy), with_mask=False)[0]
     return render
@@ -172,8 +210,7 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
         idx = np.flatnonzero(active)
         if not len(idx):
             break
-        _, flat = session.features([_key(tag, i, off[i]) for i in idx], render)
-        d = session.directions(flat)
+        d = session.features([_key(probes, tag, i, off[i]) for i in idx], render)[1].argmax(1)
         active[idx[d == 0]] = False
         go, dirs = idx[d != 0], d[d != 0]
         off[go] += vectors[dirs] * step
@@ -202,24 +239,23 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     for round_ in range(rounds):
         if not len(active):
             break
-        _, flat = session.features([_key(tag, i, off[i]) for i in active], render)
-        logp = session.log_probabilities(flat)
+        _, logp = session.features([_key(probes, tag, i, off[i]) for i in active], render)
         d = policy.loop_direction(logp, rule, first_round=round_ == 0)
         ruled = round_ > 0 and rule is not None
         go, dirs = active[d != 0], d[d != 0]
         if not len(go):
             break
         before, none_before = off[go].copy(), logp[d != 0, 0]
-        x_t = np.stack([render(_key(tag, i, off[i])) for i in go])
-        x_next = np.stack([render(_key(tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
+        x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in go])
+        x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
         ratio = session.ratios(x_t, x_next, mr)
         total = policy.move_after_trial(step, ratio, max_travel)
         off[go] += vectors[dirs] * total[:, None]
         moves[go] += 1 + (total > step + 1e-9)
         travel[go] += total
         if ruled and rule.get("accept_only_if_none_rises"):
-            _, after = session.features([_key(tag, i, off[i]) for i in go], render)
-            back = session.log_probabilities(after)[:, 0] <= none_before
+            _, after = session.features([_key(probes, tag, i, off[i]) for i in go], render)
+            back = after[:, 0] <= none_before
             off[go[back]] = before[back]
             moves[go[back]] += 1
             travel[go[back]] += total[back]
@@ -237,9 +273,8 @@ def run_oracle(probes: list[Probe], move_set: MoveSet = moves.AXIS) -> Outcome:
 
 def directions_at_start(session: Session, probes: list[Probe], tag) -> np.ndarray:
     """The APDC's pick for every probe from its own pose (offset 0), its views cached under ``tag``."""
-    _, flat = session.features([_key(tag, i, (0.0, 0.0)) for i in range(len(probes))], _view(probes))
-    return session.directions(flat)
+    return session.features([_key(probes, tag, i, (0.0, 0.0)) for i in range(len(probes))], _view(probes))[1].argmax(1)
 
 
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
-    return session.features([_key(tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes))[0]
+    return session.features([_key(probes, tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes))[0]

@@ -62,6 +62,9 @@ class EvalConfig(Config):
                                                  "union brings the face to the probe's level (as compose "
                                                  "--occluders).", kind="counts", min=1, max=3)
     mirror: bool = setting(False, "Add the mirrored image's embedding to each embedding.", kind="bool")
+    apdc_mirror: bool = setting(False, "Beyond the paper: the APDC reads each view and its mirror (left and right "
+                                       "swapped back) and its two reads are averaged: one more forward pass of the "
+                                       "recognizer a call, no move.", kind="bool")
     centre_fallback: bool = setting(False, "When neither dlib detector finds a face, assume it at the photo's "
                                            "centre (for protocols whose photos are centred: LFW, CPLFW).",
                                     kind="bool")

@@ -32,10 +32,11 @@ from ..models.device import resolve
 from ..runtime import output
 from ..runtime.stage import Stage
 from ..sim import moves
-from . import active, methods, paper, protocols, statistics, tables
+from . import active, direction, methods, paper, protocols, statistics, tables
 from . import report as reporting
+from .aligned import align_faces
 from .config import EvalConfig
-from .probes import Objects, align_faces, draw_probes, measure_of, probe_distribution
+from .probes import Objects, draw_probes, measure_of, probe_distribution
 
 __all__ = ["EvalConfig", "evaluate", "recognizer_spec", "recognizer_options", "threshold_of"]
 
@@ -107,14 +108,18 @@ def recognizer_options(cfg: EvalConfig, apdc_checkpoint: dict | None) -> dict:
 
 def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda s: None,
              progress: Progress | None = None, overwrite: bool = False,
-             cache_dir: str | None = None) -> dict:
+             cache_dir: str | None = None, workers: int = 1, face_cache: bool = True) -> dict:
     """Run the evaluation; write the report files into ``out_dir`` and return the report.
 
     ``out_dir`` is locked for the run and must be apart from the inputs.  A report there that a
     different config made is refused unless ``overwrite``; one made by the same config is made again.
     Neither the report folder nor the cache folder (``cache_dir``, for the object pack) may be or
     hold an input: the pair list, the photos, the objects, the checkpoints' folders.  ``progress``
-    (:mod:`occgen.core.progress`) is planned in pairs as the faces are aligned.
+    (:mod:`occgen.core.progress`) is planned in photos as the faces are aligned.
+
+    ``workers`` processes align the photos; the aligned faces are kept in the cache folder by each
+    photo's fingerprint (:mod:`.aligned`) and read back by the next evaluation of the same photos,
+    unless ``face_cache`` is False.  Neither changes a figure of the report.
     """
     cfg = cfg.replace(apdc=checkpoint_file(cfg.apdc, "apdc"), mr=checkpoint_file(cfg.mr, "mr"),
                       compare_mr=checkpoint_file(cfg.compare_mr, "mr"))  # a file, or the folder train wrote
@@ -127,7 +132,7 @@ def evaluate(cfg: EvalConfig, out_dir: str, log: Callable[[str], None] = lambda 
     output.check_cache_apart(cache, out_dir)
 
     def make(folder: Path) -> dict:
-        report = _evaluate(cfg, folder, log, progress, cache)
+        report = _evaluate(cfg, folder, log, progress, cache, workers, face_cache)
         files = {k: str(storage.join(out_dir, Path(v).name)) for k, v in report["files"].items()}
         if files != report["files"]:  # made in a staging folder: the report names where its files land
             report["files"] = files
@@ -153,8 +158,10 @@ def threshold_of(cfg: EvalConfig, apdc_checkpoint: dict | None) -> tuple[float |
     return float(cfg.threshold), {"kind": "fixed", "value": float(cfg.threshold)}
 
 
-def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None) -> dict:
+def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None = None, workers: int = 1,
+              face_cache: bool = True) -> dict:
     started = time.perf_counter()
+    clock = _Clock()
     pairs = protocols.read_pairs(cfg.protocol, cfg.pairs, cfg.images)
     skipped = list(getattr(pairs, "skipped", []))
     pair_warnings = list(getattr(pairs, "warnings", []))
@@ -187,29 +194,40 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     objects = Objects(cfg.objects, cfg.object_split, cache_dir)
     settings, distribution = probe_distribution(cfg, models.trained_on, move_set)
     session = active.Session(rec, feature_map, models.apdc, models.mr, cfg.mirror, device=placement.device,
-                             move_set=move_set)
+                             move_set=move_set, apdc_mirror=cfg.apdc_mirror)
 
-    faces, how_found, alignment = align_faces(pairs, cfg.centre_fallback, progress)
+    clock.lap("setup")
+    faces, how_found, alignment, kept = align_faces(pairs, cfg.centre_fallback, progress, workers,
+                                                    cache_dir if face_cache else None)
+    if kept["reused"]:
+        log(f"faces: {kept['reused']} aligned before, read from the cache; {kept['aligned']} aligned now")
     valid = np.array([faces[p.first.key] is not None and faces[p.second.key] is not None for p in pairs])
     if not valid.any():
         raise protocols.ProtocolError("no pair has both faces found; check --images")
     blank = np.zeros((112, 112, 3), np.uint8)
 
-    def aligned(key: tuple) -> np.ndarray:  # key: (role, face key); a face not found embeds as blank
+    def aligned(key: tuple) -> np.ndarray:  # key: active.face_key(face key); a face not found embeds as blank
         face = faces[key[1]]
         return face if face is not None else blank
 
     def draw(level_of: Callable[[int, np.random.Generator], float], tag: int) -> tuple[list, np.ndarray]:
-        return draw_probes(pairs, index, faces, cfg.seed, settings, objects, move_set, level_of, tag)
+        t = time.perf_counter()
+        try:
+            return draw_probes(pairs, index, faces, cfg.seed, settings, objects, move_set, level_of, tag)
+        finally:
+            clock.drawn += time.perf_counter() - t
 
     figures = paper.figures(cfg.protocol)
     # the per-pair table (report/pairs.parquet): one row per pair, columns added as methods are scored
     failure = ["" if valid[i] else "; ".join(f"{role} face {how_found[f.key].replace('_', ' ')}"
                                              for role, f in (("first", p.first), ("second", p.second))
                                              if faces[f.key] is None) for i, p in enumerate(pairs)]
-    first_emb = session.features([("first", p.first.key) for p in pairs], aligned)[0]
+    clock.lap("align")
+    first_emb = session.features([active.face_key(p.first.key) for p in pairs], aligned)[0]
     scores = tables.Scores(pairs, index, valid, failure, first_emb, fixed)
+    clock.lap("first faces")
     table1, achieved, unplaced = tables.table1(cfg.levels, session, scores, draw, figures, log, progress)
+    clock.lap("table I")
 
     # Table II: occlusion spread over cfg.spread, then each policy at each step
     probes, drawn = draw(lambda i, rng: float(rng.uniform(*cfg.spread)), 0)
@@ -220,9 +238,10 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     trial = methods.Trial(session, probes, move_set, models.networks(), cfg.apdc_steps, cfg.mr_rounds,
                           models.loop_rule)
     t2 = tables.table2(cfg.steps, trial, scores, labels_of,
-                       lambda: session.features([("clean", p.second.key) for p in pairs], aligned)[0], figures, log,
+                       lambda: session.features([active.face_key(p.second.key) for p in pairs], aligned)[0], figures, log,
                        progress)
-    groups = tables.by_group(cfg.spread, drawn, t2["labels"], labels_of, t2["right_by_step"], t2["chosen"])
+    clock.lap("table II")
+    groups = tables.by_group(cfg.spread, drawn, t2["labels"], move_set, t2["right_by_step"], t2["chosen"])
     report = {
         "protocol": cfg.protocol, "pairs": len(pairs), "pairs_failed": int((~valid).sum()),
         "failed_pairs": [int(index[i]) for i in range(len(pairs)) if not valid[i]][:100],
@@ -235,15 +254,34 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "table2_mean_occlusion": float(np.mean([q.occlusion for q in probes if q.placed] or [0.0])),
         "table2_by_level": groups["by_level"], "table2_by_way_out": groups["by_way_out"],
         "probes_not_placed": unplaced, "probe_distribution": distribution, "alignment": alignment,
+        "alignment_cache": kept,
         "apdc_direction_accuracy": groups["direction_accuracy"], "apdc_confusion": groups["confusion"],
+        "apdc_validation": direction.validation((apdc_checkpoint or {}).get("metrics"), move_set),
         "pairwise": t2["pairwise"], "table2_misses": t2["misses"],
         "closed_loop_rule": models.loop_rule if cfg.mr_rounds > 1 and models.mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,
         "paper": figures, "config": asked.to_dict(), "seconds": round(time.perf_counter() - started, 2),
+        "seconds_by_part": clock.parts(),
     }
     reporting.write_all(report, out, pairs=pairs, faces=faces, probes=probes, final=t2["final"],
                         columns=scores.columns, curves=scores.curves)
     return report
+
+
+class _Clock:
+    """Where the evaluation's time goes: seconds per part, in the order the parts ran, with the
+    probes' drawing counted apart from the tables it was drawn for."""
+
+    def __init__(self):
+        self.mark, self.laps, self.drawn, self._drawn_at_mark = time.perf_counter(), {}, 0.0, 0.0
+
+    def lap(self, part: str) -> None:
+        now = time.perf_counter()
+        self.laps[part] = now - self.mark - (self.drawn - self._drawn_at_mark)
+        self.mark, self._drawn_at_mark = now, self.drawn
+
+    def parts(self) -> dict:
+        return {k: round(v, 2) for k, v in {**self.laps, "probes drawn": self.drawn}.items()}
 
 
 STAGE = Stage("eval", EvalConfig, evaluate, output="files", record="report.json",

@@ -1,24 +1,22 @@
-"""The probes: each pair's faces aligned once, the val objects that occlude them, and the
-occluder settings they are drawn with (the measure and sizes of the APDC's training scenes, else
+"""The probes: the val objects that occlude the pairs' second faces, and the occluder settings
+they are drawn with (the measure and sizes of the APDC's training scenes, else
 compose's defaults).  A pair's probes are seeded by its place in the protocol's list, so they do
 not depend on which pairs are evaluated beside it."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from functools import lru_cache
 from typing import Callable
 
 import numpy as np
 
 from ..core import imageio
-from ..core.progress import Progress, plan
-from ..inputs.faces.align import NoFace, canonical_with_path
 from ..inputs.objects import load_objects
 from ..sim import moves
 from ..sim.scene import DEFAULTS, SCALES, SceneSettings, recorded
-from ..storage import NotFound
-from . import active, protocols
+from . import active
 from .config import EvalConfig
 
 #: the stage number in the probes' seeds
@@ -40,34 +38,6 @@ class Objects:
 
     def __getitem__(self, j: int) -> np.ndarray:
         return self._decoded(j)
-
-
-def aligned_face(face: protocols.Face, centre_fallback: bool) -> tuple[np.ndarray | None, str]:
-    """The face's canonical crop and how it was found, or (None, why not)."""
-    try:
-        return canonical_with_path(imageio.decode_rgb(face.read()), centre_fallback)
-    except NoFace:
-        return None, "not_found"
-    except (imageio.BadImage, OSError, NotFound):  # a missing photo is counted; a store that fails stops the run
-        return None, "unreadable"
-
-
-def align_faces(pairs: list, centre_fallback: bool, progress: Progress | None = None
-                ) -> tuple[dict[str, np.ndarray | None], dict[str, str], dict[str, int]]:
-    """Every face of ``pairs`` aligned once: the crops (None where none was found), how each was
-    found, and the count of each way.  ``progress`` is planned in pairs."""
-    faces: dict[str, np.ndarray | None] = {}
-    how_found: dict[str, str] = {}
-    alignment: dict[str, int] = {}
-    bar = plan(progress, len(pairs), "pair", "align")
-    for p in pairs:
-        for f in (p.first, p.second):
-            if f.key not in faces:
-                faces[f.key], how_found[f.key] = aligned_face(f, centre_fallback)
-                alignment[how_found[f.key]] = alignment.get(how_found[f.key], 0) + 1
-        bar.advance(1)
-    bar.close()
-    return faces, how_found, alignment
 
 
 #: the compose settings the probes' occluders are drawn with (their measure is eval's own)
@@ -128,5 +98,5 @@ def draw_probes(pairs: list, index: np.ndarray, faces: dict, seed: int, settings
         rng = np.random.default_rng([seed, EVAL_STAGE, int(index[i]), tag])
         face = faces[p.second.key] if faces[p.second.key] is not None else blank
         levels.append(level_of(i, rng))
-        probes.append(active.make_probe(face, levels[-1], rng, settings, objects, move_set))
+        probes.append(replace(active.make_probe(face, levels[-1], rng, settings, objects, move_set), face=p.second.key))
     return probes, np.asarray(levels)

@@ -92,14 +92,7 @@ def markdown(report: dict) -> str:
     lines += _by_group(report)
     lines += _operating_points(report)
     lines.append("")
-    if report.get("apdc_direction_accuracy") is not None:
-        lines.append(f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes.")
-    if report.get("apdc_confusion"):
-        c = report["apdc_confusion"]
-        lines += ["", "The APDC on the Table II probes (rows: the true shortest way out; columns: its choice):", "",
-                  "| true way out | " + " | ".join(c["labels"]) + " |", "|---|" + "---|" * len(c["labels"])]
-        lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c["labels"], c["matrix"])]
-        lines.append("")
+    lines += _direction(report)
     lines += misses.markdown(report.get("table2_misses"))
     rule = report.get("closed_loop_rule")
     if rule:
@@ -118,6 +111,43 @@ def markdown(report: dict) -> str:
                   f"recovers {figures['gap_recovered'][CLAIM['method']]:.0%} of the gap between no movement and a clean "
                   "probe. Compare the gaps recovered, not the accuracies: the recognizers differ."]
     return "\n".join(lines) + "\n"
+
+
+#: the kinds of the APDC's wrong calls, in words (:mod:`occgen.evaluation.direction`)
+WRONG_KINDS = {"none_for_a_move": "none where a move was needed", "move_for_none": "a move where none was needed",
+               "opposite_side": "the opposite side of the right axis", "other_axis": "the other axis"}
+
+
+def _direction(report: dict) -> list[str]:
+    """The APDC's first call on the probes: accuracy, confusion, its wrong calls by kind, and the
+    same figures on its validation scenes beside them."""
+    if report.get("apdc_direction_accuracy") is None:
+        return []
+    lines = [f"The APDC picks the right direction for {report['apdc_direction_accuracy']:.1%} of the Table II probes."]
+    c, val = report.get("apdc_confusion"), report.get("apdc_validation")
+    if not c:
+        return lines + [""]
+    lines += ["", "The APDC on the Table II probes (rows: the true shortest way out; columns: its choice):", "",
+              "| true way out | " + " | ".join(c["labels"]) + " |", "|---|" + "---|" * len(c["labels"])]
+    lines += [f"| {name} | " + " | ".join(str(v) for v in row) + " |" for name, row in zip(c["labels"], c["matrix"])]
+    if "wrong_by_kind" in c:
+        lines += ["", "Its wrong first calls by kind, on the probes and on its own validation scenes (held-out "
+                  "people):", "", "| wrong call | probes | validation scenes |", "|---|---|---|"]
+
+        def cell(block, kind):
+            if not block:
+                return ""
+            share = block["wrong_share_by_kind"][kind]
+            return f"{block['wrong_by_kind'][kind]}" + ("" if share is None else f" ({share:.0%})")
+        lines += [f"| {words} | {cell(c, kind)} | {cell(val, kind)} |" for kind, words in WRONG_KINDS.items()]
+        calls = sum(map(sum, c["matrix"]))
+        lines.append(f"| all wrong | {c['wrong']} of {calls} | "
+                     + (f"{val['wrong']} of {val['calls']} |" if val else " |"))
+        if val:
+            lines += ["", f"On its validation scenes the APDC is right {val['accuracy']:.1%} of the time ("
+                      + ", ".join(f"{k} {v:.0%}" for k, v in val["by_way_out"].items() if v is not None)
+                      + "); on the probes " + f"{report['apdc_direction_accuracy']:.1%}."]
+    return lines + [""]
 
 
 def _share(value) -> str:

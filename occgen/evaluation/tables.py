@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.progress import Progress, plan
-from . import active, methods, misses, statistics, verification
+from . import active, direction, methods, misses, statistics, verification
 from .names import level_prefix, method_prefix
 from .paper import CLAIM
 from .verification import squared_distance
@@ -142,10 +142,12 @@ def _breakdown(groups: np.ndarray, names: list[str], per_pair: dict[str, np.ndar
                          for m, v in per_pair.items()}}
 
 
-def by_group(spread: tuple[float, float], drawn: np.ndarray, labels: np.ndarray, labels_of: tuple[str, ...],
+def by_group(spread: tuple[float, float], drawn: np.ndarray, labels: np.ndarray, move_set,
              right_by_step: dict, chosen: np.ndarray | None) -> dict:
     """Table II broken down by the level each probe was drawn at and by its true way out; the
-    APDC's direction accuracy in each group, overall, and its confusion."""
+    APDC's direction accuracy in each group, overall, and its confusion with its wrong calls by
+    kind (:mod:`.direction`)."""
+    labels_of = move_set.names
     edges = _bins(spread)
     level_names = [f"{100 * a:g}-{100 * b:g}%" for a, b in zip(edges[:-1], edges[1:])]
     level_group = np.clip(np.digitize(drawn, edges[1:-1]), 0, len(level_names) - 1)
@@ -162,9 +164,10 @@ def by_group(spread: tuple[float, float], drawn: np.ndarray, labels: np.ndarray,
         by_level["apdc_direction_accuracy"] = _breakdown(level_group, level_names, hit)["accuracy"]["apdc"]
         by_way_out["apdc_direction_accuracy"] = _breakdown(way_out_group, way_out_names, hit)["accuracy"]["apdc"]
         direction_accuracy = float(hit["apdc"].mean())
-        matrix = np.zeros((len(labels_of), len(labels_of)), np.int64)
-        np.add.at(matrix, (labels, chosen), 1)
+        matrix = direction.confusion(labels, chosen, len(move_set))
         confusion = {"labels": list(labels_of), "matrix": matrix.tolist(),
-                     "rows": "the true shortest way out", "columns": "the APDC's choice"}
+                     "rows": "the true shortest way out", "columns": "the APDC's choice",
+                     **{k: v for k, v in direction.from_confusion(matrix, move_set).items()
+                        if k in ("wrong", "wrong_by_kind", "wrong_share_by_kind")}}
     return {"by_level": by_level, "by_way_out": by_way_out, "direction_accuracy": direction_accuracy,
             "confusion": confusion}

@@ -458,12 +458,9 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
         def __init__(self, none_at):
             self.none_at = none_at
 
-        def features(self, keys, render):
-            return None, np.array([[abs(k[2])] for k in keys], np.float32)
-
-        def log_probabilities(self, flat):
-            p = np.array([self.none_at(float(x)) for x in flat[:, 0]])
-            return np.log(np.stack([p, 1 - p, 0 * p + 1e-9, 0 * p + 1e-9, 0 * p + 1e-9], 1))
+        def features(self, keys, render):  # (embeddings, the APDC's log-probabilities) of the views
+            p = np.array([self.none_at(abs(float(k[2]))) for k in keys])
+            return None, np.log(np.stack([p, 1 - p, 0 * p + 1e-9, 0 * p + 1e-9, 0 * p + 1e-9], 1))
 
         def ratios(self, x_t, x_next, mr=None):
             return np.full(len(x_t), 0.5)
