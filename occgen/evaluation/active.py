@@ -23,6 +23,7 @@ of the full method):
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,8 +84,13 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, setting
     if drawn is None:
         return Probe(Scene(face, None, 0.0, 0.0, gain), 0, 0.0, 0.0, placed=False)
     _, mask = camera.view(drawn.view)
+    drawn.view.release()  # thousands of probes wait for their views: each keeps its 8-bit occluder only
     return Probe(drawn.view, drawn.label, drawn.distances[drawn.label - 1],
                  template.occlusion(mask, settings.occlusion_of), occluders=len(drawn.placed))
+
+
+#: scenes whose float layers a session keeps (a few hundred megabytes at most)
+LAYERS_KEPT = 256
 
 
 class Session:
@@ -98,6 +104,7 @@ class Session:
         self.mr = mr.to(device) if mr is not None else None
         self.apdc_mirror = apdc_mirror
         self._cache: dict = {}  # a view's key -> (unit embedding, the APDC's log-probabilities or None)
+        self._layers: OrderedDict = OrderedDict()  # the scenes whose float layers are kept, the latest last
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
@@ -148,6 +155,18 @@ class Session:
         logp = None if self.feature_map is None or self.apdc is None else np.stack([self._cache[k][1] for k in keys])
         return emb, logp
 
+    def keep_layers(self, scene: Scene) -> None:
+        """Keep the float layers of the scene just rendered, and of the :data:`LAYERS_KEPT` scenes
+        rendered before it: a method renders each probe a few times in a row, and thousands of
+        probes' layers would take gigabytes (the oldest are let go, and computed again if needed)."""
+        key = id(scene)
+        if key in self._layers:
+            self._layers.move_to_end(key)
+            return
+        self._layers[key] = scene
+        if len(self._layers) > LAYERS_KEPT:
+            self._layers.popitem(last=False)[1].release()
+
     def log_probabilities(self, flat: np.ndarray) -> np.ndarray:
         """The APDC's log-softmax over the moves, (N, moves) (in logs: a confident softmax saturates)."""
         import torch
@@ -177,14 +196,16 @@ def _key(probes: list[Probe], tag, i: int, offset) -> tuple:
     return (tag, i, round(float(offset[0]), 6), round(float(offset[1]), 6))
 
 
-def _view(probes: list[Probe]):
+def _view(probes: list[Probe], session: Session):
     faces = {q.face: q.scene.face for q in probes if q.face is not None}
 
     def render(key):
         if key[0] == "face":
             return faces[key[1]]
         _, i, dx, dy = key
-        return camera.view(probes[i].scene, (dx, dy), with_mask=False)[0]
+        view = camera.view(probes[i].scene, (dx, dy), with_mask=False)[0]
+        session.keep_layers(probes[i].scene)
+        return view
     return render
 
 
@@ -205,7 +226,7 @@ def run_apdc(session: Session, probes: list[Probe], tag, steps: int, step: float
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     vectors = session.move_set.vectors
     active = np.ones(n, bool)
-    render = _view(probes)
+    render = _view(probes, session)
     for _ in range(steps):
         idx = np.flatnonzero(active)
         if not len(idx):
@@ -234,7 +255,7 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
     vectors = session.move_set.vectors
-    render = _view(probes)
+    render = _view(probes, session)
     active = np.arange(n)
     for round_ in range(rounds):
         if not len(active):
@@ -273,8 +294,8 @@ def run_oracle(probes: list[Probe], move_set: MoveSet = moves.AXIS) -> Outcome:
 
 def directions_at_start(session: Session, probes: list[Probe], tag) -> np.ndarray:
     """The APDC's pick for every probe from its own pose (offset 0), its views cached under ``tag``."""
-    return session.features([_key(probes, tag, i, (0.0, 0.0)) for i in range(len(probes))], _view(probes))[1].argmax(1)
+    return session.features([_key(probes, tag, i, (0.0, 0.0)) for i in range(len(probes))], _view(probes, session))[1].argmax(1)
 
 
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
-    return session.features([_key(probes, tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes))[0]
+    return session.features([_key(probes, tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes, session))[0]

@@ -57,6 +57,12 @@ class Scene:
         """The layer's alpha plane alone, contiguous: (h + 2, w + 2, 1) float32."""
         return np.ascontiguousarray(self.layer[..., 3:])
 
+    def release(self) -> None:
+        """Let go of the float layers computed for its views (16 bytes a pixel of the occluder, a
+        megabyte or two for a large one); the next view computes them again, to the same values."""
+        self.__dict__.pop("layer", None)
+        self.__dict__.pop("alpha_layer", None)
+
 
 def make_occluder(object_rgba: np.ndarray, width: int, height: int, soften: float = 0.8) -> np.ndarray:
     """Resize an object to ``width`` x ``height`` and soften its edges; return straight RGBA uint8.

@@ -1,14 +1,12 @@
-"""The protocol's faces aligned once: the cache by fingerprint, the workers, and the APDC's wrong
-calls by kind."""
+"""The protocol's faces aligned once: the cache by fingerprint, the workers."""
 
 import shutil
 
 import numpy as np
 import pytest
 
-from occgen.evaluation import aligned, direction
+from occgen.evaluation import aligned
 from occgen.evaluation.protocols import read_lfw, write_lfw_pairs
-from occgen.sim import moves
 
 from conftest import LFW
 
@@ -72,28 +70,3 @@ def test_a_cache_that_cannot_be_written_does_not_stop_the_run(tmp_path, lfw_pair
     blocked.write_text("a file where the cache folder would be")
     faces, _, _, kept = aligned.align_faces(pairs, False, cache_dir=blocked)
     assert kept["reused"] == 0 and any(f is not None for f in faces.values())
-
-
-def test_wrong_calls_by_kind_on_axis_and_diagonal_moves():
-    axis = moves.AXIS
-    names = list(axis.names)
-    left, right, up, down = (names.index(n) for n in ("left", "right", "up", "down"))
-    assert direction.kind_of(left, left, axis.vectors) is None
-    assert direction.kind_of(left, 0, axis.vectors) == "none_for_a_move"
-    assert direction.kind_of(0, up, axis.vectors) == "move_for_none"
-    assert direction.kind_of(left, right, axis.vectors) == "opposite_side"
-    assert direction.kind_of(up, down, axis.vectors) == "opposite_side"
-    assert direction.kind_of(left, down, axis.vectors) == "other_axis"
-    labels = np.array([left, left, left, right, up, 0, 0])
-    chosen = np.array([left, right, down, right, 0, 0, left])
-    got = direction.from_confusion(direction.confusion(labels, chosen, len(axis)), axis)
-    assert got["calls"] == 7 and got["wrong"] == 4 and got["accuracy"] == pytest.approx(3 / 7)
-    assert got["wrong_by_kind"] == {"none_for_a_move": 1, "move_for_none": 1, "opposite_side": 1, "other_axis": 1}
-    assert got["by_way_out"]["left"] == pytest.approx(1 / 3) and got["by_way_out"]["down"] is None
-    diagonal = moves.move_set("diagonal")
-    d = list(diagonal.names)
-    assert direction.kind_of(d.index("up-left"), d.index("down-right"), diagonal.vectors) == "opposite_side"
-    assert direction.kind_of(d.index("up-left"), d.index("up"), diagonal.vectors) == "other_axis"
-    # the checkpoint's validation confusion gives the same figures; a matrix of another shape none
-    assert direction.validation({"confusion": direction.confusion(labels, chosen, len(axis)).tolist()}, axis) == got
-    assert direction.validation({"confusion": [[1]]}, axis) is None and direction.validation(None, axis) is None

@@ -188,6 +188,17 @@ def test_eval_end_to_end_on_lfw_photos(tmp_path, small_models, sample_objects):
     assert report["table2"]["4"]["apdc_1"]["travel"] < report["table2"]["8"]["apdc_1"]["travel"]
     assert report["probes_not_placed"] == {"0": 0, "0.5": 0, "table2": 0}
     assert report["alignment"].get("not_found", 0) == 0 and report["alignment"]["unreadable"] == 1
+    assert report["alignment_cache"]["reused"] + report["alignment_cache"]["aligned"] == sum(report["alignment"].values())
+    assert list(report["seconds_by_part"]) == ["setup", "align", "first faces", "table I", "table II", "probes drawn"]
+    assert sum(report["seconds_by_part"].values()) <= report["seconds"] + 0.1
+    # the APDC's wrong first calls, by kind, recounted from its confusion; its validation scenes' beside
+    confusion = np.array(report["apdc_confusion"]["matrix"])
+    kinds = report["apdc_confusion"]["wrong_by_kind"]
+    assert sum(kinds.values()) == report["apdc_confusion"]["wrong"] == confusion.sum() - np.trace(confusion)
+    assert kinds["none_for_a_move"] == confusion[1:, 0].sum() and kinds["move_for_none"] == confusion[0, 1:].sum()
+    val = report["apdc_validation"]
+    assert val["calls"] == sum(map(sum, json.loads((apdc.parent / "apdc.metrics.json").read_text())["confusion"]))
+    assert "validation scenes" in (out / "report.md").read_text()
     # eval follows the measure of the APDC's training scenes (composed at compose's default, the
     # crop's): so the probes take those scenes' occluder sizes, and say so
     # every miss of the full method is put down to one cause, recounted here from the per-pair table
@@ -464,6 +475,9 @@ def test_the_closed_loops_stopping_rule_is_fitted_on_validation_scenes_and_obeye
 
         def ratios(self, x_t, x_next, mr=None):
             return np.full(len(x_t), 0.5)
+
+        def keep_layers(self, scene):
+            pass
 
     scene = active.Scene(np.zeros((112, 112, 3), np.uint8), None, 0.0, 0.0, 2.0)
     probes = [active.Probe(scene, 1, 8.0, 0.3)]

@@ -1,0 +1,144 @@
+"""Why the APDC is right more often on its validation scenes than on eval's probes: its first call
+on probes drawn as eval draws Table II's, then with one thing changed at a time.
+
+    python scripts/direction_study.py MODELS [--pairs lfw-dev-folds3-9] [--objects DIR] [--out FILE]
+
+MODELS is a folder with apdc.pt (train apdc's); ``--objects`` the folder that holds
+``objects_train`` and ``objects_val`` (default: MODELS' parent, where scripts/evaldoc/scaling.py
+keeps them).  The probes are the pairs' second faces (folds 3-9 by default: the development
+folds; fold 10 is not looked at), one each, seeded by the pair's place as eval seeds Table II's.
+
+The ways, each one change from ``eval's probes``:
+
+``eval's probes``             val objects, the folds' faces, levels uniform over 20-60%, raw pixels
+``train objects``             the objects the APDC was trained on
+``JPEG views``                each view JPEG-encoded at compose's quality (95) and decoded, as the
+                              training views are stored
+``validation people``         the faces of the APDC's validation people (lfw-train), aligned by
+                              eval's path, several probes a face
+``validation people, train objects, JPEG``  the three together: what the validation scenes are
+``mirror read``               eval's probes, the APDC reading each view and its mirror (--apdc-mirror)
+
+Each gives the direction accuracy, by level and by true way out, and the wrong calls by kind; the
+validation scenes' figures (from the checkpoint) are printed beside them.  The figures go to
+``--out`` as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = Path(os.environ.get("OCCGEN_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+from occgen.core import imageio  # noqa: E402
+from occgen.evaluation import active, aligned, direction, protocols  # noqa: E402
+from occgen.evaluation.config import EvalConfig  # noqa: E402
+from occgen.evaluation.probes import EVAL_STAGE, Objects, measure_of, probe_distribution  # noqa: E402
+from occgen.inputs.objectpack import default_cache_dir  # noqa: E402
+from occgen.models.device import cpu_description  # noqa: E402
+from occgen.robot import ActivePolicy  # noqa: E402
+from occgen.sim import camera  # noqa: E402
+
+LEVELS = (0.2, 0.3, 0.4, 0.5, 0.6)
+
+
+def probes_of(faces: list[np.ndarray], seeds: list[int], settings, objects, move_set, seed: int = 0) -> list:
+    """One Table II probe of each face, seeded as eval seeds them (its place ``seeds[i]``)."""
+    out = []
+    for face, place in zip(faces, seeds):
+        rng = np.random.default_rng([seed, EVAL_STAGE, int(place), 0])
+        level = float(rng.uniform(0.2, 0.6))
+        out.append((level, active.make_probe(face, level, rng, settings, objects, move_set)))
+    return out
+
+
+def first_calls(session: active.Session, probes: list, jpeg: bool = False, tag: str = "s") -> np.ndarray:
+    """The APDC's first call on each probe from its own pose."""
+    def render(key):
+        view = camera.view(probes[key[1]][1].scene, (0.0, 0.0), with_mask=False)[0]
+        return imageio.decode_rgb(imageio.encode_jpeg(view, 95)) if jpeg else view
+    return session.features([(tag, i) for i in range(len(probes))], render)[1].argmax(1)
+
+
+def figures(probes: list, calls: np.ndarray, move_set) -> dict:
+    labels = np.array([p.label for _, p in probes])
+    placed = np.array([p.placed for _, p in probes])
+    levels = np.array([lv for lv, _ in probes])
+    labels, calls, levels = labels[placed], calls[placed], levels[placed]
+    got = direction.from_confusion(direction.confusion(labels, calls, len(move_set)), move_set)
+    got["by_level"] = {f"{100 * a:.0f}-{100 * b:.0f}%": float((calls == labels)[(levels >= a) & (levels < b)].mean())
+                       for a, b in zip(LEVELS[:-1], LEVELS[1:]) if ((levels >= a) & (levels < b)).any()}
+    got["probes"] = int(placed.sum())
+    return got
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models")
+    ap.add_argument("--pairs", default=str(DATA / "lfw-dev-folds3-9"))
+    ap.add_argument("--objects", default=None)
+    ap.add_argument("--faces", default=str(DATA / "lfw-train"), help="the APDC's training face folder")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    started = time.perf_counter()
+    models = Path(args.models)
+    objects_dir = Path(args.objects) if args.objects else models.parent
+    policy = ActivePolicy(str(models))
+    ck, move_set = policy.checkpoint, policy.move_set
+    session = policy.session
+    val_folder = str(objects_dir / "objects_val")
+    cfg = EvalConfig(protocol="lfw", pairs=str(Path(args.pairs) / "pairs.txt"), images=val_folder, objects=val_folder)
+    cfg = cfg.replace(occlusion_of=measure_of(cfg, ck)[0])
+    settings, _ = probe_distribution(cfg, ck.get("scene_distribution"), move_set)
+    pairs = protocols.read_pairs("lfw", cfg.pairs, str(Path(args.pairs) / "lfw-deepfunneled"))
+    faces = aligned.align_faces(pairs, False, workers=2, cache_dir=default_cache_dir())[0]
+    blank = np.zeros((112, 112, 3), np.uint8)
+    fold_faces = [faces[p.second.key] if faces[p.second.key] is not None else blank for p in pairs]
+    places = list(range(len(pairs)))
+    # the APDC's validation people, aligned as eval aligns: several probes a face, as many as the folds'
+    val_people = set(ck["metrics"]["val_identities"])
+    people = [protocols.Pair(protocols.Face(f"{d.name}/{f.name}", str(f)), protocols.Face(f"{d.name}/{f.name}", str(f)),
+                             True) for d in sorted(Path(args.faces).iterdir()) if d.name in val_people
+              for f in sorted(d.iterdir())]
+    val_faces_by_key = aligned.align_faces(people, False, workers=2, cache_dir=default_cache_dir())[0]
+    val_faces = [v for v in val_faces_by_key.values() if v is not None]
+    repeat = [val_faces[i % len(val_faces)] for i in range(len(pairs))]
+    val_objects, train_objects = Objects(val_folder, "val"), Objects(str(objects_dir / "objects_train"), "train")
+    ways = {
+        "eval's probes": (fold_faces, val_objects, False, False),
+        "train objects": (fold_faces, train_objects, False, False),
+        "JPEG views": (fold_faces, val_objects, True, False),
+        "validation people": (repeat, val_objects, False, False),
+        "validation people, train objects, JPEG": (repeat, train_objects, True, False),
+        "mirror read": (fold_faces, val_objects, False, True),
+    }
+    results = {"validation scenes": direction.validation(ck["metrics"], move_set)}
+    for n, (name, (face_set, objects, jpeg, mirror)) in enumerate(ways.items()):
+        session.apdc_mirror = mirror
+        probes = probes_of(face_set, places, settings, objects, move_set)
+        results[name] = figures(probes, first_calls(session, probes, jpeg, tag=f"w{n}"), move_set)
+        r = results[name]
+        print(f"{name}: {r['accuracy']:.3f} of {r['probes']}; by level "
+              + ", ".join(f"{k} {v:.2f}" for k, v in r["by_level"].items()) + "; wrong by kind "
+              + ", ".join(f"{k} {v}" for k, v in r["wrong_by_kind"].items()), flush=True)
+    v = results["validation scenes"]
+    print(f"validation scenes: {v['accuracy']:.3f} of {v['calls']}; wrong by kind "
+          + ", ".join(f"{k} {n}" for k, n in v["wrong_by_kind"].items()))
+    results["made"] = {"cpu": cpu_description(), "minutes": round((time.perf_counter() - started) / 60, 1),
+                       "models": str(models), "pairs": args.pairs, "faces": len(val_faces)}
+    print(f"{cpu_description()}, {results['made']['minutes']} min")
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

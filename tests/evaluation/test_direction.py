@@ -1,0 +1,65 @@
+"""The APDC's first call as a figure: its wrong calls by kind, and the mirrored read."""
+
+import numpy as np
+import pytest
+
+from occgen.evaluation import active, direction
+from occgen.sim import moves
+
+
+def test_wrong_calls_by_kind_on_axis_and_diagonal_moves():
+    axis = moves.AXIS
+    names = list(axis.names)
+    left, right, up, down = (names.index(n) for n in ("left", "right", "up", "down"))
+    assert direction.kind_of(left, left, axis.vectors) is None
+    assert direction.kind_of(left, 0, axis.vectors) == "none_for_a_move"
+    assert direction.kind_of(0, up, axis.vectors) == "move_for_none"
+    assert direction.kind_of(left, right, axis.vectors) == "opposite_side"
+    assert direction.kind_of(up, down, axis.vectors) == "opposite_side"
+    assert direction.kind_of(left, down, axis.vectors) == "other_axis"
+    labels = np.array([left, left, left, right, up, 0, 0])
+    chosen = np.array([left, right, down, right, 0, 0, left])
+    got = direction.from_confusion(direction.confusion(labels, chosen, len(axis)), axis)
+    assert got["calls"] == 7 and got["wrong"] == 4 and got["accuracy"] == pytest.approx(3 / 7)
+    assert got["wrong_by_kind"] == {"none_for_a_move": 1, "move_for_none": 1, "opposite_side": 1, "other_axis": 1}
+    assert got["by_way_out"]["left"] == pytest.approx(1 / 3) and got["by_way_out"]["down"] is None
+    diagonal = moves.move_set("diagonal")
+    d = list(diagonal.names)
+    assert direction.kind_of(d.index("up-left"), d.index("down-right"), diagonal.vectors) == "opposite_side"
+    assert direction.kind_of(d.index("up-left"), d.index("up"), diagonal.vectors) == "other_axis"
+    # the checkpoint's validation confusion gives the same figures; a matrix of another shape none
+    assert direction.validation({"confusion": direction.confusion(labels, chosen, len(axis)).tolist()}, axis) == got
+    assert direction.validation({"confusion": [[1]]}, axis) is None and direction.validation(None, axis) is None
+
+
+class _Recognizer:
+    """A recognizer whose map is the crop, coarsened: what the APDC reads moves with the pixels."""
+
+    id = "fake:coarse"
+
+    def __call__(self, faces, maps=()):
+        faces = np.asarray(faces, np.float32) / 255
+        return faces.reshape(len(faces), -1)[:, :16] + 1, {m: faces[:, ::8, ::8, :] for m in maps}
+
+
+def test_the_mirrored_read_sees_a_mirrored_view_as_the_view_with_left_and_right_swapped():
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    apdc = torch.nn.Linear(14 * 14 * 3, len(moves.AXIS))
+    views = np.random.default_rng(1).integers(0, 256, (6, 112, 112, 3), dtype=np.uint8)
+    mirrored = np.ascontiguousarray(views[:, :, ::-1])
+    swap = moves.AXIS.mirror_labels
+    plain = active.Session(_Recognizer(), "map", apdc, move_set=moves.AXIS)
+    both = active.Session(_Recognizer(), "map", apdc, move_set=moves.AXIS, apdc_mirror=True)
+    _, one = plain.read(views)
+    _, one_mirrored = plain.read(mirrored)
+    _, read = both.read(views)
+    _, read_mirrored = both.read(mirrored)
+    assert not np.allclose(one_mirrored, one[:, swap], atol=1e-3)  # a plain APDC is not symmetric
+    np.testing.assert_allclose(read_mirrored, read[:, swap], atol=1e-5)
+    np.testing.assert_allclose(np.exp(read).sum(1), 1.0, atol=1e-5)  # still log-probabilities
+    # the average of the two reads, in probability
+    np.testing.assert_allclose(np.exp(read), (np.exp(one) + np.exp(one_mirrored[:, swap])) / 2, atol=1e-5)
+    # the session's cache serves the combined read to every method
+    got = both.features([("v", i) for i in range(len(views))], lambda key: views[key[1]])[1]
+    np.testing.assert_allclose(got, read, atol=1e-6)
