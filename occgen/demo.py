@@ -56,8 +56,8 @@ class DemoResult:
 
 def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, train: bool = True, evaluate: bool = True,
              quick: bool = False, recognizer: str | None = None, occlusion_of: str = "image", seed: int = 0,
-             precision: str = "auto", moves: str = "axis", occluders: tuple[int, int] = (1, 1), progress: Progress | None = None,
-             log: Callable[[str], None] = lambda s: None) -> DemoResult:
+             precision: str = "auto", moves: str = "axis", occluders: tuple[int, int] = (1, 1), compare_mr: bool = False,
+             progress: Progress | None = None, log: Callable[[str], None] = lambda s: None) -> DemoResult:
     """Run every stage on the shipped sample into ``out``; return the manifests by stage.
 
     ``progress`` (:mod:`occgen.core.progress`) is planned once for each piece of work of each step,
@@ -65,9 +65,9 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
     With ``train`` (the default) the demo goes on in the paper's order: embed x_t with
     ``recognizer`` (``dlib`` or ``sface``; by default :data:`occgen.models.recognizers.DEFAULT`), train
     the APDC, render trial moves the way the frozen APDC points (``pairs_apdc``), train the MR on
-    those (``mr.pt``) and, to compare, one on trials along the label (``mr_label.pt``); and with
-    ``evaluate`` it verifies pairs of the held-out people under occlusion (Tables I, II), both MRs
-    on the same probes.
+    those (``mr.pt``) and, with ``compare_mr``, one on trials along the label (``mr_label.pt``) to
+    compare; and with ``evaluate`` it verifies pairs of the held-out people under occlusion
+    (Tables I, II), both MRs on the same probes where there are two.
     ``occlusion_of`` says what the scenes' and the tables' occlusion is a share of: ``image`` (the
     whole crop, every stage's default) or ``region`` (the face region).
     ``seed`` seeds every stage (compose, render, training, the probes) and ``precision`` (auto,
@@ -126,12 +126,14 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
             f"{c['apdc_wrong']} of {c['occluded_scenes']} occluded scenes and saw none on {c['apdc_none']}")
         metrics["mr"] = timed("train mr", _train, "mr", training.MrConfig(data=str(out / "pairs_apdc"), **epochs),
                               out, progress, log)
-        metrics["mr_label"] = timed("train mr (label trials)", _train, "mr",
-                                    training.MrConfig(data=str(out / "pairs"), **epochs), out, progress, log,
-                                    name="mr_label")
+        if compare_mr:
+            metrics["mr_label"] = timed("train mr (label trials)", _train, "mr",
+                                        training.MrConfig(data=str(out / "pairs"), **epochs), out, progress, log,
+                                        name="mr_label")
         if evaluate:
             metrics["eval"] = timed("eval", _evaluate, out, sample, progress, log, overwrite,
-                                    40 if quick else None, recognizer, occlusion_of, seed, precision, occluders)
+                                    40 if quick else None, recognizer, occlusion_of, seed, precision, occluders,
+                                    compare_mr)
     sheets = timed("preview", lambda: [write_sheet(str(out / "scenes"), str(out / "scenes_preview.png"), n=64),
                                        write_sheet(str(out / "pairs"), str(out / "pairs_preview.png"), n=24)])
     seconds["total"] = round(time.perf_counter() - started, 2)
@@ -140,20 +142,21 @@ def run_demo(out: str | Path, *, workers: int = 1, overwrite: bool = False, trai
 
 def _evaluate(out: Path, sample: Path, progress, log, overwrite: bool, max_pairs: int | None,
               recognizer: str, occlusion_of: str, seed: int = 0, precision: str = "auto",
-              occluders: tuple[int, int] = (1, 1)) -> dict:
+              occluders: tuple[int, int] = (1, 1), compare_mr: bool = False) -> dict:
     """Tables I and II on pairs of the people the models never saw, occluded by val objects."""
     pairs = out / "eval_pairs.txt"
     write_lfw_pairs(str(pairs), str(sample / "faces"), list(EVAL_IDENTITIES), seed=0)
     cfg = evaluation.EvalConfig(protocol="lfw", pairs=str(pairs), images=str(sample / "faces"),
                                 objects=str(out / "objects_val"), apdc=str(out / "apdc.pt"), mr=str(out / "mr.pt"),
-                                compare_mr=str(out / "mr_label.pt"), max_pairs=max_pairs, recognizer=recognizer,
+                                compare_mr=str(out / "mr_label.pt") if compare_mr else None, max_pairs=max_pairs,
+                                recognizer=recognizer,
                                 occlusion_of=occlusion_of, seed=seed, precision=precision, occluders=occluders)
     # what the report is made from: a resume whose models, objects, pairs and config are all the same
     # keeps the report an earlier run made, as it keeps the checkpoints
     made_from = {"config": json.loads(json.dumps(cfg.to_dict())), "objects_val": folder_fingerprint(cfg.objects),
                  "pairs": hashlib.sha256(pairs.read_bytes()).hexdigest(),
                  **{name: hashlib.sha256((out / name).read_bytes()).hexdigest()
-                    for name in ("apdc.pt", "mr.pt", "mr_label.pt")}}
+                    for name in ("apdc.pt", "mr.pt", "mr_label.pt") if name != "mr_label.pt" or compare_mr}}
     record, report_file = out / "eval_made_from.json", out / "eval" / "report.json"
     if not overwrite and record.is_file() and report_file.is_file():
         try:

@@ -1,12 +1,13 @@
 """Time `make demo`'s command from a fresh environment and write the figure the README states.
 
-    python scripts/time_demo.py            # runs the demo (a few minutes), then writes both files
-    python scripts/time_demo.py --render   # rewrites the README's sentence from the stored timing
+    python scripts/time_demo.py [--runs 3]   # runs the demo RUNS times (a few minutes), then writes both files
+    python scripts/time_demo.py --render     # rewrites the README's sentence from the stored timing
 
 The demo runs as `occgen demo --out DIR` in a fresh folder with a fresh cache folder
 (``OCCGEN_CACHE_DIR``), as on a machine that has just installed occgen (the install itself is not
-timed).  The seconds of each step and the whole command's wall time, with the CPU and its core
-count, go to docs/demo-timing.json; the README's sentence between its ``demo-time`` markers is
+timed), ``--runs`` times one after another.  The median run's seconds of each step and its wall
+time, the range of the runs' wall times, the CPU and its core count go to
+docs/demo-timing.json; the README's sentence between its ``demo-time`` markers is
 rendered from that file, and tests/docs/test_docs.py checks that it is.
 """
 
@@ -30,7 +31,7 @@ README = ROOT / "README.md"
 MARKER = re.compile(r"(<!-- demo-time -->)(.*?)(<!-- /demo-time -->)", re.S)
 
 
-def measure() -> dict:
+def measure_once() -> dict:
     with tempfile.TemporaryDirectory(prefix="occgen-demo-time-") as work:
         env = dict(os.environ, OCCGEN_CACHE_DIR=str(Path(work) / "cache"), OCCGEN_PROGRESS="none")
         command = [sys.executable, "-m", "occgen.cli.main", "demo", "--out", str(Path(work) / "demo-out")]
@@ -44,17 +45,34 @@ def measure() -> dict:
     for part in line[len("seconds by step: "):].split(", "):
         name, _, value = part.rpartition(" ")
         steps[name] = float(value)
-    return {"command": "occgen demo --out demo-out", "seconds": round(wall, 1), "steps": steps, "cpu": cpu_description(),
+    return {"seconds": round(wall, 1), "steps": steps}
+
+
+def measure(runs: int) -> dict:
+    done = sorted((measure_once() for _ in range(runs)), key=lambda r: r["seconds"])
+    median = done[len(done) // 2]
+    return {"command": "occgen demo --out demo-out", "seconds": median["seconds"], "steps": median["steps"],
+            "runs": runs, "range": [done[0]["seconds"], done[-1]["seconds"]], "cpu": cpu_description(),
             "cores": os.cpu_count(), "measured": time.strftime("%Y-%m-%d"),
-            "how": "python scripts/time_demo.py (a fresh output folder and cache folder; the install not timed)"}
+            "how": "python scripts/time_demo.py (a fresh output folder and cache folder each run; the install not "
+                   "timed; nothing else running)"}
+
+
+def _clock(seconds: float) -> str:
+    minutes, seconds = divmod(round(seconds), 60)
+    return f"{minutes} min {seconds:02d} s" if minutes else f"{seconds} s"
 
 
 def sentence(timing: dict) -> str:
-    minutes, seconds = divmod(round(timing["seconds"]), 60)
     longest = sorted(timing["steps"].items(), key=lambda kv: -kv[1])[:3]
     steps = ", ".join(f"{name} {value:.0f} s" for name, value in longest)
-    return (f"It takes {minutes} min {seconds:02d} s on {timing['cores']} cores of an {timing['cpu']}, from a fresh "
-            f"environment with the install done (the longest steps: {steps}; measured by `scripts/time_demo.py`)")
+    spread = ""
+    if timing.get("runs", 1) > 1:
+        lo, hi = timing["range"]
+        spread = f" ({_clock(lo)} to {_clock(hi)} over {timing['runs']} runs)"
+    return (f"It took {_clock(timing['seconds'])}{spread} on {timing['cores']} cores of an {timing['cpu']} on "
+            f"{timing['measured']}, from a fresh environment with the install done (the longest steps: {steps}; "
+            "measured by `scripts/time_demo.py`)")
 
 
 def render(timing: dict) -> None:
@@ -68,9 +86,10 @@ def render(timing: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--render", action="store_true", help="only rewrite the README from the stored timing")
+    ap.add_argument("--runs", type=int, default=3, help="demo runs, one after another (the median is stated)")
     args = ap.parse_args()
     if not args.render:
-        TIMING.write_text(json.dumps(measure(), indent=2) + "\n")
+        TIMING.write_text(json.dumps(measure(args.runs), indent=2) + "\n")
     render(json.loads(TIMING.read_text()))
 
 

@@ -532,8 +532,11 @@ def inspect(folder, n_rows, as_json, verify):
 @click.option("--occluders", default="1", show_default=True, metavar="N|A-B",
               help="Objects per occluded scene and per probe, N or a range A-B (at most 3), each from its own "
                    "side.")
+@click.option("--compare-mr", is_flag=True,
+              help="Train a second MR on trials along the label (mr_label.pt) and evaluate it beside the first on "
+                   "the same probes (Table II's row APDC + the second MR).")
 @friendly_errors
-def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision, moves, occluders):
+def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precision, moves, occluders, compare_mr):
     """Run the pipeline on the small sample that occgen ships, into OUT.
 
     extract (train and val objects) -> compose 600 scenes -> render pairs -> embed x_t with
@@ -548,7 +551,8 @@ def demo(out, workers, overwrite, quick, recognizer, occlusion_of, seed, precisi
     try:
         result = run_demo(out, workers=workers, overwrite=overwrite, quick=quick, recognizer=recognizer,
                           occlusion_of=occlusion_of, seed=seed, precision=precision, moves=moves,
-                          occluders=counts_text(None, None, occluders), progress=bars, log=click.echo)
+                          occluders=counts_text(None, None, occluders), compare_mr=compare_mr, progress=bars,
+                          log=click.echo)
     finally:
         bars.close()
     click.echo("seconds by step: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items() if k != "total"))

@@ -73,7 +73,7 @@ MAIN_METHODS = ("baseline", "apdc_1", "apdc_2", "apdc_3", "apdc_mr", "apdc_mr_3"
 def demo_command(run: str, out: Path, *extra: str) -> list[str]:
     recognizer, measure = RUNS[run]
     return ["demo", "--recognizer", recognizer, "--occlusion-of", measure, "--seed", str(SEED), "--precision",
-            PRECISION, "--out", str(out), *extra]
+            PRECISION, "--compare-mr", "--out", str(out), *extra]
 
 
 def eval_command(run: str, demo: Path, report: Path, pairs: Path, images: Path, *extra: str) -> list[str]:

@@ -1,4 +1,5 @@
-"""The APDC's first call as a figure: its wrong calls by kind, and the mirrored read."""
+"""The evaluation's session: the APDC's first call and its wrong calls by kind, the mirrored read,
+and what it keeps of thousands of probes."""
 
 import numpy as np
 import pytest
@@ -63,3 +64,40 @@ def test_the_mirrored_read_sees_a_mirrored_view_as_the_view_with_left_and_right_
     # the session's cache serves the combined read to every method
     got = both.features([("v", i) for i in range(len(views))], lambda key: views[key[1]])[1]
     np.testing.assert_allclose(got, read, atol=1e-6)
+
+
+def test_a_session_keeps_the_float_layers_of_its_latest_scenes_only(monkeypatch):
+    torch = pytest.importorskip("torch")
+    from occgen.evaluation.protocols import Face, Pair
+    from occgen.sim.scene import DEFAULTS, SCALES, SceneSettings
+
+    monkeypatch.setattr(active, "LAYERS_KEPT", 5)
+    rng = np.random.default_rng(0)
+    objects = [np.dstack([rng.integers(0, 256, (60, 50, 3)), np.full((60, 50), 255)]).astype(np.uint8)]
+    settings = SceneSettings(**{k: DEFAULTS[k] for k in ("gain", "across", "soften", "tolerance", "max_rescales",
+                                                         "max_redraws")}, scale=SCALES["image"], occlusion_of="image")
+    faces = rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8)
+    probes = [active.make_probe(f, 0.3, np.random.default_rng(i), settings, objects) for i, f in enumerate(faces)]
+    assert all(p.placed for p in probes)
+    assert not any("layer" in p.scene.__dict__ or "alpha_layer" in p.scene.__dict__ for p in probes)  # let go
+    torch.manual_seed(0)
+    session = active.Session(_Recognizer(), "map", torch.nn.Linear(14 * 14 * 3, 5))
+    before = [camera_view(p) for p in probes]
+    active.run_apdc(session, probes, "t", 3, 4.0)
+    kept = [p for p in probes if "layer" in p.scene.__dict__]
+    assert 0 < len(kept) <= 5
+    # a view after its layer was let go is the same, to the byte
+    assert all(np.array_equal(camera_view(p), b) for p, b in zip(probes, before))
+    # a probe's own face is one view, whatever role asks for it
+    pairs = [Pair(Face("a"), Face("b"), True)]
+    clear = [active.Probe(active.Scene(faces[0], None, 0.0, 0.0, 2.0), 0, 0.0, 0.0, face="b")]
+    session.features([active.face_key(p.second.key) for p in pairs], lambda key: faces[0])
+    computed = session.computed
+    active.final_embeddings(session, clear, ("t1", 0), active.stay(1))
+    assert session.computed == computed and session.reused >= 1
+
+
+def camera_view(probe):
+    from occgen.sim import camera
+
+    return camera.view(probe.scene, (3.0, -2.0), with_mask=False)[0]
