@@ -59,6 +59,7 @@ class Probe:
     placed: bool = True  # False: no object reached the level after every redraw (counted, reported)
     occluders: int = 0  # objects placed on it
     face: str | None = None  # the key of the face it occludes: its views without an occluder are that face's
+    distances: tuple[float, ...] = ()  # the needed move along each occluding move, in label order
 
 
 #: sides and objects drawn for a probe before it counts as not placed
@@ -86,7 +87,8 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, setting
     _, mask = camera.view(drawn.view)
     drawn.view.release()  # thousands of probes wait for their views: each keeps its 8-bit occluder only
     return Probe(drawn.view, drawn.label, drawn.distances[drawn.label - 1],
-                 template.occlusion(mask, settings.occlusion_of), occluders=len(drawn.placed))
+                 template.occlusion(mask, settings.occlusion_of), occluders=len(drawn.placed),
+                 distances=tuple(float(d) for d in drawn.distances))
 
 
 #: scenes whose float layers a session keeps (a few hundred megabytes at most)

@@ -57,6 +57,26 @@ def from_confusion(matrix, move_set: MoveSet) -> dict:
             "wrong_share_by_kind": {k: (v / wrong if wrong else None) for k, v in kinds.items()}}
 
 
+#: how much longer than the shortest a wrong call's own way out may be and still count as nearly as short
+NEARLY = (1.25, 1.5)
+
+
+def other_ways_out(labels: np.ndarray, chosen: np.ndarray, distances: list) -> dict:
+    """Of the wrong calls of a direction on an occluded probe, how long the chosen direction's
+    own way out is against the shortest (``distances[i]``: probe i's needed move along each
+    occluding move, in label order): the share within each factor of :data:`NEARLY`, and the
+    median factor.  A call whose way out is nearly as short is wrong by the label, not by much:
+    the trial and the MR clear it along that direction at a little more travel."""
+    labels, chosen = np.asarray(labels, np.int64), np.asarray(chosen, np.int64)
+    rows = [i for i in range(len(labels)) if labels[i] != 0 and chosen[i] not in (0, labels[i]) and len(distances[i])]
+    factors = np.array([distances[i][chosen[i] - 1] / max(distances[i][labels[i] - 1], 1e-9) for i in rows])
+    finite = factors[np.isfinite(factors)]
+    return {"calls": len(rows),
+            "within": {f"{f:g}": (float((factors <= f).mean()) if len(rows) else None) for f in NEARLY},
+            "median_factor": float(np.median(finite)) if len(finite) else None,
+            "never_clears": int((~np.isfinite(factors)).sum())}
+
+
 def confusion(labels: np.ndarray, chosen: np.ndarray, classes: int) -> np.ndarray:
     """The (classes, classes) counts of each true way out (rows) against each call (columns)."""
     matrix = np.zeros((classes, classes), np.int64)

@@ -257,6 +257,8 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
         "alignment_cache": kept,
         "apdc_direction_accuracy": groups["direction_accuracy"], "apdc_confusion": groups["confusion"],
         "apdc_validation": direction.validation((apdc_checkpoint or {}).get("metrics"), move_set),
+        "apdc_other_ways_out": None if t2["chosen"] is None else
+        direction.other_ways_out(t2["labels"], t2["chosen"], [q.distances for q in probes]),
         "pairwise": t2["pairwise"], "table2_misses": t2["misses"],
         "closed_loop_rule": models.loop_rule if cfg.mr_rounds > 1 and models.mr is not None else None,
         "views_embedded": session.computed, "views_reused": session.reused,

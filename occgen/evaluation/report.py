@@ -143,6 +143,12 @@ def _direction(report: dict) -> list[str]:
         calls = sum(map(sum, c["matrix"]))
         lines.append(f"| all wrong | {c['wrong']} of {calls} | "
                      + (f"{val['wrong']} of {val['calls']} |" if val else " |"))
+        other = report.get("apdc_other_ways_out")
+        if other and other["calls"]:
+            lines += ["", f"Of its {other['calls']} calls of a wrong direction on an occluded probe, "
+                      + ", ".join(f"{share:.0%} were within {f}x" for f, share in other["within"].items())
+                      + f" of the shortest way out (the median, {other['median_factor']:.2f}x): the direction "
+                      "they chose clears the face too, at that much more travel."]
         if val:
             lines += ["", f"On its validation scenes the APDC is right {val['accuracy']:.1%} of the time ("
                       + ", ".join(f"{k} {v:.0%}" for k, v in val["by_way_out"].items() if v is not None)

@@ -28,6 +28,11 @@ def test_wrong_calls_by_kind_on_axis_and_diagonal_moves():
     d = list(diagonal.names)
     assert direction.kind_of(d.index("up-left"), d.index("down-right"), diagonal.vectors) == "opposite_side"
     assert direction.kind_of(d.index("up-left"), d.index("up"), diagonal.vectors) == "other_axis"
+    # how much longer the chosen direction's own way out is than the shortest, for the wrong moves
+    distances = [(4.0, 5.0, 8.0, 20.0)] * 7  # left, right, up, down
+    other = direction.other_ways_out(labels, chosen, distances)
+    assert other["calls"] == 2  # right for left (5/4), down for left (20/4); none, and a move for none, are not
+    assert other["within"] == {"1.25": 0.5, "1.5": 0.5} and other["median_factor"] == pytest.approx((1.25 + 5) / 2)
     # the checkpoint's validation confusion gives the same figures; a matrix of another shape none
     assert direction.validation({"confusion": direction.confusion(labels, chosen, len(axis)).tolist()}, axis) == got
     assert direction.validation({"confusion": [[1]]}, axis) is None and direction.validation(None, axis) is None
