@@ -43,6 +43,24 @@ class ComposeError(OccgenError, ValueError):
     """Input that makes a compose run meaningless (no objects, no faces)."""
 
 
+#: the counts ``--object-variants`` takes
+VARIANT_COUNTS = (1, 2, 4, 8)
+#: what each variant is called in a row's object_id (the object's id, then this)
+VARIANT_SUFFIX = ("", "#mirrored", "#turned", "#turned-mirrored", "#quarter", "#quarter-mirrored",
+                  "#three-quarters", "#three-quarters-mirrored")
+
+
+def variant(rgba: np.ndarray, k: int) -> np.ndarray:
+    """Variant ``k`` of an object (:data:`VARIANT_SUFFIX`): 0 as it is; odd ones mirrored left to
+    right; 2-3 turned a half, 4-5 a quarter anticlockwise, 6-7 three quarters."""
+    if k == 0:
+        return rgba
+    out = np.rot90(rgba, (0, 2, 1, 3)[k // 2])
+    if k % 2:
+        out = out[:, ::-1]
+    return np.ascontiguousarray(out)
+
+
 @dataclass(frozen=True)
 class ComposeConfig(Config):
     takes_urls = frozenset({"faces", "objects"})
@@ -90,6 +108,10 @@ class ComposeConfig(Config):
     occluders: tuple[int, int] = setting((1, 1), "Objects per occluded sample, N or a range A-B: each comes from its "
                                                  "own side, and their union brings the face to the target occlusion "
                                                  "(they move together, with one parallax gain).", **BOUNDS["occluders"])
+    object_variants: int = setting(1, "Ways each object is drawn: 1, as extracted; 2, also mirrored left to right; "
+                                      "4, also turned upside down, and that mirrored; 8, also turned a quarter each "
+                                      "way, and those mirrored. More variants show the models more occluders than "
+                                      "the objects folder holds.", kind="int", min=1, max=8)
     jpeg_quality: int = setting(95, "JPEG quality of the occluded view.", kind="int", min=1, max=100)
     samples_per_shard: int = setting(1000, "Samples per output shard (the unit of parallel work and of resume).",
                                      kind="int", min=1, max=100_000)
@@ -103,6 +125,8 @@ class ComposeConfig(Config):
                            factory=dict)
 
     def check(self) -> None:
+        if self.object_variants not in VARIANT_COUNTS:
+            raise ConfigError("object_variants", self.object_variants, "must be 1, 2, 4 or 8")
         if self.scale is None:  # the measure's own range, recorded as such
             object.__setattr__(self, "scale", SCALES[self.occlusion_of])
         shards = math.ceil(self.num / self.samples_per_shard)
@@ -219,8 +243,19 @@ class ComposeTask:
             raise result
         return result
 
+    @property
+    def _drawable(self) -> int:
+        """Objects a draw picks from: every variant of every object (:func:`variant`)."""
+        return len(self.objects) * self.cfg.object_variants
+
     def _object(self, j: int) -> np.ndarray:
-        return self._objects.get_or(j, lambda: imageio.decode_any(self.objects.png(j)))
+        """Drawable object ``j``: variant ``j // len(objects)`` of object ``j % len(objects)``."""
+        n = len(self.objects)
+        return variant(self._objects.get_or(j % n, lambda: imageio.decode_any(self.objects.png(j % n))), j // n)
+
+    def _object_id(self, j: int) -> str:
+        n = len(self.objects)
+        return self.objects.ids[j % n] + (VARIANT_SUFFIX[j // n] if j >= n else "")
 
     def draw(self, sample_id: int) -> "Drawn":
         """Every random choice of sample ``sample_id``, from its own stream, in the stream's order:
@@ -246,7 +281,7 @@ class ComposeTask:
         if label:
             drawn = scene.draw_scene(rng, settings, face[2], gain, draw_target=lambda r: r.uniform(*cfg.occlusion),
                                      draw_move=lambda r: label, sides_of=move_set, move_set=move_set,
-                                     n_objects=len(self.objects), get_object=self._object, tries=TARGET_REDRAWS,
+                                     n_objects=self._drawable, get_object=self._object, tries=TARGET_REDRAWS,
                                      as_stored=True)
             if drawn is None:
                 raise ComposeError(f"sample {sample_id}: no object reached any of {TARGET_REDRAWS} occlusion targets "
@@ -256,7 +291,7 @@ class ComposeTask:
         elif rng.random() < cfg.none_beside:
             sides = move_set.sides
             side = sides[int(rng.integers(len(sides)))]
-            j = int(rng.integers(len(self.objects)))
+            j = int(rng.integers(self._drawable))
             factor = float(rng.uniform(*cfg.scale))
             offset = float(rng.uniform(-cfg.across, cfg.across)) * placement.across_extent(side)
             margin = int(rng.integers(1, 12))
@@ -285,11 +320,12 @@ class ComposeTask:
         occluder, x, y = view_of.occluder, view_of.x, view_of.y
         if d.placed:
             first = d.placed[0]
-            row.update(object_id=self.objects.ids[first.object_index],
-                       category=self.objects.categories[first.object_index], side=first.side, object_x=float(x),
+            row.update(object_id=self._object_id(first.object_index),
+                       category=self.objects.categories[first.object_index % len(self.objects)], side=first.side,
+                       object_x=float(x),
                        object_y=float(y), object_width=int(occluder.shape[1]), object_height=int(occluder.shape[0]),
                        object_scale=first.scale)
-        row["occluder_ids"] = [self.objects.ids[p.object_index] for p in d.placed]
+        row["occluder_ids"] = [self._object_id(p.object_index) for p in d.placed]
         row["occluder_sides"] = [p.side for p in d.placed]
         row["needed_distances"] = d.scene.distances if d.scene is not None else [0.0] * len(move_set.occluding)
         image, mask = camera.view(view_of)

@@ -125,6 +125,28 @@ def test_same_bytes_for_workers_and_reruns(sample_objects, tmp_path):
     assert shard_bytes(tmp_path / "d") != a
 
 
+def test_object_variants_draw_each_object_mirrored_and_turned(sample_objects, tmp_path):
+    from occgen.stages.compose import VARIANT_SUFFIX, variant
+
+    rgba = np.random.default_rng(0).integers(0, 256, (30, 20, 4), dtype=np.uint8)
+    shapes = [variant(rgba, k).shape for k in range(8)]
+    assert shapes[:4] == [(30, 20, 4)] * 4 and shapes[4:] == [(20, 30, 4)] * 4
+    assert np.array_equal(variant(rgba, 1), rgba[:, ::-1]) and np.array_equal(variant(rgba, 2), rgba[::-1, ::-1])
+    assert len({variant(rgba, k).tobytes() for k in range(8)}) == 8  # eight different occluders
+    compose_sample(sample_objects, tmp_path / "plain", 60, 3, 60)
+    compose_sample(sample_objects, tmp_path / "one", 60, 3, 60, object_variants=1)
+    assert shard_bytes(tmp_path / "plain") == shard_bytes(tmp_path / "one")  # the default draws as before
+    compose_sample(sample_objects, tmp_path / "eight", 120, 3, 120, object_variants=8)
+    ids = [i for i in formats.read_table(tmp_path / "eight", columns=["object_id"]).column("object_id").to_pylist() if i]
+    suffixes = {i.partition("#")[2] for i in ids}
+    assert len(suffixes) >= 5 and suffixes <= {s.lstrip("#") for s in VARIANT_SUFFIX}
+    bank = set(formats.read_table(sample_objects, columns=["object_id"]).column("object_id").to_pylist())
+    assert {i.partition("#")[0] for i in ids} <= bank  # each names the object it was made from
+    proc = run_cli("compose", "--faces", SAMPLE / "faces", "--objects", sample_objects, "--num", 5,
+                   "--object-variants", 3, "--out", tmp_path / "bad", check=False)
+    assert proc.returncode != 0 and "1, 2, 4 or 8" in proc.stderr + proc.stdout
+
+
 def test_exclude_identities(sample_objects, tmp_path):
     names = tmp_path / "eval_people.txt"
     names.write_text("George_W_Bush\nTony_Blair\n")
