@@ -94,6 +94,9 @@ def make_probe(face: np.ndarray, level: float, rng: np.random.Generator, setting
 #: scenes whose float layers a session keeps (a few hundred megabytes at most)
 LAYERS_KEPT = 256
 
+#: pairs of views the MR reads at once
+MR_BATCH = 256
+
 
 class Session:
     """The networks and the embedding cache of one evaluation."""
@@ -107,6 +110,7 @@ class Session:
         self.apdc_mirror = apdc_mirror
         self._cache: dict = {}  # a view's key -> (unit embedding, the APDC's log-probabilities or None)
         self._layers: OrderedDict = OrderedDict()  # the scenes whose float layers are kept, the latest last
+        self._mirror_read: set = set()  # the views whose cached read is the mirrored one (apdc_mirror)
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
@@ -120,42 +124,62 @@ class Session:
         flat = m[self.feature_map].reshape(len(images), -1) if maps else None
         return normalise(emb), flat
 
-    def read(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
+    def read(self, images: np.ndarray, names=None, mirrored: bool | None = None
+             ) -> tuple[np.ndarray, np.ndarray | None]:
         """The unit embeddings of aligned crops ``images`` and the APDC's log-probabilities over
-        the moves for each (None without an APDC).  With ``apdc_mirror`` the APDC reads each crop
-        and its mirror (left and right swapped back), and the two are averaged in probability:
-        one more forward pass of the recognizer, no move."""
+        the moves for each (None without an APDC).  With ``apdc_mirror`` (or ``mirrored``) the
+        APDC reads each crop and its mirror (left and right swapped back), and the two are averaged
+        in probability: one more forward pass of the recognizer, no move."""
         maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
         emb, m = run_checked(self.rec, images, maps, names)
-        mirror_maps = maps if self.apdc_mirror else ()
-        if self.flip or mirror_maps:
-            flipped, fm = run_checked(self.rec, _mirrored(images), mirror_maps, names)
-            if self.flip:
-                emb = normalise(emb) + normalise(flipped)
+        if self.flip:
+            emb = normalise(emb) + normalise(run_checked(self.rec, _mirrored(images), (), names)[0])
         if not maps:
             return normalise(emb), None
         logp = self.log_probabilities(m[self.feature_map].reshape(len(images), -1))
-        if mirror_maps:
-            seen = self.log_probabilities(fm[self.feature_map].reshape(len(images), -1))
-            logp = np.logaddexp(logp, seen[:, self.move_set.mirror_labels]) - np.log(2.0)
+        if self.apdc_mirror if mirrored is None else mirrored:
+            logp = self._with_mirror(images, logp, names)
         return normalise(emb), logp
 
-    def features(self, keys: list, render) -> tuple[np.ndarray, np.ndarray | None]:
-        """Embeddings (and the APDC's log-probabilities, or None) of the views named by ``keys``;
-        ``render(key)`` draws a view that is not cached yet.  A view is embedded once, whichever
-        method asks for it first; the cache keeps its embedding and the APDC's read of it, not
-        the recognizer's map (tens of kilobytes a view, gigabytes over thousands of pairs)."""
+    def _with_mirror(self, images: np.ndarray, logp: np.ndarray, names=None) -> np.ndarray:
+        """``logp`` (the APDC's read of ``images``) averaged in probability with its read of their
+        mirrors, left and right swapped back."""
+        _, fm = run_checked(self.rec, _mirrored(images), (self.feature_map,), names)
+        seen = self.log_probabilities(fm[self.feature_map].reshape(len(images), -1))
+        return np.logaddexp(logp, seen[:, self.move_set.mirror_labels]) - np.log(2.0)
+
+    def features(self, keys: list, render, reads: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Embeddings (and, with ``reads``, the APDC's log-probabilities, or None without one) of
+        the views named by ``keys``; ``render(key)`` draws a view that is not cached yet.  A view
+        is embedded once, whichever method asks for it first; the cache keeps its embedding and
+        the APDC's read of it, not the recognizer's map (tens of kilobytes a view, gigabytes over
+        thousands of pairs).  The APDC's read comes with the embedding's forward pass; with
+        ``apdc_mirror``, the mirror's pass is made only for the views the APDC is asked about
+        (``reads``), once each."""
         missing = [k for k in dict.fromkeys(keys) if k not in self._cache]
         self.reused += len(keys) - len(missing)
         for start in range(0, len(missing), 64):
             chunk = missing[start:start + 64]
-            emb, logp = self.read(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk])
+            emb, logp = self.read(np.stack([render(k) for k in chunk]), [_view_name(k) for k in chunk],
+                                  mirrored=reads and self.apdc_mirror)
             for i, k in enumerate(chunk):
                 self._cache[k] = (emb[i], None if logp is None else logp[i])
+                if reads and self.apdc_mirror:
+                    self._mirror_read.add(k)
             self.computed += len(chunk)
         emb = np.stack([self._cache[k][0] for k in keys])
-        logp = None if self.feature_map is None or self.apdc is None else np.stack([self._cache[k][1] for k in keys])
-        return emb, logp
+        if not reads or self.feature_map is None or self.apdc is None:
+            return emb, None
+        if self.apdc_mirror:
+            late = [k for k in dict.fromkeys(keys) if k not in self._mirror_read]  # embedded before it was asked
+            for start in range(0, len(late), 64):
+                chunk = late[start:start + 64]
+                plain = np.stack([self._cache[k][1] for k in chunk])
+                both = self._with_mirror(np.stack([render(k) for k in chunk]), plain, [_view_name(k) for k in chunk])
+                for i, k in enumerate(chunk):
+                    self._cache[k] = (self._cache[k][0], both[i])
+                    self._mirror_read.add(k)
+        return emb, np.stack([self._cache[k][1] for k in keys])
 
     def keep_layers(self, scene: Scene) -> None:
         """Keep the float layers of the scene just rendered, and of the :data:`LAYERS_KEPT` scenes
@@ -177,12 +201,18 @@ class Session:
             return torch.log_softmax(self.apdc(torch.from_numpy(flat).to(self.device)).float(), 1).cpu().numpy()
 
     def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
+        """The MR's ratio for each pair of views, in batches of :data:`MR_BATCH` (the MR's
+        activations for thousands of pairs at once would take gigabytes)."""
         import torch
 
         mr = (mr or self.mr).to(self.device)
+        out = []
         with torch.no_grad():
-            ratio = mr.predict(torch.from_numpy(x_t).to(self.device), torch.from_numpy(x_next).to(self.device))
-        return ratio.cpu().numpy().astype(np.float64)
+            for start in range(0, len(x_t), MR_BATCH):
+                part = slice(start, start + MR_BATCH)
+                out.append(mr.predict(torch.from_numpy(x_t[part]).to(self.device),
+                                      torch.from_numpy(x_next[part]).to(self.device)).cpu().numpy())
+        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
 
 
 def face_key(key: str) -> tuple:
@@ -300,4 +330,5 @@ def directions_at_start(session: Session, probes: list[Probe], tag) -> np.ndarra
 
 
 def final_embeddings(session: Session, probes: list[Probe], tag, outcome: Outcome) -> np.ndarray:
-    return session.features([_key(probes, tag, i, outcome.offsets[i]) for i in range(len(probes))], _view(probes, session))[0]
+    keys = [_key(probes, tag, i, outcome.offsets[i]) for i in range(len(probes))]
+    return session.features(keys, _view(probes, session), reads=False)[0]

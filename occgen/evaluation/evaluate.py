@@ -223,7 +223,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
                                              for role, f in (("first", p.first), ("second", p.second))
                                              if faces[f.key] is None) for i, p in enumerate(pairs)]
     clock.lap("align")
-    first_emb = session.features([active.face_key(p.first.key) for p in pairs], aligned)[0]
+    first_emb = session.features([active.face_key(p.first.key) for p in pairs], aligned, reads=False)[0]
     scores = tables.Scores(pairs, index, valid, failure, first_emb, fixed)
     clock.lap("first faces")
     table1, achieved, unplaced = tables.table1(cfg.levels, session, scores, draw, figures, log, progress)
@@ -238,7 +238,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     trial = methods.Trial(session, probes, move_set, models.networks(), cfg.apdc_steps, cfg.mr_rounds,
                           models.loop_rule)
     t2 = tables.table2(cfg.steps, trial, scores, labels_of,
-                       lambda: session.features([active.face_key(p.second.key) for p in pairs], aligned)[0], figures, log,
+                       lambda: session.features([active.face_key(p.second.key) for p in pairs], aligned, reads=False)[0], figures, log,
                        progress)
     clock.lap("table II")
     groups = tables.by_group(cfg.spread, drawn, t2["labels"], move_set, t2["right_by_step"], t2["chosen"])

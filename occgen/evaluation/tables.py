@@ -62,6 +62,7 @@ def table1(levels: tuple[float, ...], session: active.Session, scores: Scores, d
         table[key]["paper"] = (figures["table1"].get(key) if figures else None)
         achieved[key] = float(np.mean([q.occlusion for q in probes if q.placed] or [0.0]))
         unplaced[key] = sum(not q.placed for q in probes)
+        del probes  # before the next level's are drawn: thousands of occluders each
         log(f"table I  occlusion {level:.0%}: {table[key]['mean']:.4f} +- {table[key]['std']:.4f}")
         bar.advance(1)
     bar.close()

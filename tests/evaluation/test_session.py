@@ -69,6 +69,13 @@ def test_the_mirrored_read_sees_a_mirrored_view_as_the_view_with_left_and_right_
     # the session's cache serves the combined read to every method
     got = both.features([("v", i) for i in range(len(views))], lambda key: views[key[1]])[1]
     np.testing.assert_allclose(got, read, atol=1e-6)
+    # a view embedded for its embedding alone is read in the mirror only when the APDC is asked about it
+    late = active.Session(_Recognizer(), "map", apdc, move_set=moves.AXIS, apdc_mirror=True)
+    keys = [("v", i) for i in range(len(views))]
+    assert late.features(keys, lambda key: views[key[1]], reads=False)[1] is None
+    np.testing.assert_allclose(late._cache[keys[0]][1], one[0], atol=1e-6)  # the plain read, for now
+    np.testing.assert_allclose(late.features(keys, lambda key: views[key[1]])[1], read, atol=1e-6)
+    assert late.computed == len(views)  # embedded once
 
 
 def test_a_session_keeps_the_float_layers_of_its_latest_scenes_only(monkeypatch):
