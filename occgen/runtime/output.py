@@ -13,6 +13,7 @@ surveyed (:func:`survey`) and found to hold nothing foreign.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -374,6 +375,8 @@ def decide(request: Request, entries: list[storage.Entry], old: dict | None) -> 
     if old is None:
         raise OutputConflict(f"the manifest in {path} is unreadable; pass --overwrite to start again")
     words = request.stage.inputs
+    if isinstance(old.get("config"), dict):
+        old = {**old, "config": with_later_defaults(old["config"], config, request.stage.config)}
     if old.get("table") == table and isinstance(old.get("config"), dict) and old["config"] != config:
         changed = _inputs_changed(old["config"], config, words)
         options = {k for k in set(old["config"]) | set(config) if old["config"].get(k) != config.get(k)} - \
@@ -435,6 +438,22 @@ def _inputs_changed(old: dict, new: dict, words: dict) -> list[str]:
         elif key in words:
             changed.append(words[key])
     return changed
+
+
+def with_later_defaults(old: dict, new: dict, config_class) -> dict:
+    """``old`` (a manifest's config) with each setting that ``config_class`` has gained since it
+    was written, where ``new`` gives it its default: a new setting's default makes what occgen
+    made before it existed, so such a run resumes the folder.  A setting given otherwise stays
+    missing, and the run is refused as made differently."""
+    added = {}
+    for f in dataclasses.fields(config_class) if dataclasses.is_dataclass(config_class) else ():
+        if f.name in old or f.name not in new or "kind" not in f.metadata:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+        if default is not dataclasses.MISSING and json.loads(json.dumps(default)) == new[f.name]:
+            added[f.name] = new[f.name]
+    return {**old, **added} if added else old
 
 
 def _config_diff(old: dict, new: dict) -> str:

@@ -77,3 +77,18 @@ def test_an_old_folder_killed_before_its_last_shard_resumes(table, tmp_path):
         assert made["sha256"] == last["sha256"]
     assert formats.verify(str(folder)) == []
     assert (folder / "_README.md").is_file()
+
+
+def test_a_setting_added_since_resumes_an_old_folder_at_its_default_only(tmp_path):
+    """The old scenes folder knows no --object-variants: at its default (what compose drew before
+    the setting existed) the run goes on, given otherwise it is refused as made differently."""
+    root = lay_out(tmp_path)
+    folder = root / "scenes"
+    manifest = json.loads((folder / formats.MANIFEST).read_text())
+    assert "object_variants" not in manifest["config"]
+    command = make.commands(root)["scenes"]
+    proc = run_cli("--progress", "none", *command, "--object-variants", 2, check=False)
+    assert proc.returncode != 0 and "made by a different run" in proc.stderr + proc.stdout
+    assert "object_variants" in proc.stderr + proc.stdout
+    run_cli("--progress", "none", *command, "--object-variants", 1)  # the default: nothing to make again
+    assert formats.verify(str(folder)) == []
