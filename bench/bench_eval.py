@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -30,13 +29,12 @@ from pathlib import Path
 
 from bench_memory import memory, tree
 
-MARKER = re.compile(r"(<!-- bench:eval -->\n)(.*?)(<!-- /bench:eval -->)", re.S)
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from occgen.models.device import cpu_description  # noqa: E402
 from scripts.dev_pairs import build  # noqa: E402
+from scripts.docblock import replace_block  # noqa: E402
 
 
 def run(python: str, cwd: Path, args: list[str]) -> dict:
@@ -95,11 +93,7 @@ def main() -> None:
         lines = table(results, args.pairs or 4800)
         print("\n" + "\n".join(lines))
         if args.write and not args.pairs:
-            doc = ROOT / "docs" / "PERFORMANCE.md"
-            text, count = MARKER.subn(lambda m: m.group(1) + "\n".join(lines) + "\n" + m.group(3), doc.read_text())
-            if count != 1:
-                raise SystemExit("docs/PERFORMANCE.md has no bench:eval markers")
-            doc.write_text(text)
+            replace_block(ROOT / "docs" / "PERFORMANCE.md", "bench:eval", "\n".join(lines) + "\n")
     finally:
         if args.before:
             subprocess.run(["git", "worktree", "remove", "--force", str(work / "before")], cwd=ROOT,

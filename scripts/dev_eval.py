@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import subprocess
 import sys
 import time
@@ -28,11 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from scripts.dev_pairs import FOLD10_START, build  # noqa: E402
+from scripts.docblock import replace_block  # noqa: E402
 from scripts.evaldoc import scaling  # noqa: E402
 
 RESULTS = ROOT / "docs" / "dev-results.json"
 DOC = ROOT / "docs" / "eval.md"
-MARKER = re.compile(r"(<!-- dev:table -->\n)(.*?)(<!-- /dev:table -->)", re.S)
 MODES = {"paper": [], "mirror": ["--apdc-mirror"]}
 METHODS = ("apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle")
 STEP = "8"
@@ -105,10 +104,7 @@ def table(results: dict) -> str:
 
 
 def write(results: dict) -> None:
-    text, count = MARKER.subn(lambda m: m.group(1) + table(results) + m.group(3), DOC.read_text())
-    if count != 1:
-        raise SystemExit("docs/eval.md has no dev:table markers")
-    DOC.write_text(text)
+    replace_block(DOC, "dev:table", table(results))
 
 
 def main() -> None:

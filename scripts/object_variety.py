@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import subprocess
 import sys
 import time
@@ -30,11 +29,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from scripts.docblock import replace_block  # noqa: E402
 from scripts.evaldoc import scaling  # noqa: E402
 
 WORK = scaling.WORK / "objects"
 RESULTS = ROOT / "docs" / "object-variety.json"
-MARKER = re.compile(r"(<!-- direction:objects -->\n)(.*?)(<!-- /direction:objects -->)", re.S)
 TINY = scaling.DATA / "coco-tiny"
 SETS = {"sample": ("sample", 1), "sample x8": ("sample", 8), "coco-tiny": ("coco-tiny", 1),
         "coco-tiny x8": ("coco-tiny", 8)}
@@ -114,11 +113,7 @@ def table(results: dict) -> str:
 
 
 def write(results: dict) -> None:
-    doc = ROOT / "docs" / "eval.md"
-    text, count = MARKER.subn(lambda m: m.group(1) + table(results) + m.group(3), doc.read_text())
-    if count != 1:
-        raise SystemExit("docs/eval.md has no direction:objects markers")
-    doc.write_text(text)
+    replace_block(ROOT / "docs" / "eval.md", "direction:objects", table(results))
 
 
 def main() -> None:

@@ -114,16 +114,6 @@ class Session:
         self.computed = 0  # views embedded (cache misses)
         self.reused = 0
 
-    def embed(self, images: np.ndarray, names=None) -> tuple[np.ndarray, np.ndarray | None]:
-        """The unit embeddings of aligned crops ``images`` (N, 112, 112, 3), and their flattened
-        feature maps where an APDC reads one (else None)."""
-        maps = (self.feature_map,) if self.feature_map and self.apdc is not None else ()
-        emb, m = run_checked(self.rec, images, maps, names)
-        if self.flip:
-            emb = normalise(emb) + normalise(run_checked(self.rec, _mirrored(images), (), names)[0])
-        flat = m[self.feature_map].reshape(len(images), -1) if maps else None
-        return normalise(emb), flat
-
     def read(self, images: np.ndarray, names=None, mirrored: bool | None = None
              ) -> tuple[np.ndarray, np.ndarray | None]:
         """The unit embeddings of aligned crops ``images`` and the APDC's log-probabilities over

@@ -107,7 +107,8 @@ def read_photo(face: protocols.Face) -> bytes | None:
 
 @dataclass(frozen=True)
 class AlignTask:
-    """Align chunk ``i`` of ``faces`` (in a worker), keeping each crop in the cache."""
+    """Align chunk ``i`` of ``faces`` (in a worker), keeping each crop in the cache: each item a
+    face, its cache key and the photo's bytes where they were read for the key (else None)."""
 
     faces: tuple
     centre_fallback: bool
@@ -116,8 +117,8 @@ class AlignTask:
 
     def __call__(self, i: int) -> tuple[int, list]:
         cache, out = FaceCache(self.cache), []
-        for face, key in self.faces[i * CHUNK:(i + 1) * CHUNK]:
-            data = read_photo(face)
+        for face, key, data in self.faces[i * CHUNK:(i + 1) * CHUNK]:
+            data = data if data is not None else read_photo(face)  # read once: for its key, or here
             crop, how = align_one(data, self.centre_fallback)
             if data is not None and how != "unreadable":
                 cache.put(key or fingerprint(data, self.centre_fallback), crop, how)
@@ -146,7 +147,7 @@ def align_faces(pairs: list, centre_fallback: bool, progress: Progress | None = 
             faces[face.key], how_found[face.key] = kept
             bar.advance(1)
         else:
-            todo.append((face, key))
+            todo.append((face, key, data))
     task = AlignTask(tuple(todo), centre_fallback, None if cache_dir is None else str(cache_dir))
     chunks = (len(todo) + CHUNK - 1) // CHUNK
     for _, done in engine.run_local(task, range(chunks), workers=min(workers, max(chunks, 1))):

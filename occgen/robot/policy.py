@@ -185,8 +185,7 @@ class ActivePolicy(Policy):
                                device=placement.device, move_set=self.move_set)
 
     def log_probabilities(self, crops: np.ndarray) -> np.ndarray:
-        _, flat = self.session.embed(crops)
-        return self.session.log_probabilities(flat)
+        return self.session.read(crops)[1]
 
     def ratios(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         if self.session.mr is None:

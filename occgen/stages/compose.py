@@ -212,7 +212,7 @@ class ComposeTask:
         self.settings = scene.SceneSettings.of(self.cfg)
         self.move_set = self.settings.move_set
         self._faces = _LRU(useful_cache(self.face_cache, self._population))
-        self._objects = _LRU(useful_cache(self.object_cache, len(self.objects)))
+        self._objects = _LRU(useful_cache(self.object_cache, self._drawable))
 
     @property
     def _population(self) -> int:
@@ -249,9 +249,10 @@ class ComposeTask:
         return len(self.objects) * self.cfg.object_variants
 
     def _object(self, j: int) -> np.ndarray:
-        """Drawable object ``j``: variant ``j // len(objects)`` of object ``j % len(objects)``."""
+        """Drawable object ``j``: variant ``j // len(objects)`` of object ``j % len(objects)``,
+        decoded and turned once while it stays in the cache."""
         n = len(self.objects)
-        return variant(self._objects.get_or(j % n, lambda: imageio.decode_any(self.objects.png(j % n))), j // n)
+        return self._objects.get_or(j, lambda: variant(imageio.decode_any(self.objects.png(j % n)), j // n))
 
     def _object_id(self, j: int) -> str:
         n = len(self.objects)
