@@ -160,29 +160,53 @@ def main():
 
     object_index = {oid: j for j, oid in enumerate(task.objects.ids)}
 
+    #: the floor's codec work by the column it serves (compose's face, object, image, mask and
+    #: occluder; render's decodes of the stored face and occluder, and its views)
+    floor_parts = {}
+
     def run_floor():  # the codec work of the same samples
-        t0 = time.perf_counter()
-        for r in rows:
+        parts = dict.fromkeys(("face decode", "object decode", "image encode", "mask encode", "occluder encode",
+                               "render: face and occluder decode", "render: views encode"), 0.0)
+        pixels = [(imageio.decode_rgb(r["image"]["bytes"]), imageio.decode_any(r["mask"]["bytes"]),
+                   imageio.decode_any(r["occluder"]["bytes"])) for r in rows]  # what the encodes start from
+
+        def timed(name, fn, *a, **k):
+            t0 = time.perf_counter()
+            fn(*a, **k)
+            parts[name] += time.perf_counter() - t0
+
+        for r, (x_t, mask, occluder) in zip(rows, pixels):
             # compose: the sample faces are aligned JPEGs, stored as they come (decoded, not encoded)
-            imageio.decode_rgb(face_files[r["face_index"]].read_bytes())
-            imageio.decode_any(task.objects.png(object_index[r["object_id"]]))
-            x_t = imageio.decode_rgb(r["image"]["bytes"])
-            imageio.encode_jpeg(x_t)
-            imageio.encode_png(imageio.decode_any(r["mask"]["bytes"]), level=0)  # as compose stores them
-            imageio.encode_png(imageio.decode_any(r["occluder"]["bytes"]), level=0)
+            timed("face decode", imageio.decode_rgb, face_files[r["face_index"]].read_bytes())
+            timed("object decode", imageio.decode_any, task.objects.png(object_index[r["object_id"]]))
+            timed("image encode", imageio.encode_jpeg, x_t)
+            timed("mask encode", imageio.encode_png, mask, level=0)  # as compose stores them
+            timed("occluder encode", imageio.encode_png, occluder, level=0)
             # render: decode the stored face and occluder, encode K trial views and the target
-            imageio.decode_rgb(r["face"]["bytes"])
-            imageio.decode_any(r["occluder"]["bytes"])
+            timed("render: face and occluder decode", imageio.decode_rgb, r["face"]["bytes"])
+            timed("render: face and occluder decode", imageio.decode_any, r["occluder"]["bytes"])
             for _ in range(args.trials + 1):
-                imageio.encode_jpeg(x_t)
-        elapsed = time.perf_counter() - t0
-        # the loop above decodes x_t, the mask and the occluder once more to have pixels to encode
+                timed("render: views encode", imageio.encode_jpeg, x_t)
+        total = sum(parts.values())
+        if not floor_parts or total < sum(floor_parts.values()):
+            floor_parts.clear()
+            floor_parts.update(parts)
+        return total
+
+    scenes_table = formats.read_table(tmp / "scenes")
+
+    def run_scenes_write(compressed: bool = True):  # the scenes shard's Parquet write alone, by part
+        compression = formats.parquet.column_compression("scenes", frozenset(("mask", "occluder")))
+        compression = {k: v for k, v in compression.items() if k.split(".")[0] in scenes_table.schema.names}
+        if not compressed:  # the raw PNG columns stored as they are
+            compression = {k: "none" if k in ("mask.bytes", "occluder.bytes") else v for k, v in compression.items()}
         t0 = time.perf_counter()
-        for r in rows:
-            imageio.decode_rgb(r["image"]["bytes"])
-            imageio.decode_any(r["mask"]["bytes"])
-            imageio.decode_any(r["occluder"]["bytes"])
-        return elapsed - (time.perf_counter() - t0)
+        with pq.ParquetWriter(tmp / "scenes-write.parquet", scenes_table.schema, compression=compression,
+                              write_statistics=[c for c in compression if not c.endswith(".bytes")],
+                              use_dictionary=list(compression)) as writer:
+            for start in range(0, scenes_table.num_rows, formats.PART_ROWS):
+                writer.write_table(scenes_table.slice(start, formats.PART_ROWS))
+        return time.perf_counter() - t0
 
     region = template.face_region().astype(bool)
     n_plain = min(args.num, 100)
@@ -222,7 +246,8 @@ def main():
     # interleaved rounds, best of each: a slow spell of this shared machine then hits every
     # measure alike instead of one of them
     measures = [("compose", run_compose), ("render", run_render), ("floor", run_floor), ("plain", run_plain),
-                ("plain_compose", lambda: run_plain(compose_only=True))]
+                ("plain_compose", lambda: run_plain(compose_only=True)), ("scenes_write", run_scenes_write),
+                ("scenes_write_raw", lambda: run_scenes_write(False))]
     measures += [(f"compose ({name})", run_variant(v)) for name, v in variants.items()]
     times = {name: [] for name, _ in measures}
     for _ in range(args.repeat):
@@ -244,6 +269,9 @@ def main():
         "occgen_vs_plain": t_plain / t_occgen,
         "plain_compose_samples_per_s": n / t_plain_compose,
         "compose_vs_plain_compose": t_plain_compose / t_compose,
+        "scenes_write_ms_per_sample": min(times["scenes_write"]) / n * 1e3,
+        "scenes_write_ms_per_sample_raw_png_uncompressed": min(times["scenes_write_raw"]) / n * 1e3,
+        "floor_ms_per_sample_by_column": {k: v / n * 1e3 for k, v in floor_parts.items()},
         "compose_cost_against_axis_one_occluder": {name: min(times[f"compose ({name})"]) / t_compose
                                                    for name in variants},
     }

@@ -216,22 +216,42 @@ def overlaps_along(binary: np.ndarray, region: np.ndarray, fixed: int, positions
     if axis == "y":
         return overlaps_along(binary.T, region.T, fixed, positions, "x")
     h, w = binary.shape
-    H, W = region.shape
-    rows = np.zeros((h, W), np.float32)
-    r0, r1 = max(0, fixed), min(H, fixed + h)
-    if r1 > r0:
-        rows[r0 - fixed:r1 - fixed] = region[r0:r1]
-    m = binary.T.astype(np.float32) @ rows  # (w, W): object column j against canvas column c
-    # overlap at left edge p is sum_j m[j, p + j]: sum a skewed view of m padded by w on each side
+    positions = np.asarray(positions, dtype=np.int64)
+    # only the region's bounding box can overlap: the product runs over its rows and columns
+    rows_on, cols_on = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    r0, r1 = max(0, fixed, int(rows_on[0]) if len(rows_on) else 0), \
+        min(region.shape[0], fixed + h, int(rows_on[-1]) + 1 if len(rows_on) else 0)
+    if r1 <= r0:
+        return np.zeros(len(positions), np.int64)
+    c0, c1 = int(cols_on[0]), int(cols_on[-1]) + 1
+    W = c1 - c0
+    band = region[r0:r1, c0:c1].astype(np.float32)
+    m = binary[r0 - fixed:r1 - fixed].T.astype(np.float32) @ band  # (w, W): object column j against box column c
+    # overlap at left edge p is sum_j m[j, p - c0 + j]: sum a skewed view of m padded by w on each side
     pad = np.zeros((w, W + 2 * w + 1), np.float32)
     pad[:, w:w + W] = m
     item = pad.itemsize
     skew = np.lib.stride_tricks.as_strided(pad, shape=(w, W + w + 1), strides=(pad.strides[0] + item, item))
-    totals = np.rint(skew.sum(axis=0)).astype(np.int64)  # index k <-> p = k - w
-    positions = np.asarray(positions, dtype=np.int64)
-    idx = positions + w
+    totals = np.rint(skew.sum(axis=0)).astype(np.int64)  # index k <-> p = k - w + c0
+    idx = positions - c0 + w
     ok = (idx >= 0) & (idx < len(totals))
     return np.where(ok, totals[np.clip(idx, 0, len(totals) - 1)], 0)
+
+
+def overlaps_with_crop(binary: np.ndarray, shape: tuple[int, int], fixed: int, positions: np.ndarray,
+                       axis: str) -> np.ndarray:
+    """:func:`overlaps_along` with the whole crop of ``shape`` for the region: the occluder's
+    pixels on the crop at each position, from its column (or row) counts' running sum."""
+    if axis == "y":
+        return overlaps_with_crop(binary.T, shape[::-1], fixed, positions, "x")
+    h, w = binary.shape
+    H, W = shape
+    r0, r1 = max(0, fixed), min(H, fixed + h)
+    counts = np.count_nonzero(binary[r0 - fixed:r1 - fixed], axis=0) if r1 > r0 else np.zeros(w, np.int64)
+    total = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+    positions = np.asarray(positions, dtype=np.int64)
+    lo, hi = np.clip(-positions, 0, w), np.clip(W - positions, 0, w)  # the occluder columns on the crop
+    return np.where(hi > lo, total[hi] - total[lo], 0)
 
 
 #: how far beyond the crop the cached reach maps extend (pixels on each side): occluders and
@@ -312,6 +332,62 @@ def _last_reach(binary: np.ndarray, x: int, y: int, step: tuple[int, int]) -> in
         return int(np.max(window, where=binary, initial=-1))
     ys, xs = np.nonzero(binary)
     return int(reach(xs + x, ys + y, step).max(initial=-1))
+
+
+@functools.lru_cache(maxsize=None)
+def _region_ends() -> dict[tuple[int, int], np.ndarray]:
+    """For each axis step: the face region's last pixel along it on each row (a horizontal step)
+    or column (a vertical one), as the coordinate along the step's axis; -1 where the row or
+    column holds none of the region.  What :func:`_axis_last_reach` reads."""
+    region = template.face_region_bool()
+    out = {}
+    for step, lines in (((1, 0), region), ((-1, 0), region), ((0, 1), region.T), ((0, -1), region.T)):
+        has = lines.any(axis=1)
+        if step[0] + step[1] > 0:  # along +x or +y: the last region pixel of the line
+            end = lines.shape[1] - 1 - np.argmax(lines[:, ::-1], axis=1)
+        else:  # along -x or -y: the first
+            end = np.argmax(lines, axis=1)
+        end = np.where(has, end, -1).astype(np.int64)
+        end.setflags(write=False)
+        out[step] = end
+    return out
+
+
+class _Extents:
+    """An occluder's binary alpha, read once for every axis move: on each of its rows the first
+    and last pixel set, on each column the first and last (-1 where a line holds none)."""
+
+    def __init__(self, binary: np.ndarray):
+        self.binary = binary
+        ends = {}
+        for axis, lines in ((0, binary), (1, binary.T)):
+            has = lines.any(axis=1)
+            first = np.argmax(lines, axis=1)
+            last = lines.shape[1] - 1 - np.argmax(lines[:, ::-1], axis=1)
+            ends[axis] = (has, first, last)
+        self.ends = ends
+
+
+def _axis_last_reach(extents: _Extents, x: int, y: int, step: tuple[int, int]) -> int:
+    """:func:`_last_reach` for an axis step, from the occluder's line ends and the region's: on a
+    line across the step, the pixel that stays on the region longest is the one furthest back
+    along the step, and the region's end along it is where it leaves (the region holds one run
+    on every row and column, so a pixel short of that end is on it after some whole steps)."""
+    sx, sy = step
+    horizontal = sy == 0
+    has, first, last = extents.ends[0 if horizontal else 1]
+    offset, along = (y, x) if horizontal else (x, y)
+    region_end = _region_ends()[step]
+    lines = offset + np.arange(len(has))  # the canvas row (or column) of each occluder line
+    ok = has & (lines >= 0) & (lines < len(region_end))
+    if not ok.any():
+        return -1
+    end = region_end[lines[ok]]
+    s = sx + sy
+    back = (first if s > 0 else last)[ok] + along  # the pixel furthest back along the step
+    k = (end - back) * s  # whole steps from it to the region's end
+    k = np.where((end >= 0) & (k >= 0), k, -1)
+    return int(k.max())
 
 
 def _overlaps(binary: np.ndarray, x: int, y: int) -> bool:
@@ -401,13 +477,18 @@ def needed_distances(scene: Scene, moves) -> list[float]:
     if not _overlaps(binary, x, y):
         return [0.0] * len(moves)
     out = []
+    extents = None
     for move in moves:
         if move.label == 0:
             out.append(0.0)
             continue
         step = move.pixel_step
         sx, sy = step
-        last = _last_reach(binary, x, y, step)
+        if sx and sy:
+            last = _last_reach(binary, x, y, step)
+        else:
+            extents = extents or _Extents(binary)
+            last = _axis_last_reach(extents, x, y, step)
         if sx and sy:  # the bilinear corners off the diagonal can reach the region one step later
             last = max(last, _last_reach(binary, x + sx, y, step), _last_reach(binary, x, y + sy, step))
         shift = None

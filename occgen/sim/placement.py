@@ -103,7 +103,10 @@ def slide(binary: np.ndarray, side: str, across_offset: float, of: str = "region
         pos = {"left": np.arange(-w, W + 1), "right": np.arange(W, -w - 1, -1),
                "top": np.arange(-h, H + 1), "bottom": np.arange(H, -h - 1, -1)}[side]
         axis = "x" if side in ("left", "right") else "y"
-        counts = camera.overlaps_along(binary, area, fixed, pos, axis)
+        if of == "image" and covered is None:  # every pixel of the crop counts
+            counts = camera.overlaps_with_crop(binary, area.shape, fixed, pos, axis)
+        else:
+            counts = camera.overlaps_along(binary, area, fixed, pos, axis)
         xs, ys = (pos, np.full_like(pos, fixed)) if axis == "x" else (np.full_like(pos, fixed), pos)
         return xs, ys, counts
     ax, ay = approach(side)

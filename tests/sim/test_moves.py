@@ -110,6 +110,48 @@ def test_diagonal_slide_counts_match_a_brute_force_count():
             assert counts[k] == int((canvas[h:h + 112, w:w + 112] & area).sum())
 
 
+def _brute_count(binary, x, y, area):
+    h, w = binary.shape
+    canvas = np.zeros((112 + 2 * h, 112 + 2 * w), np.uint8)
+    if -w < x < 112 and -h < y < 112:
+        canvas[y + h:y + 2 * h, x + w:x + 2 * w] = binary
+    return int((canvas[h:h + 112, w:w + 112] & area).sum())
+
+
+@pytest.mark.parametrize("of", ["region", "image", "covered"])
+def test_edge_slide_counts_match_a_brute_force_count(of):
+    """The edges' counts: the product over the region's box (region, or the crop less what an
+    earlier occluder covers) and the running column sums over the whole crop (image)."""
+    rng = np.random.default_rng(3)
+    for side in placement.EDGES:
+        binary = (_blob(rng)[..., 3] >= 128).astype(np.uint8)
+        covered = None
+        if of == "covered":
+            covered = np.zeros((112, 112), bool)
+            covered[int(rng.integers(0, 60)):int(rng.integers(60, 112)), int(rng.integers(0, 60)):] = True
+        measure = "region" if of == "region" else "image"
+        area = template.measured_area(measure).astype(bool) & (~covered if covered is not None else True)
+        xs, ys, counts = placement.slide(binary, side, float(rng.uniform(-30, 30)), measure, covered)
+        for k in rng.choice(len(xs), 40, replace=False):
+            assert counts[k] == _brute_count(binary, int(xs[k]), int(ys[k]), area.astype(np.uint8))
+
+
+def test_axis_last_reach_matches_the_reach_map_on_and_far_off_the_crop():
+    """The axis moves' last whole step read from line ends gives what the per-direction reach map
+    (and, off the map, the point-by-point walk) gives."""
+    rng = np.random.default_rng(4)
+    for _ in range(60):
+        binary = _blob(rng)[..., 3] >= 128
+        extents = camera._Extents(binary)
+        h, w = binary.shape
+        far = camera.REACH_MARGIN + 200
+        x, y = (int(v) for v in rng.integers(-far, 112 + far, 2)) if rng.random() < 0.3 else \
+            (int(rng.integers(-w, 112)), int(rng.integers(-h, 112)))
+        for move in moves.AXIS.occluding:
+            assert camera._axis_last_reach(extents, x, y, move.pixel_step) == \
+                camera._last_reach(binary, x, y, move.pixel_step)
+
+
 @pytest.mark.parametrize("side", ["top-left", "bottom-right", "left", "bottom"])
 def test_placement_reaches_the_target_from_every_side(side):
     rng = np.random.default_rng(7)
