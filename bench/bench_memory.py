@@ -152,6 +152,12 @@ def measure(code: str, seconds: float, cwd: Path, path: Path) -> dict:
             "seconds": round(time.perf_counter() - started, 1), "finished": finished}
 
 
+def measure_command(argv: list, seconds: float, cwd: Path, path: Path) -> dict:
+    """:func:`measure` of one ``occgen`` command (its arguments ``argv``) in a fresh process."""
+    code = "import sys; from occgen.cli.main import cli; sys.argv = ['occgen'] + %r; cli()" % [str(a) for a in argv]
+    return measure(code, seconds, cwd, path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--images", default="10000,118000")

@@ -28,7 +28,7 @@ def folder_bytes(path: Path) -> int:
 
 
 def main() -> None:
-    from bench_memory import measure
+    from bench_memory import measure_command
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--num", type=int, default=2000)
@@ -54,9 +54,7 @@ def main() -> None:
     ]
     rows = []
     for name, unit, argv, folder in stages:
-        code = ("import sys; from occgen.cli.main import cli; sys.argv = ['occgen'] + %r; cli()"
-                % [str(a) for a in argv])
-        m = measure(code, 3600, work, ROOT)
+        m = measure_command(argv, 3600, work, ROOT)
         if not m["finished"]:
             raise SystemExit(f"{name} did not finish")
         rows.append((name, unit, m, folder))

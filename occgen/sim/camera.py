@@ -334,6 +334,12 @@ def _last_reach(binary: np.ndarray, x: int, y: int, step: tuple[int, int]) -> in
     return int(reach(xs + x, ys + y, step).max(initial=-1))
 
 
+def _line_ends(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """On each row of a boolean array: whether it holds a pixel set, its first and its last."""
+    has = lines.any(axis=1)
+    return has, np.argmax(lines, axis=1), lines.shape[1] - 1 - np.argmax(lines[:, ::-1], axis=1)
+
+
 @functools.lru_cache(maxsize=None)
 def _region_ends() -> dict[tuple[int, int], np.ndarray]:
     """For each axis step: the face region's last pixel along it on each row (a horizontal step)
@@ -342,12 +348,8 @@ def _region_ends() -> dict[tuple[int, int], np.ndarray]:
     region = template.face_region_bool()
     out = {}
     for step, lines in (((1, 0), region), ((-1, 0), region), ((0, 1), region.T), ((0, -1), region.T)):
-        has = lines.any(axis=1)
-        if step[0] + step[1] > 0:  # along +x or +y: the last region pixel of the line
-            end = lines.shape[1] - 1 - np.argmax(lines[:, ::-1], axis=1)
-        else:  # along -x or -y: the first
-            end = np.argmax(lines, axis=1)
-        end = np.where(has, end, -1).astype(np.int64)
+        has, first, last = _line_ends(lines)
+        end = np.where(has, last if step[0] + step[1] > 0 else first, -1).astype(np.int64)  # along +x/+y: the last
         end.setflags(write=False)
         out[step] = end
     return out
@@ -358,14 +360,7 @@ class _Extents:
     and last pixel set, on each column the first and last (-1 where a line holds none)."""
 
     def __init__(self, binary: np.ndarray):
-        self.binary = binary
-        ends = {}
-        for axis, lines in ((0, binary), (1, binary.T)):
-            has = lines.any(axis=1)
-            first = np.argmax(lines, axis=1)
-            last = lines.shape[1] - 1 - np.argmax(lines[:, ::-1], axis=1)
-            ends[axis] = (has, first, last)
-        self.ends = ends
+        self.ends = {0: _line_ends(binary), 1: _line_ends(binary.T)}
 
 
 def _axis_last_reach(extents: _Extents, x: int, y: int, step: tuple[int, int]) -> int:
@@ -484,13 +479,12 @@ def needed_distances(scene: Scene, moves) -> list[float]:
             continue
         step = move.pixel_step
         sx, sy = step
-        if sx and sy:
-            last = _last_reach(binary, x, y, step)
+        if sx and sy:  # the bilinear corners off the diagonal can reach the region one step later
+            last = max(_last_reach(binary, x, y, step), _last_reach(binary, x + sx, y, step),
+                       _last_reach(binary, x, y + sy, step))
         else:
             extents = extents or _Extents(binary)
             last = _axis_last_reach(extents, x, y, step)
-        if sx and sy:  # the bilinear corners off the diagonal can reach the region one step later
-            last = max(last, _last_reach(binary, x + sx, y, step), _last_reach(binary, x, y + sy, step))
         shift = None
         while last >= 0 and shift is None:
             f = _crossing(alpha, x, y, step, last)

@@ -95,27 +95,22 @@ def test_needed_distance_along_every_move_against_a_numpy_shift(set_name):
         assert distances[label - 1] == min(distances)
 
 
-def test_diagonal_slide_counts_match_a_brute_force_count():
-    rng = np.random.default_rng(2)
-    area = template.measured_area("region")
-    for side in ("top-left", "top-right", "bottom-left", "bottom-right"):
-        binary = (_blob(rng)[..., 3] >= 128).astype(np.uint8)
-        xs, ys, counts = placement.slide(binary, side, float(rng.uniform(-10, 10)))
-        h, w = binary.shape
-        for k in rng.choice(len(xs), 25, replace=False):
-            canvas = np.zeros((112 + 2 * h, 112 + 2 * w), np.uint8)
-            x, y = int(xs[k]), int(ys[k])
-            if -w < x < 112 and -h < y < 112:
-                canvas[y + h:y + 2 * h, x + w:x + 2 * w] = binary
-            assert counts[k] == int((canvas[h:h + 112, w:w + 112] & area).sum())
-
-
 def _brute_count(binary, x, y, area):
     h, w = binary.shape
     canvas = np.zeros((112 + 2 * h, 112 + 2 * w), np.uint8)
     if -w < x < 112 and -h < y < 112:
         canvas[y + h:y + 2 * h, x + w:x + 2 * w] = binary
     return int((canvas[h:h + 112, w:w + 112] & area).sum())
+
+
+def test_diagonal_slide_counts_match_a_brute_force_count():
+    rng = np.random.default_rng(2)
+    area = template.measured_area("region")
+    for side in ("top-left", "top-right", "bottom-left", "bottom-right"):
+        binary = (_blob(rng)[..., 3] >= 128).astype(np.uint8)
+        xs, ys, counts = placement.slide(binary, side, float(rng.uniform(-10, 10)))
+        for k in rng.choice(len(xs), 25, replace=False):
+            assert counts[k] == _brute_count(binary, int(xs[k]), int(ys[k]), area)
 
 
 @pytest.mark.parametrize("of", ["region", "image", "covered"])
