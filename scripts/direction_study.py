@@ -5,7 +5,7 @@ on probes drawn as eval draws Table II's, then with one thing changed at a time.
     python scripts/direction_study.py --write
 
 MODELS is a folder with apdc.pt (train apdc's); ``--objects`` the folder that holds
-``objects_train`` and ``objects_val`` (default: MODELS' parent, where scripts/evaldoc/scaling.py
+``objects_train`` and ``objects_val`` (default: the folder above MODELS' point, where scripts/evaldoc/scaling.py
 keeps them).  The probes are the pairs' second faces (folds 3-9 by default: the development
 folds; fold 10 is not looked at), one each, seeded by the pair's place as eval seeds Table II's.
 
@@ -19,6 +19,10 @@ The ways, each one change from ``eval's probes``:
                               eval's path, several probes a face
 ``validation people, train objects, JPEG``  the three together: what the validation scenes are
 ``mirror read``               eval's probes, the APDC reading each view and its mirror (--apdc-mirror)
+
+``--held-out-objects DIR`` adds two rows for the APDC of DIR, trained on the same scenes with
+``train apdc --val-objects``: its own validation scenes (people and objects held out) and eval's
+probes.  ``--ways`` measures only the ways it names and keeps the stored figures of the others.
 
 Each gives the direction accuracy, by level and by true way out, the wrong calls by kind, and how
 much longer the chosen direction's own way out is where it moved the wrong way; the validation
@@ -123,7 +127,10 @@ def main() -> None:
     ap.add_argument("--objects", default=None)
     ap.add_argument("--faces", default=str(DATA / "lfw-train"), help="the APDC's training face folder")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--ways", default=None, help="the ways to measure, comma-separated (default: all)")
+    ap.add_argument("--ways", default=None, help="the ways to measure, comma-separated (default: all); the "
+                                                 "stored figures of the others are kept")
+    ap.add_argument("--held-out-objects", default=None, metavar="DIR",
+                    help="models trained with train apdc --val-objects: two more rows")
     args = ap.parse_args()
     if args.write:
         write(json.loads(RESULTS.read_text()))
@@ -132,7 +139,7 @@ def main() -> None:
         ap.error("give the models folder (or --write)")
     started = time.perf_counter()
     models = Path(args.models)
-    objects_dir = Path(args.objects) if args.objects else models.parent
+    objects_dir = Path(args.objects) if args.objects else models.parent.parent
     policy = ActivePolicy(str(models))
     ck, move_set = policy.checkpoint, policy.move_set
     session = policy.session
@@ -162,9 +169,11 @@ def main() -> None:
         "validation people, train objects, JPEG": (repeat, train_objects, True, False),
         "mirror read": (fold_faces, val_objects, False, True),
     }
-    if args.ways:
-        ways = {name: ways[name] for name in args.ways.split(",")}
+    if args.ways is not None:
+        ways = {name: ways[name] for name in args.ways.split(",") if name}
     results = {"ways": {"the APDC's validation scenes": direction.validation(ck["metrics"], move_set)}}
+    if args.ways is not None and RESULTS.is_file():
+        results["ways"].update(json.loads(RESULTS.read_text())["ways"])
     for n, (name, (face_set, objects, jpeg, mirror)) in enumerate(ways.items()):
         session.apdc_mirror = mirror
         probes = probes_of(face_set, places, settings, objects, move_set)
@@ -172,6 +181,14 @@ def main() -> None:
         print(f"{name}: {r['accuracy']:.3f} of {r['probes']}; by level "
               + ", ".join(f"{k} {v:.2f}" for k, v in r["by_level"].items()) + "; wrong by kind "
               + ", ".join(f"{k} {v}" for k, v in r["wrong_by_kind"].items()), flush=True)
+    if args.held_out_objects:
+        other = ActivePolicy(args.held_out_objects)
+        label = f"`--val-objects {other.checkpoint['metrics']['val_objects_fraction']:g}`"
+        results["ways"][f"{label}: its validation scenes"] = direction.validation(other.checkpoint["metrics"], move_set)
+        probes = probes_of(fold_faces, places, settings, val_objects, move_set)
+        results["ways"][f"{label}: eval's probes"] = r = figures(probes, first_calls(other.session, probes, tag="vo"),
+                                                                  move_set)
+        print(f"{label}: {r['accuracy']:.3f} of {r['probes']} on eval's probes", flush=True)
     v = results["ways"]["the APDC's validation scenes"]
     print(f"validation scenes: {v['accuracy']:.3f} of {v['calls']}; wrong by kind "
           + ", ".join(f"{k} {n}" for k, n in v["wrong_by_kind"].items()))

@@ -211,7 +211,8 @@ def train_apdc(out, overwrite, **values):
 
     Two linear layers on the flattened map, one logit per move of the data's move set (five for
     the axis moves: none, left, right, up, down; nine for the diagonal), cross
-    entropy and Adam.  People are held out for validation.  Writes OUT/apdc.pt and
+    entropy and Adam.  People are held out for validation, and with --val-objects objects too
+    (eval's probes carry objects it never trained on).  Writes OUT/apdc.pt and
     OUT/apdc.metrics.json, with the same figures for a head on the embedding alone.
     """
     m = _trained(build(ApdcConfig, values), out, overwrite)
@@ -219,6 +220,8 @@ def train_apdc(out, overwrite, **values):
     click.echo(f"apdc on {m['feature_map']}: val accuracy {m['val_accuracy']:.3f} "
                f"(embedding head {m['embedding_head']['val_accuracy']:.3f}, constant {m['constant_accuracy']:.3f}); "
                f"train {m['train_size']}, val {m['val_size']} ({', '.join(m['val_identities'])})")
+    if m["val_objects"]:
+        click.echo(f"objects held out: {len(m['val_objects'])} ({', '.join(m['val_objects'])})")
     click.echo(f"wrote {path} in {m['seconds']:.1f}s")
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from .. import formats, storage
 from ..core.config import Config, seed_setting, setting
 from ..core.progress import Progress, plan
+from ..core.splits import held_out
 from ..formats import folder_fingerprint
 from ..models.checkpoints import data_fingerprint, save_checkpoint
 from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
@@ -67,6 +68,12 @@ class ApdcConfig(Config):
     weight_decay: float = setting(0.0, "Adam weight decay.", kind="float", min=0, max=10)
     val_fraction: float = setting(0.25, "Share of identities held out for validation.", kind="float", min=0, max=1,
                                   min_open=True, max_open=True)
+    val_objects: float = setting(0.0, "Share of the objects held out for validation as well (0: none, the paper's "
+                                      "split by people alone). Validation is then the held-out people's scenes "
+                                      "whose objects are all held out, with their none scenes; training keeps the "
+                                      "other people's scenes whose objects are all kept; scenes between are in "
+                                      "neither. An object's mirrored and turned variants go with it.",
+                                 kind="float", min=0, max=1, max_open=True)
     mirror: bool = setting(True, "Train on the mirrored features too, with left and right swapped.", kind="bool")
     seed: int = seed_setting("Seed of the split, the initialisation and the batches.")
     device: str = device_setting("training")
@@ -240,6 +247,7 @@ class _Data:
     features: dict
     move_set: object
     val_ids: set
+    val_object_ids: set  # the objects held out (empty: split by people alone)
     train: np.ndarray  # a mask over the rows
     val: np.ndarray
     use_mirror: bool
@@ -254,13 +262,54 @@ def _data(cfg: ApdcConfig, out_path: str) -> _Data:
     f = load_features(cfg.features, cfg.data, cache_dir(cfg.cache, out_path))
     val_ids = split_identities(f["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(f["identities"], sorted(val_ids))
+    train = ~val
     labels = f["labels"]
     move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
     if len(labels) and (int(labels.max()) >= len(move_set) or int(labels.min()) < 0):
         bad = int(labels.max()) if int(labels.max()) >= len(move_set) else int(labels.min())
         raise TrainError(f"{cfg.features} holds label {bad}, which the {move_set.name} moves of "
                          f"{cfg.data} do not have")
-    return _Data(f, move_set, val_ids, ~val, val, cfg.mirror and f["mirror_maps"] is not None)
+    held: set = set()
+    if cfg.val_objects > 0:
+        objects = scene_objects(cfg.data, f["sample_ids"])
+        every = sorted(set().union(*objects))
+        if len(every) < 2:
+            raise TrainError(f"--val-objects holds objects out, and {cfg.data} has {len(every)} object")
+        held = held_out(every, cfg.val_objects, cfg.seed)
+        out = np.array([bool(o) and o <= held for o in objects])  # every occluder held out (none scenes: no object)
+        kept = np.array([not (o & held) for o in objects])
+        val, train = val & (out | (labels == 0)), train & kept
+        for name, rows in (("validation", val), ("training", train)):
+            if not rows.any():
+                raise TrainError(f"--val-fraction {cfg.val_fraction} and --val-objects {cfg.val_objects} leave no "
+                                 f"{name} scenes in {cfg.data}")
+    return _Data(f, move_set, val_ids, held, train, val, cfg.mirror and f["mirror_maps"] is not None)
+
+
+def scene_objects(data_dir: str, sample_ids: np.ndarray) -> list[frozenset]:
+    """The objects on each scene of ``sample_ids`` (its occluders' object ids without the variant's
+    suffix, :data:`occgen.stages.compose.VARIANT_SUFFIX`; empty for a none scene), from the pairs
+    folder, or from the scenes folder it was rendered from where its slim rows keep the first
+    occluder only and compose placed more than one."""
+    config = formats.read_manifest(data_dir)["config"]
+    counts = scene.spec(config).get("occluders") or [1, 1]
+    several = max(counts if isinstance(counts, (list, tuple)) else [counts]) > 1
+    source, column = data_dir, "object_id"
+    if several:
+        source, column = (data_dir, "occluder_ids") if config.get("rows") == "full" else (config.get("scenes"), "occluder_ids")
+        if not source or not storage.folder(source).exists():
+            raise TrainError(f"--val-objects needs every occluder of a scene: {data_dir} keeps the first only "
+                             f"(slim rows) and the scenes folder it was rendered from ({source}) is not there")
+    table = formats.read_table(source, ["sample_id", column])
+    ids = table.column(column).to_pylist()
+    of = {}
+    for sid, value in zip(table.column("sample_id").to_pylist(), ids):
+        names = value if isinstance(value, list) else [value] if value else []
+        of[sid] = frozenset(n.split("#", 1)[0] for n in names)
+    missing = [int(s) for s in sample_ids if int(s) not in of]
+    if missing:
+        raise TrainError(f"{source} has no row for sample {missing[0]}: the features were made from other scenes")
+    return [of[int(s)] for s in sample_ids]
 
 
 def _fit_heads(cfg: ApdcConfig, d: _Data, placement, progress: Progress | None) -> dict:
@@ -292,6 +341,7 @@ def _metrics(cfg: ApdcConfig, d: _Data, results: dict, loop_rule: dict, threshol
         "train_size": int(train.sum()) * (2 if d.use_mirror else 1), "val_size": int(val.sum()),
         "train_scenes": int(train.sum()), "mirror": d.use_mirror,
         "val_identities": sorted(d.val_ids), "train_identities": sorted(set(d.features["identities"][train])),
+        "val_objects": sorted(d.val_object_ids), "val_objects_fraction": cfg.val_objects,
         "feature_map": info["feature_map"], "map_shape": list(info["map_shape"]),
         "recognizer_id": info["recognizer_id"], "loss_per_epoch": m["loss_per_epoch"], "loop_rule": loop_rule,
         "verification_threshold": threshold, "device": placement.kind, "precision": placement.precision,

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 from occgen.models.device import cpu_description
+from scripts.docblock import replace_block
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data"
@@ -180,7 +181,7 @@ def table(results: dict) -> str:
                      f"{point['mr_val_mae']:.4f} | {share('apdc_mr')} | {share('apdc_3')} | "
                      f"{'-' if p is None else f'{p:.2f}'} | {share('apdc_mr_3')} | {missed} | {point['total_minutes']:.0f} | "
                      f"{point.get('cpu', '?')} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + cost_notes(results)
 
 
 WHOSE = {"sample": "the shipped sample's", "lfw-train": "lfw-train's"}
@@ -278,8 +279,33 @@ def rendered(text: str, results: dict) -> str:
     return MARKER.sub(lambda m: m.group(1) + make[m.group(2)](results) + m.group(4), text)
 
 
+PERFORMANCE = ROOT / "docs" / "PERFORMANCE.md"
+#: a point's steps as the cost table names them, in its order
+COST_STEPS = (("scenes", "compose"), ("pairs", "render"), ("features", "embed"), ("models/apdc.pt", "train apdc"),
+              ("pairs_apdc", "render --apdc"), ("models/mr.pt", "train mr"), ("fold10", "eval"))
+
+
+def cost_table(results: dict) -> str:
+    """Each point's minutes a step (docs/PERFORMANCE.md), from the stored figures."""
+    lines = ["| point | CPU | " + " | ".join(name for _, name in COST_STEPS) + " | all |",
+             "|---" * (len(COST_STEPS) + 3) + "|"]
+    for point in results["points"]:
+        steps = point.get("minutes") or {}
+        cells = " | ".join(f"{steps[k]:.2f}" if k in steps else "" for k, _ in COST_STEPS)
+        lines.append(f"| {point['faces']}, {point['scenes']:,} scenes | {point.get('cpu', '?')} | {cells} | "
+                     f"{point['total_minutes']:.2f} |")
+    return "\n".join(lines) + "\n" + cost_notes(results)
+
+
+def cost_notes(results: dict) -> str:
+    """What a point's minutes do not say (its ``note``), as a list below a table, or nothing."""
+    notes = [f"- {p['faces']}, {p['scenes']:,} scenes: {p['note']}" for p in results["points"] if p.get("note")]
+    return "\n" + "\n".join(notes) + "\n" if notes else ""
+
+
 def write_doc(results: dict) -> None:
     DOC.write_text(rendered(DOC.read_text(), results))
+    replace_block(PERFORMANCE, "scaling:cost", cost_table(results))
 
 
 def main() -> None:
@@ -307,7 +333,7 @@ def main() -> None:
             figures = run_point(point, work)
             before = next((p for p in results["points"] if p["point"] == point), None)
             if before and not figures["minutes"]:  # nothing ran again: the cost (and CPU) it was made at
-                figures.update({k: before[k] for k in ("cpu", "minutes", "total_minutes") if k in before})
+                figures.update({k: before[k] for k in ("cpu", "minutes", "total_minutes", "note") if k in before})
             results["points"] = [p for p in results["points"] if p["point"] != point] + [figures]
             results["points"].sort(key=lambda p: (p["faces"] != "sample", p["scenes"]))
             results["made"] = {"cpu": cpu_description(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}

@@ -116,6 +116,24 @@ def test_the_readmes_demo_time_is_the_measured_one():
     assert set(timing["steps"]) >= {"compose", "render", "embed", "train apdc", "train mr", "eval"}
 
 
+@pytest.mark.parametrize("script,blocks_of", [
+    ("dev_eval", {"dev:table": "table", "dev:curve": "curve_table"}),
+    ("direction_study", {"direction:study": "table"}),
+    ("object_variety", {"direction:objects": "table"}),
+    ("pixel_apdc_study", {"direction:pixels": "table"}),
+])
+def test_the_direction_and_development_tables_are_the_stored_figures(script, blocks_of):
+    """The direction studies' tables and the 4,800 pairs' tables of docs/eval.md are written from
+    the figures their scripts stored: none is typed, and none has drifted."""
+    from scripts.docblock import block
+
+    gen = _script(script)
+    results = json.loads(gen.RESULTS.read_text())
+    for name, render in blocks_of.items():
+        assert block(ROOT / "docs" / "eval.md", name) == getattr(gen, render)(results), \
+            f"docs/eval.md's {name} is stale: run python scripts/{script}.py --write"
+
+
 def test_the_architecture_doc_names_every_module_in_its_room():
     """docs/architecture.md draws the tree of rooms: a module added, moved or removed shows there."""
     text = (ROOT / "docs" / "architecture.md").read_text()

@@ -83,6 +83,65 @@ def test_apdc_training_reproduces(pairs, features, tmp_path):
     assert a["loss_per_epoch"] == b["loss_per_epoch"] and a["confusion"] == b["confusion"]
 
 
+def test_apdc_holds_objects_out_of_validation_as_well_as_people(pairs, features, tmp_path):
+    """--val-objects: no scene of the training set shows a held-out object or person, every
+    occluded validation scene shows held-out objects only, and the mixed scenes are in neither."""
+    from occgen.train.apdc import scene_objects
+
+    cfg = ApdcConfig(data=str(pairs), features=str(features), epochs=1, val_objects=0.3)
+    m = train_apdc(cfg, str(tmp_path / "apdc.pt"))
+    people_only = train_apdc(cfg.replace(val_objects=0.0), str(tmp_path / "people.pt"))
+    assert m["val_identities"] == people_only["val_identities"] and not people_only["val_objects"]
+    held = set(m["val_objects"])
+    table = formats.read_table(pairs, ["sample_id", "identity", "label", "object_id"]).to_pylist()
+    scenes = {r["sample_id"]: r for r in table}
+    every = {r["object_id"].split("#")[0] for r in scenes.values() if r["object_id"]}
+    assert held and held < every
+    val_people = set(m["val_identities"])
+    ids = np.array(sorted(scenes))
+    objects = dict(zip(ids, scene_objects(str(pairs), ids)))
+    expect_val = [s for s in ids if scenes[s]["identity"] in val_people
+                  and (scenes[s]["label"] == 0 or (objects[s] and objects[s] <= held))]
+    expect_train = [s for s in ids if scenes[s]["identity"] not in val_people and not objects[s] & held]
+    assert m["val_size"] == len(expect_val) < people_only["val_size"]
+    assert m["train_scenes"] == len(expect_train) < people_only["train_scenes"]
+    assert np.array(m["confusion"]).sum() == len(expect_val)
+    assert set(m["train_identities"]) & val_people == set()
+    # the held-out objects are a seeded draw: the same seed holds out the same, another seed others
+    assert train_apdc(cfg, str(tmp_path / "again.pt"))["val_objects"] == m["val_objects"]
+    assert train_apdc(cfg.replace(seed=1), str(tmp_path / "seed1.pt"))["val_objects"] != m["val_objects"]
+    bad = run_cli("train", "apdc", "--pairs", pairs, "--features", features, "--out", tmp_path / "x",
+                  "--val-objects", "1", check=False)
+    assert bad.returncode != 0 and "--val-objects: must be in [0, 1)" in bad.stderr
+
+
+def test_held_out_objects_count_every_occluder_of_a_scene(sample_objects, tmp_path):
+    """With several occluders a scene's objects are all of them, read from the scenes folder where
+    the slim pairs keep the first only, and from the pairs themselves where they keep full rows;
+    a variant is its object."""
+    import shutil
+
+    from occgen.train import TrainError
+    from occgen.train.apdc import scene_objects
+
+    from conftest import compose_sample
+
+    scenes = compose_sample(sample_objects, tmp_path / "scenes", num=40, seed=5, samples_per_shard=20,
+                            occluders=(2, 3), object_variants=2)
+    truth = {r["sample_id"]: frozenset(o.split("#")[0] for o in r["occluder_ids"])
+             for r in formats.read_table(scenes, ["sample_id", "occluder_ids"]).to_pylist()}
+    assert any(len(v) > 1 for v in truth.values())
+    assert any("#" in o for r in formats.read_table(scenes, ["occluder_ids"]).to_pylist() for o in r["occluder_ids"])
+    ids = np.array(sorted(truth))
+    for rows in ("slim", "full"):
+        render(RenderConfig(scenes=str(scenes), seed=5, rows=rows), str(tmp_path / rows))
+        assert scene_objects(str(tmp_path / rows), ids) == [truth[i] for i in ids]
+    shutil.rmtree(scenes)
+    assert scene_objects(str(tmp_path / "full"), ids) == [truth[i] for i in ids]
+    with pytest.raises(TrainError, match="keeps the first only"):
+        scene_objects(str(tmp_path / "slim"), ids)
+
+
 def _weights(path) -> bytes:
     state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
     return b"".join(state[k].contiguous().numpy().tobytes() for k in sorted(state))
