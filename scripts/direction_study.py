@@ -70,6 +70,19 @@ def probes_of(faces: list[np.ndarray], seeds: list[int], settings, objects, move
     return out
 
 
+def probe_setup(ck: dict, move_set, pairs_dir: Path, val_folder: str) -> tuple:
+    """What the probes are drawn from, as eval draws Table II's for the APDC checkpoint ``ck``: the
+    probe settings, the pairs of ``pairs_dir`` and each pair's aligned second face (a blank crop
+    where no face was found)."""
+    cfg = EvalConfig(protocol="lfw", pairs=str(pairs_dir / "pairs.txt"), images=val_folder, objects=val_folder)
+    cfg = cfg.replace(occlusion_of=measure_of(cfg, ck)[0])
+    settings, _ = probe_distribution(cfg, ck.get("scene_distribution"), move_set)
+    pairs = protocols.read_pairs("lfw", cfg.pairs, str(pairs_dir / "lfw-deepfunneled"))
+    faces = aligned.align_faces(pairs, False, workers=2, cache_dir=default_cache_dir())[0]
+    blank = np.zeros((112, 112, 3), np.uint8)
+    return settings, pairs, [faces[p.second.key] if faces[p.second.key] is not None else blank for p in pairs]
+
+
 def first_calls(session: active.Session, probes: list, jpeg: bool = False, tag: str = "s") -> np.ndarray:
     """The APDC's first call on each probe from its own pose."""
     def render(key):
@@ -144,13 +157,7 @@ def main() -> None:
     ck, move_set = policy.checkpoint, policy.move_set
     session = policy.session
     val_folder = str(objects_dir / "objects_val")
-    cfg = EvalConfig(protocol="lfw", pairs=str(Path(args.pairs) / "pairs.txt"), images=val_folder, objects=val_folder)
-    cfg = cfg.replace(occlusion_of=measure_of(cfg, ck)[0])
-    settings, _ = probe_distribution(cfg, ck.get("scene_distribution"), move_set)
-    pairs = protocols.read_pairs("lfw", cfg.pairs, str(Path(args.pairs) / "lfw-deepfunneled"))
-    faces = aligned.align_faces(pairs, False, workers=2, cache_dir=default_cache_dir())[0]
-    blank = np.zeros((112, 112, 3), np.uint8)
-    fold_faces = [faces[p.second.key] if faces[p.second.key] is not None else blank for p in pairs]
+    settings, pairs, fold_faces = probe_setup(ck, move_set, Path(args.pairs), val_folder)
     places = list(range(len(pairs)))
     # the APDC's validation people, aligned as eval aligns: several probes a face, as many as the folds'
     val_people = set(ck["metrics"]["val_identities"])
@@ -171,9 +178,10 @@ def main() -> None:
     }
     if args.ways is not None:
         ways = {name: ways[name] for name in args.ways.split(",") if name}
-    results = {"ways": {"the APDC's validation scenes": direction.validation(ck["metrics"], move_set)}}
-    if args.ways is not None and RESULTS.is_file():
-        results["ways"].update(json.loads(RESULTS.read_text())["ways"])
+    validation = "the APDC's validation scenes"
+    results = {"ways": {validation: direction.validation(ck["metrics"], move_set)}}
+    if args.ways is not None and RESULTS.is_file():  # the other ways' stored figures, after this APDC's own
+        results["ways"].update({k: v for k, v in json.loads(RESULTS.read_text())["ways"].items() if k != validation})
     for n, (name, (face_set, objects, jpeg, mirror)) in enumerate(ways.items()):
         session.apdc_mirror = mirror
         probes = probes_of(face_set, places, settings, objects, move_set)

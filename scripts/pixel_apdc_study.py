@@ -114,7 +114,7 @@ def main() -> None:
     ap.add_argument("point", nargs="?")
     ap.add_argument("--write", action="store_true", help="write the docs' table from the stored figures only")
     ap.add_argument("--pairs", default=None, help="default: POINT/pairs")
-    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--width", type=int, default=16)
     args = ap.parse_args()
@@ -161,21 +161,11 @@ def main() -> None:
         print(f"epoch {epoch + 1}: loss {total / len(x):.4f}, val acc {acc:.4f}", flush=True)
     t_train = time.perf_counter() - t1
     # eval's probes, as direction_study draws them
-    from occgen.evaluation import aligned, protocols
-    from occgen.evaluation.config import EvalConfig
-    from occgen.evaluation.probes import Objects, measure_of, probe_distribution
-    from occgen.inputs.objectpack import default_cache_dir
+    from occgen.evaluation.probes import Objects
     from occgen.sim import camera
 
     val_folder = str(point.parent / "objects_val")
-    dev = ds.DATA / "lfw-dev-folds3-9"
-    cfg = EvalConfig(protocol="lfw", pairs=str(dev / "pairs.txt"), images=val_folder, objects=val_folder)
-    cfg = cfg.replace(occlusion_of=measure_of(cfg, ck)[0])
-    settings, _ = probe_distribution(cfg, ck.get("scene_distribution"), move_set)
-    pairs = protocols.read_pairs("lfw", cfg.pairs, str(dev / "lfw-deepfunneled"))
-    faces = aligned.align_faces(pairs, False, workers=2, cache_dir=default_cache_dir())[0]
-    blank = np.zeros((112, 112, 3), np.uint8)
-    fold_faces = [faces[p.second.key] if faces[p.second.key] is not None else blank for p in pairs]
+    settings, pairs, fold_faces = ds.probe_setup(ck, move_set, ds.DATA / "lfw-dev-folds3-9", val_folder)
     out = {}
     for name, objects in (("val objects", Objects(val_folder, "val")),
                           ("train objects", Objects(str(point.parent / "objects_train"), "train"))):

@@ -276,9 +276,9 @@ def _data(cfg: ApdcConfig, out_path: str) -> _Data:
         if len(every) < 2:
             raise TrainError(f"--val-objects holds objects out, and {cfg.data} has {len(every)} object")
         held = held_out(every, cfg.val_objects, cfg.seed)
-        out = np.array([bool(o) and o <= held for o in objects])  # every occluder held out (none scenes: no object)
-        kept = np.array([not (o & held) for o in objects])
-        val, train = val & (out | (labels == 0)), train & kept
+        all_held = np.array([bool(o) and o <= held for o in objects])  # none scenes have no object
+        none_held = np.array([not (o & held) for o in objects])
+        val, train = val & (all_held | (labels == 0)), train & none_held
         for name, rows in (("validation", val), ("training", train)):
             if not rows.any():
                 raise TrainError(f"--val-fraction {cfg.val_fraction} and --val-objects {cfg.val_objects} leave no "
