@@ -12,6 +12,13 @@ method's, the baseline's and the clean probe's accuracy on the same pairs).  Fol
 (the last 600 rows) are also shown apart: no setting here was chosen on them.  The figures go to
 ``docs/dev-results.json`` and the table between the ``dev:table`` markers of docs/eval.md.
 
+``--recognizers POINT`` judges that lfw-train point with each recognizer (dlib's models are the
+point's, SFace's those ``python -m scripts.evaldoc --runs lfw-sface-5000`` made on the same scenes)
+into the ``dev:recognizers`` table: Table I's accuracy by level, the gap, and the paper's method.
+``--quantiles POINT`` evaluates the point's MR trained for each quantile of ``--levels``
+(``train mr --quantile``, made once by scripts/evaldoc/scaling.py) against its paper MR, with the
+same APDC, into the ``dev:quantiles`` table.
+
 ``--curve`` judges each point of the scaling curve (scripts/evaldoc/scaling.py: each point it has
 not made yet is made first) by the paper's method on the same 4,800 pairs, into the ``dev:curve``
 table: the scaling curve on pairs with the power to tell the points apart.
@@ -34,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 from scripts.dev_pairs import FOLD10_START, build  # noqa: E402
 from scripts.docblock import replace_block  # noqa: E402
 from scripts.evaldoc import scaling  # noqa: E402
+from scripts.evaldoc.blocks import RECOGNIZER_NAMES, p_text  # noqa: E402
 
 RESULTS = ROOT / "docs" / "dev-results.json"
 DOC = ROOT / "docs" / "eval.md"
@@ -45,11 +53,20 @@ METHODS = ("apdc_1", "apdc_3", "apdc_mr", "apdc_mr_3", "oracle")
 STEP = "8"
 
 
+RECOGNIZERS = ("dlib", "sface")
+LEVELS = ("0", "0.3", "0.4", "0.5", "0.6")  # Table I's occlusion levels, as the report names them
+
+
 def command(point: Path, dev: Path, mode: str) -> list[str]:
+    return eval_command(point / MODES[mode][1] / "apdc.pt", point / "models" / "mr.pt", dev,
+                        point / f"dev4800-{mode}", *MODES[mode][0])
+
+
+def eval_command(apdc: Path, mr: Path, dev: Path, out: Path, *extra: str) -> list[str]:
+    """eval on the 4,800 pairs with these models (the recognizer is the one the APDC was trained on)."""
     return ["eval", "--protocol", "lfw", "--pairs", str(dev / "pairs.txt"), "--images", str(dev / "lfw-deepfunneled"),
-            "--objects", str(scaling.WORK / "objects_val"), "--apdc", str(point / MODES[mode][1] / "apdc.pt"), "--mr",
-            str(point / "models" / "mr.pt"), "--occlusion-of", "image", "--seed", "0", "--precision", "fp32",
-            "--workers", "2", "--out", str(point / f"dev4800-{mode}"), "--overwrite", *MODES[mode][0]]
+            "--objects", str(scaling.WORK / "objects_val"), "--apdc", str(apdc), "--mr", str(mr), "--occlusion-of",
+            "image", "--seed", "0", "--precision", "fp32", "--workers", "2", "--out", str(out), "--overwrite", *extra]
 
 
 def gap_interval(right: dict, method: str, rows: np.ndarray, rng: np.random.Generator, n: int = 2000) -> list:
@@ -61,20 +78,30 @@ def gap_interval(right: dict, method: str, rows: np.ndarray, rng: np.random.Gene
     return [float(np.nanpercentile(share, 2.5)), float(np.nanpercentile(share, 97.5))]
 
 
-def figures(report_dir: Path) -> dict:
+def correct(report_dir: Path) -> tuple[dict, object]:
+    """Each method's per-pair correctness at the step (and the clean probe's), and the pairs' table."""
     import pyarrow.parquet as pq
 
     from occgen.evaluation.names import method_prefix
-    from occgen.evaluation.statistics import mcnemar_exact
 
-    report = json.loads((report_dir / "report.json").read_text())
     table = pq.read_table(report_dir / "pairs.parquet").to_pandas()
     right = {m: table[f"{method_prefix(float(STEP), m)}_correct"].to_numpy() for m in (*METHODS, "baseline")}
     right["clean"] = table["t2_clean_correct"].to_numpy()
+    return right, table
+
+
+def figures(report_dir: Path) -> dict:
+    from occgen.evaluation.statistics import mcnemar_exact
+
+    report = json.loads((report_dir / "report.json").read_text())
+    right, table = correct(report_dir)
     every, fold10 = np.arange(len(table)), np.arange(FOLD10_START, len(table))
     rng = np.random.default_rng(0)
     out = {"direction_accuracy": report["apdc_direction_accuracy"], "seconds": report["seconds"],
-           "wrong_by_kind": report["apdc_confusion"]["wrong_by_kind"], "methods": {}}
+           "wrong_by_kind": report["apdc_confusion"]["wrong_by_kind"], "methods": {},
+           "table1": {level: report["table1"][level]["mean"] for level in LEVELS if level in report["table1"]},
+           "travel": {m: report["table2"][STEP][m]["travel"] for m in METHODS if m in report["table2"][STEP]},
+           "recognizer": report["recognizer"], "gap_pairs": int(right["clean"].sum() - right["baseline"].sum())}
     for rows, key in ((every, "all"), (fold10, "fold10")):
         base, clean = right["baseline"][rows].mean(), right["clean"][rows].mean()
         block = {"baseline": float(base), "clean": float(clean), "pairs": int(len(rows))}
@@ -86,7 +113,43 @@ def figures(report_dir: Path) -> dict:
         out["methods"][key] = block
     chosen, labels = table["t2_apdc_choice"], table["t2_way_out"]
     out["fold10_direction_accuracy"] = float((chosen[fold10] == labels[fold10]).mean())
+    out["misses"] = misses(report, right, chosen.to_numpy(), labels.to_numpy())
     return out
+
+
+#: the full method's misses that the oracle gets right, by what went wrong: its first call's kind of
+#: wrong direction, or a right direction that stopped short or moved far enough for the recognizer
+MISSES = ("none_for_a_move", "opposite_side", "other_axis", "too_short", "recognizer")
+
+
+def misses(report: dict, right: dict, chosen: np.ndarray, labels: np.ndarray) -> dict:
+    """The full method's misses at the step that the oracle gets right, by kind (:data:`MISSES`):
+    the report's breakdown, its wrong directions split by the kind of the APDC's one call."""
+    from occgen.evaluation.direction import kind_of
+    from occgen.sim import moves
+
+    move_set = moves.of_config(report["config"])
+    counts = dict.fromkeys(MISSES, 0)
+    for i in np.flatnonzero(~right["apdc_mr"].astype(bool) & right["oracle"].astype(bool)):
+        kind = kind_of(move_set.names.index(labels[i]), move_set.names.index(chosen[i]), move_set.vectors)
+        if kind is not None:
+            counts[kind] += 1
+    stated = report["table2_misses"]["steps"][STEP]["counts"]
+    if sum(counts[k] for k in MISSES[:3]) != stated["wrong_direction"]:
+        raise SystemExit(f"the report's {stated['wrong_direction']} wrong-way misses are not its pairs' "
+                         f"{sum(counts[k] for k in MISSES[:3])}")
+    counts.update(too_short=stated["too_short"], recognizer=stated["recognizer"])
+    return counts
+
+
+def misses_cell(r: dict) -> str:
+    return " / ".join(str(r["misses"][k]) for k in MISSES) if "misses" in r else "-"
+
+
+def _share(b: dict, m: str) -> str:
+    """Method ``m``'s share of the gap in block ``b``, with its interval."""
+    lo, hi = b[m]["gap_ci95"]
+    return f"{100 * b[m]['gap']:.0f}% ({100 * lo:.0f}-{100 * hi:.0f})"
 
 
 def table(results: dict) -> str:
@@ -98,15 +161,11 @@ def table(results: dict) -> str:
     for mode, r in results["modes"].items():
         for key, label in (("all", "folds 3-10, 4,800"), ("fold10", "fold 10 apart, 600")):
             b = r["methods"][key]
-
-            def cell(m, b=b):
-                lo, hi = b[m]["gap_ci95"]
-                return f"{100 * b[m]['gap']:.0f}% ({100 * lo:.0f}-{100 * hi:.0f})"
             direction = r["direction_accuracy"] if key == "all" else r["fold10_direction_accuracy"]
             minutes = f"{r['seconds'] / 60:.1f}" if key == "all" else ""
             lines.append(f"| {MODES[mode][2]} | {label} | "
-                         f"{100 * direction:.1f}% | {cell('apdc_1')} | {cell('apdc_3')} | {cell('apdc_mr')} | "
-                         f"{cell('apdc_mr_3')} | {cell('oracle')} | {b['apdc_mr']['p_vs_apdc_3']:.2f} | "
+                         f"{100 * direction:.1f}% | {_share(b, 'apdc_1')} | {_share(b, 'apdc_3')} | {_share(b, 'apdc_mr')} | "
+                         f"{_share(b, 'apdc_mr_3')} | {_share(b, 'oracle')} | {p_text(b['apdc_mr']['p_vs_apdc_3'])} | "
                          f"{minutes} |")
     return "\n".join(lines) + "\n"
 
@@ -117,25 +176,75 @@ def curve_table(results: dict) -> str:
              "the crop's measure, the paper's one read, folds 3-10 (4,800 pairs); each row's CPU (2 cores) and the "
              "minutes its pipeline (as the scaling table gives them, with its notes) and its eval took.*", "",
              "| scenes | people | APDC val acc. | APDC direction right on the probes | APDC 1 step | APDC 3 steps | "
-             "full method | closed loop | oracle | p full vs 3 steps | minutes: pipeline / eval | CPU |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "full method | closed loop | oracle | p full vs 3 steps | the full method's misses: none / opposite side / "
+             "other axis / too short / recognizer | minutes: pipeline / eval | CPU |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(results["curve"].values(), key=lambda r: r["scenes"]):
         b = r["methods"]["all"]
-
-        def cell(m, b=b):
-            lo, hi = b[m]["gap_ci95"]
-            return f"{100 * b[m]['gap']:.0f}% ({100 * lo:.0f}-{100 * hi:.0f})"
         lines.append(f"| {r['scenes']:,} | {r['people']:,} | {r['apdc_val_accuracy']:.3f} | "
-                     f"{100 * r['direction_accuracy']:.1f}% | {cell('apdc_1')} | {cell('apdc_3')} | {cell('apdc_mr')} | "
-                     f"{cell('apdc_mr_3')} | {cell('oracle')} | {b['apdc_mr']['p_vs_apdc_3']:.2f} | "
+                     f"{100 * r['direction_accuracy']:.1f}% | {_share(b, 'apdc_1')} | {_share(b, 'apdc_3')} | {_share(b, 'apdc_mr')} | "
+                     f"{_share(b, 'apdc_mr_3')} | {_share(b, 'oracle')} | {p_text(b['apdc_mr']['p_vs_apdc_3'])} | {misses_cell(r)} | "
                      f"{r['pipeline_minutes']:.0f} / {r['seconds'] / 60:.1f} | {r['cpu']} |")
+    return "\n".join(lines) + "\n"
+
+
+def recognizers_table(results: dict) -> str:
+    made = results["recognizers_made"]
+    rows = results["recognizers"]
+    lines = [f"*Generated by `python scripts/dev_eval.py --recognizers {made['point']}` on {made['time']}: the same "
+             f"scenes, the same 4,800 pairs (folds 3-10) and probes, fp32, seed 0, step {STEP}, the crop's measure, "
+             "the paper's one read; each recognizer's CPU (2 cores) and the minutes its pipeline and its eval took.*",
+             "", "| | " + " | ".join(RECOGNIZER_NAMES.get(r, r) for r in rows) + " |", "|---" * (len(rows) + 1) + "|"]
+
+    def line(name, cell):
+        lines.append(f"| {name} | " + " | ".join(cell(r) for r in rows.values()) + " |")
+    for level in LEVELS:
+        line(f"Table I, {100 * float(level):.0f}%", lambda r, level=level: f"{100 * r['table1'][level]:.2f}")
+    line("no movement (Table II)", lambda r: f"{100 * r['methods']['all']['baseline']:.2f}")
+    line("clean (Table II)", lambda r: f"{100 * r['methods']['all']['clean']:.2f}")
+    line("the gap: pairs the clean probe gets and no movement misses, net",
+         lambda r: f"{r['gap_pairs']} ({100 * (r['methods']['all']['clean'] - r['methods']['all']['baseline']):.2f} "
+                   "points)")
+    line("APDC validation accuracy", lambda r: f"{r['apdc_val_accuracy']:.3f}")
+    line("APDC direction right on the probes", lambda r: f"{100 * r['direction_accuracy']:.1f}%")
+    for m, name in (("apdc_1", "APDC 1 step"), ("apdc_3", "APDC 3 steps"), ("apdc_mr", "full method"),
+                    ("apdc_mr_3", "closed loop"), ("oracle", "oracle")):
+        line(f"{name}: share of the gap", lambda r, m=m: _share(r["methods"]["all"], m))
+    line("p, full method vs 3 steps", lambda r: f"{p_text(r['methods']['all']['apdc_mr']['p_vs_apdc_3'])}")
+    line("the full method's misses: none / opposite side / other axis / too short / recognizer", misses_cell)
+    line("minutes: pipeline / eval", lambda r: f"{r['pipeline_minutes']:.0f} / {r['seconds'] / 60:.1f}")
+    line("CPU", lambda r: r["cpu"])
+    return "\n".join(lines) + "\n"
+
+
+def quantiles_table(results: dict) -> str:
+    made = results["quantiles_made"]
+    lines = [f"*Generated by `python scripts/dev_eval.py --quantiles {made['point']}` on {made['time']}: the point's "
+             f"APDC with each MR, dlib fp32, seed 0, step {STEP}, the crop's measure, folds 3-10 (4,800 pairs); "
+             f"{made['cpu']}, 2 cores.*", "",
+             "| MR trained for | MR val MAE | validation pairs it stops short on | full method | closed loop | "
+             "p full vs 3 steps | p full vs the paper's MR | the full method's misses: wrong way / too short / "
+             "recognizer | full method's mean travel | oracle's travel | eval minutes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results["quantiles"]:
+        name = "the paper's loss (default)" if r["level"] == "paper" else f"quantile {r['level']}"
+        b = r["methods"]["all"]
+        versus = "" if r["level"] == "paper" else f"{p_text(r['p_vs_paper_mr'])}"
+        lines.append(f"| {name} | {r['mr_val_mae']:.4f} | {100 * r['val_stops_short']:.0f}% | {_share(b, 'apdc_mr')} | "
+                     f"{_share(b, 'apdc_mr_3')} | {p_text(b['apdc_mr']['p_vs_apdc_3'])} | {versus} | "
+                     f"{sum(r['misses'][k] for k in MISSES[:3])} / {r['misses']['too_short']} / "
+                     f"{r['misses']['recognizer']} | {r['travel']['apdc_mr']:.1f} | {r['travel']['oracle']:.1f} | "
+                     f"{r['seconds'] / 60:.1f} |")
     return "\n".join(lines) + "\n"
 
 
 def write(results: dict) -> None:
     replace_block(DOC, "dev:table", table(results))
-    if results.get("curve"):
-        replace_block(DOC, "dev:curve", curve_table(results))
+    for key, name, render in (("curve", "dev:curve", curve_table), ("recognizers", "dev:recognizers",
+                                                                     recognizers_table),
+                              ("quantiles", "dev:quantiles", quantiles_table)):
+        if results.get(key):
+            replace_block(DOC, name, render(results))
 
 
 def run_eval(point: Path, dev: Path, mode: str) -> Path:
@@ -169,10 +278,64 @@ def curve(points: list[str], dev: Path, results: dict) -> None:
         print(curve_table(results), flush=True)
 
 
+def recognizers(name: str, dev: Path, results: dict) -> None:
+    """The point judged with each recognizer on the 4,800 pairs (its models made beforehand)."""
+    from occgen.models.device import cpu_description
+
+    points = {p["point"]: p for p in json.loads(scaling.RESULTS.read_text())["points"]}
+    lfw = json.loads((ROOT / "docs" / "eval-results.json").read_text())["runs"]
+    results["recognizers"] = {}
+    for rec in RECOGNIZERS:
+        point = scaling.point_dir(name, scaling.WORK, rec)
+        if not (point / "models" / "mr.pt").is_file():
+            raise SystemExit(f"{point / 'models'} has no models: make them first (python -m scripts.evaldoc.scaling "
+                             f"--points {name} for dlib, python -m scripts.evaldoc --runs lfw-{rec}-"
+                             f"{name.split(':')[1]} for another recognizer)")
+        made = points[name] if rec == "dlib" else lfw[f"lfw-{rec}-{name.split(':')[1]}"]["point"]
+        apdc = json.loads((point / "models" / "apdc.metrics.json").read_text())
+        r = figures(run_eval(point, dev, "paper"))
+        r.update(pipeline_minutes=made["total_minutes"], apdc_val_accuracy=apdc["val_accuracy"],
+                 cpu=made.get("cpu", cpu_description()), feature_map=apdc["feature_map"])
+        results["recognizers"][rec] = r
+    results["recognizers_made"] = {"point": name, "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def quantiles(name: str, levels: list[str], dev: Path, results: dict) -> None:
+    """The point's APDC with its paper MR and with each quantile MR, on the 4,800 pairs."""
+    from occgen.evaluation.statistics import mcnemar_exact
+    from occgen.models.device import cpu_description
+
+    point = scaling.point_dir(name, scaling.WORK)
+    paper_right, _ = correct(run_eval(point, dev, "paper"))
+    rows = []
+    for level in ["paper", *levels]:
+        models = point / "models" if level == "paper" else scaling.train_quantile(name, float(level), scaling.WORK)
+        out = point / ("dev4800-paper" if level == "paper" else f"dev4800-q{float(level):g}")
+        if not (out / "report.json").is_file():
+            subprocess.run([sys.executable, "-m", "occgen.cli.main", "--progress", "none",
+                            *eval_command(point / "models" / "apdc.pt", models / "mr.pt", dev, out, "--steps", STEP)],
+                           cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+        right = correct(out)[0]
+        if not (right["apdc_3"] == paper_right["apdc_3"]).all():  # the same probes and APDC, so the same calls
+            raise SystemExit(f"{out} does not share the paper eval's probes: its APDC-3 column differs")
+        r = figures(out)
+        mr = json.loads((models / "mr.metrics.json").read_text())
+        r.update(level=level if level == "paper" else f"{float(level):g}", mr_val_mae=mr["val_mae"],
+                 val_stops_short=mr["val_stops_short"],
+                 p_vs_paper_mr=float(mcnemar_exact(right["apdc_mr"], paper_right["apdc_mr"])))
+        rows.append(r)
+    results["quantiles"] = rows
+    results["quantiles_made"] = {"point": name, "cpu": cpu_description(),
+                                 "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--point", default="lfw-train:15000")
     ap.add_argument("--curve", help="scaling points (FACES:SCENES, comma-separated) to judge by the paper's method")
+    ap.add_argument("--recognizers", metavar="POINT", help="judge this lfw-train point with each recognizer")
+    ap.add_argument("--quantiles", metavar="POINT", help="judge this point's quantile MRs against its paper MR")
+    ap.add_argument("--levels", default="0.1,0.2,0.35", help="quantile levels for --quantiles, comma-separated")
     ap.add_argument("--write", action="store_true", help="write the docs' tables from the stored figures only")
     args = ap.parse_args()
     stored = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"modes": {}}
@@ -182,8 +345,14 @@ def main() -> None:
     from occgen.models.device import cpu_description
 
     dev = build(ROOT / "bench-out" / "lfw-dev-4800")
-    if args.curve:
-        curve(args.curve.split(","), dev, stored)
+    if args.curve or args.recognizers or args.quantiles:
+        if args.curve:
+            curve(args.curve.split(","), dev, stored)
+        if args.recognizers:
+            recognizers(args.recognizers, dev, stored)
+        if args.quantiles:
+            quantiles(args.quantiles, args.levels.split(","), dev, stored)
+        RESULTS.write_text(json.dumps(stored, indent=1) + "\n")
         write(stored)
         return
     point = scaling.point_dir(args.point, scaling.WORK)

@@ -523,6 +523,28 @@ def block_moves_multi(results: dict) -> str:
     return "\n".join(lines)
 
 
+#: how the docs' prose names a recognizer
+RECOGNIZER_NAMES = {"dlib": "dlib", "sface": "SFace"}
+
+
+def block_lfw_cost(results: dict) -> str:
+    """What each lfw-train point made with another recognizer than dlib cost, step by step."""
+    names = (("features", "embed"), ("models/apdc.pt", "train the APDC"), ("pairs_apdc", "render with it"),
+             ("models/mr.pt", "train the MR"), ("fold10", "evaluate on fold 10"))
+    out = []
+    for run, (recognizer, _) in LFW_RUNS.items():
+        point = results["runs"].get(run, {}).get("point", {})
+        if recognizer == "dlib" or not point.get("minutes"):
+            continue
+        steps = [f"{point['minutes'][f'{recognizer}/{k}']:.2f} to {name}" for k, name in names
+                 if f"{recognizer}/{k}" in point["minutes"]]
+        out.append(f"With {RECOGNIZER_NAMES.get(recognizer, recognizer)} (the dlib point's scenes and pairs; "
+                   f"`python -m scripts.evaldoc --runs {run}`), "
+                   f"lfw-train's {point['scenes']:,} scenes took " + ", ".join(steps[:-1]) + f" and {steps[-1]}: "
+                   f"{point['total_minutes']:.2f} minutes in all ({point['cpu']}, 2 cores).")
+    return "\n\n".join(out)
+
+
 BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fold10-table1": block_table1, "fold10-table2": block_table2,
           "fold10-claims": block_claims, "fold10-by-group": block_by_level,
           "fold10-operating-points": block_operating_points, "fold10-both-mrs": block_both_mrs,
@@ -532,7 +554,7 @@ BLOCKS = {"fold10-commands": block_commands, "fold10-needed": block_needed, "fol
           "moves-axis-diagonal": block_moves_axis_diagonal, "moves-way-out": block_moves_way_out,
           "moves-multi": block_moves_multi, "measure-change": block_measure_change, "lfw-train": block_lfw_train,
           "lfw-train-reading": block_lfw_reading,
-          "lfw-train-commands": block_lfw_commands}
+          "lfw-train-commands": block_lfw_commands, "lfw-cost": block_lfw_cost}
 
 
 MARKER = re.compile(r"<!-- eval-doc:([\w-]+) -->\n(.*?)<!-- /eval-doc:\1 -->", re.S)

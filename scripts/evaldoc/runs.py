@@ -119,7 +119,8 @@ def run_lfw(recognizer: str, where: str) -> dict:
     rec = scaling.point_dir(where, scaling.WORK, recognizer)
     commands = [c for _, c in scaling.point_steps(where, scaling.WORK, recognizer)]
     entry = entry_of(commands, scaling.WORK, rec / "fold10", rec / "models", started)
-    entry["point"] = {k: point[k] for k in ("point", "scenes", "people", "mr_val_mae", "cpu")}
+    entry["point"] = {k: point[k] for k in ("point", "scenes", "people", "mr_val_mae", "cpu", "minutes",
+                                            "total_minutes")}
     return {**entry, "made": made(recognizer)}
 
 

@@ -234,13 +234,20 @@ def reading(results: dict) -> str:
     return "\n\n".join(out) + "\n" if out else ""
 
 
-def run_quantile(point: str, level: float, work: Path) -> dict:
-    """The point's MR trained for the ``level`` quantile of the ratio, then the full method at step 8."""
+def train_quantile(point: str, level: float, work: Path) -> Path:
+    """The point's MR trained for the ``level`` quantile of the ratio (once): its models folder."""
     out = work / point.replace(":", "-")
-    models, report_dir = out / f"models-q{level:g}", out / f"fold10-q{level:g}"
+    models = out / f"models-q{level:g}"
     if not (models / "mr.pt").is_file():
         occgen("train", "mr", "--pairs", str(out / "pairs_apdc"), "--quantile", f"{level:g}", *COMMON, *FP32,
                "--out", str(models))
+    return models
+
+
+def run_quantile(point: str, level: float, work: Path) -> dict:
+    """The point's MR trained for the ``level`` quantile of the ratio, then the full method at step 8."""
+    out = work / point.replace(":", "-")
+    models, report_dir = train_quantile(point, level, work), out / f"fold10-q{level:g}"
     if not (report_dir / "report.json").is_file():
         occgen("eval", "--protocol", "lfw", "--pairs", str(FOLD / "pairs.txt"), "--images",
                str(FOLD / "lfw-deepfunneled"), "--objects", str(work / "objects_val"), "--apdc",

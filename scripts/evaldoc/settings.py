@@ -41,8 +41,8 @@ BEFORE_RUN, BEFORE_DEMO = "dlib-before", "dlib-region"
 
 
 #: points of scripts/evaldoc/scaling.py's lfw-train curve, by recognizer: dlib's best point, and the
-#: 5,000-scene point with both (SFace's APDC, on a map 12 times dlib's, trains about 12 times
-#: slower: an hour and more at 15,000 scenes on two cores).  Their outputs live in that script's
+#: 5,000-scene point with both (SFace's APDC, on a map 12 times dlib's, trained 15 times slower at
+#: 5,000 scenes on two cores).  Their outputs live in that script's
 #: work folder, shared with the curve (dlib's are the curve's own points).
 LFW_RUNS = {"lfw-dlib-15000": ("dlib", "lfw-train:15000"), "lfw-dlib-5000": ("dlib", "lfw-train:5000"),
             "lfw-sface-5000": ("sface", "lfw-train:5000")}
