@@ -4,6 +4,8 @@ of the gap with its interval.
 
     python scripts/dev_eval.py [--point lfw-train:15000]    # runs each eval that has no report yet
     python scripts/dev_eval.py --curve lfw-train:1500,lfw-train:5000,lfw-train:15000,lfw-train:50000
+    python scripts/dev_eval.py --recognizers lfw-train:5000 # dlib and SFace (its models: scripts/evaldoc)
+    python scripts/dev_eval.py --quantiles lfw-train:5000   # the quantile MRs beside the paper's
     python scripts/dev_eval.py --write                      # the docs' tables again, from the stored figures
 
 The models are scripts/evaldoc/scaling.py's point (its work folder).  Each share of the gap comes
@@ -331,7 +333,8 @@ def quantiles(name: str, levels: list[str], dev: Path, results: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--point", default="lfw-train:15000")
+    ap.add_argument("--point", default="lfw-train:15000", help="the lfw-train point whose models the APDC reads "
+                                                              "compare (default: %(default)s)")
     ap.add_argument("--curve", help="scaling points (FACES:SCENES, comma-separated) to judge by the paper's method")
     ap.add_argument("--recognizers", metavar="POINT", help="judge this lfw-train point with each recognizer")
     ap.add_argument("--quantiles", metavar="POINT", help="judge this point's quantile MRs against its paper MR")
