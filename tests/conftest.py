@@ -1,5 +1,7 @@
+import atexit
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,11 +19,22 @@ from pycocotools import mask as mask_utils
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
+
+
+def _own_folder(prefix: str) -> str:
+    """A temporary folder that the process which made it removes when it exits (the suite's
+    controller outlives its workers, so a folder it hands them down stays while they run)."""
+    folder = tempfile.mkdtemp(prefix=prefix)
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
+
+
 # the object packs that compose and eval cache go to a folder of the test run's own
-os.environ.setdefault("OCCGEN_CACHE_DIR", tempfile.mkdtemp(prefix="occgen-test-cache-"))
+if "OCCGEN_CACHE_DIR" not in os.environ:
+    os.environ["OCCGEN_CACHE_DIR"] = _own_folder("occgen-test-cache-")
 # and so does what the libraries keep under the user's cache (onnxruntime's device id and telemetry
 # store, matplotlib's font list, Hugging Face's files): a test touches only its own folders
-os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="occgen-test-xdg-cache-")
+os.environ["XDG_CACHE_HOME"] = _own_folder("occgen-test-xdg-cache-")
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the real sample data beside the repository (OCCGEN_SHARED_DATA names another copy);
