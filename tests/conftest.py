@@ -20,7 +20,6 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
-
 def _own_folder(prefix: str) -> str:
     """A temporary folder that the process which made it removes when it exits (the suite's
     controller outlives its workers, so a folder it hands them down stays while they run)."""

@@ -8,6 +8,7 @@ import re
 from occgen.evaluation.names import method_name
 from occgen.evaluation.paper import CLAIM
 
+from .scaling import COST_STEPS
 from .settings import BEFORE_RUN, COMPARED, DEFAULT_RUN, DOCS, LFW_RUNS, MAIN_METHODS, MOVE_RUNS, PROBE_OCCLUDERS, RUNS
 
 # ----------------------------------------------------------------------------------- the tables
@@ -529,19 +530,17 @@ RECOGNIZER_NAMES = {"dlib": "dlib", "sface": "SFace"}
 
 def block_lfw_cost(results: dict) -> str:
     """What each lfw-train point made with another recognizer than dlib cost, step by step."""
-    names = (("features", "embed"), ("models/apdc.pt", "train the APDC"), ("pairs_apdc", "render with it"),
-             ("models/mr.pt", "train the MR"), ("fold10", "evaluate on fold 10"))
     out = []
     for run, (recognizer, _) in LFW_RUNS.items():
         point = results["runs"].get(run, {}).get("point", {})
         if recognizer == "dlib" or not point.get("minutes"):
             continue
-        steps = [f"{point['minutes'][f'{recognizer}/{k}']:.2f} to {name}" for k, name in names
+        steps = [f"{name} {point['minutes'][f'{recognizer}/{k}']:.2f}" for k, name in COST_STEPS
                  if f"{recognizer}/{k}" in point["minutes"]]
         out.append(f"With {RECOGNIZER_NAMES.get(recognizer, recognizer)} (the dlib point's scenes and pairs; "
-                   f"`python -m scripts.evaldoc --runs {run}`), "
-                   f"lfw-train's {point['scenes']:,} scenes took " + ", ".join(steps[:-1]) + f" and {steps[-1]}: "
-                   f"{point['total_minutes']:.2f} minutes in all ({point['cpu']}, 2 cores).")
+                   f"`python -m scripts.evaldoc --runs {run}`), lfw-train's {point['scenes']:,} scenes took, in "
+                   f"minutes a step as the table names them: " + ", ".join(steps) + f"; "
+                   f"{point['total_minutes']:.2f} in all ({point['cpu']}, 2 cores).")
     return "\n\n".join(out)
 
 
