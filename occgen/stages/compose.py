@@ -50,11 +50,6 @@ VARIANT_SUFFIX = ("", "#mirrored", "#turned", "#turned-mirrored", "#quarter", "#
                   "#three-quarters", "#three-quarters-mirrored")
 
 
-def object_of(occluder_id: str) -> str:
-    """The object an occluder id names: the id without its variant's suffix (:data:`VARIANT_SUFFIX`)."""
-    return occluder_id.split("#", 1)[0]
-
-
 def variant(rgba: np.ndarray, k: int) -> np.ndarray:
     """Variant ``k`` of an object (:data:`VARIANT_SUFFIX`): 0 as it is; odd ones mirrored left to
     right; 2-3 turned a half, 4-5 a quarter anticlockwise, 6-7 three quarters."""

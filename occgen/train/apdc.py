@@ -288,11 +288,9 @@ def _data(cfg: ApdcConfig, out_path: str) -> _Data:
 
 def scene_objects(data_dir: str, sample_ids: np.ndarray) -> list[frozenset]:
     """The objects on each scene of ``sample_ids`` (its occluders' object ids without the variant's
-    suffix, :func:`occgen.stages.compose.object_of`; empty for a none scene), from the pairs
+    suffix, :data:`occgen.stages.compose.VARIANT_SUFFIX`; empty for a none scene), from the pairs
     folder, or from the scenes folder it was rendered from where its slim rows keep the first
     occluder only and compose placed more than one."""
-    from ..stages.compose import object_of
-
     config = formats.read_manifest(data_dir)["config"]
     counts = scene.spec(config).get("occluders") or [1, 1]
     several = max(counts if isinstance(counts, (list, tuple)) else [counts]) > 1
@@ -307,7 +305,7 @@ def scene_objects(data_dir: str, sample_ids: np.ndarray) -> list[frozenset]:
     of = {}
     for sid, value in zip(table.column("sample_id").to_pylist(), ids):
         names = value if isinstance(value, list) else [value] if value else []
-        of[sid] = frozenset(object_of(n) for n in names)
+        of[sid] = frozenset(n.split("#", 1)[0] for n in names)
     missing = [int(s) for s in sample_ids if int(s) not in of]
     if missing:
         raise TrainError(f"{source} has no row for sample {missing[0]}: the features were made from other scenes")
