@@ -256,3 +256,17 @@ def small_models(small_pairs, small_features, tmp_path_factory):
     train_apdc(ApdcConfig(data=str(small_pairs), features=str(small_features), epochs=8), str(root / "apdc.pt"))
     train_mr(MrConfig(data=str(small_pairs), epochs=4), str(root / "mr.pt"))
     return root / "apdc.pt", root / "mr.pt"
+
+
+@pytest.fixture(scope="session")
+def small_signed(small_pairs, small_features, small_models, tmp_path_factory):
+    """(pairs, mr.pt): the small scenes rendered with the small APDC and half their trials the wrong
+    way (render --wrong-trials), and a signed MR trained briefly on them (train mr --signed)."""
+    from occgen.stages.render import RenderConfig, render
+    from occgen.train import MrConfig, train_mr
+
+    root = tmp_path_factory.mktemp("signed")
+    render(RenderConfig(scenes=str(small_pairs.parent / "scenes"), apdc=str(small_models[0]),
+                        features=str(small_features), wrong_trials=0.5, seed=3), str(root / "pairs"))
+    train_mr(MrConfig(data=str(root / "pairs"), signed=True, epochs=6), str(root / "mr.pt"))
+    return root / "pairs", root / "mr.pt"

@@ -396,6 +396,9 @@ def _frames(path: str) -> list[str]:
 @click.option("--later-round", is_flag=True,
               help="These frames come after the full method's first move: the closed loop's fitted rule decides "
                    "whether to move again.")
+@click.option("--off-axis-of", default=None, metavar="MOVE",
+              help="A signed MR said ask_again after a trial along MOVE: pick among the moves off MOVE's axis "
+                   "(from the frame where that trial left the camera).")
 @click.option("--onnx", "onnx_folder", default=None, type=LocalPath(exists=True, file_okay=False), metavar="DIR",
               help="Run the networks that occgen export-models wrote into DIR on onnxruntime, without PyTorch; "
                    "with --models too, refuse them unless they were exported from that APDC.")
@@ -404,7 +407,7 @@ def _frames(path: str) -> list[str]:
               help="How many times the face detector doubles the frame first: 1 (as the pipeline aligns photos) "
                    "finds faces from about 40 pixels, 0 from about 80, four times faster on a VGA frame.")
 @friendly_errors
-def act(frames, models, mr, after, later_round, onnx_folder, device, upsample):
+def act(frames, models, mr, after, later_round, off_axis_of, onnx_folder, device, upsample):
     """The trained policy on camera frames: one JSON line per frame, as a robot reads it.
 
     FRAMES is an image file or a folder of them (a whole camera frame: the face is found and
@@ -413,8 +416,10 @@ def act(frames, models, mr, after, later_round, onnx_folder, device, upsample):
     checkpoint's moves; stop says whether the closed loop would stop), its probability and every
     move's, and the verification threshold the APDC's checkpoint chose.  With --after, each
     line is the MR's reading of the trial instead: ratio, the whole move in trial moves, and what
-    is left of it.  A shell script or a ROS node can call this, or import occgen.robot.ActivePolicy
-    (occgen.robot.onnx.OnnxPolicy without PyTorch).
+    is left of it (a signed MR's: negative to go back past the start, or ask_again, when the trial's
+    axis does not clear the face: then ask again with --off-axis-of).  A shell script or a ROS
+    node can call this, or import occgen.robot.ActivePolicy (occgen.robot.onnx.OnnxPolicy without
+    PyTorch).
     """
     if models is None and onnx_folder is None:
         raise click.UsageError("give the models: --models (the checkpoints) or --onnx (their export)")
@@ -422,11 +427,13 @@ def act(frames, models, mr, after, later_round, onnx_folder, device, upsample):
         policy = OnnxPolicy(onnx_folder, upsample=upsample, checkpoint=models)
     else:
         policy = ActivePolicy(models, mr, device=device, upsample=upsample)
+    if after is not None and off_axis_of is not None:
+        raise click.UsageError("--off-axis-of picks a move from the frames; --after reads a trial: one at a time")
     before = _frames(frames)
     if after is None:
         for path in before:
             with open(path, "rb") as f:
-                decision = policy.decide(f.read(), first_round=not later_round)
+                decision = policy.decide(f.read(), first_round=not later_round, off_axis_of=off_axis_of)
             click.echo(json.dumps({"frame": path, **decision.to_dict()}))
         return
     later = _frames(after)

@@ -14,7 +14,11 @@ of the full method):
 ``apdc_k``    up to k fixed steps in the direction the APDC picks, stopping when it says none.
 ``apdc_mr``   the APDC picks a direction, the camera makes a trial move of ``step``, the MR gives
               the ratio from (x_t, x_t+1) and the camera moves the rest of ``step / ratio``:
-              two moves in all (one when the APDC says none or the ratio is 1).
+              two moves in all (one when the APDC says none or the ratio is 1).  With a signed MR
+              (``train mr --signed``, beyond the paper) a negative ratio sends the camera back
+              past its start, and where the MR says the trial's axis does not clear, the APDC is
+              asked again from the trial's view, off that axis, for a second trial and move
+              (``axis_retry``).
 ``apdc_mr_k`` beyond the paper: the same, then the APDC is asked again from where the camera
               stands, up to k rounds in all (a closed loop).
 ``oracle``    the true direction and the exact needed distance: a ceiling for any policy.
@@ -102,8 +106,10 @@ class Session:
     """The networks and the embedding cache of one evaluation."""
 
     def __init__(self, recognizer, feature_map: str | None, apdc=None, mr=None, flip: bool = False,
-                 device: str = "cpu", move_set: MoveSet = moves.AXIS, apdc_mirror: bool = False):
+                 device: str = "cpu", move_set: MoveSet = moves.AXIS, apdc_mirror: bool = False,
+                 axis_retry: bool = True):
         self.rec, self.feature_map, self.flip, self.device = recognizer, feature_map, flip, device
+        self.axis_retry = axis_retry  # a signed MR's "this axis does not clear" asks the APDC again
         self.move_set = move_set  # the APDC's classes
         self.apdc = apdc.to(device) if apdc is not None else None
         self.mr = mr.to(device) if mr is not None else None
@@ -192,7 +198,8 @@ class Session:
 
     def ratios(self, x_t: np.ndarray, x_next: np.ndarray, mr=None) -> np.ndarray:
         """The MR's ratio for each pair of views, in batches of :data:`MR_BATCH` (the MR's
-        activations for thousands of pairs at once would take gigabytes)."""
+        activations for thousands of pairs at once would take gigabytes): (N,), or (N, 2) for a
+        signed MR (:func:`occgen.models.policy.read_trial`)."""
         import torch
 
         mr = (mr or self.mr).to(self.device)
@@ -202,7 +209,7 @@ class Session:
                 part = slice(start, start + MR_BATCH)
                 out.append(mr.predict(torch.from_numpy(x_t[part]).to(self.device),
                                       torch.from_numpy(x_next[part]).to(self.device)).cpu().numpy())
-        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+        return np.concatenate(out).astype(np.float64) if out else np.zeros((0, 2) if mr.signed else 0)
 
 
 def face_key(key: str) -> tuple:
@@ -276,7 +283,6 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
     travel) and the probe stops there."""
     n = len(probes)
     off, moves, travel = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
-    vectors = session.move_set.vectors
     render = _view(probes, session)
     active = np.arange(n)
     for round_ in range(rounds):
@@ -289,22 +295,50 @@ def run_apdc_mr(session: Session, probes: list[Probe], tag, step: float, max_tra
         if not len(go):
             break
         before, none_before = off[go].copy(), logp[d != 0, 0]
-        x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in go])
-        x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
-        ratio = session.ratios(x_t, x_next, mr)
-        total = policy.move_after_trial(step, ratio, max_travel)
-        off[go] += vectors[dirs] * total[:, None]
-        moves[go] += 1 + (total > step + 1e-9)
-        travel[go] += total
+        done_moves, done_travel = _trial_and_move(session, probes, tag, render, go, dirs, off, step, max_travel, mr)
+        moves[go] += done_moves
+        travel[go] += done_travel
         if ruled and rule.get("accept_only_if_none_rises"):
             _, after = session.features([_key(probes, tag, i, off[i]) for i in go], render)
             back = after[:, 0] <= none_before
+            travel[go[back]] += np.linalg.norm(off[go[back]] - before[back], axis=1)
             off[go[back]] = before[back]
             moves[go[back]] += 1
-            travel[go[back]] += total[back]
             go = go[~back]
         active = go
     return Outcome(off, moves, travel)
+
+
+def _trial_and_move(session: Session, probes: list[Probe], tag, render, go: np.ndarray, dirs: np.ndarray,
+                    off: np.ndarray, step: float, max_travel: float, mr=None) -> tuple[np.ndarray, np.ndarray]:
+    """From ``off[go]``, a trial of ``step`` along ``dirs``, the MR's read of it and the rest of the
+    move; ``off`` is moved in place, and the moves and travel of each are returned.  Where a signed
+    MR says the trial's axis does not clear (and the session's ``axis_retry``), the APDC is asked
+    again from the trial's view, off that axis, and a second trial and move are made from there."""
+    vectors = session.move_set.vectors
+    x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in go])
+    x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
+    rule = getattr(mr or session.mr, "trial_rule", None)  # a signed MR's, from its checkpoint
+    ratio, ask_again = policy.read_trial(session.ratios(x_t, x_next, mr), rule)
+    total = policy.move_after_trial(step, ratio, max_travel)
+    made = 1 + (np.abs(total - step) > 1e-9)
+    travel = policy.travel_after_trial(step, total)
+    again = np.zeros(len(go), bool)
+    if ask_again is not None and session.axis_retry:
+        again = ask_again
+    off[go[~again]] += vectors[dirs[~again]] * total[~again, None]
+    if again.any():
+        at, first = go[again], dirs[again]
+        off[at] += vectors[first] * step  # the camera stays where the trial left it
+        _, logp = session.features([_key(probes, tag, i, off[i]) for i in at], render)
+        second = policy.off_axis_direction(logp, first, session.move_set.opposite_labels)
+        x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in at])
+        x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(at, second)])
+        total2 = policy.move_after_trial(step, policy.read_trial(session.ratios(x_t, x_next, mr), rule)[0], max_travel)
+        off[at] += vectors[second] * total2[:, None]
+        made[again] = 2 + (np.abs(total2 - step) > 1e-9)
+        travel[again] = step + policy.travel_after_trial(step, total2)
+    return made, travel
 
 
 def run_oracle(probes: list[Probe], move_set: MoveSet = moves.AXIS) -> Outcome:

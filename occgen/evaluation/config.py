@@ -65,6 +65,9 @@ class EvalConfig(Config):
     apdc_mirror: bool = setting(False, "Beyond the paper: the APDC reads each view and its mirror (left and right "
                                        "swapped back) and its two reads are averaged: one more forward pass of the "
                                        "recognizer a call, no move.", kind="bool")
+    axis_retry: bool = setting(True, "With a signed MR (train mr --signed): where it says the trial's axis does not "
+                                     "clear the face, ask the APDC again from the trial's view, off that axis, for a "
+                                     "second trial and move; --no-axis-retry keeps the sign alone.", kind="bool")
     centre_fallback: bool = setting(False, "When neither dlib detector finds a face, assume it at the photo's "
                                            "centre (for protocols whose photos are centred: LFW, CPLFW).",
                                     kind="bool")

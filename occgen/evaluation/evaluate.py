@@ -194,7 +194,7 @@ def _evaluate(cfg: EvalConfig, out: Path, log, progress, cache_dir: str | None =
     objects = Objects(cfg.objects, cfg.object_split, cache_dir)
     settings, distribution = probe_distribution(cfg, models.trained_on, move_set)
     session = active.Session(rec, feature_map, models.apdc, models.mr, cfg.mirror, device=placement.device,
-                             move_set=move_set, apdc_mirror=cfg.apdc_mirror)
+                             move_set=move_set, apdc_mirror=cfg.apdc_mirror, axis_retry=cfg.axis_retry)
 
     clock.lap("setup")
     faces, how_found, alignment, kept = align_faces(pairs, cfg.centre_fallback, progress, workers,

@@ -5,8 +5,9 @@ wrong, put down to one cause, in this order:
     the APDC's first choice was not the probe's shortest way out (none, when the probe was
     occluded, included): the camera never went the way the oracle goes;
 ``too_short``
-    the right direction, but the camera travelled less than the needed distance: the MR stopped
-    it short, and part of the occluder is still on the face region;
+    the right direction, but the camera ended short of the needed distance along it: the MR stopped
+    it short (or a signed MR sent it back, or off the axis), and part of the occluder is still on
+    the face region;
 ``recognizer``
     the right direction and at least the needed distance, yet the pair is still verified wrongly:
     what the recognizer makes of the view it was given.
@@ -20,11 +21,13 @@ CAUSES = ("wrong_direction", "too_short", "recognizer")
 
 
 def breakdown(method_right: np.ndarray, oracle_right: np.ndarray, chosen: np.ndarray, way_out: np.ndarray,
-              travel: np.ndarray, needed: np.ndarray) -> dict:
-    """The misses of one step: their count, and the count and share of each cause (:data:`CAUSES`)."""
+              reached: np.ndarray, needed: np.ndarray) -> dict:
+    """The misses of one step: their count, and the count and share of each cause (:data:`CAUSES`).
+    ``reached`` is how far the camera ended along the way out (its final offset on the way's
+    direction: the travel itself when it only went that way)."""
     miss = np.asarray(oracle_right, bool) & ~np.asarray(method_right, bool)
     wrong = miss & (np.asarray(chosen) != np.asarray(way_out))
-    short = miss & ~wrong & (np.asarray(travel, float) < np.asarray(needed, float))
+    short = miss & ~wrong & (np.asarray(reached, float) < np.asarray(needed, float))
     rest = miss & ~wrong & ~short
     total = int(miss.sum())
     counts = {"wrong_direction": int(wrong.sum()), "too_short": int(short.sum()), "recognizer": int(rest.sum())}

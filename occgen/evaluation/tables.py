@@ -106,8 +106,9 @@ def table2(steps: tuple[float, ...], trial: methods.Trial, scores: Scores, label
             row["paper_gap_recovered"] = figures["gap_recovered"].get(name) if figures else None
         table[f"{step:g}"] = rows
         if FULL in outcomes and chosen is not None:
+            along = np.einsum("ij,ij->i", outcomes[FULL].offsets, trial.move_set.vectors[labels])
             missed["steps"][f"{step:g}"] = misses.breakdown(right[FULL], right["oracle"], chosen, labels,
-                                                            outcomes[FULL].travel, scores.columns["t2_needed"])
+                                                            along, scores.columns["t2_needed"])
         pairwise[f"{step:g}"] = statistics.pairwise(right)
         right_by_step[f"{step:g}"] = right
         if not final:

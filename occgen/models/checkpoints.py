@@ -276,11 +276,13 @@ def mr_model(ck: dict, path: str = "the MR checkpoint") -> MovementRegressor:
     name = c.get("backbone") or "small_cnn"  # checkpoints from before backbones had names
     try:
         with _torch().device("meta"):
-            model = MovementRegressor(size=c["size"], width=c["width"], backbone=name)
+            model = MovementRegressor(size=c["size"], width=c["width"], backbone=name, signed=bool(c.get("signed")))
     except InputError as e:
         raise CheckpointError(f"{path} was trained with backbone {name!r}, which is not available here: "
                               f"{e}; install or register it") from None
-    return check_weights(model, ck, path)
+    model = check_weights(model, ck, path)
+    model.trial_rule = ck.get("trial_rule")  # a signed MR's fitted rule (occgen.models.policy.fit_trial_rule)
+    return model
 
 
 def move_set_of(ck: dict) -> moves.MoveSet:

@@ -6,7 +6,9 @@
     for the axis moves, nine for the diagonal).  The features are
     standardised with the training set's mean and standard deviation, kept in the module.
 ``MovementRegressor``
-    (x_t, x_t+1) in, the ratio of the trial move to the needed move out, through a sigmoid.  The
+    (x_t, x_t+1) in, the ratio of the trial move to the needed move out, through a sigmoid (the
+    paper's); or, ``signed``, two outputs: the ratio with a sign, negative when the way out is back
+    along the trial's axis, and the probability that the trial's axis does not clear the face.  The
     backbone is a small CNN that trains on a CPU in seconds to minutes; any module mapping a
     (N, in_channels, S, S) tensor to (N, F) features can replace it (see :class:`MovementRegressor`).
 """
@@ -142,16 +144,21 @@ class MovementRegressor(nn.Module):
     aligned crop.  ``backbone`` is a registered backbone's name (:func:`register_backbone`) or a
     module taking (N, 11, size, size) with an ``out_features`` attribute; a checkpoint records
     which (those from before backbones had names are ``small_cnn``).
+
+    ``signed`` (a trial that tells, beyond the paper): the output is (N, 2), column 0 the signed
+    ratio in (-1, 1) (tanh), column 1 the probability that the way out is on another axis than the
+    trial's (sigmoid); :meth:`logits` gives both before their activations, for training.
     """
 
     in_channels = 11
 
-    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "patch_cnn"):
+    def __init__(self, size: int = 64, width: int = 32, backbone: nn.Module | str = "patch_cnn",
+                 signed: bool = False):
         super().__init__()
-        self.size = size
+        self.size, self.signed = size, bool(signed)
         self.backbone = make_backbone(backbone, self.in_channels, size, width) if isinstance(backbone, str) else backbone
         self.head = nn.Sequential(nn.Dropout(0.3), nn.Linear(self.backbone.out_features, 128), nn.ReLU(inplace=True),
-                                  nn.Linear(128, 1))
+                                  nn.Linear(128, 2 if self.signed else 1))
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
         self.register_buffer("coords", torch.stack([xs, ys])[None])
 
@@ -164,9 +171,17 @@ class MovementRegressor(nn.Module):
             b = F.interpolate(b, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
         return torch.cat([a, b, b - a, self.coords.expand(a.shape[0], -1, -1, -1)], 1)
 
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The head's outputs before their activations, (N, 1) or, signed, (N, 2)."""
+        return self.head(self.backbone(x))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The ratio in (0, 1) for prepared inputs (see :meth:`inputs`)."""
-        return torch.sigmoid(self.head(self.backbone(x))).squeeze(1)
+        """The ratio in (0, 1), (N,), for prepared inputs (see :meth:`inputs`); signed, (N, 2): the
+        signed ratio in (-1, 1) and the probability that the trial's axis does not clear."""
+        out = self.logits(x)
+        if self.signed:
+            return torch.stack([torch.tanh(out[:, 0]), torch.sigmoid(out[:, 1])], 1)
+        return torch.sigmoid(out).squeeze(1)
 
     def predict(self, x_t: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
         return self(self.inputs(x_t, x_next))

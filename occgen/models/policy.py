@@ -36,10 +36,77 @@ def loop_direction(log_probs: np.ndarray, rule: dict | None, first_round: bool) 
 
 
 def move_after_trial(step, ratio, max_travel) -> np.ndarray:
-    """The whole move of the full method once the MR has read the trial: ``step / ratio``, at most
-    ``max_travel`` and at least the trial ``step`` already made."""
-    total = np.minimum(step / np.maximum(np.asarray(ratio, np.float64), 1e-3), max_travel)
-    return np.maximum(total, step)
+    """The whole move of the full method along the trial's direction, from where the camera
+    started, once the MR has read the trial: ``step / ratio``, at most ``max_travel`` and at least
+    the trial ``step`` already made.  A negative ratio (a signed MR's: the way out is back along the
+    trial's axis) gives a negative move: back past the start, at most ``max_travel`` the other way."""
+    ratio = np.asarray(ratio, np.float64)
+    length = np.minimum(step / np.maximum(np.abs(ratio), 1e-3), max_travel)
+    return np.where(ratio < 0, -length, np.maximum(length, step))
+
+
+def travel_after_trial(step, total) -> np.ndarray:
+    """The camera's travel for a trial of ``step`` and a whole move of ``total``
+    (:func:`move_after_trial`): the trial, then the rest, on or back."""
+    return step + np.abs(np.asarray(total, np.float64) - step)
+
+
+#: a signed MR's probability that the trial's axis does not clear, above which the APDC is asked
+#: again, for a checkpoint without a fitted rule
+OFF_AXIS_AT = 0.5
+#: the share of its validation pairs on which a signed MR's fitted rule may act wrongly, per output:
+#: sending back a trial whose way is on, asking again after one whose axis clears
+TRIAL_FALSE_RATE = 0.01
+
+
+def fit_trial_rule(pred: np.ndarray, signed: np.ndarray, off_axis: np.ndarray,
+                   rate: float = TRIAL_FALSE_RATE) -> dict:
+    """A signed MR's rule, fitted on its validation pairs only: go back only where the signed ratio
+    is below ``back_below``, the ``rate`` quantile of it over the pairs whose way is on (at most 0);
+    ask the APDC again only where the probability that the axis does not clear is above
+    ``off_axis_above``, its ``1 - rate`` quantile over the pairs whose axis clears (at least 0.5).
+    Each output then errs on about ``rate`` of the pairs it should leave alone: a right call the
+    rule turns wrong costs what a wrong call it rights wins, and right calls are the many."""
+    pred = np.asarray(pred, np.float64).reshape(-1, 2)
+    on, clears = np.asarray(signed) > 0, np.asarray(off_axis) < 0.5
+    back_below = min(0.0, float(np.quantile(pred[on, 0], rate))) if on.any() else 0.0
+    off_axis_above = max(OFF_AXIS_AT, float(np.quantile(pred[clears, 1], 1 - rate))) if clears.any() else OFF_AXIS_AT
+
+    def share(mask):
+        return float(mask.mean()) if len(mask) else None
+    return {"rule": "go back only where the signed ratio is below back_below; ask the APDC again off the trial's "
+                    "axis only where the probability that it does not clear is above off_axis_above",
+            "back_below": back_below, "off_axis_above": off_axis_above, "false_rate": rate,
+            "back_found": share(pred[~on, 0] < back_below), "back_false": share(pred[on, 0] < back_below),
+            "off_axis_found": share(pred[~clears, 1] > off_axis_above),
+            "off_axis_false": share(pred[clears, 1] > off_axis_above),
+            "fitted_on": "the MR's validation pairs (people held out of its training)"}
+
+
+def read_trial(out, rule: dict | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The MR's answer for trial pairs as (ratio, whether to ask the APDC again off the trial's
+    axis): the paper's MR gives the ratio alone (None for the second); a signed one (N, 2) is read
+    by its fitted ``rule`` (:func:`fit_trial_rule`; without one, back below 0 and again above
+    :data:`OFF_AXIS_AT`): a negative ratio it does not trust is taken as on."""
+    out = np.asarray(out, np.float64)
+    if out.ndim != 2:
+        return out, None
+    back_below = rule["back_below"] if rule else 0.0
+    again_above = rule["off_axis_above"] if rule else OFF_AXIS_AT
+    ratio = np.where(out[:, 0] < back_below, out[:, 0], np.abs(out[:, 0]))
+    return ratio, out[:, 1] > again_above
+
+
+def off_axis_direction(log_probs: np.ndarray, directions, opposite: np.ndarray) -> np.ndarray:
+    """The APDC's pick among the moves off each trial's axis (neither ``directions`` nor their
+    ``opposite``, nor none): where a signed MR says the trial's axis does not clear the face."""
+    log_probs = np.array(log_probs, np.float64)
+    directions = np.asarray(directions, np.int64)
+    rows = np.arange(len(directions))
+    log_probs[:, 0] = -np.inf
+    log_probs[rows, directions] = -np.inf
+    log_probs[rows, np.asarray(opposite)[directions]] = -np.inf
+    return log_probs.argmax(1)
 
 
 #: the share of the APDC's occluded validation scenes on which the closed loop would still move again

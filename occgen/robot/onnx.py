@@ -8,7 +8,8 @@ The export folder holds:
   uses, :func:`occgen.models.recognizers.chip.crop_to_chip`) to the 128-D embedding and the
   APDC's feature map, flattened;
 * ``apdc.onnx``: from that map to the APDC's logits over the moves;
-* ``mr.onnx``: from two aligned crops (uint8, N x 112 x 112 x 3 each) to the MR's ratio, its
+* ``mr.onnx``: from two aligned crops (uint8, N x 112 x 112 x 3 each) to the MR's ratio (N; a
+  signed MR's N x 2: the signed ratio and the probability that the trial's axis does not clear), its
   antialiased resize inside the graph (ONNX ``Resize`` with ``antialias``, opset 18);
 * ``policy.json``, written last: what the networks are (the recognizer, its map and its shape,
   the move set, the closed loop's rule, the verification threshold, the checkpoints' sha256) and
@@ -154,7 +155,8 @@ def export_models(cfg: ExportModelsConfig, out: str, *, overwrite: bool = False)
               "max_move_in_trials": policy.MAX_MOVE_IN_TRIALS,
               "checkpoints": {"apdc": storage.member_sha256(apdc_path, "checkpoint"),
                               "mr": storage.member_sha256(mr_path, "checkpoint")},
-              "mr_size": mr_ck["config"]["size"],
+              "mr_size": mr_ck["config"]["size"], "mr_signed": bool(mr_ck["config"].get("signed")),
+              "mr_trial_rule": mr_ck.get("trial_rule"),
               "files": {name: hashlib.sha256(data).hexdigest() for name, data in blobs.items()}}
     with committed_files(out, STAGE, overwrite=overwrite) as target:
         for name, data in blobs.items():
@@ -200,6 +202,7 @@ class OnnxPolicy(Policy):
             self.sessions[name] = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
         self.move_set = moves.of_names(record["class_names"])
         self.loop_rule = record.get("loop_rule")
+        self.trial_rule = record.get("mr_trial_rule")
         self.verification_threshold = record.get("verification_threshold")
         self.chip_size = int(record["chip_size"])
         if checkpoint is not None:

@@ -7,7 +7,10 @@ finds the face and aligns it as the pipeline aligns photos (dlib's detector, its
 move (none, or one of the checkpoint's moves, in the image's terms: ``left`` is the camera moving
 left), its probability, and whether the closed loop's fitted rule would stop here. After the
 trial move, :meth:`ActivePolicy.after_trial` reads the frame before and the frame after it with
-the MR: how far to go in all, in units of the trial move. It is eval's computation, not a second
+the MR: how far to go in all, in units of the trial move.  A signed MR (``train mr --signed``) may
+say to go back past the start (a negative move), or that the trial's axis does not clear the face
+(``ask_again``): the robot then asks :meth:`Policy.decide` again from where the trial left it,
+with ``off_axis_of`` the trial's move, and makes a second trial. It is eval's computation, not a second
 implementation: the same embedding and networks (:class:`occgen.evaluation.active.Session`) and the
 same decision (:func:`occgen.models.policy.loop_direction`, :func:`~occgen.models.policy.move_after_trial`),
 so what Table II measures is what the robot runs.
@@ -68,9 +71,15 @@ class Distance:
 
     face: bool
     why: str | None = None
-    ratio: float | None = None  # the trial move over the move that clears the face, as the MR reads it
-    move: float | None = None  # the whole move, in trial moves (at least 1: the trial is made)
-    remaining: float | None = None  # what is left to move, in trial moves
+    # the trial move over the move that clears the face, as the MR reads it (a signed MR's: negative
+    # where its fitted rule trusts that the way is back)
+    ratio: float | None = None
+    # the whole move along the trial's direction, in trial moves from where the camera started (at
+    # least 1: the trial is made; a signed MR's negative ratio makes it negative: back past the start)
+    move: float | None = None
+    remaining: float | None = None  # what is left to move, in trial moves (negative: back)
+    off_axis: float | None = None  # a signed MR's probability that the trial's axis does not clear the face
+    ask_again: bool = False  # the trial's axis does not clear: stay, and decide again off that axis
     boxes: list | None = None
 
     def to_dict(self) -> dict:
@@ -81,10 +90,11 @@ class Policy:
     """What every runtime of the policy shares: the face found and aligned, the decision and the
     distance made from the networks' answers.  A runtime gives :meth:`log_probabilities` (the
     APDC's log-softmax for aligned crops) and :meth:`ratios` (the MR's for two batches of them),
-    and sets ``move_set``, ``loop_rule``, ``verification_threshold`` and ``upsample``."""
+    and sets ``move_set``, ``loop_rule``, ``trial_rule``, ``verification_threshold`` and ``upsample``."""
 
     move_set = None
     loop_rule: dict | None = None
+    trial_rule: dict | None = None  # a signed MR's (occgen.models.policy.fit_trial_rule)
     verification_threshold: float | None = None
     upsample = 1
 
@@ -111,27 +121,35 @@ class Policy:
 
     # ----------------------------------------------------------------------------------- deciding
 
-    def decide(self, frame, first_round: bool = True) -> Decision:
+    def decide(self, frame, first_round: bool = True, off_axis_of: str | None = None) -> Decision:
         """The move from ``frame``: the APDC's pick and its probability; ``stop`` when it is none
         (after the first round of a closed loop, also when the APDC's probability of none is not
-        below the rule's threshold, as Table II's closed loop decides)."""
+        below the rule's threshold, as Table II's closed loop decides).  ``off_axis_of`` (a move,
+        after a signed MR's ``ask_again``) limits the pick to the moves off that move's axis."""
         crop, where = self.aligned(frame)
         common = dict(first_round=first_round, verification_threshold=self.verification_threshold,
                       log_threshold=(self.loop_rule or {}).get("log_threshold"))
         if crop is None:
             return Decision(face=False, why=where["why"], **common)
         logp = self.log_probabilities(crop[None])
-        k = int(policy.loop_direction(logp, self.loop_rule, first_round)[0])
         names = self.move_set.names
+        if off_axis_of is not None:
+            if off_axis_of not in names[1:]:
+                raise InputError(f"off_axis_of is one of the moves {', '.join(names[1:])}; not {off_axis_of!r}")
+            k = int(policy.off_axis_direction(logp, [names.index(off_axis_of)], self.move_set.opposite_labels)[0])
+        else:
+            k = int(policy.loop_direction(logp, self.loop_rule, first_round)[0])
         probs = np.exp(logp[0].astype(np.float64))
         return Decision(face=True, box=where["box"], found_by=where["found_by"], move=names[k],
                         probability=float(probs[k]), probabilities={n: float(p) for n, p in zip(names, probs)},
                         stop=k == 0, **common)
 
-    def after_trial(self, frame, frame_after) -> Distance:
+    def after_trial(self, frame, frame_after, may_ask_again: bool = True) -> Distance:
         """How far to go in all, in units of the trial move just made, from the frame before it and
         the frame after (the full method's move: ``1 / ratio``, at least 1, at most
-        :data:`~occgen.models.policy.MAX_MOVE_IN_TRIALS`)."""
+        :data:`~occgen.models.policy.MAX_MOVE_IN_TRIALS`; with a signed MR, negative to go back
+        past the start, or ``ask_again`` where the trial's axis does not clear the face, unless
+        ``may_ask_again`` is False: after a second trial, as eval's full method asks once)."""
         crops, boxes = [], []
         for f in (frame, frame_after):
             crop, where = self.aligned(f)
@@ -139,9 +157,14 @@ class Policy:
                 return Distance(face=False, why=where["why"])
             crops.append(crop)
             boxes.append(where["box"])
-        ratio = float(self.ratios(crops[0][None], crops[1][None])[0])
+        out = np.asarray(self.ratios(crops[0][None], crops[1][None]), np.float64)
+        ratio, ask_again = policy.read_trial(out, self.trial_rule)
+        ratio, off_axis = float(ratio[0]), float(out[0, 1]) if out.ndim == 2 else None
+        if may_ask_again and ask_again is not None and bool(ask_again[0]):
+            return Distance(face=True, ratio=ratio, move=1.0, remaining=0.0, off_axis=off_axis, ask_again=True,
+                            boxes=boxes)
         move = float(policy.move_after_trial(1.0, ratio, float(policy.MAX_MOVE_IN_TRIALS)))
-        return Distance(face=True, ratio=ratio, move=move, remaining=move - 1.0, boxes=boxes)
+        return Distance(face=True, ratio=ratio, move=move, remaining=move - 1.0, off_axis=off_axis, boxes=boxes)
 
 
 def check_upsample(upsample) -> int:
@@ -181,6 +204,7 @@ class ActivePolicy(Policy):
         mr_model = None
         if self.mr_path and _exists(self.mr_path):
             mr_model, self.mr_checkpoint = load_mr(self.mr_path)
+            self.trial_rule = mr_model.trial_rule
         self.session = Session(self.recognizer, self.feature_map, apdc_model(ck, self.apdc_path), mr_model,
                                device=placement.device, move_set=self.move_set)
 

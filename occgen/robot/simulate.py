@@ -4,7 +4,9 @@ occludes its probes, the camera model moving the view, the policy deciding at ea
 For each face: an occluder drawn at a level from ``--spread`` (as Table II draws its probes), then
 up to ``--rounds`` rounds of the closed loop. Each round the policy looks (:meth:`Policy.decide`);
 when it says a move, the camera makes a trial move of ``--step``, the MR reads the two views
-(:meth:`Policy.after_trial`) and the camera makes the rest of the move. After the first round a
+(:meth:`Policy.after_trial`) and the camera makes the rest of the move (with a signed MR: on, back
+past the start, or, where the trial's axis does not clear, a second look off that axis and a second
+trial from where the first left the camera). After the first round a
 move is kept only when the APDC's probability of none rises after it (the rule fitted at training
 time), else the camera goes back and stops. This is Table II's closed loop, view for view
 (:func:`play` is checked against :func:`occgen.evaluation.active.run_apdc_mr`).
@@ -92,6 +94,14 @@ def play(policy: Policy, view_at: Callable[[np.ndarray], np.ndarray], step: floa
         trial = offset + vector * step
         distance = policy.after_trial(view, view_at(trial))
         steps.append(Step("trial", tuple(trial), distance.to_dict()))
+        if distance.ask_again:  # a signed MR: this axis does not clear; from the trial's view, off it
+            there = view_at(trial)
+            decision = policy.decide(there, off_axis_of=decision.move)
+            steps.append(Step("look", tuple(trial), decision.to_dict()))
+            offset, vector = trial, policy.move_set.vectors[names.index(decision.move)]
+            trial = offset + vector * step
+            distance = policy.after_trial(there, view_at(trial), may_ask_again=False)  # once, as eval does
+            steps.append(Step("trial", tuple(trial), distance.to_dict()))
         offset = offset + vector * (step * distance.move)
         if round_ > 0 and rule.get("accept_only_if_none_rises"):
             none_after = float(policy.log_probabilities(view_at(offset)[None])[0, 0])

@@ -93,6 +93,13 @@ class MoveSet:
         index = {m.name: m.label for m in self.moves}
         return np.array([index[m.mirror] for m in self.moves], np.int64)
 
+    @cached_property
+    def opposite_labels(self) -> np.ndarray:
+        """The label of each label's opposite move, the way back along its axis (none's is none)."""
+        index = {tuple(np.round(m.vector, 9)): m.label for m in self.moves}
+        return np.array([index[tuple(np.round(-np.asarray(m.vector, np.float64), 9) + 0.0)] for m in self.moves],
+                        np.int64)
+
     def label_of_side(self, side: str) -> int:
         for m in self.occluding:
             if m.side == side:

@@ -28,6 +28,8 @@ from ..sim.moves import MoveSet
 
 TABLE = "pairs"
 RENDER_STAGE = 2
+#: the stream of the wrong trials' draws (--wrong-trials), apart from the trial moves' own
+WRONG_TRIALS_STREAM = 1
 #: the scene columns that rendering a scene's pairs reads
 SCENE_INPUTS = ["sample_id", "label", "face", "image", "occluder", "object_x", "object_y", "parallax_gain",
                 "needed_distances", "object_id", "side"]
@@ -64,6 +66,12 @@ class RenderConfig(Config):
     apdc: str | None = setting(None, "A trained APDC (occgen train apdc): each scene's trial moves go the way it "
                                      "picks, as the paper trains the MR, wrong picks included. Without it trials "
                                      "go along the label.", kind="path", metavar="FILE")
+    wrong_trials: float = setting(0.0, "Share of the occluded scenes whose trials go along another move than the "
+                                       "label (or the APDC's pick), drawn at random among the other moves: the same "
+                                       "trial moves, the wrong ways a real APDC goes, often enough for train mr "
+                                       "--signed to learn what a trial the wrong way looks like. 0 (the default) "
+                                       "draws none.", kind="float",
+                                  min=0, max=1)
     features: str | None = setting(None, "With --apdc: the features of these scenes (occgen embed of the scenes, or "
                                          "of pairs made from them); without it the APDC's recognizer runs here.",
                                    kind="path", metavar="DIR")
@@ -121,7 +129,7 @@ def _stored_needed(view_of: Scene, move_set: MoveSet, label: int) -> float:
 
 def _counters() -> dict:
     return {"scenes": 0, "occluded_scenes": 0, "none_scenes": 0, "pairs": 0, "ratio_one": 0, "apdc_none": 0,
-            "apdc_wrong": 0,
+            "apdc_wrong": 0, "wrong_trials": 0,
             "ratio_histogram": {}}
 
 
@@ -173,18 +181,25 @@ class RenderTask:
         if way == 0:  # the APDC sees no occluder: no trial move
             counters["apdc_none"] += 1
             way = label
-        needed = _stored_needed(view_of, move_set, way)
+        apdc_none = direction is not None and int(direction) == 0
+        counters["apdc_wrong"] += not apdc_none and way != label
+        needed = scale = _stored_needed(view_of, move_set, way)  # the trials are fractions of ``scale``
+        if cfg.wrong_trials > 0 and not apdc_none:  # its own stream: the trial moves are drawn as without it
+            wrong = np.random.default_rng([cfg.seed, RENDER_STAGE, int(row["sample_id"]), WRONG_TRIALS_STREAM])
+            if wrong.uniform() < cfg.wrong_trials:  # the same trial moves, another way
+                way = int(wrong.choice([m.label for m in move_set.occluding if m.label != way]))
+                needed = _stored_needed(view_of, move_set, way)
+                counters["wrong_trials"] += 1
         target, _ = camera.view(view_of, move(move_set, way, needed), with_mask=False)
         target_cell = imageio.image_cell(imageio.encode_jpeg(target, q), f"{row['sample_id']}_target.jpg")
-        if direction is not None and int(direction) == 0:
+        if apdc_none:
             return [dict(trial_direction=0, trial_index=None, trial_distance=None, next_image=None,
                          needed_distance=needed, target_image=target_cell, ratio=None, jpeg_quality=q,
                          needed_distances=distances, **NO_REALISM)]
-        counters["apdc_wrong"] += way != label
         label = way
         out = []
         for k in range(cfg.trials):
-            trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * needed))  # as stored
+            trial = float(np.float32(float(rng.uniform(*cfg.trial_fraction)) * scale))  # as stored
             nxt, _ = camera.view(view_of, move(move_set, label, trial), with_mask=False)
             nxt, drawn = apply_realism(nxt, rng, cfg.realism)
             ratio = min(1.0, trial / needed) if needed > 0 else 1.0

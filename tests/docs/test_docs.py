@@ -118,7 +118,7 @@ def test_the_readmes_demo_time_is_the_measured_one():
 
 @pytest.mark.parametrize("script,blocks_of", [
     ("dev_eval", {"dev:table": "table", "dev:curve": "curve_table", "dev:recognizers": "recognizers_table",
-                  "dev:quantiles": "quantiles_table"}),
+                  "dev:quantiles": "quantiles_table", "dev:trials": "trials_table"}),
     ("direction_study", {"direction:study": "table"}),
     ("object_variety", {"direction:objects": "table"}),
     ("pixel_apdc_study", {"direction:pixels": "table"}),

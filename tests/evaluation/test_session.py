@@ -113,3 +113,82 @@ def camera_view(probe):
     from occgen.sim import camera
 
     return camera.view(probe.scene, (3.0, -2.0), with_mask=False)[0]
+
+
+def test_a_signed_mr_sends_the_camera_back_or_asks_the_apdc_again_off_the_axis():
+    """The full method with a signed MR: a negative ratio moves the camera back past its start; a
+    trial whose axis the MR says does not clear is followed, from the trial's view, by the APDC's pick
+    off that axis, a second trial and its move (unless axis_retry is off); the paper's MR as before."""
+    torch = pytest.importorskip("torch")
+    from occgen.models import policy
+    from occgen.sim.scene import DEFAULTS, SCALES, SceneSettings
+
+    np.testing.assert_allclose(policy.move_after_trial(1.0, [-0.25, 0.5, -1e-4, 2.0], 10.0), [-4, 2, -10, 1])
+    np.testing.assert_allclose(policy.travel_after_trial(1.0, [-4.0, 2.0, 1.0]), [6, 2, 1])
+
+    class Fixed(torch.nn.Module):  # an MR that reads every trial the same way
+        def __init__(self, out):
+            super().__init__()
+            self.out, self.signed = torch.tensor(out, dtype=torch.float32), len(out) == 2
+
+        def predict(self, x_t, x_next):
+            return self.out.expand(len(x_t), *self.out.shape) if self.signed else self.out.expand(len(x_t))
+
+    rng = np.random.default_rng(0)
+    objects = [np.dstack([rng.integers(0, 256, (60, 50, 3)), np.full((60, 50), 255)]).astype(np.uint8)]
+    settings = SceneSettings(**{k: DEFAULTS[k] for k in ("gain", "across", "soften", "tolerance", "max_rescales",
+                                                         "max_redraws")}, scale=SCALES["image"], occlusion_of="image")
+    faces = rng.integers(0, 256, (10, 112, 112, 3), dtype=np.uint8)
+    probes = [active.make_probe(f, 0.4, np.random.default_rng(i), settings, objects) for i, f in enumerate(faces)]
+    torch.manual_seed(3)
+    apdc = torch.nn.Linear(14 * 14 * 3, 5)
+    with torch.no_grad():
+        apdc.bias[0] = -50.0  # it always picks a move
+    vectors, opposite = moves.AXIS.vectors, moves.AXIS.opposite_labels
+    step = 4.0
+
+    def run(out, axis_retry=True):
+        session = active.Session(_Recognizer(), "map", apdc, Fixed(out), axis_retry=axis_retry)
+        first = active.directions_at_start(session, probes, "t")
+        return active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step), first, session
+
+    paper, first, _ = run([0.5])
+    np.testing.assert_allclose(paper.offsets, vectors[first] * 8.0)
+    back, _, _ = run([-0.5, 0.1])
+    np.testing.assert_allclose(back.offsets, vectors[first] * -8.0)
+    np.testing.assert_allclose(back.travel, 16.0)
+    np.testing.assert_allclose(back.moves, 2)
+    kept, _, _ = run([0.5, 0.9], axis_retry=False)
+    np.testing.assert_allclose(kept.offsets, paper.offsets)
+    again, _, session = run([0.5, 0.9])
+    trial = vectors[first] * step
+    logp = session.features([("t", i, round(float(t[0]), 6), round(float(t[1]), 6)) for i, t in enumerate(trial)],
+                            active._view(probes, session))[1]
+    second = policy.off_axis_direction(logp, first, opposite)
+    assert (second != 0).all() and (second != first).all() and (second != opposite[first]).all()
+    np.testing.assert_allclose(again.offsets, trial + vectors[second] * 8.0)
+    np.testing.assert_allclose(again.travel, 12.0)
+    np.testing.assert_allclose(again.moves, 3)
+
+
+def test_a_signed_mrs_rule_is_fitted_to_err_on_one_in_a_hundred_of_the_pairs_it_should_leave_alone():
+    from occgen.models import policy
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    signed = np.where(rng.uniform(size=n) < 0.1, -0.5, 0.5)
+    off = (rng.uniform(size=n) < 0.2).astype(float)
+    pred = np.stack([signed + rng.normal(0, 0.3, n), np.clip(0.3 + 0.4 * off + rng.normal(0, 0.15, n), 0, 1)], 1)
+    rule = policy.fit_trial_rule(pred, signed, off)
+    assert rule["back_below"] <= 0 and rule["off_axis_above"] >= policy.OFF_AXIS_AT
+    assert rule["back_false"] == pytest.approx(0.01, abs=0.002) and rule["off_axis_false"] == pytest.approx(0.01, abs=0.002)
+    assert 0 < rule["back_found"] < 1 and 0 < rule["off_axis_found"] < 1
+    ratio, again = policy.read_trial(pred, rule)
+    np.testing.assert_array_equal(ratio < 0, pred[:, 0] < rule["back_below"])  # a negative it does not trust is on
+    np.testing.assert_allclose(np.abs(ratio), np.abs(pred[:, 0]))
+    np.testing.assert_array_equal(again, pred[:, 1] > rule["off_axis_above"])
+    # without a rule: back below 0, again above 0.5; the paper's MR: the ratio alone
+    ratio, again = policy.read_trial(pred)
+    np.testing.assert_array_equal(ratio, pred[:, 0])
+    np.testing.assert_array_equal(again, pred[:, 1] > 0.5)
+    assert policy.read_trial(np.array([0.5, 0.25]))[1] is None

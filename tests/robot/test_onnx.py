@@ -52,6 +52,18 @@ def test_the_onnx_policy_answers_as_the_checkpoints_do(small_models, exported):
     assert record["recognizer_id"] == "dlib:resnet_v1" and record["class_names"][0] == "none"
 
 
+def test_a_signed_mr_exports_and_answers_as_its_checkpoint_does(small_models, small_signed, tmp_path):
+    out = tmp_path / "policy"
+    run_cli("export-models", "--models", small_models[0].parent, "--mr", small_signed[1], "--out", out)
+    assert json.loads((out / "policy.json").read_text())["mr_signed"] is True
+    torch_policy, onnx_policy = ActivePolicy(str(small_models[0]), str(small_signed[1])), OnnxPolicy(str(out))
+    for before in _faces(12):
+        after = np.roll(before, 5, axis=1)
+        want, got = torch_policy.after_trial(before, after), onnx_policy.after_trial(before, after)
+        assert abs(got.ratio - want.ratio) < 1e-5 and abs(got.off_axis - want.off_axis) < 1e-5
+        assert got.ask_again == want.ask_again and abs(got.move - want.move) < 1e-4
+
+
 def test_the_onnx_policy_runs_where_pytorch_cannot_be_imported(exported, tmp_path):
     frame = tmp_path / "frame.png"
     cv2.imwrite(str(frame), _faces(1)[0][:, :, ::-1])

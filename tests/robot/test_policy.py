@@ -25,10 +25,11 @@ def _faces(n):
     return [imageio.decode_rgb(p.read_bytes()) for p in sorted((SAMPLE / "faces").glob("*/*.jpg"))[:n]]
 
 
-def _policy_probes_and_eval(small_models, sample_objects, seed: int, levels: list):
-    """The policy of the small models; probes of the sample faces at ``levels``, drawn as eval
-    draws them; and eval's own session of the same checkpoints, with the APDC's checkpoint."""
-    apdc, mr = small_models
+def _policy_probes_and_eval(small_models, sample_objects, seed: int, levels: list, mr=None):
+    """The policy of the small models (``mr``: another MR); probes of the sample faces at ``levels``,
+    drawn as eval draws them; and eval's own session of the same checkpoints, with the APDC's
+    checkpoint."""
+    apdc, mr = small_models[0], mr or small_models[1]
     policy = ActivePolicy(str(apdc), str(mr))
     cfg = EvalConfig(protocol="lfw", pairs=str(apdc), images=str(SAMPLE / "faces"), objects=str(sample_objects))
     settings, _ = probe_distribution(cfg, None, policy.move_set)
@@ -123,3 +124,34 @@ def test_the_simulated_loop_is_tables_closed_loop_and_draws_each_step(small_mode
     assert len(record["episodes"]) == 3 and all(e["steps"][0]["what"] == "look" for e in record["episodes"])
     sheet = cv2.imread(str(out / "simulate.png"))
     assert sheet is not None and sheet.shape[0] > 3 * 224
+
+
+def test_a_signed_mr_on_the_robot_goes_back_or_decides_again_where_eval_does(small_models, small_signed,
+                                                                             sample_objects):
+    """With a signed MR, play() (one round) ends where eval's full method ends, probe for probe, on
+    the trials whose axis the MR says does not clear (a second look off that axis, a second trial)
+    and on the others; the rule's threshold is set so that both kinds occur."""
+    from occgen.robot.simulate import play
+
+    policy, probes, session, _ = _policy_probes_and_eval(small_models, sample_objects, 5, [0.3, 0.45, 0.6] * 4,
+                                                         mr=small_signed[1])
+    step = 8.0
+    first = active.directions_at_start(session, probes, "t")
+    views = [camera.view(p.scene, (0.0, 0.0), with_mask=False)[0] for p in probes]
+    trials = [camera.view(p.scene, tuple(policy.move_set.vectors[d] * step), with_mask=False)[0]
+              for p, d in zip(probes, first)]
+    out = session.ratios(np.stack(views), np.stack(trials))
+    assert out.shape == (len(probes), 2) and session.mr.trial_rule["fitted_on"]
+    moved = first != 0
+    rule = {**session.mr.trial_rule, "off_axis_above": float(np.median(out[moved, 1]))}
+    session.mr.trial_rule = policy.trial_rule = rule
+    want = active.run_apdc_mr(session, probes, "t", step, max_travel=10 * step)
+    again = 0
+    for probe, expected in zip(probes, want.offsets):
+        final, steps = play(policy, lambda off, p=probe: camera.view(p.scene, tuple(off), with_mask=False)[0], step, 1)
+        np.testing.assert_allclose(final, expected, atol=1e-5)
+        again += sum(s.what == "trial" for s in steps) == 2
+        if sum(s.what == "trial" for s in steps) == 2:
+            assert steps[1].answer["ask_again"] and not steps[3].answer["ask_again"]
+            assert steps[2].answer["move"] not in (steps[0].answer["move"], "none")
+    assert 0 < again < moved.sum()

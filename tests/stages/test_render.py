@@ -283,3 +283,29 @@ def test_pairs_and_features_carry_the_scenes_spec_and_train_reads_it_there(scene
         assert config["scene"] == want and scene.spec(config) == want
     shutil.rmtree(scenes)  # the pairs alone say how their scenes were drawn
     assert train.scene_distribution(str(tmp_path / "pairs")) == want
+
+
+def test_wrong_trials_go_another_way_on_their_own_draws(small_pairs, tmp_path):
+    """render --wrong-trials: that share of the occluded scenes has its trials along another move
+    than the label, stored with the needed move along it; the trial moves are those of a render
+    without it (the draws have their own stream), and so are the other scenes' rows."""
+    scenes = small_pairs.parent / "scenes"
+    plain = {(r["sample_id"], r["trial_index"]): r
+             for r in formats.read_table(small_pairs, ["sample_id", "trial_index", "trial_direction", "trial_distance",
+                                                       "needed_distance", "ratio"]).to_pylist()}
+    m = render(RenderConfig(scenes=str(scenes), seed=3, wrong_trials=0.4, rows="full"), str(tmp_path / "wrong"))
+    rows = formats.read_table(tmp_path / "wrong", ["sample_id", "trial_index", "label", "trial_direction",
+                                                   "trial_distance", "needed_distance", "needed_distances",
+                                                   "ratio"]).to_pylist()
+    wrong = {r["sample_id"] for r in rows if r["trial_direction"] not in (0, r["label"])}
+    assert len(wrong) == m["counters"]["wrong_trials"]
+    assert 0.25 < len(wrong) / m["counters"]["occluded_scenes"] < 0.55
+    for r in rows:
+        before = plain[(r["sample_id"], r["trial_index"])]
+        if r["sample_id"] not in wrong:
+            assert r == {**r, **before}
+            continue
+        d = r["trial_direction"]
+        assert abs(r["needed_distance"] - r["needed_distances"][d - 1]) <= 1e-5 * r["needed_distance"]
+        assert abs(r["ratio"] - min(1.0, r["trial_distance"] / r["needed_distance"])) < 1e-6
+        assert r["trial_distance"] == before["trial_distance"]  # the same trial move, another way

@@ -11,6 +11,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("dlib")
 
 from occgen import formats  # noqa: E402
+from occgen.core.errors import ConfigError  # noqa: E402
 from occgen.stages.embed import EmbedConfig, embed  # noqa: E402
 from occgen.stages.render import RenderConfig, render  # noqa: E402
 from occgen.train import (  # noqa: E402
@@ -274,3 +275,49 @@ def test_a_lower_quantile_stops_short_less_often(small_pairs, tmp_path):
     assert low["val_stops_short"] < high["val_stops_short"]
     paper = MrConfig(data=str(small_pairs))
     assert paper.quantile is None  # the paper's symmetric loss stays the default
+
+
+def test_the_signed_targets_say_on_back_or_off_the_axis():
+    """train mr --signed: from the trial's pose, the signed ratio points the shorter way along the
+    trial's axis, and the axis is off when the way out is on neither of its sides."""
+    from occgen.sim import moves
+    from occgen.train.mr import trial_targets
+
+    left, right, up = (moves.AXIS.names.index(n) for n in ("left", "right", "up"))
+    opposite = moves.AXIS.opposite_labels
+    # trial, needed along it, needed back the other way, the scene's way out, the trial's direction
+    rows = [(4.0, 10.0, 30.0, right, right),   # the right way: 4 of 10
+            (12.0, 10.0, 30.0, right, right),  # the trial cleared it: stay
+            (4.0, 50.0, 10.0, left, right),    # the wrong side: 46 on against 14 back, so back 4 of 10
+            (40.0, 50.0, 10.0, left, right),   # far the wrong way: 10 on against 50 back, so on
+            (3.0, 12.0, 16.0, up, left)]       # the way out is up: the left-right axis does not clear
+    signed, off = trial_targets(*map(np.array, zip(*rows)), opposite)
+    np.testing.assert_allclose(signed, [0.4, 1.0, -0.4, 0.8, 0.25], rtol=1e-6)
+    assert off.tolist() == [0, 0, 0, 0, 1]
+
+
+def test_a_signed_mr_learns_from_trials_the_wrong_way(small_signed, small_pairs, tmp_path):
+    from occgen.train.loop import TrainError
+
+    pairs, path = small_signed
+    manifest = formats.read_manifest(pairs)
+    assert manifest["counters"]["wrong_trials"] > 0
+    m = json.loads(path.with_name("mr.metrics.json").read_text())
+    assert m["back_pairs"] > 0 and m["off_axis_pairs"] > 0  # the wrong trials reach validation
+    assert m["val_mae"] < m["constant"]["val_mae"] and m["loss_per_epoch"][-1] < m["loss_per_epoch"][0]
+    model, ck = load_mr(str(path))
+    assert ck["config"]["signed"] and model.signed
+    x = torch.randint(0, 256, (4, 112, 112, 3), dtype=torch.uint8)
+    out = model.predict(x, x.flip(2))
+    assert out.shape == (4, 2) and bool((out[:, 0].abs() < 1).all() & (out[:, 1] > 0).all() & (out[:, 1] < 1).all())
+    # validation on objects it has not seen too: fewer pairs, and the rule fitted on them
+    held = train_mr(MrConfig(data=str(pairs), signed=True, epochs=1, val_objects=0.3), str(tmp_path / "vo" / "mr.pt"))
+    assert held["val_objects"] and held["val_size"] < m["val_size"] and held["train_size"] < m["train_size"]
+    assert "objects held out" in held["trial_rule"]["fitted_on"]
+    # the needed moves back come from the scenes the pairs were rendered from, and no others
+    with pytest.raises(TrainError, match="is not the scenes folder"):
+        train_mr(MrConfig(data=str(pairs), signed=True, epochs=1, scenes=str(small_pairs)), str(tmp_path / "mr.pt"))
+    with pytest.raises(ConfigError, match="read only with signed"):
+        MrConfig(data=str(pairs), scenes=str(small_pairs))
+    with pytest.raises(ConfigError, match="does not combine with signed"):
+        MrConfig(data=str(pairs), signed=True, quantile=0.2)
