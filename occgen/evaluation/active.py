@@ -318,7 +318,7 @@ def _trial_and_move(session: Session, probes: list[Probe], tag, render, go: np.n
     vectors = session.move_set.vectors
     x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in go])
     x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
-    rule = getattr(mr or session.mr, "trial_rule", None)  # a signed MR's, from its checkpoint
+    rule = getattr(mr if mr is not None else getattr(session, "mr", None), "trial_rule", None)  # a signed MR's
     ratio, ask_again = policy.read_trial(session.ratios(x_t, x_next, mr), rule)
     total = policy.move_after_trial(step, ratio, max_travel)
     made = 1 + (np.abs(total - step) > 1e-9)

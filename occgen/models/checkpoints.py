@@ -158,7 +158,10 @@ FIELDS = {
              **{("scene_distribution", name): bounds for name, bounds in scene.BOUNDS.items()}},
     "mr": {("config", "size"): dict(kind="int", min=16, max=512, required=True),
            ("config", "width"): dict(kind="int", min=4, max=1024, required=True),
-           ("config", "backbone"): dict(kind="str", nonempty=True)},
+           ("config", "backbone"): dict(kind="str", nonempty=True), ("config", "signed"): dict(kind="bool"),
+           ("", "trial_rule"): dict(kind="dict"),
+           ("trial_rule", "back_below"): dict(kind="float", min=-1, max=0, required=True),
+           ("trial_rule", "off_axis_above"): dict(kind="float", min=0, max=1, required=True)},
 }
 
 

@@ -27,6 +27,7 @@ from ..models.device import cpu_capability, cpu_threads, device_setting, precisi
 from ..models.policy import fit_trial_rule
 from ..runtime.output import check_apart
 from ..sim import moves
+from .apdc import scene_objects
 from .arrays import arrays_once, cache_dir
 from .loop import (
     TrainError,
@@ -336,8 +337,6 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
     train = ~val
     held: set = set()
     if cfg.val_objects > 0:  # as train apdc's: validation on objects it has not seen, as eval's probes
-        from .apdc import scene_objects
-
         objects = scene_objects(cfg.data, p["sample_id"])
         every = sorted(set().union(*objects))
         if len(every) < 2:

@@ -88,6 +88,28 @@ def test_a_damaged_checkpoint_gives_one_line_naming_the_field(kind, case, small_
     assert words in message and "\n" not in message and message.startswith(path), message
 
 
+SIGNED_CASES = {
+    "rule back NaN": (lambda ck: ck["trial_rule"].update(back_below=math.nan), "trial_rule.back_below"),
+    "rule back above 0": (lambda ck: ck["trial_rule"].update(back_below=0.5), "trial_rule.back_below"),
+    "rule again 2": (lambda ck: ck["trial_rule"].update(off_axis_above=2.0), "trial_rule.off_axis_above"),
+    "rule text": (_set(None, "trial_rule", "back below -0.2"), "trial_rule must be a mapping"),
+    "signed text": (lambda ck: ck["config"].update(signed="yes"), "config.signed"),
+    "a signed head read as the paper's": (lambda ck: ck["config"].update(signed=False), "weight head"),
+}
+
+
+@pytest.mark.parametrize("case", SIGNED_CASES)
+def test_a_damaged_signed_mr_gives_one_line_naming_the_field(case, small_signed, tmp_path):
+    change, words = SIGNED_CASES[case]
+    path = _mutated(small_signed[1], tmp_path, change)
+    with pytest.raises(CheckpointError) as caught:
+        load_mr(path)
+    message = str(caught.value)
+    assert words in message and "\n" not in message and message.startswith(path), message
+    model, ck = load_mr(str(small_signed[1]))  # the real one loads, its rule with it
+    assert model.signed and model.trial_rule == ck["trial_rule"]
+
+
 def test_the_real_checkpoints_still_load(small_models):
     model, ck = load_apdc(str(small_models[0]))
     assert not any(p.is_meta for p in model.parameters()) and ck["kind"] == "apdc"
