@@ -354,7 +354,8 @@ def _beside_the_paper_mr(point: Path, dev: Path, entries: list) -> list[dict]:
         if not (right["apdc_3"] == paper_right["apdc_3"]).all():  # the same probes and APDC, so the same calls
             raise SystemExit(f"{out} does not share the paper eval's probes: its APDC-3 column differs")
         r = figures(out)
-        r.update(key=key, mr=json.loads((models / "mr.metrics.json").read_text()),
+        mr = json.loads((models / "mr.metrics.json").read_text())
+        r.update(key=key, mr={k: v for k, v in mr.items() if not isinstance(v, list)},  # not its people's names
                  moves=json.loads((out / "report.json").read_text())["table2"][STEP]["apdc_mr"].get("moves"),
                  p_vs_paper_mr=float(mcnemar_exact(right["apdc_mr"], paper_right["apdc_mr"])))
         rows.append(r)
