@@ -316,28 +316,28 @@ def _trial_and_move(session: Session, probes: list[Probe], tag, render, go: np.n
     MR says the trial's axis does not clear (and the session's ``axis_retry``), the APDC is asked
     again from the trial's view, off that axis, and a second trial and move are made from there."""
     vectors = session.move_set.vectors
-    x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in go])
-    x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(go, dirs)])
     rule = getattr(mr if mr is not None else getattr(session, "mr", None), "trial_rule", None)  # a signed MR's
-    ratio, ask_again = policy.read_trial(session.ratios(x_t, x_next, mr), rule)
-    total = policy.move_after_trial(step, ratio, max_travel)
+
+    def trial(rows, ways):  # the whole move after a trial from off[rows] along ways, and whether to ask again
+        x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in rows])
+        x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(rows, ways)])
+        ratio, ask_again = policy.read_trial(session.ratios(x_t, x_next, mr), rule)
+        return policy.move_after_trial(step, ratio, max_travel), ask_again
+
+    total, ask_again = trial(go, dirs)
     made = 1 + (np.abs(total - step) > 1e-9)
     travel = policy.travel_after_trial(step, total)
-    again = np.zeros(len(go), bool)
-    if ask_again is not None and session.axis_retry:
-        again = ask_again
+    again = ask_again if ask_again is not None and session.axis_retry else np.zeros(len(go), bool)
     off[go[~again]] += vectors[dirs[~again]] * total[~again, None]
     if again.any():
         at, first = go[again], dirs[again]
         off[at] += vectors[first] * step  # the camera stays where the trial left it
         _, logp = session.features([_key(probes, tag, i, off[i]) for i in at], render)
         second = policy.off_axis_direction(logp, first, session.move_set.opposite_labels)
-        x_t = np.stack([render(_key(probes, tag, i, off[i])) for i in at])
-        x_next = np.stack([render(_key(probes, tag, i, off[i] + vectors[k] * step)) for i, k in zip(at, second)])
-        total2 = policy.move_after_trial(step, policy.read_trial(session.ratios(x_t, x_next, mr), rule)[0], max_travel)
-        off[at] += vectors[second] * total2[:, None]
-        made[again] = 2 + (np.abs(total2 - step) > 1e-9)
-        travel[again] = step + policy.travel_after_trial(step, total2)
+        total = trial(at, second)[0]
+        off[at] += vectors[second] * total[:, None]
+        made[again] = 2 + (np.abs(total - step) > 1e-9)
+        travel[again] = step + policy.travel_after_trial(step, total)
     return made, travel
 
 

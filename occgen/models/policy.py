@@ -59,28 +59,31 @@ OFF_AXIS_AT = 0.5
 TRIAL_FALSE_RATE = 0.01
 
 
-def fit_trial_rule(pred: np.ndarray, signed: np.ndarray, off_axis: np.ndarray,
-                   rate: float = TRIAL_FALSE_RATE) -> dict:
+def share_of(mask) -> float | None:
+    """The share of a boolean array that is true (None for an empty one)."""
+    return float(np.mean(mask)) if len(mask) else None
+
+
+def fit_trial_rule(pred: np.ndarray, signed: np.ndarray, off_axis: np.ndarray, rate: float = TRIAL_FALSE_RATE,
+                   held_out: str = "people") -> dict:
     """A signed MR's rule, fitted on its validation pairs only: go back only where the signed ratio
     is below ``back_below``, the ``rate`` quantile of it over the pairs whose way is on (at most 0);
     ask the APDC again only where the probability that the axis does not clear is above
     ``off_axis_above``, its ``1 - rate`` quantile over the pairs whose axis clears (at least 0.5).
     Each output then errs on about ``rate`` of the pairs it should leave alone: a right call the
-    rule turns wrong costs what a wrong call it rights wins, and right calls are the many."""
+    rule turns wrong costs what a wrong call it rights wins, and right calls are the many.
+    ``held_out`` says what the validation pairs hold out of the MR's training, for the record."""
     pred = np.asarray(pred, np.float64).reshape(-1, 2)
     on, clears = np.asarray(signed) > 0, np.asarray(off_axis) < 0.5
     back_below = min(0.0, float(np.quantile(pred[on, 0], rate))) if on.any() else 0.0
     off_axis_above = max(OFF_AXIS_AT, float(np.quantile(pred[clears, 1], 1 - rate))) if clears.any() else OFF_AXIS_AT
-
-    def share(mask):
-        return float(mask.mean()) if len(mask) else None
     return {"rule": "go back only where the signed ratio is below back_below; ask the APDC again off the trial's "
                     "axis only where the probability that it does not clear is above off_axis_above",
             "back_below": back_below, "off_axis_above": off_axis_above, "false_rate": rate,
-            "back_found": share(pred[~on, 0] < back_below), "back_false": share(pred[on, 0] < back_below),
-            "off_axis_found": share(pred[~clears, 1] > off_axis_above),
-            "off_axis_false": share(pred[clears, 1] > off_axis_above),
-            "fitted_on": "the MR's validation pairs (people held out of its training)"}
+            "back_found": share_of(pred[~on, 0] < back_below), "back_false": share_of(pred[on, 0] < back_below),
+            "off_axis_found": share_of(pred[~clears, 1] > off_axis_above),
+            "off_axis_false": share_of(pred[clears, 1] > off_axis_above),
+            "fitted_on": f"the MR's validation pairs ({held_out} held out of its training)"}
 
 
 def read_trial(out, rule: dict | None = None) -> tuple[np.ndarray, np.ndarray | None]:

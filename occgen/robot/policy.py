@@ -10,8 +10,8 @@ trial move, :meth:`ActivePolicy.after_trial` reads the frame before and the fram
 the MR: how far to go in all, in units of the trial move.  A signed MR (``train mr --signed``) may
 say to go back past the start (a negative move), or that the trial's axis does not clear the face
 (``ask_again``): the robot then asks :meth:`Policy.decide` again from where the trial left it,
-with ``off_axis_of`` the trial's move, and makes a second trial. It is eval's computation, not a second
-implementation: the same embedding and networks (:class:`occgen.evaluation.active.Session`) and the
+with ``off_axis_of`` the trial's move, and makes a second trial. It is eval's computation, not a
+second implementation: the same embedding and networks (:class:`occgen.evaluation.active.Session`) and the
 same decision (:func:`occgen.models.policy.loop_direction`, :func:`~occgen.models.policy.move_after_trial`),
 so what Table II measures is what the robot runs.
 

@@ -92,10 +92,10 @@ def play(policy: Policy, view_at: Callable[[np.ndarray], np.ndarray], step: floa
         vector = policy.move_set.vectors[names.index(decision.move)]
         before, none_before = offset.copy(), float(policy.log_probabilities(view[None])[0, 0])
         trial = offset + vector * step
-        distance = policy.after_trial(view, view_at(trial))
+        there = view_at(trial)
+        distance = policy.after_trial(view, there)
         steps.append(Step("trial", tuple(trial), distance.to_dict()))
         if distance.ask_again:  # a signed MR: this axis does not clear; from the trial's view, off it
-            there = view_at(trial)
             decision = policy.decide(there, off_axis_of=decision.move)
             steps.append(Step("look", tuple(trial), decision.to_dict()))
             offset, vector = trial, policy.move_set.vectors[names.index(decision.move)]

@@ -270,20 +270,30 @@ def _data(cfg: ApdcConfig, out_path: str) -> _Data:
         raise TrainError(f"{cfg.features} holds label {bad}, which the {move_set.name} moves of "
                          f"{cfg.data} do not have")
     held: set = set()
-    if cfg.val_objects > 0:
-        objects = scene_objects(cfg.data, f["sample_ids"])
-        every = sorted(set().union(*objects))
-        if len(every) < 2:
-            raise TrainError(f"--val-objects holds objects out, and {cfg.data} has {len(every)} object")
-        held = held_out(every, cfg.val_objects, cfg.seed)
-        all_held = np.array([bool(o) and o <= held for o in objects])  # none scenes have no object
-        none_held = np.array([not (o & held) for o in objects])
-        val, train = val & (all_held | (labels == 0)), train & none_held
-        for name, rows in (("validation", val), ("training", train)):
-            if not rows.any():
-                raise TrainError(f"--val-fraction {cfg.val_fraction} and --val-objects {cfg.val_objects} leave no "
-                                 f"{name} scenes in {cfg.data}")
+    if cfg.val_objects > 0:  # none scenes have no object: they stay in validation
+        val, train, held = hold_objects_out(cfg.data, f["sample_ids"], val, train, cfg.val_fraction, cfg.val_objects,
+                                            cfg.seed, labels == 0, "scenes")
     return _Data(f, move_set, val_ids, held, train, val, cfg.mirror and f["mirror_maps"] is not None)
+
+
+def hold_objects_out(data_dir: str, sample_ids: np.ndarray, val: np.ndarray, train: np.ndarray, val_fraction: float,
+                     fraction: float, seed: int, kept_in_val=False, unit: str = "scenes") -> tuple:
+    """``--val-objects``: the rows of a people split (``val``, ``train``) cut again by object.  A
+    seeded ``fraction`` of the objects is held out; validation keeps its rows whose objects are all
+    held out (and those of ``kept_in_val``), training its rows that show none of them.  Returns
+    (val, train, the held-out objects); a split that leaves either side empty is refused."""
+    objects = scene_objects(data_dir, sample_ids)
+    every = sorted(set().union(*objects))
+    if len(every) < 2:
+        raise TrainError(f"--val-objects holds objects out, and {data_dir} has {len(every)} object")
+    held = held_out(every, fraction, seed)
+    val = val & (np.array([bool(o) and o <= held for o in objects]) | kept_in_val)
+    train = train & np.array([not (o & held) for o in objects])
+    for name, rows in (("validation", val), ("training", train)):
+        if not rows.any():
+            raise TrainError(f"--val-fraction {val_fraction} and --val-objects {fraction} leave no {name} {unit} "
+                             f"in {data_dir}")
+    return val, train, held
 
 
 def scene_objects(data_dir: str, sample_ids: np.ndarray) -> list[frozenset]:

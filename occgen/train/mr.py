@@ -20,14 +20,13 @@ from ..core import imageio
 from ..core.config import Config, seed_setting, setting
 from ..core.errors import ConfigError, InputError, OccgenError
 from ..core.progress import Progress, plan
-from ..core.splits import held_out
 from ..formats import folder_fingerprint
 from ..models.checkpoints import data_fingerprint, save_checkpoint
 from ..models.device import cpu_capability, cpu_threads, device_setting, precision_setting, resolve, threads_setting
-from ..models.policy import fit_trial_rule
+from ..models.policy import fit_trial_rule, share_of
 from ..runtime.output import check_apart
 from ..sim import moves
-from .apdc import scene_objects
+from .apdc import hold_objects_out
 from .arrays import arrays_once, cache_dir
 from .loop import (
     TrainError,
@@ -300,13 +299,11 @@ def signed_figures(pred: np.ndarray, p: dict, rows: np.ndarray) -> dict:
     needed = np.where(back, p["back"][rows], p["needed"][rows])
     along = mr_figures(np.abs(pred[right, 0]), np.abs(signed[right]), p["trial"][rows][right], needed[right])
 
-    def share(mask):
-        return float(mask.mean()) if len(mask) else None
     return {"val_mae": float(np.abs(pred[:, 0] - signed).mean()) if len(rows) else None,
-            "sign_right": share(right), "back_pairs": int(back.sum()), "back_found": share(pred[back, 0] < 0),
-            "back_false": share(pred[~back, 0] < 0), "off_axis_pairs": int(off.sum()),
-            "axis_right": share(said_off == off), "off_axis_found": share(said_off[off]),
-            "off_axis_false": share(said_off[~off]),
+            "sign_right": share_of(right), "back_pairs": int(back.sum()), "back_found": share_of(pred[back, 0] < 0),
+            "back_false": share_of(pred[~back, 0] < 0), "off_axis_pairs": int(off.sum()),
+            "axis_right": share_of(said_off == off), "off_axis_found": share_of(said_off[off]),
+            "off_axis_false": share_of(said_off[~off]),
             "median_move_error": along["median_move_error"], "val_stops_short": along["val_stops_short"]}
 
 
@@ -325,29 +322,21 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
     check_apart(cache_dir(cfg.cache, out_path), [cfg.data])  # the cache is written, the input never
     p = load_pairs(cfg.data, cfg.size, cache_dir(cfg.cache, out_path))
     loaded = time.perf_counter() - started
+    move_set = moves.of_config(formats.read_manifest(cfg.data)["config"])
     if cfg.signed:
         back = back_distances(cfg, p)
         check_learned(cfg.data, "needed move back along the trial's axis", back, "a positive finite number",
                       lambda v: np.isfinite(v) & (v > 0))
-        opposite = moves.of_config(formats.read_manifest(cfg.data)["config"]).opposite_labels
-        signed, off_axis = trial_targets(p["trial"], p["needed"], back, p["label"], p["direction"], opposite)
+        signed, off_axis = trial_targets(p["trial"], p["needed"], back, p["label"], p["direction"],
+                                         move_set.opposite_labels)
         p = {**p, "back": back, "signed": signed, "off_axis": off_axis, "target": np.stack([signed, off_axis], 1)}
     val_ids = split_identities(p["identities"], cfg.val_fraction, cfg.seed)
     val = np.isin(p["identities"], sorted(val_ids))
     train = ~val
     held: set = set()
     if cfg.val_objects > 0:  # as train apdc's: validation on objects it has not seen, as eval's probes
-        objects = scene_objects(cfg.data, p["sample_id"])
-        every = sorted(set().union(*objects))
-        if len(every) < 2:
-            raise TrainError(f"--val-objects holds objects out, and {cfg.data} has {len(every)} object")
-        held = held_out(every, cfg.val_objects, cfg.seed)
-        val = val & np.array([bool(o) and o <= held for o in objects])
-        train = train & np.array([not (o & held) for o in objects])
-        for name, rows in (("validation", val), ("training", train)):
-            if not rows.any():
-                raise TrainError(f"--val-fraction {cfg.val_fraction} and --val-objects {cfg.val_objects} leave no "
-                                 f"{name} pairs in {cfg.data}")
+        val, train, held = hold_objects_out(cfg.data, p["sample_id"], val, train, cfg.val_fraction, cfg.val_objects,
+                                            cfg.seed, unit="pairs")
     tr = np.flatnonzero(train)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -364,8 +353,8 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **fused_update(placement))
     steps = cfg.epochs * math.ceil(len(tr) / cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, steps))
-    loader = torch.utils.data.DataLoader(_PairBatches(p, "target" if cfg.signed else "ratio"), sampler=_EpochOrder(tr, cfg.batch_size, gen),
-                                         batch_size=None, num_workers=cfg.loader_workers,
+    loader = torch.utils.data.DataLoader(_PairBatches(p, "target" if cfg.signed else "ratio"),
+                                         sampler=_EpochOrder(tr, cfg.batch_size, gen), batch_size=None, num_workers=cfg.loader_workers,
                                          pin_memory=placement.kind == "cuda",
                                          persistent_workers=cfg.loader_workers > 0,
                                          # its own seed source: drawing from the global one would move dropout's
@@ -395,9 +384,8 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
     extra = {}
     if cfg.signed:
         figures = signed_figures(pred, p, v)
-        extra["trial_rule"] = figures["trial_rule"] = fit_trial_rule(pred, p["signed"][v], p["off_axis"][v])
-        if held:
-            extra["trial_rule"]["fitted_on"] = "the MR's validation pairs (people and objects held out of its training)"
+        extra["trial_rule"] = figures["trial_rule"] = fit_trial_rule(
+            pred, p["signed"][v], p["off_axis"][v], held_out="people and objects" if held else "people")
         constant = signed_figures(np.tile([p["signed"][tr].mean(), p["off_axis"][tr].mean()], (len(v), 1)), p, v)
     else:
         figures = mr_figures(pred, p["ratio"][v], p["trial"][v], p["needed"][v])
@@ -413,8 +401,7 @@ def _train_mr(cfg: MrConfig, out_path: str, progress: Progress | None, threads: 
                "load_seconds": round(loaded, 2),
                "seconds": round(time.perf_counter() - started, 2)}
     metrics["samples_per_second"] = round(cfg.epochs * len(tr) / metrics["seconds"], 1)
-    save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics,
-                    moves.of_config(formats.read_manifest(cfg.data)["config"]).names, inputs=data_fingerprint(cfg.data),
-                    **extra)
+    save_checkpoint(out_path, "mr", model.cpu(), cfg.to_dict(), metrics, move_set.names,
+                    inputs=data_fingerprint(cfg.data), **extra)
     write_metrics(out_path, "mr", metrics)
     return metrics

@@ -81,15 +81,9 @@ def test_the_mirrored_read_sees_a_mirrored_view_as_the_view_with_left_and_right_
 def test_a_session_keeps_the_float_layers_of_its_latest_scenes_only(monkeypatch):
     torch = pytest.importorskip("torch")
     from occgen.evaluation.protocols import Face, Pair
-    from occgen.sim.scene import DEFAULTS, SCALES, SceneSettings
 
     monkeypatch.setattr(active, "LAYERS_KEPT", 5)
-    rng = np.random.default_rng(0)
-    objects = [np.dstack([rng.integers(0, 256, (60, 50, 3)), np.full((60, 50), 255)]).astype(np.uint8)]
-    settings = SceneSettings(**{k: DEFAULTS[k] for k in ("gain", "across", "soften", "tolerance", "max_rescales",
-                                                         "max_redraws")}, scale=SCALES["image"], occlusion_of="image")
-    faces = rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8)
-    probes = [active.make_probe(f, 0.3, np.random.default_rng(i), settings, objects) for i, f in enumerate(faces)]
+    faces, probes = _random_probes(12, 0.3)
     assert all(p.placed for p in probes)
     assert not any("layer" in p.scene.__dict__ or "alpha_layer" in p.scene.__dict__ for p in probes)  # let go
     torch.manual_seed(0)
@@ -109,6 +103,18 @@ def test_a_session_keeps_the_float_layers_of_its_latest_scenes_only(monkeypatch)
     assert session.computed == computed and session.reused >= 1
 
 
+def _random_probes(n: int, level: float) -> tuple[np.ndarray, list]:
+    """``n`` random faces, and each occluded to ``level`` by one random opaque object, as eval draws probes."""
+    from occgen.sim.scene import DEFAULTS, SCALES, SceneSettings
+
+    rng = np.random.default_rng(0)
+    objects = [np.dstack([rng.integers(0, 256, (60, 50, 3)), np.full((60, 50), 255)]).astype(np.uint8)]
+    settings = SceneSettings(**{k: DEFAULTS[k] for k in ("gain", "across", "soften", "tolerance", "max_rescales",
+                                                         "max_redraws")}, scale=SCALES["image"], occlusion_of="image")
+    faces = rng.integers(0, 256, (n, 112, 112, 3), dtype=np.uint8)
+    return faces, [active.make_probe(f, level, np.random.default_rng(i), settings, objects) for i, f in enumerate(faces)]
+
+
 def camera_view(probe):
     from occgen.sim import camera
 
@@ -121,7 +127,6 @@ def test_a_signed_mr_sends_the_camera_back_or_asks_the_apdc_again_off_the_axis()
     off that axis, a second trial and its move (unless axis_retry is off); the paper's MR as before."""
     torch = pytest.importorskip("torch")
     from occgen.models import policy
-    from occgen.sim.scene import DEFAULTS, SCALES, SceneSettings
 
     np.testing.assert_allclose(policy.move_after_trial(1.0, [-0.25, 0.5, -1e-4, 2.0], 10.0), [-4, 2, -10, 1])
     np.testing.assert_allclose(policy.travel_after_trial(1.0, [-4.0, 2.0, 1.0]), [6, 2, 1])
@@ -134,12 +139,7 @@ def test_a_signed_mr_sends_the_camera_back_or_asks_the_apdc_again_off_the_axis()
         def predict(self, x_t, x_next):
             return self.out.expand(len(x_t), *self.out.shape) if self.signed else self.out.expand(len(x_t))
 
-    rng = np.random.default_rng(0)
-    objects = [np.dstack([rng.integers(0, 256, (60, 50, 3)), np.full((60, 50), 255)]).astype(np.uint8)]
-    settings = SceneSettings(**{k: DEFAULTS[k] for k in ("gain", "across", "soften", "tolerance", "max_rescales",
-                                                         "max_redraws")}, scale=SCALES["image"], occlusion_of="image")
-    faces = rng.integers(0, 256, (10, 112, 112, 3), dtype=np.uint8)
-    probes = [active.make_probe(f, 0.4, np.random.default_rng(i), settings, objects) for i, f in enumerate(faces)]
+    _, probes = _random_probes(10, 0.4)
     torch.manual_seed(3)
     apdc = torch.nn.Linear(14 * 14 * 3, 5)
     with torch.no_grad():
