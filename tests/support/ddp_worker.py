@@ -20,7 +20,9 @@ from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIt
 
 
 def main(out: str, folders: list[str]) -> None:
-    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=60))
+    # a rank that hangs fails within this; under a loaded 2-core machine, three ranks starting their
+    # loader workers each epoch were seen to wait past 60 s for one another without hanging
+    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=180))
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.manual_seed(0)
     model = torch.nn.parallel.DistributedDataParallel(torch.nn.Linear(1, 1))
