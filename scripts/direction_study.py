@@ -70,6 +70,49 @@ def probes_of(faces: list[np.ndarray], seeds: list[int], settings, objects, move
     return out
 
 
+def scene_views(pairs: str):
+    """Each scene's x_t (one row a sample), its label and person, in the pairs' order."""
+    from occgen import formats
+
+    seen, images, labels, people = set(), [], [], []
+    for row in formats.iter_rows(pairs, ["sample_id", "identity", "label", "image"]):
+        if row["sample_id"] in seen:
+            continue
+        seen.add(row["sample_id"])
+        images.append(imageio.decode_rgb(row["image"]["bytes"]))
+        labels.append(int(row["label"]))
+        people.append(row["identity"])
+    return np.stack(images), np.array(labels), np.array(people)
+
+
+def one_thread_ms(run, count: int) -> float:
+    """Milliseconds an item of ``run()`` (which handles ``count`` items), best of 3 on one thread."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t)
+        return round(1000 * min(times) / count, 3)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def stored_or_point(ap, args, name: str, render, results: Path) -> bool:
+    """A study's ``--write``: its block of docs/eval.md written from the stored figures (True: done);
+    else the point's folder must have been given."""
+    if args.write:
+        replace_block(DOC, name, render(json.loads(results.read_text())))
+        return True
+    if not args.point:
+        ap.error("give the point's folder (or --write)")
+    return False
+
+
 def probe_setup(ck: dict, move_set, pairs_dir: Path, val_folder: str) -> tuple:
     """What the probes are drawn from, as eval draws Table II's for the APDC checkpoint ``ck``: the
     probe settings, the pairs of ``pairs_dir`` and each pair's aligned second face (a blank crop
@@ -81,6 +124,20 @@ def probe_setup(ck: dict, move_set, pairs_dir: Path, val_folder: str) -> tuple:
     faces = aligned.align_faces(pairs, False, workers=2, cache_dir=default_cache_dir())[0]
     blank = np.zeros((112, 112, 3), np.uint8)
     return settings, pairs, [faces[p.second.key] if faces[p.second.key] is not None else blank for p in pairs]
+
+
+def probe_views(point: Path, ck: dict, move_set) -> dict:
+    """The study probes of a scaling point's APDC ``ck``: one of each second face of folds 3-9, with
+    the point's val objects (what eval probes) and with its train objects, each with its view from
+    its own pose: {"val objects": (probes, views), "train objects": (...)}."""
+    val_folder = str(point.parent / "objects_val")
+    settings, pairs, fold_faces = probe_setup(ck, move_set, DATA / "lfw-dev-folds3-9", val_folder)
+    out = {}
+    for name, objects in (("val objects", Objects(val_folder, "val")),
+                          ("train objects", Objects(str(point.parent / "objects_train"), "train"))):
+        probes = probes_of(fold_faces, list(range(len(pairs))), settings, objects, move_set)
+        out[name] = probes, np.stack([camera.view(p.scene, (0.0, 0.0), with_mask=False)[0] for _, p in probes])
+    return out
 
 
 def first_calls(session: active.Session, probes: list, jpeg: bool = False, tag: str = "s") -> np.ndarray:

@@ -56,21 +56,11 @@ def table(r: dict) -> str:
 
 
 def scenes_of(pairs: str, size: int):
+    """Each scene's x_t at ``size`` pixels a side, its label and person."""
     import cv2
 
-    from occgen import formats
-    from occgen.core import imageio
-
-    seen, images, labels, people = set(), [], [], []
-    for row in formats.iter_rows(pairs, ["sample_id", "identity", "label", "image"]):
-        if row["sample_id"] in seen:
-            continue
-        seen.add(row["sample_id"])
-        rgb = imageio.decode_rgb(row["image"]["bytes"])
-        images.append(cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA))
-        labels.append(int(row["label"]))
-        people.append(row["identity"])
-    return np.stack(images), np.array(labels), np.array(people)
+    images, labels, people = ds.scene_views(pairs)
+    return np.stack([cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA) for rgb in images]), labels, people
 
 
 def net(size: int, classes: int, width: int):
@@ -118,11 +108,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--width", type=int, default=16)
     args = ap.parse_args()
-    if args.write:
-        replace_block(ds.DOC, "direction:pixels", table(json.loads(RESULTS.read_text())))
+    if ds.stored_or_point(ap, args, "direction:pixels", table, RESULTS):
         return
-    if not args.point:
-        ap.error("give the point's folder (or --write)")
     started = time.perf_counter()
     point = Path(args.point)
     torch.manual_seed(0)
@@ -160,18 +147,9 @@ def main() -> None:
         acc = float((predict(model, images[val]).argmax(1) == labels[val]).mean())
         print(f"epoch {epoch + 1}: loss {total / len(x):.4f}, val acc {acc:.4f}", flush=True)
     t_train = time.perf_counter() - t1
-    # eval's probes, as direction_study draws them
-    from occgen.evaluation.probes import Objects
-    from occgen.sim import camera
-
-    val_folder = str(point.parent / "objects_val")
-    settings, pairs, fold_faces = ds.probe_setup(ck, move_set, ds.DATA / "lfw-dev-folds3-9", val_folder)
     out = {}
-    for name, objects in (("val objects", Objects(val_folder, "val")),
-                          ("train objects", Objects(str(point.parent / "objects_train"), "train"))):
-        probes = ds.probes_of(fold_faces, list(range(len(pairs))), settings, objects, move_set)
-        views = np.stack([cv2.resize(camera.view(p.scene, (0.0, 0.0), with_mask=False)[0], (args.size, args.size),
-                                     interpolation=cv2.INTER_AREA) for _, p in probes])
+    for name, (probes, views) in ds.probe_views(point, ck, move_set).items():  # eval's, as direction_study draws them
+        views = np.stack([cv2.resize(v, (args.size, args.size), interpolation=cv2.INTER_AREA) for v in views])
         prob = predict(model, views)
         flip = predict(model, np.ascontiguousarray(views[:, :, ::-1]))[:, mirror]
         mapcalls = ds.first_calls(policy.session, probes, tag=name[:3])
@@ -197,23 +175,9 @@ def main() -> None:
 def read_costs(model, session, views: np.ndarray) -> dict:
     """Milliseconds a view, best of 3 over ``views`` (one thread): the pixel network's forward pass,
     and the map head's alone (the map comes with the recognizer's pass that eval makes anyway)."""
-    import torch
-
     flat = np.random.default_rng(0).standard_normal((len(views), int(np.prod(session.apdc.mean.shape))), np.float32)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        best = {}
-        for name, run in (("pixels", lambda: predict(model, views)), ("map", lambda: session.log_probabilities(flat))):
-            times = []
-            for _ in range(3):
-                t = time.perf_counter()
-                run()
-                times.append(time.perf_counter() - t)
-            best[name] = round(1000 * min(times) / len(views), 3)
-        return best
-    finally:
-        torch.set_num_threads(threads)
+    return {"pixels": ds.one_thread_ms(lambda: predict(model, views), len(views)),
+            "map": ds.one_thread_ms(lambda: session.log_probabilities(flat), len(views))}
 
 
 if __name__ == "__main__":

@@ -122,6 +122,7 @@ def test_the_readmes_demo_time_is_the_measured_one():
     ("direction_study", {"direction:study": "table"}),
     ("object_variety", {"direction:objects": "table"}),
     ("pixel_apdc_study", {"direction:pixels": "table"}),
+    ("map_levels_study", {"direction:levels": "table"}),
 ])
 def test_the_direction_and_development_tables_are_the_stored_figures(script, blocks_of):
     """The direction studies' tables and the 4,800 pairs' tables of docs/eval.md are written from
