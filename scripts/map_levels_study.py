@@ -10,7 +10,8 @@ maps the inputs name (one forward pass gives every level).  Each input is the na
 and laid end to end, and gets the head ``train apdc`` fits (the same code: two linear layers on the
 standardised input, the same epochs, batches, seed, and the people the point's APDC held out).  The
 probes are direction_study's: one of each second face of folds 3-9 (fold 10 is not looked at), with
-the val objects (what eval probes) and with the train objects.  The figures go to
+the val objects (what eval probes) and with the train objects; each head's right calls on eval's
+probes are set against ``level3``'s by McNemar's exact test.  The figures go to
 ``docs/map-levels.json`` and the table between the ``direction:levels`` markers of docs/eval.md.
 """
 
@@ -43,7 +44,8 @@ def table(r: dict) -> str:
              "with the recognizer's one pass that eval makes anyway).*", "",
              "| APDC input | values | validation accuracy (held-out people) | direction right, eval's probes "
              "(val objects) | wrong: none for a move / opposite side / other axis | direction right, train objects "
-             "| training, seconds | a read, ms per view |", "|---|---|---|---|---|---|---|---|"]
+             "| McNemar p against `level3`, eval's probes | training, seconds | a read, ms per view |",
+             "|---|---|---|---|---|---|---|---|---|"]
     shipped = r["shipped"]
     rows = [("the point's APDC (`level3`, as shipped)", shipped)] + [(f"`{name}`", v) for name, v in r["inputs"].items()]
     for name, v in rows:
@@ -52,8 +54,19 @@ def table(r: dict) -> str:
         seconds = "" if v.get("seconds") is None else f"{v['seconds']:.0f}"
         ms = "" if v.get("ms_per_view") is None else f"{v['ms_per_view']:.2f}"
         lines.append(f"| {name} | {v['width']:,} | {100 * v['val_accuracy']:.1f}% | {100 * a['accuracy']:.1f}% of "
-                     f"{a['probes']} | {kinds} | {100 * b['accuracy']:.1f}% | {seconds} | {ms} |")
+                     f"{a['probes']} | {kinds} | {100 * b['accuracy']:.1f}% | {_p(v.get('p_vs_level3'))} | "
+                     f"{seconds} | {ms} |")
     return "\n".join(lines) + "\n"
+
+
+def _p(p: float | None) -> str:
+    return "" if p is None else "<0.001" if p < 0.001 else f"{p:.2g}"
+
+
+def right_calls(probes: list, calls: np.ndarray) -> np.ndarray:
+    """Whether each placed probe's call is its way out (the probes ``figures`` counts)."""
+    placed = np.array([p.placed for _, p in probes])
+    return (calls == np.array([p.label for _, p in probes]))[placed]
 
 
 def maps_of(rec, images: np.ndarray, levels: tuple[str, ...], mirrored: bool = False) -> dict[str, np.ndarray]:
@@ -95,6 +108,7 @@ def read_ms(model, width: int) -> float:
 def main() -> None:
     import torch
 
+    from occgen.evaluation.statistics import mcnemar_exact
     from occgen.models.device import cpu_description, resolve
     from occgen.robot import ActivePolicy
     from occgen.train.apdc import ApdcConfig, _fit_classifier, _Samples
@@ -132,8 +146,12 @@ def main() -> None:
         probe_sets[name] = (probes, maps_of(rec, views, levels))
     shipped = {"width": int(np.prod(ck["input_shape"])), "val_accuracy": ck["metrics"]["val_accuracy"],
                "seconds": None, "ms_per_view": read_ms(session.apdc, int(np.prod(ck["input_shape"])))}
+    right = {}  # each head's right calls on eval's probes, for McNemar's test against level3's
     for name, (probes, maps) in probe_sets.items():
-        shipped[name] = ds.figures(probes, predict(session.apdc, maps["level3"]).argmax(1), move_set)
+        calls = predict(session.apdc, maps["level3"]).argmax(1)
+        shipped[name] = ds.figures(probes, calls, move_set)
+        if name == "val objects":
+            right["shipped"] = right_calls(probes, calls)
     print(f"shipped: val {shipped['val_accuracy']:.4f}, probes {shipped['val objects']['accuracy']:.4f}", flush=True)
     cfg = ApdcConfig(data=str(point / "pairs"), features=str(point / "features"), precision="fp32")
     placement = resolve("cpu", "fp32")
@@ -148,12 +166,19 @@ def main() -> None:
         r = {"width": int(x.shape[1]), "val_accuracy": m["val_accuracy"],
              "seconds": round(time.perf_counter() - t1, 1), "ms_per_view": read_ms(model, int(x.shape[1]))}
         for set_name, (probes, maps) in probe_sets.items():
-            r[set_name] = ds.figures(probes, predict(model, joined(maps, name)).argmax(1), move_set)
+            calls = predict(model, joined(maps, name)).argmax(1)
+            r[set_name] = ds.figures(probes, calls, move_set)
+            if set_name == "val objects":
+                right[name] = right_calls(probes, calls)
         results[name] = r
         print(f"{name}: val {r['val_accuracy']:.4f}, probes {r['val objects']['accuracy']:.4f} "
               f"(train objects {r['train objects']['accuracy']:.4f}); wrong {r['val objects']['wrong_by_kind']}; "
               f"{r['seconds']} s", flush=True)
         del x, xm
+    base = right.get("level3", right["shipped"])
+    for name, r in [("shipped", shipped), *results.items()]:
+        if name != "level3":
+            r["p_vs_level3"] = mcnemar_exact(right[name], base)
     out = {"shipped": shipped, "inputs": results, "seconds": {"embed": round(embed_s, 1)},
            "made": {"cpu": cpu_description(), "point": ds._shown(point),
                     "minutes": round((time.perf_counter() - started) / 60, 1),
