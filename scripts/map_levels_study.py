@@ -147,11 +147,15 @@ def main() -> None:
     shipped = {"width": int(np.prod(ck["input_shape"])), "val_accuracy": ck["metrics"]["val_accuracy"],
                "seconds": None, "ms_per_view": read_ms(session.apdc, int(np.prod(ck["input_shape"])))}
     right = {}  # each head's right calls on eval's probes, for McNemar's test against level3's
-    for name, (probes, maps) in probe_sets.items():
-        calls = predict(session.apdc, maps["level3"]).argmax(1)
-        shipped[name] = ds.figures(probes, calls, move_set)
-        if name == "val objects":
-            right["shipped"] = right_calls(probes, calls)
+
+    def judge(model, name: str, into: dict, key: str) -> None:  # a head's figures on both probe sets
+        for set_name, (probes, maps) in probe_sets.items():
+            calls = predict(model, joined(maps, name)).argmax(1)
+            into[set_name] = ds.figures(probes, calls, move_set)
+            if set_name == "val objects":
+                right[key] = right_calls(probes, calls)
+
+    judge(session.apdc, "level3", shipped, "shipped")
     print(f"shipped: val {shipped['val_accuracy']:.4f}, probes {shipped['val objects']['accuracy']:.4f}", flush=True)
     cfg = ApdcConfig(data=str(point / "pairs"), features=str(point / "features"), precision="fp32")
     placement = resolve("cpu", "fp32")
@@ -165,11 +169,7 @@ def main() -> None:
                                    None, placement, len(move_set))
         r = {"width": int(x.shape[1]), "val_accuracy": m["val_accuracy"],
              "seconds": round(time.perf_counter() - t1, 1), "ms_per_view": read_ms(model, int(x.shape[1]))}
-        for set_name, (probes, maps) in probe_sets.items():
-            calls = predict(model, joined(maps, name)).argmax(1)
-            r[set_name] = ds.figures(probes, calls, move_set)
-            if set_name == "val objects":
-                right[name] = right_calls(probes, calls)
+        judge(model, name, r, name)
         results[name] = r
         print(f"{name}: val {r['val_accuracy']:.4f}, probes {r['val objects']['accuracy']:.4f} "
               f"(train objects {r['train objects']['accuracy']:.4f}); wrong {r['val objects']['wrong_by_kind']}; "

@@ -106,7 +106,10 @@ def test_a_damaged_signed_mr_gives_one_line_naming_the_field(case, small_signed,
         load_mr(path)
     message = str(caught.value)
     assert words in message and "\n" not in message and message.startswith(path), message
-    model, ck = load_mr(str(small_signed[1]))  # the real one loads, its rule with it
+
+
+def test_the_real_signed_mr_loads_with_its_rule(small_signed):
+    model, ck = load_mr(str(small_signed[1]))
     assert model.signed and model.trial_rule == ck["trial_rule"]
 
 
