@@ -9,6 +9,7 @@ epoch, to the JSON file named last on the command line.
 
 import datetime
 import json
+import multiprocessing
 import os
 import sys
 
@@ -18,10 +19,12 @@ from torch.utils.data import DataLoader
 
 from occgen.formats.dataset import RowGroupShuffleSampler, ShardDataset, ShardIterableDataset, collate
 
+WORKERS = multiprocessing.get_context("forkserver")
+WORKERS.set_forkserver_preload(["occgen.formats.dataset"])  # imported once, in the server
+
 
 def main(out: str, folders: list[str]) -> None:
-    # a rank that hangs fails within this; under a loaded 2-core machine, three ranks starting their
-    # loader workers each epoch were seen to wait past 60 s for one another without hanging
+    # a rank that hangs fails within this (the whole run takes about 25 s alone)
     dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=180))
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.manual_seed(0)
@@ -35,7 +38,11 @@ def main(out: str, folders: list[str]) -> None:
                 if reader == "stream":
                     data = ShardIterableDataset(folder, columns=columns, shuffle_seed=7, rank=rank, world_size=world,
                                                 buffer_rows=16, drop_last=drop_last)
-                    loader = DataLoader(data, batch_size=8, num_workers=2, collate_fn=collate)
+                    # workers forked from a server that runs no threads: forked from a rank that runs
+                    # gloo's and pyarrow's, a worker can inherit a lock one of them held, and hang (seen
+                    # on loaded 2-core runs)
+                    loader = DataLoader(data, batch_size=8, num_workers=2, collate_fn=collate,
+                                        multiprocessing_context=WORKERS)
                     epochs = data
                 else:
                     data = ShardDataset(folder, columns=columns)
